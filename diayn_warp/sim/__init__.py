@@ -1,0 +1,17 @@
+"""Simulation layer: batched MuJoCo-Warp envs with Gymnasium v5 semantics, on CUDA or CPU."""
+
+from diayn_warp.sim.batched_env import BatchedEnv, EnvConfig, default_device
+from diayn_warp.sim.registry import env_names, get_spec, register
+from diayn_warp.sim.types import EnvSpec, SimulationOverflowError, UnknownEnvError
+
+__all__ = [
+  "BatchedEnv",
+  "EnvConfig",
+  "EnvSpec",
+  "SimulationOverflowError",
+  "UnknownEnvError",
+  "default_device",
+  "env_names",
+  "get_spec",
+  "register",
+]

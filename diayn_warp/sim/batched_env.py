@@ -1,0 +1,426 @@
+"""BatchedEnv: N MuJoCo-Warp worlds stepping together, exposed as torch tensors that share memory.
+
+One env step is: actions -> ctrl, frame_skip physics steps, (rne_postconstraint), our evaluation
+kernel, the terminal observation, a masked reset of finished worlds, a forward pass (only when a
+world was reset) and the observation that the next step starts from. On CUDA this whole body is
+captured once as a CUDA graph and replayed; on CPU it runs eagerly. Both run the same launches.
+
+Tensors returned by the properties are views into device memory that the next step overwrites:
+clone what you keep.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+
+import mujoco
+import mujoco_warp as mjw
+import numpy as np
+import torch
+import warp as wp
+
+from diayn_warp.sim import kernels
+from diayn_warp.sim.registry import get_spec
+from diayn_warp.sim.types import EnvSpec, NoiseKind, ObsBlock, ObsSource, SimulationOverflowError
+
+log = logging.getLogger(__name__)
+
+_PER_BODY_WIDTH = {ObsSource.CFRC_EXT: 6, ObsSource.CINERT: 10, ObsSource.CVEL: 6}
+_OVERFLOW_CONSTRAINTS = int(mjw.OverflowType.NEFC | mjw.OverflowType.NJMAX_NNZ)
+_OVERFLOW_CONTACTS = int(mjw.OverflowType.BROADPHASE | mjw.OverflowType.NARROWPHASE)
+
+
+@dataclasses.dataclass
+class EnvConfig:
+  """How to build a batched env."""
+
+  name: str = "point_nav"
+  """Registered env name (see `diayn_warp.sim.env_names()`)."""
+  num_worlds: int = 16
+  """Number of parallel worlds."""
+  device: str | None = None
+  """'cuda', 'cuda:N' or 'cpu'; default: cuda when available, else cpu."""
+  seed: int = 0
+  """Seed of the per-world reset-noise streams."""
+  max_episode_steps: int | None = None
+  """Time limit in env steps; default: the env's (1000 for the Gymnasium envs, as in v5)."""
+  include_xy: bool | None = None
+  """Keep the x (and y) position in the observation; default: the env's (off, as in v5)."""
+  nconmax: int | None = None
+  """Contacts allocated per world; default: the env's."""
+  njmax: int | None = None
+  """Constraint rows allocated per world; default: the env's."""
+  cone: str | None = None
+  """Friction cone override, 'pyramidal' or 'elliptic'; default: the MJCF's (Gymnasium: pyramidal)."""
+  use_graph: bool | None = None
+  """Capture the env step as a CUDA graph; default: on for CUDA (CPU always runs eagerly)."""
+  overflow_check_interval: int = 200
+  """Steps between host reads of the overflow counters (each read is a device sync)."""
+
+  def validate(self) -> None:
+    get_spec(self.name)  # raises UnknownEnvError with the list of names
+    if self.num_worlds < 1:
+      raise ValueError(f"num_worlds must be >= 1 (got {self.num_worlds})")
+    if self.max_episode_steps is not None and self.max_episode_steps < 1:
+      raise ValueError(f"max_episode_steps must be >= 1 (got {self.max_episode_steps})")
+    for field in ("nconmax", "njmax"):
+      value = getattr(self, field)
+      if value is not None and value < 1:
+        raise ValueError(f"{field} must be >= 1 (got {value})")
+    if self.cone not in (None, "pyramidal", "elliptic"):
+      raise ValueError(f"cone must be 'pyramidal' or 'elliptic' (got {self.cone!r})")
+    if self.overflow_check_interval < 1:
+      raise ValueError(f"overflow_check_interval must be >= 1 (got {self.overflow_check_interval})")
+
+
+def default_device() -> str:
+  return "cuda" if torch.cuda.is_available() and wp.is_cuda_available() else "cpu"
+
+
+def _obs_layout(spec: EnvSpec, mjm: mujoco.MjModel, blocks: tuple[ObsBlock, ...]):
+  """Per-entry (source, index_a, index_b, clip, name) rows of the observation."""
+  rows = []
+  for block in blocks:
+    if block.source in _PER_BODY_WIDTH:
+      for body in range(block.start, mjm.nbody):
+        body_name = mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_BODY, body) or f"body{body}"
+        for k in range(_PER_BODY_WIDTH[block.source]):
+          rows.append((int(block.source), body, k, block.clip, f"{block.name}:{body_name}[{k}]"))
+    else:
+      size = mjm.nq if block.source == ObsSource.QPOS else mjm.nv
+      for i in range(block.start, size):
+        rows.append((int(block.source), i, 0, block.clip, f"{block.name}[{i}]:{_dof_name(mjm, block.source, i)}"))
+  return rows
+
+
+def _dof_name(mjm: mujoco.MjModel, source: ObsSource, index: int) -> str:
+  """Name of the joint that owns qpos/qvel entry `index` (with the component for free joints)."""
+  adr = mjm.jnt_qposadr if source == ObsSource.QPOS else mjm.jnt_dofadr
+  joint = int(np.searchsorted(adr, index, side="right") - 1)
+  name = mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_JOINT, joint) or f"joint{joint}"
+  offset = index - int(adr[joint])
+  return name if offset == 0 and mjm.jnt_type[joint] in (2, 3) else f"{name}.{offset}"
+
+
+class BatchedEnv:
+  """N worlds of one registered env on one Warp device, with torch views of every output."""
+
+  def __init__(self, config: EnvConfig | None = None, **overrides):
+    config = dataclasses.replace(config or EnvConfig(), **overrides)
+    config.validate()
+    self.config = config
+    self.spec: EnvSpec = get_spec(config.name)
+    self.device = config.device or default_device()
+    self.is_cuda = self.device.startswith("cuda")
+    if self.is_cuda and not (torch.cuda.is_available() and wp.is_cuda_available()):
+      raise RuntimeError(f"device {self.device!r} asked for, but CUDA is not available; pass device='cpu'")
+    self.num_worlds = config.num_worlds
+    self.max_episode_steps = config.max_episode_steps or self.spec.max_episode_steps
+    include_xy = self.spec.include_xy_default if config.include_xy is None else config.include_xy
+    self.nconmax = config.nconmax or self.spec.nconmax
+    self.njmax = config.njmax or self.spec.njmax
+
+    self.xml = self.spec.load_xml()
+    self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
+    mjm = self.mj_model
+    if config.cone is not None:
+      mjm.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC if config.cone == "elliptic" else mujoco.mjtCone.mjCONE_PYRAMIDAL
+    self.nq, self.nv, self.nu, self.na, self.nbody = mjm.nq, mjm.nv, mjm.nu, mjm.na, mjm.nbody
+    self.dt = float(mjm.opt.timestep) * self.spec.frame_skip
+    self.action_low = mjm.actuator_ctrlrange[:, 0].astype(np.float32).copy()
+    self.action_high = mjm.actuator_ctrlrange[:, 1].astype(np.float32).copy()
+    layout = _obs_layout(self.spec, mjm, self.spec.obs_blocks_fn(include_xy))
+    self.obs_names = [row[4] for row in layout]
+    self.obs_dim = len(layout)
+    self.act_dim = self.nu
+
+    self._wp_device = wp.get_device(self.device)
+    self.torch_device = torch.device(self.device)
+    with wp.ScopedDevice(self._wp_device):
+      self.model = mjw.put_model(mjm)
+      self.model.opt.warn_overflow = 0  # we report overflows ourselves, once, with a fix
+      self.data = mjw.make_data(mjm, nworld=self.num_worlds, nconmax=self.nconmax, njmax=self.njmax)
+      self._allocate(layout)
+    self._stream = self._wp_device.stream if self.is_cuda else None
+    self._graph = None
+    self._steps_since_check = 0
+    self.use_graph = self.is_cuda and (config.use_graph is None or config.use_graph)
+
+    # First launch compiles and loads every module; CUDA capture needs them loaded.
+    self._run(self._step_body)
+    self._reinitialize(config.seed)
+    if self.use_graph:
+      self._capture()
+
+  # ----------------------------------------------------------------------------------- set-up
+  def _allocate(self, layout) -> None:
+    n = self.num_worlds
+    self._obs_source = wp.array([r[0] for r in layout], dtype=int)
+    self._obs_a = wp.array([r[1] for r in layout], dtype=int)
+    self._obs_b = wp.array([r[2] for r in layout], dtype=int)
+    self._obs_clip = wp.array([min(r[3], 3.0e38) for r in layout], dtype=float)
+    self._action = wp.zeros((n, self.nu), dtype=float)
+    self._obs = wp.zeros((n, self.obs_dim), dtype=float)
+    self._final_obs = wp.zeros((n, self.obs_dim), dtype=float)
+    self._rewards = {k: wp.zeros(n, dtype=float) for k in ("total", "forward", "ctrl", "contact", "healthy")}
+    self._xy_velocity = wp.zeros(n, dtype=wp.vec2)
+    self._prev_xy = wp.zeros(n, dtype=wp.vec2)
+    self._com_xy = wp.zeros(n, dtype=wp.vec2)
+    self._terminated = wp.zeros(n, dtype=wp.bool)
+    self._truncated = wp.zeros(n, dtype=wp.bool)
+    self._unstable = wp.zeros(n, dtype=wp.bool)
+    self._done = wp.zeros(n, dtype=wp.bool)
+    self._episode_step = wp.zeros(n, dtype=int)
+    self._any_done = wp.zeros(1, dtype=wp.int32)
+    self._overflow_seen = wp.zeros(n, dtype=int)
+    self._peak_counts = wp.zeros(3, dtype=int)
+    self._rng = wp.zeros(n, dtype=wp.uint32)
+
+    t = wp.to_torch
+    self.action = t(self._action)
+    self.obs = t(self._obs)
+    self.final_obs = t(self._final_obs)
+    self.reward = t(self._rewards["total"])
+    self.reward_terms = {k: t(v) for k, v in self._rewards.items() if k != "total"}
+    self.xy_velocity = t(self._xy_velocity)
+    self.com_xy = t(self._com_xy)
+    self.terminated = t(self._terminated)
+    self.truncated = t(self._truncated)
+    self.unstable = t(self._unstable)
+    self.done = t(self._done)
+    self.episode_step = t(self._episode_step)
+    self.qpos = t(self.data.qpos)
+    self.qvel = t(self.data.qvel)
+    self.rng_state = t(self._rng)
+
+  def _reinitialize(self, seed: int) -> None:
+    """Fresh episodes in every world, noise streams seeded, counters cleared."""
+    self.data.overflow.zero_()
+    self._overflow_seen.zero_()
+    self._peak_counts.zero_()
+    wp.launch(kernels.init_rng, self.num_worlds, inputs=[seed], outputs=[self._rng], device=self._wp_device)
+    self._done.fill_(True)
+    self._run(self._reset_body)
+    for arr in (self._terminated, self._truncated, self._unstable, self._done, *self._rewards.values()):
+      arr.zero_()
+    wp.copy(self._final_obs, self._obs)
+
+  def _capture(self) -> None:
+    try:
+      with wp.ScopedCapture(device=self._wp_device, stream=self._stream) as capture:
+        self._step_body()
+      self._graph = capture.graph
+    except Exception as exc:  # pragma: no cover - depends on the driver
+      log.warning("CUDA graph capture failed (%s); stepping eagerly", exc)
+      self.use_graph = False
+
+  def _run(self, body) -> None:
+    if self.is_cuda:
+      with wp.ScopedStream(self._stream):
+        body()
+    else:
+      with wp.ScopedDevice(self._wp_device):
+        body()
+
+  # ----------------------------------------------------------------------------- the step
+  def _physics(self) -> None:
+    for _ in range(self.spec.frame_skip):
+      mjw.step(self.model, self.data)
+    if self.spec.needs_cfrc_ext:
+      mjw.rne_postconstraint(self.model, self.data)
+
+  def _forward(self) -> None:
+    mjw.forward(self.model, self.data)
+
+  def _step_body(self) -> None:
+    m, d, spec, h, r = self.model, self.data, self.spec, self.spec.health, self.spec.reward
+    wp.copy(d.ctrl, self._action)
+    self._physics()
+    self._any_done.zero_()
+    wp.launch(
+      kernels.evaluate_step,
+      self.num_worlds,
+      inputs=[
+        m.body_mass, self.nbody, self.nq, self.nv, self.nu,
+        self.dt, int(r.position_source), r.main_body, spec.planar_xy,
+        r.forward_weight, r.ctrl_cost_weight, r.healthy_reward,
+        r.contact_cost_weight, min(r.contact_force_clip, 3.0e38), min(r.contact_cost_max, 3.0e38),
+        h.z_index, *_finite_range(h.z_range), h.angle_index, *_finite_range(h.angle_range),
+        h.state_start, *_finite_range(h.state_range), h.require_finite, h.inclusive,
+        h.terminate_when_unhealthy, self.max_episode_steps,
+        d.qpos, d.qvel, d.qacc, d.xpos, d.xipos, d.cfrc_ext, d.nacon, d.ncollision, d.nefc, d.overflow,
+        self._action, self._episode_step,
+      ],
+      outputs=[
+        self._rewards["total"], self._rewards["forward"], self._rewards["ctrl"],
+        self._rewards["contact"], self._rewards["healthy"],
+        self._xy_velocity, self._prev_xy, self._com_xy,
+        self._terminated, self._truncated, self._unstable, self._done, self._episode_step,
+        self._any_done, self._overflow_seen, self._peak_counts,
+      ],
+    )  # fmt: skip
+    self._observe(self._final_obs, mask=None)
+    self._reset_body(conditional=True)
+
+  def _reset_body(self, conditional: bool = False) -> None:
+    """Reset worlds flagged in self._done, refresh them with a forward pass, observe them."""
+    m, d = self.model, self.data
+    wp.launch(
+      kernels.reset_worlds,
+      self.num_worlds,
+      inputs=[
+        m.qpos0, self.nq, self.nv, self.nu, self.na, self.nbody,
+        self.spec.reset_noise_scale, self.spec.qvel_noise == NoiseKind.NORMAL, self._done,
+      ],
+      outputs=[
+        self._rng, d.qpos, d.qvel, d.qacc, d.qacc_warmstart, d.qfrc_applied, d.ctrl, d.act, d.act_dot,
+        d.xfrc_applied, d.cfrc_ext, d.time, self._episode_step,
+      ],
+    )  # fmt: skip
+    if conditional:
+      # Skip the forward pass on steps where no world finished (a graph-side branch on CUDA).
+      wp.capture_if(self._any_done, on_true=self._forward)
+    else:
+      self._forward()
+    r = self.spec.reward
+    wp.launch(
+      kernels.after_reset,
+      self.num_worlds,
+      inputs=[m.body_mass, self.nbody, int(r.position_source), r.main_body, self.spec.planar_xy,
+              d.qpos, d.xpos, d.xipos, self._done],
+      outputs=[self._prev_xy, self._com_xy],
+    )  # fmt: skip
+    self._observe(self._obs, mask=self._done, fallback=self._final_obs if conditional else self._obs)
+
+  def _observe(self, out: wp.array, mask: wp.array | None, fallback: wp.array | None = None) -> None:
+    d = self.data
+    wp.launch(
+      kernels.observe,
+      (self.num_worlds, self.obs_dim),
+      inputs=[
+        self._obs_source, self._obs_a, self._obs_b, self._obs_clip,
+        d.qpos, d.qvel, d.cfrc_ext, d.cinert, d.cvel, d.qfrc_actuator,
+        mask is not None, mask if mask is not None else self._done,
+        fallback if fallback is not None else out,
+      ],
+      outputs=[out],
+    )  # fmt: skip
+
+  # --------------------------------------------------------------------------- public API
+  def step(self, action: torch.Tensor | np.ndarray | None = None) -> None:
+    """Advance every world one env step; finished worlds are reset in the same step.
+
+    `action` ([num_worlds, act_dim]) is copied into `self.action`; pass None when you wrote
+    `self.action` in place. Afterwards `final_obs` holds each world's observation at the end of
+    the step (terminal for finished worlds) and `obs` the one the next step starts from.
+    """
+    if action is not None:
+      self.action.copy_(torch.as_tensor(action, dtype=torch.float32), non_blocking=True)
+    if self.is_cuda:
+      torch_stream = wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))
+      self._stream.wait_stream(torch_stream)
+      if self._graph is not None:
+        wp.capture_launch(self._graph, stream=self._stream)
+      else:
+        self._run(self._step_body)
+      torch_stream.wait_stream(self._stream)
+    else:
+      self._run(self._step_body)
+    self._steps_since_check += 1
+    if self._steps_since_check >= self.config.overflow_check_interval:
+      self.check_overflow()
+
+  def reset(self, mask: torch.Tensor | np.ndarray | None = None, seed: int | None = None) -> None:
+    """Reset the worlds in `mask` (all when None); `seed` re-seeds every world's noise stream."""
+    self.synchronize()
+    if seed is not None:
+      wp.launch(kernels.init_rng, self.num_worlds, inputs=[seed], outputs=[self._rng], device=self._wp_device)
+    if mask is None:
+      self.done.fill_(True)
+    else:
+      mask = torch.as_tensor(mask, dtype=torch.bool, device=self.torch_device)
+      if mask.shape != (self.num_worlds,):
+        raise ValueError(f"reset mask must have shape ({self.num_worlds},), got {tuple(mask.shape)}")
+      self.done.copy_(mask)
+    self._run(self._reset_body)
+    # Worlds outside the mask keep their state, so their terminal observation is their observation.
+    self.final_obs.copy_(self.obs)
+    for arr in (self._terminated, self._truncated, self._unstable, self._done):
+      arr.zero_()
+    self.synchronize()
+
+  def set_state(self, qpos, qvel, qacc_warmstart=None) -> None:
+    """Put every world in the given state (as Gymnasium's set_state) and observe it."""
+    self.synchronize()
+    self.qpos.copy_(torch.as_tensor(qpos, dtype=torch.float32).expand(self.num_worlds, self.nq))
+    self.qvel.copy_(torch.as_tensor(qvel, dtype=torch.float32).expand(self.num_worlds, self.nv))
+    if qacc_warmstart is not None:
+      warm = torch.as_tensor(qacc_warmstart, dtype=torch.float32).expand(self.num_worlds, self.nv)
+      wp.to_torch(self.data.qacc_warmstart).copy_(warm)
+    self.done.fill_(True)
+    r = self.spec.reward
+    d, m = self.data, self.model
+
+    def body():
+      self._forward()
+      wp.launch(
+        kernels.after_reset,
+        self.num_worlds,
+        inputs=[m.body_mass, self.nbody, int(r.position_source), r.main_body, self.spec.planar_xy,
+                d.qpos, d.xpos, d.xipos, self._done],
+        outputs=[self._prev_xy, self._com_xy],
+      )  # fmt: skip
+      self._observe(self._obs, mask=None)
+
+    self._run(body)
+    self.done.zero_()
+    self.synchronize()
+
+  def check_overflow(self) -> None:
+    """Raise SimulationOverflowError if any world ran out of contacts or constraint rows."""
+    self._steps_since_check = 0
+    flags = int(np.bitwise_or.reduce(self._overflow_seen.numpy()))
+    if not flags:
+      return
+    nacon, ncollision, nefc = (int(x) for x in self._peak_counts.numpy())
+    name = self.spec.name
+    if flags & _OVERFLOW_CONSTRAINTS:
+      fit = _round_up(max(nefc, self.njmax + 1) * 1.25)
+      raise SimulationOverflowError(
+        f"{name}: constraint rows overflowed (a world needed {nefc} with njmax={self.njmax} per world); "
+        f"rebuild the env with njmax={fit}"
+      )
+    if flags & _OVERFLOW_CONTACTS:
+      peak = max(nacon, ncollision)
+      fit = _round_up(max(peak / self.num_worlds, self.nconmax + 1) * 1.25)
+      raise SimulationOverflowError(
+        f"{name}: contacts overflowed ({peak} over {self.num_worlds} worlds with nconmax={self.nconmax} "
+        f"per world); rebuild the env with nconmax={fit}"
+      )
+    raise SimulationOverflowError(f"{name}: MuJoCo-Warp reported overflow bits {flags:#x} (see mjw.OverflowType)")
+
+  def peak_counts(self) -> dict[str, int]:
+    """Running maxima of contacts (all worlds), collision candidates and constraint rows (one world)."""
+    nacon, ncollision, nefc = (int(x) for x in self._peak_counts.numpy())
+    return {"nacon": nacon, "ncollision": ncollision, "nefc": nefc}
+
+  def synchronize(self) -> None:
+    if self.is_cuda:
+      wp.synchronize_stream(self._stream)
+
+  @property
+  def captured(self) -> bool:
+    return self._graph is not None
+
+
+def _finite_range(bounds: tuple[float, float]) -> tuple[float, float]:
+  """Warp kernels take float32 parameters: map infinities to the largest float32."""
+  lo, hi = bounds
+  big = 3.0e38
+  return (max(lo, -big) if math.isfinite(lo) else -big, min(hi, big) if math.isfinite(hi) else big)
+
+
+def _round_up(x: float, multiple: int = 8) -> int:
+  return int(math.ceil(x / multiple) * multiple)
