@@ -1,0 +1,122 @@
+"""Gymnasium adapters: a VectorEnv over all worlds and a single-world Env.
+
+Autoreset is SAME_STEP: a world that terminates or truncates is reset inside the same `step`, the
+returned observation is the first of its new episode, and the terminal observation is in
+``infos["final_obs"]``. Unlike Gymnasium's own vector envs, which store an object array,
+``final_obs`` here is a dense float32 array [num_envs, obs_dim] holding every env's end-of-step
+observation (for envs that did not finish it equals the returned observation);
+``infos["_final_obs"]`` masks the envs that finished. Worlds whose physics diverged are reset
+with ``truncated=True`` and flagged in ``infos["unstable"]``: drop those transitions.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from diayn_warp.sim.batched_env import BatchedEnv, EnvConfig
+from diayn_warp.sim.registry import env_names
+
+GYM_NAMESPACE = "diayn_warp"
+
+
+def _spaces(env: BatchedEnv) -> tuple[gym.spaces.Box, gym.spaces.Box]:
+  obs_space = gym.spaces.Box(-np.inf, np.inf, (env.obs_dim,), dtype=np.float32)
+  act_space = gym.spaces.Box(env.action_low, env.action_high, dtype=np.float32)
+  return obs_space, act_space
+
+
+def _infos(env: BatchedEnv) -> dict[str, Any]:
+  return {
+    **{f"reward_{k}": v.cpu().numpy().copy() for k, v in env.reward_terms.items()},
+    "x_velocity": env.xy_velocity[:, 0].cpu().numpy().copy(),
+    "com_xy": env.com_xy.cpu().numpy().copy(),
+    "unstable": env.unstable.cpu().numpy().copy(),
+  }
+
+
+class WarpVectorEnv(VectorEnv):
+  """All worlds of a BatchedEnv as a gymnasium VectorEnv (numpy in and out)."""
+
+  metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+  def __init__(self, name: str = "point_nav", num_envs: int = 16, device: str | None = None, **config):
+    self.env = BatchedEnv(EnvConfig(name=name, num_worlds=num_envs, device=device, **config))
+    self.num_envs = num_envs
+    self.single_observation_space, self.single_action_space = _spaces(self.env)
+    self.observation_space = batch_space(self.single_observation_space, num_envs)
+    self.action_space = batch_space(self.single_action_space, num_envs)
+
+  def reset(self, *, seed: int | None = None, options: dict | None = None):
+    mask = (options or {}).get("reset_mask")
+    self.env.reset(mask=mask, seed=seed)
+    return self.env.obs.cpu().numpy().copy(), {}
+
+  def step(self, actions):
+    env = self.env
+    env.step(np.asarray(actions, dtype=np.float32))
+    infos = _infos(env)
+    infos["final_obs"] = env.final_obs.cpu().numpy().copy()
+    infos["_final_obs"] = env.done.cpu().numpy().copy()
+    return (
+      env.obs.cpu().numpy().copy(),
+      env.reward.cpu().numpy().copy(),
+      env.terminated.cpu().numpy().copy(),
+      env.truncated.cpu().numpy().copy(),
+      infos,
+    )
+
+
+class WarpEnv(gym.Env):
+  """One world of a BatchedEnv as a gymnasium Env (call reset() after an episode ends)."""
+
+  metadata = {"render_modes": []}
+
+  def __init__(self, name: str = "point_nav", device: str | None = "cpu", **config):
+    self.env = BatchedEnv(EnvConfig(name=name, num_worlds=1, device=device, **config))
+    self.observation_space, self.action_space = _spaces(self.env)
+    self._seeded = False
+
+  def reset(self, *, seed: int | None = None, options: dict | None = None):
+    super().reset(seed=seed)
+    if seed is None and not self._seeded:
+      seed = int(self.np_random.integers(1 << 31))
+    self._seeded = True
+    self.env.reset(seed=seed)
+    return self.env.obs[0].cpu().numpy().copy(), {}
+
+  def step(self, action):
+    env = self.env
+    env.step(np.asarray(action, dtype=np.float32).reshape(1, -1))
+    infos = {k: v[0] for k, v in _infos(env).items()}
+    # The world was already reset inside step; report its terminal observation, as a plain Env does.
+    return (
+      env.final_obs[0].cpu().numpy().copy(),
+      float(env.reward[0]),
+      bool(env.terminated[0]),
+      bool(env.truncated[0]),
+      infos,
+    )
+
+
+def gym_id(name: str) -> str:
+  return f"{GYM_NAMESPACE}/{name}-v0"
+
+
+def register_gym_envs() -> None:
+  """Register every env as `diayn_warp/<name>-v0` (gym.make and gym.make_vec)."""
+  for name in env_names():
+    env_id = gym_id(name)
+    if env_id in gym.registry:
+      continue
+    gym.register(
+      id=env_id,
+      entry_point=f"{__name__}:WarpEnv",
+      vector_entry_point=f"{__name__}:WarpVectorEnv",
+      kwargs={"name": name},
+      disable_env_checker=True,
+    )

@@ -1,0 +1,134 @@
+"""Behaviour of the batched env on Warp's CPU device: resets, noise, the guard, overflow, adapters."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from diayn_warp.sim import BatchedEnv, SimulationOverflowError, UnknownEnvError, WarpVectorEnv, env_names, gym_id
+
+
+@pytest.fixture(scope="module")
+def cheetah():
+  return BatchedEnv(name="half_cheetah", num_worlds=4, device="cpu", seed=3)
+
+
+def test_registry_lists_the_paper_envs():
+  assert {"half_cheetah", "hopper", "walker2d", "ant", "humanoid", "point_nav"} <= set(env_names())
+  with pytest.raises(UnknownEnvError, match="unknown env 'cheeta'; choose one of"):
+    BatchedEnv(name="cheeta", device="cpu")
+
+
+def test_masked_reset_touches_only_chosen_worlds(cheetah):
+  cheetah.reset(seed=1)
+  for _ in range(5):
+    cheetah.step(torch.full((4, 6), 0.5))
+  before_qpos, before_obs = cheetah.qpos.clone(), cheetah.obs.clone()
+  before_steps = cheetah.episode_step.clone()
+  mask = torch.tensor([False, True, False, True])
+  cheetah.reset(mask=mask)
+  assert torch.equal(cheetah.qpos[~mask], before_qpos[~mask])
+  assert torch.equal(cheetah.obs[~mask], before_obs[~mask])
+  assert torch.equal(cheetah.episode_step[~mask], before_steps[~mask])
+  assert torch.all(cheetah.episode_step[mask] == 0)
+  # Reset worlds are back near qpos0 (noise scale 0.1), the others have moved on.
+  qpos0 = torch.as_tensor(cheetah.mj_model.qpos0, dtype=torch.float32)
+  assert torch.all((cheetah.qpos[mask] - qpos0).abs() <= 0.1 + 1e-6)
+  assert not torch.allclose(cheetah.qpos[mask], before_qpos[mask])
+
+
+def test_reset_noise_follows_the_seed(cheetah):
+  cheetah.reset(seed=7)
+  first = cheetah.qpos.clone(), cheetah.qvel.clone()
+  cheetah.reset(seed=7)
+  assert torch.equal(cheetah.qpos, first[0]) and torch.equal(cheetah.qvel, first[1])
+  cheetah.reset(seed=8)
+  assert not torch.allclose(cheetah.qpos, first[0])
+  # Worlds draw from independent streams: no two worlds start alike.
+  assert torch.unique(cheetah.qpos[:, 1]).numel() == 4
+
+
+def test_reset_noise_distribution_matches_v5():
+  env = BatchedEnv(name="point_nav", num_worlds=512, device="cpu", seed=0)
+  qpos0 = torch.as_tensor(env.mj_model.qpos0, dtype=torch.float32)
+  noise = (env.qpos - qpos0).flatten().numpy()
+  vel = env.qvel.flatten().numpy()
+  # point_nav: U(-0.1, 0.1) on qpos and qvel: mean 0, std 0.1/sqrt(3) = 0.0577
+  assert abs(noise.mean()) < 0.01 and abs(noise.std() - 0.0577) < 0.005
+  assert np.all(np.abs(noise) <= 0.1 + 1e-6) and np.all(np.abs(vel) <= 0.1 + 1e-6)
+  cheetah = BatchedEnv(name="half_cheetah", num_worlds=256, device="cpu", seed=0)
+  vel = cheetah.qvel.flatten().numpy()
+  # half_cheetah: qvel = 0.1 * N(0, 1)
+  assert abs(vel.mean()) < 0.01 and abs(vel.std() - 0.1) < 0.01 and np.abs(vel).max() > 0.25
+
+
+def test_nan_in_one_world_resets_that_world_only(cheetah):
+  cheetah.reset(seed=2)
+  cheetah.step(torch.zeros(4, 6))
+  cheetah.qvel[2, 3] = float("nan")
+  steps_before = cheetah.episode_step.clone()
+  cheetah.step(torch.zeros(4, 6))
+  assert cheetah.unstable.tolist() == [False, False, True, False]
+  assert cheetah.truncated[2] and not cheetah.terminated[2]
+  assert int(cheetah.episode_step[2]) == 0
+  assert torch.equal(cheetah.episode_step[[0, 1, 3]], steps_before[[0, 1, 3]] + 1)
+  assert torch.isfinite(cheetah.qvel).all() and torch.isfinite(cheetah.obs).all()
+  assert torch.isfinite(cheetah.final_obs).all()
+  assert float(cheetah.reward[2]) == 0.0
+  cheetah.step(torch.zeros(4, 6))
+  assert not cheetah.unstable.any()
+
+
+def test_overflow_gives_a_clear_error():
+  env = BatchedEnv(name="half_cheetah", num_worlds=2, device="cpu", nconmax=1, overflow_check_interval=1000)
+  for _ in range(40):
+    env.step(torch.zeros(2, 6))
+  with pytest.raises(SimulationOverflowError, match=r"half_cheetah: contacts overflowed .* rebuild the env with nconmax=\d+") as err:
+    env.check_overflow()
+  suggested = int(str(err.value).rsplit("=", 1)[1])
+  # The suggested allocation fits the same rollout.
+  env = BatchedEnv(name="half_cheetah", num_worlds=2, device="cpu", nconmax=suggested, overflow_check_interval=1000)
+  for _ in range(40):
+    env.step(torch.zeros(2, 6))
+  env.check_overflow()
+
+
+def test_episode_time_limit_truncates():
+  env = BatchedEnv(name="point_nav", num_worlds=3, device="cpu", max_episode_steps=5)
+  for t in range(5):
+    env.step(torch.zeros(3, 2))
+    assert bool(env.truncated.all()) == (t == 4)
+  assert torch.all(env.episode_step == 0)
+
+
+def test_point_nav_moves_at_the_commanded_velocity():
+  env = BatchedEnv(name="point_nav", num_worlds=2, device="cpu")
+  env.reset(seed=0)
+  start = env.com_xy.clone()
+  for _ in range(20):
+    env.step(torch.tensor([[1.0, 0.0], [0.0, -1.0]]))
+  moved = env.com_xy - start
+  # 20 steps of 0.1 s at up to 1 m/s, minus the velocity ramp-up.
+  assert 1.7 < float(moved[0, 0]) <= 2.0 and abs(float(moved[0, 1])) < 0.1
+  assert -2.0 <= float(moved[1, 1]) < -1.7
+  assert abs(float(env.xy_velocity[0, 0]) - 1.0) < 0.05
+
+
+def test_check_env_passes_on_the_single_world_adapter():
+  env = gym.make(gym_id("point_nav")).unwrapped
+  check_env(env, skip_render_check=True)
+
+
+def test_vector_env_same_step_autoreset():
+  venv = WarpVectorEnv("point_nav", num_envs=3, device="cpu", max_episode_steps=4)
+  obs, _ = venv.reset(seed=0)
+  assert obs.shape == (3, 4) and venv.action_space.shape == (3, 2)
+  for _ in range(3):
+    obs, reward, terminated, truncated, infos = venv.step(np.ones((3, 2), np.float32))
+  assert not truncated.any()
+  obs, reward, terminated, truncated, infos = venv.step(np.ones((3, 2), np.float32))
+  assert truncated.all() and infos["_final_obs"].all()
+  # The returned obs starts the new episode near the origin; final_obs ended ~0.3 m along +x, +y.
+  assert np.all(np.abs(obs[:, :2]) < 0.2)
+  assert np.all(infos["final_obs"][:, :2] > 0.15)
