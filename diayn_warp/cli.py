@@ -1,0 +1,56 @@
+"""`diayn-warp` command line: one subcommand per job, each configured by a typed dataclass."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import tyro
+
+# Kernel-cache chatter is noise on a terminal; set DIAYN_WARP_VERBOSE=1 to see it.
+_VERBOSE = bool(os.environ.get("DIAYN_WARP_VERBOSE"))
+
+
+class CliError(Exception):
+  """A bad input the user can fix; printed as one line, exit code 2."""
+
+
+def _commands():
+  from diayn_warp.sim.bench import BenchEnvConfig
+
+  return {"bench-env": BenchEnvConfig}
+
+
+def _dispatch(config) -> None:
+  from diayn_warp.sim.bench import BenchEnvConfig, run
+
+  if isinstance(config, BenchEnvConfig):
+    run(config)
+  else:  # pragma: no cover - every subcommand is dispatched above
+    raise CliError(f"no handler for {type(config).__name__}")
+
+
+def main(argv: list[str] | None = None) -> int:
+  import warp as wp
+
+  if not _VERBOSE:
+    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
+  logging.basicConfig(level=logging.INFO, format="%(message)s")
+  commands = _commands()
+  config = tyro.extras.subcommand_cli_from_dict(
+    commands, args=argv, prog="diayn-warp", description="Unsupervised skill discovery on MuJoCo-Warp."
+  )
+  try:
+    _dispatch(config)
+  except KeyboardInterrupt:
+    print("diayn-warp: interrupted", file=sys.stderr)
+    return 130
+  except (CliError, ValueError, FileNotFoundError) as exc:
+    print(f"diayn-warp: error: {exc}", file=sys.stderr)
+    return 2
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

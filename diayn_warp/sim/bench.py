@@ -1,0 +1,108 @@
+"""Env throughput: bare `mjw.step` x frame_skip beside the full env step, interleaved in one process.
+
+Throughput depends on the state (worlds gain contacts as they leave their initial pose), so the two
+are measured in alternating rounds on the same worlds and the medians compared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import statistics
+import time
+
+import torch
+import warp as wp
+
+from diayn_warp.sim.batched_env import BatchedEnv, default_device
+
+
+@dataclasses.dataclass
+class BenchEnvConfig:
+  """Measure env steps/s and physics steps/s for a list of world counts."""
+
+  envs: tuple[str, ...] = ("point_nav",)
+  """Registered env names."""
+  worlds: tuple[int, ...] = (16,)
+  """World counts to measure."""
+  device: str | None = None
+  """'cuda' or 'cpu'; default: cuda when available."""
+  steps: int = 20
+  """Env steps per timed round."""
+  rounds: int = 5
+  """Alternating rounds (bare physics, full env step) per measurement."""
+  warmup: int = 10
+  """Untimed env steps before measuring (compiles kernels, leaves the initial pose)."""
+  out: str | None = None
+  """Write the results as JSON lines to this file."""
+
+
+def _timed(fn, steps: int, sync) -> float:
+  sync()
+  start = time.perf_counter()
+  for _ in range(steps):
+    fn()
+  sync()
+  return time.perf_counter() - start
+
+
+def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, warmup: int) -> dict:
+  env = BatchedEnv(name=name, num_worlds=num_worlds, device=device)
+  action = torch.zeros(num_worlds, env.act_dim, device=env.torch_device)
+  for _ in range(warmup):
+    env.action.uniform_(-1, 1)
+    env.step()
+  env.action.copy_(action)
+
+  if env.is_cuda:
+    with wp.ScopedCapture(device=env._wp_device, stream=env._stream) as capture:
+      env._physics()
+    graph = capture.graph
+
+    def bare():
+      wp.capture_launch(graph, stream=env._stream)
+
+  else:
+
+    def bare():
+      env._run(env._physics)
+
+  bare_times, env_times = [], []
+  for _ in range(rounds):
+    bare_times.append(_timed(bare, steps, env.synchronize))
+    env_times.append(_timed(env.step, steps, env.synchronize))
+  fs = env.spec.frame_skip
+  bare_t, env_t = statistics.median(bare_times), statistics.median(env_times)
+  result = {
+    "env": name,
+    "worlds": num_worlds,
+    "device": torch.cuda.get_device_name() if env.is_cuda else "cpu",
+    "frame_skip": fs,
+    "graph": env.captured,
+    "bare_physics_steps_per_s": num_worlds * fs * steps / bare_t,
+    "env_steps_per_s": num_worlds * steps / env_t,
+    "env_physics_steps_per_s": num_worlds * fs * steps / env_t,
+  }
+  result["env_vs_bare"] = result["env_physics_steps_per_s"] / result["bare_physics_steps_per_s"]
+  env.check_overflow()
+  return result
+
+
+def run(config: BenchEnvConfig) -> list[dict]:
+  device = config.device or default_device()
+  results = []
+  header = f"{'env':<13}{'worlds':>8}{'bare phys/s':>14}{'env steps/s':>14}{'env phys/s':>14}{'env/bare':>9}"
+  print(header, flush=True)
+  for name in config.envs:
+    for n in config.worlds:
+      r = measure(name, n, device, config.steps, config.rounds, config.warmup)
+      results.append(r)
+      print(
+        f"{name:<13}{n:>8}{r['bare_physics_steps_per_s']:>14,.0f}{r['env_steps_per_s']:>14,.0f}"
+        f"{r['env_physics_steps_per_s']:>14,.0f}{r['env_vs_bare']:>9.2f}",
+        flush=True,
+      )
+      if config.out:
+        with open(config.out, "a") as f:
+          f.write(json.dumps(r) + "\n")
+  return results
