@@ -17,14 +17,18 @@ class CliError(Exception):
 
 def _commands():
   from diayn_warp.sim.bench import BenchEnvConfig
+  from diayn_warp.train.config import TrainConfig
 
-  return {"bench-env": BenchEnvConfig}
+  return {"train": TrainConfig, "bench-env": BenchEnvConfig}
 
 
 def _dispatch(config) -> None:
   from diayn_warp.sim.bench import BenchEnvConfig, run
+  from diayn_warp.train import TrainConfig, train
 
-  if isinstance(config, BenchEnvConfig):
+  if isinstance(config, TrainConfig):
+    train(config)
+  elif isinstance(config, BenchEnvConfig):
     run(config)
   else:  # pragma: no cover - every subcommand is dispatched above
     raise CliError(f"no handler for {type(config).__name__}")

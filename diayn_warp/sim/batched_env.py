@@ -168,6 +168,7 @@ class BatchedEnv:
     self._xy_velocity = wp.zeros(n, dtype=wp.vec2)
     self._prev_xy = wp.zeros(n, dtype=wp.vec2)
     self._com_xy = wp.zeros(n, dtype=wp.vec2)
+    self._final_com_xy = wp.zeros(n, dtype=wp.vec2)
     self._terminated = wp.zeros(n, dtype=wp.bool)
     self._truncated = wp.zeros(n, dtype=wp.bool)
     self._unstable = wp.zeros(n, dtype=wp.bool)
@@ -186,6 +187,7 @@ class BatchedEnv:
     self.reward_terms = {k: t(v) for k, v in self._rewards.items() if k != "total"}
     self.xy_velocity = t(self._xy_velocity)
     self.com_xy = t(self._com_xy)
+    self.final_com_xy = t(self._final_com_xy)
     self.terminated = t(self._terminated)
     self.truncated = t(self._truncated)
     self.unstable = t(self._unstable)
@@ -206,6 +208,7 @@ class BatchedEnv:
     for arr in (self._terminated, self._truncated, self._unstable, self._done, *self._rewards.values()):
       arr.zero_()
     wp.copy(self._final_obs, self._obs)
+    wp.copy(self._final_com_xy, self._com_xy)
 
   def _capture(self) -> None:
     try:
@@ -256,7 +259,7 @@ class BatchedEnv:
       outputs=[
         self._rewards["total"], self._rewards["forward"], self._rewards["ctrl"],
         self._rewards["contact"], self._rewards["healthy"],
-        self._xy_velocity, self._prev_xy, self._com_xy,
+        self._xy_velocity, self._prev_xy, self._com_xy, self._final_com_xy,
         self._terminated, self._truncated, self._unstable, self._done, self._episode_step,
         self._any_done, self._overflow_seen, self._peak_counts,
       ],
@@ -313,8 +316,9 @@ class BatchedEnv:
     """Advance every world one env step; finished worlds are reset in the same step.
 
     `action` ([num_worlds, act_dim]) is copied into `self.action`; pass None when you wrote
-    `self.action` in place. Afterwards `final_obs` holds each world's observation at the end of
-    the step (terminal for finished worlds) and `obs` the one the next step starts from.
+    `self.action` in place. Afterwards `final_obs` / `final_com_xy` hold each world's state at the
+    end of the step (terminal for finished worlds), `obs` / `com_xy` the one the next step starts
+    from.
     """
     if action is not None:
       self.action.copy_(torch.as_tensor(action, dtype=torch.float32), non_blocking=True)
@@ -347,6 +351,7 @@ class BatchedEnv:
     self._run(self._reset_body)
     # Worlds outside the mask keep their state, so their terminal observation is their observation.
     self.final_obs.copy_(self.obs)
+    self.final_com_xy.copy_(self.com_xy)
     for arr in (self._terminated, self._truncated, self._unstable, self._done):
       arr.zero_()
     self.synchronize()
@@ -376,6 +381,26 @@ class BatchedEnv:
 
     self._run(body)
     self.done.zero_()
+    self.synchronize()
+
+  _STATE_FIELDS = ("qpos", "qvel", "qacc_warmstart", "act", "ctrl", "time")
+
+  def state_dict(self) -> dict[str, torch.Tensor]:
+    """Everything the next steps depend on: physics state, episode counters, noise streams."""
+    self.synchronize()
+    state = {f"data.{k}": wp.to_torch(getattr(self.data, k)).clone() for k in self._STATE_FIELDS}
+    for name in ("obs", "final_obs", "com_xy", "final_com_xy", "episode_step", "rng_state"):
+      state[name] = getattr(self, name).clone()
+    state["prev_xy"] = wp.to_torch(self._prev_xy).clone()
+    return state
+
+  def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+    self.synchronize()
+    for k in self._STATE_FIELDS:
+      wp.to_torch(getattr(self.data, k)).copy_(state[f"data.{k}"])
+    for name in ("obs", "final_obs", "com_xy", "final_com_xy", "episode_step", "rng_state"):
+      getattr(self, name).copy_(state[name])
+    wp.to_torch(self._prev_xy).copy_(state["prev_xy"])
     self.synchronize()
 
   def check_overflow(self) -> None:

@@ -150,6 +150,7 @@ def evaluate_step(
   xy_velocity_out: wp.array(dtype=wp.vec2),
   prev_xy_out: wp.array(dtype=wp.vec2),
   com_xy_out: wp.array(dtype=wp.vec2),
+  final_com_xy_out: wp.array(dtype=wp.vec2),
   terminated_out: wp.array(dtype=wp.bool),
   truncated_out: wp.array(dtype=wp.bool),
   unstable_out: wp.array(dtype=wp.bool),
@@ -238,7 +239,9 @@ def evaluate_step(
   reward_out[worldid] = forward + survive - ctrl_cost - contact_cost
   xy_velocity_out[worldid] = xy_velocity
   prev_xy_out[worldid] = xy
-  com_xy_out[worldid] = _com_xy(body_mass, nbody, qpos_in, xipos_in, worldid, planar_xy)
+  com = _com_xy(body_mass, nbody, qpos_in, xipos_in, worldid, planar_xy)
+  com_xy_out[worldid] = com  # a reset below overwrites it for finished worlds
+  final_com_xy_out[worldid] = com
   terminated_out[worldid] = terminated
   truncated_out[worldid] = truncated
   unstable_out[worldid] = unstable

@@ -1,0 +1,163 @@
+"""DIAYN: a skill-conditioned SAC agent trained on r = log q(z|x) - log p(z), and its discriminator."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+import warp as wp
+from torch import nn
+
+from diayn_warp.diayn import kernels
+from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
+from diayn_warp.diayn.features import FeatureSpec
+from diayn_warp.diayn.networks import Actor, Discriminator, TwinQ
+from diayn_warp.diayn.skills import policy_input
+
+
+def diayn_reward(logits: torch.Tensor, skill: torch.Tensor, log_p_z: float) -> torch.Tensor:
+  """log_softmax(logits)[z] - log p(z), computed by our Warp kernel on the tensors' device."""
+  logits = logits.detach().float().contiguous()
+  skill = skill.detach().long().contiguous()
+  out = torch.empty(logits.shape[0], dtype=torch.float32, device=logits.device)
+  wp_device = wp.device_from_torch(logits.device)
+  stream = wp.stream_from_torch(torch.cuda.current_stream(logits.device)) if logits.is_cuda else None
+  wp.launch(
+    kernels.diayn_reward,
+    logits.shape[0],
+    inputs=[logits.shape[1], float(log_p_z), wp.from_torch(logits), wp.from_torch(skill, dtype=wp.int64)],
+    outputs=[wp.from_torch(out)],
+    device=wp_device,
+    stream=stream,
+  )
+  return out
+
+
+def _masked_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+  return (x * valid).sum() / valid.sum().clamp_min(1.0)
+
+
+class DIAYNAgent(nn.Module):
+  """Actor, twin critics (+ targets), discriminator, log-alpha and their optimizers."""
+
+  def __init__(
+    self,
+    obs_dim: int,
+    act_dim: int,
+    num_skills: int,
+    features: FeatureSpec,
+    action_low,
+    action_high,
+    sac: SACConfig,
+    disc: DiscriminatorConfig,
+    device,
+  ):
+    super().__init__()
+    sac.validate()
+    self.obs_dim, self.act_dim, self.num_skills = obs_dim, act_dim, num_skills
+    self.features, self.sac_cfg, self.disc_cfg = features, sac, disc
+    self.log_p_z = -math.log(num_skills)
+    in_dim = obs_dim + num_skills
+    self.actor = Actor(in_dim, act_dim, sac.hidden, action_low, action_high, (sac.log_std_min, sac.log_std_max))
+    self.critic = TwinQ(in_dim, act_dim, sac.hidden)
+    self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+    self.discriminator = Discriminator(features.dim, num_skills, disc.hidden)
+    self.log_alpha = nn.Parameter(torch.tensor(math.log(sac.alpha)), requires_grad=sac.autotune_alpha)
+    self.target_entropy = sac.target_entropy if sac.target_entropy is not None else -float(act_dim)
+    self.to(device)
+    self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=sac.lr)
+    self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=sac.lr)
+    self.disc_opt = torch.optim.Adam(self.discriminator.parameters(), lr=disc.lr)
+    self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=sac.lr) if sac.autotune_alpha else None
+
+  @property
+  def alpha(self) -> torch.Tensor:
+    return self.log_alpha.detach().exp()
+
+  @torch.no_grad()
+  def act(self, policy_obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+    if deterministic:
+      return self.actor.deterministic(policy_obs)
+    return self.actor.sample(policy_obs)[0]
+
+  def disc_input(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    return batch["next_feat"] if self.disc_cfg.on == "next_state" else batch["feat"]
+
+  @torch.no_grad()
+  def reward(self, features: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
+    return diayn_reward(self.discriminator(features), skill, self.log_p_z)
+
+  def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """One gradient step of critics, actor, alpha and discriminator; returns detached metrics."""
+    cfg = self.sac_cfg
+    valid = batch["valid"]
+    skill = batch["skill"]
+    x = policy_input(batch["obs"], skill, self.num_skills)
+    x_next = policy_input(batch["next_obs"], skill, self.num_skills)
+    disc_x = self.disc_input(batch)
+    if "reward" in batch:
+      reward = batch["reward"]
+    else:
+      reward = self.reward(disc_x, skill)  # recomputed with the current discriminator
+    alpha = self.alpha
+
+    with torch.no_grad():
+      next_action, next_logp = self.actor.sample(x_next)
+      q1_t, q2_t = self.critic_target(x_next, next_action)
+      soft_v = torch.min(q1_t, q2_t) - alpha * next_logp
+      # Terminations stop bootstrapping; truncations (time limits) do not.
+      target = reward + cfg.gamma * (1.0 - batch["terminated"]) * soft_v
+    q1, q2 = self.critic(x, batch["action"])
+    critic_loss = _masked_mean((q1 - target) ** 2 + (q2 - target) ** 2, valid)
+    self.critic_opt.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    self.critic_opt.step()
+
+    new_action, logp = self.actor.sample(x)
+    q1_pi, q2_pi = self.critic(x, new_action)
+    actor_loss = _masked_mean(alpha * logp - torch.min(q1_pi, q2_pi), valid)
+    self.actor_opt.zero_grad(set_to_none=True)
+    actor_loss.backward()
+    self.actor_opt.step()
+
+    alpha_loss = torch.zeros((), device=x.device)
+    if self.alpha_opt is not None:
+      alpha_loss = -_masked_mean(self.log_alpha * (logp.detach() + self.target_entropy), valid)
+      self.alpha_opt.zero_grad(set_to_none=True)
+      alpha_loss.backward()
+      self.alpha_opt.step()
+
+    logits = self.discriminator(disc_x)
+    disc_loss = _masked_mean(nn.functional.cross_entropy(logits, skill, reduction="none"), valid)
+    self.disc_opt.zero_grad(set_to_none=True)
+    disc_loss.backward()
+    self.disc_opt.step()
+
+    with torch.no_grad():
+      for p, p_t in zip(self.critic.parameters(), self.critic_target.parameters()):
+        p_t.lerp_(p, cfg.tau)
+      disc_acc = _masked_mean((logits.argmax(-1) == skill).float(), valid)
+    return {
+      "loss/critic": critic_loss.detach(),
+      "loss/actor": actor_loss.detach(),
+      "loss/alpha": alpha_loss.detach(),
+      "loss/discriminator": disc_loss.detach(),
+      "train/reward": _masked_mean(reward, valid).detach(),
+      "train/entropy": -_masked_mean(logp.detach(), valid),
+      "train/disc_accuracy": disc_acc,
+      "train/q": _masked_mean(q1.detach(), valid),
+    }
+
+  def optimizer_state(self) -> dict:
+    state = {"actor": self.actor_opt.state_dict(), "critic": self.critic_opt.state_dict(), "disc": self.disc_opt.state_dict()}
+    if self.alpha_opt is not None:
+      state["alpha"] = self.alpha_opt.state_dict()
+    return state
+
+  def load_optimizer_state(self, state: dict) -> None:
+    self.actor_opt.load_state_dict(state["actor"])
+    self.critic_opt.load_state_dict(state["critic"])
+    self.disc_opt.load_state_dict(state["disc"])
+    if self.alpha_opt is not None:
+      self.alpha_opt.load_state_dict(state["alpha"])

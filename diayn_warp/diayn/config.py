@@ -1,0 +1,72 @@
+"""Configuration of the DIAYN algorithm: SAC and the discriminator."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+
+@dataclasses.dataclass
+class SACConfig:
+  """Soft actor-critic, skill-conditioned (paper defaults unless noted)."""
+
+  hidden: tuple[int, ...] = (300, 300)
+  """Hidden layer widths of actor and critics (paper: 2 x 300)."""
+  lr: float = 3e-4
+  """Adam learning rate of actor, critics and alpha."""
+  gamma: float = 0.99
+  """Discount factor."""
+  tau: float = 0.01
+  """Polyak rate of the target critics."""
+  alpha: float = 0.1
+  """Entropy scale (paper: 0.1; ablations 0.01, 1, 10); the initial value when auto-tuned."""
+  autotune_alpha: bool = False
+  """Tune alpha towards a target entropy instead of keeping it fixed."""
+  target_entropy: float | None = None
+  """Target entropy when auto-tuning; default: -act_dim."""
+  log_std_min: float = -5.0
+  """Lower clamp of the policy log-std."""
+  log_std_max: float = 2.0
+  """Upper clamp of the policy log-std."""
+
+  def validate(self) -> None:
+    if not self.hidden or min(self.hidden) < 1:
+      raise ValueError(f"sac.hidden needs positive widths (got {self.hidden})")
+    for name in ("lr", "alpha"):
+      if getattr(self, name) <= 0:
+        raise ValueError(f"sac.{name} must be > 0 (got {getattr(self, name)})")
+    if not 0 <= self.gamma < 1:
+      raise ValueError(f"sac.gamma must be in [0, 1) (got {self.gamma})")
+    if not 0 < self.tau <= 1:
+      raise ValueError(f"sac.tau must be in (0, 1] (got {self.tau})")
+    if self.log_std_min >= self.log_std_max:
+      raise ValueError("sac.log_std_min must be below sac.log_std_max")
+
+
+@dataclasses.dataclass
+class DiscriminatorConfig:
+  """The skill discriminator q(z | x)."""
+
+  input: Literal["obs", "xy", "indices"] = "obs"
+  """Features it sees: the full observation, the x-y centre of mass ("DIAYN+prior"), or obs indices."""
+  indices: tuple[int, ...] = ()
+  """Observation indices, with input=indices."""
+  on: Literal["next_state", "state"] = "next_state"
+  """Score the next state s' (default) or the state s the action was taken in."""
+  hidden: tuple[int, ...] = (300, 300)
+  """Hidden layer widths."""
+  lr: float = 3e-4
+  """Adam learning rate."""
+  reward_at_collection: bool = False
+  """Store the reward computed when the transition was collected instead of recomputing it."""
+
+  def validate(self, obs_dim: int | None = None) -> None:
+    if self.input == "indices":
+      if not self.indices:
+        raise ValueError("disc.input=indices needs --disc.indices I [I ...]")
+      if obs_dim is not None and (min(self.indices) < 0 or max(self.indices) >= obs_dim):
+        raise ValueError(f"disc.indices must lie in [0, {obs_dim}) for this env (got {self.indices})")
+    if not self.hidden or min(self.hidden) < 1:
+      raise ValueError(f"disc.hidden needs positive widths (got {self.hidden})")
+    if self.lr <= 0:
+      raise ValueError(f"disc.lr must be > 0 (got {self.lr})")

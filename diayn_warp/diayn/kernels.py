@@ -1,0 +1,78 @@
+"""Warp kernels of DIAYN: skill resampling, the policy input and the pseudo-reward.
+
+Skills are drawn from per-world uint32 RNG states on the device, so a captured graph keeps
+drawing new skills on every replay.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+
+@wp.kernel
+def init_skill_rng(seed: int, rng_out: wp.array(dtype=wp.uint32)):
+  worldid = wp.tid()
+  # Offset the stream so skill draws never coincide with the env's reset-noise draws.
+  rng_out[worldid] = wp.rand_init(seed, worldid + 1000003)
+
+
+@wp.kernel
+def resample_skills(
+  # Params:
+  num_skills: int,
+  # In:
+  done_in: wp.array(dtype=wp.bool),
+  # Data out:
+  rng_out: wp.array(dtype=wp.uint32),
+  skill_out: wp.array(dtype=wp.int32),
+):
+  """z ~ Uniform{0..K-1} for every world whose episode just started."""
+  worldid = wp.tid()
+  if not done_in[worldid]:
+    return
+  state = rng_out[worldid]
+  skill_out[worldid] = wp.int32(wp.randi(state, 0, num_skills))
+  rng_out[worldid] = state
+
+
+@wp.kernel
+def write_policy_input(
+  # Params:
+  obs_dim: int,
+  # In:
+  obs_in: wp.array2d(dtype=float),
+  skill_in: wp.array(dtype=wp.int32),
+  # Out:
+  policy_obs_out: wp.array2d(dtype=float),
+):
+  """policy_obs[w] = concat(obs[w], one_hot(z_w))."""
+  worldid, j = wp.tid()
+  if j < obs_dim:
+    policy_obs_out[worldid, j] = obs_in[worldid, j]
+  elif j - obs_dim == skill_in[worldid]:
+    policy_obs_out[worldid, j] = 1.0
+  else:
+    policy_obs_out[worldid, j] = 0.0
+
+
+@wp.kernel
+def diayn_reward(
+  # Params:
+  num_skills: int,
+  log_p_z: float,
+  # In:
+  logits_in: wp.array2d(dtype=float),
+  skill_in: wp.array(dtype=wp.int64),
+  # Out:
+  reward_out: wp.array(dtype=float),
+):
+  """r = log q(z|x) - log p(z), with log q the log-softmax of the discriminator's logits at z."""
+  row = wp.tid()
+  peak = logits_in[row, 0]
+  for k in range(1, num_skills):
+    peak = wp.max(peak, logits_in[row, k])
+  total = float(0.0)
+  for k in range(num_skills):
+    total += wp.exp(logits_in[row, k] - peak)
+  z = int(skill_in[row])
+  reward_out[row] = logits_in[row, z] - peak - wp.log(total) - log_p_z

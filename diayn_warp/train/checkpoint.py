@@ -1,0 +1,69 @@
+"""Checkpoints: networks, optimizers, RNG states, sim state and (optionally) the replay buffer.
+
+Everything is stored as tensors and plain containers so `torch.load(weights_only=True)` reads it.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import re
+
+import numpy as np
+import torch
+
+from diayn_warp.atomic import atomic_path
+
+_NAME = re.compile(r"step_(\d+)\.pt$")
+
+
+def numpy_rng_state() -> dict:
+  name, keys, pos, has_gauss, cached = np.random.get_state()
+  return {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": pos, "has_gauss": has_gauss, "cached": cached}
+
+
+def set_numpy_rng_state(state: dict) -> None:
+  keys = state["keys"].numpy().astype(np.uint32)
+  np.random.set_state((state["name"], keys, state["pos"], state["has_gauss"], state["cached"]))
+
+
+def torch_rng_state() -> dict:
+  state = {"cpu": torch.get_rng_state()}
+  if torch.cuda.is_available():
+    state["cuda"] = torch.cuda.get_rng_state_all()
+  return state
+
+
+def set_torch_rng_state(state: dict) -> None:
+  torch.set_rng_state(state["cpu"])
+  if "cuda" in state and torch.cuda.is_available():
+    torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save(run_dir: pathlib.Path, env_steps: int, state: dict, keep: int) -> pathlib.Path:
+  folder = pathlib.Path(run_dir) / "checkpoints"
+  path = folder / f"step_{env_steps:012d}.pt"
+  with atomic_path(path) as tmp:
+    torch.save(state, tmp)
+  for old in checkpoints(run_dir)[:-keep]:
+    old.unlink(missing_ok=True)
+  return path
+
+
+def checkpoints(run_dir: pathlib.Path) -> list[pathlib.Path]:
+  folder = pathlib.Path(run_dir) / "checkpoints"
+  found = [p for p in folder.glob("step_*.pt") if _NAME.search(p.name)]
+  return sorted(found, key=lambda p: int(_NAME.search(p.name).group(1)))
+
+
+def latest(run_dir: pathlib.Path) -> pathlib.Path:
+  found = checkpoints(run_dir)
+  if not found:
+    raise FileNotFoundError(f"no checkpoint in {pathlib.Path(run_dir) / 'checkpoints'}; nothing to resume")
+  return found[-1]
+
+
+def load(path: pathlib.Path, device) -> dict:
+  try:
+    return torch.load(path, map_location=device, weights_only=True)
+  except Exception as exc:  # corrupted or foreign file
+    raise ValueError(f"cannot read checkpoint {path}: {exc.__class__.__name__}: {str(exc).splitlines()[0]}") from None

@@ -1,0 +1,133 @@
+"""Training configuration: one typed dataclass; its field docstrings are the `--help` text."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
+from diayn_warp.sim import default_device, get_spec
+
+# Small CPU defaults that learn point_nav in a couple of minutes on 2 cores; GPU defaults for
+# thousands of worlds. Every value can be overridden on the command line.
+_PRESETS = {
+  "cpu": dict(worlds=16, batch_size=256, updates_per_iteration=2, learning_starts=2_000, buffer_size=200_000),
+  "cuda": dict(worlds=4096, batch_size=4096, updates_per_iteration=1, learning_starts=100_000, buffer_size=1_000_000),
+}
+_POINT_NAV = dict(skills=6, steps=20_000, log_interval=4_000)
+
+
+@dataclasses.dataclass
+class TrainConfig:
+  """Train a set of DIAYN skills on a batched MuJoCo-Warp env."""
+
+  env: str = "point_nav"
+  """Registered env: point_nav, half_cheetah, hopper, walker2d, ant, humanoid."""
+  skills: int | None = None
+  """Number of skills K, p(z) uniform; default: 50 (paper), 6 on point_nav."""
+  worlds: int | None = None
+  """Parallel worlds; default: 4096 on CUDA, 16 on CPU."""
+  steps: int | None = None
+  """Total env steps (transitions over all worlds); default: 20k on point_nav, 50M elsewhere."""
+  device: str | None = None
+  """'cuda' or 'cpu'; default: cuda if available, else cpu."""
+  seed: int = 0
+  """Seed of torch, the env's reset noise and the skill draws."""
+  out: str = "runs"
+  """Folder that holds run directories."""
+  run_name: str | None = None
+  """Run directory name under --out; default: ENV-seedSEED."""
+  resume: str | None = None
+  """Continue the run in this directory from its latest checkpoint (its saved config is used)."""
+  max_episode_steps: int | None = None
+  """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
+  include_xy: bool | None = None
+  """Keep x-y positions in the observation; default: the env's (v5 excludes them)."""
+  batch_size: int | None = None
+  """Replayed rows per gradient update; default: 4096 on CUDA, 256 on CPU."""
+  updates_per_iteration: int | None = None
+  """Gradient updates per collected batch (one env step of every world)."""
+  learning_starts: int | None = None
+  """Transitions collected with random actions before updates begin."""
+  buffer_size: int | None = None
+  """Replay capacity in transitions."""
+  log_interval: int | None = None
+  """Env steps between evaluations / log lines; default: steps / 10."""
+  checkpoint_interval: int | None = None
+  """Env steps between checkpoints; default: the log interval."""
+  keep_checkpoints: int = 2
+  """Checkpoints kept in RUN_DIR/checkpoints (older ones are removed)."""
+  save_buffer: bool = True
+  """Put the replay buffer into checkpoints (off for very large runs; a resume then refills it)."""
+  eval_episodes_per_skill: int = 2
+  """Fresh rollouts per skill at every evaluation (deterministic actions)."""
+  eval_steps: int | None = None
+  """Env steps per evaluation rollout; default: the episode length."""
+  progress: bool = True
+  """Show a progress bar."""
+  sac: SACConfig = dataclasses.field(default_factory=SACConfig)
+  disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
+
+  def resolved(self) -> TrainConfig:
+    """A copy with every default filled in for this env and device, validated."""
+    spec = get_spec(self.env)  # raises UnknownEnvError naming the choices
+    device = self.device or default_device()
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+      raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N' (got {device!r})")
+    preset = dict(_PRESETS["cuda" if device.startswith("cuda") else "cpu"])
+    preset.update(skills=50, steps=50_000_000)
+    if self.env == "point_nav":
+      preset.update(_POINT_NAV)
+    cfg = dataclasses.replace(self, device=device)
+    for key, value in preset.items():
+      if getattr(cfg, key, None) is None:
+        setattr(cfg, key, value)
+    cfg.max_episode_steps = cfg.max_episode_steps or spec.max_episode_steps
+    cfg.log_interval = cfg.log_interval or max(cfg.steps // 10, cfg.worlds)
+    cfg.checkpoint_interval = cfg.checkpoint_interval or cfg.log_interval
+    cfg.eval_steps = cfg.eval_steps or cfg.max_episode_steps
+    cfg.run_name = cfg.run_name or f"{cfg.env}-seed{cfg.seed}"
+    cfg.validate()
+    return cfg
+
+  def validate(self) -> None:
+    checks = {
+      "skills": (self.skills, 2),
+      "worlds": (self.worlds, 1),
+      "steps": (self.steps, 1),
+      "batch_size": (self.batch_size, 1),
+      "updates_per_iteration": (self.updates_per_iteration, 0),
+      "learning_starts": (self.learning_starts, 0),
+      "buffer_size": (self.buffer_size, 1),
+      "log_interval": (self.log_interval, 1),
+      "checkpoint_interval": (self.checkpoint_interval, 1),
+      "keep_checkpoints": (self.keep_checkpoints, 1),
+      "eval_episodes_per_skill": (self.eval_episodes_per_skill, 1),
+      "eval_steps": (self.eval_steps, 1),
+      "max_episode_steps": (self.max_episode_steps, 1),
+    }
+    for name, (value, lowest) in checks.items():
+      if value < lowest:
+        raise ValueError(f"--{name.replace('_', '-')} must be >= {lowest} (got {value})")
+    if self.buffer_size < self.worlds:
+      raise ValueError(f"--buffer-size ({self.buffer_size}) must hold one step of every world ({self.worlds})")
+    self.sac.validate()
+    self.disc.validate()
+
+  def to_json(self) -> dict:
+    return dataclasses.asdict(self)
+
+  @classmethod
+  def from_json(cls, data: dict) -> TrainConfig:
+    data = dict(data)
+    sac = SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.pop("sac").items()})
+    disc = DiscriminatorConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.pop("disc").items()})
+    return cls(**data, sac=sac, disc=disc)
+
+  @classmethod
+  def load(cls, run_dir: str | pathlib.Path) -> TrainConfig:
+    path = pathlib.Path(run_dir) / "config.json"
+    if not path.is_file():
+      raise FileNotFoundError(f"{path} not found: --resume needs a run directory written by diayn-warp train")
+    return cls.from_json(json.loads(path.read_text()))

@@ -1,0 +1,63 @@
+"""Run logging: metrics.jsonl (one JSON object per evaluation), TensorBoard events, a summary."""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+
+
+class RunLogger:
+  def __init__(self, run_dir: pathlib.Path, tensorboard: bool = True):
+    self.run_dir = pathlib.Path(run_dir)
+    self.metrics_path = self.run_dir / "metrics.jsonl"
+    self.writer = None
+    if tensorboard:
+      from torch.utils.tensorboard import SummaryWriter
+
+      self.writer = SummaryWriter(str(self.run_dir / "tensorboard"))
+
+  def log(self, record: dict) -> None:
+    # Appending a line is atomic enough: a crash loses at most the line being written.
+    with self.metrics_path.open("a") as f:
+      f.write(json.dumps(record) + "\n")
+      f.flush()
+    if self.writer is not None:
+      step = record["env_steps"]
+      for key, value in record.items():
+        if isinstance(value, (int, float)) and key != "env_steps" and math.isfinite(value):
+          self.writer.add_scalar(key, value, step)
+      self.writer.flush()
+
+  def records(self) -> list[dict]:
+    if not self.metrics_path.exists():
+      return []
+    return [json.loads(line) for line in self.metrics_path.read_text().splitlines() if line.strip()]
+
+  def close(self) -> None:
+    if self.writer is not None:
+      self.writer.close()
+
+
+def summary(record: dict, run_dir: pathlib.Path) -> str:
+  """The one-screen end-of-run summary."""
+  k = len(record.get("eval/per_skill_accuracy", []))
+  lines = [
+    f"run: {run_dir}",
+    f"env steps {record['env_steps']:,}  updates {record['updates']:,}  wall {record['time_s']:.0f} s",
+    f"discriminator accuracy {record['eval/accuracy']:.3f} (normalized {record['eval/accuracy_normalized']:.3f}) over {k} skills",
+    f"I(S;Z) >= {record['eval/mi_bound_nats']:.3f} nats ({record['eval/mi_bound_fraction']:.0%} of log K)",
+    f"effective skills {record['eval/effective_skills']:.1f}   x-y cells visited {record['eval/coverage_cells']}",
+    f"alpha {record['alpha']:.4f}   env steps/s {record['perf/env_steps_per_s']:,.0f}   updates/s {record['perf/updates_per_s']:,.1f}",
+  ]
+  accs = record.get("eval/per_skill_accuracy", [])
+  vels = record.get("eval/per_skill_x_velocity", [])
+  ends = record.get("eval/per_skill_end_xy", [])
+  shown = min(k, 12)
+  if shown:
+    lines.append("skill  accuracy  x-velocity  end x-y")
+    for z in range(shown):
+      lines.append(f"{z:>5}  {accs[z]:>8.3f}  {vels[z]:>10.3f}  ({ends[z][0]:.2f}, {ends[z][1]:.2f})")
+    if k > shown:
+      lines.append(f"  ... {k - shown} more in metrics.jsonl")
+  return "\n".join(lines)

@@ -1,0 +1,231 @@
+"""The DIAYN training loop: collect one step of every world, update, evaluate, checkpoint."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import pathlib
+import signal
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+import torch
+import tqdm
+
+from diayn_warp.atomic import write_text
+from diayn_warp.diayn.agent import DIAYNAgent
+from diayn_warp.diayn.features import FeatureSpec
+from diayn_warp.diayn.replay import ReplayBuffer
+from diayn_warp.diayn.skills import SkillSampler
+from diayn_warp.sim import BatchedEnv
+from diayn_warp.train import checkpoint
+from diayn_warp.train.config import TrainConfig
+from diayn_warp.train.evaluate import Evaluator
+from diayn_warp.train.logger import RunLogger, summary
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class RunResult:
+  run_dir: pathlib.Path
+  last_record: dict
+  interrupted: bool
+  checkpoint: pathlib.Path
+
+
+class Runner:
+  def __init__(self, config: TrainConfig, callback: Callable[[Runner], None] | None = None):
+    if config.resume:
+      run_dir = pathlib.Path(config.resume)
+      saved = TrainConfig.load(run_dir)
+      cfg = dataclasses.replace(saved, steps=max(saved.steps, config.steps or 0), resume=str(run_dir))
+    else:
+      cfg = config.resolved()
+      run_dir = pathlib.Path(cfg.out) / cfg.run_name
+      if checkpoint.checkpoints(run_dir):
+        raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
+    self.cfg, self.run_dir, self.callback = cfg, run_dir, callback
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
+
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    self.env = BatchedEnv(
+      name=cfg.env, num_worlds=cfg.worlds, device=cfg.device, seed=cfg.seed,
+      max_episode_steps=cfg.max_episode_steps, include_xy=cfg.include_xy,
+    )  # fmt: skip
+    env = self.env
+    self.features = FeatureSpec.resolve(cfg.disc, env.obs_names)
+    self.agent = DIAYNAgent(
+      env.obs_dim, env.act_dim, cfg.skills, self.features, env.action_low, env.action_high, cfg.sac, cfg.disc, env.torch_device
+    )
+    self.skills = SkillSampler(env, cfg.skills, cfg.seed)
+    self.replay = ReplayBuffer(
+      cfg.buffer_size, env.obs_dim, self.features.dim, env.act_dim, env.torch_device, cfg.disc.reward_at_collection
+    )
+    self.evaluator = Evaluator(
+      cfg.env, self.agent, cfg.eval_episodes_per_skill, cfg.eval_steps, cfg.device, cfg.seed + 7919,
+      cfg.max_episode_steps, cfg.include_xy,
+    )  # fmt: skip
+    self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)
+    self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
+    self.env_steps = 0
+    self.updates = 0
+    self.random_until = cfg.learning_starts  # random actions before this many env steps
+    self.updates_from = cfg.learning_starts  # no gradient updates before this many env steps
+    self.sums: dict[str, torch.Tensor] = {}
+    self.sum_count = 0
+    self.stop_requested = False
+    self.logger = RunLogger(run_dir)
+    if cfg.resume:
+      self._restore(checkpoint.latest(run_dir))
+
+  # ------------------------------------------------------------------------------ one step
+  def collect(self) -> None:
+    env, agent, cfg = self.env, self.agent, self.cfg
+    obs = env.obs.clone()
+    feat = self.features.extract(env.obs, env.com_xy).clone()
+    if self.env_steps < self.random_until:
+      action = self.action_low + (self.action_high - self.action_low) * torch.rand_like(env.action)
+    else:
+      action = agent.act(self.skills.policy_obs)
+    env.step(action)
+    next_feat = self.features.extract(env.final_obs, env.final_com_xy)
+    rows = dict(
+      obs=obs, next_obs=env.final_obs, feat=feat, next_feat=next_feat, action=action, skill=self.skills.skill,
+      terminated=env.terminated, truncated=env.truncated, valid=~env.unstable,
+    )  # fmt: skip
+    if cfg.disc.reward_at_collection:
+      rows["reward"] = agent.reward(next_feat if cfg.disc.on == "next_state" else feat, self.skills.skill)
+    self.replay.add(**rows)
+    self.skills.resample()  # new skills for finished worlds, policy input rewritten
+    self.env_steps += env.num_worlds
+
+  def update(self) -> None:
+    cfg = self.cfg
+    if self.env_steps < self.updates_from or self.replay.size < cfg.batch_size:
+      return
+    for _ in range(cfg.updates_per_iteration):
+      metrics = self.agent.update(self.replay.sample(cfg.batch_size))
+      for key, value in metrics.items():  # summed on the device, read at log time
+        self.sums[key] = self.sums.get(key, 0.0) + value
+      self.sum_count += 1
+      self.updates += 1
+
+  # ------------------------------------------------------------------------------ the loop
+  def train(self) -> RunResult:
+    cfg = self.cfg
+    handler_installed = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, self._on_sigint) if handler_installed else None
+    start, last_record = time.perf_counter(), {}
+    last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, start
+    next_log = (self.env_steps // cfg.log_interval + 1) * cfg.log_interval
+    next_ckpt = (self.env_steps // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
+    bar = tqdm.tqdm(total=cfg.steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
+    try:
+      while self.env_steps < cfg.steps and not self.stop_requested:
+        before = self.env_steps
+        self.collect()
+        self.update()
+        bar.update(self.env_steps - before)
+        if self.env_steps >= next_log or self.env_steps >= cfg.steps:
+          now = time.perf_counter()
+          last_record = self._log(
+            (self.env_steps - last_log_steps) / (now - last_log_time), (self.updates - last_log_updates) / (now - last_log_time), now - start
+          )
+          last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, time.perf_counter()
+          bar.set_postfix(acc=f"{last_record['eval/accuracy_normalized']:.3f}", steps_s=f"{last_record['perf/env_steps_per_s']:.0f}")
+          next_log += cfg.log_interval
+        if self.env_steps >= next_ckpt:
+          self.save()
+          next_ckpt += cfg.checkpoint_interval
+        if self.callback is not None:
+          self.callback(self)
+    finally:
+      bar.close()
+      if handler_installed:
+        signal.signal(signal.SIGINT, previous)
+    path = self.save()
+    self.logger.close()
+    if not last_record:
+      last_record = self.logger.records()[-1] if self.logger.records() else {}
+    if last_record:
+      print(summary(last_record, self.run_dir), flush=True)
+    if self.stop_requested:
+      print(f"interrupted at {self.env_steps:,} env steps; checkpoint {path}; continue with: diayn-warp train --resume {self.run_dir}")
+    return RunResult(self.run_dir, last_record, self.stop_requested, path)
+
+  def request_stop(self) -> None:
+    """Finish the current step, write a checkpoint and return (what Ctrl-C does)."""
+    self.stop_requested = True
+
+  def _on_sigint(self, signum, frame) -> None:
+    if self.stop_requested:  # a second Ctrl-C aborts at once
+      raise KeyboardInterrupt
+    self.request_stop()
+
+  def _log(self, env_steps_per_s: float, updates_per_s: float, elapsed: float) -> dict:
+    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": elapsed}
+    record.update({k: float(v) / max(self.sum_count, 1) for k, v in self.sums.items()})
+    self.sums, self.sum_count = {}, 0
+    record["alpha"] = float(self.agent.alpha)
+    record["perf/env_steps_per_s"] = env_steps_per_s
+    record["perf/updates_per_s"] = updates_per_s
+    record.update(self.evaluator.run())
+    self.logger.log(record)
+    return record
+
+  # ------------------------------------------------------------------------- checkpoints
+  def state_dict(self) -> dict:
+    cfg = self.cfg
+    state = {
+      "format": 1,
+      "env_steps": self.env_steps,
+      "updates": self.updates,
+      "random_until": self.random_until,
+      "updates_from": self.updates_from,
+      "agent": self.agent.state_dict(),
+      "optimizers": self.agent.optimizer_state(),
+      "rng": {"torch": checkpoint.torch_rng_state(), "numpy": checkpoint.numpy_rng_state()},
+      "env": self.env.state_dict(),
+      "skills": {"skill": self.skills.skill.clone(), "rng_state": self.skills.rng_state.clone()},
+      "metric_sums": {"count": self.sum_count, **{k: v.clone() for k, v in self.sums.items()}},
+      "config": cfg.to_json(),
+    }
+    if cfg.save_buffer:
+      state["replay"] = self.replay.state_dict()
+    return state
+
+  def save(self) -> pathlib.Path:
+    return checkpoint.save(self.run_dir, self.env_steps, self.state_dict(), self.cfg.keep_checkpoints)
+
+  def _restore(self, path: pathlib.Path) -> None:
+    state = checkpoint.load(path, self.env.torch_device)
+    self.env_steps, self.updates = int(state["env_steps"]), int(state["updates"])
+    self.agent.load_state_dict(state["agent"])
+    self.agent.load_optimizer_state(state["optimizers"])
+    checkpoint.set_torch_rng_state(state["rng"]["torch"])
+    checkpoint.set_numpy_rng_state(state["rng"]["numpy"])
+    self.env.load_state_dict(state["env"])
+    self.skills.skill.copy_(state["skills"]["skill"])
+    self.skills.rng_state.copy_(state["skills"]["rng_state"])
+    self.env._run(self.skills.write_policy_input)
+    sums = dict(state["metric_sums"])
+    self.sum_count = int(sums.pop("count"))
+    self.sums = sums
+    self.random_until = int(state["random_until"])
+    self.updates_from = int(state["updates_from"])
+    if "replay" in state:
+      self.replay.load_state_dict(state["replay"])
+    else:
+      # No buffer saved: refill it with the restored policy before updates restart.
+      self.updates_from = self.env_steps + max(self.cfg.learning_starts, self.cfg.batch_size)
+    log.info("resumed %s at %s env steps", path, f"{self.env_steps:,}")
+
+
+def train(config: TrainConfig, callback: Callable[[Runner], None] | None = None) -> RunResult:
+  return Runner(config, callback).train()
