@@ -18,6 +18,7 @@ from diayn_warp.diayn.skills import policy_input
 
 def diayn_reward(logits: torch.Tensor, skill: torch.Tensor, log_p_z: float) -> torch.Tensor:
   """log_softmax(logits)[z] - log p(z), computed by our Warp kernel on the tensors' device."""
+  wp.init()  # no-op once Warp is up; the reward may be the first Warp call of a process
   logits = logits.detach().float().contiguous()
   skill = skill.detach().long().contiguous()
   out = torch.empty(logits.shape[0], dtype=torch.float32, device=logits.device)

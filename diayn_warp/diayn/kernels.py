@@ -66,13 +66,16 @@ def diayn_reward(
   # Out:
   reward_out: wp.array(dtype=float),
 ):
-  """r = log q(z|x) - log p(z), with log q the log-softmax of the discriminator's logits at z."""
+  """r = log q(z|x) - log p(z), with log q the log-softmax of the discriminator's logits at z.
+
+  Accumulated in float64 (a few flops per row) so the float32 result is correctly rounded.
+  """
   row = wp.tid()
-  peak = logits_in[row, 0]
+  peak = wp.float64(logits_in[row, 0])
   for k in range(1, num_skills):
-    peak = wp.max(peak, logits_in[row, k])
-  total = float(0.0)
+    peak = wp.max(peak, wp.float64(logits_in[row, k]))
+  total = wp.float64(0.0)
   for k in range(num_skills):
-    total += wp.exp(logits_in[row, k] - peak)
+    total += wp.exp(wp.float64(logits_in[row, k]) - peak)
   z = int(skill_in[row])
-  reward_out[row] = logits_in[row, z] - peak - wp.log(total) - log_p_z
+  reward_out[row] = float(wp.float64(logits_in[row, z]) - peak - wp.log(total) - wp.float64(log_p_z))

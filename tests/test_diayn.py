@@ -1,0 +1,174 @@
+"""DIAYN kernels and training on Warp's CPU device."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from diayn_warp.diayn import SkillSampler, diayn_reward
+from diayn_warp.sim import BatchedEnv
+from diayn_warp.train import Runner, TrainConfig, train
+from diayn_warp.train import checkpoint
+
+
+def test_reward_kernel_equals_torch_log_softmax():
+  gen = torch.Generator().manual_seed(0)
+  for k in (2, 6, 50):
+    logits = torch.randn(513, k, generator=gen) * 3
+    skill = torch.randint(0, k, (513,), generator=gen)
+    ours = diayn_reward(logits, skill, -math.log(k))
+    ref = torch.log_softmax(logits.double(), -1).gather(1, skill[:, None]).squeeze(1) + math.log(k)
+    assert torch.allclose(ours.double(), ref, atol=1e-6, rtol=0)
+  # Extreme logits stay finite (the kernel subtracts the row maximum).
+  big = torch.tensor([[1000.0, -1000.0]])
+  assert torch.isfinite(diayn_reward(big, torch.tensor([1]), -math.log(2))).all()
+
+
+def _draws(seed, rounds=40, k=8):
+  env = BatchedEnv(name="point_nav", num_worlds=64, device="cpu")
+  sampler = SkillSampler(env, k, seed)
+  draws = [sampler.skill.clone()]
+  for _ in range(rounds - 1):
+    sampler.resample(everywhere=True)
+    draws.append(sampler.skill.clone())
+  return torch.stack(draws), sampler, env
+
+
+def test_skill_resampling_is_uniform_and_follows_the_seed():
+  draws, sampler, env = _draws(seed=3)
+  k = 8
+  counts = torch.bincount(draws.flatten().long(), minlength=k).double()
+  expected = draws.numel() / k
+  chi2 = float(((counts - expected) ** 2 / expected).sum())
+  assert chi2 < 24.3, f"chi-square {chi2:.1f} over 7 dof (p = 0.001 at 24.3)"
+  again, _, _ = _draws(seed=3)
+  other, _, _ = _draws(seed=4)
+  assert torch.equal(draws, again) and not torch.equal(draws, other)
+  # The policy input is concat(obs, one_hot(z)) for every world.
+  one_hot = torch.nn.functional.one_hot(sampler.skill.long(), k).float()
+  assert torch.equal(sampler.policy_obs, torch.cat([env.obs, one_hot], dim=1))
+
+
+def test_only_finished_worlds_get_new_skills():
+  env = BatchedEnv(name="point_nav", num_worlds=32, device="cpu", max_episode_steps=3)
+  sampler = SkillSampler(env, 50, seed=0)
+  env.step(torch.zeros(32, 2))
+  env.reset(mask=torch.arange(32) < 16)  # the first half restarts its episodes now
+  before = sampler.skill.clone()
+  for _ in range(2):
+    env.step(torch.zeros(32, 2))
+    done = env.done.clone()
+    sampler.resample()
+  # the second half finished on its third step: its skills were redrawn, the first half's were not
+  assert bool(done[16:].all()) and not bool(done[:16].any())
+  assert torch.equal(sampler.skill[:16], before[:16])
+  assert not torch.equal(sampler.skill[16:], before[16:])
+
+
+def _small(tmp_path, **kw):
+  base = dict(env="point_nav", device="cpu", out=str(tmp_path), progress=False, seed=0)
+  base.update(kw)
+  return TrainConfig(**base)
+
+
+def test_point_nav_six_skills_become_distinguishable(tmp_path):
+  result = train(_small(tmp_path, run_name="learn", skills=6, steps=9_600, log_interval=3_200))
+  rec = result.last_record
+  assert rec["eval/accuracy_normalized"] >= 0.9, rec["eval/accuracy_normalized"]
+  assert rec["eval/mi_bound_fraction"] > 0.5  # early states near the common start blur every skill
+  ends = np.array(rec["eval/per_skill_end_xy"])
+  gaps = np.linalg.norm(ends[:, None] - ends[None], axis=-1)[np.triu_indices(6, 1)]
+  assert gaps.min() > 0.5, f"skills should end apart: closest pair {gaps.min():.2f} m"
+  assert rec["eval/coverage_cells"] >= 12
+  records = [json.loads(line) for line in (result.run_dir / "metrics.jsonl").read_text().splitlines()]
+  assert [r["env_steps"] for r in records] == [3_200, 6_400, 9_600]
+  assert records[0]["eval/accuracy_normalized"] < rec["eval/accuracy_normalized"]
+  assert (result.run_dir / "config.json").exists() and list((result.run_dir / "tensorboard").iterdir())
+
+
+def test_resume_continues_exactly(tmp_path):
+  kw = dict(skills=4, steps=2_400, log_interval=800, learning_starts=400, batch_size=64, eval_steps=30,
+            eval_episodes_per_skill=1, sac=_tiny_sac(), disc=_tiny_disc())  # fmt: skip
+  full = train(_small(tmp_path, run_name="full", **kw))
+
+  def stop_at_1200(runner):
+    if runner.env_steps == 1_200:
+      runner.request_stop()
+
+  cut = Runner(_small(tmp_path, run_name="cut", **kw), callback=stop_at_1200).train()
+  assert cut.interrupted and cut.checkpoint.name == "step_000000001200.pt"
+  resumed = train(TrainConfig(resume=str(cut.run_dir), progress=False))
+  assert not resumed.interrupted
+  a = [json.loads(x) for x in (full.run_dir / "metrics.jsonl").read_text().splitlines()]
+  b = [json.loads(x) for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()]
+  assert [r["env_steps"] for r in b] == [800, 1_600, 2_400]
+  for ra, rb in zip(a[1:], b[1:]):  # the records after the interruption
+    for key in ra:
+      if key.startswith(("eval/", "loss/", "train/")) or key in ("alpha", "updates"):
+        assert ra[key] == rb[key], key
+
+
+def test_resume_without_replay_refills_before_updating(tmp_path):
+  kw = dict(skills=4, steps=800, log_interval=400, learning_starts=200, batch_size=64, eval_steps=10,
+            eval_episodes_per_skill=1, save_buffer=False, sac=_tiny_sac(), disc=_tiny_disc())  # fmt: skip
+  first = train(_small(tmp_path, run_name="nobuf", **kw))
+  state = checkpoint.load(first.checkpoint, "cpu")
+  assert "replay" not in state
+  runner = Runner(TrainConfig(resume=str(first.run_dir), steps=1_600, progress=False))
+  assert runner.replay.size == 0 and runner.updates_from == 800 + 200
+  updates_before = runner.updates
+  while runner.env_steps < 992:
+    runner.collect()
+    runner.update()
+  assert runner.updates == updates_before  # still refilling
+  runner.collect()
+  runner.update()
+  assert runner.updates == updates_before + runner.cfg.updates_per_iteration
+
+
+def test_half_cheetah_fifty_skills_smoke(tmp_path):
+  result = train(
+    _small(tmp_path, env="half_cheetah", run_name="cheetah", skills=50, worlds=4, steps=320, learning_starts=160,
+           batch_size=64, log_interval=320, eval_steps=10, eval_episodes_per_skill=1)  # fmt: skip
+  )
+  rec = result.last_record
+  for key, value in rec.items():
+    if isinstance(value, float):
+      assert math.isfinite(value), key
+  assert rec["updates"] > 0 and result.checkpoint.exists()
+  state = checkpoint.load(result.checkpoint, "cpu")
+  assert state["env_steps"] == 320 and state["replay"]["size"] == 320
+  assert all(torch.isfinite(v).all() for v in state["agent"].values() if v.is_floating_point())
+
+
+def _tiny_sac():
+  from diayn_warp.diayn import SACConfig
+
+  return SACConfig(hidden=(64, 64))
+
+
+def _tiny_disc():
+  from diayn_warp.diayn import DiscriminatorConfig
+
+  return DiscriminatorConfig(hidden=(64, 64))
+
+
+@pytest.mark.parametrize(
+  "args, message",
+  [
+    (["--env", "cheeta"], "unknown env 'cheeta'"),
+    (["--skills", "1"], "--skills must be >= 2"),
+    (["--worlds", "0"], "--worlds must be >= 1"),
+    (["--sac.lr", "-1"], "sac.lr must be > 0"),
+    (["--disc.input", "indices"], "needs --disc.indices"),
+    (["--resume", "/nonexistent/run"], "config.json not found"),
+  ],
+)
+def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):
+  from diayn_warp.cli import main
+
+  assert main(["train", "--device", "cpu", "--out", str(tmp_path), *args]) == 2
+  err = capsys.readouterr().err.strip()
+  assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err
