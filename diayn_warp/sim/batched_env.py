@@ -145,6 +145,7 @@ class BatchedEnv:
       self._allocate(layout)
     self._stream = self._wp_device.stream if self.is_cuda else None
     self._graph = None
+    self._conditional_forward = True
     self._steps_since_check = 0
     self.use_graph = self.is_cuda and (config.use_graph is None or config.use_graph)
 
@@ -211,18 +212,28 @@ class BatchedEnv:
     wp.copy(self._final_com_xy, self._com_xy)
 
   def _capture(self) -> None:
-    try:
-      with wp.ScopedCapture(device=self._wp_device, stream=self._stream) as capture:
-        self._step_body()
-      self._graph = capture.graph
-    except Exception as exc:  # pragma: no cover - depends on the driver
-      log.warning("CUDA graph capture failed (%s); stepping eagerly", exc)
-      self.use_graph = False
+    # Conditional graph nodes (skip the forward pass when no world finished) need CUDA 12.4+;
+    # without them the forward pass runs every step, and without capture at all we run eagerly.
+    for conditional in (True, False):
+      self._conditional_forward = conditional
+      try:
+        with wp.ScopedCapture(device=self._wp_device, stream=self._stream) as capture:
+          self._step_body()
+        self._graph = capture.graph
+        return
+      except Exception as exc:  # pragma: no cover - depends on the driver
+        log.warning("CUDA graph capture (conditional forward=%s) failed: %s", conditional, exc)
+    self._conditional_forward = True
+    self.use_graph = False
 
   def _run(self, body) -> None:
+    """Run Warp launches on this env's stream, ordered after and before the caller's torch work."""
     if self.is_cuda:
+      torch_stream = wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))
+      self._stream.wait_stream(torch_stream)
       with wp.ScopedStream(self._stream):
         body()
+      torch_stream.wait_stream(self._stream)
     else:
       with wp.ScopedDevice(self._wp_device):
         body()
@@ -282,7 +293,7 @@ class BatchedEnv:
         d.xfrc_applied, d.cfrc_ext, d.time, self._episode_step,
       ],
     )  # fmt: skip
-    if conditional:
+    if conditional and self._conditional_forward:
       # Skip the forward pass on steps where no world finished (a graph-side branch on CUDA).
       wp.capture_if(self._any_done, on_true=self._forward)
     else:
@@ -322,14 +333,8 @@ class BatchedEnv:
     """
     if action is not None:
       self.action.copy_(torch.as_tensor(action, dtype=torch.float32), non_blocking=True)
-    if self.is_cuda:
-      torch_stream = wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))
-      self._stream.wait_stream(torch_stream)
-      if self._graph is not None:
-        wp.capture_launch(self._graph, stream=self._stream)
-      else:
-        self._run(self._step_body)
-      torch_stream.wait_stream(self._stream)
+    if self._graph is not None:
+      self._run(lambda: wp.capture_launch(self._graph, stream=self._stream))
     else:
       self._run(self._step_body)
     self._steps_since_check += 1

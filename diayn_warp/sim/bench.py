@@ -60,7 +60,7 @@ def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, wa
     graph = capture.graph
 
     def bare():
-      wp.capture_launch(graph, stream=env._stream)
+      env._run(lambda: wp.capture_launch(graph, stream=env._stream))
 
   else:
 

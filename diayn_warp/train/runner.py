@@ -39,6 +39,7 @@ class RunResult:
 
 class Runner:
   def __init__(self, config: TrainConfig, callback: Callable[[Runner], None] | None = None):
+    self._created = time.perf_counter()  # wall time includes kernel compilation and graph capture
     if config.resume:
       run_dir = pathlib.Path(config.resume)
       saved = TrainConfig.load(run_dir)
@@ -169,7 +170,8 @@ class Runner:
     self.request_stop()
 
   def _log(self, env_steps_per_s: float, updates_per_s: float, elapsed: float) -> dict:
-    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": elapsed}
+    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": elapsed,
+              "wall_s": time.perf_counter() - self._created}
     record.update({k: float(v) / max(self.sum_count, 1) for k, v in self.sums.items()})
     self.sums, self.sum_count = {}, 0
     record["alpha"] = float(self.agent.alpha)
