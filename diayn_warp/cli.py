@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import sys
@@ -15,19 +16,34 @@ class CliError(Exception):
   """A bad input the user can fix; printed as one line, exit code 2."""
 
 
+@dataclasses.dataclass
+class ExportConfig:
+  """Export trained skills as a bundle (ONNX policy and discriminator, weights, manifest)."""
+
+  source: tyro.conf.Positional[str]
+  """A run directory (its latest checkpoint is used) or a checkpoint file."""
+  out: str
+  """Bundle path: NAME.skills (a directory) or NAME.skills.zip (one file)."""
+
+
 def _commands():
   from diayn_warp.sim.bench import BenchEnvConfig
   from diayn_warp.train.config import TrainConfig
 
-  return {"train": TrainConfig, "bench-env": BenchEnvConfig}
+  return {"train": TrainConfig, "export": ExportConfig, "bench-env": BenchEnvConfig}
 
 
 def _dispatch(config) -> None:
+  from diayn_warp.export import export
   from diayn_warp.sim.bench import BenchEnvConfig, run
   from diayn_warp.train import TrainConfig, train
 
   if isinstance(config, TrainConfig):
-    train(config)
+    result = train(config)
+    if config.export and not result.interrupted:
+      print(f"skill bundle: {export(result.checkpoint, result.run_dir / 'library.skills')}", flush=True)
+  elif isinstance(config, ExportConfig):
+    print(f"wrote {export(config.source, config.out)}")
   elif isinstance(config, BenchEnvConfig):
     run(config)
   else:  # pragma: no cover - every subcommand is dispatched above

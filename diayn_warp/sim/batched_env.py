@@ -119,6 +119,7 @@ class BatchedEnv:
     self.num_worlds = config.num_worlds
     self.max_episode_steps = config.max_episode_steps or self.spec.max_episode_steps
     include_xy = self.spec.include_xy_default if config.include_xy is None else config.include_xy
+    self.include_xy = include_xy
     self.nconmax = config.nconmax or self.spec.nconmax
     self.njmax = config.njmax or self.spec.njmax
 
@@ -387,6 +388,26 @@ class BatchedEnv:
     self._run(body)
     self.done.zero_()
     self.synchronize()
+
+  def describe(self) -> dict:
+    """JSON-ready facts a downstream user of a trained policy needs about this env."""
+    from diayn_warp.sim.assets import mjcf_sha256
+
+    mjm = self.mj_model
+    return {
+      "name": self.spec.name,
+      "gym_id": self.spec.gym_id,
+      "mjcf_sha256": mjcf_sha256(self.xml),
+      "frame_skip": self.spec.frame_skip,
+      "timestep": float(mjm.opt.timestep),
+      "control_dt": self.dt,
+      "max_episode_steps": self.max_episode_steps,
+      "include_xy": self.include_xy,
+      "obs_names": list(self.obs_names),
+      "action_names": [mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_ACTUATOR, i) or f"actuator{i}" for i in range(mjm.nu)],
+      "action_low": self.action_low.tolist(),
+      "action_high": self.action_high.tolist(),
+    }
 
   _STATE_FIELDS = ("qpos", "qvel", "qacc_warmstart", "act", "ctrl", "time")
 

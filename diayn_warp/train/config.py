@@ -66,6 +66,8 @@ class TrainConfig:
   """Env steps per evaluation rollout; default: the episode length."""
   progress: bool = True
   """Show a progress bar."""
+  export: bool = True
+  """Write the skill bundle RUN_DIR/library.skills at the end of the run."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 

@@ -81,6 +81,7 @@ class Runner:
     self.sums: dict[str, torch.Tensor] = {}
     self.sum_count = 0
     self.stop_requested = False
+    self.last_record: dict = {}
     self.logger = RunLogger(run_dir)
     if cfg.resume:
       self._restore(checkpoint.latest(run_dir))
@@ -156,6 +157,7 @@ class Runner:
       last_record = self.logger.records()[-1] if self.logger.records() else {}
     if last_record:
       print(summary(last_record, self.run_dir), flush=True)
+
     if self.stop_requested:
       print(f"interrupted at {self.env_steps:,} env steps; checkpoint {path}; continue with: diayn-warp train --resume {self.run_dir}")
     return RunResult(self.run_dir, last_record, self.stop_requested, path)
@@ -179,6 +181,7 @@ class Runner:
     record["perf/updates_per_s"] = updates_per_s
     record.update(self.evaluator.run())
     self.logger.log(record)
+    self.last_record = record
     return record
 
   # ------------------------------------------------------------------------- checkpoints
@@ -197,6 +200,8 @@ class Runner:
       "skills": {"skill": self.skills.skill.clone(), "rng_state": self.skills.rng_state.clone()},
       "metric_sums": {"count": self.sum_count, **{k: v.clone() for k, v in self.sums.items()}},
       "config": cfg.to_json(),
+      "env_info": json.dumps(self.env.describe()),
+      "last_eval": json.dumps(self.last_record),
     }
     if cfg.save_buffer:
       state["replay"] = self.replay.state_dict()
@@ -221,6 +226,7 @@ class Runner:
     self.sums = sums
     self.random_until = int(state["random_until"])
     self.updates_from = int(state["updates_from"])
+    self.last_record = json.loads(state.get("last_eval", "{}"))
     if "replay" in state:
       self.replay.load_state_dict(state["replay"])
     else:

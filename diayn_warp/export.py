@@ -1,0 +1,225 @@
+"""Export trained skills as a frozen bundle: ONNX policy + discriminator, safetensors, manifest.
+
+The format is documented in docs/skill-library.md; `skill_library` loads it without torch or warp.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import hashlib
+import io
+import json
+import os
+import pathlib
+import re
+import shutil
+import tempfile
+import warnings
+import zipfile
+
+import numpy as np
+import onnx
+import torch
+from safetensors.torch import save_file
+from torch import nn
+
+from diayn_warp.atomic import atomic_path
+from diayn_warp.diayn.agent import DIAYNAgent
+from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
+from diayn_warp.diayn.features import FeatureSpec
+from diayn_warp.train import checkpoint as ckpt
+from diayn_warp.train.config import TrainConfig
+
+SCHEMA = "diayn-warp.skills"
+SCHEMA_VERSION = 1
+OPSET = 18
+IR_VERSION = 10  # accepted by onnxruntime >= 1.16
+_ABS_PATH = re.compile(rb"(/(home|root|tmp|usr|work|opt|Users|private)/|site-packages|[A-Za-z]:\\\\)")
+
+
+class PolicyGraph(nn.Module):
+  """(obs, skill) -> deterministic action, plus the Gaussian's pre-tanh mean and log-std."""
+
+  def __init__(self, agent: DIAYNAgent):
+    super().__init__()
+    self.actor, self.num_skills = agent.actor, agent.num_skills
+
+  def forward(self, obs: torch.Tensor, skill: torch.Tensor):
+    x = torch.cat([obs, nn.functional.one_hot(skill, self.num_skills).to(obs.dtype)], dim=-1)
+    mean, log_std = self.actor.distribution_params(x)
+    action = torch.tanh(mean) * self.actor.action_scale + self.actor.action_bias
+    return action, mean, log_std
+
+
+def _export_onnx(module: nn.Module, args: tuple, inputs: list[str], outputs: list[str], path: pathlib.Path, meta: dict):
+  batch = torch.export.Dim("batch", min=1)
+  with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+    warnings.simplefilter("ignore")
+    torch.onnx.export(
+      module.eval(), args, str(path), input_names=inputs, output_names=outputs,
+      dynamic_shapes={name: {0: batch} for name in inputs}, opset_version=OPSET, external_data=False, dynamo=True,
+    )  # fmt: skip
+  model = onnx.load(str(path))
+  _scrub(model)
+  model.ir_version = min(model.ir_version, IR_VERSION)
+  for key, value in meta.items():
+    model.metadata_props.add(key=key, value=json.dumps(value))
+  onnx.checker.check_model(model, full_check=True)
+  raw = model.SerializeToString()
+  if _ABS_PATH.search(raw):
+    raise RuntimeError(f"{path.name}: a local file path survived scrubbing; refusing to write it")
+  path.write_bytes(raw)
+
+
+def _scrub(model: onnx.ModelProto) -> None:
+  """Drop exporter debug info (stack traces, source paths, node names of the python module)."""
+  del model.metadata_props[:]
+  model.doc_string = ""
+  model.producer_name, model.producer_version = "diayn-warp", ""
+
+  def graph(g):
+    g.doc_string = ""
+    del g.metadata_props[:]
+    for v in (*g.input, *g.output, *g.value_info):
+      v.doc_string = ""
+      del v.metadata_props[:]
+    for init in g.initializer:
+      del init.metadata_props[:]
+    for node in g.node:
+      node.doc_string = ""
+      del node.metadata_props[:]
+      for attr in node.attribute:
+        if attr.g.node:
+          graph(attr.g)
+        for sub in attr.graphs:
+          graph(sub)
+
+  graph(model.graph)
+  for fn in model.functions:
+    fn.doc_string = ""
+    del fn.metadata_props[:]
+    for node in fn.node:
+      node.doc_string = ""
+      del node.metadata_props[:]
+
+
+def _sha256(path: pathlib.Path) -> str:
+  return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _versions() -> dict:
+  import mujoco
+  import mujoco_warp
+  import warp
+
+  import diayn_warp
+
+  return {
+    "diayn_warp": diayn_warp.__version__, "mujoco": mujoco.__version__, "mujoco_warp": mujoco_warp.__version__,
+    "warp": warp.__version__, "torch": torch.__version__, "onnx": onnx.__version__,
+  }  # fmt: skip
+
+
+def _per_skill(record: dict, k: int) -> list[dict]:
+  acc = record.get("eval/per_skill_accuracy") or [None] * k
+  vel = record.get("eval/per_skill_x_velocity") or [None] * k
+  end = record.get("eval/per_skill_end_xy") or [None] * k
+  return [{"skill": z, "accuracy": acc[z], "x_velocity": vel[z], "end_xy": end[z]} for z in range(k)]
+
+
+def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record: dict, out: str | os.PathLike,
+                 training: dict | None = None) -> pathlib.Path:  # fmt: skip
+  """Write NAME.skills/ (a directory) or NAME.skills.zip atomically; returns the path."""
+  out = pathlib.Path(out)
+  as_zip = out.suffix == ".zip"
+  agent = agent.to("cpu").eval()
+  k, obs_dim, feat = agent.num_skills, agent.obs_dim, agent.features
+  key_facts = {
+    "diayn_warp.schema_version": SCHEMA_VERSION, "diayn_warp.env": env_info["name"], "diayn_warp.num_skills": k,
+    "diayn_warp.obs_dim": obs_dim, "diayn_warp.act_dim": agent.act_dim,
+    "diayn_warp.action_low": env_info["action_low"], "diayn_warp.action_high": env_info["action_high"],
+    "diayn_warp.discriminator": {"on": config.disc.on, **feat.to_json()},
+  }  # fmt: skip
+  out.parent.mkdir(parents=True, exist_ok=True)
+  with tempfile.TemporaryDirectory(prefix=".export-", dir=out.parent) as tmp_name:
+    tmp = pathlib.Path(tmp_name) / "bundle"
+    tmp.mkdir()
+    _export_onnx(
+      PolicyGraph(agent), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
+      ["action", "mean", "log_std"], tmp / "policy.onnx", key_facts,
+    )  # fmt: skip
+    _export_onnx(agent.discriminator, (torch.zeros(2, feat.dim),), ["features"], ["logits"], tmp / "discriminator.onnx", key_facts)
+    tensors = {f"{name}.{key}": value.detach().contiguous() for name in ("actor", "critic", "critic_target", "discriminator")
+               for key, value in getattr(agent, name).state_dict().items()}  # fmt: skip
+    tensors["log_alpha"] = agent.log_alpha.detach().reshape(1).contiguous()
+    save_file(tensors, str(tmp / "weights.safetensors"), metadata={"format": "pt", "schema": SCHEMA})
+    manifest = {
+      "schema": SCHEMA,
+      "schema_version": SCHEMA_VERSION,
+      "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+      "env": {k2: env_info[k2] for k2 in ("name", "gym_id", "mjcf_sha256", "frame_skip", "timestep", "control_dt",
+                                          "max_episode_steps", "include_xy")},  # fmt: skip
+      "observation": {"dim": obs_dim, "names": env_info["obs_names"], "indices": list(range(obs_dim))},
+      "action": {"dim": agent.act_dim, "names": env_info["action_names"], "low": env_info["action_low"],
+                 "high": env_info["action_high"]},  # fmt: skip
+      "skills": {"count": k, "prior": [1.0 / k] * k},
+      "discriminator": {"on": config.disc.on, "input": feat.to_json()},
+      "policy": {"inputs": {"obs": ["batch", obs_dim], "skill": ["batch"]},
+                 "outputs": {"action": ["batch", agent.act_dim], "mean": ["batch", agent.act_dim],
+                             "log_std": ["batch", agent.act_dim]},
+                 "sampling": "action = low + (high - low) * (tanh(mean + exp(log_std) * eps) + 1) / 2, eps ~ N(0, I)"},
+      "training": {"config": config.to_json(), **(training or {})},
+      "metrics": {
+        "summary": {key: v for key, v in record.items() if isinstance(v, (int, float))},
+        "per_skill": _per_skill(record, k),
+      },
+      "versions": _versions(),
+      "files": {name: _sha256(tmp / name) for name in ("policy.onnx", "discriminator.onnx", "weights.safetensors")},
+    }  # fmt: skip
+    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    if as_zip:
+      with atomic_path(out) as zip_tmp:
+        with zipfile.ZipFile(zip_tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+          for name in sorted(os.listdir(tmp)):
+            zf.write(tmp / name, arcname=name)
+    else:
+      _replace_dir(tmp, out)
+  return out
+
+
+def _replace_dir(src: pathlib.Path, dst: pathlib.Path) -> None:
+  """Move a finished directory into place; an existing bundle is swapped out, then removed."""
+  old = None
+  if dst.exists():
+    old = dst.with_name(f".{dst.name}.old-{os.getpid()}")
+    os.replace(dst, old)
+  os.replace(src, dst)
+  if old is not None:
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def export(source: str | os.PathLike, out: str | os.PathLike) -> pathlib.Path:
+  """Export from a run directory (its latest checkpoint) or a checkpoint file."""
+  source = pathlib.Path(source)
+  if not source.exists():
+    raise FileNotFoundError(f"{source} does not exist; pass a run directory or a checkpoint .pt file")
+  path = ckpt.latest(source) if source.is_dir() else source
+  state = ckpt.load(path, "cpu")
+  if "env_info" not in state:
+    raise ValueError(f"{path} is not a diayn-warp training checkpoint (no env_info)")
+  config = TrainConfig.from_json(state["config"])
+  env_info = json.loads(state["env_info"])
+  record = json.loads(state.get("last_eval", "{}"))
+  agent = agent_from_state(state, config, env_info)
+  return write_bundle(agent, env_info, config, record, out, {"env_steps": state["env_steps"], "updates": state["updates"]})
+
+
+def agent_from_state(state: dict, config: TrainConfig, env_info: dict) -> DIAYNAgent:
+  features = FeatureSpec.resolve(config.disc, env_info["obs_names"])
+  sac = config.sac if isinstance(config.sac, SACConfig) else SACConfig(**config.sac)
+  disc = config.disc if isinstance(config.disc, DiscriminatorConfig) else DiscriminatorConfig(**config.disc)
+  agent = DIAYNAgent(len(env_info["obs_names"]), len(env_info["action_low"]), config.skills, features,
+                     np.array(env_info["action_low"]), np.array(env_info["action_high"]), sac, disc, "cpu")  # fmt: skip
+  agent.load_state_dict(state["agent"])
+  return agent

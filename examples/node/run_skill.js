@@ -1,0 +1,49 @@
+#!/usr/bin/env node
+// Run one skill of a diayn-warp bundle on observations from a JSON file.
+//
+//   npm install --onnxruntime-node-install=skip     (once; the CPU binaries ship in the package)
+//   node run_skill.js BUNDLE.skills SKILL OBS.json  (OBS.json: [[...obs_dim numbers], ...])
+//
+// Prints {"skill": K, "actions": [[...act_dim numbers], ...]}. The obs/action layout comes from
+// manifest.json, exactly as the Python skill_library reads it.
+"use strict";
+const fs = require("fs");
+const path = require("path");
+const crypto = require("crypto");
+const ort = require("onnxruntime-node");
+
+function fail(message) {
+  process.stderr.write(`run_skill: error: ${message}\n`);
+  process.exit(2);
+}
+
+async function main() {
+  const [bundle, skillArg, obsFile] = process.argv.slice(2);
+  if (!bundle || skillArg === undefined || !obsFile) fail("usage: node run_skill.js BUNDLE.skills SKILL OBS.json");
+  const manifestPath = path.join(bundle, "manifest.json");
+  if (!fs.existsSync(manifestPath)) fail(`${manifestPath} not found (pass an unzipped NAME.skills directory)`);
+  const manifest = JSON.parse(fs.readFileSync(manifestPath, "utf8"));
+  if (manifest.schema !== "diayn-warp.skills" || manifest.schema_version !== 1) {
+    fail(`unsupported bundle schema ${manifest.schema} v${manifest.schema_version}`);
+  }
+  const policyPath = path.join(bundle, "policy.onnx");
+  const digest = crypto.createHash("sha256").update(fs.readFileSync(policyPath)).digest("hex");
+  if (digest !== manifest.files["policy.onnx"]) fail("policy.onnx does not match its sha256 in manifest.json");
+
+  const obsDim = manifest.observation.dim;
+  const actDim = manifest.action.dim;
+  const skill = Number.parseInt(skillArg, 10);
+  if (!(skill >= 0 && skill < manifest.skills.count)) fail(`skill must lie in [0, ${manifest.skills.count})`);
+  const rows = JSON.parse(fs.readFileSync(obsFile, "utf8"));
+  if (!rows.every((r) => r.length === obsDim)) fail(`every observation needs ${obsDim} numbers`);
+
+  const session = await ort.InferenceSession.create(policyPath, { executionProviders: ["cpu"] });
+  const obs = new ort.Tensor("float32", Float32Array.from(rows.flat()), [rows.length, obsDim]);
+  const skills = new ort.Tensor("int64", BigInt64Array.from(rows.map(() => BigInt(skill))), [rows.length]);
+  const { action } = await session.run({ obs, skill: skills }, ["action"]);
+  const actions = [];
+  for (let i = 0; i < rows.length; i++) actions.push(Array.from(action.data.slice(i * actDim, (i + 1) * actDim)));
+  process.stdout.write(JSON.stringify({ skill, actions }) + "\n");
+}
+
+main().catch((err) => fail(err.message));

@@ -1,0 +1,145 @@
+"""SkillLibrary: run a frozen set of DIAYN skills with onnxruntime (no torch, no warp)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+from typing import Callable
+
+import numpy as np
+import onnxruntime as ort
+
+from skill_library.bundle import BundleError, check_files, check_onnx, open_bundle, read_manifest
+
+
+def _session(path: pathlib.Path) -> ort.InferenceSession:
+  options = ort.SessionOptions()
+  options.log_severity_level = 3
+  # One thread: lowest latency for the batch-1 control loop; batched callers can raise it.
+  options.intra_op_num_threads = int(os.environ.get("SKILL_LIBRARY_THREADS", "1"))
+  options.inter_op_num_threads = 1
+  try:
+    return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+  except Exception as exc:
+    raise BundleError(f"{path.name}: onnxruntime cannot load it ({str(exc).splitlines()[0]})") from None
+
+
+class SkillLibrary:
+  """A loaded, verified bundle: K frozen skills, their policy and their discriminator."""
+
+  def __init__(self, folder: pathlib.Path, manifest: dict, tmp=None):
+    self.path = folder
+    self.manifest = manifest
+    self._tmp = tmp  # keeps an extracted zip alive as long as the library
+    self.num_skills = int(manifest["skills"]["count"])
+    self.obs_dim = int(manifest["observation"]["dim"])
+    self.act_dim = int(manifest["action"]["dim"])
+    self.feat_dim = int(manifest["discriminator"]["input"]["dim"])
+    self.action_low = np.asarray(manifest["action"]["low"], dtype=np.float32)
+    self.action_high = np.asarray(manifest["action"]["high"], dtype=np.float32)
+    self.log_prior = np.log(np.asarray(manifest["skills"]["prior"], dtype=np.float64))
+    self._policy = _session(folder / "policy.onnx")
+    self._disc = _session(folder / "discriminator.onnx")
+
+  @classmethod
+  def load(cls, path: str | os.PathLike, verify: bool = True) -> SkillLibrary:
+    """Open NAME.skills/ or NAME.skills.zip; with verify, check hashes, ONNX validity and shapes."""
+    folder, tmp = open_bundle(path)
+    try:
+      manifest = read_manifest(folder)
+      if verify:
+        check_files(folder, manifest)
+        check_onnx(folder, manifest)
+      return cls(folder, manifest, tmp)
+    except BaseException:
+      if tmp is not None:
+        tmp.cleanup()
+      raise
+
+  def verify(self) -> None:
+    """Re-check every file against the manifest (raises BundleError)."""
+    check_files(self.path, self.manifest)
+    check_onnx(self.path, self.manifest)
+
+  # ---------------------------------------------------------------------------------- policy
+  def _inputs(self, obs, skill) -> tuple[np.ndarray, np.ndarray, bool]:
+    obs = np.asarray(obs, dtype=np.float32)
+    single = obs.ndim == 1
+    obs = np.atleast_2d(obs)
+    if obs.shape[1] != self.obs_dim:
+      raise ValueError(f"obs has {obs.shape[1]} entries per row, this library expects {self.obs_dim}")
+    skill = np.broadcast_to(np.asarray(skill, dtype=np.int64), (obs.shape[0],)).copy()
+    if skill.min() < 0 or skill.max() >= self.num_skills:
+      raise ValueError(f"skill must lie in [0, {self.num_skills}) (got {skill.min()}..{skill.max()})")
+    return obs, skill, single
+
+  def act(self, obs, skill) -> np.ndarray:
+    """Deterministic action tanh(mean), scaled to the action bounds; obs [B, obs_dim] or [obs_dim]."""
+    obs, skill, single = self._inputs(obs, skill)
+    action = self._policy.run(["action"], {"obs": obs, "skill": skill})[0]
+    return action[0] if single else action
+
+  def distribution(self, obs, skill) -> tuple[np.ndarray, np.ndarray]:
+    """Pre-tanh Gaussian mean and log-std of the skill's policy."""
+    obs, skill, _ = self._inputs(obs, skill)
+    mean, log_std = self._policy.run(["mean", "log_std"], {"obs": obs, "skill": skill})
+    return mean, log_std
+
+  def sample(self, obs, skill, rng: np.random.Generator | None = None) -> np.ndarray:
+    """A stochastic action, as the policy acted during training."""
+    rng = rng or np.random.default_rng()
+    single = np.asarray(obs).ndim == 1
+    mean, log_std = self.distribution(obs, skill)
+    u = mean + np.exp(log_std) * rng.standard_normal(mean.shape).astype(np.float32)
+    action = self.action_low + (self.action_high - self.action_low) * (np.tanh(u) + 1) / 2
+    return action[0] if single else action
+
+  def skill(self, k: int) -> Callable[[np.ndarray], np.ndarray]:
+    """A policy for one frozen skill: obs -> action."""
+    if not 0 <= int(k) < self.num_skills:
+      raise ValueError(f"skill must lie in [0, {self.num_skills}) (got {k})")
+    return lambda obs: self.act(obs, int(k))
+
+  # --------------------------------------------------------------------------- discriminator
+  def features(self, obs=None, com_xy=None) -> np.ndarray:
+    """Discriminator features from observations (or the x-y centre of mass, for DIAYN+prior)."""
+    spec = self.manifest["discriminator"]["input"]
+    if spec["kind"] == "xy":
+      if com_xy is None:
+        raise ValueError("this library's discriminator reads the x-y centre of mass: pass com_xy")
+      return np.atleast_2d(np.asarray(com_xy, dtype=np.float32))
+    if obs is None:
+      raise ValueError("pass obs")
+    obs = np.atleast_2d(np.asarray(obs, dtype=np.float32))
+    return obs[:, spec["indices"]] if spec["kind"] == "indices" else obs
+
+  def skill_logits(self, features) -> np.ndarray:
+    """Discriminator logits [B, K] for features [B, feat_dim]."""
+    features = np.atleast_2d(np.asarray(features, dtype=np.float32))
+    if features.shape[1] != self.feat_dim:
+      raise ValueError(f"features have {features.shape[1]} entries per row, the discriminator expects {self.feat_dim}")
+    return self._disc.run(["logits"], {"features": features})[0]
+
+  def skill_posterior(self, features) -> np.ndarray:
+    """q(z | features) [B, K]."""
+    logits = self.skill_logits(features).astype(np.float64)
+    logits -= logits.max(axis=1, keepdims=True)
+    p = np.exp(logits)
+    return p / p.sum(axis=1, keepdims=True)
+
+  def infer_skill(self, trajectory) -> tuple[int, np.ndarray, np.ndarray]:
+    """argmax_z sum_t log q(z | s_t) for features [T, feat_dim]; returns (z, scores [K], posterior [K]).
+
+    The posterior treats the states as independent evidence: softmax(sum_t log q(z|s_t) - (T-1) log p(z)).
+    """
+    logits = self.skill_logits(trajectory).astype(np.float64)
+    logq = logits - logits.max(axis=1, keepdims=True)
+    logq -= np.log(np.exp(logq).sum(axis=1, keepdims=True))
+    scores = logq.sum(axis=0)
+    evidence = scores - (logq.shape[0] - 1) * self.log_prior
+    posterior = np.exp(evidence - evidence.max())
+    return int(np.argmax(scores)), scores, posterior / posterior.sum()
+
+  def __repr__(self) -> str:
+    env = self.manifest["env"]["name"]
+    return f"SkillLibrary({env!r}, skills={self.num_skills}, obs_dim={self.obs_dim}, act_dim={self.act_dim})"

@@ -1,0 +1,251 @@
+"""Skill bundles: export parity with torch, a torch-free round trip, tampering, the CLI, Node.js."""
+
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+
+from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig, policy_input
+from diayn_warp.export import write_bundle
+from diayn_warp.train import TrainConfig, train
+from skill_library import BundleError, SkillLibrary
+from skill_library.cli import main as skill_cli
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _env_info(obs_dim, act_dim):
+  return {
+    "name": "half_cheetah", "gym_id": "HalfCheetah-v5", "mjcf_sha256": "0" * 64, "frame_skip": 5, "timestep": 0.01,
+    "control_dt": 0.05, "max_episode_steps": 1000, "include_xy": False,
+    "obs_names": [f"o{i}" for i in range(obs_dim)], "action_names": [f"a{i}" for i in range(act_dim)],
+    "action_low": [-1.0] * act_dim, "action_high": [1.0] * act_dim,
+  }  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def untrained(tmp_path_factory):
+  """An untrained half_cheetah-sized agent (17 obs, 6 actions, 50 skills, 2 x 300) and its bundle."""
+  torch.manual_seed(0)
+  cfg = TrainConfig(env="half_cheetah", skills=50)
+  features = FeatureSpec.resolve(cfg.disc, _env_info(17, 6)["obs_names"])
+  agent = DIAYNAgent(17, 6, 50, features, -np.ones(6), np.ones(6), SACConfig(), DiscriminatorConfig(), "cpu")
+  path = write_bundle(agent, _env_info(17, 6), cfg, {}, tmp_path_factory.mktemp("b") / "cheetah.skills")
+  return agent, path
+
+
+@pytest.mark.parametrize("batch", [1, 4096])
+def test_onnx_matches_torch(untrained, batch):
+  agent, path = untrained
+  lib = SkillLibrary.load(path)
+  gen = torch.Generator().manual_seed(batch)
+  obs = torch.randn(batch, 17, generator=gen) * 3
+  skill = torch.randint(0, 50, (batch,), generator=gen)
+  with torch.no_grad():
+    x = policy_input(obs, skill, 50)
+    mean, log_std = agent.actor.distribution_params(x)
+    action = agent.actor.deterministic(x)
+    logits = agent.discriminator(obs)
+  got_mean, got_log_std = lib.distribution(obs.numpy(), skill.numpy())
+  assert np.abs(lib.act(obs.numpy(), skill.numpy()) - action.numpy()).max() <= 1e-5
+  assert np.abs(got_mean - mean.numpy()).max() <= 1e-5
+  assert np.abs(got_log_std - log_std.numpy()).max() <= 1e-5
+  assert np.abs(lib.skill_logits(obs.numpy()) - logits.numpy()).max() <= 1e-5
+
+
+def test_onnx_files_are_self_contained_and_portable(untrained):
+  import onnx
+
+  _, path = untrained
+  for name in ("policy.onnx", "discriminator.onnx"):
+    raw = (path / name).read_bytes()
+    model = onnx.load_from_string(raw)
+    assert model.opset_import[0].version >= 18 and model.ir_version <= 10
+    assert not any(t.data_location == onnx.TensorProto.EXTERNAL for t in model.graph.initializer)
+    for needle in (str(ROOT), os.path.expanduser("~"), "site-packages", "/tmp/"):
+      assert needle.encode() not in raw, f"{name} embeds {needle}"
+    meta = {p.key: json.loads(p.value) for p in model.metadata_props}
+    assert meta["diayn_warp.num_skills"] == 50 and meta["diayn_warp.obs_dim"] == 17
+    assert meta["diayn_warp.discriminator"]["on"] == "next_state"
+  manifest = json.loads((path / "manifest.json").read_text())
+  for name, digest in manifest["files"].items():
+    assert hashlib.sha256((path / name).read_bytes()).hexdigest() == digest
+  assert manifest["skills"]["prior"] == pytest.approx([0.02] * 50)
+  assert set(manifest["versions"]) >= {"mujoco", "mujoco_warp", "warp", "torch"}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+  out = tmp_path_factory.mktemp("runs")
+  cfg = TrainConfig(env="point_nav", device="cpu", out=str(out), run_name="tiny", skills=4, steps=1_600,
+                    learning_starts=400, batch_size=64, log_interval=800, eval_steps=20, eval_episodes_per_skill=1,
+                    progress=False, sac=SACConfig(hidden=(64, 64)), disc=DiscriminatorConfig(hidden=(64, 64)))  # fmt: skip
+  result = train(cfg)
+  from diayn_warp.export import export
+
+  bundle = export(result.run_dir, result.run_dir / "library.skills")
+  return result, bundle
+
+
+_NO_TORCH = """
+import sys, importlib.abc
+class Block(importlib.abc.MetaPathFinder):
+  def find_spec(self, name, path, target=None):
+    if name.split('.')[0] in ('torch', 'warp', 'mujoco_warp'):
+      raise ImportError(f'{name} is blocked in this test')
+sys.meta_path.insert(0, Block())
+import numpy as np
+from skill_library import SkillLibrary
+lib = SkillLibrary.load(sys.argv[1])
+obs = np.load(sys.argv[2])
+np.save(sys.argv[3], np.stack([lib.act(obs, k) for k in range(lib.num_skills)]))
+print(lib.infer_skill(obs)[0])
+assert not any(m.split('.')[0] in ('torch', 'warp') for m in sys.modules)
+"""
+
+
+def test_round_trip_without_torch_or_warp(trained, tmp_path):
+  result, bundle = trained
+  from diayn_warp.export import agent_from_state
+  from diayn_warp.train import checkpoint
+
+  state = checkpoint.load(result.checkpoint, "cpu")
+  agent = agent_from_state(state, TrainConfig.from_json(state["config"]), json.loads(state["env_info"]))
+  obs = np.random.default_rng(0).uniform(-4, 4, (32, 4)).astype(np.float32)
+  np.save(tmp_path / "obs.npy", obs)
+  for source in (bundle, _zip(bundle, tmp_path / "tiny.skills.zip")):
+    proc = subprocess.run([sys.executable, "-c", _NO_TORCH, str(source), str(tmp_path / "obs.npy"), str(tmp_path / "act.npy")],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    actions = np.load(tmp_path / "act.npy")
+    for k in range(4):
+      with torch.no_grad():
+        ref = agent.act(policy_input(torch.from_numpy(obs), torch.full((32,), k), 4), deterministic=True).numpy()
+      assert np.abs(actions[k] - ref).max() <= 1e-5
+
+
+def _zip(folder, out):
+  with zipfile.ZipFile(out, "w") as zf:
+    for p in sorted(folder.iterdir()):
+      zf.write(p, arcname=p.name)
+  return out
+
+
+def test_sampling_and_skill_inference(trained):
+  _, bundle = trained
+  lib = SkillLibrary.load(bundle)
+  obs = np.zeros((1000, 4), np.float32)
+  samples = lib.sample(obs, 1, np.random.default_rng(0))
+  assert samples.shape == (1000, 2) and np.all(np.abs(samples) <= 1.0)
+  mean, log_std = lib.distribution(obs[:1], 1)
+  spread = np.tanh(mean + np.exp(log_std) * np.random.default_rng(1).standard_normal((20000, 2))).std(0)
+  assert np.allclose(samples.std(0), spread, rtol=0.1)  # same distribution as the formula in the manifest
+  one = lib.skill(2)
+  assert np.allclose(one(obs[0]), lib.act(obs[:1], 2)[0])
+  z, scores, posterior = lib.infer_skill(obs[:10])
+  assert z == int(np.argmax(scores)) and posterior.shape == (4,) and abs(posterior.sum() - 1) < 1e-9
+
+
+def _tamper(bundle, tmp_path, how):
+  target = tmp_path / f"{how}.skills"
+  shutil.copytree(bundle, target)
+  if how == "changed_byte":
+    raw = bytearray((target / "policy.onnx").read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (target / "policy.onnx").write_bytes(bytes(raw))
+  elif how == "missing_file":
+    (target / "discriminator.onnx").unlink()
+  elif how == "schema_version":
+    m = json.loads((target / "manifest.json").read_text())
+    m["schema_version"] = 99
+    (target / "manifest.json").write_text(json.dumps(m))
+  return target
+
+
+@pytest.mark.parametrize(
+  "how, message",
+  [
+    ("changed_byte", r"policy.onnx: sha256 .* does not match the manifest"),
+    ("missing_file", r"discriminator.onnx: missing from the bundle"),
+    ("schema_version", r"manifest.json: schema_version 99 is not supported"),
+  ],
+)
+def test_tampered_bundles_are_refused(trained, tmp_path, how, message):
+  with pytest.raises(BundleError, match=message):
+    SkillLibrary.load(_tamper(trained[1], tmp_path, how))
+
+
+def test_hostile_zips_are_refused(trained, tmp_path, monkeypatch):
+  bundle = trained[1]
+  climb = tmp_path / "climb.skills.zip"
+  with zipfile.ZipFile(climb, "w") as zf:
+    zf.writestr("../evil.txt", "x")
+  with pytest.raises(BundleError, match=r"climbs out of the bundle with '\.\.'"):
+    SkillLibrary.load(climb)
+  link = tmp_path / "link.skills.zip"
+  with zipfile.ZipFile(link, "w") as zf:
+    info = zipfile.ZipInfo("manifest.json")
+    info.external_attr = (0o120777 << 16)
+    zf.writestr(info, "/etc/passwd")
+  with pytest.raises(BundleError, match="is a symbolic link"):
+    SkillLibrary.load(link)
+  absolute = tmp_path / "abs.skills.zip"
+  with zipfile.ZipFile(absolute, "w") as zf:
+    zf.writestr("/abs.txt", "x")
+  with pytest.raises(BundleError, match="has an absolute path"):
+    SkillLibrary.load(absolute)
+  import skill_library.bundle as bundle_mod
+
+  monkeypatch.setattr(bundle_mod, "MAX_MEMBER_BYTES", 1000)
+  with pytest.raises(BundleError, match=r"member '[a-z]+\.onnx' is \d+ bytes, over the 1000 limit"):
+    SkillLibrary.load(_zip(bundle, tmp_path / "big.skills.zip"))
+  assert not (tmp_path.parent / "evil.txt").exists()
+
+
+def test_cli_inspect_verify_run(trained, tmp_path, capsys):
+  _, bundle = trained
+  assert skill_cli(["inspect", str(bundle)]) == 0
+  out = capsys.readouterr().out
+  assert "point_nav" in out and "K=4" in out and "skill  accuracy" in out
+  assert skill_cli(["verify", str(bundle)]) == 0
+  assert capsys.readouterr().out.startswith("ok: ")
+  np.save(tmp_path / "o.npy", np.zeros((3, 4), np.float32))
+  assert skill_cli(["run", str(bundle), "--skill", "1", "--obs", str(tmp_path / "o.npy")]) == 0
+  printed = np.loadtxt(capsys.readouterr().out.splitlines())
+  assert printed.shape == (3, 2)
+  assert np.allclose(printed, SkillLibrary.load(bundle).act(np.zeros((3, 4)), 1), atol=1e-6)
+  assert skill_cli(["verify", str(_tamper(bundle, tmp_path, "missing_file"))]) == 2
+  assert "discriminator.onnx: missing" in capsys.readouterr().err
+
+
+def test_export_cli_writes_zip(trained, tmp_path):
+  from diayn_warp.cli import main
+
+  result, _ = trained
+  assert main(["export", str(result.run_dir), "--out", str(tmp_path / "x.skills.zip")]) == 0
+  assert SkillLibrary.load(tmp_path / "x.skills.zip").num_skills == 4
+  assert main(["export", str(tmp_path / "nothing"), "--out", str(tmp_path / "y.skills")]) == 2
+
+
+NODE_DIR = ROOT / "examples" / "node"
+
+
+@pytest.mark.skipif(shutil.which("node") is None or not (NODE_DIR / "node_modules" / "onnxruntime-node").exists(),
+                    reason="node or examples/node/node_modules/onnxruntime-node not installed")  # fmt: skip
+def test_node_program_matches_python(trained, tmp_path):
+  _, bundle = trained
+  obs = np.random.default_rng(3).uniform(-4, 4, (5, 4)).astype(np.float32)
+  (tmp_path / "obs.json").write_text(json.dumps(obs.tolist()))
+  proc = subprocess.run(["node", str(NODE_DIR / "run_skill.js"), str(bundle), "2", str(tmp_path / "obs.json")],
+                        capture_output=True, text=True, timeout=120)  # fmt: skip
+  assert proc.returncode == 0, proc.stderr
+  actions = np.array(json.loads(proc.stdout)["actions"])
+  assert np.abs(actions - SkillLibrary.load(bundle).act(obs, 2)).max() <= 1e-6
