@@ -39,15 +39,27 @@ _ABS_PATH = re.compile(rb"(/(home|root|tmp|usr|work|opt|Users|private)/|site-pac
 
 
 class PolicyGraph(nn.Module):
-  """(obs, skill) -> deterministic action, plus the Gaussian's pre-tanh mean and log-std."""
+  """(obs, skill) -> deterministic action, plus the Gaussian's pre-tanh mean and log-std.
+
+  The first layer's one-hot columns are folded into a [K, H] table that the skill indexes
+  (obs @ W_obs + table[z] equals concat(obs, one_hot(z)) @ W + b), which removes the one-hot
+  ops and a third of the first layer's work from the graph.
+  """
 
   def __init__(self, agent: DIAYNAgent):
     super().__init__()
-    self.actor, self.num_skills = agent.actor, agent.num_skills
+    actor, obs_dim = agent.actor, agent.obs_dim
+    first = actor.trunk[0]
+    self.obs_layer = nn.Linear(obs_dim, first.out_features, bias=False)
+    with torch.no_grad():
+      self.obs_layer.weight.copy_(first.weight[:, :obs_dim])
+    self.register_buffer("skill_table", (first.weight[:, obs_dim:].T + first.bias).detach().clone())
+    self.rest = actor.trunk[1:]
+    self.actor = actor  # for its heads; the trunk's first layer is replaced above
 
   def forward(self, obs: torch.Tensor, skill: torch.Tensor):
-    x = torch.cat([obs, nn.functional.one_hot(skill, self.num_skills).to(obs.dtype)], dim=-1)
-    mean, log_std = self.actor.distribution_params(x)
+    h = self.rest(self.obs_layer(obs) + nn.functional.embedding(skill, self.skill_table))
+    mean, log_std = self.actor.heads(h)
     action = torch.tanh(mean) * self.actor.action_scale + self.actor.action_bias
     return action, mean, log_std
 

@@ -65,10 +65,19 @@ class SkillLibrary:
   def _inputs(self, obs, skill) -> tuple[np.ndarray, np.ndarray, bool]:
     obs = np.asarray(obs, dtype=np.float32)
     single = obs.ndim == 1
-    obs = np.atleast_2d(obs)
-    if obs.shape[1] != self.obs_dim:
-      raise ValueError(f"obs has {obs.shape[1]} entries per row, this library expects {self.obs_dim}")
-    skill = np.broadcast_to(np.asarray(skill, dtype=np.int64), (obs.shape[0],)).copy()
+    if single:
+      obs = obs[None]
+    if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+      raise ValueError(f"obs must be [batch, {self.obs_dim}] or [{self.obs_dim}] (got shape {obs.shape})")
+    if isinstance(skill, (int, np.integer)):
+      if not 0 <= skill < self.num_skills:
+        raise ValueError(f"skill must lie in [0, {self.num_skills}) (got {skill})")
+      return obs, np.full(obs.shape[0], skill, dtype=np.int64), single
+    skill = np.asarray(skill, dtype=np.int64).reshape(-1)
+    if skill.shape[0] == 1 and obs.shape[0] > 1:
+      skill = np.repeat(skill, obs.shape[0])
+    if skill.shape[0] != obs.shape[0]:
+      raise ValueError(f"got {skill.shape[0]} skills for {obs.shape[0]} observations")
     if skill.min() < 0 or skill.max() >= self.num_skills:
       raise ValueError(f"skill must lie in [0, {self.num_skills}) (got {skill.min()}..{skill.max()})")
     return obs, skill, single

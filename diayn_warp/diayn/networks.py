@@ -34,12 +34,15 @@ class Actor(nn.Module):
     self.register_buffer("action_bias", (high + low) / 2)
     self.log_std_min, self.log_std_max = log_std_range
 
+  def squash_log_std(self, raw: torch.Tensor) -> torch.Tensor:
+    """Smoothly squash the log-std head into its range (keeps gradients alive at the bounds)."""
+    return self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw) + 1)
+
+  def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    return self.mean(h), self.squash_log_std(self.log_std(h))
+
   def distribution_params(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    h = self.trunk(x)
-    # Smoothly squash log-std into its range (keeps gradients alive at the bounds).
-    log_std = torch.tanh(self.log_std(h))
-    log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1)
-    return self.mean(h), log_std
+    return self.heads(self.trunk(x))
 
   def sample(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Reparameterised action and its log-probability (from the pre-tanh sample)."""
