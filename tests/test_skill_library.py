@@ -238,13 +238,29 @@ def test_export_cli_writes_zip(trained, tmp_path):
 NODE_DIR = ROOT / "examples" / "node"
 
 
-@pytest.mark.skipif(shutil.which("node") is None or not (NODE_DIR / "node_modules" / "onnxruntime-node").exists(),
-                    reason="node or examples/node/node_modules/onnxruntime-node not installed")  # fmt: skip
-def test_node_program_matches_python(trained, tmp_path):
+@pytest.fixture(scope="module")
+def node_example():
+  """examples/node with onnxruntime-node installed (from npm, CPU binaries only) or a skip."""
+  if shutil.which("node") is None:
+    pytest.skip("node is not installed")
+  if not (NODE_DIR / "node_modules" / "onnxruntime-node").exists():
+    if shutil.which("npm") is None:
+      pytest.skip("npm is not installed")
+    try:
+      proc = subprocess.run(["npm", "install", "--no-audit", "--no-fund", "--onnxruntime-node-install=skip"],
+                            cwd=NODE_DIR, capture_output=True, text=True, timeout=300)  # fmt: skip
+    except subprocess.TimeoutExpired:
+      pytest.skip("npm install of onnxruntime-node timed out")
+    if proc.returncode != 0:
+      pytest.skip(f"npm install of onnxruntime-node failed: {proc.stderr.strip().splitlines()[-1:]}")
+  return NODE_DIR
+
+
+def test_node_program_matches_python(trained, tmp_path, node_example):
   _, bundle = trained
   obs = np.random.default_rng(3).uniform(-4, 4, (5, 4)).astype(np.float32)
   (tmp_path / "obs.json").write_text(json.dumps(obs.tolist()))
-  proc = subprocess.run(["node", str(NODE_DIR / "run_skill.js"), str(bundle), "2", str(tmp_path / "obs.json")],
+  proc = subprocess.run(["node", str(node_example / "run_skill.js"), str(bundle), "2", str(tmp_path / "obs.json")],
                         capture_output=True, text=True, timeout=120)  # fmt: skip
   assert proc.returncode == 0, proc.stderr
   actions = np.array(json.loads(proc.stdout)["actions"])
