@@ -299,7 +299,12 @@ class BatchedEnv:
       wp.capture_if(self._any_done, on_true=self._forward)
     else:
       self._forward()
-    r = self.spec.reward
+    self._after_reset()
+    self._observe(self._obs, mask=self._done, fallback=self._final_obs if conditional else self._obs)
+
+  def _after_reset(self) -> None:
+    """Reference x-y positions of the worlds in self._done, from their fresh forward pass."""
+    m, d, r = self.model, self.data, self.spec.reward
     wp.launch(
       kernels.after_reset,
       self.num_worlds,
@@ -307,7 +312,6 @@ class BatchedEnv:
               d.qpos, d.xpos, d.xipos, self._done],
       outputs=[self._prev_xy, self._com_xy],
     )  # fmt: skip
-    self._observe(self._obs, mask=self._done, fallback=self._final_obs if conditional else self._obs)
 
   def _observe(self, out: wp.array, mask: wp.array | None, fallback: wp.array | None = None) -> None:
     d = self.data
@@ -371,18 +375,10 @@ class BatchedEnv:
       warm = torch.as_tensor(qacc_warmstart, dtype=torch.float32).expand(self.num_worlds, self.nv)
       wp.to_torch(self.data.qacc_warmstart).copy_(warm)
     self.done.fill_(True)
-    r = self.spec.reward
-    d, m = self.data, self.model
 
     def body():
       self._forward()
-      wp.launch(
-        kernels.after_reset,
-        self.num_worlds,
-        inputs=[m.body_mass, self.nbody, int(r.position_source), r.main_body, self.spec.planar_xy,
-                d.qpos, d.xpos, d.xipos, self._done],
-        outputs=[self._prev_xy, self._com_xy],
-      )  # fmt: skip
+      self._after_reset()
       self._observe(self._obs, mask=None)
 
     self._run(body)
