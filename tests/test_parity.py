@@ -84,3 +84,20 @@ def test_one_step_matches_gymnasium(name):
       assert abs(float(env.reward[world]) - reward) <= REWARD_ATOL
       assert bool(env.terminated[world]) == terminated
   assert contact_states >= NUM_STATES // 4, "the trajectory should exercise contacts"
+
+
+@pytest.mark.parametrize("name", ["half_cheetah", "ant"])
+def test_reset_observation_matches_gymnasium(name):
+  """After our masked reset, the observation equals Gymnasium's reset observation of that state."""
+  spec = get_spec(name)
+  gym_env = gym.make(spec.gym_id).unwrapped
+  gym_env.reset(seed=0)
+  env = BatchedEnv(name=name, num_worlds=3, device="cpu", seed=11)
+  for _ in range(3):
+    env.step(np.random.default_rng(0).uniform(-1, 1, (3, env.act_dim)).astype(np.float32))
+  env.reset(mask=np.array([False, True, False]))
+  qpos, qvel = env.qpos[1].numpy().astype(np.float64), env.qvel[1].numpy().astype(np.float64)
+  mujoco.mj_resetData(gym_env.model, gym_env.data)
+  gym_env.set_state(qpos, qvel)
+  expected = gym_env._get_obs()
+  assert np.abs(env.obs[1].numpy() - expected).max() <= 1e-5

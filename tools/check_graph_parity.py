@@ -3,8 +3,10 @@
 
     python tools/check_graph_parity.py --env half_cheetah --worlds 1024 --steps 200
 
-Two envs with the same seed step with the same actions (random, drawn on the host); the script
-prints the largest observation and reward differences and exits 1 if they exceed 1e-5.
+Every step, a graph-captured env, an eager env and a second captured env start from the same
+state and take the same action; the script prints the largest observation / reward differences
+(graph vs eager, and graph vs graph as the run-to-run floor of GPU physics) and exits 1 if graph
+vs eager exceeds max(1e-5, 10 x that floor).
 """
 
 import argparse
@@ -24,23 +26,29 @@ def main() -> int:
   wp.config.log_level = wp.LOG_WARNING
   from diayn_warp.sim import BatchedEnv
 
-  graph = BatchedEnv(name=args.env, num_worlds=args.worlds, device="cuda", seed=5, max_episode_steps=50)
-  eager = BatchedEnv(name=args.env, num_worlds=args.worlds, device="cuda", seed=5, max_episode_steps=50, use_graph=False)
+  kw = dict(name=args.env, num_worlds=args.worlds, device="cuda", seed=5, max_episode_steps=50)
+  graph, eager, again = BatchedEnv(**kw), BatchedEnv(**kw, use_graph=False), BatchedEnv(**kw)
   assert graph.captured and not eager.captured
   gen = torch.Generator().manual_seed(0)
-  worst_obs = worst_rew = 0.0
+  worst = {"graph vs eager": 0.0, "graph vs graph": 0.0}
   resets = 0
   for _ in range(args.steps):
+    # Same state and action into every env, one step, compare: GPU contact order is not
+    # deterministic, so a long free run would measure chaos, not the capture.
+    state = graph.state_dict()
+    eager.load_state_dict(state)
+    again.load_state_dict(state)
     action = (torch.rand(args.worlds, graph.act_dim, generator=gen) * 2 - 1).cuda()
-    graph.step(action)
-    eager.step(action)
-    worst_obs = max(worst_obs, float((graph.obs - eager.obs).abs().max()))
-    worst_rew = max(worst_rew, float((graph.reward - eager.reward).abs().max()))
-    resets += int(graph.done.sum())
+    for env in (graph, eager, again):
+      env.step(action)
+    for key, other in (("graph vs eager", eager), ("graph vs graph", again)):
+      diff = max(float((graph.obs - other.obs).abs().max()), float((graph.reward - other.reward).abs().max()))
+      worst[key] = max(worst[key], diff)
     assert torch.equal(graph.done, eager.done)
-  print(f"{args.env} x{args.worlds}, {args.steps} steps, {resets} resets: "
-        f"max |obs diff| {worst_obs:.2e}, max |reward diff| {worst_rew:.2e}")
-  return 0 if worst_obs <= 1e-5 and worst_rew <= 1e-5 else 1
+    resets += int(graph.done.sum())
+  print(f"{args.env} x{args.worlds}, {args.steps} steps from shared states, {resets} resets: "
+        + ", ".join(f"max |diff| {k} {v:.2e}" for k, v in worst.items()) + f"; conditional refresh {graph._conditional_forward}")
+  return 0 if worst["graph vs eager"] <= max(1e-5, 10 * worst["graph vs graph"]) else 1
 
 
 if __name__ == "__main__":

@@ -1,9 +1,10 @@
 """BatchedEnv: N MuJoCo-Warp worlds stepping together, exposed as torch tensors that share memory.
 
 One env step is: actions -> ctrl, frame_skip physics steps, (rne_postconstraint), our evaluation
-kernel, the terminal observation, a masked reset of finished worlds, a forward pass (only when a
-world was reset) and the observation that the next step starts from. On CUDA this whole body is
-captured once as a CUDA graph and replayed; on CPU it runs eagerly. Both run the same launches.
+kernel, the terminal observation, a masked reset of finished worlds, the forward-pass stages the
+observation reads (only when a world was reset) and the observation the next step starts from.
+On CUDA this whole body is captured once as a CUDA graph and replayed; on CPU it runs eagerly.
+Both run the same launches.
 
 Tensors returned by the properties are views into device memory that the next step overwrites:
 clone what you keep.
@@ -134,6 +135,7 @@ class BatchedEnv:
     self.action_high = mjm.actuator_ctrlrange[:, 1].astype(np.float32).copy()
     layout = _obs_layout(self.spec, mjm, self.spec.obs_blocks_fn(include_xy))
     self.obs_names = [row[4] for row in layout]
+    self._needs_cvel = any(row[0] == int(ObsSource.CVEL) for row in layout)
     self.obs_dim = len(layout)
     self.act_dim = self.nu
 
@@ -146,6 +148,7 @@ class BatchedEnv:
       self._allocate(layout)
     self._stream = self._wp_device.stream if self.is_cuda else None
     self._graph = None
+    self._torch_stream_cache = None
     self._conditional_forward = True
     self._steps_since_check = 0
     self.use_graph = self.is_cuda and (config.use_graph is None or config.use_graph)
@@ -227,14 +230,22 @@ class BatchedEnv:
     self._conditional_forward = True
     self.use_graph = False
 
+  def _torch_stream(self) -> wp.Stream:
+    """Warp's handle on torch's current stream (cached while torch keeps the same one)."""
+    current = torch.cuda.current_stream(self.torch_device)
+    if self._torch_stream_cache is None or self._torch_stream_cache[0] != current.cuda_stream:
+      self._torch_stream_cache = (current.cuda_stream, wp.stream_from_torch(current))
+    return self._torch_stream_cache[1]
+
   def _run(self, body) -> None:
     """Run Warp launches on this env's stream, ordered after and before the caller's torch work."""
     if self.is_cuda:
-      torch_stream = wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))
-      self._stream.wait_stream(torch_stream)
-      with wp.ScopedStream(self._stream):
-        body()
-      torch_stream.wait_stream(self._stream)
+      with wp.ScopedDevice(self._wp_device):  # the stream waits need this device's context current
+        torch_stream = self._torch_stream()
+        self._stream.wait_stream(torch_stream)
+        with wp.ScopedStream(self._stream):
+          body()
+        torch_stream.wait_stream(self._stream)
     else:
       with wp.ScopedDevice(self._wp_device):
         body()
@@ -248,6 +259,19 @@ class BatchedEnv:
 
   def _forward(self) -> None:
     mjw.forward(self.model, self.data)
+
+  def _refresh(self) -> None:
+    """The forward-pass stages that observations and reference positions of reset worlds read.
+
+    Positions, body frames and centres of mass (kinematics, com_pos) and, when the observation
+    holds them, body velocities (com_vel). Collision, constraints and dynamics are not needed:
+    the next mjw.step recomputes them from qpos/qvel, and a reset world's cfrc_ext and
+    qfrc_actuator are zero (as after Gymnasium's reset, whose envs have motor actuators only).
+    """
+    mjw.kinematics(self.model, self.data)
+    mjw.com_pos(self.model, self.data)
+    if self._needs_cvel:
+      mjw.com_vel(self.model, self.data)
 
   def _step_body(self) -> None:
     m, d, spec, h, r = self.model, self.data, self.spec, self.spec.health, self.spec.reward
@@ -280,7 +304,7 @@ class BatchedEnv:
     self._reset_body(conditional=True)
 
   def _reset_body(self, conditional: bool = False) -> None:
-    """Reset worlds flagged in self._done, refresh them with a forward pass, observe them."""
+    """Reset worlds flagged in self._done, refresh their forward quantities, observe them."""
     m, d = self.model, self.data
     wp.launch(
       kernels.reset_worlds,
@@ -291,14 +315,14 @@ class BatchedEnv:
       ],
       outputs=[
         self._rng, d.qpos, d.qvel, d.qacc, d.qacc_warmstart, d.qfrc_applied, d.ctrl, d.act, d.act_dot,
-        d.xfrc_applied, d.cfrc_ext, d.time, self._episode_step,
+        d.xfrc_applied, d.cfrc_ext, d.qfrc_actuator, d.time, self._episode_step,
       ],
     )  # fmt: skip
     if conditional and self._conditional_forward:
-      # Skip the forward pass on steps where no world finished (a graph-side branch on CUDA).
-      wp.capture_if(self._any_done, on_true=self._forward)
+      # Skip the refresh on steps where no world finished (a graph-side branch on CUDA).
+      wp.capture_if(self._any_done, on_true=self._refresh)
     else:
-      self._forward()
+      self._refresh()
     self._after_reset()
     self._observe(self._obs, mask=self._done, fallback=self._final_obs if conditional else self._obs)
 

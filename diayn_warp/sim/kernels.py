@@ -284,6 +284,7 @@ def reset_worlds(
   act_dot_out: wp.array2d(dtype=float),
   xfrc_applied_out: wp.array2d(dtype=wp.spatial_vector),
   cfrc_ext_out: wp.array2d(dtype=wp.spatial_vector),
+  qfrc_actuator_out: wp.array2d(dtype=float),
   time_out: wp.array(dtype=float),
   episode_step_out: wp.array(dtype=int),
 ):
@@ -303,6 +304,7 @@ def reset_worlds(
     qacc_out[worldid, i] = 0.0
     qacc_warmstart_out[worldid, i] = 0.0
     qfrc_applied_out[worldid, i] = 0.0
+    qfrc_actuator_out[worldid, i] = 0.0
   for i in range(nu):
     ctrl_out[worldid, i] = 0.0
   for i in range(na):
