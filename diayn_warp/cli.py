@@ -30,7 +30,15 @@ def _commands():
   from diayn_warp.sim.bench import BenchEnvConfig
   from diayn_warp.train.config import TrainConfig
 
-  return {"train": TrainConfig, "export": ExportConfig, "bench-env": BenchEnvConfig}
+  from diayn_warp.uses.best_skill import BestSkillConfig
+  from diayn_warp.uses.finetune import FinetuneConfig
+  from diayn_warp.uses.hrl import HRLConfig
+  from diayn_warp.uses.imitation import ImitateConfig, MakeExpertsConfig
+
+  return {
+    "train": TrainConfig, "export": ExportConfig, "best-skill": BestSkillConfig, "finetune": FinetuneConfig, "hrl": HRLConfig,
+    "imitate": ImitateConfig, "make-experts": MakeExpertsConfig, "bench-env": BenchEnvConfig,
+  }  # fmt: skip
 
 
 def _dispatch(config) -> None:
@@ -46,12 +54,20 @@ def _dispatch(config) -> None:
     print(f"wrote {export(config.source, config.out)}")
   elif isinstance(config, BenchEnvConfig):
     run(config)
-  else:  # pragma: no cover - every subcommand is dispatched above
-    raise CliError(f"no handler for {type(config).__name__}")
+  else:
+    from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
+    from diayn_warp.uses.finetune import FinetuneConfig, finetune
+    from diayn_warp.uses.hrl import HRLConfig, hrl
+    from diayn_warp.uses.imitation import ImitateConfig, MakeExpertsConfig, imitate, make_experts
+
+    handlers = {BestSkillConfig: best_skill, FinetuneConfig: finetune, HRLConfig: hrl, ImitateConfig: imitate, MakeExpertsConfig: make_experts}
+    handlers[type(config)](config)
 
 
 def main(argv: list[str] | None = None) -> int:
   import warp as wp
+
+  from skill_library import BundleError
 
   if not _VERBOSE:
     wp.config.quiet = True
@@ -66,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
   except KeyboardInterrupt:
     print("diayn-warp: interrupted", file=sys.stderr)
     return 130
-  except (CliError, ValueError, FileNotFoundError) as exc:
+  except (CliError, ValueError, FileNotFoundError, BundleError) as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2
   return 0

@@ -10,6 +10,7 @@ import datetime
 import hashlib
 import io
 import json
+import logging
 import os
 import pathlib
 import re
@@ -66,12 +67,19 @@ class PolicyGraph(nn.Module):
 
 def _export_onnx(module: nn.Module, args: tuple, inputs: list[str], outputs: list[str], path: pathlib.Path, meta: dict):
   batch = torch.export.Dim("batch", min=1)
-  with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+  # The exporter narrates its passes on stdout/stderr and through logging; keep the CLI quiet.
+  quiet = [logging.getLogger(name) for name in ("onnxscript", "onnx_ir", "torch.onnx")]
+  levels = [q.level for q in quiet]
+  for q in quiet:
+    q.setLevel(logging.ERROR)
+  with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
     warnings.simplefilter("ignore")
     torch.onnx.export(
       module.eval(), args, str(path), input_names=inputs, output_names=outputs,
       dynamic_shapes={name: {0: batch} for name in inputs}, opset_version=OPSET, external_data=False, dynamo=True,
     )  # fmt: skip
+  for q, level in zip(quiet, levels):
+    q.setLevel(level)
   model = onnx.load(str(path))
   _scrub(model)
   model.ir_version = min(model.ir_version, IR_VERSION)

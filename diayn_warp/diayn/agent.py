@@ -89,8 +89,12 @@ class DIAYNAgent(nn.Module):
   def reward(self, features: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
     return diayn_reward(self.discriminator(features), skill, self.log_p_z)
 
-  def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """One gradient step of critics, actor, alpha and discriminator; returns detached metrics."""
+  def update(self, batch: dict[str, torch.Tensor], update_discriminator: bool = True) -> dict[str, torch.Tensor]:
+    """One gradient step of critics, actor, alpha and discriminator; returns detached metrics.
+
+    With a "reward" column in the batch (stored at collection: fine-tuning on a task reward, or
+    disc.reward_at_collection) that reward is used instead of the discriminator's.
+    """
     cfg = self.sac_cfg
     valid = batch["valid"]
     skill = batch["skill"]
@@ -131,9 +135,10 @@ class DIAYNAgent(nn.Module):
 
     logits = self.discriminator(disc_x)
     disc_loss = _masked_mean(nn.functional.cross_entropy(logits, skill, reduction="none"), valid)
-    self.disc_opt.zero_grad(set_to_none=True)
-    disc_loss.backward()
-    self.disc_opt.step()
+    if update_discriminator:
+      self.disc_opt.zero_grad(set_to_none=True)
+      disc_loss.backward()
+      self.disc_opt.step()
 
     with torch.no_grad():
       for p, p_t in zip(self.critic.parameters(), self.critic_target.parameters()):

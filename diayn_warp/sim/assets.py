@@ -78,3 +78,23 @@ def point_nav_xml() -> str:
 def mjcf_sha256(xml: str) -> str:
   """Hash of the MJCF text, recorded in skill bundles so a policy meets the body it was trained on."""
   return hashlib.sha256(xml.encode()).hexdigest()
+
+
+HURDLE_HEIGHT = 0.25
+HURDLE_SPACING = 3.0
+
+
+def cheetah_hurdle_xml(count: int = 30) -> str:
+  """Gymnasium's half_cheetah.xml with 0.25 m boxes across the track every 3 m along +x."""
+  text = gymnasium_xml("half_cheetah.xml")
+  boxes = "".join(
+    f'\n    <geom name="hurdle{i}" type="box" pos="{HURDLE_SPACING * (i + 1):.2f} 0 {HURDLE_HEIGHT / 2}" '
+    f'size="0.05 1 {HURDLE_HEIGHT / 2}" conaffinity="1" condim="3" rgba="0.7 0.3 0.2 1"/>'
+    for i in range(count)
+  )
+  anchor = '<geom conaffinity="1" condim="3" material="MatPlane" name="floor"'
+  if anchor not in text:
+    raise ValueError("gymnasium's half_cheetah.xml has no floor geom where expected; update cheetah_hurdle_xml()")
+  start = text.index(anchor)
+  end = text.index("/>", start) + 2
+  return text[:end] + boxes + text[end:]

@@ -6,6 +6,7 @@ nconmax / njmax are per-world allocations with headroom over the peaks seen in r
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -80,6 +81,18 @@ register(
     njmax=160,
     gym_id="HalfCheetah-v5",
     description="planar cheetah runner (Gymnasium HalfCheetah-v5)",
+  )
+)
+
+register(
+  dataclasses.replace(
+    _REGISTRY["half_cheetah"],
+    name="cheetah_hurdle",
+    load_xml=assets.cheetah_hurdle_xml,
+    nconmax=64,
+    njmax=224,
+    gym_id=None,
+    description="half_cheetah on a track with 0.25 m hurdles every 3 m (for the hurdle task)",
   )
 )
 

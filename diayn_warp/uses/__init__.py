@@ -1,0 +1,1 @@
+"""Uses of trained skills (from the paper): best skill for a task, hierarchical control, imitation."""

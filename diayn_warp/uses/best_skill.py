@@ -1,0 +1,64 @@
+"""Best skill for a task: roll out every skill in parallel worlds and rank them by task return."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import torch
+import tyro
+
+from diayn_warp.atomic import write_text
+from diayn_warp.sim import default_device
+from diayn_warp.uses.frozen import FrozenSkills
+from diayn_warp.uses.rollout import make_env, rollout
+from diayn_warp.uses.tasks import make_task, task_env_name
+
+
+@dataclasses.dataclass
+class BestSkillConfig:
+  """Rank a bundle's skills by the return they get on a task reward they never saw."""
+
+  bundle: tyro.conf.Positional[str]
+  """Skill bundle (NAME.skills or NAME.skills.zip)."""
+  task: str
+  """Task: <env>_v5 (the env's own reward), point_nav_x, point_nav_goal, cheetah_hurdle, ant_navigation."""
+  episodes: int = 4
+  """Episodes per skill (parallel worlds, different reset noise)."""
+  steps: int | None = None
+  """Episode length; default: the bundle's."""
+  device: str | None = None
+  """'cuda' or 'cpu'; default: cuda if available."""
+  seed: int = 0
+  """Seed of the reset noise."""
+  out: str | None = None
+  """Write the ranking as JSON here; default: BUNDLE's folder / best_skill-TASK.json."""
+
+
+def best_skill(cfg: BestSkillConfig) -> dict:
+  device = cfg.device or default_device()
+  skills = FrozenSkills.load(cfg.bundle, device)
+  k = skills.num_skills
+  env_name = task_env_name(cfg.task, skills.env_name)
+  env = make_env(skills, k * cfg.episodes, device, env_name, cfg.seed)
+  task = make_task(cfg.task, env)
+  steps = cfg.steps or env.max_episode_steps
+  world_skill = torch.arange(k * cfg.episodes, device=env.torch_device) % k
+  result = rollout(env, skills, world_skill, task, steps, cfg.seed)
+  per_skill = torch.zeros(k, cfg.episodes, device=env.torch_device)
+  per_skill[world_skill, torch.arange(k * cfg.episodes, device=env.torch_device) // k] = result.returns
+  mean, std = per_skill.mean(1), per_skill.std(1) if cfg.episodes > 1 else torch.zeros(k, device=env.torch_device)
+  order = torch.argsort(mean, descending=True).tolist()
+  rows = [{"rank": i + 1, "skill": z, "mean_return": float(mean[z]), "std_return": float(std[z]),
+           "success_rate": float(result.success[world_skill == z].float().mean())} for i, z in enumerate(order)]  # fmt: skip
+  report = {"bundle": str(cfg.bundle), "task": cfg.task, "env": env_name, "episodes_per_skill": cfg.episodes,
+            "steps": steps, "best_skill": order[0], "ranking": rows}  # fmt: skip
+  out = pathlib.Path(cfg.out) if cfg.out else pathlib.Path(cfg.bundle).resolve().parent / f"best_skill-{cfg.task}.json"
+  write_text(out, json.dumps(report, indent=2))
+  print(f"task {cfg.task} on {env_name}: {k} skills x {cfg.episodes} episodes of {steps} steps")
+  print("rank  skill  mean return    std  success")
+  for row in rows[: min(k, 10)]:
+    print(f"{row['rank']:>4}  {row['skill']:>5}  {row['mean_return']:>11.3f}  {row['std_return']:>5.2f}  {row['success_rate']:>7.2f}")
+  print(f"best skill: {order[0]}; ranking written to {out}")
+  return report

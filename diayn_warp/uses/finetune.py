@@ -1,0 +1,144 @@
+"""Fine-tune one skill on a task reward with SAC, or train SAC from scratch with the same budget.
+
+From a skill: the actor (its skill input fixed to z), both critics and their targets start from
+the bundle's weights.safetensors, and the policy acts from the first step. From scratch: random
+weights and random actions until learning starts. Both write an evaluation curve
+(deterministic return on fresh episodes) to OUT/finetune.jsonl or OUT/scratch.jsonl.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import torch
+import tyro
+from safetensors.torch import load_file
+
+from diayn_warp.diayn.agent import DIAYNAgent
+from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
+from diayn_warp.diayn.features import FeatureSpec
+from diayn_warp.diayn.replay import ReplayBuffer
+from diayn_warp.diayn.skills import policy_input
+from diayn_warp.sim import default_device
+from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
+from diayn_warp.uses.frozen import FrozenSkills
+from diayn_warp.uses.rollout import make_env, rollout
+from diayn_warp.uses.tasks import make_task, task_env_name
+
+
+@dataclasses.dataclass
+class FinetuneConfig:
+  """Fine-tune a skill on a task reward (or, with --from-scratch, train SAC from random weights)."""
+
+  bundle: tyro.conf.Positional[str]
+  """Skill bundle (NAME.skills or NAME.skills.zip)."""
+  task: str
+  """Task (see best-skill)."""
+  skill: int | None = None
+  """Skill to start from; default: the best one on the task (ranked first)."""
+  from_scratch: bool = False
+  """Random initial weights instead of the skill's (same budget and schedule otherwise)."""
+  steps: int | None = None
+  """Env steps over all worlds; default: 8000 on CPU, 20M on CUDA."""
+  worlds: int | None = None
+  """Parallel worlds; default: 16 on CPU, 4096 on CUDA."""
+  eval_interval: int | None = None
+  """Env steps between evaluations; default: steps / 8."""
+  eval_episodes: int = 4
+  """Fresh episodes per evaluation."""
+  batch_size: int = 256
+  updates_per_iteration: int = 2
+  learning_starts: int = 1000
+  """Transitions before updates (from scratch: collected with random actions)."""
+  device: str | None = None
+  seed: int = 0
+  out: str = "runs/finetune"
+  """Run directory (finetune.jsonl / scratch.jsonl)."""
+
+
+class _Policy:
+  """The rollout interface over a SAC actor with a fixed skill input."""
+
+  def __init__(self, agent: DIAYNAgent):
+    self.agent = agent
+
+  @torch.no_grad()
+  def act(self, obs, skill, noise=0.0, generator=None):
+    return self.agent.actor.deterministic(policy_input(obs, skill, self.agent.num_skills))
+
+
+def finetune(cfg: FinetuneConfig) -> list[dict]:
+  device = cfg.device or default_device()
+  cuda = device.startswith("cuda")
+  steps = cfg.steps or (20_000_000 if cuda else 8_000)
+  worlds = cfg.worlds or (4096 if cuda else 16)
+  torch.manual_seed(cfg.seed)
+  frozen = FrozenSkills.load(cfg.bundle, device)
+  z = cfg.skill
+  if z is None:
+    z = best_skill(BestSkillConfig(cfg.bundle, cfg.task, device=device, seed=cfg.seed,
+                                   out=str(pathlib.Path(cfg.out) / "best_skill.json")))["best_skill"]  # fmt: skip
+  if not 0 <= z < frozen.num_skills:
+    raise ValueError(f"--skill must lie in [0, {frozen.num_skills}) (got {z})")
+  env_name = task_env_name(cfg.task, frozen.env_name)
+  env = make_env(frozen, worlds, device, env_name, cfg.seed)
+  task = make_task(cfg.task, env)
+  eval_env = make_env(frozen, cfg.eval_episodes, device, env_name, cfg.seed + 1)
+  eval_task = make_task(cfg.task, eval_env)
+
+  train_cfg = frozen.library.manifest["training"]["config"]
+  sac = SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in train_cfg["sac"].items()})
+  features = FeatureSpec.resolve(DiscriminatorConfig(), env.obs_names)
+  agent = DIAYNAgent(env.obs_dim, env.act_dim, frozen.num_skills, features, env.action_low, env.action_high, sac,
+                     DiscriminatorConfig(hidden=tuple(train_cfg["disc"]["hidden"])), env.torch_device)  # fmt: skip
+  if not cfg.from_scratch:
+    weights = load_file(str(frozen.library.path / "weights.safetensors"), device=str(env.torch_device))
+    for name in ("actor", "critic", "critic_target"):
+      getattr(agent, name).load_state_dict({k[len(name) + 1 :]: v for k, v in weights.items() if k.startswith(name + ".")})
+  replay = ReplayBuffer(max(steps, worlds), env.obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True)
+  skill = torch.full((worlds,), z, dtype=torch.long, device=env.torch_device)
+  low = torch.as_tensor(env.action_low, device=env.torch_device)
+  high = torch.as_tensor(env.action_high, device=env.torch_device)
+  policy = _Policy(agent)
+  eval_skill = torch.full((cfg.eval_episodes,), z, dtype=torch.long, device=env.torch_device)
+  interval = cfg.eval_interval or max(steps // 8, worlds)
+  run = pathlib.Path(cfg.out)
+  run.mkdir(parents=True, exist_ok=True)
+  curve_path = run / ("scratch.jsonl" if cfg.from_scratch else "finetune.jsonl")
+  curve_path.unlink(missing_ok=True)
+
+  def evaluate(env_steps: int) -> dict:
+    r = rollout(eval_env, policy, eval_skill, eval_task, eval_env.max_episode_steps, cfg.seed + 1)
+    record = {"env_steps": env_steps, "eval_return": float(r.returns.mean()), "success": float(r.success.float().mean()),
+              "skill": z, "from_scratch": cfg.from_scratch}  # fmt: skip
+    with curve_path.open("a") as f:
+      f.write(json.dumps(record) + "\n")
+    return record
+
+  curve = [evaluate(0)]
+  env.reset(seed=cfg.seed)
+  task.reset()
+  env_steps, next_eval = 0, interval
+  while env_steps < steps:
+    obs = env.obs.clone()
+    if cfg.from_scratch and env_steps < cfg.learning_starts:
+      action = low + (high - low) * torch.rand_like(env.action)
+    else:
+      action = agent.act(policy_input(obs, skill, frozen.num_skills))
+    env.step(action)
+    reward = task.reward()
+    replay.add(obs=obs, next_obs=env.final_obs, feat=obs, next_feat=env.final_obs, action=action, skill=skill,
+               terminated=env.terminated, truncated=env.truncated, valid=~env.unstable, reward=reward)  # fmt: skip
+    env_steps += worlds
+    if env_steps >= cfg.learning_starts and replay.size >= cfg.batch_size:
+      for _ in range(cfg.updates_per_iteration):
+        agent.update(replay.sample(cfg.batch_size), update_discriminator=False)
+    if env_steps >= next_eval or env_steps >= steps:
+      curve.append(evaluate(env_steps))
+      next_eval += interval
+  kind = "from scratch" if cfg.from_scratch else f"from skill {z}"
+  print(f"{cfg.task} {kind}: eval return {curve[0]['eval_return']:.2f} at start -> {curve[-1]['eval_return']:.2f} "
+        f"after {env_steps:,} env steps; curve {curve_path}")  # fmt: skip
+  return curve

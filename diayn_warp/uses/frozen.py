@@ -1,0 +1,76 @@
+"""Frozen skills on the training device: the bundle's actor and discriminator as torch modules.
+
+Rollouts of thousands of worlds want the policy on the GPU beside the physics, so uses of a
+bundle rebuild its networks from weights.safetensors (checked against the manifest's sha256)
+instead of going through onnxruntime.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from diayn_warp.diayn.networks import Actor, Discriminator, TwinQ
+from skill_library import SkillLibrary
+
+
+@dataclasses.dataclass
+class FrozenSkills:
+  library: SkillLibrary
+  actor: Actor
+  critic: TwinQ
+  discriminator: Discriminator
+  device: torch.device
+
+  @classmethod
+  def load(cls, path: str | pathlib.Path, device: str | torch.device) -> FrozenSkills:
+    lib = SkillLibrary.load(path)
+    m = lib.manifest
+    cfg = m["training"]["config"]
+    sac, disc = cfg["sac"], cfg["disc"]
+    in_dim = lib.obs_dim + lib.num_skills
+    actor = Actor(in_dim, lib.act_dim, tuple(sac["hidden"]), lib.action_low, lib.action_high,
+                  (sac["log_std_min"], sac["log_std_max"]))  # fmt: skip
+    critic = TwinQ(in_dim, lib.act_dim, tuple(sac["hidden"]))
+    discriminator = Discriminator(lib.feat_dim, lib.num_skills, tuple(disc["hidden"]))
+    weights = load_file(str(lib.path / "weights.safetensors"))
+    for prefix, module in (("actor", actor), ("critic", critic), ("discriminator", discriminator)):
+      module.load_state_dict({k[len(prefix) + 1 :]: v for k, v in weights.items() if k.startswith(prefix + ".")})
+    device = torch.device(device)
+    return cls(lib, actor.to(device).eval().requires_grad_(False), critic.to(device).eval(),
+               discriminator.to(device).eval().requires_grad_(False), device)  # fmt: skip
+
+  @property
+  def num_skills(self) -> int:
+    return self.library.num_skills
+
+  @property
+  def env_name(self) -> str:
+    return self.library.manifest["env"]["name"]
+
+  def policy_input(self, obs: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
+    one_hot = torch.nn.functional.one_hot(skill.long(), self.num_skills).to(obs.dtype)
+    return torch.cat([obs, one_hot], dim=-1)
+
+  @torch.no_grad()
+  def act(self, obs: torch.Tensor, skill: torch.Tensor, noise: float = 0.0, generator=None) -> torch.Tensor:
+    """Deterministic skill action, plus optional Gaussian action noise (clipped to the bounds)."""
+    action = self.actor.deterministic(self.policy_input(obs, skill))
+    if noise > 0:
+      action = action + noise * torch.randn(action.shape, device=action.device, generator=generator)
+      action = torch.max(torch.min(action, self.actor.action_bias + self.actor.action_scale),
+                         self.actor.action_bias - self.actor.action_scale)  # fmt: skip
+    return action
+
+  def env_kwargs(self) -> dict:
+    env = self.library.manifest["env"]
+    return {"name": env["name"], "max_episode_steps": env["max_episode_steps"], "include_xy": env["include_xy"]}
+
+
+def features(lib: SkillLibrary, obs: np.ndarray, com_xy: np.ndarray) -> np.ndarray:
+  """Discriminator features of a trajectory, per the bundle's spec."""
+  return lib.features(obs=obs, com_xy=com_xy)

@@ -1,0 +1,190 @@
+"""Hierarchical control: a meta-controller picks one of K frozen skills every k env steps.
+
+The meta-controller is trained with PPO. Its action space is small and discrete (K skills), its
+horizon short (episode length / k decisions) and its data cheap to make on-policy (thousands of
+worlds step at once), which is where PPO is simple and stable; discrete SAC would add a replay
+buffer and an entropy target to tune for no gain here. Truncated meta-episodes are treated as
+ends (no bootstrap), a small bias for time-limited tasks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import torch
+import tyro
+from torch import nn
+
+from diayn_warp.atomic import atomic_path, write_text
+from diayn_warp.diayn.networks import mlp
+from diayn_warp.sim import default_device
+from diayn_warp.uses.frozen import FrozenSkills
+from diayn_warp.uses.rollout import make_env
+from diayn_warp.uses.tasks import make_task, task_env_name
+
+
+@dataclasses.dataclass
+class HRLConfig:
+  """Train a meta-controller over a bundle's frozen skills on a task reward."""
+
+  bundle: tyro.conf.Positional[str]
+  """Skill bundle (NAME.skills or NAME.skills.zip)."""
+  task: str
+  """Task (see best-skill)."""
+  k: int = 10
+  """Env steps each chosen skill runs before the next choice."""
+  worlds: int | None = None
+  """Parallel worlds; default: 2048 on CUDA, 16 on CPU."""
+  iterations: int = 60
+  """PPO iterations (each collects one meta-episode per world)."""
+  hidden: tuple[int, ...] = (64, 64)
+  """Meta-controller hidden widths."""
+  lr: float = 3e-3
+  gamma: float = 0.99
+  gae_lambda: float = 0.95
+  clip: float = 0.2
+  epochs: int = 4
+  entropy: float = 0.01
+  """Entropy bonus coefficient."""
+  device: str | None = None
+  seed: int = 0
+  out: str = "runs/hrl"
+  """Run directory: meta_controller.onnx, hrl.json, curve.jsonl."""
+
+
+class MetaController(nn.Module):
+  def __init__(self, obs_dim: int, num_skills: int, hidden):
+    super().__init__()
+    self.policy = mlp(obs_dim, hidden, num_skills)
+    self.value = mlp(obs_dim, hidden, 1)
+
+  def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    return self.policy(obs)
+
+
+class HRLTrainer:
+  def __init__(self, cfg: HRLConfig):
+    if cfg.k < 1:
+      raise ValueError(f"--k must be >= 1 (got {cfg.k})")
+    self.cfg = cfg
+    device = cfg.device or default_device()
+    torch.manual_seed(cfg.seed)
+    self.skills = FrozenSkills.load(cfg.bundle, device)
+    worlds = cfg.worlds or (2048 if device.startswith("cuda") else 16)
+    self.env = make_env(self.skills, worlds, device, task_env_name(cfg.task, self.skills.env_name), cfg.seed)
+    self.task = make_task(cfg.task, self.env)
+    self.decisions = -(-self.env.max_episode_steps // cfg.k)
+    self.meta = MetaController(self.env.obs_dim, self.skills.num_skills, cfg.hidden).to(self.env.torch_device)
+    self.opt = torch.optim.Adam(self.meta.parameters(), lr=cfg.lr)
+
+  @torch.no_grad()
+  def episode(self, choose) -> dict[str, torch.Tensor]:
+    """One meta-episode in every world; `choose(obs) -> skills` picks at each decision."""
+    env, task, n = self.env, self.task, self.env.num_worlds
+    env.reset()
+    task.reset()
+    dev = env.torch_device
+    obs, skills, rewards, dones = [], [], [], []
+    alive = torch.ones(n, dtype=torch.bool, device=dev)
+    for _ in range(self.decisions):
+      o = env.obs.clone()
+      z = choose(o)
+      window = torch.zeros(n, device=dev)
+      ended = torch.zeros(n, dtype=torch.bool, device=dev)
+      for _ in range(self.cfg.k):
+        env.step(self.skills.act(env.obs, z))
+        window += task.reward() * alive * ~ended
+        ended |= env.done
+      obs.append(o), skills.append(z), rewards.append(window), dones.append(ended | ~alive)
+      alive &= ~ended
+    return {"obs": torch.stack(obs), "skill": torch.stack(skills), "reward": torch.stack(rewards),
+            "done": torch.stack(dones), "success": task.success.clone()}  # fmt: skip
+
+  def _sample(self, obs: torch.Tensor) -> torch.Tensor:
+    return torch.distributions.Categorical(logits=self.meta(obs)).sample()
+
+  def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    cfg = self.cfg
+    obs, z, r, done = batch["obs"], batch["skill"], batch["reward"], batch["done"].float()
+    with torch.no_grad():
+      logp_old = torch.distributions.Categorical(logits=self.meta(obs)).log_prob(z)
+      values = self.meta.value(obs).squeeze(-1)
+      adv = torch.zeros_like(r)
+      last = torch.zeros_like(r[0])
+      for t in reversed(range(r.shape[0])):
+        next_value = values[t + 1] if t + 1 < r.shape[0] else torch.zeros_like(last)
+        delta = r[t] + cfg.gamma * next_value * (1 - done[t]) - values[t]
+        last = delta + cfg.gamma * cfg.gae_lambda * (1 - done[t]) * last
+        adv[t] = last
+      returns = adv + values
+      adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    for _ in range(cfg.epochs):
+      dist = torch.distributions.Categorical(logits=self.meta(obs))
+      ratio = (dist.log_prob(z) - logp_old).exp()
+      policy_loss = -torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv).mean()
+      value_loss = (self.meta.value(obs).squeeze(-1) - returns).pow(2).mean()
+      loss = policy_loss + 0.5 * value_loss - cfg.entropy * dist.entropy().mean()
+      self.opt.zero_grad(set_to_none=True)
+      loss.backward()
+      nn.utils.clip_grad_norm_(self.meta.parameters(), 1.0)
+      self.opt.step()
+    return {"policy_loss": float(policy_loss.detach()), "value_loss": float(value_loss.detach()),
+            "entropy": float(dist.entropy().mean().detach())}
+
+  def evaluate(self) -> dict[str, float]:
+    greedy = self.episode(lambda o: self.meta(o).argmax(-1))
+    k = self.skills.num_skills
+    gen = torch.Generator(device=self.env.torch_device).manual_seed(self.cfg.seed + 1)
+    random = self.episode(lambda o: torch.randint(0, k, (o.shape[0],), device=o.device, generator=gen))
+    return {
+      "meta_return": float(greedy["reward"].sum(0).mean()), "meta_success": float(greedy["success"].float().mean()),
+      "random_return": float(random["reward"].sum(0).mean()), "random_success": float(random["success"].float().mean()),
+    }  # fmt: skip
+
+  def train(self) -> dict:
+    cfg, run = self.cfg, pathlib.Path(self.cfg.out)
+    run.mkdir(parents=True, exist_ok=True)
+    curve = run / "curve.jsonl"
+    curve.unlink(missing_ok=True)
+    for it in range(cfg.iterations):
+      batch = self.episode(self._sample)
+      stats = self.update(batch)
+      record = {"iteration": it + 1, "return": float(batch["reward"].sum(0).mean()),
+                "success": float(batch["success"].float().mean()), **stats}  # fmt: skip
+      with curve.open("a") as f:
+        f.write(json.dumps(record) + "\n")
+    result = {"task": cfg.task, "k": cfg.k, "worlds": self.env.num_worlds, "iterations": cfg.iterations,
+              "algorithm": "PPO", **self.evaluate()}  # fmt: skip
+    self.save(run, result)
+    print(f"meta-controller: return {result['meta_return']:.2f}, success {result['meta_success']:.2f}; "
+          f"random skill chooser: return {result['random_return']:.2f}, success {result['random_success']:.2f}")
+    return result
+
+  def save(self, run: pathlib.Path, result: dict) -> None:
+    """meta_controller.onnx (obs -> logits over skills) and hrl.json, which names the bundle it drives."""
+    import onnx
+
+    from diayn_warp.export import _export_onnx
+
+    meta = self.meta.to("cpu").eval()
+    bundle = pathlib.Path(self.cfg.bundle).resolve()
+    facts = {"diayn_warp.meta_controller": {"k": self.cfg.k, "num_skills": self.skills.num_skills},
+             "diayn_warp.bundle_manifest_sha256": _sha(self.skills.library.path / "manifest.json")}  # fmt: skip
+    with atomic_path(run / "meta_controller.onnx") as tmp:
+      _export_onnx(meta, (torch.zeros(2, self.env.obs_dim),), ["obs"], ["logits"], tmp, facts)
+    onnx.checker.check_model(str(run / "meta_controller.onnx"))
+    self.meta.to(self.env.torch_device)
+    write_text(run / "hrl.json", json.dumps({"bundle": str(bundle), **facts, "result": result}, indent=2))
+
+
+def _sha(path: pathlib.Path) -> str:
+  import hashlib
+
+  return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def hrl(cfg: HRLConfig) -> dict:
+  return HRLTrainer(cfg).train()
+

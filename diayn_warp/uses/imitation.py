@@ -1,0 +1,131 @@
+"""Imitation by skill inference: z* = argmax_z sum_t log q(z|s_t), then roll out z*.
+
+Expert trajectories are .npz files with `obs` [T, obs_dim] and `com_xy` [T, 2] (the discriminator
+reads whichever its bundle was trained on). `make_experts` writes scripted experts: held-out
+rollouts of every skill with Gaussian action noise, labelled with the skill that produced them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+import torch
+import tyro
+
+from diayn_warp.atomic import atomic_path, write_text
+from diayn_warp.sim import default_device
+from diayn_warp.uses.frozen import FrozenSkills
+from diayn_warp.uses.rollout import make_env, rollout
+from diayn_warp.uses.tasks import Task
+
+
+@dataclasses.dataclass
+class ImitateConfig:
+  """Infer which skill an expert's states came from, report the posterior, and imitate it."""
+
+  bundle: tyro.conf.Positional[str]
+  """Skill bundle (NAME.skills or NAME.skills.zip)."""
+  expert: str
+  """Expert trajectory .npz with obs [T, obs_dim] and com_xy [T, 2]."""
+  device: str | None = None
+  """'cuda' or 'cpu'; default: cuda if available."""
+  seed: int = 0
+  """Seed of the imitation rollout's reset noise."""
+  out: str | None = None
+  """Write the report as JSON here; default: beside the expert file."""
+
+
+@dataclasses.dataclass
+class MakeExpertsConfig:
+  """Write scripted expert trajectories: noisy rollouts of every skill of a bundle."""
+
+  bundle: tyro.conf.Positional[str]
+  """Skill bundle."""
+  out: str
+  """Folder for expert_SKILL_EPISODE.npz files."""
+  episodes: int = 3
+  """Trajectories per skill."""
+  noise: float = 0.3
+  """Std of the Gaussian action noise (in action units)."""
+  steps: int | None = None
+  """Trajectory length; default: the bundle's episode length."""
+  device: str | None = None
+  seed: int = 1000
+  """Seed (use one the evaluation did not, so the experts are held out)."""
+
+
+def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise FileNotFoundError(f"{path}: no such expert trajectory (.npz with obs and com_xy)")
+  try:
+    with np.load(path, allow_pickle=False) as data:
+      traj = {k: data[k] for k in data.files}
+  except (OSError, ValueError) as exc:
+    raise ValueError(f"{path}: not a readable .npz ({exc})") from None
+  for key in ("obs", "com_xy"):
+    if key not in traj:
+      raise ValueError(f"{path}: missing array {key!r} (expected obs [T, obs_dim] and com_xy [T, 2])")
+  return traj
+
+
+def infer(skills: FrozenSkills, traj: dict[str, np.ndarray]) -> tuple[int, np.ndarray, np.ndarray]:
+  lib = skills.library
+  if traj["obs"].ndim != 2 or traj["obs"].shape[1] != lib.obs_dim:
+    raise ValueError(f"expert obs has shape {traj['obs'].shape}; this bundle expects [T, {lib.obs_dim}]")
+  return lib.infer_skill(lib.features(obs=traj["obs"], com_xy=traj["com_xy"]))
+
+
+def trajectory_distance(a_xy: np.ndarray, b_xy: np.ndarray) -> float:
+  """Mean x-y distance between two trajectories over their common length (metres)."""
+  t = min(len(a_xy), len(b_xy))
+  return float(np.linalg.norm(a_xy[:t] - b_xy[:t], axis=-1).mean())
+
+
+def imitate(cfg: ImitateConfig) -> dict:
+  device = cfg.device or default_device()
+  skills = FrozenSkills.load(cfg.bundle, device)
+  traj = load_expert(cfg.expert)
+  z, scores, posterior = infer(skills, traj)
+  steps = len(traj["obs"])
+  env = make_env(skills, 1, device, seed=cfg.seed, max_episode_steps=max(steps, 1))
+  result = rollout(env, skills, torch.tensor([z], device=env.torch_device), Task(env), steps, cfg.seed)
+  imitation_xy = result.com_xy[:, 0].cpu().numpy()
+  top = np.argsort(posterior)[::-1][:5]
+  report = {
+    "expert": str(cfg.expert), "inferred_skill": z, "expert_label": int(traj["skill"]) if "skill" in traj else None,
+    "posterior_top5": [[int(k), float(posterior[k])] for k in top], "log_q_sum": scores.tolist(),
+    "mean_xy_distance_m": trajectory_distance(traj["com_xy"], imitation_xy),
+    "final_xy_distance_m": float(np.linalg.norm(traj["com_xy"][min(steps, len(imitation_xy)) - 1] - imitation_xy[-1])),
+  }  # fmt: skip
+  out = pathlib.Path(cfg.out) if cfg.out else pathlib.Path(cfg.expert).with_suffix(".imitation.json")
+  write_text(out, json.dumps(report, indent=2))
+  label = "" if report["expert_label"] is None else f" (expert was skill {report['expert_label']})"
+  print(f"inferred skill {z}{label}; posterior top 5: " + ", ".join(f"{k}: {p:.3f}" for k, p in report["posterior_top5"]))
+  print(f"imitation vs expert: mean x-y distance {report['mean_xy_distance_m']:.3f} m, "
+        f"final {report['final_xy_distance_m']:.3f} m; report {out}")  # fmt: skip
+  return report
+
+
+def make_experts(cfg: MakeExpertsConfig) -> list[pathlib.Path]:
+  device = cfg.device or default_device()
+  skills = FrozenSkills.load(cfg.bundle, device)
+  k = skills.num_skills
+  env = make_env(skills, k * cfg.episodes, device, seed=cfg.seed)
+  steps = cfg.steps or env.max_episode_steps
+  world_skill = torch.arange(k * cfg.episodes, device=env.torch_device) % k
+  result = rollout(env, skills, world_skill, Task(env), steps, cfg.seed, noise=cfg.noise)
+  folder = pathlib.Path(cfg.out)
+  paths = []
+  for w in range(k * cfg.episodes):
+    n = int(result.lengths[w])
+    path = folder / f"expert_{int(world_skill[w]):03d}_{w // k}.npz"
+    with atomic_path(path) as tmp:
+      with open(tmp, "wb") as f:
+        np.savez(f, obs=result.obs[:n, w].cpu().numpy(), com_xy=result.com_xy[:n, w].cpu().numpy(), skill=int(world_skill[w]))
+    paths.append(path)
+  print(f"wrote {len(paths)} expert trajectories ({k} skills x {cfg.episodes}, action noise {cfg.noise}) to {folder}")
+  return paths

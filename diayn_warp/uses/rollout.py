@@ -1,0 +1,65 @@
+"""Batched rollouts of frozen skills: one skill per world, all worlds stepping together."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from diayn_warp.sim import BatchedEnv
+from diayn_warp.uses.frozen import FrozenSkills
+from diayn_warp.uses.tasks import Task
+
+
+@dataclasses.dataclass
+class Rollout:
+  skill: torch.Tensor  # [n]
+  returns: torch.Tensor  # [n] task return of each world's first episode
+  success: torch.Tensor  # [n] the task's success flag at any time in that episode
+  obs: torch.Tensor  # [T, n, obs_dim] observations s_1..s_T (end of each step)
+  com_xy: torch.Tensor  # [T, n, 2]
+  lengths: torch.Tensor  # [n] steps of the first episode
+  metrics: dict[str, torch.Tensor]
+
+
+@torch.no_grad()
+def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, task: Task, steps: int,
+            seed: int = 0, noise: float = 0.0) -> Rollout:  # fmt: skip
+  """Run each world's skill for one episode of up to `steps` env steps (deterministic + noise)."""
+  env.reset(seed=seed)
+  task.reset()
+  gen = torch.Generator(device=env.torch_device).manual_seed(seed)
+  n = env.num_worlds
+  alive = torch.ones(n, dtype=torch.bool, device=env.torch_device)
+  returns = torch.zeros(n, device=env.torch_device)
+  lengths = torch.zeros(n, dtype=torch.long, device=env.torch_device)
+  obs_trace = torch.zeros(steps, n, env.obs_dim, device=env.torch_device)
+  xy_trace = torch.zeros(steps, n, 2, device=env.torch_device)
+  success = torch.zeros(n, dtype=torch.bool, device=env.torch_device)
+  metrics: dict[str, torch.Tensor] = {}
+  for t in range(steps):
+    env.step(skills.act(env.obs, world_skill, noise, gen))
+    r = task.reward()
+    returns += r * alive
+    lengths += alive.long()
+    success |= task.success & alive
+    for key, value in task.metrics().items():
+      metrics[key] = torch.where(alive, value, metrics.get(key, value))
+    # After its first episode ends a world keeps stepping but its trace holds the final state.
+    obs_trace[t] = torch.where(alive[:, None], env.final_obs, obs_trace[t - 1] if t else env.final_obs)
+    xy_trace[t] = torch.where(alive[:, None], env.final_com_xy, xy_trace[t - 1] if t else env.final_com_xy)
+    alive &= ~env.done
+    if not alive.any():
+      obs_trace, xy_trace = obs_trace[: t + 1], xy_trace[: t + 1]
+      break
+  return Rollout(world_skill, returns, success, obs_trace, xy_trace, lengths, metrics)
+
+
+def make_env(skills: FrozenSkills, num_worlds: int, device: str, env_name: str | None = None, seed: int = 0,
+             max_episode_steps: int | None = None) -> BatchedEnv:  # fmt: skip
+  kwargs = skills.env_kwargs()
+  if env_name is not None:
+    kwargs["name"] = env_name
+  if max_episode_steps is not None:
+    kwargs["max_episode_steps"] = max_episode_steps
+  return BatchedEnv(num_worlds=num_worlds, device=device, seed=seed, **kwargs)

@@ -1,0 +1,138 @@
+"""Task rewards for using skills, computed per world on the device from the env's tensors.
+
+A task is bound to a BatchedEnv; after every `env.step` its `reward()` returns [num_worlds]
+rewards for the transition just taken and updates its own per-world state (reset with the
+episodes the env restarted).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from diayn_warp.sim import BatchedEnv, UnknownEnvError
+
+
+class Task:
+  """The env's own Gymnasium v5 reward (forward running etc.)."""
+
+  env_name: str = ""
+  description = "the env's Gymnasium v5 reward"
+
+  def __init__(self, env: BatchedEnv):
+    self.env = env
+    self.success = torch.zeros(env.num_worlds, dtype=torch.bool, device=env.torch_device)
+
+  def reset(self) -> None:
+    self.success.zero_()
+
+  def reward(self) -> torch.Tensor:
+    return self.env.reward.clone()
+
+  def metrics(self) -> dict[str, torch.Tensor]:
+    return {}
+
+
+class ForwardX(Task):
+  """+x velocity (m/s): rewards moving right."""
+
+  description = "velocity along +x"
+
+  def reward(self) -> torch.Tensor:
+    return self.env.xy_velocity[:, 0].clone()
+
+
+class GoalReach(Task):
+  """Reach a goal in the plane: progress towards it each step, +10 for every step within the radius."""
+
+  description = "reach the goal (3, -2) within 0.5 m"
+
+  def __init__(self, env: BatchedEnv, goal=(3.0, -2.0), radius: float = 0.5):
+    super().__init__(env)
+    self.goal = torch.tensor(goal, device=env.torch_device)
+    self.radius = radius
+    self.prev_dist = (env.com_xy - self.goal).norm(dim=-1)
+
+  def reset(self) -> None:
+    super().reset()
+    self.prev_dist = (self.env.com_xy - self.goal).norm(dim=-1)
+
+  def reward(self) -> torch.Tensor:
+    env = self.env
+    dist = (env.final_com_xy - self.goal).norm(dim=-1)
+    arrived = dist < self.radius
+    reward = (self.prev_dist - dist) + 10.0 * arrived.float()
+    self.success |= arrived
+    # Worlds that finished their episode start from their new position.
+    self.prev_dist = torch.where(env.done, (env.com_xy - self.goal).norm(dim=-1), dist)
+    return reward
+
+
+class Waypoints(Task):
+  """Ant navigation: 5 waypoints in a fixed order on a 4 m square; +1 within 0.5 m of the next one."""
+
+  description = "reach 5 waypoints in order on a 4 m square (sparse +1 each)"
+
+  def __init__(self, env: BatchedEnv, side: float = 4.0, radius: float = 0.5):
+    super().__init__(env)
+    s = side
+    self.points = torch.tensor([[s, 0.0], [s, s], [0.0, s], [0.0, 0.0], [s, 0.0]], device=env.torch_device)
+    self.radius = radius
+    self.next = torch.zeros(env.num_worlds, dtype=torch.long, device=env.torch_device)
+
+  def reset(self) -> None:
+    super().reset()
+    self.next.zero_()
+
+  def reward(self) -> torch.Tensor:
+    env = self.env
+    target = self.points[self.next.clamp(max=len(self.points) - 1)]
+    hit = ((env.final_com_xy - target).norm(dim=-1) < self.radius) & (self.next < len(self.points))
+    self.next += hit.long()
+    self.success |= self.next >= len(self.points)
+    reward = hit.float()
+    self.next = torch.where(env.done, torch.zeros_like(self.next), self.next)
+    return reward
+
+  def metrics(self) -> dict[str, torch.Tensor]:
+    return {"waypoints_reached": self.next.float()}
+
+
+class Hurdles(Task):
+  """Cheetah hurdles: forward reward of HalfCheetah-v5 on a track with 0.25 m hurdles every 3 m."""
+
+  description = "run forward over 0.25 m hurdles every 3 m"
+
+  def metrics(self) -> dict[str, torch.Tensor]:
+    return {"hurdles_cleared": torch.clamp(torch.floor(self.env.final_com_xy[:, 0] / 3.0), min=0)}
+
+
+# task name -> (env name, task class, description)
+TASKS: dict[str, tuple[str, type[Task]]] = {
+  "point_nav_x": ("point_nav", ForwardX),
+  "point_nav_goal": ("point_nav", GoalReach),
+  "cheetah_hurdle": ("cheetah_hurdle", Hurdles),
+  "ant_navigation": ("ant", Waypoints),
+}
+
+
+def task_names(env_name: str) -> list[str]:
+  return sorted([name for name, (env, _) in TASKS.items() if env == env_name] + [f"{env_name}_v5"])
+
+
+def make_task(name: str, env: BatchedEnv) -> Task:
+  """A task bound to an env; `<env>_v5` is the env's own reward."""
+  if name == f"{env.spec.name}_v5":
+    return Task(env)
+  if name in TASKS:
+    env_name, cls = TASKS[name]
+    compatible = {env_name, "half_cheetah"} if env_name == "cheetah_hurdle" else {env_name}
+    if env.spec.name not in compatible:
+      raise ValueError(f"task {name!r} runs on env {env_name!r}, but the skills were trained on {env.spec.name!r}")
+    return cls(env)
+  raise UnknownEnvError(f"unknown task {name!r} for env {env.spec.name!r}; choose one of: {', '.join(task_names(env.spec.name))}")
+
+
+def task_env_name(name: str, skills_env: str) -> str:
+  """The env a task runs in (cheetah_hurdle swaps half_cheetah's flat floor for a hurdle track)."""
+  return TASKS[name][0] if name in TASKS else skills_env
+

@@ -1,0 +1,99 @@
+"""Uses of skills on point_nav (CPU): best skill, imitation, hierarchical control, fine-tuning."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from diayn_warp.train import TrainConfig, train
+from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
+from diayn_warp.uses.finetune import FinetuneConfig, finetune
+from diayn_warp.uses.frozen import FrozenSkills
+from diayn_warp.uses.hrl import HRLConfig, hrl
+from diayn_warp.uses.imitation import ImitateConfig, MakeExpertsConfig, imitate, make_experts
+from diayn_warp.uses.rollout import make_env, rollout
+from diayn_warp.uses.tasks import make_task
+from skill_library import SkillLibrary, SkillOptionEnv
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+  """Six point_nav skills trained to normalized accuracy >= 0.9 (as the trainer test asserts)."""
+  out = tmp_path_factory.mktemp("uses")
+  result = train(TrainConfig(env="point_nav", device="cpu", out=str(out), run_name="pn", skills=6, steps=9_600,
+                             log_interval=4_800, progress=False))  # fmt: skip
+  from diayn_warp.export import export
+
+  return export(result.run_dir, out / "pn.skills")
+
+
+def test_best_skill_for_plus_x_is_the_one_that_ends_furthest_right(bundle, tmp_path):
+  report = best_skill(BestSkillConfig(str(bundle), "point_nav_x", device="cpu", out=str(tmp_path / "rank.json")))
+  per_skill = json.loads((bundle / "manifest.json").read_text())["metrics"]["per_skill"]
+  furthest_right = max(per_skill, key=lambda row: row["end_xy"][0])["skill"]
+  assert report["best_skill"] == furthest_right
+  returns = [row["mean_return"] for row in report["ranking"]]
+  assert returns == sorted(returns, reverse=True) and returns[0] > returns[-1] + 1.0
+  assert json.loads((tmp_path / "rank.json").read_text())["best_skill"] == furthest_right
+
+
+def test_imitation_recovers_the_generating_skill(bundle, tmp_path):
+  paths = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=3, noise=0.3, device="cpu"))
+  assert len(paths) == 18
+  hits, distances = 0, []
+  for path in paths:
+    report = imitate(ImitateConfig(str(bundle), str(path), device="cpu"))
+    hits += report["inferred_skill"] == report["expert_label"]
+    distances.append(report["mean_xy_distance_m"])
+  assert hits / len(paths) >= 0.9, f"{hits}/{len(paths)} inferred correctly"
+  assert np.median(distances) < 0.5  # the imitation follows the expert's path
+
+
+def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_path):
+  result = hrl(HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=40, device="cpu", out=str(tmp_path / "hrl")))
+  assert result["meta_success"] > 0.6, result
+  assert result["meta_success"] >= result["random_success"] + 0.4
+  assert result["meta_return"] > result["random_return"]
+  import onnx
+
+  onnx.checker.check_model(str(tmp_path / "hrl" / "meta_controller.onnx"))
+  saved = json.loads((tmp_path / "hrl" / "hrl.json").read_text())
+  assert saved["bundle"] == str(bundle.resolve()) and saved["result"]["algorithm"] == "PPO"
+
+
+def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
+  kw = dict(task="point_nav_goal", skill=1, steps=480, eval_interval=480, learning_starts=160, batch_size=64, device="cpu")
+  tuned = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), **kw))
+  scratch = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), from_scratch=True, **kw))
+  frozen = FrozenSkills.load(bundle, "cpu")
+  env = make_env(frozen, 4, "cpu", seed=1)
+  ref = rollout(env, frozen, torch.full((4,), 1), make_task("point_nav_goal", env), env.max_episode_steps, seed=1)
+  assert tuned[0]["eval_return"] == pytest.approx(float(ref.returns.mean()), abs=1e-4)
+  assert abs(scratch[0]["eval_return"] - tuned[0]["eval_return"]) > 1.0
+  assert (tmp_path / "ft" / "finetune.jsonl").exists() and (tmp_path / "ft" / "scratch.jsonl").exists()
+  assert [r["env_steps"] for r in tuned] == [0, 480]
+
+
+class _PointEnv:
+  """A plain-Python stand-in for a Gymnasium env: the point moves by its action x 0.1."""
+
+  def __init__(self):
+    self.pos = np.zeros(2, np.float32)
+
+  def reset(self, **kwargs):
+    self.pos[:] = 0
+    return np.concatenate([self.pos, np.zeros(2, np.float32)]), {}
+
+  def step(self, action):
+    self.pos += 0.1 * np.asarray(action, np.float32)
+    return np.concatenate([self.pos, np.asarray(action, np.float32)]), float(self.pos[0]), False, False, {}
+
+
+def test_skill_option_env_runs_a_skill_for_k_steps(bundle):
+  lib = SkillLibrary.load(bundle)
+  env = SkillOptionEnv(_PointEnv(), lib, k=5)
+  obs, _ = env.reset()
+  obs, reward, terminated, truncated, info = env.step(2)
+  assert info["steps"] == 5 and not terminated and obs.shape == (4,)
+  assert np.linalg.norm(obs[:2]) > 0.05  # the skill moved the point
