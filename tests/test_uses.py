@@ -97,3 +97,35 @@ def test_skill_option_env_runs_a_skill_for_k_steps(bundle):
   obs, reward, terminated, truncated, info = env.step(2)
   assert info["steps"] == 5 and not terminated and obs.shape == (4,)
   assert np.linalg.norm(obs[:2]) > 0.05  # the skill moved the point
+
+
+def test_waypoint_task_rewards_each_waypoint_once_in_order():
+  from diayn_warp.sim import BatchedEnv
+  from diayn_warp.uses.tasks import Waypoints
+
+  env = BatchedEnv(name="point_nav", num_worlds=2, device="cpu")  # the same planar logic as on the ant
+  task = Waypoints(env)
+  rewards = []
+  for target in [(4.0, 0.0), (4.0, 0.0), (2.0, 2.0), (3.8, 3.8), (0.0, 3.9), (0.0, 0.0), (3.9, 0.1)]:
+    env.qpos[0] = torch.tensor(target)
+    env.qpos[1] = torch.tensor([-3.0, -3.0])  # world 1 stays away from every waypoint
+    env.qvel.zero_()
+    env.step(torch.zeros(2, 2))
+    rewards.append(task.reward().tolist())
+  assert [r[0] for r in rewards] == [1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]
+  assert all(r[1] == 0.0 for r in rewards)
+  assert task.success.tolist() == [True, False] and task.metrics()["waypoints_reached"].tolist() == [5.0, 0.0]
+
+
+def test_cheetah_hurdle_track_and_task():
+  from diayn_warp.sim import BatchedEnv
+
+  env = BatchedEnv(name="cheetah_hurdle", num_worlds=2, device="cpu")
+  hurdles = [i for i in range(env.mj_model.ngeom) if (env.mj_model.geom(i).name or "").startswith("hurdle")]
+  xs = sorted(float(env.mj_model.geom_pos[i][0]) for i in hurdles)
+  assert xs[:3] == pytest.approx([3.0, 6.0, 9.0]) and float(env.mj_model.geom_size[hurdles[0]][2]) * 2 == pytest.approx(0.25)
+  task = make_task("cheetah_hurdle", env)
+  env.qpos[:, 0] = torch.tensor([1.0, 7.0])
+  env.step(torch.zeros(2, 6))
+  assert task.metrics()["hurdles_cleared"].tolist() == [0.0, 2.0]
+  assert torch.allclose(task.reward(), env.reward)  # HalfCheetah-v5's forward reward on the new track
