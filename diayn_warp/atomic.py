@@ -13,7 +13,8 @@ def atomic_path(path: str | os.PathLike):
   """Yield a temp path in the target's folder; on success it replaces `path` in one rename."""
   path = pathlib.Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+  # The temp name keeps the target suffix: writers such as ffmpeg pick the format from it.
+  fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
   os.close(fd)
   try:
     yield pathlib.Path(tmp)

@@ -34,10 +34,13 @@ def _commands():
   from diayn_warp.uses.finetune import FinetuneConfig
   from diayn_warp.uses.hrl import HRLConfig
   from diayn_warp.uses.imitation import ImitateConfig, MakeExpertsConfig
+  from diayn_warp.viz.render import RenderConfig
+  from diayn_warp.viz.report import ReportConfig
 
   return {
     "train": TrainConfig, "export": ExportConfig, "best-skill": BestSkillConfig, "finetune": FinetuneConfig, "hrl": HRLConfig,
-    "imitate": ImitateConfig, "make-experts": MakeExpertsConfig, "bench-env": BenchEnvConfig,
+    "imitate": ImitateConfig, "make-experts": MakeExpertsConfig, "render": RenderConfig,
+    "report": ReportConfig, "bench-env": BenchEnvConfig,
   }  # fmt: skip
 
 
@@ -50,6 +53,10 @@ def _dispatch(config) -> None:
     result = train(config)
     if config.export and not result.interrupted:
       print(f"skill bundle: {export(result.checkpoint, result.run_dir / 'library.skills')}", flush=True)
+      from diayn_warp.viz.report import ReportConfig, report
+
+      # Curves, table and trace plot; videos need a GL backend and time: `diayn-warp report RUN_DIR`.
+      report(ReportConfig(str(result.run_dir), videos=False, device=config.device))
   elif isinstance(config, ExportConfig):
     print(f"wrote {export(config.source, config.out)}")
   elif isinstance(config, BenchEnvConfig):
@@ -60,14 +67,30 @@ def _dispatch(config) -> None:
     from diayn_warp.uses.hrl import HRLConfig, hrl
     from diayn_warp.uses.imitation import ImitateConfig, MakeExpertsConfig, imitate, make_experts
 
-    handlers = {BestSkillConfig: best_skill, FinetuneConfig: finetune, HRLConfig: hrl, ImitateConfig: imitate, MakeExpertsConfig: make_experts}
+    from diayn_warp.viz.render import RenderConfig, render
+    from diayn_warp.viz.report import ReportConfig, report
+
+    handlers = {BestSkillConfig: best_skill, FinetuneConfig: finetune, HRLConfig: hrl, ImitateConfig: imitate,
+                MakeExpertsConfig: make_experts, RenderConfig: render, ReportConfig: report}
     handlers[type(config)](config)
 
 
 def main(argv: list[str] | None = None) -> int:
   import warp as wp
 
+  from diayn_warp.viz.gl import NoGLError, choose_backend
   from skill_library import BundleError
+
+  args = sys.argv[1:] if argv is None else argv
+  if args and args[0] in ("render", "report", "train"):
+    # mujoco fixes its GL backend when first imported, so choose it before anything imports mujoco.
+    gl = args[args.index("--gl") + 1] if "--gl" in args[:-1] else None
+    try:
+      choose_backend(gl)
+    except NoGLError as exc:
+      if args[0] == "render" or "--no-videos" not in args and args[0] == "report":
+        print(f"diayn-warp: error: {exc}", file=sys.stderr)
+        return 2
 
   if not _VERBOSE:
     wp.config.quiet = True
@@ -82,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
   except KeyboardInterrupt:
     print("diayn-warp: interrupted", file=sys.stderr)
     return 130
-  except (CliError, ValueError, FileNotFoundError, BundleError) as exc:
+  except (CliError, ValueError, FileNotFoundError, BundleError, NoGLError) as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2
   return 0

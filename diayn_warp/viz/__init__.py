@@ -1,0 +1,1 @@
+"""Seeing skills: per-skill videos, x-y trace plots, training curves and an offline HTML report."""

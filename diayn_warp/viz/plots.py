@@ -1,0 +1,91 @@
+"""Matplotlib figures (PNG): skill x-y traces, x-position over time, training curves."""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+
+from diayn_warp.atomic import atomic_path
+
+
+def _pyplot():
+  import matplotlib
+
+  matplotlib.use("Agg")  # files only, never a window
+  import matplotlib.pyplot as plt
+
+  return plt
+
+
+def skill_colors(k: int):
+  plt = _pyplot()
+  cmap = plt.get_cmap("tab10" if k <= 10 else "tab20" if k <= 20 else "turbo")
+  return [cmap(i if k <= 20 else i / max(k - 1, 1)) for i in range(k)]
+
+
+def _save(fig, path: pathlib.Path) -> pathlib.Path:
+  plt = _pyplot()
+  with atomic_path(path) as tmp:
+    fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+  plt.close(fig)
+  return path
+
+
+def draw_traces(ax, xy: np.ndarray, world_skill: np.ndarray, k: int) -> None:
+  """One path per world (xy [T, n, 2]) coloured by its skill, with a dot where it ends."""
+  colors = skill_colors(k)
+  seen = set()
+  for w in range(xy.shape[1]):
+    z = int(world_skill[w])
+    ax.plot(xy[:, w, 0], xy[:, w, 1], color=colors[z], lw=1.2, label=f"skill {z}" if z not in seen else None)
+    ax.plot(xy[-1, w, 0], xy[-1, w, 1], "o", color=colors[z], ms=3)
+    seen.add(z)
+  ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)"), ax.set_aspect("equal", adjustable="datalim")
+  if k <= 12:
+    ax.legend(fontsize=7, loc="best")
+
+
+def trace_plot(xy: np.ndarray, world_skill: np.ndarray, k: int, path: pathlib.Path, title: str) -> pathlib.Path:
+  """Centre-of-mass paths of every rollout, one colour per skill, as a PNG."""
+  plt = _pyplot()
+  fig, ax = plt.subplots(figsize=(6, 6))
+  draw_traces(ax, xy, world_skill, k)
+  ax.set_title(title)
+  return _save(fig, path)
+
+
+def x_over_time(xy: np.ndarray, world_skill: np.ndarray, k: int, dt: float, path: pathlib.Path, title: str) -> pathlib.Path:
+  """x-position over time per world (forward and backward runners separate)."""
+  plt = _pyplot()
+  colors = skill_colors(k)
+  fig, ax = plt.subplots(figsize=(7, 4))
+  t = np.arange(1, xy.shape[0] + 1) * dt
+  for w in range(xy.shape[1]):
+    ax.plot(t, xy[:, w, 0], color=colors[int(world_skill[w])], lw=1.0)
+  ax.set_xlabel("time (s)"), ax.set_ylabel("x (m)"), ax.set_title(title)
+  return _save(fig, path)
+
+
+CURVES = [
+  ("eval/accuracy_normalized", "normalized discriminator accuracy"),
+  ("eval/mi_bound_nats", "I(S;Z) lower bound (nats)"),
+  ("alpha", "alpha"),
+  ("loss/critic", "critic loss"),
+  ("loss/actor", "actor loss"),
+  ("loss/discriminator", "discriminator loss"),
+  ("perf/env_steps_per_s", "env steps / s"),
+]
+
+
+def training_curves(records: list[dict], path: pathlib.Path) -> pathlib.Path:
+  plt = _pyplot()
+  fig, axes = plt.subplots(2, 4, figsize=(14, 6))
+  steps = [r["env_steps"] for r in records]
+  for ax, (key, label) in zip(axes.flat, CURVES):
+    values = [r.get(key, np.nan) for r in records]
+    ax.plot(steps, values, marker="o", ms=3)
+    ax.set_title(label, fontsize=9), ax.set_xlabel("env steps", fontsize=8), ax.tick_params(labelsize=7)
+  axes.flat[-1].axis("off")
+  fig.tight_layout()
+  return _save(fig, path)

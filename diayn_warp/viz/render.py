@@ -1,0 +1,164 @@
+"""Per-skill videos: batched rollouts on the training device, frames from MuJoCo's offscreen renderer.
+
+Rollouts record qpos/qvel per step; frames are then drawn by C MuJoCo's `mujoco.Renderer` from
+those states, so rendering needs no GPU physics and works the same on CUDA and CPU runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+
+import numpy as np
+import torch
+import tqdm
+import tyro
+
+from diayn_warp.atomic import atomic_path
+from diayn_warp.sim import default_device
+from diayn_warp.uses.frozen import FrozenSkills
+from diayn_warp.uses.rollout import make_env
+from diayn_warp.viz.gl import choose_backend
+
+
+@dataclasses.dataclass
+class RenderConfig:
+  """Render skills of a bundle (or of a run directory's library.skills) to mp4 videos."""
+
+  source: tyro.conf.Positional[str]
+  """A bundle or a run directory (its library.skills is used)."""
+  skills: tuple[int, ...] = ()
+  """Skills to render; default: all."""
+  steps: int | None = None
+  """Frames per video (env steps); default: min(episode length, 200)."""
+  width: int = 320
+  height: int = 240
+  camera: str | None = None
+  """MJCF camera name; default: tracking the torso (point_nav: the fixed top view)."""
+  fps: int | None = None
+  """Video frame rate; default: real time (1 / control dt)."""
+  gl: str | None = None
+  """Offscreen GL backend, egl or osmesa; default: egl with an NVIDIA GPU, else osmesa."""
+  device: str | None = None
+  seed: int = 0
+  out: str | None = None
+  """Output folder; default: the run directory's (or bundle's folder's) render/."""
+
+
+def resolve_bundle(source: str | pathlib.Path) -> pathlib.Path:
+  source = pathlib.Path(source)
+  if source.is_dir() and not (source / "manifest.json").exists():
+    bundle = source / "library.skills"
+    if not bundle.exists():
+      raise FileNotFoundError(f"{source} holds neither a bundle nor library.skills; run diayn-warp export first")
+    return bundle
+  return source
+
+
+@torch.no_grad()
+def record_states(frozen: FrozenSkills, skills: list[int], steps: int, device: str, seed: int, episodes: int = 1):
+  """qpos, qvel [T, n, *] and com_xy [T, n, 2] of deterministic rollouts; world w runs skills[w % len]."""
+  env = make_env(frozen, len(skills) * episodes, device, seed=seed, max_episode_steps=steps)
+  z = torch.tensor(skills * episodes, device=env.torch_device)
+  qpos, qvel, xy = [], [], []
+  for _ in range(steps):
+    env.step(frozen.act(env.obs, z))
+    done = env.done[:, None]
+    # A finished world holds its last pose (the env already reset it in this step).
+    qpos.append(torch.where(done, qpos[-1] if qpos else env.qpos, env.qpos).clone())
+    qvel.append(torch.where(done, qvel[-1] if qvel else env.qvel, env.qvel).clone())
+    xy.append(env.final_com_xy.clone())
+  stack = lambda xs: torch.stack(xs).cpu().numpy()  # noqa: E731
+  return env, stack(qpos), stack(qvel), stack(xy)
+
+
+def _camera(mujoco, model, name: str | None):
+  if name is not None:
+    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name) < 0:
+      raise ValueError(f"no camera {name!r} in this model")
+    return name
+  if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "top") >= 0:
+    return "top"
+  cam = mujoco.MjvCamera()
+  cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+  cam.trackbodyid = 1  # the torso / root body
+  cam.distance = 3.0 * max(float(model.stat.extent), 1.0)
+  cam.elevation = -20.0
+  cam.azimuth = 90.0
+  return cam
+
+
+def render_frames(model, qpos: np.ndarray, qvel: np.ndarray, width: int, height: int, camera, desc: str) -> np.ndarray:
+  """Frames [T, H, W, 3] of one world's states; the renderer is closed before returning."""
+  import mujoco
+
+  if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+    model.vis.global_.offwidth, model.vis.global_.offheight = max(width, 640), max(height, 480)
+  data = mujoco.MjData(model)
+  renderer = mujoco.Renderer(model, height=height, width=width)
+  try:
+    cam = _camera(mujoco, model, camera)
+    frames = np.empty((len(qpos), height, width, 3), dtype=np.uint8)
+    for t in tqdm.trange(len(qpos), desc=desc, leave=False, unit="frame"):
+      data.qpos[:], data.qvel[:] = qpos[t], qvel[t]
+      mujoco.mj_forward(model, data)
+      renderer.update_scene(data, camera=cam)
+      frames[t] = renderer.render()
+  finally:
+    renderer.close()
+  return frames
+
+
+def write_video(path: pathlib.Path, frames: np.ndarray, fps: int) -> None:
+  import imageio.v2 as imageio
+
+  with atomic_path(path) as tmp:
+    # macro_block_size=1 keeps odd sizes as they are; yuv420p plays in every browser.
+    with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", macro_block_size=1,
+                            pixelformat="yuv420p", output_params=["-movflags", "+faststart"]) as writer:  # fmt: skip
+      for frame in frames:
+        writer.append_data(frame)
+
+
+def grid(frames: list[np.ndarray]) -> np.ndarray:
+  """Tile equally long videos [T, H, W, 3] into one [T, rows*H, cols*W, 3]."""
+  n = len(frames)
+  cols = int(np.ceil(np.sqrt(n)))
+  rows = int(np.ceil(n / cols))
+  t, h, w, _ = frames[0].shape
+  out = np.zeros((t, rows * h, cols * w, 3), dtype=np.uint8)
+  for i, f in enumerate(frames):
+    r, c = divmod(i, cols)
+    out[:, r * h : (r + 1) * h, c * w : (c + 1) * w] = f
+  return out
+
+
+def render(cfg: RenderConfig) -> dict[str, pathlib.Path]:
+  choose_backend(cfg.gl)  # before mujoco makes a GL context
+  import imageio.v2 as imageio
+
+  bundle = resolve_bundle(cfg.source)
+  device = cfg.device or default_device()
+  frozen = FrozenSkills.load(bundle, device)
+  skills = list(cfg.skills) or list(range(frozen.num_skills))
+  bad = [z for z in skills if not 0 <= z < frozen.num_skills]
+  if bad:
+    raise ValueError(f"--skills must lie in [0, {frozen.num_skills}) (got {bad})")
+  env, qpos, qvel, _ = record_states(frozen, skills, cfg.steps or min(frozen.env_kwargs()["max_episode_steps"], 200),
+                                     device, cfg.seed)  # fmt: skip
+  out = pathlib.Path(cfg.out) if cfg.out else pathlib.Path(bundle).resolve().parent / "render"
+  out.mkdir(parents=True, exist_ok=True)
+  fps = cfg.fps or max(1, round(1.0 / env.dt))
+  written, all_frames = {}, []
+  for w, z in enumerate(tqdm.tqdm(skills, desc="rendering skills", unit="skill")):
+    frames = render_frames(env.mj_model, qpos[:, w], qvel[:, w], cfg.width, cfg.height, cfg.camera, f"skill {z}")
+    write_video(out / f"skill_{z:02d}.mp4", frames, fps)
+    written[f"skill_{z:02d}"] = out / f"skill_{z:02d}.mp4"
+    all_frames.append(frames)
+  tiles = grid(all_frames)
+  write_video(out / "grid.mp4", tiles, fps)
+  with atomic_path(out / "contact_sheet.png") as tmp:
+    imageio.imwrite(tmp, tiles[-1], format="png")
+  written.update(grid=out / "grid.mp4", contact_sheet=out / "contact_sheet.png")
+  print(f"wrote {len(skills)} skill videos, grid.mp4 and contact_sheet.png to {out}")
+  return written

@@ -1,0 +1,105 @@
+"""RUN_DIR/report.html: curves, the per-skill table, trace plots and videos; no network needed."""
+
+from __future__ import annotations
+
+import dataclasses
+import html
+import json
+import os
+import pathlib
+
+import numpy as np
+import tyro
+
+from diayn_warp.atomic import write_text
+from diayn_warp.sim import default_device
+from diayn_warp.uses.frozen import FrozenSkills
+from diayn_warp.viz import plots
+from diayn_warp.viz.render import RenderConfig, record_states, render, resolve_bundle
+
+
+@dataclasses.dataclass
+class ReportConfig:
+  """Write RUN_DIR/report.html (training curves, per-skill table, trace plot, videos)."""
+
+  run_dir: tyro.conf.Positional[str]
+  """A run directory written by diayn-warp train."""
+  videos: bool = True
+  """Render per-skill videos (needs an offscreen GL backend) and embed them."""
+  episodes: int = 3
+  """Rollouts per skill in the trace plot."""
+  steps: int | None = None
+  """Rollout length; default: min(episode length, 200)."""
+  width: int = 240
+  height: int = 180
+  device: str | None = None
+
+
+def report(cfg: ReportConfig) -> pathlib.Path:
+  run = pathlib.Path(cfg.run_dir)
+  metrics = run / "metrics.jsonl"
+  if not metrics.is_file():
+    raise FileNotFoundError(f"{metrics} not found: pass a run directory written by diayn-warp train")
+  records = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+  if not records:
+    raise ValueError(f"{metrics} holds no evaluation yet; train longer than one log interval")
+  bundle = resolve_bundle(run)
+  device = cfg.device or default_device()
+  frozen = FrozenSkills.load(bundle, device)
+  k = frozen.num_skills
+  steps = cfg.steps or min(frozen.env_kwargs()["max_episode_steps"], 200)
+  env, _, _, xy = record_states(frozen, list(range(k)), steps, device, seed=1, episodes=cfg.episodes)
+  world_skill = np.arange(k * cfg.episodes) % k
+  figures = run / "figures"
+  images = {
+    "curves": plots.training_curves(records, figures / "training_curves.png"),
+    "trace": plots.trace_plot(xy, world_skill, k, figures / "trace_xy.png", f"{frozen.env_name}: centre of mass per skill"),
+  }
+  if frozen.env_name in ("half_cheetah", "cheetah_hurdle"):
+    images["x_time"] = plots.x_over_time(xy, world_skill, k, env.dt, figures / "x_over_time.png", "x-position over time")
+  videos = {}
+  if cfg.videos:
+    videos = render(RenderConfig(str(bundle), steps=steps, width=cfg.width, height=cfg.height, device=device,
+                                 out=str(run / "render")))  # fmt: skip
+  path = run / "report.html"
+  write_text(path, _html(run, records[-1], images, videos, frozen))
+  print(f"report: {path}")
+  return path
+
+
+def _rel(run: pathlib.Path, p: pathlib.Path) -> str:
+  return html.escape(os.path.relpath(p, run))
+
+
+def _html(run, last: dict, images: dict, videos: dict, frozen: FrozenSkills) -> str:
+  k = frozen.num_skills
+  acc = last.get("eval/per_skill_accuracy", [None] * k)
+  vel = last.get("eval/per_skill_x_velocity", [None] * k)
+  end = last.get("eval/per_skill_end_xy", [[None, None]] * k)
+  fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+  rows = "\n".join(
+    f"<tr><td>{z}</td><td>{fmt(acc[z])}</td><td>{fmt(vel[z])}</td><td>({fmt(end[z][0])}, {fmt(end[z][1])})</td>"
+    + (f'<td><video src="{_rel(run, videos[f"skill_{z:02d}"])}" width="160" muted loop controls></video></td>' if f"skill_{z:02d}" in videos else "")
+    + "</tr>"
+    for z in range(k)
+  )  # fmt: skip
+  summary = (
+    f"{last['env_steps']:,} env steps, {last['updates']:,} updates; normalized accuracy "
+    f"{last['eval/accuracy_normalized']:.3f}, I(S;Z) &ge; {last['eval/mi_bound_nats']:.3f} nats "
+    f"({last['eval/mi_bound_fraction']:.0%} of log K), effective skills {last['eval/effective_skills']:.1f}"
+  )
+  figs = "\n".join(f'<figure><img src="{_rel(run, p)}" alt="{name}"><figcaption>{name}</figcaption></figure>' for name, p in images.items())
+  grid = f'<h2>All skills</h2><video src="{_rel(run, videos["grid"])}" controls muted loop></video>' if "grid" in videos else ""
+  video_head = "<th>video</th>" if videos else ""
+  return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>diayn-warp report: {html.escape(run.name)}</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}} img,video{{max-width:100%}}
+table{{border-collapse:collapse}} td,th{{border:1px solid #ccc;padding:2px 8px;text-align:right}}</style></head>
+<body><h1>{html.escape(run.name)}: {k} skills on {html.escape(frozen.env_name)}</h1>
+<p>{summary}</p>
+<h2>Training</h2>{figs}
+{grid}
+<h2>Skills</h2><table><tr><th>skill</th><th>accuracy</th><th>mean x-velocity</th><th>end x-y</th>{video_head}</tr>
+{rows}</table>
+</body></html>
+"""

@@ -1,0 +1,91 @@
+"""Seeing skills: videos (OSMesa on CPU), trace plots and the HTML report."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+from diayn_warp.export import write_bundle
+from diayn_warp.sim import BatchedEnv
+from diayn_warp.train import TrainConfig
+from tests.conftest import GL_BACKEND
+
+needs_gl = pytest.mark.skipif(GL_BACKEND is None, reason="no offscreen GL (Debian: apt-get install libosmesa6)")
+
+
+@pytest.fixture(scope="module")
+def two_skills(tmp_path_factory):
+  """A 2-skill point_nav bundle whose (untrained) skills drive the point apart, in a run dir."""
+  torch.manual_seed(3)
+  run = tmp_path_factory.mktemp("viz") / "run"
+  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
+  info = env.describe()
+  cfg = TrainConfig(env="point_nav", skills=2, sac=SACConfig(hidden=(32, 32)), disc=DiscriminatorConfig(hidden=(32, 32)))
+  agent = DIAYNAgent(env.obs_dim, env.act_dim, 2, FeatureSpec.resolve(cfg.disc, info["obs_names"]), env.action_low,
+                     env.action_high, cfg.sac, cfg.disc, "cpu")  # fmt: skip
+  with torch.no_grad():  # make the two skills head in opposite directions
+    agent.actor.mean.bias.copy_(torch.tensor([3.0, 0.0]))
+    agent.actor.trunk[0].weight[:, env.obs_dim :] = 0
+    agent.actor.mean.weight.zero_()
+  record = {"env_steps": 100, "updates": 10, "eval/accuracy_normalized": 0.5, "eval/mi_bound_nats": 0.3,
+            "eval/mi_bound_fraction": 0.4, "eval/effective_skills": 2.0, "eval/per_skill_accuracy": [0.7, 0.8],
+            "eval/per_skill_x_velocity": [0.1, -0.1], "eval/per_skill_end_xy": [[1, 0], [-1, 0]], "alpha": 0.1,
+            "loss/critic": 1.0, "loss/actor": 0.5, "loss/discriminator": 0.6, "perf/env_steps_per_s": 100.0}  # fmt: skip
+  run.mkdir(parents=True)
+  (run / "metrics.jsonl").write_text(json.dumps(record) + "\n" + json.dumps({**record, "env_steps": 200}) + "\n")
+  write_bundle(agent, info, cfg, record, run / "library.skills")
+  return run
+
+
+@needs_gl
+def test_videos_differ_between_skills_and_decode_back(two_skills):
+  import imageio.v2 as imageio
+
+  from diayn_warp.viz.render import RenderConfig, render
+
+  written = render(RenderConfig(str(two_skills), steps=12, width=64, height=48, device="cpu"))
+  frames = {}
+  for z in (0, 1):
+    with imageio.get_reader(written[f"skill_{z:02d}"], format="FFMPEG") as reader:
+      frames[z] = np.stack([f for f in reader])
+    assert frames[z].shape == (12, 48, 64, 3)
+  assert np.abs(frames[0][-1].astype(int) - frames[1][-1].astype(int)).mean() > 0.5
+  assert np.abs(frames[0][0].astype(int) - frames[0][-1].astype(int)).mean() > 0.1  # the point moved
+  sheet = imageio.imread(written["contact_sheet"])
+  assert sheet.shape[2] == 3 and sheet.shape[0] >= 48 and sheet.shape[1] >= 128
+
+
+def test_trace_plot_is_a_png_with_one_line_per_skill(tmp_path):
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  from diayn_warp.viz.plots import draw_traces, trace_plot
+
+  t = np.linspace(0, 1, 20)[:, None]
+  xy = np.stack([np.concatenate([t * np.cos(a), t * np.sin(a)], 1) for a in (0.0, 2.0, 4.0)], axis=1)
+  path = trace_plot(xy, np.array([0, 1, 2]), 3, tmp_path / "trace.png", "three skills")
+  raw = path.read_bytes()
+  assert raw[:8] == b"\x89PNG\r\n\x1a\n" and len(raw) > 2000
+  fig, ax = plt.subplots()
+  draw_traces(ax, xy, np.array([0, 1, 2]), 3)
+  paths = [line for line in ax.get_lines() if line.get_linestyle() == "-"]
+  assert len(paths) == 3 and len({line.get_color() for line in paths}) == 3
+  plt.close(fig)
+
+
+def test_report_references_files_that_exist(two_skills):
+  from diayn_warp.viz.report import ReportConfig, report
+
+  path = report(ReportConfig(str(two_skills), videos=GL_BACKEND is not None, steps=12, width=64, height=48, device="cpu"))
+  page = path.read_text()
+  refs = re.findall(r'(?:src|href)="([^"]+)"', page)
+  assert any(r.endswith("trace_xy.png") for r in refs) and any(r.endswith("training_curves.png") for r in refs)
+  assert all((two_skills / r).is_file() for r in refs), refs
+  assert "http" not in page  # viewable offline
+  if GL_BACKEND is not None:
+    assert sum(r.endswith(".mp4") for r in refs) == 3  # two skills and the grid
