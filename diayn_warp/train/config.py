@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import time
 
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
 from diayn_warp.sim import default_device, get_spec
@@ -37,7 +38,7 @@ class TrainConfig:
   out: str = "runs"
   """Folder that holds run directories."""
   run_name: str | None = None
-  """Run directory name under --out; default: ENV-seedSEED."""
+  """Run directory name under --out; default: ENV-seedSEED-DATE-TIME."""
   resume: str | None = None
   """Continue the run in this directory from its latest checkpoint (its saved config is used)."""
   max_episode_steps: int | None = None
@@ -89,7 +90,7 @@ class TrainConfig:
     cfg.log_interval = cfg.log_interval or max(cfg.steps // 10, cfg.worlds)
     cfg.checkpoint_interval = cfg.checkpoint_interval or cfg.log_interval
     cfg.eval_steps = cfg.eval_steps or cfg.max_episode_steps
-    cfg.run_name = cfg.run_name or f"{cfg.env}-seed{cfg.seed}"
+    cfg.run_name = cfg.run_name or f"{cfg.env}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     cfg.validate()
     return cfg
 
