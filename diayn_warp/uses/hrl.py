@@ -88,6 +88,7 @@ class HRLTrainer:
     dev = env.torch_device
     obs, skills, rewards, dones = [], [], [], []
     alive = torch.ones(n, dtype=torch.bool, device=dev)
+    success = torch.zeros(n, dtype=torch.bool, device=dev)
     for _ in range(self.decisions):
       o = env.obs.clone()
       z = choose(o)
@@ -96,11 +97,12 @@ class HRLTrainer:
       for _ in range(self.cfg.k):
         env.step(self.skills.act(env.obs, z))
         window += task.reward() * alive * ~ended
+        success |= task.success & alive & ~ended
         ended |= env.done
       obs.append(o), skills.append(z), rewards.append(window), dones.append(ended | ~alive)
       alive &= ~ended
     return {"obs": torch.stack(obs), "skill": torch.stack(skills), "reward": torch.stack(rewards),
-            "done": torch.stack(dones), "success": task.success.clone()}  # fmt: skip
+            "done": torch.stack(dones), "success": success}  # fmt: skip
 
   def _sample(self, obs: torch.Tensor) -> torch.Tensor:
     return torch.distributions.Categorical(logits=self.meta(obs)).sample()

@@ -13,7 +13,11 @@ from diayn_warp.sim import BatchedEnv, UnknownEnvError
 
 
 class Task:
-  """The env's own Gymnasium v5 reward (forward running etc.)."""
+  """The env's own Gymnasium v5 reward (forward running etc.).
+
+  `success` flags worlds that met the task's goal in their current episode (cleared when the
+  episode ends); callers accumulate it step by step.
+  """
 
   env_name: str = ""
   description = "the env's Gymnasium v5 reward"
@@ -42,7 +46,7 @@ class ForwardX(Task):
 
 
 class GoalReach(Task):
-  """Reach a goal in the plane: progress towards it each step, +10 for every step within the radius."""
+  """Reach a goal in the plane: progress towards it each step, +10 the first time within the radius."""
 
   description = "reach the goal (3, -2) within 0.5 m"
 
@@ -59,9 +63,10 @@ class GoalReach(Task):
   def reward(self) -> torch.Tensor:
     env = self.env
     dist = (env.final_com_xy - self.goal).norm(dim=-1)
-    arrived = dist < self.radius
+    arrived = (dist < self.radius) & ~self.success
     reward = (self.prev_dist - dist) + 10.0 * arrived.float()
     self.success |= arrived
+    self.success &= ~env.done  # a new episode may arrive again
     # Worlds that finished their episode start from their new position.
     self.prev_dist = torch.where(env.done, (env.com_xy - self.goal).norm(dim=-1), dist)
     return reward
@@ -91,6 +96,7 @@ class Waypoints(Task):
     self.success |= self.next >= len(self.points)
     reward = hit.float()
     self.next = torch.where(env.done, torch.zeros_like(self.next), self.next)
+    self.success &= ~env.done
     return reward
 
   def metrics(self) -> dict[str, torch.Tensor]:
