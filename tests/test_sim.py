@@ -132,3 +132,5 @@ def test_vector_env_same_step_autoreset():
   # The returned obs starts the new episode near the origin; final_obs ended ~0.3 m along +x, +y.
   assert np.all(np.abs(obs[:, :2]) < 0.2)
   assert np.all(infos["final_obs"][:, :2] > 0.15)
+  made = gym.make_vec(gym_id("point_nav"), num_envs=2, vectorization_mode="vector_entry_point", device="cpu")
+  assert isinstance(made, WarpVectorEnv) and made.reset(seed=0)[0].shape == (2, 4)
