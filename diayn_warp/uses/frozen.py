@@ -10,11 +10,10 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 
-import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from diayn_warp.diayn.networks import Actor, Discriminator, TwinQ
+from diayn_warp.diayn.networks import Actor, Discriminator
 from skill_library import SkillLibrary
 
 
@@ -22,7 +21,6 @@ from skill_library import SkillLibrary
 class FrozenSkills:
   library: SkillLibrary
   actor: Actor
-  critic: TwinQ
   discriminator: Discriminator
   device: torch.device
 
@@ -35,13 +33,12 @@ class FrozenSkills:
     in_dim = lib.obs_dim + lib.num_skills
     actor = Actor(in_dim, lib.act_dim, tuple(sac["hidden"]), lib.action_low, lib.action_high,
                   (sac["log_std_min"], sac["log_std_max"]))  # fmt: skip
-    critic = TwinQ(in_dim, lib.act_dim, tuple(sac["hidden"]))
     discriminator = Discriminator(lib.feat_dim, lib.num_skills, tuple(disc["hidden"]))
     weights = load_file(str(lib.path / "weights.safetensors"))
-    for prefix, module in (("actor", actor), ("critic", critic), ("discriminator", discriminator)):
+    for prefix, module in (("actor", actor), ("discriminator", discriminator)):
       module.load_state_dict({k[len(prefix) + 1 :]: v for k, v in weights.items() if k.startswith(prefix + ".")})
     device = torch.device(device)
-    return cls(lib, actor.to(device).eval().requires_grad_(False), critic.to(device).eval(),
+    return cls(lib, actor.to(device).eval().requires_grad_(False),
                discriminator.to(device).eval().requires_grad_(False), device)  # fmt: skip
 
   @property
@@ -70,7 +67,3 @@ class FrozenSkills:
     env = self.library.manifest["env"]
     return {"name": env["name"], "max_episode_steps": env["max_episode_steps"], "include_xy": env["include_xy"]}
 
-
-def features(lib: SkillLibrary, obs: np.ndarray, com_xy: np.ndarray) -> np.ndarray:
-  """Discriminator features of a trajectory, per the bundle's spec."""
-  return lib.features(obs=obs, com_xy=com_xy)
