@@ -27,7 +27,6 @@ from torch import nn
 
 from diayn_warp.atomic import atomic_path
 from diayn_warp.diayn.agent import DIAYNAgent
-from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.train import checkpoint as ckpt
 from diayn_warp.train.config import TrainConfig
@@ -237,9 +236,8 @@ def export(source: str | os.PathLike, out: str | os.PathLike) -> pathlib.Path:
 
 def agent_from_state(state: dict, config: TrainConfig, env_info: dict) -> DIAYNAgent:
   features = FeatureSpec.resolve(config.disc, env_info["obs_names"])
-  sac = config.sac if isinstance(config.sac, SACConfig) else SACConfig(**config.sac)
-  disc = config.disc if isinstance(config.disc, DiscriminatorConfig) else DiscriminatorConfig(**config.disc)
   agent = DIAYNAgent(len(env_info["obs_names"]), len(env_info["action_low"]), config.skills, features,
-                     np.array(env_info["action_low"]), np.array(env_info["action_high"]), sac, disc, "cpu")  # fmt: skip
+                     np.array(env_info["action_low"]), np.array(env_info["action_high"]), config.sac, config.disc,
+                     "cpu")  # fmt: skip
   agent.load_state_dict(state["agent"])
   return agent

@@ -17,13 +17,13 @@ import tyro
 from safetensors.torch import load_file
 
 from diayn_warp.diayn.agent import DIAYNAgent
-from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
+from diayn_warp.diayn.config import DiscriminatorConfig
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import policy_input
 from diayn_warp.sim import default_device
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
-from diayn_warp.uses.frozen import FrozenSkills
+from diayn_warp.uses.frozen import FrozenSkills, load_prefixed, training_config
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import make_task, task_env_name
 
@@ -88,15 +88,14 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   eval_env = make_env(frozen, cfg.eval_episodes, device, env_name, cfg.seed + 1)
   eval_task = make_task(cfg.task, eval_env)
 
-  train_cfg = frozen.library.manifest["training"]["config"]
-  sac = SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in train_cfg["sac"].items()})
+  trained = training_config(frozen.library)
   features = FeatureSpec.resolve(DiscriminatorConfig(), env.obs_names)
-  agent = DIAYNAgent(env.obs_dim, env.act_dim, frozen.num_skills, features, env.action_low, env.action_high, sac,
-                     DiscriminatorConfig(hidden=tuple(train_cfg["disc"]["hidden"])), env.torch_device)  # fmt: skip
+  agent = DIAYNAgent(env.obs_dim, env.act_dim, frozen.num_skills, features, env.action_low, env.action_high,
+                     trained.sac, DiscriminatorConfig(hidden=trained.disc.hidden), env.torch_device)  # fmt: skip
   if not cfg.from_scratch:
     weights = load_file(str(frozen.library.path / "weights.safetensors"), device=str(env.torch_device))
     for name in ("actor", "critic", "critic_target"):
-      getattr(agent, name).load_state_dict({k[len(name) + 1 :]: v for k, v in weights.items() if k.startswith(name + ".")})
+      load_prefixed(getattr(agent, name), weights, name)
   replay = ReplayBuffer(max(steps, worlds), env.obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True)
   skill = torch.full((worlds,), z, dtype=torch.long, device=env.torch_device)
   low = torch.as_tensor(env.action_low, device=env.torch_device)

@@ -14,7 +14,18 @@ import torch
 from safetensors.torch import load_file
 
 from diayn_warp.diayn.networks import Actor, Discriminator
+from diayn_warp.train.config import TrainConfig
 from skill_library import SkillLibrary
+
+
+def training_config(lib: SkillLibrary) -> TrainConfig:
+  """The training config a bundle records in its manifest."""
+  return TrainConfig.from_json(lib.manifest["training"]["config"])
+
+
+def load_prefixed(module: torch.nn.Module, weights: dict[str, torch.Tensor], prefix: str) -> None:
+  """Load the `prefix.*` tensors of a bundle's weights.safetensors into a module."""
+  module.load_state_dict({k[len(prefix) + 1 :]: v for k, v in weights.items() if k.startswith(prefix + ".")})
 
 
 @dataclasses.dataclass
@@ -27,16 +38,14 @@ class FrozenSkills:
   @classmethod
   def load(cls, path: str | pathlib.Path, device: str | torch.device) -> FrozenSkills:
     lib = SkillLibrary.load(path)
-    m = lib.manifest
-    cfg = m["training"]["config"]
-    sac, disc = cfg["sac"], cfg["disc"]
+    cfg = training_config(lib)
     in_dim = lib.obs_dim + lib.num_skills
-    actor = Actor(in_dim, lib.act_dim, tuple(sac["hidden"]), lib.action_low, lib.action_high,
-                  (sac["log_std_min"], sac["log_std_max"]))  # fmt: skip
-    discriminator = Discriminator(lib.feat_dim, lib.num_skills, tuple(disc["hidden"]))
+    actor = Actor(in_dim, lib.act_dim, cfg.sac.hidden, lib.action_low, lib.action_high,
+                  (cfg.sac.log_std_min, cfg.sac.log_std_max))  # fmt: skip
+    discriminator = Discriminator(lib.feat_dim, lib.num_skills, cfg.disc.hidden)
     weights = load_file(str(lib.path / "weights.safetensors"))
-    for prefix, module in (("actor", actor), ("discriminator", discriminator)):
-      module.load_state_dict({k[len(prefix) + 1 :]: v for k, v in weights.items() if k.startswith(prefix + ".")})
+    load_prefixed(actor, weights, "actor")
+    load_prefixed(discriminator, weights, "discriminator")
     device = torch.device(device)
     return cls(lib, actor.to(device).eval().requires_grad_(False),
                discriminator.to(device).eval().requires_grad_(False), device)  # fmt: skip
