@@ -53,6 +53,7 @@ def _dispatch(config) -> None:
     result = train(config)
     if config.export and not result.interrupted:
       print(f"skill bundle: {export(result.checkpoint, result.run_dir / 'library.skills')}", flush=True)
+    if config.export and config.report and not result.interrupted:
       from diayn_warp.viz.report import ReportConfig, report
 
       # Curves, table and trace plot; videos need a GL backend and time: `diayn-warp report RUN_DIR`.

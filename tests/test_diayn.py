@@ -172,3 +172,26 @@ def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):
   assert main(["train", "--device", "cpu", "--out", str(tmp_path), *args]) == 2
   err = capsys.readouterr().err.strip()
   assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_replay_ring_counters_live_on_the_device():
+  from diayn_warp.diayn.replay import ReplayBuffer
+
+  replay = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
+  for start in (0, 4, 8):  # three batches of 4 rows: the third wraps around
+    rows = dict(obs=torch.full((4, 2), float(start)) + torch.arange(4.0)[:, None], next_obs=torch.zeros(4, 2),
+                feat=torch.zeros(4, 2), next_feat=torch.zeros(4, 2), action=torch.zeros(4, 1),
+                skill=torch.arange(4), terminated=torch.zeros(4), truncated=torch.zeros(4), valid=torch.ones(4))  # fmt: skip
+    replay.write(**rows)
+    replay.count(4)
+  assert (replay.size, replay.ptr) == (10, 2) == (int(replay._size), int(replay._ptr))
+  assert replay.storage["obs"][:, 0].tolist() == [10, 11, 2, 3, 4, 5, 6, 7, 8, 9]  # rows 8..11 wrapped to 8, 9, 0, 1
+  torch.manual_seed(0)
+  drawn = replay.sample(4000)["obs"][:, 0]
+  assert set(drawn.long().tolist()) == set(range(2, 12))  # every stored row, nothing else
+  counts = torch.bincount(drawn.long() - 2, minlength=10).float()
+  assert counts.min() > 300 and counts.max() < 500  # uniform: 400 expected per row
+
+  half = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
+  half.load_state_dict({k: v[:3] for k, v in replay.state_dict().items() if k not in ("ptr", "size")} | {"ptr": 3, "size": 3})
+  assert int(half._size) == 3 and set(half.sample(500)["obs"][:, 0].tolist()) == {10.0, 11.0, 2.0}  # the first 3 rows

@@ -41,13 +41,15 @@ def test_best_skill_for_plus_x_is_the_one_that_ends_furthest_right(bundle, tmp_p
 def test_imitation_recovers_the_generating_skill(bundle, tmp_path):
   paths = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=3, noise=0.3, device="cpu"))
   assert len(paths) == 18
-  hits, distances = 0, []
-  for path in paths:
-    report = imitate(ImitateConfig(str(bundle), str(path), device="cpu"))
-    hits += report["inferred_skill"] == report["expert_label"]
-    distances.append(report["mean_xy_distance_m"])
-  assert hits / len(paths) >= 0.9, f"{hits}/{len(paths)} inferred correctly"
-  assert np.median(distances) < 0.5  # the imitation follows the expert's path
+  report = imitate(ImitateConfig(str(bundle), str(tmp_path / "experts"), device="cpu"))  # the whole folder at once
+  assert len(report["experts"]) == 18 and (tmp_path / "experts" / "imitation.json").is_file()
+  hits = sum(e["inferred_skill"] == e["expert_label"] for e in report["experts"])
+  assert hits / 18 >= 0.9 and report["accuracy"] == hits / 18, f"{hits}/18 inferred correctly"
+  assert np.median([e["mean_xy_distance_m"] for e in report["experts"]]) < 0.5  # the imitation follows the expert's path
+  single = imitate(ImitateConfig(str(bundle), str(paths[4]), device="cpu"))
+  same = next(e for e in report["experts"] if e["expert"] == str(paths[4]))
+  assert single["inferred_skill"] == same["inferred_skill"]
+  assert single["log_q_sum"] == same["log_q_sum"] and single["mean_xy_distance_m"] < 0.5
 
 
 def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_path):

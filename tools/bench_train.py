@@ -1,15 +1,20 @@
 #!/usr/bin/env python3
-"""Training throughput against bare physics, measured in one process on one device.
+"""Training throughput against bare physics, measured interleaved in one process on one device.
 
     python tools/bench_train.py --env half_cheetah --worlds 16384 --batch 8192 --device cuda
 
-Prints, each also as a ratio to bare graph-captured physics (in env steps/s): bare physics, the full
-env step, collection with the policy (actor forward + env step + replay insert + skill
-resampling), gradient updates/s at --batch, and end-to-end training (collection + the configured
-updates per collected batch). Figures belong in docs/benchmarks.md with card, command and date.
+For each world count it builds one training Runner and times, in alternating rounds on the same
+worlds: bare graph-captured physics (mjw.step x frame_skip), the full env step, collection with
+the policy (actor forward + env step + discriminator features + replay insert + skill
+resampling) eager and as one CUDA graph, gradient updates at --batch (eager, captured, captured
+with bf16 autocast), and end-to-end training (captured collection + the configured updates).
+Env-step rates are printed with their ratio to bare physics. GPU memory per world is the device
+memory the process holds after the run, replay buffer excluded, over the world count.
+Figures belong in docs/benchmarks.md with card, command and date.
 """
 
 import argparse
+import json
 import statistics
 import sys
 import tempfile
@@ -19,69 +24,153 @@ import torch
 import warp as wp
 
 
-def _rate(fn, repeats: int, sync) -> float:
-  fn()
+def _timed(fn, calls: int, sync) -> float:
   sync()
-  times = []
-  for _ in range(3):
-    start = time.perf_counter()
-    for _ in range(repeats):
+  start = time.perf_counter()
+  for _ in range(calls):
+    fn()
+  sync()
+  return time.perf_counter() - start
+
+
+def _device_used(device) -> int:
+  free, total = torch.cuda.mem_get_info(device)
+  return total - free
+
+
+def bench(args, num_worlds: int) -> dict:
+  from diayn_warp.diayn import DiscriminatorConfig, SACConfig
+  from diayn_warp.train import Runner, TrainConfig
+  from diayn_warp.train.graphs import CapturedStep
+
+  device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+  cuda = device.startswith("cuda")
+  used_before = _device_used(device) if cuda else 0
+  hidden = tuple(args.hidden)
+  tmp = tempfile.TemporaryDirectory()
+  cfg = TrainConfig(env=args.env, skills=args.skills, worlds=num_worlds, device=device, out=tmp.name, run_name="bench",
+                    batch_size=args.batch, learning_starts=0, buffer_size=max(4 * num_worlds, args.batch),
+                    progress=False, export=False, eval_steps=1, eval_episodes_per_skill=1,
+                    sac=SACConfig(hidden=hidden), disc=DiscriminatorConfig(hidden=hidden))  # fmt: skip
+  runner = Runner(cfg)
+  env, agent = runner.env, runner.agent
+  sync = torch.cuda.synchronize if cuda else (lambda: None)
+  for _ in range(args.warmup):  # leave the initial pose (throughput depends on the state)
+    runner.collect()
+
+  if cuda:
+    with wp.ScopedCapture(device=env._wp_device, stream=env._stream) as capture:
+      env._physics()
+    physics_graph = capture.graph
+
+    def bare():
+      env._run(lambda: wp.capture_launch(physics_graph, stream=env._stream))
+  else:
+
+    def bare():
+      env._run(env._physics)
+
+  def env_step():
+    env.action.uniform_(-1, 1)
+    env.step()
+
+  def collect_eager():
+    runner._use_graphs = False
+    runner.collect()
+    runner._use_graphs = cuda
+
+  def iteration():
+    runner.collect()
+    runner.update()
+
+  stages = {"bare physics": bare, "full env step": env_step, "collection, eager": collect_eager}
+  if cuda:
+    stages["collection, one CUDA graph"] = runner.collect
+  stages["end-to-end training"] = iteration
+  update_stages = {}
+  if not args.no_updates:
+    update_stages["updates, eager"] = runner._update_launches
+    if cuda:
+      update_stages["updates, CUDA graph"] = CapturedStep(runner._update_launches, env.torch_device, "update", warmup=3)
+
+      def bf16_update():
+        agent.bf16 = True
+        runner._update_launches()
+        agent.bf16 = False
+
+      update_stages["updates, CUDA graph, bf16"] = CapturedStep(bf16_update, env.torch_device, "update bf16", warmup=3)
+
+  for fn in list(stages.values()) + list(update_stages.values()):
+    for _ in range(4):  # compile, warm up and capture outside the timed rounds
       fn()
-    sync()
-    times.append(time.perf_counter() - start)
-  return repeats / statistics.median(times)
+  sync()
+  times = {name: [] for name in [*stages, *update_stages]}
+  for _ in range(args.rounds):
+    for name, fn in stages.items():
+      times[name].append(_timed(fn, args.steps, sync))
+    for name, fn in update_stages.items():
+      times[name].append(_timed(fn, args.update_calls, sync))
+  env.check_overflow()
+
+  result = {
+    "env": args.env, "worlds": num_worlds, "skills": args.skills, "hidden": list(hidden), "batch": args.batch,
+    "device": torch.cuda.get_device_name() if cuda else "cpu", "graphs": runner.graph_status,
+    "frame_skip": env.spec.frame_skip, "env_steps_per_s": {}, "updates_per_s": {},
+  }  # fmt: skip
+  for name in stages:
+    result["env_steps_per_s"][name] = num_worlds * args.steps / statistics.median(times[name])
+  for name in update_stages:
+    result["updates_per_s"][name] = args.update_calls / statistics.median(times[name])
+  for name, step in update_stages.items():
+    if isinstance(step, CapturedStep) and not step.captured:
+      result["updates_per_s"][name + f" (capture failed: {step.failed})"] = result["updates_per_s"].pop(name)
+  if cuda:
+    replay_bytes = sum(t.numel() * t.element_size() for t in runner.replay.storage.values())
+    used = _device_used(device) - used_before
+    result["gpu_bytes_per_world"] = (used - replay_bytes) / num_worlds
+    result["replay_bytes"] = replay_bytes
+  tmp.cleanup()
+  return result
+
+
+def report(r: dict) -> None:
+  bare = r["env_steps_per_s"]["bare physics"]
+  print(f"\n{r['env']}, {r['worlds']} worlds, {r['skills']} skills, hidden {tuple(r['hidden'])}, batch {r['batch']}, "
+        f"{r['device']}, graphs {r['graphs']}")  # fmt: skip
+  print(f"{'stage':<34}{'env steps/s':>14}{'x bare':>8}{'physics steps/s':>17}")
+  for name, value in r["env_steps_per_s"].items():
+    print(f"{name:<34}{value:>14,.0f}{value / bare:>8.2f}{value * r['frame_skip']:>17,.0f}")
+  for name, value in r["updates_per_s"].items():
+    print(f"{name + ' (batch ' + str(r['batch']) + ')':<34}{value:>14,.1f} updates/s")
+  if "gpu_bytes_per_world" in r:
+    print(f"GPU memory per world (replay excluded): {r['gpu_bytes_per_world'] / 1024:,.1f} KiB; "
+          f"replay {r['replay_bytes'] / 2**20:,.0f} MiB")  # fmt: skip
+  sys.stdout.flush()
 
 
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
   parser.add_argument("--env", default="half_cheetah")
-  parser.add_argument("--worlds", type=int, default=16384)
+  parser.add_argument("--worlds", type=int, nargs="+", default=[16384])
   parser.add_argument("--skills", type=int, default=50)
   parser.add_argument("--batch", type=int, default=8192)
   parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
   parser.add_argument("--device", default=None)
-  parser.add_argument("--repeats", type=int, default=20, help="timed calls per round (3 rounds, median)")
+  parser.add_argument("--steps", type=int, default=20, help="env steps per timed round")
+  parser.add_argument("--update-calls", type=int, default=50, help="updates per timed round")
+  parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds (medians reported)")
+  parser.add_argument("--warmup", type=int, default=100, help="untimed collection steps first")
+  parser.add_argument("--no-updates", action="store_true", help="skip the update-rate rows")
+  parser.add_argument("--out", default=None, help="append results as JSON lines to this file")
   args = parser.parse_args()
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
-  from diayn_warp.diayn import DiscriminatorConfig, SACConfig
-  from diayn_warp.sim.bench import measure
-  from diayn_warp.train import Runner, TrainConfig
-
-  hidden = tuple(args.hidden)
-  physics = measure(args.env, args.worlds, args.device or ("cuda" if torch.cuda.is_available() else "cpu"),
-                    args.repeats, 3, 20)  # fmt: skip
-  bare_env_steps = physics["bare_physics_steps_per_s"] / physics["frame_skip"]
-  with tempfile.TemporaryDirectory() as tmp:
-    cfg = TrainConfig(env=args.env, skills=args.skills, worlds=args.worlds, device=args.device, out=tmp, run_name="bench",
-                      batch_size=args.batch, learning_starts=0, buffer_size=max(4 * args.worlds, args.batch),
-                      progress=False, export=False, eval_steps=1, sac=SACConfig(hidden=hidden),
-                      disc=DiscriminatorConfig(hidden=hidden))  # fmt: skip
-    runner = Runner(cfg)
-    sync = torch.cuda.synchronize if runner.env.is_cuda else (lambda: None)
-    runner.random_until = 0
-    for _ in range(max(1, args.batch // args.worlds + 1)):
-      runner.collect()  # fill the replay with enough rows for a batch
-    collect = _rate(runner.collect, args.repeats, sync) * args.worlds
-    batch = runner.replay.sample(args.batch)
-    updates = _rate(lambda: runner.agent.update(batch), args.repeats, sync)
-
-    def iteration():
-      runner.collect()
-      runner.update()
-
-    end_to_end = _rate(iteration, args.repeats, sync) * args.worlds
-    device = torch.cuda.get_device_name() if runner.env.is_cuda else "cpu"
-  rows = [
-    ("bare physics (env steps/s)", bare_env_steps),
-    ("full env step", physics["env_steps_per_s"]),
-    ("collection with policy", collect),
-    ("end-to-end training", end_to_end),
-  ]
-  print(f"{args.env}, {args.worlds} worlds, {args.skills} skills, hidden {hidden}, batch {args.batch}, {device}")
-  for name, value in rows:
-    print(f"{name:<28}{value:>14,.0f}  {value / bare_env_steps:>6.2f} x bare")
-  print(f"{'updates/s at batch ' + str(args.batch):<28}{updates:>14,.1f}")
+  for n in args.worlds:
+    r = bench(args, n)
+    report(r)
+    if args.out:
+      with open(args.out, "a") as f:
+        f.write(json.dumps(r) + "\n")
   return 0
 
 

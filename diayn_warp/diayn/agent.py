@@ -40,7 +40,11 @@ def _masked_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 class DIAYNAgent(nn.Module):
-  """Actor, twin critics (+ targets), discriminator, log-alpha and their optimizers."""
+  """Actor, twin critics (+ targets), discriminator, log-alpha and their optimizers.
+
+  bf16 runs the networks' forward passes under bfloat16 autocast (CUDA only); weights, optimizer
+  state, losses and log-densities stay float32.
+  """
 
   def __init__(
     self,
@@ -53,6 +57,7 @@ class DIAYNAgent(nn.Module):
     sac: SACConfig,
     disc: DiscriminatorConfig,
     device,
+    bf16: bool = False,
   ):
     super().__init__()
     sac.validate()
@@ -67,10 +72,16 @@ class DIAYNAgent(nn.Module):
     self.log_alpha = nn.Parameter(torch.tensor(math.log(sac.alpha)), requires_grad=sac.autotune_alpha)
     self.target_entropy = sac.target_entropy if sac.target_entropy is not None else -float(act_dim)
     self.to(device)
-    self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=sac.lr)
-    self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=sac.lr)
-    self.disc_opt = torch.optim.Adam(self.discriminator.parameters(), lr=disc.lr)
-    self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=sac.lr) if sac.autotune_alpha else None
+    self._device_type = torch.device(device).type
+    self.bf16 = bf16 and self._device_type == "cuda"
+    self._online_params = list(self.critic.parameters())
+    self._target_params = list(self.critic_target.parameters())
+    # On CUDA: fused kernels, and step counters on the device so an update can be graph-captured.
+    cuda = dict(fused=True, capturable=True) if self._device_type == "cuda" else {}
+    self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=sac.lr, **cuda)
+    self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=sac.lr, **cuda)
+    self.disc_opt = torch.optim.Adam(self.discriminator.parameters(), lr=disc.lr, **cuda)
+    self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=sac.lr, **cuda) if sac.autotune_alpha else None
 
   @property
   def alpha(self) -> torch.Tensor:
@@ -93,7 +104,9 @@ class DIAYNAgent(nn.Module):
     """One gradient step of critics, actor, alpha and discriminator; returns detached metrics.
 
     With a "reward" column in the batch (stored at collection: fine-tuning on a task reward, or
-    disc.reward_at_collection) that reward is used instead of the discriminator's.
+    disc.reward_at_collection) that reward is used instead of the discriminator's. Optional
+    "noise_next" / "noise_pi" columns (standard normal, [batch, act_dim]) replace the policy's
+    fresh noise. No host syncs: the whole step can be captured as one CUDA graph.
     """
     cfg = self.sac_cfg
     valid = batch["valid"]
@@ -101,30 +114,34 @@ class DIAYNAgent(nn.Module):
     x = policy_input(batch["obs"], skill, self.num_skills)
     x_next = policy_input(batch["next_obs"], skill, self.num_skills)
     disc_x = self.disc_input(batch)
-    if "reward" in batch:
-      reward = batch["reward"]
-    else:
-      reward = self.reward(disc_x, skill)  # recomputed with the current discriminator
     alpha = self.alpha
 
-    with torch.no_grad():
-      next_action, next_logp = self.actor.sample(x_next)
+    with torch.no_grad(), self._autocast():
+      if "reward" in batch:
+        reward = batch["reward"]
+      else:
+        reward = self.reward(disc_x, skill)  # recomputed with the current discriminator
+      next_action, next_logp = self.actor.sample(x_next, batch.get("noise_next"))
       q1_t, q2_t = self.critic_target(x_next, next_action)
       soft_v = torch.min(q1_t, q2_t) - alpha * next_logp
       # Terminations stop bootstrapping; truncations (time limits) do not.
       target = reward + cfg.gamma * (1.0 - batch["terminated"]) * soft_v
-    q1, q2 = self.critic(x, batch["action"])
+    with self._autocast():
+      q1, q2 = self.critic(x, batch["action"])
     critic_loss = _masked_mean((q1 - target) ** 2 + (q2 - target) ** 2, valid)
     self.critic_opt.zero_grad(set_to_none=True)
     critic_loss.backward()
     self.critic_opt.step()
 
-    new_action, logp = self.actor.sample(x)
-    q1_pi, q2_pi = self.critic(x, new_action)
+    self.critic.requires_grad_(False)  # the actor loss needs gradients through Q's input only
+    with self._autocast():
+      new_action, logp = self.actor.sample(x, batch.get("noise_pi"))
+      q1_pi, q2_pi = self.critic(x, new_action)
     actor_loss = _masked_mean(alpha * logp - torch.min(q1_pi, q2_pi), valid)
     self.actor_opt.zero_grad(set_to_none=True)
     actor_loss.backward()
     self.actor_opt.step()
+    self.critic.requires_grad_(True)
 
     alpha_loss = torch.zeros((), device=x.device)
     if self.alpha_opt is not None:
@@ -133,7 +150,8 @@ class DIAYNAgent(nn.Module):
       alpha_loss.backward()
       self.alpha_opt.step()
 
-    logits = self.discriminator(disc_x)
+    with self._autocast():
+      logits = self.discriminator(disc_x).float()
     disc_loss = _masked_mean(nn.functional.cross_entropy(logits, skill, reduction="none"), valid)
     if update_discriminator:
       self.disc_opt.zero_grad(set_to_none=True)
@@ -141,8 +159,7 @@ class DIAYNAgent(nn.Module):
       self.disc_opt.step()
 
     with torch.no_grad():
-      for p, p_t in zip(self.critic.parameters(), self.critic_target.parameters()):
-        p_t.lerp_(p, cfg.tau)
+      torch._foreach_lerp_(self._target_params, self._online_params, cfg.tau)
       disc_acc = _masked_mean((logits.argmax(-1) == skill).float(), valid)
     return {
       "loss/critic": critic_loss.detach(),
@@ -154,6 +171,9 @@ class DIAYNAgent(nn.Module):
       "train/disc_accuracy": disc_acc,
       "train/q": _masked_mean(q1.detach(), valid),
     }
+
+  def _autocast(self):
+    return torch.autocast(self._device_type, dtype=torch.bfloat16, enabled=self.bf16)
 
   def optimizer_state(self) -> dict:
     state = {"actor": self.actor_opt.state_dict(), "critic": self.critic_opt.state_dict(), "disc": self.disc_opt.state_dict()}

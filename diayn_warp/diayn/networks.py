@@ -44,11 +44,15 @@ class Actor(nn.Module):
   def distribution_params(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return self.heads(self.trunk(x))
 
-  def sample(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Reparameterised action and its log-probability (from the pre-tanh sample)."""
-    mean, log_std = self.distribution_params(x)
+  def sample(self, x: torch.Tensor, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reparameterised action and its log-probability (from the pre-tanh sample).
+
+    `noise` (standard normal, [batch, act_dim]) replaces the fresh draw, for reproducible checks.
+    The density is computed in float32 even when the trunk ran in bfloat16.
+    """
+    mean, log_std = (t.float() for t in self.distribution_params(x))
     std = log_std.exp()
-    u = mean + std * torch.randn_like(mean)
+    u = mean + std * (torch.randn_like(mean) if noise is None else noise)
     # log N(u; mean, std) minus the log-det of a = scale * tanh(u) + bias
     log_prob = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
     log_prob = log_prob - (2 * (math.log(2) - u - nn.functional.softplus(-2 * u))).sum(-1)
@@ -57,7 +61,7 @@ class Actor(nn.Module):
 
   def deterministic(self, x: torch.Tensor) -> torch.Tensor:
     mean, _ = self.distribution_params(x)
-    return torch.tanh(mean) * self.action_scale + self.action_bias
+    return torch.tanh(mean.float()) * self.action_scale + self.action_bias
 
   def forward(self, x: torch.Tensor) -> torch.Tensor:
     return self.deterministic(x)
@@ -72,8 +76,8 @@ class TwinQ(nn.Module):
     self.q2 = mlp(in_dim + act_dim, hidden, 1)
 
   def forward(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    xa = torch.cat([x, a], dim=-1)
-    return self.q1(xa).squeeze(-1), self.q2(xa).squeeze(-1)
+    xa = torch.cat([x, a.to(x.dtype)], dim=-1)
+    return self.q1(xa).squeeze(-1).float(), self.q2(xa).squeeze(-1).float()
 
 
 class Discriminator(nn.Module):

@@ -1,4 +1,9 @@
-"""Replay buffer on the training device: fixed-size torch tensors written as a ring."""
+"""Replay buffer on the training device: fixed-size torch tensors written as a ring.
+
+The write position and fill level live in device tensors, so `write` and `sample` issue no host
+sync and can be captured in a CUDA graph (a Python int would be frozen into the graph). `size`
+and `ptr` on the host mirror them; they are advanced by `count`, which `add` calls.
+"""
 
 from __future__ import annotations
 
@@ -29,20 +34,34 @@ class ReplayBuffer:
       self.storage["reward"] = torch.zeros(capacity, **f32)
     self.ptr = 0
     self.size = 0
+    self._ptr = torch.zeros((), dtype=torch.int64, device=self.device)
+    self._size = torch.zeros((), dtype=torch.int64, device=self.device)
 
   def add(self, **rows: torch.Tensor) -> None:
     """Append a batch of rows (all keys of the storage, same leading size)."""
+    self.write(**rows)
+    self.count(next(iter(rows.values())).shape[0])
+
+  def write(self, **rows: torch.Tensor) -> None:
+    """The device half of `add`: store the rows and advance the device counters (capturable)."""
     n = next(iter(rows.values())).shape[0]
     if n > self.capacity:
       raise ValueError(f"a batch of {n} rows does not fit a replay buffer of {self.capacity}")
-    idx = (torch.arange(n, device=self.device) + self.ptr) % self.capacity
+    idx = torch.remainder(torch.arange(n, device=self.device) + self._ptr, self.capacity)
     for key, buf in self.storage.items():
       buf.index_copy_(0, idx, rows[key].to(buf.dtype).reshape(n, *buf.shape[1:]))
+    self._ptr.add_(n).remainder_(self.capacity)
+    self._size.add_(n).clamp_(max=self.capacity)
+
+  def count(self, n: int) -> None:
+    """The host half of `add`: advance the host mirrors by n rows written on the device."""
     self.ptr = (self.ptr + n) % self.capacity
     self.size = min(self.size + n, self.capacity)
 
-  def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-    idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
+  def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
+    """batch_size rows drawn uniformly (with replacement) from the filled part."""
+    u = torch.rand(batch_size, device=self.device)
+    idx = (u * self._size).long().clamp_(max=self.capacity - 1)
     return {key: buf[idx] for key, buf in self.storage.items()}
 
   def state_dict(self) -> dict:
@@ -50,5 +69,7 @@ class ReplayBuffer:
 
   def load_state_dict(self, state: dict) -> None:
     self.ptr, self.size = int(state["ptr"]), int(state["size"])
+    self._ptr.fill_(self.ptr)
+    self._size.fill_(self.size)
     for key, buf in self.storage.items():
       buf[: self.size].copy_(state[key].to(buf.device))

@@ -35,10 +35,12 @@ class SkillSampler:
     """Draw new skills for worlds that just finished (all with everywhere) and rewrite the input."""
     env = self.env
     done = self._all if everywhere else env._done
-    env._run(lambda: self._launch(done))
+    env._run(lambda: self.launch_resample(done))
 
-  def _launch(self, done: wp.array) -> None:
+  def launch_resample(self, done: wp.array | None = None) -> None:
+    """Issue the resampling launches on the current stream (default mask: the env's done flags)."""
     env = self.env
+    done = env._done if done is None else done
     wp.launch(kernels.resample_skills, env.num_worlds, inputs=[self.num_skills, done], outputs=[self._rng, self._skill])
     self.write_policy_input()
 

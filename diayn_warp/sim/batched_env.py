@@ -250,6 +250,15 @@ class BatchedEnv:
       with wp.ScopedDevice(self._wp_device):
         body()
 
+  def run_on_torch_stream(self, body) -> None:
+    """Run Warp launches interleaved with torch work, all on torch's current stream."""
+    with wp.ScopedDevice(self._wp_device):
+      if self.is_cuda:
+        with wp.ScopedStream(self._torch_stream(), sync_enter=False, sync_exit=False):
+          body()
+      else:
+        body()
+
   # ----------------------------------------------------------------------------- the step
   def _physics(self) -> None:
     for _ in range(self.spec.frame_skip):
@@ -366,6 +375,17 @@ class BatchedEnv:
       self._run(lambda: wp.capture_launch(self._graph, stream=self._stream))
     else:
       self._run(self._step_body)
+    self.count_step()
+
+  def launch_step(self) -> None:
+    """Issue one env step's launches on the current (torch and Warp) stream, for an outer capture.
+
+    The caller owns stream order and `count_step()`; `step()` is the one-call form.
+    """
+    self._step_body()
+
+  def count_step(self) -> None:
+    """Host bookkeeping after a step: every overflow_check_interval steps, read the overflow flags."""
     self._steps_since_check += 1
     if self._steps_since_check >= self.config.overflow_check_interval:
       self.check_overflow()

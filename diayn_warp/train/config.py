@@ -69,6 +69,14 @@ class TrainConfig:
   """Show a progress bar."""
   export: bool = True
   """Write the skill bundle RUN_DIR/library.skills at the end of the run."""
+  report: bool = True
+  """Write RUN_DIR/report.html (curves, per-skill table, trace plot) after the export."""
+  cuda_graphs: bool = True
+  """On CUDA, capture one collection step and one update as CUDA graphs (off: eager, same math)."""
+  tf32: bool = True
+  """Allow TF32 tensor-core matmuls on CUDA (float32 storage, 10-bit mantissa products)."""
+  bf16: bool = False
+  """Run the networks' forward passes in the update under bfloat16 autocast (CUDA only)."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 

@@ -24,6 +24,7 @@ from diayn_warp.sim import BatchedEnv
 from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.evaluate import Evaluator
+from diayn_warp.train.graphs import CapturedStep
 from diayn_warp.train.logger import RunLogger, summary
 
 log = logging.getLogger(__name__)
@@ -53,6 +54,9 @@ class Runner:
     run_dir.mkdir(parents=True, exist_ok=True)
     write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
 
+    if cfg.device.startswith("cuda"):
+      torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
+      torch.backends.cudnn.allow_tf32 = cfg.tf32
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     self.env = BatchedEnv(
@@ -62,8 +66,9 @@ class Runner:
     env = self.env
     self.features = FeatureSpec.resolve(cfg.disc, env.obs_names)
     self.agent = DIAYNAgent(
-      env.obs_dim, env.act_dim, cfg.skills, self.features, env.action_low, env.action_high, cfg.sac, cfg.disc, env.torch_device
-    )
+      env.obs_dim, env.act_dim, cfg.skills, self.features, env.action_low, env.action_high, cfg.sac, cfg.disc,
+      env.torch_device, bf16=cfg.bf16,
+    )  # fmt: skip
     self.skills = SkillSampler(env, cfg.skills, cfg.seed)
     self.replay = ReplayBuffer(
       cfg.buffer_size, env.obs_dim, self.features.dim, env.act_dim, env.torch_device, cfg.disc.reward_at_collection
@@ -78,8 +83,11 @@ class Runner:
     self.updates = 0
     self.random_until = cfg.learning_starts  # random actions before this many env steps
     self.updates_from = cfg.learning_starts  # no gradient updates before this many env steps
-    self.sums: dict[str, torch.Tensor] = {}
+    self.sums: dict[str, torch.Tensor] = {}  # device tensors, updated in place (inside the update graph)
     self.sum_count = 0
+    self._use_graphs = cfg.cuda_graphs and env.is_cuda
+    self._collect_graph: CapturedStep | None = None
+    self._update_graph: CapturedStep | None = None
     self.stop_requested = False
     self.last_record: dict = {}
     self.logger = RunLogger(run_dir)
@@ -88,14 +96,31 @@ class Runner:
 
   # ------------------------------------------------------------------------------ one step
   def collect(self) -> None:
+    """One env step of every world: act, step, store the transitions, resample finished skills."""
+    random_actions = self.env_steps < self.random_until
+    if random_actions or self._collect_graph is None:
+      if not random_actions and self._use_graphs:
+        self._collect_graph = CapturedStep(self._collect_launches, self.env.torch_device, "collection")
+        self._collect_graph()
+      else:
+        self.env.run_on_torch_stream(lambda: self._collect_launches(random_actions))
+    else:
+      self._collect_graph()
+    self.env.count_step()
+    self.replay.count(self.env.num_worlds)
+    self.env_steps += self.env.num_worlds
+
+  def _collect_launches(self, random_actions: bool = False) -> None:
+    """The device work of `collect`, issued on the current stream; no host syncs (capturable)."""
     env, agent, cfg = self.env, self.agent, self.cfg
     obs = env.obs.clone()
     feat = self.features.extract(env.obs, env.com_xy).clone()
-    if self.env_steps < self.random_until:
+    if random_actions:
       action = self.action_low + (self.action_high - self.action_low) * torch.rand_like(env.action)
     else:
       action = agent.act(self.skills.policy_obs)
-    env.step(action)
+    env.action.copy_(action)
+    env.launch_step()
     next_feat = self.features.extract(env.final_obs, env.final_com_xy)
     rows = dict(
       obs=obs, next_obs=env.final_obs, feat=feat, next_feat=next_feat, action=action, skill=self.skills.skill,
@@ -103,20 +128,41 @@ class Runner:
     )  # fmt: skip
     if cfg.disc.reward_at_collection:
       rows["reward"] = agent.reward(next_feat if cfg.disc.on == "next_state" else feat, self.skills.skill)
-    self.replay.add(**rows)
-    self.skills.resample()  # new skills for finished worlds, policy input rewritten
-    self.env_steps += env.num_worlds
+    self.replay.write(**rows)
+    self.skills.launch_resample()  # new skills for finished worlds, policy input rewritten
 
   def update(self) -> None:
     cfg = self.cfg
     if self.env_steps < self.updates_from or self.replay.size < cfg.batch_size:
       return
+    if self._update_graph is None and self._use_graphs:
+      self._update_graph = CapturedStep(self._update_launches, self.env.torch_device, "update", warmup=3)
     for _ in range(cfg.updates_per_iteration):
-      metrics = self.agent.update(self.replay.sample(cfg.batch_size))
-      for key, value in metrics.items():  # summed on the device, read at log time
-        self.sums[key] = self.sums.get(key, 0.0) + value
+      if self._update_graph is not None:
+        self._update_graph()
+      else:
+        self._update_launches()
       self.sum_count += 1
       self.updates += 1
+
+  def _update_launches(self) -> None:
+    """One SAC + discriminator update; metrics summed on the device (read at log time)."""
+    metrics = self.agent.update(self.replay.sample(self.cfg.batch_size))
+    if not self.sums:
+      self.sums = {key: torch.zeros_like(value) for key, value in metrics.items()}
+    for key, value in metrics.items():
+      self.sums[key].add_(value)
+
+  @property
+  def graph_status(self) -> dict[str, str]:
+    """How collection and updates run: 'graph', 'eager', or why capture failed."""
+    def status(step):
+      if not self._use_graphs:
+        return "eager"
+      if step is None:
+        return "not started"
+      return "graph" if step.captured else (f"eager ({step.failed})" if step.failed else "warming up")
+    return {"collection": status(self._collect_graph), "update": status(self._update_graph)}
 
   # ------------------------------------------------------------------------------ the loop
   def train(self) -> RunResult:
@@ -175,7 +221,9 @@ class Runner:
     record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": elapsed,
               "wall_s": time.perf_counter() - self._created}
     record.update({k: float(v) / max(self.sum_count, 1) for k, v in self.sums.items()})
-    self.sums, self.sum_count = {}, 0
+    for value in self.sums.values():
+      value.zero_()
+    self.sum_count = 0
     record["alpha"] = float(self.agent.alpha)
     record["perf/env_steps_per_s"] = env_steps_per_s
     record["perf/updates_per_s"] = updates_per_s
@@ -223,7 +271,7 @@ class Runner:
     self.env._run(self.skills.write_policy_input)
     sums = dict(state["metric_sums"])
     self.sum_count = int(sums.pop("count"))
-    self.sums = sums
+    self.sums = {k: v.to(self.env.torch_device) for k, v in sums.items()}
     self.random_until = int(state["random_until"])
     self.updates_from = int(state["updates_from"])
     self.last_record = json.loads(state.get("last_eval", "{}"))

@@ -52,6 +52,8 @@ class FinetuneConfig:
   updates_per_iteration: int = 2
   learning_starts: int = 1000
   """Transitions before updates (from scratch: collected with random actions)."""
+  buffer_size: int = 2_000_000
+  """Replay capacity in transitions (at most the step budget)."""
   device: str | None = None
   seed: int = 0
   out: str = "runs/finetune"
@@ -96,7 +98,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     weights = load_file(str(frozen.library.path / "weights.safetensors"), device=str(env.torch_device))
     for name in ("actor", "critic", "critic_target"):
       load_prefixed(getattr(agent, name), weights, name)
-  replay = ReplayBuffer(max(steps, worlds), env.obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True)
+  replay = ReplayBuffer(max(min(steps, cfg.buffer_size), worlds), env.obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True)
   skill = torch.full((worlds,), z, dtype=torch.long, device=env.torch_device)
   low = torch.as_tensor(env.action_low, device=env.torch_device)
   high = torch.as_tensor(env.action_high, device=env.torch_device)

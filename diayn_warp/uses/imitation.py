@@ -29,13 +29,13 @@ class ImitateConfig:
   bundle: tyro.conf.Positional[str]
   """Skill bundle (NAME.skills or NAME.skills.zip)."""
   expert: str
-  """Expert trajectory .npz with obs [T, obs_dim] and com_xy [T, 2]."""
+  """Expert trajectory .npz with obs [T, obs_dim] and com_xy [T, 2], or a folder of them."""
   device: str | None = None
   """'cuda' or 'cpu'; default: cuda if available."""
   seed: int = 0
   """Seed of the imitation rollout's reset noise."""
   out: str | None = None
-  """Write the report as JSON here; default: beside the expert file."""
+  """Write the report as JSON here; default: beside the expert file (folder: FOLDER/imitation.json)."""
 
 
 @dataclasses.dataclass
@@ -85,28 +85,62 @@ def trajectory_distance(a_xy: np.ndarray, b_xy: np.ndarray) -> float:
   return float(np.linalg.norm(a_xy[:t] - b_xy[:t], axis=-1).mean())
 
 
+def expert_paths(expert: str) -> list[pathlib.Path]:
+  """One .npz file, or every .npz file in a folder (sorted)."""
+  path = pathlib.Path(expert)
+  if path.is_dir():
+    paths = sorted(p for p in path.glob("*.npz"))
+    if not paths:
+      raise FileNotFoundError(f"{path}: folder holds no expert .npz files (write some with diayn-warp make-experts)")
+    return paths
+  return [path]
+
+
 def imitate(cfg: ImitateConfig) -> dict:
+  """Infer the skill of each expert, roll out every inferred skill at once, compare the paths."""
   device = cfg.device or default_device()
   skills = FrozenSkills.load(cfg.bundle, device)
-  traj = load_expert(cfg.expert)
-  z, scores, posterior = infer(skills, traj)
-  steps = len(traj["obs"])
-  env = make_env(skills, 1, device, seed=cfg.seed, max_episode_steps=max(steps, 1))
-  result = rollout(env, skills, torch.tensor([z], device=env.torch_device), Task(env), steps, cfg.seed)
-  imitation_xy = result.com_xy[:, 0].cpu().numpy()
-  top = np.argsort(posterior)[::-1][:5]
+  paths = expert_paths(cfg.expert)
+  trajs = [load_expert(p) for p in paths]
+  inferred = [infer(skills, t) for t in trajs]
+  steps = max(len(t["obs"]) for t in trajs)
+  env = make_env(skills, len(trajs), device, seed=cfg.seed, max_episode_steps=max(steps, 1))
+  z = torch.tensor([i[0] for i in inferred], device=env.torch_device)
+  result = rollout(env, skills, z, Task(env), steps, cfg.seed)
+  imitation_xy = result.com_xy.cpu().numpy()  # [steps, experts, 2]
+  experts = []
+  for w, (path, traj, (zw, scores, posterior)) in enumerate(zip(paths, trajs, inferred)):
+    t = min(len(traj["com_xy"]), len(imitation_xy))
+    top = np.argsort(posterior)[::-1][:5]
+    experts.append({
+      "expert": str(path), "inferred_skill": zw, "expert_label": int(traj["skill"]) if "skill" in traj else None,
+      "posterior_top5": [[int(k), float(posterior[k])] for k in top], "log_q_sum": scores.tolist(),
+      "mean_xy_distance_m": trajectory_distance(traj["com_xy"], imitation_xy[:, w]),
+      "final_xy_distance_m": float(np.linalg.norm(traj["com_xy"][t - 1] - imitation_xy[t - 1, w])),
+    })  # fmt: skip
+  labelled = [e for e in experts if e["expert_label"] is not None]
   report = {
-    "expert": str(cfg.expert), "inferred_skill": z, "expert_label": int(traj["skill"]) if "skill" in traj else None,
-    "posterior_top5": [[int(k), float(posterior[k])] for k in top], "log_q_sum": scores.tolist(),
-    "mean_xy_distance_m": trajectory_distance(traj["com_xy"], imitation_xy),
-    "final_xy_distance_m": float(np.linalg.norm(traj["com_xy"][min(steps, len(imitation_xy)) - 1] - imitation_xy[-1])),
+    "bundle": str(cfg.bundle), "experts": experts,
+    "accuracy": float(np.mean([e["inferred_skill"] == e["expert_label"] for e in labelled])) if labelled else None,
+    "mean_xy_distance_m": float(np.mean([e["mean_xy_distance_m"] for e in experts])),
+    "mean_final_xy_distance_m": float(np.mean([e["final_xy_distance_m"] for e in experts])),
   }  # fmt: skip
-  out = pathlib.Path(cfg.out) if cfg.out else pathlib.Path(cfg.expert).with_suffix(".imitation.json")
+  if len(experts) == 1:
+    report.update(experts[0])
+  if cfg.out:
+    out = pathlib.Path(cfg.out)
+  else:
+    out = paths[0].with_suffix(".imitation.json") if len(paths) == 1 else pathlib.Path(cfg.expert) / "imitation.json"
   write_text(out, json.dumps(report, indent=2))
-  label = "" if report["expert_label"] is None else f" (expert was skill {report['expert_label']})"
-  print(f"inferred skill {z}{label}; posterior top 5: " + ", ".join(f"{k}: {p:.3f}" for k, p in report["posterior_top5"]))
+  for e in experts if len(experts) <= 3 else []:
+    label = "" if e["expert_label"] is None else f" (expert was skill {e['expert_label']})"
+    print(f"{e['expert']}: inferred skill {e['inferred_skill']}{label}; posterior top 5: "
+          + ", ".join(f"{k}: {p:.3f}" for k, p in e["posterior_top5"]))  # fmt: skip
+  if report["accuracy"] is not None:
+    print(f"inferred skill = generating skill for {sum(e['inferred_skill'] == e['expert_label'] for e in labelled)}"
+          f"/{len(labelled)} experts (accuracy {report['accuracy']:.3f})")  # fmt: skip
   print(f"imitation vs expert: mean x-y distance {report['mean_xy_distance_m']:.3f} m, "
-        f"final {report['final_xy_distance_m']:.3f} m; report {out}")  # fmt: skip
+        f"final {report['mean_final_xy_distance_m']:.3f} m over {len(experts)} experts; report {out}")  # fmt: skip
   return report
 
 
