@@ -18,22 +18,24 @@ HRL_WORLDS=${HRL_WORLDS:-1024}
 HRL_ITERS=${HRL_ITERS:-16}          # HRL budget = HRL_ITERS x HRL_WORLDS x 1000 env steps
 FLAT_STEPS=$((HRL_ITERS * HRL_WORLDS * ${EPISODE:-1000}))
 EVAL_EPISODES=${EVAL_EPISODES:-4}
+LOGS=${LOGS:-20}                    # evaluations per DIAYN run
+BEST_STEPS=${BEST_STEPS:-1000}      # episode length of the best-skill ranking
 dw() { python -m diayn_warp.cli "$@"; }
 mkdir -p "$RUNS"
 
 if [ "$stage" = train ]; then
   dw train --env half_cheetah --skills 50 --worlds "$WORLDS" --device "$DEVICE" --steps "$HC_STEPS" \
-    --log-interval $((HC_STEPS / 20)) --no-save-buffer --eval-episodes-per-skill 1 --eval-steps 200 \
-    --out "$RUNS" --run-name half_cheetah --no-progress
+    --log-interval $((HC_STEPS / LOGS)) --no-save-buffer --eval-episodes-per-skill 1 --eval-steps 200 \
+    --out "$RUNS" --run-name half_cheetah --no-progress --no-report
   dw export "$RUNS/half_cheetah" --out "$RUNS/half_cheetah.skills.zip"
   dw train --env ant --skills 10 --disc.input xy --worlds "$WORLDS" --device "$DEVICE" --steps "$ANT_STEPS" \
-    --log-interval $((ANT_STEPS / 10)) --no-save-buffer --eval-episodes-per-skill 2 --eval-steps 300 \
-    --out "$RUNS" --run-name ant_xy --no-progress
+    --log-interval $((ANT_STEPS / LOGS)) --no-save-buffer --eval-episodes-per-skill 2 --eval-steps 300 \
+    --out "$RUNS" --run-name ant_xy --no-progress --no-report
   dw export "$RUNS/ant_xy" --out "$RUNS/ant_xy.skills.zip"
 elif [ "$stage" = uses ]; then
   HC="$RUNS/half_cheetah.skills.zip"
   ANT="$RUNS/ant_xy.skills.zip"
-  dw best-skill "$HC" --task half_cheetah_v5 --episodes "$EVAL_EPISODES" --device "$DEVICE" --out "$RUNS/best_skill-half_cheetah_v5.json"
+  dw best-skill "$HC" --task half_cheetah_v5 --episodes "$EVAL_EPISODES" --steps "$BEST_STEPS" --device "$DEVICE" --out "$RUNS/best_skill-half_cheetah_v5.json"
   for scratch in "" "--from-scratch"; do
     dw finetune "$HC" --task half_cheetah_v5 --steps "$FT_STEPS" --worlds "$WORLDS" --device "$DEVICE" \
       --eval-episodes "$EVAL_EPISODES" --out "$RUNS/finetune-half_cheetah_v5" $scratch

@@ -472,6 +472,7 @@ class BatchedEnv:
   def check_overflow(self) -> None:
     """Raise SimulationOverflowError if any world ran out of contacts or constraint rows."""
     self._steps_since_check = 0
+    self.synchronize()
     flags = int(np.bitwise_or.reduce(self._overflow_seen.numpy()))
     if not flags:
       return
@@ -498,8 +499,10 @@ class BatchedEnv:
     return {"nacon": nacon, "ncollision": ncollision, "nefc": nefc}
 
   def synchronize(self) -> None:
+    """Wait for this env's work, whether it ran on its own stream or on torch's."""
     if self.is_cuda:
       wp.synchronize_stream(self._stream)
+      torch.cuda.current_stream(self.torch_device).synchronize()
 
   @property
   def captured(self) -> bool:

@@ -13,6 +13,7 @@ between steps must live in device tensors (the replay's write position, the RNG 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from typing import Callable
 
@@ -57,18 +58,16 @@ class CapturedStep:
     # Warm-up runs on a side stream, as torch's graph notes recommend, ordered with the caller's.
     current = torch.cuda.current_stream(self.device)
     self._side.wait_stream(current)
-    with torch.cuda.stream(self._side):
+    with torch.cuda.stream(self._side), _warp_on_torch_stream(self.device):
       self.fn()
     current.wait_stream(self._side)
 
   def _capture(self) -> None:
     graph = torch.cuda.CUDAGraph()
-    wp_device = wp.device_from_torch(self.device)
     try:
       torch.cuda.synchronize(self.device)
       with torch.cuda.graph(graph, stream=self._side, capture_error_mode="thread_local"):
-        stream = wp.stream_from_torch(torch.cuda.current_stream(self.device))
-        with wp.ScopedDevice(wp_device), wp.ScopedStream(stream, sync_enter=False, sync_exit=False):
+        with _warp_on_torch_stream(self.device) as (wp_device, stream):
           wp.capture_begin(wp_device, stream=stream, external=True, capture_mode=wp.CaptureMode.THREAD_LOCAL)
           try:
             self.fn()
@@ -80,3 +79,12 @@ class CapturedStep:
       self.failed = f"{type(exc).__name__}: {exc}".splitlines()[0]
       log.warning("%s: CUDA graph capture failed, running eagerly (%s)", self.name, self.failed)
       torch.cuda.synchronize(self.device)
+
+
+@contextlib.contextmanager
+def _warp_on_torch_stream(device: torch.device):
+  """Warp launches go to torch's current stream, in order with the torch kernels around them."""
+  wp_device = wp.device_from_torch(device)
+  stream = wp.stream_from_torch(torch.cuda.current_stream(device))
+  with wp.ScopedDevice(wp_device), wp.ScopedStream(stream, sync_enter=False, sync_exit=False):
+    yield wp_device, stream

@@ -98,13 +98,11 @@ class Runner:
   def collect(self) -> None:
     """One env step of every world: act, step, store the transitions, resample finished skills."""
     random_actions = self.env_steps < self.random_until
-    if random_actions or self._collect_graph is None:
-      if not random_actions and self._use_graphs:
-        self._collect_graph = CapturedStep(self._collect_launches, self.env.torch_device, "collection")
-        self._collect_graph()
-      else:
-        self.env.run_on_torch_stream(lambda: self._collect_launches(random_actions))
+    if random_actions or not self._use_graphs:
+      self.env.run_on_torch_stream(lambda: self._collect_launches(random_actions))
     else:
+      if self._collect_graph is None:
+        self._collect_graph = CapturedStep(self._collect_launches, self.env.torch_device, "collection")
       self._collect_graph()
     self.env.count_step()
     self.replay.count(self.env.num_worlds)
@@ -138,7 +136,7 @@ class Runner:
     if self._update_graph is None and self._use_graphs:
       self._update_graph = CapturedStep(self._update_launches, self.env.torch_device, "update", warmup=3)
     for _ in range(cfg.updates_per_iteration):
-      if self._update_graph is not None:
+      if self._use_graphs:
         self._update_graph()
       else:
         self._update_launches()

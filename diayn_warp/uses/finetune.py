@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+from typing import Callable
 
 import torch
 import tyro
@@ -61,14 +62,15 @@ class FinetuneConfig:
 
 
 class _Policy:
-  """The rollout interface over a SAC actor with a fixed skill input."""
+  """The rollout interface over a SAC actor with a fixed skill input (and the task's observation)."""
 
-  def __init__(self, agent: DIAYNAgent):
-    self.agent = agent
+  def __init__(self, agent: DIAYNAgent, task_obs: Callable[[], torch.Tensor]):
+    self.agent, self.task_obs = agent, task_obs
 
   @torch.no_grad()
   def act(self, obs, skill, noise=0.0, generator=None):
-    return self.agent.actor.deterministic(policy_input(obs, skill, self.agent.num_skills))
+    x = torch.cat([obs, self.task_obs()], dim=-1)
+    return self.agent.actor.deterministic(policy_input(x, skill, self.agent.num_skills))
 
 
 def finetune(cfg: FinetuneConfig) -> list[dict]:
@@ -92,17 +94,24 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
 
   trained = training_config(frozen.library)
   features = FeatureSpec.resolve(DiscriminatorConfig(), env.obs_names)
-  agent = DIAYNAgent(env.obs_dim, env.act_dim, frozen.num_skills, features, env.action_low, env.action_high,
+  # From scratch, SAC also sees the task's own observation (what the HRL meta-controller sees);
+  # a skill's actor keeps the input it was trained on.
+  empty = torch.zeros(worlds, 0, device=env.torch_device)
+  eval_empty = torch.zeros(cfg.eval_episodes, 0, device=env.torch_device)
+  task_obs = task.observation if cfg.from_scratch else (lambda: empty)
+  eval_task_obs = eval_task.observation if cfg.from_scratch else (lambda: eval_empty)
+  obs_dim = env.obs_dim + (task.obs_dim if cfg.from_scratch else 0)
+  agent = DIAYNAgent(obs_dim, env.act_dim, frozen.num_skills, features, env.action_low, env.action_high,
                      trained.sac, DiscriminatorConfig(hidden=trained.disc.hidden), env.torch_device)  # fmt: skip
   if not cfg.from_scratch:
     weights = load_file(str(frozen.library.path / "weights.safetensors"), device=str(env.torch_device))
     for name in ("actor", "critic", "critic_target"):
       load_prefixed(getattr(agent, name), weights, name)
-  replay = ReplayBuffer(max(min(steps, cfg.buffer_size), worlds), env.obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True)
+  replay = ReplayBuffer(max(min(steps, cfg.buffer_size), worlds), obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True)
   skill = torch.full((worlds,), z, dtype=torch.long, device=env.torch_device)
   low = torch.as_tensor(env.action_low, device=env.torch_device)
   high = torch.as_tensor(env.action_high, device=env.torch_device)
-  policy = _Policy(agent)
+  policy = _Policy(agent, eval_task_obs)
   eval_skill = torch.full((cfg.eval_episodes,), z, dtype=torch.long, device=env.torch_device)
   interval = cfg.eval_interval or max(steps // 8, worlds)
   run = pathlib.Path(cfg.out)
@@ -123,14 +132,17 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   task.reset()
   env_steps, next_eval = 0, interval
   while env_steps < steps:
-    obs = env.obs.clone()
+    obs = torch.cat([env.obs, task_obs()], dim=-1)
     if cfg.from_scratch and env_steps < cfg.learning_starts:
       action = low + (high - low) * torch.rand_like(env.action)
     else:
       action = agent.act(policy_input(obs, skill, frozen.num_skills))
     env.step(action)
     reward = task.reward()
-    replay.add(obs=obs, next_obs=env.final_obs, feat=obs, next_feat=env.final_obs, action=action, skill=skill,
+    # For finished worlds the task part is already the next episode's (a small bias at time limits).
+    next_obs = torch.cat([env.final_obs, task_obs()], dim=-1)
+    n_env = env.obs_dim
+    replay.add(obs=obs, next_obs=next_obs, feat=obs[:, :n_env], next_feat=env.final_obs, action=action, skill=skill,
                terminated=env.terminated, truncated=env.truncated, valid=~env.unstable, reward=reward)  # fmt: skip
     env_steps += worlds
     if env_steps >= cfg.learning_starts and replay.size >= cfg.batch_size:

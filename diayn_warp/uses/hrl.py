@@ -76,7 +76,8 @@ class HRLTrainer:
     self.env = make_env(self.skills, worlds, device, task_env_name(cfg.task, self.skills.env_name), cfg.seed)
     self.task = make_task(cfg.task, self.env)
     self.decisions = -(-self.env.max_episode_steps // cfg.k)
-    self.meta = MetaController(self.env.obs_dim, self.skills.num_skills, cfg.hidden).to(self.env.torch_device)
+    self.meta_obs_dim = self.env.obs_dim + self.task.obs_dim  # env observation + task state (e.g. waypoint offset)
+    self.meta = MetaController(self.meta_obs_dim, self.skills.num_skills, cfg.hidden).to(self.env.torch_device)
     self.opt = torch.optim.Adam(self.meta.parameters(), lr=cfg.lr)
 
   @torch.no_grad()
@@ -90,7 +91,7 @@ class HRLTrainer:
     alive = torch.ones(n, dtype=torch.bool, device=dev)
     success = torch.zeros(n, dtype=torch.bool, device=dev)
     for _ in range(self.decisions):
-      o = env.obs.clone()
+      o = torch.cat([env.obs, task.observation()], dim=-1)
       z = choose(o)
       window = torch.zeros(n, device=dev)
       ended = torch.zeros(n, dtype=torch.bool, device=dev)
@@ -172,10 +173,11 @@ class HRLTrainer:
 
     meta = self.meta.to("cpu").eval()
     bundle = pathlib.Path(self.cfg.bundle).resolve()
-    facts = {"diayn_warp.meta_controller": {"k": self.cfg.k, "num_skills": self.skills.num_skills},
+    facts = {"diayn_warp.meta_controller": {"k": self.cfg.k, "num_skills": self.skills.num_skills, "task": self.cfg.task,
+                                            "obs": f"env observation ({self.env.obs_dim}) + task observation ({self.task.obs_dim})"},
              "diayn_warp.bundle_manifest_sha256": _sha(self.skills.library.path / "manifest.json")}  # fmt: skip
     with atomic_path(run / "meta_controller.onnx") as tmp:
-      _export_onnx(meta, (torch.zeros(2, self.env.obs_dim),), ["obs"], ["logits"], tmp, facts)
+      _export_onnx(meta, (torch.zeros(2, self.meta_obs_dim),), ["obs"], ["logits"], tmp, facts)
     onnx.checker.check_model(str(run / "meta_controller.onnx"))
     self.meta.to(self.env.torch_device)
     write_text(run / "hrl.json", json.dumps({"bundle": str(bundle), **facts, "result": result}, indent=2))

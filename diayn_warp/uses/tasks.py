@@ -35,6 +35,17 @@ class Task:
   def metrics(self) -> dict[str, torch.Tensor]:
     return {}
 
+  obs_dim = 0
+  """Width of `observation()`."""
+
+  def observation(self) -> torch.Tensor:
+    """Task state a task-level policy needs beyond the env's observation ([num_worlds, obs_dim]).
+
+    The v5 observations exclude x-y positions, so navigation tasks add where the agent is
+    relative to its target; controllers trained on the task (HRL, flat SAC) read it.
+    """
+    return torch.zeros(self.env.num_worlds, 0, device=self.env.torch_device)
+
 
 class ForwardX(Task):
   """+x velocity (m/s): rewards moving right."""
@@ -56,9 +67,14 @@ class GoalReach(Task):
     self.radius = radius
     self.prev_dist = (env.com_xy - self.goal).norm(dim=-1)
 
+  obs_dim = 2
+
   def reset(self) -> None:
     super().reset()
     self.prev_dist = (self.env.com_xy - self.goal).norm(dim=-1)
+
+  def observation(self) -> torch.Tensor:
+    return self.goal - self.env.com_xy
 
   def reward(self) -> torch.Tensor:
     env = self.env
@@ -84,9 +100,17 @@ class Waypoints(Task):
     self.radius = radius
     self.next = torch.zeros(env.num_worlds, dtype=torch.long, device=env.torch_device)
 
+  obs_dim = 2 + 5
+
   def reset(self) -> None:
     super().reset()
     self.next.zero_()
+
+  def observation(self) -> torch.Tensor:
+    """The offset to the next waypoint and which one it is (one-hot)."""
+    index = self.next.clamp(max=len(self.points) - 1)
+    onehot = torch.nn.functional.one_hot(index, len(self.points)).float()
+    return torch.cat([self.points[index] - self.env.com_xy, onehot], dim=-1)
 
   def reward(self) -> torch.Tensor:
     env = self.env
@@ -107,6 +131,12 @@ class Hurdles(Task):
   """Cheetah hurdles: forward reward of HalfCheetah-v5 on a track with 0.25 m hurdles every 3 m."""
 
   description = "run forward over 0.25 m hurdles every 3 m"
+  obs_dim = 1
+
+  def observation(self) -> torch.Tensor:
+    """Distance to the next hurdle ahead (m): the v5 observation has no x position."""
+    x = self.env.com_xy[:, :1]
+    return 3.0 - torch.remainder(x, 3.0)
 
   def metrics(self) -> dict[str, torch.Tensor]:
     return {"hurdles_cleared": torch.clamp(torch.floor(self.env.final_com_xy[:, 0] / 3.0), min=0)}
