@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import threading
 from typing import Callable
 
 import numpy as np
@@ -24,6 +25,33 @@ def _session(path: pathlib.Path) -> ort.InferenceSession:
     raise BundleError(f"{path.name}: onnxruntime cannot load it ({str(exc).splitlines()[0]})") from None
 
 
+class _BoundBatchOne:
+  """Batch-1 policy calls through preallocated, bound input and output buffers.
+
+  Binding skips onnxruntime's per-call input conversion and output allocation, which is most of
+  the cost of a call this small (about 48 -> 31 us on a 2-core EPYC).
+  """
+
+  def __init__(self, session: ort.InferenceSession, obs_dim: int, act_dim: int):
+    self.obs = np.zeros((1, obs_dim), dtype=np.float32)
+    self.skill = np.zeros(1, dtype=np.int64)
+    self.outputs = {o.name: np.zeros((1, act_dim), dtype=np.float32) for o in session.get_outputs()}
+    self.session = session
+    self.lock = threading.Lock()
+    self.binding = session.io_binding()
+    self.binding.bind_cpu_input("obs", self.obs)
+    self.binding.bind_cpu_input("skill", self.skill)
+    for name, buf in self.outputs.items():
+      self.binding.bind_output(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
+
+  def act(self, obs, skill: int) -> np.ndarray:
+    with self.lock:  # the buffers are shared: one call at a time
+      self.obs[:] = obs
+      self.skill[0] = skill
+      self.session.run_with_iobinding(self.binding)
+      return self.outputs["action"].copy()
+
+
 class SkillLibrary:
   """A loaded, verified bundle: K frozen skills, their policy and their discriminator."""
 
@@ -40,6 +68,7 @@ class SkillLibrary:
     self.log_prior = np.log(np.asarray(manifest["skills"]["prior"], dtype=np.float64))
     self._policy = _session(folder / "policy.onnx")
     self._disc = _session(folder / "discriminator.onnx")
+    self._one = _BoundBatchOne(self._policy, self.obs_dim, self.act_dim)
 
   @classmethod
   def load(cls, path: str | os.PathLike, verify: bool = True) -> SkillLibrary:
@@ -84,6 +113,12 @@ class SkillLibrary:
 
   def act(self, obs, skill) -> np.ndarray:
     """Deterministic action tanh(mean), scaled to the action bounds; obs [B, obs_dim] or [obs_dim]."""
+    if isinstance(skill, (int, np.integer)) and 0 <= skill < self.num_skills:
+      shape = np.shape(obs)  # the control-loop case: one observation, one skill
+      if shape == (self.obs_dim,):
+        return self._one.act(obs, skill)[0]
+      if shape == (1, self.obs_dim):
+        return self._one.act(obs, skill)
     obs, skill, single = self._inputs(obs, skill)
     action = self._policy.run(["action"], {"obs": obs, "skill": skill})[0]
     return action[0] if single else action

@@ -117,6 +117,9 @@ def test_waypoint_task_rewards_each_waypoint_once_in_order():
   assert [r[0] for r in rewards] == [1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]
   assert all(r[1] == 0.0 for r in rewards)
   assert task.success.tolist() == [True, False] and task.metrics()["waypoints_reached"].tolist() == [5.0, 0.0]
+  obs = task.observation()  # offset to the next waypoint + its one-hot index
+  assert obs.shape == (2, task.obs_dim) == (2, 7)
+  assert torch.allclose(obs[1, :2], torch.tensor([4.0, 0.0]) - env.com_xy[1]) and obs[1, 2:].tolist() == [1, 0, 0, 0, 0]
 
 
 def test_cheetah_hurdle_track_and_task():
@@ -130,4 +133,5 @@ def test_cheetah_hurdle_track_and_task():
   env.qpos[:, 0] = torch.tensor([1.0, 7.0])
   env.step(torch.zeros(2, 6))
   assert task.metrics()["hurdles_cleared"].tolist() == [0.0, 2.0]
+  assert torch.allclose(task.observation()[:, 0], 3.0 - torch.remainder(env.com_xy[:, 0], 3.0))  # to the next hurdle
   assert torch.allclose(task.reward(), env.reward)  # HalfCheetah-v5's forward reward on the new track

@@ -4,10 +4,12 @@
 #   bash tools/gpu_results.sh train RUNS    # half_cheetah (50 skills) and ant (10 skills, x-y prior)
 #   bash tools/gpu_results.sh uses RUNS     # best skill, fine-tune vs scratch, HRL vs flat SAC, imitation
 #
+# (train-hc, train-ant, uses-hc and uses-ant run one half of a stage.)
+#
 # Every step prints its result line; JSON and curves land under RUNS. Budgets are environment
 # variables so a CPU smoke run can shrink them (DEVICE=cpu HC_STEPS=2000 ...).
 set -euo pipefail
-stage=${1:?usage: gpu_results.sh train|uses RUNS}
+stage=${1:?usage: gpu_results.sh train|uses|train-hc|train-ant|uses-hc|uses-ant RUNS}
 RUNS=${2:-runs/gpu}
 DEVICE=${DEVICE:-cuda}
 HC_STEPS=${HC_STEPS:-80000000}      # env steps of the half_cheetah DIAYN run
@@ -20,36 +22,48 @@ FLAT_STEPS=$((HRL_ITERS * HRL_WORLDS * ${EPISODE:-1000}))
 EVAL_EPISODES=${EVAL_EPISODES:-4}
 LOGS=${LOGS:-20}                    # evaluations per DIAYN run
 BEST_STEPS=${BEST_STEPS:-1000}      # episode length of the best-skill ranking
+HC_TIMEOUT=${HC_TIMEOUT:-0}        # seconds; 0 = none. On expiry the run stops like Ctrl-C (checkpoint kept)
+ANT_TIMEOUT=${ANT_TIMEOUT:-0}
 dw() { python -m diayn_warp.cli "$@"; }
+# Run for at most $1 seconds (0: no limit); SIGINT makes train write its checkpoint and stop.
+limited() { local t=$1; shift; if [ "$t" -gt 0 ]; then timeout -s INT "$t" "$@" || [ $? -eq 124 ]; else "$@"; fi; }
 mkdir -p "$RUNS"
 
-if [ "$stage" = train ]; then
-  dw train --env half_cheetah --skills 50 --worlds "$WORLDS" --device "$DEVICE" --steps "$HC_STEPS" \
+case "$stage" in train|uses|train-hc|train-ant|uses-hc|uses-ant) ;; *)
+  echo "gpu_results.sh: unknown stage '$stage' (train, uses, train-hc, train-ant, uses-hc or uses-ant)" >&2
+  exit 2;;
+esac
+HC="$RUNS/half_cheetah.skills.zip"
+ANT="$RUNS/ant_xy.skills.zip"
+
+if [ "$stage" = train ] || [ "$stage" = train-hc ]; then
+  limited "$HC_TIMEOUT" python -m diayn_warp.cli train --env half_cheetah --skills 50 --worlds "$WORLDS" --device "$DEVICE" --steps "$HC_STEPS" \
     --log-interval $((HC_STEPS / LOGS)) --no-save-buffer --eval-episodes-per-skill 1 --eval-steps 200 \
     --out "$RUNS" --run-name half_cheetah --no-progress --no-report
-  dw export "$RUNS/half_cheetah" --out "$RUNS/half_cheetah.skills.zip"
-  dw train --env ant --skills 10 --disc.input xy --worlds "$WORLDS" --device "$DEVICE" --steps "$ANT_STEPS" \
+  dw export "$RUNS/half_cheetah" --out "$HC"
+fi
+if [ "$stage" = train ] || [ "$stage" = train-ant ]; then
+  limited "$ANT_TIMEOUT" python -m diayn_warp.cli train --env ant --skills 10 --disc.input xy --worlds "$WORLDS" --device "$DEVICE" --steps "$ANT_STEPS" \
     --log-interval $((ANT_STEPS / LOGS)) --no-save-buffer --eval-episodes-per-skill 2 --eval-steps 300 \
     --out "$RUNS" --run-name ant_xy --no-progress --no-report
-  dw export "$RUNS/ant_xy" --out "$RUNS/ant_xy.skills.zip"
-elif [ "$stage" = uses ]; then
-  HC="$RUNS/half_cheetah.skills.zip"
-  ANT="$RUNS/ant_xy.skills.zip"
+  dw export "$RUNS/ant_xy" --out "$ANT"
+fi
+if [ "$stage" = uses ] || [ "$stage" = uses-hc ]; then
   dw best-skill "$HC" --task half_cheetah_v5 --episodes "$EVAL_EPISODES" --steps "$BEST_STEPS" --device "$DEVICE" --out "$RUNS/best_skill-half_cheetah_v5.json"
+  best=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['best_skill'])" "$RUNS/best_skill-half_cheetah_v5.json")
   for scratch in "" "--from-scratch"; do
-    dw finetune "$HC" --task half_cheetah_v5 --steps "$FT_STEPS" --worlds "$WORLDS" --device "$DEVICE" \
+    dw finetune "$HC" --task half_cheetah_v5 --skill "$best" --steps "$FT_STEPS" --worlds "$WORLDS" --device "$DEVICE" \
       --eval-episodes "$EVAL_EPISODES" --out "$RUNS/finetune-half_cheetah_v5" $scratch
   done
   dw make-experts "$HC" --out "$RUNS/experts-half_cheetah" --episodes 3 --noise 0.3 --steps 200 --device "$DEVICE"
   dw imitate "$HC" --expert "$RUNS/experts-half_cheetah" --device "$DEVICE"
-  for task_bundle in "cheetah_hurdle:$HC" "ant_navigation:$ANT"; do
-    task=${task_bundle%%:*}; bundle=${task_bundle#*:}
+fi
+for task_bundle in "cheetah_hurdle:$HC:uses-hc" "ant_navigation:$ANT:uses-ant"; do
+  IFS=: read -r task bundle half <<< "$task_bundle"
+  if [ "$stage" = uses ] || [ "$stage" = "$half" ]; then
     dw hrl "$bundle" --task "$task" --k 10 --worlds "$HRL_WORLDS" --iterations "$HRL_ITERS" --device "$DEVICE" \
       --out "$RUNS/hrl-$task"
     dw finetune "$bundle" --task "$task" --from-scratch --steps "$FLAT_STEPS" --worlds "$WORLDS" --device "$DEVICE" \
       --eval-episodes "$EVAL_EPISODES" --skill 0 --out "$RUNS/flat_sac-$task"
-  done
-else
-  echo "gpu_results.sh: unknown stage '$stage' (train or uses)" >&2
-  exit 2
-fi
+  fi
+done
