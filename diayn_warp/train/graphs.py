@@ -30,6 +30,8 @@ class CapturedStep:
     device = torch.device(device)
     if device.type != "cuda":
       raise ValueError(f"{name}: CUDA graphs need a CUDA device (got {device})")
+    if device.index is None:  # Warp maps torch devices by index
+      device = torch.device("cuda", torch.cuda.current_device())
     self.fn, self.device, self.name = fn, device, name
     self.warmup_left = warmup
     self.graph: torch.cuda.CUDAGraph | None = None
