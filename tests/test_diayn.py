@@ -195,3 +195,18 @@ def test_replay_ring_counters_live_on_the_device():
   half = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
   half.load_state_dict({k: v[:3] for k, v in replay.state_dict().items() if k not in ("ptr", "size")} | {"ptr": 3, "size": 3})
   assert int(half._size) == 3 and set(half.sample(500)["obs"][:, 0].tolist()) == {10.0, 11.0, 2.0}  # the first 3 rows
+
+
+def test_cuda_graph_steps_refuse_the_cpu_and_the_cpu_runs_eagerly(tmp_path):
+  from diayn_warp.train.graphs import CapturedStep
+
+  with pytest.raises(ValueError, match="CUDA graphs need a CUDA device"):
+    CapturedStep(lambda: None, torch.device("cpu"), "collection")
+  runner = Runner(TrainConfig(env="point_nav", worlds=4, steps=40, device="cpu", out=str(tmp_path), run_name="r",
+                              learning_starts=8, batch_size=8, progress=False, export=False))  # fmt: skip
+  for _ in range(4):
+    runner.collect()
+    runner.update()
+  # Updates start once 8 transitions are in: iterations 2-4, two updates each (the CPU preset).
+  assert runner.graph_status == {"collection": "eager", "update": "eager"} and runner.updates == 6
+  assert runner.replay.size == 16 == int(runner.replay._size)

@@ -60,6 +60,8 @@ def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_
   import onnx
 
   onnx.checker.check_model(str(tmp_path / "hrl" / "meta_controller.onnx"))
+  meta_in = onnx.load(str(tmp_path / "hrl" / "meta_controller.onnx")).graph.input[0].type.tensor_type.shape.dim
+  assert meta_in[1].dim_value == 4 + 2  # point_nav's observation + the goal offset the task adds
   saved = json.loads((tmp_path / "hrl" / "hrl.json").read_text())
   assert saved["bundle"] == str(bundle.resolve()) and saved["result"]["algorithm"] == "PPO"
 
