@@ -23,12 +23,12 @@ import torch
 import warp as wp
 
 from diayn_warp.sim import kernels
+from diayn_warp.sim.obs_layout import observation_layout
 from diayn_warp.sim.registry import get_spec
-from diayn_warp.sim.types import EnvSpec, NoiseKind, ObsBlock, ObsSource, SimulationOverflowError
+from diayn_warp.sim.types import EnvSpec, NoiseKind, ObsSource, SimulationOverflowError
 
 log = logging.getLogger(__name__)
 
-_PER_BODY_WIDTH = {ObsSource.CFRC_EXT: 6, ObsSource.CINERT: 10, ObsSource.CVEL: 6}
 _OVERFLOW_CONSTRAINTS = int(mjw.OverflowType.NEFC | mjw.OverflowType.NJMAX_NNZ)
 _OVERFLOW_CONTACTS = int(mjw.OverflowType.BROADPHASE | mjw.OverflowType.NARROWPHASE)
 
@@ -80,31 +80,6 @@ def default_device() -> str:
   return "cuda" if torch.cuda.is_available() and wp.is_cuda_available() else "cpu"
 
 
-def _obs_layout(spec: EnvSpec, mjm: mujoco.MjModel, blocks: tuple[ObsBlock, ...]):
-  """Per-entry (source, index_a, index_b, clip, name) rows of the observation."""
-  rows = []
-  for block in blocks:
-    if block.source in _PER_BODY_WIDTH:
-      for body in range(block.start, mjm.nbody):
-        body_name = mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_BODY, body) or f"body{body}"
-        for k in range(_PER_BODY_WIDTH[block.source]):
-          rows.append((int(block.source), body, k, block.clip, f"{block.name}:{body_name}[{k}]"))
-    else:
-      size = mjm.nq if block.source == ObsSource.QPOS else mjm.nv
-      for i in range(block.start, size):
-        rows.append((int(block.source), i, 0, block.clip, f"{block.name}[{i}]:{_dof_name(mjm, block.source, i)}"))
-  return rows
-
-
-def _dof_name(mjm: mujoco.MjModel, source: ObsSource, index: int) -> str:
-  """Name of the joint that owns qpos/qvel entry `index` (with the component for free joints)."""
-  adr = mjm.jnt_qposadr if source == ObsSource.QPOS else mjm.jnt_dofadr
-  joint = int(np.searchsorted(adr, index, side="right") - 1)
-  name = mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_JOINT, joint) or f"joint{joint}"
-  offset = index - int(adr[joint])
-  return name if offset == 0 and mjm.jnt_type[joint] in (2, 3) else f"{name}.{offset}"
-
-
 class BatchedEnv:
   """N worlds of one registered env on one Warp device, with torch views of every output."""
 
@@ -133,7 +108,7 @@ class BatchedEnv:
     self.dt = float(mjm.opt.timestep) * self.spec.frame_skip
     self.action_low = mjm.actuator_ctrlrange[:, 0].astype(np.float32).copy()
     self.action_high = mjm.actuator_ctrlrange[:, 1].astype(np.float32).copy()
-    layout = _obs_layout(self.spec, mjm, self.spec.obs_blocks_fn(include_xy))
+    layout = observation_layout(self.spec, mjm, self.spec.obs_blocks_fn(include_xy))
     self.obs_names = [row[4] for row in layout]
     self._needs_cvel = any(row[0] == int(ObsSource.CVEL) for row in layout)
     self.obs_dim = len(layout)
