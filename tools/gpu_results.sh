@@ -4,12 +4,20 @@
 #   bash tools/gpu_results.sh train RUNS    # half_cheetah (50 skills) and ant (10 skills, x-y prior)
 #   bash tools/gpu_results.sh uses RUNS     # best skill, fine-tune vs scratch, HRL vs flat SAC, imitation
 #
-# (train-hc, train-ant, uses-hc and uses-ant run one half of a stage.)
+# (train-hc, train-ant, uses-hc and uses-ant run one half of a stage.) Two more stages hold the
+# speed measurements of docs/benchmarks.md (issue #7):
+#
+#   bash tools/gpu_results.sh check RUNS    # captured vs eager collection and update
+#   bash tools/gpu_results.sh bench RUNS    # bench_train: half_cheetah, ant, humanoid
+#
+# With COLLECT=DIR every small result file (json, jsonl, txt, .skills.zip, .onnx) is also copied
+# into DIR after each step, flattened to one level (a/b.json -> a__b.json), for machines that
+# hand back only a shallow output folder.
 #
 # Every step prints its result line; JSON and curves land under RUNS. Budgets are environment
 # variables so a CPU smoke run can shrink them (DEVICE=cpu HC_STEPS=2000 ...).
 set -euo pipefail
-stage=${1:?usage: gpu_results.sh train|uses|train-hc|train-ant|uses-hc|uses-ant RUNS}
+stage=${1:?usage: gpu_results.sh train|uses|train-hc|train-ant|uses-hc|uses-ant|check|bench RUNS}
 RUNS=${2:-runs/gpu}
 DEVICE=${DEVICE:-cuda}
 HC_STEPS=${HC_STEPS:-80000000}      # env steps of the half_cheetah DIAYN run
@@ -28,11 +36,30 @@ dw() { python -m diayn_warp.cli "$@"; }
 # Run for at most $1 seconds (0: no limit); SIGINT makes train write its checkpoint and stop.
 limited() { local t=$1; shift; if [ "$t" -gt 0 ]; then timeout -s INT "$t" "$@" || [ $? -eq 124 ]; else "$@"; fi; }
 mkdir -p "$RUNS"
+collect() {
+  [ -n "${COLLECT:-}" ] || return 0
+  mkdir -p "$COLLECT"
+  (cd "$RUNS" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.txt' -o -name '*.skills.zip' -o -name '*.onnx' \) \
+    -not -path '*/checkpoints/*' -not -path '*/tensorboard/*' -not -path '*/library.skills/*' | while read -r f; do
+      f=${f#./}; cp "$f" "$COLLECT/${f//\//__}"; done)
+}
+trap collect EXIT
 
-case "$stage" in train|uses|train-hc|train-ant|uses-hc|uses-ant) ;; *)
-  echo "gpu_results.sh: unknown stage '$stage' (train, uses, train-hc, train-ant, uses-hc or uses-ant)" >&2
+case "$stage" in train|uses|train-hc|train-ant|uses-hc|uses-ant|check|bench) ;; *)
+  echo "gpu_results.sh: unknown stage '$stage' (train, uses, train-hc, train-ant, uses-hc, uses-ant, check or bench)" >&2
   exit 2;;
 esac
+if [ "$stage" = check ]; then
+  python tools/check_train_graphs.py --env half_cheetah --worlds 1024 | tee "$RUNS/check_train_graphs.txt"
+fi
+if [ "$stage" = bench ]; then
+  python tools/bench_train.py --env half_cheetah --worlds 16384 4096 --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_half_cheetah.txt"
+  collect
+  for env in ant humanoid; do
+    python tools/bench_train.py --env $env --worlds 4096 16384 --no-updates --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_$env.txt"
+    collect
+  done
+fi
 HC="$RUNS/half_cheetah.skills.zip"
 ANT="$RUNS/ant_xy.skills.zip"
 
@@ -41,12 +68,14 @@ if [ "$stage" = train ] || [ "$stage" = train-hc ]; then
     --log-interval $((HC_STEPS / LOGS)) --no-save-buffer --eval-episodes-per-skill 1 --eval-steps 200 \
     --out "$RUNS" --run-name half_cheetah --no-progress --no-report
   dw export "$RUNS/half_cheetah" --out "$HC"
+  collect
 fi
 if [ "$stage" = train ] || [ "$stage" = train-ant ]; then
   limited "$ANT_TIMEOUT" python -m diayn_warp.cli train --env ant --skills 10 --disc.input xy --worlds "$WORLDS" --device "$DEVICE" --steps "$ANT_STEPS" \
     --log-interval $((ANT_STEPS / LOGS)) --no-save-buffer --eval-episodes-per-skill 2 --eval-steps 300 \
     --out "$RUNS" --run-name ant_xy --no-progress --no-report
   dw export "$RUNS/ant_xy" --out "$ANT"
+  collect
 fi
 if [ "$stage" = uses ] || [ "$stage" = uses-hc ]; then
   dw best-skill "$HC" --task half_cheetah_v5 --episodes "$EVAL_EPISODES" --steps "$BEST_STEPS" --device "$DEVICE" --out "$RUNS/best_skill-half_cheetah_v5.json"
@@ -57,6 +86,7 @@ if [ "$stage" = uses ] || [ "$stage" = uses-hc ]; then
   done
   dw make-experts "$HC" --out "$RUNS/experts-half_cheetah" --episodes 3 --noise 0.3 --steps 200 --device "$DEVICE"
   dw imitate "$HC" --expert "$RUNS/experts-half_cheetah" --device "$DEVICE"
+  collect
 fi
 for task_bundle in "cheetah_hurdle:$HC:uses-hc" "ant_navigation:$ANT:uses-ant"; do
   IFS=: read -r task bundle half <<< "$task_bundle"
@@ -65,5 +95,6 @@ for task_bundle in "cheetah_hurdle:$HC:uses-hc" "ant_navigation:$ANT:uses-ant"; 
       --out "$RUNS/hrl-$task"
     dw finetune "$bundle" --task "$task" --from-scratch --steps "$FLAT_STEPS" --worlds "$WORLDS" --device "$DEVICE" \
       --eval-episodes "$EVAL_EPISODES" --skill 0 --out "$RUNS/flat_sac-$task"
+    collect
   fi
 done
