@@ -40,6 +40,7 @@ def _device_used(device) -> int:
 
 def bench(args, num_worlds: int) -> dict:
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
+  from diayn_warp.sim.bench import bare_physics
   from diayn_warp.train import Runner, TrainConfig
   from diayn_warp.train.graphs import CapturedStep
 
@@ -58,17 +59,7 @@ def bench(args, num_worlds: int) -> dict:
   for _ in range(args.warmup):  # leave the initial pose (throughput depends on the state)
     runner.collect()
 
-  if cuda:
-    with wp.ScopedCapture(device=env._wp_device, stream=env._stream) as capture:
-      env._physics()
-    physics_graph = capture.graph
-
-    def bare():
-      env._run(lambda: wp.capture_launch(physics_graph, stream=env._stream))
-  else:
-
-    def bare():
-      env._run(env._physics)
+  bare = bare_physics(env)
 
   def env_step():
     env.action.uniform_(-1, 1)

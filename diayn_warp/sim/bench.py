@@ -10,6 +10,7 @@ import dataclasses
 import json
 import statistics
 import time
+from typing import Callable
 
 import torch
 import warp as wp
@@ -46,6 +47,16 @@ def _timed(fn, steps: int, sync) -> float:
   return time.perf_counter() - start
 
 
+def bare_physics(env: BatchedEnv) -> Callable[[], None]:
+  """One call = frame_skip bare `mjw.step`s of env's worlds (a CUDA graph on CUDA), nothing else."""
+  if not env.is_cuda:
+    return lambda: env._run(env._physics)
+  with wp.ScopedCapture(device=env._wp_device, stream=env._stream) as capture:
+    env._physics()
+  graph = capture.graph
+  return lambda: env._run(lambda: wp.capture_launch(graph, stream=env._stream))
+
+
 def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, warmup: int) -> dict:
   env = BatchedEnv(name=name, num_worlds=num_worlds, device=device)
   action = torch.zeros(num_worlds, env.act_dim, device=env.torch_device)
@@ -54,19 +65,7 @@ def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, wa
     env.step()
   env.action.copy_(action)
 
-  if env.is_cuda:
-    with wp.ScopedCapture(device=env._wp_device, stream=env._stream) as capture:
-      env._physics()
-    graph = capture.graph
-
-    def bare():
-      env._run(lambda: wp.capture_launch(graph, stream=env._stream))
-
-  else:
-
-    def bare():
-      env._run(env._physics)
-
+  bare = bare_physics(env)
   bare_times, env_times = [], []
   for _ in range(rounds):
     bare_times.append(_timed(bare, steps, env.synchronize))

@@ -26,7 +26,7 @@ from diayn_warp.sim import default_device
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
 from diayn_warp.uses.frozen import FrozenSkills, load_prefixed, training_config
 from diayn_warp.uses.rollout import make_env, rollout
-from diayn_warp.uses.tasks import make_task, task_env_name
+from diayn_warp.uses.tasks import Task, make_task, task_env_name
 
 
 @dataclasses.dataclass
@@ -64,13 +64,12 @@ class FinetuneConfig:
 class _Policy:
   """The rollout interface over a SAC actor with a fixed skill input (and the task's observation)."""
 
-  def __init__(self, agent: DIAYNAgent, task_obs: Callable[[], torch.Tensor]):
-    self.agent, self.task_obs = agent, task_obs
+  def __init__(self, agent: DIAYNAgent, agent_obs: Callable[[torch.Tensor], torch.Tensor]):
+    self.agent, self.agent_obs = agent, agent_obs
 
   @torch.no_grad()
   def act(self, obs, skill, noise=0.0, generator=None):
-    x = torch.cat([obs, self.task_obs()], dim=-1)
-    return self.agent.actor.deterministic(policy_input(x, skill, self.agent.num_skills))
+    return self.agent.actor.deterministic(policy_input(self.agent_obs(obs), skill, self.agent.num_skills))
 
 
 def finetune(cfg: FinetuneConfig) -> list[dict]:
@@ -96,10 +95,9 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   features = FeatureSpec.resolve(DiscriminatorConfig(), env.obs_names)
   # From scratch, SAC also sees the task's own observation (what the HRL meta-controller sees);
   # a skill's actor keeps the input it was trained on.
-  empty = torch.zeros(worlds, 0, device=env.torch_device)
-  eval_empty = torch.zeros(cfg.eval_episodes, 0, device=env.torch_device)
-  task_obs = task.observation if cfg.from_scratch else (lambda: empty)
-  eval_task_obs = eval_task.observation if cfg.from_scratch else (lambda: eval_empty)
+  def agent_obs(env_obs: torch.Tensor, of: Task) -> torch.Tensor:
+    return torch.cat([env_obs, of.observation()], dim=-1) if cfg.from_scratch else env_obs.clone()
+
   obs_dim = env.obs_dim + (task.obs_dim if cfg.from_scratch else 0)
   agent = DIAYNAgent(obs_dim, env.act_dim, frozen.num_skills, features, env.action_low, env.action_high,
                      trained.sac, DiscriminatorConfig(hidden=trained.disc.hidden), env.torch_device)  # fmt: skip
@@ -111,7 +109,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   skill = torch.full((worlds,), z, dtype=torch.long, device=env.torch_device)
   low = torch.as_tensor(env.action_low, device=env.torch_device)
   high = torch.as_tensor(env.action_high, device=env.torch_device)
-  policy = _Policy(agent, eval_task_obs)
+  policy = _Policy(agent, lambda obs: agent_obs(obs, eval_task))
   eval_skill = torch.full((cfg.eval_episodes,), z, dtype=torch.long, device=env.torch_device)
   interval = cfg.eval_interval or max(steps // 8, worlds)
   run = pathlib.Path(cfg.out)
@@ -132,7 +130,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   task.reset()
   env_steps, next_eval = 0, interval
   while env_steps < steps:
-    obs = torch.cat([env.obs, task_obs()], dim=-1)
+    obs = agent_obs(env.obs, task)
     if cfg.from_scratch and env_steps < cfg.learning_starts:
       action = low + (high - low) * torch.rand_like(env.action)
     else:
@@ -140,9 +138,8 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     env.step(action)
     reward = task.reward()
     # For finished worlds the task part is already the next episode's (a small bias at time limits).
-    next_obs = torch.cat([env.final_obs, task_obs()], dim=-1)
-    n_env = env.obs_dim
-    replay.add(obs=obs, next_obs=next_obs, feat=obs[:, :n_env], next_feat=env.final_obs, action=action, skill=skill,
+    next_obs = agent_obs(env.final_obs, task)
+    replay.add(obs=obs, next_obs=next_obs, feat=obs[:, : env.obs_dim], next_feat=env.final_obs, action=action, skill=skill,
                terminated=env.terminated, truncated=env.truncated, valid=~env.unstable, reward=reward)  # fmt: skip
     env_steps += worlds
     if env_steps >= cfg.learning_starts and replay.size >= cfg.batch_size:
