@@ -79,7 +79,7 @@ class CapturedStep:
       log.info("%s: captured as one CUDA graph", self.name)
     except Exception as exc:  # pragma: no cover - depends on the driver and the captured work
       self.failed = f"{type(exc).__name__}: {exc}".splitlines()[0]
-      log.warning("%s: CUDA graph capture failed, running eagerly (%s)", self.name, self.failed)
+      log.warning("%s: CUDA graph capture failed, running eagerly (%s)", self.name, self.failed, exc_info=True)
       torch.cuda.synchronize(self.device)
 
 
