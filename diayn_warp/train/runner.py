@@ -225,6 +225,7 @@ class Runner:
     record["alpha"] = float(self.agent.alpha)
     record["perf/env_steps_per_s"] = env_steps_per_s
     record["perf/updates_per_s"] = updates_per_s
+    record["graphs"] = self.graph_status  # 'graph', 'eager' or why a capture failed
     record.update(self.evaluator.run())
     self.logger.log(record)
     self.last_record = record
