@@ -26,6 +26,21 @@ def test_reward_kernel_equals_torch_log_softmax():
   assert torch.isfinite(diayn_reward(big, torch.tensor([1]), -math.log(2))).all()
 
 
+def test_discriminator_features_cut_the_declared_inputs():
+  from diayn_warp.diayn import DiscriminatorConfig
+  from diayn_warp.diayn.features import FeatureSpec
+
+  names = ["x_vel", "y_vel", "z", "angle"]
+  obs = torch.arange(8.0).reshape(2, 4)
+  com_xy = torch.tensor([[10.0, 11.0], [12.0, 13.0]])
+  picked = FeatureSpec.resolve(DiscriminatorConfig(input="indices", indices=(3, 0)), names)
+  assert picked.names == ("angle", "x_vel")
+  assert picked.extract(obs, com_xy).tolist() == [[3.0, 0.0], [7.0, 4.0]]
+  assert picked.extract(obs + 1, com_xy).tolist() == [[4.0, 1.0], [8.0, 5.0]]  # cached index tensor reused
+  assert FeatureSpec.resolve(DiscriminatorConfig(input="xy"), names).extract(obs, com_xy) is com_xy
+  assert FeatureSpec.resolve(DiscriminatorConfig(), names).extract(obs, com_xy) is obs
+
+
 def _draws(seed, rounds=40, k=8):
   env = BatchedEnv(name="point_nav", num_worlds=64, device="cpu")
   sampler = SkillSampler(env, k, seed)

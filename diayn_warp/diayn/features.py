@@ -17,6 +17,9 @@ class FeatureSpec:
   dim: int
   indices: tuple[int, ...] = ()
   names: tuple[str, ...] = ()
+  # Index tensors per device: indexing with a Python list copies it host -> device on every call,
+  # a sync that a CUDA graph capture refuses.
+  _device_indices: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
 
   @classmethod
   def resolve(cls, config: DiscriminatorConfig, obs_names: list[str]) -> FeatureSpec:
@@ -32,7 +35,10 @@ class FeatureSpec:
     if self.kind == "xy":
       return com_xy
     if self.kind == "indices":
-      return obs[:, list(self.indices)]
+      idx = self._device_indices.get(obs.device)
+      if idx is None:
+        idx = self._device_indices[obs.device] = torch.tensor(self.indices, dtype=torch.long, device=obs.device)
+      return obs.index_select(1, idx)
     return obs
 
   def to_json(self) -> dict:
