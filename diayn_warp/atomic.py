@@ -7,6 +7,11 @@ import os
 import pathlib
 import tempfile
 
+# mkstemp creates 0600 files; a finished file gets the mode a plain open() would have given it.
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+FILE_MODE = 0o666 & ~_UMASK
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
@@ -20,6 +25,7 @@ def atomic_path(path: str | os.PathLike):
     yield pathlib.Path(tmp)
     with open(tmp, "rb+") as f:
       os.fsync(f.fileno())
+    os.chmod(tmp, FILE_MODE)
     os.replace(tmp, path)
   except BaseException:
     with contextlib.suppress(FileNotFoundError):

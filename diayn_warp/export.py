@@ -25,7 +25,7 @@ import torch
 from safetensors.torch import save_file
 from torch import nn
 
-from diayn_warp.atomic import atomic_path
+from diayn_warp.atomic import FILE_MODE, atomic_path
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.train import checkpoint as ckpt
@@ -197,6 +197,8 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
       "files": {name: _sha256(tmp / name) for name in ("policy.onnx", "discriminator.onnx", "weights.safetensors")},
     }  # fmt: skip
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    for f in tmp.iterdir():  # safetensors writes 0600; a bundle is meant to be shared
+      os.chmod(f, FILE_MODE)
     if as_zip:
       with atomic_path(out) as zip_tmp:
         with zipfile.ZipFile(zip_tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:

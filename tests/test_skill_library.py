@@ -82,6 +82,22 @@ def test_onnx_files_are_self_contained_and_portable(untrained):
   assert set(manifest["versions"]) >= {"mujoco", "mujoco_warp", "warp", "torch"}
 
 
+def test_written_files_get_the_umask_mode_not_mkstemps_0600(untrained, tmp_path):
+  import os
+  import stat
+
+  from diayn_warp.atomic import write_text
+
+  umask = os.umask(0)
+  os.umask(umask)
+  write_text(tmp_path / "facts.json", "{}")
+  assert stat.S_IMODE((tmp_path / "facts.json").stat().st_mode) == 0o666 & ~umask
+  bundle = untrained[1]
+  assert stat.S_IMODE(bundle.stat().st_mode) == 0o777 & ~umask
+  for f in bundle.iterdir():
+    assert stat.S_IMODE(f.stat().st_mode) == 0o666 & ~umask, f.name
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
   out = tmp_path_factory.mktemp("runs")
