@@ -89,3 +89,19 @@ def test_report_references_files_that_exist(two_skills):
   assert "http" not in page  # viewable offline
   if GL_BACKEND is not None:
     assert sum(r.endswith(".mp4") for r in refs) == 3  # two skills and the grid
+
+
+@needs_gl
+def test_tracking_camera_frames_the_robot_not_the_floor():
+  import mujoco
+
+  from diayn_warp.sim.assets import gymnasium_xml
+  from diayn_warp.viz.render import render_frames
+
+  model = mujoco.MjModel.from_xml_string(gymnasium_xml("half_cheetah.xml"))
+  qpos, qvel = model.qpos0[None].copy(), np.zeros((1, model.nv))
+  with_robot = render_frames(model, qpos, qvel, 96, 72, None, "robot")[0]
+  model.geom_rgba[model.geom_bodyid > 0, 3] = 0.0  # hide the robot, keep the floor
+  without = render_frames(model, qpos, qvel, 96, 72, None, "floor")[0]
+  covered = (np.abs(with_robot.astype(int) - without.astype(int)).sum(-1) > 30).mean()
+  assert covered > 0.03, f"the robot covers {covered:.2%} of the frame"

@@ -82,10 +82,26 @@ def _camera(mujoco, model, name: str | None):
   cam = mujoco.MjvCamera()
   cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
   cam.trackbodyid = 1  # the torso / root body
-  cam.distance = 3.0 * max(float(model.stat.extent), 1.0)
+  cam.distance = 3.5 * _robot_radius(mujoco, model)
   cam.elevation = -20.0
   cam.azimuth = 90.0
   return cam
+
+
+def _robot_radius(mujoco, model) -> float:
+  """Radius of the robot around its centre of mass at qpos0, floor excluded.
+
+  model.stat.extent counts the floor plane (8 m for half_cheetah's), which puts a camera framed on
+  it so far away that the robot is a speck.
+  """
+  data = mujoco.MjData(model)
+  mujoco.mj_forward(model, data)
+  robot = np.flatnonzero(model.geom_bodyid > 0)
+  if robot.size == 0:
+    return 1.0
+  centre = data.subtree_com[1]
+  reach = np.linalg.norm(data.geom_xpos[robot] - centre, axis=1) + model.geom_rbound[robot]
+  return max(float(reach.max()), 0.25)
 
 
 def render_frames(model, qpos: np.ndarray, qvel: np.ndarray, width: int, height: int, camera, desc: str) -> np.ndarray:
@@ -118,6 +134,20 @@ def write_video(path: pathlib.Path, frames: np.ndarray, fps: int) -> None:
                             pixelformat="yuv420p", output_params=["-movflags", "+faststart"]) as writer:  # fmt: skip
       for frame in frames:
         writer.append_data(frame)
+
+
+def stamp(frames: np.ndarray, text: str) -> np.ndarray:
+  """The frames [T, H, W, 3] with `text` written into their top-left corner (white on a dark box)."""
+  from PIL import Image, ImageDraw
+
+  mask = Image.new("L", (8 * len(text) + 6, 14))
+  ImageDraw.Draw(mask).text((3, 1), text, fill=255)
+  m = np.asarray(mask)[: frames.shape[1], : frames.shape[2]] > 0
+  out = frames.copy()
+  box = out[:, : m.shape[0], : m.shape[1]]
+  box[:] = box // 3  # darken the box so the label reads on any background
+  box[:, m] = 255
+  return out
 
 
 def grid(frames: list[np.ndarray]) -> np.ndarray:
@@ -154,7 +184,7 @@ def render(cfg: RenderConfig) -> dict[str, pathlib.Path]:
     frames = render_frames(env.mj_model, qpos[:, w], qvel[:, w], cfg.width, cfg.height, cfg.camera, f"skill {z}")
     write_video(out / f"skill_{z:02d}.mp4", frames, fps)
     written[f"skill_{z:02d}"] = out / f"skill_{z:02d}.mp4"
-    all_frames.append(frames)
+    all_frames.append(stamp(frames, f"skill {z}"))
   tiles = grid(all_frames)
   write_video(out / "grid.mp4", tiles, fps)
   with atomic_path(out / "contact_sheet.png") as tmp:
