@@ -32,15 +32,23 @@ def _save(fig, path: pathlib.Path) -> pathlib.Path:
   return path
 
 
+def _legend_labels(world_skill: np.ndarray) -> list[str | None]:
+  """'skill z' on the first world of each skill, None on the others (one legend entry per skill)."""
+  seen: set[int] = set()
+  labels = []
+  for z in (int(v) for v in world_skill):
+    labels.append(None if z in seen else f"skill {z}")
+    seen.add(z)
+  return labels
+
+
 def draw_traces(ax, xy: np.ndarray, world_skill: np.ndarray, k: int) -> None:
   """One path per world (xy [T, n, 2]) coloured by its skill, with a dot where it ends."""
   colors = skill_colors(k)
-  seen = set()
-  for w in range(xy.shape[1]):
+  for w, label in enumerate(_legend_labels(world_skill)):
     z = int(world_skill[w])
-    ax.plot(xy[:, w, 0], xy[:, w, 1], color=colors[z], lw=1.2, label=f"skill {z}" if z not in seen else None)
+    ax.plot(xy[:, w, 0], xy[:, w, 1], color=colors[z], lw=1.2, label=label)
     ax.plot(xy[-1, w, 0], xy[-1, w, 1], "o", color=colors[z], ms=3)
-    seen.add(z)
   ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)"), ax.set_aspect("equal", adjustable="datalim")
   if k <= 12:
     ax.legend(fontsize=7, loc="best")
@@ -61,9 +69,11 @@ def x_over_time(xy: np.ndarray, world_skill: np.ndarray, k: int, dt: float, path
   colors = skill_colors(k)
   fig, ax = plt.subplots(figsize=(7, 4))
   t = np.arange(1, xy.shape[0] + 1) * dt
-  for w in range(xy.shape[1]):
-    ax.plot(t, xy[:, w, 0], color=colors[int(world_skill[w])], lw=1.0)
+  for w, label in enumerate(_legend_labels(world_skill)):
+    ax.plot(t, xy[:, w, 0], color=colors[int(world_skill[w])], lw=1.0, label=label)
   ax.set_xlabel("time (s)"), ax.set_ylabel("x (m)"), ax.set_title(title)
+  if k <= 12:
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
   return _save(fig, path)
 
 
