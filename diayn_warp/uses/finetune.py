@@ -96,7 +96,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   # From scratch, SAC also sees the task's own observation (what the HRL meta-controller sees);
   # a skill's actor keeps the input it was trained on.
   def agent_obs(env_obs: torch.Tensor, of: Task) -> torch.Tensor:
-    return torch.cat([env_obs, of.observation()], dim=-1) if cfg.from_scratch else env_obs.clone()
+    return of.augment(env_obs) if cfg.from_scratch else env_obs.clone()
 
   obs_dim = env.obs_dim + (task.obs_dim if cfg.from_scratch else 0)
   agent = DIAYNAgent(obs_dim, env.act_dim, frozen.num_skills, features, env.action_low, env.action_high,

@@ -91,7 +91,7 @@ class HRLTrainer:
     alive = torch.ones(n, dtype=torch.bool, device=dev)
     success = torch.zeros(n, dtype=torch.bool, device=dev)
     for _ in range(self.decisions):
-      o = torch.cat([env.obs, task.observation()], dim=-1)
+      o = task.augment(env.obs)
       z = choose(o)
       window = torch.zeros(n, device=dev)
       ended = torch.zeros(n, dtype=torch.bool, device=dev)

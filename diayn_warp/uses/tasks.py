@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 
 from diayn_warp.sim import BatchedEnv, UnknownEnvError
+from diayn_warp.sim.assets import HURDLE_SPACING
 
 
 class Task:
@@ -45,6 +46,10 @@ class Task:
     relative to its target; controllers trained on the task (HRL, flat SAC) read it.
     """
     return torch.zeros(self.env.num_worlds, 0, device=self.env.torch_device)
+
+  def augment(self, env_obs: torch.Tensor) -> torch.Tensor:
+    """env_obs with `observation()` appended: the input of policies trained on this task."""
+    return torch.cat([env_obs, self.observation()], dim=-1)
 
 
 class ForwardX(Task):
@@ -99,8 +104,7 @@ class Waypoints(Task):
     self.points = torch.tensor([[s, 0.0], [s, s], [0.0, s], [0.0, 0.0], [s, 0.0]], device=env.torch_device)
     self.radius = radius
     self.next = torch.zeros(env.num_worlds, dtype=torch.long, device=env.torch_device)
-
-  obs_dim = 2 + 5
+    self.obs_dim = 2 + len(self.points)  # offset to the next waypoint + its one-hot index
 
   def reset(self) -> None:
     super().reset()
@@ -136,10 +140,10 @@ class Hurdles(Task):
   def observation(self) -> torch.Tensor:
     """Distance to the next hurdle ahead (m): the v5 observation has no x position."""
     x = self.env.com_xy[:, :1]
-    return 3.0 - torch.remainder(x, 3.0)
+    return HURDLE_SPACING - torch.remainder(x, HURDLE_SPACING)
 
   def metrics(self) -> dict[str, torch.Tensor]:
-    return {"hurdles_cleared": torch.clamp(torch.floor(self.env.final_com_xy[:, 0] / 3.0), min=0)}
+    return {"hurdles_cleared": torch.clamp(torch.floor(self.env.final_com_xy[:, 0] / HURDLE_SPACING), min=0)}
 
 
 # task name -> (env name, task class, description)
