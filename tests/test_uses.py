@@ -10,7 +10,7 @@ from diayn_warp.train import TrainConfig, train
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
 from diayn_warp.uses.finetune import FinetuneConfig, finetune
 from diayn_warp.uses.frozen import FrozenSkills
-from diayn_warp.uses.hrl import HRLConfig, hrl
+from diayn_warp.uses.hrl import HRLConfig, HRLTrainer
 from diayn_warp.uses.imitation import ImitateConfig, MakeExpertsConfig, imitate, make_experts
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import make_task
@@ -52,8 +52,35 @@ def test_imitation_recovers_the_generating_skill(bundle, tmp_path):
   assert single["log_q_sum"] == same["log_q_sum"] and single["mean_xy_distance_m"] < 0.5
 
 
+def _two_skill_goal(bundle, k: int) -> tuple[float, float]:
+  """A point reached by running one skill and then another, and passed by no single skill.
+
+  Rolls out every ordered pair of skills (the first for 3 decisions of k steps, then the second)
+  and every skill alone, and returns the point of a two-skill path furthest from all single-skill
+  paths. Which skills exist depends on training; the goal is reachable by construction.
+  """
+  frozen = FrozenSkills.load(bundle, "cpu")
+  n = frozen.num_skills
+  env = make_env(frozen, n * n, "cpu", seed=1)
+  first, second = torch.arange(n).repeat_interleave(n), torch.arange(n).repeat(n)
+  env.reset()
+  path = []
+  for t in range(env.max_episode_steps):
+    env.step(frozen.act(env.obs, first if t < 3 * k else second))
+    path.append(env.final_com_xy.clone())
+  path = torch.stack(path, 1)  # [world, t, 2]
+  single = path[first == second].reshape(-1, 2)
+  pair_points = path[first != second].reshape(-1, 2)
+  clearance = torch.cdist(pair_points, single).min(1).values
+  best = int(clearance.argmax())
+  assert clearance[best] > 1.0, f"every two-skill point lies within {clearance[best]:.2f} m of a single skill's path"
+  return tuple(float(v) for v in pair_points[best])
+
+
 def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_path):
-  result = hrl(HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=40, device="cpu", out=str(tmp_path / "hrl")))
+  trainer = HRLTrainer(HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=40, device="cpu", out=str(tmp_path / "hrl")))
+  trainer.task.goal = torch.tensor(_two_skill_goal(bundle, k=10))
+  result = trainer.train()
   assert result["meta_success"] > 0.6, result
   assert result["meta_success"] >= result["random_success"] + 0.4
   assert result["meta_return"] > result["random_return"]

@@ -68,16 +68,30 @@ class Actor(nn.Module):
 
 
 class TwinQ(nn.Module):
-  """Two independent Q(s, z, a) heads; the minimum fights overestimation."""
+  """Two independent Q(s, z, a) networks evaluated as one batched matmul per layer.
+
+  Layer i holds both critics' weights stacked, `weight_i` [2, in, out] and `bias_i` [2, 1, out]:
+  one kernel per layer instead of two halves the critic launches of an update (the update's pace
+  is set by its kernel count on the GPU). Each slice is initialised like nn.Linear.
+  """
 
   def __init__(self, in_dim: int, act_dim: int, hidden):
     super().__init__()
-    self.q1 = mlp(in_dim + act_dim, hidden, 1)
-    self.q2 = mlp(in_dim + act_dim, hidden, 1)
+    widths = [in_dim + act_dim, *hidden, 1]
+    self.num_layers = len(widths) - 1
+    for i, (fan_in, fan_out) in enumerate(zip(widths[:-1], widths[1:])):
+      bound = 1 / math.sqrt(fan_in)
+      self.register_parameter(f"weight_{i}", nn.Parameter(torch.empty(2, fan_in, fan_out).uniform_(-bound, bound)))
+      self.register_parameter(f"bias_{i}", nn.Parameter(torch.empty(2, 1, fan_out).uniform_(-bound, bound)))
 
   def forward(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    xa = torch.cat([x, a.to(x.dtype)], dim=-1)
-    return self.q1(xa).squeeze(-1).float(), self.q2(xa).squeeze(-1).float()
+    h = torch.cat([x, a.to(x.dtype)], dim=-1).expand(2, -1, -1)
+    for i in range(self.num_layers):
+      h = torch.baddbmm(getattr(self, f"bias_{i}"), h, getattr(self, f"weight_{i}"))
+      if i < self.num_layers - 1:
+        h = torch.relu(h)
+    q = h.squeeze(-1).float()
+    return q[0], q[1]
 
 
 class Discriminator(nn.Module):

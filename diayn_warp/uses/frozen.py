@@ -25,7 +25,14 @@ def training_config(lib: SkillLibrary) -> TrainConfig:
 
 def load_prefixed(module: torch.nn.Module, weights: dict[str, torch.Tensor], prefix: str) -> None:
   """Load the `prefix.*` tensors of a bundle's weights.safetensors into a module."""
-  module.load_state_dict({k[len(prefix) + 1 :]: v for k, v in weights.items() if k.startswith(prefix + ".")})
+  tensors = {k[len(prefix) + 1 :]: v for k, v in weights.items() if k.startswith(prefix + ".")}
+  expected = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+  found = {k: tuple(v.shape) for k, v in tensors.items()}
+  if found != expected:
+    diff = sorted(set(expected.items()) ^ set(found.items()))[:3]
+    raise ValueError(f"weights.safetensors: the {prefix!r} tensors do not match this diayn-warp's network "
+                     f"(differing name/shape: {diff}); re-export the bundle with this version")  # fmt: skip
+  module.load_state_dict(tensors)
 
 
 @dataclasses.dataclass
