@@ -56,11 +56,16 @@ class PolicyGraph(nn.Module):
     self.register_buffer("skill_table", (first.weight[:, obs_dim:].T + first.bias).detach().clone())
     self.rest = actor.trunk[1:]
     self.actor = actor  # for its heads; the trunk's first layer is replaced above
+    # Symmetric unit bounds (most envs) need no rescaling: two graph nodes fewer per call.
+    self.rescale = not (bool((actor.action_scale == 1).all()) and bool((actor.action_bias == 0).all()))
 
   def forward(self, obs: torch.Tensor, skill: torch.Tensor):
-    h = self.rest(self.obs_layer(obs) + nn.functional.embedding(skill, self.skill_table))
-    mean, log_std = self.actor.heads(h)
-    action = torch.tanh(mean) * self.actor.action_scale + self.actor.action_bias
+    # addmm exports as one Gemm whose C input is the skill's row (no separate Add node)
+    first = torch.addmm(nn.functional.embedding(skill, self.skill_table), obs, self.obs_layer.weight.T)
+    mean, log_std = self.actor.heads(self.rest(first))
+    action = torch.tanh(mean)
+    if self.rescale:
+      action = action * self.actor.action_scale + self.actor.action_bias
     return action, mean, log_std
 
 

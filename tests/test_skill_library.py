@@ -61,6 +61,23 @@ def test_onnx_matches_torch(untrained, batch):
   assert np.abs(lib.skill_logits(obs.numpy()) - logits.numpy()).max() <= 1e-5
 
 
+def test_onnx_rescales_to_non_unit_action_bounds(tmp_path):
+  """Unit bounds export without the rescale nodes; other bounds keep them (humanoid: +-0.4)."""
+  torch.manual_seed(1)
+  low, high = np.array([-0.4, -0.4, 0.0]), np.array([0.4, 0.8, 2.0])
+  info = {**_env_info(5, 3), "action_low": low.tolist(), "action_high": high.tolist()}
+  cfg = TrainConfig(env="half_cheetah", skills=4)
+  agent = DIAYNAgent(5, 3, 4, FeatureSpec.resolve(cfg.disc, info["obs_names"]), low, high, SACConfig(),
+                     DiscriminatorConfig(), "cpu")  # fmt: skip
+  lib = SkillLibrary.load(write_bundle(agent, info, cfg, {}, tmp_path / "bounds.skills"))
+  obs, skill = torch.randn(64, 5) * 3, torch.arange(64) % 4
+  with torch.no_grad():
+    expected = agent.actor.deterministic(policy_input(obs, skill, 4)).numpy()
+  got = lib.act(obs.numpy(), skill.numpy())
+  assert np.abs(got - expected).max() <= 1e-5
+  assert (got >= low - 1e-6).all() and (got <= high + 1e-6).all() and got[:, 2].min() >= 0.0
+
+
 def test_onnx_files_are_self_contained_and_portable(untrained):
   import onnx
 

@@ -36,7 +36,9 @@ class Actor(nn.Module):
 
   def squash_log_std(self, raw: torch.Tensor) -> torch.Tensor:
     """Smoothly squash the log-std head into its range (keeps gradients alive at the bounds)."""
-    return self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw) + 1)
+    # min + (max - min) * (tanh + 1) / 2, written as one affine map (fewer nodes in the ONNX graph)
+    half_range = 0.5 * (self.log_std_max - self.log_std_min)
+    return torch.tanh(raw) * half_range + (self.log_std_min + half_range)
 
   def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return self.mean(h), self.squash_log_std(self.log_std(h))
