@@ -29,7 +29,8 @@ def _runner(args, tmp, name, graphs):
                     sac=SACConfig(hidden=(64, 64)), disc=DiscriminatorConfig(hidden=(64, 64)))  # fmt: skip
   runner = Runner(cfg)
   actor = runner.agent.actor
-  runner.agent.act = lambda x, deterministic=False: actor.deterministic(x)  # no policy noise in this check
+  # no policy noise in this check (and no autograd history into the replay rows)
+  runner.agent.act = torch.no_grad()(lambda x, deterministic=False: actor.deterministic(x))
   return runner
 
 

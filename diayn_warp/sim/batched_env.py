@@ -25,6 +25,7 @@ import warp as wp
 from diayn_warp.sim import kernels
 from diayn_warp.sim.obs_layout import observation_layout
 from diayn_warp.sim.registry import get_spec
+from diayn_warp.sim.streams import current_warp_stream
 from diayn_warp.sim.types import EnvSpec, NoiseKind, ObsSource, SimulationOverflowError
 
 log = logging.getLogger(__name__)
@@ -123,7 +124,6 @@ class BatchedEnv:
       self._allocate(layout)
     self._stream = self._wp_device.stream if self.is_cuda else None
     self._graph = None
-    self._torch_stream_cache = None
     self._conditional_forward = True
     self._steps_since_check = 0
     self.use_graph = self.is_cuda and (config.use_graph is None or config.use_graph)
@@ -206,11 +206,8 @@ class BatchedEnv:
     self.use_graph = False
 
   def _torch_stream(self) -> wp.Stream:
-    """Warp's handle on torch's current stream (cached while torch keeps the same one)."""
-    current = torch.cuda.current_stream(self.torch_device)
-    if self._torch_stream_cache is None or self._torch_stream_cache[0] != current.cuda_stream:
-      self._torch_stream_cache = (current.cuda_stream, wp.stream_from_torch(current))
-    return self._torch_stream_cache[1]
+    """Warp's (kept) handle on torch's current stream."""
+    return current_warp_stream(self.torch_device)
 
   def _run(self, body) -> None:
     """Run Warp launches on this env's stream, ordered after and before the caller's torch work."""

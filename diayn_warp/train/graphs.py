@@ -20,6 +20,8 @@ from typing import Callable
 import torch
 import warp as wp
 
+from diayn_warp.sim.streams import current_warp_stream
+
 log = logging.getLogger(__name__)
 
 
@@ -87,6 +89,6 @@ class CapturedStep:
 def _warp_on_torch_stream(device: torch.device):
   """Warp launches go to torch's current stream, in order with the torch kernels around them."""
   wp_device = wp.device_from_torch(device)
-  stream = wp.stream_from_torch(torch.cuda.current_stream(device))
+  stream = current_warp_stream(device)
   with wp.ScopedDevice(wp_device), wp.ScopedStream(stream, sync_enter=False, sync_exit=False):
     yield wp_device, stream

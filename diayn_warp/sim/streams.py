@@ -1,0 +1,28 @@
+"""Warp handles on torch's CUDA streams, made once per stream and kept for the process.
+
+A `wp.Stream` made by `wp.stream_from_torch` unregisters its CUDA stream from Warp when it is
+garbage collected, and with it any Warp capture open on that stream: a temporary handle made for
+one launch inside a captured update ended the capture ("Warp error: unknown capture stream" at
+capture_end). Every Warp launch onto a torch stream goes through one long-lived handle instead.
+"""
+
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+_handles: dict[tuple[int, int], wp.Stream] = {}
+
+
+def warp_stream(stream: torch.cuda.Stream) -> wp.Stream:
+  """The kept Warp handle on a torch CUDA stream."""
+  key = (stream.device.index, stream.cuda_stream)
+  handle = _handles.get(key)
+  if handle is None:
+    handle = _handles[key] = wp.stream_from_torch(stream)
+  return handle
+
+
+def current_warp_stream(device: torch.device | str) -> wp.Stream:
+  """The kept Warp handle on torch's current stream of a CUDA device."""
+  return warp_stream(torch.cuda.current_stream(device))
