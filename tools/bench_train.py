@@ -8,8 +8,9 @@ worlds: bare graph-captured physics (mjw.step x frame_skip), the full env step, 
 the policy (actor forward + env step + discriminator features + replay insert + skill
 resampling) eager and as one CUDA graph, gradient updates at --batch (eager, captured, captured
 with bf16 autocast), and end-to-end training (captured collection + the configured updates).
-Env-step rates are printed with their ratio to bare physics. GPU memory per world is the device
-memory the process holds after the run, replay buffer excluded, over the world count.
+Env-step rates are printed with their ratio to bare physics. Memory per world is reported twice: the
+bytes of the env's arrays (exact) and, on CUDA, the device memory the process holds after the run,
+replay excluded, over the world count (which also counts allocator caches, graphs, the context).
 Figures belong in docs/benchmarks.md with card, command and date.
 """
 
@@ -40,7 +41,7 @@ def _device_used(device) -> int:
 
 def bench(args, num_worlds: int) -> dict:
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
-  from diayn_warp.sim.bench import bare_physics
+  from diayn_warp.sim.bench import array_bytes, bare_physics
   from diayn_warp.train import Runner, TrainConfig
   from diayn_warp.train.graphs import CapturedStep
 
@@ -115,11 +116,12 @@ def bench(args, num_worlds: int) -> dict:
   for name, step in update_stages.items():
     if isinstance(step, CapturedStep) and not step.captured:
       result["updates_per_s"][name + f" (capture failed: {step.failed})"] = result["updates_per_s"].pop(name)
+  replay_bytes = sum(t.numel() * t.element_size() for t in runner.replay.storage.values())
+  result["replay_bytes"] = replay_bytes
+  result["env_array_bytes_per_world"] = array_bytes(env, runner.skills) / num_worlds
   if cuda:
-    replay_bytes = sum(t.numel() * t.element_size() for t in runner.replay.storage.values())
     used = _device_used(device) - used_before
     result["gpu_bytes_per_world"] = (used - replay_bytes) / num_worlds
-    result["replay_bytes"] = replay_bytes
   tmp.cleanup()
   return result
 
@@ -133,9 +135,11 @@ def report(r: dict) -> None:
     print(f"{name:<34}{value:>14,.0f}{value / bare:>8.2f}{value * r['frame_skip']:>17,.0f}")
   for name, value in r["updates_per_s"].items():
     print(f"{name + ' (batch ' + str(r['batch']) + ')':<34}{value:>14,.1f} updates/s")
+  print(f"env arrays per world (MuJoCo-Warp data and model, our buffers): {r['env_array_bytes_per_world'] / 1024:,.1f} KiB; "
+        f"replay {r['replay_bytes'] / 2**20:,.0f} MiB")  # fmt: skip
   if "gpu_bytes_per_world" in r:
-    print(f"GPU memory per world (replay excluded): {r['gpu_bytes_per_world'] / 1024:,.1f} KiB; "
-          f"replay {r['replay_bytes'] / 2**20:,.0f} MiB")  # fmt: skip
+    print(f"device memory in use per world (replay excluded; allocator caches, graphs and context included): "
+          f"{r['gpu_bytes_per_world'] / 1024:,.1f} KiB")  # fmt: skip
   sys.stdout.flush()
 
 

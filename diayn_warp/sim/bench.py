@@ -57,6 +57,27 @@ def bare_physics(env: BatchedEnv) -> Callable[[], None]:
   return lambda: env._run(lambda: wp.capture_launch(graph, stream=env._stream))
 
 
+def array_bytes(*objects) -> int:
+  """Bytes of the distinct Warp arrays held by these objects and the MuJoCo-Warp / diayn_warp
+  structs they reference (an env: its mjw Data, Model and our buffers). Exact, unlike device
+  memory in use, which also counts allocator caches, graphs and the CUDA context."""
+  seen: set[int] = set()
+
+  def walk(obj) -> int:
+    if id(obj) in seen:
+      return 0
+    seen.add(id(obj))
+    if isinstance(obj, wp.array):
+      return obj.capacity or 0
+    if isinstance(obj, (list, tuple)):
+      return sum(walk(v) for v in obj)
+    if type(obj).__module__.startswith(("mujoco_warp", "diayn_warp")) and hasattr(obj, "__dict__"):
+      return sum(walk(v) for v in vars(obj).values())
+    return 0
+
+  return sum(walk(o) for o in objects)
+
+
 def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, warmup: int) -> dict:
   env = BatchedEnv(name=name, num_worlds=num_worlds, device=device)
   action = torch.zeros(num_worlds, env.act_dim, device=env.torch_device)
