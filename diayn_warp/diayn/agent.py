@@ -174,7 +174,9 @@ class DIAYNAgent(nn.Module):
     }
 
   def _autocast(self):
-    return torch.autocast(self._device_type, dtype=torch.bfloat16, enabled=self.bf16)
+    # No weight-cast cache: cached casts are freed when the context exits, and a captured update
+    # would replay writes into memory the graph has handed out again (torch's CUDA graph notes).
+    return torch.autocast(self._device_type, dtype=torch.bfloat16, enabled=self.bf16, cache_enabled=False)
 
   def optimizer_state(self) -> dict:
     state = {"actor": self.actor_opt.state_dict(), "critic": self.critic_opt.state_dict(), "disc": self.disc_opt.state_dict()}
