@@ -102,6 +102,23 @@ def test_episode_time_limit_truncates():
   assert torch.all(env.episode_step == 0)
 
 
+def test_captured_cpu_step_replays_the_eager_launches_bitwise():
+  """Warp's CPU graph replay runs the same kernels as the eager step, resets and branch included."""
+  envs = [BatchedEnv(name="half_cheetah", num_worlds=4, device="cpu", seed=5, max_episode_steps=7, use_graph=g)
+          for g in (False, True)]  # fmt: skip
+  assert [e.captured for e in envs] == [False, True]
+  gen = torch.Generator().manual_seed(0)
+  resets = 0
+  for _ in range(20):
+    action = torch.rand(4, 6, generator=gen) * 2 - 1
+    for e in envs:
+      e.step(action)
+    resets += int(envs[0].done.sum())
+    for key in ("obs", "final_obs", "reward", "done", "com_xy", "qpos"):
+      assert torch.equal(getattr(envs[0], key), getattr(envs[1], key)), key
+  assert resets == 4 * 2  # two time-limit resets per world went through the captured branch
+
+
 def test_point_nav_moves_at_the_commanded_velocity():
   env = BatchedEnv(name="point_nav", num_worlds=2, device="cpu")
   env.reset(seed=0)

@@ -87,8 +87,10 @@ def bench(args, num_worlds: int) -> dict:
 
       def bf16_update():
         agent.bf16 = True
-        runner._update_launches()
-        agent.bf16 = False
+        try:
+          runner._update_launches()
+        finally:  # a failed capture must not leave the other rows in bf16
+          agent.bf16 = False
 
       update_stages["updates, CUDA graph, bf16"] = CapturedStep(bf16_update, env.torch_device, "update bf16", warmup=3)
 

@@ -23,7 +23,7 @@ def _runner(args, tmp, name, graphs):
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
   from diayn_warp.train import Runner, TrainConfig
 
-  cfg = TrainConfig(env=args.env, skills=8, worlds=args.worlds, device="cuda", out=tmp, run_name=name, batch_size=512,
+  cfg = TrainConfig(env=args.env, skills=8, worlds=args.worlds, device=args.device, out=tmp, run_name=name, batch_size=512,
                     learning_starts=0, buffer_size=args.worlds * (args.steps + 1), progress=False, export=False,
                     eval_steps=1, eval_episodes_per_skill=1, max_episode_steps=20, cuda_graphs=graphs, tf32=False,
                     sac=SACConfig(hidden=(64, 64)), disc=DiscriminatorConfig(hidden=(64, 64)))  # fmt: skip
@@ -67,11 +67,12 @@ def check_update(args, tmp) -> bool:
 
   def snapshot():
     tensors = [*agent.parameters(), *agent.buffers()]
-    for opt in (agent.actor_opt, agent.critic_opt, agent.disc_opt):
-      for state in opt.state.values():
+    for opt in (agent.actor_opt, agent.critic_opt, agent.disc_opt, agent.alpha_opt):
+      for state in (opt.state.values() if opt is not None else ()):
         tensors += [v for v in state.values() if torch.is_tensor(v)]
     return tensors
 
+  agent.update(batch)  # creates the optimizer state, so the shared start below includes it
   start = [t.detach().clone() for t in snapshot()]
   for _ in range(args.updates):
     agent.update(batch)
@@ -80,12 +81,15 @@ def check_update(args, tmp) -> bool:
   step = CapturedStep(lambda: agent.update(batch), runner.env.torch_device, "update check", warmup=1)
   step()  # warm-up (eager)
   step()  # capture, then one replay
+  now = snapshot()
+  assert len(now) == len(start) == len(eager), "optimizer state changed shape between runs"
   with torch.no_grad():  # back to the shared start, in place (the graph holds these addresses)
-    for t, s in zip(snapshot(), start):
+    for t, s in zip(now, start):
       t.copy_(s)
   for _ in range(args.updates):
     step()
-  torch.cuda.synchronize()
+  if torch.cuda.is_available():
+    torch.cuda.synchronize()
   rel = max(((a - b).abs().max() / b.abs().max().clamp_min(1e-6)).item() for a, b in zip(snapshot(), eager))
   ok = step.captured and rel <= 1e-4
   print(f"update (captured={step.captured}): {args.updates} updates on one batch, max relative weight / optimizer-state "
@@ -99,6 +103,7 @@ def main() -> int:
   parser.add_argument("--worlds", type=int, default=1024)
   parser.add_argument("--steps", type=int, default=50)
   parser.add_argument("--updates", type=int, default=20)
+  parser.add_argument("--device", default="cuda", help=argparse.SUPPRESS)  # cpu: a dry run of the script's logic
   args = parser.parse_args()
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING

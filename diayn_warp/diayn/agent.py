@@ -135,14 +135,16 @@ class DIAYNAgent(nn.Module):
     self.critic_opt.step()
 
     self.critic.requires_grad_(False)  # the actor loss needs gradients through Q's input only
-    with self._autocast():
-      new_action, logp = self.actor.sample(x, batch.get("noise_pi"))
-      q1_pi, q2_pi = self.critic(x, new_action)
-    actor_loss = _masked_mean(alpha * logp - torch.min(q1_pi, q2_pi), valid)
-    self.actor_opt.zero_grad(set_to_none=True)
-    actor_loss.backward()
-    self.actor_opt.step()
-    self.critic.requires_grad_(True)
+    try:  # a failed capture must not leave the critic frozen for the eager fallback
+      with self._autocast():
+        new_action, logp = self.actor.sample(x, batch.get("noise_pi"))
+        q1_pi, q2_pi = self.critic(x, new_action)
+      actor_loss = _masked_mean(alpha * logp - torch.min(q1_pi, q2_pi), valid)
+      self.actor_opt.zero_grad(set_to_none=True)
+      actor_loss.backward()
+      self.actor_opt.step()
+    finally:
+      self.critic.requires_grad_(True)
 
     alpha_loss = torch.zeros((), device=x.device)
     if self.alpha_opt is not None:
@@ -185,8 +187,13 @@ class DIAYNAgent(nn.Module):
     return state
 
   def load_optimizer_state(self, state: dict) -> None:
-    self.actor_opt.load_state_dict(state["actor"])
-    self.critic_opt.load_state_dict(state["critic"])
-    self.disc_opt.load_state_dict(state["disc"])
-    if self.alpha_opt is not None:
-      self.alpha_opt.load_state_dict(state["alpha"])
+    opts = {"actor": self.actor_opt, "critic": self.critic_opt, "disc": self.disc_opt, "alpha": self.alpha_opt}
+    for name, opt in opts.items():
+      if opt is None:
+        continue
+      flags = [{k: g[k] for k in ("fused", "capturable") if k in g} for g in opt.param_groups]
+      opt.load_state_dict(state[name])
+      # load_state_dict copies the saved run's flags: a CPU checkpoint resumed on CUDA would lose
+      # the fused, capturable Adam (and with it the captured update).
+      for group, keep in zip(opt.param_groups, flags):
+        group.update(keep)

@@ -61,7 +61,7 @@ class ReplayBuffer:
   def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
     """batch_size rows drawn uniformly (with replacement) from the filled part."""
     u = torch.rand(batch_size, device=self.device)
-    idx = (u * self._size).long().clamp_(max=self.capacity - 1)
+    idx = torch.minimum((u * self._size).long(), self._size - 1)  # float rounding can reach size
     return {key: buf[idx] for key, buf in self.storage.items()}
 
   def state_dict(self) -> dict:

@@ -3,8 +3,10 @@
 One env step is: actions -> ctrl, frame_skip physics steps, (rne_postconstraint), our evaluation
 kernel, the terminal observation, a masked reset of finished worlds, the forward-pass stages the
 observation reads (only when a world was reset) and the observation the next step starts from.
-On CUDA this whole body is captured once as a CUDA graph and replayed; on CPU it runs eagerly.
-Both run the same launches.
+This whole body is captured once and replayed: as a CUDA graph on the GPU, and with Warp's CPU
+graph replay on the CPU, where launching ~100 kernels from Python per step used to cost 20-40x
+the replay (8 worlds: point_nav 7.9 -> 0.18 ms per step, ant 335 -> 15 ms; bitwise identical
+results). `use_graph=False` runs the same launches eagerly.
 
 Tensors returned by the properties are views into device memory that the next step overwrites:
 clone what you keep.
@@ -57,7 +59,7 @@ class EnvConfig:
   cone: str | None = None
   """Friction cone override, 'pyramidal' or 'elliptic'; default: the MJCF's (Gymnasium: pyramidal)."""
   use_graph: bool | None = None
-  """Capture the env step as a CUDA graph; default: on for CUDA (CPU always runs eagerly)."""
+  """Capture the env step once and replay it (CUDA graph on GPU, Warp's graph replay on CPU); default: on."""
   overflow_check_interval: int = 200
   """Steps between host reads of the overflow counters (each read is a device sync)."""
 
@@ -126,9 +128,9 @@ class BatchedEnv:
     self._graph = None
     self._conditional_forward = True
     self._steps_since_check = 0
-    self.use_graph = self.is_cuda and (config.use_graph is None or config.use_graph)
+    self.use_graph = config.use_graph is None or config.use_graph
 
-    # First launch compiles and loads every module; CUDA capture needs them loaded.
+    # First launch compiles and loads every module; capture needs them loaded.
     self._run(self._step_body)
     self._reinitialize(config.seed)
     if self.use_graph:
@@ -193,6 +195,7 @@ class BatchedEnv:
   def _capture(self) -> None:
     # Conditional graph nodes (skip the forward pass when no world finished) need CUDA 12.4+;
     # without them the forward pass runs every step, and without capture at all we run eagerly.
+    # On the CPU, Warp records the launches (and the branch) and replays them from native code.
     for conditional in (True, False):
       self._conditional_forward = conditional
       try:
@@ -201,7 +204,7 @@ class BatchedEnv:
         self._graph = capture.graph
         return
       except Exception as exc:  # pragma: no cover - depends on the driver
-        log.warning("CUDA graph capture (conditional forward=%s) failed: %s", conditional, exc)
+        log.warning("graph capture on %s (conditional forward=%s) failed: %s", self.device, conditional, exc)
     self._conditional_forward = True
     self.use_graph = False
 
@@ -352,9 +355,13 @@ class BatchedEnv:
   def launch_step(self) -> None:
     """Issue one env step's launches on the current (torch and Warp) stream, for an outer capture.
 
-    The caller owns stream order and `count_step()`; `step()` is the one-call form.
+    The caller owns stream order and `count_step()`; `step()` is the one-call form. On the CPU,
+    where nothing captures around it, the env's recorded graph is replayed instead.
     """
-    self._step_body()
+    if self._graph is not None and not self.is_cuda:
+      wp.capture_launch(self._graph)
+    else:
+      self._step_body()
 
   def count_step(self) -> None:
     """Host bookkeeping after a step: every overflow_check_interval steps, read the overflow flags."""

@@ -48,8 +48,9 @@ def _timed(fn, steps: int, sync) -> float:
 
 
 def bare_physics(env: BatchedEnv) -> Callable[[], None]:
-  """One call = frame_skip bare `mjw.step`s of env's worlds (a CUDA graph on CUDA), nothing else."""
-  if not env.is_cuda:
+  """One call = frame_skip bare `mjw.step`s of env's worlds, nothing else; captured and replayed
+  when the env step is (so the two are compared like with like)."""
+  if not env.captured:
     return lambda: env._run(env._physics)
   with wp.ScopedCapture(device=env._wp_device, stream=env._stream) as capture:
     env._physics()

@@ -68,6 +68,7 @@ class CapturedStep:
 
   def _capture(self) -> None:
     graph = torch.cuda.CUDAGraph()
+    first: list[BaseException] = []  # the cause: cleanup of a broken capture raises errors of its own
     try:
       torch.cuda.synchronize(self.device)
       with torch.cuda.graph(graph, stream=self._side, capture_error_mode="thread_local"):
@@ -75,13 +76,22 @@ class CapturedStep:
           wp.capture_begin(wp_device, stream=stream, external=True, capture_mode=wp.CaptureMode.THREAD_LOCAL)
           try:
             self.fn()
+          except Exception as exc:
+            first.append(exc)
+            raise
           finally:
-            wp.capture_end(wp_device, stream=stream)
+            try:
+              wp.capture_end(wp_device, stream=stream)
+            except Exception as exc:
+              first.append(exc)
+              if len(first) == 1:
+                raise
       self.graph = graph
       log.info("%s: captured as one CUDA graph", self.name)
     except Exception as exc:  # pragma: no cover - depends on the driver and the captured work
-      self.failed = f"{type(exc).__name__}: {exc}".splitlines()[0]
-      log.warning("%s: CUDA graph capture failed, running eagerly (%s)", self.name, self.failed, exc_info=True)
+      cause = first[0] if first else exc
+      self.failed = f"{type(cause).__name__}: {cause}".splitlines()[0]
+      log.warning("%s: CUDA graph capture failed, running eagerly (%s)", self.name, self.failed, exc_info=cause)
       torch.cuda.synchronize(self.device)
 
 
