@@ -32,7 +32,7 @@ from diayn_warp.train import checkpoint as ckpt
 from diayn_warp.train.config import TrainConfig
 
 SCHEMA = "diayn-warp.skills"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: twin-critic tensors stacked per layer (1: critic.q1.*, critic.q2.*)
 OPSET = 18
 IR_VERSION = 10  # accepted by onnxruntime >= 1.16
 _ABS_PATH = re.compile(rb"(/(home|root|tmp|usr|work|opt|Users|private)/|site-packages|[A-Za-z]:\\\\)")

@@ -11,7 +11,7 @@ import tempfile
 import zipfile
 
 SCHEMA = "diayn-warp.skills"
-SUPPORTED_SCHEMA_VERSIONS = (1,)
+SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # they differ only in weights.safetensors, which this package never reads
 MODEL_FILES = ("policy.onnx", "discriminator.onnx", "weights.safetensors")
 MAX_ZIP_MEMBERS = 16
 MAX_MEMBER_BYTES = 512 * 1024 * 1024

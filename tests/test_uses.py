@@ -106,6 +106,18 @@ def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
   assert [r["env_steps"] for r in tuned] == [0, 480]
 
 
+def test_finetune_refuses_a_version_1_bundle_with_a_clear_error(bundle, tmp_path):
+  import shutil
+
+  old = tmp_path / "v1.skills"
+  shutil.copytree(bundle, old)
+  manifest = json.loads((old / "manifest.json").read_text())
+  manifest["schema_version"] = 1
+  (old / "manifest.json").write_text(json.dumps(manifest))
+  with pytest.raises(ValueError, match=r"schema version 1 .*re-export"):
+    finetune(FinetuneConfig(str(old), task="point_nav_goal", skill=1, steps=64, device="cpu", out=str(tmp_path / "ft")))
+
+
 class _PointEnv:
   """A plain-Python stand-in for a Gymnasium env: the point moves by its action x 0.1."""
 

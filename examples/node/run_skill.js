@@ -23,7 +23,7 @@ async function main() {
   const manifestPath = path.join(bundle, "manifest.json");
   if (!fs.existsSync(manifestPath)) fail(`${manifestPath} not found (pass an unzipped NAME.skills directory)`);
   const manifest = JSON.parse(fs.readFileSync(manifestPath, "utf8"));
-  if (manifest.schema !== "diayn-warp.skills" || manifest.schema_version !== 1) {
+  if (manifest.schema !== "diayn-warp.skills" || ![1, 2].includes(manifest.schema_version)) {
     fail(`unsupported bundle schema ${manifest.schema} v${manifest.schema_version}`);
   }
   const policyPath = path.join(bundle, "policy.onnx");
