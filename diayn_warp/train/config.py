@@ -73,6 +73,8 @@ class TrainConfig:
   """Write RUN_DIR/report.html (curves, per-skill table, trace plot) after the export."""
   cuda_graphs: bool = True
   """On CUDA, capture one collection step and one update as CUDA graphs (off: eager, same math)."""
+  env_graph: bool = True
+  """Record the env step once and replay it (a CUDA graph, or Warp's CPU replay); off: launch its kernels every step (same results, slower)."""
   tf32: bool = True
   """Allow TF32 tensor-core matmuls on CUDA (float32 storage, 10-bit mantissa products)."""
   bf16: bool = False

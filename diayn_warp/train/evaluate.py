@@ -19,14 +19,15 @@ from diayn_warp.sim import BatchedEnv
 
 class Evaluator:
   def __init__(self, env_name: str, agent: DIAYNAgent, episodes_per_skill: int, steps: int, device: str, seed: int,
-               max_episode_steps: int, include_xy: bool | None):  # fmt: skip
+               max_episode_steps: int, include_xy: bool | None, use_graph: bool = True):  # fmt: skip
     self.agent = agent
     self.num_skills = agent.num_skills
     self.steps = steps
     self.seed = seed
     n = self.num_skills * episodes_per_skill
     self.env = BatchedEnv(
-      name=env_name, num_worlds=n, device=device, seed=seed, max_episode_steps=max_episode_steps, include_xy=include_xy
+      name=env_name, num_worlds=n, device=device, seed=seed, max_episode_steps=max_episode_steps, include_xy=include_xy,
+      use_graph=use_graph,
     )
     self.skills = SkillSampler(self.env, self.num_skills, seed)
     self.world_skill = torch.arange(n, device=self.env.torch_device) % self.num_skills

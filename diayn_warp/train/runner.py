@@ -61,7 +61,7 @@ class Runner:
     np.random.seed(cfg.seed)
     self.env = BatchedEnv(
       name=cfg.env, num_worlds=cfg.worlds, device=cfg.device, seed=cfg.seed,
-      max_episode_steps=cfg.max_episode_steps, include_xy=cfg.include_xy,
+      max_episode_steps=cfg.max_episode_steps, include_xy=cfg.include_xy, use_graph=cfg.env_graph,
     )  # fmt: skip
     env = self.env
     self.features = FeatureSpec.resolve(cfg.disc, env.obs_names)
@@ -75,7 +75,7 @@ class Runner:
     )
     self.evaluator = Evaluator(
       cfg.env, self.agent, cfg.eval_episodes_per_skill, cfg.eval_steps, cfg.device, cfg.seed + 7919,
-      cfg.max_episode_steps, cfg.include_xy,
+      cfg.max_episode_steps, cfg.include_xy, cfg.env_graph,
     )  # fmt: skip
     self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)
     self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
