@@ -118,7 +118,7 @@ def bench(args, num_worlds: int) -> dict:
   for name, step in update_stages.items():
     if isinstance(step, CapturedStep) and not step.captured:
       result["updates_per_s"][name + f" (capture failed: {step.failed})"] = result["updates_per_s"].pop(name)
-  replay_bytes = sum(t.numel() * t.element_size() for t in runner.replay.storage.values())
+  replay_bytes = runner.replay.nbytes
   result["replay_bytes"] = replay_bytes
   result["env_array_bytes_per_world"] = array_bytes(env, runner.skills) / num_worlds
   if cuda:

@@ -11,31 +11,41 @@ import torch
 
 
 class ReplayBuffer:
-  """Rows of (obs, next_obs, feat, next_feat, skill, action, terminated, truncated, valid[, reward])."""
+  """Rows of (obs, next_obs, feat, next_feat, skill, action, terminated, truncated, valid[, reward]).
+
+  The float columns sit side by side in one [capacity, width] tensor and the skill in an int64
+  one, so a write is one cat and two index copies and a sample two gathers, however many columns
+  there are (on the GPU the kernel count, not the bytes, sets the pace). `storage[key]` are views.
+  """
 
   def __init__(self, capacity: int, obs_dim: int, feat_dim: int, act_dim: int, device, store_reward: bool = False):
     if capacity < 1:
       raise ValueError(f"replay capacity must be >= 1 (got {capacity})")
     self.capacity = capacity
     self.device = torch.device(device)
-    f32 = dict(dtype=torch.float32, device=self.device)
-    self.storage: dict[str, torch.Tensor] = {
-      "obs": torch.zeros(capacity, obs_dim, **f32),
-      "next_obs": torch.zeros(capacity, obs_dim, **f32),
-      "feat": torch.zeros(capacity, feat_dim, **f32),
-      "next_feat": torch.zeros(capacity, feat_dim, **f32),
-      "action": torch.zeros(capacity, act_dim, **f32),
-      "skill": torch.zeros(capacity, dtype=torch.int64, device=self.device),
-      "terminated": torch.zeros(capacity, **f32),
-      "truncated": torch.zeros(capacity, **f32),
-      "valid": torch.zeros(capacity, **f32),
-    }
-    if store_reward:
-      self.storage["reward"] = torch.zeros(capacity, **f32)
+    widths = {"obs": obs_dim, "next_obs": obs_dim, "feat": feat_dim, "next_feat": feat_dim, "action": act_dim}
+    scalars = ["terminated", "truncated", "valid"] + (["reward"] if store_reward else [])
+    self._columns: dict[str, tuple[int, int | None]] = {}  # key -> (first column, width; None: a scalar)
+    offset = 0
+    for key, width in [*widths.items(), *((key, None) for key in scalars)]:
+      self._columns[key] = (offset, width)
+      offset += width or 1
+    self.rows = torch.zeros(capacity, offset, dtype=torch.float32, device=self.device)
+    self.skills = torch.zeros(capacity, dtype=torch.int64, device=self.device)
+    self.storage: dict[str, torch.Tensor] = {**self._split(self.rows), "skill": self.skills}
     self.ptr = 0
     self.size = 0
     self._ptr = torch.zeros((), dtype=torch.int64, device=self.device)
     self._size = torch.zeros((), dtype=torch.int64, device=self.device)
+
+  def _split(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Column views of a [n, width] block: [n, dim] for vectors, [n] for scalars."""
+    return {key: rows[:, start] if width is None else rows[:, start : start + width]
+            for key, (start, width) in self._columns.items()}  # fmt: skip
+
+  @property
+  def nbytes(self) -> int:
+    return self.rows.numel() * self.rows.element_size() + self.skills.numel() * self.skills.element_size()
 
   def add(self, **rows: torch.Tensor) -> None:
     """Append a batch of rows (all keys of the storage, same leading size)."""
@@ -48,8 +58,9 @@ class ReplayBuffer:
     if n > self.capacity:
       raise ValueError(f"a batch of {n} rows does not fit a replay buffer of {self.capacity}")
     idx = torch.remainder(torch.arange(n, device=self.device) + self._ptr, self.capacity)
-    for key, buf in self.storage.items():
-      buf.index_copy_(0, idx, rows[key].to(buf.dtype).reshape(n, *buf.shape[1:]))
+    packed = torch.cat([rows[key].reshape(n, width or 1) for key, (_, width) in self._columns.items()], dim=1)
+    self.rows.index_copy_(0, idx, packed.to(torch.float32))  # cat promotes bool columns to float
+    self.skills.index_copy_(0, idx, rows["skill"].reshape(n).to(torch.int64))
     self._ptr.add_(n).remainder_(self.capacity)
     self._size.add_(n).clamp_(max=self.capacity)
 
@@ -62,7 +73,7 @@ class ReplayBuffer:
     """batch_size rows drawn uniformly (with replacement) from the filled part."""
     u = torch.rand(batch_size, device=self.device)
     idx = torch.minimum((u * self._size).long(), self._size - 1)  # float rounding can reach size
-    return {key: buf[idx] for key, buf in self.storage.items()}
+    return {**self._split(self.rows[idx]), "skill": self.skills[idx]}
 
   def state_dict(self) -> dict:
     return {"ptr": self.ptr, "size": self.size, **{k: v[: self.size].clone() for k, v in self.storage.items()}}
