@@ -6,9 +6,11 @@
 Collection: three runners with the same seed (eager, captured, captured again) collect --steps
 steps with deterministic actions; the script compares the replay rows they wrote (the second
 captured run is the floor: GPU contact ordering is not deterministic in MuJoCo-Warp).
-Update: two agents with the same weights take --updates steps on one fixed batch with fixed
-policy noise, one eagerly and one by replaying the captured graph. Exits 1 when captured vs eager
-exceeds max(1e-4, 10 x the floor) for collection or 1e-4 relative for the weights.
+Update: from the same weights, optimizer state and RNG state, --updates steps run eagerly and by
+replaying the captured graph, twice: the agent's step on one fixed batch with fixed policy noise,
+and the Runner's whole update (replay sampling and policy noise drawn from the RNG, metric sums).
+Exits 1 when captured vs eager exceeds max(1e-4, 10 x the floor) for collection or 1e-4 relative
+for the weights, optimizer state and sums.
 """
 
 import argparse
@@ -54,13 +56,43 @@ def check_collection(args, tmp) -> bool:
   return ok
 
 
-def check_update(args, tmp) -> bool:
+def _captured_vs_eager(fn, tensors, device, updates: int, name: str) -> tuple[bool, float]:
+  """Run fn `updates` times eagerly, then as a replayed graph from the same start (state and RNG).
+
+  Returns (captured, max relative difference of `tensors()` between the two runs).
+  """
   from diayn_warp.train.graphs import CapturedStep
 
+  cuda = torch.device(device).type == "cuda"
+  get_rng, set_rng = (torch.cuda.get_rng_state, torch.cuda.set_rng_state) if cuda else (torch.get_rng_state, torch.set_rng_state)
+  fn()  # creates the optimizer state and metric sums, so the shared start includes them
+  start = [t.detach().clone() for t in tensors()]
+  rng = get_rng()
+  for _ in range(updates):
+    fn()
+  eager = [t.detach().clone() for t in tensors()]
+  step = CapturedStep(fn, device, name, warmup=1)
+  step()  # warm-up (eager)
+  step()  # capture, then one replay
+  now = tensors()
+  assert len(now) == len(start) == len(eager), "optimizer state changed shape between runs"
+  with torch.no_grad():  # back to the shared start, in place (the graph holds these addresses)
+    for t, s in zip(now, start):
+      t.copy_(s)
+  set_rng(rng)  # a replay draws from the generator's state at replay time, like the eager calls
+  for _ in range(updates):
+    step()
+  if cuda:
+    torch.cuda.synchronize()
+  rel = max(((a - b).abs().max() / b.abs().max().clamp_min(1e-6)).item() for a, b in zip(tensors(), eager))
+  return step.captured, rel
+
+
+def check_update(args, tmp) -> bool:
   runner = _runner(args, tmp, "update", True)
   for _ in range(max(1, 512 // args.worlds + 1)):
     runner.collect()
-  agent = runner.agent
+  agent, device = runner.agent, runner.env.torch_device
   batch = {k: v.clone() for k, v in runner.replay.sample(512).items()}
   for key in ("noise_next", "noise_pi"):
     batch[key] = torch.randn(512, agent.act_dim, device=batch["obs"].device)
@@ -72,29 +104,20 @@ def check_update(args, tmp) -> bool:
         tensors += [v for v in state.values() if torch.is_tensor(v)]
     return tensors
 
-  agent.update(batch)  # creates the optimizer state, so the shared start below includes it
-  start = [t.detach().clone() for t in snapshot()]
-  for _ in range(args.updates):
-    agent.update(batch)
-  eager = [t.detach().clone() for t in snapshot()]
-
-  step = CapturedStep(lambda: agent.update(batch), runner.env.torch_device, "update check", warmup=1)
-  step()  # warm-up (eager)
-  step()  # capture, then one replay
-  now = snapshot()
-  assert len(now) == len(start) == len(eager), "optimizer state changed shape between runs"
-  with torch.no_grad():  # back to the shared start, in place (the graph holds these addresses)
-    for t, s in zip(now, start):
-      t.copy_(s)
-  for _ in range(args.updates):
-    step()
-  if torch.cuda.is_available():
-    torch.cuda.synchronize()
-  rel = max(((a - b).abs().max() / b.abs().max().clamp_min(1e-6)).item() for a, b in zip(snapshot(), eager))
-  ok = step.captured and rel <= 1e-4
-  print(f"update (captured={step.captured}): {args.updates} updates on one batch, max relative weight / optimizer-state "
-        f"difference captured vs eager {rel:.3g} -> {'ok' if ok else 'MISMATCH'}")  # fmt: skip
-  return ok
+  ok = True
+  # 1. The SAC + discriminator step alone, on one fixed batch with fixed policy noise.
+  captured, rel = _captured_vs_eager(lambda: agent.update(batch), snapshot, device, args.updates, "update check")
+  good = captured and rel <= 1e-4
+  print(f"update (captured={captured}): {args.updates} updates on one batch, max relative weight / optimizer-state "
+        f"difference captured vs eager {rel:.3g} -> {'ok' if good else 'MISMATCH'}")  # fmt: skip
+  ok &= good
+  # 2. What the Runner captures: replay sampling and policy noise from the RNG, metric sums.
+  captured, rel = _captured_vs_eager(runner._update_launches, lambda: [*snapshot(), *runner.sums.values()], device,
+                                     args.updates, "runner update check")  # fmt: skip
+  good = captured and rel <= 1e-4
+  print(f"runner update (captured={captured}): {args.updates} updates sampled from the replay, max relative weight / "
+        f"optimizer-state / metric-sum difference captured vs eager {rel:.3g} -> {'ok' if good else 'MISMATCH'}")  # fmt: skip
+  return ok and good
 
 
 def main() -> int:
@@ -103,7 +126,7 @@ def main() -> int:
   parser.add_argument("--worlds", type=int, default=1024)
   parser.add_argument("--steps", type=int, default=50)
   parser.add_argument("--updates", type=int, default=20)
-  parser.add_argument("--device", default="cuda", help=argparse.SUPPRESS)  # cpu: a dry run of the script's logic
+  parser.add_argument("--device", default="cuda", help="CUDA device (cuda or cuda:N)")
   args = parser.parse_args()
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
