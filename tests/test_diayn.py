@@ -225,3 +225,41 @@ def test_cuda_graph_steps_refuse_the_cpu_and_the_cpu_runs_eagerly(tmp_path):
   # Updates start once 8 transitions are in: iterations 2-4, two updates each (the CPU preset).
   assert runner.graph_status == {"collection": "eager", "update": "eager"} and runner.updates == 6
   assert runner.replay.size == 16 == int(runner.replay._size)
+
+
+def test_critics_saved_unstacked_load_into_the_stacked_twin_q():
+  """Checkpoints and schema-1 bundles hold the twin critics as two MLPs (q1, q2); they load into the
+  stacked TwinQ with the same Q values, and their Adam moments continue the same optimisation."""
+  from diayn_warp.diayn.networks import TwinQ, mlp, upgrade_twin_q_adam_state
+
+  torch.manual_seed(0)
+  x, a = torch.randn(32, 5), torch.randn(32, 2)
+  legacy = torch.nn.ModuleDict({"q1": mlp(7, (16, 16), 1), "q2": mlp(7, (16, 16), 1)})
+  legacy_opt = torch.optim.Adam(legacy.parameters(), lr=1e-2)
+
+  def legacy_loss():
+    xa = torch.cat([x, a], -1)
+    return (legacy["q1"](xa) ** 2).mean() + (legacy["q2"](xa) ** 2).mean()
+
+  for _ in range(3):
+    legacy_opt.zero_grad()
+    legacy_loss().backward()
+    legacy_opt.step()
+  stacked = TwinQ(5, 2, (16, 16))
+  stacked.load_state_dict(legacy.state_dict())
+  opt = torch.optim.Adam(stacked.parameters(), lr=1e-2)
+  opt.load_state_dict(upgrade_twin_q_adam_state(legacy_opt.state_dict()))
+  q1, q2 = stacked(x, a)
+  xa = torch.cat([x, a], -1)
+  assert torch.allclose(q1, legacy["q1"](xa).squeeze(-1), atol=1e-6)
+  assert torch.allclose(q2, legacy["q2"](xa).squeeze(-1), atol=1e-6)
+  # one more step on each side from the converted moments: the same weights again
+  legacy_opt.zero_grad()
+  legacy_loss().backward()
+  legacy_opt.step()
+  opt.zero_grad()
+  q1, q2 = stacked(x, a)
+  ((q1**2).mean() + (q2**2).mean()).backward()
+  opt.step()
+  assert torch.allclose(stacked.weight_1[1], legacy["q2"][2].weight.T, atol=1e-6)
+  assert torch.allclose(stacked.bias_2[0, 0], legacy["q1"][4].bias, atol=1e-6)

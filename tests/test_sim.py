@@ -117,6 +117,16 @@ def test_captured_cpu_step_replays_the_eager_launches_bitwise():
     for key in ("obs", "final_obs", "reward", "done", "com_xy", "qpos"):
       assert torch.equal(getattr(envs[0], key), getattr(envs[1], key)), key
   assert resets == 4 * 2  # two time-limit resets per world went through the captured branch
+  for e in envs:  # a reset with a new seed, then the training path (launch_step replays on the CPU)
+    e.reset(seed=9)
+  for _ in range(5):
+    action = torch.rand(4, 6, generator=gen) * 2 - 1
+    envs[0].step(action)
+    envs[1].action.copy_(action)
+    envs[1].launch_step()
+    envs[1].count_step()
+    for key in ("obs", "reward", "qpos"):
+      assert torch.equal(getattr(envs[0], key), getattr(envs[1], key)), key
 
 
 def test_point_nav_moves_at_the_commanded_velocity():

@@ -106,16 +106,45 @@ def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
   assert [r["env_steps"] for r in tuned] == [0, 480]
 
 
-def test_finetune_refuses_a_version_1_bundle_with_a_clear_error(bundle, tmp_path):
+def test_finetune_reads_a_version_1_bundle(bundle, tmp_path):
+  """Schema-1 bundles hold the twin critics as two MLPs (critic.q1.*, critic.q2.*, weights [out, in])."""
+  import hashlib
   import shutil
+
+  from safetensors.torch import load_file, save_file
+
+  from diayn_warp.diayn.networks import TwinQ
+  from diayn_warp.uses.frozen import load_prefixed
 
   old = tmp_path / "v1.skills"
   shutil.copytree(bundle, old)
+  stacked = load_file(str(old / "weights.safetensors"))
+  legacy = {}
+  for key, value in stacked.items():
+    net, _, rest = key.partition(".")
+    if net in ("critic", "critic_target"):
+      kind, i = rest.split("_")
+      for j in (0, 1):
+        legacy[f"{net}.q{j + 1}.{2 * int(i)}.{kind}"] = (value[j].T if kind == "weight" else value[j, 0]).contiguous()
+    else:
+      legacy[key] = value
+  save_file(legacy, str(old / "weights.safetensors"))
   manifest = json.loads((old / "manifest.json").read_text())
   manifest["schema_version"] = 1
+  manifest["files"]["weights.safetensors"] = hashlib.sha256((old / "weights.safetensors").read_bytes()).hexdigest()
   (old / "manifest.json").write_text(json.dumps(manifest))
-  with pytest.raises(ValueError, match=r"schema version 1 .*re-export"):
-    finetune(FinetuneConfig(str(old), task="point_nav_goal", skill=1, steps=64, device="cpu", out=str(tmp_path / "ft")))
+
+  hidden = tuple(stacked["critic.weight_0"].shape[-1:]) * (len([k for k in stacked if k.startswith("critic.weight_")]) - 1)
+  in_dim = stacked["critic.weight_0"].shape[1]
+  from_v1, from_v2 = TwinQ(in_dim - 2, 2, hidden), TwinQ(in_dim - 2, 2, hidden)
+  load_prefixed(from_v1, legacy, "critic")
+  load_prefixed(from_v2, stacked, "critic")
+  for a, b in zip(from_v1.parameters(), from_v2.parameters()):
+    assert torch.equal(a, b)
+  kw = dict(task="point_nav_goal", skill=1, steps=64, eval_interval=64, learning_starts=32, batch_size=32, device="cpu")
+  v1 = finetune(FinetuneConfig(str(old), out=str(tmp_path / "ft1"), **kw))
+  v2 = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft2"), **kw))
+  assert [r["eval_return"] for r in v1] == [r["eval_return"] for r in v2]
 
 
 class _PointEnv:

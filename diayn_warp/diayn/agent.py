@@ -12,7 +12,7 @@ from torch import nn
 from diayn_warp.diayn import kernels
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
 from diayn_warp.diayn.features import FeatureSpec
-from diayn_warp.diayn.networks import Actor, Discriminator, TwinQ
+from diayn_warp.diayn.networks import Actor, Discriminator, TwinQ, upgrade_twin_q_adam_state
 from diayn_warp.diayn.skills import policy_input
 from diayn_warp.sim.streams import current_warp_stream
 
@@ -188,12 +188,20 @@ class DIAYNAgent(nn.Module):
 
   def load_optimizer_state(self, state: dict) -> None:
     opts = {"actor": self.actor_opt, "critic": self.critic_opt, "disc": self.disc_opt, "alpha": self.alpha_opt}
+    critic_state = state["critic"]
+    if len(critic_state["param_groups"][0]["params"]) == 2 * len(list(self.critic.parameters())):
+      critic_state = upgrade_twin_q_adam_state(critic_state)  # saved before the critics were stacked
     for name, opt in opts.items():
       if opt is None:
         continue
       flags = [{k: g[k] for k in ("fused", "capturable") if k in g} for g in opt.param_groups]
-      opt.load_state_dict(state[name])
+      opt.load_state_dict(critic_state if name == "critic" else state[name])
       # load_state_dict copies the saved run's flags: a CPU checkpoint resumed on CUDA would lose
-      # the fused, capturable Adam (and with it the captured update).
+      # the fused, capturable Adam (and with it the captured update), whose step counters must
+      # live beside the parameters.
       for group, keep in zip(opt.param_groups, flags):
         group.update(keep)
+        if keep.get("capturable"):
+          for p in group["params"]:
+            if "step" in opt.state.get(p, {}):
+              opt.state[p]["step"] = opt.state[p]["step"].to(device=p.device, dtype=torch.float32)

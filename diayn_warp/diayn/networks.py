@@ -86,6 +86,10 @@ class TwinQ(nn.Module):
       self.register_parameter(f"weight_{i}", nn.Parameter(torch.empty(2, fan_in, fan_out).uniform_(-bound, bound)))
       self.register_parameter(f"bias_{i}", nn.Parameter(torch.empty(2, 1, fan_out).uniform_(-bound, bound)))
 
+  def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+    upgrade_twin_q_state(state_dict, prefix)
+    super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
   def forward(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     h = torch.cat([x, a.to(x.dtype)], dim=-1).expand(2, -1, -1)
     for i in range(self.num_layers):
@@ -94,6 +98,41 @@ class TwinQ(nn.Module):
         h = torch.relu(h)
     q = h.squeeze(-1).float()
     return q[0], q[1]
+
+
+def upgrade_twin_q_state(state: dict, prefix: str = "") -> None:
+  """Rewrite, in place, a TwinQ state saved before the critics were stacked (bundle schema 1,
+  checkpoints before 3c6383d: `q1.{0,2,4}.weight` [out, in] and `.bias`, same for q2)."""
+  i = 0
+  while f"{prefix}q1.{2 * i}.weight" in state:
+    w = [state.pop(f"{prefix}q{j}.{2 * i}.weight") for j in (1, 2)]
+    b = [state.pop(f"{prefix}q{j}.{2 * i}.bias") for j in (1, 2)]
+    state[f"{prefix}weight_{i}"] = torch.stack([m.T for m in w])
+    state[f"{prefix}bias_{i}"] = torch.stack(b)[:, None, :]
+    i += 1
+
+
+def upgrade_twin_q_adam_state(state: dict) -> dict:
+  """The same rewrite for a critic Adam state_dict: per-parameter moments of the two critics'
+  Linear layers (q1 weight, bias, ..., then q2) become those of the stacked parameters."""
+  params = state["param_groups"][0]["params"]
+  if len(state["param_groups"]) != 1 or len(params) % 4:
+    raise ValueError("critic optimizer state: neither the stacked nor the per-critic layout")
+  layers = len(params) // 4
+  old = [state["state"].get(p, {}) for p in params]  # q1 (w, b) x layers, then q2 (w, b) x layers
+  new_state = {}
+  for i in range(layers):
+    for kind in (0, 1):  # weight, bias
+      s1, s2 = old[2 * i + kind], old[2 * layers + 2 * i + kind]
+      if not s1:
+        continue
+      step = s1["step"]
+      entry = {"step": step.clone() if torch.is_tensor(step) else step}
+      for key in ("exp_avg", "exp_avg_sq"):
+        entry[key] = torch.stack([s1[key].T, s2[key].T]) if kind == 0 else torch.stack([s1[key], s2[key]])[:, None, :]
+      new_state[2 * i + kind] = entry
+  group = dict(state["param_groups"][0], params=list(range(2 * layers)))
+  return {"state": new_state, "param_groups": [group]}
 
 
 class Discriminator(nn.Module):

@@ -29,7 +29,7 @@ class ReplayBuffer:
     offset = 0
     for key, width in [*widths.items(), *((key, None) for key in scalars)]:
       self._columns[key] = (offset, width)
-      offset += width or 1
+      offset += 1 if width is None else width
     self.rows = torch.zeros(capacity, offset, dtype=torch.float32, device=self.device)
     self.skills = torch.zeros(capacity, dtype=torch.int64, device=self.device)
     self.storage: dict[str, torch.Tensor] = {**self._split(self.rows), "skill": self.skills}
@@ -58,7 +58,7 @@ class ReplayBuffer:
     if n > self.capacity:
       raise ValueError(f"a batch of {n} rows does not fit a replay buffer of {self.capacity}")
     idx = torch.remainder(torch.arange(n, device=self.device) + self._ptr, self.capacity)
-    packed = torch.cat([rows[key].reshape(n, width or 1) for key, (_, width) in self._columns.items()], dim=1)
+    packed = torch.cat([rows[key].reshape(n, 1 if width is None else width) for key, (_, width) in self._columns.items()], dim=1)
     self.rows.index_copy_(0, idx, packed.to(torch.float32))  # cat promotes bool columns to float
     self.skills.index_copy_(0, idx, rows["skill"].reshape(n).to(torch.int64))
     self._ptr.add_(n).remainder_(self.capacity)

@@ -44,7 +44,9 @@ class Runner:
     if config.resume:
       run_dir = pathlib.Path(config.resume)
       saved = TrainConfig.load(run_dir)
-      cfg = dataclasses.replace(saved, steps=max(saved.steps, config.steps or 0), resume=str(run_dir))
+      # The run's science comes from the saved config; how it executes (graphs) from this command.
+      cfg = dataclasses.replace(saved, steps=max(saved.steps, config.steps or 0), resume=str(run_dir),
+                                cuda_graphs=config.cuda_graphs, env_graph=config.env_graph)  # fmt: skip
     else:
       cfg = config.resolved()
       run_dir = pathlib.Path(cfg.out) / cfg.run_name

@@ -102,10 +102,6 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   agent = DIAYNAgent(obs_dim, env.act_dim, frozen.num_skills, features, env.action_low, env.action_high,
                      trained.sac, DiscriminatorConfig(hidden=trained.disc.hidden), env.torch_device)  # fmt: skip
   if not cfg.from_scratch:
-    version = frozen.library.manifest["schema_version"]
-    if version < 2:
-      raise ValueError(f"bundle schema version {version} stores the critics in the old layout; fine-tuning needs "
-                       "version 2: re-export the run with this diayn-warp (`diayn-warp export RUN_DIR`)")  # fmt: skip
     weights = load_file(str(frozen.library.path / "weights.safetensors"), device=str(env.torch_device))
     for name in ("actor", "critic", "critic_target"):
       load_prefixed(getattr(agent, name), weights, name)

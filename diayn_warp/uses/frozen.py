@@ -13,7 +13,7 @@ import pathlib
 import torch
 from safetensors.torch import load_file
 
-from diayn_warp.diayn.networks import Actor, Discriminator
+from diayn_warp.diayn.networks import Actor, Discriminator, TwinQ, upgrade_twin_q_state
 from diayn_warp.train.config import TrainConfig
 from skill_library import SkillLibrary
 
@@ -26,6 +26,8 @@ def training_config(lib: SkillLibrary) -> TrainConfig:
 def load_prefixed(module: torch.nn.Module, weights: dict[str, torch.Tensor], prefix: str) -> None:
   """Load the `prefix.*` tensors of a bundle's weights.safetensors into a module."""
   tensors = {k[len(prefix) + 1 :]: v for k, v in weights.items() if k.startswith(prefix + ".")}
+  if isinstance(module, TwinQ):
+    upgrade_twin_q_state(tensors)  # bundles of schema version 1 hold the critics unstacked
   expected = {k: tuple(v.shape) for k, v in module.state_dict().items()}
   found = {k: tuple(v.shape) for k, v in tensors.items()}
   if found != expected:
