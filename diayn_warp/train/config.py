@@ -40,7 +40,7 @@ class TrainConfig:
   run_name: str | None = None
   """Run directory name under --out; default: ENV-seedSEED-DATE-TIME."""
   resume: str | None = None
-  """Continue the run in this directory from its latest checkpoint (its saved config is used)."""
+  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps and the --cuda-graphs / --env-graph switches, which come from this command)."""
   max_episode_steps: int | None = None
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None
