@@ -223,7 +223,7 @@ def test_cuda_graph_steps_refuse_the_cpu_and_the_cpu_runs_eagerly(tmp_path):
     runner.collect()
     runner.update()
   # Updates start once 8 transitions are in: iterations 2-4, two updates each (the CPU preset).
-  assert runner.graph_status == {"collection": "eager", "update": "eager"} and runner.updates == 6
+  assert runner.graph_status == {"env": "graph", "collection": "eager", "update": "eager"} and runner.updates == 6
   assert runner.replay.size == 16 == int(runner.replay._size)
 
 

@@ -51,7 +51,7 @@ def summary(record: dict, run_dir: pathlib.Path) -> str:
     f"alpha {record['alpha']:.4f}   env steps/s {record['perf/env_steps_per_s']:,.0f}   updates/s {record['perf/updates_per_s']:,.1f}",
   ]
   if "graphs" in record:
-    lines.append("CUDA graphs: " + ", ".join(f"{k} {v}" for k, v in record["graphs"].items()))
+    lines.append("graphs: " + ", ".join(f"{k} {v}" for k, v in record["graphs"].items()))
   accs = record.get("eval/per_skill_accuracy", [])
   vels = record.get("eval/per_skill_x_velocity", [])
   ends = record.get("eval/per_skill_end_xy", [])

@@ -155,14 +155,19 @@ class Runner:
 
   @property
   def graph_status(self) -> dict[str, str]:
-    """How collection and updates run: 'graph', 'eager', or why capture failed."""
+    """How the env step, collection and updates run: 'graph', 'eager', or why capture failed.
+
+    'env' is the env step on its own (a CUDA graph, or Warp's replay on the CPU); on CUDA the
+    collection graph holds it.
+    """
     def status(step):
       if not self._use_graphs:
         return "eager"
       if step is None:
         return "not started"
       return "graph" if step.captured else (f"eager ({step.failed})" if step.failed else "warming up")
-    return {"collection": status(self._collect_graph), "update": status(self._update_graph)}
+    env = "graph" if self.env.captured else "eager"
+    return {"env": env, "collection": status(self._collect_graph), "update": status(self._update_graph)}
 
   # ------------------------------------------------------------------------------ the loop
   def train(self) -> RunResult:
