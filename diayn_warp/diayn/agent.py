@@ -188,14 +188,14 @@ class DIAYNAgent(nn.Module):
 
   def load_optimizer_state(self, state: dict) -> None:
     opts = {"actor": self.actor_opt, "critic": self.critic_opt, "disc": self.disc_opt, "alpha": self.alpha_opt}
-    critic_state = state["critic"]
-    if len(critic_state["param_groups"][0]["params"]) == 2 * len(list(self.critic.parameters())):
-      critic_state = upgrade_twin_q_adam_state(critic_state)  # saved before the critics were stacked
+    state = dict(state)
+    if len(state["critic"]["param_groups"][0]["params"]) == 2 * len(list(self.critic.parameters())):
+      state["critic"] = upgrade_twin_q_adam_state(state["critic"])  # saved before the critics were stacked
     for name, opt in opts.items():
       if opt is None:
         continue
       flags = [{k: g[k] for k in ("fused", "capturable") if k in g} for g in opt.param_groups]
-      opt.load_state_dict(critic_state if name == "critic" else state[name])
+      opt.load_state_dict(state[name])
       # load_state_dict copies the saved run's flags: a CPU checkpoint resumed on CUDA would lose
       # the fused, capturable Adam (and with it the captured update), whose step counters must
       # live beside the parameters.

@@ -13,7 +13,7 @@ import pathlib
 import torch
 from safetensors.torch import load_file
 
-from diayn_warp.diayn.networks import Actor, Discriminator, TwinQ, upgrade_twin_q_state
+from diayn_warp.diayn.networks import Actor, Discriminator
 from diayn_warp.train.config import TrainConfig
 from skill_library import SkillLibrary
 
@@ -26,15 +26,12 @@ def training_config(lib: SkillLibrary) -> TrainConfig:
 def load_prefixed(module: torch.nn.Module, weights: dict[str, torch.Tensor], prefix: str) -> None:
   """Load the `prefix.*` tensors of a bundle's weights.safetensors into a module."""
   tensors = {k[len(prefix) + 1 :]: v for k, v in weights.items() if k.startswith(prefix + ".")}
-  if isinstance(module, TwinQ):
-    upgrade_twin_q_state(tensors)  # bundles of schema version 1 hold the critics unstacked
-  expected = {k: tuple(v.shape) for k, v in module.state_dict().items()}
-  found = {k: tuple(v.shape) for k, v in tensors.items()}
-  if found != expected:
-    diff = sorted(set(expected.items()) ^ set(found.items()))[:3]
+  try:  # modules upgrade older layouts themselves (TwinQ: schema-1 critics)
+    module.load_state_dict(tensors)
+  except RuntimeError as exc:
+    detail = " ".join(str(exc).split())[:300]
     raise ValueError(f"weights.safetensors: the {prefix!r} tensors do not match this diayn-warp's network "
-                     f"(differing name/shape: {diff}); re-export the bundle with this version")  # fmt: skip
-  module.load_state_dict(tensors)
+                     f"({detail}); re-export the bundle with this version") from None  # fmt: skip
 
 
 @dataclasses.dataclass
