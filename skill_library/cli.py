@@ -15,7 +15,7 @@ def _inspect(lib: SkillLibrary) -> str:
   m = lib.manifest
   env, disc = m["env"], m["discriminator"]
   lines = [
-    f"bundle      {lib.path}",
+    f"bundle      {lib.source}",
     f"env         {env['name']} (gym twin {env.get('gym_id') or '-'}), control dt {env['control_dt']:.4g} s, "
     f"frame_skip {env['frame_skip']}, MJCF sha256 {env['mjcf_sha256'][:12]}",
     f"skills      K={lib.num_skills}, uniform prior",

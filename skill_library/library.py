@@ -55,8 +55,9 @@ class _BoundBatchOne:
 class SkillLibrary:
   """A loaded, verified bundle: K frozen skills, their policy and their discriminator."""
 
-  def __init__(self, folder: pathlib.Path, manifest: dict, tmp=None):
-    self.path = folder
+  def __init__(self, folder: pathlib.Path, manifest: dict, tmp=None, source: str | os.PathLike | None = None):
+    self.path = folder  # the bundle's files (for a zip: where it was extracted)
+    self.source = pathlib.Path(source) if source is not None else folder  # what was loaded: the folder or the zip
     self.manifest = manifest
     self._tmp = tmp  # keeps an extracted zip alive as long as the library
     self.num_skills = int(manifest["skills"]["count"])
@@ -79,7 +80,7 @@ class SkillLibrary:
       if verify:
         check_files(folder, manifest)
         check_onnx(folder, manifest)
-      return cls(folder, manifest, tmp)
+      return cls(folder, manifest, tmp, source=path)
     except BaseException:
       if tmp is not None:
         tmp.cleanup()

@@ -248,6 +248,8 @@ def test_cli_inspect_verify_run(trained, tmp_path, capsys):
   assert skill_cli(["inspect", str(bundle)]) == 0
   out = capsys.readouterr().out
   assert "point_nav" in out and "K=4" in out and "skill  accuracy" in out
+  assert skill_cli(["inspect", str(_zip(bundle, tmp_path / "b.skills.zip"))]) == 0
+  assert capsys.readouterr().out.splitlines()[0] == f"bundle      {tmp_path / 'b.skills.zip'}"  # not the extracted copy
   assert skill_cli(["verify", str(bundle)]) == 0
   assert capsys.readouterr().out.startswith("ok: ")
   np.save(tmp_path / "o.npy", np.zeros((3, 4), np.float32))
