@@ -263,3 +263,40 @@ def test_critics_saved_unstacked_load_into_the_stacked_twin_q():
   opt.step()
   assert torch.allclose(stacked.weight_1[1], legacy["q2"][2].weight.T, atol=1e-6)
   assert torch.allclose(stacked.bias_2[0, 0], legacy["q1"][4].bias, atol=1e-6)
+
+
+def test_compiled_losses_train_exactly_like_the_eager_ones(tmp_path):
+  """agent.compiled_losses() (what --compile-update swaps in) traces each loss as one graph
+  (fullgraph) and, run through AOTAutograd without a code generator, reproduces the eager update."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+
+  disc = DiscriminatorConfig(hidden=(32, 32))
+  features = FeatureSpec.resolve(disc, ["x", "y", "vx", "vy"])
+
+  def agent():
+    torch.manual_seed(0)
+    return DIAYNAgent(4, 2, 4, features, [-1.0, -1.0], [1.0, 1.0], SACConfig(hidden=(32, 32), autotune_alpha=True),
+                      disc, "cpu")  # fmt: skip
+
+  g = torch.Generator().manual_seed(1)
+  batch = dict(obs=torch.randn(64, 4, generator=g), next_obs=torch.randn(64, 4, generator=g),
+               action=torch.rand(64, 2, generator=g) * 2 - 1, skill=torch.randint(0, 4, (64,), generator=g),
+               terminated=(torch.rand(64, generator=g) < 0.2).float(), valid=torch.ones(64))  # fmt: skip
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  eager, compiled = agent(), agent()
+  start = [p.clone() for p in eager.parameters()]
+  compiled.losses = compiled.compiled_losses(backend="aot_eager")
+  for i in range(3):
+    torch.manual_seed(10 + i)
+    m_eager = eager.update(batch)
+    torch.manual_seed(10 + i)
+    m_compiled = compiled.update(batch)
+  assert all(fn.__class__.__name__ != "method" for fn in compiled.losses.values())
+  assert max((a - b).abs().max().item() for a, b in zip(eager.parameters(), start)) > 5e-4  # 3 Adam steps of lr 3e-4 moved them
+  for a, b in zip(eager.state_dict().values(), compiled.state_dict().values()):
+    assert torch.allclose(a, b, atol=1e-6, rtol=0)
+  for key in m_eager:
+    assert abs(float(m_eager[key]) - float(m_compiled[key])) <= 1e-6, key
+  runner = Runner(TrainConfig(env="point_nav", worlds=4, steps=40, device="cpu", out=str(tmp_path), run_name="r",
+                              progress=False, export=False, compile_update=True))  # fmt: skip
+  assert all(fn.__class__.__name__ != "method" for fn in runner.agent.losses.values())  # --compile-update wires them in

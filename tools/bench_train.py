@@ -7,7 +7,8 @@ For each world count it builds one training Runner and times, in alternating rou
 worlds: bare graph-captured physics (mjw.step x frame_skip), the full env step, collection with
 the policy (actor forward + env step + discriminator features + replay insert + skill
 resampling) eager and as one CUDA graph, gradient updates at --batch (eager, captured, captured
-with bf16 autocast), and end-to-end training (captured collection + the configured updates).
+with bf16 autocast; with --compile also captured with the losses under torch.compile), and
+end-to-end training (captured collection + the configured updates).
 Env-step rates are printed with their ratio to bare physics. Memory per world is reported twice: the
 bytes of the env's arrays (exact) and, on CUDA, the device memory the process holds after the run,
 replay excluded, over the world count (which also counts allocator caches, graphs, the context).
@@ -94,6 +95,19 @@ def bench(args, num_worlds: int) -> dict:
 
       update_stages["updates, CUDA graph, bf16"] = CapturedStep(bf16_update, env.torch_device, "update bf16", warmup=3)
 
+    if args.compile:
+      eager_losses, compiled = agent.losses, agent.compiled_losses()
+
+      def compiled_update():
+        agent.losses = compiled
+        try:
+          runner._update_launches()
+        finally:  # the other rows keep the eager losses
+          agent.losses = eager_losses
+
+      name = "updates, CUDA graph, compiled" if cuda else "updates, compiled"
+      update_stages[name] = CapturedStep(compiled_update, env.torch_device, "update compiled", warmup=3) if cuda else compiled_update
+
   for fn in list(stages.values()) + list(update_stages.values()):
     for _ in range(4):  # compile, warm up and capture outside the timed rounds
       fn()
@@ -158,6 +172,7 @@ def main() -> int:
   parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds (medians reported)")
   parser.add_argument("--warmup", type=int, default=100, help="untimed collection steps first")
   parser.add_argument("--no-updates", action="store_true", help="skip the update-rate rows")
+  parser.add_argument("--compile", action="store_true", help="add a row with the losses under torch.compile")
   parser.add_argument("--out", default=None, help="append results as JSON lines to this file")
   args = parser.parse_args()
   wp.config.quiet = True

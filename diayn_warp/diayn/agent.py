@@ -83,6 +83,7 @@ class DIAYNAgent(nn.Module):
     self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=sac.lr, **cuda)
     self.disc_opt = torch.optim.Adam(self.discriminator.parameters(), lr=disc.lr, **cuda)
     self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=sac.lr, **cuda) if sac.autotune_alpha else None
+    self.losses = self._eager_losses()  # or compiled_losses()
 
   @property
   def alpha(self) -> torch.Tensor:
@@ -109,37 +110,32 @@ class DIAYNAgent(nn.Module):
     "noise_next" / "noise_pi" columns (standard normal, [batch, act_dim]) replace the policy's
     fresh noise. No host syncs: the whole step can be captured as one CUDA graph.
     """
-    cfg = self.sac_cfg
-    valid = batch["valid"]
-    skill = batch["skill"]
+    valid, skill = batch["valid"], batch["skill"]
     x = policy_input(batch["obs"], skill, self.num_skills)
     x_next = policy_input(batch["next_obs"], skill, self.num_skills)
     disc_x = self.disc_input(batch)
     alpha = self.alpha
+    # Noise is drawn here, not inside the loss functions, so a compiled loss holds no RNG of its own.
+    noise_next = batch.get("noise_next")
+    noise_next = torch.randn_like(batch["action"]) if noise_next is None else noise_next
+    noise_pi = batch.get("noise_pi")
+    noise_pi = torch.randn_like(batch["action"]) if noise_pi is None else noise_pi
+    if "reward" in batch:
+      reward = batch["reward"]
+    else:
+      with torch.no_grad(), self._autocast():
+        reward = self.reward(disc_x, skill)  # recomputed with the current discriminator (a Warp kernel)
 
-    with torch.no_grad(), self._autocast():
-      if "reward" in batch:
-        reward = batch["reward"]
-      else:
-        reward = self.reward(disc_x, skill)  # recomputed with the current discriminator
-      next_action, next_logp = self.actor.sample(x_next, batch.get("noise_next"))
-      q1_t, q2_t = self.critic_target(x_next, next_action)
-      soft_v = torch.min(q1_t, q2_t) - alpha * next_logp
-      # Terminations stop bootstrapping; truncations (time limits) do not.
-      target = reward + cfg.gamma * (1.0 - batch["terminated"]) * soft_v
-    with self._autocast():
-      q1, q2 = self.critic(x, batch["action"])
-    critic_loss = _masked_mean((q1 - target) ** 2 + (q2 - target) ** 2, valid)
+    critic_loss, q1 = self.losses["critic"](
+      x, x_next, batch["action"], reward, batch["terminated"], valid, alpha, noise_next
+    )
     self.critic_opt.zero_grad(set_to_none=True)
     critic_loss.backward()
     self.critic_opt.step()
 
     self.critic.requires_grad_(False)  # the actor loss needs gradients through Q's input only
     try:  # a failed capture must not leave the critic frozen for the eager fallback
-      with self._autocast():
-        new_action, logp = self.actor.sample(x, batch.get("noise_pi"))
-        q1_pi, q2_pi = self.critic(x, new_action)
-      actor_loss = _masked_mean(alpha * logp - torch.min(q1_pi, q2_pi), valid)
+      actor_loss, logp = self.losses["actor"](x, valid, alpha, noise_pi)
       self.actor_opt.zero_grad(set_to_none=True)
       actor_loss.backward()
       self.actor_opt.step()
@@ -153,17 +149,14 @@ class DIAYNAgent(nn.Module):
       alpha_loss.backward()
       self.alpha_opt.step()
 
-    with self._autocast():
-      logits = self.discriminator(disc_x).float()
-    disc_loss = _masked_mean(nn.functional.cross_entropy(logits, skill, reduction="none"), valid)
+    disc_loss, disc_acc = self.losses["disc"](disc_x, skill, valid)
     if update_discriminator:
       self.disc_opt.zero_grad(set_to_none=True)
       disc_loss.backward()
       self.disc_opt.step()
 
     with torch.no_grad():
-      torch._foreach_lerp_(self._target_params, self._online_params, cfg.tau)
-      disc_acc = _masked_mean((logits.argmax(-1) == skill).float(), valid)
+      torch._foreach_lerp_(self._target_params, self._online_params, self.sac_cfg.tau)
     return {
       "loss/critic": critic_loss.detach(),
       "loss/actor": actor_loss.detach(),
@@ -174,6 +167,45 @@ class DIAYNAgent(nn.Module):
       "train/disc_accuracy": disc_acc,
       "train/q": _masked_mean(q1.detach(), valid),
     }
+
+  # The three losses of an update, kept free of optimizer steps and host syncs so that
+  # torch.compile can fuse each one's forward and backward (`compiled_losses`).
+  def _critic_loss(self, x, x_next, action, reward, terminated, valid, alpha, noise_next):
+    with torch.no_grad(), self._autocast():
+      next_action, next_logp = self.actor.sample(x_next, noise_next)
+      q1_t, q2_t = self.critic_target(x_next, next_action)
+      soft_v = torch.min(q1_t, q2_t) - alpha * next_logp
+      # Terminations stop bootstrapping; truncations (time limits) do not.
+      target = reward + self.sac_cfg.gamma * (1.0 - terminated) * soft_v
+    with self._autocast():
+      q1, q2 = self.critic(x, action)
+    return _masked_mean((q1 - target) ** 2 + (q2 - target) ** 2, valid), q1
+
+  def _actor_loss(self, x, valid, alpha, noise_pi):
+    with self._autocast():
+      new_action, logp = self.actor.sample(x, noise_pi)
+      q1_pi, q2_pi = self.critic(x, new_action)
+    return _masked_mean(alpha * logp - torch.min(q1_pi, q2_pi), valid), logp
+
+  def _disc_loss(self, disc_x, skill, valid):
+    with self._autocast():
+      logits = self.discriminator(disc_x).float()
+    loss = _masked_mean(nn.functional.cross_entropy(logits, skill, reduction="none"), valid)
+    with torch.no_grad():
+      accuracy = _masked_mean((logits.argmax(-1) == skill).float(), valid)
+    return loss, accuracy
+
+  def compiled_losses(self, backend: str = "inductor") -> dict:
+    """The three losses under torch.compile: each one's forward and backward fused into fewer
+    kernels (the optimizer steps stay fused Adam). Compiled at their first call, so a captured
+    update replays compiled kernels. Same math as the eager losses; use `agent.losses = ...`."""
+    return {
+      name: torch.compile(fn, backend=backend, dynamic=False, fullgraph=True)
+      for name, fn in self._eager_losses().items()
+    }
+
+  def _eager_losses(self) -> dict:
+    return {"critic": self._critic_loss, "actor": self._actor_loss, "disc": self._disc_loss}
 
   def _autocast(self):
     # No weight-cast cache: cached casts are freed when the context exits, and a captured update

@@ -40,7 +40,7 @@ class TrainConfig:
   run_name: str | None = None
   """Run directory name under --out; default: ENV-seedSEED-DATE-TIME."""
   resume: str | None = None
-  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps and the --cuda-graphs / --env-graph switches, which come from this command)."""
+  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps and the --cuda-graphs / --env-graph / --compile-update switches, which come from this command)."""
   max_episode_steps: int | None = None
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None
@@ -79,6 +79,8 @@ class TrainConfig:
   """Allow TF32 tensor-core matmuls on CUDA (float32 storage, 10-bit mantissa products)."""
   bf16: bool = False
   """Run the networks' forward passes in the update under bfloat16 autocast (CUDA only)."""
+  compile_update: bool = False
+  """torch.compile the update's critic, actor and discriminator losses (fewer, fused kernels; compiling takes a minute or more at the first update)."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 

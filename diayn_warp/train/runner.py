@@ -38,6 +38,14 @@ class RunResult:
   checkpoint: pathlib.Path
 
 
+def _has_triton() -> bool:
+  try:
+    from torch.utils._triton import has_triton
+  except ImportError:
+    return False
+  return has_triton()
+
+
 class Runner:
   def __init__(self, config: TrainConfig, callback: Callable[[Runner], None] | None = None):
     self._created = time.perf_counter()  # wall time includes kernel compilation and graph capture
@@ -46,7 +54,8 @@ class Runner:
       saved = TrainConfig.load(run_dir)
       # The run's science comes from the saved config; how it executes (graphs) from this command.
       cfg = dataclasses.replace(saved, steps=max(saved.steps, config.steps or 0), resume=str(run_dir),
-                                cuda_graphs=config.cuda_graphs, env_graph=config.env_graph)  # fmt: skip
+                                cuda_graphs=config.cuda_graphs, env_graph=config.env_graph,
+                                compile_update=config.compile_update)  # fmt: skip
     else:
       cfg = config.resolved()
       run_dir = pathlib.Path(cfg.out) / cfg.run_name
@@ -71,6 +80,10 @@ class Runner:
       env.obs_dim, env.act_dim, cfg.skills, self.features, env.action_low, env.action_high, cfg.sac, cfg.disc,
       env.torch_device, bf16=cfg.bf16,
     )  # fmt: skip
+    if cfg.compile_update:
+      if env.is_cuda and not _has_triton():
+        raise ValueError("--compile-update on CUDA needs Triton (pip install triton, or run without --compile-update)")
+      self.agent.losses = self.agent.compiled_losses()
     self.skills = SkillSampler(env, cfg.skills, cfg.seed)
     self.replay = ReplayBuffer(
       cfg.buffer_size, env.obs_dim, self.features.dim, env.act_dim, env.torch_device, cfg.disc.reward_at_collection
