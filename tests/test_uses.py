@@ -91,6 +91,14 @@ def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_
   assert meta_in[1].dim_value == 4 + 2  # point_nav's observation + the goal offset the task adds
   saved = json.loads((tmp_path / "hrl" / "hrl.json").read_text())
   assert saved["bundle"] == str(bundle.resolve()) and saved["result"]["algorithm"] == "PPO"
+  # The task's own measures (hurdles cleared, waypoints reached) are taken at each world's episode
+  # end: a measure counting the steps since the task's reset reads the full 100-step episode.
+  task, steps = trainer.task, {"n": 0}
+  reset = task.reset
+  task.reset = lambda: (steps.update(n=0), reset())
+  task.metrics = lambda: (steps.update(n=steps["n"] + 1), {"task_steps": torch.full((trainer.env.num_worlds,), float(steps["n"]))})[1]
+  measured = trainer.evaluate()
+  assert measured["meta_task_steps"] == measured["random_task_steps"] == trainer.env.max_episode_steps == 100
 
 
 def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):

@@ -90,6 +90,7 @@ class HRLTrainer:
     obs, skills, rewards, dones = [], [], [], []
     alive = torch.ones(n, dtype=torch.bool, device=dev)
     success = torch.zeros(n, dtype=torch.bool, device=dev)
+    metrics: dict[str, torch.Tensor] = {}  # the task's own measures (hurdles cleared...) at episode end
     for _ in range(self.decisions):
       o = task.augment(env.obs)
       z = choose(o)
@@ -99,11 +100,13 @@ class HRLTrainer:
         env.step(self.skills.act(env.obs, z))
         window += task.reward() * alive * ~ended
         success |= task.success & alive & ~ended
+        for key, value in task.metrics().items():
+          metrics[key] = torch.where(alive & ~ended, value, metrics.get(key, value))
         ended |= env.done
       obs.append(o), skills.append(z), rewards.append(window), dones.append(ended | ~alive)
       alive &= ~ended
     return {"obs": torch.stack(obs), "skill": torch.stack(skills), "reward": torch.stack(rewards),
-            "done": torch.stack(dones), "success": success}  # fmt: skip
+            "done": torch.stack(dones), "success": success, "metrics": metrics}  # fmt: skip
 
   def _sample(self, obs: torch.Tensor) -> torch.Tensor:
     return torch.distributions.Categorical(logits=self.meta(obs)).sample()
@@ -141,10 +144,12 @@ class HRLTrainer:
     k = self.skills.num_skills
     gen = torch.Generator(device=self.env.torch_device).manual_seed(self.cfg.seed + 1)
     random = self.episode(lambda o: torch.randint(0, k, (o.shape[0],), device=o.device, generator=gen))
-    return {
-      "meta_return": float(greedy["reward"].sum(0).mean()), "meta_success": float(greedy["success"].float().mean()),
-      "random_return": float(random["reward"].sum(0).mean()), "random_success": float(random["success"].float().mean()),
-    }  # fmt: skip
+    result = {}
+    for who, run in (("meta", greedy), ("random", random)):
+      result[f"{who}_return"] = float(run["reward"].sum(0).mean())
+      result[f"{who}_success"] = float(run["success"].float().mean())
+      result.update({f"{who}_{key}": float(value.float().mean()) for key, value in run["metrics"].items()})
+    return result
 
   def train(self) -> dict:
     cfg, run = self.cfg, pathlib.Path(self.cfg.out)
@@ -161,8 +166,9 @@ class HRLTrainer:
     result = {"task": cfg.task, "k": cfg.k, "worlds": self.env.num_worlds, "iterations": cfg.iterations,
               "algorithm": "PPO", **self.evaluate()}  # fmt: skip
     self.save(run, result)
-    print(f"meta-controller: return {result['meta_return']:.2f}, success {result['meta_success']:.2f}; "
-          f"random skill chooser: return {result['random_return']:.2f}, success {result['random_success']:.2f}")
+    print("; ".join(f"{label}: " + ", ".join(f"{key.removeprefix(who + '_').replace('_', ' ')} {value:.2f}"
+                                             for key, value in result.items() if key.startswith(who + "_"))
+                    for who, label in (("meta", "meta-controller"), ("random", "random skill chooser"))))  # fmt: skip
     return result
 
   def save(self, run: pathlib.Path, result: dict) -> None:
