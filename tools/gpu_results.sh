@@ -22,6 +22,10 @@ RUNS=${2:-runs/gpu}
 DEVICE=${DEVICE:-cuda}
 HC_STEPS=${HC_STEPS:-80000000}      # env steps of the half_cheetah DIAYN run
 ANT_STEPS=${ANT_STEPS:-30000000}    # env steps of the ant DIAYN run
+# Ant learns from updates, not env steps: at 4096 worlds and one update per collected batch it
+# got 7.8 k updates in 146 s and no skills (docs/results.md), so it runs fewer worlds, more updates.
+ANT_WORLDS=${ANT_WORLDS:-2048}
+ANT_UPDATES=${ANT_UPDATES:-4}       # updates per collected batch
 WORLDS=${WORLDS:-4096}
 FT_STEPS=${FT_STEPS:-10000000}      # fine-tune and from-scratch budget
 HRL_WORLDS=${HRL_WORLDS:-1024}
@@ -51,9 +55,10 @@ case "$stage" in train|uses|train-hc|train-ant|uses-hc|uses-ant|check|bench) ;; 
 esac
 if [ "$stage" = check ]; then
   python tools/check_train_graphs.py --env half_cheetah --worlds 1024 | tee "$RUNS/check_train_graphs.txt"
+  python tools/check_train_graphs.py --env half_cheetah --worlds 1024 --compile | tee "$RUNS/check_train_graphs-compiled.txt"
 fi
 if [ "$stage" = bench ]; then
-  python tools/bench_train.py --env half_cheetah --worlds 16384 4096 --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_half_cheetah.txt"
+  python tools/bench_train.py --env half_cheetah --worlds 16384 4096 --compile --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_half_cheetah.txt"
   collect
   for env in ant humanoid; do
     python tools/bench_train.py --env $env --worlds 4096 16384 --no-updates --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_$env.txt"
@@ -71,7 +76,8 @@ if [ "$stage" = train ] || [ "$stage" = train-hc ]; then
   collect
 fi
 if [ "$stage" = train ] || [ "$stage" = train-ant ]; then
-  limited "$ANT_TIMEOUT" python -m diayn_warp.cli train --env ant --skills 10 --disc.input xy --worlds "$WORLDS" --device "$DEVICE" --steps "$ANT_STEPS" \
+  limited "$ANT_TIMEOUT" python -m diayn_warp.cli train --env ant --skills 10 --disc.input xy --worlds "$ANT_WORLDS" \
+    --updates-per-iteration "$ANT_UPDATES" --device "$DEVICE" --steps "$ANT_STEPS" \
     --log-interval $((ANT_STEPS / LOGS)) --no-save-buffer --eval-episodes-per-skill 2 --eval-steps 300 \
     --out "$RUNS" --run-name ant_xy --no-progress --no-report
   dw export "$RUNS/ant_xy" --out "$ANT"
