@@ -199,6 +199,20 @@ def test_waypoint_task_rewards_each_waypoint_once_in_order():
   assert obs.shape == (2, task.obs_dim) == (2, 7)
   assert torch.allclose(obs[1, :2], torch.tensor([4.0, 0.0]) - env.com_xy[1]) and obs[1, 2:].tolist() == [1, 0, 0, 0, 0]
 
+  # The same course in an episode of 7 steps, whose last step reaches the last waypoint: the
+  # measures describe that episode (as env.final_obs does), while the task starts the next one.
+  env = BatchedEnv(name="point_nav", num_worlds=2, device="cpu", max_episode_steps=7)
+  task = Waypoints(env)
+  for target in [(4.0, 0.0), (4.0, 0.0), (2.0, 2.0), (3.8, 3.8), (0.0, 3.9), (0.0, 0.0), (3.9, 0.1)]:
+    env.qpos[0] = torch.tensor(target)
+    env.qpos[1] = torch.tensor([-3.0, -3.0])
+    env.qvel.zero_()
+    env.step(torch.zeros(2, 2))
+    task.reward()
+  assert env.done.tolist() == [True, True]
+  assert task.final_success.tolist() == [True, False] and task.metrics()["waypoints_reached"].tolist() == [5.0, 0.0]
+  assert task.success.tolist() == [False, False] and task.observation()[0, 2:].tolist() == [1, 0, 0, 0, 0]
+
 
 def test_cheetah_hurdle_track_and_task():
   from diayn_warp.sim import BatchedEnv

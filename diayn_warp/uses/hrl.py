@@ -99,7 +99,7 @@ class HRLTrainer:
       for _ in range(self.cfg.k):
         env.step(self.skills.act(env.obs, z))
         window += task.reward() * alive * ~ended
-        success |= task.success & alive & ~ended
+        success |= task.final_success & alive & ~ended
         for key, value in task.metrics().items():
           metrics[key] = torch.where(alive & ~ended, value, metrics.get(key, value))
         ended |= env.done

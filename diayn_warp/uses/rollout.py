@@ -42,7 +42,7 @@ def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, ta
     r = task.reward()
     returns += r * alive
     lengths += alive.long()
-    success |= task.success & alive
+    success |= task.final_success & alive
     for key, value in task.metrics().items():
       metrics[key] = torch.where(alive, value, metrics.get(key, value))
     # After its first episode ends a world keeps stepping but its trace holds the final state.

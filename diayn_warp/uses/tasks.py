@@ -17,7 +17,8 @@ class Task:
   """The env's own Gymnasium v5 reward (forward running etc.).
 
   `success` flags worlds that met the task's goal in their current episode (cleared when the
-  episode ends); callers accumulate it step by step.
+  episode ends); `final_success` is the flag of the episode each world's last step belonged to
+  (like env.final_obs: before that reset), which callers accumulate step by step.
   """
 
   env_name: str = ""
@@ -26,9 +27,11 @@ class Task:
   def __init__(self, env: BatchedEnv):
     self.env = env
     self.success = torch.zeros(env.num_worlds, dtype=torch.bool, device=env.torch_device)
+    self.final_success = self.success.clone()
 
   def reset(self) -> None:
     self.success.zero_()
+    self.final_success.zero_()
 
   def reward(self) -> torch.Tensor:
     return self.env.reward.clone()
@@ -87,6 +90,7 @@ class GoalReach(Task):
     arrived = (dist < self.radius) & ~self.success
     reward = (self.prev_dist - dist) + 10.0 * arrived.float()
     self.success |= arrived
+    self.final_success = self.success.clone()
     self.success &= ~env.done  # a new episode may arrive again
     # Worlds that finished their episode start from their new position.
     self.prev_dist = torch.where(env.done, (env.com_xy - self.goal).norm(dim=-1), dist)
@@ -104,11 +108,13 @@ class Waypoints(Task):
     self.points = torch.tensor([[s, 0.0], [s, s], [0.0, s], [0.0, 0.0], [s, 0.0]], device=env.torch_device)
     self.radius = radius
     self.next = torch.zeros(env.num_worlds, dtype=torch.long, device=env.torch_device)
+    self.final_next = self.next.clone()
     self.obs_dim = 2 + len(self.points)  # offset to the next waypoint + its one-hot index
 
   def reset(self) -> None:
     super().reset()
     self.next.zero_()
+    self.final_next.zero_()
 
   def observation(self) -> torch.Tensor:
     """The offset to the next waypoint and which one it is (one-hot)."""
@@ -123,12 +129,14 @@ class Waypoints(Task):
     self.next += hit.long()
     self.success |= self.next >= len(self.points)
     reward = hit.float()
+    self.final_next, self.final_success = self.next.clone(), self.success.clone()  # before the reset
     self.next = torch.where(env.done, torch.zeros_like(self.next), self.next)
     self.success &= ~env.done
     return reward
 
   def metrics(self) -> dict[str, torch.Tensor]:
-    return {"waypoints_reached": self.next.float()}
+    """Waypoints reached in the episode the last step belonged to."""
+    return {"waypoints_reached": self.final_next.float()}
 
 
 class Hurdles(Task):
