@@ -16,6 +16,7 @@ Figures belong in docs/benchmarks.md with card, command and date.
 """
 
 import argparse
+import gc
 import json
 import statistics
 import sys
@@ -45,6 +46,7 @@ def bench(args, num_worlds: int) -> dict:
   from diayn_warp.sim.bench import array_bytes, bare_physics
   from diayn_warp.train import Runner, TrainConfig
   from diayn_warp.train.graphs import CapturedStep
+  from diayn_warp.train.runner import _has_triton
 
   device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
   cuda = device.startswith("cuda")
@@ -95,7 +97,9 @@ def bench(args, num_worlds: int) -> dict:
 
       update_stages["updates, CUDA graph, bf16"] = CapturedStep(bf16_update, env.torch_device, "update bf16", warmup=3)
 
-    if args.compile:
+    if args.compile and cuda and not _has_triton():
+      print("--compile: no Triton on this machine, the compiled-update row is skipped")
+    elif args.compile:
       eager_losses, compiled = agent.losses, agent.compiled_losses()
 
       def compiled_update():
@@ -139,6 +143,12 @@ def bench(args, num_worlds: int) -> dict:
     used = _device_used(device) - used_before
     result["gpu_bytes_per_world"] = (used - replay_bytes) / num_worlds
   tmp.cleanup()
+  # Give the memory back, so that the next world count's "in use" figure starts from this baseline
+  # (torch's caching allocator would otherwise keep this runner's blocks and hide the next one's).
+  del runner, env, agent, stages, update_stages
+  gc.collect()
+  if cuda:
+    torch.cuda.empty_cache()
   return result
 
 

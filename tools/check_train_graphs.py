@@ -74,8 +74,9 @@ def _captured_vs_eager(fn, tensors, device, updates: int, name: str) -> tuple[bo
   for _ in range(updates):
     fn()
   eager = [t.detach().clone() for t in tensors()]
-  # The comparison means nothing if the updates left the state where it started.
-  moved = max(((a - b).abs().max() / b.abs().max().clamp_min(1e-6)).item() for a, b in zip(eager, start))
+  # The comparison means nothing if the updates left the weights where they started (step counters
+  # and metric sums are scalars that always move, so only tensors of rank >= 1 count here).
+  moved = max(((a - b).abs().max() / b.abs().max().clamp_min(1e-6)).item() for a, b in zip(eager, start) if a.dim())
   assert moved > 1e-6, f"{name}: {updates} eager updates did not change the state (max relative change {moved:.3g})"
   step = CapturedStep(fn, device, name, warmup=1)
   step()  # warm-up (eager)

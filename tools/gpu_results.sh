@@ -54,11 +54,15 @@ case "$stage" in train|uses|train-hc|train-ant|uses-hc|uses-ant|check|bench) ;; 
   exit 2;;
 esac
 if [ "$stage" = check ]; then
-  python tools/check_train_graphs.py --env half_cheetah --worlds 1024 | tee "$RUNS/check_train_graphs.txt"
-  python tools/check_train_graphs.py --env half_cheetah --worlds 1024 --compile | tee "$RUNS/check_train_graphs-compiled.txt"
+  # Both checks run even if the first reports a mismatch; the stage fails if either did.
+  check=0
+  python tools/check_train_graphs.py --env half_cheetah --worlds 1024 | tee "$RUNS/check_train_graphs.txt" || check=1
+  python tools/check_train_graphs.py --env half_cheetah --worlds 1024 --compile | tee "$RUNS/check_train_graphs-compiled.txt" || check=1
+  [ "$check" = 0 ] || { echo "gpu_results.sh check: captured and eager differ (see above)" >&2; exit 1; }
 fi
 if [ "$stage" = bench ]; then
-  python tools/bench_train.py --env half_cheetah --worlds 16384 4096 --compile --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_half_cheetah.txt"
+  python tools/bench_train.py --env half_cheetah --worlds 16384 --compile --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_half_cheetah.txt"
+  python tools/bench_train.py --env half_cheetah --worlds 4096 --out "$RUNS/bench_train.jsonl" | tee -a "$RUNS/bench_half_cheetah.txt"
   collect
   for env in ant humanoid; do
     python tools/bench_train.py --env $env --worlds 4096 16384 --no-updates --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_$env.txt"
