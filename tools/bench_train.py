@@ -143,12 +143,6 @@ def bench(args, num_worlds: int) -> dict:
     used = _device_used(device) - used_before
     result["gpu_bytes_per_world"] = (used - replay_bytes) / num_worlds
   tmp.cleanup()
-  # Give the memory back, so that the next world count's "in use" figure starts from this baseline
-  # (torch's caching allocator would otherwise keep this runner's blocks and hide the next one's).
-  del runner, env, agent, stages, update_stages
-  gc.collect()
-  if cuda:
-    torch.cuda.empty_cache()
   return result
 
 
@@ -188,6 +182,11 @@ def main() -> int:
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
   for n in args.worlds:
+    # Give the last runner's memory back first, so that this world count's "in use" figure starts
+    # from a clean baseline (torch's caching allocator would keep its blocks and hide ours).
+    gc.collect()
+    if torch.cuda.is_available():
+      torch.cuda.empty_cache()
     r = bench(args, n)
     report(r)
     if args.out:
