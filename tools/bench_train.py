@@ -41,12 +41,29 @@ def _device_used(device) -> int:
   return total - free
 
 
+def _update_with(runner, **settings):
+  """runner's update with these agent attributes swapped in for the call (the other rows keep theirs,
+  even when a capture fails)."""
+  agent = runner.agent
+
+  def update():
+    saved = {key: getattr(agent, key) for key in settings}
+    for key, value in settings.items():
+      setattr(agent, key, value)
+    try:
+      runner._update_launches()
+    finally:
+      for key, value in saved.items():
+        setattr(agent, key, value)
+
+  return update
+
+
 def bench(args, num_worlds: int) -> dict:
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
   from diayn_warp.sim.bench import array_bytes, bare_physics
   from diayn_warp.train import Runner, TrainConfig
   from diayn_warp.train.graphs import CapturedStep
-  from diayn_warp.train.runner import _has_triton
 
   device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
   cuda = device.startswith("cuda")
@@ -88,29 +105,16 @@ def bench(args, num_worlds: int) -> dict:
     if cuda:
       update_stages["updates, CUDA graph"] = CapturedStep(runner._update_launches, env.torch_device, "update", warmup=3)
 
-      def bf16_update():
-        agent.bf16 = True
-        try:
-          runner._update_launches()
-        finally:  # a failed capture must not leave the other rows in bf16
-          agent.bf16 = False
-
-      update_stages["updates, CUDA graph, bf16"] = CapturedStep(bf16_update, env.torch_device, "update bf16", warmup=3)
-
-    if args.compile and cuda and not _has_triton():
-      print("--compile: no Triton on this machine, the compiled-update row is skipped")
-    elif args.compile:
-      eager_losses, compiled = agent.losses, agent.compiled_losses()
-
-      def compiled_update():
-        agent.losses = compiled
-        try:
-          runner._update_launches()
-        finally:  # the other rows keep the eager losses
-          agent.losses = eager_losses
-
-      name = "updates, CUDA graph, compiled" if cuda else "updates, compiled"
-      update_stages[name] = CapturedStep(compiled_update, env.torch_device, "update compiled", warmup=3) if cuda else compiled_update
+      update_stages["updates, CUDA graph, bf16"] = CapturedStep(_update_with(runner, bf16=True), env.torch_device,
+                                                                 "update bf16", warmup=3)  # fmt: skip
+    if args.compile:
+      try:
+        update = _update_with(runner, losses=agent.compiled_losses())
+      except ValueError as exc:
+        print(f"--compile: {exc}; the compiled-update row is skipped")
+      else:
+        name = "updates, CUDA graph, compiled" if cuda else "updates, compiled"
+        update_stages[name] = CapturedStep(update, env.torch_device, "update compiled", warmup=3) if cuda else update
 
   for fn in list(stages.values()) + list(update_stages.values()):
     for _ in range(4):  # compile, warm up and capture outside the timed rounds

@@ -59,6 +59,10 @@ def check_collection(args, tmp) -> bool:
   return ok
 
 
+def _max_rel(tensors, reference) -> float:
+  return max(((a - b).abs().max() / b.abs().max().clamp_min(1e-6)).item() for a, b in zip(tensors, reference))
+
+
 def _captured_vs_eager(fn, tensors, device, updates: int, name: str) -> tuple[bool, float]:
   """Run fn `updates` times eagerly, then as a replayed graph from the same start (state and RNG).
 
@@ -76,7 +80,7 @@ def _captured_vs_eager(fn, tensors, device, updates: int, name: str) -> tuple[bo
   eager = [t.detach().clone() for t in tensors()]
   # The comparison means nothing if the updates left the weights where they started (step counters
   # and metric sums are scalars that always move, so only tensors of rank >= 1 count here).
-  moved = max(((a - b).abs().max() / b.abs().max().clamp_min(1e-6)).item() for a, b in zip(eager, start) if a.dim())
+  moved = _max_rel(*zip(*[(a, b) for a, b in zip(eager, start) if a.dim()]))
   assert moved > 1e-6, f"{name}: {updates} eager updates did not change the state (max relative change {moved:.3g})"
   step = CapturedStep(fn, device, name, warmup=1)
   step()  # warm-up (eager)
@@ -91,7 +95,7 @@ def _captured_vs_eager(fn, tensors, device, updates: int, name: str) -> tuple[bo
     step()
   if cuda:
     torch.cuda.synchronize()
-  rel = max(((a - b).abs().max() / b.abs().max().clamp_min(1e-6)).item() for a, b in zip(tensors(), eager))
+  rel = _max_rel(tensors(), eager)
   return step.captured, rel
 
 

@@ -36,6 +36,14 @@ def diayn_reward(logits: torch.Tensor, skill: torch.Tensor, log_p_z: float) -> t
   return out
 
 
+def _has_triton() -> bool:
+  try:
+    from torch.utils._triton import has_triton
+  except ImportError:
+    return False
+  return has_triton()
+
+
 def _masked_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
   return (x * valid).sum() / valid.sum().clamp_min(1.0)
 
@@ -116,10 +124,9 @@ class DIAYNAgent(nn.Module):
     disc_x = self.disc_input(batch)
     alpha = self.alpha
     # Noise is drawn here, not inside the loss functions, so a compiled loss holds no RNG of its own.
-    noise_next = batch.get("noise_next")
-    noise_next = torch.randn_like(batch["action"]) if noise_next is None else noise_next
-    noise_pi = batch.get("noise_pi")
-    noise_pi = torch.randn_like(batch["action"]) if noise_pi is None else noise_pi
+    noise_next, noise_pi = (
+      batch[key] if key in batch else torch.randn_like(batch["action"]) for key in ("noise_next", "noise_pi")
+    )
     if "reward" in batch:
       reward = batch["reward"]
     else:
@@ -199,6 +206,8 @@ class DIAYNAgent(nn.Module):
     """The three losses under torch.compile: each one's forward and backward fused into fewer
     kernels (the optimizer steps stay fused Adam). Compiled at their first call, so a captured
     update replays compiled kernels. Same math as the eager losses; use `agent.losses = ...`."""
+    if backend == "inductor" and self._device_type == "cuda" and not _has_triton():
+      raise ValueError("--compile-update on CUDA needs Triton (pip install triton, or run without --compile-update)")
     return {
       name: torch.compile(fn, backend=backend, dynamic=False, fullgraph=True)
       for name, fn in self._eager_losses().items()

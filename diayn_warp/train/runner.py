@@ -38,14 +38,6 @@ class RunResult:
   checkpoint: pathlib.Path
 
 
-def _has_triton() -> bool:
-  try:
-    from torch.utils._triton import has_triton
-  except ImportError:
-    return False
-  return has_triton()
-
-
 class Runner:
   def __init__(self, config: TrainConfig, callback: Callable[[Runner], None] | None = None):
     self._created = time.perf_counter()  # wall time includes kernel compilation and graph capture
@@ -81,8 +73,6 @@ class Runner:
       env.torch_device, bf16=cfg.bf16,
     )  # fmt: skip
     if cfg.compile_update:
-      if env.is_cuda and not _has_triton():
-        raise ValueError("--compile-update on CUDA needs Triton (pip install triton, or run without --compile-update)")
       self.agent.losses = self.agent.compiled_losses()
     self.skills = SkillSampler(env, cfg.skills, cfg.seed)
     self.replay = ReplayBuffer(

@@ -117,12 +117,9 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   curve_path = run / ("scratch.jsonl" if cfg.from_scratch else "finetune.jsonl")
   curve_path.unlink(missing_ok=True)
 
-  task_measures: list[str] = []  # the task's own (hurdles cleared, waypoints reached), beside the return
-
   def evaluate(env_steps: int) -> dict:
     r = rollout(eval_env, policy, eval_skill, eval_task, eval_env.max_episode_steps, cfg.seed + 1)
-    measures = {key: float(value.float().mean()) for key, value in r.metrics.items()}
-    task_measures[:] = list(measures)
+    measures = {key: float(value.float().mean()) for key, value in r.metrics.items()}  # hurdles cleared...
     record = {"env_steps": env_steps, "eval_return": float(r.returns.mean()), "success": float(r.success.float().mean()),
               "skill": z, "from_scratch": cfg.from_scratch, **measures}  # fmt: skip
     with curve_path.open("a") as f:
@@ -153,7 +150,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
       curve.append(evaluate(env_steps))
       next_eval += interval
   kind = "from scratch" if cfg.from_scratch else f"from skill {z}"
-  extra = "".join(f", {key.replace('_', ' ')} {curve[-1][key]:.2f}" for key in task_measures)
+  extra = "".join(f", {key.replace('_', ' ')} {curve[-1][key]:.2f}" for key in eval_task.metrics())
   print(f"{cfg.task} {kind}: eval return {curve[0]['eval_return']:.2f} at start -> {curve[-1]['eval_return']:.2f} "
         f"after {env_steps:,} env steps{extra}; curve {curve_path}")  # fmt: skip
   return curve

@@ -166,9 +166,12 @@ class HRLTrainer:
     result = {"task": cfg.task, "k": cfg.k, "worlds": self.env.num_worlds, "iterations": cfg.iterations,
               "algorithm": "PPO", **self.evaluate()}  # fmt: skip
     self.save(run, result)
-    print("; ".join(f"{label}: " + ", ".join(f"{key.removeprefix(who + '_').replace('_', ' ')} {value:.2f}"
-                                             for key, value in result.items() if key.startswith(who + "_"))
-                    for who, label in (("meta", "meta-controller"), ("random", "random skill chooser"))))  # fmt: skip
+    parts = []
+    for who, label in (("meta", "meta-controller"), ("random", "random skill chooser")):
+      mine = {key[len(who) + 1 :]: value for key, value in result.items() if key.startswith(who + "_")}
+      figures = [f"{key.replace('_', ' ')} {value:.2f}" for key, value in mine.items()]
+      parts.append(f"{label}: " + ", ".join(figures))
+    print("; ".join(parts))
     return result
 
   def save(self, run: pathlib.Path, result: dict) -> None:
