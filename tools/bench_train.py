@@ -115,6 +115,10 @@ def bench(args, num_worlds: int) -> dict:
       else:
         name = "updates, CUDA graph, compiled" if cuda else "updates, compiled"
         update_stages[name] = CapturedStep(update, env.torch_device, "update compiled", warmup=3) if cuda else update
+        if cuda:  # its own compiled losses: autocast is part of what gets compiled
+          update = _update_with(runner, losses=agent.compiled_losses(), bf16=True)
+          update_stages["updates, CUDA graph, compiled, bf16"] = CapturedStep(update, env.torch_device,
+                                                                              "update compiled bf16", warmup=3)  # fmt: skip
 
   for fn in list(stages.values()) + list(update_stages.values()):
     for _ in range(4):  # compile, warm up and capture outside the timed rounds
