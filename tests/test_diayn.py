@@ -300,3 +300,18 @@ def test_compiled_losses_train_exactly_like_the_eager_ones(tmp_path):
   runner = Runner(TrainConfig(env="point_nav", worlds=4, steps=40, device="cpu", out=str(tmp_path), run_name="r",
                               progress=False, export=False, compile_update=True))  # fmt: skip
   assert all(fn.__class__.__name__ != "method" for fn in runner.agent.losses.values())  # --compile-update wires them in
+
+
+def test_acting_draws_the_action_that_sample_draws():
+  """Collection acts through sample_action (no log-probability): same action from the same RNG state."""
+  from diayn_warp.diayn.networks import Actor
+
+  actor = Actor(7, 3, (32, 32), [-2.0, -1.0, 0.0], [2.0, 1.0, 0.5])
+  x = torch.randn(256, 7, generator=torch.Generator().manual_seed(1))
+  torch.manual_seed(5)
+  sampled, _ = actor.sample(x)
+  torch.manual_seed(5)
+  acted = actor.sample_action(x)
+  assert torch.allclose(acted, sampled, atol=1e-6, rtol=0)
+  assert 0.1 < sampled.std().item()  # a real spread, not the mean: noise was drawn
+  assert bool((acted >= torch.tensor([-2.0, -1.0, 0.0])).all() and (acted <= torch.tensor([2.0, 1.0, 0.5])).all())

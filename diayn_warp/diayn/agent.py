@@ -110,7 +110,7 @@ class DIAYNAgent(nn.Module):
   def act(self, policy_obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
     if deterministic:
       return self.actor.deterministic(policy_obs)
-    return self.actor.sample(policy_obs)[0]
+    return self.actor.sample_action(policy_obs)
 
   def disc_input(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
     return batch["next_feat"] if self.disc_cfg.on == "next_state" else batch["feat"]

@@ -61,6 +61,13 @@ class Actor(nn.Module):
     log_prob = log_prob - torch.log(self.action_scale).sum()
     return torch.tanh(u) * self.action_scale + self.action_bias, log_prob
 
+  def sample_action(self, x: torch.Tensor) -> torch.Tensor:
+    """A draw of `sample` without its log-probability (acting needs none): half the kernels of a
+    collection step's policy, with the same random draw."""
+    mean, log_std = (t.float() for t in self.distribution_params(x))
+    u = mean + log_std.exp() * torch.randn_like(mean)
+    return torch.tanh(u) * self.action_scale + self.action_bias
+
   def deterministic(self, x: torch.Tensor) -> torch.Tensor:
     mean, _ = self.distribution_params(x)
     return torch.tanh(mean.float()) * self.action_scale + self.action_bias

@@ -116,8 +116,10 @@ class Runner:
   def _collect_launches(self, random_actions: bool = False) -> None:
     """The device work of `collect`, issued on the current stream; no host syncs (capturable)."""
     env, agent, cfg = self.env, self.agent, self.cfg
-    obs = env.obs.clone()
-    feat = self.features.extract(env.obs, env.com_xy).clone()
+    obs = env.obs.clone()  # the step overwrites env.obs and env.com_xy
+    feat = self.features.extract(obs, env.com_xy)
+    if self.features.kind == "xy":
+      feat = feat.clone()  # the other kinds are (cut from) the clone above
     if random_actions:
       action = self.action_low + (self.action_high - self.action_low) * torch.rand_like(env.action)
     else:
