@@ -36,6 +36,9 @@ LOGS=${LOGS:-20}                    # evaluations per DIAYN run
 BEST_STEPS=${BEST_STEPS:-1000}      # episode length of the best-skill ranking
 HC_TIMEOUT=${HC_TIMEOUT:-0}        # seconds; 0 = none. On expiry the run stops like Ctrl-C (checkpoint kept)
 ANT_TIMEOUT=${ANT_TIMEOUT:-0}
+# Extra train flags for both runs, split on spaces: TRAIN_FLAGS="--compile-update --bf16" gives the
+# fastest captured update measured (761/s at batch 8192 on an H100 against 500/s, docs/benchmarks.md).
+read -r -a TRAIN_FLAGS <<< "${TRAIN_FLAGS:-}"
 dw() { python -m diayn_warp.cli "$@"; }
 # Run for at most $1 seconds (0: no limit); SIGINT makes train write its checkpoint and stop.
 limited() { local t=$1; shift; if [ "$t" -gt 0 ]; then timeout -s INT "$t" "$@" || [ $? -eq 124 ]; else "$@"; fi; }
@@ -75,7 +78,7 @@ ANT="$RUNS/ant_xy.skills.zip"
 if [ "$stage" = train ] || [ "$stage" = train-hc ]; then
   limited "$HC_TIMEOUT" python -m diayn_warp.cli train --env half_cheetah --skills 50 --worlds "$WORLDS" --device "$DEVICE" --steps "$HC_STEPS" \
     --log-interval $((HC_STEPS / LOGS)) --no-save-buffer --eval-episodes-per-skill 1 --eval-steps 200 \
-    --out "$RUNS" --run-name half_cheetah --no-progress --no-report
+    --out "$RUNS" --run-name half_cheetah --no-progress --no-report "${TRAIN_FLAGS[@]}"
   dw export "$RUNS/half_cheetah" --out "$HC"
   collect
 fi
@@ -83,7 +86,7 @@ if [ "$stage" = train ] || [ "$stage" = train-ant ]; then
   limited "$ANT_TIMEOUT" python -m diayn_warp.cli train --env ant --skills 10 --disc.input xy --worlds "$ANT_WORLDS" \
     --updates-per-iteration "$ANT_UPDATES" --device "$DEVICE" --steps "$ANT_STEPS" \
     --log-interval $((ANT_STEPS / LOGS)) --no-save-buffer --eval-episodes-per-skill 2 --eval-steps 300 \
-    --out "$RUNS" --run-name ant_xy --no-progress --no-report
+    --out "$RUNS" --run-name ant_xy --no-progress --no-report "${TRAIN_FLAGS[@]}"
   dw export "$RUNS/ant_xy" --out "$ANT"
   collect
 fi
