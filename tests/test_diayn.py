@@ -303,15 +303,38 @@ def test_compiled_losses_train_exactly_like_the_eager_ones(tmp_path):
 
 
 def test_acting_draws_the_action_that_sample_draws():
-  """Collection acts through sample_action (no log-probability): same action from the same RNG state."""
+  """Collection acts through sample_action (no log-probability): the same action from the same RNG
+  state, and the RNG left where sample leaves it (later draws of a run stay the same)."""
   from diayn_warp.diayn.networks import Actor
 
   actor = Actor(7, 3, (32, 32), [-2.0, -1.0, 0.0], [2.0, 1.0, 0.5])
   x = torch.randn(256, 7, generator=torch.Generator().manual_seed(1))
   torch.manual_seed(5)
   sampled, _ = actor.sample(x)
+  after_sample = torch.get_rng_state()
   torch.manual_seed(5)
   acted = actor.sample_action(x)
-  assert torch.allclose(acted, sampled, atol=1e-6, rtol=0)
-  assert 0.1 < sampled.std().item()  # a real spread, not the mean: noise was drawn
+  assert torch.equal(acted, sampled)
+  assert torch.equal(torch.get_rng_state(), after_sample)
+  # Noise was drawn: the sample is not the deterministic action (log-std starts near -1.5, std 0.2).
+  assert (acted - actor.deterministic(x)).abs().mean().item() > 0.05
   assert bool((acted >= torch.tensor([-2.0, -1.0, 0.0])).all() and (acted <= torch.tensor([2.0, 1.0, 0.5])).all())
+
+
+@pytest.mark.parametrize("disc_input", ["obs", "xy", "indices"])
+def test_replay_stores_the_features_before_and_after_the_step(tmp_path, disc_input):
+  """feat is cut from the observation before the step (never a view of a buffer the step
+  overwrites), next_feat from the final observation of the step."""
+  from diayn_warp.diayn import DiscriminatorConfig
+
+  disc = DiscriminatorConfig(input=disc_input, indices=(3, 0) if disc_input == "indices" else ())
+  runner = Runner(TrainConfig(env="point_nav", worlds=4, steps=40, device="cpu", out=str(tmp_path), run_name="r",
+                              progress=False, export=False, disc=disc))  # fmt: skip
+  env, store = runner.env, runner.replay.storage
+  for step in range(6):
+    obs_before, com_before = env.obs.clone(), env.com_xy.clone()
+    runner.collect()
+    rows = slice(4 * step, 4 * step + 4)
+    assert torch.equal(store["feat"][rows], runner.features.extract(obs_before, com_before))
+    assert torch.equal(store["next_feat"][rows], runner.features.extract(env.final_obs, env.final_com_xy))
+    assert not torch.equal(store["feat"][rows], store["next_feat"][rows])  # the point moved

@@ -7,7 +7,8 @@ For each world count it builds one training Runner and times, in alternating rou
 worlds: bare graph-captured physics (mjw.step x frame_skip), the full env step, collection with
 the policy (actor forward + env step + discriminator features + replay insert + skill
 resampling) eager and as one CUDA graph, gradient updates at --batch (eager, captured, captured
-with bf16 autocast; with --compile also captured with the losses under torch.compile), and
+with bf16 autocast; with --compile also captured with the losses under torch.compile, in fp32
+and, on CUDA, under bf16 autocast), and
 end-to-end training (captured collection + the configured updates).
 Env-step rates are printed with their ratio to bare physics. Memory per world is reported twice: the
 bytes of the env's arrays (exact) and, on CUDA, the device memory the process holds after the run,
@@ -184,7 +185,7 @@ def main() -> int:
   parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds (medians reported)")
   parser.add_argument("--warmup", type=int, default=100, help="untimed collection steps first")
   parser.add_argument("--no-updates", action="store_true", help="skip the update-rate rows")
-  parser.add_argument("--compile", action="store_true", help="add a row with the losses under torch.compile")
+  parser.add_argument("--compile", action="store_true", help="add rows with the losses under torch.compile (on CUDA: fp32 and bf16)")
   parser.add_argument("--out", default=None, help="append results as JSON lines to this file")
   args = parser.parse_args()
   wp.config.quiet = True

@@ -92,9 +92,9 @@ class DIAYNAgent(nn.Module):
     self.bf16 = bf16 and self._device_type == "cuda"
     self._online_params = list(self.critic.parameters())
     self._target_params = list(self.critic_target.parameters())
-    # Fused Adam (one kernel per optimizer; on the CPU 14% faster updates of the point env's 64-wide
-    # nets than the per-tensor loop); on CUDA also step counters on the device so an update can be
-    # graph-captured.
+    # Fused Adam: one kernel per optimizer instead of a loop over its tensors (on the CPU too, where
+    # it speeds up the small nets' updates most); on CUDA also step counters on the device so an
+    # update can be graph-captured.
     adam = dict(fused=True, capturable=self._device_type == "cuda")
     self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=sac.lr, **adam)
     self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=sac.lr, **adam)
