@@ -60,22 +60,37 @@ def _update_with(runner, **settings):
   return update
 
 
-def bench(args, num_worlds: int) -> dict:
+def append_record(path: str | None, record: dict) -> None:
+  """Append a result as one JSON line (nothing without a path)."""
+  if path:
+    with open(path, "a") as f:
+      f.write(json.dumps(record) + "\n")
+
+
+def make_runner(args, num_worlds: int, out_dir: str):
+  """The Runner the measurements use: args.env, .skills, .batch, .hidden (actor, critics and
+  discriminator alike) and .device; updates from the first step, no evaluation or export."""
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
-  from diayn_warp.sim.bench import array_bytes, bare_physics
   from diayn_warp.train import Runner, TrainConfig
+
+  hidden = tuple(args.hidden)
+  cfg = TrainConfig(env=args.env, skills=args.skills, worlds=num_worlds, device=args.device, out=out_dir, run_name="bench",
+                    batch_size=args.batch, learning_starts=0, buffer_size=max(4 * num_worlds, args.batch),
+                    progress=False, export=False, eval_steps=1, eval_episodes_per_skill=1,
+                    sac=SACConfig(hidden=hidden), disc=DiscriminatorConfig(hidden=hidden))  # fmt: skip
+  return Runner(cfg)
+
+
+def bench(args, num_worlds: int) -> dict:
+  from diayn_warp.sim.bench import array_bytes, bare_physics
   from diayn_warp.train.graphs import CapturedStep
 
-  device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+  device = args.device
   cuda = device.startswith("cuda")
   used_before = _device_used(device) if cuda else 0
   hidden = tuple(args.hidden)
   tmp = tempfile.TemporaryDirectory()
-  cfg = TrainConfig(env=args.env, skills=args.skills, worlds=num_worlds, device=device, out=tmp.name, run_name="bench",
-                    batch_size=args.batch, learning_starts=0, buffer_size=max(4 * num_worlds, args.batch),
-                    progress=False, export=False, eval_steps=1, eval_episodes_per_skill=1,
-                    sac=SACConfig(hidden=hidden), disc=DiscriminatorConfig(hidden=hidden))  # fmt: skip
-  runner = Runner(cfg)
+  runner = make_runner(args, num_worlds, tmp.name)
   env, agent = runner.env, runner.agent
   sync = torch.cuda.synchronize if cuda else (lambda: None)
   for _ in range(args.warmup):  # leave the initial pose (throughput depends on the state)
@@ -188,6 +203,7 @@ def main() -> int:
   parser.add_argument("--compile", action="store_true", help="add rows with the losses under torch.compile (on CUDA: fp32 and bf16)")
   parser.add_argument("--out", default=None, help="append results as JSON lines to this file")
   args = parser.parse_args()
+  args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
   for n in args.worlds:
@@ -198,9 +214,7 @@ def main() -> int:
       torch.cuda.empty_cache()
     r = bench(args, n)
     report(r)
-    if args.out:
-      with open(args.out, "a") as f:
-        f.write(json.dumps(r) + "\n")
+    append_record(args.out, r)
   return 0
 
 

@@ -9,6 +9,7 @@
 #
 #   bash tools/gpu_results.sh check RUNS    # captured vs eager collection and update
 #   bash tools/gpu_results.sh bench RUNS    # bench_train: half_cheetah, ant, humanoid
+#   bash tools/gpu_results.sh profile RUNS  # profile_update: kernels and busy time of one update
 #
 # With COLLECT=DIR every small result file (json, jsonl, txt, .skills.zip, .onnx) is also copied
 # into DIR after each step, flattened to one level (a/b.json -> a__b.json), for machines that
@@ -17,7 +18,7 @@
 # Every step prints its result line; JSON and curves land under RUNS. Budgets are environment
 # variables so a CPU smoke run can shrink them (DEVICE=cpu HC_STEPS=2000 ...).
 set -euo pipefail
-stage=${1:?usage: gpu_results.sh train|uses|train-hc|train-ant|uses-hc|uses-ant|check|bench RUNS}
+stage=${1:?usage: gpu_results.sh train|uses|train-hc|train-ant|uses-hc|uses-ant|check|bench|profile RUNS}
 RUNS=${2:-runs/gpu}
 DEVICE=${DEVICE:-cuda}
 HC_STEPS=${HC_STEPS:-80000000}      # env steps of the half_cheetah DIAYN run
@@ -52,8 +53,8 @@ collect() {
 }
 trap collect EXIT
 
-case "$stage" in train|uses|train-hc|train-ant|uses-hc|uses-ant|check|bench) ;; *)
-  echo "gpu_results.sh: unknown stage '$stage' (train, uses, train-hc, train-ant, uses-hc, uses-ant, check or bench)" >&2
+case "$stage" in train|uses|train-hc|train-ant|uses-hc|uses-ant|check|bench|profile) ;; *)
+  echo "gpu_results.sh: unknown stage '$stage' (train, uses, train-hc, train-ant, uses-hc, uses-ant, check, bench or profile)" >&2
   exit 2;;
 esac
 if [ "$stage" = check ]; then
@@ -71,6 +72,17 @@ if [ "$stage" = bench ]; then
     python tools/bench_train.py --env $env --worlds 4096 16384 --no-updates --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_$env.txt"
     collect
   done
+fi
+if [ "$stage" = profile ]; then
+  # The captured update's time against its kernels' busy time: launches and gaps vs arithmetic.
+  for flags in "" "--compile" "--compile --bf16"; do
+    for batch in 8192 1024; do
+      # shellcheck disable=SC2086
+      python tools/profile_update.py --env half_cheetah --device "$DEVICE" --batch $batch $flags --out "$RUNS/profile_update.jsonl" \
+        | tee -a "$RUNS/profile_update.txt"
+    done
+  done
+  collect
 fi
 HC="$RUNS/half_cheetah.skills.zip"
 ANT="$RUNS/ant_xy.skills.zip"

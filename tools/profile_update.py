@@ -1,0 +1,139 @@
+#!/usr/bin/env python3
+"""Where one SAC + discriminator update spends its time: kernels per update and how long they run.
+
+    python tools/profile_update.py --env half_cheetah --worlds 1024 --batch 8192 --device cuda [--compile] [--bf16]
+
+Runs --updates updates eagerly under torch.profiler and prints, per update, the CUDA kernels
+launched and the time they kept the GPU busy (split into matrix products and the rest), with the
+kernels that take the longest. On CUDA it also times the same update replayed as one CUDA graph:
+the replay time minus the busy time is what the kernels' launches and dependencies cost inside
+the graph, the part that fewer kernels lower and faster matmuls do not. On the CPU it reports aten
+op calls and their self time instead of kernels (for trying the tool without a GPU).
+"""
+
+import argparse
+import sys
+import tempfile
+import time
+
+import torch
+import warp as wp
+from torch.profiler import ProfilerActivity, profile
+
+from bench_train import append_record, make_runner
+
+# Substrings of the kernel names of cuBLAS / CUTLASS matrix products (and torch's CPU matmul ops).
+_MATMUL = ("gemm", "cutlass", "nvjet", "xmma", "sm90_", "sm80_", "ampere_", "cublas", "aten::mm", "aten::addmm",
+           "aten::bmm", "aten::baddbmm")  # fmt: skip
+
+
+def _self_time_us(event) -> float:
+  # torch >= 2.4 names it self_device_time_total; older releases self_cuda_time_total
+  return getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0.0)
+
+
+def profile_update(args) -> dict:
+  from diayn_warp.train.graphs import CapturedStep
+
+  cuda = args.device.startswith("cuda")
+  sync = torch.cuda.synchronize if cuda else (lambda: None)
+  tmp = tempfile.TemporaryDirectory()
+  runner = make_runner(args, args.worlds, tmp.name)
+  while runner.replay.size < args.batch:  # rows to sample from
+    runner.collect()
+  agent = runner.agent
+  if args.compile:
+    agent.losses = agent.compiled_losses()
+  agent.bf16 = args.bf16 and cuda
+  update = runner._update_launches
+  for _ in range(5):  # compile and warm up outside the profile
+    update()
+  sync()
+
+  activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+  with profile(activities=activities) as prof:
+    for _ in range(args.updates):
+      update()
+    sync()
+  totals: dict[str, list[float]] = {}  # name -> [calls, self microseconds]
+  if cuda:
+    for e in prof.key_averages():
+      if e.device_type == torch.autograd.DeviceType.CUDA:
+        totals[e.key] = [e.count, _self_time_us(e)]
+  else:  # aten op calls (composite ones included) with their self time: the CPU's counterpart
+    for e in prof.key_averages():
+      if e.key.startswith("aten::"):
+        totals[e.key] = [e.count, e.self_cpu_time_total]
+  n = args.updates
+  rows = sorted(
+    ({"name": name, "per_update": calls / n, "us_per_update": us / n} for name, (calls, us) in totals.items()),
+    key=lambda row: -row["us_per_update"],
+  )
+  matmul = [row for row in rows if any(tag in row["name"].lower() for tag in _MATMUL)]
+  result = {
+    "env": args.env, "batch": args.batch, "hidden": list(args.hidden), "skills": args.skills, "compile": args.compile,
+    "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
+    "kernels_per_update": sum(row["per_update"] for row in rows),
+    "busy_us_per_update": sum(row["us_per_update"] for row in rows),
+    "matmul_kernels_per_update": sum(row["per_update"] for row in matmul),
+    "matmul_us_per_update": sum(row["us_per_update"] for row in matmul),
+    "top": rows[: args.top],
+  }  # fmt: skip
+  if cuda:
+    graph = CapturedStep(update, runner.env.torch_device, "update", warmup=3)
+    for _ in range(4):
+      graph()
+    sync()
+    start = time.perf_counter()
+    for _ in range(args.updates):
+      graph()
+    sync()
+    result["graph_us_per_update"] = (time.perf_counter() - start) / args.updates * 1e6
+    result["graph_captured"] = graph.captured
+  tmp.cleanup()
+  return result
+
+
+def report(r: dict) -> None:
+  unit = "kernels" if r["device"] != "cpu" else "aten op calls"
+  print(f"{r['env']}, batch {r['batch']}, hidden {tuple(r['hidden'])}, {r['skills']} skills, {r['device']}, "
+        f"compiled losses {r['compile']}, bf16 {r['bf16']}")  # fmt: skip
+  print(f"{unit} per update: {r['kernels_per_update']:.0f} ({r['matmul_kernels_per_update']:.0f} matrix products)")
+  print(f"busy per update: {r['busy_us_per_update']:.1f} us ({r['matmul_us_per_update']:.1f} us in matrix products)")
+  if "graph_us_per_update" in r:
+    idle = r["graph_us_per_update"] - r["busy_us_per_update"]
+    print(f"one CUDA graph replay per update: {r['graph_us_per_update']:.1f} us ({1e6 / r['graph_us_per_update']:.0f} updates/s; "
+          f"captured {r['graph_captured']}); not busy {idle:.1f} us, {idle / r['kernels_per_update']:.2f} us per kernel")  # fmt: skip
+  print(f"{'us/update':>10}{'calls':>7}  name")
+  for row in r["top"]:
+    print(f"{row['us_per_update']:>10.1f}{row['per_update']:>7.1f}  {row['name'][:100]}")
+  sys.stdout.flush()
+
+
+def main() -> int:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--env", default="half_cheetah")
+  parser.add_argument("--worlds", type=int, default=1024, help="worlds that fill the replay (the update's cost does not depend on them)")
+  parser.add_argument("--skills", type=int, default=50)
+  parser.add_argument("--batch", type=int, default=8192)
+  parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
+  parser.add_argument("--device", default=None)
+  parser.add_argument("--updates", type=int, default=20, help="updates profiled (and graph replays timed)")
+  parser.add_argument("--compile", action="store_true", help="the losses under torch.compile")
+  parser.add_argument("--bf16", action="store_true", help="bf16 autocast (CUDA only)")
+  parser.add_argument("--top", type=int, default=15, help="kernels listed")
+  parser.add_argument("--out", default=None, help="append the result as a JSON line to this file")
+  args = parser.parse_args()
+  args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+  if args.updates < 1 or args.batch < 1:
+    parser.error("--updates and --batch must be >= 1")
+  wp.config.quiet = True
+  wp.config.log_level = wp.LOG_WARNING
+  r = profile_update(args)
+  report(r)
+  append_record(args.out, r)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
