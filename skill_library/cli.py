@@ -48,9 +48,11 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("path")
   p.add_argument("--skill", type=int, required=True, help="skill index in [0, K)")
   p.add_argument("--obs", required=True, help=".npy file of shape [obs_dim] or [batch, obs_dim]")
+  p.add_argument("--threads", type=int, default=None,
+                 help="onnxruntime threads (default $SKILL_LIBRARY_THREADS, else 1; more pay off for large batches)")
   args = parser.parse_args(argv)
   try:
-    lib = SkillLibrary.load(args.path)
+    lib = SkillLibrary.load(args.path, threads=getattr(args, "threads", None))
     if args.command == "inspect":
       print(_inspect(lib))
     elif args.command == "verify":

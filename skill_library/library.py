@@ -13,11 +13,25 @@ import onnxruntime as ort
 from skill_library.bundle import BundleError, check_files, check_onnx, open_bundle, read_manifest
 
 
-def _session(path: pathlib.Path) -> ort.InferenceSession:
+def _thread_count(threads: int | None) -> int:
+  """threads, else $SKILL_LIBRARY_THREADS, else 1: one thread gives the lowest latency for a batch-1
+  control loop; batched callers gain from more (2.5 M actions/s at batch 4096 with 16 threads
+  against 0.5 M with one, docs/benchmarks.md)."""
+  if threads is None:
+    raw = os.environ.get("SKILL_LIBRARY_THREADS", "1")
+    try:
+      threads = int(raw)
+    except ValueError:
+      raise ValueError(f"SKILL_LIBRARY_THREADS={raw!r} is not a thread count; set it to an integer >= 1 or unset it") from None
+  if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+    raise ValueError(f"threads must be an integer >= 1 (got {threads!r})")
+  return threads
+
+
+def _session(path: pathlib.Path, threads: int) -> ort.InferenceSession:
   options = ort.SessionOptions()
   options.log_severity_level = 3
-  # One thread: lowest latency for the batch-1 control loop; batched callers can raise it.
-  options.intra_op_num_threads = int(os.environ.get("SKILL_LIBRARY_THREADS", "1"))
+  options.intra_op_num_threads = threads
   options.inter_op_num_threads = 1
   try:
     return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
@@ -55,7 +69,8 @@ class _BoundBatchOne:
 class SkillLibrary:
   """A loaded, verified bundle: K frozen skills, their policy and their discriminator."""
 
-  def __init__(self, folder: pathlib.Path, manifest: dict, tmp=None, source: str | os.PathLike | None = None):
+  def __init__(self, folder: pathlib.Path, manifest: dict, tmp=None, source: str | os.PathLike | None = None,
+               threads: int | None = None):  # fmt: skip
     self.path = folder  # the bundle's files (for a zip: where it was extracted)
     self.source = pathlib.Path(source) if source is not None else folder  # what was loaded: the folder or the zip
     self.manifest = manifest
@@ -67,20 +82,25 @@ class SkillLibrary:
     self.action_low = np.asarray(manifest["action"]["low"], dtype=np.float32)
     self.action_high = np.asarray(manifest["action"]["high"], dtype=np.float32)
     self.log_prior = np.log(np.asarray(manifest["skills"]["prior"], dtype=np.float64))
-    self._policy = _session(folder / "policy.onnx")
-    self._disc = _session(folder / "discriminator.onnx")
+    self.threads = _thread_count(threads)
+    self._policy = _session(folder / "policy.onnx", self.threads)
+    self._disc = _session(folder / "discriminator.onnx", self.threads)
     self._one = _BoundBatchOne(self._policy, self.obs_dim, self.act_dim)
 
   @classmethod
-  def load(cls, path: str | os.PathLike, verify: bool = True) -> SkillLibrary:
-    """Open NAME.skills/ or NAME.skills.zip; with verify, check hashes, ONNX validity and shapes."""
+  def load(cls, path: str | os.PathLike, verify: bool = True, threads: int | None = None) -> SkillLibrary:
+    """Open NAME.skills/ or NAME.skills.zip; with verify, check hashes, ONNX validity and shapes.
+
+    threads: onnxruntime's intra-op threads per model (default $SKILL_LIBRARY_THREADS, else 1).
+    """
+    threads = _thread_count(threads)  # a bad count fails before any extraction
     folder, tmp = open_bundle(path)
     try:
       manifest = read_manifest(folder)
       if verify:
         check_files(folder, manifest)
         check_onnx(folder, manifest)
-      return cls(folder, manifest, tmp, source=path)
+      return cls(folder, manifest, tmp, source=path, threads=threads)
     except BaseException:
       if tmp is not None:
         tmp.cleanup()

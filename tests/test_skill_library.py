@@ -261,6 +261,28 @@ def test_cli_inspect_verify_run(trained, tmp_path, capsys):
   assert "discriminator.onnx: missing" in capsys.readouterr().err
 
 
+def test_thread_count_is_an_argument_an_env_var_or_a_clear_error(trained, tmp_path, monkeypatch, capsys):
+  _, bundle = trained
+  obs = np.random.default_rng(0).standard_normal((4096, 4)).astype(np.float32)
+  one = SkillLibrary.load(bundle)
+  assert one.threads == 1
+  three = SkillLibrary.load(bundle, threads=3)
+  assert three.threads == 3
+  assert np.allclose(three.act(obs, 2), one.act(obs, 2), atol=1e-6)  # same model, split over threads
+  monkeypatch.setenv("SKILL_LIBRARY_THREADS", "2")
+  assert SkillLibrary.load(bundle).threads == 2
+  monkeypatch.setenv("SKILL_LIBRARY_THREADS", "many")
+  with pytest.raises(ValueError, match=r"SKILL_LIBRARY_THREADS='many' is not a thread count; set it to an integer >= 1"):
+    SkillLibrary.load(bundle)
+  for bad in (0, -2, 1.5):
+    with pytest.raises(ValueError, match=r"threads must be an integer >= 1"):
+      SkillLibrary.load(bundle, threads=bad)
+  monkeypatch.delenv("SKILL_LIBRARY_THREADS")
+  np.save(tmp_path / "o.npy", np.zeros((3, 4), np.float32))
+  assert skill_cli(["run", str(bundle), "--skill", "1", "--obs", str(tmp_path / "o.npy"), "--threads", "0"]) == 2
+  assert capsys.readouterr().err.strip() == "skill-library: error: threads must be an integer >= 1 (got 0)"
+
+
 def test_export_cli_writes_zip(trained, tmp_path):
   from diayn_warp.cli import main
 

@@ -8,7 +8,6 @@ Without a bundle it exports an untrained half_cheetah-sized one (17 obs, 6 actio
 """
 
 import argparse
-import os
 import pathlib
 import platform
 import statistics
@@ -44,12 +43,11 @@ def main() -> int:
   parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
   parser.add_argument("--repeats", type=int, default=5000, help="batch-1 calls timed")
   args = parser.parse_args()
-  os.environ["SKILL_LIBRARY_THREADS"] = str(args.threads)
   from skill_library import SkillLibrary
 
   with tempfile.TemporaryDirectory() as tmp:
     path = args.bundle or _untrained_bundle(pathlib.Path(tmp))
-    lib = SkillLibrary.load(path)
+    lib = SkillLibrary.load(path, threads=args.threads)
     rng = np.random.default_rng(0)
     one = rng.standard_normal((1, lib.obs_dim)).astype(np.float32)
     for _ in range(200):
