@@ -15,8 +15,7 @@ from skill_library.bundle import BundleError, check_files, check_onnx, open_bund
 
 def _thread_count(threads: int | None) -> int:
   """threads, else $SKILL_LIBRARY_THREADS, else 1: one thread gives the lowest latency for a batch-1
-  control loop; batched callers gain from more (2.5 M actions/s at batch 4096 with 16 threads
-  against 0.5 M with one, docs/benchmarks.md)."""
+  control loop; batched callers gain from more (docs/skill-library.md)."""
   if threads is None:
     raw = os.environ.get("SKILL_LIBRARY_THREADS", "1")
     try:
