@@ -98,10 +98,10 @@ class HRLTrainer:
       ended = torch.zeros(n, dtype=torch.bool, device=dev)
       for _ in range(self.cfg.k):
         env.step(self.skills.act(env.obs, z))
-        window += task.reward() * alive * ~ended
-        success |= task.final_success & alive & ~ended
-        for key, value in task.metrics().items():
-          metrics[key] = torch.where(alive & ~ended, value, metrics.get(key, value))
+        counting = alive & ~ended  # worlds whose first episode is still running
+        window += task.reward() * counting
+        success |= task.final_success & counting
+        task.keep_metrics(metrics, counting)
         ended |= env.done
       obs.append(o), skills.append(z), rewards.append(window), dones.append(ended | ~alive)
       alive &= ~ended

@@ -43,8 +43,7 @@ def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, ta
     returns += r * alive
     lengths += alive.long()
     success |= task.final_success & alive
-    for key, value in task.metrics().items():
-      metrics[key] = torch.where(alive, value, metrics.get(key, value))
+    task.keep_metrics(metrics, alive)
     # After its first episode ends a world keeps stepping but its trace holds the final state.
     obs_trace[t] = torch.where(alive[:, None], env.final_obs, obs_trace[t - 1] if t else env.final_obs)
     xy_trace[t] = torch.where(alive[:, None], env.final_com_xy, xy_trace[t - 1] if t else env.final_com_xy)

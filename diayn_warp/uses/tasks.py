@@ -39,6 +39,12 @@ class Task:
   def metrics(self) -> dict[str, torch.Tensor]:
     return {}
 
+  def keep_metrics(self, kept: dict[str, torch.Tensor], counting: torch.Tensor) -> None:
+    """Update `kept` with this step's metrics in the worlds whose episode still counts, so it
+    ends up holding each world's measures at the end of its counted episode."""
+    for key, value in self.metrics().items():
+      kept[key] = torch.where(counting, value, kept.get(key, value))
+
   obs_dim = 0
   """Width of `observation()`."""
 
