@@ -22,7 +22,7 @@ def numpy_rng_state() -> dict:
 
 
 def set_numpy_rng_state(state: dict) -> None:
-  keys = state["keys"].numpy().astype(np.uint32)
+  keys = state["keys"].cpu().numpy().astype(np.uint32)
   np.random.set_state((state["name"], keys, state["pos"], state["has_gauss"], state["cached"]))
 
 
@@ -34,9 +34,11 @@ def torch_rng_state() -> dict:
 
 
 def set_torch_rng_state(state: dict) -> None:
-  torch.set_rng_state(state["cpu"])
+  # A checkpoint loaded with map_location="cuda" moves these byte tensors to the GPU; the setters
+  # take CPU tensors only.
+  torch.set_rng_state(state["cpu"].cpu())
   if "cuda" in state and torch.cuda.is_available():
-    torch.cuda.set_rng_state_all(state["cuda"])
+    torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
 
 
 def save(run_dir: pathlib.Path, env_steps: int, state: dict, keep: int) -> pathlib.Path:
