@@ -101,6 +101,28 @@ def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_
   assert measured["meta_task_steps"] == measured["random_task_steps"] == trainer.env.max_episode_steps == 100
 
 
+def test_ctrl_c_during_hrl_keeps_the_meta_controller_trained_so_far(bundle, tmp_path):
+  import signal
+
+  trainer = HRLTrainer(HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=50, device="cpu", out=str(tmp_path / "hrl")))
+  update, calls = trainer.update, []
+
+  def update_then_ctrl_c_at_the_third(batch):
+    calls.append(1)
+    if len(calls) == 3:
+      signal.raise_signal(signal.SIGINT)  # arrives during iteration 3: it finishes, then the run stops
+    return update(batch)
+
+  trainer.update = update_then_ctrl_c_at_the_third
+  result = trainer.train()
+  assert result["interrupted"] and result["iterations"] == 3
+  assert len((tmp_path / "hrl" / "curve.jsonl").read_text().splitlines()) == 3
+  saved = json.loads((tmp_path / "hrl" / "hrl.json").read_text())["result"]
+  assert saved["interrupted"] and saved["iterations"] == 3
+  assert (tmp_path / "hrl" / "meta_controller.onnx").stat().st_size > 0
+  assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+
+
 def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
   kw = dict(task="point_nav_goal", skill=1, steps=480, eval_interval=480, learning_starts=160, batch_size=64, device="cpu")
   tuned = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), **kw))

@@ -6,8 +6,6 @@ import dataclasses
 import json
 import logging
 import pathlib
-import signal
-import threading
 import time
 from typing import Callable
 
@@ -25,6 +23,7 @@ from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
+from diayn_warp.train.interrupt import StopOnSigint
 from diayn_warp.train.logger import RunLogger, summary
 
 log = logging.getLogger(__name__)
@@ -93,7 +92,7 @@ class Runner:
     self._use_graphs = cfg.cuda_graphs and env.is_cuda
     self._collect_graph: CapturedStep | None = None
     self._update_graph: CapturedStep | None = None
-    self.stop_requested = False
+    self._stop = StopOnSigint()
     self.last_record: dict = {}
     self.logger = RunLogger(run_dir)
     if cfg.resume:
@@ -177,14 +176,12 @@ class Runner:
   # ------------------------------------------------------------------------------ the loop
   def train(self) -> RunResult:
     cfg = self.cfg
-    handler_installed = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, self._on_sigint) if handler_installed else None
     start, last_record = time.perf_counter(), {}
     last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, start
     next_log = (self.env_steps // cfg.log_interval + 1) * cfg.log_interval
     next_ckpt = (self.env_steps // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
     bar = tqdm.tqdm(total=cfg.steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
-    try:
+    with self._stop, bar:  # Ctrl-C: finish this step, then checkpoint below
       while self.env_steps < cfg.steps and not self.stop_requested:
         before = self.env_steps
         self.collect()
@@ -203,10 +200,6 @@ class Runner:
           next_ckpt += cfg.checkpoint_interval
         if self.callback is not None:
           self.callback(self)
-    finally:
-      bar.close()
-      if handler_installed:
-        signal.signal(signal.SIGINT, previous)
     path = self.save()
     self.logger.close()
     if not last_record:
@@ -218,14 +211,13 @@ class Runner:
       print(f"interrupted at {self.env_steps:,} env steps; checkpoint {path}; continue with: diayn-warp train --resume {self.run_dir}")
     return RunResult(self.run_dir, last_record, self.stop_requested, path)
 
+  @property
+  def stop_requested(self) -> bool:
+    return self._stop.requested
+
   def request_stop(self) -> None:
     """Finish the current step, write a checkpoint and return (what Ctrl-C does)."""
-    self.stop_requested = True
-
-  def _on_sigint(self, signum, frame) -> None:
-    if self.stop_requested:  # a second Ctrl-C aborts at once
-      raise KeyboardInterrupt
-    self.request_stop()
+    self._stop.requested = True
 
   def _log(self, env_steps_per_s: float, updates_per_s: float, elapsed: float) -> dict:
     record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": elapsed,

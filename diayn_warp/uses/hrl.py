@@ -20,6 +20,7 @@ from torch import nn
 from diayn_warp.atomic import atomic_path, write_text
 from diayn_warp.diayn.networks import mlp
 from diayn_warp.sim import default_device
+from diayn_warp.train.interrupt import StopOnSigint
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
 from diayn_warp.uses.tasks import make_task, task_env_name
@@ -156,16 +157,21 @@ class HRLTrainer:
     run.mkdir(parents=True, exist_ok=True)
     curve = run / "curve.jsonl"
     curve.unlink(missing_ok=True)
-    for it in range(cfg.iterations):
-      batch = self.episode(self._sample)
-      stats = self.update(batch)
-      record = {"iteration": it + 1, "return": float(batch["reward"].sum(0).mean()),
-                "success": float(batch["success"].float().mean()), **stats}  # fmt: skip
-      with curve.open("a") as f:
-        f.write(json.dumps(record) + "\n")
-    result = {"task": cfg.task, "k": cfg.k, "worlds": self.env.num_worlds, "iterations": cfg.iterations,
-              "algorithm": "PPO", **self.evaluate()}  # fmt: skip
-    self.save(run, result)
+    done = 0
+    with StopOnSigint() as stop:  # Ctrl-C: finish this iteration, then evaluate and save what was learnt
+      while done < cfg.iterations and not stop.requested:
+        batch = self.episode(self._sample)
+        stats = self.update(batch)
+        done += 1
+        record = {"iteration": done, "return": float(batch["reward"].sum(0).mean()),
+                  "success": float(batch["success"].float().mean()), **stats}  # fmt: skip
+        with curve.open("a") as f:
+          f.write(json.dumps(record) + "\n")
+      result = {"task": cfg.task, "k": cfg.k, "worlds": self.env.num_worlds, "iterations": done,
+                "interrupted": done < cfg.iterations, "algorithm": "PPO", **self.evaluate()}  # fmt: skip
+      self.save(run, result)
+    if result["interrupted"]:
+      print(f"interrupted after {done} of {cfg.iterations} iterations; meta-controller saved in {run}")
     parts = []
     for who, label in (("meta", "meta-controller"), ("random", "random skill chooser")):
       mine = {key[len(who) + 1 :]: value for key, value in result.items() if key.startswith(who + "_")}
