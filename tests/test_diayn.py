@@ -125,6 +125,30 @@ def test_resume_continues_exactly(tmp_path):
         assert ra[key] == rb[key], key
 
 
+def test_a_signal_or_the_time_limit_stops_at_a_checkpoint(tmp_path):
+  import signal
+
+  kw = dict(skills=4, steps=2_400, log_interval=800, learning_starts=400, batch_size=64, eval_steps=30,
+            eval_episodes_per_skill=1, sac=_tiny_sac(), disc=_tiny_disc())  # fmt: skip
+
+  def at_1200(action):
+    return lambda runner: action(runner) if runner.env_steps == 1_200 else None
+
+  # A real SIGTERM (what schedulers send) and SIGINT (Ctrl-C): the step finishes, then a checkpoint.
+  for sig in (signal.SIGTERM, signal.SIGINT):
+    cut = Runner(_small(tmp_path, run_name=f"sig{sig}", **kw), callback=at_1200(lambda r: signal.raise_signal(sig))).train()
+    assert cut.interrupted and cut.checkpoint.name == "step_000000001200.pt", sig
+    assert signal.getsignal(sig) in (signal.SIG_DFL, signal.default_int_handler)  # handlers put back
+  # The time limit: the run's clock is moved past it at 1,200 env steps; it stops there, not interrupted.
+  timed = Runner(_small(tmp_path, run_name="timed", time_limit=600.0, **kw),
+                 callback=at_1200(lambda r: setattr(r, "_created", r._created - 601))).train()  # fmt: skip
+  assert not timed.interrupted and timed.checkpoint.name == "step_000000001200.pt"
+  resumed = train(TrainConfig(resume=str(timed.run_dir), progress=False))
+  assert [json.loads(x)["env_steps"] for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()] == [800, 1_600, 2_400]
+  with pytest.raises(ValueError, match="--time-limit must be a positive"):
+    _small(tmp_path, run_name="bad", time_limit=0.0).resolved()
+
+
 def test_resume_without_replay_refills_before_updating(tmp_path):
   kw = dict(skills=4, steps=800, log_interval=400, learning_starts=200, batch_size=64, eval_steps=10,
             eval_episodes_per_skill=1, save_buffer=False, sac=_tiny_sac(), disc=_tiny_disc())  # fmt: skip

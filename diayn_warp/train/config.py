@@ -39,8 +39,10 @@ class TrainConfig:
   """Folder that holds run directories."""
   run_name: str | None = None
   """Run directory name under --out; default: ENV-seedSEED-DATE-TIME."""
+  time_limit: float | None = None
+  """Stop after this many seconds of wall time from the command's start (kernel compilation included): the step in flight finishes, a checkpoint is written and the bundle exported; --resume continues. For jobs with a time slot."""
   resume: str | None = None
-  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps and the --cuda-graphs / --env-graph / --compile-update switches, which come from this command)."""
+  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit and the --cuda-graphs / --env-graph / --compile-update switches, which come from this command)."""
   max_episode_steps: int | None = None
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None
@@ -125,6 +127,8 @@ class TrainConfig:
     for name, (value, lowest) in checks.items():
       if value < lowest:
         raise ValueError(f"--{name.replace('_', '-')} must be >= {lowest} (got {value})")
+    if self.time_limit is not None and not self.time_limit > 0:
+      raise ValueError(f"--time-limit must be a positive number of seconds (got {self.time_limit})")
     if self.buffer_size < self.worlds:
       raise ValueError(f"--buffer-size ({self.buffer_size}) must hold one step of every world ({self.worlds})")
     self.sac.validate()

@@ -23,7 +23,7 @@ from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
-from diayn_warp.train.interrupt import StopOnSigint
+from diayn_warp.train.interrupt import StopOnSignal
 from diayn_warp.train.logger import RunLogger, summary
 
 log = logging.getLogger(__name__)
@@ -46,7 +46,8 @@ class Runner:
       # The run's science comes from the saved config; how it executes (graphs) from this command.
       cfg = dataclasses.replace(saved, steps=max(saved.steps, config.steps or 0), resume=str(run_dir),
                                 cuda_graphs=config.cuda_graphs, env_graph=config.env_graph,
-                                compile_update=config.compile_update)  # fmt: skip
+                                compile_update=config.compile_update, time_limit=config.time_limit)  # fmt: skip
+      cfg.validate()
     else:
       cfg = config.resolved()
       run_dir = pathlib.Path(cfg.out) / cfg.run_name
@@ -92,7 +93,8 @@ class Runner:
     self._use_graphs = cfg.cuda_graphs and env.is_cuda
     self._collect_graph: CapturedStep | None = None
     self._update_graph: CapturedStep | None = None
-    self._stop = StopOnSigint()
+    self._stop = StopOnSignal()
+    self.stopped_by_time = False
     self.last_record: dict = {}
     self.logger = RunLogger(run_dir)
     if cfg.resume:
@@ -182,7 +184,7 @@ class Runner:
     next_ckpt = (self.env_steps // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
     bar = tqdm.tqdm(total=cfg.steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
     with self._stop, bar:  # Ctrl-C: finish this step, then checkpoint below
-      while self.env_steps < cfg.steps and not self.stop_requested:
+      while self.env_steps < cfg.steps and not self.stop_requested and not self._out_of_time():
         before = self.env_steps
         self.collect()
         self.update()
@@ -207,9 +209,16 @@ class Runner:
     if last_record:
       print(summary(last_record, self.run_dir), flush=True)
 
+    if self.stopped_by_time:
+      print(f"time limit of {cfg.time_limit:g} s reached at {self.env_steps:,} env steps; checkpoint {path}; continue with: diayn-warp train --resume {self.run_dir}")
     if self.stop_requested:
       print(f"interrupted at {self.env_steps:,} env steps; checkpoint {path}; continue with: diayn-warp train --resume {self.run_dir}")
     return RunResult(self.run_dir, last_record, self.stop_requested, path)
+
+  def _out_of_time(self) -> bool:
+    if self.cfg.time_limit is not None and time.perf_counter() - self._created >= self.cfg.time_limit:
+      self.stopped_by_time = True
+    return self.stopped_by_time
 
   @property
   def stop_requested(self) -> bool:

@@ -20,7 +20,7 @@ from torch import nn
 from diayn_warp.atomic import atomic_path, write_text
 from diayn_warp.diayn.networks import mlp
 from diayn_warp.sim import default_device
-from diayn_warp.train.interrupt import StopOnSigint
+from diayn_warp.train.interrupt import StopOnSignal
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
 from diayn_warp.uses.tasks import make_task, task_env_name
@@ -158,7 +158,7 @@ class HRLTrainer:
     curve = run / "curve.jsonl"
     curve.unlink(missing_ok=True)
     done = 0
-    with StopOnSigint() as stop:  # Ctrl-C: finish this iteration, then evaluate and save what was learnt
+    with StopOnSignal() as stop:  # Ctrl-C: finish this iteration, then evaluate and save what was learnt
       while done < cfg.iterations and not stop.requested:
         batch = self.episode(self._sample)
         stats = self.update(batch)
