@@ -25,8 +25,11 @@ HC_STEPS=${HC_STEPS:-80000000}      # env steps of the half_cheetah DIAYN run
 ANT_STEPS=${ANT_STEPS:-30000000}    # env steps of the ant DIAYN run
 # Ant learns from updates, not env steps: at 4096 worlds and one update per collected batch it
 # got 7.8 k updates in 146 s and no skills (docs/results.md), so it runs fewer worlds, more updates.
-ANT_WORLDS=${ANT_WORLDS:-2048}
-ANT_UPDATES=${ANT_UPDATES:-4}       # updates per collected batch
+# With the paper's fixed alpha 0.1 its policy stayed near the largest entropy and the ant in place
+# (87.7 k updates); a tuned alpha (it settles near 0.03) let the skills walk apart.
+ANT_WORLDS=${ANT_WORLDS:-1024}
+ANT_UPDATES=${ANT_UPDATES:-8}       # updates per collected batch
+read -r -a ANT_FLAGS <<< "${ANT_FLAGS---sac.autotune-alpha}"  # ANT_FLAGS= for none
 WORLDS=${WORLDS:-4096}
 FT_STEPS=${FT_STEPS:-10000000}      # fine-tune and from-scratch budget
 HRL_WORLDS=${HRL_WORLDS:-1024}
@@ -35,14 +38,18 @@ FLAT_STEPS=$((HRL_ITERS * HRL_WORLDS * ${EPISODE:-1000}))
 EVAL_EPISODES=${EVAL_EPISODES:-4}
 LOGS=${LOGS:-20}                    # evaluations per DIAYN run
 BEST_STEPS=${BEST_STEPS:-1000}      # episode length of the best-skill ranking
-HC_TIMEOUT=${HC_TIMEOUT:-0}        # seconds; 0 = none. On expiry the run stops like Ctrl-C (checkpoint kept)
+HC_TIMEOUT=${HC_TIMEOUT:-0}        # seconds (train --time-limit); 0 = none. The run stops with a checkpoint
 ANT_TIMEOUT=${ANT_TIMEOUT:-0}
+HRL_TIMEOUT=${HRL_TIMEOUT:-0}      # seconds; on expiry hrl gets SIGINT: it evaluates and saves what it learnt
 # Extra train flags for both runs, split on spaces: TRAIN_FLAGS="--compile-update --bf16" gives the
 # fastest captured update measured (761/s at batch 8192 on an H100 against 500/s, docs/benchmarks.md).
 read -r -a TRAIN_FLAGS <<< "${TRAIN_FLAGS:-}"
 dw() { python -m diayn_warp.cli "$@"; }
-# Run for at most $1 seconds (0: no limit); SIGINT makes train write its checkpoint and stop.
+# Run for at most $1 seconds (0: no limit); SIGINT makes hrl save what it learnt and stop.
 limited() { local t=$1; shift; if [ "$t" -gt 0 ]; then timeout -s INT "$t" "$@" || [ $? -eq 124 ]; else "$@"; fi; }
+# train's own clock: SIGINT from `timeout` lost the final checkpoint of two ant runs on the GPU
+# machine (cause not found; the CPU keeps it), --time-limit does not depend on a signal.
+time_limit() { if [ "$1" -gt 0 ]; then echo "--time-limit $1"; fi; }
 mkdir -p "$RUNS"
 collect() {
   [ -n "${COLLECT:-}" ] || return 0
@@ -88,17 +95,19 @@ HC="$RUNS/half_cheetah.skills.zip"
 ANT="$RUNS/ant_xy.skills.zip"
 
 if [ "$stage" = train ] || [ "$stage" = train-hc ]; then
-  limited "$HC_TIMEOUT" python -m diayn_warp.cli train --env half_cheetah --skills 50 --worlds "$WORLDS" --device "$DEVICE" --steps "$HC_STEPS" \
+  # shellcheck disable=SC2046
+  python -m diayn_warp.cli train $(time_limit "$HC_TIMEOUT") --env half_cheetah --skills 50 --worlds "$WORLDS" --device "$DEVICE" --steps "$HC_STEPS" \
     --log-interval $((HC_STEPS / LOGS)) --no-save-buffer --eval-episodes-per-skill 1 --eval-steps 200 \
     --out "$RUNS" --run-name half_cheetah --no-progress --no-report "${TRAIN_FLAGS[@]}"
   dw export "$RUNS/half_cheetah" --out "$HC"
   collect
 fi
 if [ "$stage" = train ] || [ "$stage" = train-ant ]; then
-  limited "$ANT_TIMEOUT" python -m diayn_warp.cli train --env ant --skills 10 --disc.input xy --worlds "$ANT_WORLDS" \
+  # shellcheck disable=SC2046
+  python -m diayn_warp.cli train $(time_limit "$ANT_TIMEOUT") --env ant --skills 10 --disc.input xy --worlds "$ANT_WORLDS" \
     --updates-per-iteration "$ANT_UPDATES" --device "$DEVICE" --steps "$ANT_STEPS" \
     --log-interval $((ANT_STEPS / LOGS)) --no-save-buffer --eval-episodes-per-skill 2 --eval-steps 300 \
-    --out "$RUNS" --run-name ant_xy --no-progress --no-report "${TRAIN_FLAGS[@]}"
+    --out "$RUNS" --run-name ant_xy --no-progress --no-report "${ANT_FLAGS[@]}" "${TRAIN_FLAGS[@]}"
   dw export "$RUNS/ant_xy" --out "$ANT"
   collect
 fi
@@ -116,7 +125,7 @@ fi
 for task_bundle in "cheetah_hurdle:$HC:uses-hc" "ant_navigation:$ANT:uses-ant"; do
   IFS=: read -r task bundle half <<< "$task_bundle"
   if [ "$stage" = uses ] || [ "$stage" = "$half" ]; then
-    dw hrl "$bundle" --task "$task" --k 10 --worlds "$HRL_WORLDS" --iterations "$HRL_ITERS" --device "$DEVICE" \
+    limited "$HRL_TIMEOUT" python -m diayn_warp.cli hrl "$bundle" --task "$task" --k 10 --worlds "$HRL_WORLDS" --iterations "$HRL_ITERS" --device "$DEVICE" \
       --out "$RUNS/hrl-$task"
     dw finetune "$bundle" --task "$task" --from-scratch --steps "$FLAT_STEPS" --worlds "$WORLDS" --device "$DEVICE" \
       --eval-episodes "$EVAL_EPISODES" --skill 0 --out "$RUNS/flat_sac-$task"
