@@ -123,6 +123,28 @@ def test_ctrl_c_during_hrl_keeps_the_meta_controller_trained_so_far(bundle, tmp_
   assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
 
 
+def test_ctrl_c_during_finetune_keeps_evaluated_weights(bundle, tmp_path, monkeypatch, capsys):
+  import signal
+
+  from diayn_warp.diayn.agent import DIAYNAgent
+
+  update, calls = DIAYNAgent.update, []
+
+  def update_then_ctrl_c(self, batch, **kw):
+    calls.append(1)
+    if len(calls) == 1:
+      signal.raise_signal(signal.SIGINT)
+    return update(self, batch, **kw)
+
+  monkeypatch.setattr(DIAYNAgent, "update", update_then_ctrl_c)
+  curve = finetune(FinetuneConfig(str(bundle), task="point_nav_goal", skill=1, steps=4_800, eval_interval=2_400,
+                                  learning_starts=160, batch_size=64, device="cpu", out=str(tmp_path / "ft")))  # fmt: skip
+  # Updates start at 160 env steps (10 steps of 16 worlds); the signal stops the run after that step.
+  assert [r["env_steps"] for r in curve] == [0, 160] and len(calls) == 2  # the step's two updates finish
+  assert (tmp_path / "ft" / "finetune.safetensors").stat().st_size > 0 and (tmp_path / "ft" / "finetune_policy.onnx").exists()
+  assert "(stopped early)" in capsys.readouterr().out
+
+
 def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
   kw = dict(task="point_nav_goal", skill=1, steps=480, eval_interval=480, learning_starts=160, batch_size=64, device="cpu")
   tuned = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), **kw))

@@ -3,7 +3,10 @@
 From a skill: the actor (its skill input fixed to z), both critics and their targets start from
 the bundle's weights.safetensors, and the policy acts from the first step. From scratch: random
 weights and random actions until learning starts. Both write an evaluation curve
-(deterministic return on fresh episodes) to OUT/finetune.jsonl or OUT/scratch.jsonl.
+(deterministic return on fresh episodes) to OUT/finetune.jsonl or OUT/scratch.jsonl, the SAC
+weights at every evaluation to OUT/finetune.safetensors or OUT/scratch.safetensors (what an
+interrupted run keeps), and at the end the policy as ONNX, OUT/finetune_policy.onnx or
+OUT/scratch_policy.onnx (inputs obs and skill, as a bundle's policy.onnx).
 """
 
 from __future__ import annotations
@@ -15,14 +18,16 @@ from typing import Callable
 
 import torch
 import tyro
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.config import DiscriminatorConfig
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import policy_input
+from diayn_warp.atomic import atomic_path
 from diayn_warp.sim import default_device
+from diayn_warp.train.interrupt import StopOnSignal
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
 from diayn_warp.uses.frozen import FrozenSkills, load_prefixed, training_config
 from diayn_warp.uses.rollout import make_env, rollout
@@ -58,7 +63,7 @@ class FinetuneConfig:
   device: str | None = None
   seed: int = 0
   out: str = "runs/finetune"
-  """Run directory (finetune.jsonl / scratch.jsonl)."""
+  """Run directory: the curve (finetune.jsonl / scratch.jsonl), weights (.safetensors) and policy (_policy.onnx)."""
 
 
 class _Policy:
@@ -114,8 +119,11 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   interval = cfg.eval_interval or max(steps // 8, worlds)
   run = pathlib.Path(cfg.out)
   run.mkdir(parents=True, exist_ok=True)
-  curve_path = run / ("scratch.jsonl" if cfg.from_scratch else "finetune.jsonl")
+  name = "scratch" if cfg.from_scratch else "finetune"
+  curve_path, weights_path = run / f"{name}.jsonl", run / f"{name}.safetensors"
   curve_path.unlink(missing_ok=True)
+  facts = {"task": cfg.task, "skill": z, "from_scratch": cfg.from_scratch, "bundle_env": frozen.env_name,
+           "obs": f"env observation ({env.obs_dim})" + (f" + task observation ({task.obs_dim})" if cfg.from_scratch else "")}  # fmt: skip
 
   def evaluate(env_steps: int) -> dict:
     r = rollout(eval_env, policy, eval_skill, eval_task, eval_env.max_episode_steps, cfg.seed + 1)
@@ -124,33 +132,52 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
               "skill": z, "from_scratch": cfg.from_scratch, **measures}  # fmt: skip
     with curve_path.open("a") as f:
       f.write(json.dumps(record) + "\n")
+    _save_weights(agent, weights_path, {**facts, "env_steps": env_steps})
     return record
 
   curve = [evaluate(0)]
   env.reset(seed=cfg.seed)
   task.reset()
   env_steps, next_eval = 0, interval
-  while env_steps < steps:
-    obs = agent_obs(env.obs, task)
-    if cfg.from_scratch and env_steps < cfg.learning_starts:
-      action = low + (high - low) * torch.rand_like(env.action)
-    else:
-      action = agent.act(policy_input(obs, skill, frozen.num_skills))
-    env.step(action)
-    reward = task.reward()
-    # For finished worlds the task part is already the next episode's (a small bias at time limits).
-    next_obs = agent_obs(env.final_obs, task)
-    replay.add(obs=obs, next_obs=next_obs, feat=obs[:, : env.obs_dim], next_feat=env.final_obs, action=action, skill=skill,
-               terminated=env.terminated, truncated=env.truncated, valid=~env.unstable, reward=reward)  # fmt: skip
-    env_steps += worlds
-    if env_steps >= cfg.learning_starts and replay.size >= cfg.batch_size:
-      for _ in range(cfg.updates_per_iteration):
-        agent.update(replay.sample(cfg.batch_size), update_discriminator=False)
-    if env_steps >= next_eval or env_steps >= steps:
+  with StopOnSignal() as stop:  # Ctrl-C / SIGTERM: finish this step, evaluate and save
+    while env_steps < steps and not stop.requested:
+      obs = agent_obs(env.obs, task)
+      if cfg.from_scratch and env_steps < cfg.learning_starts:
+        action = low + (high - low) * torch.rand_like(env.action)
+      else:
+        action = agent.act(policy_input(obs, skill, frozen.num_skills))
+      env.step(action)
+      reward = task.reward()
+      # For finished worlds the task part is already the next episode's (a small bias at time limits).
+      next_obs = agent_obs(env.final_obs, task)
+      replay.add(obs=obs, next_obs=next_obs, feat=obs[:, : env.obs_dim], next_feat=env.final_obs, action=action, skill=skill,
+                 terminated=env.terminated, truncated=env.truncated, valid=~env.unstable, reward=reward)  # fmt: skip
+      env_steps += worlds
+      if env_steps >= cfg.learning_starts and replay.size >= cfg.batch_size:
+        for _ in range(cfg.updates_per_iteration):
+          agent.update(replay.sample(cfg.batch_size), update_discriminator=False)
+      if env_steps >= next_eval or env_steps >= steps:
+        curve.append(evaluate(env_steps))
+        next_eval += interval
+    if curve[-1]["env_steps"] != env_steps:  # stopped between evaluations
       curve.append(evaluate(env_steps))
-      next_eval += interval
+  from diayn_warp.export import PolicyGraph, _export_onnx  # onnx and its exporter only when needed
+
+  policy_path = run / f"{name}_policy.onnx"
+  with atomic_path(policy_path) as tmp:
+    _export_onnx(PolicyGraph(agent.to("cpu")), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
+                 ["action", "mean", "log_std"], tmp, {"diayn_warp.finetuned": {**facts, "env_steps": env_steps}})  # fmt: skip
   kind = "from scratch" if cfg.from_scratch else f"from skill {z}"
   extra = "".join(f", {key.replace('_', ' ')} {curve[-1][key]:.2f}" for key in eval_task.metrics())
   print(f"{cfg.task} {kind}: eval return {curve[0]['eval_return']:.2f} at start -> {curve[-1]['eval_return']:.2f} "
-        f"after {env_steps:,} env steps{extra}; curve {curve_path}")  # fmt: skip
+        f"after {env_steps:,} env steps{extra}{'' if env_steps >= steps else ' (stopped early)'}; curve {curve_path}, "
+        f"weights {weights_path}, policy {policy_path}")  # fmt: skip
   return curve
+
+
+def _save_weights(agent: DIAYNAgent, path: pathlib.Path, facts: dict) -> None:
+  """actor.*, critic.*, critic_target.* as in a bundle's weights.safetensors (load_prefixed reads them)."""
+  tensors = {f"{name}.{key}": value.detach().contiguous().cpu() for name in ("actor", "critic", "critic_target")
+             for key, value in getattr(agent, name).state_dict().items()}  # fmt: skip
+  with atomic_path(path) as tmp:
+    save_file(tensors, str(tmp), metadata={key: json.dumps(value) for key, value in facts.items()})
