@@ -51,9 +51,11 @@ def _dispatch(config) -> None:
 
   if isinstance(config, TrainConfig):
     result = train(config)
-    if config.export and not result.interrupted:
+    # Nothing to export before the first evaluation (a time limit shorter than one log interval).
+    finished = not result.interrupted and bool(result.last_record)
+    if config.export and finished:
       print(f"skill bundle: {export(result.checkpoint, result.run_dir / 'library.skills')}", flush=True)
-    if config.export and config.report and not result.interrupted:
+    if config.export and config.report and finished:
       from diayn_warp.viz.report import ReportConfig, report
 
       # Curves, table and trace plot; videos need a GL backend and time: `diayn-warp report RUN_DIR`.

@@ -134,15 +134,22 @@ def test_a_signal_or_the_time_limit_stops_at_a_checkpoint(tmp_path):
   def at_1200(action):
     return lambda runner: action(runner) if runner.env_steps == 1_200 else None
 
-  # A real SIGTERM (what schedulers send) and SIGINT (Ctrl-C): the step finishes, then a checkpoint.
+  # A real SIGTERM (what schedulers send) and SIGINT (Ctrl-C), each twice at once as GNU timeout
+  # sends them (to the command, then to its group): the step finishes, then a checkpoint.
+  def twice(sig):
+    return lambda runner: (signal.raise_signal(sig), signal.raise_signal(sig))
+
   for sig in (signal.SIGTERM, signal.SIGINT):
-    cut = Runner(_small(tmp_path, run_name=f"sig{sig}", **kw), callback=at_1200(lambda r: signal.raise_signal(sig))).train()
+    cut = Runner(_small(tmp_path, run_name=f"sig{sig}", **kw), callback=at_1200(twice(sig))).train()
     assert cut.interrupted and cut.checkpoint.name == "step_000000001200.pt", sig
     assert signal.getsignal(sig) in (signal.SIG_DFL, signal.default_int_handler)  # handlers put back
   # The time limit: the run's clock is moved past it at 1,200 env steps; it stops there, not interrupted.
   timed = Runner(_small(tmp_path, run_name="timed", time_limit=600.0, **kw),
                  callback=at_1200(lambda r: setattr(r, "_created", r._created - 601))).train()  # fmt: skip
   assert not timed.interrupted and timed.checkpoint.name == "step_000000001200.pt"
+  # A resume takes its limit from its own command: one already spent takes no step, none runs on.
+  spent = train(TrainConfig(resume=str(timed.run_dir), time_limit=1e-9, progress=False))
+  assert spent.checkpoint.name == "step_000000001200.pt" and not spent.interrupted
   resumed = train(TrainConfig(resume=str(timed.run_dir), progress=False))
   assert [json.loads(x)["env_steps"] for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()] == [800, 1_600, 2_400]
   with pytest.raises(ValueError, match="--time-limit must be a positive"):
@@ -203,6 +210,7 @@ def _tiny_disc():
     (["--sac.lr", "-1"], "sac.lr must be > 0"),
     (["--disc.input", "indices"], "needs --disc.indices"),
     (["--resume", "/nonexistent/run"], "config.json not found"),
+    (["--time-limit", "0"], "--time-limit must be a positive"),
   ],
 )
 def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):
@@ -211,6 +219,35 @@ def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):
   assert main(["train", "--device", "cpu", "--out", str(tmp_path), *args]) == 2
   err = capsys.readouterr().err.strip()
   assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_a_repeated_signal_is_one_request_and_a_later_one_aborts():
+  import signal
+
+  from diayn_warp.train.interrupt import StopOnSignal
+
+  clock = [100.0]
+  with StopOnSignal(clock=lambda: clock[0]) as stop:
+    signal.raise_signal(signal.SIGINT)
+    clock[0] += 0.001
+    signal.raise_signal(signal.SIGINT)  # GNU timeout's second copy
+    assert stop.requested
+    clock[0] += 1.5
+    with pytest.raises(KeyboardInterrupt):
+      signal.raise_signal(signal.SIGINT)  # the user's second Ctrl-C
+    with pytest.raises(RuntimeError, match="already active"):
+      stop.__enter__()
+  assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_time_limit_spent_before_the_first_evaluation_exits_cleanly(capsys, tmp_path):
+  from diayn_warp.cli import main
+
+  assert main(["train", "--device", "cpu", "--out", str(tmp_path), "--run-name", "t", "--time-limit", "1e-9", "--no-progress"]) == 0
+  out = capsys.readouterr().out
+  assert "time limit of 1e-09 s reached at 0 env steps" in out and "--resume" in out
+  assert (tmp_path / "t" / "checkpoints" / "step_000000000000.pt").exists()
+  assert not (tmp_path / "t" / "library.skills").exists()  # nothing trained, nothing exported
 
 
 def test_replay_ring_counters_live_on_the_device():

@@ -41,14 +41,20 @@ BEST_STEPS=${BEST_STEPS:-1000}      # episode length of the best-skill ranking
 HC_TIMEOUT=${HC_TIMEOUT:-0}        # seconds (train --time-limit); 0 = none. The run stops with a checkpoint
 ANT_TIMEOUT=${ANT_TIMEOUT:-0}
 HRL_TIMEOUT=${HRL_TIMEOUT:-0}      # seconds; on expiry hrl gets SIGINT: it evaluates and saves what it learnt
+for limit in HC_TIMEOUT ANT_TIMEOUT HRL_TIMEOUT; do
+  [[ ${!limit} =~ ^[0-9]+$ ]] || { echo "gpu_results.sh: $limit must be whole seconds (got '${!limit}')" >&2; exit 2; }
+done
 # Extra train flags for both runs, split on spaces: TRAIN_FLAGS="--compile-update --bf16" gives the
 # fastest captured update measured (761/s at batch 8192 on an H100 against 500/s, docs/benchmarks.md).
 read -r -a TRAIN_FLAGS <<< "${TRAIN_FLAGS:-}"
 dw() { python -m diayn_warp.cli "$@"; }
 # Run for at most $1 seconds (0: no limit); SIGINT makes hrl save what it learnt and stop.
-limited() { local t=$1; shift; if [ "$t" -gt 0 ]; then timeout -s INT "$t" "$@" || [ $? -eq 124 ]; else "$@"; fi; }
+# --foreground: the signal goes to the command alone, once (without it GNU timeout also signals
+# its process group, which the command's handler could take for a second Ctrl-C).
+limited() { local t=$1; shift; if [ "$t" -gt 0 ]; then timeout --foreground -s INT "$t" "$@" || [ $? -eq 124 ]; else "$@"; fi; }
 # train's own clock: SIGINT from `timeout` lost the final checkpoint of two ant runs on the GPU
-# machine (cause not found; the CPU keeps it), --time-limit does not depend on a signal.
+# machine (not reproduced on the CPU; the double signal above is a likely cause), and
+# --time-limit does not depend on a signal.
 time_limit() { if [ "$1" -gt 0 ]; then echo "--time-limit $1"; fi; }
 mkdir -p "$RUNS"
 collect() {

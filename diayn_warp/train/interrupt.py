@@ -6,33 +6,46 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 
 log = logging.getLogger(__name__)
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# GNU timeout signals the command and then its whole process group, so one expiry can arrive as
+# two signals microseconds apart; a repeat this soon after the first is the same request.
+REPEAT_AFTER_S = 1.0
 
 
 class StopOnSignal:
   """While entered (main thread only: signal handlers can't be set elsewhere), SIGINT and SIGTERM
-  set `requested` instead of ending the process; a second one raises KeyboardInterrupt."""
+  set `requested` instead of ending the process; another one a second or more later raises
+  KeyboardInterrupt."""
 
-  def __init__(self):
+  def __init__(self, clock=time.monotonic):
     self.requested = False
-    self._previous: dict[int, object] = {}
+    self._clock = clock
+    self._first_at: float | None = None
+    self._previous: dict[int, object] | None = None
 
   def __enter__(self) -> StopOnSignal:
+    if self._previous is not None:
+      raise RuntimeError("StopOnSignal is already active")
+    self._previous = {}
     if threading.current_thread() is threading.main_thread():
       self._previous = {sig: signal.signal(sig, self._on_signal) for sig in STOP_SIGNALS}
     return self
 
   def __exit__(self, *exc) -> None:
-    for sig, previous in self._previous.items():
-      signal.signal(sig, previous)
-    self._previous = {}
+    for sig, previous in (self._previous or {}).items():
+      signal.signal(sig, signal.SIG_DFL if previous is None else previous)  # None: a handler set from C
+    self._previous = None
 
   def _on_signal(self, signum, frame) -> None:
-    if self.requested:
+    now = self._clock()
+    if self._first_at is not None and now - self._first_at >= REPEAT_AFTER_S:
       raise KeyboardInterrupt
-    self.requested = True
-    log.warning("%s: finishing the current step, then saving (send it again to abort without saving)",
-                signal.Signals(signum).name)  # fmt: skip
+    if self._first_at is None:
+      self._first_at = now
+      self.requested = True
+      log.warning("%s: finishing the current step, then saving (send it again to abort without saving)",
+                  signal.Signals(signum).name)  # fmt: skip
