@@ -41,7 +41,8 @@ BEST_STEPS=${BEST_STEPS:-1000}      # episode length of the best-skill ranking
 HC_TIMEOUT=${HC_TIMEOUT:-0}        # seconds (train --time-limit); 0 = none. The run stops with a checkpoint
 ANT_TIMEOUT=${ANT_TIMEOUT:-0}
 HRL_TIMEOUT=${HRL_TIMEOUT:-0}      # seconds; on expiry hrl gets SIGINT: it evaluates and saves what it learnt
-for limit in HC_TIMEOUT ANT_TIMEOUT HRL_TIMEOUT; do
+FLAT_TIMEOUT=${FLAT_TIMEOUT:-0}    # seconds for the flat SAC baseline; on expiry it evaluates and stops
+for limit in HC_TIMEOUT ANT_TIMEOUT HRL_TIMEOUT FLAT_TIMEOUT; do
   [[ ${!limit} =~ ^[0-9]+$ ]] || { echo "gpu_results.sh: $limit must be whole seconds (got '${!limit}')" >&2; exit 2; }
 done
 # Extra train flags for both runs, split on spaces: TRAIN_FLAGS="--compile-update --bf16" gives the
@@ -133,7 +134,7 @@ for task_bundle in "cheetah_hurdle:$HC:uses-hc" "ant_navigation:$ANT:uses-ant"; 
   if [ "$stage" = uses ] || [ "$stage" = "$half" ]; then
     limited "$HRL_TIMEOUT" python -m diayn_warp.cli hrl "$bundle" --task "$task" --k 10 --worlds "$HRL_WORLDS" --iterations "$HRL_ITERS" --device "$DEVICE" \
       --out "$RUNS/hrl-$task"
-    dw finetune "$bundle" --task "$task" --from-scratch --steps "$FLAT_STEPS" --worlds "$WORLDS" --device "$DEVICE" \
+    limited "$FLAT_TIMEOUT" python -m diayn_warp.cli finetune "$bundle" --task "$task" --from-scratch --steps "$FLAT_STEPS" --worlds "$WORLDS" --device "$DEVICE" \
       --eval-episodes "$EVAL_EPISODES" --skill 0 --out "$RUNS/flat_sac-$task"
     collect
   fi
