@@ -156,6 +156,32 @@ def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
   assert abs(scratch[0]["eval_return"] - tuned[0]["eval_return"]) > 1.0
   assert (tmp_path / "ft" / "finetune.jsonl").exists() and (tmp_path / "ft" / "scratch.jsonl").exists()
   assert [r["env_steps"] for r in tuned] == [0, 480]
+  # Both runs keep their SAC weights and their policy as ONNX; the ONNX policy acts as the tuned actor.
+  import copy
+
+  import onnxruntime as ort
+  from safetensors import safe_open
+  from safetensors.torch import load_file
+
+  from diayn_warp.uses.frozen import load_prefixed
+
+  for name, obs_dim in (("finetune", 4), ("scratch", 4 + 2)):  # from scratch SAC also sees the goal offset
+    weights = load_file(str(tmp_path / "ft" / f"{name}.safetensors"))
+    assert {k.split(".")[0] for k in weights} == {"actor", "critic", "critic_target"}
+    with safe_open(str(tmp_path / "ft" / f"{name}.safetensors"), "pt") as f:
+      meta = f.metadata()
+    assert meta["task"] == "point_nav_goal" and meta["skill"] == "1" and meta["env_steps"] == "480"
+    actor = copy.deepcopy(frozen.actor)
+    if name == "scratch":
+      actor.trunk[0] = torch.nn.Linear(obs_dim + frozen.num_skills, actor.trunk[0].out_features)
+    load_prefixed(actor, weights, "actor")
+    obs, z = torch.randn(8, obs_dim), torch.full((8,), 1)
+    session = ort.InferenceSession(str(tmp_path / "ft" / f"{name}_policy.onnx"), providers=["CPUExecutionProvider"])
+    onnx_action = session.run(["action"], {"obs": obs.numpy(), "skill": z.numpy()})[0]
+    expected = actor.deterministic(torch.cat([obs, torch.nn.functional.one_hot(z, frozen.num_skills).float()], 1))
+    np.testing.assert_allclose(onnx_action, expected.detach().numpy(), atol=1e-5)
+  tuned_actor = load_file(str(tmp_path / "ft" / "finetune.safetensors"))["actor.trunk.0.weight"]
+  assert not torch.equal(tuned_actor, load_file(str(bundle / "weights.safetensors"))["actor.trunk.0.weight"])  # it trained
 
 
 def test_finetune_reads_a_version_1_bundle(bundle, tmp_path):

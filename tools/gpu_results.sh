@@ -51,8 +51,10 @@ read -r -a TRAIN_FLAGS <<< "${TRAIN_FLAGS:-}"
 dw() { python -m diayn_warp.cli "$@"; }
 # Run for at most $1 seconds (0: no limit); SIGINT makes hrl save what it learnt and stop.
 # --foreground: the signal goes to the command alone, once (without it GNU timeout also signals
-# its process group, which the command's handler could take for a second Ctrl-C).
-limited() { local t=$1; shift; if [ "$t" -gt 0 ]; then timeout --foreground -s INT "$t" "$@" || [ $? -eq 124 ]; else "$@"; fi; }
+# its process group, which the command's handler could take for a second Ctrl-C);
+# --preserve-status: a graceful stop exits 0, a command that died of the signal fails the step;
+# -k: SIGKILL two minutes later if it is stuck in native code.
+limited() { local t=$1; shift; if [ "$t" -gt 0 ]; then timeout --foreground --preserve-status -k 120 -s INT "$t" "$@"; else "$@"; fi; }
 # train's own clock: SIGINT from `timeout` lost the final checkpoint of two ant runs on the GPU
 # machine (not reproduced on the CPU; the double signal above is a likely cause), and
 # --time-limit does not depend on a signal.

@@ -31,6 +31,7 @@ class StopOnSignal:
     if self._previous is not None:
       raise RuntimeError("StopOnSignal is already active")
     self._previous = {}
+    self.requested, self._first_at = False, None
     if threading.current_thread() is threading.main_thread():
       self._previous = {sig: signal.signal(sig, self._on_signal) for sig in STOP_SIGNALS}
     return self
@@ -47,5 +48,5 @@ class StopOnSignal:
     if self._first_at is None:
       self._first_at = now
       self.requested = True
-      log.warning("%s: finishing the current step, then saving (send it again to abort without saving)",
+      log.warning("%s: finishing the current step, then saving (again, a second or more later, to abort without saving)",
                   signal.Signals(signum).name)  # fmt: skip

@@ -202,7 +202,7 @@ class Runner:
           next_ckpt += cfg.checkpoint_interval
         if self.callback is not None:
           self.callback(self)
-      path = self.save()  # still under the handlers: a repeated signal can't cut this save short
+      path = self.save()  # under the handlers: a repeat within a second can't cut this save short
     self.logger.close()
     if not last_record:
       last_record = self.logger.records()[-1] if self.logger.records() else {}

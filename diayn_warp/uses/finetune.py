@@ -120,9 +120,11 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   run = pathlib.Path(cfg.out)
   run.mkdir(parents=True, exist_ok=True)
   name = "scratch" if cfg.from_scratch else "finetune"
-  curve_path, weights_path = run / f"{name}.jsonl", run / f"{name}.safetensors"
-  curve_path.unlink(missing_ok=True)
-  facts = {"task": cfg.task, "skill": z, "from_scratch": cfg.from_scratch, "bundle_env": frozen.env_name,
+  curve_path, weights_path, policy_path = run / f"{name}.jsonl", run / f"{name}.safetensors", run / f"{name}_policy.onnx"
+  for stale in (curve_path, policy_path):  # a previous run's files must not sit beside this run's
+    stale.unlink(missing_ok=True)
+  # The policy's skill input must be this skill: from scratch, only its row of the first layer learns.
+  facts = {"task": cfg.task, "env": env_name, "skill": z, "from_scratch": cfg.from_scratch,
            "obs": f"env observation ({env.obs_dim})" + (f" + task observation ({task.obs_dim})" if cfg.from_scratch else "")}  # fmt: skip
 
   def evaluate(env_steps: int) -> dict:
@@ -161,12 +163,12 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
         next_eval += interval
     if curve[-1]["env_steps"] != env_steps:  # stopped between evaluations
       curve.append(evaluate(env_steps))
-  from diayn_warp.export import PolicyGraph, _export_onnx  # onnx and its exporter only when needed
+    # Still under the handlers: a repeated signal can't leave a half-written temp file behind.
+    from diayn_warp.export import PolicyGraph, _export_onnx  # onnx and its exporter only when needed
 
-  policy_path = run / f"{name}_policy.onnx"
-  with atomic_path(policy_path) as tmp:
-    _export_onnx(PolicyGraph(agent.to("cpu")), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
-                 ["action", "mean", "log_std"], tmp, {"diayn_warp.finetuned": {**facts, "env_steps": env_steps}})  # fmt: skip
+    with atomic_path(policy_path) as tmp:
+      _export_onnx(PolicyGraph(agent.to("cpu")), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
+                   ["action", "mean", "log_std"], tmp, {"diayn_warp.finetuned": {**facts, "env_steps": env_steps}})  # fmt: skip
   kind = "from scratch" if cfg.from_scratch else f"from skill {z}"
   extra = "".join(f", {key.replace('_', ' ')} {curve[-1][key]:.2f}" for key in eval_task.metrics())
   print(f"{cfg.task} {kind}: eval return {curve[0]['eval_return']:.2f} at start -> {curve[-1]['eval_return']:.2f} "
@@ -180,4 +182,5 @@ def _save_weights(agent: DIAYNAgent, path: pathlib.Path, facts: dict) -> None:
   tensors = {f"{name}.{key}": value.detach().contiguous().cpu() for name in ("actor", "critic", "critic_target")
              for key, value in getattr(agent, name).state_dict().items()}  # fmt: skip
   with atomic_path(path) as tmp:
-    save_file(tensors, str(tmp), metadata={key: json.dumps(value) for key, value in facts.items()})
+    text = {key: value if isinstance(value, str) else json.dumps(value) for key, value in facts.items()}
+    save_file(tensors, str(tmp), metadata={"format": "pt", **text})
