@@ -174,8 +174,7 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
       ["action", "mean", "log_std"], tmp / "policy.onnx", key_facts,
     )  # fmt: skip
     _export_onnx(agent.discriminator, (torch.zeros(2, feat.dim),), ["features"], ["logits"], tmp / "discriminator.onnx", key_facts)
-    tensors = {f"{name}.{key}": value.detach().contiguous() for name in ("actor", "critic", "critic_target", "discriminator")
-               for key, value in getattr(agent, name).state_dict().items()}  # fmt: skip
+    tensors = agent.prefixed_tensors(("actor", "critic", "critic_target", "discriminator"))
     tensors["log_alpha"] = agent.log_alpha.detach().reshape(1).contiguous()
     save_file(tensors, str(tmp / "weights.safetensors"), metadata={"format": "pt", "schema": SCHEMA})
     manifest = {

@@ -231,6 +231,12 @@ class DIAYNAgent(nn.Module):
     # would replay writes into memory the graph has handed out again (torch's CUDA graph notes).
     return torch.autocast(self._device_type, dtype=torch.bfloat16, enabled=self.bf16, cache_enabled=False)
 
+  def prefixed_tensors(self, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    """`name.key` -> CPU tensor for the named sub-networks: the layout of a bundle's
+    weights.safetensors (uses.frozen.load_prefixed reads it back)."""
+    return {f"{name}.{key}": value.detach().contiguous().cpu()
+            for name in names for key, value in getattr(self, name).state_dict().items()}  # fmt: skip
+
   def optimizer_state(self) -> dict:
     state = {"actor": self.actor_opt.state_dict(), "critic": self.critic_opt.state_dict(), "disc": self.disc_opt.state_dict()}
     if self.alpha_opt is not None:

@@ -209,10 +209,9 @@ class Runner:
     if last_record:
       print(summary(last_record, self.run_dir), flush=True)
 
-    if self.stopped_by_time:
-      print(f"time limit of {cfg.time_limit:g} s reached at {self.env_steps:,} env steps; checkpoint {path}; continue with: diayn-warp train --resume {self.run_dir}")
-    if self.stop_requested:
-      print(f"interrupted at {self.env_steps:,} env steps; checkpoint {path}; continue with: diayn-warp train --resume {self.run_dir}")
+    if self.stop_requested or self.stopped_by_time:
+      why = "interrupted" if self.stop_requested else f"time limit of {cfg.time_limit:g} s reached"
+      print(f"{why} at {self.env_steps:,} env steps; checkpoint {path}; continue with: diayn-warp train --resume {self.run_dir}")
     return RunResult(self.run_dir, last_record, self.stop_requested, path)
 
   def _out_of_time(self) -> bool:

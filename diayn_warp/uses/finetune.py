@@ -20,12 +20,12 @@ import torch
 import tyro
 from safetensors.torch import load_file, save_file
 
+from diayn_warp.atomic import atomic_path
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.config import DiscriminatorConfig
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import policy_input
-from diayn_warp.atomic import atomic_path
 from diayn_warp.sim import default_device
 from diayn_warp.train.interrupt import StopOnSignal
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
@@ -179,8 +179,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
 
 def _save_weights(agent: DIAYNAgent, path: pathlib.Path, facts: dict) -> None:
   """actor.*, critic.*, critic_target.* as in a bundle's weights.safetensors (load_prefixed reads them)."""
-  tensors = {f"{name}.{key}": value.detach().contiguous().cpu() for name in ("actor", "critic", "critic_target")
-             for key, value in getattr(agent, name).state_dict().items()}  # fmt: skip
+  tensors = agent.prefixed_tensors(("actor", "critic", "critic_target"))
   with atomic_path(path) as tmp:
     text = {key: value if isinstance(value, str) else json.dumps(value) for key, value in facts.items()}
     save_file(tensors, str(tmp), metadata={"format": "pt", **text})
