@@ -57,8 +57,12 @@ def profile_update(args) -> dict:
     sync()
   totals: dict[str, list[float]] = {}  # name -> [calls, self microseconds]
   if cuda:
-    for e in prof.key_averages():
-      if e.device_type == torch.autograd.DeviceType.CUDA:
+    events = prof.key_averages()
+    # A record_function range (the optimizers' "Optimizer.step#...") also shows on the GPU's
+    # timeline under its CPU name, spanning the kernels it launched: not a kernel, so not busy time.
+    ranges = {e.key for e in events if e.device_type == torch.autograd.DeviceType.CPU}
+    for e in events:
+      if e.device_type == torch.autograd.DeviceType.CUDA and e.key not in ranges:
         totals[e.key] = [e.count, _self_time_us(e)]
   else:  # aten op calls (composite ones included) with their self time: the CPU's counterpart
     for e in prof.key_averages():

@@ -13,6 +13,7 @@ from diayn_warp.diayn import kernels
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.networks import Actor, Discriminator, TwinQ, upgrade_twin_q_adam_state
+from diayn_warp.diayn.optim import FlatAdam, FlatParameters
 from diayn_warp.diayn.skills import policy_input
 from diayn_warp.sim.streams import current_warp_stream
 
@@ -90,16 +91,14 @@ class DIAYNAgent(nn.Module):
     self.to(device)
     self._device_type = torch.device(device).type
     self.bf16 = bf16 and self._device_type == "cuda"
-    self._online_params = list(self.critic.parameters())
-    self._target_params = list(self.critic_target.parameters())
-    # Fused Adam: one kernel per optimizer instead of a loop over its tensors (on the CPU too, where
-    # it speeds up the small nets' updates most); on CUDA also step counters on the device so an
-    # update can be graph-captured.
-    adam = dict(fused=True, capturable=self._device_type == "cuda")
-    self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=sac.lr, **adam)
-    self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=sac.lr, **adam)
-    self.disc_opt = torch.optim.Adam(self.discriminator.parameters(), lr=disc.lr, **adam)
-    self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=sac.lr, **adam) if sac.autotune_alpha else None
+    # Each network's weights in one flat buffer, stepped by one Warp kernel (optim.py says why);
+    # the step count lives on the device, so an update can be graph-captured. The target critic
+    # shares the critic's layout: the soft update is one lerp over the buffer.
+    self.actor_opt = FlatAdam(self.actor.parameters(), lr=sac.lr)
+    self.critic_opt = FlatAdam(self.critic.parameters(), lr=sac.lr)
+    self.disc_opt = FlatAdam(self.discriminator.parameters(), lr=disc.lr)
+    self.alpha_opt = FlatAdam([self.log_alpha], lr=sac.lr) if sac.autotune_alpha else None
+    self._critic_target_flat = FlatParameters(self.critic_target.parameters())
     self.losses = self._eager_losses()  # or compiled_losses()
 
   @property
@@ -173,7 +172,7 @@ class DIAYNAgent(nn.Module):
       self.disc_opt.step()
 
     with torch.no_grad():
-      torch._foreach_lerp_(self._target_params, self._online_params, self.sac_cfg.tau)
+      self._critic_target_flat.buffer.lerp_(self.critic_opt.flat.buffer, self.sac_cfg.tau)
     return {
       "loss/critic": critic_loss.detach(),
       "loss/actor": actor_loss.detach(),
@@ -214,7 +213,7 @@ class DIAYNAgent(nn.Module):
 
   def compiled_losses(self, backend: str = "inductor") -> dict:
     """The three losses under torch.compile: each one's forward and backward fused into fewer
-    kernels (the optimizer steps stay fused Adam). Compiled at their first call, so a captured
+    kernels (the optimizer steps stay FlatAdam kernels). Compiled at their first call, so a captured
     update replays compiled kernels. Same math as the eager losses; use `agent.losses = ...`."""
     if backend == "inductor" and self._device_type == "cuda" and not _has_triton():
       raise ValueError("--compile-update on CUDA needs Triton (pip install triton, or run without --compile-update)")
@@ -234,7 +233,8 @@ class DIAYNAgent(nn.Module):
   def prefixed_tensors(self, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
     """`name.key` -> CPU tensor for the named sub-networks: the layout of a bundle's
     weights.safetensors (uses.frozen.load_prefixed reads it back)."""
-    return {f"{name}.{key}": value.detach().contiguous().cpu()
+    # copies: the weights are views into flat buffers, which safetensors would refuse as shared memory
+    return {f"{name}.{key}": value.detach().to("cpu", copy=True)
             for name in names for key, value in getattr(self, name).state_dict().items()}  # fmt: skip
 
   def optimizer_state(self) -> dict:
@@ -249,16 +249,5 @@ class DIAYNAgent(nn.Module):
     if len(state["critic"]["param_groups"][0]["params"]) == 2 * len(list(self.critic.parameters())):
       state["critic"] = upgrade_twin_q_adam_state(state["critic"])  # saved before the critics were stacked
     for name, opt in opts.items():
-      if opt is None:
-        continue
-      flags = [{k: g[k] for k in ("fused", "capturable") if k in g} for g in opt.param_groups]
-      opt.load_state_dict(state[name])
-      # load_state_dict copies the saved run's flags: a CPU checkpoint resumed on CUDA would lose
-      # the fused, capturable Adam (and with it the captured update), whose step counters must
-      # live beside the parameters.
-      for group, keep in zip(opt.param_groups, flags):
-        group.update(keep)
-        if keep.get("capturable"):
-          for p in group["params"]:
-            if "step" in opt.state.get(p, {}):
-              opt.state[p]["step"] = opt.state[p]["step"].to(device=p.device, dtype=torch.float32)
+      if opt is not None:  # FlatAdam copies the saved moments and step onto its own device
+        opt.load_state_dict(state[name])

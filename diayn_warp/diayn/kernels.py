@@ -79,3 +79,45 @@ def diayn_reward(
     total += wp.exp(wp.float64(logits_in[row, k]) - peak)
   z = int(skill_in[row])
   reward_out[row] = float(wp.float64(logits_in[row, z]) - peak - wp.log(total) - wp.float64(log_p_z))
+
+
+@wp.kernel
+def adam_coefficients(
+  # Params:
+  lr: float,
+  beta1: float,
+  beta2: float,
+  # Data out:
+  step_out: wp.array(dtype=float),
+  coef_out: wp.array(dtype=float),
+):
+  """step += 1; coef = (lr / (1 - beta1^step), 1 / sqrt(1 - beta2^step)): Adam's bias corrections,
+  computed once per step on the device (the step count lives there, so a captured graph advances it)."""
+  t = step_out[0] + 1.0
+  step_out[0] = t
+  coef_out[0] = lr / (1.0 - wp.pow(beta1, t))
+  coef_out[1] = 1.0 / wp.sqrt(1.0 - wp.pow(beta2, t))
+
+
+@wp.kernel
+def adam_update(
+  # Params:
+  beta1: float,
+  beta2: float,
+  eps: float,
+  # In:
+  coef_in: wp.array(dtype=float),
+  grad_in: wp.array(dtype=float),
+  # Data out:
+  param_out: wp.array(dtype=float),
+  exp_avg_out: wp.array(dtype=float),
+  exp_avg_sq_out: wp.array(dtype=float),
+):
+  """One Adam step of one element of a flat parameter buffer (torch.optim.Adam's update)."""
+  i = wp.tid()
+  g = grad_in[i]
+  m = beta1 * exp_avg_out[i] + (1.0 - beta1) * g
+  v = beta2 * exp_avg_sq_out[i] + (1.0 - beta2) * g * g
+  exp_avg_out[i] = m
+  exp_avg_sq_out[i] = v
+  param_out[i] = param_out[i] - coef_in[0] * m / (wp.sqrt(v) * coef_in[1] + eps)

@@ -100,7 +100,9 @@ class TwinQ(nn.Module):
   def forward(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     h = torch.cat([x, a.to(x.dtype)], dim=-1).expand(2, -1, -1)
     for i in range(self.num_layers):
-      h = torch.baddbmm(getattr(self, f"bias_{i}"), h, getattr(self, f"weight_{i}"))
+      # bmm then the bias, not baddbmm: baddbmm first copies the broadcast bias into its output
+      # (a full [2, batch, width] pass per layer on CUDA); an add fuses into the ReLU when compiled.
+      h = torch.bmm(h, getattr(self, f"weight_{i}")) + getattr(self, f"bias_{i}")
       if i < self.num_layers - 1:
         h = torch.relu(h)
     q = h.squeeze(-1).float()

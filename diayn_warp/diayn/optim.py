@@ -1,0 +1,160 @@
+"""Adam over one flat buffer per network: a whole-network step in three kernels.
+
+torch's fused Adam hands each block of its multi-tensor kernel a 65536-element chunk: a 3x256
+network of ~150 k weights gets a dozen blocks, and on an H100/H200 the three optimizer steps of
+a SAC + discriminator update took ~150 us of a ~1.3 ms captured update, bound by latency, not by
+the 20 MB they move (docs/benchmarks.md, tools/profile_update.py). Here a network's parameters
+are views into one buffer, the step is one Warp kernel with a thread per element, and the target
+critic, laid out the same way, follows with one lerp.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import torch
+import warp as wp
+from torch.optim.adam import adam
+
+from diayn_warp.diayn import kernels
+from diayn_warp.sim.streams import current_warp_stream
+
+# Element alignment of each parameter inside a flat buffer: 256 bytes, so every view keeps the
+# alignment cuBLAS and Triton kernels expect of a fresh allocation.
+_ALIGN = 64
+
+
+class FlatParameters:
+  """Re-points parameters (same dtype and device) into one contiguous buffer, each at an aligned
+  offset; the padding between them stays zero. Modules that own the parameters see no change:
+  `load_state_dict` and in-place updates write through the views."""
+
+  def __init__(self, params):
+    self.params = list(params)
+    if not self.params:
+      raise ValueError("FlatParameters needs at least one parameter")
+    first = self.params[0]
+    if any(p.dtype != first.dtype or p.device != first.device for p in self.params):
+      raise ValueError("FlatParameters: every parameter must share one dtype and device")
+    self.offsets, total = [], 0
+    for p in self.params:
+      self.offsets.append(total)
+      total += -(-p.numel() // _ALIGN) * _ALIGN
+    self.buffer = torch.zeros(total, dtype=first.dtype, device=first.device)
+    # read-only zeros: the padding's gradient, and the gradient of a parameter that got none
+    self._zeros = torch.zeros(max(p.numel() for p in self.params) + _ALIGN, dtype=first.dtype, device=first.device)
+    with torch.no_grad():
+      for p, view in zip(self.params, self.views(self.buffer)):
+        view.copy_(p)
+        p.data = view
+
+  def views(self, buffer: torch.Tensor) -> list[torch.Tensor]:
+    """Each parameter's slice of a buffer laid out like this one, shaped like the parameter."""
+    return [buffer[o : o + p.numel()].view_as(p) for o, p in zip(self.offsets, self.params)]
+
+  def gather_grads(self, out: torch.Tensor) -> None:
+    """Copy every parameter's gradient (zero where there is none) into `out`, laid out like the
+    buffer: one concatenation kernel."""
+    pieces = []
+    for p, o, end in zip(self.params, self.offsets, [*self.offsets[1:], self.buffer.numel()]):
+      g = p.grad if p.grad is not None else self._zeros[: p.numel()]
+      pieces += [g.reshape(-1), self._zeros[: end - o - p.numel()]]
+    torch.cat(pieces, out=out)
+
+  def check_bound(self) -> None:
+    base, size = self.buffer.data_ptr(), self.buffer.element_size()
+    if any(p.data_ptr() != base + size * o for p, o in zip(self.params, self.offsets)):
+      raise RuntimeError("the parameters no longer live in their flat buffer (a module .to() or a parameter replaced "
+                         "after the optimizer was built): build the optimizer after moving the network")  # fmt: skip
+
+
+class FlatAdam(torch.optim.Optimizer):
+  """torch.optim.Adam (no weight decay, amsgrad or maximize) over one flat buffer.
+
+  Same update as torch's Adam to float32 rounding; its state_dict has torch.optim.Adam's layout
+  (per-parameter step, exp_avg, exp_avg_sq), so checkpoints load either way. The step count lives
+  on the device and the step makes no host sync: a CUDA graph can capture it.
+  """
+
+  def __init__(self, params, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
+               warp_kernel: bool | None = None):  # fmt: skip
+    """warp_kernel: step with the Warp kernels (default on CUDA) or with torch ops on the flat
+    buffers (default on the CPU, where Warp's kernels run on one thread and torch's on all)."""
+    params = list(params)
+    # torch.optim.Adam's group keys, so either optimizer loads the other's state_dict
+    defaults = dict(lr=lr, betas=tuple(betas), eps=eps, weight_decay=0.0, amsgrad=False, maximize=False, foreach=None,
+                    capturable=False, differentiable=False, fused=None)  # fmt: skip
+    super().__init__(params, defaults)
+    if len(self.param_groups) != 1:
+      raise ValueError("FlatAdam takes one parameter group")
+    self.flat = FlatParameters(self.param_groups[0]["params"])
+    buffer = self.flat.buffer
+    self._grad, self._exp_avg, self._exp_avg_sq = (torch.zeros_like(buffer) for _ in range(3))
+    self._step = torch.zeros(1, dtype=torch.float32, device=buffer.device)
+    self._coef = torch.zeros(2, dtype=torch.float32, device=buffer.device)
+    self.warp_kernel = buffer.is_cuda if warp_kernel is None else warp_kernel
+    wp.init()
+    self._wp_device = wp.device_from_torch(buffer.device)
+    self._arrays = {name: wp.from_torch(t) for name, t in (("param", buffer), ("grad", self._grad), ("exp_avg", self._exp_avg),
+                                                           ("exp_avg_sq", self._exp_avg_sq), ("step", self._step), ("coef", self._coef))}  # fmt: skip
+    self._bind_state()
+
+  def _bind_state(self) -> None:
+    step = self._step.view(())
+    self.state = defaultdict(dict)
+    for p, m, v in zip(self.flat.params, self.flat.views(self._exp_avg), self.flat.views(self._exp_avg_sq)):
+      self.state[p] = {"step": step, "exp_avg": m, "exp_avg_sq": v}
+
+  def state_dict(self) -> dict:
+    """torch.optim.Adam's layout, as copies: our state tensors are views into the flat buffers (and
+    one step count shared by all), which an optimizer loading this dict in place would otherwise alias."""
+    state = super().state_dict()
+    state["state"] = {i: {key: value.clone() for key, value in entry.items()} for i, entry in state["state"].items()}
+    return state
+
+  def load_state_dict(self, state_dict: dict) -> None:
+    super().load_state_dict(state_dict)  # checks the groups and maps the saved state onto our parameters
+    loaded = self.state
+    for key in ("weight_decay", "amsgrad", "maximize"):
+      if self.param_groups[0].get(key):
+        raise ValueError(f"optimizer state: {key}={self.param_groups[0][key]} is not supported by FlatAdam")
+    steps = set()
+    with torch.no_grad():
+      for p, m, v in zip(self.flat.params, self.flat.views(self._exp_avg), self.flat.views(self._exp_avg_sq)):
+        saved = loaded.get(p, {})
+        for moment, key in ((m, "exp_avg"), (v, "exp_avg_sq")):  # a parameter never stepped has no moments yet
+          moment.copy_(saved[key]) if key in saved else moment.zero_()
+        if "step" in saved:
+          steps.add(float(saved["step"]))
+      if len(steps) > 1:
+        raise ValueError(f"optimizer state: parameters at different step counts {sorted(steps)}; FlatAdam keeps one")
+      self._step.fill_(steps.pop() if steps else 0.0)
+    self._bind_state()
+
+  @torch.no_grad()
+  def step(self, closure=None):
+    loss = None
+    if closure is not None:
+      with torch.enable_grad():
+        loss = closure()
+    self.flat.check_bound()
+    group = self.param_groups[0]
+    beta1, beta2 = group["betas"]
+    self.flat.gather_grads(self._grad)
+    if not self.warp_kernel:
+      self._torch_step(float(group["lr"]), beta1, beta2, float(group["eps"]))
+      return loss
+    a = self._arrays
+    stream = current_warp_stream(self.flat.buffer.device) if self.flat.buffer.is_cuda else None
+    launch = dict(device=self._wp_device, stream=stream)
+    wp.launch(kernels.adam_coefficients, 1, inputs=[float(group["lr"]), float(beta1), float(beta2)],
+              outputs=[a["step"], a["coef"]], **launch)  # fmt: skip
+    wp.launch(kernels.adam_update, self.flat.buffer.numel(), inputs=[float(beta1), float(beta2), float(group["eps"]), a["coef"], a["grad"]],
+              outputs=[a["param"], a["exp_avg"], a["exp_avg_sq"]], **launch)  # fmt: skip
+    return loss
+
+  def _torch_step(self, lr: float, beta1: float, beta2: float, eps: float) -> None:
+    """torch's fused Adam on the flat buffers: on the CPU one multi-threaded pass (on CUDA its
+    65536-element chunks are what the Warp kernel avoids)."""
+    adam([self.flat.buffer], [self._grad], [self._exp_avg], [self._exp_avg_sq], [], [self._step.view(())], fused=True,
+         amsgrad=False, beta1=beta1, beta2=beta2, lr=lr, weight_decay=0.0, eps=eps, maximize=False)  # fmt: skip

@@ -1,0 +1,110 @@
+"""FlatAdam against torch.optim.Adam, on Warp's CPU device."""
+
+import pytest
+import torch
+
+from diayn_warp.diayn.optim import FlatAdam, FlatParameters
+
+
+def _net(seed: int) -> torch.nn.Sequential:
+  torch.manual_seed(seed)
+  # odd sizes: parameters land at padded offsets, and a 0-dim parameter rides along
+  net = torch.nn.Sequential(torch.nn.Linear(7, 33), torch.nn.Tanh(), torch.nn.Linear(33, 5))
+  net.register_parameter("scale", torch.nn.Parameter(torch.tensor(0.7)))
+  return net
+
+
+def _loss(net, x):
+  return ((net(x) * net.scale) ** 2).mean()
+
+
+def _train(net, opt, steps, seed=1):
+  g = torch.Generator().manual_seed(seed)
+  for _ in range(steps):
+    x = torch.randn(64, 7, generator=g)
+    opt.zero_grad()
+    _loss(net, x).backward()
+    opt.step()
+
+
+def _max_diff(a, b) -> float:
+  return max((p - q).abs().max().item() for p, q in zip(a.parameters(), b.parameters()))
+
+
+@pytest.mark.parametrize("warp_kernel", [True, False], ids=["warp-kernels", "torch-ops"])
+def test_flat_adam_takes_torch_adams_steps(warp_kernel):
+  ours, ref = _net(0), _net(0)
+  opt = FlatAdam(ours.parameters(), lr=1e-2, betas=(0.8, 0.99), eps=1e-6, warp_kernel=warp_kernel)
+  ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-2, betas=(0.8, 0.99), eps=1e-6)
+  start = [p.clone() for p in ref.parameters()]
+  _train(ours, opt, 20)
+  _train(ref, ref_opt, 20)
+  moved = max((p - s).abs().max().item() for p, s in zip(ref.parameters(), start))
+  assert moved > 0.05  # 20 steps of lr 1e-2
+  assert _max_diff(ours, ref) < 2e-6
+  assert float(opt.state[ours[0].weight]["step"]) == 20.0
+  for p, q in zip(ours.parameters(), ref.parameters()):
+    for key in ("exp_avg", "exp_avg_sq"):
+      assert torch.allclose(opt.state[p][key], ref_opt.state[q][key], rtol=1e-5, atol=1e-9), key
+
+
+def test_flat_adam_state_loads_into_torch_adam_and_back():
+  ours, ref = _net(0), _net(0)
+  opt = FlatAdam(ours.parameters(), lr=1e-2)
+  _train(ours, opt, 5)
+  # FlatAdam's state_dict continues in torch's Adam, and torch's continues in FlatAdam
+  ref.load_state_dict(ours.state_dict())
+  ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-2)
+  ref_opt.load_state_dict(opt.state_dict())
+  _train(ours, opt, 5, seed=2)
+  _train(ref, ref_opt, 5, seed=2)
+  assert _max_diff(ours, ref) < 2e-6
+  again = _net(3)
+  again.load_state_dict(ref.state_dict())
+  again_opt = FlatAdam(again.parameters(), lr=1e-2, warp_kernel=True)
+  again_opt.load_state_dict(ref_opt.state_dict())
+  assert float(again_opt.state[again[2].bias]["step"]) == 10.0
+  _train(again, again_opt, 3, seed=4)
+  _train(ref, ref_opt, 3, seed=4)
+  assert _max_diff(again, ref) < 2e-6
+
+
+def test_flat_parameters_are_views_that_module_loading_writes_through():
+  net = _net(0)
+  flat = FlatParameters(net.parameters())
+  # every parameter starts on a 64-element boundary of the one buffer
+  assert all(p.data_ptr() == flat.buffer.data_ptr() + 4 * o for p, o in zip(net.parameters(), flat.offsets))
+  assert all(o % 64 == 0 for o in flat.offsets)
+  # scale (1), 0.weight (231), 0.bias (33), 2.weight (165), 2.bias (5), each padded to 64
+  assert [p.numel() for p in net.parameters()] == [1, 231, 33, 165, 5]
+  assert flat.offsets == [0, 64, 320, 384, 576] and flat.buffer.numel() == 640
+  other = _net(5)
+  net.load_state_dict(other.state_dict())
+  assert torch.equal(flat.views(flat.buffer)[3], other[2].weight.detach())
+  assert torch.equal(flat.buffer[64 + 231 : 320], torch.zeros(25))  # padding stays zero
+  flat.check_bound()
+  net.double()  # replaces every parameter's data
+  with pytest.raises(RuntimeError, match="no longer live in their flat buffer"):
+    flat.check_bound()
+
+
+def test_agent_target_critic_follows_by_polyak_averaging():
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+
+  disc = DiscriminatorConfig(hidden=(16,))
+  agent = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                     SACConfig(hidden=(16, 16), tau=0.1), disc, "cpu")  # fmt: skip
+  with torch.no_grad():
+    for p in agent.critic_target.parameters():
+      p.add_(0.5)  # target and critic apart, so the average shows
+  before = [p.clone() for p in agent.critic_target.parameters()]
+  g = torch.Generator().manual_seed(0)
+  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
+               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32))  # fmt: skip
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  agent.update(batch)
+  for old, target, online in zip(before, agent.critic_target.parameters(), agent.critic.parameters()):
+    assert torch.allclose(target, 0.9 * old + 0.1 * online, atol=1e-6)
+  with pytest.raises(RuntimeError, match="flat buffer"):
+    agent.critic.bias_1.data = agent.critic.bias_1.data.clone()  # a parameter moved out of the buffer
+    agent.update(batch)
