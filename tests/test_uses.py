@@ -84,6 +84,7 @@ def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_
   assert result["meta_success"] > 0.6, result
   assert result["meta_success"] >= result["random_success"] + 0.4
   assert result["meta_return"] > result["random_return"]
+  assert result["sampled_success"] >= result["random_success"] + 0.2  # drawing its skills, it still beats chance
   import onnx
 
   onnx.checker.check_model(str(tmp_path / "hrl" / "meta_controller.onnx"))
@@ -98,7 +99,8 @@ def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_
   task.reset = lambda: (steps.update(n=0), reset())
   task.metrics = lambda: (steps.update(n=steps["n"] + 1), {"task_steps": torch.full((trainer.env.num_worlds,), float(steps["n"]))})[1]
   measured = trainer.evaluate()
-  assert measured["meta_task_steps"] == measured["random_task_steps"] == trainer.env.max_episode_steps == 100
+  assert measured["meta_task_steps"] == measured["sampled_task_steps"] == measured["random_task_steps"] == 100
+  assert trainer.env.max_episode_steps == 100
 
 
 def test_ctrl_c_during_hrl_keeps_the_meta_controller_trained_so_far(bundle, tmp_path):

@@ -142,11 +142,14 @@ class HRLTrainer:
 
   def evaluate(self) -> dict[str, float]:
     greedy = self.episode(lambda o: self.meta(o).argmax(-1))
+    # The controller as it was trained, drawing its skills: on a sparse task the draws can reach
+    # what the most likely skill in each state never does (ant_navigation, docs/results.md).
+    sampled = self.episode(self._sample)
     k = self.skills.num_skills
     gen = torch.Generator(device=self.env.torch_device).manual_seed(self.cfg.seed + 1)
     random = self.episode(lambda o: torch.randint(0, k, (o.shape[0],), device=o.device, generator=gen))
     result = {}
-    for who, run in (("meta", greedy), ("random", random)):
+    for who, run in (("meta", greedy), ("sampled", sampled), ("random", random)):
       result[f"{who}_return"] = float(run["reward"].sum(0).mean())
       result[f"{who}_success"] = float(run["success"].float().mean())
       result.update({f"{who}_{key}": float(value.float().mean()) for key, value in run["metrics"].items()})
@@ -173,7 +176,7 @@ class HRLTrainer:
     if result["interrupted"]:
       print(f"interrupted after {done} of {cfg.iterations} iterations; meta-controller saved in {run}")
     parts = []
-    for who, label in (("meta", "meta-controller"), ("random", "random skill chooser")):
+    for who, label in (("meta", "meta-controller"), ("sampled", "sampling its skills"), ("random", "random skill chooser")):
       mine = {key[len(who) + 1 :]: value for key, value in result.items() if key.startswith(who + "_")}
       figures = [f"{key.replace('_', ' ')} {value:.2f}" for key, value in mine.items()]
       parts.append(f"{label}: " + ", ".join(figures))
