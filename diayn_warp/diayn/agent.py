@@ -172,6 +172,7 @@ class DIAYNAgent(nn.Module):
       self.disc_opt.step()
 
     with torch.no_grad():
+      self._critic_target_flat.check_bound()  # a replaced target parameter would stop following
       self._critic_target_flat.buffer.lerp_(self.critic_opt.flat.buffer, self.sac_cfg.tau)
     return {
       "loss/critic": critic_loss.detach(),

@@ -95,8 +95,10 @@ def adam_coefficients(
   computed once per step on the device (the step count lives there, so a captured graph advances it)."""
   t = step_out[0] + 1.0
   step_out[0] = t
-  coef_out[0] = lr / (1.0 - wp.pow(beta1, t))
-  coef_out[1] = 1.0 / wp.sqrt(1.0 - wp.pow(beta2, t))
+  # in float64, as torch's fused Adam does: 1 - beta2^t is small in the first steps
+  t64 = wp.float64(t)
+  coef_out[0] = float(wp.float64(lr) / (wp.float64(1.0) - wp.pow(wp.float64(beta1), t64)))
+  coef_out[1] = float(wp.float64(1.0) / wp.sqrt(wp.float64(1.0) - wp.pow(wp.float64(beta2), t64)))
 
 
 @wp.kernel

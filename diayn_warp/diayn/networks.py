@@ -102,7 +102,8 @@ class TwinQ(nn.Module):
     for i in range(self.num_layers):
       # bmm then the bias, not baddbmm: baddbmm first copies the broadcast bias into its output
       # (a full [2, batch, width] pass per layer on CUDA); an add fuses into the ReLU when compiled.
-      h = torch.bmm(h, getattr(self, f"weight_{i}")) + getattr(self, f"bias_{i}")
+      h = torch.bmm(h, getattr(self, f"weight_{i}"))
+      h = h + getattr(self, f"bias_{i}").to(h.dtype)  # bf16 under autocast, like the product
       if i < self.num_layers - 1:
         h = torch.relu(h)
     q = h.squeeze(-1).float()

@@ -71,7 +71,10 @@ class FlatParameters:
 class FlatAdam(torch.optim.Optimizer):
   """torch.optim.Adam (no weight decay, amsgrad or maximize) over one flat buffer.
 
-  Same update as torch's Adam to float32 rounding; its state_dict has torch.optim.Adam's layout
+  Same update as torch's Adam to float32 rounding, except that a parameter without a gradient is
+  stepped with a zero one (torch's Adam skips it; every parameter of the agent's networks gets a
+  gradient in each update). Only the parameter objects it was built with are checked: a module
+  given new Parameter objects needs a new optimizer. Its state_dict has torch.optim.Adam's layout
   (per-parameter step, exp_avg, exp_avg_sq), so checkpoints load either way. The step count lives
   on the device and the step makes no host sync: a CUDA graph can capture it.
   """
