@@ -43,6 +43,9 @@ class FlatParameters:
     self.buffer = torch.zeros(total, dtype=first.dtype, device=first.device)
     # read-only zeros: the padding's gradient, and the gradient of a parameter that got none
     self._zeros = torch.zeros(max(p.numel() for p in self.params) + _ALIGN, dtype=first.dtype, device=first.device)
+    ends = [*self.offsets[1:], total]
+    self._pads = [self._zeros[: end - o - p.numel()] if end - o > p.numel() else None
+                  for p, o, end in zip(self.params, self.offsets, ends)]  # fmt: skip
     with torch.no_grad():
       for p, view in zip(self.params, self.views(self.buffer)):
         view.copy_(p)
@@ -56,9 +59,10 @@ class FlatParameters:
     """Copy every parameter's gradient (zero where there is none) into `out`, laid out like the
     buffer: one concatenation kernel."""
     pieces = []
-    for p, o, end in zip(self.params, self.offsets, [*self.offsets[1:], self.buffer.numel()]):
-      g = p.grad if p.grad is not None else self._zeros[: p.numel()]
-      pieces += [g.reshape(-1), self._zeros[: end - o - p.numel()]]
+    for p, pad in zip(self.params, self._pads):
+      pieces.append(p.grad.reshape(-1) if p.grad is not None else self._zeros[: p.numel()])
+      if pad is not None:
+        pieces.append(pad)
     torch.cat(pieces, out=out)
 
   def check_bound(self) -> None:
