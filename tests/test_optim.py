@@ -108,3 +108,33 @@ def test_agent_target_critic_follows_by_polyak_averaging():
   with pytest.raises(RuntimeError, match="flat buffer"):
     agent.critic.bias_1.data = agent.critic.bias_1.data.clone()  # a parameter moved out of the buffer
     agent.update(batch)
+
+
+def test_agent_trains_alike_with_the_cuda_default_warp_kernels():
+  """The agent's optimizers on the Warp kernels (CUDA's default) train like the CPU's torch path."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+
+  disc = DiscriminatorConfig(hidden=(16,))
+
+  def agent(warp_kernel):
+    torch.manual_seed(0)
+    a = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                   SACConfig(hidden=(16, 16), autotune_alpha=True), disc, "cpu")  # fmt: skip
+    for opt in (a.actor_opt, a.critic_opt, a.disc_opt, a.alpha_opt):
+      opt.warp_kernel = warp_kernel
+    return a
+
+  kernels, ops = agent(True), agent(False)
+  start = [p.clone() for p in ops.parameters()]
+  g = torch.Generator().manual_seed(0)
+  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
+               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32))  # fmt: skip
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  for i in range(5):
+    torch.manual_seed(i)
+    kernels.update(batch)
+    torch.manual_seed(i)
+    ops.update(batch)
+  assert max((p - s).abs().max().item() for p, s in zip(ops.parameters(), start)) > 1e-3  # 5 steps of lr 3e-4 moved them
+  assert max((p - q).abs().max().item() for p, q in zip(kernels.parameters(), ops.parameters())) < 1e-5
+  assert float(kernels.critic_opt.state[kernels.critic.weight_0]["step"]) == 5.0
