@@ -138,3 +138,42 @@ def test_agent_trains_alike_with_the_cuda_default_warp_kernels():
   assert max((p - s).abs().max().item() for p, s in zip(ops.parameters(), start)) > 1e-3  # 5 steps of lr 3e-4 moved them
   assert max((p - q).abs().max().item() for p, q in zip(kernels.parameters(), ops.parameters())) < 1e-5
   assert float(kernels.critic_opt.state[kernels.critic.weight_0]["step"]) == 5.0
+
+
+def test_checkpoints_of_torch_adam_resume_into_the_agents_flat_adam():
+  """Checkpoints written before FlatAdam hold torch.optim.Adam states (fused, capturable groups,
+  one step tensor per parameter): agent.load_optimizer_state takes them and the next step is the
+  one torch's Adam would have taken."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+
+  disc = DiscriminatorConfig(hidden=(16,))
+  torch.manual_seed(0)
+  agent = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                     SACConfig(hidden=(16, 16), autotune_alpha=True), disc, "cpu")  # fmt: skip
+  g = torch.Generator().manual_seed(1)
+  old, refs, state = {}, {}, {}
+  for name, module in (("actor", agent.actor), ("critic", agent.critic), ("disc", agent.discriminator), ("alpha", None)):
+    params = [agent.log_alpha] if module is None else list(module.parameters())
+    refs[name] = [p.detach().clone().requires_grad_(True) for p in params]
+    old[name] = torch.optim.Adam(refs[name], lr=3e-4, fused=True)
+    for _ in range(3):  # the old run's steps
+      for p in refs[name]:
+        p.grad = torch.randn(p.shape, generator=g)
+      old[name].step()
+    state[name] = old[name].state_dict()
+    state[name]["param_groups"][0]["capturable"] = True  # as a CUDA run saved it
+    with torch.no_grad():
+      for p, ref in zip(params, refs[name]):
+        p.copy_(ref)  # the checkpoint's weights (the agent's own load_state_dict writes them this way)
+  agent.load_optimizer_state(state)
+  opts = {"actor": agent.actor_opt, "critic": agent.critic_opt, "disc": agent.disc_opt, "alpha": agent.alpha_opt}
+  for name, opt in opts.items():
+    params = opt.param_groups[0]["params"]
+    assert float(opt.state[params[0]]["step"]) == 3.0
+    for p, ref in zip(params, refs[name]):
+      grad = torch.randn(p.shape, generator=g)
+      p.grad, ref.grad = grad.clone(), grad.clone()
+    opt.step()
+    old[name].step()
+    for p, ref in zip(params, refs[name]):
+      assert torch.allclose(p, ref, atol=1e-7, rtol=0), name
