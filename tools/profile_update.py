@@ -56,6 +56,7 @@ def profile_update(args) -> dict:
       update()
     sync()
   totals: dict[str, list[float]] = {}  # name -> [calls, self microseconds]
+  op_totals: dict[str, list[float]] = {}  # aten op -> [calls, microseconds of the kernels it launched]
   if cuda:
     events = prof.key_averages()
     # A record_function range (the optimizers' "Optimizer.step#...") also shows on the GPU's
@@ -64,6 +65,11 @@ def profile_update(args) -> dict:
     for e in events:
       if e.device_type == torch.autograd.DeviceType.CUDA and e.key not in ranges:
         totals[e.key] = [e.count, _self_time_us(e)]
+    # Which torch ops own that time: each op's kernels, launched by the op itself (self) -- names a
+    # kernel row like "direct_copy" or "reduce_kernel" by the op that made it.
+    for e in events:
+      if e.device_type == torch.autograd.DeviceType.CPU and e.key.startswith("aten::") and _self_time_us(e) > 0:
+        op_totals[e.key] = [e.count, _self_time_us(e)]
   else:  # aten op calls (composite ones included) with their self time: the CPU's counterpart
     for e in prof.key_averages():
       if e.key.startswith("aten::"):
@@ -82,6 +88,8 @@ def profile_update(args) -> dict:
     "matmul_kernels_per_update": sum(row["per_update"] for row in matmul),
     "matmul_us_per_update": sum(row["us_per_update"] for row in matmul),
     "top": rows[: args.top],
+    "top_ops": sorted(({"name": name, "per_update": calls / n, "us_per_update": us / n} for name, (calls, us) in op_totals.items()),
+                      key=lambda row: -row["us_per_update"])[: args.top],
   }  # fmt: skip
   if cuda:
     graph = CapturedStep(update, runner.env.torch_device, "update", warmup=3)
@@ -111,6 +119,10 @@ def report(r: dict) -> None:
   print(f"{'us/update':>10}{'calls':>7}  name")
   for row in r["top"]:
     print(f"{row['us_per_update']:>10.1f}{row['per_update']:>7.1f}  {row['name'][:100]}")
+  if r.get("top_ops"):
+    print(f"{'us/update':>10}{'calls':>7}  torch op (GPU time of the kernels it launched)")
+    for row in r["top_ops"]:
+      print(f"{row['us_per_update']:>10.1f}{row['per_update']:>7.1f}  {row['name'][:100]}")
   sys.stdout.flush()
 
 
