@@ -15,7 +15,7 @@ from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.networks import Actor, Discriminator, TwinQ, upgrade_twin_q_adam_state
 from diayn_warp.diayn.optim import FlatAdam, FlatParameters
 from diayn_warp.diayn.skills import policy_input
-from diayn_warp.sim.streams import current_warp_stream
+from diayn_warp.sim.streams import launch_stream
 
 
 def diayn_reward(logits: torch.Tensor, skill: torch.Tensor, log_p_z: float) -> torch.Tensor:
@@ -25,7 +25,7 @@ def diayn_reward(logits: torch.Tensor, skill: torch.Tensor, log_p_z: float) -> t
   skill = skill.detach().long().contiguous()
   out = torch.empty(logits.shape[0], dtype=torch.float32, device=logits.device)
   wp_device = wp.device_from_torch(logits.device)
-  stream = current_warp_stream(logits.device) if logits.is_cuda else None
+  stream = launch_stream(logits.device)
   wp.launch(
     kernels.diayn_reward,
     logits.shape[0],

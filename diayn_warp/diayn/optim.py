@@ -17,7 +17,7 @@ import warp as wp
 from torch.optim.adam import adam
 
 from diayn_warp.diayn import kernels
-from diayn_warp.sim.streams import current_warp_stream
+from diayn_warp.sim.streams import launch_stream
 
 # Element alignment of each parameter inside a flat buffer: 256 bytes, so every view keeps the
 # alignment cuBLAS and Triton kernels expect of a fresh allocation.
@@ -152,8 +152,7 @@ class FlatAdam(torch.optim.Optimizer):
       self._torch_step(float(group["lr"]), beta1, beta2, float(group["eps"]))
       return loss
     a = self._arrays
-    stream = current_warp_stream(self.flat.buffer.device) if self.flat.buffer.is_cuda else None
-    launch = dict(device=self._wp_device, stream=stream)
+    launch = dict(device=self._wp_device, stream=launch_stream(self.flat.buffer.device))
     wp.launch(kernels.adam_coefficients, 1, inputs=[float(group["lr"]), float(beta1), float(beta2)],
               outputs=[a["step"], a["coef"]], **launch)  # fmt: skip
     wp.launch(kernels.adam_update, self.flat.buffer.numel(), inputs=[float(beta1), float(beta2), float(group["eps"]), a["coef"], a["grad"]],

@@ -26,3 +26,9 @@ def warp_stream(stream: torch.cuda.Stream) -> wp.Stream:
 def current_warp_stream(device: torch.device | str) -> wp.Stream:
   """The kept Warp handle on torch's current stream of a CUDA device."""
   return warp_stream(torch.cuda.current_stream(device))
+
+
+def launch_stream(device: torch.device) -> wp.Stream | None:
+  """The stream for a Warp launch that belongs with torch work on `device`: torch's current one on
+  CUDA (in order with the kernels around it, and inside a capture), None (synchronous) on the CPU."""
+  return current_warp_stream(device) if device.type == "cuda" else None

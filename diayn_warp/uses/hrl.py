@@ -149,7 +149,7 @@ class HRLTrainer:
     gen = torch.Generator(device=self.env.torch_device).manual_seed(self.cfg.seed + 1)
     random = self.episode(lambda o: torch.randint(0, k, (o.shape[0],), device=o.device, generator=gen))
     result = {}
-    for who, run in (("meta", greedy), ("sampled", sampled), ("random", random)):
+    for who, run in zip(_CONTROLLERS, (greedy, sampled, random)):
       result[f"{who}_return"] = float(run["reward"].sum(0).mean())
       result[f"{who}_success"] = float(run["success"].float().mean())
       result.update({f"{who}_{key}": float(value.float().mean()) for key, value in run["metrics"].items()})
@@ -176,7 +176,7 @@ class HRLTrainer:
     if result["interrupted"]:
       print(f"interrupted after {done} of {cfg.iterations} iterations; meta-controller saved in {run}")
     parts = []
-    for who, label in (("meta", "meta-controller"), ("sampled", "sampling its skills"), ("random", "random skill chooser")):
+    for who, label in _CONTROLLERS.items():
       mine = {key[len(who) + 1 :]: value for key, value in result.items() if key.startswith(who + "_")}
       figures = [f"{key.replace('_', ' ')} {value:.2f}" for key, value in mine.items()]
       parts.append(f"{label}: " + ", ".join(figures))
@@ -199,6 +199,10 @@ class HRLTrainer:
     onnx.checker.check_model(str(run / "meta_controller.onnx"))
     self.meta.to(self.env.torch_device)
     write_text(run / "hrl.json", json.dumps({"bundle": str(bundle), **facts, "result": result}, indent=2))
+
+
+# The evaluated skill choosers: result key prefix -> printed label.
+_CONTROLLERS = {"meta": "meta-controller", "sampled": "sampling its skills", "random": "random skill chooser"}
 
 
 def _sha(path: pathlib.Path) -> str:
