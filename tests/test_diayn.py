@@ -399,3 +399,24 @@ def test_replay_stores_the_features_before_and_after_the_step(tmp_path, disc_inp
     assert torch.equal(store["feat"][rows], runner.features.extract(obs_before, com_before))
     assert torch.equal(store["next_feat"][rows], runner.features.extract(env.final_obs, env.final_com_xy))
     assert not torch.equal(store["feat"][rows], store["next_feat"][rows])  # the point moved
+
+
+@pytest.mark.parametrize("rows, partial", [(8192, True), (100, False)])
+def test_compiled_batch_sum_is_partial_sums_of_128_rows(rows, partial):
+  """Under torch.compile a loss's masked mean sums 128-row partials first (inductor would run a
+  batch sum of <= 8192 rows in one GPU program); the value stays the eager sum's."""
+  from diayn_warp.diayn.agent import _weighted_sum
+
+  graphs = []
+
+  def keep_graph(gm, example_inputs):
+    graphs.append(gm.code)
+    return gm.forward
+
+  g = torch.Generator().manual_seed(3)
+  x, w = torch.randn(rows, generator=g), torch.rand(rows, generator=g)
+  compiled = torch.compile(_weighted_sum, backend=keep_graph, fullgraph=True, dynamic=False)(x, w)
+  exact = (x.double() * w.double()).sum().item()
+  assert abs(compiled.item() - exact) <= 1e-4 * max(1.0, abs(exact))
+  assert abs(_weighted_sum(x, w).item() - exact) <= 1e-4 * max(1.0, abs(exact))
+  assert ("reshape" in graphs[0]) == partial

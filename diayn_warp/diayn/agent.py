@@ -52,8 +52,18 @@ def _mean_weights(valid: torch.Tensor) -> torch.Tensor:
   return valid / valid.sum().clamp_min(1.0)
 
 
+_SUM_ROWS = 128  # rows per partial sum of a compiled loss's batch sum
+
+
 def _weighted_sum(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-  return (x * weights).sum()
+  prod = x * weights
+  # Inductor runs a sum of <= 8192 elements into one output in a single Triton program (it splits
+  # only larger ones), and a loss fuses its whole elementwise tail into that program: at batch 8192
+  # the critic and actor losses took 132 and 64 us on an H100, one SM at work. Partial sums of 128
+  # rows first spread it over the GPU (docs/benchmarks.md: 996 vs 834 updates/s).
+  if torch.compiler.is_compiling() and prod.numel() > _SUM_ROWS and prod.numel() % _SUM_ROWS == 0:
+    return prod.reshape(-1, _SUM_ROWS).sum(1).sum()
+  return prod.sum()
 
 
 class DIAYNAgent(nn.Module):
