@@ -32,6 +32,21 @@ def _self_time_us(event) -> float:
   return getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0.0)
 
 
+def gpu_kernel_totals(events) -> dict[str, list[float]]:
+  """Kernel name -> [calls, self microseconds] over the profile's GPU events.
+
+  A record_function range (the optimizers' "Optimizer.step#...") also shows on the GPU's timeline,
+  spanning the kernels it launched: a user annotation, not a kernel, so not busy time. Matching
+  by name instead would drop inductor's Triton kernels, whose launches it wraps in a CPU range of
+  the kernel's own name.
+  """
+  return {
+    e.key: [e.count, _self_time_us(e)]
+    for e in events
+    if e.device_type == torch.autograd.DeviceType.CUDA and not getattr(e, "is_user_annotation", False)
+  }
+
+
 def profile_update(args) -> dict:
   from diayn_warp.train.graphs import CapturedStep
 
@@ -59,12 +74,7 @@ def profile_update(args) -> dict:
   op_totals: dict[str, list[float]] = {}  # aten op -> [calls, microseconds of the kernels it launched]
   if cuda:
     events = prof.key_averages()
-    # A record_function range (the optimizers' "Optimizer.step#...") also shows on the GPU's
-    # timeline under its CPU name, spanning the kernels it launched: not a kernel, so not busy time.
-    ranges = {e.key for e in events if e.device_type == torch.autograd.DeviceType.CPU}
-    for e in events:
-      if e.device_type == torch.autograd.DeviceType.CUDA and e.key not in ranges:
-        totals[e.key] = [e.count, _self_time_us(e)]
+    totals = gpu_kernel_totals(events)
     # Which torch ops own that time: each op's kernels, launched by the op itself (self) -- names a
     # kernel row like "direct_copy" or "reduce_kernel" by the op that made it.
     for e in events:

@@ -1,0 +1,29 @@
+"""The benchmark tools' own logic (their GPU measurements run on the GPU machine, not here)."""
+
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+from torch.autograd import DeviceType
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+from profile_update import gpu_kernel_totals  # noqa: E402
+
+
+def test_profile_counts_triton_kernels_and_leaves_out_annotated_ranges():
+  """Inductor wraps each Triton launch in a CPU range named like the kernel, and a record_function
+  range (Optimizer.step) also shows on the GPU timeline: the first is busy time, the second not."""
+  triton = "triton_red_fused_add_mul_sum_0"
+
+  def event(key, device, us, annotation=False):
+    return SimpleNamespace(key=key, device_type=device, count=2, self_device_time_total=us, is_user_annotation=annotation)
+
+  events = [
+    event(triton, DeviceType.CPU, 0.0),  # the launch's CPU range
+    event(triton, DeviceType.CUDA, 120.0),  # the kernel itself
+    event("Optimizer.step#FlatAdam.step", DeviceType.CPU, 0.0),
+    event("Optimizer.step#FlatAdam.step", DeviceType.CUDA, 300.0, annotation=True),
+    event("nvjet_sm90_tst_128x128_64x6", DeviceType.CUDA, 40.0),
+    event("aten::mm", DeviceType.CPU, 40.0),
+  ]
+  assert gpu_kernel_totals(events) == {triton: [2, 120.0], "nvjet_sm90_tst_128x128_64x6": [2, 40.0]}
