@@ -27,3 +27,17 @@ def test_profile_counts_triton_kernels_and_leaves_out_annotated_ranges():
     event("aten::mm", DeviceType.CPU, 40.0),
   ]
   assert gpu_kernel_totals(events) == {triton: [2, 120.0], "nvjet_sm90_tst_128x128_64x6": [2, 40.0]}
+
+
+def test_profile_without_annotation_marks_matches_ranges_by_name_but_keeps_triton():
+  """Torch builds whose events carry no is_user_annotation: a GPU event named like a CPU range is a
+  range, except inductor's Triton kernels."""
+  triton = "triton_poi_fused_relu_3"
+
+  def event(key, device, us):
+    return SimpleNamespace(key=key, device_type=device, count=1, self_device_time_total=us)
+
+  events = [event(triton, DeviceType.CPU, 0.0), event(triton, DeviceType.CUDA, 9.0),
+            event("Optimizer.step#FlatAdam.step", DeviceType.CPU, 0.0),
+            event("Optimizer.step#FlatAdam.step", DeviceType.CUDA, 300.0)]  # fmt: skip
+  assert gpu_kernel_totals(events) == {triton: [1, 9.0]}

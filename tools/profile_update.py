@@ -37,13 +37,19 @@ def gpu_kernel_totals(events) -> dict[str, list[float]]:
 
   A record_function range (the optimizers' "Optimizer.step#...") also shows on the GPU's timeline,
   spanning the kernels it launched: a user annotation, not a kernel, so not busy time. Matching
-  by name instead would drop inductor's Triton kernels, whose launches it wraps in a CPU range of
-  the kernel's own name.
+  by name alone would drop inductor's Triton kernels, whose launches it wraps in a CPU range of
+  the kernel's own name; the name match stays only for torch builds that do not mark annotations.
   """
+  cpu_ranges = {e.key for e in events if e.device_type == torch.autograd.DeviceType.CPU}
+
+  def annotation(e) -> bool:
+    marked = getattr(e, "is_user_annotation", None)
+    return marked if marked is not None else (e.key in cpu_ranges and not e.key.startswith("triton_"))
+
   return {
     e.key: [e.count, _self_time_us(e)]
     for e in events
-    if e.device_type == torch.autograd.DeviceType.CUDA and not getattr(e, "is_user_annotation", False)
+    if e.device_type == torch.autograd.DeviceType.CUDA and not annotation(e)
   }
 
 
