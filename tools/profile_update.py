@@ -53,6 +53,12 @@ def gpu_kernel_totals(events) -> dict[str, list[float]]:
   }
 
 
+def _per_update_rows(totals: dict[str, list[float]], updates: int) -> list[dict]:
+  """name -> [calls, microseconds] over `updates` updates as rows per update, the longest first."""
+  rows = [{"name": name, "per_update": calls / updates, "us_per_update": us / updates} for name, (calls, us) in totals.items()]
+  return sorted(rows, key=lambda row: -row["us_per_update"])
+
+
 def profile_update(args) -> dict:
   from diayn_warp.train.graphs import CapturedStep
 
@@ -91,10 +97,7 @@ def profile_update(args) -> dict:
       if e.key.startswith("aten::"):
         totals[e.key] = [e.count, e.self_cpu_time_total]
   n = args.updates
-  rows = sorted(
-    ({"name": name, "per_update": calls / n, "us_per_update": us / n} for name, (calls, us) in totals.items()),
-    key=lambda row: -row["us_per_update"],
-  )
+  rows = _per_update_rows(totals, n)
   matmul = [row for row in rows if any(tag in row["name"].lower() for tag in _MATMUL)]
   result = {
     "env": args.env, "batch": args.batch, "hidden": list(args.hidden), "skills": args.skills, "compile": args.compile,
@@ -104,8 +107,7 @@ def profile_update(args) -> dict:
     "matmul_kernels_per_update": sum(row["per_update"] for row in matmul),
     "matmul_us_per_update": sum(row["us_per_update"] for row in matmul),
     "top": rows[: args.top],
-    "top_ops": sorted(({"name": name, "per_update": calls / n, "us_per_update": us / n} for name, (calls, us) in op_totals.items()),
-                      key=lambda row: -row["us_per_update"])[: args.top],
+    "top_ops": _per_update_rows(op_totals, n)[: args.top],
   }  # fmt: skip
   if cuda:
     graph = CapturedStep(update, runner.env.torch_device, "update", warmup=3)
@@ -132,13 +134,11 @@ def report(r: dict) -> None:
     idle = r["graph_us_per_update"] - r["busy_us_per_update"]
     print(f"one CUDA graph replay per update: {r['graph_us_per_update']:.1f} us ({1e6 / r['graph_us_per_update']:.0f} updates/s; "
           f"captured {r['graph_captured']}); not busy {idle:.1f} us, {idle / r['kernels_per_update']:.2f} us per kernel")  # fmt: skip
-  print(f"{'us/update':>10}{'calls':>7}  name")
-  for row in r["top"]:
-    print(f"{row['us_per_update']:>10.1f}{row['per_update']:>7.1f}  {row['name'][:100]}")
-  if r.get("top_ops"):
-    print(f"{'us/update':>10}{'calls':>7}  torch op (GPU time of the kernels it launched)")
-    for row in r["top_ops"]:
-      print(f"{row['us_per_update']:>10.1f}{row['per_update']:>7.1f}  {row['name'][:100]}")
+  for key, title in (("top", "name"), ("top_ops", "torch op (GPU time of the kernels it launched)")):
+    if r.get(key):
+      print(f"{'us/update':>10}{'calls':>7}  {title}")
+      for row in r[key]:
+        print(f"{row['us_per_update']:>10.1f}{row['per_update']:>7.1f}  {row['name'][:100]}")
   sys.stdout.flush()
 
 

@@ -106,10 +106,14 @@ class FlatAdam(torch.optim.Optimizer):
                                                            ("exp_avg_sq", self._exp_avg_sq), ("step", self._step), ("coef", self._coef))}  # fmt: skip
     self._bind_state()
 
+  def _moments(self):
+    """(parameter, its exp_avg view, its exp_avg_sq view) for each parameter."""
+    return zip(self.flat.params, self.flat.views(self._exp_avg), self.flat.views(self._exp_avg_sq))
+
   def _bind_state(self) -> None:
     step = self._step.view(())
     self.state = defaultdict(dict)
-    for p, m, v in zip(self.flat.params, self.flat.views(self._exp_avg), self.flat.views(self._exp_avg_sq)):
+    for p, m, v in self._moments():
       self.state[p] = {"step": step, "exp_avg": m, "exp_avg_sq": v}
 
   def state_dict(self) -> dict:
@@ -127,7 +131,7 @@ class FlatAdam(torch.optim.Optimizer):
         raise ValueError(f"optimizer state: {key}={self.param_groups[0][key]} is not supported by FlatAdam")
     steps = set()
     with torch.no_grad():
-      for p, m, v in zip(self.flat.params, self.flat.views(self._exp_avg), self.flat.views(self._exp_avg_sq)):
+      for p, m, v in self._moments():
         saved = loaded.get(p, {})
         for moment, key in ((m, "exp_avg"), (v, "exp_avg_sq")):  # a parameter never stepped has no moments yet
           moment.copy_(saved[key]) if key in saved else moment.zero_()
