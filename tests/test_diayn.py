@@ -420,3 +420,50 @@ def test_compiled_batch_sum_is_partial_sums_of_128_rows(rows, partial):
   assert abs(compiled.item() - exact) <= 1e-4 * max(1.0, abs(exact))
   assert abs(_weighted_sum(x, w).item() - exact) <= 1e-4 * max(1.0, abs(exact))
   assert ("reshape" in graphs[0]) == partial
+
+
+@pytest.mark.parametrize("order", ["simultaneous", "sequential"])
+def test_update_order_decides_which_critic_the_actor_loss_reads(order):
+  """simultaneous: the actor's gradient comes from the critic before this update's step (the paper's
+  code); sequential: from the critic just stepped. The critic's step is the same either way."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+  from diayn_warp.diayn.skills import policy_input
+
+  disc = DiscriminatorConfig(hidden=(16,))
+
+  def agent(update_order):
+    torch.manual_seed(0)
+    return DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                      SACConfig(hidden=(16, 16), lr=1e-2, update_order=update_order), disc, "cpu")  # fmt: skip
+
+  g = torch.Generator().manual_seed(0)
+  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
+               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32),
+               noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g))  # fmt: skip
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  trained = agent(order)
+  trained.update(batch)
+
+  def reference(critic_first: bool):
+    """The actor's step by hand, from the critic before or after the critic's step."""
+    ref = agent(order)
+    x, x_next = (policy_input(batch[key], batch["skill"], 3) for key in ("obs", "next_obs"))
+    weights = torch.full((32,), 1 / 32)
+    if critic_first:
+      reward = ref.reward(batch["next_feat"], batch["skill"])
+      loss, _ = ref._critic_loss(x, x_next, batch["action"], reward, batch["terminated"], weights, ref.alpha, batch["noise_next"])
+      loss.backward()
+      ref.critic_opt.step()
+    ref.critic.requires_grad_(False)
+    loss, _ = ref._actor_loss(x, weights, ref.alpha, batch["noise_pi"])
+    loss.backward()
+    ref.actor_opt.step()
+    return ref
+
+  before, after = reference(critic_first=False), reference(critic_first=True)
+  expected, other = (before, after) if order == "simultaneous" else (after, before)
+  gap = max((a - b).abs().max().item() for a, b in zip(before.actor.parameters(), after.actor.parameters()))
+  assert gap > 1e-4  # the two orders are told apart by the actor's weights
+  assert max((a - b).abs().max().item() for a, b in zip(trained.actor.parameters(), expected.actor.parameters())) < 1e-6
+  assert max((a - b).abs().max().item() for a, b in zip(trained.actor.parameters(), other.actor.parameters())) > gap / 2
+  assert max((a - b).abs().max().item() for a, b in zip(trained.critic.parameters(), after.critic.parameters())) < 1e-6

@@ -69,7 +69,7 @@ def append_record(path: str | None, record: dict) -> None:
 
 def make_runner(args, num_worlds: int, out_dir: str):
   """The Runner the measurements use: args.env, .skills, .batch, .hidden (actor, critics and
-  discriminator alike) and .device; updates from the first step, no evaluation or export."""
+  discriminator alike), .update_order and .device; updates from the first step, no evaluation or export."""
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
   from diayn_warp.train import Runner, TrainConfig
 
@@ -77,7 +77,7 @@ def make_runner(args, num_worlds: int, out_dir: str):
   cfg = TrainConfig(env=args.env, skills=args.skills, worlds=num_worlds, device=args.device, out=out_dir, run_name="bench",
                     batch_size=args.batch, learning_starts=0, buffer_size=max(4 * num_worlds, args.batch),
                     progress=False, export=False, eval_steps=1, eval_episodes_per_skill=1,
-                    sac=SACConfig(hidden=hidden), disc=DiscriminatorConfig(hidden=hidden))  # fmt: skip
+                    sac=SACConfig(hidden=hidden, update_order=args.update_order), disc=DiscriminatorConfig(hidden=hidden))  # fmt: skip
   return Runner(cfg)
 
 
@@ -195,6 +195,7 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=8192)
   parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
   parser.add_argument("--device", default=None)
+  parser.add_argument("--update-order", default="simultaneous", choices=["simultaneous", "sequential"], help="sac.update_order")
   parser.add_argument("--steps", type=int, default=20, help="env steps per timed round")
   parser.add_argument("--update-calls", type=int, default=50, help="updates per timed round")
   parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds (medians reported)")

@@ -101,7 +101,7 @@ def profile_update(args) -> dict:
   matmul = [row for row in rows if any(tag in row["name"].lower() for tag in _MATMUL)]
   result = {
     "env": args.env, "batch": args.batch, "hidden": list(args.hidden), "skills": args.skills, "compile": args.compile,
-    "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
+    "update_order": args.update_order, "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
     "kernels_per_update": sum(row["per_update"] for row in rows),
     "busy_us_per_update": sum(row["us_per_update"] for row in rows),
     "matmul_kernels_per_update": sum(row["per_update"] for row in matmul),
@@ -150,6 +150,7 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=8192)
   parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
   parser.add_argument("--device", default=None)
+  parser.add_argument("--update-order", default="simultaneous", choices=["simultaneous", "sequential"], help="sac.update_order")
   parser.add_argument("--updates", type=int, default=20, help="updates profiled (and graph replays timed)")
   parser.add_argument("--compile", action="store_true", help="the losses under torch.compile")
   parser.add_argument("--bf16", action="store_true", help="bf16 autocast (CUDA only)")

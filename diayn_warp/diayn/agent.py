@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 
@@ -66,6 +67,36 @@ def _weighted_sum(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
   return prod.sum()
 
 
+# Stream helpers of the update: on the CPU (stream None) each is a no-op and the work runs in order.
+def _current_stream(device: torch.device):
+  return torch.cuda.current_stream(device) if device.type == "cuda" else None
+
+
+def _on(stream):
+  return torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext()
+
+
+def _fork(main, *side) -> None:
+  for stream in side:
+    if stream is not None:
+      stream.wait_stream(main)
+
+
+def _join(main, *side) -> None:
+  for stream in side:
+    if stream is not None:
+      main.wait_stream(stream)
+
+
+def _record(stream):
+  return stream.record_event() if stream is not None else None
+
+
+def _wait(stream, event) -> None:
+  if stream is not None and event is not None:
+    stream.wait_event(event)
+
+
 class DIAYNAgent(nn.Module):
   """Actor, twin critics (+ targets), discriminator, log-alpha and their optimizers.
 
@@ -110,6 +141,7 @@ class DIAYNAgent(nn.Module):
     self.alpha_opt = FlatAdam([self.log_alpha], lr=sac.lr) if sac.autotune_alpha else None
     self._critic_target_flat = FlatParameters(self.critic_target.parameters())
     self.losses = self._eager_losses()  # or compiled_losses()
+    self._streams: tuple[torch.cuda.Stream, torch.cuda.Stream] | None = None
 
   @property
   def alpha(self) -> torch.Tensor:
@@ -152,38 +184,48 @@ class DIAYNAgent(nn.Module):
       with torch.no_grad(), self._autocast():
         reward = self.reward(disc_x, skill)  # recomputed with the current discriminator (a Warp kernel)
 
+    # Branches that share no weights run on their own CUDA streams: the discriminator always, the
+    # actor too when its loss reads the same critic as the critic's (update_order=simultaneous).
+    # Events order the writes: a step waits until the other branch has read the weights it steps.
+    main = _current_stream(x.device)
+    actor_stream, disc_stream = self._side_streams(x.device)
+    sequential = self.sac_cfg.update_order == "sequential"
+    if sequential:
+      actor_stream = None
+    _fork(main, actor_stream, disc_stream)
+    with _on(disc_stream):
+      disc_loss, disc_acc = self.losses["disc"](disc_x, skill, weights)
+      if update_discriminator:
+        self.disc_opt.zero_grad(set_to_none=True)
+        disc_loss.backward()
+        self.disc_opt.step()
+    if not sequential:
+      with _on(actor_stream):
+        actor_loss, logp = self._actor_backward(x, weights, alpha, noise_pi)
+        critic_read = _record(actor_stream)  # the actor's pass through the critic is done
     critic_loss, q1 = self.losses["critic"](
       x, x_next, batch["action"], reward, batch["terminated"], weights, alpha, noise_next
     )
+    if not sequential:
+      actor_read = _record(main)  # the critic's target has read the actor
+      with _on(actor_stream):
+        _wait(actor_stream, actor_read)
+        self.actor_opt.step()
+        alpha_loss = self._alpha_step(logp, weights, x.device)
     self.critic_opt.zero_grad(set_to_none=True)
     critic_loss.backward()
+    if not sequential:
+      _wait(main, critic_read)
     self.critic_opt.step()
-
-    self.critic.requires_grad_(False)  # the actor loss needs gradients through Q's input only
-    try:  # a failed capture must not leave the critic frozen for the eager fallback
-      actor_loss, logp = self.losses["actor"](x, weights, alpha, noise_pi)
-      self.actor_opt.zero_grad(set_to_none=True)
-      actor_loss.backward()
+    if sequential:
+      actor_loss, logp = self._actor_backward(x, weights, alpha, noise_pi)
       self.actor_opt.step()
-    finally:
-      self.critic.requires_grad_(True)
-
-    alpha_loss = torch.zeros((), device=x.device)
-    if self.alpha_opt is not None:
-      alpha_loss = -_weighted_sum(self.log_alpha * (logp.detach() + self.target_entropy), weights)
-      self.alpha_opt.zero_grad(set_to_none=True)
-      alpha_loss.backward()
-      self.alpha_opt.step()
-
-    disc_loss, disc_acc = self.losses["disc"](disc_x, skill, weights)
-    if update_discriminator:
-      self.disc_opt.zero_grad(set_to_none=True)
-      disc_loss.backward()
-      self.disc_opt.step()
+      alpha_loss = self._alpha_step(logp, weights, x.device)
 
     with torch.no_grad():
       self._critic_target_flat.check_bound()  # a replaced target parameter would stop following
       self._critic_target_flat.buffer.lerp_(self.critic_opt.flat.buffer, self.sac_cfg.tau)
+    _join(main, actor_stream, disc_stream)
     return {
       "loss/critic": critic_loss.detach(),
       "loss/actor": actor_loss.detach(),
@@ -194,6 +236,34 @@ class DIAYNAgent(nn.Module):
       "train/disc_accuracy": disc_acc,
       "train/q": _weighted_sum(q1.detach(), weights),
     }
+
+  def _actor_backward(self, x, weights, alpha, noise_pi):
+    """The actor loss and its gradient (the critic's weights get none); the step comes later."""
+    self.critic.requires_grad_(False)  # the actor loss needs gradients through Q's input only
+    try:  # a failed capture must not leave the critic frozen for the eager fallback
+      actor_loss, logp = self.losses["actor"](x, weights, alpha, noise_pi)
+      self.actor_opt.zero_grad(set_to_none=True)
+      actor_loss.backward()
+    finally:
+      self.critic.requires_grad_(True)
+    return actor_loss, logp
+
+  def _alpha_step(self, logp, weights, device) -> torch.Tensor:
+    if self.alpha_opt is None:
+      return torch.zeros((), device=device)
+    alpha_loss = -_weighted_sum(self.log_alpha * (logp.detach() + self.target_entropy), weights)
+    self.alpha_opt.zero_grad(set_to_none=True)
+    alpha_loss.backward()
+    self.alpha_opt.step()
+    return alpha_loss
+
+  def _side_streams(self, device: torch.device):
+    """(actor, discriminator) CUDA streams of this device, made once; (None, None) on the CPU."""
+    if device.type != "cuda":
+      return None, None
+    if self._streams is None or self._streams[0].device != device:
+      self._streams = (torch.cuda.Stream(device), torch.cuda.Stream(device))
+    return self._streams
 
   # The three losses of an update, kept free of optimizer steps and host syncs so that
   # torch.compile can fuse each one's forward and backward (`compiled_losses`).

@@ -28,6 +28,10 @@ class SACConfig:
   """Lower clamp of the policy log-std."""
   log_std_max: float = 2.0
   """Upper clamp of the policy log-std."""
+  update_order: Literal["simultaneous", "sequential"] = "simultaneous"
+  """simultaneous: the critic, actor and discriminator losses of an update all read the same weights, as in
+  the paper's code (haarnoja/sac runs every training op in one session.run); on CUDA they run on three
+  parallel streams. sequential: the actor's loss sees the critic just stepped (CleanRL, Stable-Baselines3)."""
 
   def validate(self) -> None:
     if not self.hidden or min(self.hidden) < 1:
@@ -41,6 +45,8 @@ class SACConfig:
       raise ValueError(f"sac.tau must be in (0, 1] (got {self.tau})")
     if self.log_std_min >= self.log_std_max:
       raise ValueError("sac.log_std_min must be below sac.log_std_max")
+    if self.update_order not in ("simultaneous", "sequential"):
+      raise ValueError(f"sac.update_order must be simultaneous or sequential (got {self.update_order!r})")
 
 
 @dataclasses.dataclass
