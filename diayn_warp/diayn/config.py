@@ -29,9 +29,7 @@ class SACConfig:
   log_std_max: float = 2.0
   """Upper clamp of the policy log-std."""
   update_order: Literal["simultaneous", "sequential"] = "simultaneous"
-  """simultaneous: the critic, actor and discriminator losses of an update all read the same weights, as in
-  the paper's code (haarnoja/sac runs every training op in one session.run); on CUDA they run on three
-  parallel streams. sequential: the actor's loss sees the critic just stepped (CleanRL, Stable-Baselines3)."""
+  """simultaneous: all losses of an update read the same weights, as in the paper's code (on CUDA: parallel streams); sequential: the actor's loss sees the critic just stepped (CleanRL)."""
 
   def validate(self) -> None:
     if not self.hidden or min(self.hidden) < 1:
