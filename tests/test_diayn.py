@@ -467,3 +467,25 @@ def test_update_order_decides_which_critic_the_actor_loss_reads(order):
   assert max((a - b).abs().max().item() for a, b in zip(trained.actor.parameters(), expected.actor.parameters())) < 1e-6
   assert max((a - b).abs().max().item() for a, b in zip(trained.actor.parameters(), other.actor.parameters())) > gap / 2
   assert max((a - b).abs().max().item() for a, b in zip(trained.critic.parameters(), after.critic.parameters())) < 1e-6
+
+
+def test_aligned_first_layers_compute_the_unpadded_products():
+  """On CUDA the first layers pad a 67-wide (actor) or 73-wide (critic) input to a multiple of 8
+  with zero features and zero weights; forced on here, outputs and gradients stay the unpadded ones."""
+  from diayn_warp.diayn.networks import AlignedLinear, TwinQ, trunk
+
+  torch.manual_seed(0)
+  layer, critic = trunk(67, (64,))[0], TwinQ(67, 6, (64, 64))
+  assert isinstance(layer, AlignedLinear)
+  x, a = torch.randn(32, 67, requires_grad=True), torch.randn(32, 6)
+  results = []
+  for align in (False, True):
+    layer.align = critic.align = align
+    q1, q2 = critic(x, a)
+    y = layer(x)
+    grads = torch.autograd.grad((y.square().sum() + q1.sum() + 2 * q2.sum()), [x, layer.weight, critic.weight_0])
+    results.append((y, q1, q2, *grads))
+  for plain, padded in zip(*results):
+    assert plain.shape == padded.shape
+    assert torch.allclose(plain, padded, atol=1e-5, rtol=1e-5)
+  assert critic.weight_0.shape == (2, 73, 64)  # parameters keep their shapes (checkpoints, bundles)

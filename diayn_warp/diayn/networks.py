@@ -8,11 +8,36 @@ import torch
 from torch import nn
 
 
+# Rows of 16 bytes in bf16: cuBLAS's fast kernels need aligned leading dimensions, and a 67-wide
+# input (17 obs + 50 skills) or 73-wide critic input sent each first layer to its slow unaligned ones.
+_ALIGN = 8
+
+
+def _align_pad(width: int, x: torch.Tensor, align: bool | None) -> int:
+  """Zero features to append to a `width`-wide input: on CUDA (or when `align` says so), up to a
+  multiple of 8; none on the CPU, in ONNX export and for aligned widths."""
+  pad = -width % _ALIGN
+  return pad if pad and (x.is_cuda if align is None else align) else 0
+
+
+class AlignedLinear(nn.Linear):
+  """nn.Linear whose input is zero-padded to a multiple of 8 features on CUDA, its weight with
+  zero columns alike: the same product and the same parameters (state dicts, bundles unchanged)."""
+
+  align: bool | None = None  # None: pad on CUDA only; True / False force it (tests)
+
+  def forward(self, x: torch.Tensor) -> torch.Tensor:
+    pad = _align_pad(self.in_features, x, self.align)
+    if not pad:
+      return super().forward(x)
+    return nn.functional.linear(nn.functional.pad(x, (0, pad)), nn.functional.pad(self.weight, (0, pad)), self.bias)
+
+
 def trunk(in_dim: int, hidden: tuple[int, ...]) -> nn.Sequential:
-  """Linear + ReLU layers of the given widths."""
+  """Linear + ReLU layers of the given widths (the first one's input aligned on CUDA)."""
   layers: list[nn.Module] = []
-  for width in hidden:
-    layers += [nn.Linear(in_dim, width), nn.ReLU()]
+  for i, width in enumerate(hidden):
+    layers += [(AlignedLinear if i == 0 else nn.Linear)(in_dim, width), nn.ReLU()]
     in_dim = width
   return nn.Sequential(*layers)
 
@@ -97,12 +122,19 @@ class TwinQ(nn.Module):
     upgrade_twin_q_state(state_dict, prefix)
     super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
+  align: bool | None = None  # as AlignedLinear: the input padded to a multiple of 8 on CUDA
+
   def forward(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    h = torch.cat([x, a.to(x.dtype)], dim=-1).expand(2, -1, -1)
+    parts, first = [x, a.to(x.dtype)], self.weight_0
+    pad = _align_pad(first.shape[1], x, self.align)
+    if pad:  # zero features and zero weight rows: the same product through aligned kernels
+      parts.append(x.new_zeros(x.shape[0], pad))
+      first = nn.functional.pad(first, (0, 0, 0, pad))
+    h = torch.cat(parts, dim=-1).expand(2, -1, -1)
     for i in range(self.num_layers):
       # bmm then the bias, not baddbmm: baddbmm first copies the broadcast bias into its output
       # (a full [2, batch, width] pass per layer on CUDA); an add fuses into the ReLU when compiled.
-      h = torch.bmm(h, getattr(self, f"weight_{i}"))
+      h = torch.bmm(h, first if i == 0 else getattr(self, f"weight_{i}"))
       h = h + getattr(self, f"bias_{i}").to(h.dtype)  # bf16 under autocast, like the product
       if i < self.num_layers - 1:
         h = torch.relu(h)
