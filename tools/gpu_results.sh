@@ -46,7 +46,7 @@ for limit in HC_TIMEOUT ANT_TIMEOUT HRL_TIMEOUT FLAT_TIMEOUT; do
   [[ ${!limit} =~ ^[0-9]+$ ]] || { echo "gpu_results.sh: $limit must be whole seconds (got '${!limit}')" >&2; exit 2; }
 done
 # Extra train flags for both runs, split on spaces: TRAIN_FLAGS="--compile-update --bf16" gives the
-# fastest captured update measured (1021/s at batch 8192 on an H100 against 535/s, docs/benchmarks.md).
+# fastest captured update measured (1363/s at batch 8192 on an H100 against 648/s, docs/benchmarks.md).
 read -r -a TRAIN_FLAGS <<< "${TRAIN_FLAGS:-}"
 dw() { python -m diayn_warp.cli "$@"; }
 # Run for at most $1 seconds (0: no limit); SIGINT makes hrl save what it learnt and stop.
