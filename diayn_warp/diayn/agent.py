@@ -193,39 +193,41 @@ class DIAYNAgent(nn.Module):
     if sequential:
       actor_stream = None
     _fork(main, actor_stream, disc_stream)
-    with _on(disc_stream):
-      disc_loss, disc_acc = self.losses["disc"](disc_x, skill, weights)
-      if update_discriminator:
-        self.disc_opt.zero_grad(set_to_none=True)
-        disc_loss.backward()
-        self.disc_opt.step()
-    if not sequential:
-      with _on(actor_stream):
+    try:
+      with _on(disc_stream):
+        disc_loss, disc_acc = self.losses["disc"](disc_x, skill, weights)
+        if update_discriminator:
+          self.disc_opt.zero_grad(set_to_none=True)
+          disc_loss.backward()
+          self.disc_opt.step()
+      if not sequential:
+        with _on(actor_stream):
+          actor_loss, logp = self._actor_backward(x, weights, alpha, noise_pi)
+          critic_read = _record(actor_stream)  # the actor's pass through the critic is done
+      critic_loss, q1 = self.losses["critic"](
+        x, x_next, batch["action"], reward, batch["terminated"], weights, alpha, noise_next
+      )
+      if not sequential:
+        actor_read = _record(main)  # the critic's target has read the actor
+        with _on(actor_stream):
+          _wait(actor_stream, actor_read)
+          self.actor_opt.step()
+          alpha_loss = self._alpha_step(logp, weights, x.device)
+      self.critic_opt.zero_grad(set_to_none=True)
+      critic_loss.backward()
+      if not sequential:
+        _wait(main, critic_read)
+      self.critic_opt.step()
+      if sequential:
         actor_loss, logp = self._actor_backward(x, weights, alpha, noise_pi)
-        critic_read = _record(actor_stream)  # the actor's pass through the critic is done
-    critic_loss, q1 = self.losses["critic"](
-      x, x_next, batch["action"], reward, batch["terminated"], weights, alpha, noise_next
-    )
-    if not sequential:
-      actor_read = _record(main)  # the critic's target has read the actor
-      with _on(actor_stream):
-        _wait(actor_stream, actor_read)
         self.actor_opt.step()
         alpha_loss = self._alpha_step(logp, weights, x.device)
-    self.critic_opt.zero_grad(set_to_none=True)
-    critic_loss.backward()
-    if not sequential:
-      _wait(main, critic_read)
-    self.critic_opt.step()
-    if sequential:
-      actor_loss, logp = self._actor_backward(x, weights, alpha, noise_pi)
-      self.actor_opt.step()
-      alpha_loss = self._alpha_step(logp, weights, x.device)
 
-    with torch.no_grad():
-      self._critic_target_flat.check_bound()  # a replaced target parameter would stop following
-      self._critic_target_flat.buffer.lerp_(self.critic_opt.flat.buffer, self.sac_cfg.tau)
-    _join(main, actor_stream, disc_stream)
+      with torch.no_grad():
+        self._critic_target_flat.check_bound()  # a replaced target parameter would stop following
+        self._critic_target_flat.buffer.lerp_(self.critic_opt.flat.buffer, self.sac_cfg.tau)
+    finally:  # joined even on an error: later work on main must not overtake a branch
+      _join(main, actor_stream, disc_stream)
     return {
       "loss/critic": critic_loss.detach(),
       "loss/actor": actor_loss.detach(),
