@@ -489,3 +489,26 @@ def test_aligned_first_layers_compute_the_unpadded_products():
     assert plain.shape == padded.shape
     assert torch.allclose(plain, padded, atol=1e-5, rtol=1e-5)
   assert critic.weight_0.shape == (2, 73, 64)  # parameters keep their shapes (checkpoints, bundles)
+
+
+def test_metric_sums_add_every_update_and_restart_at_each_log(tmp_path):
+  runner = Runner(_small(tmp_path, worlds=4, skills=3, learning_starts=0, batch_size=32, sac=_tiny_sac(), disc=_tiny_disc(),
+                         export=False))  # fmt: skip
+  update, seen = runner.agent.update, []
+
+  def recorded(batch):
+    metrics = update(batch)
+    seen.append({key: float(value) for key, value in metrics.items()})
+    return metrics
+
+  runner.agent.update = recorded
+  while runner.replay.size < 32:
+    runner.collect()
+  for _ in range(3):
+    runner.update()
+  assert len(seen) == 3 * runner.cfg.updates_per_iteration == runner.sum_count
+  for key, value in runner.sums.items():
+    assert abs(float(value) - sum(s[key] for s in seen)) <= 1e-5 * max(1.0, abs(float(value))), key
+  record = runner._log(0.0, 0.0, 0.0)
+  assert abs(record["loss/critic"] - sum(s["loss/critic"] for s in seen) / len(seen)) <= 1e-5 * max(1.0, record["loss/critic"])
+  assert all(float(v) == 0.0 for v in runner.sums.values()) and runner.sum_count == 0

@@ -89,6 +89,7 @@ class Runner:
     self.random_until = cfg.learning_starts  # random actions before this many env steps
     self.updates_from = cfg.learning_starts  # no gradient updates before this many env steps
     self.sums: dict[str, torch.Tensor] = {}  # device tensors, updated in place (inside the update graph)
+    self._sum_vector: torch.Tensor | None = None  # what the sums are views of (_bind_sums)
     self.sum_count = 0
     self._use_graphs = cfg.cuda_graphs and env.is_cuda
     self._collect_graph: CapturedStep | None = None
@@ -154,10 +155,15 @@ class Runner:
   def _update_launches(self) -> None:
     """One SAC + discriminator update; metrics summed on the device (read at log time)."""
     metrics = self.agent.update(self.replay.sample(self.cfg.batch_size))
-    if not self.sums:
-      self.sums = {key: torch.zeros_like(value) for key, value in metrics.items()}
-    for key, value in metrics.items():
-      self.sums[key].add_(value)
+    if list(self.sums) != list(metrics):  # the first update, or sums restored from another version
+      self._bind_sums({key: self.sums.get(key, torch.zeros_like(value)) for key, value in metrics.items()})
+    self._sum_vector.add_(torch.stack([value.float() for value in metrics.values()]))
+
+  def _bind_sums(self, sums: dict[str, torch.Tensor]) -> None:
+    """The metric sums as views into one device vector: an update adds them all in one kernel
+    (it was one per metric, on the update's serial tail)."""
+    self._sum_vector = torch.stack([value.float().reshape(()) for value in sums.values()])
+    self.sums = {key: self._sum_vector[i] for i, key in enumerate(sums)}
 
   @property
   def graph_status(self) -> dict[str, str]:
@@ -230,9 +236,9 @@ class Runner:
   def _log(self, env_steps_per_s: float, updates_per_s: float, elapsed: float) -> dict:
     record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": elapsed,
               "wall_s": time.perf_counter() - self._created}
-    record.update({k: float(v) / max(self.sum_count, 1) for k, v in self.sums.items()})
-    for value in self.sums.values():
-      value.zero_()
+    if self.sums:
+      record.update({k: v / max(self.sum_count, 1) for k, v in zip(self.sums, self._sum_vector.tolist())})
+      self._sum_vector.zero_()
     self.sum_count = 0
     record["alpha"] = float(self.agent.alpha)
     record["perf/env_steps_per_s"] = env_steps_per_s
@@ -282,7 +288,8 @@ class Runner:
     self.env._run(self.skills.write_policy_input)
     sums = dict(state["metric_sums"])
     self.sum_count = int(sums.pop("count"))
-    self.sums = {k: v.to(self.env.torch_device) for k, v in sums.items()}
+    if sums:
+      self._bind_sums({k: v.to(self.env.torch_device) for k, v in sums.items()})
     self.random_until = int(state["random_until"])
     self.updates_from = int(state["updates_from"])
     self.last_record = json.loads(state.get("last_eval", "{}"))
