@@ -451,11 +451,11 @@ def test_update_order_decides_which_critic_the_actor_loss_reads(order):
     weights = torch.full((32,), 1 / 32)
     if critic_first:
       reward = ref.reward(batch["next_feat"], batch["skill"])
-      loss, _ = ref._critic_loss(x, x_next, batch["action"], reward, batch["terminated"], weights, ref.alpha, batch["noise_next"])
+      loss = ref._critic_loss(x, x_next, batch["action"], reward, batch["terminated"], weights, ref.alpha, batch["noise_next"])[0]
       loss.backward()
       ref.critic_opt.step()
     ref.critic.requires_grad_(False)
-    loss, _ = ref._actor_loss(x, weights, ref.alpha, batch["noise_pi"])
+    loss = ref._actor_loss(x, weights, ref.alpha, batch["noise_pi"])[0]
     loss.backward()
     ref.actor_opt.step()
     return ref

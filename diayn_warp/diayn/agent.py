@@ -202,9 +202,9 @@ class DIAYNAgent(nn.Module):
           self.disc_opt.step()
       if not sequential:
         with _on(actor_stream):
-          actor_loss, logp = self._actor_backward(x, weights, alpha, noise_pi)
+          actor_loss, logp, entropy = self._actor_backward(x, weights, alpha, noise_pi)
           critic_read = _record(actor_stream)  # the actor's pass through the critic is done
-      critic_loss, q1 = self.losses["critic"](
+      critic_loss, q_mean, reward_mean = self.losses["critic"](
         x, x_next, batch["action"], reward, batch["terminated"], weights, alpha, noise_next
       )
       if not sequential:
@@ -219,7 +219,7 @@ class DIAYNAgent(nn.Module):
         _wait(main, critic_read)
       self.critic_opt.step()
       if sequential:
-        actor_loss, logp = self._actor_backward(x, weights, alpha, noise_pi)
+        actor_loss, logp, entropy = self._actor_backward(x, weights, alpha, noise_pi)
         self.actor_opt.step()
         alpha_loss = self._alpha_step(logp, weights, x.device)
 
@@ -233,22 +233,22 @@ class DIAYNAgent(nn.Module):
       "loss/actor": actor_loss.detach(),
       "loss/alpha": alpha_loss.detach(),
       "loss/discriminator": disc_loss.detach(),
-      "train/reward": _weighted_sum(reward, weights).detach(),
-      "train/entropy": -_weighted_sum(logp.detach(), weights),
+      "train/reward": reward_mean,
+      "train/entropy": entropy,
       "train/disc_accuracy": disc_acc,
-      "train/q": _weighted_sum(q1.detach(), weights),
+      "train/q": q_mean,
     }
 
   def _actor_backward(self, x, weights, alpha, noise_pi):
     """The actor loss and its gradient (the critic's weights get none); the step comes later."""
     self.critic.requires_grad_(False)  # the actor loss needs gradients through Q's input only
     try:  # a failed capture must not leave the critic frozen for the eager fallback
-      actor_loss, logp = self.losses["actor"](x, weights, alpha, noise_pi)
+      actor_loss, logp, entropy = self.losses["actor"](x, weights, alpha, noise_pi)
       self.actor_opt.zero_grad(set_to_none=True)
       actor_loss.backward()
     finally:
       self.critic.requires_grad_(True)
-    return actor_loss, logp
+    return actor_loss, logp, entropy
 
   def _alpha_step(self, logp, weights, device) -> torch.Tensor:
     if self.alpha_opt is None:
@@ -278,13 +278,16 @@ class DIAYNAgent(nn.Module):
       target = reward + self.sac_cfg.gamma * (1.0 - terminated) * soft_v
     with self._autocast():
       q1, q2 = self.critic(x, action)
-    return _weighted_sum((q1 - target) ** 2 + (q2 - target) ** 2, weights), q1
+    loss = _weighted_sum((q1 - target) ** 2 + (q2 - target) ** 2, weights)
+    # the metrics' means too: inside a compiled loss they fuse into its kernels
+    return loss, _weighted_sum(q1.detach(), weights), _weighted_sum(reward.detach(), weights)
 
   def _actor_loss(self, x, weights, alpha, noise_pi):
     with self._autocast():
       new_action, logp = self.actor.sample(x, noise_pi)
       q1_pi, q2_pi = self.critic(x, new_action)
-    return _weighted_sum(alpha * logp - torch.min(q1_pi, q2_pi), weights), logp
+    loss = _weighted_sum(alpha * logp - torch.min(q1_pi, q2_pi), weights)
+    return loss, logp, -_weighted_sum(logp.detach(), weights)
 
   def _disc_loss(self, disc_x, skill, weights):
     with self._autocast():
