@@ -178,11 +178,6 @@ class DIAYNAgent(nn.Module):
     noise_next, noise_pi = (
       batch[key] if key in batch else torch.randn_like(batch["action"]) for key in ("noise_next", "noise_pi")
     )
-    if "reward" in batch:
-      reward = batch["reward"]
-    else:
-      with torch.no_grad(), self._autocast():
-        reward = self.reward(disc_x, skill)  # recomputed with the current discriminator (a Warp kernel)
 
     # Branches that share no weights run on their own CUDA streams: the discriminator always, the
     # actor too when its loss reads the same critic as the critic's (update_order=simultaneous).
@@ -194,11 +189,20 @@ class DIAYNAgent(nn.Module):
       actor_stream = None
     _fork(main, actor_stream, disc_stream)
     try:
+      # The reward opens the critic's branch (the others start alongside it), before the
+      # discriminator's step: issued first, so the step can wait on it.
+      if "reward" in batch:
+        reward = batch["reward"]
+      else:
+        with torch.no_grad(), self._autocast():
+          reward = self.reward(disc_x, skill)  # recomputed with the current discriminator (a Warp kernel)
+      reward_read = _record(main)  # the reward has read the discriminator
       with _on(disc_stream):
         disc_loss, disc_acc = self.losses["disc"](disc_x, skill, weights)
         if update_discriminator:
           self.disc_opt.zero_grad(set_to_none=True)
           disc_loss.backward()
+          _wait(disc_stream, reward_read)
           self.disc_opt.step()
       if not sequential:
         with _on(actor_stream):
