@@ -189,14 +189,14 @@ class DIAYNAgent(nn.Module):
       actor_stream = None
     _fork(main, actor_stream, disc_stream)
     try:
-      # The reward opens the critic's branch (the others start alongside it), before the
-      # discriminator's step: issued first, so the step can wait on it.
+      # The reward opens the critic's branch (the others start alongside it); it is issued first
+      # so that the discriminator's step can wait on its read.
       if "reward" in batch:
         reward = batch["reward"]
       else:
         with torch.no_grad(), self._autocast():
           reward = self.reward(disc_x, skill)  # recomputed with the current discriminator (a Warp kernel)
-      reward_read = _record(main)  # the reward has read the discriminator
+      reward_read = _record(main)
       with _on(disc_stream):
         disc_loss, disc_acc = self.losses["disc"](disc_x, skill, weights)
         if update_discriminator:
@@ -204,34 +204,18 @@ class DIAYNAgent(nn.Module):
           disc_loss.backward()
           _wait(disc_stream, reward_read)
           self.disc_opt.step()
-      if not sequential:
-        with _on(actor_stream):
-          actor_loss, logp, entropy = self._actor_backward(x, weights, alpha, noise_pi)
-          critic_read = _record(actor_stream)  # the actor's pass through the critic is done
-      critic_loss, q_mean, reward_mean = self.losses["critic"](
-        x, x_next, batch["action"], reward, batch["terminated"], weights, alpha, noise_next
-      )
-      if not sequential:
-        actor_read = _record(main)  # the critic's target has read the actor
-        with _on(actor_stream):
-          _wait(actor_stream, actor_read)
-          self.actor_opt.step()
-          alpha_loss = self._alpha_step(logp, weights, x.device)
-      self.critic_opt.zero_grad(set_to_none=True)
-      critic_loss.backward()
-      if not sequential:
-        _wait(main, critic_read)
-      self.critic_opt.step()
+      critic_args = (x, x_next, batch["action"], reward, batch["terminated"], weights, alpha, noise_next)
+      actor_args = (x, weights, alpha, noise_pi)
       if sequential:
-        actor_loss, logp, entropy = self._actor_backward(x, weights, alpha, noise_pi)
-        self.actor_opt.step()
-        alpha_loss = self._alpha_step(logp, weights, x.device)
-
+        sac = self._sac_steps_in_order(critic_args, actor_args)
+      else:
+        sac = self._sac_steps_side_by_side(main, actor_stream, critic_args, actor_args)
       with torch.no_grad():
         self._critic_target_flat.check_bound()  # a replaced target parameter would stop following
         self._critic_target_flat.buffer.lerp_(self.critic_opt.flat.buffer, self.sac_cfg.tau)
     finally:  # joined even on an error: later work on main must not overtake a branch
       _join(main, actor_stream, disc_stream)
+    critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss = sac
     return {
       "loss/critic": critic_loss.detach(),
       "loss/actor": actor_loss.detach(),
@@ -242,6 +226,36 @@ class DIAYNAgent(nn.Module):
       "train/disc_accuracy": disc_acc,
       "train/q": q_mean,
     }
+
+  def _sac_steps_in_order(self, critic_args, actor_args):
+    """Critic step, then the actor's loss from the stepped critic, its step and alpha's."""
+    critic_loss, q_mean, reward_mean = self.losses["critic"](*critic_args)
+    self.critic_opt.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    self.critic_opt.step()
+    actor_loss, logp, entropy = self._actor_backward(*actor_args)
+    self.actor_opt.step()
+    alpha_loss = self._alpha_step(logp, actor_args[1], critic_loss.device)
+    return critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss
+
+  def _sac_steps_side_by_side(self, main, actor_stream, critic_args, actor_args):
+    """The critic's and the actor's losses from the same weights, the actor's on its own stream.
+    The actor's step waits until the critic's target has read the actor; the critic's step until
+    the actor's backward pass has read the critic."""
+    with _on(actor_stream):
+      actor_loss, logp, entropy = self._actor_backward(*actor_args)
+      critic_read = _record(actor_stream)
+    critic_loss, q_mean, reward_mean = self.losses["critic"](*critic_args)
+    actor_read = _record(main)
+    with _on(actor_stream):
+      _wait(actor_stream, actor_read)
+      self.actor_opt.step()
+      alpha_loss = self._alpha_step(logp, actor_args[1], critic_loss.device)
+    self.critic_opt.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    _wait(main, critic_read)
+    self.critic_opt.step()
+    return critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss
 
   def _actor_backward(self, x, weights, alpha, noise_pi):
     """The actor loss and its gradient (the critic's weights get none); the step comes later."""
