@@ -235,7 +235,7 @@ class DIAYNAgent(nn.Module):
     self.critic_opt.step()
     actor_loss, logp, entropy = self._actor_backward(*actor_args)
     self.actor_opt.step()
-    alpha_loss = self._alpha_step(logp, actor_args[1], critic_loss.device)
+    alpha_loss = self._alpha_step(logp, weights=actor_args[1])
     return critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss
 
   def _sac_steps_side_by_side(self, main, actor_stream, critic_args, actor_args):
@@ -250,7 +250,7 @@ class DIAYNAgent(nn.Module):
     with _on(actor_stream):
       _wait(actor_stream, actor_read)
       self.actor_opt.step()
-      alpha_loss = self._alpha_step(logp, actor_args[1], critic_loss.device)
+      alpha_loss = self._alpha_step(logp, weights=actor_args[1])
     self.critic_opt.zero_grad(set_to_none=True)
     critic_loss.backward()
     _wait(main, critic_read)
@@ -268,9 +268,9 @@ class DIAYNAgent(nn.Module):
       self.critic.requires_grad_(True)
     return actor_loss, logp, entropy
 
-  def _alpha_step(self, logp, weights, device) -> torch.Tensor:
+  def _alpha_step(self, logp, weights) -> torch.Tensor:
     if self.alpha_opt is None:
-      return torch.zeros((), device=device)
+      return torch.zeros((), device=logp.device)
     alpha_loss = -_weighted_sum(self.log_alpha * (logp.detach() + self.target_entropy), weights)
     self.alpha_opt.zero_grad(set_to_none=True)
     alpha_loss.backward()
