@@ -67,6 +67,13 @@ def append_record(path: str | None, record: dict) -> None:
       f.write(json.dumps(record) + "\n")
 
 
+def add_update_order_argument(parser: argparse.ArgumentParser) -> None:
+  """--update-order, read by make_runner: SACConfig's choices and default."""
+  from diayn_warp.diayn.config import UPDATE_ORDERS, SACConfig
+
+  parser.add_argument("--update-order", default=SACConfig.update_order, choices=UPDATE_ORDERS, help="sac.update_order")
+
+
 def make_runner(args, num_worlds: int, out_dir: str):
   """The Runner the measurements use: args.env, .skills, .batch, .hidden (actor, critics and
   discriminator alike), .update_order and .device; updates from the first step, no evaluation or export."""
@@ -195,7 +202,7 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=8192)
   parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
   parser.add_argument("--device", default=None)
-  parser.add_argument("--update-order", default="simultaneous", choices=["simultaneous", "sequential"], help="sac.update_order")
+  add_update_order_argument(parser)
   parser.add_argument("--steps", type=int, default=20, help="env steps per timed round")
   parser.add_argument("--update-calls", type=int, default=50, help="updates per timed round")
   parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds (medians reported)")

@@ -20,7 +20,7 @@ import torch
 import warp as wp
 from torch.profiler import ProfilerActivity, profile
 
-from bench_train import append_record, make_runner
+from bench_train import add_update_order_argument, append_record, make_runner
 
 # Substrings of the kernel names of cuBLAS / CUTLASS matrix products (and torch's CPU matmul ops).
 _MATMUL = ("gemm", "cutlass", "nvjet", "xmma", "sm90_", "sm80_", "ampere_", "cublas", "aten::mm", "aten::addmm",
@@ -150,7 +150,7 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=8192)
   parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
   parser.add_argument("--device", default=None)
-  parser.add_argument("--update-order", default="simultaneous", choices=["simultaneous", "sequential"], help="sac.update_order")
+  add_update_order_argument(parser)
   parser.add_argument("--updates", type=int, default=20, help="updates profiled (and graph replays timed)")
   parser.add_argument("--compile", action="store_true", help="the losses under torch.compile")
   parser.add_argument("--bf16", action="store_true", help="bf16 autocast (CUDA only)")

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Literal, get_args
+
+UpdateOrder = Literal["simultaneous", "sequential"]
+UPDATE_ORDERS: tuple[str, ...] = get_args(UpdateOrder)
 
 
 @dataclasses.dataclass
@@ -28,7 +31,7 @@ class SACConfig:
   """Lower clamp of the policy log-std."""
   log_std_max: float = 2.0
   """Upper clamp of the policy log-std."""
-  update_order: Literal["simultaneous", "sequential"] = "simultaneous"
+  update_order: UpdateOrder = "simultaneous"
   """simultaneous: all losses of an update read the same weights, as in the paper's code (on CUDA: parallel streams); sequential: the actor's loss sees the critic just stepped (CleanRL)."""
 
   def validate(self) -> None:
@@ -43,8 +46,8 @@ class SACConfig:
       raise ValueError(f"sac.tau must be in (0, 1] (got {self.tau})")
     if self.log_std_min >= self.log_std_max:
       raise ValueError("sac.log_std_min must be below sac.log_std_max")
-    if self.update_order not in ("simultaneous", "sequential"):
-      raise ValueError(f"sac.update_order must be simultaneous or sequential (got {self.update_order!r})")
+    if self.update_order not in UPDATE_ORDERS:
+      raise ValueError(f"sac.update_order must be one of {', '.join(UPDATE_ORDERS)} (got {self.update_order!r})")
 
 
 @dataclasses.dataclass
