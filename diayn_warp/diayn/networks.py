@@ -20,21 +20,39 @@ def _align_pad(width: int, x: torch.Tensor, align: bool | None) -> int:
   return pad if pad and (x.is_cuda if align is None else align) else 0
 
 
+def _align_outputs(x: torch.Tensor, align: bool | None) -> bool:
+  """Whether a narrow output layer (a policy's heads, the discriminator's logits) is widened to a
+  multiple of 8 as well: inside torch.compile on CUDA, where the weight's padding fuses into its
+  bf16 cast; eagerly the padding and the slice would each cost a kernel more than they save."""
+  return (x.is_cuda and torch.compiler.is_compiling()) if align is None else align
+
+
+def aligned_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, align: bool | None = None) -> torch.Tensor:
+  """x @ weight.T + bias through cuBLAS's aligned kernels: the input's features (on CUDA) and the
+  outputs (when compiled) zero-padded to multiples of 8, with zero weights alike; the same product."""
+  out_features, in_features = weight.shape
+  pad_in = _align_pad(in_features, x, align)
+  pad_out = _align_pad(out_features, x, True) if _align_outputs(x, align) else 0
+  if not (pad_in or pad_out):
+    return nn.functional.linear(x, weight, bias)
+  x = nn.functional.pad(x, (0, pad_in)) if pad_in else x
+  y = nn.functional.linear(x, nn.functional.pad(weight, (0, pad_in, 0, pad_out)), nn.functional.pad(bias, (0, pad_out)))
+  return y[..., :out_features] if pad_out else y
+
+
 class AlignedLinear(nn.Linear):
-  """nn.Linear whose input is zero-padded to a multiple of 8 features on CUDA, its weight with
-  zero columns alike: the same product and the same parameters (state dicts, bundles unchanged)."""
+  """nn.Linear computed by `aligned_linear`: the same product and the same parameters (state
+  dicts, bundles unchanged) through aligned matrix kernels."""
 
   align: bool | None = None  # None: pad on CUDA only; True / False force it (tests)
 
   def forward(self, x: torch.Tensor) -> torch.Tensor:
-    pad = _align_pad(self.in_features, x, self.align)
-    if not pad:
-      return super().forward(x)
-    return nn.functional.linear(nn.functional.pad(x, (0, pad)), nn.functional.pad(self.weight, (0, pad)), self.bias)
+    return aligned_linear(x, self.weight, self.bias, self.align)
 
 
 def trunk(in_dim: int, hidden: tuple[int, ...]) -> nn.Sequential:
-  """Linear + ReLU layers of the given widths (the first one's input aligned on CUDA)."""
+  """Linear + ReLU layers of the given widths (the first one's input aligned on CUDA; the hidden
+  widths are left as they are)."""
   layers: list[nn.Module] = []
   for i, width in enumerate(hidden):
     layers += [(AlignedLinear if i == 0 else nn.Linear)(in_dim, width), nn.ReLU()]
@@ -43,7 +61,8 @@ def trunk(in_dim: int, hidden: tuple[int, ...]) -> nn.Sequential:
 
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
-  return nn.Sequential(*trunk(in_dim, hidden), nn.Linear(hidden[-1] if hidden else in_dim, out_dim))
+  """A trunk and a linear output layer, aligned like the first (50 logits are 100 bytes a row)."""
+  return nn.Sequential(*trunk(in_dim, hidden), AlignedLinear(hidden[-1] if hidden else in_dim, out_dim))
 
 
 class Actor(nn.Module):
@@ -65,8 +84,17 @@ class Actor(nn.Module):
     half_range = 0.5 * (self.log_std_max - self.log_std_min)
     return torch.tanh(raw) * half_range + (self.log_std_min + half_range)
 
+  align: bool | None = None  # as AlignedLinear (True / False force the merged heads; tests)
+
   def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    return self.mean(h), self.squash_log_std(self.log_std(h))
+    if not _align_outputs(h, self.align):
+      return self.mean(h), self.squash_log_std(self.log_std(h))
+    # Compiled on CUDA: both heads as one product, 2 x act_dim outputs padded to a multiple of 8
+    # (6-wide heads sent each of their products to cuBLAS's slow unaligned kernels).
+    weight = torch.cat([self.mean.weight, self.log_std.weight])
+    bias = torch.cat([self.mean.bias, self.log_std.bias])
+    mean, raw_log_std = aligned_linear(h, weight, bias, self.align).split(self.mean.out_features, dim=-1)
+    return mean, self.squash_log_std(raw_log_std)
 
   def distribution_params(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return self.heads(self.trunk(x))
@@ -131,14 +159,20 @@ class TwinQ(nn.Module):
       parts.append(x.new_zeros(x.shape[0], pad))
       first = nn.functional.pad(first, (0, 0, 0, pad))
     h = torch.cat(parts, dim=-1).expand(2, -1, -1)
-    for i in range(self.num_layers):
+    last = self.num_layers - 1
+    for i in range(last):
       # bmm then the bias, not baddbmm: baddbmm first copies the broadcast bias into its output
       # (a full [2, batch, width] pass per layer on CUDA); an add fuses into the ReLU when compiled.
       h = torch.bmm(h, first if i == 0 else getattr(self, f"weight_{i}"))
-      h = h + getattr(self, f"bias_{i}").to(h.dtype)  # bf16 under autocast, like the product
-      if i < self.num_layers - 1:
-        h = torch.relu(h)
-    q = h.squeeze(-1).float()
+      h = torch.relu(h + getattr(self, f"bias_{i}").to(h.dtype))  # bf16 under autocast, like the product
+    weight, bias = (first if last == 0 else getattr(self, f"weight_{last}")), getattr(self, f"bias_{last}")
+    if torch.compiler.is_compiling():
+      # The 1-wide output as a float32 dot product per row: compiled, it fuses into the last ReLU's
+      # kernel and its gradients into the ReLU's backward; as a product it took three unaligned
+      # matrix kernels (one of them 1-deep) of ~13 us each at batch 8192 on an H100.
+      q = (h.float() * weight.float().transpose(1, 2)).sum(-1) + bias.float()[:, :, 0]
+    else:
+      q = (torch.bmm(h, weight) + bias.to(h.dtype)).squeeze(-1).float()
     return q[0], q[1]
 
 
