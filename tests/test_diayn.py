@@ -326,8 +326,8 @@ def test_critics_saved_unstacked_load_into_the_stacked_twin_q():
   assert torch.allclose(stacked.bias_2[0, 0], legacy["q1"][4].bias, atol=1e-6)
 
 
-def test_compiled_losses_train_exactly_like_the_eager_ones(tmp_path):
-  """agent.compiled_losses() (what --compile-update swaps in) traces each loss as one graph
+def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path):
+  """agent.compiled_stages() (what --compile-update swaps in) traces each stage as one graph
   (fullgraph) and, run through AOTAutograd without a code generator, reproduces the eager update."""
   from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
 
@@ -346,13 +346,13 @@ def test_compiled_losses_train_exactly_like_the_eager_ones(tmp_path):
   batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
   eager, compiled = agent(), agent()
   start = [p.clone() for p in eager.parameters()]
-  compiled.losses = compiled.compiled_losses(backend="aot_eager")
+  compiled.stages = compiled.compiled_stages(backend="aot_eager")
   for i in range(3):
     torch.manual_seed(10 + i)
     m_eager = eager.update(batch)
     torch.manual_seed(10 + i)
     m_compiled = compiled.update(batch)
-  assert all(fn.__class__.__name__ != "method" for fn in compiled.losses.values())
+  assert all(fn.__class__.__name__ != "method" for fn in compiled.stages.values())
   assert max((a - b).abs().max().item() for a, b in zip(eager.parameters(), start)) > 5e-4  # 3 Adam steps of lr 3e-4 moved them
   for a, b in zip(eager.state_dict().values(), compiled.state_dict().values()):
     assert torch.allclose(a, b, atol=1e-6, rtol=0)
@@ -360,7 +360,7 @@ def test_compiled_losses_train_exactly_like_the_eager_ones(tmp_path):
     assert abs(float(m_eager[key]) - float(m_compiled[key])) <= 1e-6, key
   runner = Runner(TrainConfig(env="point_nav", worlds=4, steps=40, device="cpu", out=str(tmp_path), run_name="r",
                               progress=False, export=False, compile_update=True))  # fmt: skip
-  assert all(fn.__class__.__name__ != "method" for fn in runner.agent.losses.values())  # --compile-update wires them in
+  assert all(fn.__class__.__name__ != "method" for fn in runner.agent.stages.values())  # --compile-update wires them in
 
 
 def test_acting_draws_the_action_that_sample_draws():
@@ -469,26 +469,49 @@ def test_update_order_decides_which_critic_the_actor_loss_reads(order):
   assert max((a - b).abs().max().item() for a, b in zip(trained.critic.parameters(), after.critic.parameters())) < 1e-6
 
 
-def test_aligned_first_layers_compute_the_unpadded_products():
+def test_aligned_layers_compute_the_unpadded_products():
   """On CUDA the first layers pad a 67-wide (actor) or 73-wide (critic) input to a multiple of 8
-  with zero features and zero weights; forced on here, outputs and gradients stay the unpadded ones."""
-  from diayn_warp.diayn.networks import AlignedLinear, TwinQ, trunk
+  with zero features and zero weights, and compiled, the narrow output layers pad their outputs
+  (the discriminator's 50 logits, the policy's two 6-wide heads as one product). Forced on here:
+  outputs and gradients stay the unpadded ones, and the parameters keep their shapes."""
+  from diayn_warp.diayn.networks import Actor, AlignedLinear, TwinQ, mlp, trunk
 
   torch.manual_seed(0)
-  layer, critic = trunk(67, (64,))[0], TwinQ(67, 6, (64, 64))
-  assert isinstance(layer, AlignedLinear)
-  x, a = torch.randn(32, 67, requires_grad=True), torch.randn(32, 6)
+  layer, critic, logits = trunk(67, (64,))[0], TwinQ(67, 6, (64, 64)), mlp(64, (32,), 50)[-1]
+  actor = Actor(67, 6, (64,), [-1.0] * 6, [1.0] * 6)
+  assert isinstance(layer, AlignedLinear) and isinstance(logits, AlignedLinear)
+  x, a, h = torch.randn(32, 67, requires_grad=True), torch.randn(32, 6), torch.randn(32, 32)
   results = []
   for align in (False, True):
-    layer.align = critic.align = align
+    layer.align = critic.align = logits.align = actor.align = align
     q1, q2 = critic(x, a)
-    y = layer(x)
-    grads = torch.autograd.grad((y.square().sum() + q1.sum() + 2 * q2.sum()), [x, layer.weight, critic.weight_0])
-    results.append((y, q1, q2, *grads))
+    y, z = layer(x), logits(h)
+    mean, log_std = actor.distribution_params(x)
+    total = y.square().sum() + q1.sum() + 2 * q2.sum() + (z * z.detach()).sum() + (mean * log_std).sum()
+    grads = torch.autograd.grad(total, [x, layer.weight, critic.weight_0, logits.weight, actor.log_std.weight, actor.mean.bias])
+    results.append((y, q1, q2, z, mean, log_std, *grads))
   for plain, padded in zip(*results):
     assert plain.shape == padded.shape
     assert torch.allclose(plain, padded, atol=1e-5, rtol=1e-5)
-  assert critic.weight_0.shape == (2, 73, 64)  # parameters keep their shapes (checkpoints, bundles)
+  assert critic.weight_0.shape == (2, 73, 64) and logits.weight.shape == (50, 32)  # checkpoints, bundles unchanged
+
+
+def test_compiled_twin_q_computes_its_output_layer_as_a_dot_product():
+  """Compiled, each critic's 1-wide output layer is a per-row dot product (it fuses into the last
+  ReLU), not a matrix product: the same Q values and gradients."""
+  from diayn_warp.diayn.networks import TwinQ
+
+  torch.manual_seed(0)
+  critic = TwinQ(9, 3, (16, 16))
+  x, a = torch.randn(32, 9), torch.randn(32, 3, requires_grad=True)
+
+  def values_and_grads(fn):
+    q1, q2 = fn(x, a)
+    return (q1, q2, *torch.autograd.grad(q1.square().sum() + q2.sum(), [a, critic.weight_2, critic.bias_2, critic.weight_0]))
+
+  compiled = torch.compile(critic.forward, backend="aot_eager", fullgraph=True)
+  for eager, traced in zip(values_and_grads(critic), values_and_grads(compiled)):
+    assert torch.allclose(eager, traced, atol=1e-5, rtol=1e-5)
 
 
 def test_metric_sums_add_every_update_and_restart_at_each_log(tmp_path):

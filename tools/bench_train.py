@@ -132,14 +132,14 @@ def bench(args, num_worlds: int) -> dict:
                                                                  "update bf16", warmup=3)  # fmt: skip
     if args.compile:
       try:
-        update = _update_with(runner, losses=agent.compiled_losses())
+        update = _update_with(runner, stages=agent.compiled_stages())
       except ValueError as exc:
         print(f"--compile: {exc}; the compiled-update row is skipped")
       else:
         name = "updates, CUDA graph, compiled" if cuda else "updates, compiled"
         update_stages[name] = CapturedStep(update, env.torch_device, "update compiled", warmup=3) if cuda else update
-        if cuda:  # its own compiled losses: autocast is part of what gets compiled
-          update = _update_with(runner, losses=agent.compiled_losses(), bf16=True)
+        if cuda:  # its own compiled stages: autocast is part of what gets compiled
+          update = _update_with(runner, stages=agent.compiled_stages(), bf16=True)
           update_stages["updates, CUDA graph, compiled, bf16"] = CapturedStep(update, env.torch_device,
                                                                               "update compiled bf16", warmup=3)  # fmt: skip
 

@@ -59,6 +59,24 @@ def _per_update_rows(totals: dict[str, list[float]], updates: int) -> list[dict]
   return sorted(rows, key=lambda row: -row["us_per_update"])
 
 
+def inductor_settings(pairs: list[str]) -> dict:
+  """KEY=VALUE strings as torch._inductor.config settings (VALUE a Python literal, else a string)."""
+  import ast
+
+  import torch._inductor.config as inductor_config
+
+  settings = {}
+  for pair in pairs:
+    key, sep, text = pair.partition("=")
+    if not sep or key not in inductor_config._config:  # dotted keys too (triton.cudagraphs)
+      raise ValueError(f"--inductor {pair!r}: expected KEY=VALUE with KEY a torch._inductor.config setting")
+    try:
+      settings[key] = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+      settings[key] = text
+  return settings
+
+
 def profile_update(args) -> dict:
   from diayn_warp.train.graphs import CapturedStep
 
@@ -70,7 +88,7 @@ def profile_update(args) -> dict:
     runner.collect()
   agent = runner.agent
   if args.compile:
-    agent.losses = agent.compiled_losses()
+    agent.stages = agent.compiled_stages()
   agent.bf16 = args.bf16 and cuda
   update = runner._update_launches
   for _ in range(5):  # compile and warm up outside the profile
@@ -101,7 +119,7 @@ def profile_update(args) -> dict:
   matmul = [row for row in rows if any(tag in row["name"].lower() for tag in _MATMUL)]
   result = {
     "env": args.env, "batch": args.batch, "hidden": list(args.hidden), "skills": args.skills, "compile": args.compile,
-    "update_order": args.update_order, "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
+    "update_order": args.update_order, "inductor": args.inductor_config, "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
     "kernels_per_update": sum(row["per_update"] for row in rows),
     "busy_us_per_update": sum(row["us_per_update"] for row in rows),
     "matmul_kernels_per_update": sum(row["per_update"] for row in matmul),
@@ -127,7 +145,7 @@ def profile_update(args) -> dict:
 def report(r: dict) -> None:
   unit = "kernels" if r["device"] != "cpu" else "aten op calls"
   print(f"{r['env']}, batch {r['batch']}, hidden {tuple(r['hidden'])}, {r['skills']} skills, {r['device']}, "
-        f"compiled losses {r['compile']}, bf16 {r['bf16']}")  # fmt: skip
+        f"compiled stages {r['compile']}, bf16 {r['bf16']}, inductor {r.get('inductor') or 'defaults'}")  # fmt: skip
   print(f"{unit} per update: {r['kernels_per_update']:.0f} ({r['matmul_kernels_per_update']:.0f} matrix products)")
   print(f"busy per update: {r['busy_us_per_update']:.1f} us ({r['matmul_us_per_update']:.1f} us in matrix products)")
   if "graph_us_per_update" in r:
@@ -154,15 +172,22 @@ def main() -> int:
   parser.add_argument("--updates", type=int, default=20, help="updates profiled (and graph replays timed)")
   parser.add_argument("--compile", action="store_true", help="the losses under torch.compile")
   parser.add_argument("--bf16", action="store_true", help="bf16 autocast (CUDA only)")
+  parser.add_argument("--inductor", action="append", default=[], metavar="KEY=VALUE",
+                      help="set torch._inductor.config KEY (e.g. combo_kernels=True) for --compile; repeatable")
   parser.add_argument("--top", type=int, default=15, help="kernels listed")
   parser.add_argument("--out", default=None, help="append the result as a JSON line to this file")
   args = parser.parse_args()
   args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
   if args.updates < 1 or args.batch < 1:
     parser.error("--updates and --batch must be >= 1")
+  try:
+    args.inductor_config = inductor_settings(args.inductor)
+  except ValueError as exc:
+    parser.error(str(exc))
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
-  r = profile_update(args)
+  with torch._inductor.config.patch(args.inductor_config):
+    r = profile_update(args)
   report(r)
   append_record(args.out, r)
   return 0

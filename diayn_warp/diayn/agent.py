@@ -19,12 +19,14 @@ from diayn_warp.diayn.skills import policy_input
 from diayn_warp.sim.streams import launch_stream
 
 
-def diayn_reward(logits: torch.Tensor, skill: torch.Tensor, log_p_z: float) -> torch.Tensor:
-  """log_softmax(logits)[z] - log p(z), computed by our Warp kernel on the tensors' device."""
+def diayn_reward(logits: torch.Tensor, skill: torch.Tensor, log_p_z: float, out: torch.Tensor | None = None) -> torch.Tensor:
+  """log_softmax(logits)[z] - log p(z), computed by our Warp kernel on the tensors' device (into
+  `out`, float32 [batch], when given)."""
   wp.init()  # no-op once Warp is up; the reward may be the first Warp call of a process
   logits = logits.detach().float().contiguous()
   skill = skill.detach().long().contiguous()
-  out = torch.empty(logits.shape[0], dtype=torch.float32, device=logits.device)
+  if out is None:
+    out = torch.empty(logits.shape[0], dtype=torch.float32, device=logits.device)
   wp_device = wp.device_from_torch(logits.device)
   stream = launch_stream(logits.device)
   wp.launch(
@@ -140,7 +142,7 @@ class DIAYNAgent(nn.Module):
     self.disc_opt = FlatAdam(self.discriminator.parameters(), lr=disc.lr)
     self.alpha_opt = FlatAdam([self.log_alpha], lr=sac.lr) if sac.autotune_alpha else None
     self._critic_target_flat = FlatParameters(self.critic_target.parameters())
-    self.losses = self._eager_losses()  # or compiled_losses()
+    self.stages = self._eager_stages()  # or compiled_stages()
     self._streams: tuple[torch.cuda.Stream, torch.cuda.Stream] | None = None
 
   @property
@@ -169,19 +171,20 @@ class DIAYNAgent(nn.Module):
     fresh noise. No host syncs: the whole step can be captured as one CUDA graph.
     """
     skill = batch["skill"]
-    weights = _mean_weights(batch["valid"])  # the mean over valid rows is a weighted sum
-    x = policy_input(batch["obs"], skill, self.num_skills)
-    x_next = policy_input(batch["next_obs"], skill, self.num_skills)
+    x, x_next, weights = self.stages["inputs"](batch["obs"], batch["next_obs"], skill, batch["valid"])
     disc_x = self.disc_input(batch)
     alpha = self.alpha
     # Noise is drawn here, not inside the loss functions, so a compiled loss holds no RNG of its own.
     noise_next, noise_pi = (
       batch[key] if key in batch else torch.randn_like(batch["action"]) for key in ("noise_next", "noise_pi")
     )
+    stored_reward = "reward" in batch
+    # The discriminator's branch writes the reward into this main-stream block, which the critic reads.
+    reward = batch["reward"] if stored_reward else torch.empty_like(weights)
 
     # Branches that share no weights run on their own CUDA streams: the discriminator always, the
     # actor too when its loss reads the same critic as the critic's (update_order=simultaneous).
-    # Events order the writes: a step waits until the other branch has read the weights it steps.
+    # Events order the reads: the critic's loss waits for the reward, each step for its weights' readers.
     main = _current_stream(x.device)
     actor_stream, disc_stream = self._side_streams(x.device)
     sequential = self.sac_cfg.update_order == "sequential"
@@ -189,21 +192,18 @@ class DIAYNAgent(nn.Module):
       actor_stream = None
     _fork(main, actor_stream, disc_stream)
     try:
-      # The reward opens the critic's branch (the others start alongside it); it is issued first
-      # so that the discriminator's step can wait on its read.
-      if "reward" in batch:
-        reward = batch["reward"]
-      else:
-        with torch.no_grad(), self._autocast():
-          reward = self.reward(disc_x, skill)  # recomputed with the current discriminator (a Warp kernel)
-      reward_read = _record(main)
       with _on(disc_stream):
-        disc_loss, disc_acc = self.losses["disc"](disc_x, skill, weights)
+        # The reward comes from the logits of the discriminator's loss: its weights before the step
+        # (as a separate pass of the discriminator had them), without a second forward pass.
+        disc_loss, disc_acc, logits = self.stages["disc"](disc_x, skill, weights)
+        if not stored_reward:
+          diayn_reward(logits, skill, self.log_p_z, out=reward)  # our Warp kernel, on this stream
+        reward_ready = None if stored_reward else _record(disc_stream)
         if update_discriminator:
           self.disc_opt.zero_grad(set_to_none=True)
           disc_loss.backward()
-          _wait(disc_stream, reward_read)
           self.disc_opt.step()
+      _wait(main, reward_ready)
       critic_args = (x, x_next, batch["action"], reward, batch["terminated"], weights, alpha, noise_next)
       actor_args = (x, weights, alpha, noise_pi)
       if sequential:
@@ -229,7 +229,7 @@ class DIAYNAgent(nn.Module):
 
   def _sac_steps_in_order(self, critic_args, actor_args):
     """Critic step, then the actor's loss from the stepped critic, its step and alpha's."""
-    critic_loss, q_mean, reward_mean = self.losses["critic"](*critic_args)
+    critic_loss, q_mean, reward_mean = self.stages["critic"](*critic_args)
     self.critic_opt.zero_grad(set_to_none=True)
     critic_loss.backward()
     self.critic_opt.step()
@@ -245,7 +245,7 @@ class DIAYNAgent(nn.Module):
     with _on(actor_stream):
       actor_loss, logp, entropy = self._actor_backward(*actor_args)
       critic_read = _record(actor_stream)
-    critic_loss, q_mean, reward_mean = self.losses["critic"](*critic_args)
+    critic_loss, q_mean, reward_mean = self.stages["critic"](*critic_args)
     actor_read = _record(main)
     with _on(actor_stream):
       _wait(actor_stream, actor_read)
@@ -261,7 +261,7 @@ class DIAYNAgent(nn.Module):
     """The actor loss and its gradient (the critic's weights get none); the step comes later."""
     self.critic.requires_grad_(False)  # the actor loss needs gradients through Q's input only
     try:  # a failed capture must not leave the critic frozen for the eager fallback
-      actor_loss, logp, entropy = self.losses["actor"](x, weights, alpha, noise_pi)
+      actor_loss, logp, entropy = self.stages["actor"](x, weights, alpha, noise_pi)
       self.actor_opt.zero_grad(set_to_none=True)
       actor_loss.backward()
     finally:
@@ -285,8 +285,12 @@ class DIAYNAgent(nn.Module):
       self._streams = (torch.cuda.Stream(device), torch.cuda.Stream(device))
     return self._streams
 
-  # The three losses of an update, kept free of optimizer steps and host syncs so that
-  # torch.compile can fuse each one's forward and backward (`compiled_losses`).
+  # The update's stages: its inputs and its three losses, kept free of optimizer steps and host
+  # syncs so that torch.compile can fuse each one's forward and backward (`compiled_stages`).
+  def _inputs(self, obs, next_obs, skill, valid):
+    """The policy inputs concat(obs, one_hot(z)) of both states and the masked mean's weights."""
+    return policy_input(obs, skill, self.num_skills), policy_input(next_obs, skill, self.num_skills), _mean_weights(valid)
+
   def _critic_loss(self, x, x_next, action, reward, terminated, weights, alpha, noise_next):
     with torch.no_grad(), self._autocast():
       next_action, next_logp = self.actor.sample(x_next, noise_next)
@@ -313,21 +317,22 @@ class DIAYNAgent(nn.Module):
     loss = _weighted_sum(nn.functional.cross_entropy(logits, skill, reduction="none"), weights)
     with torch.no_grad():
       accuracy = _weighted_sum((logits.argmax(-1) == skill).float(), weights)
-    return loss, accuracy
+    return loss, accuracy, logits.detach()
 
-  def compiled_losses(self, backend: str = "inductor") -> dict:
-    """The three losses under torch.compile: each one's forward and backward fused into fewer
-    kernels (the optimizer steps stay FlatAdam kernels). Compiled at their first call, so a captured
-    update replays compiled kernels. Same math as the eager losses; use `agent.losses = ...`."""
+  def compiled_stages(self, backend: str = "inductor") -> dict:
+    """The update's stages under torch.compile: each loss's forward and backward, and the inputs,
+    fused into fewer kernels (the optimizer steps stay FlatAdam kernels). Compiled at their first
+    call, so a captured update replays compiled kernels. Same math as the eager stages; use
+    `agent.stages = ...`."""
     if backend == "inductor" and self._device_type == "cuda" and not _has_triton():
       raise ValueError("--compile-update on CUDA needs Triton (pip install triton, or run without --compile-update)")
     return {
       name: torch.compile(fn, backend=backend, dynamic=False, fullgraph=True)
-      for name, fn in self._eager_losses().items()
+      for name, fn in self._eager_stages().items()
     }
 
-  def _eager_losses(self) -> dict:
-    return {"critic": self._critic_loss, "actor": self._actor_loss, "disc": self._disc_loss}
+  def _eager_stages(self) -> dict:
+    return {"inputs": self._inputs, "critic": self._critic_loss, "actor": self._actor_loss, "disc": self._disc_loss}
 
   def _autocast(self):
     # No weight-cast cache: cached casts are freed when the context exits, and a captured update

@@ -73,7 +73,7 @@ class Runner:
       env.torch_device, bf16=cfg.bf16,
     )  # fmt: skip
     if cfg.compile_update:
-      self.agent.losses = self.agent.compiled_losses()
+      self.agent.stages = self.agent.compiled_stages()
     self.skills = SkillSampler(env, cfg.skills, cfg.seed)
     self.replay = ReplayBuffer(
       cfg.buffer_size, env.obs_dim, self.features.dim, env.act_dim, env.torch_device, cfg.disc.reward_at_collection
