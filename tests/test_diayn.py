@@ -14,13 +14,19 @@ from diayn_warp.train import checkpoint
 
 
 def test_reward_kernel_equals_torch_log_softmax():
+  """Within 1e-6 of a float64 log-softmax at moderate logits, and never further off than torch's
+  float32 log_softmax (float32 exponentials, a float64 sum)."""
   gen = torch.Generator().manual_seed(0)
-  for k in (2, 6, 50):
-    logits = torch.randn(513, k, generator=gen) * 3
-    skill = torch.randint(0, k, (513,), generator=gen)
+  for k, scale in ((2, 3), (6, 3), (50, 1), (50, 10), (200, 30)):
+    logits = torch.randn(2048, k, generator=gen) * scale
+    skill = torch.randint(0, k, (2048,), generator=gen)
     ours = diayn_reward(logits, skill, -math.log(k))
     ref = torch.log_softmax(logits.double(), -1).gather(1, skill[:, None]).squeeze(1) + math.log(k)
-    assert torch.allclose(ours.double(), ref, atol=1e-6, rtol=0)
+    torch_f32 = torch.log_softmax(logits, -1).gather(1, skill[:, None]).squeeze(1) + math.log(k)
+    error = (ours.double() - ref).abs().max().item()
+    assert error <= (torch_f32.double() - ref).abs().max().item()
+    if scale == 1:
+      assert error <= 1e-6
   # Extreme logits stay finite (the kernel subtracts the row maximum).
   big = torch.tensor([[1000.0, -1000.0]])
   assert torch.isfinite(diayn_reward(big, torch.tensor([1]), -math.log(2))).all()

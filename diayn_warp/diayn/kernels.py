@@ -68,17 +68,19 @@ def diayn_reward(
 ):
   """r = log q(z|x) - log p(z), with log q the log-softmax of the discriminator's logits at z.
 
-  Accumulated in float64 (a few flops per row) so the float32 result is correctly rounded.
+  The exponentials are float32 and their sum float64: closer to a float64 log-softmax than torch's
+  float32 one. (Float64 exponentials, ~100 instructions each, made this kernel 11.6 us at batch 8192
+  on an H100, on the critic's path.)
   """
   row = wp.tid()
-  peak = wp.float64(logits_in[row, 0])
+  peak = logits_in[row, 0]
   for k in range(1, num_skills):
-    peak = wp.max(peak, wp.float64(logits_in[row, k]))
+    peak = wp.max(peak, logits_in[row, k])
   total = wp.float64(0.0)
   for k in range(num_skills):
-    total += wp.exp(wp.float64(logits_in[row, k]) - peak)
+    total += wp.float64(wp.exp(logits_in[row, k] - peak))
   z = int(skill_in[row])
-  reward_out[row] = float(wp.float64(logits_in[row, z]) - peak - wp.log(total) - wp.float64(log_p_z))
+  reward_out[row] = float(wp.float64(logits_in[row, z] - peak) - wp.log(total) - wp.float64(log_p_z))
 
 
 @wp.kernel
