@@ -7,8 +7,8 @@ For each world count it builds one training Runner and times, in alternating rou
 worlds: bare graph-captured physics (mjw.step x frame_skip), the full env step, collection with
 the policy (actor forward + env step + discriminator features + replay insert + skill
 resampling) eager and as one CUDA graph, gradient updates at --batch (eager, captured, captured
-with bf16 autocast; with --compile also captured with the losses under torch.compile, in fp32
-and, on CUDA, under bf16 autocast), and
+with bf16 autocast; with --compile also captured with the update's stages under torch.compile, in
+fp32 and, on CUDA, under bf16 autocast; --autotune max-autotunes their matrix products), and
 end-to-end training (captured collection + the configured updates).
 Env-step rates are printed with their ratio to bare physics. Memory per world is reported twice: the
 bytes of the env's arrays (exact) and, on CUDA, the device memory the process holds after the run,
@@ -67,23 +67,26 @@ def append_record(path: str | None, record: dict) -> None:
       f.write(json.dumps(record) + "\n")
 
 
-def add_update_order_argument(parser: argparse.ArgumentParser) -> None:
-  """--update-order, read by make_runner: SACConfig's choices and default."""
+def add_update_arguments(parser: argparse.ArgumentParser) -> None:
+  """--update-order and --cublaslt, read by make_runner, and --autotune, for the compiled update."""
   from diayn_warp.diayn.config import UPDATE_ORDERS, SACConfig
 
   parser.add_argument("--update-order", default=SACConfig.update_order, choices=UPDATE_ORDERS, help="sac.update_order")
+  parser.add_argument("--cublaslt", action="store_true", help="prefer cuBLASLt for matrix products (TrainConfig.cublaslt)")
+  parser.add_argument("--autotune", action="store_true",
+                      help="compiled updates with max-autotuned matrix products (TrainConfig.compile_autotune)")
 
 
 def make_runner(args, num_worlds: int, out_dir: str):
   """The Runner the measurements use: args.env, .skills, .batch, .hidden (actor, critics and
-  discriminator alike), .update_order and .device; updates from the first step, no evaluation or export."""
+  discriminator alike), .update_order, .cublaslt and .device; updates from the first step, no evaluation or export."""
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
   from diayn_warp.train import Runner, TrainConfig
 
   hidden = tuple(args.hidden)
   cfg = TrainConfig(env=args.env, skills=args.skills, worlds=num_worlds, device=args.device, out=out_dir, run_name="bench",
                     batch_size=args.batch, learning_starts=0, buffer_size=max(4 * num_worlds, args.batch),
-                    progress=False, export=False, eval_steps=1, eval_episodes_per_skill=1,
+                    progress=False, export=False, eval_steps=1, eval_episodes_per_skill=1, cublaslt=args.cublaslt,
                     sac=SACConfig(hidden=hidden, update_order=args.update_order), disc=DiscriminatorConfig(hidden=hidden))  # fmt: skip
   return Runner(cfg)
 
@@ -132,16 +135,15 @@ def bench(args, num_worlds: int) -> dict:
                                                                  "update bf16", warmup=3)  # fmt: skip
     if args.compile:
       try:
-        update = _update_with(runner, stages=agent.compiled_stages())
+        update = _update_with(runner, stages=agent.compiled_stages(autotune=args.autotune))
       except ValueError as exc:
         print(f"--compile: {exc}; the compiled-update row is skipped")
       else:
-        name = "updates, CUDA graph, compiled" if cuda else "updates, compiled"
+        name = ("updates, CUDA graph, compiled" if cuda else "updates, compiled") + (", autotuned" if args.autotune else "")
         update_stages[name] = CapturedStep(update, env.torch_device, "update compiled", warmup=3) if cuda else update
         if cuda:  # its own compiled stages: autocast is part of what gets compiled
-          update = _update_with(runner, stages=agent.compiled_stages(), bf16=True)
-          update_stages["updates, CUDA graph, compiled, bf16"] = CapturedStep(update, env.torch_device,
-                                                                              "update compiled bf16", warmup=3)  # fmt: skip
+          update = _update_with(runner, stages=agent.compiled_stages(autotune=args.autotune), bf16=True)
+          update_stages[name + ", bf16"] = CapturedStep(update, env.torch_device, "update compiled bf16", warmup=3)
 
   for fn in list(stages.values()) + list(update_stages.values()):
     for _ in range(4):  # compile, warm up and capture outside the timed rounds
@@ -202,16 +204,18 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=8192)
   parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
   parser.add_argument("--device", default=None)
-  add_update_order_argument(parser)
+  add_update_arguments(parser)
   parser.add_argument("--steps", type=int, default=20, help="env steps per timed round")
   parser.add_argument("--update-calls", type=int, default=50, help="updates per timed round")
   parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds (medians reported)")
   parser.add_argument("--warmup", type=int, default=100, help="untimed collection steps first")
   parser.add_argument("--no-updates", action="store_true", help="skip the update-rate rows")
-  parser.add_argument("--compile", action="store_true", help="add rows with the losses under torch.compile (on CUDA: fp32 and bf16)")
+  parser.add_argument("--compile", action="store_true", help="add rows with the update's stages under torch.compile (on CUDA: fp32 and bf16)")
   parser.add_argument("--out", default=None, help="append results as JSON lines to this file")
   args = parser.parse_args()
   args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+  if args.autotune and not args.compile:
+    parser.error("--autotune tunes the compiled update rows: pass --compile too")
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
   for n in args.worlds:

@@ -20,7 +20,7 @@ import torch
 import warp as wp
 from torch.profiler import ProfilerActivity, profile
 
-from bench_train import add_update_order_argument, append_record, make_runner
+from bench_train import add_update_arguments, append_record, make_runner
 
 # Substrings of the kernel names of cuBLAS / CUTLASS matrix products (and torch's CPU matmul ops).
 _MATMUL = ("gemm", "cutlass", "nvjet", "xmma", "sm90_", "sm80_", "ampere_", "cublas", "aten::mm", "aten::addmm",
@@ -88,7 +88,7 @@ def profile_update(args) -> dict:
     runner.collect()
   agent = runner.agent
   if args.compile:
-    agent.stages = agent.compiled_stages()
+    agent.stages = agent.compiled_stages(autotune=args.autotune)
   agent.bf16 = args.bf16 and cuda
   update = runner._update_launches
   for _ in range(5):  # compile and warm up outside the profile
@@ -119,7 +119,7 @@ def profile_update(args) -> dict:
   matmul = [row for row in rows if any(tag in row["name"].lower() for tag in _MATMUL)]
   result = {
     "env": args.env, "batch": args.batch, "hidden": list(args.hidden), "skills": args.skills, "compile": args.compile,
-    "update_order": args.update_order, "inductor": args.inductor_config, "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
+    "update_order": args.update_order, "autotune": args.autotune, "cublaslt": args.cublaslt, "inductor": args.inductor_config, "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
     "kernels_per_update": sum(row["per_update"] for row in rows),
     "busy_us_per_update": sum(row["us_per_update"] for row in rows),
     "matmul_kernels_per_update": sum(row["per_update"] for row in matmul),
@@ -145,7 +145,8 @@ def profile_update(args) -> dict:
 def report(r: dict) -> None:
   unit = "kernels" if r["device"] != "cpu" else "aten op calls"
   print(f"{r['env']}, batch {r['batch']}, hidden {tuple(r['hidden'])}, {r['skills']} skills, {r['device']}, "
-        f"compiled stages {r['compile']}, bf16 {r['bf16']}, inductor {r.get('inductor') or 'defaults'}")  # fmt: skip
+        f"compiled stages {r['compile']} (autotune {r['autotune']}), bf16 {r['bf16']}, cuBLASLt {r['cublaslt']}, "
+        f"inductor {r.get('inductor') or 'defaults'}")  # fmt: skip
   print(f"{unit} per update: {r['kernels_per_update']:.0f} ({r['matmul_kernels_per_update']:.0f} matrix products)")
   print(f"busy per update: {r['busy_us_per_update']:.1f} us ({r['matmul_us_per_update']:.1f} us in matrix products)")
   if "graph_us_per_update" in r:
@@ -168,9 +169,9 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=8192)
   parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
   parser.add_argument("--device", default=None)
-  add_update_order_argument(parser)
+  add_update_arguments(parser)
   parser.add_argument("--updates", type=int, default=20, help="updates profiled (and graph replays timed)")
-  parser.add_argument("--compile", action="store_true", help="the losses under torch.compile")
+  parser.add_argument("--compile", action="store_true", help="the update's stages under torch.compile")
   parser.add_argument("--bf16", action="store_true", help="bf16 autocast (CUDA only)")
   parser.add_argument("--inductor", action="append", default=[], metavar="KEY=VALUE",
                       help="set torch._inductor.config KEY (e.g. combo_kernels=True) for --compile; repeatable")
@@ -180,6 +181,8 @@ def main() -> int:
   args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
   if args.updates < 1 or args.batch < 1:
     parser.error("--updates and --batch must be >= 1")
+  if args.autotune and not args.compile:
+    parser.error("--autotune tunes the compiled update: pass --compile too")
   try:
     args.inductor_config = inductor_settings(args.inductor)
   except ValueError as exc:

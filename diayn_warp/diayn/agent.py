@@ -319,15 +319,21 @@ class DIAYNAgent(nn.Module):
       accuracy = _weighted_sum((logits.argmax(-1) == skill).float(), weights)
     return loss, accuracy, logits.detach()
 
-  def compiled_stages(self, backend: str = "inductor") -> dict:
+  def compiled_stages(self, backend: str = "inductor", autotune: bool = False) -> dict:
     """The update's stages under torch.compile: each loss's forward and backward, and the inputs,
     fused into fewer kernels (the optimizer steps stay FlatAdam kernels). Compiled at their first
     call, so a captured update replays compiled kernels. Same math as the eager stages; use
-    `agent.stages = ...`."""
+    `agent.stages = ...`.
+
+    Inductor also runs independent small kernels side by side as one (combo kernels), and with
+    `autotune` benchmarks Triton matrix-product templates, whose epilogues take in the bias, ReLU
+    and casts around them, against cuBLAS at compile time (minutes more compile; docs/benchmarks.md).
+    """
     if backend == "inductor" and self._device_type == "cuda" and not _has_triton():
       raise ValueError("--compile-update on CUDA needs Triton (pip install triton, or run without --compile-update)")
+    options = {"combo_kernels": True, "max_autotune_gemm": autotune} if backend == "inductor" else None
     return {
-      name: torch.compile(fn, backend=backend, dynamic=False, fullgraph=True)
+      name: torch.compile(fn, backend=backend, dynamic=False, fullgraph=True, options=options)
       for name, fn in self._eager_stages().items()
     }
 

@@ -42,7 +42,7 @@ class TrainConfig:
   time_limit: float | None = None
   """Stop after this many seconds of wall time from the run's start (kernel compilation and graph capture included): the step in flight finishes, a checkpoint is written and the bundle exported (leave a margin for that and for imports); --resume continues. For jobs with a time slot."""
   resume: str | None = None
-  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit and the --cuda-graphs / --env-graph / --compile-update switches, which come from this command)."""
+  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command)."""
   max_episode_steps: int | None = None
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None
@@ -82,7 +82,11 @@ class TrainConfig:
   bf16: bool = False
   """Run the networks' forward passes in the update under bfloat16 autocast (CUDA only)."""
   compile_update: bool = False
-  """torch.compile the update's critic, actor and discriminator losses (fewer, fused kernels; compiling takes a minute or more at the first update)."""
+  """torch.compile the update's inputs and its critic, actor and discriminator losses (fewer, fused kernels; compiling takes a minute or more at the first update)."""
+  compile_autotune: bool = False
+  """With --compile-update: benchmark Triton matrix-product templates with fused epilogues against cuBLAS while compiling (inductor's max_autotune_gemm; a few minutes more compile, faster updates on CUDA)."""
+  cublaslt: bool = False
+  """On CUDA, prefer cuBLASLt to cuBLAS for matrix products (torch.backends.cuda.preferred_blas_library; for the whole process)."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 
@@ -127,6 +131,8 @@ class TrainConfig:
     for name, (value, lowest) in checks.items():
       if value < lowest:
         raise ValueError(f"--{name.replace('_', '-')} must be >= {lowest} (got {value})")
+    if self.compile_autotune and not self.compile_update:
+      raise ValueError("--compile-autotune tunes the compiled update: pass --compile-update too")
     if self.time_limit is not None and not self.time_limit > 0:
       raise ValueError(f"--time-limit must be a positive number of seconds (got {self.time_limit})")
     if self.buffer_size < self.worlds:

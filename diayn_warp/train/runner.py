@@ -46,7 +46,8 @@ class Runner:
       # The run's science comes from the saved config; how it executes (graphs) from this command.
       cfg = dataclasses.replace(saved, steps=max(saved.steps, config.steps or 0), resume=str(run_dir),
                                 cuda_graphs=config.cuda_graphs, env_graph=config.env_graph,
-                                compile_update=config.compile_update, time_limit=config.time_limit)  # fmt: skip
+                                compile_update=config.compile_update, compile_autotune=config.compile_autotune,
+                                cublaslt=config.cublaslt, time_limit=config.time_limit)  # fmt: skip
       cfg.validate()
     else:
       cfg = config.resolved()
@@ -60,6 +61,8 @@ class Runner:
     if cfg.device.startswith("cuda"):
       torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
       torch.backends.cudnn.allow_tf32 = cfg.tf32
+      if cfg.cublaslt:
+        torch.backends.cuda.preferred_blas_library("cublaslt")
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     self.env = BatchedEnv(
@@ -73,7 +76,7 @@ class Runner:
       env.torch_device, bf16=cfg.bf16,
     )  # fmt: skip
     if cfg.compile_update:
-      self.agent.stages = self.agent.compiled_stages()
+      self.agent.stages = self.agent.compiled_stages(autotune=cfg.compile_autotune)
     self.skills = SkillSampler(env, cfg.skills, cfg.seed)
     self.replay = ReplayBuffer(
       cfg.buffer_size, env.obs_dim, self.features.dim, env.act_dim, env.torch_device, cfg.disc.reward_at_collection
