@@ -457,7 +457,8 @@ def test_update_order_decides_which_critic_the_actor_loss_reads(order):
     weights = torch.full((32,), 1 / 32)
     if critic_first:
       reward = ref.reward(batch["next_feat"], batch["skill"])
-      loss = ref._critic_loss(x, x_next, batch["action"], reward, batch["terminated"], weights, ref.alpha, batch["noise_next"])[0]
+      q1, q2, bootstrap = ref._critic_values(x, x_next, batch["action"], batch["terminated"], ref.alpha, batch["noise_next"])
+      loss = ref._critic_loss(q1, q2, bootstrap, reward, weights)[0]
       loss.backward()
       ref.critic_opt.step()
     ref.critic.requires_grad_(False)

@@ -22,9 +22,10 @@ from torch.profiler import ProfilerActivity, profile
 
 from bench_train import add_update_arguments, append_record, make_runner
 
-# Substrings of the kernel names of cuBLAS / CUTLASS matrix products (and torch's CPU matmul ops).
-_MATMUL = ("gemm", "cutlass", "nvjet", "xmma", "sm90_", "sm80_", "ampere_", "cublas", "aten::mm", "aten::addmm",
-           "aten::bmm", "aten::baddbmm")  # fmt: skip
+# Substrings of the kernel names of cuBLAS / CUTLASS matrix products, inductor's Triton matrix-product
+# templates (autotuned; their epilogues hold the fused bias, ReLU, casts) and torch's CPU matmul ops.
+_MATMUL = ("gemm", "cutlass", "nvjet", "xmma", "sm90_", "sm80_", "ampere_", "cublas", "triton_tem_", "aten::mm",
+           "aten::addmm", "aten::bmm", "aten::baddbmm")  # fmt: skip
 
 
 def _self_time_us(event) -> float:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import math
 
 import torch
@@ -203,13 +204,13 @@ class DIAYNAgent(nn.Module):
           self.disc_opt.zero_grad(set_to_none=True)
           disc_loss.backward()
           self.disc_opt.step()
-      _wait(main, reward_ready)
-      critic_args = (x, x_next, batch["action"], reward, batch["terminated"], weights, alpha, noise_next)
+      value_args = (x, x_next, batch["action"], batch["terminated"], alpha, noise_next)
+      critic_loss = functools.partial(self._critic_loss_once_rewarded, main, value_args, reward, weights, reward_ready)
       actor_args = (x, weights, alpha, noise_pi)
       if sequential:
-        sac = self._sac_steps_in_order(critic_args, actor_args)
+        sac = self._sac_steps_in_order(critic_loss, actor_args)
       else:
-        sac = self._sac_steps_side_by_side(main, actor_stream, critic_args, actor_args)
+        sac = self._sac_steps_side_by_side(main, actor_stream, critic_loss, actor_args)
       with torch.no_grad():
         self._critic_target_flat.check_bound()  # a replaced target parameter would stop following
         self._critic_target_flat.buffer.lerp_(self.critic_opt.flat.buffer, self.sac_cfg.tau)
@@ -227,9 +228,16 @@ class DIAYNAgent(nn.Module):
       "train/q": q_mean,
     }
 
-  def _sac_steps_in_order(self, critic_args, actor_args):
+  def _critic_loss_once_rewarded(self, main, value_args, reward, weights, reward_ready):
+    """The critic's loss: its Q values and bootstrapped targets first, then, once the discriminator's
+    branch has written the reward (it runs alongside them), the loss and its metrics."""
+    q1, q2, bootstrap = self.stages["critic_values"](*value_args)
+    _wait(main, reward_ready)
+    return self.stages["critic_loss"](q1, q2, bootstrap, reward, weights)
+
+  def _sac_steps_in_order(self, critic_loss_fn, actor_args):
     """Critic step, then the actor's loss from the stepped critic, its step and alpha's."""
-    critic_loss, q_mean, reward_mean = self.stages["critic"](*critic_args)
+    critic_loss, q_mean, reward_mean = critic_loss_fn()
     self.critic_opt.zero_grad(set_to_none=True)
     critic_loss.backward()
     self.critic_opt.step()
@@ -238,14 +246,14 @@ class DIAYNAgent(nn.Module):
     alpha_loss = self._alpha_step(logp, weights=actor_args[1])
     return critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss
 
-  def _sac_steps_side_by_side(self, main, actor_stream, critic_args, actor_args):
+  def _sac_steps_side_by_side(self, main, actor_stream, critic_loss_fn, actor_args):
     """The critic's and the actor's losses from the same weights, the actor's on its own stream.
     The actor's step waits until the critic's target has read the actor; the critic's step until
     the actor's backward pass has read the critic."""
     with _on(actor_stream):
       actor_loss, logp, entropy = self._actor_backward(*actor_args)
       critic_read = _record(actor_stream)
-    critic_loss, q_mean, reward_mean = self.stages["critic"](*critic_args)
+    critic_loss, q_mean, reward_mean = critic_loss_fn()
     actor_read = _record(main)
     with _on(actor_stream):
       _wait(actor_stream, actor_read)
@@ -285,21 +293,27 @@ class DIAYNAgent(nn.Module):
       self._streams = (torch.cuda.Stream(device), torch.cuda.Stream(device))
     return self._streams
 
-  # The update's stages: its inputs and its three losses, kept free of optimizer steps and host
-  # syncs so that torch.compile can fuse each one's forward and backward (`compiled_stages`).
+  # The update's stages: its inputs and its losses (the critic's in two), kept free of optimizer
+  # steps and host syncs so that torch.compile can fuse each one's forward and backward.
   def _inputs(self, obs, next_obs, skill, valid):
     """The policy inputs concat(obs, one_hot(z)) of both states and the masked mean's weights."""
     return policy_input(obs, skill, self.num_skills), policy_input(next_obs, skill, self.num_skills), _mean_weights(valid)
 
-  def _critic_loss(self, x, x_next, action, reward, terminated, weights, alpha, noise_next):
+  def _critic_values(self, x, x_next, action, terminated, alpha, noise_next):
+    """Q1, Q2 at (s, z, a) and the bootstrap gamma * (1 - terminated) * soft V(s', z): all of the
+    critic's loss but the reward, which the discriminator's branch computes meanwhile."""
     with torch.no_grad(), self._autocast():
       next_action, next_logp = self.actor.sample(x_next, noise_next)
       q1_t, q2_t = self.critic_target(x_next, next_action)
       soft_v = torch.min(q1_t, q2_t) - alpha * next_logp
       # Terminations stop bootstrapping; truncations (time limits) do not.
-      target = reward + self.sac_cfg.gamma * (1.0 - terminated) * soft_v
+      bootstrap = self.sac_cfg.gamma * (1.0 - terminated) * soft_v
     with self._autocast():
       q1, q2 = self.critic(x, action)
+    return q1, q2, bootstrap
+
+  def _critic_loss(self, q1, q2, bootstrap, reward, weights):
+    target = reward + bootstrap
     loss = _weighted_sum((q1 - target) ** 2 + (q2 - target) ** 2, weights)
     # the metrics' means too: inside a compiled loss they fuse into its kernels
     return loss, _weighted_sum(q1.detach(), weights), _weighted_sum(reward.detach(), weights)
@@ -338,7 +352,8 @@ class DIAYNAgent(nn.Module):
     }
 
   def _eager_stages(self) -> dict:
-    return {"inputs": self._inputs, "critic": self._critic_loss, "actor": self._actor_loss, "disc": self._disc_loss}
+    return {"inputs": self._inputs, "critic_values": self._critic_values, "critic_loss": self._critic_loss,
+            "actor": self._actor_loss, "disc": self._disc_loss}  # fmt: skip
 
   def _autocast(self):
     # No weight-cast cache: cached casts are freed when the context exits, and a captured update
