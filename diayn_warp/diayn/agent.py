@@ -53,21 +53,25 @@ def _mean_weights(valid: torch.Tensor) -> torch.Tensor:
   """valid / number of valid rows: each masked mean of an update is then one product and one sum
   (kernel launches, not arithmetic, set an update's pace on the GPU)."""
   valid = valid.float()
-  return valid / valid.sum().clamp_min(1.0)
+  return valid / _batch_sum(valid).clamp_min(1.0)
 
 
-_SUM_ROWS = 128  # rows per partial sum of a compiled loss's batch sum
+_SUM_ROWS = 128  # rows per partial sum of a compiled batch sum
+
+
+def _batch_sum(x: torch.Tensor) -> torch.Tensor:
+  # Inductor runs a sum of <= 8192 elements into one output in a single Triton program (it splits
+  # only larger ones), and a loss fuses its whole elementwise tail into that program: at batch 8192
+  # the critic and actor losses took 132 and 64 us on an H100, one SM at work (the weights of the
+  # compiled inputs stage 11.8 us). Partial sums of 128 rows first spread it over the GPU
+  # (docs/benchmarks.md: 996 vs 834 updates/s).
+  if torch.compiler.is_compiling() and x.numel() > _SUM_ROWS and x.numel() % _SUM_ROWS == 0:
+    return x.reshape(-1, _SUM_ROWS).sum(1).sum()
+  return x.sum()
 
 
 def _weighted_sum(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-  prod = x * weights
-  # Inductor runs a sum of <= 8192 elements into one output in a single Triton program (it splits
-  # only larger ones), and a loss fuses its whole elementwise tail into that program: at batch 8192
-  # the critic and actor losses took 132 and 64 us on an H100, one SM at work. Partial sums of 128
-  # rows first spread it over the GPU (docs/benchmarks.md: 996 vs 834 updates/s).
-  if torch.compiler.is_compiling() and prod.numel() > _SUM_ROWS and prod.numel() % _SUM_ROWS == 0:
-    return prod.reshape(-1, _SUM_ROWS).sum(1).sum()
-  return prod.sum()
+  return _batch_sum(x * weights)
 
 
 # Stream helpers of the update: on the CPU (stream None) each is a no-op and the work runs in order.
