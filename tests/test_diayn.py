@@ -476,6 +476,35 @@ def test_update_order_decides_which_critic_the_actor_loss_reads(order):
   assert max((a - b).abs().max().item() for a, b in zip(trained.critic.parameters(), after.critic.parameters())) < 1e-6
 
 
+def test_a_stored_reward_replaces_the_discriminators():
+  """With a "reward" column (a task reward for fine-tuning, or one stored at collection) the critic
+  learns from it: the same critic step as a by-hand one from that reward, not the discriminator's."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+  from diayn_warp.diayn.skills import policy_input
+
+  disc = DiscriminatorConfig(hidden=(16,))
+
+  def agent():
+    torch.manual_seed(0)
+    return DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                      SACConfig(hidden=(16, 16), lr=1e-2), disc, "cpu")  # fmt: skip
+
+  g = torch.Generator().manual_seed(3)
+  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
+               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32),
+               noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g),
+               reward=torch.rand(32, generator=g) * 5 + 10)  # fmt: skip
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  trained, ref = agent(), agent()
+  metrics = trained.update(batch)
+  assert abs(float(metrics["train/reward"]) - batch["reward"].mean().item()) < 1e-5  # not a log-probability (<= log 3)
+  x, x_next = (policy_input(batch[key], batch["skill"], 3) for key in ("obs", "next_obs"))
+  q1, q2, bootstrap = ref._critic_values(x, x_next, batch["action"], batch["terminated"], ref.alpha, batch["noise_next"])
+  ref._critic_loss(q1, q2, bootstrap, batch["reward"], torch.full((32,), 1 / 32))[0].backward()
+  ref.critic_opt.step()
+  assert max((a - b).abs().max().item() for a, b in zip(trained.critic.parameters(), ref.critic.parameters())) < 1e-6
+
+
 def test_aligned_layers_compute_the_unpadded_products():
   """On CUDA the first layers pad a 67-wide (actor) or 73-wide (critic) input to a multiple of 8
   with zero features and zero weights, and compiled, the narrow output layers pad their outputs
@@ -511,14 +540,21 @@ def test_compiled_twin_q_computes_its_output_layer_as_a_dot_product():
   torch.manual_seed(0)
   critic = TwinQ(9, 3, (16, 16))
   x, a = torch.randn(32, 9), torch.randn(32, 3, requires_grad=True)
+  traced_graphs = []
+
+  def recording_backend(gm, example_inputs):
+    traced_graphs.append(gm)
+    return gm.forward
 
   def values_and_grads(fn):
     q1, q2 = fn(x, a)
     return (q1, q2, *torch.autograd.grad(q1.square().sum() + q2.sum(), [a, critic.weight_2, critic.bias_2, critic.weight_0]))
 
-  compiled = torch.compile(critic.forward, backend="aot_eager", fullgraph=True)
+  compiled = torch.compile(critic.forward, backend=recording_backend, fullgraph=True)
   for eager, traced in zip(values_and_grads(critic), values_and_grads(compiled)):
     assert torch.allclose(eager, traced, atol=1e-5, rtol=1e-5)
+  products = [node for node in traced_graphs[0].graph.nodes if node.target is torch.bmm]
+  assert len(products) == critic.num_layers - 1  # the two hidden layers; the output layer is no product
 
 
 def test_metric_sums_add_every_update_and_restart_at_each_log(tmp_path):

@@ -7,7 +7,7 @@ from types import SimpleNamespace
 from torch.autograd import DeviceType
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-from profile_update import gpu_kernel_totals  # noqa: E402
+from profile_update import gpu_kernel_totals, inductor_settings  # noqa: E402
 
 
 def test_profile_counts_triton_kernels_and_leaves_out_annotated_ranges():
@@ -41,3 +41,14 @@ def test_profile_without_annotation_marks_matches_ranges_by_name_but_keeps_trito
             event("Optimizer.step#FlatAdam.step", DeviceType.CPU, 0.0),
             event("Optimizer.step#FlatAdam.step", DeviceType.CUDA, 300.0)]  # fmt: skip
   assert gpu_kernel_totals(events) == {triton: [1, 9.0]}
+
+
+def test_inductor_settings_take_literals_of_each_settings_type_and_name_the_wrong_ones():
+  import pytest
+
+  assert inductor_settings(["combo_kernels=True", "max_autotune_gemm=False", "inductor_default_autotune_rep=50"]) == {
+    "combo_kernels": True, "max_autotune_gemm": False, "inductor_default_autotune_rep": 50}  # fmt: skip
+  for pair, message in (("no_such_setting=1", "a torch._inductor.config setting"), ("combo_kernels", "KEY=VALUE"),
+                        ("combo_kernels=yes", "combo_kernels takes a bool"), ("combo_kernels=1", "takes a bool")):  # fmt: skip
+    with pytest.raises(ValueError, match=message):
+      inductor_settings([pair])

@@ -216,6 +216,8 @@ def main() -> int:
   args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
   if args.autotune and not args.compile:
     parser.error("--autotune tunes the compiled update rows: pass --compile too")
+  if args.autotune and not args.device.startswith("cuda"):
+    parser.error("--autotune tunes CUDA matrix products: use it with --device cuda")
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
   for n in args.worlds:

@@ -61,7 +61,8 @@ def _per_update_rows(totals: dict[str, list[float]], updates: int) -> list[dict]
 
 
 def inductor_settings(pairs: list[str]) -> dict:
-  """KEY=VALUE strings as torch._inductor.config settings (VALUE a Python literal, else a string)."""
+  """KEY=VALUE strings as torch._inductor.config settings: VALUE a Python literal (else a string)
+  of the setting's type (an int does for a float)."""
   import ast
 
   import torch._inductor.config as inductor_config
@@ -72,10 +73,22 @@ def inductor_settings(pairs: list[str]) -> dict:
     if not sep or key not in inductor_config._config:  # dotted keys too (triton.cudagraphs)
       raise ValueError(f"--inductor {pair!r}: expected KEY=VALUE with KEY a torch._inductor.config setting")
     try:
-      settings[key] = ast.literal_eval(text)
+      value = ast.literal_eval(text)
     except (ValueError, SyntaxError):
-      settings[key] = text
+      value = text
+    default = inductor_config._config[key].default
+    if default is not None and not _same_kind(value, default):
+      raise ValueError(f"--inductor {pair!r}: {key} takes a {type(default).__name__} (its default is {default!r})")
+    settings[key] = value
   return settings
+
+
+def _same_kind(value, default) -> bool:
+  if isinstance(value, bool) or isinstance(default, bool):  # bool is an int to isinstance
+    return isinstance(value, bool) and isinstance(default, bool)
+  if isinstance(default, float):
+    return isinstance(value, (int, float))
+  return isinstance(value, type(default))
 
 
 def profile_update(args) -> dict:
@@ -89,7 +102,7 @@ def profile_update(args) -> dict:
     runner.collect()
   agent = runner.agent
   if args.compile:
-    agent.stages = agent.compiled_stages(autotune=args.autotune)
+    agent.stages = agent.compiled_stages(autotune=args.autotune, inductor=args.inductor_config)
   agent.bf16 = args.bf16 and cuda
   update = runner._update_launches
   for _ in range(5):  # compile and warm up outside the profile
@@ -175,23 +188,24 @@ def main() -> int:
   parser.add_argument("--compile", action="store_true", help="the update's stages under torch.compile")
   parser.add_argument("--bf16", action="store_true", help="bf16 autocast (CUDA only)")
   parser.add_argument("--inductor", action="append", default=[], metavar="KEY=VALUE",
-                      help="set torch._inductor.config KEY (e.g. combo_kernels=True) for --compile; repeatable")
+                      help="a torch._inductor.config setting for the compiled stages, over theirs (e.g. combo_kernels=False); repeatable")
   parser.add_argument("--top", type=int, default=15, help="kernels listed")
   parser.add_argument("--out", default=None, help="append the result as a JSON line to this file")
   args = parser.parse_args()
   args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
   if args.updates < 1 or args.batch < 1:
     parser.error("--updates and --batch must be >= 1")
-  if args.autotune and not args.compile:
-    parser.error("--autotune tunes the compiled update: pass --compile too")
+  if (args.autotune or args.inductor) and not args.compile:
+    parser.error("--autotune and --inductor set up the compiled update: pass --compile too")
+  if args.autotune and not args.device.startswith("cuda"):
+    parser.error("--autotune tunes CUDA matrix products: use it with --device cuda")
   try:
     args.inductor_config = inductor_settings(args.inductor)
   except ValueError as exc:
     parser.error(str(exc))
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
-  with torch._inductor.config.patch(args.inductor_config):
-    r = profile_update(args)
+  r = profile_update(args)
   report(r)
   append_record(args.out, r)
   return 0

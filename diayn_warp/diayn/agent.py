@@ -337,19 +337,25 @@ class DIAYNAgent(nn.Module):
       accuracy = _weighted_sum((logits.argmax(-1) == skill).float(), weights)
     return loss, accuracy, logits.detach()
 
-  def compiled_stages(self, backend: str = "inductor", autotune: bool = False) -> dict:
+  def compiled_stages(self, backend: str = "inductor", autotune: bool = False, inductor: dict | None = None) -> dict:
     """The update's stages under torch.compile: each loss's forward and backward, and the inputs,
     fused into fewer kernels (the optimizer steps stay FlatAdam kernels). Compiled at their first
-    call, so a captured update replays compiled kernels. Same math as the eager stages; use
-    `agent.stages = ...`.
+    call, so a captured update replays compiled kernels. Same math as the eager stages (but for
+    the critics' 1-wide output layer, a float32 dot product when compiled: under bf16 its Q values
+    are not rounded to bf16 as the eager product's are); use `agent.stages = ...`.
 
     Inductor also runs independent small kernels side by side as one (combo kernels), and with
-    `autotune` benchmarks Triton matrix-product templates, whose epilogues take in the bias, ReLU
-    and casts around them, against cuBLAS at compile time (minutes more compile; docs/benchmarks.md).
+    `autotune` (CUDA only) benchmarks Triton matrix-product templates, whose epilogues take in the
+    bias, ReLU and casts around them, against cuBLAS at compile time (minutes more compile;
+    docs/benchmarks.md). `inductor`: further inductor settings, over these.
     """
     if backend == "inductor" and self._device_type == "cuda" and not _has_triton():
       raise ValueError("--compile-update on CUDA needs Triton (pip install triton, or run without --compile-update)")
-    options = {"combo_kernels": True, "max_autotune_gemm": autotune} if backend == "inductor" else None
+    if autotune and self._device_type != "cuda":
+      raise ValueError("--compile-autotune tunes CUDA matrix products: use it with --device cuda")
+    options = None
+    if backend == "inductor":  # torch.compile's options override the global inductor config
+      options = {"combo_kernels": True, "max_autotune_gemm": autotune, **(inductor or {})}
     return {
       name: torch.compile(fn, backend=backend, dynamic=False, fullgraph=True, options=options)
       for name, fn in self._eager_stages().items()

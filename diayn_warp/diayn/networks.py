@@ -36,7 +36,8 @@ def aligned_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, al
   if not (pad_in or pad_out):
     return nn.functional.linear(x, weight, bias)
   x = nn.functional.pad(x, (0, pad_in)) if pad_in else x
-  y = nn.functional.linear(x, nn.functional.pad(weight, (0, pad_in, 0, pad_out)), nn.functional.pad(bias, (0, pad_out)))
+  bias = nn.functional.pad(bias, (0, pad_out)) if bias is not None else None
+  y = nn.functional.linear(x, nn.functional.pad(weight, (0, pad_in, 0, pad_out)), bias)
   return y[..., :out_features] if pad_out else y
 
 
@@ -167,9 +168,10 @@ class TwinQ(nn.Module):
       h = torch.relu(h + getattr(self, f"bias_{i}").to(h.dtype))  # bf16 under autocast, like the product
     weight, bias = (first if last == 0 else getattr(self, f"weight_{last}")), getattr(self, f"bias_{last}")
     if torch.compiler.is_compiling():
-      # The 1-wide output as a float32 dot product per row: compiled, it fuses into the last ReLU's
-      # kernel and its gradients into the ReLU's backward; as a product it took three unaligned
-      # matrix kernels (one of them 1-deep) of ~13 us each at batch 8192 on an H100.
+      # The 1-wide output as a float32 dot product per row: compiled (on any device), it fuses into
+      # the last ReLU's kernel and its gradients into the ReLU's backward; as a product it took
+      # unaligned matrix kernels (one of them 1-deep) of ~13 us each at batch 8192 on an H100.
+      # Under bf16 the Q values are thus float32, not rounded to bf16 as the eager product's.
       q = (h.float() * weight.float().transpose(1, 2)).sum(-1) + bias.float()[:, :, 0]
     else:
       q = (torch.bmm(h, weight) + bias.to(h.dtype)).squeeze(-1).float()

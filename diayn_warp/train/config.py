@@ -84,7 +84,7 @@ class TrainConfig:
   compile_update: bool = False
   """torch.compile the update's inputs and its critic, actor and discriminator losses (fewer, fused kernels; compiling takes a minute or more at the first update)."""
   compile_autotune: bool = False
-  """With --compile-update: benchmark Triton matrix-product templates with fused epilogues against cuBLAS while compiling (inductor's max_autotune_gemm; a few minutes more compile, faster updates on CUDA)."""
+  """With --compile-update on CUDA: benchmark Triton matrix-product templates with fused epilogues against cuBLAS while compiling (inductor's max_autotune_gemm; a few minutes more compile, faster updates)."""
   cublaslt: bool = False
   """On CUDA, prefer cuBLASLt to cuBLAS for matrix products (torch.backends.cuda.preferred_blas_library; for the whole process)."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
@@ -133,6 +133,8 @@ class TrainConfig:
         raise ValueError(f"--{name.replace('_', '-')} must be >= {lowest} (got {value})")
     if self.compile_autotune and not self.compile_update:
       raise ValueError("--compile-autotune tunes the compiled update: pass --compile-update too")
+    if self.compile_autotune and not self.device.startswith("cuda"):
+      raise ValueError("--compile-autotune tunes CUDA matrix products: use it with --device cuda")
     if self.time_limit is not None and not self.time_limit > 0:
       raise ValueError(f"--time-limit must be a positive number of seconds (got {self.time_limit})")
     if self.buffer_size < self.worlds:
