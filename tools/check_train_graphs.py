@@ -9,8 +9,9 @@ captured run is the floor: GPU contact ordering is not deterministic in MuJoCo-W
 Update: from the same weights, optimizer state and RNG state, --updates steps run eagerly and by
 replaying the captured graph, twice: the agent's step on one fixed batch with fixed policy noise,
 and the Runner's whole update (replay sampling and policy noise drawn from the RNG, metric sums);
-with --compile both use the losses under torch.compile (captured compiled kernels vs the same
-compiled code run eagerly).
+with --compile both use the update's stages under torch.compile (captured compiled kernels vs the
+same compiled code run eagerly), with --autotune their autotuned matrix products, with --bf16
+bf16 autocast; --cublaslt prefers cuBLASLt throughout.
 Exits 1 when captured vs eager exceeds max(1e-4, 10 x the floor) for collection or 1e-4 relative
 for the weights, optimizer state and sums.
 """
@@ -23,14 +24,15 @@ import torch
 import warp as wp
 
 
-def _runner(args, tmp, name, graphs, compile_update=False):
+def _runner(args, tmp, name, graphs, update_settings=False):
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
   from diayn_warp.train import Runner, TrainConfig
 
   cfg = TrainConfig(env=args.env, skills=8, worlds=args.worlds, device=args.device, out=tmp, run_name=name, batch_size=512,
                     learning_starts=0, buffer_size=args.worlds * (args.steps + 1), progress=False, export=False,
                     eval_steps=1, eval_episodes_per_skill=1, max_episode_steps=20, cuda_graphs=graphs, tf32=False,
-                    compile_update=compile_update,
+                    compile_update=update_settings and args.compile, compile_autotune=update_settings and args.autotune,
+                    bf16=update_settings and args.bf16, cublaslt=args.cublaslt,
                     sac=SACConfig(hidden=(64, 64)), disc=DiscriminatorConfig(hidden=(64, 64)))  # fmt: skip
   runner = Runner(cfg)
   actor = runner.agent.actor
@@ -100,7 +102,7 @@ def _captured_vs_eager(fn, tensors, device, updates: int, name: str) -> tuple[bo
 
 
 def check_update(args, tmp) -> bool:
-  runner = _runner(args, tmp, "update", True, compile_update=args.compile)
+  runner = _runner(args, tmp, "update", True, update_settings=True)
   for _ in range(max(1, 512 // args.worlds + 1)):
     runner.collect()
   agent, device = runner.agent, runner.env.torch_device
@@ -138,8 +140,13 @@ def main() -> int:
   parser.add_argument("--steps", type=int, default=50)
   parser.add_argument("--updates", type=int, default=20)
   parser.add_argument("--device", default="cuda", help="CUDA device (cuda or cuda:N)")
-  parser.add_argument("--compile", action="store_true", help="the update checks run the losses under torch.compile")
+  parser.add_argument("--compile", action="store_true", help="the update checks run the update's stages under torch.compile")
+  parser.add_argument("--autotune", action="store_true", help="with --compile: max-autotuned matrix products")
+  parser.add_argument("--bf16", action="store_true", help="the update checks run under bf16 autocast")
+  parser.add_argument("--cublaslt", action="store_true", help="prefer cuBLASLt for matrix products")
   args = parser.parse_args()
+  if args.autotune and not args.compile:
+    parser.error("--autotune tunes the compiled update: pass --compile too")
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
   with tempfile.TemporaryDirectory() as tmp:
