@@ -355,7 +355,12 @@ class DIAYNAgent(nn.Module):
       raise ValueError("--compile-autotune tunes CUDA matrix products: use it with --device cuda")
     options = None
     if backend == "inductor":  # torch.compile's options override the global inductor config
-      options = {"combo_kernels": True, "max_autotune_gemm": autotune, **(inductor or {})}
+      import torch._inductor.config as inductor_config
+
+      # a setting that an older torch (pyproject allows >= 2.4) lacks is left out, not an error
+      ours = {"combo_kernels": True, "max_autotune_gemm": autotune}
+      ours = {key: value for key, value in ours.items() if hasattr(inductor_config, key)}
+      options = {**ours, **(inductor or {})}
     return {
       name: torch.compile(fn, backend=backend, dynamic=False, fullgraph=True, options=options)
       for name, fn in self._eager_stages().items()
