@@ -77,6 +77,14 @@ def add_update_arguments(parser: argparse.ArgumentParser) -> None:
                       help="compiled updates with max-autotuned matrix products (TrainConfig.compile_autotune)")
 
 
+def check_update_arguments(parser: argparse.ArgumentParser, args) -> None:
+  """What TrainConfig.validate says of --compile-autotune, for the tools' --autotune (a usage error)."""
+  if args.autotune and not args.compile:
+    parser.error("--autotune tunes the compiled update: pass --compile too")
+  if args.autotune and not args.device.startswith("cuda"):
+    parser.error("--autotune tunes CUDA matrix products: use it with --device cuda")
+
+
 def make_runner(args, num_worlds: int, out_dir: str):
   """The Runner the measurements use: args.env, .skills, .batch, .hidden (actor, critics and
   discriminator alike), .update_order, .cublaslt and .device; updates from the first step, no evaluation or export."""
@@ -214,10 +222,7 @@ def main() -> int:
   parser.add_argument("--out", default=None, help="append results as JSON lines to this file")
   args = parser.parse_args()
   args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-  if args.autotune and not args.compile:
-    parser.error("--autotune tunes the compiled update rows: pass --compile too")
-  if args.autotune and not args.device.startswith("cuda"):
-    parser.error("--autotune tunes CUDA matrix products: use it with --device cuda")
+  check_update_arguments(parser, args)
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
   for n in args.worlds:

@@ -20,7 +20,7 @@ import torch
 import warp as wp
 from torch.profiler import ProfilerActivity, profile
 
-from bench_train import add_update_arguments, append_record, make_runner
+from bench_train import add_update_arguments, append_record, check_update_arguments, make_runner
 
 # Substrings of the kernel names of cuBLAS / CUTLASS matrix products, inductor's Triton matrix-product
 # templates (autotuned; their epilogues hold the fused bias, ReLU, casts) and torch's CPU matmul ops.
@@ -133,7 +133,8 @@ def profile_update(args) -> dict:
   matmul = [row for row in rows if any(tag in row["name"].lower() for tag in _MATMUL)]
   result = {
     "env": args.env, "batch": args.batch, "hidden": list(args.hidden), "skills": args.skills, "compile": args.compile,
-    "update_order": args.update_order, "autotune": args.autotune, "cublaslt": args.cublaslt, "inductor": args.inductor_config, "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
+    "update_order": args.update_order, "autotune": args.autotune, "cublaslt": args.cublaslt, "inductor": args.inductor_config,
+    "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
     "kernels_per_update": sum(row["per_update"] for row in rows),
     "busy_us_per_update": sum(row["us_per_update"] for row in rows),
     "matmul_kernels_per_update": sum(row["per_update"] for row in matmul),
@@ -195,10 +196,9 @@ def main() -> int:
   args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
   if args.updates < 1 or args.batch < 1:
     parser.error("--updates and --batch must be >= 1")
-  if (args.autotune or args.inductor) and not args.compile:
-    parser.error("--autotune and --inductor set up the compiled update: pass --compile too")
-  if args.autotune and not args.device.startswith("cuda"):
-    parser.error("--autotune tunes CUDA matrix products: use it with --device cuda")
+  check_update_arguments(parser, args)
+  if args.inductor and not args.compile:
+    parser.error("--inductor sets up the compiled update: pass --compile too")
   try:
     args.inductor_config = inductor_settings(args.inductor)
   except ValueError as exc:

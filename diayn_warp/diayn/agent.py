@@ -201,9 +201,10 @@ class DIAYNAgent(nn.Module):
         # The reward comes from the logits of the discriminator's loss: its weights before the step
         # (as a separate pass of the discriminator had them), without a second forward pass.
         disc_loss, disc_acc, logits = self.stages["disc"](disc_x, skill, weights)
+        reward_ready = None
         if not stored_reward:
           diayn_reward(logits, skill, self.log_p_z, out=reward)  # our Warp kernel, on this stream
-        reward_ready = None if stored_reward else _record(disc_stream)
+          reward_ready = _record(disc_stream)
         if update_discriminator:
           self.disc_opt.zero_grad(set_to_none=True)
           disc_loss.backward()

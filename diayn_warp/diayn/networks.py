@@ -154,19 +154,19 @@ class TwinQ(nn.Module):
   align: bool | None = None  # as AlignedLinear: the input padded to a multiple of 8 on CUDA
 
   def forward(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    parts, first = [x, a.to(x.dtype)], self.weight_0
-    pad = _align_pad(first.shape[1], x, self.align)
+    weights = [getattr(self, f"weight_{i}") for i in range(self.num_layers)]
+    biases = [getattr(self, f"bias_{i}") for i in range(self.num_layers)]
+    parts = [x, a.to(x.dtype)]
+    pad = _align_pad(weights[0].shape[1], x, self.align)
     if pad:  # zero features and zero weight rows: the same product through aligned kernels
       parts.append(x.new_zeros(x.shape[0], pad))
-      first = nn.functional.pad(first, (0, 0, 0, pad))
+      weights[0] = nn.functional.pad(weights[0], (0, 0, 0, pad))
     h = torch.cat(parts, dim=-1).expand(2, -1, -1)
-    last = self.num_layers - 1
-    for i in range(last):
+    for weight, bias in zip(weights[:-1], biases[:-1]):
       # bmm then the bias, not baddbmm: baddbmm first copies the broadcast bias into its output
       # (a full [2, batch, width] pass per layer on CUDA); an add fuses into the ReLU when compiled.
-      h = torch.bmm(h, first if i == 0 else getattr(self, f"weight_{i}"))
-      h = torch.relu(h + getattr(self, f"bias_{i}").to(h.dtype))  # bf16 under autocast, like the product
-    weight, bias = (first if last == 0 else getattr(self, f"weight_{last}")), getattr(self, f"bias_{last}")
+      h = torch.relu(torch.bmm(h, weight) + bias.to(h.dtype))  # bf16 under autocast, like the product
+    weight, bias = weights[-1], biases[-1]
     if torch.compiler.is_compiling():
       # The 1-wide output as a float32 dot product per row: compiled (on any device), it fuses into
       # the last ReLU's kernel and its gradients into the ReLU's backward; as a product it took
