@@ -1,0 +1,149 @@
+"""Networks: the twin critics' layouts, aligned layers and the actor's draws, on the CPU."""
+
+import pytest
+import torch
+from functorch.compile import make_boxed_func
+from torch._dynamo.backends.common import aot_autograd
+
+from diayn_warp.diayn.networks import Actor, AlignedLinear, TwinQ, mlp, trunk, upgrade_twin_q_adam_state
+
+
+def test_critics_saved_unstacked_load_into_the_stacked_twin_q():
+  """Checkpoints and schema-1 bundles hold the twin critics as two MLPs (q1, q2); they load into the
+  stacked TwinQ with the same Q values, and their Adam moments continue the same optimisation."""
+  torch.manual_seed(0)
+  x, a = torch.randn(32, 5), torch.randn(32, 2)
+  legacy = torch.nn.ModuleDict({"q1": mlp(7, (16, 16), 1), "q2": mlp(7, (16, 16), 1)})
+  legacy_opt = torch.optim.Adam(legacy.parameters(), lr=1e-2)
+
+  def legacy_loss():
+    xa = torch.cat([x, a], -1)
+    return (legacy["q1"](xa) ** 2).mean() + (legacy["q2"](xa) ** 2).mean()
+
+  for _ in range(3):
+    legacy_opt.zero_grad()
+    legacy_loss().backward()
+    legacy_opt.step()
+  stacked = TwinQ(5, 2, (16, 16))
+  stacked.load_state_dict(legacy.state_dict())
+  opt = torch.optim.Adam(stacked.parameters(), lr=1e-2)
+  opt.load_state_dict(upgrade_twin_q_adam_state(legacy_opt.state_dict()))
+  q1, q2 = stacked(x, a)
+  xa = torch.cat([x, a], -1)
+  assert torch.allclose(q1, legacy["q1"](xa).squeeze(-1), atol=1e-6)
+  assert torch.allclose(q2, legacy["q2"](xa).squeeze(-1), atol=1e-6)
+  # one more step on each side from the converted moments: the same weights again
+  legacy_opt.zero_grad()
+  legacy_loss().backward()
+  legacy_opt.step()
+  opt.zero_grad()
+  q1, q2 = stacked(x, a)
+  ((q1**2).mean() + (q2**2).mean()).backward()
+  opt.step()
+  assert torch.allclose(stacked.weight_1[1], legacy["q2"][2].weight.T, atol=1e-6)
+  assert torch.allclose(stacked.bias_2[0, 0], legacy["q1"][4].bias, atol=1e-6)
+
+
+def test_acting_draws_the_action_that_sample_draws():
+  """Collection acts through sample_action (no log-probability): the same action from the same RNG
+  state, and the RNG left where sample leaves it (later draws of a run stay the same)."""
+  actor = Actor(7, 3, (32, 32), [-2.0, -1.0, 0.0], [2.0, 1.0, 0.5])
+  x = torch.randn(256, 7, generator=torch.Generator().manual_seed(1))
+  torch.manual_seed(5)
+  sampled, _ = actor.sample(x)
+  after_sample = torch.get_rng_state()
+  torch.manual_seed(5)
+  acted = actor.sample_action(x)
+  assert torch.equal(acted, sampled)
+  assert torch.equal(torch.get_rng_state(), after_sample)
+  # Noise was drawn: the sample is not the deterministic action (log-std starts near -1.5, std 0.2).
+  assert (acted - actor.deterministic(x)).abs().mean().item() > 0.05
+  assert bool((acted >= torch.tensor([-2.0, -1.0, 0.0])).all() and (acted <= torch.tensor([2.0, 1.0, 0.5])).all())
+
+
+def test_aligned_layers_compute_the_unpadded_products():
+  """On CUDA the first layers pad a 67-wide (actor) or 73-wide (critic) input to a multiple of 8
+  with zero features and zero weights, and compiled, the narrow output layers pad their outputs
+  (the discriminator's 50 logits, the policy's two 6-wide heads as one product). Forced on here:
+  outputs and gradients stay the unpadded ones, and the parameters keep their shapes."""
+  torch.manual_seed(0)
+  layer, critic, logits = trunk(67, (64,))[0], TwinQ(67, 6, (64, 64)), mlp(64, (32,), 50)[-1]
+  actor = Actor(67, 6, (64,), [-1.0] * 6, [1.0] * 6)
+  assert isinstance(layer, AlignedLinear) and isinstance(logits, AlignedLinear)
+  x, a, h = torch.randn(32, 67, requires_grad=True), torch.randn(32, 6), torch.randn(32, 32)
+  results = []
+  for align in (False, True):
+    layer.align = critic.align = logits.align = actor.align = align
+    q1, q2 = critic(x, a)
+    y, z = layer(x), logits(h)
+    mean, log_std = actor.distribution_params(x)
+    total = y.square().sum() + q1.sum() + 2 * q2.sum() + (z * z.detach()).sum() + (mean * log_std).sum()
+    grads = torch.autograd.grad(total, [x, layer.weight, critic.weight_0, logits.weight, actor.log_std.weight, actor.mean.bias])
+    results.append((y, q1, q2, z, mean, log_std, *grads))
+  for plain, padded in zip(*results):
+    assert plain.shape == padded.shape
+    assert torch.allclose(plain, padded, atol=1e-5, rtol=1e-5)
+  assert critic.weight_0.shape == (2, 73, 64) and logits.weight.shape == (50, 32)  # checkpoints, bundles unchanged
+
+
+def test_compiled_twin_q_computes_its_output_layer_as_a_dot_product():
+  """Compiled, each critic's 1-wide output layer is a per-row dot product (it fuses into the last
+  ReLU), not a matrix product: the same Q values and gradients."""
+
+  torch.manual_seed(0)
+  critic = TwinQ(9, 3, (16, 16))
+  x, a = torch.randn(32, 9), torch.randn(32, 3, requires_grad=True)
+  traced_graphs = []
+
+  def recording_backend(gm, example_inputs):
+    traced_graphs.append(gm)
+    return gm.forward
+
+  def values_and_grads(fn):
+    q1, q2 = fn(x, a)
+    return (q1, q2, *torch.autograd.grad(q1.square().sum() + q2.sum(), [a, critic.weight_2, critic.bias_2, critic.weight_0]))
+
+  compiled = torch.compile(critic.forward, backend=recording_backend, fullgraph=True)
+  for eager, traced in zip(values_and_grads(critic), values_and_grads(compiled)):
+    assert torch.allclose(eager, traced, atol=1e-5, rtol=1e-5)
+  products = [node for node in traced_graphs[0].graph.nodes if node.target in (torch.bmm, torch.matmul)]
+  assert len(products) == critic.num_layers - 1  # the two hidden layers; the output layer is no product
+
+@pytest.mark.parametrize("blocks", [2, 4])
+def test_twin_q_in_row_blocks_sums_the_weight_gradients_of_shorter_products(blocks):
+  """Compiled on CUDA at a large batch, each critic layer runs over blocks of rows: the weight
+  gradient is `blocks` products over batch / blocks rows each, then their sum (cuBLAS does not split
+  a batched product's inner dimension). Forced on the CPU here: the same Q values and gradients as
+  one block, and the backward graph holds the per-block weight gradients."""
+  torch.manual_seed(0)
+  critic = TwinQ(9, 3, (16, 16))
+  x, a = torch.randn(64, 9), torch.randn(64, 3, requires_grad=True)
+  params = [critic.weight_0, critic.bias_0, critic.weight_1, critic.weight_2, critic.bias_2]
+
+  def values_and_grads(fn):
+    q1, q2 = fn(x, a)
+    return (q1, q2, *torch.autograd.grad(q1.square().sum() + q2.sum(), [a, *params]))
+
+  critic.row_blocks = 1
+  reference = values_and_grads(critic)
+  backward_graphs = []
+
+  def record_backward(gm, example_inputs):
+    backward_graphs.append(gm)
+    return make_boxed_func(gm.forward)
+
+  critic.row_blocks = blocks
+  eager = values_and_grads(critic)
+  backend = aot_autograd(fw_compiler=lambda gm, _: make_boxed_func(gm.forward), bw_compiler=record_backward)
+  compiled = values_and_grads(torch.compile(critic.forward, backend=backend, fullgraph=True))
+  for ref, ours, traced in zip(reference, eager, compiled):
+    assert ref.shape == ours.shape == traced.shape
+    assert torch.allclose(ref, ours, atol=1e-5, rtol=1e-5) and torch.allclose(ref, traced, atol=1e-5, rtol=1e-5)
+  # the two hidden layers' weight gradients: `blocks` partial products per critic, [2 * blocks, in, out]
+  shapes = [tuple(node.meta["val"].shape) for node in backward_graphs[0].graph.nodes
+            if node.target is torch.ops.aten.bmm.default]  # fmt: skip
+  assert (2 * blocks, 16, 16) in shapes and (2 * blocks, 12, 16) in shapes
+  # a batch that the blocks do not divide runs as one block
+  critic.row_blocks = blocks
+  q1, _ = critic(x[:63], a[:63])
+  assert q1.shape == (63,)
