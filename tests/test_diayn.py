@@ -405,7 +405,7 @@ def test_update_order_decides_which_critic_the_actor_loss_reads(order):
       loss.backward()
       ref.critic_opt.step()
     ref.critic.requires_grad_(False)
-    loss = ref._actor_loss(x, weights, ref.alpha, batch["noise_pi"])[0]
+    loss = ref._actor_loss(x, weights, ref.log_alpha.detach(), batch["noise_pi"])[0]
     loss.backward()
     ref.actor_opt.step()
     return ref
@@ -469,3 +469,34 @@ def test_metric_sums_add_every_update_and_restart_at_each_log(tmp_path):
   record = runner._log(0.0, 0.0, 0.0)
   assert abs(record["loss/critic"] - sum(s["loss/critic"] for s in seen) / len(seen)) <= 1e-5 * max(1.0, record["loss/critic"])
   assert all(float(v) == 0.0 for v in runner.sums.values()) and runner.sum_count == 0
+
+
+def test_alpha_steps_on_the_gradient_of_its_loss():
+  """Auto-tuned alpha: the actor's stage returns alpha's loss, -log_alpha * (log pi + target
+  entropy) averaged over the valid rows, and its gradient; the step is torch Adam's on that loss."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+  from diayn_warp.diayn.skills import policy_input
+
+  disc = DiscriminatorConfig(hidden=(16,))
+  sac = SACConfig(hidden=(16, 16), lr=0.05, alpha=0.2, autotune_alpha=True)
+  torch.manual_seed(0)
+  agent = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0], sac, disc, "cpu")
+  g = torch.Generator().manual_seed(0)
+  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
+               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=(torch.arange(32) % 5 != 0).float(),
+               noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g))  # fmt: skip
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  with torch.no_grad():
+    _, logp = agent.actor.sample(policy_input(batch["obs"], batch["skill"], 3), batch["noise_pi"])
+  log_alpha = agent.log_alpha.detach().clone().requires_grad_(True)
+  valid = batch["valid"].bool()
+  loss = -(log_alpha * (logp[valid] + agent.target_entropy)).mean()
+  reference = torch.optim.Adam([log_alpha], lr=sac.lr)
+  loss.backward()
+  reference.step()
+  metrics = agent.update(batch)
+  expected = float(loss.detach())
+  assert abs(float(metrics["loss/alpha"]) - expected) <= 1e-5 * max(1.0, abs(expected))
+  assert abs(float(metrics["train/entropy"]) + float(logp[valid].mean())) <= 1e-5
+  assert abs(float(agent.log_alpha) - float(log_alpha)) <= 1e-6
+  assert abs(float(agent.log_alpha) - math.log(0.2)) > 0.04  # one step of lr 0.05 moved it

@@ -147,6 +147,8 @@ class DIAYNAgent(nn.Module):
     self.disc_opt = FlatAdam(self.discriminator.parameters(), lr=disc.lr)
     self.alpha_opt = FlatAdam([self.log_alpha], lr=sac.lr) if sac.autotune_alpha else None
     self._critic_target_flat = FlatParameters(self.critic_target.parameters())
+    # the gradient each backward pass starts from: made once, not filled by every backward call
+    self.register_buffer("_unit_grad", torch.ones((), device=device), persistent=False)
     self.stages = self._eager_stages()  # or compiled_stages()
     self._streams: tuple[torch.cuda.Stream, torch.cuda.Stream] | None = None
 
@@ -176,9 +178,9 @@ class DIAYNAgent(nn.Module):
     fresh noise. No host syncs: the whole step can be captured as one CUDA graph.
     """
     skill = batch["skill"]
-    x, x_next, weights = self.stages["inputs"](batch["obs"], batch["next_obs"], skill, batch["valid"])
+    log_alpha = self.log_alpha.detach()  # read by the stages before the alpha step writes it
+    x, x_next, weights, alpha = self.stages["inputs"](batch["obs"], batch["next_obs"], skill, batch["valid"], log_alpha)
     disc_x = self.disc_input(batch)
-    alpha = self.alpha
     # Noise is drawn here, not inside the loss functions, so a compiled loss holds no RNG of its own.
     noise_next, noise_pi = (
       batch[key] if key in batch else torch.randn_like(batch["action"]) for key in ("noise_next", "noise_pi")
@@ -207,11 +209,11 @@ class DIAYNAgent(nn.Module):
           reward_ready = _record(disc_stream)
         if update_discriminator:
           self.disc_opt.zero_grad(set_to_none=True)
-          disc_loss.backward()
+          disc_loss.backward(self._unit_grad)
           self.disc_opt.step()
       value_args = (x, x_next, batch["action"], batch["terminated"], alpha, noise_next)
       critic_loss = functools.partial(self._critic_loss_once_rewarded, main, value_args, reward, weights, reward_ready)
-      actor_args = (x, weights, alpha, noise_pi)
+      actor_args = (x, weights, log_alpha, noise_pi)
       if sequential:
         sac = self._sac_steps_in_order(critic_loss, actor_args)
       else:
@@ -244,11 +246,11 @@ class DIAYNAgent(nn.Module):
     """Critic step, then the actor's loss from the stepped critic, its step and alpha's."""
     critic_loss, q_mean, reward_mean = critic_loss_fn()
     self.critic_opt.zero_grad(set_to_none=True)
-    critic_loss.backward()
+    critic_loss.backward(self._unit_grad)
     self.critic_opt.step()
-    actor_loss, logp, entropy = self._actor_backward(*actor_args)
+    actor_loss, entropy, alpha_loss, alpha_grad = self._actor_backward(*actor_args)
     self.actor_opt.step()
-    alpha_loss = self._alpha_step(logp, weights=actor_args[1])
+    alpha_loss = self._alpha_step(alpha_loss, alpha_grad)
     return critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss
 
   def _sac_steps_side_by_side(self, main, actor_stream, critic_loss_fn, actor_args):
@@ -256,37 +258,38 @@ class DIAYNAgent(nn.Module):
     The actor's step waits until the critic's target has read the actor; the critic's step until
     the actor's backward pass has read the critic."""
     with _on(actor_stream):
-      actor_loss, logp, entropy = self._actor_backward(*actor_args)
+      actor_loss, entropy, alpha_loss, alpha_grad = self._actor_backward(*actor_args)
       critic_read = _record(actor_stream)
     critic_loss, q_mean, reward_mean = critic_loss_fn()
     actor_read = _record(main)
     with _on(actor_stream):
       _wait(actor_stream, actor_read)
       self.actor_opt.step()
-      alpha_loss = self._alpha_step(logp, weights=actor_args[1])
+      alpha_loss = self._alpha_step(alpha_loss, alpha_grad)
     self.critic_opt.zero_grad(set_to_none=True)
-    critic_loss.backward()
+    critic_loss.backward(self._unit_grad)
     _wait(main, critic_read)
     self.critic_opt.step()
     return critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss
 
-  def _actor_backward(self, x, weights, alpha, noise_pi):
-    """The actor loss and its gradient (the critic's weights get none); the step comes later."""
+  def _actor_backward(self, x, weights, log_alpha, noise_pi):
+    """The actor loss and its gradient (the critic's weights get none), the entropy, and alpha's
+    loss and gradient; the steps come later."""
     self.critic.requires_grad_(False)  # the actor loss needs gradients through Q's input only
     try:  # a failed capture must not leave the critic frozen for the eager fallback
-      actor_loss, logp, entropy = self.stages["actor"](x, weights, alpha, noise_pi)
+      actor_loss, entropy, alpha_loss, alpha_grad = self.stages["actor"](x, weights, log_alpha, noise_pi)
       self.actor_opt.zero_grad(set_to_none=True)
-      actor_loss.backward()
+      actor_loss.backward(self._unit_grad)
     finally:
       self.critic.requires_grad_(True)
-    return actor_loss, logp, entropy
+    return actor_loss, entropy, alpha_loss, alpha_grad
 
-  def _alpha_step(self, logp, weights) -> torch.Tensor:
+  def _alpha_step(self, alpha_loss, alpha_grad) -> torch.Tensor:
+    """Adam on log-alpha from the gradient the actor's stage computed; alpha's loss, or zero when
+    alpha is fixed."""
     if self.alpha_opt is None:
-      return torch.zeros((), device=logp.device)
-    alpha_loss = -_weighted_sum(self.log_alpha * (logp.detach() + self.target_entropy), weights)
-    self.alpha_opt.zero_grad(set_to_none=True)
-    alpha_loss.backward()
+      return torch.zeros((), device=alpha_loss.device)
+    self.log_alpha.grad = alpha_grad
     self.alpha_opt.step()
     return alpha_loss
 
@@ -300,9 +303,10 @@ class DIAYNAgent(nn.Module):
 
   # The update's stages: its inputs and its losses (the critic's in two), kept free of optimizer
   # steps and host syncs so that torch.compile can fuse each one's forward and backward.
-  def _inputs(self, obs, next_obs, skill, valid):
-    """The policy inputs concat(obs, one_hot(z)) of both states and the masked mean's weights."""
-    return policy_input(obs, skill, self.num_skills), policy_input(next_obs, skill, self.num_skills), _mean_weights(valid)
+  def _inputs(self, obs, next_obs, skill, valid, log_alpha):
+    """The policy inputs concat(obs, one_hot(z)) of both states, the masked mean's weights, alpha."""
+    x, x_next = policy_input(obs, skill, self.num_skills), policy_input(next_obs, skill, self.num_skills)
+    return x, x_next, _mean_weights(valid), log_alpha.exp()
 
   def _critic_values(self, x, x_next, action, terminated, alpha, noise_next):
     """Q1, Q2 at (s, z, a) and the bootstrap gamma * (1 - terminated) * soft V(s', z): all of the
@@ -323,12 +327,17 @@ class DIAYNAgent(nn.Module):
     # the metrics' means too: inside a compiled loss they fuse into its kernels
     return loss, _weighted_sum(q1.detach(), weights), _weighted_sum(reward.detach(), weights)
 
-  def _actor_loss(self, x, weights, alpha, noise_pi):
+  def _actor_loss(self, x, weights, log_alpha, noise_pi):
+    """The actor's loss, the entropy, and alpha's loss -log_alpha * (log pi + target entropy) with
+    its gradient in log_alpha: alpha's step needs no backward pass of its own (in the compiled
+    stage, no kernels of its own either)."""
     with self._autocast():
       new_action, logp = self.actor.sample(x, noise_pi)
       q1_pi, q2_pi = self.critic(x, new_action)
-    loss = _weighted_sum(alpha * logp - torch.min(q1_pi, q2_pi), weights)
-    return loss, logp, -_weighted_sum(logp.detach(), weights)
+    loss = _weighted_sum(log_alpha.exp() * logp - torch.min(q1_pi, q2_pi), weights)
+    logp = logp.detach()
+    alpha_grad = -_weighted_sum(logp + self.target_entropy, weights)
+    return loss, -_weighted_sum(logp, weights), log_alpha * alpha_grad, alpha_grad
 
   def _disc_loss(self, disc_x, skill, weights):
     with self._autocast():
