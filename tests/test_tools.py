@@ -7,7 +7,7 @@ from types import SimpleNamespace
 from torch.autograd import DeviceType
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-from profile_update import gpu_kernel_totals, inductor_settings, stream_timeline  # noqa: E402
+from profile_update import gpu_kernel_totals, inductor_settings  # noqa: E402
 
 
 def test_profile_counts_triton_kernels_and_leaves_out_annotated_ranges():
@@ -52,19 +52,3 @@ def test_inductor_settings_take_literals_of_each_settings_type_and_name_the_wron
                         ("combo_kernels=yes", "combo_kernels takes a bool"), ("combo_kernels=1", "takes a bool")):  # fmt: skip
     with pytest.raises(ValueError, match=message):
       inductor_settings([pair])
-
-
-def test_stream_timeline_averages_each_streams_kernels_over_the_replays():
-  """Kernels of two graph replays (correlation ids 1 and 2) on streams 7 and 9: per stream, its
-  kernels, busy time and first start / last end from each replay's first kernel, averaged."""
-
-  def kernel(replay, stream, ts, dur):
-    return {"ts": ts, "dur": dur, "tid": stream, "args": {"correlation": replay, "stream": stream}}
-
-  kernels = [
-    kernel(1, 7, 100.0, 10.0), kernel(1, 7, 115.0, 20.0), kernel(1, 9, 105.0, 5.0),
-    kernel(2, 7, 1000.0, 12.0), kernel(2, 7, 1020.0, 18.0), kernel(2, 9, 1002.0, 9.0), kernel(2, 9, 1040.0, 4.0),
-  ]  # fmt: skip
-  main, side = stream_timeline(kernels)
-  assert main == {"stream": 7, "kernels": 2.0, "busy_us": 30.0, "first_start_us": 0.0, "last_end_us": 36.5}
-  assert side == {"stream": 9, "kernels": 1.5, "busy_us": 9.0, "first_start_us": 3.5, "last_end_us": 27.0}

@@ -12,8 +12,6 @@ op calls and their self time instead of kernels (for trying the tool without a G
 """
 
 import argparse
-import json
-import os
 import sys
 import tempfile
 import time
@@ -60,47 +58,6 @@ def _per_update_rows(totals: dict[str, list[float]], updates: int) -> list[dict]
   """name -> [calls, microseconds] over `updates` updates as rows per update, the longest first."""
   rows = [{"name": name, "per_update": calls / updates, "us_per_update": us / updates} for name, (calls, us) in totals.items()]
   return sorted(rows, key=lambda row: -row["us_per_update"])
-
-
-def stream_timeline(kernels: list[dict]) -> list[dict]:
-  """Chrome-trace kernel events of graph replays -> per CUDA stream, averaged over the replays: its
-  kernels, busy microseconds, and when its first kernel starts and its last one ends, counted from
-  the replay's first kernel. A replay's kernels share the correlation id of its cudaGraphLaunch.
-  The stream that ends last and idles least is the one that sets the replay's length."""
-  replays: dict[int, list[dict]] = {}
-  for k in kernels:
-    replays.setdefault(k["args"]["correlation"], []).append(k)
-  per_stream: dict[int, list[list[float]]] = {}  # stream -> per replay [kernels, busy, first start, last end]
-  for events in replays.values():
-    t0 = min(k["ts"] for k in events)
-    mine: dict[int, list[float]] = {}
-    for k in events:
-      row = mine.setdefault(k["args"].get("stream", k["tid"]), [0, 0.0, float("inf"), 0.0])
-      row[0] += 1
-      row[1] += k["dur"]
-      row[2] = min(row[2], k["ts"] - t0)
-      row[3] = max(row[3], k["ts"] + k["dur"] - t0)
-    for stream, row in mine.items():
-      per_stream.setdefault(stream, []).append(row)
-  n = len(replays)
-  rows = [{"stream": stream, "kernels": sum(r[0] for r in rs) / n, "busy_us": sum(r[1] for r in rs) / n,
-           "first_start_us": sum(r[2] for r in rs) / len(rs), "last_end_us": sum(r[3] for r in rs) / len(rs)}
-          for stream, rs in per_stream.items()]  # fmt: skip
-  return sorted(rows, key=lambda row: -row["busy_us"])
-
-
-def _profiled_replay_timeline(graph, replays: int, sync) -> list[dict]:
-  """Profiles `replays` replays of the captured update (CUPTI traces the kernels inside a graph)."""
-  with profile(activities=[ProfilerActivity.CUDA]) as prof:
-    for _ in range(replays):
-      graph()
-      sync()  # one replay at a time: spans do not overlap
-  with tempfile.TemporaryDirectory() as tmp:
-    path = os.path.join(tmp, "trace.json")
-    prof.export_chrome_trace(path)
-    with open(path) as f:
-      events = json.load(f)["traceEvents"]
-  return stream_timeline([e for e in events if e.get("cat") == "kernel" and "correlation" in e.get("args", {})])
 
 
 def inductor_settings(pairs: list[str]) -> dict:
@@ -196,7 +153,6 @@ def profile_update(args) -> dict:
     sync()
     result["graph_us_per_update"] = (time.perf_counter() - start) / args.updates * 1e6
     result["graph_captured"] = graph.captured
-    result["streams"] = _profiled_replay_timeline(graph, 20, sync)
   tmp.cleanup()
   return result
 
@@ -212,13 +168,6 @@ def report(r: dict) -> None:
     idle = r["graph_us_per_update"] - r["busy_us_per_update"]
     print(f"one CUDA graph replay per update: {r['graph_us_per_update']:.1f} us ({1e6 / r['graph_us_per_update']:.0f} updates/s; "
           f"captured {r['graph_captured']}); not busy {idle:.1f} us, {idle / r['kernels_per_update']:.2f} us per kernel")  # fmt: skip
-  if r.get("streams"):
-    print("per stream of a replay (from its first kernel):  kernels  busy us  first start us  last end us")
-    for row in r["streams"]:
-      print(f"  stream {row['stream']:>4}{row['kernels']:>30.0f}{row['busy_us']:>9.1f}{row['first_start_us']:>16.1f}"
-            f"{row['last_end_us']:>13.1f}")  # fmt: skip
-  elif "graph_us_per_update" in r:
-    print("per stream: the profiler saw no kernels inside the graph replays")
   for key, title in (("top", "name"), ("top_ops", "torch op (GPU time of the kernels it launched)")):
     if r.get(key):
       print(f"{'us/update':>10}{'calls':>7}  {title}")
