@@ -1,9 +1,6 @@
 """Networks: the twin critics' layouts, aligned layers and the actor's draws, on the CPU."""
 
-import pytest
 import torch
-from functorch.compile import make_boxed_func
-from torch._dynamo.backends.common import aot_autograd
 
 from diayn_warp.diayn.networks import Actor, AlignedLinear, TwinQ, mlp, trunk, upgrade_twin_q_adam_state
 
@@ -106,44 +103,5 @@ def test_compiled_twin_q_computes_its_output_layer_as_a_dot_product():
   compiled = torch.compile(critic.forward, backend=recording_backend, fullgraph=True)
   for eager, traced in zip(values_and_grads(critic), values_and_grads(compiled)):
     assert torch.allclose(eager, traced, atol=1e-5, rtol=1e-5)
-  products = [node for node in traced_graphs[0].graph.nodes if node.target in (torch.bmm, torch.matmul)]
+  products = [node for node in traced_graphs[0].graph.nodes if node.target is torch.bmm]
   assert len(products) == critic.num_layers - 1  # the two hidden layers; the output layer is no product
-
-@pytest.mark.parametrize("blocks", [2, 4])
-def test_twin_q_in_row_blocks_sums_the_weight_gradients_of_shorter_products(blocks):
-  """Compiled on CUDA at a large batch, each critic layer runs over blocks of rows: the weight
-  gradient is `blocks` products over batch / blocks rows each, then their sum (cuBLAS does not split
-  a batched product's inner dimension). Forced on the CPU here: the same Q values and gradients as
-  one block, and the backward graph holds the per-block weight gradients."""
-  torch.manual_seed(0)
-  critic = TwinQ(9, 3, (16, 16))
-  x, a = torch.randn(64, 9), torch.randn(64, 3, requires_grad=True)
-  params = [critic.weight_0, critic.bias_0, critic.weight_1, critic.weight_2, critic.bias_2]
-
-  def values_and_grads(fn):
-    q1, q2 = fn(x, a)
-    return (q1, q2, *torch.autograd.grad(q1.square().sum() + q2.sum(), [a, *params]))
-
-  critic.row_blocks = 1
-  reference = values_and_grads(critic)
-  backward_graphs = []
-
-  def record_backward(gm, example_inputs):
-    backward_graphs.append(gm)
-    return make_boxed_func(gm.forward)
-
-  critic.row_blocks = blocks
-  eager = values_and_grads(critic)
-  backend = aot_autograd(fw_compiler=lambda gm, _: make_boxed_func(gm.forward), bw_compiler=record_backward)
-  compiled = values_and_grads(torch.compile(critic.forward, backend=backend, fullgraph=True))
-  for ref, ours, traced in zip(reference, eager, compiled):
-    assert ref.shape == ours.shape == traced.shape
-    assert torch.allclose(ref, ours, atol=1e-5, rtol=1e-5) and torch.allclose(ref, traced, atol=1e-5, rtol=1e-5)
-  # the two hidden layers' weight gradients: `blocks` partial products per critic, [2 * blocks, in, out]
-  shapes = [tuple(node.meta["val"].shape) for node in backward_graphs[0].graph.nodes
-            if node.target is torch.ops.aten.bmm.default]  # fmt: skip
-  assert (2 * blocks, 16, 16) in shapes and (2 * blocks, 12, 16) in shapes
-  # a batch that the blocks do not divide runs as one block
-  critic.row_blocks = blocks
-  q1, _ = critic(x[:63], a[:63])
-  assert q1.shape == (63,)

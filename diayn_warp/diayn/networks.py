@@ -152,22 +152,6 @@ class TwinQ(nn.Module):
     super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
   align: bool | None = None  # as AlignedLinear: the input padded to a multiple of 8 on CUDA
-  row_blocks: int | None = None  # None: `_row_blocks` decides; an int forces that many (tests, benchmarks)
-
-  def _row_blocks(self, x: torch.Tensor) -> int:
-    """Blocks of rows each layer's product runs over as a batch of its own. The weight gradient,
-    [in, batch] @ [batch, out] per critic, is then a batch of shorter products and a sum: cuBLAS
-    does not split a batched product's long inner dimension, and at batch 8192 it ran the critics'
-    256 x 256 gradients in 64 thread blocks, half the SMs of an H100, 14.5 us each (docs/benchmarks.md).
-    Four blocks when compiled on CUDA at batch >= 4096 (the sum fuses into the gradient's cast);
-    one otherwise, eager and in ONNX export: the same products either way."""
-    if self.row_blocks is not None:
-      blocks = self.row_blocks
-    else:
-      blocks = 4 if x.is_cuda and torch.compiler.is_compiling() and x.shape[0] >= 4096 else 1
-    if x.shape[0] % blocks:
-      return 1
-    return blocks
 
   def forward(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     weights = [getattr(self, f"weight_{i}") for i in range(self.num_layers)]
@@ -177,26 +161,20 @@ class TwinQ(nn.Module):
     if pad:  # zero features and zero weight rows: the same product through aligned kernels
       parts.append(x.new_zeros(x.shape[0], pad))
       weights[0] = nn.functional.pad(weights[0], (0, 0, 0, pad))
-    h = torch.cat(parts, dim=-1)
-    blocks = self._row_blocks(x)
-    if blocks > 1:  # [2, blocks, rows / blocks, in] against each critic's weights broadcast over the blocks
-      h = h.unflatten(0, (blocks, -1))
-      weights, biases = [w.unsqueeze(1) for w in weights], [b.unsqueeze(1) for b in biases]
-    h = h.expand(2, *h.shape)
+    h = torch.cat(parts, dim=-1).expand(2, -1, -1)
     for weight, bias in zip(weights[:-1], biases[:-1]):
-      # the product then the bias, not baddbmm: baddbmm first copies the broadcast bias into its output
+      # bmm then the bias, not baddbmm: baddbmm first copies the broadcast bias into its output
       # (a full [2, batch, width] pass per layer on CUDA); an add fuses into the ReLU when compiled.
-      h = torch.relu(torch.matmul(h, weight) + bias.to(h.dtype))  # bf16 under autocast, like the product
+      h = torch.relu(torch.bmm(h, weight) + bias.to(h.dtype))  # bf16 under autocast, like the product
     weight, bias = weights[-1], biases[-1]
     if torch.compiler.is_compiling():
       # The 1-wide output as a float32 dot product per row: compiled (on any device), it fuses into
       # the last ReLU's kernel and its gradients into the ReLU's backward; as a product it took
       # unaligned matrix kernels (one of them 1-deep) of ~13 us each at batch 8192 on an H100.
-      # Under bf16 the Q values are thus float32, not rounded to bf16 as the eager product's are.
-      q = (h.float() * weight.float().transpose(-1, -2)).sum(-1) + bias.float()[..., 0]
+      # Under bf16 the Q values are thus float32, not rounded to bf16 as the eager product's.
+      q = (h.float() * weight.float().transpose(1, 2)).sum(-1) + bias.float()[:, :, 0]
     else:
-      q = (torch.matmul(h, weight) + bias.to(h.dtype)).squeeze(-1).float()
-    q = q.reshape(2, x.shape[0])
+      q = (torch.bmm(h, weight) + bias.to(h.dtype)).squeeze(-1).float()
     return q[0], q[1]
 
 
