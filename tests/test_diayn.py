@@ -473,7 +473,8 @@ def test_metric_sums_add_every_update_and_restart_at_each_log(tmp_path):
 
 def test_alpha_steps_on_the_gradient_of_its_loss():
   """Auto-tuned alpha: the actor's stage returns alpha's loss, -log_alpha * (log pi + target
-  entropy) averaged over the valid rows, and its gradient; the step is torch Adam's on that loss."""
+  entropy) averaged over the valid rows, and its gradient; the step is torch Adam's on that loss.
+  A fixed alpha is not stepped and its loss reads 0."""
   from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
   from diayn_warp.diayn.skills import policy_input
 
@@ -498,5 +499,12 @@ def test_alpha_steps_on_the_gradient_of_its_loss():
   expected = float(loss.detach())
   assert abs(float(metrics["loss/alpha"]) - expected) <= 1e-5 * max(1.0, abs(expected))
   assert abs(float(metrics["train/entropy"]) + float(logp[valid].mean())) <= 1e-5
-  assert abs(float(agent.log_alpha) - float(log_alpha)) <= 1e-6
-  assert abs(float(agent.log_alpha) - math.log(0.2)) > 0.04  # one step of lr 0.05 moved it
+  stepped = float(agent.log_alpha.detach())
+  assert abs(stepped - float(log_alpha.detach())) <= 1e-6
+  assert abs(stepped - math.log(0.2)) > 0.04  # one step of lr 0.05 moved it
+  # a fixed alpha stays put and reports no loss
+  fixed = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                     SACConfig(hidden=(16, 16), alpha=0.2), disc, "cpu")  # fmt: skip
+  for _ in range(2):
+    assert float(fixed.update(batch)["loss/alpha"]) == 0.0
+  assert float(fixed.log_alpha.detach()) == float(torch.tensor(math.log(0.2))) and fixed.log_alpha.grad is None

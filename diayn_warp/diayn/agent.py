@@ -147,8 +147,10 @@ class DIAYNAgent(nn.Module):
     self.disc_opt = FlatAdam(self.discriminator.parameters(), lr=disc.lr)
     self.alpha_opt = FlatAdam([self.log_alpha], lr=sac.lr) if sac.autotune_alpha else None
     self._critic_target_flat = FlatParameters(self.critic_target.parameters())
-    # the gradient each backward pass starts from: made once, not filled by every backward call
+    # made once, not filled in every update: the gradient each backward pass starts from, and the
+    # alpha loss reported when alpha is fixed (read only)
     self.register_buffer("_unit_grad", torch.ones((), device=device), persistent=False)
+    self.register_buffer("_fixed_alpha_loss", torch.zeros((), device=device), persistent=False)
     self.stages = self._eager_stages()  # or compiled_stages()
     self._streams: tuple[torch.cuda.Stream, torch.cuda.Stream] | None = None
 
@@ -288,7 +290,7 @@ class DIAYNAgent(nn.Module):
     """Adam on log-alpha from the gradient the actor's stage computed; alpha's loss, or zero when
     alpha is fixed."""
     if self.alpha_opt is None:
-      return torch.zeros((), device=alpha_loss.device)
+      return self._fixed_alpha_loss
     self.log_alpha.grad = alpha_grad
     self.alpha_opt.step()
     return alpha_loss
