@@ -499,6 +499,7 @@ def test_alpha_steps_on_the_gradient_of_its_loss():
   expected = float(loss.detach())
   assert abs(float(metrics["loss/alpha"]) - expected) <= 1e-5 * max(1.0, abs(expected))
   assert abs(float(metrics["train/entropy"]) + float(logp[valid].mean())) <= 1e-5
+  assert torch.allclose(agent.log_alpha.grad, log_alpha.grad, atol=1e-6)  # Adam's first step alone is ~lr * sign
   stepped = float(agent.log_alpha.detach())
   assert abs(stepped - float(log_alpha.detach())) <= 1e-6
   assert abs(stepped - math.log(0.2)) > 0.04  # one step of lr 0.05 moved it
@@ -508,3 +509,5 @@ def test_alpha_steps_on_the_gradient_of_its_loss():
   for _ in range(2):
     assert float(fixed.update(batch)["loss/alpha"]) == 0.0
   assert float(fixed.log_alpha.detach()) == float(torch.tensor(math.log(0.2))) and fixed.log_alpha.grad is None
+  # each backward pass starts from the agents' made-once unit gradient: nothing wrote into it
+  assert float(agent._unit_grad) == 1.0 and float(fixed._unit_grad) == 1.0

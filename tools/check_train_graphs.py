@@ -11,7 +11,8 @@ replaying the captured graph, twice: the agent's step on one fixed batch with fi
 and the Runner's whole update (replay sampling and policy noise drawn from the RNG, metric sums);
 with --compile both use the update's stages under torch.compile (captured compiled kernels vs the
 same compiled code run eagerly), with --autotune their autotuned matrix products, with --bf16
-bf16 autocast; --cublaslt prefers cuBLASLt throughout.
+bf16 autocast; --cublaslt prefers cuBLASLt throughout. Alpha is auto-tuned, so its step (on
+the actor's stream) is compared too.
 Exits 1 when captured vs eager exceeds max(1e-4, 10 x the floor) for collection or 1e-4 relative
 for the weights, optimizer state and sums.
 """
@@ -33,7 +34,7 @@ def _runner(args, tmp, name, graphs, update_settings=False):
                     eval_steps=1, eval_episodes_per_skill=1, max_episode_steps=20, cuda_graphs=graphs, tf32=False,
                     compile_update=update_settings and args.compile, compile_autotune=update_settings and args.autotune,
                     bf16=update_settings and args.bf16, cublaslt=args.cublaslt,
-                    sac=SACConfig(hidden=(64, 64)), disc=DiscriminatorConfig(hidden=(64, 64)))  # fmt: skip
+                    sac=SACConfig(hidden=(64, 64), autotune_alpha=True), disc=DiscriminatorConfig(hidden=(64, 64)))  # fmt: skip
   runner = Runner(cfg)
   actor = runner.agent.actor
   # no policy noise in this check (and no autograd history into the replay rows)

@@ -147,8 +147,9 @@ class DIAYNAgent(nn.Module):
     self.disc_opt = FlatAdam(self.discriminator.parameters(), lr=disc.lr)
     self.alpha_opt = FlatAdam([self.log_alpha], lr=sac.lr) if sac.autotune_alpha else None
     self._critic_target_flat = FlatParameters(self.critic_target.parameters())
-    # made once, not filled in every update: the gradient each backward pass starts from, and the
-    # alpha loss reported when alpha is fixed (read only)
+    # Made once, not filled in every update: the gradient each backward pass starts from, and the
+    # alpha loss reported when alpha is fixed. Read only, which autograd does not enforce: a 0-dim
+    # parameter whose loss is such a root would take the buffer as its .grad and accumulate into it.
     self.register_buffer("_unit_grad", torch.ones((), device=device), persistent=False)
     self.register_buffer("_fixed_alpha_loss", torch.zeros((), device=device), persistent=False)
     self.stages = self._eager_stages()  # or compiled_stages()
@@ -180,7 +181,7 @@ class DIAYNAgent(nn.Module):
     fresh noise. No host syncs: the whole step can be captured as one CUDA graph.
     """
     skill = batch["skill"]
-    log_alpha = self.log_alpha.detach()  # read by the stages before the alpha step writes it
+    log_alpha = self.log_alpha.detach()  # a view, not a copy: its readers run before alpha's step on their stream
     x, x_next, weights, alpha = self.stages["inputs"](batch["obs"], batch["next_obs"], skill, batch["valid"], log_alpha)
     disc_x = self.disc_input(batch)
     # Noise is drawn here, not inside the loss functions, so a compiled loss holds no RNG of its own.
