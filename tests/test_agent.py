@@ -1,0 +1,146 @@
+"""The agent's update on the CPU: the order of its steps, its reward, alpha's step, its compiled sums."""
+
+import math
+
+import pytest
+import torch
+
+
+@pytest.mark.parametrize("rows, partial", [(8192, True), (100, False)])
+def test_compiled_batch_sum_is_partial_sums_of_128_rows(rows, partial):
+  """Under torch.compile a loss's masked mean sums 128-row partials first (inductor would run a
+  batch sum of <= 8192 rows in one GPU program); the value stays the eager sum's."""
+  from diayn_warp.diayn.agent import _weighted_sum
+
+  graphs = []
+
+  def keep_graph(gm, example_inputs):
+    graphs.append(gm.code)
+    return gm.forward
+
+  g = torch.Generator().manual_seed(3)
+  x, w = torch.randn(rows, generator=g), torch.rand(rows, generator=g)
+  compiled = torch.compile(_weighted_sum, backend=keep_graph, fullgraph=True, dynamic=False)(x, w)
+  exact = (x.double() * w.double()).sum().item()
+  assert abs(compiled.item() - exact) <= 1e-4 * max(1.0, abs(exact))
+  assert abs(_weighted_sum(x, w).item() - exact) <= 1e-4 * max(1.0, abs(exact))
+  assert ("reshape" in graphs[0]) == partial
+
+
+@pytest.mark.parametrize("order", ["simultaneous", "sequential"])
+def test_update_order_decides_which_critic_the_actor_loss_reads(order):
+  """simultaneous: the actor's gradient comes from the critic before this update's step (the paper's
+  code); sequential: from the critic just stepped. The critic's step is the same either way."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+  from diayn_warp.diayn.skills import policy_input
+
+  disc = DiscriminatorConfig(hidden=(16,))
+
+  def agent(update_order):
+    torch.manual_seed(0)
+    return DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                      SACConfig(hidden=(16, 16), lr=1e-2, update_order=update_order), disc, "cpu")  # fmt: skip
+
+  g = torch.Generator().manual_seed(0)
+  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
+               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32),
+               noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g))  # fmt: skip
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  trained = agent(order)
+  trained.update(batch)
+
+  def reference(critic_first: bool):
+    """The actor's step by hand, from the critic before or after the critic's step."""
+    ref = agent(order)
+    x, x_next = (policy_input(batch[key], batch["skill"], 3) for key in ("obs", "next_obs"))
+    weights = torch.full((32,), 1 / 32)
+    if critic_first:
+      reward = ref.reward(batch["next_feat"], batch["skill"])
+      q1, q2, bootstrap = ref._critic_values(x, x_next, batch["action"], batch["terminated"], ref.alpha, batch["noise_next"])
+      loss = ref._critic_loss(q1, q2, bootstrap, reward, weights)[0]
+      loss.backward()
+      ref.critic_opt.step()
+    ref.critic.requires_grad_(False)
+    loss = ref._actor_loss(x, weights, ref.log_alpha.detach(), batch["noise_pi"])[0]
+    loss.backward()
+    ref.actor_opt.step()
+    return ref
+
+  before, after = reference(critic_first=False), reference(critic_first=True)
+  expected, other = (before, after) if order == "simultaneous" else (after, before)
+  gap = max((a - b).abs().max().item() for a, b in zip(before.actor.parameters(), after.actor.parameters()))
+  assert gap > 1e-4  # the two orders are told apart by the actor's weights
+  assert max((a - b).abs().max().item() for a, b in zip(trained.actor.parameters(), expected.actor.parameters())) < 1e-6
+  assert max((a - b).abs().max().item() for a, b in zip(trained.actor.parameters(), other.actor.parameters())) > gap / 2
+  assert max((a - b).abs().max().item() for a, b in zip(trained.critic.parameters(), after.critic.parameters())) < 1e-6
+
+
+def test_a_stored_reward_replaces_the_discriminators():
+  """With a "reward" column (a task reward for fine-tuning, or one stored at collection) the critic
+  learns from it: the same critic step as a by-hand one from that reward, not the discriminator's."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+  from diayn_warp.diayn.skills import policy_input
+
+  disc = DiscriminatorConfig(hidden=(16,))
+
+  def agent():
+    torch.manual_seed(0)
+    return DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                      SACConfig(hidden=(16, 16), lr=1e-2), disc, "cpu")  # fmt: skip
+
+  g = torch.Generator().manual_seed(3)
+  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
+               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32),
+               noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g),
+               reward=torch.rand(32, generator=g) * 5 + 10)  # fmt: skip
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  trained, ref = agent(), agent()
+  metrics = trained.update(batch)
+  assert abs(float(metrics["train/reward"]) - batch["reward"].mean().item()) < 1e-5  # not a log-probability (<= log 3)
+  x, x_next = (policy_input(batch[key], batch["skill"], 3) for key in ("obs", "next_obs"))
+  q1, q2, bootstrap = ref._critic_values(x, x_next, batch["action"], batch["terminated"], ref.alpha, batch["noise_next"])
+  ref._critic_loss(q1, q2, bootstrap, batch["reward"], torch.full((32,), 1 / 32))[0].backward()
+  ref.critic_opt.step()
+  assert max((a - b).abs().max().item() for a, b in zip(trained.critic.parameters(), ref.critic.parameters())) < 1e-6
+
+
+def test_alpha_steps_on_the_gradient_of_its_loss():
+  """Auto-tuned alpha: the actor's stage returns alpha's loss, -log_alpha * (log pi + target
+  entropy) averaged over the valid rows, and its gradient; the step is torch Adam's on that loss.
+  A fixed alpha is not stepped and its loss reads 0."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+  from diayn_warp.diayn.skills import policy_input
+
+  disc = DiscriminatorConfig(hidden=(16,))
+  sac = SACConfig(hidden=(16, 16), lr=0.05, alpha=0.2, autotune_alpha=True)
+  torch.manual_seed(0)
+  agent = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0], sac, disc, "cpu")
+  g = torch.Generator().manual_seed(0)
+  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
+               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=(torch.arange(32) % 5 != 0).float(),
+               noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g))  # fmt: skip
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  with torch.no_grad():
+    _, logp = agent.actor.sample(policy_input(batch["obs"], batch["skill"], 3), batch["noise_pi"])
+  log_alpha = agent.log_alpha.detach().clone().requires_grad_(True)
+  valid = batch["valid"].bool()
+  loss = -(log_alpha * (logp[valid] + agent.target_entropy)).mean()
+  reference = torch.optim.Adam([log_alpha], lr=sac.lr)
+  loss.backward()
+  reference.step()
+  metrics = agent.update(batch)
+  expected = float(loss.detach())
+  assert abs(float(metrics["loss/alpha"]) - expected) <= 1e-5 * max(1.0, abs(expected))
+  assert abs(float(metrics["train/entropy"]) + float(logp[valid].mean())) <= 1e-5
+  assert torch.allclose(agent.log_alpha.grad, log_alpha.grad, atol=1e-6)  # Adam's first step alone is ~lr * sign
+  stepped = float(agent.log_alpha.detach())
+  assert abs(stepped - float(log_alpha.detach())) <= 1e-6
+  assert abs(stepped - math.log(0.2)) > 0.04  # one step of lr 0.05 moved it
+  # a fixed alpha stays put and reports no loss
+  fixed = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                     SACConfig(hidden=(16, 16), alpha=0.2), disc, "cpu")  # fmt: skip
+  for _ in range(2):
+    assert float(fixed.update(batch)["loss/alpha"]) == 0.0
+  assert float(fixed.log_alpha.detach()) == float(torch.tensor(math.log(0.2))) and fixed.log_alpha.grad is None
+  # each backward pass starts from the agents' made-once unit gradient: nothing wrote into it
+  assert float(agent._unit_grad) == 1.0 and float(fixed._unit_grad) == 1.0
