@@ -9,8 +9,7 @@ import torch
 
 from diayn_warp.diayn import SkillSampler, diayn_reward
 from diayn_warp.sim import BatchedEnv
-from diayn_warp.train import Runner, TrainConfig, train
-from diayn_warp.train import checkpoint
+from diayn_warp.train import Runner, TrainConfig, checkpoint, train
 
 
 def test_reward_kernel_equals_torch_log_softmax():
