@@ -1,5 +1,7 @@
 """FlatAdam against torch.optim.Adam, on Warp's CPU device."""
 
+import copy
+
 import pytest
 import torch
 
@@ -177,3 +179,64 @@ def test_checkpoints_of_torch_adam_resume_into_the_agents_flat_adam():
     old[name].step()
     for p, ref in zip(params, refs[name]):
       assert torch.allclose(p, ref, atol=1e-7, rtol=0), name
+
+
+@pytest.mark.parametrize("layers", [2, 9], ids=["grads-in-place", "gathered-past-16-parameters"])
+def test_flat_adam_kernel_reads_gradients_in_place_and_steps_a_missing_one_as_zero(layers):
+  """The Warp step reads each parameter's gradient where autograd left it (up to 16 parameters;
+  a deeper network's are concatenated first): torch Adam's steps either way. A parameter without
+  a gradient is stepped with a zero one, which leaves it where it is while its moments are zero."""
+  torch.manual_seed(0)
+  net = torch.nn.Sequential(*[torch.nn.Linear(5, 5) for _ in range(layers)])
+  idle = torch.nn.Parameter(torch.full((3,), 0.25))  # gets no gradient
+  ref = copy.deepcopy(net)
+  opt = FlatAdam([*net.parameters(), idle], lr=1e-2, warp_kernel=True)
+  ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-2)
+  assert len(opt.flat.params) == 2 * layers + 1
+  g = torch.Generator().manual_seed(1)
+  for _ in range(4):
+    x = torch.randn(16, 5, generator=g)
+    for model, optimizer in ((net, opt), (ref, ref_opt)):
+      optimizer.zero_grad()
+      (model(x) ** 2).mean().backward()
+      optimizer.step()
+  assert _max_diff(net, ref) < 2e-6
+  assert max((p - q).abs().max().item() for p, q in zip(net.parameters(), _fresh(layers).parameters())) > 0.02
+  assert torch.equal(idle.detach(), torch.full((3,), 0.25))
+
+
+def _fresh(layers):
+  torch.manual_seed(0)
+  return torch.nn.Sequential(*[torch.nn.Linear(5, 5) for _ in range(layers)])
+
+
+@pytest.mark.parametrize("warp_kernel", [True, False], ids=["warp-kernels", "torch-ops"])
+def test_flat_adam_moves_a_tracked_target_toward_the_stepped_weights(warp_kernel):
+  net, target = _net(0), _net(5)
+  opt = FlatAdam(net.parameters(), lr=1e-2, warp_kernel=warp_kernel)
+  flat_target = FlatParameters(target.parameters())
+  opt.track(flat_target, 0.1)
+  before = [p.detach().clone() for p in target.parameters()]
+  _train(net, opt, 1)
+  for old, new, online in zip(before, target.parameters(), net.parameters()):
+    assert torch.allclose(new, torch.lerp(old, online.detach(), 0.1), atol=1e-7, rtol=0)
+  assert flat_target.buffer[1:64].abs().max() == 0  # padding after the 0-dim parameter stays zero
+  with pytest.raises(ValueError, match="laid out like"):
+    opt.track(FlatParameters(torch.nn.Linear(3, 3).parameters()), 0.1)
+  with pytest.raises(ValueError, match="tau"):
+    opt.track(FlatParameters(_net(1).parameters()), 0.0)
+
+
+def test_flat_adam_begun_step_counts_once():
+  """begin_step computes the step's bias corrections early (on another stream in the agent's
+  update); called again before the step, it does not count the step twice."""
+  ours, ref = _net(0), _net(0)
+  opt = FlatAdam(ours.parameters(), lr=1e-2, warp_kernel=True)
+  ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-2)
+  for _ in range(3):
+    opt.begin_step()
+    opt.begin_step()
+    _train(ours, opt, 1)
+    _train(ref, ref_opt, 1)
+  assert float(opt.state[ours[0].weight]["step"]) == 3.0
+  assert _max_diff(ours, ref) < 2e-6

@@ -141,12 +141,12 @@ class DIAYNAgent(nn.Module):
     self.bf16 = bf16 and self._device_type == "cuda"
     # Each network's weights in one flat buffer, stepped by one Warp kernel (optim.py says why);
     # the step count lives on the device, so an update can be graph-captured. The target critic
-    # shares the critic's layout: the soft update is one lerp over the buffer.
+    # shares the critic's layout: the soft update rides in the critic's step kernel.
     self.actor_opt = FlatAdam(self.actor.parameters(), lr=sac.lr)
     self.critic_opt = FlatAdam(self.critic.parameters(), lr=sac.lr)
     self.disc_opt = FlatAdam(self.discriminator.parameters(), lr=disc.lr)
     self.alpha_opt = FlatAdam([self.log_alpha], lr=sac.lr) if sac.autotune_alpha else None
-    self._critic_target_flat = FlatParameters(self.critic_target.parameters())
+    self.critic_opt.track(FlatParameters(self.critic_target.parameters()), sac.tau)  # the soft update, in the critic's step
     # Made once, not filled in every update: the gradient each backward pass starts from, and the
     # alpha loss reported when alpha is fixed. Read only, which autograd does not enforce: a 0-dim
     # parameter whose loss is such a root would take the buffer as its .grad and accumulate into it.
@@ -203,6 +203,12 @@ class DIAYNAgent(nn.Module):
     _fork(main, actor_stream, disc_stream)
     try:
       with _on(disc_stream):
+        # The optimizers' step counts and bias corrections first, off the steps' streams: each
+        # step is then one kernel (the discriminator's branch is done long before the SAC steps).
+        for opt in (self.critic_opt, self.actor_opt, self.alpha_opt, self.disc_opt if update_discriminator else None):
+          if opt is not None:
+            opt.begin_step()
+        coefficients = _record(disc_stream)
         # The reward comes from the logits of the discriminator's loss: its weights before the step
         # (as a separate pass of the discriminator had them), without a second forward pass.
         disc_loss, disc_acc, logits = self.stages["disc"](disc_x, skill, weights)
@@ -218,12 +224,9 @@ class DIAYNAgent(nn.Module):
       critic_loss = functools.partial(self._critic_loss_once_rewarded, main, value_args, reward, weights, reward_ready)
       actor_args = (x, weights, log_alpha, noise_pi)
       if sequential:
-        sac = self._sac_steps_in_order(critic_loss, actor_args)
+        sac = self._sac_steps_in_order(main, critic_loss, actor_args, coefficients)
       else:
-        sac = self._sac_steps_side_by_side(main, actor_stream, critic_loss, actor_args)
-      with torch.no_grad():
-        self._critic_target_flat.check_bound()  # a replaced target parameter would stop following
-        self._critic_target_flat.buffer.lerp_(self.critic_opt.flat.buffer, self.sac_cfg.tau)
+        sac = self._sac_steps_side_by_side(main, actor_stream, critic_loss, actor_args, coefficients)
     finally:  # joined even on an error: later work on main must not overtake a branch
       _join(main, actor_stream, disc_stream)
     critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss = sac
@@ -245,21 +248,22 @@ class DIAYNAgent(nn.Module):
     _wait(main, reward_ready)
     return self.stages["critic_loss"](q1, q2, bootstrap, reward, weights)
 
-  def _sac_steps_in_order(self, critic_loss_fn, actor_args):
+  def _sac_steps_in_order(self, main, critic_loss_fn, actor_args, coefficients):
     """Critic step, then the actor's loss from the stepped critic, its step and alpha's."""
     critic_loss, q_mean, reward_mean = critic_loss_fn()
     self.critic_opt.zero_grad(set_to_none=True)
     critic_loss.backward(self._unit_grad)
+    _wait(main, coefficients)
     self.critic_opt.step()
     actor_loss, entropy, alpha_loss, alpha_grad = self._actor_backward(*actor_args)
     self.actor_opt.step()
     alpha_loss = self._alpha_step(alpha_loss, alpha_grad)
     return critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss
 
-  def _sac_steps_side_by_side(self, main, actor_stream, critic_loss_fn, actor_args):
+  def _sac_steps_side_by_side(self, main, actor_stream, critic_loss_fn, actor_args, coefficients):
     """The critic's and the actor's losses from the same weights, the actor's on its own stream.
     The actor's step waits until the critic's target has read the actor; the critic's step until
-    the actor's backward pass has read the critic."""
+    the actor's backward pass has read the critic. Both wait for their bias corrections."""
     with _on(actor_stream):
       actor_loss, entropy, alpha_loss, alpha_grad = self._actor_backward(*actor_args)
       critic_read = _record(actor_stream)
@@ -267,11 +271,13 @@ class DIAYNAgent(nn.Module):
     actor_read = _record(main)
     with _on(actor_stream):
       _wait(actor_stream, actor_read)
+      _wait(actor_stream, coefficients)
       self.actor_opt.step()
       alpha_loss = self._alpha_step(alpha_loss, alpha_grad)
     self.critic_opt.zero_grad(set_to_none=True)
     critic_loss.backward(self._unit_grad)
     _wait(main, critic_read)
+    _wait(main, coefficients)
     self.critic_opt.step()
     return critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss
 

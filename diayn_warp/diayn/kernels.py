@@ -103,25 +103,55 @@ def adam_coefficients(
   coef_out[1] = float(wp.float64(1.0) / wp.sqrt(wp.float64(1.0) - wp.pow(wp.float64(beta2), t64)))
 
 
+# Gradients a flat Adam step reads in place, one per parameter: their addresses travel in the
+# launch's arguments (a captured graph keeps them, as it keeps the graph's own allocations).
+ADAM_GRAD_SEGMENTS = 16
+adam_grad_ptrs = wp.types.vector(length=ADAM_GRAD_SEGMENTS, dtype=wp.uint64)
+adam_grad_ints = wp.types.vector(length=ADAM_GRAD_SEGMENTS, dtype=wp.int32)
+
+
 @wp.kernel
 def adam_update(
   # Params:
   beta1: float,
   beta2: float,
   eps: float,
+  tau: float,
+  num_segments: int,
+  grad_ptr: adam_grad_ptrs,
+  grad_start: adam_grad_ints,
+  grad_size: adam_grad_ints,
   # In:
   coef_in: wp.array(dtype=float),
-  grad_in: wp.array(dtype=float),
   # Data out:
   param_out: wp.array(dtype=float),
   exp_avg_out: wp.array(dtype=float),
   exp_avg_sq_out: wp.array(dtype=float),
+  target_out: wp.array(dtype=float),
 ):
-  """One Adam step of one element of a flat parameter buffer (torch.optim.Adam's update)."""
+  """One Adam step of one element of a flat parameter buffer (torch.optim.Adam's update), and with
+  tau > 0 the target's Polyak average toward the stepped element (torch's lerp for tau < 0.5).
+
+  The element's gradient is read where autograd left it: segment k (a parameter) starts at
+  grad_start[k] of the buffer and has grad_size[k] gradient elements at grad_ptr[k] (0: no
+  gradient); the alignment padding after each has none.
+  """
   i = wp.tid()
-  g = grad_in[i]
+  seg = int(0)
+  for k in range(1, num_segments):
+    if i >= grad_start[k]:
+      seg = k
+  local = i - grad_start[seg]
+  g = float(0.0)
+  if local < grad_size[seg] and grad_ptr[seg] != wp.uint64(0):
+    grad = wp.array(ptr=grad_ptr[seg], shape=(grad_size[seg],), dtype=float)
+    g = grad[local]
   m = beta1 * exp_avg_out[i] + (1.0 - beta1) * g
   v = beta2 * exp_avg_sq_out[i] + (1.0 - beta2) * g * g
   exp_avg_out[i] = m
   exp_avg_sq_out[i] = v
-  param_out[i] = param_out[i] - coef_in[0] * m / (wp.sqrt(v) * coef_in[1] + eps)
+  p = param_out[i] - coef_in[0] * m / (wp.sqrt(v) * coef_in[1] + eps)
+  param_out[i] = p
+  if tau > 0.0:
+    target = target_out[i]
+    target_out[i] = target + tau * (p - target)

@@ -1,11 +1,13 @@
-"""Adam over one flat buffer per network: a whole-network step in three kernels.
+"""Adam over one flat buffer per network: a whole-network step in one kernel (and its target's average).
 
 torch's fused Adam hands each block of its multi-tensor kernel a 65536-element chunk: a 3x256
 network of ~150 k weights gets a dozen blocks, and on an H100/H200 the three optimizer steps of
 a SAC + discriminator update took ~150 us of a ~1.3 ms captured update, bound by latency, not by
 the 20 MB they move (docs/benchmarks.md, tools/profile_update.py). Here a network's parameters
-are views into one buffer, the step is one Warp kernel with a thread per element, and the target
-critic, laid out the same way, follows with one lerp.
+are views into one buffer, the step is one Warp kernel with a thread per element that reads each
+gradient where autograd left it, and the target critic, laid out the same way, follows inside the
+same kernel. The bias corrections come from a one-thread kernel that `begin_step` may launch early,
+on another stream, off the update's critical path.
 """
 
 from __future__ import annotations
@@ -65,6 +67,10 @@ class FlatParameters:
         pieces.append(pad)
     torch.cat(pieces, out=out)
 
+  def same_layout(self, other: "FlatParameters") -> bool:
+    return (self.offsets == other.offsets and self.buffer.shape == other.buffer.shape
+            and [p.shape for p in self.params] == [p.shape for p in other.params])  # fmt: skip
+
   def check_bound(self) -> None:
     base, size = self.buffer.data_ptr(), self.buffer.element_size()
     if any(p.data_ptr() != base + size * o for p, o in zip(self.params, self.offsets)):
@@ -104,7 +110,20 @@ class FlatAdam(torch.optim.Optimizer):
     self._wp_device = wp.device_from_torch(buffer.device)
     self._arrays = {name: wp.from_torch(t) for name, t in (("param", buffer), ("grad", self._grad), ("exp_avg", self._exp_avg),
                                                            ("exp_avg_sq", self._exp_avg_sq), ("step", self._step), ("coef", self._coef))}  # fmt: skip
+    self._target: FlatParameters | None = None
+    self._tau = 0.0
+    self._coefficients_pending = False
+    self._grads_read: list[torch.Tensor] = []  # kept until the next step: the kernel reads them in place
     self._bind_state()
+
+  def track(self, target: FlatParameters, tau: float) -> None:
+    """After each step, move `target` (laid out like these parameters: a target network) a
+    fraction tau toward them: target += tau * (params - target), in the step's own kernel."""
+    if not self.flat.same_layout(target):
+      raise ValueError("FlatAdam.track: the target's parameters must be laid out like the optimizer's (a copy of the network)")
+    if not 0.0 < tau <= 1.0:
+      raise ValueError(f"FlatAdam.track: tau={tau} must be in (0, 1]")
+    self._target, self._tau = target, float(tau)
 
   def _moments(self):
     """(parameter, its exp_avg view, its exp_avg_sq view) for each parameter."""
@@ -143,25 +162,65 @@ class FlatAdam(torch.optim.Optimizer):
     self._bind_state()
 
   @torch.no_grad()
+  def begin_step(self) -> None:
+    """Advance the step count and compute its bias corrections now, on the current stream (one
+    thread): the next `step` then launches its update alone. A stream that runs `step` must be
+    ordered after this one. Called twice before a step, it computes them once."""
+    if not self.warp_kernel or self._coefficients_pending:
+      return  # torch's Adam counts its own steps
+    group = self.param_groups[0]
+    beta1, beta2 = group["betas"]
+    wp.launch(kernels.adam_coefficients, 1, inputs=[float(group["lr"]), float(beta1), float(beta2)],
+              outputs=[self._arrays["step"], self._arrays["coef"]], device=self._wp_device,
+              stream=launch_stream(self.flat.buffer.device))  # fmt: skip
+    self._coefficients_pending = True
+
+  @torch.no_grad()
   def step(self, closure=None):
     loss = None
     if closure is not None:
       with torch.enable_grad():
         loss = closure()
     self.flat.check_bound()
+    if self._target is not None:
+      self._target.check_bound()  # a replaced target parameter would stop following
     group = self.param_groups[0]
     beta1, beta2 = group["betas"]
-    self.flat.gather_grads(self._grad)
     if not self.warp_kernel:
+      self.flat.gather_grads(self._grad)
       self._torch_step(float(group["lr"]), beta1, beta2, float(group["eps"]))
+      if self._target is not None:
+        self._target.buffer.lerp_(self.flat.buffer, self._tau)
       return loss
+    self.begin_step()
+    count, ptrs, starts, sizes = self._grad_segments()
     a = self._arrays
-    launch = dict(device=self._wp_device, stream=launch_stream(self.flat.buffer.device))
-    wp.launch(kernels.adam_coefficients, 1, inputs=[float(group["lr"]), float(beta1), float(beta2)],
-              outputs=[a["step"], a["coef"]], **launch)  # fmt: skip
-    wp.launch(kernels.adam_update, self.flat.buffer.numel(), inputs=[float(beta1), float(beta2), float(group["eps"]), a["coef"], a["grad"]],
-              outputs=[a["param"], a["exp_avg"], a["exp_avg_sq"]], **launch)  # fmt: skip
+    target = a["param"] if self._target is None else wp.from_torch(self._target.buffer)
+    wp.launch(kernels.adam_update, self.flat.buffer.numel(),
+              inputs=[float(beta1), float(beta2), float(group["eps"]), self._tau, count,
+                      kernels.adam_grad_ptrs(*ptrs), kernels.adam_grad_ints(*starts), kernels.adam_grad_ints(*sizes), a["coef"]],
+              outputs=[a["param"], a["exp_avg"], a["exp_avg_sq"], target],
+              device=self._wp_device, stream=launch_stream(self.flat.buffer.device))  # fmt: skip
+    self._coefficients_pending = False
     return loss
+
+  def _grad_segments(self) -> tuple[int, list[int], list[int], list[int]]:
+    """The segment count, and the address, start in the buffer and size of each parameter's float32 gradient (address 0 where
+    there is none), padded to the kernel's segment count; a network of more parameters than that
+    has its gradients concatenated into one buffer first (one kernel more)."""
+    total = kernels.ADAM_GRAD_SEGMENTS
+    params = self.flat.params
+    if len(params) > total:
+      self.flat.gather_grads(self._grad)
+      self._grads_read = [self._grad]
+      ptrs, starts, sizes = [self._grad.data_ptr()], [0], [self._grad.numel()]
+    else:
+      self._grads_read = [p.grad.detach().to(torch.float32).contiguous() for p in params if p.grad is not None]
+      grads = iter(self._grads_read)
+      ptrs = [next(grads).data_ptr() if p.grad is not None else 0 for p in params]
+      starts, sizes = list(self.flat.offsets), [p.numel() for p in params]
+    count, pad = len(ptrs), total - len(ptrs)
+    return count, ptrs + [0] * pad, starts + [0] * pad, sizes + [0] * pad
 
   def _torch_step(self, lr: float, beta1: float, beta2: float, eps: float) -> None:
     """torch's fused Adam on the flat buffers: on the CPU one multi-threaded pass (on CUDA its
