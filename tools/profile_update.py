@@ -153,8 +153,32 @@ def profile_update(args) -> dict:
     sync()
     result["graph_us_per_update"] = (time.perf_counter() - start) / args.updates * 1e6
     result["graph_captured"] = graph.captured
+    if args.timeline:
+      result["timeline"] = _timeline(runner, update, args.updates, sync)
   tmp.cleanup()
   return result
+
+
+def _timeline(runner, update, replays: int, sync) -> dict:
+  """The update captured again with timer stamps around its parts (update_timeline.py)."""
+  from diayn_warp.train.graphs import CapturedStep
+  from update_timeline import UpdateTimeline
+
+  timeline = UpdateTimeline(runner.agent, runner.env.torch_device)
+  stamped = CapturedStep(timeline.instrument(update), runner.env.torch_device, "stamped update", warmup=3)
+  for _ in range(4):
+    stamped()
+  sync()
+  start = time.perf_counter()
+  for _ in range(replays):
+    stamped()
+  sync()
+  stamped_us = (time.perf_counter() - start) / replays * 1e6
+  stamps = []
+  for _ in range(replays):
+    stamped()
+    stamps.append(timeline.read())
+  return {"stamped_us_per_update": stamped_us, "captured": stamped.captured, "rows": timeline.table(stamps)}
 
 
 def report(r: dict) -> None:
@@ -168,6 +192,10 @@ def report(r: dict) -> None:
     idle = r["graph_us_per_update"] - r["busy_us_per_update"]
     print(f"one CUDA graph replay per update: {r['graph_us_per_update']:.1f} us ({1e6 / r['graph_us_per_update']:.0f} updates/s; "
           f"captured {r['graph_captured']}); not busy {idle:.1f} us, {idle / r['kernels_per_update']:.2f} us per kernel")  # fmt: skip
+  if "timeline" in r:
+    from update_timeline import print_table
+
+    print_table(r["timeline"]["rows"], r["graph_us_per_update"], r["timeline"]["stamped_us_per_update"])
   for key, title in (("top", "name"), ("top_ops", "torch op (GPU time of the kernels it launched)")):
     if r.get(key):
       print(f"{'us/update':>10}{'calls':>7}  {title}")
@@ -190,6 +218,8 @@ def main() -> int:
   parser.add_argument("--bf16", action="store_true", help="bf16 autocast (CUDA only)")
   parser.add_argument("--inductor", action="append", default=[], metavar="KEY=VALUE",
                       help="a torch._inductor.config setting for the compiled stages, over theirs (e.g. combo_kernels=False); repeatable")
+  parser.add_argument("--timeline", action="store_true",
+                      help="(CUDA) also replay the update with GPU timer stamps around its parts: which stream runs what, when")
   parser.add_argument("--top", type=int, default=15, help="kernels listed")
   parser.add_argument("--out", default=None, help="append the result as a JSON line to this file")
   args = parser.parse_args()
@@ -197,6 +227,8 @@ def main() -> int:
   if args.updates < 1 or args.batch < 1:
     parser.error("--updates and --batch must be >= 1")
   check_update_arguments(parser, args)
+  if args.timeline and not args.device.startswith("cuda"):
+    parser.error("--timeline stamps a captured CUDA graph: use it with --device cuda")
   if args.inductor and not args.compile:
     parser.error("--inductor sets up the compiled update: pass --compile too")
   try:
