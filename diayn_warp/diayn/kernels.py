@@ -1,4 +1,4 @@
-"""Warp kernels of DIAYN: skill resampling, the policy input and the pseudo-reward.
+"""Warp kernels of DIAYN: skill resampling, the policy input, the pseudo-reward, replay sampling and Adam.
 
 Skills are drawn from per-world uint32 RNG states on the device, so a captured graph keeps
 drawing new skills on every replay.
@@ -81,6 +81,27 @@ def diayn_reward(
     total += wp.float64(wp.exp(logits_in[row, k] - peak))
   z = int(skill_in[row])
   reward_out[row] = float(wp.float64(logits_in[row, z] - peak) - wp.log(total) - wp.float64(log_p_z))
+
+
+@wp.kernel
+def gather_replay_rows(
+  # In:
+  uniform_in: wp.array(dtype=float),
+  size_in: wp.array(dtype=wp.int64),
+  rows_in: wp.array2d(dtype=float),
+  skills_in: wp.array(dtype=wp.int64),
+  # Out:
+  rows_out: wp.array2d(dtype=float),
+  skills_out: wp.array(dtype=wp.int64),
+):
+  """Batch row r is replay row floor(u_r * size), at most size - 1 (float rounding can reach
+  size): a uniform draw from the filled part, all columns and the skill in one pass."""
+  r, col = wp.tid()
+  size = size_in[0]
+  src = wp.max(wp.min(wp.int64(uniform_in[r] * float(size)), size - wp.int64(1)), wp.int64(0))  # row 0 while empty
+  rows_out[r, col] = rows_in[src, col]
+  if col == 0:
+    skills_out[r] = skills_in[src]
 
 
 @wp.kernel

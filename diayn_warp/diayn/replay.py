@@ -8,14 +8,19 @@ and `ptr` on the host mirror them; they are advanced by `count`, which `add` cal
 from __future__ import annotations
 
 import torch
+import warp as wp
+
+from diayn_warp.diayn import kernels
+from diayn_warp.sim.streams import launch_stream
 
 
 class ReplayBuffer:
   """Rows of (obs, next_obs, feat, next_feat, skill, action, terminated, truncated, valid[, reward]).
 
   The float columns sit side by side in one [capacity, width] tensor and the skill in an int64
-  one, so a write is one cat and two index copies and a sample two gathers, however many columns
-  there are (on the GPU the kernel count, not the bytes, sets the pace). `storage[key]` are views.
+  one, so a write is one cat and two index copies and a sample a uniform draw and one gather
+  kernel, however many columns there are (on the GPU the kernel count, not the bytes, sets the
+  pace: the sample starts every update). `storage[key]` are views.
   """
 
   def __init__(self, capacity: int, obs_dim: int, feat_dim: int, act_dim: int, device, store_reward: bool = False):
@@ -37,6 +42,11 @@ class ReplayBuffer:
     self.size = 0
     self._ptr = torch.zeros((), dtype=torch.int64, device=self.device)
     self._size = torch.zeros((), dtype=torch.int64, device=self.device)
+    wp.init()  # no-op once Warp is up
+    self._wp_device = wp.device_from_torch(self.device)
+    self._wp_rows = wp.from_torch(self.rows)
+    self._wp_skills = wp.from_torch(self.skills, dtype=wp.int64)
+    self._wp_size = wp.from_torch(self._size.view(1), dtype=wp.int64)
 
   def _split(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
     """Column views of a [n, width] block: [n, dim] for vectors, [n] for scalars."""
@@ -72,8 +82,12 @@ class ReplayBuffer:
   def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
     """batch_size rows drawn uniformly (with replacement) from the filled part."""
     u = torch.rand(batch_size, device=self.device)
-    idx = torch.minimum((u * self._size).long(), self._size - 1)  # float rounding can reach size
-    return {**self._split(self.rows[idx]), "skill": self.skills[idx]}
+    rows = torch.empty(batch_size, self.rows.shape[1], dtype=torch.float32, device=self.device)
+    skills = torch.empty(batch_size, dtype=torch.int64, device=self.device)
+    wp.launch(kernels.gather_replay_rows, rows.shape, inputs=[wp.from_torch(u), self._wp_size, self._wp_rows, self._wp_skills],
+              outputs=[wp.from_torch(rows), wp.from_torch(skills, dtype=wp.int64)], device=self._wp_device,
+              stream=launch_stream(self.device))  # fmt: skip
+    return {**self._split(rows), "skill": skills}
 
   def state_dict(self) -> dict:
     return {"ptr": self.ptr, "size": self.size, **{k: v[: self.size].clone() for k, v in self.storage.items()}}
