@@ -354,8 +354,8 @@ def test_metric_sums_add_every_update_and_restart_at_each_log(tmp_path):
                          export=False))  # fmt: skip
   update, seen = runner.agent.update, []
 
-  def recorded(batch):
-    metrics = update(batch)
+  def recorded(batch, sums=None):
+    metrics = update(batch, sums=sums)
     seen.append({key: float(value) for key, value in metrics.items()})
     return metrics
 
@@ -365,6 +365,7 @@ def test_metric_sums_add_every_update_and_restart_at_each_log(tmp_path):
   for _ in range(3):
     runner.update()
   assert len(seen) == 3 * runner.cfg.updates_per_iteration == runner.sum_count
+  assert list(runner.sums) == list(runner.agent.METRICS)  # the agent adds into them from the second update on
   for key, value in runner.sums.items():
     assert abs(float(value) - sum(s[key] for s in seen)) <= 1e-5 * max(1.0, abs(float(value))), key
   record = runner._log(0.0, 0.0, 0.0)

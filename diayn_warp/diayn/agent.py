@@ -172,8 +172,13 @@ class DIAYNAgent(nn.Module):
   def reward(self, features: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
     return diayn_reward(self.discriminator(features), skill, self.log_p_z)
 
-  def update(self, batch: dict[str, torch.Tensor], update_discriminator: bool = True) -> dict[str, torch.Tensor]:
-    """One gradient step of critics, actor, alpha and discriminator; returns detached metrics.
+  METRICS = ("loss/critic", "loss/actor", "loss/alpha", "loss/discriminator", "train/reward", "train/entropy",
+             "train/disc_accuracy", "train/q")  # fmt: skip
+
+  def update(self, batch: dict[str, torch.Tensor], update_discriminator: bool = True,
+             sums: torch.Tensor | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
+    """One gradient step of critics, actor, alpha and discriminator; returns detached metrics
+    (keyed as METRICS) and, given `sums` (float32 [len(METRICS)]), adds them into it on the device.
 
     With a "reward" column in the batch (stored at collection: fine-tuning on a task reward, or
     disc.reward_at_collection) that reward is used instead of the discriminator's. Optional
@@ -212,6 +217,7 @@ class DIAYNAgent(nn.Module):
         # The reward comes from the logits of the discriminator's loss: its weights before the step
         # (as a separate pass of the discriminator had them), without a second forward pass.
         disc_loss, disc_acc, logits = self.stages["disc"](disc_x, skill, weights)
+        disc_metrics = _record(disc_stream)
         reward_ready = None
         if not stored_reward:
           diayn_reward(logits, skill, self.log_p_z, out=reward)  # our Warp kernel, on this stream
@@ -227,19 +233,19 @@ class DIAYNAgent(nn.Module):
         sac = self._sac_steps_in_order(main, critic_loss, actor_args, coefficients)
       else:
         sac = self._sac_steps_side_by_side(main, actor_stream, critic_loss, actor_args, coefficients)
+      critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss = sac
+      values = (critic_loss, actor_loss, alpha_loss, disc_loss, reward_mean, entropy, disc_acc, q_mean)
+      metrics = {key: value.detach() for key, value in zip(self.METRICS, values)}
+      if sums is not None:
+        # On the actor's stream, whose steps end before the critic's: off the update's serial tail.
+        # It has waited for the critic's loss (before its step); the discriminator's metrics next.
+        sums_stream = actor_stream if actor_stream is not None else main
+        with _on(sums_stream):
+          _wait(sums_stream, disc_metrics)
+          sums.add_(torch.stack([value.float() for value in metrics.values()]))
     finally:  # joined even on an error: later work on main must not overtake a branch
       _join(main, actor_stream, disc_stream)
-    critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss = sac
-    return {
-      "loss/critic": critic_loss.detach(),
-      "loss/actor": actor_loss.detach(),
-      "loss/alpha": alpha_loss.detach(),
-      "loss/discriminator": disc_loss.detach(),
-      "train/reward": reward_mean,
-      "train/entropy": entropy,
-      "train/disc_accuracy": disc_acc,
-      "train/q": q_mean,
-    }
+    return metrics
 
   def _critic_loss_once_rewarded(self, main, value_args, reward, weights, reward_ready):
     """The critic's loss: its Q values and bootstrapped targets first, then, once the discriminator's
