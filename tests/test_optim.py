@@ -227,7 +227,7 @@ def test_flat_adam_moves_a_tracked_target_toward_the_stepped_weights(warp_kernel
     opt.track(FlatParameters(_net(1).parameters()), 0.0)
 
 
-def test_flat_adam_begun_step_counts_once():
+def test_flat_adam_begun_step_counts_once_and_a_forgotten_one_is_begun_again():
   """begin_step computes the step's bias corrections early (on another stream in the agent's
   update); called again before the step, it does not count the step twice."""
   ours, ref = _net(0), _net(0)
@@ -239,4 +239,12 @@ def test_flat_adam_begun_step_counts_once():
     _train(ours, opt, 1)
     _train(ref, ref_opt, 1)
   assert float(opt.state[ours[0].weight]["step"]) == 3.0
+  assert _max_diff(ours, ref) < 2e-6
+  # a begun step forgotten (a failed capture ran none of it) is begun again by the next step
+  opt.begin_step()
+  opt._step.sub_(1.0)  # as if the capture had not run the count's kernel either
+  opt.forget_begun_step()
+  _train(ours, opt, 1)
+  _train(ref, ref_opt, 1)
+  assert float(opt.state[ours[0].weight]["step"]) == 4.0
   assert _max_diff(ours, ref) < 2e-6

@@ -205,14 +205,15 @@ class DIAYNAgent(nn.Module):
     sequential = self.sac_cfg.update_order == "sequential"
     if sequential:
       actor_stream = None
+    stepped = [opt for opt in (self.critic_opt, self.actor_opt, self.alpha_opt, self.disc_opt if update_discriminator else None)
+               if opt is not None]  # fmt: skip
     _fork(main, actor_stream, disc_stream)
     try:
       with _on(disc_stream):
         # The optimizers' step counts and bias corrections first, off the steps' streams: each
         # step is then one kernel (the discriminator's branch is done long before the SAC steps).
-        for opt in (self.critic_opt, self.actor_opt, self.alpha_opt, self.disc_opt if update_discriminator else None):
-          if opt is not None:
-            opt.begin_step()
+        for opt in stepped:
+          opt.begin_step()
         coefficients = _record(disc_stream)
         # The reward comes from the logits of the discriminator's loss: its weights before the step
         # (as a separate pass of the discriminator had them), without a second forward pass.
@@ -243,6 +244,10 @@ class DIAYNAgent(nn.Module):
         with _on(sums_stream):
           _wait(sums_stream, disc_metrics)
           sums.add_(torch.stack([value.float() for value in metrics.values()]))
+    except BaseException:
+      for opt in stepped:  # a failed capture ran none of it; its eager retry begins them again
+        opt.forget_begun_step()
+      raise
     finally:  # joined even on an error: later work on main must not overtake a branch
       _join(main, actor_stream, disc_stream)
     return metrics

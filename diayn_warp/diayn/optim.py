@@ -175,6 +175,11 @@ class FlatAdam(torch.optim.Optimizer):
               stream=launch_stream(self.flat.buffer.device))  # fmt: skip
     self._coefficients_pending = True
 
+  def forget_begun_step(self) -> None:
+    """Drop a begun step that will not be taken: a failed CUDA graph capture ran none of its
+    kernels, so the eager retry must compute the bias corrections (and count the step) again."""
+    self._coefficients_pending = False
+
   @torch.no_grad()
   def step(self, closure=None):
     loss = None
