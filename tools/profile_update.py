@@ -144,19 +144,24 @@ def profile_update(args) -> dict:
   }  # fmt: skip
   if cuda:
     graph = CapturedStep(update, runner.env.torch_device, "update", warmup=3)
-    for _ in range(4):
-      graph()
-    sync()
-    start = time.perf_counter()
-    for _ in range(args.updates):
-      graph()
-    sync()
-    result["graph_us_per_update"] = (time.perf_counter() - start) / args.updates * 1e6
+    result["graph_us_per_update"] = _replay_us(graph, args.updates, sync)
     result["graph_captured"] = graph.captured
     if args.timeline:
       result["timeline"] = _timeline(runner, update, args.updates, sync)
   tmp.cleanup()
   return result
+
+
+def _replay_us(step, replays: int, sync) -> float:
+  """Microseconds per call of a CapturedStep, after its warm-up calls and capture."""
+  for _ in range(4):
+    step()
+  sync()
+  start = time.perf_counter()
+  for _ in range(replays):
+    step()
+  sync()
+  return (time.perf_counter() - start) / replays * 1e6
 
 
 def _timeline(runner, update, replays: int, sync) -> dict:
@@ -166,14 +171,7 @@ def _timeline(runner, update, replays: int, sync) -> dict:
 
   timeline = UpdateTimeline(runner.agent, runner.env.torch_device)
   stamped = CapturedStep(timeline.instrument(update), runner.env.torch_device, "stamped update", warmup=3)
-  for _ in range(4):
-    stamped()
-  sync()
-  start = time.perf_counter()
-  for _ in range(replays):
-    stamped()
-  sync()
-  stamped_us = (time.perf_counter() - start) / replays * 1e6
+  stamped_us = _replay_us(stamped, replays, sync)
   stamps = []
   for _ in range(replays):
     stamped()

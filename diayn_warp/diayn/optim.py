@@ -111,6 +111,7 @@ class FlatAdam(torch.optim.Optimizer):
     self._arrays = {name: wp.from_torch(t) for name, t in (("param", buffer), ("grad", self._grad), ("exp_avg", self._exp_avg),
                                                            ("exp_avg_sq", self._exp_avg_sq), ("step", self._step), ("coef", self._coef))}  # fmt: skip
     self._target: FlatParameters | None = None
+    self._target_array = self._arrays["param"]  # the kernel's target: itself (untouched at tau 0) until track()
     self._tau = 0.0
     self._coefficients_pending = False
     self._grads_read: list[torch.Tensor] = []  # kept until the next step: the kernel reads them in place
@@ -123,7 +124,7 @@ class FlatAdam(torch.optim.Optimizer):
       raise ValueError("FlatAdam.track: the target's parameters must be laid out like the optimizer's (a copy of the network)")
     if not 0.0 < tau <= 1.0:
       raise ValueError(f"FlatAdam.track: tau={tau} must be in (0, 1]")
-    self._target, self._tau = target, float(tau)
+    self._target, self._target_array, self._tau = target, wp.from_torch(target.buffer), float(tau)
 
   def _moments(self):
     """(parameter, its exp_avg view, its exp_avg_sq view) for each parameter."""
@@ -200,19 +201,18 @@ class FlatAdam(torch.optim.Optimizer):
     self.begin_step()
     count, ptrs, starts, sizes = self._grad_segments()
     a = self._arrays
-    target = a["param"] if self._target is None else wp.from_torch(self._target.buffer)
     wp.launch(kernels.adam_update, self.flat.buffer.numel(),
               inputs=[float(beta1), float(beta2), float(group["eps"]), self._tau, count,
                       kernels.adam_grad_ptrs(*ptrs), kernels.adam_grad_ints(*starts), kernels.adam_grad_ints(*sizes), a["coef"]],
-              outputs=[a["param"], a["exp_avg"], a["exp_avg_sq"], target],
+              outputs=[a["param"], a["exp_avg"], a["exp_avg_sq"], self._target_array],
               device=self._wp_device, stream=launch_stream(self.flat.buffer.device))  # fmt: skip
     self._coefficients_pending = False
     return loss
 
   def _grad_segments(self) -> tuple[int, list[int], list[int], list[int]]:
-    """The segment count, and the address, start in the buffer and size of each parameter's float32 gradient (address 0 where
-    there is none), padded to the kernel's segment count; a network of more parameters than that
-    has its gradients concatenated into one buffer first (one kernel more)."""
+    """The segment count, and per segment the float32 gradient's address (0: none), its start in
+    the buffer and its size, padded to the kernel's segment count. A segment is a parameter; a
+    network of more parameters than that has its gradients concatenated first (one kernel more)."""
     total = kernels.ADAM_GRAD_SEGMENTS
     params = self.flat.params
     if len(params) > total:
@@ -220,9 +220,9 @@ class FlatAdam(torch.optim.Optimizer):
       self._grads_read = [self._grad]
       ptrs, starts, sizes = [self._grad.data_ptr()], [0], [self._grad.numel()]
     else:
-      self._grads_read = [p.grad.detach().to(torch.float32).contiguous() for p in params if p.grad is not None]
-      grads = iter(self._grads_read)
-      ptrs = [next(grads).data_ptr() if p.grad is not None else 0 for p in params]
+      grads = [None if p.grad is None else p.grad.detach().to(torch.float32).contiguous() for p in params]
+      self._grads_read = [g for g in grads if g is not None]
+      ptrs = [0 if g is None else g.data_ptr() for g in grads]
       starts, sizes = list(self.flat.offsets), [p.numel() for p in params]
     count, pad = len(ptrs), total - len(ptrs)
     return count, ptrs + [0] * pad, starts + [0] * pad, sizes + [0] * pad

@@ -157,11 +157,10 @@ class Runner:
 
   def _update_launches(self) -> None:
     """One SAC + discriminator update; metrics summed on the device (read at log time)."""
-    bound = list(self.sums) == list(self.agent.METRICS)  # not at the first update, or with sums of another version
-    metrics = self.agent.update(self.replay.sample(self.cfg.batch_size), sums=self._sum_vector if bound else None)
-    if not bound:
-      self._bind_sums({key: self.sums.get(key, torch.zeros_like(value)) for key, value in metrics.items()})
-      self._sum_vector.add_(torch.stack([value.float() for value in metrics.values()]))
+    if list(self.sums) != list(self.agent.METRICS):  # the first update, or sums restored from another version
+      zero = torch.zeros((), device=self.env.torch_device)
+      self._bind_sums({key: self.sums.get(key, zero) for key in self.agent.METRICS})
+    self.agent.update(self.replay.sample(self.cfg.batch_size), sums=self._sum_vector)
 
   def _bind_sums(self, sums: dict[str, torch.Tensor]) -> None:
     """The metric sums as views into one device vector: an update adds them all in one kernel
