@@ -56,7 +56,8 @@ def test_update_order_decides_which_critic_the_actor_loss_reads(order):
     weights = torch.full((32,), 1 / 32)
     if critic_first:
       reward = ref.reward(batch["next_feat"], batch["skill"])
-      q1, q2, bootstrap = ref._critic_values(x, x_next, batch["action"], batch["terminated"], ref.alpha, batch["noise_next"])
+      q1, q2 = ref._critic_q(x, batch["action"])
+      bootstrap = ref._critic_targets(x_next, batch["terminated"], ref.alpha, batch["noise_next"])
       loss = ref._critic_loss(q1, q2, bootstrap, reward, weights)[0]
       loss.backward()
       ref.critic_opt.step()
@@ -98,7 +99,8 @@ def test_a_stored_reward_replaces_the_discriminators():
   metrics = trained.update(batch)
   assert abs(float(metrics["train/reward"]) - batch["reward"].mean().item()) < 1e-5  # not a log-probability (<= log 3)
   x, x_next = (policy_input(batch[key], batch["skill"], 3) for key in ("obs", "next_obs"))
-  q1, q2, bootstrap = ref._critic_values(x, x_next, batch["action"], batch["terminated"], ref.alpha, batch["noise_next"])
+  q1, q2 = ref._critic_q(x, batch["action"])
+  bootstrap = ref._critic_targets(x_next, batch["terminated"], ref.alpha, batch["noise_next"])
   ref._critic_loss(q1, q2, bootstrap, batch["reward"], torch.full((32,), 1 / 32))[0].backward()
   ref.critic_opt.step()
   assert max((a - b).abs().max().item() for a, b in zip(trained.critic.parameters(), ref.critic.parameters())) < 1e-6

@@ -153,7 +153,7 @@ class DIAYNAgent(nn.Module):
     self.register_buffer("_unit_grad", torch.ones((), device=device), persistent=False)
     self.register_buffer("_fixed_alpha_loss", torch.zeros((), device=device), persistent=False)
     self.stages = self._eager_stages()  # or compiled_stages()
-    self._streams: tuple[torch.cuda.Stream, torch.cuda.Stream] | None = None
+    self._streams: tuple[torch.cuda.Stream, ...] | None = None
 
   @property
   def alpha(self) -> torch.Tensor:
@@ -197,17 +197,18 @@ class DIAYNAgent(nn.Module):
     # The discriminator's branch writes the reward into this main-stream block, which the critic reads.
     reward = batch["reward"] if stored_reward else torch.empty_like(weights)
 
-    # Branches that share no weights run on their own CUDA streams: the discriminator always, the
-    # actor too when its loss reads the same critic as the critic's (update_order=simultaneous).
-    # Events order the reads: the critic's loss waits for the reward, each step for its weights' readers.
+    # Branches that share no weights run on their own CUDA streams: the discriminator and the
+    # critic's bootstrapped targets always, the actor too when its loss reads the same critic as
+    # the critic's (update_order=simultaneous). Events order the reads: the critic's loss waits for
+    # the reward and the targets, each step for its weights' readers.
     main = _current_stream(x.device)
-    actor_stream, disc_stream = self._side_streams(x.device)
+    actor_stream, disc_stream, target_stream = self._side_streams(x.device)
     sequential = self.sac_cfg.update_order == "sequential"
     if sequential:
       actor_stream = None
     stepped = [opt for opt in (self.critic_opt, self.actor_opt, self.alpha_opt, self.disc_opt if update_discriminator else None)
                if opt is not None]  # fmt: skip
-    _fork(main, actor_stream, disc_stream)
+    _fork(main, actor_stream, disc_stream, target_stream)
     try:
       with _on(disc_stream):
         # The optimizers' step counts and bias corrections first, off the steps' streams: each
@@ -227,13 +228,19 @@ class DIAYNAgent(nn.Module):
           self.disc_opt.zero_grad(set_to_none=True)
           disc_loss.backward(self._unit_grad)
           self.disc_opt.step()
-      value_args = (x, x_next, batch["action"], batch["terminated"], alpha, noise_next)
-      critic_loss = functools.partial(self._critic_loss_once_rewarded, main, value_args, reward, weights, reward_ready)
+      with _on(target_stream):
+        # The targets read the actor and the target critic: the actor's step waits for this event,
+        # and the critic's step (which moves the target critic too) comes after the critic's loss.
+        bootstrap = self.stages["critic_targets"](x_next, batch["terminated"], alpha, noise_next)
+        targets_ready = _record(target_stream)
+      q_args = (x, batch["action"])
+      critic_loss = functools.partial(self._critic_loss_once_ready, main, q_args, bootstrap, reward, weights,
+                                      (reward_ready, targets_ready))  # fmt: skip
       actor_args = (x, weights, log_alpha, noise_pi)
       if sequential:
         sac = self._sac_steps_in_order(main, critic_loss, actor_args, coefficients)
       else:
-        sac = self._sac_steps_side_by_side(main, actor_stream, critic_loss, actor_args, coefficients)
+        sac = self._sac_steps_side_by_side(main, actor_stream, critic_loss, actor_args, (coefficients, targets_ready))
       critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss = sac
       values = (critic_loss, actor_loss, alpha_loss, disc_loss, reward_mean, entropy, disc_acc, q_mean)
       metrics = {key: value.detach() for key, value in zip(self.METRICS, values)}
@@ -249,14 +256,15 @@ class DIAYNAgent(nn.Module):
         opt.forget_begun_step()
       raise
     finally:  # joined even on an error: later work on main must not overtake a branch
-      _join(main, actor_stream, disc_stream)
+      _join(main, actor_stream, disc_stream, target_stream)
     return metrics
 
-  def _critic_loss_once_rewarded(self, main, value_args, reward, weights, reward_ready):
-    """The critic's loss: its Q values and bootstrapped targets first, then, once the discriminator's
-    branch has written the reward (it runs alongside them), the loss and its metrics."""
-    q1, q2, bootstrap = self.stages["critic_values"](*value_args)
-    _wait(main, reward_ready)
+  def _critic_loss_once_ready(self, main, q_args, bootstrap, reward, weights, ready_events):
+    """The critic's loss: its Q values first, then, once the discriminator's branch has written the
+    reward and the targets' branch the bootstrap (both run alongside them), the loss and its metrics."""
+    q1, q2 = self.stages["critic_q"](*q_args)
+    for event in ready_events:
+      _wait(main, event)
     return self.stages["critic_loss"](q1, q2, bootstrap, reward, weights)
 
   def _sac_steps_in_order(self, main, critic_loss_fn, actor_args, coefficients):
@@ -271,18 +279,18 @@ class DIAYNAgent(nn.Module):
     alpha_loss = self._alpha_step(alpha_loss, alpha_grad)
     return critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss
 
-  def _sac_steps_side_by_side(self, main, actor_stream, critic_loss_fn, actor_args, coefficients):
+  def _sac_steps_side_by_side(self, main, actor_stream, critic_loss_fn, actor_args, actor_step_after):
     """The critic's and the actor's losses from the same weights, the actor's on its own stream.
-    The actor's step waits until the critic's target has read the actor; the critic's step until
-    the actor's backward pass has read the critic. Both wait for their bias corrections."""
+    The actor's step waits for `actor_step_after` (its bias corrections, and the critic's targets,
+    which read the actor); the critic's step until the actor's backward pass has read the critic."""
+    coefficients, _ = actor_step_after
     with _on(actor_stream):
       actor_loss, entropy, alpha_loss, alpha_grad = self._actor_backward(*actor_args)
       critic_read = _record(actor_stream)
     critic_loss, q_mean, reward_mean = critic_loss_fn()
-    actor_read = _record(main)
     with _on(actor_stream):
-      _wait(actor_stream, actor_read)
-      _wait(actor_stream, coefficients)
+      for event in actor_step_after:
+        _wait(actor_stream, event)
       self.actor_opt.step()
       alpha_loss = self._alpha_step(alpha_loss, alpha_grad)
     self.critic_opt.zero_grad(set_to_none=True)
@@ -314,11 +322,11 @@ class DIAYNAgent(nn.Module):
     return alpha_loss
 
   def _side_streams(self, device: torch.device):
-    """(actor, discriminator) CUDA streams of this device, made once; (None, None) on the CPU."""
+    """(actor, discriminator, critic targets) CUDA streams of this device, made once; Nones on the CPU."""
     if device.type != "cuda":
-      return None, None
+      return None, None, None
     if self._streams is None or self._streams[0].device != device:
-      self._streams = (torch.cuda.Stream(device), torch.cuda.Stream(device))
+      self._streams = tuple(torch.cuda.Stream(device) for _ in range(3))
     return self._streams
 
   # The update's stages: its inputs and its losses (the critic's in two), kept free of optimizer
@@ -328,18 +336,20 @@ class DIAYNAgent(nn.Module):
     x, x_next = policy_input(obs, skill, self.num_skills), policy_input(next_obs, skill, self.num_skills)
     return x, x_next, _mean_weights(valid), log_alpha.exp()
 
-  def _critic_values(self, x, x_next, action, terminated, alpha, noise_next):
-    """Q1, Q2 at (s, z, a) and the bootstrap gamma * (1 - terminated) * soft V(s', z): all of the
-    critic's loss but the reward, which the discriminator's branch computes meanwhile."""
+  def _critic_targets(self, x_next, terminated, alpha, noise_next):
+    """The bootstrap gamma * (1 - terminated) * soft V(s', z) from the target critic: no gradient,
+    so its own stage, on its own stream alongside the critic's Q values."""
     with torch.no_grad(), self._autocast():
       next_action, next_logp = self.actor.sample(x_next, noise_next)
       q1_t, q2_t = self.critic_target(x_next, next_action)
       soft_v = torch.min(q1_t, q2_t) - alpha * next_logp
       # Terminations stop bootstrapping; truncations (time limits) do not.
-      bootstrap = self.sac_cfg.gamma * (1.0 - terminated) * soft_v
+      return self.sac_cfg.gamma * (1.0 - terminated) * soft_v
+
+  def _critic_q(self, x, action):
+    """Q1, Q2 at (s, z, a): the part of the critic's loss that its gradient flows through."""
     with self._autocast():
-      q1, q2 = self.critic(x, action)
-    return q1, q2, bootstrap
+      return self.critic(x, action)
 
   def _critic_loss(self, q1, q2, bootstrap, reward, weights):
     target = reward + bootstrap
@@ -397,8 +407,8 @@ class DIAYNAgent(nn.Module):
     }
 
   def _eager_stages(self) -> dict:
-    return {"inputs": self._inputs, "critic_values": self._critic_values, "critic_loss": self._critic_loss,
-            "actor": self._actor_loss, "disc": self._disc_loss}  # fmt: skip
+    return {"inputs": self._inputs, "critic_targets": self._critic_targets, "critic_q": self._critic_q,
+            "critic_loss": self._critic_loss, "actor": self._actor_loss, "disc": self._disc_loss}  # fmt: skip
 
   def _autocast(self):
     # No weight-cast cache: cached casts are freed when the context exits, and a captured update
