@@ -240,7 +240,7 @@ class DIAYNAgent(nn.Module):
       if sequential:
         sac = self._sac_steps_in_order(main, critic_loss, actor_args, coefficients)
       else:
-        sac = self._sac_steps_side_by_side(main, actor_stream, critic_loss, actor_args, (coefficients, targets_ready))
+        sac = self._sac_steps_side_by_side(main, actor_stream, critic_loss, actor_args, coefficients, targets_ready)
       critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss = sac
       values = (critic_loss, actor_loss, alpha_loss, disc_loss, reward_mean, entropy, disc_acc, q_mean)
       metrics = {key: value.detach() for key, value in zip(self.METRICS, values)}
@@ -279,18 +279,17 @@ class DIAYNAgent(nn.Module):
     alpha_loss = self._alpha_step(alpha_loss, alpha_grad)
     return critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss
 
-  def _sac_steps_side_by_side(self, main, actor_stream, critic_loss_fn, actor_args, actor_step_after):
+  def _sac_steps_side_by_side(self, main, actor_stream, critic_loss_fn, actor_args, coefficients, targets_ready):
     """The critic's and the actor's losses from the same weights, the actor's on its own stream.
-    The actor's step waits for `actor_step_after` (its bias corrections, and the critic's targets,
-    which read the actor); the critic's step until the actor's backward pass has read the critic."""
-    coefficients, _ = actor_step_after
+    The actor's step waits until the critic's targets have read the actor; the critic's step until
+    the actor's backward pass has read the critic. Both wait for their bias corrections."""
     with _on(actor_stream):
       actor_loss, entropy, alpha_loss, alpha_grad = self._actor_backward(*actor_args)
       critic_read = _record(actor_stream)
     critic_loss, q_mean, reward_mean = critic_loss_fn()
     with _on(actor_stream):
-      for event in actor_step_after:
-        _wait(actor_stream, event)
+      _wait(actor_stream, targets_ready)
+      _wait(actor_stream, coefficients)
       self.actor_opt.step()
       alpha_loss = self._alpha_step(alpha_loss, alpha_grad)
     self.critic_opt.zero_grad(set_to_none=True)
