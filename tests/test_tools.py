@@ -52,3 +52,23 @@ def test_inductor_settings_take_literals_of_each_settings_type_and_name_the_wron
                         ("combo_kernels=yes", "combo_kernels takes a bool"), ("combo_kernels=1", "takes a bool")):  # fmt: skip
     with pytest.raises(ValueError, match=message):
       inductor_settings([pair])
+
+
+def test_update_timeline_pairs_each_parts_marks_on_its_stream_and_names_the_streams():
+  """Marks come in (start, end) pairs per part and stream; the table gives median microseconds from
+  the update's first mark, sorted by start, with the capturing stream called main and the others numbered as they first appear."""
+  from update_timeline import UpdateTimeline
+
+  timeline = UpdateTimeline.__new__(UpdateTimeline)
+  main, disc, actor = 11, 22, 33
+  timeline._main = main
+  timeline.marks = [("update", main), ("disc", disc), ("critic_q", main), ("disc", disc), ("reward kernel", disc),
+                    ("critic_q", main), ("reward kernel", disc), ("actor", actor), ("actor", actor), ("update", main)]  # fmt: skip
+  # Two replays in nanoseconds from an arbitrary clock origin; the second 2 us slower throughout.
+  first = [1_000, 2_000, 2_500, 9_000, 9_500, 12_000, 13_000, 3_000, 20_000, 30_000]
+  second = [50_000 + t + (2_000 if i else 0) for i, t in enumerate(first)]
+  third = [90_000 + t for t in first]
+  rows = timeline.table([first, second, third])
+  as_tuples = [(r["name"], r["stream"], r["start_us"], r["end_us"]) for r in rows]
+  assert as_tuples == [("update", "main", 0.0, 29.0), ("disc", "side 1", 1.0, 8.0), ("critic_q", "main", 1.5, 11.0),
+                       ("actor", "side 2", 2.0, 19.0), ("reward kernel", "side 1", 8.5, 12.0)]  # fmt: skip
