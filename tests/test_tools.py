@@ -72,3 +72,14 @@ def test_update_timeline_pairs_each_parts_marks_on_its_stream_and_names_the_stre
   as_tuples = [(r["name"], r["stream"], r["start_us"], r["end_us"]) for r in rows]
   assert as_tuples == [("update", "main", 0.0, 29.0), ("disc", "side 1", 1.0, 8.0), ("critic_q", "main", 1.5, 11.0),
                        ("actor", "side 2", 2.0, 19.0), ("reward kernel", "side 1", 8.5, 12.0)]  # fmt: skip
+
+
+def test_stream_priorities_name_a_stream_of_the_update_and_an_int():
+  import pytest
+
+  from profile_update import stream_priorities
+
+  assert stream_priorities(["main=-1", "actor=-2", "main=0"]) == {"main": 0, "actor": -2}
+  for pair in ("critic=-1", "main", "main=high", "=1"):
+    with pytest.raises(ValueError, match="expected STREAM=INT with STREAM one of main, actor, disc, target"):
+      stream_priorities([pair])

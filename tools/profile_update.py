@@ -91,6 +91,35 @@ def _same_kind(value, default) -> bool:
   return isinstance(value, type(default))
 
 
+_STREAMS = ("main", "actor", "disc", "target")
+
+
+def stream_priorities(pairs: list[str]) -> dict[str, int]:
+  """NAME=PRIORITY strings: NAME one of the update's streams (main is the capturing one), PRIORITY
+  an int, lower runs first where kernels of several streams wait for the GPU (CUDA clamps it to
+  the device's range; 0 is the default and the lowest)."""
+  priorities = {}
+  for pair in pairs:
+    name, sep, text = pair.partition("=")
+    try:
+      if not sep or name not in _STREAMS:
+        raise ValueError
+      priorities[name] = int(text)
+    except ValueError:
+      raise ValueError(f"--priority {pair!r}: expected STREAM=INT with STREAM one of {', '.join(_STREAMS)}") from None
+  return priorities
+
+
+def _prioritised(agent, step, priorities: dict[str, int]):
+  """The update's CUDA streams made again with these priorities, before `step` is captured (a
+  captured kernel keeps its stream's priority)."""
+  if priorities:
+    device = step.device
+    step._side = torch.cuda.Stream(device, priority=priorities.get("main", 0))
+    agent._streams = tuple(torch.cuda.Stream(device, priority=priorities.get(name, 0)) for name in _STREAMS[1:])
+  return step
+
+
 def profile_update(args) -> dict:
   from diayn_warp.train.graphs import CapturedStep
 
@@ -134,7 +163,7 @@ def profile_update(args) -> dict:
   result = {
     "env": args.env, "batch": args.batch, "hidden": list(args.hidden), "skills": args.skills, "compile": args.compile,
     "update_order": args.update_order, "autotune": args.autotune, "cublaslt": args.cublaslt, "inductor": args.inductor_config,
-    "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
+    "stream_priorities": args.priorities, "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
     "kernels_per_update": sum(row["per_update"] for row in rows),
     "busy_us_per_update": sum(row["us_per_update"] for row in rows),
     "matmul_kernels_per_update": sum(row["per_update"] for row in matmul),
@@ -143,11 +172,11 @@ def profile_update(args) -> dict:
     "top_ops": _per_update_rows(op_totals, n)[: args.top],
   }  # fmt: skip
   if cuda:
-    graph = CapturedStep(update, runner.env.torch_device, "update", warmup=3)
+    graph = _prioritised(agent, CapturedStep(update, runner.env.torch_device, "update", warmup=3), args.priorities)
     result["graph_us_per_update"] = _replay_us(graph, args.updates, sync)
     result["graph_captured"] = graph.captured
     if args.timeline:
-      result["timeline"] = _timeline(runner, update, args.updates, sync)
+      result["timeline"] = _timeline(runner, update, args.updates, sync, args.priorities)
   tmp.cleanup()
   return result
 
@@ -164,13 +193,14 @@ def _replay_us(step, replays: int, sync) -> float:
   return (time.perf_counter() - start) / replays * 1e6
 
 
-def _timeline(runner, update, replays: int, sync) -> dict:
+def _timeline(runner, update, replays: int, sync, priorities: dict[str, int]) -> dict:
   """The update captured again with timer stamps around its parts (update_timeline.py)."""
   from diayn_warp.train.graphs import CapturedStep
   from update_timeline import UpdateTimeline
 
   timeline = UpdateTimeline(runner.agent, runner.env.torch_device)
   stamped = CapturedStep(timeline.instrument(update), runner.env.torch_device, "stamped update", warmup=3)
+  stamped = _prioritised(runner.agent, stamped, priorities)
   stamped_us = _replay_us(stamped, replays, sync)
   stamps = []
   for _ in range(replays):
@@ -183,7 +213,7 @@ def report(r: dict) -> None:
   unit = "kernels" if r["device"] != "cpu" else "aten op calls"
   print(f"{r['env']}, batch {r['batch']}, hidden {tuple(r['hidden'])}, {r['skills']} skills, {r['device']}, "
         f"compiled stages {r['compile']} (autotune {r['autotune']}), bf16 {r['bf16']}, cuBLASLt {r['cublaslt']}, "
-        f"inductor {r.get('inductor') or 'defaults'}")  # fmt: skip
+        f"inductor {r.get('inductor') or 'defaults'}, stream priorities {r.get('stream_priorities') or 'defaults'}")  # fmt: skip
   print(f"{unit} per update: {r['kernels_per_update']:.0f} ({r['matmul_kernels_per_update']:.0f} matrix products)")
   print(f"busy per update: {r['busy_us_per_update']:.1f} us ({r['matmul_us_per_update']:.1f} us in matrix products)")
   if "graph_us_per_update" in r:
@@ -218,6 +248,9 @@ def main() -> int:
                       help="a torch._inductor.config setting for the compiled stages, over theirs (e.g. combo_kernels=False); repeatable")
   parser.add_argument("--timeline", action="store_true",
                       help="(CUDA) also replay the update with GPU timer stamps around its parts: which stream runs what, when")
+  parser.add_argument("--priority", action="append", default=[], metavar="STREAM=INT",
+                      help="(CUDA) a priority for one of the update's streams (main, actor, disc, target): lower runs first "
+                           "when their kernels contend, 0 is the default; repeatable")
   parser.add_argument("--top", type=int, default=15, help="kernels listed")
   parser.add_argument("--out", default=None, help="append the result as a JSON line to this file")
   args = parser.parse_args()
@@ -229,8 +262,11 @@ def main() -> int:
     parser.error("--timeline stamps a captured CUDA graph: use it with --device cuda")
   if args.inductor and not args.compile:
     parser.error("--inductor sets up the compiled update: pass --compile too")
+  if args.priority and not args.device.startswith("cuda"):
+    parser.error("--priority orders CUDA streams: use it with --device cuda")
   try:
     args.inductor_config = inductor_settings(args.inductor)
+    args.priorities = stream_priorities(args.priority)
   except ValueError as exc:
     parser.error(str(exc))
   wp.config.quiet = True
