@@ -146,3 +146,16 @@ def test_alpha_steps_on_the_gradient_of_its_loss():
   assert float(fixed.log_alpha.detach()) == float(torch.tensor(math.log(0.2))) and fixed.log_alpha.grad is None
   # each backward pass starts from the agents' made-once unit gradient: nothing wrote into it
   assert float(agent._unit_grad) == 1.0 and float(fixed._unit_grad) == 1.0
+
+
+def test_stream_priorities_name_the_side_streams_only():
+  """The capturing stream's priority is CapturedStep's; the agent takes its side streams' by name."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+
+  disc = DiscriminatorConfig(hidden=(16,))
+  agent = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                     SACConfig(hidden=(16, 16)), disc, "cpu")  # fmt: skip
+  agent.use_stream_priorities({"actor": -1, "target": -1})
+  assert agent._side_streams(torch.device("cpu")) == (None, None, None)  # the CPU runs the branches in order
+  with pytest.raises(ValueError, match=r"unknown streams \['main'\]; the side streams are actor, disc, target"):
+    agent.use_stream_priorities({"main": -1})

@@ -91,38 +91,39 @@ def _same_kind(value, default) -> bool:
   return isinstance(value, type(default))
 
 
-_STREAMS = ("main", "actor", "disc", "target")
-
-
 def stream_priorities(pairs: list[str]) -> dict[str, int]:
-  """NAME=PRIORITY strings: NAME one of the update's streams (main is the capturing one), PRIORITY
-  an int, lower runs first where kernels of several streams wait for the GPU (CUDA clamps it to
-  the device's range; 0 is the default and the lowest)."""
+  """STREAM=PRIORITY strings: STREAM main (the one the update is captured on) or one of the agent's
+  side streams, PRIORITY an int, lower runs first where kernels of several streams wait for the GPU
+  (CUDA clamps it to the device's range; 0 is the default and the lowest)."""
+  if not pairs:
+    return {}
+  from diayn_warp.diayn.agent import DIAYNAgent  # here: a baseline tree's agent may predate SIDE_STREAMS
+
+  streams = ("main", *DIAYNAgent.SIDE_STREAMS)
   priorities = {}
   for pair in pairs:
     name, sep, text = pair.partition("=")
     try:
-      if not sep or name not in _STREAMS:
-        raise ValueError
-      priorities[name] = int(text)
+      value = int(text)
     except ValueError:
-      raise ValueError(f"--priority {pair!r}: expected STREAM=INT with STREAM one of {', '.join(_STREAMS)}") from None
+      value = None
+    if not sep or name not in streams or value is None:
+      raise ValueError(f"--priority {pair!r}: expected STREAM=INT with STREAM one of {', '.join(streams)}")
+    priorities[name] = value
   return priorities
 
 
-def _prioritised(agent, step, priorities: dict[str, int]):
-  """The update's CUDA streams made again with these priorities, before `step` is captured (a
-  captured kernel keeps its stream's priority)."""
-  if priorities:
-    device = step.device
-    step._side = torch.cuda.Stream(device, priority=priorities.get("main", 0))
-    agent._streams = tuple(torch.cuda.Stream(device, priority=priorities.get(name, 0)) for name in _STREAMS[1:])
-  return step
+def _captured(fn, device, name: str, priorities: dict[str, int]):
+  """`fn` as a CapturedStep, on a stream of priorities["main"] if given. Without it the call is one
+  that a baseline tree's CapturedStep (older than its priority argument) takes too."""
+  from diayn_warp.train.graphs import CapturedStep
+
+  if "main" in priorities:
+    return CapturedStep(fn, device, name, warmup=3, priority=priorities["main"])
+  return CapturedStep(fn, device, name, warmup=3)
 
 
 def profile_update(args) -> dict:
-  from diayn_warp.train.graphs import CapturedStep
-
   cuda = args.device.startswith("cuda")
   sync = torch.cuda.synchronize if cuda else (lambda: None)
   tmp = tempfile.TemporaryDirectory()
@@ -172,7 +173,10 @@ def profile_update(args) -> dict:
     "top_ops": _per_update_rows(op_totals, n)[: args.top],
   }  # fmt: skip
   if cuda:
-    graph = _prioritised(agent, CapturedStep(update, runner.env.torch_device, "update", warmup=3), args.priorities)
+    side = {name: p for name, p in args.priorities.items() if name != "main"}
+    if side:
+      agent.use_stream_priorities(side)
+    graph = _captured(update, runner.env.torch_device, "update", args.priorities)
     result["graph_us_per_update"] = _replay_us(graph, args.updates, sync)
     result["graph_captured"] = graph.captured
     if args.timeline:
@@ -195,12 +199,10 @@ def _replay_us(step, replays: int, sync) -> float:
 
 def _timeline(runner, update, replays: int, sync, priorities: dict[str, int]) -> dict:
   """The update captured again with timer stamps around its parts (update_timeline.py)."""
-  from diayn_warp.train.graphs import CapturedStep
   from update_timeline import UpdateTimeline
 
   timeline = UpdateTimeline(runner.agent, runner.env.torch_device)
-  stamped = CapturedStep(timeline.instrument(update), runner.env.torch_device, "stamped update", warmup=3)
-  stamped = _prioritised(runner.agent, stamped, priorities)
+  stamped = _captured(timeline.instrument(update), runner.env.torch_device, "stamped update", priorities)
   stamped_us = _replay_us(stamped, replays, sync)
   stamps = []
   for _ in range(replays):

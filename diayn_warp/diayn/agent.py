@@ -154,6 +154,7 @@ class DIAYNAgent(nn.Module):
     self.register_buffer("_fixed_alpha_loss", torch.zeros((), device=device), persistent=False)
     self.stages = self._eager_stages()  # or compiled_stages()
     self._streams: tuple[torch.cuda.Stream, ...] | None = None
+    self._stream_priorities: dict[str, int] = {}
 
   @property
   def alpha(self) -> torch.Tensor:
@@ -320,12 +321,24 @@ class DIAYNAgent(nn.Module):
     self.alpha_opt.step()
     return alpha_loss
 
+  SIDE_STREAMS = ("actor", "disc", "target")
+
+  def use_stream_priorities(self, priorities: dict[str, int]) -> None:
+    """CUDA priorities (lower goes first where kernels contend; 0 is the default and the lowest) for
+    the update's side streams, by name in SIDE_STREAMS; the streams are made again at the next update."""
+    unknown = set(priorities) - set(self.SIDE_STREAMS)
+    if unknown:
+      raise ValueError(f"stream priorities: unknown streams {sorted(unknown)}; the side streams are "
+                       f"{', '.join(self.SIDE_STREAMS)}")  # fmt: skip
+    self._stream_priorities, self._streams = dict(priorities), None
+
   def _side_streams(self, device: torch.device):
     """(actor, discriminator, critic targets) CUDA streams of this device, made once; Nones on the CPU."""
     if device.type != "cuda":
       return None, None, None
     if self._streams is None or self._streams[0].device != device:
-      self._streams = tuple(torch.cuda.Stream(device) for _ in range(3))
+      priority = self._stream_priorities
+      self._streams = tuple(torch.cuda.Stream(device, priority=priority.get(name, 0)) for name in self.SIDE_STREAMS)
     return self._streams
 
   # The update's stages: its inputs and its losses (the critic's in two), kept free of optimizer

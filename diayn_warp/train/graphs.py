@@ -28,7 +28,9 @@ log = logging.getLogger(__name__)
 class CapturedStep:
   """Run `fn` eagerly `warmup` times, then capture it once and replay the graph on every call."""
 
-  def __init__(self, fn: Callable[[], None], device: torch.device, name: str, warmup: int = 2):
+  def __init__(self, fn: Callable[[], None], device: torch.device, name: str, warmup: int = 2, priority: int = 0):
+    """priority: the CUDA priority of the stream it captures on (lower goes first where kernels of
+    several streams contend; 0 is torch's default and the lowest)."""
     device = torch.device(device)
     if device.type != "cuda":
       raise ValueError(f"{name}: CUDA graphs need a CUDA device (got {device})")
@@ -38,7 +40,7 @@ class CapturedStep:
     self.warmup_left = warmup
     self.graph: torch.cuda.CUDAGraph | None = None
     self.failed: str | None = None
-    self._side = torch.cuda.Stream(device)
+    self._side = torch.cuda.Stream(device, priority=priority)
 
   def __call__(self) -> None:
     if self.graph is not None:
