@@ -83,3 +83,13 @@ def test_stream_priorities_name_a_stream_of_the_update_and_an_int():
   for pair in ("critic=-1", "main", "main=high", "=1"):
     with pytest.raises(ValueError, match="expected STREAM=INT with STREAM one of main, actor, disc, target"):
       stream_priorities([pair])
+
+
+def test_growth_per_world_cancels_fixed_costs_and_the_replay():
+  from bench_train import growth_per_world
+
+  fixed, per_world = 900 * 2**20, 46 * 1024  # bytes
+  records = [{"worlds": n, "replay_bytes": 400 * n, "live_bytes": fixed + per_world * n + 400 * n} for n in (16384, 4096)]
+  records.append({"worlds": 64})  # a CPU record: no live bytes, left out
+  assert growth_per_world(records) == [(4096, 16384, per_world)]
+  assert growth_per_world(records[:1]) == []

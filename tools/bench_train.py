@@ -10,9 +10,11 @@ resampling) eager and as one CUDA graph, gradient updates at --batch (eager, cap
 with bf16 autocast; with --compile also captured with the update's stages under torch.compile, in
 fp32 and, on CUDA, under bf16 autocast; --autotune max-autotunes their matrix products), and
 end-to-end training (captured collection + the configured updates).
-Env-step rates are printed with their ratio to bare physics. Memory per world is reported twice: the
-bytes of the env's arrays (exact) and, on CUDA, the device memory the process holds after the run,
-replay excluded, over the world count (which also counts allocator caches, graphs, the context).
+Env-step rates are printed with their ratio to bare physics. Memory per world: the bytes of the env's
+arrays (exact) and, on CUDA, over the world count with the replay excluded, the device memory the
+process holds after the run (allocator caches, graphs and the context too) and the live allocations
+of torch and Warp's memory pool (caches not counted). With several world counts, the live
+allocations' growth per added world is printed too: the fixed costs cancel in it.
 Figures belong in docs/benchmarks.md with card, command and date.
 """
 
@@ -40,6 +42,24 @@ def _timed(fn, calls: int, sync) -> float:
 def _device_used(device) -> int:
   free, total = torch.cuda.mem_get_info(device)
   return total - free
+
+
+def _live_bytes(device) -> int:
+  """Bytes of live allocations: torch's (CUDA graph pools included) and Warp's memory pool's. Blocks a
+  freed runner leaves cached in either pool are not counted, unlike in _device_used."""
+  live = torch.cuda.memory_allocated(device)
+  if wp.is_mempool_enabled(device):
+    live += wp.get_mempool_used_mem_current(device)
+  return live
+
+
+def growth_per_world(records: list[dict]) -> list[tuple[int, int, float]]:
+  """(worlds before, worlds after, bytes per added world) between consecutive world counts' live
+  allocations, replay excluded: the fixed costs (networks, the update's graph pool, the CUDA context)
+  cancel, so this is what a world costs."""
+  rows = sorted((r for r in records if "live_bytes" in r), key=lambda r: r["worlds"])
+  return [(a["worlds"], b["worlds"], ((b["live_bytes"] - b["replay_bytes"]) - (a["live_bytes"] - a["replay_bytes"]))
+           / (b["worlds"] - a["worlds"])) for a, b in zip(rows, rows[1:]) if b["worlds"] > a["worlds"]]  # fmt: skip
 
 
 def _update_with(runner, **settings):
@@ -106,6 +126,7 @@ def bench(args, num_worlds: int) -> dict:
   device = args.device
   cuda = device.startswith("cuda")
   used_before = _device_used(device) if cuda else 0
+  live_before = _live_bytes(device) if cuda else 0
   hidden = tuple(args.hidden)
   tmp = tempfile.TemporaryDirectory()
   runner = make_runner(args, num_worlds, tmp.name)
@@ -183,6 +204,8 @@ def bench(args, num_worlds: int) -> dict:
   if cuda:
     used = _device_used(device) - used_before
     result["gpu_bytes_per_world"] = (used - replay_bytes) / num_worlds
+    result["live_bytes"] = _live_bytes(device) - live_before
+    result["live_bytes_per_world"] = (result["live_bytes"] - replay_bytes) / num_worlds
   tmp.cleanup()
   return result
 
@@ -201,6 +224,8 @@ def report(r: dict) -> None:
   if "gpu_bytes_per_world" in r:
     print(f"device memory in use per world (replay excluded; allocator caches, graphs and context included): "
           f"{r['gpu_bytes_per_world'] / 1024:,.1f} KiB")  # fmt: skip
+    print(f"live allocations per world (torch tensors and graph pools, Warp's pool; replay excluded): "
+          f"{r['live_bytes_per_world'] / 1024:,.1f} KiB")  # fmt: skip
   sys.stdout.flush()
 
 
@@ -225,6 +250,7 @@ def main() -> int:
   check_update_arguments(parser, args)
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
+  records = []
   for n in args.worlds:
     # Give the last runner's memory back first, so that this world count's "in use" figure starts
     # from a clean baseline (torch's caching allocator would keep its blocks and hide ours).
@@ -234,6 +260,9 @@ def main() -> int:
     r = bench(args, n)
     report(r)
     append_record(args.out, r)
+    records.append(r)
+  for low, high, per_world in growth_per_world(records):
+    print(f"live allocations per added world, {low} -> {high} worlds (fixed costs cancel): {per_world / 1024:,.1f} KiB")
   return 0
 
 
