@@ -156,6 +156,7 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
                  training: dict | None = None) -> pathlib.Path:  # fmt: skip
   """Write NAME.skills/ (a directory) or NAME.skills.zip atomically; returns the path."""
   out = pathlib.Path(out)
+  check_bundle_out(out)
   as_zip = out.suffix == ".zip"
   agent = agent.to("cpu").eval()
   k, obs_dim, feat = agent.num_skills, agent.obs_dim, agent.features
@@ -213,6 +214,24 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
   return out
 
 
+def check_bundle_out(out: pathlib.Path, source: pathlib.Path | None = None) -> None:
+  """Refuse a bundle path that would overwrite something other than a bundle: an export replaces
+  what is at `out`, so that must be nothing, or a bundle of the same form."""
+  if not out.name.endswith((".skills", ".skills.zip")) or out.name in (".skills", ".skills.zip"):
+    raise ValueError(f"--out {out}: a bundle path ends in .skills (a directory) or .skills.zip (one file)")
+  if source is not None:
+    src, dst = source.resolve(), out.resolve()
+    if dst == src or dst in src.parents:
+      raise ValueError(f"--out {out}: would replace the source {source}; choose a path that does not hold it")
+  if not out.exists() and not out.is_symlink():
+    return
+  if out.name.endswith(".zip"):
+    if not out.is_file() or not zipfile.is_zipfile(out):
+      raise ValueError(f"--out {out}: exists and is not a .skills.zip bundle; remove it or choose another path")
+  elif not out.is_dir() or not (out / "manifest.json").is_file():
+    raise ValueError(f"--out {out}: exists and is not a .skills bundle directory; remove it or choose another path")
+
+
 def _replace_dir(src: pathlib.Path, dst: pathlib.Path) -> None:
   """Move a finished directory into place; an existing bundle is swapped out, then removed."""
   old = None
@@ -229,6 +248,7 @@ def export(source: str | os.PathLike, out: str | os.PathLike) -> pathlib.Path:
   source = pathlib.Path(source)
   if not source.exists():
     raise FileNotFoundError(f"{source} does not exist; pass a run directory or a checkpoint .pt file")
+  check_bundle_out(pathlib.Path(out), source)
   path = ckpt.latest(source) if source.is_dir() else source
   state = ckpt.load(path, "cpu")
   if "env_info" not in state:

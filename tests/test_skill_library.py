@@ -292,6 +292,38 @@ def test_export_cli_writes_zip(trained, tmp_path):
   assert main(["export", str(tmp_path / "nothing"), "--out", str(tmp_path / "y.skills")]) == 2
 
 
+def test_export_replaces_only_a_bundle_of_the_same_form(trained, tmp_path, capsys):
+  from diayn_warp.cli import main
+
+  result, _ = trained
+  run = str(result.run_dir)
+  keep = tmp_path / "notes.skills"
+  keep.mkdir()
+  (keep / "data.txt").write_text("mine")
+  (tmp_path / "text.skills.zip").write_text("not a zip")
+  refused = {
+    str(keep): "exists and is not a .skills bundle directory; remove it or choose another path",
+    str(tmp_path / "text.skills.zip"): "exists and is not a .skills.zip bundle; remove it or choose another path",
+    str(tmp_path / "e6.bundle"): "a bundle path ends in .skills (a directory) or .skills.zip (one file)",
+    run: "a bundle path ends in .skills",
+  }
+  for out, message in refused.items():
+    assert main(["export", run, "--out", out]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"diayn-warp: error: --out {out}: ") and message in err and "\n" not in err
+  assert (keep / "data.txt").read_text() == "mine" and (result.run_dir / "checkpoints").is_dir()
+  # A run directory named like a bundle is still not replaced by its own export.
+  named = tmp_path / "run.skills"
+  shutil.copytree(result.run_dir, named)
+  assert main(["export", str(named), "--out", str(named)]) == 2
+  assert "would replace the source" in capsys.readouterr().err and (named / "checkpoints").is_dir()
+  # Bundles are replaced, in either form; and a bundle may go inside the run directory.
+  for out in (tmp_path / "x.skills", tmp_path / "x.skills.zip", result.run_dir / "again.skills"):
+    assert main(["export", run, "--out", str(out)]) == 0
+    assert main(["export", run, "--out", str(out)]) == 0
+    assert SkillLibrary.load(out).num_skills == 4
+
+
 NODE_DIR = ROOT / "examples" / "node"
 
 
