@@ -108,10 +108,20 @@ def main(argv: list[str] | None = None) -> int:
   except KeyboardInterrupt:
     print("diayn-warp: interrupted", file=sys.stderr)
     return 130
-  except (CliError, ValueError, FileNotFoundError, BundleError, NoGLError) as exc:
+  except (CliError, ValueError, BundleError, NoGLError) as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2
+  except OSError as exc:  # a path that cannot be read or written: name it and the reason
+    print(f"diayn-warp: error: {_os_error_line(exc)}", file=sys.stderr)
+    return 2
   return 0
+
+
+def _os_error_line(exc: OSError) -> str:
+  if exc.filename is None or exc.strerror is None:
+    return str(exc)  # our own FileNotFoundErrors carry a whole sentence
+  path = exc.filename if exc.filename2 is None else exc.filename2
+  return f"cannot use {path}: {exc.strerror.lower()}; choose another path or fix its parent folder"
 
 
 if __name__ == "__main__":

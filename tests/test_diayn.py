@@ -167,7 +167,15 @@ def test_resume_without_replay_refills_before_updating(tmp_path):
   first = train(_small(tmp_path, run_name="nobuf", **kw))
   state = checkpoint.load(first.checkpoint, "cpu")
   assert "replay" not in state
-  runner = Runner(TrainConfig(resume=str(first.run_dir), steps=1_600, progress=False))
+  resume = dict(resume=str(first.run_dir), steps=1_600, progress=False)
+  if not torch.cuda.is_available():  # a run moved from a GPU machine: its saved device is gone, --device picks another
+    saved = json.loads((first.run_dir / "config.json").read_text())
+    (first.run_dir / "config.json").write_text(json.dumps({**saved, "device": "cuda"}))
+    with pytest.raises(ValueError, match=r"^--device cuda: CUDA is not available on this machine; pass --device cpu$"):
+      Runner(TrainConfig(**resume))
+    resume["device"] = "cpu"
+  runner = Runner(TrainConfig(**resume))
+  assert runner.cfg.device == "cpu"
   assert runner.replay.size == 0 and runner.updates_from == 800 + 200
   updates_before = runner.updates
   while runner.env_steps < 992:
@@ -216,6 +224,14 @@ def _tiny_disc():
     (["--disc.input", "indices"], "needs --disc.indices"),
     (["--resume", "/nonexistent/run"], "config.json not found"),
     (["--time-limit", "0"], "--time-limit must be a positive"),
+    (["--max-episode-steps", "0"], "--max-episode-steps must be >= 1 (got 0)"),  # not "the default"
+    (["--max-episode-steps", "-1"], "--max-episode-steps must be >= 1 (got -1)"),
+    (["--log-interval", "0"], "--log-interval must be >= 1 (got 0)"),
+    (["--eval-steps", "0"], "--eval-steps must be >= 1 (got 0)"),
+    (["--run-name", "../escape"], "--run-name '../escape': a run name is one folder name under --out"),
+    (["--run-name", ""], "--run-name '': a run name is one folder name"),
+    (["--device", "tpu"], "--device 'tpu': use 'cpu', 'cuda' or 'cuda:N'"),
+    (["--device", "cuda:99"], "--device cuda:99: "),
   ],
 )
 def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):
@@ -224,6 +240,39 @@ def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):
   assert main(["train", "--device", "cpu", "--out", str(tmp_path), *args]) == 2
   err = capsys.readouterr().err.strip()
   assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_unusable_run_files_and_folders_are_one_line_exit_2(capsys, tmp_path):
+  from diayn_warp.cli import main
+
+  (tmp_path / "afile.txt").write_text("")
+  bad_json, not_ours = tmp_path / "bad_json", tmp_path / "not_ours"
+  for folder, text in ((bad_json, "{bad"), (not_ours, '{"env": "point_nav"}')):
+    folder.mkdir()
+    (folder / "config.json").write_text(text)
+  cases = {
+    ("--out", str(tmp_path / "afile.txt")): f"cannot use {tmp_path / 'afile.txt'}",
+    ("--resume", str(bad_json)): f"{bad_json / 'config.json'}: not valid JSON",
+    ("--resume", str(not_ours)): f"{not_ours / 'config.json'}: not a diayn-warp train config (KeyError: 'sac')",
+  }
+  for args, message in cases.items():
+    assert main(["train", "--device", "cpu", "--steps", "100", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
+  assert not list(tmp_path.glob("point_nav-*")) and not (tmp_path / "escape").exists()
+
+
+def test_every_command_checks_its_device_first(capsys, tmp_path):
+  from diayn_warp.cli import main
+
+  missing = str(tmp_path / "none.skills")
+  commands = [["best-skill", "--task", "point_nav_x", missing], ["finetune", "--task", "point_nav_x", missing],
+              ["hrl", "--task", "point_nav_goal", missing], ["imitate", "--expert", missing, missing],
+              ["make-experts", missing, "--out", str(tmp_path / "e")], ["bench-env", "--envs", "point_nav"]]  # fmt: skip
+  for command in commands:
+    assert main([command[0], "--device", "tpu", *command[1:]]) == 2, command
+    err = capsys.readouterr().err.strip()
+    assert err == "diayn-warp: error: --device 'tpu': use 'cpu', 'cuda' or 'cuda:N'", (command, err)
 
 
 def test_a_repeated_signal_is_one_request_and_a_later_one_aborts():

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import re
 
 import mujoco
 import mujoco_warp as mjw
@@ -83,6 +84,21 @@ def default_device() -> str:
   return "cuda" if torch.cuda.is_available() and wp.is_cuda_available() else "cpu"
 
 
+def resolve_device(device: str | None) -> str:
+  """`device` checked against this machine ('cpu', 'cuda' or 'cuda:N' of a present GPU), or the default."""
+  if device is None:
+    return default_device()
+  if not re.fullmatch(r"cpu|cuda(:\d+)?", device):
+    raise ValueError(f"--device {device!r}: use 'cpu', 'cuda' or 'cuda:N'")
+  if device != "cpu":
+    if not (torch.cuda.is_available() and wp.is_cuda_available()):  # torch first: it asks no driver when built without CUDA
+      raise ValueError(f"--device {device}: CUDA is not available on this machine; pass --device cpu")
+    count = torch.cuda.device_count()
+    if int(device.partition(":")[2] or 0) >= count:
+      raise ValueError(f"--device {device}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+  return device
+
+
 class BatchedEnv:
   """N worlds of one registered env on one Warp device, with torch views of every output."""
 
@@ -91,10 +107,8 @@ class BatchedEnv:
     config.validate()
     self.config = config
     self.spec: EnvSpec = get_spec(config.name)
-    self.device = config.device or default_device()
+    self.device = resolve_device(config.device)
     self.is_cuda = self.device.startswith("cuda")
-    if self.is_cuda and not (torch.cuda.is_available() and wp.is_cuda_available()):
-      raise RuntimeError(f"device {self.device!r} asked for, but CUDA is not available; pass device='cpu'")
     self.num_worlds = config.num_worlds
     self.max_episode_steps = config.max_episode_steps or self.spec.max_episode_steps
     include_xy = self.spec.include_xy_default if config.include_xy is None else config.include_xy

@@ -15,7 +15,7 @@ from typing import Callable
 import torch
 import warp as wp
 
-from diayn_warp.sim.batched_env import BatchedEnv, default_device
+from diayn_warp.sim.batched_env import BatchedEnv, resolve_device
 
 
 @dataclasses.dataclass
@@ -110,7 +110,7 @@ def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, wa
 
 
 def run(config: BenchEnvConfig) -> list[dict]:
-  device = config.device or default_device()
+  device = resolve_device(config.device)
   results = []
   header = f"{'env':<13}{'worlds':>8}{'bare phys/s':>14}{'env steps/s':>14}{'env phys/s':>14}{'env/bare':>9}"
   print(header, flush=True)

@@ -8,7 +8,7 @@ import pathlib
 import time
 
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
-from diayn_warp.sim import default_device, get_spec
+from diayn_warp.sim import get_spec, resolve_device
 
 # Small CPU defaults that learn point_nav in a couple of minutes on 2 cores; GPU defaults for
 # thousands of worlds. Every value can be overridden on the command line.
@@ -42,7 +42,7 @@ class TrainConfig:
   time_limit: float | None = None
   """Stop after this many seconds of wall time from the run's start (kernel compilation and graph capture included): the step in flight finishes, a checkpoint is written and the bundle exported (leave a margin for that and for imports); --resume continues. For jobs with a time slot."""
   resume: str | None = None
-  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command)."""
+  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit, --device and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command)."""
   max_episode_steps: int | None = None
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None
@@ -93,9 +93,14 @@ class TrainConfig:
   def resolved(self) -> TrainConfig:
     """A copy with every default filled in for this env and device, validated."""
     spec = get_spec(self.env)  # raises UnknownEnvError naming the choices
-    device = self.device or default_device()
-    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
-      raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N' (got {device!r})")
+    device = resolve_device(self.device)
+    # Explicit values are checked before defaults fill the rest: a 0 must not read as "the default".
+    for name in ("max_episode_steps", "log_interval", "checkpoint_interval", "eval_steps"):
+      value = getattr(self, name)
+      if value is not None and value < 1:
+        raise ValueError(f"--{name.replace('_', '-')} must be >= 1 (got {value})")
+    if self.run_name is not None and (not self.run_name or self.run_name in (".", "..") or "/" in self.run_name or "\\" in self.run_name):
+      raise ValueError(f"--run-name {self.run_name!r}: a run name is one folder name under --out (no '/', not '.' or '..')")
     preset = dict(_PRESETS["cuda" if device.startswith("cuda") else "cpu"])
     preset.update(skills=50, steps=50_000_000)
     if self.env == "point_nav":
@@ -104,11 +109,16 @@ class TrainConfig:
     for key, value in preset.items():
       if getattr(cfg, key, None) is None:
         setattr(cfg, key, value)
-    cfg.max_episode_steps = cfg.max_episode_steps or spec.max_episode_steps
-    cfg.log_interval = cfg.log_interval or max(cfg.steps // 10, cfg.worlds)
-    cfg.checkpoint_interval = cfg.checkpoint_interval or cfg.log_interval
-    cfg.eval_steps = cfg.eval_steps or cfg.max_episode_steps
-    cfg.run_name = cfg.run_name or f"{cfg.env}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if cfg.max_episode_steps is None:
+      cfg.max_episode_steps = spec.max_episode_steps
+    if cfg.log_interval is None:
+      cfg.log_interval = max(cfg.steps // 10, cfg.worlds)
+    if cfg.checkpoint_interval is None:
+      cfg.checkpoint_interval = cfg.log_interval
+    if cfg.eval_steps is None:
+      cfg.eval_steps = cfg.max_episode_steps
+    if cfg.run_name is None:
+      cfg.run_name = f"{cfg.env}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     cfg.validate()
     return cfg
 
@@ -125,8 +135,8 @@ class TrainConfig:
       "checkpoint_interval": (self.checkpoint_interval, 1),
       "keep_checkpoints": (self.keep_checkpoints, 1),
       "eval_episodes_per_skill": (self.eval_episodes_per_skill, 1),
-      "eval_steps": (self.eval_steps, 1),
       "max_episode_steps": (self.max_episode_steps, 1),
+      "eval_steps": (self.eval_steps, 1),
     }
     for name, (value, lowest) in checks.items():
       if value < lowest:
@@ -157,4 +167,9 @@ class TrainConfig:
     path = pathlib.Path(run_dir) / "config.json"
     if not path.is_file():
       raise FileNotFoundError(f"{path} not found: --resume needs a run directory written by diayn-warp train")
-    return cls.from_json(json.loads(path.read_text()))
+    try:
+      return cls.from_json(json.loads(path.read_text()))
+    except json.JSONDecodeError as exc:
+      raise ValueError(f"{path}: not valid JSON ({exc}); restore it from a checkpoint's config or start a new run") from None
+    except (KeyError, TypeError, AttributeError) as exc:
+      raise ValueError(f"{path}: not a diayn-warp train config ({type(exc).__name__}: {exc})") from None

@@ -18,7 +18,7 @@ from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import SkillSampler
-from diayn_warp.sim import BatchedEnv
+from diayn_warp.sim import BatchedEnv, resolve_device
 from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.evaluate import Evaluator
@@ -43,8 +43,9 @@ class Runner:
     if config.resume:
       run_dir = pathlib.Path(config.resume)
       saved = TrainConfig.load(run_dir)
-      # The run's science comes from the saved config; how it executes (graphs) from this command.
-      cfg = dataclasses.replace(saved, steps=max(saved.steps, config.steps or 0), resume=str(run_dir),
+      # The run's science comes from the saved config; how and where it executes from this command.
+      device = resolve_device(config.device if config.device is not None else saved.device)
+      cfg = dataclasses.replace(saved, steps=max(saved.steps, config.steps or 0), resume=str(run_dir), device=device,
                                 cuda_graphs=config.cuda_graphs, env_graph=config.env_graph,
                                 compile_update=config.compile_update, compile_autotune=config.compile_autotune,
                                 cublaslt=config.cublaslt, time_limit=config.time_limit)  # fmt: skip

@@ -10,7 +10,7 @@ import torch
 import tyro
 
 from diayn_warp.atomic import write_text
-from diayn_warp.sim import default_device
+from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import make_task, task_env_name
@@ -37,7 +37,7 @@ class BestSkillConfig:
 
 
 def best_skill(cfg: BestSkillConfig) -> dict:
-  device = cfg.device or default_device()
+  device = resolve_device(cfg.device)
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills
   env_name = task_env_name(cfg.task, skills.env_name)

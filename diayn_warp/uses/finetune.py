@@ -26,7 +26,7 @@ from diayn_warp.diayn.config import DiscriminatorConfig
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import policy_input
-from diayn_warp.sim import default_device
+from diayn_warp.sim import resolve_device
 from diayn_warp.train.interrupt import StopOnSignal
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
 from diayn_warp.uses.frozen import FrozenSkills, load_prefixed, training_config
@@ -78,7 +78,7 @@ class _Policy:
 
 
 def finetune(cfg: FinetuneConfig) -> list[dict]:
-  device = cfg.device or default_device()
+  device = resolve_device(cfg.device)
   cuda = device.startswith("cuda")
   steps = cfg.steps or (20_000_000 if cuda else 8_000)
   worlds = cfg.worlds or (4096 if cuda else 16)

@@ -19,7 +19,7 @@ from torch import nn
 
 from diayn_warp.atomic import atomic_path, write_text
 from diayn_warp.diayn.networks import mlp
-from diayn_warp.sim import default_device
+from diayn_warp.sim import resolve_device
 from diayn_warp.train.interrupt import StopOnSignal
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
@@ -70,7 +70,7 @@ class HRLTrainer:
     if cfg.k < 1:
       raise ValueError(f"--k must be >= 1 (got {cfg.k})")
     self.cfg = cfg
-    device = cfg.device or default_device()
+    device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
     self.skills = FrozenSkills.load(cfg.bundle, device)
     worlds = cfg.worlds or (2048 if device.startswith("cuda") else 16)

@@ -16,7 +16,7 @@ import torch
 import tyro
 
 from diayn_warp.atomic import atomic_path, write_text
-from diayn_warp.sim import default_device
+from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import Task
@@ -98,7 +98,7 @@ def expert_paths(expert: str) -> list[pathlib.Path]:
 
 def imitate(cfg: ImitateConfig) -> dict:
   """Infer the skill of each expert, roll out every inferred skill at once, compare the paths."""
-  device = cfg.device or default_device()
+  device = resolve_device(cfg.device)
   skills = FrozenSkills.load(cfg.bundle, device)
   paths = expert_paths(cfg.expert)
   trajs = [load_expert(p) for p in paths]
@@ -145,7 +145,7 @@ def imitate(cfg: ImitateConfig) -> dict:
 
 
 def make_experts(cfg: MakeExpertsConfig) -> list[pathlib.Path]:
-  device = cfg.device or default_device()
+  device = resolve_device(cfg.device)
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills
   env = make_env(skills, k * cfg.episodes, device, seed=cfg.seed)

@@ -15,7 +15,7 @@ import tqdm
 import tyro
 
 from diayn_warp.atomic import atomic_path
-from diayn_warp.sim import default_device
+from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
 from diayn_warp.viz.gl import choose_backend
@@ -168,7 +168,7 @@ def render(cfg: RenderConfig) -> dict[str, pathlib.Path]:
   import imageio.v2 as imageio
 
   bundle = resolve_bundle(cfg.source)
-  device = cfg.device or default_device()
+  device = resolve_device(cfg.device)
   frozen = FrozenSkills.load(bundle, device)
   skills = list(cfg.skills) or list(range(frozen.num_skills))
   bad = [z for z in skills if not 0 <= z < frozen.num_skills]

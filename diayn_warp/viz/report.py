@@ -12,7 +12,7 @@ import numpy as np
 import tyro
 
 from diayn_warp.atomic import write_text
-from diayn_warp.sim import default_device
+from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.viz import plots
 from diayn_warp.viz.render import RenderConfig, record_states, render, resolve_bundle
@@ -44,7 +44,7 @@ def report(cfg: ReportConfig) -> pathlib.Path:
   if not records:
     raise ValueError(f"{metrics} holds no evaluation yet; train longer than one log interval")
   bundle = resolve_bundle(run)
-  device = cfg.device or default_device()
+  device = resolve_device(cfg.device)
   frozen = FrozenSkills.load(bundle, device)
   k = frozen.num_skills
   steps = cfg.steps or min(frozen.env_kwargs()["max_episode_steps"], 200)
