@@ -9,6 +9,7 @@ import pathlib
 import stat
 import tempfile
 import zipfile
+import zlib
 
 SCHEMA = "diayn-warp.skills"
 SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # they differ only in weights.safetensors, which this package never reads
@@ -53,14 +54,17 @@ def extract_zip(path: pathlib.Path, into: pathlib.Path) -> pathlib.Path:
         raise BundleError(f"{path.name}: members add up to over {MAX_TOTAL_BYTES} bytes")
     into.mkdir(parents=True, exist_ok=True)
     for m in members:
-      with zf.open(m) as src, open(into / m.filename, "wb") as dst:
-        # Copy with a hard cap: a lying header cannot make us write more than it declared.
-        remaining = m.file_size
-        while chunk := src.read(min(1 << 20, remaining + 1)):
-          remaining -= len(chunk)
-          if remaining < 0:
-            raise BundleError(f"{path.name}: member {m.filename!r} is larger than its header says")
-          dst.write(chunk)
+      try:
+        with zf.open(m) as src, open(into / m.filename, "wb") as dst:
+          # Copy with a hard cap: a lying header cannot make us write more than it declared.
+          remaining = m.file_size
+          while chunk := src.read(min(1 << 20, remaining + 1)):
+            remaining -= len(chunk)
+            if remaining < 0:
+              raise BundleError(f"{path.name}: member {m.filename!r} is larger than its header says")
+            dst.write(chunk)
+      except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError) as exc:  # a damaged or unusual member
+        raise BundleError(f"{path.name}: member {m.filename!r} cannot be extracted ({exc}); export the bundle again") from None
   return into
 
 
@@ -79,10 +83,16 @@ def open_bundle(path: str | os.PathLike) -> tuple[pathlib.Path, tempfile.Tempora
     raise
 
 
-def read_manifest(folder: pathlib.Path) -> dict:
+# The manifest's fields a reader relies on, by section.
+REQUIRED_FIELDS = {"env": ("name",), "observation": ("dim",), "action": ("dim", "low", "high"), "skills": ("count", "prior"),
+                   "discriminator": ("input",), "files": ()}  # fmt: skip
+
+
+def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None) -> dict:
+  """The checked manifest of an opened bundle; `source`, the path the user gave, names it in errors."""
   path = folder / "manifest.json"
   if not path.is_file():
-    raise BundleError(f"manifest.json: missing from {folder}")
+    raise BundleError(f"manifest.json: missing from {source or folder}; is it a bundle written by diayn-warp export?")
   try:
     manifest = json.loads(path.read_text())
   except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -94,9 +104,14 @@ def read_manifest(folder: pathlib.Path) -> dict:
     raise BundleError(
       f"manifest.json: schema_version {version!r} is not supported (this skill_library reads {SUPPORTED_SCHEMA_VERSIONS})"
     )
-  for key in ("env", "observation", "action", "skills", "discriminator", "files"):
-    if key not in manifest:
-      raise BundleError(f"manifest.json: missing the {key!r} section")
+  for section, fields in REQUIRED_FIELDS.items():
+    if not isinstance(manifest.get(section), dict):
+      raise BundleError(f"manifest.json: missing the {section!r} section")
+    for field in fields:
+      if field not in manifest[section]:
+        raise BundleError(f"manifest.json: missing {section}.{field}")
+  if not isinstance(manifest["discriminator"]["input"], dict) or "dim" not in manifest["discriminator"]["input"]:
+    raise BundleError("manifest.json: missing discriminator.input.dim")
   return manifest
 
 

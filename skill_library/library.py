@@ -95,7 +95,7 @@ class SkillLibrary:
     threads = _thread_count(threads)  # a bad count fails before any extraction
     folder, tmp = open_bundle(path)
     try:
-      manifest = read_manifest(folder)
+      manifest = read_manifest(folder, path)
       if verify:
         check_files(folder, manifest)
         check_onnx(folder, manifest)

@@ -200,6 +200,12 @@ def _tamper(bundle, tmp_path, how):
     m = json.loads((target / "manifest.json").read_text())
     m["schema_version"] = 99
     (target / "manifest.json").write_text(json.dumps(m))
+  elif how == "no_skill_count":
+    m = json.loads((target / "manifest.json").read_text())
+    del m["skills"]["count"]
+    (target / "manifest.json").write_text(json.dumps(m))
+  elif how == "no_manifest":
+    (target / "manifest.json").unlink()
   return target
 
 
@@ -209,6 +215,8 @@ def _tamper(bundle, tmp_path, how):
     ("changed_byte", r"policy.onnx: sha256 .* does not match the manifest"),
     ("missing_file", r"discriminator.onnx: missing from the bundle"),
     ("schema_version", r"manifest.json: schema_version 99 is not supported"),
+    ("no_skill_count", r"^manifest.json: missing skills.count$"),
+    ("no_manifest", r"^manifest.json: missing from .*no_manifest.skills; is it a bundle written by diayn-warp export\?$"),
   ],
 )
 def test_tampered_bundles_are_refused(trained, tmp_path, how, message):
@@ -241,6 +249,23 @@ def test_hostile_zips_are_refused(trained, tmp_path, monkeypatch):
   with pytest.raises(BundleError, match=r"member '[a-z]+\.onnx' is \d+ bytes, over the 1000 limit"):
     SkillLibrary.load(_zip(bundle, tmp_path / "big.skills.zip"))
   assert not (tmp_path.parent / "evil.txt").exists()
+  monkeypatch.undo()
+  # A damaged member (one flipped byte of its compressed data) is a bundle error, not zipfile's.
+  damaged = tmp_path / "crc.skills.zip"
+  _zip(bundle, damaged)
+  with zipfile.ZipFile(damaged) as zf:
+    info = zf.getinfo("discriminator.onnx")
+  raw = bytearray(damaged.read_bytes())
+  raw[info.header_offset + 30 + len(info.filename) + info.compress_size // 2] ^= 0xFF
+  damaged.write_bytes(bytes(raw))
+  with pytest.raises(BundleError, match=r"^crc.skills.zip: member 'discriminator.onnx' cannot be extracted \(.*\); export"):
+    SkillLibrary.load(damaged)
+  # A zip without a manifest is named as the user gave it, not as the temporary folder it went to.
+  bare = tmp_path / "bare.skills.zip"
+  with zipfile.ZipFile(bare, "w") as zf:
+    zf.writestr("readme.txt", "x")
+  with pytest.raises(BundleError, match=f"^manifest.json: missing from {bare}; "):
+    SkillLibrary.load(bare)
 
 
 def test_cli_inspect_verify_run(trained, tmp_path, capsys):
