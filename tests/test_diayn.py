@@ -262,19 +262,6 @@ def test_unusable_run_files_and_folders_are_one_line_exit_2(capsys, tmp_path):
   assert not list(tmp_path.glob("point_nav-*")) and not (tmp_path / "escape").exists()
 
 
-def test_every_command_checks_its_device_first(capsys, tmp_path):
-  from diayn_warp.cli import main
-
-  missing = str(tmp_path / "none.skills")
-  commands = [["best-skill", "--task", "point_nav_x", missing], ["finetune", "--task", "point_nav_x", missing],
-              ["hrl", "--task", "point_nav_goal", missing], ["imitate", "--expert", missing, missing],
-              ["make-experts", missing, "--out", str(tmp_path / "e")], ["bench-env", "--envs", "point_nav"]]  # fmt: skip
-  for command in commands:
-    assert main([command[0], "--device", "tpu", *command[1:]]) == 2, command
-    err = capsys.readouterr().err.strip()
-    assert err == "diayn-warp: error: --device 'tpu': use 'cpu', 'cuda' or 'cuda:N'", (command, err)
-
-
 def test_a_repeated_signal_is_one_request_and_a_later_one_aborts():
   import signal
 

@@ -43,19 +43,25 @@ def main() -> int:
   parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
   parser.add_argument("--repeats", type=int, default=5000, help="batch-1 calls timed")
   args = parser.parse_args()
-  from skill_library import SkillLibrary
+  if args.repeats < 1:
+    parser.error(f"--repeats must be >= 1 (got {args.repeats})")
+  from skill_library import BundleError, SkillLibrary
 
   with tempfile.TemporaryDirectory() as tmp:
     path = args.bundle or _untrained_bundle(pathlib.Path(tmp))
-    lib = SkillLibrary.load(path, threads=args.threads)
+    try:
+      lib = SkillLibrary.load(path, threads=args.threads)
+    except (BundleError, ValueError) as exc:
+      parser.error(str(exc))
+    skill = min(3, lib.num_skills - 1)  # any skill: the timing does not depend on which
     rng = np.random.default_rng(0)
     one = rng.standard_normal((1, lib.obs_dim)).astype(np.float32)
     for _ in range(200):
-      lib.act(one, 3)
+      lib.act(one, skill)
     times = []
     for _ in range(args.repeats):
       t = time.perf_counter()
-      lib.act(one, 3)
+      lib.act(one, skill)
       times.append(time.perf_counter() - t)
     big = rng.standard_normal((4096, lib.obs_dim)).astype(np.float32)
     skills = rng.integers(0, lib.num_skills, 4096)

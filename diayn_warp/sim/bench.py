@@ -15,6 +15,7 @@ from typing import Callable
 import torch
 import warp as wp
 
+from diayn_warp.checks import at_least
 from diayn_warp.sim.batched_env import BatchedEnv, resolve_device
 
 
@@ -36,6 +37,11 @@ class BenchEnvConfig:
   """Untimed env steps before measuring (compiles kernels, leaves the initial pose)."""
   out: str | None = None
   """Write the results as JSON lines to this file."""
+
+  def validate(self) -> None:
+    if not self.envs or not self.worlds:
+      raise ValueError("--envs and --worlds need one or more values each")
+    at_least(worlds=(min(self.worlds), 1), steps=(self.steps, 1), rounds=(self.rounds, 1), warmup=(self.warmup, 0))
 
 
 def _timed(fn, steps: int, sync) -> float:
@@ -110,6 +116,7 @@ def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, wa
 
 
 def run(config: BenchEnvConfig) -> list[dict]:
+  config.validate()
   device = resolve_device(config.device)
   results = []
   header = f"{'env':<13}{'worlds':>8}{'bare phys/s':>14}{'env steps/s':>14}{'env phys/s':>14}{'env/bare':>9}"

@@ -10,6 +10,7 @@ import torch
 import tyro
 
 from diayn_warp.atomic import write_text
+from diayn_warp.checks import at_least
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
@@ -35,8 +36,12 @@ class BestSkillConfig:
   out: str | None = None
   """Write the ranking as JSON here; default: BUNDLE's folder / best_skill-TASK.json."""
 
+  def validate(self) -> None:
+    at_least(episodes=(self.episodes, 1), steps=(self.steps, 1))
+
 
 def best_skill(cfg: BestSkillConfig) -> dict:
+  cfg.validate()
   device = resolve_device(cfg.device)
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills

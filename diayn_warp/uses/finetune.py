@@ -21,6 +21,7 @@ import tyro
 from safetensors.torch import load_file, save_file
 
 from diayn_warp.atomic import atomic_path
+from diayn_warp.checks import at_least
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.config import DiscriminatorConfig
 from diayn_warp.diayn.features import FeatureSpec
@@ -65,6 +66,12 @@ class FinetuneConfig:
   out: str = "runs/finetune"
   """Run directory: the curve (finetune.jsonl / scratch.jsonl), weights (.safetensors) and policy (_policy.onnx)."""
 
+  def validate(self) -> None:
+    at_least(steps=(self.steps, 1), worlds=(self.worlds, 1), eval_interval=(self.eval_interval, 1),
+             eval_episodes=(self.eval_episodes, 1), batch_size=(self.batch_size, 1),
+             updates_per_iteration=(self.updates_per_iteration, 0), learning_starts=(self.learning_starts, 0),
+             buffer_size=(self.buffer_size, 1))  # fmt: skip
+
 
 class _Policy:
   """The rollout interface over a SAC actor with a fixed skill input (and the task's observation)."""
@@ -78,6 +85,7 @@ class _Policy:
 
 
 def finetune(cfg: FinetuneConfig) -> list[dict]:
+  cfg.validate()
   device = resolve_device(cfg.device)
   cuda = device.startswith("cuda")
   steps = cfg.steps or (20_000_000 if cuda else 8_000)

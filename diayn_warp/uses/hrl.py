@@ -18,6 +18,7 @@ import tyro
 from torch import nn
 
 from diayn_warp.atomic import atomic_path, write_text
+from diayn_warp.checks import at_least, positive, within
 from diayn_warp.diayn.networks import mlp
 from diayn_warp.sim import resolve_device
 from diayn_warp.train.interrupt import StopOnSignal
@@ -54,6 +55,15 @@ class HRLConfig:
   out: str = "runs/hrl"
   """Run directory: meta_controller.onnx, hrl.json, curve.jsonl."""
 
+  def validate(self) -> None:
+    at_least(k=(self.k, 1), worlds=(self.worlds, 1), iterations=(self.iterations, 1), epochs=(self.epochs, 1),
+             entropy=(self.entropy, 0))  # fmt: skip
+    if not self.hidden or min(self.hidden) < 1:
+      raise ValueError(f"--hidden needs one or more positive widths (got {self.hidden})")
+    positive(lr=self.lr, clip=self.clip)
+    within("gamma", self.gamma, 0.0, 1.0)
+    within("gae_lambda", self.gae_lambda, 0.0, 1.0)
+
 
 class MetaController(nn.Module):
   def __init__(self, obs_dim: int, num_skills: int, hidden):
@@ -67,8 +77,7 @@ class MetaController(nn.Module):
 
 class HRLTrainer:
   def __init__(self, cfg: HRLConfig):
-    if cfg.k < 1:
-      raise ValueError(f"--k must be >= 1 (got {cfg.k})")
+    cfg.validate()
     self.cfg = cfg
     device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)

@@ -16,6 +16,7 @@ import torch
 import tyro
 
 from diayn_warp.atomic import atomic_path, write_text
+from diayn_warp.checks import at_least
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
@@ -55,6 +56,9 @@ class MakeExpertsConfig:
   device: str | None = None
   seed: int = 1000
   """Seed (use one the evaluation did not, so the experts are held out)."""
+
+  def validate(self) -> None:
+    at_least(episodes=(self.episodes, 1), noise=(self.noise, 0), steps=(self.steps, 1))
 
 
 def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
@@ -145,6 +149,7 @@ def imitate(cfg: ImitateConfig) -> dict:
 
 
 def make_experts(cfg: MakeExpertsConfig) -> list[pathlib.Path]:
+  cfg.validate()
   device = resolve_device(cfg.device)
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills

@@ -15,6 +15,7 @@ import tqdm
 import tyro
 
 from diayn_warp.atomic import atomic_path
+from diayn_warp.checks import at_least
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
@@ -43,6 +44,9 @@ class RenderConfig:
   seed: int = 0
   out: str | None = None
   """Output folder; default: the run directory's (or bundle's folder's) render/."""
+
+  def validate(self) -> None:
+    at_least(steps=(self.steps, 1), width=(self.width, 1), height=(self.height, 1), fps=(self.fps, 1))
 
 
 def resolve_bundle(source: str | pathlib.Path) -> pathlib.Path:
@@ -134,6 +138,8 @@ def write_video(path: pathlib.Path, frames: np.ndarray, fps: int) -> None:
                             pixelformat="yuv420p", output_params=["-movflags", "+faststart"]) as writer:  # fmt: skip
       for frame in frames:
         writer.append_data(frame)
+    if tmp.stat().st_size == 0:  # imageio does not raise when ffmpeg fails; nothing empty is put in place
+      raise ValueError(f"{path.name}: ffmpeg wrote no video (its messages are above); check --width, --height and --fps")
 
 
 def stamp(frames: np.ndarray, text: str) -> np.ndarray:
@@ -164,6 +170,7 @@ def grid(frames: list[np.ndarray]) -> np.ndarray:
 
 
 def render(cfg: RenderConfig) -> dict[str, pathlib.Path]:
+  cfg.validate()
   choose_backend(cfg.gl)  # before mujoco makes a GL context
   import imageio.v2 as imageio
 

@@ -12,6 +12,7 @@ import numpy as np
 import tyro
 
 from diayn_warp.atomic import write_text
+from diayn_warp.checks import at_least
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.viz import plots
@@ -34,8 +35,12 @@ class ReportConfig:
   height: int = 180
   device: str | None = None
 
+  def validate(self) -> None:
+    at_least(episodes=(self.episodes, 1), steps=(self.steps, 1), width=(self.width, 1), height=(self.height, 1))
+
 
 def report(cfg: ReportConfig) -> pathlib.Path:
+  cfg.validate()
   run = pathlib.Path(cfg.run_dir)
   metrics = run / "metrics.jsonl"
   if not metrics.is_file():

@@ -1,0 +1,70 @@
+"""Bad inputs to every command: one line naming the flag and the fix, exit code 2, nothing written."""
+
+import pytest
+
+from diayn_warp.cli import main
+
+MISSING = "none.skills"  # the checks below come before any bundle is opened
+
+COMMANDS = {
+  "best-skill": ["--task", "point_nav_x", MISSING],
+  "finetune": ["--task", "point_nav_x", MISSING],
+  "hrl": ["--task", "point_nav_goal", MISSING],
+  "imitate": ["--expert", MISSING, MISSING],
+  "make-experts": [MISSING, "--out", "experts"],
+  "bench-env": ["--envs", "point_nav"],
+}
+
+
+def _one_line_error(capsys, argv, tmp_path, monkeypatch) -> str:
+  monkeypatch.chdir(tmp_path)
+  assert main(argv) == 2, argv
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and err.startswith("diayn-warp: error: "), err
+  assert list(tmp_path.iterdir()) == [], "a refused command wrote files"
+  return err.removeprefix("diayn-warp: error: ")
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_command_checks_its_device_first(command, capsys, tmp_path, monkeypatch):
+  err = _one_line_error(capsys, [command, "--device", "tpu", *COMMANDS[command]], tmp_path, monkeypatch)
+  assert err == "--device 'tpu': use 'cpu', 'cuda' or 'cuda:N'"
+
+
+@pytest.mark.parametrize(
+  "command, flags, message",
+  [
+    ("best-skill", ["--steps", "0"], "--steps must be >= 1 (got 0)"),
+    ("best-skill", ["--episodes", "-1"], "--episodes must be >= 1 (got -1)"),
+    ("finetune", ["--worlds", "0"], "--worlds must be >= 1 (got 0)"),
+    ("finetune", ["--batch-size", "-3"], "--batch-size must be >= 1 (got -3)"),
+    ("finetune", ["--learning-starts", "-1"], "--learning-starts must be >= 0 (got -1)"),
+    ("finetune", ["--eval-episodes", "0"], "--eval-episodes must be >= 1 (got 0)"),
+    ("hrl", ["--epochs", "0"], "--epochs must be >= 1 (got 0)"),
+    ("hrl", ["--iterations", "-3"], "--iterations must be >= 1 (got -3)"),
+    ("hrl", ["--gamma", "5"], "--gamma must lie in [0.0, 1.0] (got 5.0)"),
+    ("hrl", ["--lr", "-1"], "--lr must be > 0 (got -1.0)"),
+    ("hrl", ["--hidden", "0"], "--hidden needs one or more positive widths (got (0,))"),
+    ("make-experts", ["--noise", "-1"], "--noise must be >= 0 (got -1.0)"),
+    ("make-experts", ["--steps", "-5"], "--steps must be >= 1 (got -5)"),
+    ("bench-env", ["--steps", "0"], "--steps must be >= 1 (got 0)"),
+    ("bench-env", ["--rounds", "0"], "--rounds must be >= 1 (got 0)"),
+    ("bench-env", ["--worlds", "-1"], "--worlds must be >= 1 (got -1)"),
+  ],
+)
+def test_out_of_range_values_name_their_flag(command, flags, message, capsys, tmp_path, monkeypatch):
+  err = _one_line_error(capsys, [command, "--device", "cpu", *flags, *COMMANDS[command]], tmp_path, monkeypatch)
+  assert err == message
+
+
+def test_render_and_report_check_sizes_before_any_rollout(capsys, tmp_path, monkeypatch):
+  from diayn_warp.viz.render import RenderConfig, render
+
+  # render picks its GL backend before mujoco is imported, which this test process already did;
+  # its checks come first in render() itself, before any GL or bundle is touched.
+  for kw, message in [({"width": 0}, "--width must be >= 1 (got 0)"), ({"fps": 0}, "--fps must be >= 1 (got 0)"),
+                      ({"steps": -1}, "--steps must be >= 1 (got -1)")]:  # fmt: skip
+    with pytest.raises(ValueError, match=f"^{message}$".replace("(", r"\(").replace(")", r"\)")):
+      render(RenderConfig(MISSING, gl="nosuch", **kw))
+  err = _one_line_error(capsys, ["report", "--no-videos", "--episodes", "0", "run"], tmp_path, monkeypatch)
+  assert err == "--episodes must be >= 1 (got 0)"
