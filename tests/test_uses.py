@@ -36,6 +36,10 @@ def test_best_skill_for_plus_x_is_the_one_that_ends_furthest_right(bundle, tmp_p
   returns = [row["mean_return"] for row in report["ranking"]]
   assert returns == sorted(returns, reverse=True) and returns[0] > returns[-1] + 1.0
   assert json.loads((tmp_path / "rank.json").read_text())["best_skill"] == furthest_right
+  # A task of another env is refused before any env is built (it used to fail in a matrix product).
+  with pytest.raises(ValueError, match=r"^task 'cheetah_hurdle' runs on env 'cheetah_hurdle', but the skills were trained "
+                                       r"on 'point_nav'; choose one of: point_nav_goal, point_nav_v5, point_nav_x$"):
+    best_skill(BestSkillConfig(str(bundle), "cheetah_hurdle", device="cpu"))
 
 
 def test_imitation_recovers_the_generating_skill(bundle, tmp_path):

@@ -169,8 +169,14 @@ TASKS: dict[str, tuple[str, type[Task]]] = {
 }
 
 
+def _runs_skills_of(task_env: str, skills_env: str) -> bool:
+  """Whether a task's env takes skills trained on skills_env (the hurdle track takes half_cheetah's)."""
+  return skills_env == task_env or (task_env == "cheetah_hurdle" and skills_env == "half_cheetah")
+
+
 def task_names(env_name: str) -> list[str]:
-  return sorted([name for name, (env, _) in TASKS.items() if env == env_name] + [f"{env_name}_v5"])
+  """The tasks for skills trained on env_name."""
+  return sorted([name for name, (env, _) in TASKS.items() if _runs_skills_of(env, env_name)] + [f"{env_name}_v5"])
 
 
 def make_task(name: str, env: BatchedEnv) -> Task:
@@ -178,15 +184,23 @@ def make_task(name: str, env: BatchedEnv) -> Task:
   if name == f"{env.spec.name}_v5":
     return Task(env)
   if name in TASKS:
-    env_name, cls = TASKS[name]
-    compatible = {env_name, "half_cheetah"} if env_name == "cheetah_hurdle" else {env_name}
-    if env.spec.name not in compatible:
-      raise ValueError(f"task {name!r} runs on env {env_name!r}, but the skills were trained on {env.spec.name!r}")
-    return cls(env)
+    _check_skills_fit(name, env.spec.name)
+    return TASKS[name][1](env)
   raise UnknownEnvError(f"unknown task {name!r} for env {env.spec.name!r}; choose one of: {', '.join(task_names(env.spec.name))}")
 
 
+def _check_skills_fit(task: str, skills_env: str) -> None:
+  env_name = TASKS[task][0]
+  if not _runs_skills_of(env_name, skills_env):
+    raise ValueError(f"task {task!r} runs on env {env_name!r}, but the skills were trained on {skills_env!r}; "
+                     f"choose one of: {', '.join(task_names(skills_env))}")  # fmt: skip
+
+
 def task_env_name(name: str, skills_env: str) -> str:
-  """The env a task runs in (cheetah_hurdle swaps half_cheetah's flat floor for a hurdle track)."""
-  return TASKS[name][0] if name in TASKS else skills_env
+  """The env a task runs in (cheetah_hurdle swaps half_cheetah's flat floor for a hurdle track),
+  checked against the env the skills were trained on before any env is built."""
+  if name in TASKS:
+    _check_skills_fit(name, skills_env)
+    return TASKS[name][0]
+  return skills_env
 
