@@ -249,7 +249,7 @@ def export(source: str | os.PathLike, out: str | os.PathLike) -> pathlib.Path:
   if not source.exists():
     raise FileNotFoundError(f"{source} does not exist; pass a run directory or a checkpoint .pt file")
   check_bundle_out(pathlib.Path(out), source)
-  path = ckpt.latest(source) if source.is_dir() else source
+  path = ckpt.latest(source, "export") if source.is_dir() else source
   state = ckpt.load(path, "cpu")
   if "env_info" not in state:
     raise ValueError(f"{path} is not a diayn-warp training checkpoint (no env_info)")

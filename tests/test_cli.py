@@ -68,3 +68,34 @@ def test_render_and_report_check_sizes_before_any_rollout(capsys, tmp_path, monk
       render(RenderConfig(MISSING, gl="nosuch", **kw))
   err = _one_line_error(capsys, ["report", "--no-videos", "--episodes", "0", "run"], tmp_path, monkeypatch)
   assert err == "--episodes must be >= 1 (got 0)"
+
+
+def test_export_names_what_is_wrong_with_its_source(capsys, tmp_path, monkeypatch):
+  (tmp_path / "src").mkdir()
+  (tmp_path / "src" / "fake.pt").write_text("not a checkpoint")
+  (tmp_path / "src" / "empty_run").mkdir()
+  monkeypatch.chdir(tmp_path / "src")
+  assert main(["export", "empty_run", "--out", str(tmp_path / "b.skills")]) == 2
+  assert capsys.readouterr().err.strip().endswith("empty_run/checkpoints; nothing to export")
+  assert main(["export", "fake.pt", "--out", str(tmp_path / "b.skills")]) == 2
+  err = capsys.readouterr().err.strip()
+  assert err.startswith("diayn-warp: error: cannot read checkpoint fake.pt (") and len(err.splitlines()) == 1
+  assert err.endswith("); pass a step_*.pt file written by diayn-warp train")
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["src"]
+
+
+def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
+  import numpy as np
+
+  from diayn_warp.uses.imitation import load_expert
+
+  np.savez(tmp_path / "empty.npz", obs=np.zeros((0, 4), np.float32), com_xy=np.zeros((0, 2), np.float32))
+  np.savez(tmp_path / "objects.npz", obs=np.array([{"a": 1}], dtype=object), com_xy=np.zeros((1, 2)))
+  (tmp_path / "text.npz").write_text("hello")
+  np.savez(tmp_path / "ok.npz", obs=np.ones((3, 4), np.float32), com_xy=np.zeros((3, 2), np.float32))
+  with pytest.raises(ValueError, match=r"empty.npz: an empty trajectory \(obs \(0, 4\), com_xy \(0, 2\)\); T must be >= 1$"):
+    load_expert(tmp_path / "empty.npz")
+  for name in ("objects.npz", "text.npz"):
+    with pytest.raises(ValueError, match=rf"{name}: not an .npz of numeric arrays \(expected obs \[T, obs_dim\] and com_xy"):
+      load_expert(tmp_path / name)
+  assert load_expert(tmp_path / "ok.npz")["obs"].shape == (3, 4)

@@ -232,6 +232,7 @@ def _tiny_disc():
     (["--run-name", ""], "--run-name '': a run name is one folder name"),
     (["--device", "tpu"], "--device 'tpu': use 'cpu', 'cuda' or 'cuda:N'"),
     (["--device", "cuda:99"], "--device cuda:99: "),
+    (["--disc.input", "indices", "--disc.indices", "999"], "999"),  # found once the env is built
   ],
 )
 def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):
@@ -240,6 +241,7 @@ def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):
   assert main(["train", "--device", "cpu", "--out", str(tmp_path), *args]) == 2
   err = capsys.readouterr().err.strip()
   assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err
+  assert not list(tmp_path.iterdir()), "a refused run left its directory behind"
 
 
 def test_unusable_run_files_and_folders_are_one_line_exit_2(capsys, tmp_path):

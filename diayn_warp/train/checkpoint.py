@@ -57,10 +57,10 @@ def checkpoints(run_dir: pathlib.Path) -> list[pathlib.Path]:
   return sorted(found, key=lambda p: int(_NAME.search(p.name).group(1)))
 
 
-def latest(run_dir: pathlib.Path) -> pathlib.Path:
+def latest(run_dir: pathlib.Path, purpose: str = "resume") -> pathlib.Path:
   found = checkpoints(run_dir)
   if not found:
-    raise FileNotFoundError(f"no checkpoint in {pathlib.Path(run_dir) / 'checkpoints'}; nothing to resume")
+    raise FileNotFoundError(f"no checkpoint in {pathlib.Path(run_dir) / 'checkpoints'}; nothing to {purpose}")
   return found[-1]
 
 
@@ -68,4 +68,5 @@ def load(path: pathlib.Path, device) -> dict:
   try:
     return torch.load(path, map_location=device, weights_only=True)
   except Exception as exc:  # corrupted or foreign file
-    raise ValueError(f"cannot read checkpoint {path}: {exc.__class__.__name__}: {str(exc).splitlines()[0]}") from None
+    raise ValueError(f"cannot read checkpoint {path} ({exc.__class__.__name__}: {str(exc).splitlines()[0]}); "
+                     "pass a step_*.pt file written by diayn-warp train") from None  # fmt: skip

@@ -56,8 +56,6 @@ class Runner:
       if checkpoint.checkpoints(run_dir):
         raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
     self.cfg, self.run_dir, self.callback = cfg, run_dir, callback
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
 
     if cfg.device.startswith("cuda"):
       torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
@@ -88,6 +86,9 @@ class Runner:
     )  # fmt: skip
     self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)
     self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
+    # The run directory appears once everything above was built: a refused config leaves none behind.
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
     self.env_steps = 0
     self.updates = 0
     self.random_until = cfg.learning_starts  # random actions before this many env steps

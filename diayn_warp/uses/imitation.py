@@ -68,11 +68,13 @@ def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
   try:
     with np.load(path, allow_pickle=False) as data:
       traj = {k: data[k] for k in data.files}
-  except (OSError, ValueError) as exc:
-    raise ValueError(f"{path}: not a readable .npz ({exc})") from None
+  except (OSError, ValueError):  # numpy's own text suggests allow_pickle, which an expert file never needs
+    raise ValueError(f"{path}: not an .npz of numeric arrays (expected obs [T, obs_dim] and com_xy [T, 2])") from None
   for key in ("obs", "com_xy"):
     if key not in traj:
       raise ValueError(f"{path}: missing array {key!r} (expected obs [T, obs_dim] and com_xy [T, 2])")
+  if len(traj["obs"]) < 1 or len(traj["com_xy"]) < 1:
+    raise ValueError(f"{path}: an empty trajectory (obs {traj['obs'].shape}, com_xy {traj['com_xy'].shape}); T must be >= 1")
   return traj
 
 
