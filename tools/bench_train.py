@@ -105,18 +105,33 @@ def check_update_arguments(parser: argparse.ArgumentParser, args) -> None:
     parser.error("--autotune tunes CUDA matrix products: use it with --device cuda")
 
 
-def make_runner(args, num_worlds: int, out_dir: str):
-  """The Runner the measurements use: args.env, .skills, .batch, .hidden (actor, critics and
+def train_config(args, num_worlds: int, out_dir: str):
+  """The TrainConfig the measurements use: args.env, .skills, .batch, .hidden (actor, critics and
   discriminator alike), .update_order, .cublaslt and .device; updates from the first step, no evaluation or export."""
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
-  from diayn_warp.train import Runner, TrainConfig
+  from diayn_warp.train import TrainConfig
 
   hidden = tuple(args.hidden)
   cfg = TrainConfig(env=args.env, skills=args.skills, worlds=num_worlds, device=args.device, out=out_dir, run_name="bench",
                     batch_size=args.batch, learning_starts=0, buffer_size=max(4 * num_worlds, args.batch),
                     progress=False, export=False, eval_steps=1, eval_episodes_per_skill=1, cublaslt=args.cublaslt,
                     sac=SACConfig(hidden=hidden, update_order=args.update_order), disc=DiscriminatorConfig(hidden=hidden))  # fmt: skip
-  return Runner(cfg)
+  return cfg
+
+
+def make_runner(args, num_worlds: int, out_dir: str):
+  from diayn_warp.train import Runner
+
+  return Runner(train_config(args, num_worlds, out_dir))
+
+
+def check_train_config(parser: argparse.ArgumentParser, args, world_counts) -> None:
+  """The measurements' TrainConfig validated before any work: a bad value is a one-line usage error."""
+  for n in world_counts:
+    try:
+      train_config(args, n, tempfile.gettempdir()).resolved()
+    except ValueError as exc:
+      parser.error(str(exc))
 
 
 def bench(args, num_worlds: int) -> dict:
@@ -248,6 +263,10 @@ def main() -> int:
   args = parser.parse_args()
   args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
   check_update_arguments(parser, args)
+  for flag, value in (("--steps", args.steps), ("--update-calls", args.update_calls), ("--rounds", args.rounds)):
+    if value < 1:
+      parser.error(f"{flag} must be >= 1 (got {value})")
+  check_train_config(parser, args, args.worlds)
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
   records = []

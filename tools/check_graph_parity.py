@@ -22,6 +22,8 @@ def main() -> int:
   parser.add_argument("--worlds", type=int, default=1024)
   parser.add_argument("--steps", type=int, default=200)
   args = parser.parse_args()
+  if not torch.cuda.is_available():
+    parser.error("this check compares CUDA graphs with eager launches: it needs a CUDA GPU, and torch sees none here")
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
   from diayn_warp.sim import BatchedEnv

@@ -148,6 +148,10 @@ def main() -> int:
   args = parser.parse_args()
   if args.autotune and not args.compile:
     parser.error("--autotune tunes the compiled update: pass --compile too")
+  if not args.device.startswith("cuda"):
+    parser.error(f"--device {args.device}: this check compares CUDA graphs with eager launches; use cuda or cuda:N")
+  if not torch.cuda.is_available():
+    parser.error("this check needs a CUDA GPU, and torch sees none on this machine")
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
   with tempfile.TemporaryDirectory() as tmp:

@@ -20,7 +20,7 @@ import torch
 import warp as wp
 from torch.profiler import ProfilerActivity, profile
 
-from bench_train import add_update_arguments, append_record, check_update_arguments, make_runner
+from bench_train import add_update_arguments, append_record, check_train_config, check_update_arguments, make_runner
 
 # Substrings of the kernel names of cuBLAS / CUTLASS matrix products, inductor's Triton matrix-product
 # templates (autotuned; their epilogues hold the fused bias, ReLU, casts) and torch's CPU matmul ops.
@@ -271,6 +271,7 @@ def main() -> int:
     args.priorities = stream_priorities(args.priority)
   except ValueError as exc:
     parser.error(str(exc))
+  check_train_config(parser, args, [args.worlds])
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
   r = profile_update(args)
