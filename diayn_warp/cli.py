@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
   from skill_library import BundleError
 
   args = sys.argv[1:] if argv is None else argv
-  if args and args[0] in ("render", "report", "train"):
+  asks_help = any(a in ("-h", "--help") for a in args)
+  if args and args[0] in ("render", "report", "train") and not asks_help:
     # mujoco fixes its GL backend when first imported, so choose it before anything imports mujoco.
     gl = args[args.index("--gl") + 1] if "--gl" in args[:-1] else None
     try:

@@ -99,3 +99,10 @@ def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
     with pytest.raises(ValueError, match=rf"{name}: not an .npz of numeric arrays \(expected obs \[T, obs_dim\] and com_xy"):
       load_expert(tmp_path / name)
   assert load_expert(tmp_path / "ok.npz")["obs"].shape == (3, 4)
+
+
+def test_help_needs_no_gl_backend():
+  for command in ("render", "report"):
+    with pytest.raises(SystemExit) as exit_:
+      main([command, "--help"])
+    assert exit_.value.code == 0

@@ -1,5 +1,6 @@
 """DIAYN kernels and training on Warp's CPU device."""
 
+import dataclasses
 import json
 import math
 
@@ -174,6 +175,9 @@ def test_resume_without_replay_refills_before_updating(tmp_path):
     with pytest.raises(ValueError, match=r"^--device cuda: CUDA is not available on this machine; pass --device cpu$"):
       Runner(TrainConfig(**resume))
     resume["device"] = "cpu"
+  # The saved run's science stays: a flag that would change it is refused; one that repeats it is fine.
+  with pytest.raises(ValueError, match=r"--resume continues .*nobuf as it was configured: drop --worlds, --sac.lr \(only"):
+    Runner(TrainConfig(**resume, worlds=3, skills=4, sac=dataclasses.replace(_tiny_sac(), lr=0.5)))
   runner = Runner(TrainConfig(**resume))
   assert runner.cfg.device == "cpu"
   assert runner.replay.size == 0 and runner.updates_from == 800 + 200
@@ -233,6 +237,7 @@ def _tiny_disc():
     (["--device", "tpu"], "--device 'tpu': use 'cpu', 'cuda' or 'cuda:N'"),
     (["--device", "cuda:99"], "--device cuda:99: "),
     (["--disc.input", "indices", "--disc.indices", "999"], "999"),  # found once the env is built
+    (["--disc.indices", "1", "2"], "--disc.indices is read with --disc.input indices only (got --disc.input obs)"),
   ],
 )
 def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):

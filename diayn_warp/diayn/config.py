@@ -68,6 +68,8 @@ class DiscriminatorConfig:
   """Store the reward computed when the transition was collected instead of recomputing it."""
 
   def validate(self, obs_dim: int | None = None) -> None:
+    if self.indices and self.input != "indices":
+      raise ValueError(f"--disc.indices is read with --disc.input indices only (got --disc.input {self.input}); pass both, or drop it")
     if self.input == "indices":
       if not self.indices:
         raise ValueError("disc.input=indices needs --disc.indices I [I ...]")

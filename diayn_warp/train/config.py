@@ -42,7 +42,7 @@ class TrainConfig:
   time_limit: float | None = None
   """Stop after this many seconds of wall time from the run's start (kernel compilation and graph capture included): the step in flight finishes, a checkpoint is written and the bundle exported (leave a margin for that and for imports); --resume continues. For jobs with a time slot."""
   resume: str | None = None
-  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit, --device and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command)."""
+  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit, --device, --progress, --export, --report and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command; other flags are refused)."""
   max_episode_steps: int | None = None
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None
@@ -151,6 +151,26 @@ class TrainConfig:
       raise ValueError(f"--buffer-size ({self.buffer_size}) must hold one step of every world ({self.worlds})")
     self.sac.validate()
     self.disc.validate()
+
+  # What a --resume command may set: how and where the run continues. The rest is the saved run's.
+  RESUME_SETTINGS = ("steps", "time_limit", "device", "progress", "export", "report", "cuda_graphs", "env_graph",
+                     "compile_update", "compile_autotune", "cublaslt")  # fmt: skip
+
+  def resume_conflicts(self, saved: TrainConfig) -> list[str]:
+    """The flags of this --resume command that would change the saved run (set away from their
+    default, to something other than the saved value)."""
+    default, conflicts = TrainConfig(), []
+    for field in dataclasses.fields(self):
+      name = field.name
+      if name in self.RESUME_SETTINGS or name == "resume":
+        continue
+      mine, base, kept = getattr(self, name), getattr(default, name), getattr(saved, name)
+      if dataclasses.is_dataclass(mine):  # sac. / disc.: flag by flag
+        conflicts += [f"{name}.{f.name}" for f in dataclasses.fields(mine)
+                      if getattr(mine, f.name) != getattr(base, f.name) and getattr(mine, f.name) != getattr(kept, f.name)]  # fmt: skip
+      elif mine != base and mine != kept:
+        conflicts.append(name)
+    return ["--" + name.replace("_", "-") for name in conflicts]
 
   def to_json(self) -> dict:
     return dataclasses.asdict(self)

@@ -43,9 +43,14 @@ class Runner:
     if config.resume:
       run_dir = pathlib.Path(config.resume)
       saved = TrainConfig.load(run_dir)
+      conflicts = config.resume_conflicts(saved)
+      if conflicts:
+        raise ValueError(f"--resume continues {run_dir} as it was configured: drop {', '.join(conflicts)} "
+                         "(only --steps, --time-limit, --device and the execution switches apply), or start a new run")  # fmt: skip
       # The run's science comes from the saved config; how and where it executes from this command.
       device = resolve_device(config.device if config.device is not None else saved.device)
       cfg = dataclasses.replace(saved, steps=max(saved.steps, config.steps or 0), resume=str(run_dir), device=device,
+                                progress=config.progress, export=config.export, report=config.report,
                                 cuda_graphs=config.cuda_graphs, env_graph=config.env_graph,
                                 compile_update=config.compile_update, compile_autotune=config.compile_autotune,
                                 cublaslt=config.cublaslt, time_limit=config.time_limit)  # fmt: skip
@@ -56,6 +61,9 @@ class Runner:
       if checkpoint.checkpoints(run_dir):
         raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
     self.cfg, self.run_dir, self.callback = cfg, run_dir, callback
+    if cfg.learning_starts >= cfg.steps:
+      log.warning("--learning-starts %d >= --steps %d: no gradient update will run, and the skills stay untrained",
+                  cfg.learning_starts, cfg.steps)  # fmt: skip
 
     if cfg.device.startswith("cuda"):
       torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
