@@ -1,6 +1,9 @@
-"""Range checks of config fields, worded as the command-line flags a user passes."""
+"""Checks of config fields (ranges, output paths), worded as the command-line flags a user passes."""
 
 from __future__ import annotations
+
+import os
+import pathlib
 
 
 def _flag(name: str) -> str:
@@ -26,3 +29,32 @@ def within(name: str, value: float, low: float, high: float) -> None:
   """Raise a ValueError unless low <= value <= high."""
   if not low <= value <= high:
     raise ValueError(f"{_flag(name)} must lie in [{low}, {high}] (got {value})")
+
+
+def _check_parents(flag: str, path: pathlib.Path) -> None:
+  for parent in path.parents:
+    if parent.exists():
+      if not parent.is_dir():
+        raise ValueError(f"{flag} {path}: {parent} is a file, not a folder; choose another path")
+      return
+
+
+def output_file(name: str, path: str | os.PathLike | None) -> None:
+  """A file a command will write (None: not given): not a folder, and not under a file. Checked
+  before the work, so a bad path does not cost a rollout."""
+  if path is None:
+    return
+  path = pathlib.Path(path)
+  if path.is_dir():
+    raise ValueError(f"{_flag(name)} {path}: is a folder; pass the path of a file to write")
+  _check_parents(_flag(name), path)
+
+
+def output_folder(name: str, path: str | os.PathLike | None) -> None:
+  """A folder a command will write into (None: not given): not a file, and not under one."""
+  if path is None:
+    return
+  path = pathlib.Path(path)
+  if path.exists() and not path.is_dir():
+    raise ValueError(f"{_flag(name)} {path}: is a file; pass a folder")
+  _check_parents(_flag(name), path)

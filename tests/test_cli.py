@@ -57,6 +57,28 @@ def test_out_of_range_values_name_their_flag(command, flags, message, capsys, tm
   assert err == message
 
 
+def test_output_paths_are_checked_before_any_work(capsys, tmp_path, monkeypatch):
+  work = tmp_path / "work"
+  work.mkdir()
+  (work / "afile.txt").write_text("")
+  (work / "adir").mkdir()
+  cases = [
+    (["best-skill", "--out", "adir", *COMMANDS["best-skill"]], "--out adir: is a folder; pass the path of a file to write"),
+    (["imitate", "--out", "adir", *COMMANDS["imitate"]], "--out adir: is a folder; pass the path of a file to write"),
+    (["bench-env", "--out", "afile.txt/x.jsonl", *COMMANDS["bench-env"]],
+     "--out afile.txt/x.jsonl: afile.txt is a file, not a folder; choose another path"),
+    (["finetune", "--out", "afile.txt", *COMMANDS["finetune"]], "--out afile.txt: is a file; pass a folder"),
+    (["hrl", "--out", "afile.txt/run", *COMMANDS["hrl"]], "--out afile.txt/run: afile.txt is a file, not a folder; choose another path"),
+    (["make-experts", "afile.txt", "--out", "afile.txt"], "--out afile.txt: is a file; pass a folder"),
+  ]
+  monkeypatch.chdir(work)
+  for argv, message in cases:
+    assert main([argv[0], "--device", "cpu", *argv[1:]]) == 2, argv
+    err = capsys.readouterr().err.strip()
+    assert err == f"diayn-warp: error: {message}", (argv, err)
+  assert sorted(p.name for p in work.iterdir()) == ["adir", "afile.txt"] and not list((work / "adir").iterdir())
+
+
 def test_render_and_report_check_sizes_before_any_rollout(capsys, tmp_path, monkeypatch):
   from diayn_warp.viz.render import RenderConfig, render
 

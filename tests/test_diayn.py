@@ -258,7 +258,7 @@ def test_unusable_run_files_and_folders_are_one_line_exit_2(capsys, tmp_path):
     folder.mkdir()
     (folder / "config.json").write_text(text)
   cases = {
-    ("--out", str(tmp_path / "afile.txt")): f"cannot use {tmp_path / 'afile.txt'}",
+    ("--out", str(tmp_path / "afile.txt")): f"--out {tmp_path / 'afile.txt'}: is a file; pass a folder",
     ("--resume", str(bad_json)): f"{bad_json / 'config.json'}: not valid JSON",
     ("--resume", str(not_ours)): f"{not_ours / 'config.json'}: not a diayn-warp train config (KeyError: 'sac')",
   }

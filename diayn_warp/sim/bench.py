@@ -15,7 +15,7 @@ from typing import Callable
 import torch
 import warp as wp
 
-from diayn_warp.checks import at_least
+from diayn_warp.checks import at_least, output_file
 from diayn_warp.sim.batched_env import BatchedEnv, resolve_device
 
 
@@ -42,6 +42,7 @@ class BenchEnvConfig:
     if not self.envs or not self.worlds:
       raise ValueError("--envs and --worlds need one or more values each")
     at_least(worlds=(min(self.worlds), 1), steps=(self.steps, 1), rounds=(self.rounds, 1), warmup=(self.warmup, 0))
+    output_file("out", self.out)
 
 
 def _timed(fn, steps: int, sync) -> float:

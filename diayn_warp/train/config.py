@@ -7,6 +7,7 @@ import json
 import pathlib
 import time
 
+from diayn_warp.checks import output_folder
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
 from diayn_warp.sim import get_spec, resolve_device
 
@@ -94,6 +95,7 @@ class TrainConfig:
     """A copy with every default filled in for this env and device, validated."""
     spec = get_spec(self.env)  # raises UnknownEnvError naming the choices
     device = resolve_device(self.device)
+    output_folder("out", self.out)
     # Explicit values are checked before defaults fill the rest: a 0 must not read as "the default".
     for name in ("max_episode_steps", "log_interval", "checkpoint_interval", "eval_steps"):
       value = getattr(self, name)

@@ -10,7 +10,7 @@ import torch
 import tyro
 
 from diayn_warp.atomic import write_text
-from diayn_warp.checks import at_least
+from diayn_warp.checks import at_least, output_file
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
@@ -38,6 +38,7 @@ class BestSkillConfig:
 
   def validate(self) -> None:
     at_least(episodes=(self.episodes, 1), steps=(self.steps, 1))
+    output_file("out", self.out)
 
 
 def best_skill(cfg: BestSkillConfig) -> dict:

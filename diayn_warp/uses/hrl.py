@@ -18,7 +18,7 @@ import tyro
 from torch import nn
 
 from diayn_warp.atomic import atomic_path, write_text
-from diayn_warp.checks import at_least, positive, within
+from diayn_warp.checks import at_least, output_folder, positive, within
 from diayn_warp.diayn.networks import mlp
 from diayn_warp.sim import resolve_device
 from diayn_warp.train.interrupt import StopOnSignal
@@ -63,6 +63,7 @@ class HRLConfig:
     positive(lr=self.lr, clip=self.clip)
     within("gamma", self.gamma, 0.0, 1.0)
     within("gae_lambda", self.gae_lambda, 0.0, 1.0)
+    output_folder("out", self.out)
 
 
 class MetaController(nn.Module):

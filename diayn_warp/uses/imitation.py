@@ -16,7 +16,7 @@ import torch
 import tyro
 
 from diayn_warp.atomic import atomic_path, write_text
-from diayn_warp.checks import at_least
+from diayn_warp.checks import at_least, output_file, output_folder
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
@@ -59,6 +59,7 @@ class MakeExpertsConfig:
 
   def validate(self) -> None:
     at_least(episodes=(self.episodes, 1), noise=(self.noise, 0), steps=(self.steps, 1))
+    output_folder("out", self.out)
 
 
 def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
@@ -104,6 +105,7 @@ def expert_paths(expert: str) -> list[pathlib.Path]:
 
 def imitate(cfg: ImitateConfig) -> dict:
   """Infer the skill of each expert, roll out every inferred skill at once, compare the paths."""
+  output_file("out", cfg.out)
   device = resolve_device(cfg.device)
   skills = FrozenSkills.load(cfg.bundle, device)
   paths = expert_paths(cfg.expert)
