@@ -99,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
   if not _VERBOSE:
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
+    _init_warp_without_driver_notice(wp)
   logging.basicConfig(level=logging.INFO, format="%(message)s")
   commands = _commands()
   config = tyro.extras.subcommand_cli_from_dict(
@@ -116,6 +117,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"diayn-warp: error: {_os_error_line(exc)}", file=sys.stderr)
     return 2
   return 0
+
+
+def _init_warp_without_driver_notice(wp) -> None:
+  """wp.init() where torch sees no GPU, with stderr closed for the call: Warp's native code prints a
+  notice that no CUDA driver was found, which would come before every message of a CPU run."""
+  import torch
+
+  if torch.cuda.is_available():
+    return  # Warp initialises when first used, and has nothing to say
+  sys.stderr.flush()
+  saved = os.dup(2)
+  try:
+    with open(os.devnull, "w") as null:
+      os.dup2(null.fileno(), 2)
+      wp.init()
+  finally:
+    os.dup2(saved, 2)
+    os.close(saved)
 
 
 def _os_error_line(exc: OSError) -> str:

@@ -128,3 +128,19 @@ def test_help_needs_no_gl_backend():
     with pytest.raises(SystemExit) as exit_:
       main([command, "--help"])
     assert exit_.value.code == 0
+
+
+def test_a_cpu_run_prints_only_our_line(tmp_path):
+  """In a fresh process, where Warp initialises: its native no-driver notice does not come first."""
+  import subprocess
+  import sys
+
+  import torch
+
+  if torch.cuda.is_available():
+    pytest.skip("a GPU machine has a CUDA driver: Warp prints no notice there")
+  argv = [sys.executable, "-m", "diayn_warp.cli", "train", "--device", "cpu", "--disc.input", "indices", "--disc.indices", "999",
+          "--out", str(tmp_path)]  # fmt: skip
+  proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+  assert proc.returncode == 2
+  assert proc.stderr.strip() == "diayn-warp: error: disc.indices must lie in [0, 4) for this env (got (999,))", proc.stderr
