@@ -90,6 +90,12 @@ def test_render_and_report_check_sizes_before_any_rollout(capsys, tmp_path, monk
       render(RenderConfig(MISSING, gl="nosuch", **kw))
   err = _one_line_error(capsys, ["report", "--no-videos", "--episodes", "0", "run"], tmp_path, monkeypatch)
   assert err == "--episodes must be >= 1 (got 0)"
+  run = tmp_path.parent / f"{tmp_path.name}-run"
+  run.mkdir()
+  (run / "metrics.jsonl").write_text('{"env_steps": 1}\n{bad\n')
+  assert main(["report", "--no-videos", str(run)]) == 2
+  err = capsys.readouterr().err.strip()
+  assert err == f"diayn-warp: error: {run / 'metrics.jsonl'}: line 2 is not a JSON record (Expecting property name enclosed in double quotes); a run writes one per line"
 
 
 def test_export_names_what_is_wrong_with_its_source(capsys, tmp_path, monkeypatch):

@@ -45,7 +45,12 @@ def report(cfg: ReportConfig) -> pathlib.Path:
   metrics = run / "metrics.jsonl"
   if not metrics.is_file():
     raise FileNotFoundError(f"{metrics} not found: pass a run directory written by diayn-warp train")
-  records = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+  records = []
+  for number, line in enumerate(metrics.read_text().splitlines(), 1):
+    try:
+      records += [json.loads(line)] if line.strip() else []
+    except json.JSONDecodeError as exc:
+      raise ValueError(f"{metrics}: line {number} is not a JSON record ({exc.msg}); a run writes one per line") from None
   if not records:
     raise ValueError(f"{metrics} holds no evaluation yet; train longer than one log interval")
   bundle = resolve_bundle(run)
