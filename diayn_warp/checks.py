@@ -14,7 +14,7 @@ def at_least(**fields: tuple[float | None, float]) -> None:
   """Raise a ValueError naming the first field below its lowest value; None (not given: a default
   applies) passes. Usage: at_least(steps=(cfg.steps, 1), noise=(cfg.noise, 0))."""
   for name, (value, lowest) in fields.items():
-    if value is not None and value < lowest:
+    if value is not None and not value >= lowest:  # NaN too
       raise ValueError(f"{_flag(name)} must be >= {lowest} (got {value})")
 
 

@@ -141,7 +141,7 @@ def _os_error_line(exc: OSError) -> str:
   if exc.filename is None or exc.strerror is None:
     return str(exc)  # our own FileNotFoundErrors carry a whole sentence
   path = exc.filename if exc.filename2 is None else exc.filename2
-  return f"cannot use {path}: {exc.strerror.lower()}; choose another path or fix its parent folder"
+  return f"cannot use {path}: {exc.strerror.lower()}"
 
 
 if __name__ == "__main__":

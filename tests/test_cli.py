@@ -46,6 +46,7 @@ def test_every_command_checks_its_device_first(command, capsys, tmp_path, monkey
     ("hrl", ["--lr", "-1"], "--lr must be > 0 (got -1.0)"),
     ("hrl", ["--hidden", "0"], "--hidden needs one or more positive widths (got (0,))"),
     ("make-experts", ["--noise", "-1"], "--noise must be >= 0 (got -1.0)"),
+    ("make-experts", ["--noise", "nan"], "--noise must be >= 0 (got nan)"),
     ("make-experts", ["--steps", "-5"], "--steps must be >= 1 (got -5)"),
     ("bench-env", ["--steps", "0"], "--steps must be >= 1 (got 0)"),
     ("bench-env", ["--rounds", "0"], "--rounds must be >= 1 (got 0)"),
@@ -120,10 +121,15 @@ def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
   np.savez(tmp_path / "empty.npz", obs=np.zeros((0, 4), np.float32), com_xy=np.zeros((0, 2), np.float32))
   np.savez(tmp_path / "objects.npz", obs=np.array([{"a": 1}], dtype=object), com_xy=np.zeros((1, 2)))
   (tmp_path / "text.npz").write_text("hello")
+  np.savez(tmp_path / "scalar.npz", obs=np.float32(1), com_xy=np.zeros((1, 2)))
+  np.savez(tmp_path / "whole.npz", obs=np.ones((3, 4), np.float32), com_xy=np.zeros((3, 2), np.float32))
+  (tmp_path / "truncated.npz").write_bytes((tmp_path / "whole.npz").read_bytes()[:100])
   np.savez(tmp_path / "ok.npz", obs=np.ones((3, 4), np.float32), com_xy=np.zeros((3, 2), np.float32))
   with pytest.raises(ValueError, match=r"empty.npz: an empty trajectory \(obs \(0, 4\), com_xy \(0, 2\)\); T must be >= 1$"):
     load_expert(tmp_path / "empty.npz")
-  for name in ("objects.npz", "text.npz"):
+  with pytest.raises(ValueError, match=r"scalar.npz: obs has shape \(\) \(expected obs \[T, obs_dim\]"):
+    load_expert(tmp_path / "scalar.npz")
+  for name in ("objects.npz", "text.npz", "truncated.npz"):
     with pytest.raises(ValueError, match=rf"{name}: not an .npz of numeric arrays \(expected obs \[T, obs_dim\] and com_xy"):
       load_expert(tmp_path / name)
   assert load_expert(tmp_path / "ok.npz")["obs"].shape == (3, 4)

@@ -172,12 +172,14 @@ def test_resume_without_replay_refills_before_updating(tmp_path):
   if not torch.cuda.is_available():  # a run moved from a GPU machine: its saved device is gone, --device picks another
     saved = json.loads((first.run_dir / "config.json").read_text())
     (first.run_dir / "config.json").write_text(json.dumps({**saved, "device": "cuda"}))
-    with pytest.raises(ValueError, match=r"^--device cuda: CUDA is not available on this machine; pass --device cpu$"):
+    with pytest.raises(ValueError, match=r"nobuf was trained on cuda, which this machine cannot run \(--device cuda: CUDA is "
+                                         r"not available on this machine; pass --device cpu\); pass --device to continue it"):
       Runner(TrainConfig(**resume))
     resume["device"] = "cpu"
   # The saved run's science stays: a flag that would change it is refused; one that repeats it is fine.
-  with pytest.raises(ValueError, match=r"--resume continues .*nobuf as it was configured: drop --worlds, --sac.lr \(only"):
-    Runner(TrainConfig(**resume, worlds=3, skills=4, sac=dataclasses.replace(_tiny_sac(), lr=0.5)))
+  with pytest.raises(ValueError, match=r"--resume continues .*nobuf as it was configured: drop --worlds, --no-tf32, --sac.lr "
+                                       r"\(a resume takes only --steps, --time-limit, --device, "):
+    Runner(TrainConfig(**resume, worlds=3, skills=4, tf32=False, sac=dataclasses.replace(_tiny_sac(), lr=0.5)))
   runner = Runner(TrainConfig(**resume))
   assert runner.cfg.device == "cpu"
   assert runner.replay.size == 0 and runner.updates_from == 800 + 200
@@ -247,26 +249,30 @@ def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):
   err = capsys.readouterr().err.strip()
   assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err
   assert not list(tmp_path.iterdir()), "a refused run left its directory behind"
+  assert not (tmp_path.parent / "escape").exists()
 
 
 def test_unusable_run_files_and_folders_are_one_line_exit_2(capsys, tmp_path):
   from diayn_warp.cli import main
 
   (tmp_path / "afile.txt").write_text("")
-  bad_json, not_ours = tmp_path / "bad_json", tmp_path / "not_ours"
-  for folder, text in ((bad_json, "{bad"), (not_ours, '{"env": "point_nav"}')):
+  bad_json, not_ours, unstarted = tmp_path / "bad_json", tmp_path / "not_ours", tmp_path / "unstarted"
+  saved = json.dumps(TrainConfig(device="cpu", out=str(tmp_path), run_name="unstarted").resolved().to_json())
+  for folder, text in ((bad_json, "{bad"), (not_ours, '{"env": "point_nav"}'), (unstarted, saved)):
     folder.mkdir()
     (folder / "config.json").write_text(text)
   cases = {
     ("--out", str(tmp_path / "afile.txt")): f"--out {tmp_path / 'afile.txt'}: is a file; pass a folder",
     ("--resume", str(bad_json)): f"{bad_json / 'config.json'}: not valid JSON",
     ("--resume", str(not_ours)): f"{not_ours / 'config.json'}: not a diayn-warp train config (KeyError: 'sac')",
+    ("--resume", str(unstarted)): f"no checkpoint in {unstarted / 'checkpoints'}; nothing to resume",
   }
   for args, message in cases.items():
     assert main(["train", "--device", "cpu", "--steps", "100", *args]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
-  assert not list(tmp_path.glob("point_nav-*")) and not (tmp_path / "escape").exists()
+  assert sorted(p.name for p in unstarted.iterdir()) == ["config.json"] and (unstarted / "config.json").read_text() == saved
+  assert not list(tmp_path.glob("point_nav-*"))
 
 
 def test_a_repeated_signal_is_one_request_and_a_later_one_aborts():

@@ -266,9 +266,9 @@ def main() -> int:
   for flag, value in (("--steps", args.steps), ("--update-calls", args.update_calls), ("--rounds", args.rounds)):
     if value < 1:
       parser.error(f"{flag} must be >= 1 (got {value})")
-  check_train_config(parser, args, args.worlds)
-  wp.config.quiet = True
+  wp.config.quiet = True  # before the config check, which may initialise Warp
   wp.config.log_level = wp.LOG_WARNING
+  check_train_config(parser, args, args.worlds)
   records = []
   for n in args.worlds:
     # Give the last runner's memory back first, so that this world count's "in use" figure starts

@@ -271,9 +271,9 @@ def main() -> int:
     args.priorities = stream_priorities(args.priority)
   except ValueError as exc:
     parser.error(str(exc))
-  check_train_config(parser, args, [args.worlds])
-  wp.config.quiet = True
+  wp.config.quiet = True  # before the config check, which may initialise Warp
   wp.config.log_level = wp.LOG_WARNING
+  check_train_config(parser, args, [args.worlds])
   r = profile_update(args)
   report(r)
   append_record(args.out, r)

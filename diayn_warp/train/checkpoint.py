@@ -38,7 +38,8 @@ def set_torch_rng_state(state: dict) -> None:
   # take CPU tensors only.
   torch.set_rng_state(state["cpu"].cpu())
   if "cuda" in state and torch.cuda.is_available():
-    torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
+    # One state per GPU the saving process saw; a machine with fewer takes the first ones.
+    torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"][: torch.cuda.device_count()]])
 
 
 def save(run_dir: pathlib.Path, env_steps: int, state: dict, keep: int) -> pathlib.Path:

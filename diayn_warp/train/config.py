@@ -121,6 +121,8 @@ class TrainConfig:
       cfg.eval_steps = cfg.max_episode_steps
     if cfg.run_name is None:
       cfg.run_name = f"{cfg.env}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if (pathlib.Path(cfg.out) / cfg.run_name).is_file():
+      raise ValueError(f"--run-name {cfg.run_name}: {pathlib.Path(cfg.out) / cfg.run_name} is a file; choose another run name")
     cfg.validate()
     return cfg
 
@@ -155,8 +157,15 @@ class TrainConfig:
     self.disc.validate()
 
   # What a --resume command may set: how and where the run continues. The rest is the saved run's.
-  RESUME_SETTINGS = ("steps", "time_limit", "device", "progress", "export", "report", "cuda_graphs", "env_graph",
-                     "compile_update", "compile_autotune", "cublaslt")  # fmt: skip
+  RESUME_SETTINGS = ("steps", "time_limit", "device", "progress", "export", "report", "keep_checkpoints", "save_buffer",
+                     "cuda_graphs", "env_graph", "compile_update", "compile_autotune", "cublaslt")  # fmt: skip
+
+  def housekeeping_over(self, saved: TrainConfig) -> dict:
+    """keep_checkpoints and save_buffer for a resume: this command's where it sets them, else the saved run's
+    (a run that chose not to save its buffer keeps not saving it)."""
+    default = TrainConfig()
+    return {name: getattr(self, name) if getattr(self, name) != getattr(default, name) else getattr(saved, name)
+            for name in ("keep_checkpoints", "save_buffer")}  # fmt: skip
 
   def resume_conflicts(self, saved: TrainConfig) -> list[str]:
     """The flags of this --resume command that would change the saved run (set away from their
@@ -172,7 +181,15 @@ class TrainConfig:
                       if getattr(mine, f.name) != getattr(base, f.name) and getattr(mine, f.name) != getattr(kept, f.name)]  # fmt: skip
       elif mine != base and mine != kept:
         conflicts.append(name)
-    return ["--" + name.replace("_", "-") for name in conflicts]
+    # A switch turned off is passed as --no-NAME (tyro's spelling).
+    flag = lambda name: ("--no-" if self._value(name) is False else "--") + name.replace("_", "-")  # noqa: E731
+    return [flag(name) for name in conflicts]
+
+  def _value(self, dotted: str):
+    value = self
+    for part in dotted.split("."):
+      value = getattr(value, part)
+    return value
 
   def to_json(self) -> dict:
     return dataclasses.asdict(self)

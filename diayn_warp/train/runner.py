@@ -43,14 +43,24 @@ class Runner:
     if config.resume:
       run_dir = pathlib.Path(config.resume)
       saved = TrainConfig.load(run_dir)
+      resume_from = checkpoint.latest(run_dir)  # before anything is built or rewritten
       conflicts = config.resume_conflicts(saved)
       if conflicts:
+        settings = ", ".join("--" + name.replace("_", "-") for name in TrainConfig.RESUME_SETTINGS)
         raise ValueError(f"--resume continues {run_dir} as it was configured: drop {', '.join(conflicts)} "
-                         "(only --steps, --time-limit, --device and the execution switches apply), or start a new run")  # fmt: skip
+                         f"(a resume takes only {settings}), or start a new run")  # fmt: skip
       # The run's science comes from the saved config; how and where it executes from this command.
-      device = resolve_device(config.device if config.device is not None else saved.device)
+      if config.device is not None:
+        device = resolve_device(config.device)
+      else:
+        try:
+          device = resolve_device(saved.device)
+        except ValueError as exc:
+          raise ValueError(f"{run_dir} was trained on {saved.device}, which this machine cannot run ({exc.args[0]}); "
+                           "pass --device to continue it on another") from None  # fmt: skip
       cfg = dataclasses.replace(saved, steps=max(saved.steps, config.steps or 0), resume=str(run_dir), device=device,
                                 progress=config.progress, export=config.export, report=config.report,
+                                **config.housekeeping_over(saved),
                                 cuda_graphs=config.cuda_graphs, env_graph=config.env_graph,
                                 compile_update=config.compile_update, compile_autotune=config.compile_autotune,
                                 cublaslt=config.cublaslt, time_limit=config.time_limit)  # fmt: skip
@@ -112,7 +122,7 @@ class Runner:
     self.last_record: dict = {}
     self.logger = RunLogger(run_dir)
     if cfg.resume:
-      self._restore(checkpoint.latest(run_dir))
+      self._restore(resume_from)
 
   # ------------------------------------------------------------------------------ one step
   def collect(self) -> None:

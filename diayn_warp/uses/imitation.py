@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import zipfile
 
 import numpy as np
 import torch
@@ -69,11 +70,15 @@ def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
   try:
     with np.load(path, allow_pickle=False) as data:
       traj = {k: data[k] for k in data.files}
-  except (OSError, ValueError):  # numpy's own text suggests allow_pickle, which an expert file never needs
+  except PermissionError as exc:
+    raise ValueError(f"{path}: cannot be read ({exc.strerror.lower()})") from None
+  except (OSError, ValueError, zipfile.BadZipFile, EOFError):  # numpy's own text suggests allow_pickle: never needed here
     raise ValueError(f"{path}: not an .npz of numeric arrays (expected obs [T, obs_dim] and com_xy [T, 2])") from None
   for key in ("obs", "com_xy"):
     if key not in traj:
       raise ValueError(f"{path}: missing array {key!r} (expected obs [T, obs_dim] and com_xy [T, 2])")
+    if traj[key].ndim != 2:
+      raise ValueError(f"{path}: {key} has shape {traj[key].shape} (expected obs [T, obs_dim] and com_xy [T, 2])")
   if len(traj["obs"]) < 1 or len(traj["com_xy"]) < 1:
     raise ValueError(f"{path}: an empty trajectory (obs {traj['obs'].shape}, com_xy {traj['com_xy'].shape}); T must be >= 1")
   return traj
