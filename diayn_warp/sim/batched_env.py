@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import re
 
 import mujoco
 import mujoco_warp as mjw
@@ -26,6 +25,7 @@ import torch
 import warp as wp
 
 from diayn_warp.sim import kernels
+from diayn_warp.sim.devices import resolve_device
 from diayn_warp.sim.obs_layout import observation_layout
 from diayn_warp.sim.registry import get_spec
 from diayn_warp.sim.streams import current_warp_stream
@@ -78,25 +78,6 @@ class EnvConfig:
       raise ValueError(f"cone must be 'pyramidal' or 'elliptic' (got {self.cone!r})")
     if self.overflow_check_interval < 1:
       raise ValueError(f"overflow_check_interval must be >= 1 (got {self.overflow_check_interval})")
-
-
-def default_device() -> str:
-  return "cuda" if torch.cuda.is_available() and wp.is_cuda_available() else "cpu"
-
-
-def resolve_device(device: str | None) -> str:
-  """`device` checked against this machine ('cpu', 'cuda' or 'cuda:N' of a present GPU), or the default."""
-  if device is None:
-    return default_device()
-  if not re.fullmatch(r"cpu|cuda(:\d+)?", device):
-    raise ValueError(f"--device {device!r}: use 'cpu', 'cuda' or 'cuda:N'")
-  if device != "cpu":
-    if not (torch.cuda.is_available() and wp.is_cuda_available()):  # torch first: it asks no driver when built without CUDA
-      raise ValueError(f"--device {device}: CUDA is not available on this machine; pass --device cpu")
-    count = torch.cuda.device_count()
-    if int(device.partition(":")[2] or 0) >= count:
-      raise ValueError(f"--device {device}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
-  return device
 
 
 class BatchedEnv:

@@ -16,7 +16,8 @@ import torch
 import warp as wp
 
 from diayn_warp.checks import at_least, output_file
-from diayn_warp.sim.batched_env import BatchedEnv, resolve_device
+from diayn_warp.sim.batched_env import BatchedEnv
+from diayn_warp.sim.devices import resolve_device
 
 
 @dataclasses.dataclass
