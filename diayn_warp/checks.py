@@ -6,8 +6,9 @@ import os
 import pathlib
 
 
-def _flag(name: str) -> str:
-  return "--" + name.replace("_", "-")
+def flag(name: str, value=None) -> str:
+  """The command-line spelling of a config field: --batch-size, --sac.lr; a switch set to False is --no-NAME (tyro's)."""
+  return ("--no-" if value is False else "--") + name.replace("_", "-")
 
 
 def at_least(**fields: tuple[float | None, float]) -> None:
@@ -15,20 +16,20 @@ def at_least(**fields: tuple[float | None, float]) -> None:
   applies) passes. Usage: at_least(steps=(cfg.steps, 1), noise=(cfg.noise, 0))."""
   for name, (value, lowest) in fields.items():
     if value is not None and not value >= lowest:  # NaN too
-      raise ValueError(f"{_flag(name)} must be >= {lowest} (got {value})")
+      raise ValueError(f"{flag(name)} must be >= {lowest} (got {value})")
 
 
 def positive(**fields: float | None) -> None:
   """Raise a ValueError naming the first field that is not > 0 (None passes)."""
   for name, value in fields.items():
     if value is not None and not value > 0:
-      raise ValueError(f"{_flag(name)} must be > 0 (got {value})")
+      raise ValueError(f"{flag(name)} must be > 0 (got {value})")
 
 
 def within(name: str, value: float, low: float, high: float) -> None:
   """Raise a ValueError unless low <= value <= high."""
   if not low <= value <= high:
-    raise ValueError(f"{_flag(name)} must lie in [{low}, {high}] (got {value})")
+    raise ValueError(f"{flag(name)} must lie in [{low}, {high}] (got {value})")
 
 
 def _check_parents(flag: str, path: pathlib.Path) -> None:
@@ -46,8 +47,8 @@ def output_file(name: str, path: str | os.PathLike | None) -> None:
     return
   path = pathlib.Path(path)
   if path.is_dir():
-    raise ValueError(f"{_flag(name)} {path}: is a folder; pass the path of a file to write")
-  _check_parents(_flag(name), path)
+    raise ValueError(f"{flag(name)} {path}: is a folder; pass the path of a file to write")
+  _check_parents(flag(name), path)
 
 
 def output_folder(name: str, path: str | os.PathLike | None) -> None:
@@ -56,5 +57,5 @@ def output_folder(name: str, path: str | os.PathLike | None) -> None:
     return
   path = pathlib.Path(path)
   if path.exists() and not path.is_dir():
-    raise ValueError(f"{_flag(name)} {path}: is a file; pass a folder")
-  _check_parents(_flag(name), path)
+    raise ValueError(f"{flag(name)} {path}: is a file; pass a folder")
+  _check_parents(flag(name), path)

@@ -83,9 +83,9 @@ def open_bundle(path: str | os.PathLike) -> tuple[pathlib.Path, tempfile.Tempora
     raise
 
 
-# The manifest's fields a reader relies on, by section.
+# The manifest's fields a reader relies on, by section (a dotted field lies in a nested section).
 REQUIRED_FIELDS = {"env": ("name",), "observation": ("dim",), "action": ("dim", "low", "high"), "skills": ("count", "prior"),
-                   "discriminator": ("input",), "files": ()}  # fmt: skip
+                   "discriminator": ("input.dim",), "files": ()}  # fmt: skip
 
 
 def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None) -> dict:
@@ -108,10 +108,11 @@ def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None)
     if not isinstance(manifest.get(section), dict):
       raise BundleError(f"manifest.json: missing the {section!r} section")
     for field in fields:
-      if field not in manifest[section]:
-        raise BundleError(f"manifest.json: missing {section}.{field}")
-  if not isinstance(manifest["discriminator"]["input"], dict) or "dim" not in manifest["discriminator"]["input"]:
-    raise BundleError("manifest.json: missing discriminator.input.dim")
+      value = manifest[section]
+      for part in field.split("."):
+        if not isinstance(value, dict) or part not in value:
+          raise BundleError(f"manifest.json: missing {section}.{field}")
+        value = value[part]
   return manifest
 
 

@@ -7,7 +7,7 @@ import json
 import pathlib
 import time
 
-from diayn_warp.checks import output_folder
+from diayn_warp.checks import at_least, flag, output_folder
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
 from diayn_warp.sim import get_spec, resolve_device
 
@@ -97,10 +97,8 @@ class TrainConfig:
     device = resolve_device(self.device)
     output_folder("out", self.out)
     # Explicit values are checked before defaults fill the rest: a 0 must not read as "the default".
-    for name in ("max_episode_steps", "log_interval", "checkpoint_interval", "eval_steps"):
-      value = getattr(self, name)
-      if value is not None and value < 1:
-        raise ValueError(f"--{name.replace('_', '-')} must be >= 1 (got {value})")
+    at_least(max_episode_steps=(self.max_episode_steps, 1), log_interval=(self.log_interval, 1),
+             checkpoint_interval=(self.checkpoint_interval, 1), eval_steps=(self.eval_steps, 1))  # fmt: skip
     if self.run_name is not None and (not self.run_name or self.run_name in (".", "..") or "/" in self.run_name or "\\" in self.run_name):
       raise ValueError(f"--run-name {self.run_name!r}: a run name is one folder name under --out (no '/', not '.' or '..')")
     preset = dict(_PRESETS["cuda" if device.startswith("cuda") else "cpu"])
@@ -127,24 +125,12 @@ class TrainConfig:
     return cfg
 
   def validate(self) -> None:
-    checks = {
-      "skills": (self.skills, 2),
-      "worlds": (self.worlds, 1),
-      "steps": (self.steps, 1),
-      "batch_size": (self.batch_size, 1),
-      "updates_per_iteration": (self.updates_per_iteration, 0),
-      "learning_starts": (self.learning_starts, 0),
-      "buffer_size": (self.buffer_size, 1),
-      "log_interval": (self.log_interval, 1),
-      "checkpoint_interval": (self.checkpoint_interval, 1),
-      "keep_checkpoints": (self.keep_checkpoints, 1),
-      "eval_episodes_per_skill": (self.eval_episodes_per_skill, 1),
-      "max_episode_steps": (self.max_episode_steps, 1),
-      "eval_steps": (self.eval_steps, 1),
-    }
-    for name, (value, lowest) in checks.items():
-      if value < lowest:
-        raise ValueError(f"--{name.replace('_', '-')} must be >= {lowest} (got {value})")
+    at_least(skills=(self.skills, 2), worlds=(self.worlds, 1), steps=(self.steps, 1), batch_size=(self.batch_size, 1),
+             updates_per_iteration=(self.updates_per_iteration, 0), learning_starts=(self.learning_starts, 0),
+             buffer_size=(self.buffer_size, 1), log_interval=(self.log_interval, 1),
+             checkpoint_interval=(self.checkpoint_interval, 1), keep_checkpoints=(self.keep_checkpoints, 1),
+             eval_episodes_per_skill=(self.eval_episodes_per_skill, 1), max_episode_steps=(self.max_episode_steps, 1),
+             eval_steps=(self.eval_steps, 1))  # fmt: skip
     if self.compile_autotune and not self.compile_update:
       raise ValueError("--compile-autotune tunes the compiled update: pass --compile-update too")
     if self.compile_autotune and not self.device.startswith("cuda"):
@@ -159,13 +145,35 @@ class TrainConfig:
   # What a --resume command may set: how and where the run continues. The rest is the saved run's.
   RESUME_SETTINGS = ("steps", "time_limit", "device", "progress", "export", "report", "keep_checkpoints", "save_buffer",
                      "cuda_graphs", "env_graph", "compile_update", "compile_autotune", "cublaslt")  # fmt: skip
+  _RESUME_HOUSEKEEPING = ("keep_checkpoints", "save_buffer")
 
-  def housekeeping_over(self, saved: TrainConfig) -> dict:
-    """keep_checkpoints and save_buffer for a resume: this command's where it sets them, else the saved run's
-    (a run that chose not to save its buffer keeps not saving it)."""
+  def resumed_by(self, command: TrainConfig) -> TrainConfig:
+    """This saved run's config as a --resume `command` continues it: the run's science stays; how
+    and where it executes comes from the command (RESUME_SETTINGS). A flag that would change the
+    science is refused."""
+    conflicts = command.resume_conflicts(self)
+    if conflicts:
+      raise ValueError(f"--resume continues {command.resume} as it was configured: drop {', '.join(conflicts)} "
+                       f"(a resume takes only {', '.join(map(flag, self.RESUME_SETTINGS))}), or start a new run")  # fmt: skip
+    if command.device is not None:
+      device = resolve_device(command.device)
+    else:
+      try:
+        device = resolve_device(self.device)
+      except ValueError as exc:
+        raise ValueError(f"{command.resume} was trained on {self.device}, which this machine cannot run ({exc.args[0]}); "
+                         "pass --device to continue it on another") from None  # fmt: skip
     default = TrainConfig()
-    return {name: getattr(self, name) if getattr(self, name) != getattr(default, name) else getattr(saved, name)
-            for name in ("keep_checkpoints", "save_buffer")}  # fmt: skip
+    # keep_checkpoints and save_buffer: the command's where it sets them, else the run's (a run that
+    # chose not to save its buffer keeps not saving it).
+    housekeeping = {name: getattr(command if getattr(command, name) != getattr(default, name) else self, name)
+                    for name in self._RESUME_HOUSEKEEPING}  # fmt: skip
+    execution = {name: getattr(command, name) for name in self.RESUME_SETTINGS
+                 if name not in ("steps", "device", *self._RESUME_HOUSEKEEPING)}  # fmt: skip
+    cfg = dataclasses.replace(self, steps=max(self.steps, command.steps or 0), resume=command.resume, device=device,
+                              **housekeeping, **execution)  # fmt: skip
+    cfg.validate()
+    return cfg
 
   def resume_conflicts(self, saved: TrainConfig) -> list[str]:
     """The flags of this --resume command that would change the saved run (set away from their
@@ -177,19 +185,11 @@ class TrainConfig:
         continue
       mine, base, kept = getattr(self, name), getattr(default, name), getattr(saved, name)
       if dataclasses.is_dataclass(mine):  # sac. / disc.: flag by flag
-        conflicts += [f"{name}.{f.name}" for f in dataclasses.fields(mine)
+        conflicts += [flag(f"{name}.{f.name}", getattr(mine, f.name)) for f in dataclasses.fields(mine)
                       if getattr(mine, f.name) != getattr(base, f.name) and getattr(mine, f.name) != getattr(kept, f.name)]  # fmt: skip
       elif mine != base and mine != kept:
-        conflicts.append(name)
-    # A switch turned off is passed as --no-NAME (tyro's spelling).
-    flag = lambda name: ("--no-" if self._value(name) is False else "--") + name.replace("_", "-")  # noqa: E731
-    return [flag(name) for name in conflicts]
-
-  def _value(self, dotted: str):
-    value = self
-    for part in dotted.split("."):
-      value = getattr(value, part)
-    return value
+        conflicts.append(flag(name, mine))
+    return conflicts
 
   def to_json(self) -> dict:
     return dataclasses.asdict(self)

@@ -18,7 +18,7 @@ from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import SkillSampler
-from diayn_warp.sim import BatchedEnv, resolve_device
+from diayn_warp.sim import BatchedEnv
 from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.evaluate import Evaluator
@@ -44,27 +44,7 @@ class Runner:
       run_dir = pathlib.Path(config.resume)
       saved = TrainConfig.load(run_dir)
       resume_from = checkpoint.latest(run_dir)  # before anything is built or rewritten
-      conflicts = config.resume_conflicts(saved)
-      if conflicts:
-        settings = ", ".join("--" + name.replace("_", "-") for name in TrainConfig.RESUME_SETTINGS)
-        raise ValueError(f"--resume continues {run_dir} as it was configured: drop {', '.join(conflicts)} "
-                         f"(a resume takes only {settings}), or start a new run")  # fmt: skip
-      # The run's science comes from the saved config; how and where it executes from this command.
-      if config.device is not None:
-        device = resolve_device(config.device)
-      else:
-        try:
-          device = resolve_device(saved.device)
-        except ValueError as exc:
-          raise ValueError(f"{run_dir} was trained on {saved.device}, which this machine cannot run ({exc.args[0]}); "
-                           "pass --device to continue it on another") from None  # fmt: skip
-      cfg = dataclasses.replace(saved, steps=max(saved.steps, config.steps or 0), resume=str(run_dir), device=device,
-                                progress=config.progress, export=config.export, report=config.report,
-                                **config.housekeeping_over(saved),
-                                cuda_graphs=config.cuda_graphs, env_graph=config.env_graph,
-                                compile_update=config.compile_update, compile_autotune=config.compile_autotune,
-                                cublaslt=config.cublaslt, time_limit=config.time_limit)  # fmt: skip
-      cfg.validate()
+      cfg = saved.resumed_by(config)
     else:
       cfg = config.resolved()
       run_dir = pathlib.Path(cfg.out) / cfg.run_name

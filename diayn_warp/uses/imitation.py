@@ -39,6 +39,9 @@ class ImitateConfig:
   out: str | None = None
   """Write the report as JSON here; default: beside the expert file (folder: FOLDER/imitation.json)."""
 
+  def validate(self) -> None:
+    output_file("out", self.out)
+
 
 @dataclasses.dataclass
 class MakeExpertsConfig:
@@ -110,7 +113,7 @@ def expert_paths(expert: str) -> list[pathlib.Path]:
 
 def imitate(cfg: ImitateConfig) -> dict:
   """Infer the skill of each expert, roll out every inferred skill at once, compare the paths."""
-  output_file("out", cfg.out)
+  cfg.validate()
   device = resolve_device(cfg.device)
   skills = FrozenSkills.load(cfg.bundle, device)
   paths = expert_paths(cfg.expert)

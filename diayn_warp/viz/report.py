@@ -47,8 +47,10 @@ def report(cfg: ReportConfig) -> pathlib.Path:
     raise FileNotFoundError(f"{metrics} not found: pass a run directory written by diayn-warp train")
   records = []
   for number, line in enumerate(metrics.read_text().splitlines(), 1):
+    if not line.strip():
+      continue
     try:
-      records += [json.loads(line)] if line.strip() else []
+      records.append(json.loads(line))
     except json.JSONDecodeError as exc:
       raise ValueError(f"{metrics}: line {number} is not a JSON record ({exc.msg}); a run writes one per line") from None
   if not records:
