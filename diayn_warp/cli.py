@@ -8,6 +8,8 @@ import os
 import sys
 import tyro
 
+from diayn_warp.cli_parse import ParseError, parse
+
 # Kernel-cache chatter is noise on a terminal; set DIAYN_WARP_VERBOSE=1 to see it.
 _VERBOSE = bool(os.environ.get("DIAYN_WARP_VERBOSE"))
 
@@ -101,10 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     wp.config.log_level = wp.LOG_WARNING
     _init_warp_without_driver_notice(wp)
   logging.basicConfig(level=logging.INFO, format="%(message)s")
-  commands = _commands()
-  config = tyro.extras.subcommand_cli_from_dict(
-    commands, args=argv, prog="diayn-warp", description="Unsupervised skill discovery on MuJoCo-Warp."
-  )
+  try:
+    config = parse(_commands(), args, prog="diayn-warp", description="Unsupervised skill discovery on MuJoCo-Warp.")
+  except ParseError as exc:
+    print(f"diayn-warp: error: {exc}", file=sys.stderr)
+    return 2
   try:
     _dispatch(config)
   except KeyboardInterrupt:

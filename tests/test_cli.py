@@ -156,3 +156,50 @@ def test_a_cpu_run_prints_only_our_line(tmp_path):
   proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
   assert proc.returncode == 2
   assert proc.stderr.strip() == "diayn-warp: error: disc.indices must lie in [0, 4) for this env (got (999,))", proc.stderr
+
+
+_HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]), "on_parse_error")
+
+
+@pytest.mark.skipif(not _HAS_PARSE_HOOK, reason="this tyro has no parse-error hook: its boxed messages stand")
+@pytest.mark.parametrize(
+  "argv, message",
+  [
+    (["trian"], "unknown command 'trian'; did you mean train? the commands are train, export, best-skill, finetune, "
+                "hrl, imitate, make-experts, render, report, bench-env (see diayn-warp --help)"),
+    ([], "no command given; choose one of train, export, best-skill, finetune, hrl, imitate, make-experts, render, "
+         "report, bench-env (see diayn-warp --help)"),
+    (["train", "--wrolds", "3"], "unknown option for train: --wrolds (did you mean --worlds?) (see diayn-warp train --help)"),
+    (["train", "--no-exprot"], "unknown option for train: --no-exprot (did you mean --no-export?) (see diayn-warp train --help)"),
+    (["train", "--sac.lrr=3"], "unknown option for train: --sac.lrr=3 (did you mean --sac.lr?) (see diayn-warp train --help)"),
+    (["export", "run", "--out", "a.skills", "--sac.lr", "3"], "unknown option for export: --sac.lr (see diayn-warp export --help)"),
+    (["train", "--worlds", "abc"], "--worlds takes an integer, not 'abc' (see diayn-warp train --help)"),
+    (["train", "--sac.lr=fast"], "--sac.lr takes a number, not 'fast' (see diayn-warp train --help)"),
+    (["train", "--sac.hidden", "3", "x"], "--sac.hidden takes integers, not '3 x' (see diayn-warp train --help)"),
+    (["train", "--worlds"], "--worlds needs a value (see diayn-warp train --help)"),
+    (["train", "--sac.update-order", "bogus"],
+     "--sac.update-order takes one of simultaneous, sequential, not 'bogus' (see diayn-warp train --help)"),
+    (["export"], "missing SOURCE and --out (see diayn-warp export --help)"),
+    (["hrl", "--task", "point_nav_goal"], "missing BUNDLE (see diayn-warp hrl --help)"),
+  ],
+)
+def test_parse_errors_are_one_line_with_the_fix(argv, message, capsys, tmp_path, monkeypatch):
+  assert _one_line_error(capsys, argv, tmp_path, monkeypatch) == message
+
+
+def test_the_flags_we_suggest_are_the_flags_tyro_makes():
+  import warnings
+
+  import tyro
+
+  if not hasattr(tyro.extras, "get_parser"):
+    pytest.skip("this tyro has no get_parser to list its flags")
+  from diayn_warp.cli import _commands
+  from diayn_warp.cli_parse import _flags_of
+
+  for name, config in _commands().items():
+    with warnings.catch_warnings():
+      warnings.simplefilter("ignore", DeprecationWarning)  # get_parser is deprecated; fine for a check
+      parser = tyro.extras.get_parser(config)
+    made = {flag for action in parser._actions for flag in action.option_strings} - {"-h", "--help"}
+    assert _flags_of(config) == made, name
