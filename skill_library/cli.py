@@ -37,8 +37,16 @@ def _inspect(lib: SkillLibrary) -> str:
   return "\n".join(lines)
 
 
+class _OneLineErrors(argparse.ArgumentParser):
+  """argparse, with its usage-and-error pair as one line naming the help to read."""
+
+  def error(self, message: str):
+    print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+    sys.exit(2)
+
+
 def main(argv: list[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(prog="skill-library", description="Inspect, verify and run DIAYN skill bundles.")
+  parser = _OneLineErrors(prog="skill-library", description="Inspect, verify and run DIAYN skill bundles.")
   sub = parser.add_subparsers(dest="command", required=True)
   p = sub.add_parser("inspect", help="human summary: env, K, dims, per-skill metrics")
   p.add_argument("path", help="NAME.skills directory or NAME.skills.zip")

@@ -379,3 +379,20 @@ def test_node_program_matches_python(trained, tmp_path, node_example):
   assert proc.returncode == 0, proc.stderr
   actions = np.array(json.loads(proc.stdout)["actions"])
   assert np.abs(actions - SkillLibrary.load(bundle).act(obs, 2)).max() <= 1e-6
+
+
+@pytest.mark.parametrize(
+  "argv, message",
+  [
+    ([], "skill-library: error: the following arguments are required: command (see skill-library --help)"),
+    (["run", "x.skills", "--skill", "a", "--obs", "o.npy"],
+     "skill-library run: error: argument --skill: invalid int value: 'a' (see skill-library run --help)"),
+    (["run", "x.skills"], "skill-library run: error: the following arguments are required: --skill, --obs "
+                          "(see skill-library run --help)"),
+  ],
+)
+def test_cli_usage_errors_are_one_line(argv, message, capsys):
+  with pytest.raises(SystemExit) as exited:
+    skill_cli(argv)
+  assert exited.value.code == 2
+  assert capsys.readouterr().err.splitlines() == [message]
