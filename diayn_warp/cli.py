@@ -6,6 +6,8 @@ import dataclasses
 import logging
 import os
 import sys
+from typing import Annotated
+
 import tyro
 
 from diayn_warp.cli_parse import ParseError, parse
@@ -22,7 +24,7 @@ class CliError(Exception):
 class ExportConfig:
   """Export trained skills as a bundle (ONNX policy and discriminator, weights, manifest)."""
 
-  source: tyro.conf.Positional[str]
+  source: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="RUN|CHECKPOINT")]]
   """A run directory (its latest checkpoint is used) or a checkpoint file."""
   out: str
   """Bundle path: NAME.skills (a directory) or NAME.skills.zip (one file)."""
@@ -103,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     wp.config.log_level = wp.LOG_WARNING
     _init_warp_without_driver_notice(wp)
   logging.basicConfig(level=logging.INFO, format="%(message)s")
+  logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's "No OpenGL_accelerate module" at import
   try:
     config = parse(_commands(), args, prog="diayn-warp", description="Unsupervised skill discovery on MuJoCo-Warp.")
   except ParseError as exc:

@@ -100,10 +100,15 @@ class _ErrorWords:
 
 
 def _flag(argument) -> str:
-  """The argument as the user spells it: its flags, or its name in capitals if positional."""
-  flags = list(getattr(getattr(argument, "lowered", None), "name_or_flags", None) or ())
+  """The argument as the user spells it: its flags, or if positional its metavar (its name in
+  capitals where the metavar is only a type)."""
+  lowered = getattr(argument, "lowered", None)
+  flags = list(getattr(lowered, "name_or_flags", None) or ())
   if flags and flags[0].startswith("-"):
     return "/".join(flags)
+  metavar = str(getattr(lowered, "metavar", None) or "")
+  if metavar and metavar not in ("STR", "INT", "FLOAT"):
+    return metavar
   name = argument.display_name() if hasattr(argument, "display_name") else "argument"
   return name.upper()
 

@@ -179,8 +179,9 @@ _HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]
     (["train", "--worlds"], "--worlds needs a value (see diayn-warp train --help)"),
     (["train", "--sac.update-order", "bogus"],
      "--sac.update-order takes one of simultaneous, sequential, not 'bogus' (see diayn-warp train --help)"),
-    (["export"], "missing SOURCE and --out (see diayn-warp export --help)"),
+    (["export"], "missing RUN|CHECKPOINT and --out (see diayn-warp export --help)"),
     (["hrl", "--task", "point_nav_goal"], "missing BUNDLE (see diayn-warp hrl --help)"),
+    (["report"], "missing RUN (see diayn-warp report --help)"),
   ],
 )
 def test_parse_errors_are_one_line_with_the_fix(argv, message, capsys, tmp_path, monkeypatch):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+from typing import Annotated
 
 import torch
 import tyro
@@ -21,7 +22,7 @@ from diayn_warp.uses.tasks import make_task, task_env_name
 class BestSkillConfig:
   """Rank a bundle's skills by the return they get on a task reward they never saw."""
 
-  bundle: tyro.conf.Positional[str]
+  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
   """Skill bundle (NAME.skills or NAME.skills.zip)."""
   task: str
   """Task: <env>_v5 (the env's own reward), point_nav_x, point_nav_goal, cheetah_hurdle, ant_navigation."""

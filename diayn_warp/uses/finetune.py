@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
-from typing import Callable
+from typing import Annotated, Callable
 
 import torch
 import tyro
@@ -39,7 +39,7 @@ from diayn_warp.uses.tasks import Task, make_task, task_env_name
 class FinetuneConfig:
   """Fine-tune a skill on a task reward (or, with --from-scratch, train SAC from random weights)."""
 
-  bundle: tyro.conf.Positional[str]
+  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
   """Skill bundle (NAME.skills or NAME.skills.zip)."""
   task: str
   """Task (see best-skill)."""

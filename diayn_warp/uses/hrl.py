@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+from typing import Annotated
 
 import torch
 import tyro
@@ -31,7 +32,7 @@ from diayn_warp.uses.tasks import make_task, task_env_name
 class HRLConfig:
   """Train a meta-controller over a bundle's frozen skills on a task reward."""
 
-  bundle: tyro.conf.Positional[str]
+  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
   """Skill bundle (NAME.skills or NAME.skills.zip)."""
   task: str
   """Task (see best-skill)."""

@@ -11,6 +11,7 @@ import dataclasses
 import json
 import pathlib
 import zipfile
+from typing import Annotated
 
 import numpy as np
 import torch
@@ -28,7 +29,7 @@ from diayn_warp.uses.tasks import Task
 class ImitateConfig:
   """Infer which skill an expert's states came from, report the posterior, and imitate it."""
 
-  bundle: tyro.conf.Positional[str]
+  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
   """Skill bundle (NAME.skills or NAME.skills.zip)."""
   expert: str
   """Expert trajectory .npz with obs [T, obs_dim] and com_xy [T, 2], or a folder of them."""
@@ -47,7 +48,7 @@ class ImitateConfig:
 class MakeExpertsConfig:
   """Write scripted expert trajectories: noisy rollouts of every skill of a bundle."""
 
-  bundle: tyro.conf.Positional[str]
+  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
   """Skill bundle."""
   out: str
   """Folder for expert_SKILL_EPISODE.npz files."""

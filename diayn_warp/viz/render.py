@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+from typing import Annotated
 
 import numpy as np
 import torch
@@ -26,7 +27,7 @@ from diayn_warp.viz.gl import choose_backend
 class RenderConfig:
   """Render skills of a bundle (or of a run directory's library.skills) to mp4 videos."""
 
-  source: tyro.conf.Positional[str]
+  source: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE|RUN")]]
   """A bundle or a run directory (its library.skills is used)."""
   skills: tuple[int, ...] = ()
   """Skills to render; default: all."""

@@ -7,6 +7,7 @@ import html
 import json
 import os
 import pathlib
+from typing import Annotated
 
 import numpy as np
 import tyro
@@ -23,7 +24,7 @@ from diayn_warp.viz.render import RenderConfig, record_states, render, resolve_b
 class ReportConfig:
   """Write RUN_DIR/report.html (training curves, per-skill table, trace plot, videos)."""
 
-  run_dir: tyro.conf.Positional[str]
+  run_dir: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="RUN")]]
   """A run directory written by diayn-warp train."""
   videos: bool = True
   """Render per-skill videos (needs an offscreen GL backend) and embed them."""
