@@ -93,3 +93,17 @@ def test_growth_per_world_cancels_fixed_costs_and_the_replay():
   records.append({"worlds": 64})  # a CPU record: no live bytes, left out
   assert growth_per_world(records) == [(4096, 16384, per_world)]
   assert growth_per_world(records[:1]) == []
+
+
+def test_tool_errors_are_one_line_naming_the_help(capsys):
+  import pytest
+  from tool_args import ArgumentParser
+
+  parser = ArgumentParser(prog="bench_train.py")
+  parser.add_argument("--worlds", type=int)
+  for argv, message in ((["--worlds", "x"], "argument --worlds: invalid int value: 'x'"),
+                        (["--wrolds", "3"], "unrecognized arguments: --wrolds 3")):  # fmt: skip
+    with pytest.raises(SystemExit) as exited:
+      parser.parse_args(argv)
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.splitlines() == [f"bench_train.py: error: {message} (see bench_train.py --help)"]

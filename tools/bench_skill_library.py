@@ -7,7 +7,6 @@ Without a bundle it exports an untrained half_cheetah-sized one (17 obs, 6 actio
 2 x 300 hidden) into a temporary folder first. Figures go to docs/benchmarks.md.
 """
 
-import argparse
 import pathlib
 import platform
 import statistics
@@ -16,6 +15,7 @@ import tempfile
 import time
 
 import numpy as np
+import tool_args
 
 
 def _untrained_bundle(folder: pathlib.Path) -> pathlib.Path:
@@ -38,7 +38,7 @@ def _untrained_bundle(folder: pathlib.Path) -> pathlib.Path:
 
 
 def main() -> int:
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+  parser = tool_args.ArgumentParser(description=__doc__.splitlines()[1])
   parser.add_argument("bundle", nargs="?")
   parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
   parser.add_argument("--repeats", type=int, default=5000, help="batch-1 calls timed")

@@ -28,6 +28,7 @@ import time
 
 import torch
 import warp as wp
+import tool_args
 
 
 def _timed(fn, calls: int, sync) -> float:
@@ -245,7 +246,7 @@ def report(r: dict) -> None:
 
 
 def main() -> int:
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+  parser = tool_args.ArgumentParser(description=__doc__.splitlines()[1])
   parser.add_argument("--env", default="half_cheetah")
   parser.add_argument("--worlds", type=int, nargs="+", default=[16384])
   parser.add_argument("--skills", type=int, default=50)

@@ -9,15 +9,15 @@ state and take the same action; the script prints the largest observation / rewa
 vs eager exceeds max(1e-5, 10 x that floor).
 """
 
-import argparse
 import sys
 
 import torch
 import warp as wp
+import tool_args
 
 
 def main() -> int:
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+  parser = tool_args.ArgumentParser(description=__doc__.splitlines()[1])
   parser.add_argument("--env", default="half_cheetah")
   parser.add_argument("--worlds", type=int, default=1024)
   parser.add_argument("--steps", type=int, default=200)

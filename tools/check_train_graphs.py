@@ -17,12 +17,12 @@ Exits 1 when captured vs eager exceeds max(1e-4, 10 x the floor) for collection 
 for the weights, optimizer state and sums.
 """
 
-import argparse
 import sys
 import tempfile
 
 import torch
 import warp as wp
+import tool_args
 
 
 def _runner(args, tmp, name, graphs, update_settings=False):
@@ -135,7 +135,7 @@ def check_update(args, tmp) -> bool:
 
 
 def main() -> int:
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+  parser = tool_args.ArgumentParser(description=__doc__.splitlines()[1])
   parser.add_argument("--env", default="half_cheetah")
   parser.add_argument("--worlds", type=int, default=1024)
   parser.add_argument("--steps", type=int, default=50)

@@ -21,6 +21,7 @@ import warp as wp
 from torch.profiler import ProfilerActivity, profile
 
 from bench_train import add_update_arguments, append_record, check_train_config, check_update_arguments, make_runner
+import tool_args
 
 # Substrings of the kernel names of cuBLAS / CUTLASS matrix products, inductor's Triton matrix-product
 # templates (autotuned; their epilogues hold the fused bias, ReLU, casts) and torch's CPU matmul ops.
@@ -235,7 +236,7 @@ def report(r: dict) -> None:
 
 
 def main() -> int:
-  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser = tool_args.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--env", default="half_cheetah")
   parser.add_argument("--worlds", type=int, default=1024, help="worlds that fill the replay (the update's cost does not depend on them)")
   parser.add_argument("--skills", type=int, default=50)
