@@ -39,54 +39,97 @@ class _ErrorWords:
     self.commands, self.prog, self.args = commands, prog, args
 
   def __call__(self, event) -> None:
+    try:
+      line = self._line(event)
+    except Exception:  # tyro's event fields may change in any release: then its own box
+      return None
+    if line is not None:
+      raise ParseError(f"{line} (see {self._help()})")
+
+  def _line(self, event) -> str | None:
     from tyro import _errors
 
-    line = None
     if isinstance(event, _errors.UnrecognizedArgs):
-      line = self._unrecognized(event.tokens)
-    elif isinstance(event, _errors.MissingSubcommand):
-      line = f"no command given; choose one of {', '.join(self.commands)}"
-    elif isinstance(event, _errors.InvalidChoice):
-      line = f"{_flag(event.argument)} takes one of {', '.join(event.choices)}, not {event.value!r}"
-    elif isinstance(event, _errors.MissingArgs):
-      missing = [_flag(arg_ctx.arg) for arg_ctx in event.missing_arguments]
-      line = f"missing {' and '.join(missing)}"
-    elif isinstance(event, _errors.BadValue):
-      line = f"{_flag(event.argument)} " + ("needs a value" if event.offending_value is None
-                                              else f"takes no value (got {event.offending_value!r})")  # fmt: skip
-    elif isinstance(event, _errors.InstantiationFailure) and event.argument is not None:
+      return self._unrecognized(event.tokens)
+    if isinstance(event, _errors.MissingSubcommand):
+      return f"no command given; choose one of {', '.join(self.commands)}"
+    if isinstance(event, _errors.InvalidChoice):
+      return f"{_flag(event.argument)} takes one of {', '.join(map(str, event.choices))}, not {event.value!r}"
+    if isinstance(event, (_errors.MissingArgs, _errors.BadValue)):
+      unknown = self._unknown_flags()
+      if isinstance(event, _errors.MissingArgs):
+        line = f"missing {' and '.join(_flag(arg_ctx.arg) for arg_ctx in event.missing_arguments)}"
+      elif event.offending_value is None:
+        line = f"{_flag(event.argument)} needs a value"
+      else:
+        line = f"{_flag(event.argument)} cannot be set on the command line (got {event.offending_value!r})"
+      # an unknown flag is the likelier mistake: name it first ('export --bogus' is not a missing source)
+      return f"{self._unrecognized(unknown)}; {line}" if unknown else line
+    if isinstance(event, _errors.InstantiationFailure) and event.argument is not None:
       flag = _flag(event.argument)
-      given = " ".join(self._values_of(flag)) or "?"
-      line = f"{flag} takes {_metavar(event.argument)}, not {given!r}"
-    if line is not None:
-      raise ParseError(f"{line} (see {self._help(event)})")
+      given = self._values_of(flag)
+      if not given or given == [""]:
+        return f"{flag} needs a value"
+      return f"{flag} takes {_metavar(event.argument)}, not {' '.join(given)!r}"
+    return None
+
+  def _unknown_flags(self) -> list[str]:
+    """Flags on the command line that its command lacks: behind a missing argument, they are the
+    likelier mistake (tyro reads 'export --bogus' as a source that lacks its value)."""
+    command = self._command()
+    if command is None:
+      return []
+    known = _flags_of(self.commands[command]) | {"-h", "--help"}
+    return [t for t in self.args[1:] if t.startswith("-") and t.split("=", 1)[0] not in known]
 
   def _unrecognized(self, tokens: list[str]) -> str:
     command = self._command()
-    if command is None:  # before a subcommand: a misspelt command
+    if command is None:
       token = tokens[0]
+      later = next((a for a in self.args if a in self.commands), None)
+      if token.startswith("-") and later is not None:
+        return f"options go after the command: {self.prog} {later} {token} ..."
       close = difflib.get_close_matches(token, list(self.commands), n=1)
       hint = f"did you mean {close[0]}? " if close else ""
       return f"unknown command {token!r}; {hint}the commands are {', '.join(self.commands)}"
-    flags = [t for t in tokens if t.startswith("-")] or tokens
-    known = sorted(_flags_of(self.commands[command]))
+    known = _flags_of(self.commands[command])
+    switches = {flag for flag in known if _negation(flag) in known}
+    switches |= {_negation(flag) for flag in switches}
+    flags = [t for t in tokens if t.startswith("-")]
+    for token in flags:  # a switch given a value: `--progress=yes`
+      name = token.split("=", 1)[0]
+      if name in switches:
+        return f"{name} is a switch and takes no value; use {_positive(name)} or {_negation(_positive(name))}"
+    for token in tokens:  # a value after a switch: `--progress yes`
+      before = self._token_before(token)
+      if not token.startswith("-") and before in switches:
+        return f"{before} is a switch and takes no value (got {token!r}); use {_positive(before)} or {_negation(_positive(before))}"
     words = []
-    for token in flags:
-      close = difflib.get_close_matches(token.split("=", 1)[0], known, n=1) if token.startswith("-") else []
-      words.append(f"{token} (did you mean {close[0]}?)" if close else token)
-    what = "option" if all(t.startswith("-") for t in flags) else "argument"
-    return f"unknown {what}{'s' if len(flags) > 1 else ''} for {command}: {', '.join(words)}"
+    for token in flags or tokens:
+      words.append(f"{token} ({_hint(token, known)})" if token.startswith("-") and _hint(token, known) else token)
+    what = "option" if flags else "argument"
+    return f"unknown {what}{'s' if len(flags or tokens) > 1 else ''} for {command}: {', '.join(words)}"
+
+  def _token_before(self, token: str) -> str | None:
+    """The flag that `token` followed, as `--flag token` or `--flag=token`."""
+    for i, arg in enumerate(self.args):
+      if arg == token and i > 0:
+        return self.args[i - 1]
+      if arg.startswith("-") and arg.endswith("=" + token):
+        return arg.split("=", 1)[0]
+    return None
 
   def _command(self) -> str | None:
-    return next((a for a in self.args if a in self.commands), None)
+    return self.args[0] if self.args and self.args[0] in self.commands else None
 
-  def _help(self, event) -> str:
+  def _help(self) -> str:
     command = self._command()
     return f"{self.prog} {command} --help" if command else f"{self.prog} --help"
 
   def _values_of(self, flag: str) -> list[str]:
-    """The tokens the user gave after `flag` (or after `flag=`)."""
-    for i, token in enumerate(self.args):
+    """The tokens the user gave after the last `flag` (or `flag=`): argparse keeps the last."""
+    for i in reversed(range(len(self.args))):
+      token = self.args[i]
       if token.startswith(flag + "="):
         return [token.split("=", 1)[1]]
       if token == flag:
@@ -97,6 +140,28 @@ class _ErrorWords:
           values.append(value)
         return values
     return []
+
+
+def _hint(token: str, known: set[str]) -> str:
+  """'did you mean --x?', or for a group name alone ('--sac') how to spell its flags; '' if none is close."""
+  name = token.split("=", 1)[0].lstrip("-")
+  if any(flag.startswith(f"--{name}.") for flag in known):
+    return f"a group: use --{name}.NAME"
+  # without the shared dashes, which make unrelated short flags look close
+  close = difflib.get_close_matches(name, [flag[2:] for flag in known], n=1, cutoff=0.7)
+  return f"did you mean --{close[0]}?" if close else ""
+
+
+def _negation(flag: str) -> str:
+  """--a.b <-> --a.no-b, --b <-> --no-b (tyro's spelling of a switch's off form)."""
+  head, _, name = flag[2:].rpartition(".")
+  prefix = f"--{head}." if head else "--"
+  return prefix + (name[3:] if name.startswith("no-") else f"no-{name}")
+
+
+def _positive(flag: str) -> str:
+  head, _, name = flag[2:].rpartition(".")
+  return (f"--{head}." if head else "--") + name.removeprefix("no-")
 
 
 def _flag(argument) -> str:

@@ -182,10 +182,33 @@ _HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]
     (["export"], "missing RUN|CHECKPOINT and --out (see diayn-warp export --help)"),
     (["hrl", "--task", "point_nav_goal"], "missing BUNDLE (see diayn-warp hrl --help)"),
     (["report"], "missing RUN (see diayn-warp report --help)"),
+    # an unknown flag behind a missing argument is named first
+    (["best-skill", "b.skills", "--tsk", "run"],
+     "unknown option for best-skill: --tsk (did you mean --task?); missing --task (see diayn-warp best-skill --help)"),
+    (["export", "--bogus"], "unknown option for export: --bogus; RUN|CHECKPOINT needs a value (see diayn-warp export --help)"),
+    (["train", "--seed", "1", "--seed", "abc"], "--seed takes an integer, not 'abc' (see diayn-warp train --help)"),  # the last counts
+    (["train", "--seed="], "--seed needs a value (see diayn-warp train --help)"),
+    (["train", "--progress", "yes"], "--progress is a switch and takes no value (got 'yes'); use --progress or "
+                                     "--no-progress (see diayn-warp train --help)"),
+    (["train", "--sac.autotune-alpha=yes"], "--sac.autotune-alpha is a switch and takes no value (got 'yes'); use "
+                                            "--sac.autotune-alpha or --sac.no-autotune-alpha (see diayn-warp train --help)"),
+    (["--seed", "1", "train"], "options go after the command: diayn-warp train --seed ... (see diayn-warp --help)"),
+    (["train", "--bogus"], "unknown option for train: --bogus (see diayn-warp train --help)"),  # no far-fetched guess
+    (["train", "--sac"], "unknown option for train: --sac (a group: use --sac.NAME) (see diayn-warp train --help)"),
   ],
 )
 def test_parse_errors_are_one_line_with_the_fix(argv, message, capsys, tmp_path, monkeypatch):
   assert _one_line_error(capsys, argv, tmp_path, monkeypatch) == message
+
+
+@pytest.mark.skipif(not _HAS_PARSE_HOOK, reason="this tyro has no parse-error hook")
+def test_a_hook_that_cannot_read_an_event_leaves_it_to_tyro():
+  from tyro import _errors
+
+  from diayn_warp.cli_parse import _ErrorWords
+
+  event = _errors.UnrecognizedArgs.__new__(_errors.UnrecognizedArgs)  # no fields, as a changed tyro might send
+  assert _ErrorWords({"train": object}, "diayn-warp", ["train"])(event) is None
 
 
 def test_the_flags_we_suggest_are_the_flags_tyro_makes():
