@@ -48,17 +48,20 @@ class _OneLineErrors(argparse.ArgumentParser):
 def main(argv: list[str] | None = None) -> int:
   parser = _OneLineErrors(prog="skill-library", description="Inspect, verify and run DIAYN skill bundles.")
   sub = parser.add_subparsers(dest="command", required=True)
-  p = sub.add_parser("inspect", help="human summary: env, K, dims, per-skill metrics")
+  commands = {}
+  p = commands["inspect"] = sub.add_parser("inspect", help="human summary: env, K, dims, per-skill metrics")
   p.add_argument("path", help="NAME.skills directory or NAME.skills.zip")
-  p = sub.add_parser("verify", help="check hashes, ONNX validity and declared shapes")
+  p = commands["verify"] = sub.add_parser("verify", help="check hashes, ONNX validity and declared shapes")
   p.add_argument("path")
-  p = sub.add_parser("run", help="print the actions of one skill for observations from a .npy file")
+  p = commands["run"] = sub.add_parser("run", help="print the actions of one skill for observations from a .npy file")
   p.add_argument("path")
   p.add_argument("--skill", type=int, required=True, help="skill index in [0, K)")
   p.add_argument("--obs", required=True, help=".npy file of shape [obs_dim] or [batch, obs_dim]")
   p.add_argument("--threads", type=int, default=None,
                  help="onnxruntime threads (default $SKILL_LIBRARY_THREADS, else 1; more pay off for large batches)")
-  args = parser.parse_args(argv)
+  args, extra = parser.parse_known_args(argv)
+  if extra:  # reported by the command's own parser, so that the error points to its help
+    commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
   try:
     lib = SkillLibrary.load(args.path, threads=getattr(args, "threads", None))
     if args.command == "inspect":
