@@ -7,8 +7,10 @@ import pathlib
 
 
 def flag(name: str, value=None) -> str:
-  """The command-line spelling of a config field: --batch-size, --sac.lr; a switch set to False is --no-NAME (tyro's)."""
-  return ("--no-" if value is False else "--") + name.replace("_", "-")
+  """The command-line spelling of a config field: --batch-size, --sac.lr; a switch set to False is
+  tyro's off form, --no-progress, --sac.no-autotune-alpha."""
+  group, _, leaf = name.replace("_", "-").rpartition(".")
+  return "--" + (f"{group}." if group else "") + ("no-" if value is False else "") + leaf
 
 
 def at_least(**fields: tuple[float | None, float]) -> None:
