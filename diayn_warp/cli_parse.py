@@ -14,6 +14,8 @@ import typing
 
 import tyro
 
+from diayn_warp.checks import flag
+
 
 class ParseError(Exception):
   """A command line tyro rejected, as one line."""
@@ -66,11 +68,11 @@ class _ErrorWords:
       # an unknown flag is the likelier mistake: name it first ('export --bogus' is not a missing source)
       return f"{self._unrecognized(unknown)}; {line}" if unknown else line
     if isinstance(event, _errors.InstantiationFailure) and event.argument is not None:
-      flag = _flag(event.argument)
-      given = self._values_of(flag)
+      spelled = _flag(event.argument)
+      given = self._values_of(spelled)
       if not given or given == [""]:
-        return f"{flag} needs a value"
-      return f"{flag} takes {_metavar(event.argument)}, not {' '.join(given)!r}"
+        return f"{spelled} needs a value"
+      return f"{spelled} takes {_metavar(event.argument)}, not {' '.join(given)!r}"
     return None
 
   def _unknown_flags(self) -> list[str]:
@@ -93,20 +95,17 @@ class _ErrorWords:
       hint = f"did you mean {close[0]}? " if close else ""
       return f"unknown command {token!r}; {hint}the commands are {', '.join(self.commands)}"
     known = _flags_of(self.commands[command])
-    switches = {flag for flag in known if _negation(flag) in known}
-    switches |= {_negation(flag) for flag in switches}
-    flags = [t for t in tokens if t.startswith("-")]
-    for token in flags:  # a switch given a value: `--progress=yes`
-      name = token.split("=", 1)[0]
-      if name in switches:
-        return f"{name} is a switch and takes no value; use {_positive(name)} or {_negation(_positive(name))}"
-    for token in tokens:  # a value after a switch: `--progress yes`
+    switches = {name for name in known if set(_switch_forms(name)) <= known}
+    for token in tokens:  # a value after a switch, `--progress yes` or `--progress=yes`: tyro passes on the value
       before = self._token_before(token)
       if not token.startswith("-") and before in switches:
-        return f"{before} is a switch and takes no value (got {token!r}); use {_positive(before)} or {_negation(_positive(before))}"
+        on, off = _switch_forms(before)
+        return f"{before} is a switch and takes no value (got {token!r}); use {on} or {off}"
+    flags = [t for t in tokens if t.startswith("-")]
     words = []
     for token in flags or tokens:
-      words.append(f"{token} ({_hint(token, known)})" if token.startswith("-") and _hint(token, known) else token)
+      hint = _hint(token, known) if token.startswith("-") else ""
+      words.append(f"{token} ({hint})" if hint else token)
     what = "option" if flags else "argument"
     return f"unknown {what}{'s' if len(flags or tokens) > 1 else ''} for {command}: {', '.join(words)}"
 
@@ -126,13 +125,13 @@ class _ErrorWords:
     command = self._command()
     return f"{self.prog} {command} --help" if command else f"{self.prog} --help"
 
-  def _values_of(self, flag: str) -> list[str]:
-    """The tokens the user gave after the last `flag` (or `flag=`): argparse keeps the last."""
+  def _values_of(self, spelled: str) -> list[str]:
+    """The tokens the user gave after the last `spelled` flag (or `spelled=`): argparse keeps the last."""
     for i in reversed(range(len(self.args))):
       token = self.args[i]
-      if token.startswith(flag + "="):
+      if token.startswith(spelled + "="):
         return [token.split("=", 1)[1]]
-      if token == flag:
+      if token == spelled:
         values = []
         for value in self.args[i + 1:]:
           if value.startswith("--"):
@@ -145,23 +144,19 @@ class _ErrorWords:
 def _hint(token: str, known: set[str]) -> str:
   """'did you mean --x?', or for a group name alone ('--sac') how to spell its flags; '' if none is close."""
   name = token.split("=", 1)[0].lstrip("-")
-  if any(flag.startswith(f"--{name}.") for flag in known):
+  if any(option.startswith(f"--{name}.") for option in known):
     return f"a group: use --{name}.NAME"
   # without the shared dashes, which make unrelated short flags look close
-  close = difflib.get_close_matches(name, [flag[2:] for flag in known], n=1, cutoff=0.7)
+  close = difflib.get_close_matches(name, [option[2:] for option in known], n=1, cutoff=0.7)
   return f"did you mean --{close[0]}?" if close else ""
 
 
-def _negation(flag: str) -> str:
-  """--a.b <-> --a.no-b, --b <-> --no-b (tyro's spelling of a switch's off form)."""
-  head, _, name = flag[2:].rpartition(".")
-  prefix = f"--{head}." if head else "--"
-  return prefix + (name[3:] if name.startswith("no-") else f"no-{name}")
-
-
-def _positive(flag: str) -> str:
-  head, _, name = flag[2:].rpartition(".")
-  return (f"--{head}." if head else "--") + name.removeprefix("no-")
+def _switch_forms(switch: str) -> tuple[str, str]:
+  """(on, off) spellings of a switch from either: --b / --no-b, --a.b / --a.no-b (tyro's)."""
+  group, _, leaf = switch[2:].rpartition(".")
+  prefix = f"--{group}." if group else "--"
+  on = prefix + leaf.removeprefix("no-")
+  return on, prefix + "no-" + leaf.removeprefix("no-")
 
 
 def _flag(argument) -> str:
@@ -195,14 +190,14 @@ def _flags_of(config: type, prefix: str = "") -> set[str]:
     hint = hints.get(field.name, field.type)
     if _is_positional(hint):
       continue
-    name = prefix + field.name.replace("_", "-")
+    name = prefix + field.name
     inner = typing.get_args(hint)[0] if typing.get_origin(hint) is typing.Annotated else hint
     if dataclasses.is_dataclass(inner):
       flags |= _flags_of(inner, name + ".")
       continue
-    flags.add("--" + name)
+    flags.add(flag(name))
     if inner is bool:
-      flags.add(f"--{prefix}no-{field.name.replace('_', '-')}")
+      flags.add(flag(name, False))
   return flags
 
 
