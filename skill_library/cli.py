@@ -38,7 +38,11 @@ def _inspect(lib: SkillLibrary) -> str:
 
 
 class _OneLineErrors(argparse.ArgumentParser):
-  """argparse, with its usage-and-error pair as one line naming the help to read."""
+  """argparse, with its usage-and-error pair as one line naming the help to read, and no abbreviated
+  options (as diayn-warp's own CLI): `--skil` is an error, not `--skill`."""
+
+  def __init__(self, *args, **kwargs):
+    super().__init__(*args, allow_abbrev=False, **kwargs)
 
   def error(self, message: str):
     print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)

@@ -389,6 +389,8 @@ def test_node_program_matches_python(trained, tmp_path, node_example):
      "skill-library run: error: argument --skill: invalid int value: 'a' (see skill-library run --help)"),
     (["run", "x.skills"], "skill-library run: error: the following arguments are required: --skill, --obs "
                           "(see skill-library run --help)"),
+    (["run", "x.skills", "--skil", "1", "--obs", "o.npy"],  # no abbreviations
+     "skill-library run: error: the following arguments are required: --skill (see skill-library run --help)"),
     (["verify", "--bogus", "x.skills"], "skill-library verify: error: unrecognized arguments: --bogus "
                                         "(see skill-library verify --help)"),
   ],

@@ -102,7 +102,8 @@ def test_tool_errors_are_one_line_naming_the_help(capsys):
   parser = ArgumentParser(prog="bench_train.py")
   parser.add_argument("--worlds", type=int)
   for argv, message in ((["--worlds", "x"], "argument --worlds: invalid int value: 'x'"),
-                        (["--wrolds", "3"], "unrecognized arguments: --wrolds 3")):  # fmt: skip
+                        (["--wrolds", "3"], "unrecognized arguments: --wrolds 3"),
+                        (["--world", "3"], "unrecognized arguments: --world 3")):  # no abbreviations  # fmt: skip
     with pytest.raises(SystemExit) as exited:
       parser.parse_args(argv)
     assert exited.value.code == 2

@@ -8,6 +8,9 @@ import sys
 
 
 class ArgumentParser(argparse.ArgumentParser):
+  def __init__(self, *args, **kwargs):
+    super().__init__(*args, allow_abbrev=False, **kwargs)  # as diayn-warp's CLI: no `--upd` for `--updates`
+
   def error(self, message: str):
     print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
     sys.exit(2)
