@@ -14,6 +14,12 @@ Used by `profile_update.py --timeline`.
 from __future__ import annotations
 
 import statistics
+import sys
+
+if __name__ == "__main__":  # before the heavy imports: this is a library module, not a command
+  print("update_timeline.py: error: a module of profile_update.py, not a command: run "
+        "python tools/profile_update.py --device cuda ... --timeline", file=sys.stderr)
+  sys.exit(2)
 
 import torch
 import warp as wp
