@@ -72,7 +72,11 @@ class _ErrorWords:
       given = self._values_of(spelled)
       if not given or given == [""]:
         return f"{spelled} needs a value"
-      return f"{spelled} takes {_metavar(event.argument)}, not {' '.join(given)!r}"
+      kind = _metavar(event.argument)
+      bad = [token for token in given if not _parses_as(token, kind)]
+      if len(given) > 1 and 0 < len(bad) < len(given):  # name the culprits of a list ('3 x': x)
+        return f"{spelled} takes {kind}, not {' '.join(bad)!r} (in {' '.join(given)!r})"
+      return f"{spelled} takes {kind}, not {' '.join(given)!r}"
     return None
 
   def _unknown_flags(self) -> list[str]:
@@ -179,6 +183,18 @@ def _metavar(argument) -> str:
     if token in metavar:
       return several if "..." in metavar else one
   return metavar or "a different value"
+
+
+def _parses_as(token: str, kind: str) -> bool:
+  """Whether `token` reads as one value of `kind` (as _metavar words it); True where we cannot tell."""
+  parse = {"an integer": int, "integers": int, "a number": float, "numbers": float}.get(kind)
+  if parse is None:
+    return True
+  try:
+    parse(token)
+  except ValueError:
+    return False
+  return True
 
 
 def _flags_of(config: type, prefix: str = "") -> set[str]:
