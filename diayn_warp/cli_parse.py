@@ -62,7 +62,8 @@ class _ErrorWords:
       if isinstance(event, _errors.MissingArgs):
         line = f"missing {' and '.join(_flag(arg_ctx.arg) for arg_ctx in event.missing_arguments)}"
       elif event.offending_value is None:
-        line = f"{_flag(event.argument)} needs a value"
+        spelled = _flag(event.argument)
+        line = f"{spelled} needs a value" if spelled.startswith("-") else f"missing {spelled}"  # a positional
       else:
         line = f"{_flag(event.argument)} cannot be set on the command line (got {event.offending_value!r})"
       # an unknown flag is the likelier mistake: name it first ('export --bogus' is not a missing source)

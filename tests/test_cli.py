@@ -186,7 +186,7 @@ _HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]
     # an unknown flag behind a missing argument is named first
     (["best-skill", "b.skills", "--tsk", "run"],
      "unknown option for best-skill: --tsk (did you mean --task?); missing --task (see diayn-warp best-skill --help)"),
-    (["export", "--bogus"], "unknown option for export: --bogus; RUN|CHECKPOINT needs a value (see diayn-warp export --help)"),
+    (["export", "--bogus"], "unknown option for export: --bogus; missing RUN|CHECKPOINT (see diayn-warp export --help)"),
     (["train", "--seed", "1", "--seed", "abc"], "--seed takes an integer, not 'abc' (see diayn-warp train --help)"),  # the last counts
     (["train", "--seed="], "--seed needs a value (see diayn-warp train --help)"),
     (["train", "--progress", "yes"], "--progress is a switch and takes no value (got 'yes'); use --progress or "
