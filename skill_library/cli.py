@@ -49,6 +49,17 @@ class _OneLineErrors(argparse.ArgumentParser):
     sys.exit(2)
 
 
+def _thread_count(text: str) -> int:
+  """--threads: a count >= 1, checked while parsing so that the error names the flag."""
+  try:
+    threads = int(text)
+  except ValueError:
+    threads = 0
+  if threads < 1:
+    raise argparse.ArgumentTypeError(f"must be an integer >= 1, not {text!r}")
+  return threads
+
+
 def main(argv: list[str] | None = None) -> int:
   parser = _OneLineErrors(prog="skill-library", description="Inspect, verify and run DIAYN skill bundles.")
   sub = parser.add_subparsers(dest="command", required=True)
@@ -61,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("path")
   p.add_argument("--skill", type=int, required=True, help="skill index in [0, K)")
   p.add_argument("--obs", required=True, help=".npy file of shape [obs_dim] or [batch, obs_dim]")
-  p.add_argument("--threads", type=int, default=None,
+  p.add_argument("--threads", type=_thread_count, default=None,
                  help="onnxruntime threads (default $SKILL_LIBRARY_THREADS, else 1; more pay off for large batches)")
   args, extra = parser.parse_known_args(argv)
   if extra:  # reported by the command's own parser, so that the error points to its help

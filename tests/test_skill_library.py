@@ -304,8 +304,11 @@ def test_thread_count_is_an_argument_an_env_var_or_a_clear_error(trained, tmp_pa
       SkillLibrary.load(bundle, threads=bad)
   monkeypatch.delenv("SKILL_LIBRARY_THREADS")
   np.save(tmp_path / "o.npy", np.zeros((3, 4), np.float32))
-  assert skill_cli(["run", str(bundle), "--skill", "1", "--obs", str(tmp_path / "o.npy"), "--threads", "0"]) == 2
-  assert capsys.readouterr().err.strip() == "skill-library: error: threads must be an integer >= 1 (got 0)"
+  with pytest.raises(SystemExit) as exited:
+    skill_cli(["run", str(bundle), "--skill", "1", "--obs", str(tmp_path / "o.npy"), "--threads", "0"])
+  assert exited.value.code == 2
+  assert capsys.readouterr().err.strip() == ("skill-library run: error: argument --threads: must be an integer >= 1, "
+                                             "not '0' (see skill-library run --help)")
 
 
 def test_export_cli_writes_zip(trained, tmp_path):
