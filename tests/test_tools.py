@@ -108,3 +108,16 @@ def test_tool_errors_are_one_line_naming_the_help(capsys):
       parser.parse_args(argv)
     assert exited.value.code == 2
     assert capsys.readouterr().err.splitlines() == [f"bench_train.py: error: {message} (see bench_train.py --help)"]
+
+
+def test_tool_errors_point_to_the_help_as_the_script_was_run(capsys, monkeypatch):
+  import pytest
+  from tool_args import ArgumentParser
+
+  monkeypatch.setattr(sys, "argv", ["tools/bench_train.py", "--worlds", "x"])
+  parser = ArgumentParser()
+  parser.add_argument("--worlds", type=int)
+  with pytest.raises(SystemExit):
+    parser.parse_args()
+  assert capsys.readouterr().err.splitlines() == [
+    "bench_train.py: error: argument --worlds: invalid int value: 'x' (see python tools/bench_train.py --help)"]

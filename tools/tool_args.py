@@ -4,6 +4,7 @@ Plain argparse and nothing of ours, so that the tools still run against an older
 (the GPU baselines put one on PYTHONPATH)."""
 
 import argparse
+import os
 import sys
 
 
@@ -12,5 +13,12 @@ class ArgumentParser(argparse.ArgumentParser):
     super().__init__(*args, allow_abbrev=False, **kwargs)  # as diayn-warp's CLI: no `--upd` for `--updates`
 
   def error(self, message: str):
-    print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+    print(f"{self.prog}: error: {message} (see {self._help_command()})", file=sys.stderr)
     sys.exit(2)
+
+  def _help_command(self) -> str:
+    """The help as the user can run it: `python tools/bench_train.py --help`, the path they ran."""
+    script = sys.argv[0] if sys.argv else ""
+    if script.endswith(".py") and os.path.basename(script) == self.prog:
+      return f"python {script} --help"
+    return f"{self.prog} --help"
