@@ -74,7 +74,7 @@ class _ErrorWords:
       if not given or given == [""]:
         return f"{spelled} needs a value"
       kind = _metavar(event.argument)
-      bad = [token for token in given if not _parses_as(token, kind)]
+      bad = [token for token in given if not _parses_as(token, event.argument)]
       if len(given) > 1 and 0 < len(bad) < len(given):  # name the culprits of a list ('3 x': x)
         return f"{spelled} takes {kind}, not {' '.join(bad)!r} (in {' '.join(given)!r})"
       return f"{spelled} takes {kind}, not {' '.join(given)!r}"
@@ -159,9 +159,8 @@ def _hint(token: str, known: set[str]) -> str:
 def _switch_forms(switch: str) -> tuple[str, str]:
   """(on, off) spellings of a switch from either: --b / --no-b, --a.b / --a.no-b (tyro's)."""
   group, _, leaf = switch[2:].rpartition(".")
-  prefix = f"--{group}." if group else "--"
-  on = prefix + leaf.removeprefix("no-")
-  return on, prefix + "no-" + leaf.removeprefix("no-")
+  name = (f"{group}." if group else "") + leaf.removeprefix("no-")
+  return flag(name), flag(name, False)
 
 
 def _flag(argument) -> str:
@@ -178,17 +177,23 @@ def _flag(argument) -> str:
   return name.upper()
 
 
+def _metavar_of(argument) -> str:
+  return str(getattr(getattr(argument, "lowered", None), "metavar", None) or "")
+
+
 def _metavar(argument) -> str:
-  metavar = str(getattr(getattr(argument, "lowered", None), "metavar", None) or "")
+  metavar = _metavar_of(argument)
   for token, one, several in (("INT", "an integer", "integers"), ("FLOAT", "a number", "numbers"), ("STR", "a string", "strings")):
     if token in metavar:
       return several if "..." in metavar else one
   return metavar or "a different value"
 
 
-def _parses_as(token: str, kind: str) -> bool:
-  """Whether `token` reads as one value of `kind` (as _metavar words it); True where we cannot tell."""
-  parse = {"an integer": int, "integers": int, "a number": float, "numbers": float}.get(kind)
+def _parses_as(token: str, argument) -> bool:
+  """Whether `token` reads as one value of the argument's type (INT or FLOAT in its metavar); True
+  where we cannot tell."""
+  metavar = _metavar_of(argument)
+  parse = int if "INT" in metavar else float if "FLOAT" in metavar else None
   if parse is None:
     return True
   try:
