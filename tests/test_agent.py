@@ -76,6 +76,39 @@ def test_update_order_decides_which_critic_the_actor_loss_reads(order):
   assert max((a - b).abs().max().item() for a, b in zip(trained.critic.parameters(), after.critic.parameters())) < 1e-6
 
 
+@pytest.mark.parametrize("order", ["simultaneous", "sequential"])
+def test_fresh_noise_is_drawn_next_state_first_as_from_the_global_generator(order):
+  """Without noise columns the update draws noise_next, then noise_pi, from torch's generator (each
+  on the stream that reads it on CUDA): the same update as one given those two draws as columns."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+
+  disc = DiscriminatorConfig(hidden=(16,))
+
+  def agent():
+    torch.manual_seed(0)
+    return DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                      SACConfig(hidden=(16, 16), lr=1e-2, update_order=order), disc, "cpu")  # fmt: skip
+
+  g = torch.Generator().manual_seed(1)
+  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
+               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32))  # fmt: skip
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  fresh, given, swapped = agent(), agent(), agent()
+  torch.manual_seed(7)
+  fresh.update(batch)
+  torch.manual_seed(7)
+  first, second = torch.randn(32, 2), torch.randn(32, 2)
+  given.update({**batch, "noise_next": first, "noise_pi": second})
+  swapped.update({**batch, "noise_next": second, "noise_pi": first})
+
+  def gap(a, b, net):
+    return max((p - q).abs().max().item() for p, q in zip(getattr(a, net).parameters(), getattr(b, net).parameters()))
+
+  for net in ("actor", "critic"):
+    assert gap(fresh, given, net) < 1e-7
+    assert gap(fresh, swapped, net) > 1e-4  # the order of the two draws shows in the weights
+
+
 def test_a_stored_reward_replaces_the_discriminators():
   """With a "reward" column (a task reward for fine-tuning, or one stored at collection) the critic
   learns from it: the same critic step as a by-hand one from that reward, not the discriminator's."""

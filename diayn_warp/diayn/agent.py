@@ -41,6 +41,11 @@ def diayn_reward(logits: torch.Tensor, skill: torch.Tensor, log_p_z: float, out:
   return out
 
 
+def _noise(batch: dict[str, torch.Tensor], key: str) -> torch.Tensor:
+  """The batch's standard-normal column `key` when it has one, else fresh noise of the action's shape."""
+  return batch[key] if key in batch else torch.randn_like(batch["action"])
+
+
 def _has_triton() -> bool:
   try:
     from torch.utils._triton import has_triton
@@ -190,10 +195,10 @@ class DIAYNAgent(nn.Module):
     log_alpha = self.log_alpha.detach()  # a view, not a copy: its readers run before alpha's step on their stream
     x, x_next, weights, alpha = self.stages["inputs"](batch["obs"], batch["next_obs"], skill, batch["valid"], log_alpha)
     disc_x = self.disc_input(batch)
-    # Noise is drawn here, not inside the loss functions, so a compiled loss holds no RNG of its own.
-    noise_next, noise_pi = (
-      batch[key] if key in batch else torch.randn_like(batch["action"]) for key in ("noise_next", "noise_pi")
-    )
+    # Noise is drawn outside the loss functions, so a compiled loss holds no RNG of its own, and on
+    # the stream that reads it, not before the fork, where every branch would wait for its kernels.
+    # noise_next is drawn before noise_pi in both update orders: the same numbers as drawn up front.
+    draw_noise = functools.partial(_noise, batch)
     stored_reward = "reward" in batch
     # The discriminator's branch writes the reward into this main-stream block, which the critic reads.
     reward = batch["reward"] if stored_reward else torch.empty_like(weights)
@@ -232,12 +237,12 @@ class DIAYNAgent(nn.Module):
       with _on(target_stream):
         # The targets read the actor and the target critic: the actor's step waits for this event,
         # and the critic's step (which moves the target critic too) comes after the critic's loss.
-        bootstrap = self.stages["critic_targets"](x_next, batch["terminated"], alpha, noise_next)
+        bootstrap = self.stages["critic_targets"](x_next, batch["terminated"], alpha, draw_noise("noise_next"))
         targets_ready = _record(target_stream)
       q_args = (x, batch["action"])
       critic_loss = functools.partial(self._critic_loss_once_ready, main, q_args, bootstrap, reward, weights,
                                       (reward_ready, targets_ready))  # fmt: skip
-      actor_args = (x, weights, log_alpha, noise_pi)
+      actor_args = (x, weights, log_alpha, functools.partial(draw_noise, "noise_pi"))
       if sequential:
         sac = self._sac_steps_in_order(main, critic_loss, actor_args, coefficients)
       else:
@@ -300,9 +305,11 @@ class DIAYNAgent(nn.Module):
     self.critic_opt.step()
     return critic_loss, q_mean, reward_mean, actor_loss, entropy, alpha_loss
 
-  def _actor_backward(self, x, weights, log_alpha, noise_pi):
+  def _actor_backward(self, x, weights, log_alpha, draw_noise_pi):
     """The actor loss and its gradient (the critic's weights get none), the entropy, and alpha's
-    loss and gradient; the steps come later."""
+    loss and gradient; the steps come later. `draw_noise_pi()` gives the policy's noise, drawn on
+    the stream this runs on."""
+    noise_pi = draw_noise_pi()
     self.critic.requires_grad_(False)  # the actor loss needs gradients through Q's input only
     try:  # a failed capture must not leave the critic frozen for the eager fallback
       actor_loss, entropy, alpha_loss, alpha_grad = self.stages["actor"](x, weights, log_alpha, noise_pi)
