@@ -8,7 +8,7 @@ import sys
 import numpy as np
 
 from skill_library.bundle import BundleError
-from skill_library.library import SkillLibrary
+from skill_library.library import SkillLibrary, thread_count
 
 
 def _inspect(lib: SkillLibrary) -> str:
@@ -49,15 +49,12 @@ class _OneLineErrors(argparse.ArgumentParser):
     sys.exit(2)
 
 
-def _thread_count(text: str) -> int:
-  """--threads: a count >= 1, checked while parsing so that the error names the flag."""
+def _threads_option(text: str) -> int:
+  """--threads, checked by the library's rule while parsing, so that the error names the flag."""
   try:
-    threads = int(text)
+    return thread_count(int(text))
   except ValueError:
-    threads = 0
-  if threads < 1:
-    raise argparse.ArgumentTypeError(f"must be an integer >= 1, not {text!r}")
-  return threads
+    raise argparse.ArgumentTypeError(f"must be an integer >= 1, not {text!r}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("path")
   p.add_argument("--skill", type=int, required=True, help="skill index in [0, K)")
   p.add_argument("--obs", required=True, help=".npy file of shape [obs_dim] or [batch, obs_dim]")
-  p.add_argument("--threads", type=_thread_count, default=None,
+  p.add_argument("--threads", type=_threads_option, default=None,
                  help="onnxruntime threads (default $SKILL_LIBRARY_THREADS, else 1; more pay off for large batches)")
   args, extra = parser.parse_known_args(argv)
   if extra:  # reported by the command's own parser, so that the error points to its help

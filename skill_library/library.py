@@ -13,7 +13,7 @@ import onnxruntime as ort
 from skill_library.bundle import BundleError, check_files, check_onnx, open_bundle, read_manifest
 
 
-def _thread_count(threads: int | None) -> int:
+def thread_count(threads: int | None) -> int:
   """threads, else $SKILL_LIBRARY_THREADS, else 1: one thread gives the lowest latency for a batch-1
   control loop; batched callers gain from more (docs/skill-library.md)."""
   if threads is None:
@@ -81,7 +81,7 @@ class SkillLibrary:
     self.action_low = np.asarray(manifest["action"]["low"], dtype=np.float32)
     self.action_high = np.asarray(manifest["action"]["high"], dtype=np.float32)
     self.log_prior = np.log(np.asarray(manifest["skills"]["prior"], dtype=np.float64))
-    self.threads = _thread_count(threads)
+    self.threads = thread_count(threads)
     self._policy = _session(folder / "policy.onnx", self.threads)
     self._disc = _session(folder / "discriminator.onnx", self.threads)
     self._one = _BoundBatchOne(self._policy, self.obs_dim, self.act_dim)
@@ -92,7 +92,7 @@ class SkillLibrary:
 
     threads: onnxruntime's intra-op threads per model (default $SKILL_LIBRARY_THREADS, else 1).
     """
-    threads = _thread_count(threads)  # a bad count fails before any extraction
+    threads = thread_count(threads)  # a bad count fails before any extraction
     folder, tmp = open_bundle(path)
     try:
       manifest = read_manifest(folder, path)

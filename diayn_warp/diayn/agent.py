@@ -198,7 +198,6 @@ class DIAYNAgent(nn.Module):
     # Noise is drawn outside the loss functions, so a compiled loss holds no RNG of its own, and on
     # the stream that reads it, not before the fork, where every branch would wait for its kernels.
     # noise_next is drawn before noise_pi in both update orders: the same numbers as drawn up front.
-    draw_noise = functools.partial(_noise, batch)
     stored_reward = "reward" in batch
     # The discriminator's branch writes the reward into this main-stream block, which the critic reads.
     reward = batch["reward"] if stored_reward else torch.empty_like(weights)
@@ -237,12 +236,12 @@ class DIAYNAgent(nn.Module):
       with _on(target_stream):
         # The targets read the actor and the target critic: the actor's step waits for this event,
         # and the critic's step (which moves the target critic too) comes after the critic's loss.
-        bootstrap = self.stages["critic_targets"](x_next, batch["terminated"], alpha, draw_noise("noise_next"))
+        bootstrap = self.stages["critic_targets"](x_next, batch["terminated"], alpha, _noise(batch, "noise_next"))
         targets_ready = _record(target_stream)
       q_args = (x, batch["action"])
       critic_loss = functools.partial(self._critic_loss_once_ready, main, q_args, bootstrap, reward, weights,
                                       (reward_ready, targets_ready))  # fmt: skip
-      actor_args = (x, weights, log_alpha, functools.partial(draw_noise, "noise_pi"))
+      actor_args = (x, weights, log_alpha, functools.partial(_noise, batch, "noise_pi"))
       if sequential:
         sac = self._sac_steps_in_order(main, critic_loss, actor_args, coefficients)
       else:
