@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import math
 import os
 import pathlib
+import re
 import stat
 import tempfile
 import zipfile
 import zlib
+from collections.abc import Callable
 
 SCHEMA = "diayn-warp.skills"
 SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # they differ only in weights.safetensors, which this package never reads
@@ -83,9 +87,159 @@ def open_bundle(path: str | os.PathLike) -> tuple[pathlib.Path, tempfile.Tempora
     raise
 
 
-# The manifest's fields a reader relies on, by section (a dotted field lies in a nested section).
-REQUIRED_FIELDS = {"env": ("name",), "observation": ("dim",), "action": ("dim", "low", "high"), "skills": ("count", "prior"),
-                   "discriminator": ("input.dim",), "files": ()}  # fmt: skip
+def first_line(exc: BaseException) -> str:
+  """An exception's message as one line: its first line, or the exception's class name when it has none."""
+  lines = str(exc).strip().splitlines()
+  return lines[0] if lines else type(exc).__name__
+
+
+_FIX = "export the bundle again with diayn-warp export"
+_MISSING = object()
+
+
+def _integer(value) -> bool:
+  return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _finite(value) -> bool:
+  if not isinstance(value, (int, float)) or isinstance(value, bool):
+    return False
+  try:
+    return math.isfinite(value)
+  except OverflowError:  # an int too large for a float
+    return False
+
+
+@dataclasses.dataclass(frozen=True)
+class _Field:
+  """One manifest field: what it must be (for the message, or a function of the manifest giving it) and its test."""
+
+  want: str | Callable[[dict], str]
+  ok: Callable[[object, dict], bool]  # (value, manifest) -> bool
+  optional: bool = False  # may be absent
+  when: Callable[[dict], bool] | None = None  # read, so checked, only where this holds
+
+
+def _count(low: int = 1) -> _Field:
+  return _Field(f"an integer >= {low}", lambda v, m: _integer(v) and v >= low)
+
+
+def _one_of(*choices: str) -> _Field:
+  return _Field("one of " + ", ".join(map(repr, choices)), lambda v, m: isinstance(v, str) and v in choices)
+
+
+def _list_of(length: str, each: str, entry_ok: Callable[[object, int, dict], bool], **kwargs) -> _Field:
+  """A list as long as the integer at the dotted path `length`, each entry passing entry_ok(entry, i, manifest);
+  `each` describes the entries, with {obs_dim} standing for observation.dim."""
+
+  def ok(v, m: dict) -> bool:
+    return isinstance(v, list) and len(v) == _lookup(m, length) and all(entry_ok(x, i, m) for i, x in enumerate(v))
+
+  def want(m: dict) -> str:
+    return f"a list of {_lookup(m, length)} " + each.format(obs_dim=m["observation"]["dim"])
+
+  return _Field(want, ok, **kwargs)
+
+
+def _object(optional: bool = False) -> _Field:
+  return _Field("an object", lambda v, m: isinstance(v, dict), optional)
+
+
+def _rows(v, m: dict) -> bool:
+  return isinstance(v, list) and all(isinstance(row, dict) for row in v)
+
+
+def _kind(m: dict) -> str:
+  return m["discriminator"]["input"]["kind"]
+
+
+def _feature_dim(m: dict) -> int | None:
+  """The discriminator input width its kind implies (as FeatureSpec.resolve builds it); None for any (indices)."""
+  return {"obs": m["observation"]["dim"], "xy": 2}.get(_kind(m))
+
+
+def _feature_dim_want(m: dict) -> str:
+  return "an integer >= 1" if _feature_dim(m) is None else f"{_feature_dim(m)}, the width of input kind {_kind(m)!r}"
+
+
+def _feature_dim_ok(v, m: dict) -> bool:
+  return _integer(v) and (v >= 1 if _feature_dim(m) is None else v == _feature_dim(m))
+
+
+_SHA256 = _Field("a sha256 digest (64 lowercase hex digits)",
+                 lambda v, m: isinstance(v, str) and re.fullmatch("[0-9a-f]{64}", v) is not None)
+
+# Every manifest field a reader uses (skill_library, `skill-library inspect`, diayn_warp.uses.frozen), checked in this
+# order, so that a field's test may read the fields above it. A key is a dotted path, or a tuple where a name has dots.
+MANIFEST_FIELDS: dict[str | tuple[str, ...], _Field] = {
+  "env": _object(),
+  "env.name": _Field("a non-empty string", lambda v, m: isinstance(v, str) and v != ""),
+  "env.gym_id": _Field("a string or null", lambda v, m: v is None or isinstance(v, str)),
+  "env.mjcf_sha256": _SHA256,
+  "env.frame_skip": _count(),
+  "env.control_dt": _Field("a finite number > 0", lambda v, m: _finite(v) and v > 0),
+  "env.max_episode_steps": _count(),
+  "env.include_xy": _Field("true or false", lambda v, m: isinstance(v, bool)),
+  "observation": _object(),
+  "observation.dim": _count(),
+  "action": _object(),
+  "action.dim": _count(),
+  "action.low": _list_of("action.dim", "finite numbers", lambda x, i, m: _finite(x)),
+  "action.high": _list_of("action.dim", "finite numbers, each >= its action.low",
+                          lambda x, i, m: _finite(x) and x >= m["action"]["low"][i]),
+  "skills": _object(),
+  "skills.count": _count(),
+  "skills.prior": _list_of("skills.count", "finite numbers > 0", lambda x, i, m: _finite(x) and x > 0),
+  "discriminator": _object(),
+  "discriminator.on": _one_of("next_state", "state"),
+  "discriminator.input": _object(),
+  "discriminator.input.kind": _one_of("obs", "xy", "indices"),
+  "discriminator.input.dim": _Field(_feature_dim_want, _feature_dim_ok),
+  "discriminator.input.indices": _list_of("discriminator.input.dim", "integers in [0, {obs_dim})",
+                                          lambda x, i, m: _integer(x) and 0 <= x < m["observation"]["dim"],
+                                          when=lambda m: _kind(m) == "indices"),
+  "files": _object(),
+  **{("files", name): _SHA256 for name in MODEL_FILES},
+  "training": _object(),
+  "training.config": _object(),
+  "metrics": _object(optional=True),  # informative only: `inspect` prints what it finds
+  "metrics.summary": _object(optional=True),
+  "metrics.per_skill": _Field("a list of objects", _rows, optional=True),
+}  # fmt: skip
+
+
+def _parts(key: str | tuple[str, ...]) -> tuple[str, ...]:
+  return key if isinstance(key, tuple) else tuple(key.split("."))
+
+
+def _lookup(manifest: dict, key: str | tuple[str, ...]):
+  value = manifest
+  for part in _parts(key):
+    if not isinstance(value, dict) or part not in value:
+      return _MISSING
+    value = value[part]
+  return value
+
+
+def _shown(value) -> str:
+  text = repr(value)
+  return text if len(text) <= 60 else text[:57] + "..."
+
+
+def manifest_problem(manifest: dict) -> str | None:
+  """The first field of MANIFEST_FIELDS that is missing or wrong, as a one-line message; None when all are right."""
+  for key, field in MANIFEST_FIELDS.items():
+    if field.when is not None and not field.when(manifest):
+      continue
+    name, value = ".".join(_parts(key)), _lookup(manifest, key)
+    if value is _MISSING:
+      if field.optional:
+        continue
+      return f"manifest.json: missing {name}; {_FIX}"
+    if not field.ok(value, manifest):
+      want = field.want(manifest) if callable(field.want) else field.want
+      return f"manifest.json: {name} must be {want} (got {_shown(value)}); {_FIX}"
+  return None
 
 
 def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None) -> dict:
@@ -97,31 +251,25 @@ def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None)
     manifest = json.loads(path.read_text())
   except (json.JSONDecodeError, UnicodeDecodeError) as exc:
     raise BundleError(f"manifest.json: not valid JSON ({exc})") from None
+  if not isinstance(manifest, dict):
+    raise BundleError(f"manifest.json: the top level must be a JSON object (got a {type(manifest).__name__}); {_FIX}")
   if manifest.get("schema") != SCHEMA:
     raise BundleError(f"manifest.json: schema is {manifest.get('schema')!r}, expected {SCHEMA!r}")
   version = manifest.get("schema_version")
-  if version not in SUPPORTED_SCHEMA_VERSIONS:
+  if not _integer(version) or version not in SUPPORTED_SCHEMA_VERSIONS:
     raise BundleError(
       f"manifest.json: schema_version {version!r} is not supported (this skill_library reads {SUPPORTED_SCHEMA_VERSIONS})"
     )
-  for section, fields in REQUIRED_FIELDS.items():
-    if not isinstance(manifest.get(section), dict):
-      raise BundleError(f"manifest.json: missing the {section!r} section")
-    for field in fields:
-      value = manifest[section]
-      for part in field.split("."):
-        if not isinstance(value, dict) or part not in value:
-          raise BundleError(f"manifest.json: missing {section}.{field}")
-        value = value[part]
+  problem = manifest_problem(manifest)
+  if problem:
+    raise BundleError(problem)
   return manifest
 
 
 def check_files(folder: pathlib.Path, manifest: dict) -> None:
   """Every model file present and matching its sha256 in the manifest."""
-  declared = manifest["files"]
+  declared = manifest["files"]  # read_manifest checked that it lists a sha256 for each
   for name in MODEL_FILES:
-    if name not in declared:
-      raise BundleError(f"manifest.json: no sha256 listed for {name}")
     path = folder / name
     if not path.is_file():
       raise BundleError(f"{name}: missing from the bundle")
@@ -145,7 +293,7 @@ def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
       model = onnx.load(str(folder / name))
       onnx.checker.check_model(model)
     except Exception as exc:
-      raise BundleError(f"{name}: not a valid ONNX model ({str(exc).splitlines()[0]})") from None
+      raise BundleError(f"{name}: not a valid ONNX model ({first_line(exc)})") from None
     for kind, values, want in (("input", model.graph.input, inputs), ("output", model.graph.output, outputs)):
       shapes = {v.name: [d.dim_value if d.HasField("dim_value") else None for d in v.type.tensor_type.shape.dim] for v in values}
       for tensor, shape in want.items():

@@ -3,12 +3,47 @@
 from __future__ import annotations
 
 import argparse
+import difflib
 import sys
 
 import numpy as np
 
-from skill_library.bundle import BundleError
-from skill_library.library import SkillLibrary, thread_count
+from skill_library.bundle import BundleError, first_line
+from skill_library.library import SkillLibrary, thread_count_problem
+
+NPY_MAGIC = b"\x93NUMPY"
+
+
+def _num(value, spec: str) -> str:
+  """A metric formatted by spec, or '-' where it is not a number of that kind (metrics are informative only)."""
+  if isinstance(value, bool) or not isinstance(value, (int, float)):
+    return "-"
+  try:
+    return format(value, spec)
+  except (ValueError, OverflowError):  # a float for an integer spec; an int too large for a float
+    return "-"
+
+
+def _xy(value) -> str:
+  return f"({_num(value[0], '.2f')}, {_num(value[1], '.2f')})" if isinstance(value, list) and len(value) == 2 else "-"
+
+
+def _metrics_lines(metrics: dict) -> list[str]:
+  summary, lines = metrics.get("summary", {}), []
+  if "eval/accuracy_normalized" in summary:
+    lines.append(
+      f"training    {_num(summary.get('env_steps', 0), ',')} env steps; "
+      f"accuracy {_num(summary.get('eval/accuracy'), '.3f')} "
+      f"(normalized {_num(summary['eval/accuracy_normalized'], '.3f')}), "
+      f"I(S;Z) >= {_num(summary.get('eval/mi_bound_nats'), '.3f')} nats"
+    )
+  per_skill = metrics.get("per_skill", [])
+  if per_skill and per_skill[0].get("accuracy") is not None:
+    lines.append("skill  accuracy  x-velocity  end x-y")
+    for row in per_skill:
+      lines.append(f"{_num(row.get('skill'), 'd'):>5}  {_num(row.get('accuracy'), '.3f'):>8}  "
+                   f"{_num(row.get('x_velocity'), '.3f'):>10}  {_xy(row.get('end_xy'))}")  # fmt: skip
+  return lines
 
 
 def _inspect(lib: SkillLibrary) -> str:
@@ -22,19 +57,22 @@ def _inspect(lib: SkillLibrary) -> str:
     f"obs / act   {lib.obs_dim} / {lib.act_dim}   action bounds [{lib.action_low.min():g}, {lib.action_high.max():g}]",
     f"disc input  {disc['input']['kind']} ({disc['input']['dim']} features) scored on {disc['on'].replace('_', ' ')}",
   ]
-  summary = m.get("metrics", {}).get("summary", {})
-  if "eval/accuracy_normalized" in summary:
-    lines.append(
-      f"training    {summary.get('env_steps', 0):,} env steps; accuracy {summary['eval/accuracy']:.3f} "
-      f"(normalized {summary['eval/accuracy_normalized']:.3f}), I(S;Z) >= {summary['eval/mi_bound_nats']:.3f} nats"
-    )
-  per_skill = m.get("metrics", {}).get("per_skill", [])
-  if per_skill and per_skill[0].get("accuracy") is not None:
-    lines.append("skill  accuracy  x-velocity  end x-y")
-    for row in per_skill:
-      end = row["end_xy"] or [float("nan")] * 2
-      lines.append(f"{row['skill']:>5}  {row['accuracy']:>8.3f}  {row['x_velocity']:>10.3f}  ({end[0]:.2f}, {end[1]:.2f})")
-  return "\n".join(lines)
+  return "\n".join(lines + _metrics_lines(m.get("metrics", {})))
+
+
+def _read_obs(path: str) -> np.ndarray:
+  """--obs: a .npy file of numbers."""
+  try:
+    with open(path, "rb") as f:
+      is_npy = f.read(len(NPY_MAGIC)) == NPY_MAGIC
+    obs = np.load(path, allow_pickle=False) if is_npy else None
+  except (OSError, ValueError, EOFError) as exc:
+    raise ValueError(f"{path}: cannot read as .npy ({first_line(exc)})") from None
+  if obs is None:
+    raise ValueError(f"{path}: not a .npy array file (save one with numpy.save)")
+  if obs.dtype.kind not in "biuf":
+    raise ValueError(f"{path}: obs must be numbers (got dtype {obs.dtype}); save a float array with numpy.save")
+  return obs
 
 
 class _OneLineErrors(argparse.ArgumentParser):
@@ -42,38 +80,71 @@ class _OneLineErrors(argparse.ArgumentParser):
   options (as diayn-warp's own CLI): `--skil` is an error, not `--skill`."""
 
   def __init__(self, *args, **kwargs):
+    self.known_options: list[str] = []  # filled by add_argument, --help included: for "did you mean"
     super().__init__(*args, allow_abbrev=False, **kwargs)
+
+  def add_argument(self, *args, **kwargs):
+    action = super().add_argument(*args, **kwargs)
+    self.known_options.extend(action.option_strings)
+    return action
 
   def error(self, message: str):
     print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
     sys.exit(2)
 
+  def unrecognized(self, extra: list[str]):
+    """Report the unknown options (else every stray argument), each with the known option closest to it, if any."""
+    named = []
+    for token in [t for t in extra if t.startswith("-")] or extra:
+      close = difflib.get_close_matches(token.split("=", 1)[0], self.known_options, n=1)
+      named.append(f"{token} (did you mean {close[0]}?)" if close else token)
+    self.error(f"unrecognized arguments: {' '.join(named)}")
+
 
 def _threads_option(text: str) -> int:
   """--threads, checked by the library's rule while parsing, so that the error names the flag."""
   try:
-    return thread_count(int(text))
+    count = int(text)
   except ValueError:
-    raise argparse.ArgumentTypeError(f"must be an integer >= 1, not {text!r}") from None
+    count = None
+  problem = thread_count_problem(count)
+  if problem:
+    raise argparse.ArgumentTypeError(f"{problem}, not {text!r}")
+  return count
+
+
+def _parser(strict: bool = True) -> tuple[_OneLineErrors, dict[str, _OneLineErrors]]:
+  """The parser and its commands' parsers; with strict=False nothing is required, to find unknown options first."""
+  parser = _OneLineErrors(prog="skill-library", description="Inspect, verify and run DIAYN skill bundles.")
+  sub = parser.add_subparsers(dest="command", required=strict)
+  path = {"nargs": None if strict else "?"}
+  commands = {}
+  p = commands["inspect"] = sub.add_parser("inspect", help="human summary: env, K, dims, per-skill metrics")
+  p.add_argument("path", help="NAME.skills directory or NAME.skills.zip", **path)
+  p = commands["verify"] = sub.add_parser("verify", help="check hashes, ONNX validity and declared shapes")
+  p.add_argument("path", **path)
+  p = commands["run"] = sub.add_parser("run", help="print the actions of one skill for observations from a .npy file")
+  p.add_argument("path", **path)
+  p.add_argument("--skill", type=int, required=strict, help="skill index in [0, K)")
+  p.add_argument("--obs", required=strict, help=".npy file of shape [obs_dim] or [batch, obs_dim]")
+  p.add_argument("--threads", type=_threads_option, default=None,
+                 help="onnxruntime threads (default $SKILL_LIBRARY_THREADS, else 1; more pay off for large batches)")
+  return parser, commands
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
+  """argparse reports a missing required argument before an unknown one, so that `--skil 1` would read as
+  "--skill is required": look for unknown arguments with nothing required first."""
+  argv = sys.argv[1:] if argv is None else list(argv)
+  loose, commands = _parser(strict=False)
+  args, extra = loose.parse_known_args([a for a in argv if a not in ("-h", "--help")])  # the strict parser's help
+  if extra:  # reported by the command's own parser, so that the error points to its help
+    commands.get(args.command, loose).unrecognized(extra)
+  return _parser()[0].parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
-  parser = _OneLineErrors(prog="skill-library", description="Inspect, verify and run DIAYN skill bundles.")
-  sub = parser.add_subparsers(dest="command", required=True)
-  commands = {}
-  p = commands["inspect"] = sub.add_parser("inspect", help="human summary: env, K, dims, per-skill metrics")
-  p.add_argument("path", help="NAME.skills directory or NAME.skills.zip")
-  p = commands["verify"] = sub.add_parser("verify", help="check hashes, ONNX validity and declared shapes")
-  p.add_argument("path")
-  p = commands["run"] = sub.add_parser("run", help="print the actions of one skill for observations from a .npy file")
-  p.add_argument("path")
-  p.add_argument("--skill", type=int, required=True, help="skill index in [0, K)")
-  p.add_argument("--obs", required=True, help=".npy file of shape [obs_dim] or [batch, obs_dim]")
-  p.add_argument("--threads", type=_threads_option, default=None,
-                 help="onnxruntime threads (default $SKILL_LIBRARY_THREADS, else 1; more pay off for large batches)")
-  args, extra = parser.parse_known_args(argv)
-  if extra:  # reported by the command's own parser, so that the error points to its help
-    commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
+  args = _parse(argv)
   try:
     lib = SkillLibrary.load(args.path, threads=getattr(args, "threads", None))
     if args.command == "inspect":
@@ -81,11 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "verify":
       print(f"ok: {args.path} ({lib.num_skills} skills, every file matches its sha256, ONNX models valid)")
     else:
-      try:
-        obs = np.load(args.obs, allow_pickle=False)
-      except (OSError, ValueError) as exc:
-        raise ValueError(f"{args.obs}: cannot read as .npy ({exc})") from None
-      np.savetxt(sys.stdout, np.atleast_2d(lib.act(obs, args.skill)), fmt="%.6f")
+      np.savetxt(sys.stdout, np.atleast_2d(lib.act(_read_obs(args.obs), args.skill)), fmt="%.6f")
   except (BundleError, ValueError) as exc:
     print(f"skill-library: error: {exc}", file=sys.stderr)
     return 2

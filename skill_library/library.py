@@ -10,20 +10,37 @@ from typing import Callable
 import numpy as np
 import onnxruntime as ort
 
-from skill_library.bundle import BundleError, check_files, check_onnx, open_bundle, read_manifest
+from skill_library.bundle import BundleError, check_files, check_onnx, first_line, open_bundle, read_manifest
+
+THREADS_PER_CPU = 4  # onnxruntime starts every thread it is given: a huge count hangs, and past the cores none help
+
+
+def thread_count_problem(threads) -> str | None:
+  """What is wrong with a thread count ("must be ..."), or None: the one rule for the threads argument,
+  $SKILL_LIBRARY_THREADS and `skill-library run --threads`."""
+  if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+    return "must be an integer >= 1"
+  cpus = os.cpu_count() or 1
+  if threads > THREADS_PER_CPU * cpus:
+    return (f"must be at most {THREADS_PER_CPU * cpus}, {THREADS_PER_CPU} x this machine's {cpus} CPUs "
+            "(onnxruntime starts every thread it is given; more than the cores only slow it down)")  # fmt: skip
+  return None
 
 
 def thread_count(threads: int | None) -> int:
   """threads, else $SKILL_LIBRARY_THREADS, else 1: one thread gives the lowest latency for a batch-1
   control loop; batched callers gain from more (docs/skill-library.md)."""
+  name = "threads"
   if threads is None:
     raw = os.environ.get("SKILL_LIBRARY_THREADS", "1")
     try:
       threads = int(raw)
     except ValueError:
       raise ValueError(f"SKILL_LIBRARY_THREADS={raw!r} is not a thread count; set it to an integer >= 1 or unset it") from None
-  if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-    raise ValueError(f"threads must be an integer >= 1 (got {threads!r})")
+    name = "SKILL_LIBRARY_THREADS"
+  problem = thread_count_problem(threads)
+  if problem:
+    raise ValueError(f"{name} {problem} (got {threads!r})")
   return threads
 
 
@@ -35,7 +52,7 @@ def _session(path: pathlib.Path, threads: int) -> ort.InferenceSession:
   try:
     return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
   except Exception as exc:
-    raise BundleError(f"{path.name}: onnxruntime cannot load it ({str(exc).splitlines()[0]})") from None
+    raise BundleError(f"{path.name}: onnxruntime cannot load it ({first_line(exc)})") from None
 
 
 class _BoundBatchOne:

@@ -1,3 +1,4 @@
+import pytest
 import warp as wp
 
 from diayn_warp.viz.gl import NoGLError, choose_backend
@@ -11,3 +12,19 @@ try:
   GL_BACKEND = choose_backend()
 except NoGLError:
   GL_BACKEND = None
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory):
+  """A tiny point_nav run trained on the CPU (4 skills) and its exported bundle: (RunResult, bundle path)."""
+  from diayn_warp.diayn import DiscriminatorConfig, SACConfig
+  from diayn_warp.export import export
+  from diayn_warp.train import TrainConfig, train
+
+  out = tmp_path_factory.mktemp("runs")
+  cfg = TrainConfig(env="point_nav", device="cpu", out=str(out), run_name="tiny", skills=4, steps=1_600,
+                    learning_starts=400, batch_size=64, log_interval=800, eval_steps=20, eval_episodes_per_skill=1,
+                    progress=False, sac=SACConfig(hidden=(64, 64)), disc=DiscriminatorConfig(hidden=(64, 64)))  # fmt: skip
+  result = train(cfg)
+  bundle = export(result.run_dir, result.run_dir / "library.skills")
+  return result, bundle

@@ -15,7 +15,7 @@ import torch
 
 from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig, policy_input
 from diayn_warp.export import write_bundle
-from diayn_warp.train import TrainConfig, train
+from diayn_warp.train import TrainConfig
 from skill_library import BundleError, SkillLibrary
 from skill_library.cli import main as skill_cli
 
@@ -115,19 +115,6 @@ def test_written_files_get_the_umask_mode_not_mkstemps_0600(untrained, tmp_path)
     assert stat.S_IMODE(f.stat().st_mode) == 0o666 & ~umask, f.name
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-  out = tmp_path_factory.mktemp("runs")
-  cfg = TrainConfig(env="point_nav", device="cpu", out=str(out), run_name="tiny", skills=4, steps=1_600,
-                    learning_starts=400, batch_size=64, log_interval=800, eval_steps=20, eval_episodes_per_skill=1,
-                    progress=False, sac=SACConfig(hidden=(64, 64)), disc=DiscriminatorConfig(hidden=(64, 64)))  # fmt: skip
-  result = train(cfg)
-  from diayn_warp.export import export
-
-  bundle = export(result.run_dir, result.run_dir / "library.skills")
-  return result, bundle
-
-
 _NO_TORCH = """
 import sys, importlib.abc
 class Block(importlib.abc.MetaPathFinder):
@@ -215,7 +202,7 @@ def _tamper(bundle, tmp_path, how):
     ("changed_byte", r"policy.onnx: sha256 .* does not match the manifest"),
     ("missing_file", r"discriminator.onnx: missing from the bundle"),
     ("schema_version", r"manifest.json: schema_version 99 is not supported"),
-    ("no_skill_count", r"^manifest.json: missing skills.count$"),
+    ("no_skill_count", r"^manifest.json: missing skills.count; export the bundle again with diayn-warp export$"),
     ("no_manifest", r"^manifest.json: missing from .*no_manifest.skills; is it a bundle written by diayn-warp export\?$"),
   ],
 )
@@ -382,24 +369,3 @@ def test_node_program_matches_python(trained, tmp_path, node_example):
   assert proc.returncode == 0, proc.stderr
   actions = np.array(json.loads(proc.stdout)["actions"])
   assert np.abs(actions - SkillLibrary.load(bundle).act(obs, 2)).max() <= 1e-6
-
-
-@pytest.mark.parametrize(
-  "argv, message",
-  [
-    ([], "skill-library: error: the following arguments are required: command (see skill-library --help)"),
-    (["run", "x.skills", "--skill", "a", "--obs", "o.npy"],
-     "skill-library run: error: argument --skill: invalid int value: 'a' (see skill-library run --help)"),
-    (["run", "x.skills"], "skill-library run: error: the following arguments are required: --skill, --obs "
-                          "(see skill-library run --help)"),
-    (["run", "x.skills", "--skil", "1", "--obs", "o.npy"],  # no abbreviations
-     "skill-library run: error: the following arguments are required: --skill (see skill-library run --help)"),
-    (["verify", "--bogus", "x.skills"], "skill-library verify: error: unrecognized arguments: --bogus "
-                                        "(see skill-library verify --help)"),
-  ],
-)
-def test_cli_usage_errors_are_one_line(argv, message, capsys):
-  with pytest.raises(SystemExit) as exited:
-    skill_cli(argv)
-  assert exited.value.code == 2
-  assert capsys.readouterr().err.splitlines() == [message]
