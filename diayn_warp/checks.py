@@ -21,6 +21,13 @@ def at_least(**fields: tuple[float | None, float]) -> None:
       raise ValueError(f"{flag(name)} must be >= {lowest} (got {value})")
 
 
+def at_most(**fields: tuple[float | None, float]) -> None:
+  """Raise a ValueError naming the first field above its highest value (None passes)."""
+  for name, (value, highest) in fields.items():
+    if value is not None and not value <= highest:
+      raise ValueError(f"{flag(name)} must be <= {highest} (got {value})")
+
+
 def positive(**fields: float | None) -> None:
   """Raise a ValueError naming the first field that is not > 0 (None passes)."""
   for name, value in fields.items():
@@ -32,6 +39,12 @@ def within(name: str, value: float, low: float, high: float) -> None:
   """Raise a ValueError unless low <= value <= high."""
   if not low <= value <= high:
     raise ValueError(f"{flag(name)} must lie in [{low}, {high}] (got {value})")
+
+
+def one_line(exc: BaseException, limit: int = 300) -> str:
+  """An exception's message on one line, at most `limit` characters (its class name when it has none)."""
+  text = " ".join(str(exc).split())
+  return (text[: limit - 3] + "...") if len(text) > limit else (text or type(exc).__name__)
 
 
 def _check_parents(flag: str, path: pathlib.Path) -> None:

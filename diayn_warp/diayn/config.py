@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal, get_args
+
+from diayn_warp.checks import flag
 
 UpdateOrder = Literal["simultaneous", "sequential"]
 UPDATE_ORDERS: tuple[str, ...] = get_args(UpdateOrder)
@@ -35,19 +38,22 @@ class SACConfig:
   """simultaneous: all losses of an update read the same weights, as in the paper's code (on CUDA: parallel streams); sequential: the actor's loss sees the critic just stepped (CleanRL)."""
 
   def validate(self) -> None:
-    if not self.hidden or min(self.hidden) < 1:
-      raise ValueError(f"sac.hidden needs positive widths (got {self.hidden})")
+    _widths("sac.hidden", self.hidden)
     for name in ("lr", "alpha"):
-      if getattr(self, name) <= 0:
-        raise ValueError(f"sac.{name} must be > 0 (got {getattr(self, name)})")
+      if not 0 < getattr(self, name) < math.inf:  # NaN too
+        raise ValueError(f"{flag('sac.' + name)} must be a finite number > 0 (got {getattr(self, name)})")
     if not 0 <= self.gamma < 1:
-      raise ValueError(f"sac.gamma must be in [0, 1) (got {self.gamma})")
+      raise ValueError(f"{flag('sac.gamma')} must be in [0, 1) (got {self.gamma})")
     if not 0 < self.tau <= 1:
-      raise ValueError(f"sac.tau must be in (0, 1] (got {self.tau})")
-    if self.log_std_min >= self.log_std_max:
-      raise ValueError("sac.log_std_min must be below sac.log_std_max")
+      raise ValueError(f"{flag('sac.tau')} must be in (0, 1] (got {self.tau})")
+    for name in ("log_std_min", "log_std_max", "target_entropy"):
+      value = getattr(self, name)
+      if value is not None and not math.isfinite(value):
+        raise ValueError(f"{flag('sac.' + name)} must be a finite number (got {value})")
+    if not self.log_std_min < self.log_std_max:
+      raise ValueError(f"{flag('sac.log_std_min')} ({self.log_std_min}) must be below {flag('sac.log_std_max')} ({self.log_std_max})")
     if self.update_order not in UPDATE_ORDERS:
-      raise ValueError(f"sac.update_order must be one of {', '.join(UPDATE_ORDERS)} (got {self.update_order!r})")
+      raise ValueError(f"{flag('sac.update_order')} must be one of {', '.join(UPDATE_ORDERS)} (got {self.update_order!r})")
 
 
 @dataclasses.dataclass
@@ -72,10 +78,14 @@ class DiscriminatorConfig:
       raise ValueError(f"--disc.indices is read with --disc.input indices only (got --disc.input {self.input}); pass both, or drop it")
     if self.input == "indices":
       if not self.indices:
-        raise ValueError("disc.input=indices needs --disc.indices I [I ...]")
+        raise ValueError("--disc.input indices needs --disc.indices I [I ...]")
       if obs_dim is not None and (min(self.indices) < 0 or max(self.indices) >= obs_dim):
-        raise ValueError(f"disc.indices must lie in [0, {obs_dim}) for this env (got {self.indices})")
-    if not self.hidden or min(self.hidden) < 1:
-      raise ValueError(f"disc.hidden needs positive widths (got {self.hidden})")
-    if self.lr <= 0:
-      raise ValueError(f"disc.lr must be > 0 (got {self.lr})")
+        raise ValueError(f"--disc.indices must lie in [0, {obs_dim}) for this env (got {self.indices})")
+    _widths("disc.hidden", self.hidden)
+    if not 0 < self.lr < math.inf:
+      raise ValueError(f"{flag('disc.lr')} must be a finite number > 0 (got {self.lr})")
+
+
+def _widths(name: str, hidden: tuple[int, ...]) -> None:
+  if not hidden or min(hidden) < 1:
+    raise ValueError(f"{flag(name)} needs one or more positive widths (got {hidden})")

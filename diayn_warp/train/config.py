@@ -7,7 +7,7 @@ import json
 import pathlib
 import time
 
-from diayn_warp.checks import at_least, flag, output_folder
+from diayn_warp.checks import at_least, at_most, flag, output_folder
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
 from diayn_warp.sim import get_spec, resolve_device
 
@@ -130,7 +130,9 @@ class TrainConfig:
              buffer_size=(self.buffer_size, 1), log_interval=(self.log_interval, 1),
              checkpoint_interval=(self.checkpoint_interval, 1), keep_checkpoints=(self.keep_checkpoints, 1),
              eval_episodes_per_skill=(self.eval_episodes_per_skill, 1), max_episode_steps=(self.max_episode_steps, 1),
-             eval_steps=(self.eval_steps, 1))  # fmt: skip
+             eval_steps=(self.eval_steps, 1), seed=(self.seed, 0))  # fmt: skip
+    # Warp kernels count episode steps in int32; numpy and torch take 32-bit seeds.
+    at_most(max_episode_steps=(self.max_episode_steps, 2**31 - 1), seed=(self.seed, 2**32 - 1))
     if self.compile_autotune and not self.compile_update:
       raise ValueError("--compile-autotune tunes the compiled update: pass --compile-update too")
     if self.compile_autotune and not self.device.startswith("cuda"):
@@ -195,11 +197,18 @@ class TrainConfig:
     return dataclasses.asdict(self)
 
   @classmethod
-  def from_json(cls, data: dict) -> TrainConfig:
-    data = dict(data)
-    sac = SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.pop("sac").items()})
-    disc = DiscriminatorConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.pop("disc").items()})
-    return cls(**data, sac=sac, disc=disc)
+  def from_json(cls, data: dict, source: str = "the config") -> TrainConfig:
+    """A config saved by to_json; `source` (a path, a checkpoint) names it in the error a foreign
+    or damaged one gets."""
+    try:
+      data = _known_fields(cls, data, "")
+      sac, disc = (kind(**_known_fields(kind, data.pop(name), f"{name}."))
+                   for name, kind in (("sac", SACConfig), ("disc", DiscriminatorConfig)))  # fmt: skip
+      return cls(**data, sac=sac, disc=disc)
+    except KeyError as exc:
+      raise ValueError(f"{source}: not a diayn-warp train config (no field {exc})") from None
+    except TypeError as exc:
+      raise ValueError(f"{source}: not a diayn-warp train config ({exc})") from None
 
   @classmethod
   def load(cls, run_dir: str | pathlib.Path) -> TrainConfig:
@@ -207,8 +216,17 @@ class TrainConfig:
     if not path.is_file():
       raise FileNotFoundError(f"{path} not found: --resume needs a run directory written by diayn-warp train")
     try:
-      return cls.from_json(json.loads(path.read_text()))
+      data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
       raise ValueError(f"{path}: not valid JSON ({exc}); restore it from a checkpoint's config or start a new run") from None
-    except (KeyError, TypeError, AttributeError) as exc:
-      raise ValueError(f"{path}: not a diayn-warp train config ({type(exc).__name__}: {exc})") from None
+    return cls.from_json(data, source=str(path))
+
+
+def _known_fields(kind, data, prefix: str) -> dict:
+  """`data`'s fields for the dataclass `kind` (lists as tuples), refusing fields it does not have."""
+  if not isinstance(data, dict):
+    raise TypeError(f"{prefix.rstrip('.') or 'it'} is a JSON {type(data).__name__}, not an object")
+  unknown = sorted(set(data) - {field.name for field in dataclasses.fields(kind)})
+  if unknown:
+    raise TypeError(f"unknown field {', '.join(prefix + name for name in unknown)}: saved by another diayn-warp version?")
+  return {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()}
