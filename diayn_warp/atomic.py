@@ -14,12 +14,22 @@ FILE_MODE = 0o666 & ~_UMASK
 
 
 @contextlib.contextmanager
+def writable_folder(folder: pathlib.Path):
+  """Errors of making `folder` or a temp file in it name the folder the user chose, not the temp file."""
+  try:
+    yield
+  except OSError as exc:
+    raise OSError(exc.errno, exc.strerror, str(folder)) from None
+
+
+@contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
   """Yield a temp path in the target's folder; on success it replaces `path` in one rename."""
   path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  # The temp name keeps the target suffix: writers such as ffmpeg pick the format from it.
-  fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+  with writable_folder(path.parent):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # The temp name keeps the target suffix: writers such as ffmpeg pick the format from it.
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
   os.close(fd)
   try:
     yield pathlib.Path(tmp)

@@ -25,7 +25,8 @@ import torch
 from safetensors.torch import save_file
 from torch import nn
 
-from diayn_warp.atomic import FILE_MODE, atomic_path
+from diayn_warp.atomic import FILE_MODE, atomic_path, writable_folder
+from diayn_warp.checks import one_line, output_file, output_folder
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.train import checkpoint as ckpt
@@ -166,8 +167,10 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
     "diayn_warp.action_low": env_info["action_low"], "diayn_warp.action_high": env_info["action_high"],
     "diayn_warp.discriminator": {"on": config.disc.on, **feat.to_json()},
   }  # fmt: skip
-  out.parent.mkdir(parents=True, exist_ok=True)
-  with tempfile.TemporaryDirectory(prefix=".export-", dir=out.parent) as tmp_name:
+  with writable_folder(out.parent):
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = tempfile.TemporaryDirectory(prefix=".export-", dir=out.parent)
+  with staging as tmp_name:
     tmp = pathlib.Path(tmp_name) / "bundle"
     tmp.mkdir()
     _export_onnx(
@@ -219,6 +222,10 @@ def check_bundle_out(out: pathlib.Path, source: pathlib.Path | None = None) -> N
   what is at `out`, so that must be nothing, or a bundle of the same form."""
   if not out.name.endswith((".skills", ".skills.zip")) or out.name in (".skills", ".skills.zip"):
     raise ValueError(f"--out {out}: a bundle path ends in .skills (a directory) or .skills.zip (one file)")
+  if out.name.endswith(".zip"):
+    output_file("out", out)
+  else:
+    output_folder("out", out)
   if source is not None:
     src, dst = source.resolve(), out.resolve()
     if dst == src or dst in src.parents:
@@ -251,9 +258,7 @@ def export(source: str | os.PathLike, out: str | os.PathLike) -> pathlib.Path:
   check_bundle_out(pathlib.Path(out), source)
   path = ckpt.latest(source, "export") if source.is_dir() else source
   state = ckpt.load(path, "cpu")
-  if "env_info" not in state:
-    raise ValueError(f"{path} is not a diayn-warp training checkpoint (no env_info)")
-  config = TrainConfig.from_json(state["config"])
+  config = TrainConfig.from_json(state["config"], source=f"the config in {path}")
   env_info = json.loads(state["env_info"])
   record = json.loads(state.get("last_eval", "{}"))
   agent = agent_from_state(state, config, env_info)
@@ -265,5 +270,9 @@ def agent_from_state(state: dict, config: TrainConfig, env_info: dict) -> DIAYNA
   agent = DIAYNAgent(len(env_info["obs_names"]), len(env_info["action_low"]), config.skills, features,
                      np.array(env_info["action_low"]), np.array(env_info["action_high"]), config.sac, config.disc,
                      "cpu")  # fmt: skip
-  agent.load_state_dict(state["agent"])
+  try:
+    agent.load_state_dict(state["agent"])
+  except RuntimeError as exc:  # networks that do not match the checkpoint's own config: a damaged or edited file
+    raise ValueError(f"the checkpoint's networks do not match its config ({one_line(exc)}); export from an unedited "
+                     "checkpoint") from None  # fmt: skip
   return agent

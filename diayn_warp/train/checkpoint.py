@@ -6,12 +6,14 @@ Everything is stored as tensors and plain containers so `torch.load(weights_only
 from __future__ import annotations
 
 import pathlib
+import pickle
 import re
 
 import numpy as np
 import torch
 
 from diayn_warp.atomic import atomic_path
+from diayn_warp.checks import one_line
 
 _NAME = re.compile(r"step_(\d+)\.pt$")
 
@@ -65,9 +67,27 @@ def latest(run_dir: pathlib.Path, purpose: str = "resume") -> pathlib.Path:
   return found[-1]
 
 
-def load(path: pathlib.Path, device) -> dict:
+# What an export reads from a checkpoint, and what a resume reads besides (Runner.state_dict writes all).
+EXPORT_KEYS = ("config", "env_info", "agent", "env_steps", "updates")
+RESUME_KEYS = (*EXPORT_KEYS, "optimizers", "rng", "env", "skills", "metric_sums", "random_until", "updates_from")
+
+
+def load(path: pathlib.Path, device, needs: tuple[str, ...] = EXPORT_KEYS) -> dict:
+  """A checkpoint written by diayn-warp train, with the entries `needs` names."""
+  fix = "pass a step_*.pt file written by diayn-warp train"
   try:
-    return torch.load(path, map_location=device, weights_only=True)
+    state = torch.load(path, map_location=device, weights_only=True)
   except Exception as exc:  # corrupted or foreign file
-    raise ValueError(f"cannot read checkpoint {path} ({exc.__class__.__name__}: {str(exc).splitlines()[0]}); "
-                     "pass a step_*.pt file written by diayn-warp train") from None  # fmt: skip
+    raise ValueError(f"cannot read checkpoint {path} ({_unreadable(exc)}); {fix}") from None
+  missing = [key for key in needs if not isinstance(state, dict) or key not in state]
+  if missing:
+    raise ValueError(f"{path} is not a diayn-warp training checkpoint (no {', '.join(missing)}); {fix}")
+  return state
+
+
+def _unreadable(exc: Exception) -> str:
+  if isinstance(exc, pickle.UnpicklingError):  # torch's text is advice on weights_only, which never applies here
+    return "not a torch checkpoint of tensors and plain containers"
+  if isinstance(exc, EOFError):
+    return "the file is empty or cut short"
+  return f"{type(exc).__name__}: {one_line(exc, 200)}"

@@ -13,6 +13,7 @@ import pathlib
 import torch
 from safetensors.torch import load_file
 
+from diayn_warp.checks import one_line
 from diayn_warp.diayn.networks import Actor, Discriminator
 from diayn_warp.train.config import TrainConfig
 from skill_library import SkillLibrary
@@ -20,7 +21,7 @@ from skill_library import SkillLibrary
 
 def training_config(lib: SkillLibrary) -> TrainConfig:
   """The training config a bundle records in its manifest."""
-  return TrainConfig.from_json(lib.manifest["training"]["config"])
+  return TrainConfig.from_json(lib.manifest["training"]["config"], source=f"{lib.source}: manifest.json training.config")
 
 
 def load_prefixed(module: torch.nn.Module, weights: dict[str, torch.Tensor], prefix: str) -> None:
@@ -29,9 +30,8 @@ def load_prefixed(module: torch.nn.Module, weights: dict[str, torch.Tensor], pre
   try:  # modules upgrade older layouts themselves (TwinQ: schema-1 critics)
     module.load_state_dict(tensors)
   except RuntimeError as exc:
-    detail = " ".join(str(exc).split())[:300]
     raise ValueError(f"weights.safetensors: the {prefix!r} tensors do not match this diayn-warp's network "
-                     f"({detail}); re-export the bundle with this version") from None  # fmt: skip
+                     f"({one_line(exc)}); re-export the bundle with this version") from None  # fmt: skip
 
 
 @dataclasses.dataclass
