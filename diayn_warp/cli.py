@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import re
 import sys
 from typing import Annotated
 
@@ -122,7 +123,26 @@ def main(argv: list[str] | None = None) -> int:
   except OSError as exc:  # a path that cannot be read or written: name it and the reason
     print(f"diayn-warp: error: {_os_error_line(exc)}", file=sys.stderr)
     return 2
+  except RuntimeError as exc:
+    if not _out_of_memory(exc):
+      raise
+    print(f"diayn-warp: error: out of memory ({_failed_allocation(exc)}); use fewer --worlds, a smaller --batch-size, "
+          "or the command's other size flags", file=sys.stderr)  # fmt: skip
+    return 2
   return 0
+
+
+def _out_of_memory(exc: RuntimeError) -> bool:
+  """torch's allocators failing (train checks its large parts first, train/memory.py; what is left is
+  sizes it cannot foresee, such as the worlds' contacts)."""
+  import torch
+
+  return isinstance(exc, torch.OutOfMemoryError) or "can't allocate memory" in str(exc)
+
+
+def _failed_allocation(exc: RuntimeError) -> str:
+  size = re.search(r"[Tt]ried to allocate (\d[\d.,]* ?[A-Za-z]+)", str(exc))
+  return f"an allocation of {size.group(1)} failed" if size else "an allocation failed"
 
 
 def _init_warp_without_driver_notice(wp) -> None:

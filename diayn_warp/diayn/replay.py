@@ -28,14 +28,8 @@ class ReplayBuffer:
       raise ValueError(f"replay capacity must be >= 1 (got {capacity})")
     self.capacity = capacity
     self.device = torch.device(device)
-    widths = {"obs": obs_dim, "next_obs": obs_dim, "feat": feat_dim, "next_feat": feat_dim, "action": act_dim}
-    scalars = ["terminated", "truncated", "valid"] + (["reward"] if store_reward else [])
-    self._columns: dict[str, tuple[int, int | None]] = {}  # key -> (first column, width; None: a scalar)
-    offset = 0
-    for key, width in [*widths.items(), *((key, None) for key in scalars)]:
-      self._columns[key] = (offset, width)
-      offset += 1 if width is None else width
-    self.rows = torch.zeros(capacity, offset, dtype=torch.float32, device=self.device)
+    self._columns, width = self._layout(obs_dim, feat_dim, act_dim, store_reward)
+    self.rows = torch.zeros(capacity, width, dtype=torch.float32, device=self.device)
     self.skills = torch.zeros(capacity, dtype=torch.int64, device=self.device)
     self.storage: dict[str, torch.Tensor] = {**self._split(self.rows), "skill": self.skills}
     self.ptr = 0
@@ -47,6 +41,22 @@ class ReplayBuffer:
     self._wp_rows = wp.from_torch(self.rows)
     self._wp_skills = wp.from_torch(self.skills, dtype=wp.int64)
     self._wp_size = wp.from_torch(self._size.view(1), dtype=wp.int64)
+
+  @staticmethod
+  def _layout(obs_dim: int, feat_dim: int, act_dim: int, store_reward: bool) -> tuple[dict[str, tuple[int, int | None]], int]:
+    """key -> (first column, width; None: a scalar) of the float rows, and the rows' width."""
+    widths = {"obs": obs_dim, "next_obs": obs_dim, "feat": feat_dim, "next_feat": feat_dim, "action": act_dim}
+    scalars = ["terminated", "truncated", "valid"] + (["reward"] if store_reward else [])
+    columns, offset = {}, 0
+    for key, width in [*widths.items(), *((key, None) for key in scalars)]:
+      columns[key] = (offset, width)
+      offset += 1 if width is None else width
+    return columns, offset
+
+  @classmethod
+  def bytes_per_row(cls, obs_dim: int, feat_dim: int, act_dim: int, store_reward: bool = False) -> int:
+    """Bytes one transition takes: its float32 columns and its int64 skill (before allocating a buffer)."""
+    return 4 * cls._layout(obs_dim, feat_dim, act_dim, store_reward)[1] + 8
 
   def _split(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
     """Column views of a [n, width] block: [n, dim] for vectors, [n] for scalars."""

@@ -25,6 +25,7 @@ from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
 from diayn_warp.train.interrupt import StopOnSignal
 from diayn_warp.train.logger import RunLogger, summary
+from diayn_warp.train.memory import check_fits, free_bytes, planned_bytes
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +52,6 @@ class Runner:
       if checkpoint.checkpoints(run_dir):
         raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
     self.cfg, self.run_dir, self.callback = cfg, run_dir, callback
-    if cfg.learning_starts >= cfg.steps:
-      log.warning("--learning-starts %d >= --steps %d: no gradient update will run, and the skills stay untrained",
-                  cfg.learning_starts, cfg.steps)  # fmt: skip
 
     if cfg.device.startswith("cuda"):
       torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
@@ -68,6 +66,7 @@ class Runner:
     )  # fmt: skip
     env = self.env
     self.features = FeatureSpec.resolve(cfg.disc, env.obs_names)
+    check_fits(planned_bytes(cfg, env, self.features.dim), cfg.device, free_bytes(cfg.device))  # before allocating them
     self.agent = DIAYNAgent(
       env.obs_dim, env.act_dim, cfg.skills, self.features, env.action_low, env.action_high, cfg.sac, cfg.disc,
       env.torch_device, bf16=cfg.bf16,
@@ -86,6 +85,9 @@ class Runner:
     self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
     # The run directory appears once everything above was built: a refused config leaves none behind.
     run_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.learning_starts >= cfg.steps:  # after every check: a refused run gets its one-line error alone
+      log.warning("--learning-starts %d >= --steps %d: no gradient update will run, and the skills stay untrained",
+                  cfg.learning_starts, cfg.steps)  # fmt: skip
     write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
     self.env_steps = 0
     self.updates = 0
@@ -279,7 +281,7 @@ class Runner:
     return checkpoint.save(self.run_dir, self.env_steps, self.state_dict(), self.cfg.keep_checkpoints)
 
   def _restore(self, path: pathlib.Path) -> None:
-    state = checkpoint.load(path, self.env.torch_device)
+    state = checkpoint.load(path, self.env.torch_device, checkpoint.RESUME_KEYS)
     self.env_steps, self.updates = int(state["env_steps"]), int(state["updates"])
     self.agent.load_state_dict(state["agent"])
     self.agent.load_optimizer_state(state["optimizers"])
