@@ -1,5 +1,7 @@
 """Bad inputs to every command: one line naming the flag and the fix, exit code 2, nothing written."""
 
+import pathlib
+
 import pytest
 
 from diayn_warp.cli import main
@@ -111,6 +113,56 @@ def test_export_names_what_is_wrong_with_its_source(capsys, tmp_path, monkeypatc
   assert err.startswith("diayn-warp: error: cannot read checkpoint fake.pt (") and len(err.splitlines()) == 1
   assert err.endswith("); pass a step_*.pt file written by diayn-warp train")
   assert sorted(p.name for p in tmp_path.iterdir()) == ["src"]
+  (tmp_path / "afile").write_text("")
+  for out in ("afile/b.skills", "afile/b.skills.zip"):
+    assert main(["export", "fake.pt", "--out", str(tmp_path / out)]) == 2
+    assert capsys.readouterr().err.strip() == (f"diayn-warp: error: --out {tmp_path / out}: {tmp_path / 'afile'} is a file, "
+                                               "not a folder; choose another path")  # fmt: skip
+
+
+@pytest.mark.skipif(not pathlib.Path("/proc/self").is_dir(), reason="needs Linux's /proc, where no file can be made")
+def test_an_unwritable_folder_is_named_not_the_temp_file_beside_the_target():
+  from diayn_warp.atomic import write_text
+
+  with pytest.raises(OSError) as error:
+    write_text("/proc/report.json", "{}")
+  assert error.value.filename == "/proc"
+
+
+def test_export_refuses_empty_foreign_and_edited_checkpoints_in_one_line(capsys, tmp_path, monkeypatch):
+  import json
+
+  import torch
+
+  from diayn_warp.train.config import TrainConfig
+
+  monkeypatch.chdir(tmp_path)
+  config = TrainConfig(device="cpu", skills=3, run_name="x").resolved().to_json()
+  env_info = json.dumps({"name": "point_nav", "obs_names": ["x", "y", "vx", "vy"], "action_low": [-1.0, -1.0],
+                         "action_high": [1.0, 1.0]})  # fmt: skip
+  newer = {**config, "sac": {**config["sac"], "zeta": 1}}
+  full = {"config": config, "env_info": env_info, "agent": {}, "env_steps": 0, "updates": 0}
+  pathlib.Path("empty.pt").write_bytes(b"")
+  torch.save([1, 2], "list.pt")
+  torch.save({"format": 1, "agent": {}}, "partial.pt")
+  torch.save({**full, "config": newer}, "newer.pt")
+  torch.save(full, "no_weights.pt")
+  expected = {
+    "empty.pt": "cannot read checkpoint empty.pt (the file is empty or cut short); pass a step_*.pt file written by diayn-warp train",
+    "list.pt": "list.pt is not a diayn-warp training checkpoint (no config, env_info, agent, env_steps, updates); pass a "
+               "step_*.pt file written by diayn-warp train",
+    "partial.pt": "partial.pt is not a diayn-warp training checkpoint (no config, env_info, env_steps, updates); pass a "
+                  "step_*.pt file written by diayn-warp train",
+    "newer.pt": "the config in newer.pt: not a diayn-warp train config (unknown field sac.zeta: saved by another "
+                "diayn-warp version?)",
+    "no_weights.pt": "the checkpoint's networks do not match its config (Error(s) in loading state_dict for DIAYNAgent: "
+                     "Missing key(s) in state_dict: ",
+  }  # fmt: skip
+  for name, message in expected.items():
+    assert main(["export", name, "--out", "b.skills"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"diayn-warp: error: {message}") and len(err.splitlines()) == 1, err
+  assert not pathlib.Path("b.skills").exists()
 
 
 def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
@@ -132,6 +184,12 @@ def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
   for name in ("objects.npz", "text.npz", "truncated.npz"):
     with pytest.raises(ValueError, match=rf"{name}: not an .npz of numeric arrays \(expected obs \[T, obs_dim\] and com_xy"):
       load_expert(tmp_path / name)
+  np.savez(tmp_path / "nan.npz", obs=np.full((3, 4), np.nan, np.float32), com_xy=np.zeros((3, 2), np.float32))
+  np.savez(tmp_path / "words.npz", obs=np.ones((3, 4), np.float32), com_xy=np.full((3, 2), "a"))
+  with pytest.raises(ValueError, match=r"nan.npz: obs must hold finite numbers \(it has dtype float32 and NaN or infinite entries\)$"):
+    load_expert(tmp_path / "nan.npz")
+  with pytest.raises(ValueError, match=r"words.npz: com_xy must hold finite numbers \(it has dtype <U1\)$"):
+    load_expert(tmp_path / "words.npz")
   assert load_expert(tmp_path / "ok.npz")["obs"].shape == (3, 4)
 
 
@@ -155,7 +213,7 @@ def test_a_cpu_run_prints_only_our_line(tmp_path):
           "--out", str(tmp_path)]  # fmt: skip
   proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
   assert proc.returncode == 2
-  assert proc.stderr.strip() == "diayn-warp: error: disc.indices must lie in [0, 4) for this env (got (999,))", proc.stderr
+  assert proc.stderr.strip() == "diayn-warp: error: --disc.indices must lie in [0, 4) for this env (got (999,))", proc.stderr
 
 
 _HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]), "on_parse_error")
@@ -228,3 +286,25 @@ def test_the_flags_we_suggest_are_the_flags_tyro_makes():
       parser = tyro.extras.get_parser(config)
     made = {flag for action in parser._actions for flag in action.option_strings} - {"-h", "--help"}
     assert _flags_of(config) == made, name
+
+
+def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden(capsys, monkeypatch):
+  import diayn_warp.cli as cli
+
+  def allocate(error):
+    def dispatch(config):
+      raise error
+
+    return dispatch
+
+  monkeypatch.setattr(cli, "_dispatch", allocate(RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. "
+                                                              "DefaultCPUAllocator: can't allocate memory: you tried to "
+                                                              "allocate 8400000000000 bytes. Error code 12")))  # fmt: skip
+  assert main(["export", "run", "--out", "b.skills"]) == 2
+  assert capsys.readouterr().err.strip() == (
+    "diayn-warp: error: out of memory (an allocation of 8400000000000 bytes failed); use fewer --worlds, a smaller "
+    "--batch-size, or the command's other size flags"
+  )
+  monkeypatch.setattr(cli, "_dispatch", allocate(RuntimeError("a bug")))
+  with pytest.raises(RuntimeError, match="a bug"):
+    main(["export", "run", "--out", "b.skills"])

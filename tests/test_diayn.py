@@ -226,13 +226,25 @@ def _tiny_disc():
     (["--env", "cheeta"], "unknown env 'cheeta'"),
     (["--skills", "1"], "--skills must be >= 2"),
     (["--worlds", "0"], "--worlds must be >= 1"),
-    (["--sac.lr", "-1"], "sac.lr must be > 0"),
+    (["--sac.lr", "-1"], "--sac.lr must be a finite number > 0 (got -1.0)"),
+    (["--sac.lr", "nan"], "--sac.lr must be a finite number > 0 (got nan)"),
+    (["--sac.alpha", "inf"], "--sac.alpha must be a finite number > 0 (got inf)"),
+    (["--disc.lr", "nan"], "--disc.lr must be a finite number > 0 (got nan)"),
+    (["--sac.log-std-min", "nan"], "--sac.log-std-min must be a finite number (got nan)"),
+    (["--sac.autotune-alpha", "--sac.target-entropy", "nan"], "--sac.target-entropy must be a finite number (got nan)"),
+    (["--sac.hidden", "0"], "--sac.hidden needs one or more positive widths (got (0,))"),
     (["--disc.input", "indices"], "needs --disc.indices"),
     (["--resume", "/nonexistent/run"], "config.json not found"),
     (["--time-limit", "0"], "--time-limit must be a positive"),
     (["--max-episode-steps", "0"], "--max-episode-steps must be >= 1 (got 0)"),  # not "the default"
     (["--max-episode-steps", "-1"], "--max-episode-steps must be >= 1 (got -1)"),
     (["--log-interval", "0"], "--log-interval must be >= 1 (got 0)"),
+    (["--max-episode-steps", "9999999999999"], "--max-episode-steps must be <= 2147483647 (got 9999999999999)"),
+    (["--seed", "-1"], "--seed must be >= 0 (got -1)"),
+    (["--buffer-size", "100000000000"], "(its replay buffer 8,568.2 GiB): lower --buffer-size"),
+    (["--eval-episodes-per-skill", "100000000"], "(its evaluation worlds "),
+    (["--sac.hidden", "1000000000"], "(its networks and optimizer state 745.1 GiB): lower --skills, --sac.hidden or"),
+    (["--seed", "99999999999999999999999"], "--seed must be <= 4294967295 (got 99999999999999999999999)"),
     (["--eval-steps", "0"], "--eval-steps must be >= 1 (got 0)"),
     (["--run-name", "../escape"], "--run-name '../escape': a run name is one folder name under --out"),
     (["--run-name", ""], "--run-name '': a run name is one folder name"),
@@ -257,14 +269,21 @@ def test_unusable_run_files_and_folders_are_one_line_exit_2(capsys, tmp_path):
 
   (tmp_path / "afile.txt").write_text("")
   bad_json, not_ours, unstarted = tmp_path / "bad_json", tmp_path / "not_ours", tmp_path / "unstarted"
+  newer, listed = tmp_path / "newer", tmp_path / "listed"
   saved = json.dumps(TrainConfig(device="cpu", out=str(tmp_path), run_name="unstarted").resolved().to_json())
-  for folder, text in ((bad_json, "{bad"), (not_ours, '{"env": "point_nav"}'), (unstarted, saved)):
+  from_newer = json.loads(saved)
+  from_newer["sac"]["zeta"] = 1
+  for folder, text in ((bad_json, "{bad"), (not_ours, '{"env": "point_nav"}'), (unstarted, saved),
+                       (newer, json.dumps(from_newer)), (listed, "[1, 2]")):  # fmt: skip
     folder.mkdir()
     (folder / "config.json").write_text(text)
   cases = {
     ("--out", str(tmp_path / "afile.txt")): f"--out {tmp_path / 'afile.txt'}: is a file; pass a folder",
     ("--resume", str(bad_json)): f"{bad_json / 'config.json'}: not valid JSON",
-    ("--resume", str(not_ours)): f"{not_ours / 'config.json'}: not a diayn-warp train config (KeyError: 'sac')",
+    ("--resume", str(not_ours)): f"{not_ours / 'config.json'}: not a diayn-warp train config (no field 'sac')",
+    ("--resume", str(newer)): f"{newer / 'config.json'}: not a diayn-warp train config (unknown field sac.zeta: saved by "
+                              "another diayn-warp version?)",
+    ("--resume", str(listed)): f"{listed / 'config.json'}: not a diayn-warp train config (it is a JSON list, not an object)",
     ("--resume", str(unstarted)): f"no checkpoint in {unstarted / 'checkpoints'}; nothing to resume",
   }
   for args, message in cases.items():
@@ -302,6 +321,28 @@ def test_a_time_limit_spent_before_the_first_evaluation_exits_cleanly(capsys, tm
   assert "time limit of 1e-09 s reached at 0 env steps" in out and "--resume" in out
   assert (tmp_path / "t" / "checkpoints" / "step_000000000000.pt").exists()
   assert not (tmp_path / "t" / "library.skills").exists()  # nothing trained, nothing exported
+
+
+@pytest.mark.parametrize("store_reward", [False, True])
+def test_a_runs_planned_replay_and_networks_are_the_bytes_it_allocates(store_reward):
+  from diayn_warp.diayn import DiscriminatorConfig, SACConfig
+  from diayn_warp.diayn.agent import DIAYNAgent
+  from diayn_warp.diayn.features import FeatureSpec
+  from diayn_warp.diayn.replay import ReplayBuffer
+  from diayn_warp.train.memory import _mlp_parameters, check_fits
+
+  replay = ReplayBuffer(1000, obs_dim=5, feat_dim=3, act_dim=2, device="cpu", store_reward=store_reward)
+  assert 1000 * ReplayBuffer.bytes_per_row(5, 3, 2, store_reward) == replay.nbytes == 1000 * (4 * (21 + store_reward) + 8)
+  sac, disc = SACConfig(hidden=(32, 16)), DiscriminatorConfig(hidden=(8,))
+  agent = DIAYNAgent(5, 2, 7, FeatureSpec("obs", 5, tuple(range(5)), tuple("abcde")), -np.ones(2), np.ones(2), sac, disc, "cpu")
+  trained = sum(p.numel() for net in (agent.actor, agent.critic, agent.discriminator) for p in net.parameters())
+  counted = _mlp_parameters(12, 32, 16, 4) + 2 * _mlp_parameters(14, 32, 16, 1) + _mlp_parameters(5, 8, 7)
+  assert counted == trained
+  parts = {"a": (600, "--a"), "b": (500, "--b")}
+  check_fits(parts, "cpu", 1100)
+  check_fits(parts, "cpu", None)  # free memory unknown: no check
+  with pytest.raises(ValueError, match=r"^this run needs about 0.0 GiB on cpu, more than the 0.0 GiB free \(its a 0.0 GiB\): lower --a$"):
+    check_fits(parts, "cpu", 1099)
 
 
 def test_replay_ring_counters_live_on_the_device():

@@ -121,3 +121,23 @@ def test_tool_errors_point_to_the_help_as_the_script_was_run(capsys, monkeypatch
     parser.parse_args()
   assert capsys.readouterr().err.splitlines() == [
     "bench_train.py: error: argument --worlds: invalid int value: 'x' (see python tools/bench_train.py --help)"]
+
+
+def test_the_tools_refuse_a_bad_out_path_and_hidden_width_before_measuring(tmp_path, capsys):
+  import pytest
+  import tool_args
+  from bench_train import check_train_config
+
+  (tmp_path / "afile").write_text("")
+  parser = tool_args.ArgumentParser(prog="bench_train.py")
+  base = dict(env="point_nav", skills=4, batch=64, hidden=[16], update_order="simultaneous", cublaslt=False, device="cpu")
+  for changes, message in (
+    ({"out": str(tmp_path / "afile" / "x.jsonl")}, f"--out {tmp_path / 'afile' / 'x.jsonl'}: {tmp_path / 'afile'} is a file"),
+    ({"out": None, "hidden": [16, 0]}, "--hidden needs positive widths (got 16 0)"),
+  ):
+    with pytest.raises(SystemExit) as exit_:
+      check_train_config(parser, SimpleNamespace(**{**base, **changes}), [4])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"bench_train.py: error: {message}") and len(err.splitlines()) == 1, err
+  check_train_config(parser, SimpleNamespace(**base, out=str(tmp_path / "ok.jsonl")), [4])  # passes

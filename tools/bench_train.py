@@ -127,12 +127,17 @@ def make_runner(args, num_worlds: int, out_dir: str):
 
 
 def check_train_config(parser: argparse.ArgumentParser, args, world_counts) -> None:
-  """The measurements' TrainConfig validated before any work: a bad value is a one-line usage error."""
-  for n in world_counts:
-    try:
+  """The measurements' TrainConfig and --out validated before any work: a bad value is a one-line usage error."""
+  from diayn_warp.checks import output_file
+
+  if min(args.hidden) < 1:  # before the config's own check, which would name its --sac.hidden
+    parser.error(f"--hidden needs positive widths (got {' '.join(map(str, args.hidden))})")
+  try:
+    output_file("out", args.out)
+    for n in world_counts:
       train_config(args, n, tempfile.gettempdir()).resolved()
-    except ValueError as exc:
-      parser.error(str(exc))
+  except ValueError as exc:
+    parser.error(str(exc))
 
 
 def bench(args, num_worlds: int) -> dict:

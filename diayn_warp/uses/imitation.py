@@ -83,6 +83,9 @@ def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
       raise ValueError(f"{path}: missing array {key!r} (expected obs [T, obs_dim] and com_xy [T, 2])")
     if traj[key].ndim != 2:
       raise ValueError(f"{path}: {key} has shape {traj[key].shape} (expected obs [T, obs_dim] and com_xy [T, 2])")
+    if traj[key].dtype.kind not in "fiu" or not np.isfinite(traj[key]).all():
+      raise ValueError(f"{path}: {key} must hold finite numbers (it has dtype {traj[key].dtype}"
+                       f"{'' if traj[key].dtype.kind not in 'fiu' else ' and NaN or infinite entries'})")  # fmt: skip
   if len(traj["obs"]) < 1 or len(traj["com_xy"]) < 1:
     raise ValueError(f"{path}: an empty trajectory (obs {traj['obs'].shape}, com_xy {traj['com_xy'].shape}); T must be >= 1")
   return traj
