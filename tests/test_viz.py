@@ -58,6 +58,18 @@ def test_videos_differ_between_skills_and_decode_back(two_skills):
   assert sheet.shape[2] == 3 and sheet.shape[0] >= 48 and sheet.shape[1] >= 128
 
 
+@needs_gl
+def test_an_unknown_camera_or_an_oversized_frame_fails_before_any_output(two_skills, tmp_path):
+  from diayn_warp.viz.render import RenderConfig, render
+
+  for changes, message in (({"camera": "nope"}, "no camera 'nope' in this model$"),
+                           ({"width": 100_000}, "--width 100000 --height 48: no offscreen framebuffer of that size")):  # fmt: skip
+    settings = dict(steps=2, width=64, height=48, device="cpu", out=str(tmp_path / "out"))
+    with pytest.raises(ValueError, match=message):
+      render(RenderConfig(str(two_skills), **{**settings, **changes}))
+    assert not (tmp_path / "out").exists()
+
+
 def test_trace_plot_is_a_png_with_one_line_per_skill(tmp_path):
   import matplotlib
 

@@ -110,14 +110,22 @@ def _robot_radius(mujoco, model) -> float:
   return max(float(reach.max()), 0.25)
 
 
+def _renderer(mujoco, model, width: int, height: int):
+  if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+    model.vis.global_.offwidth, model.vis.global_.offheight = max(width, 640), max(height, 480)
+  try:
+    return mujoco.Renderer(model, height=height, width=width)
+  except mujoco.FatalError as exc:  # the GL backend's framebuffer size limit
+    raise ValueError(f"--width {width} --height {height}: no offscreen framebuffer of that size ({exc}); "
+                     "render smaller frames") from None  # fmt: skip
+
+
 def render_frames(model, qpos: np.ndarray, qvel: np.ndarray, width: int, height: int, camera, desc: str) -> np.ndarray:
   """Frames [T, H, W, 3] of one world's states; the renderer is closed before returning."""
   import mujoco
 
-  if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
-    model.vis.global_.offwidth, model.vis.global_.offheight = max(width, 640), max(height, 480)
   data = mujoco.MjData(model)
-  renderer = mujoco.Renderer(model, height=height, width=width)
+  renderer = _renderer(mujoco, model, width, height)
   try:
     cam = _camera(mujoco, model, camera)
     frames = np.empty((len(qpos), height, width, 3), dtype=np.uint8)
@@ -175,6 +183,7 @@ def render(cfg: RenderConfig) -> dict[str, pathlib.Path]:
   cfg.validate()
   choose_backend(cfg.gl)  # before mujoco makes a GL context
   import imageio.v2 as imageio
+  import mujoco
 
   bundle = resolve_bundle(cfg.source)
   device = resolve_device(cfg.device)
@@ -185,6 +194,9 @@ def render(cfg: RenderConfig) -> dict[str, pathlib.Path]:
     raise ValueError(f"--skills must lie in [0, {frozen.num_skills}) (got {bad})")
   env, qpos, qvel, _ = record_states(frozen, skills, cfg.steps or min(frozen.env_kwargs()["max_episode_steps"], 200),
                                      device, cfg.seed)  # fmt: skip
+  # An unknown camera or a size the GL backend refuses fails before any frame, not under a progress bar.
+  _camera(mujoco, env.mj_model, cfg.camera)
+  _renderer(mujoco, env.mj_model, cfg.width, cfg.height).close()
   out = pathlib.Path(cfg.out) if cfg.out else pathlib.Path(bundle).resolve().parent / "render"
   out.mkdir(parents=True, exist_ok=True)
   fps = cfg.fps or max(1, round(1.0 / env.dt))
