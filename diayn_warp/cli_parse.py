@@ -58,6 +58,9 @@ class _ErrorWords:
     if isinstance(event, _errors.InvalidChoice):
       return f"{_flag(event.argument)} takes one of {', '.join(map(str, event.choices))}, not {event.value!r}"
     if isinstance(event, (_errors.MissingArgs, _errors.BadValue)):
+      misplaced = self._option_before_command()
+      if misplaced:  # `--out a.skills export RUN`: the flag went to the top level, so the command lacks it
+        return misplaced
       unknown = self._unknown_flags()
       if isinstance(event, _errors.MissingArgs):
         line = f"missing {' and '.join(_flag(arg_ctx.arg) for arg_ctx in event.missing_arguments)}"
@@ -89,13 +92,20 @@ class _ErrorWords:
     known = _flags_of(self.commands[command]) | {"-h", "--help"}
     return [t for t in self.args[1:] if t.startswith("-") and t.split("=", 1)[0] not in known]
 
+  def _option_before_command(self) -> str | None:
+    """The line for a command line that starts with an option and names its command later."""
+    later = next((a for a in self.args if a in self.commands), None)
+    if self.args and self.args[0].startswith("-") and later is not None:
+      return f"options go after the command: {self.prog} {later} {self.args[0]} ..."
+    return None
+
   def _unrecognized(self, tokens: list[str]) -> str:
     command = self._command()
     if command is None:
       token = tokens[0]
-      later = next((a for a in self.args if a in self.commands), None)
-      if token.startswith("-") and later is not None:
-        return f"options go after the command: {self.prog} {later} {token} ..."
+      misplaced = self._option_before_command()
+      if misplaced and token == self.args[0]:
+        return misplaced
       close = difflib.get_close_matches(token, list(self.commands), n=1)
       hint = f"did you mean {close[0]}? " if close else ""
       return f"unknown command {token!r}; {hint}the commands are {', '.join(self.commands)}"

@@ -252,6 +252,7 @@ _HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]
     (["train", "--sac.autotune-alpha=yes"], "--sac.autotune-alpha is a switch and takes no value (got 'yes'); use "
                                             "--sac.autotune-alpha or --sac.no-autotune-alpha (see diayn-warp train --help)"),
     (["--seed", "1", "train"], "options go after the command: diayn-warp train --seed ... (see diayn-warp --help)"),
+    (["--out", "a.skills", "export", "run"], "options go after the command: diayn-warp export --out ... (see diayn-warp --help)"),
     (["train", "--bogus"], "unknown option for train: --bogus (see diayn-warp train --help)"),  # no far-fetched guess
     (["train", "--sac"], "unknown option for train: --sac (a group: use --sac.NAME) (see diayn-warp train --help)"),
   ],
