@@ -46,6 +46,11 @@ def main() -> int:
   if args.repeats < 1:
     parser.error(f"--repeats must be >= 1 (got {args.repeats})")
   from skill_library import BundleError, SkillLibrary
+  from skill_library.library import thread_count_problem
+
+  problem = thread_count_problem(args.threads)  # before the untrained bundle, whose export starts Warp
+  if problem:
+    parser.error(f"--threads {problem} (got {args.threads})")
 
   with tempfile.TemporaryDirectory() as tmp:
     path = args.bundle or _untrained_bundle(pathlib.Path(tmp))
