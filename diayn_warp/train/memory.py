@@ -15,7 +15,9 @@ from diayn_warp.train.config import TrainConfig
 def free_bytes(device: str) -> int | None:
   """Memory a run can still allocate on `device` (CPU: the kernel's MemAvailable); None if unknown."""
   if device.startswith("cuda"):
-    return torch.cuda.mem_get_info(torch.device(device))[0]
+    cuda = torch.device(device)
+    cached = torch.cuda.memory_reserved(cuda) - torch.cuda.memory_allocated(cuda)  # torch's free blocks count too
+    return torch.cuda.mem_get_info(cuda)[0] + cached
   try:
     with open("/proc/meminfo") as meminfo:
       for line in meminfo:
