@@ -309,3 +309,22 @@ def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden
   monkeypatch.setattr(cli, "_dispatch", allocate(RuntimeError("a bug")))
   with pytest.raises(RuntimeError, match="a bug"):
     main(["export", "run", "--out", "b.skills"])
+
+
+@pytest.mark.parametrize(
+  "argv, message",
+  [
+    (["best-skill", "--task", "point_nav_x", "--episodes", "100000000"], "(its 400,000,000 rollout worlds "),
+    (["best-skill", "--task", "point_nav_x", "--steps", "10000000000"], "(its 16 rollout worlds "),  # their traces
+    (["make-experts", "--out", "experts", "--episodes", "100000000"], "(its 400,000,000 rollout worlds "),
+    (["hrl", "--task", "point_nav_goal", "--worlds", "1000000000"], "(its 1,000,000,000 rollout worlds "),
+    (["finetune", "--task", "point_nav_x", "--worlds", "1000000000"], "(its 1,000,000,000 rollout worlds "),  # before best-skill
+  ],
+)
+def test_rollout_worlds_that_cannot_fit_are_refused_before_any_work(trained, argv, message, capsys, tmp_path, monkeypatch):
+  """Against the machine's free memory: each case needs at least a few TiB."""
+  _, bundle = trained
+  command, *flags = argv
+  err = _one_line_error(capsys, [command, str(bundle), "--device", "cpu", *flags], tmp_path, monkeypatch)
+  assert err.startswith("this run needs about ") and message in err and err.endswith(("--episodes (per skill) or --steps",
+                                                                                       "--worlds"))  # fmt: skip

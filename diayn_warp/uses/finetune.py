@@ -31,7 +31,7 @@ from diayn_warp.sim import resolve_device
 from diayn_warp.train.interrupt import StopOnSignal
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
 from diayn_warp.uses.frozen import FrozenSkills, load_prefixed, training_config
-from diayn_warp.uses.rollout import make_env, rollout
+from diayn_warp.uses.rollout import check_worlds_fit, make_env, rollout
 from diayn_warp.uses.tasks import Task, make_task, task_env_name
 
 
@@ -93,16 +93,18 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   worlds = cfg.worlds or (4096 if cuda else 16)
   torch.manual_seed(cfg.seed)
   frozen = FrozenSkills.load(cfg.bundle, device)
+  env_name = task_env_name(cfg.task, frozen.env_name)
+  for count, flag in ((worlds, "--worlds"), (cfg.eval_episodes, "--eval-episodes")):  # before the best-skill search
+    check_worlds_fit(frozen, count, device, env_name, sized_by=flag)
   z = cfg.skill
   if z is None:
     z = best_skill(BestSkillConfig(cfg.bundle, cfg.task, device=device, seed=cfg.seed,
                                    out=str(pathlib.Path(cfg.out) / "best_skill.json")))["best_skill"]  # fmt: skip
   if not 0 <= z < frozen.num_skills:
     raise ValueError(f"--skill must lie in [0, {frozen.num_skills}) (got {z})")
-  env_name = task_env_name(cfg.task, frozen.env_name)
   env = make_env(frozen, worlds, device, env_name, cfg.seed)
   task = make_task(cfg.task, env)
-  eval_env = make_env(frozen, cfg.eval_episodes, device, env_name, cfg.seed + 1)
+  eval_env = make_env(frozen, cfg.eval_episodes, device, env_name, cfg.seed + 1, sized_by="--eval-episodes")
   eval_task = make_task(cfg.task, eval_env)
 
   trained = training_config(frozen.library)

@@ -124,7 +124,8 @@ def imitate(cfg: ImitateConfig) -> dict:
   trajs = [load_expert(p) for p in paths]
   inferred = [infer(skills, t) for t in trajs]
   steps = max(len(t["obs"]) for t in trajs)
-  env = make_env(skills, len(trajs), device, seed=cfg.seed, max_episode_steps=max(steps, 1))
+  env = make_env(skills, len(trajs), device, seed=cfg.seed, max_episode_steps=max(steps, 1),
+                 sized_by="fewer or shorter expert trajectories")  # fmt: skip
   z = torch.tensor([i[0] for i in inferred], device=env.torch_device)
   result = rollout(env, skills, z, Task(env), steps, cfg.seed)
   imitation_xy = result.com_xy.cpu().numpy()  # [steps, experts, 2]
@@ -169,7 +170,8 @@ def make_experts(cfg: MakeExpertsConfig) -> list[pathlib.Path]:
   device = resolve_device(cfg.device)
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills
-  env = make_env(skills, k * cfg.episodes, device, seed=cfg.seed)
+  env = make_env(skills, k * cfg.episodes, device, seed=cfg.seed, sized_by="--episodes (per skill) or --steps",
+                 trace_steps=cfg.steps)  # fmt: skip
   steps = cfg.steps or env.max_episode_steps
   world_skill = torch.arange(k * cfg.episodes, device=env.torch_device) % k
   result = rollout(env, skills, world_skill, Task(env), steps, cfg.seed, noise=cfg.noise)

@@ -7,6 +7,8 @@ import dataclasses
 import torch
 
 from diayn_warp.sim import BatchedEnv
+from diayn_warp.sim.bench import array_bytes
+from diayn_warp.train.memory import check_fits, free_bytes
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.tasks import Task
 
@@ -55,10 +57,32 @@ def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, ta
 
 
 def make_env(skills: FrozenSkills, num_worlds: int, device: str, env_name: str | None = None, seed: int = 0,
-             max_episode_steps: int | None = None) -> BatchedEnv:  # fmt: skip
+             max_episode_steps: int | None = None, sized_by: str = "--worlds", trace_steps: int | None = None) -> BatchedEnv:  # fmt: skip
+  """The bundle's env with `num_worlds` worlds, once they and their rollout traces fit the device's
+  free memory (check_worlds_fit)."""
+  kwargs = _env_kwargs(skills, env_name, max_episode_steps)
+  check_worlds_fit(skills, num_worlds, device, env_name, max_episode_steps, sized_by, trace_steps)
+  return BatchedEnv(num_worlds=num_worlds, device=device, seed=seed, **kwargs)
+
+
+def check_worlds_fit(skills: FrozenSkills, num_worlds: int, device: str, env_name: str | None = None,
+                     max_episode_steps: int | None = None, sized_by: str = "--worlds",
+                     trace_steps: int | None = None) -> None:  # fmt: skip
+  """Raise a ValueError naming `sized_by` (the flags that set them) unless `num_worlds` worlds and
+  their rollout traces of `trace_steps` (default: an episode) fit the free memory: a one-world env
+  gives the size of a world (its model is shared by all), before thousands are allocated or the
+  out-of-memory killer ends the run."""
+  kwargs = _env_kwargs(skills, env_name, max_episode_steps)
+  probe = BatchedEnv(num_worlds=1, device=device, use_graph=False, **kwargs)
+  steps = trace_steps or kwargs["max_episode_steps"]
+  per_world = array_bytes(probe) - array_bytes(probe.model) + 4 * steps * (probe.obs_dim + 2)  # obs, x-y traces
+  check_fits({f"{num_worlds:,} rollout worlds": (num_worlds * per_world, sized_by)}, device, free_bytes(device))
+
+
+def _env_kwargs(skills: FrozenSkills, env_name: str | None, max_episode_steps: int | None) -> dict:
   kwargs = skills.env_kwargs()
   if env_name is not None:
     kwargs["name"] = env_name
   if max_episode_steps is not None:
     kwargs["max_episode_steps"] = max_episode_steps
-  return BatchedEnv(num_worlds=num_worlds, device=device, seed=seed, **kwargs)
+  return kwargs
