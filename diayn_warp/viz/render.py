@@ -64,7 +64,8 @@ def resolve_bundle(source: str | pathlib.Path) -> pathlib.Path:
 @torch.no_grad()
 def record_states(frozen: FrozenSkills, skills: list[int], steps: int, device: str, seed: int, episodes: int = 1):
   """qpos, qvel [T, n, *] and com_xy [T, n, 2] of deterministic rollouts; world w runs skills[w % len]."""
-  env = make_env(frozen, len(skills) * episodes, device, seed=seed, max_episode_steps=steps)
+  env = make_env(frozen, len(skills) * episodes, device, seed=seed, max_episode_steps=steps,
+                 sized_by="--steps, or fewer skills or episodes")  # fmt: skip
   z = torch.tensor(skills * episodes, device=env.torch_device)
   qpos, qvel, xy = [], [], []
   for _ in range(steps):
