@@ -96,8 +96,10 @@ class _OneLineErrors(argparse.ArgumentParser):
     """Report the unknown options (else every stray argument), each with the known option closest to it, if any."""
     named = []
     for token in [t for t in extra if t.startswith("-")] or extra:
-      close = difflib.get_close_matches(token.split("=", 1)[0], self.known_options, n=1)
-      named.append(f"{token} (did you mean {close[0]}?)" if close else token)
+      # names compared without their dashes, which every option shares (--bogus is not close to --obs)
+      names = {option.lstrip("-"): option for option in self.known_options}
+      close = difflib.get_close_matches(token.split("=", 1)[0].lstrip("-"), list(names), n=1, cutoff=0.7)
+      named.append(f"{token} (did you mean {names[close[0]]}?)" if close else token)
     self.error(f"unrecognized arguments: {' '.join(named)}")
 
 

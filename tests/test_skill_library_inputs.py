@@ -32,6 +32,8 @@ from skill_library.cli import main as skill_cli
     (["verify", "x.skills", "extra"],
      "skill-library verify: error: unrecognized arguments: extra (see skill-library verify --help)"),
     (["--bogus"], "skill-library: error: unrecognized arguments: --bogus (see skill-library --help)"),
+    (["run", "x.skills", "--bogus"],  # no suggestion: the dashes every option shares do not make it close to --obs
+     "skill-library run: error: unrecognized arguments: --bogus (see skill-library run --help)"),
     (["verify", "--bogus", "x.skills"], "skill-library verify: error: unrecognized arguments: --bogus "
                                         "(see skill-library verify --help)"),
   ],
