@@ -87,6 +87,12 @@ def array_bytes(*objects) -> int:
   return sum(walk(o) for o in objects)
 
 
+def world_bytes(env: BatchedEnv) -> float:
+  """Warp array bytes one of the env's worlds holds: all of its arrays but its model, which the
+  worlds share."""
+  return (array_bytes(env) - array_bytes(env.model)) / env.num_worlds
+
+
 def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, warmup: int) -> dict:
   env = BatchedEnv(name=name, num_worlds=num_worlds, device=device)
   action = torch.zeros(num_worlds, env.act_dim, device=env.torch_device)

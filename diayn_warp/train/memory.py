@@ -8,7 +8,7 @@ import torch
 
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.sim import BatchedEnv
-from diayn_warp.sim.bench import array_bytes
+from diayn_warp.sim.bench import world_bytes
 from diayn_warp.train.config import TrainConfig
 
 
@@ -41,9 +41,8 @@ def planned_bytes(cfg: TrainConfig, env: BatchedEnv, feat_dim: int) -> dict[str,
   disc = _mlp_parameters(feat_dim, *cfg.disc.hidden, k)
   # float32 weights, gradients and Adam's two moments of each network, and the target critics' weights
   networks = 4 * (4 * (actor + critics + disc) + critics)
-  sim_per_world = (array_bytes(env) - array_bytes(env.model)) / env.num_worlds  # its model is shared
   eval_worlds = k * cfg.eval_episodes_per_skill
-  evaluation = int(eval_worlds * (sim_per_world + 8 * cfg.eval_steps))  # worlds and their x-y traces
+  evaluation = int(eval_worlds * (world_bytes(env) + 8 * cfg.eval_steps))  # worlds and their x-y traces
   replay = cfg.buffer_size * ReplayBuffer.bytes_per_row(obs, feat_dim, act, cfg.disc.reward_at_collection)
   return {
     "replay buffer": (replay, "--buffer-size"),

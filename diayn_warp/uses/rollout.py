@@ -7,7 +7,7 @@ import dataclasses
 import torch
 
 from diayn_warp.sim import BatchedEnv
-from diayn_warp.sim.bench import array_bytes
+from diayn_warp.sim.bench import world_bytes
 from diayn_warp.train.memory import check_fits, free_bytes
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.tasks import Task
@@ -61,7 +61,7 @@ def make_env(skills: FrozenSkills, num_worlds: int, device: str, env_name: str |
   """The bundle's env with `num_worlds` worlds, once they and their rollout traces fit the device's
   free memory (check_worlds_fit)."""
   kwargs = _env_kwargs(skills, env_name, max_episode_steps)
-  check_worlds_fit(skills, num_worlds, device, env_name, max_episode_steps, sized_by, trace_steps)
+  _check_fit(kwargs, num_worlds, device, sized_by, trace_steps)
   return BatchedEnv(num_worlds=num_worlds, device=device, seed=seed, **kwargs)
 
 
@@ -69,13 +69,16 @@ def check_worlds_fit(skills: FrozenSkills, num_worlds: int, device: str, env_nam
                      max_episode_steps: int | None = None, sized_by: str = "--worlds",
                      trace_steps: int | None = None) -> None:  # fmt: skip
   """Raise a ValueError naming `sized_by` (the flags that set them) unless `num_worlds` worlds and
-  their rollout traces of `trace_steps` (default: an episode) fit the free memory: a one-world env
-  gives the size of a world (its model is shared by all), before thousands are allocated or the
-  out-of-memory killer ends the run."""
-  kwargs = _env_kwargs(skills, env_name, max_episode_steps)
-  probe = BatchedEnv(num_worlds=1, device=device, use_graph=False, **kwargs)
-  steps = trace_steps or kwargs["max_episode_steps"]
-  per_world = array_bytes(probe) - array_bytes(probe.model) + 4 * steps * (probe.obs_dim + 2)  # obs, x-y traces
+  their rollout traces of `trace_steps` (default: an episode) fit the free memory."""
+  _check_fit(_env_kwargs(skills, env_name, max_episode_steps), num_worlds, device, sized_by, trace_steps)
+
+
+def _check_fit(env_kwargs: dict, num_worlds: int, device: str, sized_by: str, trace_steps: int | None) -> None:
+  # A one-world env gives the size of a world, before thousands are allocated or the
+  # out-of-memory killer ends the run.
+  probe = BatchedEnv(num_worlds=1, device=device, use_graph=False, **env_kwargs)
+  steps = trace_steps or env_kwargs["max_episode_steps"]
+  per_world = world_bytes(probe) + 4 * steps * (probe.obs_dim + 2)  # its arrays, obs and x-y traces
   check_fits({f"{num_worlds:,} rollout worlds": (num_worlds * per_world, sized_by)}, device, free_bytes(device))
 
 
