@@ -319,6 +319,8 @@ def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden
     (["make-experts", "--out", "experts", "--episodes", "100000000"], "(its 400,000,000 rollout worlds "),
     (["hrl", "--task", "point_nav_goal", "--worlds", "1000000000"], "(its 1,000,000,000 rollout worlds "),
     (["finetune", "--task", "point_nav_x", "--worlds", "1000000000"], "(its 1,000,000,000 rollout worlds "),  # before best-skill
+    (["finetune", "--task", "point_nav_x", "--steps", "100000000000", "--buffer-size", "100000000000"],
+     "(its replay buffer "),  # also before best-skill
   ],
 )
 def test_rollout_worlds_that_cannot_fit_are_refused_before_any_work(trained, argv, message, capsys, tmp_path, monkeypatch):
@@ -327,4 +329,4 @@ def test_rollout_worlds_that_cannot_fit_are_refused_before_any_work(trained, arg
   command, *flags = argv
   err = _one_line_error(capsys, [command, str(bundle), "--device", "cpu", *flags], tmp_path, monkeypatch)
   assert err.startswith("this run needs about ") and message in err and err.endswith(("--episodes (per skill) or --steps",
-                                                                                       "--worlds"))  # fmt: skip
+                                                                                       "--worlds", "--buffer-size or --steps"))  # fmt: skip

@@ -29,9 +29,10 @@ from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import policy_input
 from diayn_warp.sim import resolve_device
 from diayn_warp.train.interrupt import StopOnSignal
+from diayn_warp.train.memory import check_fits, free_bytes
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
 from diayn_warp.uses.frozen import FrozenSkills, load_prefixed, training_config
-from diayn_warp.uses.rollout import check_worlds_fit, make_env, rollout
+from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import Task, make_task, task_env_name
 
 
@@ -94,14 +95,9 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   torch.manual_seed(cfg.seed)
   frozen = FrozenSkills.load(cfg.bundle, device)
   env_name = task_env_name(cfg.task, frozen.env_name)
-  for count, flag in ((worlds, "--worlds"), (cfg.eval_episodes, "--eval-episodes")):  # before the best-skill search
-    check_worlds_fit(frozen, count, device, env_name, sized_by=flag)
-  z = cfg.skill
-  if z is None:
-    z = best_skill(BestSkillConfig(cfg.bundle, cfg.task, device=device, seed=cfg.seed,
-                                   out=str(pathlib.Path(cfg.out) / "best_skill.json")))["best_skill"]  # fmt: skip
-  if not 0 <= z < frozen.num_skills:
-    raise ValueError(f"--skill must lie in [0, {frozen.num_skills}) (got {z})")
+  if cfg.skill is not None and not 0 <= cfg.skill < frozen.num_skills:
+    raise ValueError(f"--skill must lie in [0, {frozen.num_skills}) (got {cfg.skill})")
+  # The envs and the replay are sized and checked against the free memory before the best-skill search.
   env = make_env(frozen, worlds, device, env_name, cfg.seed)
   task = make_task(cfg.task, env)
   eval_env = make_env(frozen, cfg.eval_episodes, device, env_name, cfg.seed + 1, sized_by="--eval-episodes")
@@ -121,7 +117,14 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     weights = load_file(str(frozen.library.path / "weights.safetensors"), device=str(env.torch_device))
     for name in ("actor", "critic", "critic_target"):
       load_prefixed(getattr(agent, name), weights, name)
-  replay = ReplayBuffer(max(min(steps, cfg.buffer_size), worlds), obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True)
+  rows = max(min(steps, cfg.buffer_size), worlds)
+  row_bytes = ReplayBuffer.bytes_per_row(obs_dim, features.dim, env.act_dim, store_reward=True)
+  check_fits({"replay buffer": (rows * row_bytes, "--buffer-size or --steps")}, device, free_bytes(device))
+  z = cfg.skill
+  if z is None:
+    z = best_skill(BestSkillConfig(cfg.bundle, cfg.task, device=device, seed=cfg.seed,
+                                   out=str(pathlib.Path(cfg.out) / "best_skill.json")))["best_skill"]  # fmt: skip
+  replay = ReplayBuffer(rows, obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True)
   skill = torch.full((worlds,), z, dtype=torch.long, device=env.torch_device)
   low = torch.as_tensor(env.action_low, device=env.torch_device)
   high = torch.as_tensor(env.action_high, device=env.torch_device)
