@@ -95,9 +95,9 @@ class _OneLineErrors(argparse.ArgumentParser):
   def unrecognized(self, extra: list[str]):
     """Report the unknown options (else every stray argument), each with the known option closest to it, if any."""
     named = []
+    # names compared without their dashes, which every option shares (--bogus is not close to --obs)
+    names = {option.lstrip("-"): option for option in self.known_options}
     for token in [t for t in extra if t.startswith("-")] or extra:
-      # names compared without their dashes, which every option shares (--bogus is not close to --obs)
-      names = {option.lstrip("-"): option for option in self.known_options}
       close = difflib.get_close_matches(token.split("=", 1)[0].lstrip("-"), list(names), n=1, cutoff=0.7)
       named.append(f"{token} (did you mean {names[close[0]]}?)" if close else token)
     self.error(f"unrecognized arguments: {' '.join(named)}")

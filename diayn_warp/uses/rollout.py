@@ -58,22 +58,15 @@ def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, ta
 
 def make_env(skills: FrozenSkills, num_worlds: int, device: str, env_name: str | None = None, seed: int = 0,
              max_episode_steps: int | None = None, sized_by: str = "--worlds", trace_steps: int | None = None) -> BatchedEnv:  # fmt: skip
-  """The bundle's env with `num_worlds` worlds, once they and their rollout traces fit the device's
-  free memory (check_worlds_fit)."""
+  """The bundle's env with `num_worlds` worlds, once they and their rollout traces of `trace_steps`
+  (default: an episode) fit the device's free memory; a ValueError names `sized_by` (the flags that
+  set them) if they do not."""
   kwargs = _env_kwargs(skills, env_name, max_episode_steps)
-  _check_fit(kwargs, num_worlds, device, sized_by, trace_steps)
+  _check_worlds_fit(kwargs, num_worlds, device, sized_by, trace_steps)
   return BatchedEnv(num_worlds=num_worlds, device=device, seed=seed, **kwargs)
 
 
-def check_worlds_fit(skills: FrozenSkills, num_worlds: int, device: str, env_name: str | None = None,
-                     max_episode_steps: int | None = None, sized_by: str = "--worlds",
-                     trace_steps: int | None = None) -> None:  # fmt: skip
-  """Raise a ValueError naming `sized_by` (the flags that set them) unless `num_worlds` worlds and
-  their rollout traces of `trace_steps` (default: an episode) fit the free memory."""
-  _check_fit(_env_kwargs(skills, env_name, max_episode_steps), num_worlds, device, sized_by, trace_steps)
-
-
-def _check_fit(env_kwargs: dict, num_worlds: int, device: str, sized_by: str, trace_steps: int | None) -> None:
+def _check_worlds_fit(env_kwargs: dict, num_worlds: int, device: str, sized_by: str, trace_steps: int | None) -> None:
   # A one-world env gives the size of a world, before thousands are allocated or the
   # out-of-memory killer ends the run.
   probe = BatchedEnv(num_worlds=1, device=device, use_graph=False, **env_kwargs)
