@@ -190,6 +190,11 @@ def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
     load_expert(tmp_path / "nan.npz")
   with pytest.raises(ValueError, match=r"words.npz: com_xy must hold finite numbers \(it has dtype <U1\)$"):
     load_expert(tmp_path / "words.npz")
+  np.save(tmp_path / "bare.npy", np.ones((3, 4), np.float32))  # np.save, not np.savez: one unnamed array
+  (tmp_path / "renamed.npz").write_bytes((tmp_path / "bare.npy").read_bytes())
+  for name in ("bare.npy", "renamed.npz"):
+    with pytest.raises(ValueError, match=rf"{name}: not an .npz .*; it holds one array of shape \(3, 4\), as np.save writes: save with np.savez$"):
+      load_expert(tmp_path / name)
   assert load_expert(tmp_path / "ok.npz")["obs"].shape == (3, 4)
 
 
