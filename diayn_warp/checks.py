@@ -41,6 +41,12 @@ def within(name: str, value: float, low: float, high: float) -> None:
     raise ValueError(f"{flag(name)} must lie in [{low}, {high}] (got {value})")
 
 
+def batch_fits_buffer(batch_size: int, buffer_size: int) -> None:
+  """A replay buffer smaller than one batch never holds a batch: no gradient update would run."""
+  if batch_size > buffer_size:
+    raise ValueError(f"--batch-size ({batch_size}) must not exceed --buffer-size ({buffer_size}): no update could run")
+
+
 def one_line(exc: BaseException, limit: int = 300) -> str:
   """An exception's message on one line, at most `limit` characters (its class name when it has none)."""
   text = " ".join(str(exc).split())

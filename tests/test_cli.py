@@ -42,6 +42,8 @@ def test_every_command_checks_its_device_first(command, capsys, tmp_path, monkey
     ("finetune", ["--batch-size", "-3"], "--batch-size must be >= 1 (got -3)"),
     ("finetune", ["--learning-starts", "-1"], "--learning-starts must be >= 0 (got -1)"),
     ("finetune", ["--eval-episodes", "0"], "--eval-episodes must be >= 1 (got 0)"),
+    ("finetune", ["--batch-size", "512", "--buffer-size", "100"],
+     "--batch-size (512) must not exceed --buffer-size (100): no update could run"),
     ("hrl", ["--epochs", "0"], "--epochs must be >= 1 (got 0)"),
     ("hrl", ["--iterations", "-3"], "--iterations must be >= 1 (got -3)"),
     ("hrl", ["--gamma", "5"], "--gamma must lie in [0.0, 1.0] (got 5.0)"),

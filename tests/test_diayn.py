@@ -120,11 +120,18 @@ def test_resume_continues_exactly(tmp_path):
 
   cut = Runner(_small(tmp_path, run_name="cut", **kw), callback=stop_at_1200).train()
   assert cut.interrupted and cut.checkpoint.name == "step_000000001200.pt"
+  # As a crash leaves it: a record logged after the last checkpoint, then a line cut short.
+  with (cut.run_dir / "metrics.jsonl").open("a") as f:
+    f.write('{"env_steps": 1600, "stale": true}\n{"env_steps": 2400, "eval/acc')
+  with pytest.raises(ValueError, match=r"^--steps 1000 is fewer than the 1,200 env steps .*cut has run: pass more"):
+    train(TrainConfig(resume=str(cut.run_dir), steps=1_000, progress=False))
+  with pytest.raises(ValueError, match=r"^--resume '': pass the directory of the run to continue"):
+    train(TrainConfig(resume="", progress=False))
   resumed = train(TrainConfig(resume=str(cut.run_dir), progress=False))
   assert not resumed.interrupted
   a = [json.loads(x) for x in (full.run_dir / "metrics.jsonl").read_text().splitlines()]
   b = [json.loads(x) for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()]
-  assert [r["env_steps"] for r in b] == [800, 1_600, 2_400]
+  assert [r["env_steps"] for r in b] == [800, 1_600, 2_400] and not any("stale" in r for r in b)
   for ra, rb in zip(a[1:], b[1:]):  # the records after the interruption
     for key in ra:
       if key.startswith(("eval/", "loss/", "train/")) or key in ("alpha", "updates"):
@@ -156,8 +163,17 @@ def test_a_signal_or_the_time_limit_stops_at_a_checkpoint(tmp_path):
   # A resume takes its limit from its own command: one already spent takes no step, none runs on.
   spent = train(TrainConfig(resume=str(timed.run_dir), time_limit=1e-9, progress=False))
   assert spent.checkpoint.name == "step_000000001200.pt" and not spent.interrupted
-  resumed = train(TrainConfig(resume=str(timed.run_dir), progress=False))
+  # A --steps of its own moves the run's end, earlier or later.
+  shorter = train(TrainConfig(resume=str(timed.run_dir), steps=1_600, progress=False))
+  assert shorter.checkpoint.name == "step_000000001600.pt"
+  resumed = train(TrainConfig(resume=str(timed.run_dir), steps=2_400, progress=False))
   assert [json.loads(x)["env_steps"] for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()] == [800, 1_600, 2_400]
+  # A damaged latest checkpoint: the error names the one a resume can fall back to.
+  latest = resumed.run_dir / "checkpoints" / "step_000000002400.pt"
+  latest.write_bytes(latest.read_bytes()[:100])
+  with pytest.raises(ValueError, match=r"step_000000002400.pt \(.*\); move it out of .*checkpoints to resume from "
+                                       r"step_000000001600.pt, the one before it$"):  # fmt: skip
+    train(TrainConfig(resume=str(timed.run_dir), progress=False))
   with pytest.raises(ValueError, match="--time-limit must be a positive"):
     _small(tmp_path, run_name="bad", time_limit=0.0).resolved()
 
@@ -252,6 +268,11 @@ def _tiny_disc():
     (["--device", "cuda:99"], "--device cuda:99: "),
     (["--disc.input", "indices", "--disc.indices", "999"], "999"),  # found once the env is built
     (["--disc.indices", "1", "2"], "--disc.indices is read with --disc.input indices only (got --disc.input obs)"),
+    (["--batch-size", "512", "--buffer-size", "100"], "--batch-size (512) must not exceed --buffer-size (100): no update"),
+    (["--resume", ""], "--resume '': pass the directory of the run to continue"),
+    (["--sac.target-entropy", "-2"], "--sac.target-entropy is what --sac.autotune-alpha tunes alpha towards: pass both"),
+    (["--bf16"], "--bf16 is bfloat16 autocast on CUDA and does nothing on cpu: drop it, or use --device cuda"),
+    (["--cublaslt"], "--cublaslt chooses the CUDA matrix-product library: use it with --device cuda, or drop it"),
   ],
 )
 def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):

@@ -57,7 +57,7 @@ def save(run_dir: pathlib.Path, env_steps: int, state: dict, keep: int) -> pathl
 def checkpoints(run_dir: pathlib.Path) -> list[pathlib.Path]:
   folder = pathlib.Path(run_dir) / "checkpoints"
   found = [p for p in folder.glob("step_*.pt") if _NAME.search(p.name)]
-  return sorted(found, key=lambda p: int(_NAME.search(p.name).group(1)))
+  return sorted(found, key=env_steps_of)
 
 
 def latest(run_dir: pathlib.Path, purpose: str = "resume") -> pathlib.Path:
@@ -72,9 +72,15 @@ EXPORT_KEYS = ("config", "env_info", "agent", "env_steps", "updates")
 RESUME_KEYS = (*EXPORT_KEYS, "optimizers", "rng", "env", "skills", "metric_sums", "random_until", "updates_from")
 
 
-def load(path: pathlib.Path, device, needs: tuple[str, ...] = EXPORT_KEYS) -> dict:
-  """A checkpoint written by diayn-warp train, with the entries `needs` names."""
-  fix = "pass a step_*.pt file written by diayn-warp train"
+def env_steps_of(path: pathlib.Path) -> int:
+  """The env steps a checkpoint holds, from its name (save writes step_{env_steps}.pt)."""
+  return int(_NAME.search(pathlib.Path(path).name).group(1))
+
+
+def load(path: pathlib.Path, device, needs: tuple[str, ...] = EXPORT_KEYS,
+         fix: str = "pass a step_*.pt file written by diayn-warp train") -> dict:  # fmt: skip
+  """A checkpoint written by diayn-warp train, with the entries `needs` names; `fix` ends the error
+  an unreadable one gets."""
   try:
     state = torch.load(path, map_location=device, weights_only=True)
   except Exception as exc:  # corrupted or foreign file

@@ -7,7 +7,7 @@ import json
 import pathlib
 import time
 
-from diayn_warp.checks import at_least, at_most, flag, output_folder
+from diayn_warp.checks import at_least, at_most, batch_fits_buffer, flag, output_folder
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
 from diayn_warp.sim import get_spec, resolve_device
 
@@ -31,7 +31,7 @@ class TrainConfig:
   worlds: int | None = None
   """Parallel worlds; default: 4096 on CUDA, 16 on CPU."""
   steps: int | None = None
-  """Total env steps (transitions over all worlds); default: 20k on point_nav, 50M elsewhere."""
+  """Total env steps (transitions over all worlds); default: 20k on point_nav, 50M elsewhere (on --resume: the run's, and a new value moves its end)."""
   device: str | None = None
   """'cuda' or 'cpu'; default: cuda if available, else cpu."""
   seed: int = 0
@@ -119,6 +119,11 @@ class TrainConfig:
       cfg.eval_steps = cfg.max_episode_steps
     if cfg.run_name is None:
       cfg.run_name = f"{cfg.env}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    # Settings that would do nothing, refused for a new run only (a saved one may continue on a CPU).
+    if cfg.bf16 and not device.startswith("cuda"):
+      raise ValueError(f"--bf16 is bfloat16 autocast on CUDA and does nothing on {device}: drop it, or use --device cuda")
+    if cfg.sac.target_entropy is not None and not cfg.sac.autotune_alpha:
+      raise ValueError("--sac.target-entropy is what --sac.autotune-alpha tunes alpha towards: pass both, or drop it")
     if (pathlib.Path(cfg.out) / cfg.run_name).is_file():
       raise ValueError(f"--run-name {cfg.run_name}: {pathlib.Path(cfg.out) / cfg.run_name} is a file; choose another run name")
     cfg.validate()
@@ -137,8 +142,11 @@ class TrainConfig:
       raise ValueError("--compile-autotune tunes the compiled update: pass --compile-update too")
     if self.compile_autotune and not self.device.startswith("cuda"):
       raise ValueError("--compile-autotune tunes CUDA matrix products: use it with --device cuda")
+    if self.cublaslt and not self.device.startswith("cuda"):
+      raise ValueError("--cublaslt chooses the CUDA matrix-product library: use it with --device cuda, or drop it")
     if self.time_limit is not None and not self.time_limit > 0:
       raise ValueError(f"--time-limit must be a positive number of seconds (got {self.time_limit})")
+    batch_fits_buffer(self.batch_size, self.buffer_size)
     if self.buffer_size < self.worlds:
       raise ValueError(f"--buffer-size ({self.buffer_size}) must hold one step of every world ({self.worlds})")
     self.sac.validate()
@@ -172,7 +180,7 @@ class TrainConfig:
                     for name in self._RESUME_HOUSEKEEPING}  # fmt: skip
     execution = {name: getattr(command, name) for name in self.RESUME_SETTINGS
                  if name not in ("steps", "device", *self._RESUME_HOUSEKEEPING)}  # fmt: skip
-    cfg = dataclasses.replace(self, steps=max(self.steps, command.steps or 0), resume=command.resume, device=device,
+    cfg = dataclasses.replace(self, steps=self.steps if command.steps is None else command.steps, resume=command.resume, device=device,
                               **housekeeping, **execution)  # fmt: skip
     cfg.validate()
     return cfg

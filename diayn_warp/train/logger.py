@@ -6,6 +6,8 @@ import json
 import math
 import pathlib
 
+from diayn_warp.atomic import write_text
+
 
 class RunLogger:
   def __init__(self, run_dir: pathlib.Path, tensorboard: bool = True):
@@ -29,6 +31,19 @@ class RunLogger:
           self.writer.add_scalar(key, value, step)
       self.writer.flush()
 
+  def keep_until(self, env_steps: int) -> None:
+    """For a resume from a checkpoint at `env_steps`: drop the records logged after it (the resumed
+    run logs them again) and a last line cut short by a crash, which the next record would join."""
+    if not self.metrics_path.exists():
+      return
+    text = self.metrics_path.read_text()
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+      lines.pop()
+    kept = [line for line in lines if not _logged_after(line, env_steps)]
+    if len(kept) != len(lines) or "".join(kept) != text:
+      write_text(self.metrics_path, "".join(kept))
+
   def records(self) -> list[dict]:
     if not self.metrics_path.exists():
       return []
@@ -37,6 +52,14 @@ class RunLogger:
   def close(self) -> None:
     if self.writer is not None:
       self.writer.close()
+
+
+def _logged_after(line: str, env_steps: int) -> bool:
+  try:
+    record = json.loads(line)
+  except ValueError:
+    return False  # not ours to judge: `report` names the damaged line
+  return isinstance(record, dict) and isinstance(record.get("env_steps"), int) and record["env_steps"] > env_steps
 
 
 def summary(record: dict, run_dir: pathlib.Path) -> str:

@@ -41,11 +41,8 @@ class RunResult:
 class Runner:
   def __init__(self, config: TrainConfig, callback: Callable[[Runner], None] | None = None):
     self._created = time.perf_counter()  # wall time includes kernel compilation and graph capture
-    if config.resume:
-      run_dir = pathlib.Path(config.resume)
-      saved = TrainConfig.load(run_dir)
-      resume_from = checkpoint.latest(run_dir)  # before anything is built or rewritten
-      cfg = saved.resumed_by(config)
+    if config.resume is not None:
+      cfg, run_dir, resume_from = _resumed(config)
     else:
       cfg = config.resolved()
       run_dir = pathlib.Path(cfg.out) / cfg.run_name
@@ -281,7 +278,10 @@ class Runner:
     return checkpoint.save(self.run_dir, self.env_steps, self.state_dict(), self.cfg.keep_checkpoints)
 
   def _restore(self, path: pathlib.Path) -> None:
-    state = checkpoint.load(path, self.env.torch_device, checkpoint.RESUME_KEYS)
+    older = checkpoint.checkpoints(self.run_dir)[:-1]
+    fix = (f"move it out of {path.parent} to resume from {older[-1].name}, the one before it" if older
+           else "no older checkpoint is left to resume from: start a new run")  # fmt: skip
+    state = checkpoint.load(path, self.env.torch_device, checkpoint.RESUME_KEYS, fix)
     self.env_steps, self.updates = int(state["env_steps"]), int(state["updates"])
     self.agent.load_state_dict(state["agent"])
     self.agent.load_optimizer_state(state["optimizers"])
@@ -303,7 +303,24 @@ class Runner:
     else:
       # No buffer saved: refill it with the restored policy before updates restart.
       self.updates_from = self.env_steps + max(self.cfg.learning_starts, self.cfg.batch_size)
+    self.logger.keep_until(self.env_steps)
     log.info("resumed %s at %s env steps", path, f"{self.env_steps:,}")
+
+
+def _resumed(command: TrainConfig) -> tuple[TrainConfig, pathlib.Path, pathlib.Path]:
+  """The config a --resume command continues its run with, the run directory and the checkpoint to
+  restore, checked before anything is built or rewritten."""
+  if not command.resume.strip():  # an unset shell variable: never start a new run instead
+    raise ValueError("--resume '': pass the directory of the run to continue (OUT/RUN_NAME)")
+  run_dir = pathlib.Path(command.resume)
+  saved = TrainConfig.load(run_dir)
+  resume_from = checkpoint.latest(run_dir)
+  done = checkpoint.env_steps_of(resume_from)
+  # Checked against --steps as given: a run's own total may be a few steps short of its last checkpoint.
+  if command.steps is not None and command.steps < done:
+    raise ValueError(f"--steps {command.steps} is fewer than the {done:,} env steps {run_dir} has run: pass more to continue "
+                     f"it, or export it as it is (diayn-warp export {run_dir} --out NAME.skills)")  # fmt: skip
+  return saved.resumed_by(command), run_dir, resume_from
 
 
 def train(config: TrainConfig, callback: Callable[[Runner], None] | None = None) -> RunResult:
