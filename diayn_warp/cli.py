@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import errno
 import logging
 import os
 import re
@@ -84,6 +85,14 @@ def _dispatch(config) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+  try:
+    return _main(argv)
+  except KeyboardInterrupt:  # a Ctrl-C during the imports or parsing, or a second one while a loop saves
+    print("diayn-warp: interrupted", file=sys.stderr)
+    return 130
+
+
+def _main(argv: list[str] | None) -> int:
   import warp as wp
 
   from diayn_warp.viz.gl import NoGLError, choose_backend
@@ -93,9 +102,8 @@ def main(argv: list[str] | None = None) -> int:
   asks_help = any(a in ("-h", "--help") for a in args)
   if args and args[0] in ("render", "report", "train") and not asks_help:
     # mujoco fixes its GL backend when first imported, so choose it before anything imports mujoco.
-    gl = args[args.index("--gl") + 1] if "--gl" in args[:-1] else None
     try:
-      choose_backend(gl)
+      choose_backend(_last_value(args, "--gl"))
     except NoGLError as exc:
       if args[0] == "render" or "--no-videos" not in args and args[0] == "report":
         print(f"diayn-warp: error: {exc}", file=sys.stderr)
@@ -112,11 +120,11 @@ def main(argv: list[str] | None = None) -> int:
   except ParseError as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2
+  from diayn_warp.train import interrupt  # after choose_backend: it imports mujoco
+
+  interrupt.clear_stopped_by()
   try:
     _dispatch(config)
-  except KeyboardInterrupt:
-    print("diayn-warp: interrupted", file=sys.stderr)
-    return 130
   except (CliError, ValueError, BundleError, NoGLError) as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2
@@ -129,7 +137,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"diayn-warp: error: out of memory ({_failed_allocation(exc)}); use fewer --worlds, a smaller --batch-size, "
           "or the command's other size flags", file=sys.stderr)  # fmt: skip
     return 2
-  return 0
+  # Stopped early by Ctrl-C or SIGTERM, after saving: not a success to `cmd && next`.
+  signum = interrupt.stopped_by()
+  return 0 if signum is None else 128 + signum
+
+
+def _last_value(args: list[str], name: str) -> str | None:
+  """The value of the last `name VALUE` or `name=VALUE` in args (the one the parser keeps)."""
+  value = None
+  for i, arg in enumerate(args):
+    if arg == name and i + 1 < len(args):
+      value = args[i + 1]
+    elif arg.startswith(name + "="):
+      value = arg[len(name) + 1 :]
+  return value
 
 
 def _out_of_memory(exc: RuntimeError) -> bool:
@@ -163,11 +184,21 @@ def _init_warp_without_driver_notice(wp) -> None:
     os.close(saved)
 
 
+_OS_ERROR_FIXES = {
+  errno.ENOENT: "check the path", errno.EACCES: "choose another path, or change its permissions",
+  errno.EPERM: "choose another path, or change its permissions", errno.EROFS: "choose a path on a writable disk",
+  errno.ENOSPC: "free some space, or choose a path on another disk", errno.EISDIR: "pass a file, not a folder",
+}  # fmt: skip
+
+
 def _os_error_line(exc: OSError) -> str:
   if exc.filename is None or exc.strerror is None:
     return str(exc)  # our own FileNotFoundErrors carry a whole sentence
   path = exc.filename if exc.filename2 is None else exc.filename2
-  return f"cannot use {path}: {exc.strerror.lower()}"
+  if exc.errno == errno.ENOENT and os.path.isdir(path):  # /proc, /sys: a folder that takes no new files
+    return f"cannot create files in {path} (its file system refuses them): choose another folder"
+  fix = _OS_ERROR_FIXES.get(exc.errno)
+  return f"cannot use {path}: {exc.strerror.lower()}" + (f"; {fix}" if fix else "")
 
 
 if __name__ == "__main__":

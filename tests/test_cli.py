@@ -296,6 +296,36 @@ def test_the_flags_we_suggest_are_the_flags_tyro_makes():
     assert _flags_of(config) == made, name
 
 
+def test_a_command_stopped_by_a_signal_exits_128_plus_its_number(capsys, monkeypatch):
+  """After it saved: so `train && best-skill RUN/library.skills` stops there; a Ctrl-C in the
+  imports or the parsing is one line too, not a traceback."""
+  import signal
+
+  import diayn_warp.cli as cli
+  from diayn_warp.train.interrupt import StopOnSignal
+
+  def stop_by(sig):
+    def dispatch(config):
+      with StopOnSignal():
+        signal.raise_signal(sig)  # the loop would finish its step and save here
+
+    return dispatch
+
+  for sig, code in ((signal.SIGINT, 130), (signal.SIGTERM, 143)):
+    monkeypatch.setattr(cli, "_dispatch", stop_by(sig))
+    assert main(["export", "run", "--out", "b.skills"]) == code
+  monkeypatch.setattr(cli, "_dispatch", lambda config: None)
+  assert main(["export", "run", "--out", "b.skills"]) == 0  # the record is cleared for each command
+
+  def ctrl_c(*args, **kwargs):
+    raise KeyboardInterrupt
+
+  monkeypatch.setattr(cli, "parse", ctrl_c)
+  capsys.readouterr()
+  assert main(["export", "run", "--out", "b.skills"]) == 130
+  assert capsys.readouterr().err == "diayn-warp: interrupted\n"
+
+
 def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden(capsys, monkeypatch):
   import diayn_warp.cli as cli
 
@@ -337,3 +367,29 @@ def test_rollout_worlds_that_cannot_fit_are_refused_before_any_work(trained, arg
   err = _one_line_error(capsys, [command, str(bundle), "--device", "cpu", *flags], tmp_path, monkeypatch)
   assert err.startswith("this run needs about ") and message in err and err.endswith(("--episodes (per skill) or --steps",
                                                                                        "--worlds", "--buffer-size or --steps"))  # fmt: skip
+
+
+def test_the_gl_backend_is_read_in_both_spellings_before_mujoco_is_imported():
+  from diayn_warp.cli import _last_value
+
+  assert _last_value(["render", "b.skills", "--gl=egl"], "--gl") == "egl"
+  assert _last_value(["render", "--gl", "osmesa", "--gl=egl"], "--gl") == "egl"  # the last counts, as in the parser
+  assert _last_value(["render", "--gl=egl", "--gl", "osmesa"], "--gl") == "osmesa"
+  assert _last_value(["render", "--gl"], "--gl") is None and _last_value(["render", "--glx=1"], "--gl") is None
+
+
+def test_a_path_the_system_refuses_is_named_with_a_fix(tmp_path):
+  import errno
+
+  from diayn_warp.cli import _os_error_line
+
+  folder = str(tmp_path)  # as /proc answers mkstemp: a folder that exists, ENOENT
+  assert _os_error_line(OSError(errno.ENOENT, "No such file or directory", folder)) == (
+    f"cannot create files in {folder} (its file system refuses them): choose another folder")  # fmt: skip
+  assert _os_error_line(OSError(errno.EACCES, "Permission denied", "/x/a.skills")) == (
+    "cannot use /x/a.skills: permission denied; choose another path, or change its permissions")  # fmt: skip
+  assert _os_error_line(OSError(errno.ENOSPC, "No space left on device", "a.skills", None, "b.skills")) == (
+    "cannot use b.skills: no space left on device; free some space, or choose a path on another disk")  # fmt: skip
+  assert _os_error_line(OSError(errno.EIO, "Input/output error", "a.pt")) == "cannot use a.pt: input/output error"
+  assert _os_error_line(FileNotFoundError("no checkpoint in r/checkpoints; nothing to export")) == (
+    "no checkpoint in r/checkpoints; nothing to export")  # fmt: skip

@@ -15,6 +15,20 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 # two signals microseconds apart; a repeat this soon after the first is the same request.
 REPEAT_AFTER_S = 1.0
 
+# The signal that stopped a loop of this process (signals are process-wide): a command that saved
+# and stopped early reports it in its exit status, 128 + the signal's number, as a shell does.
+_stopped_by: signal.Signals | None = None
+
+
+def stopped_by() -> signal.Signals | None:
+  """The signal a StopOnSignal loop stopped for since `clear_stopped_by`, if any."""
+  return _stopped_by
+
+
+def clear_stopped_by() -> None:
+  global _stopped_by
+  _stopped_by = None
+
 
 class StopOnSignal:
   """While entered (main thread only: signal handlers can't be set elsewhere), SIGINT and SIGTERM
@@ -46,7 +60,9 @@ class StopOnSignal:
     if self._first_at is not None and now - self._first_at >= REPEAT_AFTER_S:
       raise KeyboardInterrupt
     if self._first_at is None:
+      global _stopped_by
       self._first_at = now
       self.requested = True
+      _stopped_by = signal.Signals(signum)
       log.warning("%s: finishing the current step, then saving (again, a second or more later, to abort without saving)",
                   signal.Signals(signum).name)  # fmt: skip
