@@ -56,6 +56,8 @@ def test_videos_differ_between_skills_and_decode_back(two_skills):
   assert np.abs(frames[0][0].astype(int) - frames[0][-1].astype(int)).mean() > 0.1  # the point moved
   sheet = imageio.imread(written["contact_sheet"])
   assert sheet.shape[2] == 3 and sheet.shape[0] >= 48 and sheet.shape[1] >= 128
+  again = render(RenderConfig(str(two_skills), skills=(1, 1), steps=2, width=64, height=48, device="cpu"))
+  assert sorted(key for key in again if key.startswith("skill_")) == ["skill_01"]  # a repeat is one video
 
 
 @needs_gl

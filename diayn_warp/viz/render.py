@@ -189,7 +189,7 @@ def render(cfg: RenderConfig) -> dict[str, pathlib.Path]:
   bundle = resolve_bundle(cfg.source)
   device = resolve_device(cfg.device)
   frozen = FrozenSkills.load(bundle, device)
-  skills = list(cfg.skills) or list(range(frozen.num_skills))
+  skills = list(dict.fromkeys(cfg.skills)) or list(range(frozen.num_skills))  # one video per skill, in the order given
   bad = [z for z in skills if not 0 <= z < frozen.num_skills]
   if bad:
     raise ValueError(f"--skills must lie in [0, {frozen.num_skills}) (got {bad})")
