@@ -134,6 +134,7 @@ def test_the_tools_refuse_a_bad_out_path_and_hidden_width_before_measuring(tmp_p
   for changes, message in (
     ({"out": str(tmp_path / "afile" / "x.jsonl")}, f"--out {tmp_path / 'afile' / 'x.jsonl'}: {tmp_path / 'afile'} is a file"),
     ({"out": None, "hidden": [16, 0]}, "--hidden needs positive widths (got 16 0)"),
+    ({"out": None, "batch": 0}, "--batch must be >= 1 (got 0)"),  # its own flag, not the config's --batch-size
   ):
     with pytest.raises(SystemExit) as exit_:
       check_train_config(parser, SimpleNamespace(**{**base, **changes}), [4])

@@ -130,8 +130,11 @@ def check_train_config(parser: argparse.ArgumentParser, args, world_counts) -> N
   """The measurements' TrainConfig and --out validated before any work: a bad value is a one-line usage error."""
   from diayn_warp.checks import output_file
 
-  if min(args.hidden) < 1:  # before the config's own check, which would name its --sac.hidden
+  # Before the config's own checks, which would name its flags (--sac.hidden, --batch-size).
+  if min(args.hidden) < 1:
     parser.error(f"--hidden needs positive widths (got {' '.join(map(str, args.hidden))})")
+  if args.batch < 1:
+    parser.error(f"--batch must be >= 1 (got {args.batch})")
   try:
     output_file("out", args.out)
     for n in world_counts:
