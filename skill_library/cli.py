@@ -72,6 +72,9 @@ def _read_obs(path: str) -> np.ndarray:
     raise ValueError(f"{path}: not a .npy array file (save one with numpy.save)")
   if obs.dtype.kind not in "biuf":
     raise ValueError(f"{path}: obs must be numbers (got dtype {obs.dtype}); save a float array with numpy.save")
+  if not np.isfinite(obs).all():  # a policy maps NaN to NaN actions: say where it came from instead
+    at = np.argwhere(~np.isfinite(obs))[0]
+    raise ValueError(f"{path}: obs must be finite (entry {tuple(int(i) for i in at)} is {obs[tuple(at)]})")
   return obs
 
 
@@ -146,6 +149,14 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+  try:
+    return _main(argv)
+  except KeyboardInterrupt:
+    print("skill-library: interrupted", file=sys.stderr)
+    return 130
+
+
+def _main(argv: list[str] | None) -> int:
   args = _parse(argv)
   try:
     lib = SkillLibrary.load(args.path, threads=getattr(args, "threads", None))

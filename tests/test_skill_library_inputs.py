@@ -176,6 +176,7 @@ _NOT_NPY = r"not a .npy array file \(save one with numpy.save\)$"
     (b"\x93NUMPY", r"cannot read as .npy \("),  # the magic, then nothing: a truncated .npy
     (np.array(["a", "b", "c", "d"]), r"obs must be numbers \(got dtype <U1\)"),
     (np.array([{}], dtype=object), r"cannot read as .npy \(Object arrays cannot be loaded when allow_pickle=False\)$"),
+    (np.array([[0.1, 0.2, 0.3, 0.4], [0.1, np.nan, 0.3, 0.4]]), r"obs must be finite \(entry \(1, 1\) is nan\)$"),
   ],
 )
 def test_cli_run_refuses_bad_obs_files(trained, tmp_path, capsys, content, message):
