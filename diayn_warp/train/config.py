@@ -180,8 +180,8 @@ class TrainConfig:
                     for name in self._RESUME_HOUSEKEEPING}  # fmt: skip
     execution = {name: getattr(command, name) for name in self.RESUME_SETTINGS
                  if name not in ("steps", "device", *self._RESUME_HOUSEKEEPING)}  # fmt: skip
-    cfg = dataclasses.replace(self, steps=self.steps if command.steps is None else command.steps, resume=command.resume, device=device,
-                              **housekeeping, **execution)  # fmt: skip
+    steps = self.steps if command.steps is None else command.steps  # a new total moves the run's end
+    cfg = dataclasses.replace(self, steps=steps, resume=command.resume, device=device, **housekeeping, **execution)
     cfg.validate()
     return cfg
 

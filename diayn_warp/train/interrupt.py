@@ -56,11 +56,11 @@ class StopOnSignal:
     self._previous = None
 
   def _on_signal(self, signum, frame) -> None:
+    global _stopped_by
     now = self._clock()
     if self._first_at is not None and now - self._first_at >= REPEAT_AFTER_S:
       raise KeyboardInterrupt
     if self._first_at is None:
-      global _stopped_by
       self._first_at = now
       self.requested = True
       _stopped_by = signal.Signals(signum)

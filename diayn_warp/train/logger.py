@@ -41,7 +41,7 @@ class RunLogger:
     if lines and not lines[-1].endswith("\n"):
       lines.pop()
     kept = [line for line in lines if not _logged_after(line, env_steps)]
-    if len(kept) != len(lines) or "".join(kept) != text:
+    if "".join(kept) != text:
       write_text(self.metrics_path, "".join(kept))
 
   def records(self) -> list[dict]:

@@ -73,17 +73,17 @@ def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     raise FileNotFoundError(f"{path}: no such expert trajectory (.npz with obs and com_xy)")
   not_npz = f"{path}: not an .npz of numeric arrays (expected obs [T, obs_dim] and com_xy [T, 2])"
   try:
-    data = np.load(path, allow_pickle=False)
-    if isinstance(data, np.ndarray):  # a .npy holds one bare array, not named ones
-      raise ValueError(f"{not_npz}; it holds one array of shape {data.shape}, as np.save writes: save with np.savez")
-    with data:
-      traj = {k: data[k] for k in data.files}
+    loaded = np.load(path, allow_pickle=False)
+    if isinstance(loaded, np.ndarray):  # np.save's one bare array, not np.savez's named ones
+      raise ValueError(f"{not_npz}; it holds one array of shape {loaded.shape}, as np.save writes: save with np.savez")
+    with loaded:
+      traj = {k: loaded[k] for k in loaded.files}
   except PermissionError as exc:
     raise ValueError(f"{path}: cannot be read ({exc.strerror.lower()})") from None
+  except ValueError as exc:  # numpy's own text suggests allow_pickle, which is never needed here
+    raise ValueError(str(exc) if str(exc).startswith(not_npz) else not_npz) from None
   except (OSError, zipfile.BadZipFile, EOFError):
     raise ValueError(not_npz) from None
-  except ValueError as exc:  # numpy's own text suggests allow_pickle: never needed here
-    raise ValueError(str(exc) if str(exc).startswith(not_npz) else not_npz) from None
   for key in ("obs", "com_xy"):
     if key not in traj:
       raise ValueError(f"{path}: missing array {key!r} (expected obs [T, obs_dim] and com_xy [T, 2])")
