@@ -109,6 +109,17 @@ def test_point_nav_six_skills_become_distinguishable(tmp_path):
   assert (result.run_dir / "config.json").exists() and list((result.run_dir / "tensorboard").iterdir())
 
 
+def test_the_resume_help_names_every_flag_a_resume_takes():
+  import inspect
+  import re
+
+  from diayn_warp.checks import flag
+
+  help_text = re.search(r'resume: str \| None = None\n  """(.*?)"""', inspect.getsource(TrainConfig), re.S).group(1)
+  named = set(re.findall(r"--[a-z0-9-]+", help_text))
+  assert {flag(name) for name in TrainConfig.RESUME_SETTINGS} == named
+
+
 def test_resume_continues_exactly(tmp_path):
   kw = dict(skills=4, steps=2_400, log_interval=800, learning_starts=400, batch_size=64, eval_steps=30,
             eval_episodes_per_skill=1, sac=_tiny_sac(), disc=_tiny_disc())  # fmt: skip
@@ -482,3 +493,21 @@ def test_metric_sums_add_every_update_and_restart_at_each_log(tmp_path):
   record = runner._log(0.0, 0.0, 0.0)
   assert abs(record["loss/critic"] - sum(s["loss/critic"] for s in seen) / len(seen)) <= 1e-5 * max(1.0, record["loss/critic"])
   assert all(float(v) == 0.0 for v in runner.sums.values()) and runner.sum_count == 0
+
+
+def test_the_no_update_warning_counts_whole_steps_of_every_world(tmp_path, caplog):
+  """16 worlds: --steps 2000 runs 2,000 env steps, 2004 runs 2,016; updates start at --learning-starts."""
+  import logging
+
+  kw = dict(skills=2, worlds=16, sac=_tiny_sac(), disc=_tiny_disc())
+  for name, steps, starts, warned in (("a", 2_000, 2_000, False), ("b", 2_000, 2_001, True), ("c", 2_004, 2_016, False)):
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="diayn_warp.train.runner"):
+      Runner(_small(tmp_path, run_name=name, steps=steps, learning_starts=starts, **kw))
+    assert any("no gradient update will run" in r.getMessage() for r in caplog.records) == warned, name
+  caplog.clear()
+  with caplog.at_level(logging.WARNING, logger="diayn_warp.train.runner"):
+    Runner(_small(tmp_path, run_name="d", steps=2_004, learning_starts=2_017, **kw))
+  assert [r.getMessage() for r in caplog.records] == [
+    "--learning-starts 2017 > the run's 2016 env steps (--steps 2004, rounded up to whole steps of 16 worlds): "
+    "no gradient update will run, and the skills stay untrained"]  # fmt: skip

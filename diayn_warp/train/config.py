@@ -43,7 +43,7 @@ class TrainConfig:
   time_limit: float | None = None
   """Stop after this many seconds of wall time from the run's start (kernel compilation and graph capture included): the step in flight finishes, a checkpoint is written and the bundle exported (leave a margin for that and for imports); --resume continues. For jobs with a time slot."""
   resume: str | None = None
-  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit, --device, --progress, --export, --report and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command; other flags are refused)."""
+  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit, --device, --progress, --export, --report, --keep-checkpoints, --save-buffer and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command; other flags are refused)."""
   max_episode_steps: int | None = None
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None

@@ -82,9 +82,13 @@ class Runner:
     self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
     # The run directory appears once everything above was built: a refused config leaves none behind.
     run_dir.mkdir(parents=True, exist_ok=True)
-    if cfg.learning_starts >= cfg.steps:  # after every check: a refused run gets its one-line error alone
-      log.warning("--learning-starts %d >= --steps %d: no gradient update will run, and the skills stay untrained",
-                  cfg.learning_starts, cfg.steps)  # fmt: skip
+    # After every check: a refused run gets its one-line error alone. Updates start once the env
+    # steps, counted in whole steps of every world, reach --learning-starts.
+    last_env_steps = -(-cfg.steps // cfg.worlds) * cfg.worlds
+    if cfg.learning_starts > last_env_steps:
+      log.warning("--learning-starts %d > the run's %d env steps (--steps %d, rounded up to whole steps of %d worlds): "
+                  "no gradient update will run, and the skills stay untrained",
+                  cfg.learning_starts, last_env_steps, cfg.steps, cfg.worlds)  # fmt: skip
     write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
     self.env_steps = 0
     self.updates = 0
