@@ -15,10 +15,15 @@ from skill_library.bundle import BundleError, check_files, check_onnx, first_lin
 THREADS_PER_CPU = 4  # onnxruntime starts every thread it is given: a huge count hangs, and past the cores none help
 
 
+def _is_index(value) -> bool:
+  """A Python or numpy integer, not a bool (True would read as skill 1)."""
+  return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
 def thread_count_problem(threads) -> str | None:
   """What is wrong with a thread count ("must be ..."), or None: the one rule for the threads argument,
   $SKILL_LIBRARY_THREADS and `skill-library run --threads`."""
-  if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+  if not _is_index(threads) or threads < 1:
     return "must be an integer >= 1"
   cpus = os.cpu_count() or 1
   if threads > THREADS_PER_CPU * cpus:
@@ -41,7 +46,7 @@ def thread_count(threads: int | None) -> int:
   problem = thread_count_problem(threads)
   if problem:
     raise ValueError(f"{name} {problem} (got {threads!r})")
-  return threads
+  return int(threads)
 
 
 def _session(path: pathlib.Path, threads: int) -> ort.InferenceSession:
@@ -133,13 +138,16 @@ class SkillLibrary:
     single = obs.ndim == 1
     if single:
       obs = obs[None]
-    if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
-      raise ValueError(f"obs must be [batch, {self.obs_dim}] or [{self.obs_dim}] (got shape {obs.shape})")
-    if isinstance(skill, (int, np.integer)):
+    if obs.ndim != 2 or obs.shape[1] != self.obs_dim or obs.shape[0] == 0:
+      raise ValueError(f"obs must be [batch, {self.obs_dim}] (batch >= 1) or [{self.obs_dim}] (got shape {obs.shape})")
+    if _is_index(skill):
       if not 0 <= skill < self.num_skills:
         raise ValueError(f"skill must lie in [0, {self.num_skills}) (got {skill})")
       return obs, np.full(obs.shape[0], skill, dtype=np.int64), single
-    skill = np.asarray(skill, dtype=np.int64).reshape(-1)
+    given = np.asarray(skill)
+    if given.dtype.kind not in "iu":  # a float would be truncated to another skill, a bool read as 0 or 1
+      raise TypeError(f"skill must be an integer or integers (got {type(skill).__name__} of dtype {given.dtype})")
+    skill = given.astype(np.int64).reshape(-1)
     if skill.shape[0] == 1 and obs.shape[0] > 1:
       skill = np.repeat(skill, obs.shape[0])
     if skill.shape[0] != obs.shape[0]:
@@ -150,7 +158,7 @@ class SkillLibrary:
 
   def act(self, obs, skill) -> np.ndarray:
     """Deterministic action tanh(mean), scaled to the action bounds; obs [B, obs_dim] or [obs_dim]."""
-    if isinstance(skill, (int, np.integer)) and 0 <= skill < self.num_skills:
+    if _is_index(skill) and 0 <= skill < self.num_skills:
       shape = np.shape(obs)  # the control-loop case: one observation, one skill
       if shape == (self.obs_dim,):
         return self._one.act(obs, skill)[0]
@@ -166,9 +174,12 @@ class SkillLibrary:
     mean, log_std = self._policy.run(["mean", "log_std"], {"obs": obs, "skill": skill})
     return mean, log_std
 
-  def sample(self, obs, skill, rng: np.random.Generator | None = None) -> np.ndarray:
-    """A stochastic action, as the policy acted during training."""
-    rng = rng or np.random.default_rng()
+  def sample(self, obs, skill, rng: np.random.Generator | int | None = None) -> np.ndarray:
+    """A stochastic action, as the policy acted during training; rng: a Generator, a seed, or None (fresh entropy)."""
+    if not isinstance(rng, np.random.Generator):
+      if rng is not None and not _is_index(rng):
+        raise TypeError(f"rng must be a numpy Generator, an integer seed or None (got {type(rng).__name__})")
+      rng = np.random.default_rng(rng)
     single = np.asarray(obs).ndim == 1
     mean, log_std = self.distribution(obs, skill)
     u = mean + np.exp(log_std) * rng.standard_normal(mean.shape).astype(np.float32)
@@ -177,7 +188,9 @@ class SkillLibrary:
 
   def skill(self, k: int) -> Callable[[np.ndarray], np.ndarray]:
     """A policy for one frozen skill: obs -> action."""
-    if not 0 <= int(k) < self.num_skills:
+    if not _is_index(k):
+      raise TypeError(f"skill must be an integer (got {type(k).__name__} {k!r})")
+    if not 0 <= k < self.num_skills:
       raise ValueError(f"skill must lie in [0, {self.num_skills}) (got {k})")
     return lambda obs: self.act(obs, int(k))
 
@@ -197,8 +210,8 @@ class SkillLibrary:
   def skill_logits(self, features) -> np.ndarray:
     """Discriminator logits [B, K] for features [B, feat_dim]."""
     features = np.atleast_2d(np.asarray(features, dtype=np.float32))
-    if features.shape[1] != self.feat_dim:
-      raise ValueError(f"features have {features.shape[1]} entries per row, the discriminator expects {self.feat_dim}")
+    if features.ndim != 2 or features.shape[1] != self.feat_dim or features.shape[0] == 0:
+      raise ValueError(f"features must be [batch, {self.feat_dim}] (batch >= 1) or [{self.feat_dim}] (got shape {features.shape})")
     return self._disc.run(["logits"], {"features": features})[0]
 
   def skill_posterior(self, features) -> np.ndarray:
@@ -213,6 +226,8 @@ class SkillLibrary:
 
     The posterior treats the states as independent evidence: softmax(sum_t log q(z|s_t) - (T-1) log p(z)).
     """
+    if np.shape(trajectory)[:1] == (0,):
+      raise ValueError("an empty trajectory: infer_skill needs features of one state or more, [T >= 1, feat_dim]")
     logits = self.skill_logits(trajectory).astype(np.float64)
     logq = logits - logits.max(axis=1, keepdims=True)
     logq -= np.log(np.exp(logq).sum(axis=1, keepdims=True))

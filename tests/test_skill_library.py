@@ -172,6 +172,30 @@ def test_sampling_and_skill_inference(trained):
   assert np.allclose(one(obs[0]), lib.act(obs[:1], 2)[0])
   z, scores, posterior = lib.infer_skill(obs[:10])
   assert z == int(np.argmax(scores)) and posterior.shape == (4,) and abs(posterior.sum() - 1) < 1e-9
+  assert np.array_equal(lib.sample(obs[:3], 1, rng=7), lib.sample(obs[:3], 1, np.random.default_rng(7)))  # a seed
+
+
+def test_skills_must_be_integers_and_batches_non_empty(trained):
+  """A float skill would be truncated to another skill and True read as skill 1: refused, not run."""
+  _, bundle = trained
+  lib = SkillLibrary.load(bundle)
+  obs = np.zeros(4, np.float32)
+  assert np.array_equal(lib.act(obs, np.int64(2)), lib.act(obs, 2))
+  for skill in (2.7, True, "3", [0.5, 1.9], np.array([True, False])):
+    batch = obs if np.ndim(skill) == 0 else np.zeros((2, 4), np.float32)
+    with pytest.raises(TypeError, match=r"^skill must be an integer or integers \(got "):
+      lib.act(batch, skill)
+  with pytest.raises(TypeError, match=r"^skill must be an integer \(got float 2.7\)$"):
+    lib.skill(2.7)
+  with pytest.raises(TypeError, match=r"^rng must be a numpy Generator, an integer seed or None \(got str\)$"):
+    lib.sample(obs, 1, rng="seed")
+  with pytest.raises(ValueError, match=r"^obs must be \[batch, 4\] \(batch >= 1\) or \[4\] \(got shape \(0, 4\)\)$"):
+    lib.act(np.zeros((0, 4)), [])
+  with pytest.raises(ValueError, match=r"^features must be \[batch, 4\] \(batch >= 1\) or \[4\] \(got shape \(2, 4, 4\)\)$"):
+    lib.skill_logits(np.zeros((2, 4, 4)))
+  with pytest.raises(ValueError, match=r"^an empty trajectory: infer_skill needs features of one state or more"):
+    lib.infer_skill(np.zeros((0, 4)))
+  assert SkillLibrary.load(bundle, threads=np.int64(2)).threads == 2
 
 
 def _tamper(bundle, tmp_path, how):
