@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -111,7 +112,6 @@ def test_point_nav_six_skills_become_distinguishable(tmp_path):
 
 def test_the_resume_help_names_every_flag_a_resume_takes():
   import inspect
-  import re
 
   from diayn_warp.checks import flag
 
@@ -511,3 +511,18 @@ def test_the_no_update_warning_counts_whole_steps_of_every_world(tmp_path, caplo
   assert [r.getMessage() for r in caplog.records] == [
     "--learning-starts 2017 > the run's 2016 env steps (--steps 2004, rounded up to whole steps of 16 worlds): "
     "no gradient update will run, and the skills stay untrained"]  # fmt: skip
+
+
+def test_a_config_built_in_python_is_held_to_the_command_lines_types_and_choices(tmp_path):
+  from diayn_warp.diayn import DiscriminatorConfig
+
+  for disc, message in ((DiscriminatorConfig(input="bogus"), "--disc.input must be one of obs, xy, indices (got 'bogus')"),
+                        (DiscriminatorConfig(on="bogus"), "--disc.on must be one of next_state, state (got 'bogus')")):  # fmt: skip
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+      _small(tmp_path, disc=disc).resolved()
+  for changes, message in ((dict(seed=1.5), "--seed must be an integer (got float 1.5)"),
+                           (dict(steps="x"), "--steps must be an integer (got str 'x')"),
+                           (dict(worlds=True), "--worlds must be an integer (got bool True)")):  # fmt: skip
+    with pytest.raises(TypeError, match=f"^{re.escape(message)}$"):
+      _small(tmp_path, **changes).resolved()
+  assert not list(tmp_path.iterdir())

@@ -10,6 +10,8 @@ from diayn_warp.checks import flag
 
 UpdateOrder = Literal["simultaneous", "sequential"]
 UPDATE_ORDERS: tuple[str, ...] = get_args(UpdateOrder)
+DiscriminatorInput = Literal["obs", "xy", "indices"]
+DiscriminatorOn = Literal["next_state", "state"]
 
 
 @dataclasses.dataclass
@@ -60,11 +62,11 @@ class SACConfig:
 class DiscriminatorConfig:
   """The skill discriminator q(z | x)."""
 
-  input: Literal["obs", "xy", "indices"] = "obs"
+  input: DiscriminatorInput = "obs"
   """Features it sees: the full observation, the x-y centre of mass ("DIAYN+prior"), or obs indices."""
   indices: tuple[int, ...] = ()
   """Observation indices, with input=indices."""
-  on: Literal["next_state", "state"] = "next_state"
+  on: DiscriminatorOn = "next_state"
   """Score the next state s' (default) or the state s the action was taken in."""
   hidden: tuple[int, ...] = (300, 300)
   """Hidden layer widths."""
@@ -74,6 +76,10 @@ class DiscriminatorConfig:
   """Store the reward computed when the transition was collected instead of recomputing it."""
 
   def validate(self, obs_dim: int | None = None) -> None:
+    # tyro keeps the command line to these choices; a config built in Python is checked here.
+    for name, choices in (("input", get_args(DiscriminatorInput)), ("on", get_args(DiscriminatorOn))):
+      if getattr(self, name) not in choices:
+        raise ValueError(f"{flag('disc.' + name)} must be one of {', '.join(choices)} (got {getattr(self, name)!r})")
     if self.indices and self.input != "indices":
       raise ValueError(f"--disc.indices is read with --disc.input indices only (got --disc.input {self.input}); pass both, or drop it")
     if self.input == "indices":

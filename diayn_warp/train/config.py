@@ -94,6 +94,7 @@ class TrainConfig:
   def resolved(self) -> TrainConfig:
     """A copy with every default filled in for this env and device, validated."""
     spec = get_spec(self.env)  # raises UnknownEnvError naming the choices
+    self._check_integers()  # before the defaults' arithmetic
     device = resolve_device(self.device)
     output_folder("out", self.out)
     # Explicit values are checked before defaults fill the rest: a 0 must not read as "the default".
@@ -129,7 +130,15 @@ class TrainConfig:
     cfg.validate()
     return cfg
 
+  def _check_integers(self) -> None:
+    # The command line parses these as integers; a config built in Python may hold 1.5 or "4".
+    for field in dataclasses.fields(self):
+      value = getattr(self, field.name)
+      if field.type in ("int", "int | None") and value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+        raise TypeError(f"{flag(field.name)} must be an integer (got {type(value).__name__} {value!r})")
+
   def validate(self) -> None:
+    self._check_integers()
     at_least(skills=(self.skills, 2), worlds=(self.worlds, 1), steps=(self.steps, 1), batch_size=(self.batch_size, 1),
              updates_per_iteration=(self.updates_per_iteration, 0), learning_starts=(self.learning_starts, 0),
              buffer_size=(self.buffer_size, 1), log_interval=(self.log_interval, 1),
