@@ -159,5 +159,44 @@ def test_vector_env_same_step_autoreset():
   # The returned obs starts the new episode near the origin; final_obs ended ~0.3 m along +x, +y.
   assert np.all(np.abs(obs[:, :2]) < 0.2)
   assert np.all(infos["final_obs"][:, :2] > 0.15)
+  assert np.allclose(infos["final_com_xy"], infos["final_obs"][:, :2]) and np.allclose(infos["com_xy"], obs[:, :2])
   made = gym.make_vec(gym_id("point_nav"), num_envs=2, vectorization_mode="vector_entry_point", device="cpu")
   assert isinstance(made, WarpVectorEnv) and made.reset(seed=0)[0].shape == (2, 4)
+  # Two envs reset without a seed start apart (as Gymnasium's own do); a config seed is kept.
+  a, b = (WarpVectorEnv("point_nav", num_envs=2, device="cpu").reset()[0] for _ in range(2))
+  assert not np.array_equal(a, b)
+  c, d = (WarpVectorEnv("point_nav", num_envs=2, device="cpu", seed=3).reset()[0] for _ in range(2))
+  assert np.array_equal(c, d)
+  with pytest.raises(TypeError, match=r"^seed must be one integer for all worlds \(got list\)"):
+    WarpVectorEnv("point_nav", num_envs=2, device="cpu").reset(seed=[1, 2])
+  with pytest.raises(ValueError, match=r"^render_mode 'rgb_array': these envs do not render"):
+    gym.make_vec(gym_id("point_nav"), num_envs=2, vectorization_mode="vector_entry_point", render_mode="rgb_array")
+
+
+def test_the_single_world_adapter_reports_the_terminal_state_and_checks_its_action():
+  from diayn_warp.sim.gym_adapters import WarpEnv
+
+  env = WarpEnv("point_nav", max_episode_steps=3)  # the env's own limit (gym.make's would wrap it)
+  env.reset(seed=0)
+  for _ in range(3):
+    obs, _, _, truncated, info = env.step(np.ones(2, np.float32))
+  assert truncated and np.allclose(info["com_xy"], obs[:2])  # the episode's end, not the next one's start
+  with pytest.raises(ValueError, match=r"^action must have shape \(2,\) \(got \(1,\)\)$"):
+    env.step(np.ones(1, np.float32))  # would drive both actuators
+
+
+def test_batched_env_takes_one_action_row_per_world_and_32_bit_seeds():
+  env = BatchedEnv(name="point_nav", num_worlds=3, device="cpu")
+  for action in (torch.zeros(2), torch.zeros(1, 2), torch.zeros(3, 1), torch.zeros(3, 3)):
+    with pytest.raises(ValueError, match=r"^action must have shape \(3, 2\), one row per world \(got "):
+      env.step(action)
+  env.step(torch.zeros(3, 2, requires_grad=True))
+  assert not env.action.requires_grad  # a policy's output is copied, not tracked
+  for seed, error, message in ((2**32, ValueError, r"seed must lie in \[0, 2\*\*32\) \(got 4294967296\)"),
+                               (-1, ValueError, r"seed must lie in \[0, 2\*\*32\) \(got -1\)"),
+                               (1.5, TypeError, r"seed must be an integer in \[0, 2\*\*32\) \(got float 1.5\)")):  # fmt: skip
+    with pytest.raises(error, match=f"^{message}"):
+      env.reset(seed=seed)
+  env.reset(seed=np.int64(5))
+  with pytest.raises(TypeError, match=r"^num_worlds must be an integer \(got float 2.5\)$"):
+    BatchedEnv(name="point_nav", num_worlds=2.5, device="cpu")

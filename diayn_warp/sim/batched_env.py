@@ -26,6 +26,7 @@ import warp as wp
 
 from diayn_warp.sim import kernels
 from diayn_warp.sim.devices import resolve_device
+from diayn_warp.sim.inputs import as_actions, check_seed
 from diayn_warp.sim.obs_layout import observation_layout
 from diayn_warp.sim.registry import get_spec
 from diayn_warp.sim.streams import current_warp_stream
@@ -66,6 +67,9 @@ class EnvConfig:
 
   def validate(self) -> None:
     get_spec(self.name)  # raises UnknownEnvError with the list of names
+    check_seed(self.seed)
+    if isinstance(self.num_worlds, bool) or not isinstance(self.num_worlds, (int, np.integer)):
+      raise TypeError(f"num_worlds must be an integer (got {type(self.num_worlds).__name__} {self.num_worlds!r})")
     if self.num_worlds < 1:
       raise ValueError(f"num_worlds must be >= 1 (got {self.num_worlds})")
     if self.max_episode_steps is not None and self.max_episode_steps < 1:
@@ -340,7 +344,7 @@ class BatchedEnv:
     from.
     """
     if action is not None:
-      self.action.copy_(torch.as_tensor(action, dtype=torch.float32), non_blocking=True)
+      self.action.copy_(as_actions(action, self.num_worlds, self.act_dim), non_blocking=True)
     if self._graph is not None:
       self._run(lambda: wp.capture_launch(self._graph, stream=self._stream))
     else:
@@ -366,6 +370,8 @@ class BatchedEnv:
 
   def reset(self, mask: torch.Tensor | np.ndarray | None = None, seed: int | None = None) -> None:
     """Reset the worlds in `mask` (all when None); `seed` re-seeds every world's noise stream."""
+    if seed is not None:
+      seed = check_seed(seed)
     self.synchronize()
     if seed is not None:
       wp.launch(kernels.init_rng, self.num_worlds, inputs=[seed], outputs=[self._rng], device=self._wp_device)

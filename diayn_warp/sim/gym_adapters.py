@@ -30,6 +30,22 @@ def _spaces(env: BatchedEnv) -> tuple[gym.spaces.Box, gym.spaces.Box]:
   return obs_space, act_space
 
 
+def _check_render_mode(render_mode: str | None) -> None:
+  if render_mode is not None:
+    raise ValueError(f"render_mode {render_mode!r}: these envs do not render; pass render_mode=None, and render "
+                     "trained skills with diayn-warp render")  # fmt: skip
+
+
+def _first_seed(seed, config: dict):
+  """reset's seed: the one given, else on the first reset the config's (when set) or a fresh random one."""
+  if seed is not None and not isinstance(seed, (int, np.integer)):
+    raise TypeError(f"seed must be one integer for all worlds (got {type(seed).__name__}); the worlds draw "
+                    "their own streams from it")  # fmt: skip
+  if seed is None and "seed" not in config:
+    seed = int(np.random.default_rng().integers(1 << 31))
+  return seed
+
+
 def _infos(env: BatchedEnv) -> dict[str, Any]:
   return {
     **{f"reward_{k}": v.cpu().numpy().copy() for k, v in env.reward_terms.items()},
@@ -44,8 +60,11 @@ class WarpVectorEnv(VectorEnv):
 
   metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
-  def __init__(self, name: str = "point_nav", num_envs: int = 16, device: str | None = None, **config):
+  def __init__(self, name: str = "point_nav", num_envs: int = 16, device: str | None = None,
+               render_mode: str | None = None, **config):  # fmt: skip
+    _check_render_mode(render_mode)
     self.env = BatchedEnv(EnvConfig(name=name, num_worlds=num_envs, device=device, **config))
+    self._config, self._seeded = config, False
     self.num_envs = num_envs
     self.single_observation_space, self.single_action_space = _spaces(self.env)
     self.observation_space = batch_space(self.single_observation_space, num_envs)
@@ -53,6 +72,8 @@ class WarpVectorEnv(VectorEnv):
 
   def reset(self, *, seed: int | None = None, options: dict | None = None):
     mask = (options or {}).get("reset_mask")
+    if not self._seeded:  # as WarpEnv: two envs made without a seed do not start alike
+      seed, self._seeded = _first_seed(seed, self._config), True
     self.env.reset(mask=mask, seed=seed)
     return self.env.obs.cpu().numpy().copy(), {}
 
@@ -61,6 +82,7 @@ class WarpVectorEnv(VectorEnv):
     env.step(np.asarray(actions, dtype=np.float32))
     infos = _infos(env)
     infos["final_obs"] = env.final_obs.cpu().numpy().copy()
+    infos["final_com_xy"] = env.final_com_xy.cpu().numpy().copy()
     infos["_final_obs"] = env.done.cpu().numpy().copy()
     return (
       env.obs.cpu().numpy().copy(),
@@ -76,24 +98,27 @@ class WarpEnv(gym.Env):
 
   metadata = {"render_modes": []}
 
-  def __init__(self, name: str = "point_nav", device: str | None = "cpu", **config):
+  def __init__(self, name: str = "point_nav", device: str | None = "cpu", render_mode: str | None = None, **config):
+    _check_render_mode(render_mode)
     self.env = BatchedEnv(EnvConfig(name=name, num_worlds=1, device=device, **config))
     self.observation_space, self.action_space = _spaces(self.env)
-    self._seeded = False
+    self._config, self._seeded = config, False
 
   def reset(self, *, seed: int | None = None, options: dict | None = None):
     super().reset(seed=seed)
-    if seed is None and not self._seeded:
-      seed = int(self.np_random.integers(1 << 31))
-    self._seeded = True
+    if not self._seeded:
+      seed, self._seeded = _first_seed(seed, self._config), True
     self.env.reset(seed=seed)
     return self.env.obs[0].cpu().numpy().copy(), {}
 
   def step(self, action):
     env = self.env
-    env.step(np.asarray(action, dtype=np.float32).reshape(1, -1))
-    infos = {k: v[0] for k, v in _infos(env).items()}
-    # The world was already reset inside step; report its terminal observation, as a plain Env does.
+    action = np.asarray(action, dtype=np.float32)
+    if action.shape != self.action_space.shape:  # a (1,) action would drive every actuator
+      raise ValueError(f"action must have shape {self.action_space.shape} (got {action.shape})")
+    env.step(action[None])
+    # The world was already reset inside step: its info, as its observation, is the terminal one's.
+    infos = {**{k: v[0] for k, v in _infos(env).items()}, "com_xy": env.final_com_xy[0].cpu().numpy().copy()}
     return (
       env.final_obs[0].cpu().numpy().copy(),
       float(env.reward[0]),

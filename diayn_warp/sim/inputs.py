@@ -1,0 +1,26 @@
+"""Checks of what callers hand a BatchedEnv (seeds, actions), done on the host before any launch."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+SEED_LIMIT = 2**32  # the noise streams take 32-bit seeds; a larger one would wrap onto a smaller one
+
+
+def check_seed(seed) -> int:
+  """A seed as the kernels take it: a Python or numpy integer in [0, 2**32)."""
+  if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+    raise TypeError(f"seed must be an integer in [0, 2**32) (got {type(seed).__name__} {seed!r})")
+  if not 0 <= seed < SEED_LIMIT:
+    raise ValueError(f"seed must lie in [0, 2**32) (got {seed}); larger seeds would repeat smaller ones")
+  return int(seed)
+
+
+def as_actions(action, num_worlds: int, act_dim: int) -> torch.Tensor:
+  """`action` as a float32 tensor of exactly [num_worlds, act_dim], detached: no broadcasting of a
+  single action over every world, nor one value over every actuator."""
+  action = torch.as_tensor(action, dtype=torch.float32).detach()
+  if tuple(action.shape) != (num_worlds, act_dim):
+    raise ValueError(f"action must have shape ({num_worlds}, {act_dim}), one row per world (got {tuple(action.shape)})")
+  return action
