@@ -526,3 +526,8 @@ def test_a_config_built_in_python_is_held_to_the_command_lines_types_and_choices
     with pytest.raises(TypeError, match=f"^{re.escape(message)}$"):
       _small(tmp_path, **changes).resolved()
   assert not list(tmp_path.iterdir())
+
+
+def test_the_largest_seed_runs_its_evaluation_on_a_wrapped_seed(tmp_path):
+  runner = Runner(_small(tmp_path, seed=2**32 - 1, steps=64, skills=2, sac=_tiny_sac(), disc=_tiny_disc()))
+  assert runner.evaluator.seed == 7918  # 2**32 - 1 + 7919, within the env's 32-bit seeds

@@ -17,6 +17,11 @@ def check_seed(seed) -> int:
   return int(seed)
 
 
+def offset_seed(seed: int, offset: int) -> int:
+  """A second stream's seed derived from a run's (an evaluation's): wraps within [0, 2**32)."""
+  return (seed + offset) % SEED_LIMIT
+
+
 def as_actions(action, num_worlds: int, act_dim: int) -> torch.Tensor:
   """`action` as a float32 tensor of exactly [num_worlds, act_dim], detached: no broadcasting of a
   single action over every world, nor one value over every actuator."""

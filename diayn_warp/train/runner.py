@@ -19,6 +19,7 @@ from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import SkillSampler
 from diayn_warp.sim import BatchedEnv
+from diayn_warp.sim.inputs import offset_seed
 from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.evaluate import Evaluator
@@ -75,7 +76,7 @@ class Runner:
       cfg.buffer_size, env.obs_dim, self.features.dim, env.act_dim, env.torch_device, cfg.disc.reward_at_collection
     )
     self.evaluator = Evaluator(
-      cfg.env, self.agent, cfg.eval_episodes_per_skill, cfg.eval_steps, cfg.device, cfg.seed + 7919,
+      cfg.env, self.agent, cfg.eval_episodes_per_skill, cfg.eval_steps, cfg.device, offset_seed(cfg.seed, 7919),
       cfg.max_episode_steps, cfg.include_xy, cfg.env_graph,
     )  # fmt: skip
     self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)

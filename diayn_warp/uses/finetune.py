@@ -28,6 +28,7 @@ from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import policy_input
 from diayn_warp.sim import resolve_device
+from diayn_warp.sim.inputs import offset_seed
 from diayn_warp.train.interrupt import StopOnSignal
 from diayn_warp.train.memory import check_fits, free_bytes
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
@@ -101,7 +102,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   # The envs and the replay are sized and checked against the free memory before the best-skill search.
   env = make_env(frozen, worlds, device, env_name, cfg.seed)
   task = make_task(cfg.task, env)
-  eval_env = make_env(frozen, cfg.eval_episodes, device, env_name, cfg.seed + 1, sized_by="--eval-episodes")
+  eval_env = make_env(frozen, cfg.eval_episodes, device, env_name, offset_seed(cfg.seed, 1), sized_by="--eval-episodes")
   eval_task = make_task(cfg.task, eval_env)
 
   trained = training_config(frozen.library)
@@ -143,7 +144,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
            "obs": f"env observation ({env.obs_dim})" + (f" + task observation ({task.obs_dim})" if cfg.from_scratch else "")}  # fmt: skip
 
   def evaluate(env_steps: int) -> dict:
-    r = rollout(eval_env, policy, eval_skill, eval_task, eval_env.max_episode_steps, cfg.seed + 1)
+    r = rollout(eval_env, policy, eval_skill, eval_task, eval_env.max_episode_steps, offset_seed(cfg.seed, 1))
     measures = {key: float(value.float().mean()) for key, value in r.metrics.items()}  # hurdles cleared...
     record = {"env_steps": env_steps, "eval_return": float(r.returns.mean()), "success": float(r.success.float().mean()),
               "skill": z, "from_scratch": cfg.from_scratch, **measures}  # fmt: skip
