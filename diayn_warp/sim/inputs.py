@@ -13,7 +13,7 @@ def check_seed(seed) -> int:
   if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
     raise TypeError(f"seed must be an integer in [0, 2**32) (got {type(seed).__name__} {seed!r})")
   if not 0 <= seed < SEED_LIMIT:
-    raise ValueError(f"seed must lie in [0, 2**32) (got {seed}); larger seeds would repeat smaller ones")
+    raise ValueError(f"seed must lie in [0, 2**32) (got {seed})")  # larger ones would wrap onto smaller ones
   return int(seed)
 
 
