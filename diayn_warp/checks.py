@@ -41,6 +41,12 @@ def within(name: str, value: float, low: float, high: float) -> None:
     raise ValueError(f"{flag(name)} must lie in [{low}, {high}] (got {value})")
 
 
+def seed_in_range(seed: int) -> None:
+  """--seed as the envs' noise streams and numpy take it: 32 bits."""
+  at_least(seed=(seed, 0))
+  at_most(seed=(seed, 2**32 - 1))
+
+
 def batch_fits_buffer(batch_size: int, buffer_size: int) -> None:
   """A replay buffer smaller than one batch never holds a batch: no gradient update would run."""
   if batch_size > buffer_size:

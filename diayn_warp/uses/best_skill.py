@@ -11,7 +11,7 @@ import torch
 import tyro
 
 from diayn_warp.atomic import write_text
-from diayn_warp.checks import at_least, output_file
+from diayn_warp.checks import at_least, output_file, seed_in_range
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
@@ -39,6 +39,7 @@ class BestSkillConfig:
 
   def validate(self) -> None:
     at_least(episodes=(self.episodes, 1), steps=(self.steps, 1))
+    seed_in_range(self.seed)
     output_file("out", self.out)
 
 

@@ -21,7 +21,7 @@ import tyro
 from safetensors.torch import load_file, save_file
 
 from diayn_warp.atomic import atomic_path
-from diayn_warp.checks import at_least, batch_fits_buffer, output_folder
+from diayn_warp.checks import at_least, batch_fits_buffer, output_folder, seed_in_range
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.config import DiscriminatorConfig
 from diayn_warp.diayn.features import FeatureSpec
@@ -74,6 +74,7 @@ class FinetuneConfig:
              updates_per_iteration=(self.updates_per_iteration, 0), learning_starts=(self.learning_starts, 0),
              buffer_size=(self.buffer_size, 1))  # fmt: skip
     batch_fits_buffer(self.batch_size, self.buffer_size)
+    seed_in_range(self.seed)
     output_folder("out", self.out)
 
 

@@ -19,7 +19,7 @@ import tyro
 from torch import nn
 
 from diayn_warp.atomic import atomic_path, write_text
-from diayn_warp.checks import at_least, output_folder, positive, within
+from diayn_warp.checks import at_least, output_folder, positive, seed_in_range, within
 from diayn_warp.diayn.networks import mlp
 from diayn_warp.sim import resolve_device
 from diayn_warp.train.interrupt import StopOnSignal
@@ -63,6 +63,7 @@ class HRLConfig:
       raise ValueError(f"--hidden needs one or more positive widths (got {self.hidden})")
     positive(lr=self.lr, clip=self.clip)
     within("gamma", self.gamma, 0.0, 1.0)
+    seed_in_range(self.seed)
     within("gae_lambda", self.gae_lambda, 0.0, 1.0)
     output_folder("out", self.out)
 

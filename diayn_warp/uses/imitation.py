@@ -18,7 +18,7 @@ import torch
 import tyro
 
 from diayn_warp.atomic import atomic_path, write_text
-from diayn_warp.checks import at_least, output_file, output_folder
+from diayn_warp.checks import at_least, output_file, output_folder, seed_in_range
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
@@ -41,6 +41,7 @@ class ImitateConfig:
   """Write the report as JSON here; default: beside the expert file (folder: FOLDER/imitation.json)."""
 
   def validate(self) -> None:
+    seed_in_range(self.seed)
     output_file("out", self.out)
 
 
@@ -64,6 +65,7 @@ class MakeExpertsConfig:
 
   def validate(self) -> None:
     at_least(episodes=(self.episodes, 1), noise=(self.noise, 0), steps=(self.steps, 1))
+    seed_in_range(self.seed)
     output_folder("out", self.out)
 
 

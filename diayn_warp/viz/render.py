@@ -16,7 +16,7 @@ import tqdm
 import tyro
 
 from diayn_warp.atomic import atomic_path
-from diayn_warp.checks import at_least, output_folder
+from diayn_warp.checks import at_least, output_folder, seed_in_range
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
@@ -48,6 +48,7 @@ class RenderConfig:
 
   def validate(self) -> None:
     at_least(steps=(self.steps, 1), width=(self.width, 1), height=(self.height, 1), fps=(self.fps, 1))
+    seed_in_range(self.seed)
     output_folder("out", self.out)
 
 
