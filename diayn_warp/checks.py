@@ -42,7 +42,7 @@ def within(name: str, value: float, low: float, high: float) -> None:
 
 
 def seed_in_range(seed: int) -> None:
-  """--seed as the envs' noise streams and numpy take it: 32 bits."""
+  """--seed as the envs' noise streams (sim.inputs.SEED_LIMIT) and numpy take it: 32 bits."""
   at_least(seed=(seed, 0))
   at_most(seed=(seed, 2**32 - 1))
 

@@ -12,7 +12,7 @@ from typing import Annotated
 
 import tyro
 
-from diayn_warp.cli_parse import ParseError, parse
+from diayn_warp.cli_parse import ParseError, parse, values_of
 
 # Kernel-cache chatter is noise on a terminal; set DIAYN_WARP_VERBOSE=1 to see it.
 _VERBOSE = bool(os.environ.get("DIAYN_WARP_VERBOSE"))
@@ -144,13 +144,8 @@ def _main(argv: list[str] | None) -> int:
 
 def _last_value(args: list[str], name: str) -> str | None:
   """The value of the last `name VALUE` or `name=VALUE` in args (the one the parser keeps)."""
-  value = None
-  for i, arg in enumerate(args):
-    if arg == name and i + 1 < len(args):
-      value = args[i + 1]
-    elif arg.startswith(name + "="):
-      value = arg[len(name) + 1 :]
-  return value
+  values = values_of(args, name)
+  return values[0] if values else None
 
 
 def _out_of_memory(exc: RuntimeError) -> bool:

@@ -141,19 +141,23 @@ class _ErrorWords:
     return f"{self.prog} {command} --help" if command else f"{self.prog} --help"
 
   def _values_of(self, spelled: str) -> list[str]:
-    """The tokens the user gave after the last `spelled` flag (or `spelled=`): argparse keeps the last."""
-    for i in reversed(range(len(self.args))):
-      token = self.args[i]
-      if token.startswith(spelled + "="):
-        return [token.split("=", 1)[1]]
-      if token == spelled:
-        values = []
-        for value in self.args[i + 1:]:
-          if value.startswith("--"):
-            break
-          values.append(value)
-        return values
-    return []
+    return values_of(self.args, spelled)
+
+
+def values_of(args: list[str], spelled: str) -> list[str]:
+  """The tokens the user gave after the last `spelled` flag (or `spelled=`): argparse keeps the last."""
+  for i in reversed(range(len(args))):
+    token = args[i]
+    if token.startswith(spelled + "="):
+      return [token.split("=", 1)[1]]
+    if token == spelled:
+      values = []
+      for value in args[i + 1:]:
+        if value.startswith("--"):
+          break
+        values.append(value)
+      return values
+  return []
 
 
 def _hint(token: str, known: set[str]) -> str:

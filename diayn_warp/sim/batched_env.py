@@ -26,7 +26,7 @@ import warp as wp
 
 from diayn_warp.sim import kernels
 from diayn_warp.sim.devices import resolve_device
-from diayn_warp.sim.inputs import as_actions, check_seed
+from diayn_warp.sim.inputs import as_actions, check_seed, is_integer
 from diayn_warp.sim.obs_layout import observation_layout
 from diayn_warp.sim.registry import get_spec
 from diayn_warp.sim.streams import current_warp_stream
@@ -68,7 +68,7 @@ class EnvConfig:
   def validate(self) -> None:
     get_spec(self.name)  # raises UnknownEnvError with the list of names
     check_seed(self.seed)
-    if isinstance(self.num_worlds, bool) or not isinstance(self.num_worlds, (int, np.integer)):
+    if not is_integer(self.num_worlds):
       raise TypeError(f"num_worlds must be an integer (got {type(self.num_worlds).__name__} {self.num_worlds!r})")
     if self.num_worlds < 1:
       raise ValueError(f"num_worlds must be >= 1 (got {self.num_worlds})")

@@ -37,10 +37,7 @@ def _check_render_mode(render_mode: str | None) -> None:
 
 
 def _first_seed(seed, config: dict):
-  """reset's seed: the one given, else on the first reset the config's (when set) or a fresh random one."""
-  if seed is not None and not isinstance(seed, (int, np.integer)):
-    raise TypeError(f"seed must be one integer for all worlds (got {type(seed).__name__}); the worlds draw "
-                    "their own streams from it")  # fmt: skip
+  """The first reset's seed: the one given, else the config's (when set), else a fresh random one."""
   if seed is None and "seed" not in config:
     seed = int(np.random.default_rng().integers(1 << 31))
   return seed
@@ -72,6 +69,9 @@ class WarpVectorEnv(VectorEnv):
 
   def reset(self, *, seed: int | None = None, options: dict | None = None):
     mask = (options or {}).get("reset_mask")
+    if isinstance(seed, (list, tuple, np.ndarray)):  # Gymnasium's vector API allows one per env
+      raise TypeError(f"seed must be one integer for all worlds (got {type(seed).__name__}); the worlds draw "
+                      "their own streams from it")  # fmt: skip
     if not self._seeded:  # as WarpEnv: two envs made without a seed do not start alike
       seed, self._seeded = _first_seed(seed, self._config), True
     self.env.reset(mask=mask, seed=seed)

@@ -8,9 +8,14 @@ import torch
 SEED_LIMIT = 2**32  # the noise streams take 32-bit seeds; a larger one would wrap onto a smaller one
 
 
+def is_integer(value) -> bool:
+  """A Python or numpy integer, not a bool."""
+  return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
 def check_seed(seed) -> int:
   """A seed as the kernels take it: a Python or numpy integer in [0, 2**32)."""
-  if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+  if not is_integer(seed):
     raise TypeError(f"seed must be an integer in [0, 2**32) (got {type(seed).__name__} {seed!r})")
   if not 0 <= seed < SEED_LIMIT:
     raise ValueError(f"seed must lie in [0, 2**32) (got {seed})")  # larger ones would wrap onto smaller ones

@@ -7,7 +7,7 @@ import json
 import pathlib
 import time
 
-from diayn_warp.checks import at_least, at_most, batch_fits_buffer, flag, output_folder
+from diayn_warp.checks import at_least, at_most, batch_fits_buffer, flag, output_folder, seed_in_range
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
 from diayn_warp.sim import get_spec, resolve_device
 
@@ -144,9 +144,9 @@ class TrainConfig:
              buffer_size=(self.buffer_size, 1), log_interval=(self.log_interval, 1),
              checkpoint_interval=(self.checkpoint_interval, 1), keep_checkpoints=(self.keep_checkpoints, 1),
              eval_episodes_per_skill=(self.eval_episodes_per_skill, 1), max_episode_steps=(self.max_episode_steps, 1),
-             eval_steps=(self.eval_steps, 1), seed=(self.seed, 0))  # fmt: skip
-    # Warp kernels count episode steps in int32; numpy and torch take 32-bit seeds.
-    at_most(max_episode_steps=(self.max_episode_steps, 2**31 - 1), seed=(self.seed, 2**32 - 1))
+             eval_steps=(self.eval_steps, 1))  # fmt: skip
+    seed_in_range(self.seed)
+    at_most(max_episode_steps=(self.max_episode_steps, 2**31 - 1))  # Warp kernels count episode steps in int32
     if self.compile_autotune and not self.compile_update:
       raise ValueError("--compile-autotune tunes the compiled update: pass --compile-update too")
     if self.compile_autotune and not self.device.startswith("cuda"):
