@@ -36,6 +36,11 @@ def test_best_skill_for_plus_x_is_the_one_that_ends_furthest_right(bundle, tmp_p
   returns = [row["mean_return"] for row in report["ranking"]]
   assert returns == sorted(returns, reverse=True) and returns[0] > returns[-1] + 1.0
   assert json.loads((tmp_path / "rank.json").read_text())["best_skill"] == furthest_right
+  # --steps past the bundle's episode length runs longer episodes (it used to stop at the bundle's).
+  longer = best_skill(BestSkillConfig(str(bundle), "point_nav_x", steps=2 * report["steps"], device="cpu",
+                                      out=str(tmp_path / "rank2.json")))  # fmt: skip
+  assert longer["steps"] == 2 * report["steps"]
+  assert longer["ranking"][0]["mean_return"] != pytest.approx(report["ranking"][0]["mean_return"], abs=1e-3)
   # A task of another env is refused before any env is built (it used to fail in a matrix product).
   with pytest.raises(ValueError, match=r"^task 'cheetah_hurdle' runs on env 'cheetah_hurdle', but the skills were trained "
                                        r"on 'point_nav'; choose one of: point_nav_goal, point_nav_v5, point_nav_x$"):
@@ -54,6 +59,11 @@ def test_imitation_recovers_the_generating_skill(bundle, tmp_path):
   same = next(e for e in report["experts"] if e["expert"] == str(paths[4]))
   assert single["inferred_skill"] == same["inferred_skill"]
   assert single["log_q_sum"] == same["log_q_sum"] and single["mean_xy_distance_m"] < 0.5
+  # --steps past the bundle's episode length gives trajectories of that length (they used to stop at it).
+  episode = FrozenSkills.load(bundle, "cpu").env_kwargs()["max_episode_steps"]
+  long_paths = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "long"), episodes=1, steps=episode + 30,
+                                              device="cpu"))  # fmt: skip
+  assert [np.load(p)["obs"].shape[0] for p in long_paths] == [episode + 30] * 6
 
 
 def _two_skill_goal(bundle, k: int) -> tuple[float, float]:

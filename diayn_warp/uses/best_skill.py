@@ -49,10 +49,10 @@ def best_skill(cfg: BestSkillConfig) -> dict:
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills
   env_name = task_env_name(cfg.task, skills.env_name)
-  env = make_env(skills, k * cfg.episodes, device, env_name, cfg.seed, sized_by="--episodes (per skill) or --steps",
-                 trace_steps=cfg.steps)  # fmt: skip
+  env = make_env(skills, k * cfg.episodes, device, env_name, cfg.seed, max_episode_steps=cfg.steps,
+                 sized_by="--episodes (per skill) or --steps")  # fmt: skip
   task = make_task(cfg.task, env)
-  steps = cfg.steps or env.max_episode_steps
+  steps = env.max_episode_steps
   world_skill = torch.arange(k * cfg.episodes, device=env.torch_device) % k
   result = rollout(env, skills, world_skill, task, steps, cfg.seed)
   per_skill = torch.zeros(k, cfg.episodes, device=env.torch_device)

@@ -178,9 +178,9 @@ def make_experts(cfg: MakeExpertsConfig) -> list[pathlib.Path]:
   device = resolve_device(cfg.device)
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills
-  env = make_env(skills, k * cfg.episodes, device, seed=cfg.seed, sized_by="--episodes (per skill) or --steps",
-                 trace_steps=cfg.steps)  # fmt: skip
-  steps = cfg.steps or env.max_episode_steps
+  env = make_env(skills, k * cfg.episodes, device, seed=cfg.seed, max_episode_steps=cfg.steps,
+                 sized_by="--episodes (per skill) or --steps")  # fmt: skip
+  steps = env.max_episode_steps
   world_skill = torch.arange(k * cfg.episodes, device=env.torch_device) % k
   result = rollout(env, skills, world_skill, Task(env), steps, cfg.seed, noise=cfg.noise)
   folder = pathlib.Path(cfg.out)

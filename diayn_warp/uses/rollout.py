@@ -57,21 +57,20 @@ def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, ta
 
 
 def make_env(skills: FrozenSkills, num_worlds: int, device: str, env_name: str | None = None, seed: int = 0,
-             max_episode_steps: int | None = None, sized_by: str = "--worlds", trace_steps: int | None = None) -> BatchedEnv:  # fmt: skip
-  """The bundle's env with `num_worlds` worlds, once they and their rollout traces of `trace_steps`
-  (default: an episode) fit the device's free memory; a ValueError names `sized_by` (the flags that
-  set them) if they do not."""
+             max_episode_steps: int | None = None, sized_by: str = "--worlds") -> BatchedEnv:  # fmt: skip
+  """The bundle's env with `num_worlds` worlds (episodes of `max_episode_steps`, default the bundle's),
+  once they and their rollout traces of an episode fit the device's free memory; a ValueError names
+  `sized_by` (the flags that set them) if they do not."""
   kwargs = _env_kwargs(skills, env_name, max_episode_steps)
-  _check_worlds_fit(kwargs, num_worlds, device, sized_by, trace_steps)
+  _check_worlds_fit(kwargs, num_worlds, device, sized_by)
   return BatchedEnv(num_worlds=num_worlds, device=device, seed=seed, **kwargs)
 
 
-def _check_worlds_fit(env_kwargs: dict, num_worlds: int, device: str, sized_by: str, trace_steps: int | None) -> None:
+def _check_worlds_fit(env_kwargs: dict, num_worlds: int, device: str, sized_by: str) -> None:
   # A one-world env gives the size of a world, before thousands are allocated or the
   # out-of-memory killer ends the run.
   probe = BatchedEnv(num_worlds=1, device=device, use_graph=False, **env_kwargs)
-  steps = trace_steps or env_kwargs["max_episode_steps"]
-  per_world = world_bytes(probe) + 4 * steps * (probe.obs_dim + 2)  # its arrays, obs and x-y traces
+  per_world = world_bytes(probe) + 4 * env_kwargs["max_episode_steps"] * (probe.obs_dim + 2)  # its arrays, obs and x-y traces
   check_fits({f"{num_worlds:,} rollout worlds": (num_worlds * per_world, sized_by)}, device, free_bytes(device))
 
 
