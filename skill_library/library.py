@@ -169,10 +169,10 @@ class SkillLibrary:
     return action[0] if single else action
 
   def distribution(self, obs, skill) -> tuple[np.ndarray, np.ndarray]:
-    """Pre-tanh Gaussian mean and log-std of the skill's policy."""
-    obs, skill, _ = self._inputs(obs, skill)
+    """Pre-tanh Gaussian mean and log-std of the skill's policy: [B, act_dim] each, or [act_dim] for one obs."""
+    obs, skill, single = self._inputs(obs, skill)
     mean, log_std = self._policy.run(["mean", "log_std"], {"obs": obs, "skill": skill})
-    return mean, log_std
+    return (mean[0], log_std[0]) if single else (mean, log_std)
 
   def sample(self, obs, skill, rng: np.random.Generator | int | None = None) -> np.ndarray:
     """A stochastic action, as the policy acted during training; rng: a Generator, a seed, or None (fresh entropy)."""
@@ -180,11 +180,9 @@ class SkillLibrary:
       if rng is not None and not _is_index(rng):
         raise TypeError(f"rng must be a numpy Generator, an integer seed or None (got {type(rng).__name__})")
       rng = np.random.default_rng(rng)
-    single = np.asarray(obs).ndim == 1
     mean, log_std = self.distribution(obs, skill)
     u = mean + np.exp(log_std) * rng.standard_normal(mean.shape).astype(np.float32)
-    action = self.action_low + (self.action_high - self.action_low) * (np.tanh(u) + 1) / 2
-    return action[0] if single else action
+    return self.action_low + (self.action_high - self.action_low) * (np.tanh(u) + 1) / 2
 
   def skill(self, k: int) -> Callable[[np.ndarray], np.ndarray]:
     """A policy for one frozen skill: obs -> action."""

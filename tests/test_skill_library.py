@@ -173,6 +173,10 @@ def test_sampling_and_skill_inference(trained):
   z, scores, posterior = lib.infer_skill(obs[:10])
   assert z == int(np.argmax(scores)) and posterior.shape == (4,) and abs(posterior.sum() - 1) < 1e-9
   assert np.array_equal(lib.sample(obs[:3], 1, rng=7), lib.sample(obs[:3], 1, np.random.default_rng(7)))  # a seed
+  # One observation gives one row, as act and sample do.
+  single_mean, single_log_std = lib.distribution(obs[0], 1)
+  assert single_mean.shape == single_log_std.shape == (2,) and lib.sample(obs[0], 1, rng=3).shape == (2,)
+  assert np.array_equal(single_mean, mean[0]) and np.array_equal(single_log_std, log_std[0])
 
 
 def test_skills_must_be_integers_and_batches_non_empty(trained):
