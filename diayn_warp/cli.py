@@ -7,11 +7,13 @@ import errno
 import logging
 import os
 import re
+import signal
 import sys
 from typing import Annotated
 
 import tyro
 
+from diayn_warp import interrupt
 from diayn_warp.cli_parse import ParseError, parse, values_of
 
 # Kernel-cache chatter is noise on a terminal; set DIAYN_WARP_VERBOSE=1 to see it.
@@ -86,10 +88,14 @@ def _dispatch(config) -> None:
 
 def main(argv: list[str] | None = None) -> int:
   try:
-    return _main(argv)
+    with interrupt.terminate_like_ctrl_c():
+      return _main(argv)
+  except interrupt.Terminated:  # a SIGTERM outside a training loop (compiling, exporting), or a second one in it
+    print("diayn-warp: terminated", file=sys.stderr)
+    return 128 + signal.SIGTERM
   except KeyboardInterrupt:  # a Ctrl-C during the imports or parsing, or a second one while a loop saves
     print("diayn-warp: interrupted", file=sys.stderr)
-    return 130
+    return 128 + signal.SIGINT
 
 
 def _main(argv: list[str] | None) -> int:
@@ -120,7 +126,6 @@ def _main(argv: list[str] | None) -> int:
   except ParseError as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2
-  from diayn_warp.train import interrupt  # after choose_backend: it imports mujoco
 
   interrupt.clear_stopped_by()
   try:

@@ -305,7 +305,7 @@ def test_a_command_stopped_by_a_signal_exits_128_plus_its_number(capsys, monkeyp
   import signal
 
   import diayn_warp.cli as cli
-  from diayn_warp.train.interrupt import StopOnSignal
+  from diayn_warp.interrupt import StopOnSignal
 
   def stop_by(sig):
     def dispatch(config):
@@ -327,6 +327,27 @@ def test_a_command_stopped_by_a_signal_exits_128_plus_its_number(capsys, monkeyp
   capsys.readouterr()
   assert main(["export", "run", "--out", "b.skills"]) == 130
   assert capsys.readouterr().err == "diayn-warp: interrupted\n"
+
+
+def test_a_sigterm_outside_a_loop_is_one_line_exits_143_and_leaves_no_temp_files(capsys, monkeypatch, tmp_path):
+  """While compiling, exporting or reporting, SIGTERM used to end the process silently, leaving
+  half-written temp files and export staging folders."""
+  import signal
+
+  import diayn_warp.cli as cli
+  from diayn_warp.atomic import atomic_path
+
+  def write_then_terminate(config):
+    with atomic_path(tmp_path / "report.json") as tmp:
+      tmp.write_text("{")
+      signal.raise_signal(signal.SIGTERM)
+
+  before = signal.getsignal(signal.SIGTERM)
+  monkeypatch.setattr(cli, "_dispatch", write_then_terminate)
+  assert main(["export", "run", "--out", "b.skills"]) == 143
+  assert capsys.readouterr().err == "diayn-warp: terminated\n"
+  assert list(tmp_path.iterdir()) == []
+  assert signal.getsignal(signal.SIGTERM) is before  # main() leaves the caller's handler as it was
 
 
 def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden(capsys, monkeypatch):

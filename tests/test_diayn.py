@@ -329,7 +329,7 @@ def test_unusable_run_files_and_folders_are_one_line_exit_2(capsys, tmp_path):
 def test_a_repeated_signal_is_one_request_and_a_later_one_aborts():
   import signal
 
-  from diayn_warp.train.interrupt import StopOnSignal
+  from diayn_warp.interrupt import StopOnSignal, Terminated
 
   clock = [100.0]
   with StopOnSignal(clock=lambda: clock[0]) as stop:
@@ -343,6 +343,11 @@ def test_a_repeated_signal_is_one_request_and_a_later_one_aborts():
     with pytest.raises(RuntimeError, match="already active"):
       stop.__enter__()
   assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+  with StopOnSignal(clock=lambda: clock[0]):
+    signal.raise_signal(signal.SIGTERM)
+    clock[0] += 1.5
+    with pytest.raises(Terminated):  # a scheduler's second SIGTERM: exits 143, not 130
+      signal.raise_signal(signal.SIGTERM)
 
 
 def test_a_time_limit_spent_before_the_first_evaluation_exits_cleanly(capsys, tmp_path):

@@ -24,7 +24,7 @@ from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
-from diayn_warp.train.interrupt import StopOnSignal
+from diayn_warp.interrupt import StopOnSignal
 from diayn_warp.train.logger import RunLogger, summary
 from diayn_warp.train.memory import check_fits, free_bytes, planned_bytes
 

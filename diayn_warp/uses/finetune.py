@@ -29,7 +29,7 @@ from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import policy_input
 from diayn_warp.sim import resolve_device
 from diayn_warp.sim.inputs import offset_seed
-from diayn_warp.train.interrupt import StopOnSignal
+from diayn_warp.interrupt import StopOnSignal
 from diayn_warp.train.memory import check_fits, free_bytes
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
 from diayn_warp.uses.frozen import FrozenSkills, load_prefixed, training_config

@@ -22,7 +22,7 @@ from diayn_warp.atomic import atomic_path, write_text
 from diayn_warp.checks import at_least, output_folder, positive, seed_in_range, within
 from diayn_warp.diayn.networks import mlp
 from diayn_warp.sim import resolve_device
-from diayn_warp.train.interrupt import StopOnSignal
+from diayn_warp.interrupt import StopOnSignal
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
 from diayn_warp.uses.tasks import make_task, task_env_name

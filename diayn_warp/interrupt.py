@@ -3,6 +3,7 @@ a second signal aborts at once."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import signal
 import threading
@@ -28,6 +29,28 @@ def stopped_by() -> signal.Signals | None:
 def clear_stopped_by() -> None:
   global _stopped_by
   _stopped_by = None
+
+
+class Terminated(KeyboardInterrupt):
+  """SIGTERM outside a StopOnSignal loop: unwinds the program as Ctrl-C does (temp files go)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+  raise Terminated
+
+
+@contextlib.contextmanager
+def terminate_like_ctrl_c():
+  """While entered, SIGTERM raises Terminated rather than ending the process where it stands, which
+  would leave temp files and staging folders behind and print nothing."""
+  if threading.current_thread() is not threading.main_thread():
+    yield
+    return
+  previous = signal.signal(signal.SIGTERM, _raise_terminated)
+  try:
+    yield
+  finally:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 class StopOnSignal:
@@ -59,7 +82,7 @@ class StopOnSignal:
     global _stopped_by
     now = self._clock()
     if self._first_at is not None and now - self._first_at >= REPEAT_AFTER_S:
-      raise KeyboardInterrupt
+      raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
     if self._first_at is None:
       self._first_at = now
       self.requested = True
