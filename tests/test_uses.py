@@ -50,6 +50,7 @@ def test_best_skill_for_plus_x_is_the_one_that_ends_furthest_right(bundle, tmp_p
 def test_imitation_recovers_the_generating_skill(bundle, tmp_path):
   paths = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=3, noise=0.3, device="cpu"))
   assert len(paths) == 18
+  (tmp_path / "experts" / ".expert_000_0.npz.q1w2e3r4.tmp.npz").write_bytes(b"")  # an interrupted writer's temp file
   report = imitate(ImitateConfig(str(bundle), str(tmp_path / "experts"), device="cpu"))  # the whole folder at once
   assert len(report["experts"]) == 18 and (tmp_path / "experts" / "imitation.json").is_file()
   hits = sum(e["inferred_skill"] == e["expert_label"] for e in report["experts"])
@@ -137,6 +138,14 @@ def test_ctrl_c_during_hrl_keeps_the_meta_controller_trained_so_far(bundle, tmp_
   assert saved["interrupted"] and saved["iterations"] == 3
   assert (tmp_path / "hrl" / "meta_controller.onnx").stat().st_size > 0
   assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+
+  def abort(batch):  # a second Ctrl-C: no save; the last run's results must not pass for this one's
+    raise KeyboardInterrupt
+
+  trainer.update = abort
+  with pytest.raises(KeyboardInterrupt):
+    trainer.train()
+  assert sorted(p.name for p in (tmp_path / "hrl").iterdir()) == []
 
 
 def test_ctrl_c_during_finetune_keeps_evaluated_weights(bundle, tmp_path, monkeypatch, capsys):

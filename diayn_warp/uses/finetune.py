@@ -138,7 +138,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   run.mkdir(parents=True, exist_ok=True)
   name = "scratch" if cfg.from_scratch else "finetune"
   curve_path, weights_path, policy_path = run / f"{name}.jsonl", run / f"{name}.safetensors", run / f"{name}_policy.onnx"
-  for stale in (curve_path, policy_path):  # a previous run's files must not sit beside this run's
+  for stale in (curve_path, weights_path, policy_path):  # a previous run's files must not sit beside this run's
     stale.unlink(missing_ok=True)
   # The policy's skill input must be this skill: from scratch, only its row of the first layer learns.
   facts = {"task": cfg.task, "env": env_name, "skill": z, "from_scratch": cfg.from_scratch,

@@ -171,7 +171,8 @@ class HRLTrainer:
     cfg, run = self.cfg, pathlib.Path(self.cfg.out)
     run.mkdir(parents=True, exist_ok=True)
     curve = run / "curve.jsonl"
-    curve.unlink(missing_ok=True)
+    for stale in (curve, run / "hrl.json", run / "meta_controller.onnx"):  # a previous run's must not sit beside this one's
+      stale.unlink(missing_ok=True)
     done = 0
     with StopOnSignal() as stop:  # Ctrl-C: finish this iteration, then evaluate and save what was learnt
       while done < cfg.iterations and not stop.requested:

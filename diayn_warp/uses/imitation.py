@@ -113,10 +113,11 @@ def trajectory_distance(a_xy: np.ndarray, b_xy: np.ndarray) -> float:
 
 
 def expert_paths(expert: str) -> list[pathlib.Path]:
-  """One .npz file, or every .npz file in a folder (sorted)."""
+  """One .npz file, or every .npz file in a folder (sorted) but hidden ones: an interrupted writer's
+  temp files (.NAME.XXXXXXXX.tmp.npz) are not experts."""
   path = pathlib.Path(expert)
   if path.is_dir():
-    paths = sorted(p for p in path.glob("*.npz"))
+    paths = sorted(p for p in path.glob("*.npz") if not p.name.startswith("."))
     if not paths:
       raise FileNotFoundError(f"{path}: folder holds no expert .npz files (write some with diayn-warp make-experts)")
     return paths
