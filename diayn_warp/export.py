@@ -240,12 +240,18 @@ def check_bundle_out(out: pathlib.Path, source: pathlib.Path | None = None) -> N
 
 
 def _replace_dir(src: pathlib.Path, dst: pathlib.Path) -> None:
-  """Move a finished directory into place; an existing bundle is swapped out, then removed."""
-  old = None
-  if dst.exists():
-    old = dst.with_name(f".{dst.name}.old-{os.getpid()}")
-    os.replace(dst, old)
-  os.replace(src, dst)
+  """Move a finished directory into place; an existing bundle is swapped out, then removed. A
+  directory can't be renamed over another in one step: if the second rename fails or a signal
+  lands between the two, the old bundle goes back to its path."""
+  old = dst.with_name(f".{dst.name}.old-{os.getpid()}") if dst.exists() else None
+  try:
+    if old is not None:
+      os.replace(dst, old)
+    os.replace(src, dst)
+  except BaseException:
+    if old is not None and old.exists() and not dst.exists():
+      os.replace(old, dst)
+    raise
   if old is not None:
     shutil.rmtree(old, ignore_errors=True)
 

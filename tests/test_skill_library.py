@@ -367,6 +367,32 @@ def test_export_replaces_only_a_bundle_of_the_same_form(trained, tmp_path, capsy
     assert SkillLibrary.load(out).num_skills == 4
 
 
+def test_an_interrupted_re_export_keeps_the_old_bundle_at_its_path(trained, tmp_path, monkeypatch):
+  """Replacing a bundle directory takes two renames; a signal between them used to leave none."""
+  import os
+
+  import diayn_warp.export as export_module
+
+  result, _ = trained
+  out = tmp_path / "lib.skills"
+  export_module.export(result.run_dir, out)
+  before = (out / "manifest.json").read_bytes()
+  renames = []
+
+  def rename_then_ctrl_c(src, dst):
+    renames.append(dst)
+    if len(renames) == 2:  # the old bundle is aside, the new one not yet in place
+      raise KeyboardInterrupt
+    os.rename(src, dst)
+
+  monkeypatch.setattr(export_module.os, "replace", rename_then_ctrl_c)
+  with pytest.raises(KeyboardInterrupt):
+    export_module.export(result.run_dir, out)
+  monkeypatch.undo()
+  assert (out / "manifest.json").read_bytes() == before and SkillLibrary.load(out).num_skills == 4
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.skills"]
+
+
 NODE_DIR = ROOT / "examples" / "node"
 
 
