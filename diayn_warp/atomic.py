@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import pathlib
 import tempfile
@@ -22,14 +23,29 @@ def writable_folder(folder: pathlib.Path):
     raise OSError(exc.errno, exc.strerror, str(folder)) from None
 
 
+NAME_MAX = 255  # bytes in one file name, on Linux's and macOS's file systems
+
+
+def hidden_name(path: pathlib.Path, tail: str, reserve: int = 0) -> str:
+  """`.NAME` + tail for a file beside `path`, NAME cut so that it and `reserve` more bytes fit in one
+  file name: a target whose name is near the limit can still be written."""
+  name, room = path.name, NAME_MAX - len(os.fsencode("." + tail)) - reserve
+  while name and len(os.fsencode(name)) > room:
+    name = name[:-1]
+  return f".{name}{tail}"
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
   """Yield a temp path in the target's folder; on success it replaces `path` in one rename."""
   path = pathlib.Path(path)
+  if len(os.fsencode(path.name)) > NAME_MAX:
+    raise OSError(errno.ENAMETOOLONG, os.strerror(errno.ENAMETOOLONG), str(path))
   with writable_folder(path.parent):
     path.parent.mkdir(parents=True, exist_ok=True)
     # The temp name keeps the target suffix: writers such as ffmpeg pick the format from it.
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    suffix = f".tmp{path.suffix}"  # after mkstemp's 8 random characters
+    fd, tmp = tempfile.mkstemp(prefix=hidden_name(path, ".", 8 + len(os.fsencode(suffix))), suffix=suffix, dir=path.parent)
   os.close(fd)
   try:
     yield pathlib.Path(tmp)

@@ -188,6 +188,7 @@ _OS_ERROR_FIXES = {
   errno.ENOENT: "check the path", errno.EACCES: "choose another path, or change its permissions",
   errno.EPERM: "choose another path, or change its permissions", errno.EROFS: "choose a path on a writable disk",
   errno.ENOSPC: "free some space, or choose a path on another disk", errno.EISDIR: "pass a file, not a folder",
+  errno.ENAMETOOLONG: "choose a shorter name (at most 255 bytes)",
 }  # fmt: skip
 
 

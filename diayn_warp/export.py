@@ -25,7 +25,7 @@ import torch
 from safetensors.torch import save_file
 from torch import nn
 
-from diayn_warp.atomic import FILE_MODE, atomic_path, writable_folder
+from diayn_warp.atomic import FILE_MODE, atomic_path, hidden_name, writable_folder
 from diayn_warp.checks import one_line, output_file, output_folder
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.features import FeatureSpec
@@ -243,7 +243,7 @@ def _replace_dir(src: pathlib.Path, dst: pathlib.Path) -> None:
   """Move a finished directory into place; an existing bundle is swapped out, then removed. A
   directory can't be renamed over another in one step: if the second rename fails or a signal
   lands between the two, the old bundle goes back to its path."""
-  old = dst.with_name(f".{dst.name}.old-{os.getpid()}") if dst.exists() else None
+  old = dst.with_name(hidden_name(dst, f".old-{os.getpid()}")) if dst.exists() else None
   try:
     if old is not None:
       os.replace(dst, old)

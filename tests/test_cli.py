@@ -134,6 +134,23 @@ def test_an_unwritable_folder_is_named_not_the_temp_file_beside_the_target():
   assert error.value.filename == "/proc"
 
 
+def test_a_name_near_the_length_limit_is_written_and_one_past_it_is_named(tmp_path):
+  """The temp file beside the target has a longer name: it used to fail for targets of ~240 bytes,
+  with an error naming the folder."""
+  import errno
+
+  from diayn_warp.atomic import write_text
+  from diayn_warp.cli import _os_error_line
+
+  near = "a" * 250 + ".json"
+  write_text(tmp_path / near, "{}")
+  assert [p.name for p in tmp_path.iterdir()] == [near] and (tmp_path / near).read_text() == "{}"
+  with pytest.raises(OSError) as error:
+    write_text(tmp_path / ("b" * 256), "{}")
+  assert error.value.errno == errno.ENAMETOOLONG and error.value.filename == str(tmp_path / ("b" * 256))
+  assert _os_error_line(error.value).endswith(": file name too long; choose a shorter name (at most 255 bytes)")
+
+
 def test_export_refuses_empty_foreign_and_edited_checkpoints_in_one_line(capsys, tmp_path, monkeypatch):
   import json
 
