@@ -12,6 +12,7 @@ import torch
 from diayn_warp.diayn import SkillSampler, diayn_reward
 from diayn_warp.sim import BatchedEnv
 from diayn_warp.train import Runner, TrainConfig, checkpoint, train
+from diayn_warp.train.runner import _check_unchanged_while_building
 
 
 def test_reward_kernel_equals_torch_log_softmax():
@@ -418,6 +419,30 @@ def test_cuda_graph_steps_refuse_the_cpu_and_the_cpu_runs_eagerly(tmp_path):
   # Updates start once 8 transitions are in: iterations 2-4, two updates each (the CPU preset).
   assert runner.graph_status == {"env": "graph", "collection": "eager", "update": "eager"} and runner.updates == 6
   assert runner.replay.size == 16 == int(runner.replay._size)
+
+
+def test_a_run_another_runner_is_writing_is_refused(tmp_path):
+  """Two trains into one run directory both went ahead and interleaved metrics and checkpoints."""
+  from diayn_warp.train.run_lock import RunInUse
+
+  cfg = TrainConfig(env="point_nav", worlds=4, steps=40, device="cpu", out=str(tmp_path), run_name="r",
+                    learning_starts=8, batch_size=8, progress=False, export=False)  # fmt: skip
+  first = Runner(cfg)
+  with pytest.raises(RunInUse, match=r"r is being written by diayn-warp train \(pid \d+\); wait for it to finish, or pass "
+                                     r"another --run-name$"):  # fmt: skip
+    Runner(cfg)
+  first.save()
+  with pytest.raises(RunInUse, match=r"r is being written by .*"):
+    Runner(TrainConfig(resume=str(tmp_path / "r"), progress=False))
+  first.train()  # its end lets go of the run
+  resumed = Runner(TrainConfig(resume=str(tmp_path / "r"), steps=80, progress=False))
+  # A run that got a checkpoint while another process was building its env is not trained over.
+  resumed.collect()
+  resumed.save()
+  with pytest.raises(RunInUse, match=r"moved on to step_\d+\.pt while this resume was starting; resume it again$"):
+    _check_unchanged_while_building(tmp_path / "r", checkpoint.checkpoints(tmp_path / "r")[0])
+  with pytest.raises(RunInUse, match=r"got a checkpoint from another process while this run was starting"):
+    _check_unchanged_while_building(tmp_path / "r", None)
 
 
 def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path):

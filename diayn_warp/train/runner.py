@@ -18,13 +18,14 @@ from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import SkillSampler
+from diayn_warp.interrupt import StopOnSignal
 from diayn_warp.sim import BatchedEnv
 from diayn_warp.sim.inputs import offset_seed
 from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
-from diayn_warp.interrupt import StopOnSignal
+from diayn_warp.train.run_lock import RunInUse, RunLock
 from diayn_warp.train.logger import RunLogger, summary
 from diayn_warp.train.memory import check_fits, free_bytes, planned_bytes
 
@@ -82,7 +83,12 @@ class Runner:
     self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)
     self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
     # The run directory appears once everything above was built: a refused config leaves none behind.
-    run_dir.mkdir(parents=True, exist_ok=True)
+    self._lock = RunLock(run_dir)
+    try:
+      _check_unchanged_while_building(run_dir, resume_from if cfg.resume else None)
+    except RunInUse:
+      self._lock.release()
+      raise
     # After every check: a refused run gets its one-line error alone. Updates start once the env
     # steps, counted in whole steps of every world, reach --learning-starts.
     last_env_steps = -(-cfg.steps // cfg.worlds) * cfg.worlds
@@ -217,6 +223,7 @@ class Runner:
           self.callback(self)
       path = self.save()  # under the handlers: a repeat within a second can't cut this save short
     self.logger.close()
+    self._lock.release()
     if not last_record:
       last_record = self.logger.records()[-1] if self.logger.records() else {}
     if last_record:
@@ -326,6 +333,15 @@ def _resumed(command: TrainConfig) -> tuple[TrainConfig, pathlib.Path, pathlib.P
     raise ValueError(f"--steps {command.steps} is fewer than the {done:,} env steps {run_dir} has run: pass more to continue "
                      f"it, or export it as it is (diayn-warp export {run_dir} --out NAME.skills)")  # fmt: skip
   return saved.resumed_by(command), run_dir, resume_from
+
+
+def _check_unchanged_while_building(run_dir: pathlib.Path, resume_from: pathlib.Path | None) -> None:
+  """Building takes a while (kernels compile): another process may have written the run meanwhile."""
+  latest = checkpoint.checkpoints(run_dir)
+  if resume_from is None and latest:
+    raise RunInUse(f"{run_dir} got a checkpoint from another process while this run was starting; pass another --run-name")
+  if resume_from is not None and latest and latest[-1] != resume_from:
+    raise RunInUse(f"{run_dir} moved on to {latest[-1].name} while this resume was starting; resume it again")
 
 
 def train(config: TrainConfig, callback: Callable[[Runner], None] | None = None) -> RunResult:

@@ -1,0 +1,48 @@
+"""One training process per run directory: a second `train` (or `--resume`) into a run that another
+is writing is refused, rather than both interleaving their metrics and checkpoints."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+try:
+  import fcntl
+except ImportError:  # Windows: no advisory locks here; runs go unguarded
+  fcntl = None
+
+LOCK_NAME = ".train.lock"
+
+
+class RunInUse(ValueError):
+  pass
+
+
+class RunLock:
+  """An advisory lock on RUN/.train.lock, held while the object lives (the OS drops it when the
+  process ends, however it ends, so a killed run never leaves a stale lock)."""
+
+  def __init__(self, run_dir: pathlib.Path):
+    self.path = pathlib.Path(run_dir) / LOCK_NAME
+    self._file = None
+    if fcntl is None:
+      return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    f = open(self.path, "a+")
+    try:
+      fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      f.seek(0)
+      holder = f.read().strip() or "another process"
+      f.close()
+      raise RunInUse(f"{run_dir} is being written by {holder}; wait for it to finish, or pass another --run-name") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"diayn-warp train (pid {os.getpid()})")
+    f.flush()
+    self._file = f
+
+  def release(self) -> None:
+    if self._file is not None:
+      self._file.close()  # closing drops the lock
+      self._file = None
