@@ -96,6 +96,11 @@ def main(argv: list[str] | None = None) -> int:
   except KeyboardInterrupt:  # a Ctrl-C during the imports or parsing, or a second one while a loop saves
     print("diayn-warp: interrupted", file=sys.stderr)
     return 128 + signal.SIGINT
+  except BrokenPipeError:  # `diayn-warp ... | head`: the reader has all it wants
+    from skill_library.cli import BROKEN_PIPE_EXIT, quiet_stdout
+
+    quiet_stdout()
+    return BROKEN_PIPE_EXIT
 
 
 def _main(argv: list[str] | None) -> int:

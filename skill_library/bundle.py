@@ -37,9 +37,18 @@ def extract_zip(path: pathlib.Path, into: pathlib.Path) -> pathlib.Path:
     members = zf.infolist()
     if len(members) > MAX_ZIP_MEMBERS:
       raise BundleError(f"{path.name}: {len(members)} members, more than the {MAX_ZIP_MEMBERS} a bundle may hold")
-    total = 0
+    total, seen = 0, set()
     for m in members:
       name = m.filename
+      if name.rstrip("/") in ("", "."):
+        raise BundleError(f"{path.name}: member {name!r} is not a file name")
+      if name in seen:  # which copy an unzip tool keeps differs: the bundle would mean two things
+        raise BundleError(f"{path.name}: member {name!r} appears twice")
+      seen.add(name)
+      if m.flag_bits & 0x1:
+        raise BundleError(f"{path.name}: member {name!r} is encrypted; bundles are not")
+      if len(name.encode()) > 255:
+        raise BundleError(f"{path.name}: member name {name[:40]!r}... is longer than a file name may be")
       if name.startswith(("/", "\\")) or (len(name) > 1 and name[1] == ":"):
         raise BundleError(f"{path.name}: member {name!r} has an absolute path")
       if ".." in pathlib.PurePosixPath(name.replace("\\", "/")).parts:
@@ -67,7 +76,10 @@ def extract_zip(path: pathlib.Path, into: pathlib.Path) -> pathlib.Path:
             if remaining < 0:
               raise BundleError(f"{path.name}: member {m.filename!r} is larger than its header says")
             dst.write(chunk)
-      except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError) as exc:  # a damaged or unusual member
+      except BundleError:
+        raise
+      # A damaged or unusual member; OSError and RuntimeError are how zipfile and the file system refuse the rest.
+      except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, OSError, RuntimeError) as exc:
         raise BundleError(f"{path.name}: member {m.filename!r} cannot be extracted ({exc}); export the bundle again") from None
   return into
 
@@ -249,8 +261,8 @@ def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None)
     raise BundleError(f"manifest.json: missing from {source or folder}; is it a bundle written by diayn-warp export?")
   try:
     manifest = json.loads(path.read_text())
-  except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-    raise BundleError(f"manifest.json: not valid JSON ({exc})") from None
+  except (ValueError, RecursionError) as exc:  # bad JSON or UTF-8, an integer of thousands of digits, deep nesting
+    raise BundleError(f"manifest.json: not valid JSON ({first_line(exc)}); {_FIX}") from None
   if not isinstance(manifest, dict):
     raise BundleError(f"manifest.json: the top level must be a JSON object (got a {type(manifest).__name__}); {_FIX}")
   if manifest.get("schema") != SCHEMA:
@@ -258,7 +270,8 @@ def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None)
   version = manifest.get("schema_version")
   if not _integer(version) or version not in SUPPORTED_SCHEMA_VERSIONS:
     raise BundleError(
-      f"manifest.json: schema_version {version!r} is not supported (this skill_library reads {SUPPORTED_SCHEMA_VERSIONS})"
+      f"manifest.json: schema_version {version!r} is not supported (this skill_library reads {SUPPORTED_SCHEMA_VERSIONS}); "
+      "upgrade skill_library, or export the bundle with a diayn-warp of this version"
     )
   problem = manifest_problem(manifest)
   if problem:
@@ -278,14 +291,41 @@ def check_files(folder: pathlib.Path, manifest: dict) -> None:
       raise BundleError(f"{name}: sha256 {digest[:12]}... does not match the manifest's {declared[name][:12]}...; the file was changed")
 
 
+def _model_facts(manifest: dict) -> dict:
+  """What export writes into each model's metadata_props, as the manifest states it."""
+  return {
+    "diayn_warp.env": manifest["env"]["name"], "diayn_warp.num_skills": manifest["skills"]["count"],
+    "diayn_warp.obs_dim": manifest["observation"]["dim"], "diayn_warp.act_dim": manifest["action"]["dim"],
+    "diayn_warp.action_low": manifest["action"]["low"], "diayn_warp.action_high": manifest["action"]["high"],
+    "diayn_warp.discriminator": {"on": manifest["discriminator"]["on"], **manifest["discriminator"]["input"]},
+  }  # fmt: skip
+
+
+def _check_model_facts(name: str, model, manifest: dict) -> None:
+  """The manifest has no hash of its own: an edited one (action bounds, skill count) would disagree
+  with the facts baked into the hashed models, and sample() would use the edited bounds."""
+  props = {p.key: p.value for p in model.metadata_props}
+  for key, stated in _model_facts(manifest).items():
+    if key not in props:
+      continue
+    try:
+      baked = json.loads(props[key])
+    except ValueError:
+      raise BundleError(f"{name}: metadata {key} is not JSON; {_FIX}") from None
+    if baked != stated:
+      raise BundleError(f"{name}: its {key} {_shown(baked)} disagrees with manifest.json's {_shown(stated)}; the manifest "
+                        f"was changed: {_FIX}")  # fmt: skip
+
+
 def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
-  """onnx.checker plus the declared input/output shapes."""
+  """onnx.checker, the declared input/output shapes, and the facts export baked into each model."""
   import onnx
 
   obs_dim, act_dim = manifest["observation"]["dim"], manifest["action"]["dim"]
   k, feat_dim = manifest["skills"]["count"], manifest["discriminator"]["input"]["dim"]
   expected = {
-    "policy.onnx": ({"obs": [None, obs_dim], "skill": [None]}, {"action": [None, act_dim]}),
+    "policy.onnx": ({"obs": [None, obs_dim], "skill": [None]},
+                    {"action": [None, act_dim], "mean": [None, act_dim], "log_std": [None, act_dim]}),
     "discriminator.onnx": ({"features": [None, feat_dim]}, {"logits": [None, k]}),
   }
   for name, (inputs, outputs) in expected.items():
@@ -293,11 +333,12 @@ def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
       model = onnx.load(str(folder / name))
       onnx.checker.check_model(model)
     except Exception as exc:
-      raise BundleError(f"{name}: not a valid ONNX model ({first_line(exc)})") from None
+      raise BundleError(f"{name}: not a valid ONNX model ({first_line(exc)}); {_FIX}") from None
+    _check_model_facts(name, model, manifest)
     for kind, values, want in (("input", model.graph.input, inputs), ("output", model.graph.output, outputs)):
       shapes = {v.name: [d.dim_value if d.HasField("dim_value") else None for d in v.type.tensor_type.shape.dim] for v in values}
       for tensor, shape in want.items():
         if tensor not in shapes:
-          raise BundleError(f"{name}: no {kind} named {tensor!r} (has {sorted(shapes)})")
+          raise BundleError(f"{name}: no {kind} named {tensor!r} (has {sorted(shapes)}); {_FIX}")
         if shapes[tensor] != shape:
-          raise BundleError(f"{name}: {kind} {tensor!r} has shape {shapes[tensor]}, the manifest implies {shape}")
+          raise BundleError(f"{name}: {kind} {tensor!r} has shape {shapes[tensor]}, the manifest implies {shape}; {_FIX}")

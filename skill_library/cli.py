@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import os
 import sys
 
 import numpy as np
@@ -12,6 +13,14 @@ from skill_library.bundle import BundleError, first_line
 from skill_library.library import SkillLibrary, thread_count_problem
 
 NPY_MAGIC = b"\x93NUMPY"
+BROKEN_PIPE_EXIT = 141  # 128 + SIGPIPE, what a shell reports for a writer whose reader went away
+
+
+def quiet_stdout() -> None:
+  """After a BrokenPipeError: point stdout at /dev/null, so Python's flush at exit raises no second one."""
+  devnull = os.open(os.devnull, os.O_WRONLY)
+  os.dup2(devnull, sys.stdout.fileno())
+  os.close(devnull)
 
 
 def _num(value, spec: str) -> str:
@@ -32,7 +41,7 @@ def _metrics_lines(metrics: dict) -> list[str]:
   summary, lines = metrics.get("summary", {}), []
   if "eval/accuracy_normalized" in summary:
     lines.append(
-      f"training    {_num(summary.get('env_steps', 0), ',')} env steps; "
+      f"training    {_num(summary.get('env_steps'), ',')} env steps; "
       f"accuracy {_num(summary.get('eval/accuracy'), '.3f')} "
       f"(normalized {_num(summary['eval/accuracy_normalized'], '.3f')}), "
       f"I(S;Z) >= {_num(summary.get('eval/mi_bound_nats'), '.3f')} nats"
@@ -46,6 +55,13 @@ def _metrics_lines(metrics: dict) -> list[str]:
   return lines
 
 
+def _prior(prior: list[float]) -> str:
+  """The manifest's p(z) (read_manifest checked it): export writes 1/K each."""
+  if max(prior) - min(prior) <= 1e-9 * max(prior):
+    return "uniform prior"
+  return f"prior p(z) from {min(prior):.3g} to {max(prior):.3g}"
+
+
 def _inspect(lib: SkillLibrary) -> str:
   m = lib.manifest
   env, disc = m["env"], m["discriminator"]
@@ -53,7 +69,7 @@ def _inspect(lib: SkillLibrary) -> str:
     f"bundle      {lib.source}",
     f"env         {env['name']} (gym twin {env.get('gym_id') or '-'}), control dt {env['control_dt']:.4g} s, "
     f"frame_skip {env['frame_skip']}, MJCF sha256 {env['mjcf_sha256'][:12]}",
-    f"skills      K={lib.num_skills}, uniform prior",
+    f"skills      K={lib.num_skills}, {_prior(m['skills']['prior'])}",
     f"obs / act   {lib.obs_dim} / {lib.act_dim}   action bounds [{lib.action_low.min():g}, {lib.action_high.max():g}]",
     f"disc input  {disc['input']['kind']} ({disc['input']['dim']} features) scored on {disc['on'].replace('_', ' ')}",
   ]
@@ -75,6 +91,12 @@ def _read_obs(path: str) -> np.ndarray:
   if not np.isfinite(obs).all():  # a policy maps NaN to NaN actions: say where it came from instead
     at = np.argwhere(~np.isfinite(obs))[0]
     raise ValueError(f"{path}: obs must be finite (entry {tuple(int(i) for i in at)} is {obs[tuple(at)]})")
+  with np.errstate(over="ignore"):
+    beyond = ~np.isfinite(obs.astype(np.float32))  # the policy reads float32: 1e39 would become inf, then NaN actions
+  if beyond.any():
+    at = np.argwhere(beyond)[0]
+    raise ValueError(f"{path}: obs must fit float32, which the policy reads (entry {tuple(int(i) for i in at)} is "
+                     f"{obs[tuple(at)]}, beyond +-{np.finfo(np.float32).max:.4g})")  # fmt: skip
   return obs
 
 
@@ -154,6 +176,9 @@ def main(argv: list[str] | None = None) -> int:
   except KeyboardInterrupt:
     print("skill-library: interrupted", file=sys.stderr)
     return 130
+  except BrokenPipeError:  # `skill-library run ... | head`: the reader has all it wants
+    quiet_stdout()
+    return BROKEN_PIPE_EXIT
 
 
 def _main(argv: list[str] | None) -> int:

@@ -7,6 +7,7 @@ import pathlib
 import shutil
 import subprocess
 import sys
+import warnings
 import zipfile
 
 import numpy as np
@@ -281,6 +282,32 @@ def test_hostile_zips_are_refused(trained, tmp_path, monkeypatch):
     zf.writestr("readme.txt", "x")
   with pytest.raises(BundleError, match=f"^manifest.json: missing from {bare}; "):
     SkillLibrary.load(bare)
+  # Members zipfile or the file system refuse to extract, and one a second copy would override,
+  # are bundle errors too (they were tracebacks, or the last copy silently won).
+  odd = {"dot": ".", "long": "a" * 300, "twice": "policy.onnx"}
+  for label, name in odd.items():
+    path = tmp_path / f"{label}.skills.zip"
+    with zipfile.ZipFile(path, "w") as zf:
+      zf.writestr(name, "x")
+      if label == "twice":
+        with warnings.catch_warnings():
+          warnings.simplefilter("ignore", UserWarning)  # zipfile's "Duplicate name": the point here
+          zf.writestr(name, "y")
+  with pytest.raises(BundleError, match=r"^dot.skills.zip: member '.' is not a file name$"):
+    SkillLibrary.load(tmp_path / "dot.skills.zip")
+  with pytest.raises(BundleError, match=r"^long.skills.zip: member name 'a+'\.\.\. is longer than a file name may be$"):
+    SkillLibrary.load(tmp_path / "long.skills.zip")
+  with pytest.raises(BundleError, match=r"^twice.skills.zip: member 'policy.onnx' appears twice$"):
+    SkillLibrary.load(tmp_path / "twice.skills.zip")
+  locked = tmp_path / "locked.skills.zip"
+  with zipfile.ZipFile(locked, "w") as zf:
+    zf.writestr("manifest.json", "{}")
+  raw = bytearray(locked.read_bytes())
+  raw[6] |= 0x1  # the encryption flag, in the local header (at 0) and the central directory's entry
+  raw[raw.find(b"PK\x01\x02") + 8] |= 0x1
+  locked.write_bytes(bytes(raw))
+  with pytest.raises(BundleError, match=r"^locked.skills.zip: member 'manifest.json' is encrypted; bundles are not$"):
+    SkillLibrary.load(locked)
 
 
 def test_cli_inspect_verify_run(trained, tmp_path, capsys):
@@ -423,3 +450,8 @@ def test_node_program_matches_python(trained, tmp_path, node_example):
   assert proc.returncode == 0, proc.stderr
   actions = np.array(json.loads(proc.stdout)["actions"])
   assert np.abs(actions - SkillLibrary.load(bundle).act(obs, 2)).max() <= 1e-6
+  for skill in ("1.9", "2abc", "-1"):  # parseInt read the first two as skills 1 and 2
+    proc = subprocess.run(["node", str(node_example / "run_skill.js"), str(bundle), skill, str(tmp_path / "obs.json")],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr == f"run_skill: error: skill must be a whole number in [0, 4) (got {skill})\n"

@@ -161,6 +161,43 @@ def test_good_manifest_variants_still_load(trained, tmp_path, capsys):
   assert skill_cli(["inspect", str(_edited(trained[1], tmp_path / "b", _drop("metrics")))]) == 0
   assert "skill  accuracy" not in capsys.readouterr().out
   assert SkillLibrary.load(_edited(trained[1], tmp_path / "c", _indices([3, 1], 2)), verify=False).feat_dim == 2
+  assert skill_cli(["inspect", str(_edited(trained[1], tmp_path / "d", _set("skills", "prior", value=[0.1, 0.2, 0.3, 0.4])))]) == 0
+  assert "skills      K=4, prior p(z) from 0.1 to 0.4" in capsys.readouterr().out.splitlines()  # was always "uniform"
+
+
+def test_manifests_json_cannot_read_and_edits_the_models_contradict_are_one_line(trained, tmp_path, capsys):
+  """Deep nesting and a 5,000-digit integer were a RecursionError traceback and a bare ValueError; an
+  edited manifest (its action bounds, which sample() reads) or a policy without sample()'s outputs
+  passed verify."""
+  import hashlib
+
+  import onnx
+
+  for label, text in {"deep": "[" * 100_000 + "]" * 100_000, "digits": '{"a": ' + "9" * 5000 + "}"}.items():
+    target = tmp_path / f"{label}.skills"
+    shutil.copytree(trained[1], target)
+    (target / "manifest.json").write_text(text)
+    assert skill_cli(["verify", str(target)]) == 2
+    assert re.match(r"^skill-library: error: manifest.json: not valid JSON \(.+\)" + _FIX, _one_error(capsys))
+  bounds = _edited(trained[1], tmp_path / "bounds", _set("action", "low", value=[0.0, 0.0]))
+  assert skill_cli(["verify", str(bounds)]) == 2
+  assert _one_error(capsys) == ("skill-library: error: policy.onnx: its diayn_warp.action_low [-1.0, -1.0] disagrees with "
+                                "manifest.json's [0.0, 0.0]; the manifest was changed: export the bundle again with "
+                                "diayn-warp export")  # fmt: skip
+
+  def drop_sampling_outputs(m):
+    model = onnx.load(str(target / "policy.onnx"))
+    keep = [o for o in model.graph.output if o.name == "action"]
+    del model.graph.output[:]
+    model.graph.output.extend(keep)
+    onnx.save(model, str(target / "policy.onnx"))
+    m["files"]["policy.onnx"] = hashlib.sha256((target / "policy.onnx").read_bytes()).hexdigest()
+
+  target = tmp_path / "no_mean" / "edited.skills"
+  assert _edited(trained[1], tmp_path / "no_mean", drop_sampling_outputs) == target
+  assert skill_cli(["verify", str(target)]) == 2
+  assert _one_error(capsys) == ("skill-library: error: policy.onnx: no output named 'mean' (has ['action']); export the bundle "
+                                "again with diayn-warp export")
 
 
 _NOT_NPY = r"not a .npy array file \(save one with numpy.save\)$"
@@ -177,6 +214,8 @@ _NOT_NPY = r"not a .npy array file \(save one with numpy.save\)$"
     (np.array(["a", "b", "c", "d"]), r"obs must be numbers \(got dtype <U1\)"),
     (np.array([{}], dtype=object), r"cannot read as .npy \(Object arrays cannot be loaded when allow_pickle=False\)$"),
     (np.array([[0.1, 0.2, 0.3, 0.4], [0.1, np.nan, 0.3, 0.4]]), r"obs must be finite \(entry \(1, 1\) is nan\)$"),
+    (np.array([[0.1, 0.2, 1e39, 0.4]]),  # finite, but inf as the float32 the policy reads: NaN actions
+     r"obs must fit float32, which the policy reads \(entry \(0, 2\) is 1e\+39, beyond \+-3.403e\+38\)$"),
   ],
 )
 def test_cli_run_refuses_bad_obs_files(trained, tmp_path, capsys, content, message):
@@ -191,6 +230,20 @@ def test_cli_run_refuses_bad_obs_files(trained, tmp_path, capsys, content, messa
         np.save(f, content, allow_pickle=True)
   assert skill_cli(["run", str(trained[1]), "--skill", "0", "--obs", path]) == 2
   assert re.match(f"^skill-library: error: {re.escape(path)}: {message}", _one_error(capsys))
+
+
+def test_cli_run_into_a_closed_pipe_stops_quietly(trained, tmp_path):
+  """`skill-library run ... | head -1` was a BrokenPipeError traceback and exit 1."""
+  import subprocess
+  import sys
+
+  np.save(tmp_path / "many.npy", np.zeros((100_000, 4), np.float32))
+  proc = subprocess.Popen([sys.executable, "-m", "skill_library.cli", "run", str(trained[1]), "--skill", "1", "--obs",
+                           str(tmp_path / "many.npy")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+  first = proc.stdout.readline()
+  proc.stdout.close()  # what head does after its line
+  assert proc.wait(timeout=120) == 141 and proc.stderr.read() == b""
+  assert len(first.split()) == 2
 
 
 def test_first_line_of_an_exception_without_a_message(trained, tmp_path, capsys, monkeypatch):
@@ -210,7 +263,8 @@ def test_first_line_of_an_exception_without_a_message(trained, tmp_path, capsys,
   assert _one_error(capsys) == "skill-library: error: policy.onnx: onnxruntime cannot load it (RuntimeError)"
   monkeypatch.setattr(onnx.checker, "check_model", fail)
   assert skill_cli(["verify", str(trained[1])]) == 2
-  assert _one_error(capsys) == "skill-library: error: policy.onnx: not a valid ONNX model (RuntimeError)"
+  assert _one_error(capsys) == ("skill-library: error: policy.onnx: not a valid ONNX model (RuntimeError); export the bundle "
+                                "again with diayn-warp export")
 
 
 def test_thread_count_has_a_ceiling(trained, tmp_path, capsys, monkeypatch):

@@ -26,14 +26,17 @@ async function main() {
   if (manifest.schema !== "diayn-warp.skills" || ![1, 2].includes(manifest.schema_version)) {
     fail(`unsupported bundle schema ${manifest.schema} v${manifest.schema_version}`);
   }
+  if (typeof manifest.files !== "object" || manifest.files === null) fail("manifest.json lists no files; export the bundle again");
   const policyPath = path.join(bundle, "policy.onnx");
   const digest = crypto.createHash("sha256").update(fs.readFileSync(policyPath)).digest("hex");
   if (digest !== manifest.files["policy.onnx"]) fail("policy.onnx does not match its sha256 in manifest.json");
 
   const obsDim = manifest.observation.dim;
   const actDim = manifest.action.dim;
-  const skill = Number.parseInt(skillArg, 10);
-  if (!(skill >= 0 && skill < manifest.skills.count)) fail(`skill must lie in [0, ${manifest.skills.count})`);
+  // A whole number only: parseInt would read "1.9" or "2abc" as another skill.
+  if (!/^\d+$/.test(skillArg)) fail(`skill must be a whole number in [0, ${manifest.skills.count}) (got ${skillArg})`);
+  const skill = Number(skillArg);
+  if (!(skill < manifest.skills.count)) fail(`skill must lie in [0, ${manifest.skills.count}) (got ${skill})`);
   const rows = JSON.parse(fs.readFileSync(obsFile, "utf8"));
   if (!rows.every((r) => r.length === obsDim)) fail(`every observation needs ${obsDim} numbers`);
 
