@@ -35,6 +35,13 @@ def positive(**fields: float | None) -> None:
       raise ValueError(f"{flag(name)} must be > 0 (got {value})")
 
 
+def even(**fields: int) -> None:
+  """Video frame sizes: H.264 in yuv420p (what browsers play) stores colour per 2 x 2 pixels."""
+  for name, value in fields.items():
+    if value % 2:
+      raise ValueError(f"{flag(name)} must be even for an H.264 video (got {value}); pass {value - 1} or {value + 1}")
+
+
 def within(name: str, value: float, low: float, high: float) -> None:
   """Raise a ValueError unless low <= value <= high."""
   if not low <= value <= high:

@@ -92,15 +92,21 @@ def test_render_and_report_check_sizes_before_any_rollout(capsys, tmp_path, monk
 
   # render picks its GL backend before mujoco is imported, which this test process already did;
   # its checks come first in render() itself, before any GL or bundle is touched.
-  for kw, message in [({"width": 0}, "--width must be >= 1 (got 0)"), ({"fps": 0}, "--fps must be >= 1 (got 0)"),
-                      ({"steps": -1}, "--steps must be >= 1 (got -1)")]:  # fmt: skip
+  for kw, message in [({"width": 0}, "--width must be >= 2 (got 0)"), ({"fps": 0}, "--fps must be >= 1 (got 0)"),
+                      ({"steps": -1}, "--steps must be >= 1 (got -1)"),
+                      ({"width": 321}, "--width must be even for an H.264 video (got 321); pass 320 or 322"),
+                      ({"height": 75}, "--height must be even for an H.264 video (got 75); pass 74 or 76")]:  # fmt: skip
     with pytest.raises(ValueError, match=f"^{message}$".replace("(", r"\(").replace(")", r"\)")):
       render(RenderConfig(MISSING, gl="nosuch", **kw))
   err = _one_line_error(capsys, ["report", "--no-videos", "--episodes", "0", "run"], tmp_path, monkeypatch)
   assert err == "--episodes must be >= 1 (got 0)"
   run = tmp_path.parent / f"{tmp_path.name}-run"
   run.mkdir()
-  (run / "metrics.jsonl").write_text('{"env_steps": 1}\n{bad\n')
+  import json
+
+  from diayn_warp.viz.report import SUMMARY_KEYS
+
+  (run / "metrics.jsonl").write_text(json.dumps(dict.fromkeys(SUMMARY_KEYS, 1)) + '\n{bad\n')
   assert main(["report", "--no-videos", str(run)]) == 2
   err = capsys.readouterr().err.strip()
   assert err == f"diayn-warp: error: {run / 'metrics.jsonl'}: line 2 is not a JSON record (Expecting property name enclosed in double quotes); a run writes one per line"

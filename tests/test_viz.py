@@ -60,6 +60,38 @@ def test_videos_differ_between_skills_and_decode_back(two_skills):
   assert sorted(key for key in again if key.startswith("skill_")) == ["skill_01"]  # a repeat is one video
 
 
+def test_a_world_whose_episode_ends_holds_its_last_pose_and_terminal_point(monkeypatch):
+  """A hopper that falls at step 8 used to snap back to its start pose in the video and the trace
+  to draw a line back to the start, every episode spliced on."""
+  import types
+
+  import diayn_warp.viz.render as render_module
+
+  class Falls:
+    """Two worlds walking +1 per step; world 0's episode ends at step 3 (reset to 0 in that step)."""
+
+    num_worlds, torch_device = 2, torch.device("cpu")
+
+    def __init__(self):
+      self.t, self.qpos = 0, torch.zeros(2, 1)
+      self.obs = torch.zeros(2, 1)
+
+    def step(self, action):
+      self.t += 1
+      walked = self.qpos + 1
+      self.done = torch.tensor([self.t == 3, False])
+      self.final_com_xy = torch.cat([walked, torch.zeros(2, 1)], 1)  # the terminal point before the reset
+      self.qpos = torch.where(self.done[:, None], torch.zeros(2, 1), walked)
+      self.qvel = self.qpos.clone()
+
+  monkeypatch.setattr(render_module, "make_env", lambda *args, **kwargs: Falls())
+  frozen = types.SimpleNamespace(act=lambda obs, z: torch.zeros(2, 1))
+  _, qpos, _, xy = render_module.record_states(frozen, [0, 1], steps=6, device="cpu", seed=0)
+  assert qpos[:, 0, 0].tolist() == [1, 2, 2, 2, 2, 2]  # the pose before the reset, held
+  assert xy[:, 0, 0].tolist() == [1, 2, 3, 3, 3, 3]  # the terminal point, held
+  assert qpos[:, 1, 0].tolist() == xy[:, 1, 0].tolist() == [1, 2, 3, 4, 5, 6]  # the other world walks on
+
+
 @needs_gl
 def test_an_unknown_camera_or_an_oversized_frame_fails_before_any_output(two_skills, tmp_path):
   from diayn_warp.viz.render import RenderConfig, render
@@ -103,6 +135,25 @@ def test_report_references_files_that_exist(two_skills):
   assert "http" not in page  # viewable offline
   if GL_BACKEND is not None:
     assert sum(r.endswith(".mp4") for r in refs) == 3  # two skills and the grid
+  # metrics.jsonl runs to 200 env steps, the bundle is from 100 (a resume stopped before it exported):
+  # the summary and table are the bundle's evaluation, which the plots and videos show, and say so.
+  assert "<p>100 env steps, 10 updates; normalized accuracy 0.500" in page
+  assert (f"<strong>Note:</strong> {two_skills / 'library.skills'} is from 100 env steps and metrics.jsonl runs to 200: "
+          "the summary, table, plots and videos show the bundle&#x27;s policy; export the run again") in page  # fmt: skip
+
+
+def test_report_refuses_lines_that_are_not_metrics_records(two_skills, tmp_path):
+  """Valid JSON that no run writes was a TypeError or KeyError traceback."""
+  import shutil
+
+  from diayn_warp.viz.report import ReportConfig, report
+
+  run = tmp_path / "run"
+  shutil.copytree(two_skills, run)
+  for text, missing in (("[1, 2]", "env_steps"), ('{"env_steps": 5}', "updates")):
+    (run / "metrics.jsonl").write_text((run / "metrics.jsonl").read_text().splitlines()[0] + "\n" + text + "\n")
+    with pytest.raises(ValueError, match=rf"metrics.jsonl: line 2 is not a metrics record \(no number '{missing}'\); pass"):
+      report(ReportConfig(str(run), videos=False, device="cpu"))
 
 
 @needs_gl

@@ -16,7 +16,7 @@ import tqdm
 import tyro
 
 from diayn_warp.atomic import atomic_path
-from diayn_warp.checks import at_least, output_folder, seed_in_range
+from diayn_warp.checks import at_least, even, output_folder, seed_in_range
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
@@ -47,7 +47,8 @@ class RenderConfig:
   """Output folder; default: the run directory's (or bundle's folder's) render/."""
 
   def validate(self) -> None:
-    at_least(steps=(self.steps, 1), width=(self.width, 1), height=(self.height, 1), fps=(self.fps, 1))
+    at_least(steps=(self.steps, 1), width=(self.width, 2), height=(self.height, 2), fps=(self.fps, 1))
+    even(width=self.width, height=self.height)
     seed_in_range(self.seed)
     output_folder("out", self.out)
 
@@ -69,13 +70,16 @@ def record_states(frozen: FrozenSkills, skills: list[int], steps: int, device: s
                  sized_by="--steps, or fewer skills or episodes")  # fmt: skip
   z = torch.tensor(skills * episodes, device=env.torch_device)
   qpos, qvel, xy = [], [], []
+  ended = torch.zeros(env.num_worlds, dtype=torch.bool, device=env.torch_device)
   for _ in range(steps):
     env.step(frozen.act(env.obs, z))
-    done = env.done[:, None]
-    # A finished world holds its last pose (the env already reset it in this step).
-    qpos.append(torch.where(done, qpos[-1] if qpos else env.qpos, env.qpos).clone())
-    qvel.append(torch.where(done, qvel[-1] if qvel else env.qvel, env.qvel).clone())
-    xy.append(env.final_com_xy.clone())
+    # A world holds its last pose once its first episode ends (the env reset it in that step), and
+    # its trace its terminal point: a video or trace shows one episode, not the next ones spliced on.
+    hold = (ended | env.done)[:, None]
+    qpos.append(torch.where(hold, qpos[-1] if qpos else env.qpos, env.qpos).clone())
+    qvel.append(torch.where(hold, qvel[-1] if qvel else env.qvel, env.qvel).clone())
+    xy.append(torch.where(ended[:, None], xy[-1] if xy else env.final_com_xy, env.final_com_xy).clone())
+    ended |= env.done
   stack = lambda xs: torch.stack(xs).cpu().numpy()  # noqa: E731
   return env, stack(qpos), stack(qvel), stack(xy)
 
@@ -145,7 +149,7 @@ def write_video(path: pathlib.Path, frames: np.ndarray, fps: int) -> None:
   import imageio.v2 as imageio
 
   with atomic_path(path) as tmp:
-    # macro_block_size=1 keeps odd sizes as they are; yuv420p plays in every browser.
+    # macro_block_size=1: no resizing to multiples of 16; yuv420p (even sizes, checked) plays in every browser.
     with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", macro_block_size=1,
                             pixelformat="yuv420p", output_params=["-movflags", "+faststart"]) as writer:  # fmt: skip
       for frame in frames:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import html
 import json
+import logging
 import os
 import pathlib
 from typing import Annotated
@@ -13,11 +14,17 @@ import numpy as np
 import tyro
 
 from diayn_warp.atomic import write_text
-from diayn_warp.checks import at_least
+from diayn_warp.checks import at_least, even
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.viz import plots
 from diayn_warp.viz.render import RenderConfig, record_states, render, resolve_bundle
+
+log = logging.getLogger(__name__)
+
+# What the page's summary line reads from a record; every record a run logs has them.
+SUMMARY_KEYS = ("env_steps", "updates", "eval/accuracy_normalized", "eval/mi_bound_nats", "eval/mi_bound_fraction",
+                "eval/effective_skills")  # fmt: skip
 
 
 @dataclasses.dataclass
@@ -37,7 +44,9 @@ class ReportConfig:
   device: str | None = None
 
   def validate(self) -> None:
-    at_least(episodes=(self.episodes, 1), steps=(self.steps, 1), width=(self.width, 1), height=(self.height, 1))
+    at_least(episodes=(self.episodes, 1), steps=(self.steps, 1), width=(self.width, 2), height=(self.height, 2))
+    if self.videos:
+      even(width=self.width, height=self.height)
 
 
 def report(cfg: ReportConfig) -> pathlib.Path:
@@ -51,9 +60,14 @@ def report(cfg: ReportConfig) -> pathlib.Path:
     if not line.strip():
       continue
     try:
-      records.append(json.loads(line))
+      record = json.loads(line)
     except json.JSONDecodeError as exc:
       raise ValueError(f"{metrics}: line {number} is not a JSON record ({exc.msg}); a run writes one per line") from None
+    missing = [key for key in SUMMARY_KEYS if not isinstance(record, dict) or not isinstance(record.get(key), (int, float))]
+    if missing:
+      raise ValueError(f"{metrics}: line {number} is not a metrics record (no number {missing[0]!r}); pass a run "
+                       "directory written by diayn-warp train")  # fmt: skip
+    records.append(record)
   if not records:
     raise ValueError(f"{metrics} holds no evaluation yet; train longer than one log interval")
   bundle = resolve_bundle(run)
@@ -68,23 +82,47 @@ def report(cfg: ReportConfig) -> pathlib.Path:
     "curves": plots.training_curves(records, figures / "training_curves.png"),
     "trace": plots.trace_plot(xy, world_skill, k, figures / "trace_xy.png", f"{frozen.env_name}: centre of mass per skill"),
   }
-  if frozen.env_name in ("half_cheetah", "cheetah_hurdle"):
+  if frozen.env_name in ("half_cheetah", "cheetah_hurdle") or np.ptp(xy[..., 1]) < 1e-6:  # planar robots: y never moves
     images["x_time"] = plots.x_over_time(xy, world_skill, k, env.dt, figures / "x_over_time.png", "x-position over time")
   videos = {}
   if cfg.videos:
     videos = render(RenderConfig(str(bundle), steps=steps, width=cfg.width, height=cfg.height, device=device,
                                  out=str(run / "render")))  # fmt: skip
+  shown, note = _bundle_record(records, frozen, bundle)
+  if note:
+    log.warning("report: %s", note)
   path = run / "report.html"
-  write_text(path, _html(run, records[-1], images, videos, frozen))
+  write_text(path, _html(run, shown, images, videos, frozen, note))
   print(f"report: {path}")
   return path
+
+
+def _bundle_record(records: list[dict], frozen: FrozenSkills, bundle: pathlib.Path) -> tuple[dict, str]:
+  """The evaluation the bundle was exported with, which its plots and videos show, and a note when
+  metrics.jsonl runs past it (a resume stopped before it exported): the table must not describe
+  one policy beside pictures of another."""
+  last, steps = records[-1], frozen.library.manifest.get("metrics", {}).get("summary", {}).get("env_steps")
+  if not isinstance(steps, int) or steps == last["env_steps"]:
+    return last, ""
+  at_bundle = [r for r in records if r["env_steps"] == steps]
+  note = (f"{bundle} is from {steps:,} env steps and metrics.jsonl runs to {last['env_steps']:,}: the summary, table, "
+          f"plots and videos show the bundle's policy; export the run again to report its latest")  # fmt: skip
+  return (at_bundle[-1] if at_bundle else _as_record(frozen.library.manifest["metrics"])), note
+
+
+def _as_record(metrics: dict) -> dict:
+  """A manifest's metrics in the shape of a metrics.jsonl record."""
+  rows = metrics.get("per_skill", [])
+  return {**metrics["summary"], "eval/per_skill_accuracy": [r.get("accuracy") for r in rows],
+          "eval/per_skill_x_velocity": [r.get("x_velocity") for r in rows],
+          "eval/per_skill_end_xy": [r.get("end_xy") or [None, None] for r in rows]}  # fmt: skip
 
 
 def _rel(run: pathlib.Path, p: pathlib.Path) -> str:
   return html.escape(os.path.relpath(p, run))
 
 
-def _html(run, last: dict, images: dict, videos: dict, frozen: FrozenSkills) -> str:
+def _html(run, last: dict, images: dict, videos: dict, frozen: FrozenSkills, note: str = "") -> str:
   k = frozen.num_skills
   acc = last.get("eval/per_skill_accuracy", [None] * k)
   vel = last.get("eval/per_skill_x_velocity", [None] * k)
@@ -104,12 +142,13 @@ def _html(run, last: dict, images: dict, videos: dict, frozen: FrozenSkills) -> 
   figs = "\n".join(f'<figure><img src="{_rel(run, p)}" alt="{name}"><figcaption>{name}</figcaption></figure>' for name, p in images.items())
   grid = f'<h2>All skills</h2><video src="{_rel(run, videos["grid"])}" controls muted loop></video>' if "grid" in videos else ""
   video_head = "<th>video</th>" if videos else ""
+  note_html = f"<p><strong>Note:</strong> {html.escape(note)}</p>" if note else ""
   return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>diayn-warp report: {html.escape(run.name)}</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}} img,video{{max-width:100%}}
 table{{border-collapse:collapse}} td,th{{border:1px solid #ccc;padding:2px 8px;text-align:right}}</style></head>
 <body><h1>{html.escape(run.name)}: {k} skills on {html.escape(frozen.env_name)}</h1>
-<p>{summary}</p>
+<p>{summary}</p>{note_html}
 <h2>Training</h2>{figs}
 {grid}
 <h2>Skills</h2><table><tr><th>skill</th><th>accuracy</th><th>mean x-velocity</th><th>end x-y</th>{video_head}</tr>
