@@ -406,6 +406,60 @@ def test_replay_ring_counters_live_on_the_device():
   assert int(half._size) == 3 and set(half.sample(500)["obs"][:, 0].tolist()) == {10.0, 11.0, 2.0}  # the first 3 rows
 
 
+def test_replay_draws_reach_every_row_of_a_buffer_past_two_to_the_24():
+  """Rows were floor(u * size) with a float32 u, which takes only 2**24 values: past 16.8 M rows most
+  were never drawn, and at 1 M each was drawn 16 or 17 times in 2**24 (6% apart). Now a row is an
+  integer draw in [0, 2**62) mod size, here fed by hand to the kernel."""
+  import warp as wp
+
+  from diayn_warp.diayn import kernels
+  from diayn_warp.diayn.replay import DRAW_LIMIT
+
+  size = 3 * 2**24 + 7  # the size the kernel reduces by; the rows stored are a few stand-ins
+  wp.init()
+  draws = torch.tensor([DRAW_LIMIT - 1, size - 1, size, 2**24 + 5, 12_345_678_901_234, 7], dtype=torch.int64)
+  expected = draws % size
+  assert expected.max() > 2**25  # rows float32 draws could never reach
+  stand_in = torch.arange(len(draws), dtype=torch.float32)[:, None]  # row i of the batch reads stored row i...
+  rows_in = torch.zeros(int(expected.max()) + 1, 1)  # ...sparse storage: only the rows drawn are read
+  rows_in[expected, 0] = stand_in[:, 0] + 100
+  out = torch.empty(len(draws), 1)
+  skills_out = torch.empty(len(draws), dtype=torch.int64)
+  wp.launch(kernels.gather_replay_rows, out.shape, inputs=[wp.from_torch(draws, dtype=wp.int64),
+            wp.from_torch(torch.tensor([size]), dtype=wp.int64), wp.from_torch(rows_in),
+            wp.from_torch(torch.zeros(len(rows_in), dtype=torch.int64), dtype=wp.int64)],
+            outputs=[wp.from_torch(out), wp.from_torch(skills_out, dtype=wp.int64)], device="cpu")  # fmt: skip
+  assert out[:, 0].tolist() == (stand_in[:, 0] + 100).tolist()  # batch row i read stored row draws[i] % size
+
+
+@pytest.mark.parametrize("on", ["state", "next_state"])
+def test_evaluation_scores_the_states_training_scores(on):
+  """A discriminator on s was evaluated on s' (one step late: s_1..s_T, not s_0..s_T-1)."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.train.evaluate import Evaluator
+
+  disc = DiscriminatorConfig(hidden=(16, 16), on=on)
+  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
+  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
+                     env.action_high, _tiny_sac(), disc, "cpu")  # fmt: skip
+  evaluator = Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None, use_graph=False)
+  before, after, scored = [], [], []
+  step = evaluator.env.step
+
+  def recorded_step(action):
+    before.append(evaluator.env.obs.clone())
+    step(action)
+    after.append(evaluator.env.final_obs.clone())
+
+  evaluator.env.step = recorded_step
+  hook = agent.discriminator.register_forward_hook(lambda module, args, out: scored.append(args[0].clone()))
+  evaluator.run()
+  hook.remove()
+  expected = before if on == "state" else after
+  assert len(scored) == 5 and all(torch.equal(x, y) for x, y in zip(scored, expected))
+  assert not torch.equal(before[1], after[1])  # the two differ: the test can tell them apart
+
+
 def test_cuda_graph_steps_refuse_the_cpu_and_the_cpu_runs_eagerly(tmp_path):
   from diayn_warp.train.graphs import CapturedStep
 

@@ -86,7 +86,7 @@ def diayn_reward(
 @wp.kernel
 def gather_replay_rows(
   # In:
-  uniform_in: wp.array(dtype=float),
+  draw_in: wp.array(dtype=wp.int64),
   size_in: wp.array(dtype=wp.int64),
   rows_in: wp.array2d(dtype=float),
   skills_in: wp.array(dtype=wp.int64),
@@ -94,11 +94,14 @@ def gather_replay_rows(
   rows_out: wp.array2d(dtype=float),
   skills_out: wp.array(dtype=wp.int64),
 ):
-  """Batch row r is replay row floor(u_r * size), at most size - 1 (float rounding can reach
-  size): a uniform draw from the filled part, all columns and the skill in one pass."""
+  """Batch row r is replay row draw_r mod size, draw_r uniform on [0, 2**62): a uniform draw from
+  the filled part (bias below size / 2**62), all columns and the skill in one pass. A float32 u in
+  [0, 1) holds only 2**24 values, which reached at most 16.8 M rows and drew each unevenly."""
   r, col = wp.tid()
   size = size_in[0]
-  src = wp.max(wp.min(wp.int64(uniform_in[r] * float(size)), size - wp.int64(1)), wp.int64(0))  # row 0 while empty
+  src = wp.int64(0)  # row 0 while empty
+  if size > wp.int64(0):
+    src = draw_in[r] % size
   rows_out[r, col] = rows_in[src, col]
   if col == 0:
     skills_out[r] = skills_in[src]

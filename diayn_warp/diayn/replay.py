@@ -13,6 +13,8 @@ import warp as wp
 from diayn_warp.diayn import kernels
 from diayn_warp.sim.streams import launch_stream
 
+DRAW_LIMIT = 2**62  # replay draws are integers in [0, DRAW_LIMIT), reduced mod the filled size on the device
+
 
 class ReplayBuffer:
   """Rows of (obs, next_obs, feat, next_feat, skill, action, terminated, truncated, valid[, reward]).
@@ -91,10 +93,10 @@ class ReplayBuffer:
 
   def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
     """batch_size rows drawn uniformly (with replacement) from the filled part."""
-    u = torch.rand(batch_size, device=self.device)
+    draws = torch.randint(0, DRAW_LIMIT, (batch_size,), dtype=torch.int64, device=self.device)
     rows = torch.empty(batch_size, self.rows.shape[1], dtype=torch.float32, device=self.device)
     skills = torch.empty(batch_size, dtype=torch.int64, device=self.device)
-    wp.launch(kernels.gather_replay_rows, rows.shape, inputs=[wp.from_torch(u), self._wp_size, self._wp_rows, self._wp_skills],
+    wp.launch(kernels.gather_replay_rows, rows.shape, inputs=[wp.from_torch(draws, dtype=wp.int64), self._wp_size, self._wp_rows, self._wp_skills],
               outputs=[wp.from_torch(rows), wp.from_torch(skills, dtype=wp.int64)], device=self._wp_device,
               stream=launch_stream(self.device))  # fmt: skip
     return {**self._split(rows), "skill": skills}

@@ -1,6 +1,7 @@
 """Skill evaluation on fresh rollouts: every skill, deterministic actions, its own worlds.
 
-Measured over every state the rollouts visit (the discriminator scores s', as in training):
+Measured over every state the rollouts visit, scored as in training: s' (the state after each step)
+for a discriminator on next_state, s (the state before it) for one on state:
 accuracy (raw and normalized), the I(S;Z) lower bound E[log q(z|s) - log p(z)], per-skill
 accuracy, the effective number of skills exp(H(argmax_z q)), x-y coverage (1 m cells), and per
 skill mean x-velocity and end position.
@@ -43,9 +44,13 @@ class Evaluator:
     predicted = torch.zeros(k, device=env.torch_device)
     x_velocity = torch.zeros(env.num_worlds, device=env.torch_device)
     trace = torch.zeros(self.steps, env.num_worlds, 2, device=env.torch_device)
+    on_state = agent.disc_cfg.on == "state"
     for t in range(self.steps):
+      if on_state:
+        feats = agent.features.extract(env.obs, env.com_xy).clone()  # s, before the step overwrites it
       env.step(agent.act(self.skills.policy_obs, deterministic=True))
-      feats = agent.features.extract(env.final_obs, env.final_com_xy)
+      if not on_state:
+        feats = agent.features.extract(env.final_obs, env.final_com_xy)
       logp = torch.log_softmax(agent.discriminator(feats), dim=-1)
       guess = logp.argmax(-1)
       correct += (guess == z).float()
