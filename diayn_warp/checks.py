@@ -85,6 +85,24 @@ def output_file(name: str, path: str | os.PathLike | None) -> None:
   _check_parents(flag(name), path)
 
 
+def appendable_file(name: str, path: str | os.PathLike | None) -> None:
+  """A file results are appended to as they come (None: not given): its folder is made, and a probe
+  append shows now, not after the work, that it can be written (a file the probe made is removed)."""
+  output_file(name, path)
+  if path is None:
+    return
+  path = pathlib.Path(path)
+  existed = path.exists()
+  try:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a"):
+      pass
+  except OSError as exc:
+    raise ValueError(f"{flag(name)} {path}: cannot write it ({(exc.strerror or str(exc)).lower()}); choose another path") from None
+  if not existed:
+    path.unlink()
+
+
 def output_folder(name: str, path: str | os.PathLike | None) -> None:
   """A folder a command will write into (None: not given): not a file, and not under one."""
   if path is None:

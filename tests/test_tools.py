@@ -142,3 +142,49 @@ def test_the_tools_refuse_a_bad_out_path_and_hidden_width_before_measuring(tmp_p
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"bench_train.py: error: {message}") and len(err.splitlines()) == 1, err
   check_train_config(parser, SimpleNamespace(**base, out=str(tmp_path / "ok.jsonl")), [4])  # passes
+
+
+def test_an_out_file_is_probed_before_measuring_and_its_folder_made(tmp_path, capsys):
+  import pathlib
+
+  import pytest
+  import tool_args
+  from bench_train import check_train_config
+
+  parser = tool_args.ArgumentParser(prog="bench_train.py")
+  base = dict(env="point_nav", skills=4, batch=64, hidden=[16], update_order="simultaneous", cublaslt=False, device="cpu")
+  new = tmp_path / "new" / "x.jsonl"  # its folder did not exist: results were lost after the measurements
+  check_train_config(parser, SimpleNamespace(**base, out=str(new)), [4])
+  assert new.parent.is_dir() and not new.exists()  # the probe leaves no file behind
+  if pathlib.Path("/proc/self").is_dir():  # Linux: /proc takes no new files, not even root's
+    with pytest.raises(SystemExit) as exit_:
+      check_train_config(parser, SimpleNamespace(**base, out="/proc/x.jsonl"), [4])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.startswith("bench_train.py: error: --out /proc/x.jsonl: cannot write it (")
+
+
+def test_parity_differences_count_a_nan_as_the_largest():
+  """max() skipped NaN: a check whose runs both produced NaN observations passed."""
+  import torch
+  from tool_args import largest_difference
+
+  a = torch.tensor([1.0, 2.0, 3.0])
+  assert largest_difference(a, a + 0.5) == 0.5
+  assert largest_difference(a, torch.tensor([1.0, float("nan"), 3.0])) == float("inf")
+  assert largest_difference(torch.tensor([float("nan")]), torch.tensor([float("nan")])) == float("inf")
+  assert max(0.0, largest_difference(a, torch.tensor([float("nan"), 2.0, 3.0]))) == float("inf")
+
+
+def test_bench_fills_the_replay_to_a_batch_before_timing_training(tmp_path):
+  """With fewer rows than one batch, Runner.update does nothing: "end-to-end training" timed collection alone."""
+  from bench_train import fill_replay, make_runner
+
+  args = SimpleNamespace(env="point_nav", skills=4, batch=100, hidden=[16], update_order="simultaneous", cublaslt=False,
+                         device="cpu")  # fmt: skip
+  runner = make_runner(args, 8, str(tmp_path))
+  fill_replay(runner, args.batch)
+  assert runner.replay.size >= 100
+  before = runner.updates
+  runner.collect()
+  runner.update()
+  assert runner.updates > before

@@ -81,6 +81,12 @@ def _update_with(runner, **settings):
   return update
 
 
+def fill_replay(runner, batch: int) -> None:
+  """Collect until the replay holds one batch: Runner.update does nothing before that."""
+  while runner.replay.size < batch:
+    runner.collect()
+
+
 def append_record(path: str | None, record: dict) -> None:
   """Append a result as one JSON line (nothing without a path)."""
   if path:
@@ -128,7 +134,7 @@ def make_runner(args, num_worlds: int, out_dir: str):
 
 def check_train_config(parser: argparse.ArgumentParser, args, world_counts) -> None:
   """The measurements' TrainConfig and --out validated before any work: a bad value is a one-line usage error."""
-  from diayn_warp.checks import output_file
+  from diayn_warp.checks import appendable_file
 
   # Before the config's own checks, which would name its flags (--sac.hidden, --batch-size).
   if min(args.hidden) < 1:
@@ -136,7 +142,7 @@ def check_train_config(parser: argparse.ArgumentParser, args, world_counts) -> N
   if args.batch < 1:
     parser.error(f"--batch must be >= 1 (got {args.batch})")
   try:
-    output_file("out", args.out)
+    appendable_file("out", args.out)
     for n in world_counts:
       train_config(args, n, tempfile.gettempdir()).resolved()
   except ValueError as exc:
@@ -158,6 +164,7 @@ def bench(args, num_worlds: int) -> dict:
   sync = torch.cuda.synchronize if cuda else (lambda: None)
   for _ in range(args.warmup):  # leave the initial pose (throughput depends on the state)
     runner.collect()
+  fill_replay(runner, args.batch)  # else "end-to-end training" would time collection alone
 
   bare = bare_physics(env)
 
@@ -275,6 +282,8 @@ def main() -> int:
   for flag, value in (("--steps", args.steps), ("--update-calls", args.update_calls), ("--rounds", args.rounds)):
     if value < 1:
       parser.error(f"{flag} must be >= 1 (got {value})")
+  if args.warmup < 0:
+    parser.error(f"--warmup must be >= 0 (got {args.warmup})")
   wp.config.quiet = True  # before the config check, which may initialise Warp
   wp.config.log_level = wp.LOG_WARNING
   check_train_config(parser, args, args.worlds)

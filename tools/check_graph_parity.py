@@ -22,15 +22,23 @@ def main() -> int:
   parser.add_argument("--worlds", type=int, default=1024)
   parser.add_argument("--steps", type=int, default=200)
   args = parser.parse_args()
+  for flag, value in (("--worlds", args.worlds), ("--steps", args.steps)):
+    if value < 1:
+      parser.error(f"{flag} must be >= 1 (got {value})")
   if not torch.cuda.is_available():
     parser.error("this check compares CUDA graphs with eager launches: it needs a CUDA GPU, and torch sees none here")
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
-  from diayn_warp.sim import BatchedEnv
+  from diayn_warp.sim import BatchedEnv, env_names
+
+  if args.env not in env_names():
+    parser.error(f"--env {args.env}: no such env; choose one of: {', '.join(sorted(env_names()))}")
 
   kw = dict(name=args.env, num_worlds=args.worlds, device="cuda", seed=5, max_episode_steps=50)
   graph, eager, again = BatchedEnv(**kw), BatchedEnv(**kw, use_graph=False), BatchedEnv(**kw)
-  assert graph.captured and not eager.captured
+  if not graph.captured or eager.captured:
+    print(f"the env step was not captured as a graph (captured {graph.captured}, eager {eager.captured}): nothing to compare")
+    return 1
   gen = torch.Generator().manual_seed(0)
   worst = {"graph vs eager": 0.0, "graph vs graph": 0.0}
   resets = 0
@@ -44,9 +52,11 @@ def main() -> int:
     for env in (graph, eager, again):
       env.step(action)
     for key, other in (("graph vs eager", eager), ("graph vs graph", again)):
-      diff = max(float((graph.obs - other.obs).abs().max()), float((graph.reward - other.reward).abs().max()))
+      diff = max(tool_args.largest_difference(graph.obs, other.obs), tool_args.largest_difference(graph.reward, other.reward))
       worst[key] = max(worst[key], diff)
-    assert torch.equal(graph.done, eager.done)
+    if not torch.equal(graph.done, eager.done):
+      print(f"MISMATCH: graph and eager ended different episodes ({int((graph.done != eager.done).sum())} worlds)")
+      return 1
     resets += int(graph.done.sum())
   print(f"{args.env} x{args.worlds}, {args.steps} steps from shared states, {resets} resets: "
         + ", ".join(f"max |diff| {k} {v:.2e}" for k, v in worst.items()) + f"; conditional refresh {graph._conditional_forward}")

@@ -24,12 +24,14 @@ import torch
 import warp as wp
 import tool_args
 
+CHECK_BATCH = 512  # rows per update in the update checks
+
 
 def _runner(args, tmp, name, graphs, update_settings=False):
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
   from diayn_warp.train import Runner, TrainConfig
 
-  cfg = TrainConfig(env=args.env, skills=8, worlds=args.worlds, device=args.device, out=tmp, run_name=name, batch_size=512,
+  cfg = TrainConfig(env=args.env, skills=8, worlds=args.worlds, device=args.device, out=tmp, run_name=name, batch_size=CHECK_BATCH,
                     learning_starts=0, buffer_size=args.worlds * (args.steps + 1), progress=False, export=False,
                     eval_steps=1, eval_episodes_per_skill=1, max_episode_steps=20, cuda_graphs=graphs, tf32=False,
                     compile_update=update_settings and args.compile, compile_autotune=update_settings and args.autotune,
@@ -52,7 +54,7 @@ def check_collection(args, tmp) -> bool:
   n = runners[0].replay.size
 
   def diff(a, b):
-    return max((a.replay.storage[k][:n].float() - b.replay.storage[k][:n].float()).abs().max().item() for k in a.replay.storage)
+    return max(tool_args.largest_difference(a.replay.storage[k][:n], b.replay.storage[k][:n]) for k in a.replay.storage)
 
   eager, graph, again = runners
   vs_eager, floor = diff(graph, eager), diff(graph, again)
@@ -63,7 +65,13 @@ def check_collection(args, tmp) -> bool:
 
 
 def _max_rel(tensors, reference) -> float:
-  return max(((a - b).abs().max() / b.abs().max().clamp_min(1e-6)).item() for a, b in zip(tensors, reference))
+  """The largest max |a - b| / max |b| over tensor pairs; inf where a NaN or inf appears."""
+  return max(tool_args.largest_difference(a, b) / max(tool_args.largest_difference(b, torch.zeros_like(b)), 1e-6)
+             for a, b in zip(tensors, reference))  # fmt: skip
+
+
+class CheckFailed(Exception):
+  """A check that could not compare what it set out to: one line, exit 1."""
 
 
 def _captured_vs_eager(fn, tensors, device, updates: int, name: str) -> tuple[bool, float]:
@@ -84,12 +92,14 @@ def _captured_vs_eager(fn, tensors, device, updates: int, name: str) -> tuple[bo
   # The comparison means nothing if the updates left the weights where they started (step counters
   # and metric sums are scalars that always move, so only tensors of rank >= 1 count here).
   moved = _max_rel(*zip(*[(a, b) for a, b in zip(eager, start) if a.dim()]))
-  assert moved > 1e-6, f"{name}: {updates} eager updates did not change the state (max relative change {moved:.3g})"
+  if not moved > 1e-6:
+    raise CheckFailed(f"{name}: {updates} eager updates did not change the state (max relative change {moved:.3g})")
   step = CapturedStep(fn, device, name, warmup=1)
   step()  # warm-up (eager)
   step()  # capture, then one replay
   now = tensors()
-  assert len(now) == len(start) == len(eager), "optimizer state changed shape between runs"
+  if not len(now) == len(start) == len(eager):
+    raise CheckFailed(f"{name}: the optimizer state changed shape between the eager and the captured runs")
   with torch.no_grad():  # back to the shared start, in place (the graph holds these addresses)
     for t, s in zip(now, start):
       t.copy_(s)
@@ -104,12 +114,12 @@ def _captured_vs_eager(fn, tensors, device, updates: int, name: str) -> tuple[bo
 
 def check_update(args, tmp) -> bool:
   runner = _runner(args, tmp, "update", True, update_settings=True)
-  for _ in range(max(1, 512 // args.worlds + 1)):
+  for _ in range(max(1, CHECK_BATCH // args.worlds + 1)):
     runner.collect()
   agent, device = runner.agent, runner.env.torch_device
-  batch = {k: v.clone() for k, v in runner.replay.sample(512).items()}
+  batch = {k: v.clone() for k, v in runner.replay.sample(CHECK_BATCH).items()}
   for key in ("noise_next", "noise_pi"):
-    batch[key] = torch.randn(512, agent.act_dim, device=batch["obs"].device)
+    batch[key] = torch.randn(CHECK_BATCH, agent.act_dim, device=batch["obs"].device)
 
   def snapshot():
     tensors = [*agent.parameters(), *agent.buffers()]
@@ -146,6 +156,12 @@ def main() -> int:
   parser.add_argument("--bf16", action="store_true", help="the update checks run under bf16 autocast")
   parser.add_argument("--cublaslt", action="store_true", help="prefer cuBLASLt for matrix products")
   args = parser.parse_args()
+  for flag, value in (("--worlds", args.worlds), ("--steps", args.steps), ("--updates", args.updates)):
+    if value < 1:
+      parser.error(f"{flag} must be >= 1 (got {value})")
+  if args.worlds * (args.steps + 1) < CHECK_BATCH:
+    parser.error(f"--worlds x (--steps + 1) must be at least {CHECK_BATCH}, the update checks' batch "
+                 f"(got {args.worlds} x {args.steps + 1}); collect more")  # fmt: skip
   if args.autotune and not args.compile:
     parser.error("--autotune tunes the compiled update: pass --compile too")
   if not args.device.startswith("cuda"):
@@ -154,9 +170,17 @@ def main() -> int:
     parser.error("this check needs a CUDA GPU, and torch sees none on this machine")
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
+  from diayn_warp.sim import env_names
+
+  if args.env not in env_names():
+    parser.error(f"--env {args.env}: no such env; choose one of: {', '.join(sorted(env_names()))}")
   with tempfile.TemporaryDirectory() as tmp:
-    ok = check_collection(args, tmp)
-    ok = check_update(args, tmp) and ok
+    try:
+      ok = check_collection(args, tmp)
+      ok = check_update(args, tmp) and ok
+    except CheckFailed as exc:
+      print(f"FAILED: {exc}")
+      return 1
   return 0 if ok else 1
 
 

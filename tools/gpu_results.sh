@@ -18,7 +18,13 @@
 # Every step prints its result line; JSON and curves land under RUNS. Budgets are environment
 # variables so a CPU smoke run can shrink them (DEVICE=cpu HC_STEPS=2000 ...).
 set -euo pipefail
-stage=${1:?usage: gpu_results.sh train|uses|train-hc|train-ant|uses-hc|uses-ant|check|bench|profile RUNS}
+STAGES="train, uses, train-hc, train-ant, uses-hc, uses-ant, check, bench or profile"
+[ $# -ge 1 ] || { echo "usage: gpu_results.sh STAGE [RUNS] (STAGE: $STAGES)" >&2; exit 2; }
+stage=$1
+case "$stage" in train|uses|train-hc|train-ant|uses-hc|uses-ant|check|bench|profile) ;; *)
+  echo "gpu_results.sh: unknown stage '$stage' ($STAGES)" >&2
+  exit 2;;
+esac
 RUNS=${2:-runs/gpu}
 DEVICE=${DEVICE:-cuda}
 HC_STEPS=${HC_STEPS:-80000000}      # env steps of the half_cheetah DIAYN run
@@ -69,23 +75,19 @@ collect() {
 }
 trap collect EXIT
 
-case "$stage" in train|uses|train-hc|train-ant|uses-hc|uses-ant|check|bench|profile) ;; *)
-  echo "gpu_results.sh: unknown stage '$stage' (train, uses, train-hc, train-ant, uses-hc, uses-ant, check, bench or profile)" >&2
-  exit 2;;
-esac
 if [ "$stage" = check ]; then
   # Both checks run even if the first reports a mismatch; the stage fails if either did.
   check=0
-  python tools/check_train_graphs.py --env half_cheetah --worlds 1024 | tee "$RUNS/check_train_graphs.txt" || check=1
-  python tools/check_train_graphs.py --env half_cheetah --worlds 1024 --compile | tee "$RUNS/check_train_graphs-compiled.txt" || check=1
+  python tools/check_train_graphs.py --env half_cheetah --worlds 1024 --device "$DEVICE" | tee "$RUNS/check_train_graphs.txt" || check=1
+  python tools/check_train_graphs.py --env half_cheetah --worlds 1024 --device "$DEVICE" --compile | tee "$RUNS/check_train_graphs-compiled.txt" || check=1
   [ "$check" = 0 ] || { echo "gpu_results.sh check: captured and eager differ (see above)" >&2; exit 1; }
 fi
 if [ "$stage" = bench ]; then
-  python tools/bench_train.py --env half_cheetah --worlds 16384 --compile --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_half_cheetah.txt"
-  python tools/bench_train.py --env half_cheetah --worlds 4096 --out "$RUNS/bench_train.jsonl" | tee -a "$RUNS/bench_half_cheetah.txt"
+  python tools/bench_train.py --env half_cheetah --worlds 16384 --device "$DEVICE" --compile --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_half_cheetah.txt"
+  python tools/bench_train.py --env half_cheetah --worlds 4096 --device "$DEVICE" --out "$RUNS/bench_train.jsonl" | tee -a "$RUNS/bench_half_cheetah.txt"
   collect
   for env in ant humanoid; do
-    python tools/bench_train.py --env $env --worlds 4096 16384 --no-updates --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_$env.txt"
+    python tools/bench_train.py --env $env --worlds 4096 16384 --device "$DEVICE" --no-updates --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_$env.txt"
     collect
   done
 fi

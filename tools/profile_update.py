@@ -20,7 +20,8 @@ import torch
 import warp as wp
 from torch.profiler import ProfilerActivity, profile
 
-from bench_train import add_update_arguments, append_record, check_train_config, check_update_arguments, make_runner
+from bench_train import (add_update_arguments, append_record, check_train_config, check_update_arguments, fill_replay,
+                         make_runner)
 import tool_args
 
 # Substrings of the kernel names of cuBLAS / CUTLASS matrix products, inductor's Triton matrix-product
@@ -129,8 +130,7 @@ def profile_update(args) -> dict:
   sync = torch.cuda.synchronize if cuda else (lambda: None)
   tmp = tempfile.TemporaryDirectory()
   runner = make_runner(args, args.worlds, tmp.name)
-  while runner.replay.size < args.batch:  # rows to sample from
-    runner.collect()
+  fill_replay(runner, args.batch)  # rows to sample from
   agent = runner.agent
   if args.compile:
     agent.stages = agent.compiled_stages(autotune=args.autotune, inductor=args.inductor_config)
@@ -258,8 +258,10 @@ def main() -> int:
   parser.add_argument("--out", default=None, help="append the result as a JSON line to this file")
   args = parser.parse_args()
   args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-  if args.updates < 1 or args.batch < 1:
-    parser.error("--updates and --batch must be >= 1")
+  if args.updates < 1 or args.batch < 1 or args.top < 1:
+    parser.error(f"--updates, --batch and --top must be >= 1 (got {args.updates}, {args.batch}, {args.top})")
+  if args.bf16 and not args.device.startswith("cuda"):
+    parser.error(f"--bf16 autocasts CUDA matrix products and does nothing on {args.device}: drop it, or use --device cuda")
   check_update_arguments(parser, args)
   if args.timeline and not args.device.startswith("cuda"):
     parser.error("--timeline stamps a captured CUDA graph: use it with --device cuda")

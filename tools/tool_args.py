@@ -1,4 +1,5 @@
-"""The tools' argument parser: argparse, with its usage-and-error pair as one line naming the help.
+"""The tools' argument parser (argparse, with its usage-and-error pair as one line naming the help),
+and the difference the parity checks compare.
 
 Plain argparse and nothing of ours, so that the tools still run against an older tree's package
 (the GPU baselines put one on PYTHONPATH)."""
@@ -22,3 +23,12 @@ class ArgumentParser(argparse.ArgumentParser):
     if script.endswith(".py") and os.path.basename(script) == self.prog:
       return f"python {script} --help"
     return f"{self.prog} --help"
+
+
+def largest_difference(a, b) -> float:
+  """max |a - b| over two tensors; inf where either holds a NaN or inf (max() would skip a NaN,
+  and a check would pass on a broken run)."""
+  import torch
+
+  diff = (a.float() - b.float()).abs()
+  return float(torch.nan_to_num(diff, nan=float("inf")).max()) if diff.numel() else 0.0

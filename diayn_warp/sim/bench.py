@@ -15,9 +15,10 @@ from typing import Callable
 import torch
 import warp as wp
 
-from diayn_warp.checks import at_least, output_file
+from diayn_warp.checks import appendable_file, at_least
 from diayn_warp.sim.batched_env import BatchedEnv
 from diayn_warp.sim.devices import resolve_device
+from diayn_warp.sim.registry import get_spec
 
 
 @dataclasses.dataclass
@@ -43,7 +44,9 @@ class BenchEnvConfig:
     if not self.envs or not self.worlds:
       raise ValueError("--envs and --worlds need one or more values each")
     at_least(worlds=(min(self.worlds), 1), steps=(self.steps, 1), rounds=(self.rounds, 1), warmup=(self.warmup, 0))
-    output_file("out", self.out)
+    for name in self.envs:  # every name before the first measurement
+      get_spec(name)
+    appendable_file("out", self.out)
 
 
 def _timed(fn, steps: int, sync) -> float:
