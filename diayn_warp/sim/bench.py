@@ -105,6 +105,8 @@ def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, wa
   env.action.copy_(action)
 
   bare = bare_physics(env)
+  bare()  # its graph's first replay (loading it onto the device) is not part of a timed round
+  env.synchronize()
   bare_times, env_times = [], []
   for _ in range(rounds):
     bare_times.append(_timed(bare, steps, env.synchronize))
