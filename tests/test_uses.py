@@ -171,14 +171,17 @@ def test_ctrl_c_during_finetune_keeps_evaluated_weights(bundle, tmp_path, monkey
 
 
 def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
-  kw = dict(task="point_nav_goal", skill=1, steps=480, eval_interval=480, learning_starts=160, batch_size=64, device="cpu")
+  # The task's best skill: which skill heads for the goal depends on training, and an untrained
+  # policy's return is close to a skill that wanders away from it.
+  z = best_skill(BestSkillConfig(str(bundle), "point_nav_goal", device="cpu", out=str(tmp_path / "rank.json")))["best_skill"]
+  kw = dict(task="point_nav_goal", skill=z, steps=480, eval_interval=480, learning_starts=160, batch_size=64, device="cpu")
   tuned = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), **kw))
   scratch = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), from_scratch=True, **kw))
   frozen = FrozenSkills.load(bundle, "cpu")
   env = make_env(frozen, 4, "cpu", seed=1)
-  ref = rollout(env, frozen, torch.full((4,), 1), make_task("point_nav_goal", env), env.max_episode_steps, seed=1)
+  ref = rollout(env, frozen, torch.full((4,), z), make_task("point_nav_goal", env), env.max_episode_steps, seed=1)
   assert tuned[0]["eval_return"] == pytest.approx(float(ref.returns.mean()), abs=1e-4)
-  assert abs(scratch[0]["eval_return"] - tuned[0]["eval_return"]) > 1.0
+  assert tuned[0]["eval_return"] - scratch[0]["eval_return"] > 1.0
   assert (tmp_path / "ft" / "finetune.jsonl").exists() and (tmp_path / "ft" / "scratch.jsonl").exists()
   assert [r["env_steps"] for r in tuned] == [0, 480]
   # Both runs keep their SAC weights and their policy as ONNX; the ONNX policy acts as the tuned actor.
@@ -195,15 +198,15 @@ def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
     assert {k.split(".")[0] for k in weights} == {"actor", "critic", "critic_target"}
     with safe_open(str(tmp_path / "ft" / f"{name}.safetensors"), "pt") as f:
       meta = f.metadata()
-    assert meta["task"] == "point_nav_goal" and meta["skill"] == "1" and meta["env_steps"] == "480"
+    assert meta["task"] == "point_nav_goal" and meta["skill"] == str(z) and meta["env_steps"] == "480"
     actor = copy.deepcopy(frozen.actor)
     if name == "scratch":
       actor.trunk[0] = torch.nn.Linear(obs_dim + frozen.num_skills, actor.trunk[0].out_features)
     load_prefixed(actor, weights, "actor")
-    obs, z = torch.randn(8, obs_dim), torch.full((8,), 1)
+    obs, skill = torch.randn(8, obs_dim), torch.full((8,), z)
     session = ort.InferenceSession(str(tmp_path / "ft" / f"{name}_policy.onnx"), providers=["CPUExecutionProvider"])
-    onnx_action = session.run(["action"], {"obs": obs.numpy(), "skill": z.numpy()})[0]
-    expected = actor.deterministic(torch.cat([obs, torch.nn.functional.one_hot(z, frozen.num_skills).float()], 1))
+    onnx_action = session.run(["action"], {"obs": obs.numpy(), "skill": skill.numpy()})[0]
+    expected = actor.deterministic(torch.cat([obs, torch.nn.functional.one_hot(skill, frozen.num_skills).float()], 1))
     np.testing.assert_allclose(onnx_action, expected.detach().numpy(), atol=1e-5)
   tuned_actor = load_file(str(tmp_path / "ft" / "finetune.safetensors"))["actor.trunk.0.weight"]
   assert not torch.equal(tuned_actor, load_file(str(bundle / "weights.safetensors"))["actor.trunk.0.weight"])  # it trained
