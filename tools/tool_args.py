@@ -1,8 +1,8 @@
 """The tools' argument parser (argparse, with its usage-and-error pair as one line naming the help),
 and the difference the parity checks compare.
 
-Plain argparse and nothing of ours, so that the tools still run against an older tree's package
-(the GPU baselines put one on PYTHONPATH)."""
+Plain argparse and torch, nothing of ours. The tools themselves import diayn_warp (checks, sim,
+train) and run against their own tree's package: a baseline tree is timed with its own tools."""
 
 import argparse
 import os
