@@ -60,6 +60,24 @@ def test_videos_differ_between_skills_and_decode_back(two_skills):
   assert sorted(key for key in again if key.startswith("skill_")) == ["skill_01"]  # a repeat is one video
 
 
+def test_the_grid_is_filled_a_skill_at_a_time_and_shrinks_its_tiles_past_1920_px():
+  """All frames and the grid were held at once: 50 skills x 1000 steps at 320 x 240 would be 20 GB."""
+  from diayn_warp.viz.render import Grid
+
+  rng = np.random.default_rng(0)
+  small = Grid(2, steps=3, height=48, width=64)
+  assert small.stride == 1 and small.frames.shape == (3, 48, 128, 3)  # full-size tiles, side by side
+  video = rng.integers(0, 256, (3, 48, 64, 3), dtype=np.uint8)
+  small.add(video, "skill 0")
+  assert np.array_equal(small.frames[:, 20:, :64], video[:, 20:])  # below the label, the frames as they are
+  many = Grid(50, steps=2, height=240, width=320)  # 8 columns of 320 px: 2560 > 1920
+  assert many.stride == 2 and many.frames.shape == (2, 840, 1280, 3)
+  for z in range(50):
+    many.add(np.full((2, 240, 320, 3), z, dtype=np.uint8), f"skill {z}")
+  assert many.frames[0, 120 * 6 + 60, 160 * 1 + 80, 0] == 49  # skill 49: row 6, column 1, every other pixel
+  assert many.frames[0, 60, 160 * 7 + 80, 0] == 7
+
+
 def test_a_world_whose_episode_ends_holds_its_last_pose_and_terminal_point(monkeypatch):
   """A hopper that falls at step 8 used to snap back to its start pose in the video and the trace
   to draw a line back to the start, every episode spliced on."""

@@ -172,17 +172,27 @@ def stamp(frames: np.ndarray, text: str) -> np.ndarray:
   return out
 
 
-def grid(frames: list[np.ndarray]) -> np.ndarray:
-  """Tile equally long videos [T, H, W, 3] into one [T, rows*H, cols*W, 3]."""
-  n = len(frames)
-  cols = int(np.ceil(np.sqrt(n)))
-  rows = int(np.ceil(n / cols))
-  t, h, w, _ = frames[0].shape
-  out = np.zeros((t, rows * h, cols * w, 3), dtype=np.uint8)
-  for i, f in enumerate(frames):
-    r, c = divmod(i, cols)
-    out[:, r * h : (r + 1) * h, c * w : (c + 1) * w] = f
-  return out
+GRID_MAX_WIDTH = 1920  # px: with many skills the grid's tiles shrink, so it stays a playable video that fits in memory
+
+
+class Grid:
+  """One video tiling equally long videos [T, H, W, 3], filled a skill at a time: the frames of
+  each skill need not all be held at once (50 skills x 1000 steps at 320 x 240 are 11.5 GB)."""
+
+  def __init__(self, n: int, steps: int, height: int, width: int):
+    self.cols = int(np.ceil(np.sqrt(n)))
+    rows = int(np.ceil(n / self.cols))
+    self.stride = max(1, int(np.ceil(self.cols * width / GRID_MAX_WIDTH)))  # every stride-th pixel of a tile
+    self.h, self.w = -(-height // self.stride), -(-width // self.stride)
+    even = lambda x: x + x % 2  # noqa: E731  (H.264 in yuv420p)
+    self.frames = np.zeros((steps, even(rows * self.h), even(self.cols * self.w), 3), dtype=np.uint8)
+    self._next = 0
+
+  def add(self, frames: np.ndarray, label: str) -> None:
+    r, c = divmod(self._next, self.cols)
+    tile = stamp(np.ascontiguousarray(frames[:, :: self.stride, :: self.stride]), label)
+    self.frames[:, r * self.h : (r + 1) * self.h, c * self.w : (c + 1) * self.w] = tile
+    self._next += 1
 
 
 def render(cfg: RenderConfig) -> dict[str, pathlib.Path]:
@@ -206,16 +216,16 @@ def render(cfg: RenderConfig) -> dict[str, pathlib.Path]:
   out = pathlib.Path(cfg.out) if cfg.out else pathlib.Path(bundle).resolve().parent / "render"
   out.mkdir(parents=True, exist_ok=True)
   fps = cfg.fps or max(1, round(1.0 / env.dt))
-  written, all_frames = {}, []
+  written, tiles = {}, Grid(len(skills), len(qpos), cfg.height, cfg.width)
   for w, z in enumerate(tqdm.tqdm(skills, desc="rendering skills", unit="skill")):
     frames = render_frames(env.mj_model, qpos[:, w], qvel[:, w], cfg.width, cfg.height, cfg.camera, f"skill {z}")
     write_video(out / f"skill_{z:02d}.mp4", frames, fps)
     written[f"skill_{z:02d}"] = out / f"skill_{z:02d}.mp4"
-    all_frames.append(stamp(frames, f"skill {z}"))
-  tiles = grid(all_frames)
-  write_video(out / "grid.mp4", tiles, fps)
+    tiles.add(frames, f"skill {z}")
+    del frames
+  write_video(out / "grid.mp4", tiles.frames, fps)
   with atomic_path(out / "contact_sheet.png") as tmp:
-    imageio.imwrite(tmp, tiles[-1], format="png")
+    imageio.imwrite(tmp, tiles.frames[-1], format="png")
   written.update(grid=out / "grid.mp4", contact_sheet=out / "contact_sheet.png")
   print(f"wrote {len(skills)} skill videos, grid.mp4 and contact_sheet.png to {out}")
   return written
