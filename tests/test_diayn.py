@@ -488,6 +488,13 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
   first.save()
   with pytest.raises(RunInUse, match=r"r is being written by .*"):
     Runner(TrainConfig(resume=str(tmp_path / "r"), progress=False))
+  def abort(runner):  # a second Ctrl-C, caught (a notebook): the run is let go all the same
+    raise KeyboardInterrupt
+
+  first.callback = abort
+  with pytest.raises(KeyboardInterrupt):
+    first.train()
+  first = Runner(TrainConfig(resume=str(tmp_path / "r"), progress=False))
   first.train()  # its end lets go of the run
   resumed = Runner(TrainConfig(resume=str(tmp_path / "r"), steps=80, progress=False))
   # A run that got a checkpoint while another process was building its env is not trained over.

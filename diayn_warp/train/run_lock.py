@@ -42,6 +42,12 @@ class RunLock:
     f.flush()
     self._file = f
 
+  def __enter__(self) -> RunLock:
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self.release()
+
   def release(self) -> None:
     if self._file is not None:
       self._file.close()  # closing drops the lock

@@ -202,7 +202,9 @@ class Runner:
     next_log = (self.env_steps // cfg.log_interval + 1) * cfg.log_interval
     next_ckpt = (self.env_steps // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
     bar = tqdm.tqdm(total=cfg.steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
-    with self._stop, bar:  # Ctrl-C: finish this step, then checkpoint below
+    # Ctrl-C: finish this step, then checkpoint below. The run is let go however the loop ends (a
+    # notebook that caught a second Ctrl-C can resume it in the same process).
+    with self._lock, self._stop, bar:
       while self.env_steps < cfg.steps and not self.stop_requested and not self._out_of_time():
         before = self.env_steps
         self.collect()
@@ -223,7 +225,6 @@ class Runner:
           self.callback(self)
       path = self.save()  # under the handlers: a repeat within a second can't cut this save short
     self.logger.close()
-    self._lock.release()
     if not last_record:
       last_record = self.logger.records()[-1] if self.logger.records() else {}
     if last_record:
