@@ -147,6 +147,23 @@ def test_check_env_passes_on_the_single_world_adapter():
   check_env(env, skip_render_check=True)
 
 
+def test_gym_make_max_episode_steps_sets_the_episode_length():
+  """It went to gym.make's TimeLimit alone: the world's own limit still cut longer episodes at its
+  default, and the registered spec stated no limit."""
+  from diayn_warp.sim.registry import get_spec
+
+  default = get_spec("point_nav").max_episode_steps
+  assert gym.spec(gym_id("point_nav")).max_episode_steps == default
+  for limit in (3, default + 20):
+    env = gym.make(gym_id("point_nav"), max_episode_steps=limit)
+    env.reset(seed=0)
+    ends = [t + 1 for t in range(limit) if any(env.step(np.zeros(2, np.float32))[2:4])]
+    assert ends == [limit], (limit, ends)
+  env = gym.make(gym_id("point_nav"))  # the registered limit, as Gymnasium's v5 envs have theirs
+  env.reset(seed=0)
+  assert [t + 1 for t in range(default) if any(env.step(np.zeros(2, np.float32))[2:4])] == [default]
+
+
 def test_vector_env_same_step_autoreset():
   venv = WarpVectorEnv("point_nav", num_envs=3, device="cpu", max_episode_steps=4)
   obs, _ = venv.reset(seed=0)

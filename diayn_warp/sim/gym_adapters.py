@@ -19,7 +19,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from diayn_warp.sim.batched_env import BatchedEnv, EnvConfig
-from diayn_warp.sim.registry import env_names
+from diayn_warp.sim.registry import env_names, get_spec
 
 GYM_NAMESPACE = "diayn_warp"
 
@@ -132,6 +132,16 @@ def gym_id(name: str) -> str:
   return f"{GYM_NAMESPACE}/{name}-v0"
 
 
+# The world's own time limit under gym.make, which always wraps the env in a TimeLimit (the
+# registered limit, or the caller's max_episode_steps): the wrapper ends episodes, at any length.
+WRAPPED_LIMIT = 2**31 - 1
+
+
+def make_wrapped_env(**kwargs) -> WarpEnv:
+  """gym.make's entry point: a WarpEnv whose episodes its TimeLimit wrapper ends."""
+  return WarpEnv(**{"max_episode_steps": WRAPPED_LIMIT, **kwargs})
+
+
 def register_gym_envs() -> None:
   """Register every env as `diayn_warp/<name>-v0` (gym.make and gym.make_vec)."""
   for name in env_names():
@@ -140,8 +150,9 @@ def register_gym_envs() -> None:
       continue
     gym.register(
       id=env_id,
-      entry_point=f"{__name__}:WarpEnv",
-      vector_entry_point=f"{__name__}:WarpVectorEnv",
+      entry_point=f"{__name__}:make_wrapped_env",
+      vector_entry_point=f"{__name__}:WarpVectorEnv",  # make_vec hands it the limit as max_episode_steps
+      max_episode_steps=get_spec(name).max_episode_steps,  # as Gymnasium's v5 specs state theirs
       kwargs={"name": name},
       disable_env_checker=True,
     )
