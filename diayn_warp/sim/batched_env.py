@@ -369,7 +369,10 @@ class BatchedEnv:
       self.check_overflow()
 
   def reset(self, mask: torch.Tensor | np.ndarray | None = None, seed: int | None = None) -> None:
-    """Reset the worlds in `mask` (all when None); `seed` re-seeds every world's noise stream."""
+    """Reset the worlds in `mask` (all when None); `seed` re-seeds every world's noise stream.
+
+    The other worlds keep their state (qpos, qvel, contacts, step counts); the forward pass after
+    the reset recomputes, for every world, what follows from the state (body poses, inertias)."""
     if seed is not None:
       seed = check_seed(seed)
     self.synchronize()
