@@ -39,6 +39,10 @@ def _raise_terminated(signum, frame) -> None:
   raise Terminated
 
 
+def _restore_handler(sig: int, previous) -> None:
+  signal.signal(sig, signal.SIG_DFL if previous is None else previous)  # None: a handler set from C
+
+
 @contextlib.contextmanager
 def terminate_like_ctrl_c():
   """While entered, SIGTERM raises Terminated rather than ending the process where it stands, which
@@ -50,7 +54,7 @@ def terminate_like_ctrl_c():
   try:
     yield
   finally:
-    signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+    _restore_handler(signal.SIGTERM, previous)
 
 
 class StopOnSignal:
@@ -75,7 +79,7 @@ class StopOnSignal:
 
   def __exit__(self, *exc) -> None:
     for sig, previous in (self._previous or {}).items():
-      signal.signal(sig, signal.SIG_DFL if previous is None else previous)  # None: a handler set from C
+      _restore_handler(sig, previous)
     self._previous = None
 
   def _on_signal(self, signum, frame) -> None:

@@ -66,8 +66,11 @@ def check_collection(args, tmp) -> bool:
 
 def _max_rel(tensors, reference) -> float:
   """The largest max |a - b| / max |b| over tensor pairs; inf where a NaN or inf appears."""
-  return max(tool_args.largest_difference(a, b) / max(tool_args.largest_difference(b, torch.zeros_like(b)), 1e-6)
-             for a, b in zip(tensors, reference))  # fmt: skip
+  def relative(a, b) -> float:
+    diff = tool_args.largest_difference(a, b)
+    return diff if diff == float("inf") else diff / max(tool_args.largest_magnitude(b), 1e-6)  # NaN in b: inf, not inf/inf
+
+  return max(relative(a, b) for a, b in zip(tensors, reference))
 
 
 class CheckFailed(Exception):

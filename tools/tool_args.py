@@ -25,10 +25,15 @@ class ArgumentParser(argparse.ArgumentParser):
     return f"{self.prog} --help"
 
 
-def largest_difference(a, b) -> float:
-  """max |a - b| over two tensors; inf where either holds a NaN or inf (max() would skip a NaN,
-  and a check would pass on a broken run)."""
+def largest_magnitude(t) -> float:
+  """max |t| over a tensor; inf where it holds a NaN or inf (max() would skip a NaN, and a check
+  would pass on a broken run)."""
   import torch
 
-  diff = (a.float() - b.float()).abs()
-  return float(torch.nan_to_num(diff, nan=float("inf")).max()) if diff.numel() else 0.0
+  magnitude = t.float().abs()
+  return float(torch.nan_to_num(magnitude, nan=float("inf")).max()) if magnitude.numel() else 0.0
+
+
+def largest_difference(a, b) -> float:
+  """max |a - b| over two tensors, NaN and inf counted as inf (largest_magnitude)."""
+  return largest_magnitude(a.float() - b.float())
