@@ -315,13 +315,18 @@ def test_waypoint_task_rewards_each_waypoint_once_in_order():
 def test_cheetah_hurdle_track_and_task():
   from diayn_warp.sim import BatchedEnv
 
-  env = BatchedEnv(name="cheetah_hurdle", num_worlds=2, device="cpu")
+  env = BatchedEnv(name="cheetah_hurdle", num_worlds=4, device="cpu")
   hurdles = [i for i in range(env.mj_model.ngeom) if (env.mj_model.geom(i).name or "").startswith("hurdle")]
   xs = sorted(float(env.mj_model.geom_pos[i][0]) for i in hurdles)
-  assert xs[:3] == pytest.approx([3.0, 6.0, 9.0]) and float(env.mj_model.geom_size[hurdles[0]][2]) * 2 == pytest.approx(0.25)
+  assert len(xs) == 30 and xs[:3] == pytest.approx([3.0, 6.0, 9.0]) and xs[-1] == pytest.approx(90.0)
+  assert float(env.mj_model.geom_size[hurdles[0]][2]) * 2 == pytest.approx(0.25)
   task = make_task("cheetah_hurdle", env)
-  env.qpos[:, 0] = torch.tensor([1.0, 7.0])
-  env.step(torch.zeros(2, 6))
-  assert task.metrics()["hurdles_cleared"].tolist() == [0.0, 2.0]
-  assert torch.allclose(task.observation()[:, 0], 3.0 - torch.remainder(env.com_xy[:, 0], 3.0))  # to the next hurdle
+  # Before the first hurdle (reset noise), between hurdles, and past the last of the 30.
+  env.qpos[:, 0] = torch.tensor([1.0, 7.0, -0.3, 95.0])
+  env.step(torch.zeros(4, 6))
+  x = env.com_xy[:, 0]
+  assert x[2] < 0 and x[3] > 90
+  assert task.metrics()["hurdles_cleared"].tolist() == [0.0, 2.0, 0.0, 30.0]
+  ahead = torch.stack([3.0 - x[0], 9.0 - x[1], torch.tensor(3.0), torch.tensor(3.0)])  # the sensor reads 3 m past its range
+  assert torch.allclose(task.observation()[:, 0], ahead)
   assert torch.allclose(task.reward(), env.reward)  # HalfCheetah-v5's forward reward on the new track

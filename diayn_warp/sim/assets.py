@@ -82,9 +82,10 @@ def mjcf_sha256(xml: str) -> str:
 
 HURDLE_HEIGHT = 0.25
 HURDLE_SPACING = 3.0
+HURDLE_COUNT = 30  # at x = 3, 6, ..., 90 m
 
 
-def cheetah_hurdle_xml(count: int = 30) -> str:
+def cheetah_hurdle_xml(count: int = HURDLE_COUNT) -> str:
   """Gymnasium's half_cheetah.xml with 0.25 m boxes across the track every 3 m along +x."""
   text = gymnasium_xml("half_cheetah.xml")
   boxes = "".join(

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from diayn_warp.sim import BatchedEnv, UnknownEnvError
-from diayn_warp.sim.assets import HURDLE_SPACING
+from diayn_warp.sim.assets import HURDLE_COUNT, HURDLE_SPACING
 
 
 class Task:
@@ -152,12 +152,17 @@ class Hurdles(Task):
   obs_dim = 1
 
   def observation(self) -> torch.Tensor:
-    """Distance to the next hurdle ahead (m): the v5 observation has no x position."""
+    """Distance to the next hurdle ahead (m), read as a sensor of range HURDLE_SPACING: the v5
+    observation has no x position. Before the first hurdle (reset noise puts x just below 0) and
+    past the last one it reads its range, no hurdle within it."""
     x = self.env.com_xy[:, :1]
-    return HURDLE_SPACING - torch.remainder(x, HURDLE_SPACING)
+    passed = torch.floor(x / HURDLE_SPACING)
+    ahead = HURDLE_SPACING * (passed + 1) - x
+    return torch.where((passed >= 0) & (passed < HURDLE_COUNT), ahead, torch.full_like(x, HURDLE_SPACING))
 
   def metrics(self) -> dict[str, torch.Tensor]:
-    return {"hurdles_cleared": torch.clamp(torch.floor(self.env.final_com_xy[:, 0] / HURDLE_SPACING), min=0)}
+    passed = torch.floor(self.env.final_com_xy[:, 0] / HURDLE_SPACING)
+    return {"hurdles_cleared": torch.clamp(passed, 0, HURDLE_COUNT)}
 
 
 # task name -> (env name, task class, description)
