@@ -1,5 +1,6 @@
 """Uses of skills on point_nav (CPU): best skill, imitation, hierarchical control, fine-tuning."""
 
+import copy
 import json
 
 import numpy as np
@@ -116,6 +117,32 @@ def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_
   measured = trainer.evaluate()
   assert measured["meta_task_steps"] == measured["sampled_task_steps"] == measured["random_task_steps"] == 100
   assert trainer.env.max_episode_steps == 100
+
+
+def test_hrl_update_ignores_the_decisions_after_a_worlds_episode_ended(bundle, tmp_path):
+  # point_nav never terminates, so end half the worlds' episodes by hand after decision 3: what
+  # the batch holds for them after that (here noise, then other noise) must not change the update.
+  trainer = HRLTrainer(HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=1, device="cpu", out=str(tmp_path)))
+  batch = trainer.episode(trainer._sample)
+  ended = torch.arange(trainer.env.num_worlds) % 2 == 0
+  batch["done"][3, ended] = True
+  batch["done"][4:, ended] = True
+  batch["valid"][4:, ended] = False
+  assert batch["valid"][:4].all() and not batch["valid"].all()
+  start = copy.deepcopy((trainer.meta.state_dict(), trainer.opt.state_dict()))
+  generator = torch.Generator().manual_seed(0)
+  after = []
+  for scale in (1.0, 100.0):
+    noisy = dict(batch, obs=batch["obs"].clone(), reward=batch["reward"].clone())
+    dead = ~batch["valid"]
+    noisy["obs"][dead] = scale * torch.randn(noisy["obs"][dead].shape, generator=generator)
+    noisy["reward"][dead] = scale * torch.randn(int(dead.sum()), generator=generator)
+    trainer.meta.load_state_dict(start[0])
+    trainer.opt.load_state_dict(start[1])
+    stats = trainer.update(noisy)
+    after.append((torch.cat([p.detach().flatten() for p in trainer.meta.parameters()]), stats))
+  assert torch.equal(after[0][0], after[1][0]) and after[0][1] == after[1][1]
+  assert not torch.equal(after[0][0], torch.cat([v.flatten() for v in start[0].values()]))  # it did learn
 
 
 def test_ctrl_c_during_hrl_keeps_the_meta_controller_trained_so_far(bundle, tmp_path):

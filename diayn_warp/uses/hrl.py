@@ -100,7 +100,7 @@ class HRLTrainer:
     env.reset()
     task.reset()
     dev = env.torch_device
-    obs, skills, rewards, dones = [], [], [], []
+    obs, skills, rewards, dones, valid = [], [], [], [], []
     alive = torch.ones(n, dtype=torch.bool, device=dev)
     success = torch.zeros(n, dtype=torch.bool, device=dev)
     metrics: dict[str, torch.Tensor] = {}  # the task's own measures (hurdles cleared...) at episode end
@@ -116,10 +116,10 @@ class HRLTrainer:
         success |= task.final_success & counting
         task.keep_metrics(metrics, counting)
         ended |= env.done
-      obs.append(o), skills.append(z), rewards.append(window), dones.append(ended | ~alive)
+      obs.append(o), skills.append(z), rewards.append(window), dones.append(ended | ~alive), valid.append(alive.clone())
       alive &= ~ended
     return {"obs": torch.stack(obs), "skill": torch.stack(skills), "reward": torch.stack(rewards),
-            "done": torch.stack(dones), "success": success, "metrics": metrics}  # fmt: skip
+            "done": torch.stack(dones), "valid": torch.stack(valid), "success": success, "metrics": metrics}  # fmt: skip
 
   def _sample(self, obs: torch.Tensor) -> torch.Tensor:
     return torch.distributions.Categorical(logits=self.meta(obs)).sample()
@@ -127,6 +127,10 @@ class HRLTrainer:
   def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
     cfg = self.cfg
     obs, z, r, done = batch["obs"], batch["skill"], batch["reward"], batch["done"].float()
+    # Decisions after a world's first episode ended are no data: they weigh nothing in the
+    # advantages' statistics and the losses (on hopper or ant they can be most of the batch).
+    valid = batch["valid"]
+    weight = valid.float() / valid.sum().clamp(min=1)
     with torch.no_grad():
       logp_old = torch.distributions.Categorical(logits=self.meta(obs)).log_prob(z)
       values = self.meta.value(obs).squeeze(-1)
@@ -138,19 +142,20 @@ class HRLTrainer:
         last = delta + cfg.gamma * cfg.gae_lambda * (1 - done[t]) * last
         adv[t] = last
       returns = adv + values
-      adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+      adv = (adv - adv[valid].mean()) / (adv[valid].std() + 1e-8)
     for _ in range(cfg.epochs):
       dist = torch.distributions.Categorical(logits=self.meta(obs))
       ratio = (dist.log_prob(z) - logp_old).exp()
-      policy_loss = -torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv).mean()
-      value_loss = (self.meta.value(obs).squeeze(-1) - returns).pow(2).mean()
-      loss = policy_loss + 0.5 * value_loss - cfg.entropy * dist.entropy().mean()
+      policy_loss = -(torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv) * weight).sum()
+      value_loss = ((self.meta.value(obs).squeeze(-1) - returns).pow(2) * weight).sum()
+      entropy = (dist.entropy() * weight).sum()
+      loss = policy_loss + 0.5 * value_loss - cfg.entropy * entropy
       self.opt.zero_grad(set_to_none=True)
       loss.backward()
       nn.utils.clip_grad_norm_(self.meta.parameters(), 1.0)
       self.opt.step()
     return {"policy_loss": float(policy_loss.detach()), "value_loss": float(value_loss.detach()),
-            "entropy": float(dist.entropy().mean().detach())}
+            "entropy": float(entropy.detach())}
 
   def evaluate(self) -> dict[str, float]:
     greedy = self.episode(lambda o: self.meta(o).argmax(-1))
