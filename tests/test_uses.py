@@ -239,6 +239,31 @@ def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
   assert not torch.equal(tuned_actor, load_file(str(bundle / "weights.safetensors"))["actor.trunk.0.weight"])  # it trained
 
 
+def test_finetune_starts_at_the_bundles_tuned_alpha(bundle, tmp_path, monkeypatch):
+  import hashlib
+  import math
+  import shutil
+
+  from safetensors.torch import load_file, save_file
+
+  from diayn_warp.diayn.agent import DIAYNAgent
+
+  tuned = tmp_path / "tuned.skills"
+  shutil.copytree(bundle, tuned)
+  weights = load_file(str(tuned / "weights.safetensors"))
+  weights["log_alpha"] = torch.tensor([math.log(0.005)])
+  save_file(weights, str(tuned / "weights.safetensors"), metadata={"format": "pt"})
+  manifest = json.loads((tuned / "manifest.json").read_text())
+  manifest["training"]["config"]["sac"]["autotune_alpha"] = True
+  manifest["files"]["weights.safetensors"] = hashlib.sha256((tuned / "weights.safetensors").read_bytes()).hexdigest()
+  (tuned / "manifest.json").write_text(json.dumps(manifest))
+  seen, update = [], DIAYNAgent.update
+  monkeypatch.setattr(DIAYNAgent, "update", lambda self, *a, **kw: (seen.append(float(self.alpha)), update(self, *a, **kw))[1])
+  finetune(FinetuneConfig(str(tuned), "point_nav_x", skill=0, steps=64, eval_interval=64, learning_starts=32, batch_size=16,
+                          device="cpu", out=str(tmp_path / "ft")))  # fmt: skip
+  assert seen and seen[0] == pytest.approx(0.005, rel=1e-5)  # not the config's 0.1 it used to restart at
+
+
 def test_finetune_reads_a_version_1_bundle(bundle, tmp_path):
   """Schema-1 bundles hold the twin critics as two MLPs (critic.q1.*, critic.q2.*, weights [out, in])."""
   import hashlib

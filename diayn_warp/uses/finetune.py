@@ -120,6 +120,9 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     weights = load_file(str(frozen.library.path / "weights.safetensors"), device=str(env.torch_device))
     for name in ("actor", "critic", "critic_target"):
       load_prefixed(getattr(agent, name), weights, name)
+    if "log_alpha" in weights:  # the temperature the soft critics were learnt under, tuned or fixed
+      with torch.no_grad():
+        agent.log_alpha.copy_(weights["log_alpha"].reshape(()))
   rows = max(min(steps, cfg.buffer_size), worlds)
   row_bytes = ReplayBuffer.bytes_per_row(obs_dim, features.dim, env.act_dim, store_reward=True)
   check_fits({"replay buffer": (rows * row_bytes, "--buffer-size or --steps")}, device, free_bytes(device))
