@@ -14,7 +14,7 @@ from typing import Annotated
 import tyro
 
 from diayn_warp import interrupt
-from diayn_warp.cli_parse import ParseError, parse, values_of
+from diayn_warp.cli_parse import ParseError, fields_given, parse, values_of
 
 # Kernel-cache chatter is noise on a terminal; set DIAYN_WARP_VERBOSE=1 to see it.
 _VERBOSE = bool(os.environ.get("DIAYN_WARP_VERBOSE"))
@@ -52,13 +52,13 @@ def _commands():
   }  # fmt: skip
 
 
-def _dispatch(config) -> None:
+def _dispatch(config, args: list[str]) -> None:
   from diayn_warp.export import export
   from diayn_warp.sim.bench import BenchEnvConfig, run
   from diayn_warp.train import TrainConfig, train
 
   if isinstance(config, TrainConfig):
-    result = train(config)
+    result = train(config, given=fields_given(args[1:]))  # a --resume refuses what the command line sets
     # Nothing to export before the first evaluation (a time limit shorter than one log interval).
     finished = not result.interrupted and bool(result.last_record)
     if config.export and finished:
@@ -134,7 +134,7 @@ def _main(argv: list[str] | None) -> int:
 
   interrupt.clear_stopped_by()
   try:
-    _dispatch(config)
+    _dispatch(config, args)
   except (CliError, ValueError, BundleError, NoGLError) as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2

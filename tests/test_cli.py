@@ -440,3 +440,24 @@ def test_a_path_the_system_refuses_is_named_with_a_fix(tmp_path):
   assert _os_error_line(OSError(errno.EIO, "Input/output error", "a.pt")) == "cannot use a.pt: input/output error"
   assert _os_error_line(FileNotFoundError("no checkpoint in r/checkpoints; nothing to export")) == (
     "no checkpoint in r/checkpoints; nothing to export")  # fmt: skip
+
+
+def test_a_resume_refuses_a_flag_given_at_its_default_that_differs_from_the_run(trained, capsys, tmp_path):
+  import json
+  import shutil
+
+  from diayn_warp.cli_parse import fields_given
+
+  assert fields_given(["--sac.lr", "1e-3", "--no-export", "--eval_steps=5", "--sac.no-autotune-alpha", "x"]) == {
+    "sac.lr", "export", "eval_steps", "sac.autotune_alpha"}  # fmt: skip
+  run = tmp_path / "run"
+  shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
+  saved = json.loads((run / "config.json").read_text())
+  saved["seed"], saved["sac"]["lr"] = 5, 1e-3
+  (run / "config.json").write_text(json.dumps(saved))
+  before = sorted(p.name for p in run.rglob("*"))
+  # --seed 0 and --sac.lr 3e-4 are the defaults: they used to pass and be dropped for the run's 5 and 1e-3.
+  assert main(["train", "--resume", str(run), "--seed", "0", "--sac.lr", "3e-4", "--env", "point_nav"]) == 2
+  err = capsys.readouterr().err.strip()
+  assert err.startswith(f"diayn-warp: error: --resume continues {run} as it was configured: drop --seed, --sac.lr (a resume")
+  assert len(err.splitlines()) == 1 and sorted(p.name for p in run.rglob("*")) == before

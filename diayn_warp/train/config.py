@@ -6,6 +6,7 @@ import dataclasses
 import json
 import pathlib
 import time
+from collections.abc import Collection
 
 from diayn_warp.checks import at_least, at_most, batch_fits_buffer, flag, output_folder, seed_in_range
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
@@ -166,11 +167,11 @@ class TrainConfig:
                      "cuda_graphs", "env_graph", "compile_update", "compile_autotune", "cublaslt")  # fmt: skip
   _RESUME_HOUSEKEEPING = ("keep_checkpoints", "save_buffer")
 
-  def resumed_by(self, command: TrainConfig) -> TrainConfig:
+  def resumed_by(self, command: TrainConfig, given: Collection[str] = ()) -> TrainConfig:
     """This saved run's config as a --resume `command` continues it: the run's science stays; how
     and where it executes comes from the command (RESUME_SETTINGS). A flag that would change the
-    science is refused."""
-    conflicts = command.resume_conflicts(self)
+    science is refused; `given` names the fields set on the command line (see resume_conflicts)."""
+    conflicts = command.resume_conflicts(self, given)
     if conflicts:
       raise ValueError(f"--resume continues {command.resume} as it was configured: drop {', '.join(conflicts)} "
                        f"(a resume takes only {', '.join(map(flag, self.RESUME_SETTINGS))}), or start a new run")  # fmt: skip
@@ -194,9 +195,10 @@ class TrainConfig:
     cfg.validate()
     return cfg
 
-  def resume_conflicts(self, saved: TrainConfig) -> list[str]:
-    """The flags of this --resume command that would change the saved run (set away from their
-    default, to something other than the saved value)."""
+  def resume_conflicts(self, saved: TrainConfig, given: Collection[str] = ()) -> list[str]:
+    """The flags of this --resume command that would change the saved run: set to something other
+    than the saved value, either away from their default or named in `given` (the fields the
+    command line set, "seed", "sac.lr": `--seed 0` on a run saved with seed 5 is refused too)."""
     default, conflicts = TrainConfig(), []
     for field in dataclasses.fields(self):
       name = field.name
@@ -205,8 +207,9 @@ class TrainConfig:
       mine, base, kept = getattr(self, name), getattr(default, name), getattr(saved, name)
       if dataclasses.is_dataclass(mine):  # sac. / disc.: flag by flag
         conflicts += [flag(f"{name}.{f.name}", getattr(mine, f.name)) for f in dataclasses.fields(mine)
-                      if getattr(mine, f.name) != getattr(base, f.name) and getattr(mine, f.name) != getattr(kept, f.name)]  # fmt: skip
-      elif mine != base and mine != kept:
+                      if (getattr(mine, f.name) != getattr(base, f.name) or f"{name}.{f.name}" in given)
+                      and getattr(mine, f.name) != getattr(kept, f.name)]  # fmt: skip
+      elif (mine != base or name in given) and mine != kept:
         conflicts.append(flag(name, mine))
     return conflicts
 

@@ -7,6 +7,7 @@ import json
 import logging
 import pathlib
 import time
+from collections.abc import Collection
 from typing import Callable
 
 import numpy as np
@@ -41,10 +42,12 @@ class RunResult:
 
 
 class Runner:
-  def __init__(self, config: TrainConfig, callback: Callable[[Runner], None] | None = None):
+  def __init__(self, config: TrainConfig, callback: Callable[[Runner], None] | None = None, given: Collection[str] = ()):
+    """`given`: the config fields the command line set (the CLI's), which a --resume refuses even
+    at their default values where they differ from the saved run's."""
     self._created = time.perf_counter()  # wall time includes kernel compilation and graph capture
     if config.resume is not None:
-      cfg, run_dir, resume_from = _resumed(config)
+      cfg, run_dir, resume_from = _resumed(config, given)
     else:
       cfg = config.resolved()
       run_dir = pathlib.Path(cfg.out) / cfg.run_name
@@ -320,7 +323,7 @@ class Runner:
     log.info("resumed %s at %s env steps", path, f"{self.env_steps:,}")
 
 
-def _resumed(command: TrainConfig) -> tuple[TrainConfig, pathlib.Path, pathlib.Path]:
+def _resumed(command: TrainConfig, given: Collection[str]) -> tuple[TrainConfig, pathlib.Path, pathlib.Path]:
   """The config a --resume command continues its run with, the run directory and the checkpoint to
   restore, checked before anything is built or rewritten."""
   if not command.resume.strip():  # an unset shell variable: never start a new run instead
@@ -333,7 +336,7 @@ def _resumed(command: TrainConfig) -> tuple[TrainConfig, pathlib.Path, pathlib.P
   if command.steps is not None and command.steps < done:
     raise ValueError(f"--steps {command.steps} is fewer than the {done:,} env steps {run_dir} has run: pass more to continue "
                      f"it, or export it as it is (diayn-warp export {run_dir} --out NAME.skills)")  # fmt: skip
-  return saved.resumed_by(command), run_dir, resume_from
+  return saved.resumed_by(command, given), run_dir, resume_from
 
 
 def _check_unchanged_while_building(run_dir: pathlib.Path, resume_from: pathlib.Path | None) -> None:
@@ -345,5 +348,5 @@ def _check_unchanged_while_building(run_dir: pathlib.Path, resume_from: pathlib.
     raise RunInUse(f"{run_dir} moved on to {latest[-1].name} while this resume was starting; resume it again")
 
 
-def train(config: TrainConfig, callback: Callable[[Runner], None] | None = None) -> RunResult:
-  return Runner(config, callback).train()
+def train(config: TrainConfig, callback: Callable[[Runner], None] | None = None, given: Collection[str] = ()) -> RunResult:
+  return Runner(config, callback, given).train()
