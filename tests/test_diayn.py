@@ -404,6 +404,14 @@ def test_replay_ring_counters_live_on_the_device():
   half = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
   half.load_state_dict({k: v[:3] for k, v in replay.state_dict().items() if k not in ("ptr", "size")} | {"ptr": 3, "size": 3})
   assert int(half._size) == 3 and set(half.sample(500)["obs"][:, 0].tolist()) == {10.0, 11.0, 2.0}  # the first 3 rows
+  # Saving takes no second copy of a full buffer, and a part-filled one's saved rows are its filled
+  # rows only (a view would save the whole storage), in both cases as the buffer holds them.
+  full, part = replay.state_dict(), half.state_dict()
+  assert all(full[k].data_ptr() == v.data_ptr() for k, v in replay.storage.items())
+  assert all(part[k].shape[0] == 3 and part[k].untyped_storage().nbytes() == v[:3].nbytes for k, v in half.storage.items())
+  again = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
+  again.load_state_dict(full)
+  assert all(torch.equal(again.storage[k], v) for k, v in replay.storage.items()) and (again.size, again.ptr) == (10, 2)
 
 
 def test_replay_draws_reach_every_row_of_a_buffer_past_two_to_the_24():

@@ -102,11 +102,15 @@ class ReplayBuffer:
     return {**self._split(rows), "skill": skills}
 
   def state_dict(self) -> dict:
-    return {"ptr": self.ptr, "size": self.size, **{k: v[: self.size].clone() for k, v in self.storage.items()}}
+    """The filled rows, for saving now: host copies of a GPU buffer (a device copy would double the
+    largest part of the memory plan at every checkpoint), and a full CPU buffer as itself."""
+    full = self.size == self.capacity and self.device.type == "cpu"
+    rows = {k: v if full else v[: self.size].to("cpu", copy=True) for k, v in self.storage.items()}
+    return {"ptr": self.ptr, "size": self.size, **rows}
 
   def load_state_dict(self, state: dict) -> None:
     self.ptr, self.size = int(state["ptr"]), int(state["size"])
     self._ptr.fill_(self.ptr)
     self._size.fill_(self.size)
     for key, buf in self.storage.items():
-      buf[: self.size].copy_(state[key].to(buf.device))
+      buf[: self.size].copy_(state[key])  # across devices without a second copy on this one

@@ -297,7 +297,9 @@ class Runner:
     older = checkpoint.checkpoints(self.run_dir)[:-1]
     fix = (f"move it out of {path.parent} to resume from {older[-1].name}, the one before it" if older
            else "no older checkpoint is left to resume from: start a new run")  # fmt: skip
-    state = checkpoint.load(path, self.env.torch_device, checkpoint.RESUME_KEYS, fix)
+    # On the host: every entry is copied into what this run has allocated (a saved replay loaded
+    # onto the GPU would sit beside the buffer it fills).
+    state = checkpoint.load(path, "cpu", checkpoint.RESUME_KEYS, fix)
     self.env_steps, self.updates = int(state["env_steps"]), int(state["updates"])
     self.agent.load_state_dict(state["agent"])
     self.agent.load_optimizer_state(state["optimizers"])
