@@ -159,16 +159,20 @@ def _last_value(args: list[str], name: str) -> str | None:
 
 
 def _out_of_memory(exc: RuntimeError) -> bool:
-  """torch's allocators failing (train checks its large parts first, train/memory.py; what is left is
-  sizes it cannot foresee, such as the worlds' contacts)."""
+  """torch's or Warp's allocators failing (train checks its large parts first, train/memory.py; what
+  is left is sizes it cannot foresee, such as the worlds' contacts)."""
   import torch
 
-  return isinstance(exc, torch.OutOfMemoryError) or "can't allocate memory" in str(exc)
+  text = str(exc)
+  return isinstance(exc, torch.OutOfMemoryError) or "can't allocate memory" in text or "Failed to allocate" in text
 
 
 def _failed_allocation(exc: RuntimeError) -> str:
   size = re.search(r"[Tt]ried to allocate (\d[\d.,]* ?[A-Za-z]+)", str(exc))
-  return f"an allocation of {size.group(1)} failed" if size else "an allocation failed"
+  if size:
+    return f"an allocation of {size.group(1)} failed"
+  warp_bytes = re.search(r"Failed to allocate (\d+) bytes", str(exc))  # Warp's words
+  return f"an allocation of {int(warp_bytes.group(1)) / 2**30:,.1f} GiB failed" if warp_bytes else "an allocation failed"
 
 
 def _init_warp_without_driver_notice(wp) -> None:

@@ -377,7 +377,7 @@ def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden
   import diayn_warp.cli as cli
 
   def allocate(error):
-    def dispatch(config):
+    def dispatch(config, args):
       raise error
 
     return dispatch
@@ -390,6 +390,9 @@ def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden
     "diayn-warp: error: out of memory (an allocation of 8400000000000 bytes failed); use fewer --worlds, a smaller "
     "--batch-size, or the command's other size flags"
   )
+  monkeypatch.setattr(cli, "_dispatch", allocate(RuntimeError("Failed to allocate 80016000000 bytes on device 'cpu'")))  # Warp's
+  assert main(["export", "run", "--out", "b.skills"]) == 2
+  assert "out of memory (an allocation of 74.5 GiB failed); use fewer --worlds" in capsys.readouterr().err
   monkeypatch.setattr(cli, "_dispatch", allocate(RuntimeError("a bug")))
   with pytest.raises(RuntimeError, match="a bug"):
     main(["export", "run", "--out", "b.skills"])

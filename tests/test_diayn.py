@@ -271,7 +271,9 @@ def _tiny_disc():
     (["--seed", "-1"], "--seed must be >= 0 (got -1)"),
     (["--buffer-size", "100000000000"], "(its replay buffer 8,568.2 GiB): lower --buffer-size"),
     (["--eval-episodes-per-skill", "100000000"], "(its evaluation worlds "),
-    (["--sac.hidden", "1000000000"], "(its networks and optimizer state 745.1 GiB): lower --skills, --sac.hidden or"),
+    (["--skills", "20000", "--eval-episodes-per-skill", "50"], "(its evaluation worlds "),  # 10**6 inputs of 20,000 floats
+    (["--worlds", "300000000", "--buffer-size", "300000000"], "(its training worlds "),  # checked before they are built
+    (["--sac.hidden", "1000000000"], "(its networks and optimizer state 905.2 GiB): lower --skills, --sac.hidden or"),
     (["--seed", "99999999999999999999999"], "--seed must be <= 4294967295 (got 99999999999999999999999)"),
     (["--eval-steps", "0"], "--eval-steps must be >= 1 (got 0)"),
     (["--run-name", "../escape"], "--run-name '../escape': a run name is one folder name under --out"),

@@ -8,7 +8,7 @@ import torch
 
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.sim import BatchedEnv
-from diayn_warp.sim.bench import world_bytes
+from diayn_warp.sim.bench import array_bytes, world_bytes
 from diayn_warp.train.config import TrainConfig
 
 
@@ -32,19 +32,24 @@ def _mlp_parameters(*sizes: int) -> int:
   return sum((n_in + 1) * n_out for n_in, n_out in zip(sizes, sizes[1:]))
 
 
-def planned_bytes(cfg: TrainConfig, env: BatchedEnv, feat_dim: int) -> dict[str, tuple[int, str]]:
-  """What the run will allocate besides the training env (built already), by part: bytes and the
-  flags that set them."""
-  obs, act, k = env.obs_dim, env.act_dim, cfg.skills
+def planned_bytes(cfg: TrainConfig, probe: BatchedEnv, feat_dim: int) -> dict[str, tuple[int, str]]:
+  """What the run will allocate, by part: bytes and the flags that set them. `probe` is the run's
+  env with any number of worlds (one will do): it gives the bytes of a world."""
+  obs, act, k = probe.obs_dim, probe.act_dim, cfg.skills
+  # A world's Warp arrays and its policy input concat(obs, one_hot(z)) (SkillSampler).
+  per_world = world_bytes(probe) + 4 * (obs + k)
   actor = _mlp_parameters(obs + k, *cfg.sac.hidden, 2 * act)  # mean and log-std heads
   critics = 2 * _mlp_parameters(obs + k + act, *cfg.sac.hidden, 1)
   disc = _mlp_parameters(feat_dim, *cfg.disc.hidden, k)
-  # float32 weights, gradients and Adam's two moments of each network, and the target critics' weights
-  networks = 4 * (4 * (actor + critics + disc) + critics)
+  # float32 weights, autograd's gradients, FlatAdam's flat gradient and two moments of each
+  # network, and the target critics' weights
+  networks = 4 * (5 * (actor + critics + disc) + critics)
   eval_worlds = k * cfg.eval_episodes_per_skill
-  evaluation = int(eval_worlds * (world_bytes(env) + 8 * cfg.eval_steps))  # worlds and their x-y traces
+  # The evaluation env's worlds, their x-y traces and its own copy of the model.
+  evaluation = int(eval_worlds * (per_world + 8 * cfg.eval_steps) + array_bytes(probe.model))
   replay = cfg.buffer_size * ReplayBuffer.bytes_per_row(obs, feat_dim, act, cfg.disc.reward_at_collection)
   return {
+    "training worlds": (int(cfg.worlds * per_world + array_bytes(probe.model)), "--worlds"),
     "replay buffer": (replay, "--buffer-size"),
     "networks and optimizer state": (networks, "--skills, --sac.hidden or --disc.hidden"),
     "evaluation worlds": (evaluation, "--eval-episodes-per-skill, --eval-steps (default: the episode length) or --skills"),

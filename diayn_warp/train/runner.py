@@ -62,13 +62,16 @@ class Runner:
         torch.backends.cuda.preferred_blas_library("cublaslt")
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    self.env = BatchedEnv(
-      name=cfg.env, num_worlds=cfg.worlds, device=cfg.device, seed=cfg.seed,
-      max_episode_steps=cfg.max_episode_steps, include_xy=cfg.include_xy, use_graph=cfg.env_graph,
-    )  # fmt: skip
+    env_kwargs = dict(name=cfg.env, device=cfg.device, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps,
+                      include_xy=cfg.include_xy)  # fmt: skip
+    # A one-world env sizes a world and the features: the run's parts are checked against the free
+    # memory before thousands of worlds are allocated (or the out-of-memory killer ends the run).
+    probe = BatchedEnv(num_worlds=1, use_graph=False, **env_kwargs)
+    self.features = FeatureSpec.resolve(cfg.disc, probe.obs_names)
+    check_fits(planned_bytes(cfg, probe, self.features.dim), cfg.device, free_bytes(cfg.device))
+    del probe
+    self.env = BatchedEnv(num_worlds=cfg.worlds, use_graph=cfg.env_graph, **env_kwargs)
     env = self.env
-    self.features = FeatureSpec.resolve(cfg.disc, env.obs_names)
-    check_fits(planned_bytes(cfg, env, self.features.dim), cfg.device, free_bytes(cfg.device))  # before allocating them
     self.agent = DIAYNAgent(
       env.obs_dim, env.act_dim, cfg.skills, self.features, env.action_low, env.action_high, cfg.sac, cfg.disc,
       env.torch_device, bf16=cfg.bf16,
