@@ -135,12 +135,14 @@ def test_resume_continues_exactly(tmp_path):
   # As a crash leaves it: a record logged after the last checkpoint, then a line cut short.
   with (cut.run_dir / "metrics.jsonl").open("a") as f:
     f.write('{"env_steps": 1600, "stale": true}\n{"env_steps": 2400, "eval/acc')
+  unfinished = cut.run_dir / "checkpoints" / ".step_000000001600.pt.k3x9_q2a.tmp.pt"  # a save killed half-way
+  unfinished.write_bytes(b"\0" * 4096)
   with pytest.raises(ValueError, match=r"^--steps 1000 is fewer than the 1,200 env steps .*cut has run: pass more"):
     train(TrainConfig(resume=str(cut.run_dir), steps=1_000, progress=False))
   with pytest.raises(ValueError, match=r"^--resume '': pass the directory of the run to continue"):
     train(TrainConfig(resume="", progress=False))
   resumed = train(TrainConfig(resume=str(cut.run_dir), progress=False))
-  assert not resumed.interrupted
+  assert not resumed.interrupted and not unfinished.exists()
   a = [json.loads(x) for x in (full.run_dir / "metrics.jsonl").read_text().splitlines()]
   b = [json.loads(x) for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()]
   assert [r["env_steps"] for r in b] == [800, 1_600, 2_400] and not any("stale" in r for r in b)

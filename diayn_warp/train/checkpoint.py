@@ -54,6 +54,16 @@ def save(run_dir: pathlib.Path, env_steps: int, state: dict, keep: int) -> pathl
   return path
 
 
+def remove_unfinished(run_dir: pathlib.Path) -> list[pathlib.Path]:
+  """Delete the temp files of saves a killed run left half-written (atomic_path's hidden
+  .step_*.tmp.pt; with --save-buffer each can be the size of the replay). Call it holding the run's
+  lock, so that no other process is saving into the folder."""
+  unfinished = sorted((pathlib.Path(run_dir) / "checkpoints").glob(".step_*.tmp.pt"))
+  for path in unfinished:
+    path.unlink(missing_ok=True)
+  return unfinished
+
+
 def checkpoints(run_dir: pathlib.Path) -> list[pathlib.Path]:
   folder = pathlib.Path(run_dir) / "checkpoints"
   found = [p for p in folder.glob("step_*.pt") if _NAME.search(p.name)]

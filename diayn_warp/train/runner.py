@@ -95,6 +95,8 @@ class Runner:
     except RunInUse:
       self._lock.release()
       raise
+    for path in checkpoint.remove_unfinished(run_dir):
+      log.info("removed %s, the temp file of a save that did not finish", path)
     # After every check: a refused run gets its one-line error alone. Updates start once the env
     # steps, counted in whole steps of every world, reach --learning-starts.
     last_env_steps = -(-cfg.steps // cfg.worlds) * cfg.worlds
