@@ -79,6 +79,7 @@ def output_file(name: str, path: str | os.PathLike | None) -> None:
   before the work, so a bad path does not cost a rollout."""
   if path is None:
     return
+  _not_empty(name, path, "the path of a file to write")
   path = pathlib.Path(path)
   if path.is_dir():
     raise ValueError(f"{flag(name)} {path}: is a folder; pass the path of a file to write")
@@ -107,7 +108,14 @@ def output_folder(name: str, path: str | os.PathLike | None) -> None:
   """A folder a command will write into (None: not given): not a file, and not under one."""
   if path is None:
     return
+  _not_empty(name, path, "a folder")
   path = pathlib.Path(path)
   if path.exists() and not path.is_dir():
     raise ValueError(f"{flag(name)} {path}: is a file; pass a folder")
   _check_parents(flag(name), path)
+
+
+def _not_empty(name: str, path: str | os.PathLike, wanted: str) -> None:
+  # '' is what a quoted unset shell variable gives; pathlib would read it as the current folder.
+  if not os.fspath(path).strip():
+    raise ValueError(f"{flag(name)} {os.fspath(path)!r}: pass {wanted} (an unset shell variable?)")

@@ -78,6 +78,8 @@ def test_output_paths_are_checked_before_any_work(capsys, tmp_path, monkeypatch)
     (["finetune", "--out", "afile.txt", *COMMANDS["finetune"]], "--out afile.txt: is a file; pass a folder"),
     (["hrl", "--out", "afile.txt/run", *COMMANDS["hrl"]], "--out afile.txt/run: afile.txt is a file, not a folder; choose another path"),
     (["make-experts", "afile.txt", "--out", "afile.txt"], "--out afile.txt: is a file; pass a folder"),
+    (["train", "--out", ""], "--out '': pass a folder (an unset shell variable?)"),  # it wrote the run into the cwd
+    (["best-skill", "--out", "", *COMMANDS["best-skill"]], "--out '': pass the path of a file to write (an unset shell variable?)"),
   ]
   monkeypatch.chdir(work)
   for argv, message in cases:
