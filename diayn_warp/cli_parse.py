@@ -17,6 +17,10 @@ import tyro
 from diayn_warp.checks import flag
 
 
+# Numbers whose 'auto' (as other SAC tools spell it, ent_coef='auto') is a switch of its own here.
+_AUTO_SWITCHES = {"--sac.alpha": "--sac.autotune-alpha"}
+
+
 class ParseError(Exception):
   """A command line tyro rejected, as one line."""
 
@@ -80,7 +84,8 @@ class _ErrorWords:
       bad = [token for token in given if not _parses_as(token, event.argument)]
       if len(given) > 1 and 0 < len(bad) < len(given):  # name the culprits of a list ('3 x': x)
         return f"{spelled} takes {kind}, not {' '.join(bad)!r} (in {' '.join(given)!r})"
-      return f"{spelled} takes {kind}, not {' '.join(given)!r}"
+      auto = _AUTO_SWITCHES.get(spelled) if [t.lower() for t in given] == ["auto"] else None
+      return f"{spelled} takes {kind}, not {' '.join(given)!r}" + (f"; to tune it, pass {auto}" if auto else "")
     return None
 
   def _unknown_flags(self) -> list[str]:
@@ -120,6 +125,9 @@ class _ErrorWords:
     words = []
     for token in flags or tokens:
       hint = _hint(token, known) if token.startswith("-") else ""
+      auto = _AUTO_SWITCHES.get(hint.removeprefix("did you mean ").rstrip("?"))
+      if auto and [t.lower() for t in values_of(self.args, token.split("=", 1)[0])] == ["auto"]:
+        hint = f"to tune it, pass {auto}"  # `--alpha auto`, as other SAC tools spell it
       words.append(f"{token} ({hint})" if hint else token)
     what = "option" if flags else "argument"
     return f"unknown {what}{'s' if len(flags or tokens) > 1 else ''} for {command}: {', '.join(words)}"

@@ -289,6 +289,10 @@ _HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]
     (["--seed", "1", "train"], "options go after the command: diayn-warp train --seed ... (see diayn-warp --help)"),
     (["--out", "a.skills", "export", "run"], "options go after the command: diayn-warp export --out ... (see diayn-warp --help)"),
     (["train", "--bogus"], "unknown option for train: --bogus (see diayn-warp train --help)"),  # no far-fetched guess
+    (["train", "--sac.alpha", "auto"], "--sac.alpha takes a number, not 'auto'; to tune it, pass --sac.autotune-alpha "
+                                       "(see diayn-warp train --help)"),  # fmt: skip
+    (["train", "--alpha", "auto"], "unknown option for train: --alpha (to tune it, pass --sac.autotune-alpha) "
+                                   "(see diayn-warp train --help)"),  # fmt: skip
     (["train", "--sac"], "unknown option for train: --sac (a group: use --sac.NAME) (see diayn-warp train --help)"),
   ],
 )
