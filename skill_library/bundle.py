@@ -258,6 +258,10 @@ def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None)
   """The checked manifest of an opened bundle; `source`, the path the user gave, names it in errors."""
   path = folder / "manifest.json"
   if not path.is_file():
+    given = pathlib.Path(source or folder)
+    inside = sorted(p.name for p in folder.glob("*.skills*") if p.name.endswith((".skills", ".skills.zip")))
+    if inside and given.is_dir():  # a training run's folder, which holds its exported library.skills
+      raise BundleError(f"manifest.json: missing from {given}, which holds the bundle {inside[0]}: pass {given / inside[0]}")
     raise BundleError(f"manifest.json: missing from {source or folder}; is it a bundle written by diayn-warp export?")
   try:
     manifest = json.loads(path.read_text())

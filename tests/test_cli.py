@@ -470,3 +470,15 @@ def test_a_resume_refuses_a_flag_given_at_its_default_that_differs_from_the_run(
   err = capsys.readouterr().err.strip()
   assert err.startswith(f"diayn-warp: error: --resume continues {run} as it was configured: drop --seed, --sac.lr (a resume")
   assert len(err.splitlines()) == 1 and sorted(p.name for p in run.rglob("*")) == before
+
+
+def test_a_run_directory_where_a_bundle_goes_and_a_folder_inside_a_run_name_the_path_to_pass(trained, capsys, tmp_path, monkeypatch):
+  run = trained[0].run_dir
+  cases = [
+    (["best-skill", str(run), "--task", "point_nav_x", "--device", "cpu"],
+     f"manifest.json: missing from {run}, which holds the bundle library.skills: pass {run / 'library.skills'}"),
+    (["train", "--resume", str(run / "checkpoints")], f"{run / 'checkpoints'} is inside the run directory {run}: pass --resume {run}"),
+    (["train", "--resume", str(run / "library.skills")], f"{run / 'library.skills'} is inside the run directory {run}: pass --resume {run}"),
+  ]
+  for argv, message in cases:
+    assert _one_line_error(capsys, argv, tmp_path, monkeypatch) == message

@@ -234,6 +234,9 @@ class TrainConfig:
   def load(cls, run_dir: str | pathlib.Path) -> TrainConfig:
     path = pathlib.Path(run_dir) / "config.json"
     if not path.is_file():
+      run = pathlib.Path(run_dir).parent
+      if (run / "config.json").is_file():  # RUN/checkpoints or RUN/library.skills
+        raise FileNotFoundError(f"{run_dir} is inside the run directory {run}: pass --resume {run}")
       raise FileNotFoundError(f"{path} not found: --resume needs a run directory written by diayn-warp train")
     try:
       data = json.loads(path.read_text())
