@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from diayn_warp.diayn import SkillSampler, diayn_reward
+from diayn_warp.diayn import SACConfig, SkillSampler, diayn_reward
 from diayn_warp.sim import BatchedEnv
 from diayn_warp.train import Runner, TrainConfig, checkpoint, train
 from diayn_warp.train.runner import _check_unchanged_while_building
@@ -239,8 +239,6 @@ def test_half_cheetah_fifty_skills_smoke(tmp_path):
 
 
 def _tiny_sac():
-  from diayn_warp.diayn import SACConfig
-
   return SACConfig(hidden=(64, 64))
 
 
@@ -634,3 +632,20 @@ def test_a_config_built_in_python_is_held_to_the_command_lines_types_and_choices
 def test_the_largest_seed_runs_its_evaluation_on_a_wrapped_seed(tmp_path):
   runner = Runner(_small(tmp_path, seed=2**32 - 1, steps=64, skills=2, sac=_tiny_sac(), disc=_tiny_disc()))
   assert runner.evaluator.seed == 7918  # 2**32 - 1 + 7919, within the env's 32-bit seeds
+
+
+def test_a_saved_config_without_a_newer_field_resumes_with_a_warning_naming_it(trained, tmp_path, caplog):
+  import logging
+
+  saved = json.loads((trained[0].run_dir / "config.json").read_text())
+  del saved["cublaslt"], saved["sac"]["update_order"]  # as a version before these fields saved it
+  (tmp_path / "config.json").write_text(json.dumps(saved))
+  with caplog.at_level(logging.WARNING):
+    config = TrainConfig.load(tmp_path)
+  assert config.sac.update_order == SACConfig().update_order and config.skills == saved["skills"]
+  assert [r.getMessage() for r in caplog.records] == [
+    f"{tmp_path / 'config.json'} lacks cublaslt = False, sac.update_order = {SACConfig().update_order!r} (saved by an "
+    "older diayn-warp): the run continues with this version's defaults"]  # fmt: skip
+  caplog.clear()
+  TrainConfig.load(trained[0].run_dir)
+  assert caplog.records == []

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import pathlib
 import time
 from collections.abc import Collection
@@ -18,6 +19,7 @@ _PRESETS = {
   "cpu": dict(worlds=16, batch_size=256, updates_per_iteration=2, learning_starts=2_000, buffer_size=200_000),
   "cuda": dict(worlds=4096, batch_size=4096, updates_per_iteration=1, learning_starts=100_000, buffer_size=1_000_000),
 }
+log = logging.getLogger(__name__)
 _POINT_NAV = dict(skills=6, steps=20_000, log_interval=4_000)
 
 
@@ -230,6 +232,13 @@ class TrainConfig:
     except TypeError as exc:
       raise ValueError(f"{source}: not a diayn-warp train config ({exc})") from None
 
+  def filled_in(self, data: dict) -> list[str]:
+    """This config's fields (`name = value`) that `data`, the JSON it was read from, lacks: ones
+    added since the run was saved, at this version's defaults."""
+    return [f"{prefix}{f.name} = {getattr(group, f.name)!r}"
+            for prefix, group, saved in (("", self, data), ("sac.", self.sac, data["sac"]), ("disc.", self.disc, data["disc"]))
+            for f in dataclasses.fields(group) if f.name not in saved]  # fmt: skip
+
   @classmethod
   def load(cls, run_dir: str | pathlib.Path) -> TrainConfig:
     path = pathlib.Path(run_dir) / "config.json"
@@ -242,7 +251,12 @@ class TrainConfig:
       data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
       raise ValueError(f"{path}: not valid JSON ({exc}); restore it from a checkpoint's config or start a new run") from None
-    return cls.from_json(data, source=str(path))
+    config = cls.from_json(data, source=str(path))
+    filled = config.filled_in(data)
+    if filled:  # the run may have used other values for them
+      log.warning("%s lacks %s (saved by an older diayn-warp): the run continues with this version's defaults",
+                  path, ", ".join(filled))  # fmt: skip
+    return config
 
 
 def _known_fields(kind, data, prefix: str) -> dict:
