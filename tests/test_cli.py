@@ -1,6 +1,7 @@
 """Bad inputs to every command: one line naming the flag and the fix, exit code 2, nothing written."""
 
 import pathlib
+import re
 
 import pytest
 
@@ -482,3 +483,32 @@ def test_a_run_directory_where_a_bundle_goes_and_a_folder_inside_a_run_name_the_
   ]
   for argv, message in cases:
     assert _one_line_error(capsys, argv, tmp_path, monkeypatch) == message
+
+
+def test_every_option_of_every_command_has_help_text():
+  import dataclasses
+  import inspect
+
+  from diayn_warp.cli import _commands
+  from diayn_warp.diayn import DiscriminatorConfig, SACConfig
+
+  undocumented = []
+  for config in [*_commands().values(), SACConfig, DiscriminatorConfig]:
+    lines = inspect.getsource(config).splitlines()
+    for field in dataclasses.fields(config):
+      at = next(i for i, line in enumerate(lines) if re.match(rf"  {field.name}\s*:", line))
+      group = field.default_factory is not dataclasses.MISSING  # --sac.* and --disc.*: checked as their own classes
+      if not group and not lines[at + 1].strip().startswith('"""'):
+        undocumented.append(f"{config.__name__}.{field.name}")
+  assert undocumented == []
+
+
+def test_the_train_help_states_the_device_presets():
+  import inspect
+
+  from diayn_warp.train.config import _PRESETS, TrainConfig
+
+  source = inspect.getsource(TrainConfig)
+  for name in _PRESETS["cpu"]:
+    doc = re.search(rf'  {name}: .*\n  """(.*?)"""', source).group(1).replace(",", "")
+    assert f"{_PRESETS['cuda'][name]} on CUDA" in doc and f"{_PRESETS['cpu'][name]} on CPU" in doc, name

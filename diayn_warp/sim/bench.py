@@ -30,7 +30,7 @@ class BenchEnvConfig:
   worlds: tuple[int, ...] = (16,)
   """World counts to measure."""
   device: str | None = None
-  """'cuda' or 'cpu'; default: cuda when available."""
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   steps: int = 20
   """Env steps per timed round."""
   rounds: int = 5

@@ -28,7 +28,7 @@ class TrainConfig:
   """Train a set of DIAYN skills on a batched MuJoCo-Warp env."""
 
   env: str = "point_nav"
-  """Registered env: point_nav, half_cheetah, hopper, walker2d, ant, humanoid."""
+  """Registered env: point_nav, half_cheetah, hopper, walker2d, ant, humanoid, cheetah_hurdle (half_cheetah on the hurdle track of the cheetah_hurdle task)."""
   skills: int | None = None
   """Number of skills K, p(z) uniform; default: 50 (paper), 6 on point_nav."""
   worlds: int | None = None
@@ -36,7 +36,7 @@ class TrainConfig:
   steps: int | None = None
   """Total env steps (transitions over all worlds); default: 20k on point_nav, 50M elsewhere (on --resume: the run's, and a new value moves its end)."""
   device: str | None = None
-  """'cuda' or 'cpu'; default: cuda if available, else cpu."""
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 0
   """Seed of torch, the env's reset noise and the skill draws."""
   out: str = "runs"
@@ -54,13 +54,13 @@ class TrainConfig:
   batch_size: int | None = None
   """Replayed rows per gradient update; default: 4096 on CUDA, 256 on CPU."""
   updates_per_iteration: int | None = None
-  """Gradient updates per collected batch (one env step of every world)."""
+  """Gradient updates per collected batch (one env step of every world); default: 1 on CUDA, 2 on CPU."""
   learning_starts: int | None = None
-  """Transitions collected with random actions before updates begin."""
+  """Transitions collected with random actions before updates begin; default: 100,000 on CUDA, 2,000 on CPU."""
   buffer_size: int | None = None
-  """Replay capacity in transitions."""
+  """Replay capacity in transitions; default: 1,000,000 on CUDA, 200,000 on CPU."""
   log_interval: int | None = None
-  """Env steps between evaluations / log lines; default: steps / 10."""
+  """Env steps between evaluations / log lines; default: 4,000 on point_nav, else max(steps / 10, worlds)."""
   checkpoint_interval: int | None = None
   """Env steps between checkpoints; default: the log interval."""
   keep_checkpoints: int = 2

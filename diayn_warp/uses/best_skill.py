@@ -31,7 +31,7 @@ class BestSkillConfig:
   steps: int | None = None
   """Episode length; default: the bundle's."""
   device: str | None = None
-  """'cuda' or 'cpu'; default: cuda if available."""
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 0
   """Seed of the reset noise."""
   out: str | None = None

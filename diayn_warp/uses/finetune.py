@@ -58,13 +58,17 @@ class FinetuneConfig:
   eval_episodes: int = 4
   """Fresh episodes per evaluation."""
   batch_size: int = 256
+  """Replayed rows per gradient update."""
   updates_per_iteration: int = 2
+  """Gradient updates per collected batch (one env step of every world)."""
   learning_starts: int = 1000
   """Transitions before updates (from scratch: collected with random actions)."""
   buffer_size: int = 2_000_000
   """Replay capacity in transitions (at most the step budget)."""
   device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 0
+  """Seed of torch, the envs' reset noise and the best-skill search."""
   out: str = "runs/finetune"
   """Run directory: the curve (finetune.jsonl / scratch.jsonl), weights (.safetensors) and policy (_policy.onnx)."""
 

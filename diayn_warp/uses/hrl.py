@@ -45,14 +45,21 @@ class HRLConfig:
   hidden: tuple[int, ...] = (64, 64)
   """Meta-controller hidden widths."""
   lr: float = 3e-3
+  """Adam learning rate of the meta-controller."""
   gamma: float = 0.99
+  """Discount per decision (one every k env steps)."""
   gae_lambda: float = 0.95
+  """GAE's lambda: 0 is one-step TD advantages, 1 Monte Carlo returns."""
   clip: float = 0.2
+  """PPO's clip range of the probability ratio."""
   epochs: int = 4
+  """Gradient steps on each collected batch (the whole batch each time)."""
   entropy: float = 0.01
   """Entropy bonus coefficient."""
   device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 0
+  """Seed of torch, the env's reset noise and the random chooser."""
   out: str = "runs/hrl"
   """Run directory: meta_controller.onnx, hrl.json, curve.jsonl."""
 

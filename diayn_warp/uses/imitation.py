@@ -34,7 +34,7 @@ class ImitateConfig:
   expert: str
   """Expert trajectory .npz with obs [T, obs_dim] and com_xy [T, 2], or a folder of them."""
   device: str | None = None
-  """'cuda' or 'cpu'; default: cuda if available."""
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 0
   """Seed of the imitation rollout's reset noise."""
   out: str | None = None
@@ -60,6 +60,7 @@ class MakeExpertsConfig:
   steps: int | None = None
   """Trajectory length; default: the bundle's episode length."""
   device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 1000
   """Seed (use one the evaluation did not, so the experts are held out)."""
 

@@ -34,7 +34,9 @@ class RenderConfig:
   steps: int | None = None
   """Frames per video (env steps); default: min(episode length, 200)."""
   width: int = 320
+  """Video width in pixels (even, for H.264)."""
   height: int = 240
+  """Video height in pixels (even, for H.264)."""
   camera: str | None = None
   """MJCF camera name; default: tracking the torso (point_nav: the fixed top view)."""
   fps: int | None = None
@@ -42,7 +44,9 @@ class RenderConfig:
   gl: str | None = None
   """Offscreen GL backend, egl or osmesa; default: egl with an NVIDIA GPU, else osmesa."""
   device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 0
+  """Seed of the env's reset noise."""
   out: str | None = None
   """Output folder; default: the run directory's (or bundle's folder's) render/."""
 

@@ -40,8 +40,13 @@ class ReportConfig:
   steps: int | None = None
   """Rollout length; default: min(episode length, 200)."""
   width: int = 240
+  """Video width in pixels (even, for H.264)."""
   height: int = 180
+  """Video height in pixels (even, for H.264)."""
+  gl: str | None = None
+  """Offscreen GL backend for the videos, egl or osmesa; default: egl with an NVIDIA GPU, else osmesa."""
   device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
 
   def validate(self) -> None:
     at_least(episodes=(self.episodes, 1), steps=(self.steps, 1), width=(self.width, 2), height=(self.height, 2))
@@ -86,7 +91,7 @@ def report(cfg: ReportConfig) -> pathlib.Path:
     images["x_time"] = plots.x_over_time(xy, world_skill, k, env.dt, figures / "x_over_time.png", "x-position over time")
   videos = {}
   if cfg.videos:
-    videos = render(RenderConfig(str(bundle), steps=steps, width=cfg.width, height=cfg.height, device=device,
+    videos = render(RenderConfig(str(bundle), steps=steps, width=cfg.width, height=cfg.height, gl=cfg.gl, device=device,
                                  out=str(run / "render")))  # fmt: skip
   shown, note = _bundle_record(records, frozen, bundle)
   if note:
