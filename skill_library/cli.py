@@ -144,14 +144,15 @@ def _parser(strict: bool = True) -> tuple[_OneLineErrors, dict[str, _OneLineErro
   """The parser and its commands' parsers; with strict=False nothing is required, to find unknown options first."""
   parser = _OneLineErrors(prog="skill-library", description="Inspect, verify and run DIAYN skill bundles.")
   sub = parser.add_subparsers(dest="command", required=strict)
-  path = {"nargs": None if strict else "?"}
+  path = {"nargs": None if strict else "?", "help": "NAME.skills directory or NAME.skills.zip"}
   commands = {}
-  p = commands["inspect"] = sub.add_parser("inspect", help="human summary: env, K, dims, per-skill metrics")
-  p.add_argument("path", help="NAME.skills directory or NAME.skills.zip", **path)
-  p = commands["verify"] = sub.add_parser("verify", help="check hashes, ONNX validity and declared shapes")
-  p.add_argument("path", **path)
-  p = commands["run"] = sub.add_parser("run", help="print the actions of one skill for observations from a .npy file")
-  p.add_argument("path", **path)
+  for name, summary in (("inspect", "human summary: env, K, dims, per-skill metrics"),
+                        ("verify", "check hashes, ONNX validity and declared shapes"),
+                        ("run", "print the actions of one skill for observations from a .npy file")):  # fmt: skip
+    commands[name] = sub.add_parser(name, help=summary, description=summary[0].upper() + summary[1:] + ".")
+  for p in commands.values():
+    p.add_argument("path", **path)
+  p = commands["run"]
   p.add_argument("--skill", type=int, required=strict, help="skill index in [0, K)")
   p.add_argument("--obs", required=strict, help=".npy file of shape [obs_dim] or [batch, obs_dim]")
   p.add_argument("--threads", type=_threads_option, default=None,
