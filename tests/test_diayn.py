@@ -649,3 +649,22 @@ def test_a_saved_config_without_a_newer_field_resumes_with_a_warning_naming_it(t
   caplog.clear()
   TrainConfig.load(trained[0].run_dir)
   assert caplog.records == []
+
+
+@pytest.mark.parametrize("reward_at_collection", [False, True])
+def test_a_diverged_world_in_a_prior_run_leaves_every_network_finite(tmp_path, reward_at_collection):
+  from diayn_warp.diayn import DiscriminatorConfig
+
+  runner = Runner(_small(tmp_path, run_name=f"nan{reward_at_collection}", skills=4, batch_size=64, learning_starts=256,
+                         buffer_size=2048, sac=_tiny_sac(),
+                         disc=DiscriminatorConfig(input="xy", hidden=(32, 32), reward_at_collection=reward_at_collection)))  # fmt: skip
+  while runner.updates < 20:
+    runner.collect()
+    runner.update()
+  runner.env.qpos[3, 0] = float("nan")  # one world diverges; its row is stored with valid = 0
+  runner.collect()
+  assert bool(runner.env.unstable[3])
+  for _ in range(20):
+    runner.update()
+  for name in ("actor", "critic", "discriminator"):
+    assert all(torch.isfinite(p).all() for p in getattr(runner.agent, name).parameters()), name

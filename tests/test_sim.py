@@ -76,6 +76,14 @@ def test_nan_in_one_world_resets_that_world_only(cheetah):
   assert torch.isfinite(cheetah.qvel).all() and torch.isfinite(cheetah.obs).all()
   assert torch.isfinite(cheetah.final_obs).all()
   assert float(cheetah.reward[2]) == 0.0
+  # Its terminal observation and x-y (what the replay stores, and DIAYN+prior's feature) are zeros:
+  # a NaN or 1e20 there turned the losses of its zero-weight replay row into NaN.
+  assert cheetah.final_obs[2].abs().sum() == 0 and cheetah.final_com_xy[2].tolist() == [0.0, 0.0]
+  assert (cheetah.final_obs[[0, 1, 3]].abs().sum(1) > 0).all()
+  cheetah.qpos[1, 0] = 1e20  # finite, past the instability limit
+  cheetah.step(torch.zeros(4, 6))
+  assert cheetah.unstable.tolist() == [False, True, False, False]
+  assert cheetah.final_obs[1].abs().sum() == 0 and cheetah.final_com_xy[1].tolist() == [0.0, 0.0]
   cheetah.step(torch.zeros(4, 6))
   assert not cheetah.unstable.any()
 

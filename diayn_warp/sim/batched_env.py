@@ -283,7 +283,7 @@ class BatchedEnv:
         self._any_done, self._overflow_seen, self._peak_counts,
       ],
     )  # fmt: skip
-    self._observe(self._final_obs, mask=None)
+    self._observe(self._final_obs, mask=None, zero_unstable=True)
     self._reset_body(conditional=True)
 
   def _reset_body(self, conditional: bool = False) -> None:
@@ -320,7 +320,7 @@ class BatchedEnv:
       outputs=[self._prev_xy, self._com_xy],
     )  # fmt: skip
 
-  def _observe(self, out: wp.array, mask: wp.array | None, fallback: wp.array | None = None) -> None:
+  def _observe(self, out: wp.array, mask: wp.array | None, fallback: wp.array | None = None, zero_unstable: bool = False) -> None:
     d = self.data
     wp.launch(
       kernels.observe,
@@ -329,7 +329,7 @@ class BatchedEnv:
         self._obs_source, self._obs_a, self._obs_b, self._obs_clip,
         d.qpos, d.qvel, d.cfrc_ext, d.cinert, d.cvel, d.qfrc_actuator,
         mask is not None, mask if mask is not None else self._done,
-        fallback if fallback is not None else out,
+        fallback if fallback is not None else out, zero_unstable, self._unstable,
       ],
       outputs=[out],
     )  # fmt: skip

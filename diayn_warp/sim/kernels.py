@@ -240,6 +240,8 @@ def evaluate_step(
   xy_velocity_out[worldid] = xy_velocity
   prev_xy_out[worldid] = xy
   com = _com_xy(body_mass, nbody, qpos_in, xipos_in, worldid, planar_xy)
+  if unstable:
+    com = wp.vec2(0.0)  # a diverged world's x-y (a DIAYN+prior feature) must not poison a replay buffer
   com_xy_out[worldid] = com  # a reset below overwrites it for finished worlds
   final_com_xy_out[worldid] = com
   terminated_out[worldid] = terminated
@@ -390,14 +392,23 @@ def observe(
   use_mask: bool,
   mask_in: wp.array(dtype=wp.bool),
   fallback_in: wp.array2d(dtype=float),
+  zero_unstable: bool,
+  unstable_in: wp.array(dtype=wp.bool),
   # Data out:
   obs_out: wp.array2d(dtype=float),
 ):
-  """obs[w] from the data; with use_mask, worlds outside the mask copy fallback[w] instead."""
+  """obs[w] from the data; with use_mask, worlds outside the mask copy fallback[w] instead; with
+  zero_unstable, diverged worlds observe zeros."""
   worldid, j = wp.tid()
   if use_mask:
     if not mask_in[worldid]:
       obs_out[worldid, j] = fallback_in[worldid, j]
+      return
+  if zero_unstable:
+    if unstable_in[worldid]:
+      # Finite but huge values (1e20: past the instability limit, inside the clip) would still turn
+      # the losses of the rows that carry them, masked by a zero weight, into NaN.
+      obs_out[worldid, j] = 0.0
       return
   x = _obs_entry(
     obs_source[j],
