@@ -338,7 +338,7 @@ def test_a_command_stopped_by_a_signal_exits_128_plus_its_number(capsys, monkeyp
   from diayn_warp.interrupt import StopOnSignal
 
   def stop_by(sig):
-    def dispatch(config):
+    def dispatch(config, args):
       with StopOnSignal():
         signal.raise_signal(sig)  # the loop would finish its step and save here
 
@@ -347,7 +347,7 @@ def test_a_command_stopped_by_a_signal_exits_128_plus_its_number(capsys, monkeyp
   for sig, code in ((signal.SIGINT, 130), (signal.SIGTERM, 143)):
     monkeypatch.setattr(cli, "_dispatch", stop_by(sig))
     assert main(["export", "run", "--out", "b.skills"]) == code
-  monkeypatch.setattr(cli, "_dispatch", lambda config: None)
+  monkeypatch.setattr(cli, "_dispatch", lambda config, args: None)
   assert main(["export", "run", "--out", "b.skills"]) == 0  # the record is cleared for each command
 
   def ctrl_c(*args, **kwargs):
@@ -367,7 +367,7 @@ def test_a_sigterm_outside_a_loop_is_one_line_exits_143_and_leaves_no_temp_files
   import diayn_warp.cli as cli
   from diayn_warp.atomic import atomic_path
 
-  def write_then_terminate(config):
+  def write_then_terminate(config, args):
     with atomic_path(tmp_path / "report.json") as tmp:
       tmp.write_text("{")
       signal.raise_signal(signal.SIGTERM)
