@@ -33,9 +33,9 @@ class SACConfig:
   target_entropy: float | None = None
   """Target entropy when auto-tuning; default: -act_dim."""
   log_std_min: float = -5.0
-  """Lower clamp of the policy log-std."""
+  """Lower end of the policy's log-std range (the network's output is squashed into it by tanh, as in CleanRL)."""
   log_std_max: float = 2.0
-  """Upper clamp of the policy log-std."""
+  """Upper end of the policy's log-std range (tanh-squashed, see --sac.log-std-min)."""
   update_order: UpdateOrder = "simultaneous"
   """simultaneous: all losses of an update read the same weights, as in the paper's code (on CUDA: parallel streams); sequential: the actor's loss sees the critic just stepped (CleanRL)."""
 
