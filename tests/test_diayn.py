@@ -407,10 +407,11 @@ def test_replay_ring_counters_live_on_the_device():
   half.load_state_dict({k: v[:3] for k, v in replay.state_dict().items() if k not in ("ptr", "size")} | {"ptr": 3, "size": 3})
   assert int(half._size) == 3 and set(half.sample(500)["obs"][:, 0].tolist()) == {10.0, 11.0, 2.0}  # the first 3 rows
   # Saving takes no second copy of a full buffer, and a part-filled one's saved rows are its filled
-  # rows only (a view would save the whole storage), in both cases as the buffer holds them.
+  # rows only (a view would save the whole storage): one block of 3 rows its columns view.
   full, part = replay.state_dict(), half.state_dict()
   assert all(full[k].data_ptr() == v.data_ptr() for k, v in replay.storage.items())
-  assert all(part[k].shape[0] == 3 and part[k].untyped_storage().nbytes() == v[:3].nbytes for k, v in half.storage.items())
+  assert all(part[k].shape[0] == 3 for k in half.storage) and part["obs"].untyped_storage().nbytes() == half.rows[:3].nbytes
+  assert torch.equal(part["obs"], half.storage["obs"][:3]) and torch.equal(part["skill"], half.skills[:3])
   again = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
   again.load_state_dict(full)
   assert all(torch.equal(again.storage[k], v) for k, v in replay.storage.items()) and (again.size, again.ptr) == (10, 2)

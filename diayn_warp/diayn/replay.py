@@ -102,15 +102,20 @@ class ReplayBuffer:
     return {**self._split(rows), "skill": skills}
 
   def state_dict(self) -> dict:
-    """The filled rows, for saving now: host copies of a GPU buffer (a device copy would double the
-    largest part of the memory plan at every checkpoint), and a full CPU buffer as itself."""
+    """The filled rows, for saving now, as column views of one host block: a GPU buffer's rows are
+    copied to the host in one contiguous copy (a device copy, or a column's strided one, would take
+    device memory beside the plan's largest part), and a full CPU buffer is passed as itself."""
     full = self.size == self.capacity and self.device.type == "cpu"
-    rows = {k: v if full else v[: self.size].to("cpu", copy=True) for k, v in self.storage.items()}
-    return {"ptr": self.ptr, "size": self.size, **rows}
+    rows, skills = (self.rows, self.skills) if full else (t[: self.size].to("cpu", copy=True) for t in (self.rows, self.skills))
+    return {"ptr": self.ptr, "size": self.size, **self._split(rows), "skill": skills}
 
   def load_state_dict(self, state: dict) -> None:
+    """Saved columns (host or device) into the buffer: assembled on the host, then one contiguous copy."""
     self.ptr, self.size = int(state["ptr"]), int(state["size"])
     self._ptr.fill_(self.ptr)
     self._size.fill_(self.size)
-    for key, buf in self.storage.items():
-      buf[: self.size].copy_(state[key])  # across devices without a second copy on this one
+    host = torch.empty(self.size, self.rows.shape[1], dtype=self.rows.dtype)
+    for key, column in self._split(host).items():
+      column.copy_(state[key])
+    self.rows[: self.size].copy_(host)
+    self.skills[: self.size].copy_(state["skill"])
