@@ -172,7 +172,7 @@ def _failed_allocation(exc: RuntimeError) -> str:
   if size:
     return f"an allocation of {size.group(1)} failed"
   warp_bytes = re.search(r"Failed to allocate (\d+) bytes", str(exc))  # Warp's words
-  return f"an allocation of {int(warp_bytes.group(1)) / 2**30:,.1f} GiB failed" if warp_bytes else "an allocation failed"
+  return f"an allocation of {int(warp_bytes.group(1)):,} bytes failed" if warp_bytes else "an allocation failed"
 
 
 def _init_warp_without_driver_notice(wp) -> None:

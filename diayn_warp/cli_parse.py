@@ -159,7 +159,7 @@ def fields_given(args: list[str]) -> set[str]:
   for token in args:
     if token.startswith("--") and len(token) > 2:
       group, _, leaf = token[2:].split("=", 1)[0].rpartition(".")
-      leaf = leaf[3:] if leaf.startswith("no-") else leaf
+      leaf = leaf[3:] if leaf.startswith(("no-", "no_")) else leaf
       fields.add(((f"{group}." if group else "") + leaf).replace("-", "_"))
   return fields
 

@@ -399,7 +399,7 @@ def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden
   )
   monkeypatch.setattr(cli, "_dispatch", allocate(RuntimeError("Failed to allocate 80016000000 bytes on device 'cpu'")))  # Warp's
   assert main(["export", "run", "--out", "b.skills"]) == 2
-  assert "out of memory (an allocation of 74.5 GiB failed); use fewer --worlds" in capsys.readouterr().err
+  assert "out of memory (an allocation of 80,016,000,000 bytes failed); use fewer --worlds" in capsys.readouterr().err
   monkeypatch.setattr(cli, "_dispatch", allocate(RuntimeError("a bug")))
   with pytest.raises(RuntimeError, match="a bug"):
     main(["export", "run", "--out", "b.skills"])
@@ -458,8 +458,8 @@ def test_a_resume_refuses_a_flag_given_at_its_default_that_differs_from_the_run(
 
   from diayn_warp.cli_parse import fields_given
 
-  assert fields_given(["--sac.lr", "1e-3", "--no-export", "--eval_steps=5", "--sac.no-autotune-alpha", "x"]) == {
-    "sac.lr", "export", "eval_steps", "sac.autotune_alpha"}  # fmt: skip
+  assert fields_given(["--sac.lr", "1e-3", "--no-export", "--eval_steps=5", "--sac.no-autotune-alpha", "--no_bf16",
+                       "--sac.no_autotune_alpha", "x"]) == {"sac.lr", "export", "eval_steps", "sac.autotune_alpha", "bf16"}  # fmt: skip
   run = tmp_path / "run"
   shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
   saved = json.loads((run / "config.json").read_text())
