@@ -143,6 +143,12 @@ def test_hrl_update_ignores_the_decisions_after_a_worlds_episode_ended(bundle, t
     after.append((torch.cat([p.detach().flatten() for p in trainer.meta.parameters()]), stats))
   assert torch.equal(after[0][0], after[1][0]) and after[0][1] == after[1][1]
   assert not torch.equal(after[0][0], torch.cat([v.flatten() for v in start[0].values()]))  # it did learn
+  # One valid decision (one world whose episode ended in its first window): no spread to divide by.
+  batch["done"][:] = True
+  batch["valid"][:] = False
+  batch["valid"][0, 0] = True
+  trainer.update(batch)
+  assert all(torch.isfinite(p).all() for p in trainer.meta.parameters())
 
 
 def test_ctrl_c_during_hrl_keeps_the_meta_controller_trained_so_far(bundle, tmp_path):
@@ -362,6 +368,24 @@ def test_waypoint_task_rewards_each_waypoint_once_in_order():
   assert env.done.tolist() == [True, True]
   assert task.final_success.tolist() == [True, False] and task.metrics()["waypoints_reached"].tolist() == [5.0, 0.0]
   assert task.success.tolist() == [False, False] and task.observation()[0, 2:].tolist() == [1, 0, 0, 0, 0]
+
+
+def test_a_diverged_world_visits_no_waypoint_and_makes_no_progress():
+  from diayn_warp.sim import BatchedEnv
+  from diayn_warp.uses.tasks import GoalReach, Waypoints
+
+  # A diverged world's final x-y reads (0, 0), the 4th waypoint: world 0 is really there, world 1 diverges.
+  env = BatchedEnv(name="point_nav", num_worlds=2, device="cpu")
+  waypoints, goal = Waypoints(env), GoalReach(env)
+  waypoints.next[:] = 3
+  env.qpos[0] = torch.tensor([0.05, 0.0])
+  env.qpos[1] = torch.tensor([2.0, -1.0])
+  env.qvel.zero_()
+  env.qvel[1, 0] = float("nan")
+  env.step(torch.zeros(2, 2))
+  assert env.unstable.tolist() == [False, True] and env.final_com_xy[1].tolist() == [0.0, 0.0]
+  assert waypoints.reward().tolist() == [1.0, 0.0] and waypoints.metrics()["waypoints_reached"].tolist() == [4.0, 3.0]
+  assert goal.reward()[1] == 0.0
 
 
 def test_cheetah_hurdle_track_and_task():

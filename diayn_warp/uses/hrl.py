@@ -149,7 +149,8 @@ class HRLTrainer:
         last = delta + cfg.gamma * cfg.gae_lambda * (1 - done[t]) * last
         adv[t] = last
       returns = adv + values
-      adv = (adv - adv[valid].mean()) / (adv[valid].std() + 1e-8)
+      scale = adv[valid].std() if int(valid.sum()) > 1 else adv.new_ones(())  # one decision has no spread
+      adv = (adv - adv[valid].mean()) / (scale + 1e-8)
     for _ in range(cfg.epochs):
       dist = torch.distributions.Categorical(logits=self.meta(obs))
       ratio = (dist.log_prob(z) - logp_old).exp()

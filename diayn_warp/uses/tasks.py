@@ -93,8 +93,9 @@ class GoalReach(Task):
   def reward(self) -> torch.Tensor:
     env = self.env
     dist = (env.final_com_xy - self.goal).norm(dim=-1)
-    arrived = (dist < self.radius) & ~self.success
-    reward = (self.prev_dist - dist) + 10.0 * arrived.float()
+    arrived = (dist < self.radius) & ~self.success & ~env.unstable
+    # A diverged world's final x-y is a placeholder (zeros), not a position it reached: no progress.
+    reward = torch.where(env.unstable, 0.0, self.prev_dist - dist) + 10.0 * arrived.float()
     self.success |= arrived
     self.final_success = self.success.clone()
     self.success &= ~env.done  # a new episode may arrive again
@@ -131,7 +132,8 @@ class Waypoints(Task):
   def reward(self) -> torch.Tensor:
     env = self.env
     target = self.points[self.next.clamp(max=len(self.points) - 1)]
-    hit = ((env.final_com_xy - target).norm(dim=-1) < self.radius) & (self.next < len(self.points))
+    # A diverged world's final x-y is zeros, where the 4th waypoint lies: not a visit.
+    hit = ((env.final_com_xy - target).norm(dim=-1) < self.radius) & (self.next < len(self.points)) & ~env.unstable
     self.next += hit.long()
     self.success |= self.next >= len(self.points)
     reward = hit.float()
