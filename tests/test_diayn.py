@@ -637,19 +637,26 @@ def test_the_largest_seed_runs_its_evaluation_on_a_wrapped_seed(tmp_path):
 
 def test_a_saved_config_without_a_newer_field_resumes_with_a_warning_naming_it(trained, tmp_path, caplog):
   import logging
+  import shutil
 
-  saved = json.loads((trained[0].run_dir / "config.json").read_text())
+  run = tmp_path / "old"
+  shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
+  saved = json.loads((run / "config.json").read_text())
   del saved["cublaslt"], saved["sac"]["update_order"]  # as a version before these fields saved it
-  (tmp_path / "config.json").write_text(json.dumps(saved))
-  with caplog.at_level(logging.WARNING):
-    config = TrainConfig.load(tmp_path)
+  (run / "config.json").write_text(json.dumps(saved))
+  config, filled = TrainConfig.load(run)
   assert config.sac.update_order == SACConfig().update_order and config.skills == saved["skills"]
-  assert [r.getMessage() for r in caplog.records] == [
-    f"{tmp_path / 'config.json'} lacks cublaslt = False, sac.update_order = {SACConfig().update_order!r} (saved by an "
-    "older diayn-warp): the run continues with this version's defaults"]  # fmt: skip
-  caplog.clear()
-  TrainConfig.load(trained[0].run_dir)
+  assert filled == ["cublaslt = False", f"sac.update_order = {SACConfig().update_order!r}"]
+  assert TrainConfig.load(trained[0].run_dir)[1] == []
+  # A refused resume gets its error alone; one that goes on warns once.
+  with pytest.raises(ValueError, match="^--resume continues"), caplog.at_level(logging.WARNING):
+    Runner(TrainConfig(resume=str(run), seed=3, progress=False))
   assert caplog.records == []
+  with caplog.at_level(logging.WARNING):
+    Runner(TrainConfig(resume=str(run), progress=False))
+  assert [r.getMessage() for r in caplog.records] == [
+    f"{run / 'config.json'} lacks cublaslt = False, sac.update_order = {SACConfig().update_order!r} (saved by an "
+    "older diayn-warp): the run continues with this version's defaults"]  # fmt: skip
 
 
 @pytest.mark.parametrize("reward_at_collection", [False, True])

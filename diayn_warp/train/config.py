@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import logging
 import pathlib
 import time
 from collections.abc import Collection
@@ -19,7 +18,6 @@ _PRESETS = {
   "cpu": dict(worlds=16, batch_size=256, updates_per_iteration=2, learning_starts=2_000, buffer_size=200_000),
   "cuda": dict(worlds=4096, batch_size=4096, updates_per_iteration=1, learning_starts=100_000, buffer_size=1_000_000),
 }
-log = logging.getLogger(__name__)
 _POINT_NAV = dict(skills=6, steps=20_000, log_interval=4_000)
 
 
@@ -240,7 +238,8 @@ class TrainConfig:
             for f in dataclasses.fields(group) if f.name not in saved]  # fmt: skip
 
   @classmethod
-  def load(cls, run_dir: str | pathlib.Path) -> TrainConfig:
+  def load(cls, run_dir: str | pathlib.Path) -> tuple[TrainConfig, list[str]]:
+    """A run directory's config, and the fields its config.json lacks (see filled_in)."""
     path = pathlib.Path(run_dir) / "config.json"
     if not path.is_file():
       run = pathlib.Path(run_dir).parent
@@ -252,11 +251,7 @@ class TrainConfig:
     except json.JSONDecodeError as exc:
       raise ValueError(f"{path}: not valid JSON ({exc}); restore it from a checkpoint's config or start a new run") from None
     config = cls.from_json(data, source=str(path))
-    filled = config.filled_in(data)
-    if filled:  # the run may have used other values for them
-      log.warning("%s lacks %s (saved by an older diayn-warp): the run continues with this version's defaults",
-                  path, ", ".join(filled))  # fmt: skip
-    return config
+    return config, config.filled_in(data)
 
 
 def _known_fields(kind, data, prefix: str) -> dict:

@@ -336,14 +336,18 @@ def _resumed(command: TrainConfig, given: Collection[str]) -> tuple[TrainConfig,
   if not command.resume.strip():  # an unset shell variable: never start a new run instead
     raise ValueError("--resume '': pass the directory of the run to continue (OUT/RUN_NAME)")
   run_dir = pathlib.Path(command.resume)
-  saved = TrainConfig.load(run_dir)
+  saved, filled = TrainConfig.load(run_dir)
   resume_from = checkpoint.latest(run_dir)
   done = checkpoint.env_steps_of(resume_from)
   # Checked against --steps as given: a run's own total may be a few steps short of its last checkpoint.
   if command.steps is not None and command.steps < done:
     raise ValueError(f"--steps {command.steps} is fewer than the {done:,} env steps {run_dir} has run: pass more to continue "
                      f"it, or export it as it is (diayn-warp export {run_dir} --out NAME.skills)")  # fmt: skip
-  return saved.resumed_by(command, given), run_dir, resume_from
+  resumed = saved.resumed_by(command, given)  # a refused command gets its error alone
+  if filled:  # the run may have used other values for them
+    log.warning("%s lacks %s (saved by an older diayn-warp): the run continues with this version's defaults",
+                run_dir / "config.json", ", ".join(filled))  # fmt: skip
+  return resumed, run_dir, resume_from
 
 
 def _check_unchanged_while_building(run_dir: pathlib.Path, resume_from: pathlib.Path | None) -> None:
