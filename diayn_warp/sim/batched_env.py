@@ -341,7 +341,8 @@ class BatchedEnv:
     `action` ([num_worlds, act_dim]) is copied into `self.action`; pass None when you wrote
     `self.action` in place. Afterwards `final_obs` / `final_com_xy` hold each world's state at the
     end of the step (terminal for finished worlds), `obs` / `com_xy` the one the next step starts
-    from.
+    from. A world whose physics diverged (`unstable`, reported as truncated) has zeros there: it
+    reached no state worth keeping.
     """
     if action is not None:
       self.action.copy_(as_actions(action, self.num_worlds, self.act_dim), non_blocking=True)

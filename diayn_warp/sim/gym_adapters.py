@@ -6,7 +6,7 @@ returned observation is the first of its new episode, and the terminal observati
 ``final_obs`` here is a dense float32 array [num_envs, obs_dim] holding every env's end-of-step
 observation (for envs that did not finish it equals the returned observation);
 ``infos["_final_obs"]`` masks the envs that finished. Worlds whose physics diverged are reset
-with ``truncated=True`` and flagged in ``infos["unstable"]``: drop those transitions.
+with ``truncated=True`` and flagged in ``infos["unstable"]``, their final observation zeros: drop those transitions.
 """
 
 from __future__ import annotations
