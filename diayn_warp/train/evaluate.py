@@ -3,8 +3,10 @@
 Measured over every state the rollouts visit, scored as in training: s' (the state after each step)
 for a discriminator on next_state, s (the state before it) for one on state:
 accuracy (raw and normalized), the I(S;Z) lower bound E[log q(z|s) - log p(z)], per-skill
-accuracy, the effective number of skills exp(H(argmax_z q)), x-y coverage (1 m cells), and per
-skill mean x-velocity and end position.
+accuracy, the effective number of skills exp(H(argmax_z q)) (how evenly the discriminator's
+guesses spread over the skills: K when even, right or wrong; accuracy tells which), x-y coverage
+(1 m cells), and per skill mean x-velocity and end position. A diverged world's step (its
+features zeros, its x-y a placeholder) counts in none of them.
 """
 
 from __future__ import annotations
@@ -44,6 +46,9 @@ class Evaluator:
     predicted = torch.zeros(k, device=env.torch_device)
     x_velocity = torch.zeros(env.num_worlds, device=env.torch_device)
     trace = torch.zeros(self.steps, env.num_worlds, 2, device=env.torch_device)
+    kept = torch.zeros(self.steps, env.num_worlds, dtype=torch.bool, device=env.torch_device)
+    count = torch.zeros(env.num_worlds, device=env.torch_device)
+    end = env.com_xy.clone()  # a world that diverges at once ends where it started
     on_state = agent.disc_cfg.on == "state"
     for t in range(self.steps):
       if on_state:
@@ -53,20 +58,24 @@ class Evaluator:
         feats = agent.features.extract(env.final_obs, env.final_com_xy)
       logp = torch.log_softmax(agent.discriminator(feats), dim=-1)
       guess = logp.argmax(-1)
-      correct += (guess == z).float()
-      log_q += logp.gather(1, z[:, None]).squeeze(1)
-      predicted += torch.bincount(guess, minlength=k).float()
-      x_velocity += env.xy_velocity[:, 0]
-      trace[t] = env.final_com_xy
+      valid = ~env.unstable  # a diverged world's step is no state: zeroed features, placeholder x-y (0, 0)
+      v = valid.float()
+      count += v
+      correct += (guess == z).float() * v
+      log_q += logp.gather(1, z[:, None]).squeeze(1) * v
+      predicted += torch.bincount(guess, weights=v, minlength=k)
+      x_velocity += env.xy_velocity[:, 0] * v
+      trace[t], kept[t] = env.final_com_xy, valid
+      end = torch.where(valid[:, None], env.final_com_xy, end)
       self.skills.write_policy_input()
-    per_world_acc = correct / self.steps
+    per_world_acc = correct / count.clamp_min(1)
     per_skill = lambda x: torch.zeros(k, device=x.device).index_add_(0, z, x) / torch.bincount(z, minlength=k)  # noqa: E731
     accuracy = float(per_world_acc.mean())
     marginal = predicted / predicted.sum()
     entropy = float(-(marginal * marginal.clamp_min(1e-12).log()).sum())
-    mi = float((log_q / self.steps).mean()) + math.log(k)
-    cells = torch.unique(torch.floor(trace.reshape(-1, 2)), dim=0).shape[0]
-    end_xy = torch.stack([per_skill(trace[-1, :, 0]), per_skill(trace[-1, :, 1])], dim=1)
+    mi = float((log_q / count.clamp_min(1)).mean()) + math.log(k)
+    cells = torch.unique(torch.floor(trace[kept]), dim=0).shape[0]
+    end_xy = torch.stack([per_skill(end[:, 0]), per_skill(end[:, 1])], dim=1)
     return {
       "eval/accuracy": accuracy,
       "eval/accuracy_normalized": (accuracy - 1 / k) / (1 - 1 / k),
@@ -75,6 +84,6 @@ class Evaluator:
       "eval/effective_skills": math.exp(entropy),
       "eval/coverage_cells": int(cells),
       "eval/per_skill_accuracy": per_skill(per_world_acc).tolist(),
-      "eval/per_skill_x_velocity": per_skill(x_velocity / self.steps).tolist(),
+      "eval/per_skill_x_velocity": per_skill(x_velocity / count.clamp_min(1)).tolist(),
       "eval/per_skill_end_xy": end_xy.tolist(),
     }
