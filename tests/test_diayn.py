@@ -218,6 +218,8 @@ def test_resume_without_replay_refills_before_updating(tmp_path):
     runner.collect()
     runner.update()
   assert runner.updates == updates_before  # still refilling
+  refilling = runner._log(0.0, 0.0, 1.0)  # an interval without updates has no loss means (they read 0.0)
+  assert not any(key.startswith(("loss/", "train/")) for key in refilling) and refilling["updates"] == updates_before
   runner.collect()
   runner.update()
   assert runner.updates == updates_before + runner.cfg.updates_per_iteration
@@ -471,6 +473,41 @@ def test_evaluation_scores_the_states_training_scores(on):
   assert not torch.equal(before[1], after[1])  # the two differ: the test can tell them apart
 
 
+def test_evaluation_leaves_out_a_diverged_worlds_step():
+  """A diverged world's step has zero features and the placeholder x-y (0, 0): its end position,
+  velocity, coverage and scores come from its other steps (its end was averaged with (0, 0))."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.train.evaluate import Evaluator
+
+  disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
+  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
+  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
+                     env.action_high, _tiny_sac(), disc, "cpu")  # fmt: skip
+  evaluator = Evaluator("point_nav", agent, 1, 6, "cpu", 7, env.max_episode_steps, None, use_graph=False)
+  step, xy, velocity, diverge = evaluator.env.step, [], [], [False]
+
+  def recorded_step(action):
+    if diverge[0] and len(xy) == 5:
+      evaluator.env.qvel[2] = 1e12  # world 2 (skill 2) diverges in the last step
+    step(action)
+    xy.append(evaluator.env.final_com_xy.clone())
+    velocity.append(evaluator.env.xy_velocity[:, 0].clone())
+
+  evaluator.env.step = recorded_step
+  healthy = evaluator.run()
+  reference = torch.stack(xy), torch.stack(velocity)
+  xy.clear(), velocity.clear()
+  diverge[0] = True
+  diverged = evaluator.run()
+  assert bool(evaluator.env.unstable[2]) and torch.stack(xy)[-1, 2].tolist() == [0.0, 0.0]
+  assert diverged["eval/per_skill_end_xy"][:2] == healthy["eval/per_skill_end_xy"][:2]
+  assert diverged["eval/per_skill_end_xy"][2] == pytest.approx(reference[0][4, 2].tolist())  # its step before
+  assert diverged["eval/per_skill_x_velocity"][2] == pytest.approx(float(reference[1][:5, 2].mean()))
+  visited = torch.cat([reference[0][:, :2].reshape(-1, 2), reference[0][:5, 2]])  # all but its diverged step
+  cells = {tuple(c) for c in torch.floor(visited).tolist()}
+  assert diverged["eval/coverage_cells"] == len(cells)
+
+
 def test_cuda_graph_steps_refuse_the_cpu_and_the_cpu_runs_eagerly(tmp_path):
   from diayn_warp.train.graphs import CapturedStep
 
@@ -676,3 +713,12 @@ def test_a_diverged_world_in_a_prior_run_leaves_every_network_finite(tmp_path, r
     runner.update()
   for name in ("actor", "critic", "discriminator"):
     assert all(torch.isfinite(p).all() for p in getattr(runner.agent, name).parameters()), name
+
+
+def test_the_summary_states_wall_time_with_the_build_and_the_training_loop_apart(trained):
+  from diayn_warp.train.logger import summary
+
+  record = trained[0].last_record
+  assert record["wall_s"] > record["time_s"] > 0  # the build (kernels, graphs) is in wall_s only
+  line = summary(record, trained[0].run_dir).splitlines()[1]
+  assert line.endswith(f"wall {record['wall_s']:.0f} s (training loop {record['time_s']:.0f} s)")

@@ -67,7 +67,9 @@ def summary(record: dict, run_dir: pathlib.Path) -> str:
   k = len(record.get("eval/per_skill_accuracy", []))
   lines = [
     f"run: {run_dir}",
-    f"env steps {record['env_steps']:,}  updates {record['updates']:,}  wall {record['time_s']:.0f} s",
+    # wall_s counts from the Runner's build (kernel compilation, graph capture); time_s the loop
+    f"env steps {record['env_steps']:,}  updates {record['updates']:,}  "
+    f"wall {record.get('wall_s', record['time_s']):.0f} s (training loop {record['time_s']:.0f} s)",
     f"discriminator accuracy {record['eval/accuracy']:.3f} (normalized {record['eval/accuracy_normalized']:.3f}) over {k} skills",
     f"I(S;Z) >= {record['eval/mi_bound_nats']:.3f} nats ({record['eval/mi_bound_fraction']:.0%} of log K)",
     f"effective skills {record['eval/effective_skills']:.1f}   x-y cells visited {record['eval/coverage_cells']}",

@@ -227,7 +227,9 @@ class Runner:
           bar.set_postfix(acc=f"{last_record['eval/accuracy_normalized']:.3f}", steps_s=f"{last_record['perf/env_steps_per_s']:.0f}")
           next_log += cfg.log_interval
         if self.env_steps >= next_ckpt:
+          saving = time.perf_counter()
           self.save()
+          last_log_time += time.perf_counter() - saving  # like evaluation, not part of the interval's throughput
           next_ckpt += cfg.checkpoint_interval
         if self.callback is not None:
           self.callback(self)
@@ -260,7 +262,8 @@ class Runner:
     record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": elapsed,
               "wall_s": time.perf_counter() - self._created}
     if self.sums:
-      record.update({k: v / max(self.sum_count, 1) for k, v in zip(self.sums, self._sum_vector.tolist())})
+      if self.sum_count:  # no update since the last record (a resume refilling its buffer): no means to log
+        record.update({k: v / self.sum_count for k, v in zip(self.sums, self._sum_vector.tolist())})
       self._sum_vector.zero_()
     self.sum_count = 0
     record["alpha"] = float(self.agent.alpha)
