@@ -388,6 +388,28 @@ def test_a_diverged_world_visits_no_waypoint_and_makes_no_progress():
   assert goal.reward()[1] == 0.0
 
 
+def test_a_rollout_keeps_a_diverged_worlds_last_real_state_in_its_trace_and_measures(bundle):
+  from diayn_warp.uses.tasks import Task
+
+  class EndX(Task):
+    def metrics(self):
+      return {"end_x": self.env.final_com_xy[:, 0].clone()}
+
+  frozen = FrozenSkills.load(bundle, "cpu")
+  env = make_env(frozen, 2, "cpu", seed=3)
+  step = env.step
+
+  def diverge_world_1_at_step_3(action):
+    if int(env.episode_step[0]) == 3:
+      env.qvel[1, 0] = float("nan")
+    step(action)
+
+  env.step = diverge_world_1_at_step_3
+  r = rollout(env, frozen, torch.tensor([0, 1]), EndX(env), 10, seed=3)
+  assert int(r.lengths[1]) == 4 and r.com_xy[3, 1].tolist() == r.com_xy[2, 1].tolist() != [0.0, 0.0]
+  assert float(r.metrics["end_x"][1]) == float(r.com_xy[2, 1, 0]) and torch.equal(r.obs[3, 1], r.obs[2, 1])
+
+
 def test_cheetah_hurdle_track_and_task():
   from diayn_warp.sim import BatchedEnv
 

@@ -86,7 +86,8 @@ def test_a_world_whose_episode_ends_holds_its_last_pose_and_terminal_point(monke
   import diayn_warp.viz.render as render_module
 
   class Falls:
-    """Two worlds walking +1 per step; world 0's episode ends at step 3 (reset to 0 in that step)."""
+    """Two worlds walking +1 per step; world 0's episode ends at step 3 (reset to 0 in that step),
+    world 1's physics diverges at step 5 (its final x-y the placeholder (0, 0))."""
 
     num_worlds, torch_device = 2, torch.device("cpu")
 
@@ -97,8 +98,10 @@ def test_a_world_whose_episode_ends_holds_its_last_pose_and_terminal_point(monke
     def step(self, action):
       self.t += 1
       walked = self.qpos + 1
-      self.done = torch.tensor([self.t == 3, False])
+      self.unstable = torch.tensor([False, self.t == 5])
+      self.done = torch.tensor([self.t == 3, self.t == 5])
       self.final_com_xy = torch.cat([walked, torch.zeros(2, 1)], 1)  # the terminal point before the reset
+      self.final_com_xy[self.unstable] = 0.0
       self.qpos = torch.where(self.done[:, None], torch.zeros(2, 1), walked)
       self.qvel = self.qpos.clone()
 
@@ -107,7 +110,7 @@ def test_a_world_whose_episode_ends_holds_its_last_pose_and_terminal_point(monke
   _, qpos, _, xy = render_module.record_states(frozen, [0, 1], steps=6, device="cpu", seed=0)
   assert qpos[:, 0, 0].tolist() == [1, 2, 2, 2, 2, 2]  # the pose before the reset, held
   assert xy[:, 0, 0].tolist() == [1, 2, 3, 3, 3, 3]  # the terminal point, held
-  assert qpos[:, 1, 0].tolist() == xy[:, 1, 0].tolist() == [1, 2, 3, 4, 5, 6]  # the other world walks on
+  assert qpos[:, 1, 0].tolist() == xy[:, 1, 0].tolist() == [1, 2, 3, 4, 4, 4]  # the last real pose and point, held
 
 
 @needs_gl

@@ -121,7 +121,7 @@ class HRLTrainer:
         counting = alive & ~ended  # worlds whose first episode is still running
         window += task.reward() * counting
         success |= task.final_success & counting
-        task.keep_metrics(metrics, counting)
+        task.keep_metrics(metrics, counting & ~env.unstable)  # a diverged world's final state is a placeholder
         ended |= env.done
       obs.append(o), skills.append(z), rewards.append(window), dones.append(ended | ~alive), valid.append(alive.clone())
       alive &= ~ended

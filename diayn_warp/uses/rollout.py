@@ -45,10 +45,12 @@ def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, ta
     returns += r * alive
     lengths += alive.long()
     success |= task.final_success & alive
-    task.keep_metrics(metrics, alive)
-    # After its first episode ends a world keeps stepping but its trace holds the final state.
-    obs_trace[t] = torch.where(alive[:, None], env.final_obs, obs_trace[t - 1] if t else env.final_obs)
-    xy_trace[t] = torch.where(alive[:, None], env.final_com_xy, xy_trace[t - 1] if t else env.final_com_xy)
+    # After its first episode ends a world keeps stepping but its trace holds the final state; a
+    # diverged world's final state is a placeholder (zeros), so it holds the one before.
+    kept = alive & ~env.unstable
+    task.keep_metrics(metrics, kept)
+    obs_trace[t] = torch.where(kept[:, None], env.final_obs, obs_trace[t - 1] if t else env.final_obs)
+    xy_trace[t] = torch.where(kept[:, None], env.final_com_xy, xy_trace[t - 1] if t else env.final_com_xy)
     alive &= ~env.done
     if not alive.any():
       obs_trace, xy_trace = obs_trace[: t + 1], xy_trace[: t + 1]

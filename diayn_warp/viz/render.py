@@ -82,7 +82,8 @@ def record_states(frozen: FrozenSkills, skills: list[int], steps: int, device: s
     hold = (ended | env.done)[:, None]
     qpos.append(torch.where(hold, qpos[-1] if qpos else env.qpos, env.qpos).clone())
     qvel.append(torch.where(hold, qvel[-1] if qvel else env.qvel, env.qvel).clone())
-    xy.append(torch.where(ended[:, None], xy[-1] if xy else env.final_com_xy, env.final_com_xy).clone())
+    held = (ended | env.unstable)[:, None]  # a diverged world's final x-y is a placeholder (0, 0)
+    xy.append(torch.where(held, xy[-1] if xy else env.final_com_xy, env.final_com_xy).clone())
     ended |= env.done
   stack = lambda xs: torch.stack(xs).cpu().numpy()  # noqa: E731
   return env, stack(qpos), stack(qvel), stack(xy)
