@@ -121,7 +121,7 @@ class HRLTrainer:
         counting = alive & ~ended  # worlds whose first episode is still running
         window += task.reward() * counting
         success |= task.final_success & counting
-        task.keep_metrics(metrics, counting & ~env.unstable)  # a diverged world's final state is a placeholder
+        task.keep_metrics(metrics, counting)
         ended |= env.done
       obs.append(o), skills.append(z), rewards.append(window), dones.append(ended | ~alive), valid.append(alive.clone())
       alive &= ~ended
@@ -137,7 +137,8 @@ class HRLTrainer:
     # Decisions after a world's first episode ended are no data: they weigh nothing in the
     # advantages' statistics and the losses (on hopper or ant they can be most of the batch).
     valid = batch["valid"]
-    weight = valid.float() / valid.sum().clamp(min=1)
+    count = int(valid.sum())
+    weight = valid.float() / max(count, 1)
     with torch.no_grad():
       logp_old = torch.distributions.Categorical(logits=self.meta(obs)).log_prob(z)
       values = self.meta.value(obs).squeeze(-1)
@@ -149,7 +150,7 @@ class HRLTrainer:
         last = delta + cfg.gamma * cfg.gae_lambda * (1 - done[t]) * last
         adv[t] = last
       returns = adv + values
-      scale = adv[valid].std() if int(valid.sum()) > 1 else adv.new_ones(())  # one decision has no spread
+      scale = adv[valid].std() if count > 1 else adv.new_ones(())  # one decision has no spread
       adv = (adv - adv[valid].mean()) / (scale + 1e-8)
     for _ in range(cfg.epochs):
       dist = torch.distributions.Categorical(logits=self.meta(obs))

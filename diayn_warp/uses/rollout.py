@@ -47,8 +47,8 @@ def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, ta
     success |= task.final_success & alive
     # After its first episode ends a world keeps stepping but its trace holds the final state; a
     # diverged world's final state is a placeholder (zeros), so it holds the one before.
+    task.keep_metrics(metrics, alive)
     kept = alive & ~env.unstable
-    task.keep_metrics(metrics, kept)
     obs_trace[t] = torch.where(kept[:, None], env.final_obs, obs_trace[t - 1] if t else env.final_obs)
     xy_trace[t] = torch.where(kept[:, None], env.final_com_xy, xy_trace[t - 1] if t else env.final_com_xy)
     alive &= ~env.done

@@ -41,7 +41,9 @@ class Task:
 
   def keep_metrics(self, kept: dict[str, torch.Tensor], counting: torch.Tensor) -> None:
     """Update `kept` with this step's metrics in the worlds whose episode still counts, so it
-    ends up holding each world's measures at the end of its counted episode."""
+    ends up holding each world's measures at the end of its counted episode. A diverged world's
+    final state is a placeholder (zeros): it keeps the measures of the step before."""
+    counting = counting & ~self.env.unstable
     for key, value in self.metrics().items():
       kept[key] = torch.where(counting, value, kept.get(key, value))
 
