@@ -722,3 +722,29 @@ def test_the_summary_states_wall_time_with_the_build_and_the_training_loop_apart
   assert record["wall_s"] > record["time_s"] > 0  # the build (kernels, graphs) is in wall_s only
   line = summary(record, trained[0].run_dir).splitlines()[1]
   assert line.endswith(f"wall {record['wall_s']:.0f} s (training loop {record['time_s']:.0f} s)")
+
+
+def test_evaluation_scores_each_worlds_first_episode_only():
+  """Rollouts longer than an episode went on after a world's reset: its new start's states were
+  scored with its skill and its end position was the second episode's."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.train.evaluate import Evaluator
+
+  disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
+  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
+  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
+                     env.action_high, _tiny_sac(), disc, "cpu")  # fmt: skip
+  evaluator = Evaluator("point_nav", agent, 1, 8, "cpu", 7, 3, None, use_graph=False)  # episodes of 3 steps
+  step, xy, velocity = evaluator.env.step, [], []
+
+  def recorded_step(action):
+    step(action)
+    xy.append(evaluator.env.final_com_xy.clone())
+    velocity.append(evaluator.env.xy_velocity[:, 0].clone())
+
+  evaluator.env.step = recorded_step
+  result = evaluator.run()
+  assert len(xy) == 3  # every world's episode ended at step 3: the rollout stops there
+  assert torch.allclose(torch.tensor(result["eval/per_skill_end_xy"]), xy[2], atol=1e-6)
+  assert result["eval/per_skill_x_velocity"] == pytest.approx(torch.stack(velocity).mean(0).tolist())
+  assert result["eval/coverage_cells"] == len({tuple(c) for c in torch.floor(torch.cat(xy)).tolist()})

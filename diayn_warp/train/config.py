@@ -68,7 +68,7 @@ class TrainConfig:
   eval_episodes_per_skill: int = 2
   """Fresh rollouts per skill at every evaluation (deterministic actions)."""
   eval_steps: int | None = None
-  """Env steps per evaluation rollout; default: the episode length."""
+  """Env steps per evaluation rollout at most (each world scores its first episode only); default: the episode length."""
   progress: bool = True
   """Show a progress bar."""
   export: bool = True

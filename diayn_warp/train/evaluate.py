@@ -1,6 +1,8 @@
 """Skill evaluation on fresh rollouts: every skill, deterministic actions, its own worlds.
 
-Measured over every state the rollouts visit, scored as in training: s' (the state after each step)
+Measured over every state a world visits in its first episode (the rollout stops once every world's
+has ended: a world that falls and resets would mix a new start into its skill's states), scored as
+in training: s' (the state after each step)
 for a discriminator on next_state, s (the state before it) for one on state:
 accuracy (raw and normalized), the I(S;Z) lower bound E[log q(z|s) - log p(z)], per-skill
 accuracy, the effective number of skills exp(H(argmax_z q)) (how evenly the discriminator's
@@ -50,6 +52,7 @@ class Evaluator:
     count = torch.zeros(env.num_worlds, device=env.torch_device)
     end = env.com_xy.clone()  # a world that diverges at once ends where it started
     on_state = agent.disc_cfg.on == "state"
+    in_first_episode = torch.ones(env.num_worlds, dtype=torch.bool, device=env.torch_device)
     for t in range(self.steps):
       if on_state:
         feats = agent.features.extract(env.obs, env.com_xy).clone()  # s, before the step overwrites it
@@ -58,7 +61,8 @@ class Evaluator:
         feats = agent.features.extract(env.final_obs, env.final_com_xy)
       logp = torch.log_softmax(agent.discriminator(feats), dim=-1)
       guess = logp.argmax(-1)
-      valid = ~env.unstable  # a diverged world's step is no state: zeroed features, placeholder x-y (0, 0)
+      # A diverged world's step is no state: zeroed features, placeholder x-y (0, 0).
+      valid = in_first_episode & ~env.unstable
       v = valid.float()
       count += v
       correct += (guess == z).float() * v
@@ -67,6 +71,9 @@ class Evaluator:
       x_velocity += env.xy_velocity[:, 0] * v
       trace[t], kept[t] = env.final_com_xy, valid
       end = torch.where(valid[:, None], env.final_com_xy, end)
+      in_first_episode &= ~env.done
+      if not bool(in_first_episode.any()):
+        break
       self.skills.write_policy_input()
     per_world_acc = correct / count.clamp_min(1)
     per_skill = lambda x: torch.zeros(k, device=x.device).index_add_(0, z, x) / torch.bincount(z, minlength=k)  # noqa: E731
