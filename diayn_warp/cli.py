@@ -111,14 +111,14 @@ def _main(argv: list[str] | None) -> int:
 
   args = sys.argv[1:] if argv is None else argv
   asks_help = any(a in ("-h", "--help") for a in args)
+  gl_error = None
   if args and args[0] in ("render", "report", "train") and not asks_help:
     # mujoco fixes its GL backend when first imported, so choose it before anything imports mujoco.
     try:
       choose_backend(_last_value(args, "--gl"))
     except NoGLError as exc:
       if args[0] == "render" or "--no-videos" not in args and args[0] == "report":
-        print(f"diayn-warp: error: {exc}", file=sys.stderr)
-        return 2
+        gl_error = exc  # told after the command line's own errors, which come first
 
   if not _VERBOSE:
     wp.config.quiet = True
@@ -130,6 +130,9 @@ def _main(argv: list[str] | None) -> int:
     config = parse(_commands(), args, prog="diayn-warp", description="Unsupervised skill discovery on MuJoCo-Warp.")
   except ParseError as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
+    return 2
+  if gl_error is not None:
+    print(f"diayn-warp: error: {gl_error}", file=sys.stderr)
     return 2
 
   interrupt.clear_stopped_by()

@@ -512,3 +512,14 @@ def test_the_train_help_states_the_device_presets():
   for name in _PRESETS["cpu"]:
     doc = re.search(rf'  {name}: .*\n  """(.*?)"""', source).group(1).replace(",", "")
     assert f"{_PRESETS['cuda'][name]} on CUDA" in doc and f"{_PRESETS['cpu'][name]} on CPU" in doc, name
+
+
+def test_without_gl_a_command_line_error_comes_before_the_missing_library(capsys, tmp_path, monkeypatch):
+  """On a machine without libosmesa6, `report` with no RUN said to install it, not that RUN was missing."""
+  import ctypes.util
+
+  monkeypatch.setattr(ctypes.util, "find_library", lambda name: None)
+  monkeypatch.delenv("MUJOCO_GL", raising=False)
+  assert _one_line_error(capsys, ["report"], tmp_path, monkeypatch) == "missing RUN (see diayn-warp report --help)"
+  err = _one_line_error(capsys, ["report", "runs/x"], tmp_path, monkeypatch)
+  assert err.startswith("no OSMesa library for MUJOCO_GL=osmesa: install it (Debian: apt-get install libosmesa6)"), err
