@@ -225,3 +225,35 @@ def test_batched_env_takes_one_action_row_per_world_and_32_bit_seeds():
   env.reset(seed=np.int64(5))
   with pytest.raises(TypeError, match=r"^num_worlds must be an integer \(got float 2.5\)$"):
     BatchedEnv(name="point_nav", num_worlds=2.5, device="cpu")
+
+
+def test_gym_adapters_first_reset_uses_the_config_seed_and_close_releases_the_worlds():
+  """A config seed started the first reset from the stream's second episodes (building the env
+  drew the first), unlike reset(seed=it); the vector env's np_random_seed ignored reset's seed;
+  close() kept every world's memory."""
+  from diayn_warp.sim.gym_adapters import WarpEnv
+
+  configured = WarpVectorEnv("point_nav", num_envs=2, device="cpu", seed=3)
+  given = WarpVectorEnv("point_nav", num_envs=2, device="cpu")
+  assert np.array_equal(configured.reset()[0], given.reset(seed=3)[0])
+  assert configured.np_random_seed == given.np_random_seed == 3
+  assert np.array_equal(WarpEnv("point_nav", seed=3).reset()[0], WarpEnv("point_nav").reset(seed=3)[0])
+  for env, action in ((given, np.zeros((2, 2), np.float32)), (WarpEnv("point_nav"), np.zeros(2, np.float32))):
+    env.reset(seed=0)
+    env.close()
+    env.close()  # closing twice is allowed, as Gymnasium asks
+    assert env.env is None
+    with pytest.raises(RuntimeError, match=r"^Warp(Vector)?Env is closed$"):
+      env.step(action)
+
+
+def test_a_masked_reset_with_a_seed_reseeds_only_the_worlds_it_resets():
+  """reset(mask, seed) re-seeded every world's noise stream: a world outside the mask then drew
+  its next episode's start from the new seed, unlike Gymnasium, which seeds only the envs reset."""
+  env, fresh = (BatchedEnv(name="point_nav", num_worlds=2, device="cpu", use_graph=False) for _ in range(2))
+  env.reset(seed=1)
+  kept_stream = env.rng_state[1].clone()
+  env.reset(mask=np.array([True, False]), seed=5)
+  fresh.reset(seed=5)
+  assert env.rng_state[1] == kept_stream
+  assert env.rng_state[0] == fresh.rng_state[0] and torch.equal(env.obs[0], fresh.obs[0])  # as a full reset with 5

@@ -183,8 +183,8 @@ class BatchedEnv:
     self.data.overflow.zero_()
     self._overflow_seen.zero_()
     self._peak_counts.zero_()
-    wp.launch(kernels.init_rng, self.num_worlds, inputs=[seed], outputs=[self._rng], device=self._wp_device)
     self._done.fill_(True)
+    self._seed_worlds(seed)
     self._run(self._reset_body)
     for arr in (self._terminated, self._truncated, self._unstable, self._done, *self._rewards.values()):
       arr.zero_()
@@ -370,29 +370,38 @@ class BatchedEnv:
       self.check_overflow()
 
   def reset(self, mask: torch.Tensor | np.ndarray | None = None, seed: int | None = None) -> None:
-    """Reset the worlds in `mask` (all when None); `seed` re-seeds every world's noise stream.
+    """Reset the worlds in `mask` (all when None); `seed` re-seeds their noise streams.
 
     The other worlds keep their state (qpos, qvel, contacts, step counts); the forward pass after
     the reset recomputes, for every world, what follows from the state (body poses, inertias)."""
     if seed is not None:
       seed = check_seed(seed)
-    self.synchronize()
-    if seed is not None:
-      wp.launch(kernels.init_rng, self.num_worlds, inputs=[seed], outputs=[self._rng], device=self._wp_device)
-    if mask is None:
-      self.done.fill_(True)
-    else:
+    if mask is not None:
       mask = torch.as_tensor(mask, dtype=torch.bool, device=self.torch_device)
       if mask.shape != (self.num_worlds,):
         raise ValueError(f"reset mask must have shape ({self.num_worlds},), got {tuple(mask.shape)}")
+    self.synchronize()
+    if mask is None:
+      self.done.fill_(True)
+    else:
       self.done.copy_(mask)
-    self._run(self._reset_body)
+
+    def seed_and_reset():  # on the env's stream, after torch's writes of `done`
+      if seed is not None:
+        self._seed_worlds(seed)
+      self._reset_body()
+
+    self._run(seed_and_reset)
     # Worlds outside the mask keep their state, so their terminal observation is their observation.
     self.final_obs.copy_(self.obs)
     self.final_com_xy.copy_(self.com_xy)
     for arr in (self._terminated, self._truncated, self._unstable, self._done):
       arr.zero_()
     self.synchronize()
+
+  def _seed_worlds(self, seed: int) -> None:
+    """Seed the noise streams of the worlds whose `done` flag is set (those about to reset)."""
+    wp.launch(kernels.init_rng, self.num_worlds, inputs=[seed, self._done], outputs=[self._rng], device=self._wp_device)
 
   def set_state(self, qpos, qvel, qacc_warmstart=None) -> None:
     """Put every world in the given state (as Gymnasium's set_state) and observe it."""

@@ -7,6 +7,10 @@ returned observation is the first of its new episode, and the terminal observati
 observation (for envs that did not finish it equals the returned observation);
 ``infos["_final_obs"]`` masks the envs that finished. Worlds whose physics diverged are reset
 with ``truncated=True`` and flagged in ``infos["unstable"]``, their final observation zeros: drop those transitions.
+The other infos (reward terms, x_velocity, unstable) are the step's own, also for finished envs (there is no
+``final_info``); ``com_xy`` is the new episode's, ``final_com_xy`` the terminal one. Gymnasium 1.4's vector
+observation wrappers (NormalizeObservation, TransformObservation, ...) refuse SAME_STEP envs; its reward
+and action wrappers and RecordEpisodeStatistics work.
 """
 
 from __future__ import annotations
@@ -37,10 +41,19 @@ def _check_render_mode(render_mode: str | None) -> None:
 
 
 def _first_seed(seed, config: dict):
-  """The first reset's seed: the one given, else the config's (when set), else a fresh random one."""
-  if seed is None and "seed" not in config:
-    seed = int(np.random.default_rng().integers(1 << 31))
+  """The first reset's seed: the one given, else the config's (when set), else a fresh random one.
+
+  The config's seed is passed again: building the env already drew its worlds' first episodes from
+  that stream, so a reset without it would start the second ones (and differ from reset(seed=it))."""
+  if seed is None:
+    seed = config["seed"] if "seed" in config else int(np.random.default_rng().integers(1 << 31))
   return seed
+
+
+def _check_open(adapter) -> BatchedEnv:
+  if adapter.env is None:
+    raise RuntimeError(f"{type(adapter).__name__} is closed")
+  return adapter.env
 
 
 def _infos(env: BatchedEnv) -> dict[str, Any]:
@@ -72,13 +85,16 @@ class WarpVectorEnv(VectorEnv):
     if isinstance(seed, (list, tuple, np.ndarray)):  # Gymnasium's vector API allows one per env
       raise TypeError(f"seed must be one integer for all worlds (got {type(seed).__name__}); the worlds draw "
                       "their own streams from it")  # fmt: skip
+    env = _check_open(self)
     if not self._seeded:  # as WarpEnv: two envs made without a seed do not start alike
       seed, self._seeded = _first_seed(seed, self._config), True
-    self.env.reset(mask=mask, seed=seed)
-    return self.env.obs.cpu().numpy().copy(), {}
+    env.reset(mask=mask, seed=seed)
+    if seed is not None:  # np_random / np_random_seed, as VectorEnv.reset sets them
+      super().reset(seed=int(seed))
+    return env.obs.cpu().numpy().copy(), {}
 
   def step(self, actions):
-    env = self.env
+    env = _check_open(self)
     env.step(np.asarray(actions, dtype=np.float32))
     infos = _infos(env)
     infos["final_obs"] = env.final_obs.cpu().numpy().copy()
@@ -91,6 +107,9 @@ class WarpVectorEnv(VectorEnv):
       env.truncated.cpu().numpy().copy(),
       infos,
     )
+
+  def close_extras(self, **kwargs) -> None:
+    self.env = None  # the worlds' device memory (and captured graph) goes with the BatchedEnv
 
 
 class WarpEnv(gym.Env):
@@ -106,13 +125,14 @@ class WarpEnv(gym.Env):
 
   def reset(self, *, seed: int | None = None, options: dict | None = None):
     super().reset(seed=seed)
+    env = _check_open(self)
     if not self._seeded:
       seed, self._seeded = _first_seed(seed, self._config), True
-    self.env.reset(seed=seed)
-    return self.env.obs[0].cpu().numpy().copy(), {}
+    env.reset(seed=seed)
+    return env.obs[0].cpu().numpy().copy(), {}
 
   def step(self, action):
-    env = self.env
+    env = _check_open(self)
     action = np.asarray(action, dtype=np.float32)
     if action.shape != self.action_space.shape:  # a (1,) action would drive every actuator
       raise ValueError(f"action must have shape {self.action_space.shape} (got {action.shape})")
@@ -126,6 +146,10 @@ class WarpEnv(gym.Env):
       bool(env.truncated[0]),
       infos,
     )
+
+  def close(self) -> None:
+    self.env = None  # the world's memory goes with the BatchedEnv
+    super().close()
 
 
 def gym_id(name: str) -> str:
