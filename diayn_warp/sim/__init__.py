@@ -1,7 +1,8 @@
 """Simulation layer: batched MuJoCo-Warp envs with Gymnasium v5 semantics, on CUDA or CPU."""
 
-from diayn_warp.sim.batched_env import BatchedEnv, EnvConfig
+from diayn_warp.sim.batched_env import BatchedEnv
 from diayn_warp.sim.devices import default_device, resolve_device
+from diayn_warp.sim.env_config import EnvConfig
 from diayn_warp.sim.gym_adapters import WarpEnv, WarpVectorEnv, gym_id, register_gym_envs
 from diayn_warp.sim.registry import env_names, get_spec, register
 from diayn_warp.sim.types import EnvSpec, SimulationOverflowError, UnknownEnvError

@@ -22,7 +22,8 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from diayn_warp.sim.batched_env import BatchedEnv, EnvConfig
+from diayn_warp.sim.batched_env import BatchedEnv
+from diayn_warp.sim.env_config import EnvConfig
 from diayn_warp.sim.registry import env_names, get_spec
 
 GYM_NAMESPACE = "diayn_warp"
