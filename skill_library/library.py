@@ -203,6 +203,8 @@ class SkillLibrary:
     if obs is None:
       raise ValueError("pass obs")
     obs = np.atleast_2d(np.asarray(obs, dtype=np.float32))
+    if obs.ndim != 2 or obs.shape[1] != self.obs_dim:  # indices would cut another layout, or raise IndexError
+      raise ValueError(f"obs must be [batch, {self.obs_dim}] or [{self.obs_dim}] (got shape {obs.shape})")
     return obs[:, spec["indices"]] if spec["kind"] == "indices" else obs
 
   def skill_logits(self, features) -> np.ndarray:

@@ -217,8 +217,24 @@ def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
       load_expert(tmp_path / name)
   np.savez(tmp_path / "nan.npz", obs=np.full((3, 4), np.nan, np.float32), com_xy=np.zeros((3, 2), np.float32))
   np.savez(tmp_path / "words.npz", obs=np.ones((3, 4), np.float32), com_xy=np.full((3, 2), "a"))
-  with pytest.raises(ValueError, match=r"nan.npz: obs must hold finite numbers \(it has dtype float32 and NaN or infinite entries\)$"):
-    load_expert(tmp_path / "nan.npz")
+  np.savez(tmp_path / "huge.npz", obs=np.full((3, 4), 1e300), com_xy=np.zeros((3, 2)))  # inf as float32
+  for name in ("nan.npz", "huge.npz"):
+    with pytest.raises(ValueError, match=rf"{name}: obs must hold finite numbers \(it has dtype float(32|64) and NaN, infinite "
+                                         r"or beyond-float32 entries\)$"):  # fmt: skip
+      load_expert(tmp_path / name)
+  ok = {"obs": np.ones((3, 4), np.float32), "com_xy": np.zeros((3, 2), np.float32)}
+  bad = {
+    "xy3.npz": ({**ok, "com_xy": np.zeros((3, 3))}, r"com_xy has shape \(3, 3\) \(expected \[T, 2\]"),
+    "lengths.npz": ({**ok, "com_xy": np.zeros((2, 2))}, r"obs has 3 states but com_xy 2; both must hold the same T states$"),
+    "label_vector.npz": ({**ok, "skill": np.zeros(3, int)}, r"skill \(the label .*\) must be one integer \(got dtype int64, shape \(3,\)\)"),
+    "label_float.npz": ({**ok, "skill": 1.7}, r"skill \(the label .*\) must be one integer \(got dtype float64, shape \(\)\)"),
+    "label_text.npz": ({**ok, "skill": "a"}, r"skill \(the label .*\) must be one integer \(got dtype <U1"),
+    "env_number.npz": ({**ok, "env": 3}, r"env \(the env it was recorded on\) must be one string"),
+  }  # fmt: skip
+  for name, (arrays, message) in bad.items():
+    np.savez(tmp_path / name, **arrays)
+    with pytest.raises(ValueError, match=rf"^{tmp_path / name}: {message}"):
+      load_expert(tmp_path / name)
   with pytest.raises(ValueError, match=r"words.npz: com_xy must hold finite numbers \(it has dtype <U1\)$"):
     load_expert(tmp_path / "words.npz")
   np.save(tmp_path / "bare.npy", np.ones((3, 4), np.float32))  # np.save, not np.savez: one unnamed array
@@ -227,6 +243,28 @@ def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
     with pytest.raises(ValueError, match=rf"{name}: not an .npz .*; it holds one array of shape \(3, 4\), as np.save writes: save with np.savez$"):
       load_expert(tmp_path / name)
   assert load_expert(tmp_path / "ok.npz")["obs"].shape == (3, 4)
+
+
+def test_an_expert_the_bundle_cannot_read_is_one_line_naming_the_file(trained, capsys, tmp_path, monkeypatch):
+  """Checked against the bundle before any env is built: the file named, even in a folder of many."""
+  import numpy as np
+
+  _, bundle = trained
+  experts = tmp_path.parent / f"{tmp_path.name}-experts"
+  experts.mkdir()
+  ok = {"obs": np.zeros((5, 4), np.float32), "com_xy": np.zeros((5, 2), np.float32)}
+  cases = {
+    "wide.npz": ({**ok, "obs": np.zeros((5, 17), np.float32)}, "obs has shape (5, 17), but this bundle's 'point_nav' "
+                                                               "observations are [T, 4]; is it an expert of another env?"),
+    "cheetah.npz": ({**ok, "env": "half_cheetah"}, "recorded on env 'half_cheetah', but the skills were trained on "
+                                                   "'point_nav'; pass an expert of the bundle's env"),
+    "label.npz": ({**ok, "skill": 4}, "skill label 4 is not one of this bundle's skills [0, 4)"),
+  }  # fmt: skip
+  for name, (arrays, message) in cases.items():
+    np.savez(experts / name, **arrays)
+    err = _one_line_error(capsys, ["imitate", str(bundle), "--expert", str(experts / name), "--device", "cpu"], tmp_path, monkeypatch)
+    assert err == f"{experts / name}: {message}", err
+    (experts / name).unlink()
 
 
 def test_help_needs_no_gl_backend():

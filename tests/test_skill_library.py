@@ -388,10 +388,14 @@ def test_export_replaces_only_a_bundle_of_the_same_form(trained, tmp_path, capsy
   assert main(["export", str(named), "--out", str(named)]) == 2
   assert "would replace the source" in capsys.readouterr().err and (named / "checkpoints").is_dir()
   # Bundles are replaced, in either form; and a bundle may go inside the run directory.
-  for out in (tmp_path / "x.skills", tmp_path / "x.skills.zip", result.run_dir / "again.skills"):
-    assert main(["export", run, "--out", str(out)]) == 0
-    assert main(["export", run, "--out", str(out)]) == 0
-    assert SkillLibrary.load(out).num_skills == 4
+  inside = result.run_dir / "again.skills"
+  try:
+    for out in (tmp_path / "x.skills", tmp_path / "x.skills.zip", inside):
+      assert main(["export", run, "--out", str(out)]) == 0
+      assert main(["export", run, "--out", str(out)]) == 0
+      assert SkillLibrary.load(out).num_skills == 4
+  finally:
+    shutil.rmtree(inside, ignore_errors=True)  # the run is shared: a second bundle in it changes other tests' messages
 
 
 def test_an_interrupted_re_export_keeps_the_old_bundle_at_its_path(trained, tmp_path, monkeypatch):
@@ -455,3 +459,29 @@ def test_node_program_matches_python(trained, tmp_path, node_example):
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr == f"run_skill: error: skill must be a whole number in [0, 4) (got {skill})\n"
+
+
+def test_infer_skill_sums_log_posteriors_over_the_states(trained):
+  """z* = argmax_z sum_t log q(z|s_t), checked against skill_posterior (an average of probabilities would differ)."""
+  _, bundle = trained
+  lib = SkillLibrary.load(bundle)
+  feats = lib.features(obs=np.random.default_rng(0).normal(0, 2, (40, 4)).astype(np.float32))
+  z, scores, posterior = lib.infer_skill(feats)
+  expected = np.log(lib.skill_posterior(feats)).sum(0)
+  assert np.allclose(scores, expected, atol=1e-6) and z == int(np.argmax(expected))
+  both = expected - expected.max()  # a uniform prior: the posterior is softmax of the summed log q
+  assert np.allclose(posterior, np.exp(both) / np.exp(both).sum(), atol=1e-9)
+
+
+def test_features_refuse_observations_of_another_width(tmp_path):
+  """Indices of a narrower obs raised IndexError, of a wider one cut another layout silently."""
+  torch.manual_seed(0)
+  disc = DiscriminatorConfig(input="indices", indices=(2, 3))
+  cfg = TrainConfig(env="half_cheetah", skills=3, disc=disc)
+  features = FeatureSpec.resolve(disc, _env_info(4, 2)["obs_names"])
+  agent = DIAYNAgent(4, 2, 3, features, -np.ones(2), np.ones(2), SACConfig(), disc, "cpu")
+  lib = SkillLibrary.load(write_bundle(agent, _env_info(4, 2), cfg, {}, tmp_path / "idx.skills"))
+  assert np.array_equal(lib.features(obs=np.arange(8.0).reshape(2, 4)), [[2, 3], [6, 7]])
+  for shape in ((5, 2), (5, 6), (2, 2, 4)):
+    with pytest.raises(ValueError, match=rf"^obs must be \[batch, 4\] or \[4\] \(got shape \({shape[0]}, "):
+      lib.features(obs=np.zeros(shape))

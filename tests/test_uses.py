@@ -61,6 +61,12 @@ def test_imitation_recovers_the_generating_skill(bundle, tmp_path):
   same = next(e for e in report["experts"] if e["expert"] == str(paths[4]))
   assert single["inferred_skill"] == same["inferred_skill"]
   assert single["log_q_sum"] == same["log_q_sum"] and single["mean_xy_distance_m"] < 0.5
+  assert str(np.load(paths[4])["env"]) == "point_nav"  # an expert names its env, which imitate checks
+  # A folder's report is FOLDER/imitation.json even when it holds one expert (it was written beside the file).
+  (tmp_path / "one").mkdir()
+  (tmp_path / "one" / paths[4].name).write_bytes(paths[4].read_bytes())
+  imitate(ImitateConfig(str(bundle), str(tmp_path / "one"), device="cpu"))
+  assert {p.name for p in (tmp_path / "one").iterdir()} == {"imitation.json", paths[4].name}
   # --steps past the bundle's episode length gives trajectories of that length (they used to stop at it).
   episode = FrozenSkills.load(bundle, "cpu").env_kwargs()["max_episode_steps"]
   long_paths = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "long"), episodes=1, steps=episode + 30,

@@ -1,8 +1,9 @@
 """Imitation by skill inference: z* = argmax_z sum_t log q(z|s_t), then roll out z*.
 
 Expert trajectories are .npz files with `obs` [T, obs_dim] and `com_xy` [T, 2] (the discriminator
-reads whichever its bundle was trained on). `make_experts` writes scripted experts: held-out
-rollouts of every skill with Gaussian action noise, labelled with the skill that produced them.
+reads whichever its bundle was trained on), optionally `skill` (an integer label) and `env` (the
+env's name, checked against the bundle's). `make_experts` writes scripted experts: held-out rollouts
+of every skill with Gaussian action noise, labelled with the skill that produced them.
 """
 
 from __future__ import annotations
@@ -92,18 +93,35 @@ def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
       raise ValueError(f"{path}: missing array {key!r} (expected obs [T, obs_dim] and com_xy [T, 2])")
     if traj[key].ndim != 2:
       raise ValueError(f"{path}: {key} has shape {traj[key].shape} (expected obs [T, obs_dim] and com_xy [T, 2])")
-    if traj[key].dtype.kind not in "fiu" or not np.isfinite(traj[key]).all():
+    # Checked as float32, what the discriminator reads: 1e300 in a float64 file would become inf there.
+    if traj[key].dtype.kind not in "fiu" or not np.isfinite(traj[key].astype(np.float32)).all():
       raise ValueError(f"{path}: {key} must hold finite numbers (it has dtype {traj[key].dtype}"
-                       f"{'' if traj[key].dtype.kind not in 'fiu' else ' and NaN or infinite entries'})")  # fmt: skip
+                       f"{'' if traj[key].dtype.kind not in 'fiu' else ' and NaN, infinite or beyond-float32 entries'})")  # fmt: skip
+  if traj["com_xy"].shape[1] != 2:
+    raise ValueError(f"{path}: com_xy has shape {traj['com_xy'].shape} (expected [T, 2], the x-y centre of mass per state)")
   if len(traj["obs"]) < 1 or len(traj["com_xy"]) < 1:
     raise ValueError(f"{path}: an empty trajectory (obs {traj['obs'].shape}, com_xy {traj['com_xy'].shape}); T must be >= 1")
+  if len(traj["obs"]) != len(traj["com_xy"]):
+    raise ValueError(f"{path}: obs has {len(traj['obs'])} states but com_xy {len(traj['com_xy'])}; both must hold the same T states")
+  if "skill" in traj and (traj["skill"].shape != () or traj["skill"].dtype.kind not in "iu"):
+    raise ValueError(f"{path}: skill (the label of the skill that made it) must be one integer "
+                     f"(got dtype {traj['skill'].dtype}, shape {traj['skill'].shape}); drop it if the skill is unknown")  # fmt: skip
+  if "env" in traj and (traj["env"].shape != () or traj["env"].dtype.kind != "U"):
+    raise ValueError(f"{path}: env (the env it was recorded on) must be one string (got dtype {traj['env'].dtype}, "
+                     f"shape {traj['env'].shape}); drop it if unknown")  # fmt: skip
   return traj
 
 
-def infer(skills: FrozenSkills, traj: dict[str, np.ndarray]) -> tuple[int, np.ndarray, np.ndarray]:
+def infer(skills: FrozenSkills, traj: dict[str, np.ndarray], path: str | pathlib.Path = "expert") -> tuple[int, np.ndarray, np.ndarray]:
   lib = skills.library
+  if "env" in traj and str(traj["env"]) != skills.env_name:
+    raise ValueError(f"{path}: recorded on env {str(traj['env'])!r}, but the skills were trained on {skills.env_name!r}; "
+                     "pass an expert of the bundle's env")  # fmt: skip
   if traj["obs"].ndim != 2 or traj["obs"].shape[1] != lib.obs_dim:
-    raise ValueError(f"expert obs has shape {traj['obs'].shape}; this bundle expects [T, {lib.obs_dim}]")
+    raise ValueError(f"{path}: obs has shape {traj['obs'].shape}, but this bundle's {skills.env_name!r} observations are "
+                     f"[T, {lib.obs_dim}]; is it an expert of another env?")  # fmt: skip
+  if "skill" in traj and not 0 <= int(traj["skill"]) < lib.num_skills:
+    raise ValueError(f"{path}: skill label {int(traj['skill'])} is not one of this bundle's skills [0, {lib.num_skills})")
   return lib.infer_skill(lib.features(obs=traj["obs"], com_xy=traj["com_xy"]))
 
 
@@ -118,7 +136,7 @@ def expert_paths(expert: str) -> list[pathlib.Path]:
   temp files (.NAME.XXXXXXXX.tmp.npz) are not experts."""
   path = pathlib.Path(expert)
   if path.is_dir():
-    paths = sorted(p for p in path.glob("*.npz") if not p.name.startswith("."))
+    paths = sorted(p for p in path.glob("*.npz") if not p.name.startswith(".") and p.is_file())
     if not paths:
       raise FileNotFoundError(f"{path}: folder holds no expert .npz files (write some with diayn-warp make-experts)")
     return paths
@@ -132,7 +150,7 @@ def imitate(cfg: ImitateConfig) -> dict:
   skills = FrozenSkills.load(cfg.bundle, device)
   paths = expert_paths(cfg.expert)
   trajs = [load_expert(p) for p in paths]
-  inferred = [infer(skills, t) for t in trajs]
+  inferred = [infer(skills, t, p) for p, t in zip(paths, trajs)]
   steps = max(len(t["obs"]) for t in trajs)
   env = make_env(skills, len(trajs), device, seed=cfg.seed, max_episode_steps=max(steps, 1),
                  sized_by="fewer or shorter expert trajectories")  # fmt: skip
@@ -161,7 +179,8 @@ def imitate(cfg: ImitateConfig) -> dict:
   if cfg.out:
     out = pathlib.Path(cfg.out)
   else:
-    out = paths[0].with_suffix(".imitation.json") if len(paths) == 1 else pathlib.Path(cfg.expert) / "imitation.json"
+    folder = pathlib.Path(cfg.expert).is_dir()  # a folder's report is FOLDER/imitation.json, even for one expert
+    out = pathlib.Path(cfg.expert) / "imitation.json" if folder else paths[0].with_suffix(".imitation.json")
   write_text(out, json.dumps(report, indent=2))
   for e in experts if len(experts) <= 3 else []:
     label = "" if e["expert_label"] is None else f" (expert was skill {e['expert_label']})"
@@ -192,7 +211,8 @@ def make_experts(cfg: MakeExpertsConfig) -> list[pathlib.Path]:
     path = folder / f"expert_{int(world_skill[w]):03d}_{w // k}.npz"
     with atomic_path(path) as tmp:
       with open(tmp, "wb") as f:
-        np.savez(f, obs=result.obs[:n, w].cpu().numpy(), com_xy=result.com_xy[:n, w].cpu().numpy(), skill=int(world_skill[w]))
+        np.savez(f, obs=result.obs[:n, w].cpu().numpy(), com_xy=result.com_xy[:n, w].cpu().numpy(), skill=int(world_skill[w]),
+                 env=skills.env_name)  # fmt: skip
     paths.append(path)
   print(f"wrote {len(paths)} expert trajectories ({k} skills x {cfg.episodes}, action noise {cfg.noise}) to {folder}")
   return paths
