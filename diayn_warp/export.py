@@ -29,27 +29,83 @@ from diayn_warp.atomic import FILE_MODE, atomic_path, hidden_name, writable_fold
 from diayn_warp.checks import one_line, output_file, output_folder
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.features import FeatureSpec
+from diayn_warp.sim.registry import UnknownEnvError, get_spec
 from diayn_warp.train import checkpoint as ckpt
 from diayn_warp.train.config import TrainConfig
 
 SCHEMA = "diayn-warp.skills"
 SCHEMA_VERSION = 2  # 2: twin-critic tensors stacked per layer (1: critic.q1.*, critic.q2.*)
 OPSET = 18
-IR_VERSION = 10  # accepted by onnxruntime >= 1.16
+IR_VERSION = 10  # accepted by onnxruntime >= 1.18 (1.16 and 1.17 read IR <= 9)
 _ABS_PATH = re.compile(rb"(/(home|root|tmp|usr|work|opt|Users|private)/|site-packages|[A-Za-z]:\\\\)")
+
+
+def obs_clip(env_info: dict) -> list[float | None]:
+  """The symmetric bound the env clipped each observation entry to before the networks saw it (None: none).
+
+  describe() records it; for checkpoints written before it did, the env's registered blocks give it, matched by
+  the entry's name ("qvel[3]:thigh_joint" is in block "qvel"), and entries of no known block get None."""
+  names = env_info["obs_names"]
+  if "obs_clip" in env_info:
+    return list(env_info["obs_clip"])
+  try:
+    blocks = get_spec(env_info["name"]).obs_blocks_fn(bool(env_info.get("include_xy")))
+  except UnknownEnvError:
+    return [None] * len(names)
+  bounds = {b.name: b.clip for b in blocks}
+  clip = [bounds.get(re.match(r"[A-Za-z_]*", n).group(), float("inf")) for n in names]
+  return [c if np.isfinite(c) else None for c in clip]
+
+
+def _bounds(clip: list[float | None]) -> torch.Tensor | None:
+  """A [dim] float32 tensor of bounds (inf where none), or None where no entry is clipped."""
+  if all(c is None for c in clip):
+    return None
+  return torch.tensor([float("inf") if c is None else float(c) for c in clip], dtype=torch.float32)
+
+
+class _Clamp(nn.Module):
+  """clamp(x, -bound, bound) per column, as the env's observe kernel applies it (Max and Min in the graph)."""
+
+  def __init__(self, bound: torch.Tensor):
+    super().__init__()
+    self.register_buffer("bound", bound)
+
+  def forward(self, x: torch.Tensor) -> torch.Tensor:
+    return torch.minimum(torch.maximum(x, -self.bound), self.bound)
+
+
+class DiscriminatorGraph(nn.Module):
+  """features -> logits, clipping observation features as the env did before the discriminator saw them."""
+
+  def __init__(self, agent: DIAYNAgent, clip: list[float | None]):
+    super().__init__()
+    feat = agent.features
+    bound = None if feat.kind == "xy" else _bounds([clip[i] for i in (feat.indices or range(agent.obs_dim))])
+    self.clamp = _Clamp(bound) if bound is not None else nn.Identity()
+    self.discriminator = agent.discriminator
+
+  def forward(self, features: torch.Tensor) -> torch.Tensor:
+    return self.discriminator(self.clamp(features))
 
 
 class PolicyGraph(nn.Module):
   """(obs, skill) -> deterministic action, plus the Gaussian's pre-tanh mean and log-std.
+
+  Observation entries the env clips (hopper's velocities, ant's contact forces) are clipped first,
+  so a caller that computes the observation from MuJoCo state gets the action the trained policy
+  would take.
 
   The first layer's one-hot columns are folded into a [K, H] table that the skill indexes
   (obs @ W_obs + table[z] equals concat(obs, one_hot(z)) @ W + b), which removes the one-hot
   ops and a third of the first layer's work from the graph.
   """
 
-  def __init__(self, agent: DIAYNAgent):
+  def __init__(self, agent: DIAYNAgent, clip: list[float | None] | None = None):
     super().__init__()
     actor, obs_dim = agent.actor, agent.obs_dim
+    bound = _bounds(clip or [None] * obs_dim)
+    self.clamp = _Clamp(bound) if bound is not None else nn.Identity()
     first = actor.trunk[0]
     self.obs_layer = nn.Linear(obs_dim, first.out_features, bias=False)
     with torch.no_grad():
@@ -62,6 +118,7 @@ class PolicyGraph(nn.Module):
 
   def forward(self, obs: torch.Tensor, skill: torch.Tensor):
     # addmm exports as one Gemm whose C input is the skill's row (no separate Add node)
+    obs = self.clamp(obs)
     first = torch.addmm(nn.functional.embedding(skill, self.skill_table), obs, self.obs_layer.weight.T)
     mean, log_std = self.actor.heads(self.rest(first))
     action = torch.tanh(mean)
@@ -161,11 +218,12 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
   as_zip = out.suffix == ".zip"
   agent = agent.to("cpu").eval()
   k, obs_dim, feat = agent.num_skills, agent.obs_dim, agent.features
+  clip = obs_clip(env_info)
   key_facts = {
     "diayn_warp.schema_version": SCHEMA_VERSION, "diayn_warp.env": env_info["name"], "diayn_warp.num_skills": k,
     "diayn_warp.obs_dim": obs_dim, "diayn_warp.act_dim": agent.act_dim,
     "diayn_warp.action_low": env_info["action_low"], "diayn_warp.action_high": env_info["action_high"],
-    "diayn_warp.discriminator": {"on": config.disc.on, **feat.to_json()},
+    "diayn_warp.discriminator": {"on": config.disc.on, **feat.to_json()}, "diayn_warp.obs_clip": clip,
   }  # fmt: skip
   with writable_folder(out.parent):
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -174,10 +232,10 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
     tmp = pathlib.Path(tmp_name) / "bundle"
     tmp.mkdir()
     _export_onnx(
-      PolicyGraph(agent), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
+      PolicyGraph(agent, clip), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
       ["action", "mean", "log_std"], tmp / "policy.onnx", key_facts,
     )  # fmt: skip
-    _export_onnx(agent.discriminator, (torch.zeros(2, feat.dim),), ["features"], ["logits"], tmp / "discriminator.onnx", key_facts)
+    _export_onnx(DiscriminatorGraph(agent, clip), (torch.zeros(2, feat.dim),), ["features"], ["logits"], tmp / "discriminator.onnx", key_facts)
     tensors = agent.prefixed_tensors(("actor", "critic", "critic_target", "discriminator"))
     tensors["log_alpha"] = agent.log_alpha.detach().reshape(1).contiguous()
     save_file(tensors, str(tmp / "weights.safetensors"), metadata={"format": "pt", "schema": SCHEMA})
@@ -187,7 +245,7 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
       "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
       "env": {k2: env_info[k2] for k2 in ("name", "gym_id", "mjcf_sha256", "frame_skip", "timestep", "control_dt",
                                           "max_episode_steps", "include_xy")},  # fmt: skip
-      "observation": {"dim": obs_dim, "names": env_info["obs_names"], "indices": list(range(obs_dim))},
+      "observation": {"dim": obs_dim, "names": env_info["obs_names"], "indices": list(range(obs_dim)), "clip": clip},
       "action": {"dim": agent.act_dim, "names": env_info["action_names"], "low": env_info["action_low"],
                  "high": env_info["action_high"]},  # fmt: skip
       "skills": {"count": k, "prior": [1.0 / k] * k},

@@ -106,6 +106,8 @@ def first_line(exc: BaseException) -> str:
 
 
 _FIX = "export the bundle again with diayn-warp export"
+# A model newer than this reader's onnx or onnxruntime: exporting again writes the same versions.
+UPGRADE = "upgrade onnx and onnxruntime (pip install -U onnx onnxruntime), which read newer IR versions and opsets"
 _MISSING = object()
 
 
@@ -194,6 +196,10 @@ MANIFEST_FIELDS: dict[str | tuple[str, ...], _Field] = {
   "env.include_xy": _Field("true or false", lambda v, m: isinstance(v, bool)),
   "observation": _object(),
   "observation.dim": _count(),
+  "observation.names": _list_of("observation.dim", "strings", lambda x, i, m: isinstance(x, str), optional=True),
+  # optional: bundles exported before it was recorded lack it (their models clip nothing either)
+  "observation.clip": _list_of("observation.dim", "finite numbers > 0 or nulls",
+                               lambda x, i, m: x is None or (_finite(x) and x > 0), optional=True),
   "action": _object(),
   "action.dim": _count(),
   "action.low": _list_of("action.dim", "finite numbers", lambda x, i, m: _finite(x)),
@@ -302,6 +308,7 @@ def _model_facts(manifest: dict) -> dict:
     "diayn_warp.obs_dim": manifest["observation"]["dim"], "diayn_warp.act_dim": manifest["action"]["dim"],
     "diayn_warp.action_low": manifest["action"]["low"], "diayn_warp.action_high": manifest["action"]["high"],
     "diayn_warp.discriminator": {"on": manifest["discriminator"]["on"], **manifest["discriminator"]["input"]},
+    "diayn_warp.obs_clip": manifest["observation"].get("clip"),
   }  # fmt: skip
 
 
@@ -337,7 +344,9 @@ def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
       model = onnx.load(str(folder / name))
       onnx.checker.check_model(model)
     except Exception as exc:
-      raise BundleError(f"{name}: not a valid ONNX model ({first_line(exc)}); {_FIX}") from None
+      text = first_line(exc)
+      raise BundleError(f"{name}: not a valid ONNX model ({text}); "
+                        f"{UPGRADE if 'higher than the checker' in text else _FIX}") from None  # fmt: skip
     _check_model_facts(name, model, manifest)
     for kind, values, want in (("input", model.graph.input, inputs), ("output", model.graph.output, outputs)):
       shapes = {v.name: [d.dim_value if d.HasField("dim_value") else None for d in v.type.tensor_type.shape.dim] for v in values}

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import os
 import pathlib
+import re
 import threading
 from typing import Callable
 
 import numpy as np
 import onnxruntime as ort
 
-from skill_library.bundle import BundleError, check_files, check_onnx, first_line, open_bundle, read_manifest
+from skill_library.bundle import UPGRADE, BundleError, check_files, check_onnx, first_line, open_bundle, read_manifest
 
 THREADS_PER_CPU = 4  # onnxruntime starts every thread it is given: a huge count hangs, and past the cores none help
 
@@ -57,7 +58,9 @@ def _session(path: pathlib.Path, threads: int) -> ort.InferenceSession:
   try:
     return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
   except Exception as exc:
-    raise BundleError(f"{path.name}: onnxruntime cannot load it ({first_line(exc)})") from None
+    text = first_line(exc)
+    hint = f"; {UPGRADE}" if re.search(r"IR version|opset", text, re.IGNORECASE) else ""
+    raise BundleError(f"{path.name}: onnxruntime cannot load it ({text}){hint}") from None
 
 
 class _BoundBatchOne:

@@ -4,6 +4,7 @@ import hashlib
 import json
 import os
 import pathlib
+import re
 import shutil
 import subprocess
 import sys
@@ -77,6 +78,66 @@ def test_onnx_rescales_to_non_unit_action_bounds(tmp_path):
   got = lib.act(obs.numpy(), skill.numpy())
   assert np.abs(got - expected).max() <= 1e-5
   assert (got >= low - 1e-6).all() and (got <= high + 1e-6).all() and got[:, 2].min() >= 0.0
+
+
+_HOPPER_OBS = ["qpos[1]:rootz", "qpos[2]:rooty", "qpos[3]:thigh_joint", "qpos[4]:leg_joint", "qpos[5]:foot_joint",
+               "qvel[0]:rootx", "qvel[1]:rootz", "qvel[2]:rooty", "qvel[3]:thigh_joint", "qvel[4]:leg_joint",
+               "qvel[5]:foot_joint"]  # fmt: skip
+
+
+@pytest.mark.parametrize("recorded", [True, False])  # by describe(), or (older checkpoints) from the registry
+def test_the_envs_observation_clip_is_stated_and_baked_into_both_models(tmp_path, recorded):
+  """hopper clips its velocities to +-10 before the networks see them: a caller feeding raw MuJoCo
+  values used to get another action (ant's contact forces, clipped to +-1: up to 2.0 apart)."""
+  torch.manual_seed(2)
+  clip = [None] * 5 + [10.0] * 6
+  info = {**_env_info(11, 3), "name": "hopper", "gym_id": "Hopper-v5", "obs_names": _HOPPER_OBS,
+          **({"obs_clip": clip} if recorded else {})}  # fmt: skip
+  cfg = TrainConfig(env="hopper", skills=4, disc=DiscriminatorConfig(input="indices", indices=(0, 7, 8)))
+  features = FeatureSpec.resolve(cfg.disc, _HOPPER_OBS)
+  agent = DIAYNAgent(11, 3, 4, features, -np.ones(3), np.ones(3), SACConfig(), cfg.disc, "cpu")
+  with torch.no_grad():
+    for p in agent.parameters():
+      p.mul_(3)
+  path = write_bundle(agent, info, cfg, {}, tmp_path / "hopper.skills")
+  lib = SkillLibrary.load(path)
+  assert lib.manifest["observation"]["clip"] == clip
+  obs = np.random.default_rng(0).standard_normal((64, 11)).astype(np.float32) * 50
+  seen = np.clip(obs, -np.array([np.inf] * 5 + [10.0] * 6), np.array([np.inf] * 5 + [10.0] * 6)).astype(np.float32)
+  skill = np.arange(64) % 4
+  with torch.no_grad():
+    x = policy_input(torch.from_numpy(seen), torch.from_numpy(skill), 4)
+    expected = agent.actor.deterministic(x).numpy()
+    logits = agent.discriminator(torch.from_numpy(seen[:, [0, 7, 8]])).numpy()
+  assert np.abs(lib.act(obs, skill) - expected).max() <= 1e-5
+  assert np.abs(lib.act(obs[3], 3) - expected[3]).max() <= 1e-5  # the bound batch-one path
+  assert np.abs(lib.skill_logits(lib.features(obs=obs)) - logits).max() <= 1e-5 * np.abs(logits).max()  # float32
+  # The clip is one of the facts baked into the models: an edited manifest is refused.
+  m = json.loads((path / "manifest.json").read_text())
+  m["observation"]["clip"] = [None] * 11
+  (path / "manifest.json").write_text(json.dumps(m))
+  with pytest.raises(BundleError, match=r"^policy.onnx: its diayn_warp.obs_clip .* disagrees with manifest.json's"):
+    SkillLibrary.load(path)
+  m["observation"]["clip"] = [0.0] * 11
+  (path / "manifest.json").write_text(json.dumps(m))
+  with pytest.raises(BundleError, match=r"^manifest.json: observation.clip must be a list of 11 finite numbers > 0 or nulls"):
+    SkillLibrary.load(path)
+  m["observation"]["clip"], m["observation"]["names"] = clip, ["x"]
+  (path / "manifest.json").write_text(json.dumps(m))
+  with pytest.raises(BundleError, match=r"^manifest.json: observation.names must be a list of 11 strings \(got \['x'\]\)"):
+    SkillLibrary.load(path)
+
+
+def test_features_refuse_observations_of_another_width(tmp_path):
+  """Kind "indices" picked its columns out of any array at least that wide (a 9-wide one for 5 entries)."""
+  cfg = TrainConfig(env="half_cheetah", skills=3, disc=DiscriminatorConfig(input="indices", indices=(1, 3)))
+  agent = DIAYNAgent(5, 2, 3, FeatureSpec.resolve(cfg.disc, _env_info(5, 2)["obs_names"]), -np.ones(2), np.ones(2),
+                     SACConfig(), cfg.disc, "cpu")  # fmt: skip
+  lib = SkillLibrary.load(write_bundle(agent, _env_info(5, 2), cfg, {}, tmp_path / "idx.skills"))
+  assert np.array_equal(lib.features(obs=np.arange(5.0)), [[1.0, 3.0]])
+  for shape in ((2, 4), (1, 9), (2, 2, 5)):
+    with pytest.raises(ValueError, match="^" + re.escape(f"obs must be [batch, 5] or [5] (got shape {shape})") + "$"):
+      lib.features(obs=np.zeros(shape))
 
 
 def test_onnx_files_are_self_contained_and_portable(untrained):
@@ -459,6 +520,40 @@ def test_node_program_matches_python(trained, tmp_path, node_example):
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr == f"run_skill: error: skill must be a whole number in [0, 4) (got {skill})\n"
+  # A string or null used to run as NaN (null actions, exit 0); a non-list was "rows.every is not a function".
+  for rows in ([[0, 1, 2, "x"]], [[0, 1, 2, None]], {"obs": 1}, []):
+    (tmp_path / "bad.json").write_text(json.dumps(rows))
+    proc = subprocess.run(["node", str(node_example / "run_skill.js"), str(bundle), "1", str(tmp_path / "bad.json")],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr == (f"run_skill: error: {tmp_path / 'bad.json'}: expected a non-empty list of observations, "
+                           "each a list of 4 finite numbers\n")
+
+
+def test_a_model_newer_than_onnx_or_onnxruntime_names_the_upgrade_not_a_re_export(trained, tmp_path):
+  """Exporting again writes the same IR version and opset: the fix for a reader too old to load them is an upgrade."""
+  import onnx
+
+  from skill_library.bundle import UPGRADE
+
+  for field, value, verify, said in (("ir_version", 99, True, "higher than the checker's"),
+                                     ("ir_version", onnx.IR_VERSION + 1, False, "IR version"),
+                                     ("opset", 99, True, "opset")):  # fmt: skip
+    target = tmp_path / f"{field}{value}{verify}.skills"
+    shutil.copytree(trained[1], target)
+    model = onnx.load(str(target / "policy.onnx"))
+    if field == "opset":
+      model.opset_import[0].version = value
+    else:
+      model.ir_version = value
+    (target / "policy.onnx").write_bytes(model.SerializeToString())
+    m = json.loads((target / "manifest.json").read_text())
+    m["files"]["policy.onnx"] = hashlib.sha256((target / "policy.onnx").read_bytes()).hexdigest()
+    (target / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError) as raised:
+      SkillLibrary.load(target, verify=verify)
+    text = str(raised.value)
+    assert text.startswith("policy.onnx: ") and said in text and text.endswith(UPGRADE) and "\n" not in text, text
 
 
 def test_infer_skill_sums_log_posteriors_over_the_states(trained):
@@ -471,17 +566,3 @@ def test_infer_skill_sums_log_posteriors_over_the_states(trained):
   assert np.allclose(scores, expected, atol=1e-6) and z == int(np.argmax(expected))
   both = expected - expected.max()  # a uniform prior: the posterior is softmax of the summed log q
   assert np.allclose(posterior, np.exp(both) / np.exp(both).sum(), atol=1e-9)
-
-
-def test_features_refuse_observations_of_another_width(tmp_path):
-  """Indices of a narrower obs raised IndexError, of a wider one cut another layout silently."""
-  torch.manual_seed(0)
-  disc = DiscriminatorConfig(input="indices", indices=(2, 3))
-  cfg = TrainConfig(env="half_cheetah", skills=3, disc=disc)
-  features = FeatureSpec.resolve(disc, _env_info(4, 2)["obs_names"])
-  agent = DIAYNAgent(4, 2, 3, features, -np.ones(2), np.ones(2), SACConfig(), disc, "cpu")
-  lib = SkillLibrary.load(write_bundle(agent, _env_info(4, 2), cfg, {}, tmp_path / "idx.skills"))
-  assert np.array_equal(lib.features(obs=np.arange(8.0).reshape(2, 4)), [[2, 3], [6, 7]])
-  for shape in ((5, 2), (5, 6), (2, 2, 4)):
-    with pytest.raises(ValueError, match=rf"^obs must be \[batch, 4\] or \[4\] \(got shape \({shape[0]}, "):
-      lib.features(obs=np.zeros(shape))

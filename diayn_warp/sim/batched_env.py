@@ -67,6 +67,7 @@ class BatchedEnv:
     self.action_high = mjm.actuator_ctrlrange[:, 1].astype(np.float32).copy()
     layout = observation_layout(self.spec, mjm, self.spec.obs_blocks_fn(include_xy))
     self.obs_names = [row[4] for row in layout]
+    self.obs_clip = [float(row[3]) for row in layout]  # the symmetric bound of each entry (inf: none)
     self._needs_cvel = any(row[0] == int(ObsSource.CVEL) for row in layout)
     self.obs_dim = len(layout)
     self.act_dim = self.nu
@@ -392,6 +393,7 @@ class BatchedEnv:
       "max_episode_steps": self.max_episode_steps,
       "include_xy": self.include_xy,
       "obs_names": list(self.obs_names),
+      "obs_clip": [c if math.isfinite(c) else None for c in self.obs_clip],  # JSON has no inf
       "action_names": [mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_ACTUATOR, i) or f"actuator{i}" for i in range(mjm.nu)],
       "action_low": self.action_low.tolist(),
       "action_high": self.action_high.tolist(),

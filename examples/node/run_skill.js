@@ -38,7 +38,11 @@ async function main() {
   const skill = Number(skillArg);
   if (!(skill < manifest.skills.count)) fail(`skill must lie in [0, ${manifest.skills.count}) (got ${skill})`);
   const rows = JSON.parse(fs.readFileSync(obsFile, "utf8"));
-  if (!rows.every((r) => r.length === obsDim)) fail(`every observation needs ${obsDim} numbers`);
+  // A string or null would become NaN (printed as null actions), an object a TypeError: refuse them instead.
+  const isRow = (r) => Array.isArray(r) && r.length === obsDim && r.every((x) => typeof x === "number" && Number.isFinite(x));
+  if (!Array.isArray(rows) || rows.length === 0 || !rows.every(isRow)) {
+    fail(`${obsFile}: expected a non-empty list of observations, each a list of ${obsDim} finite numbers`);
+  }
 
   const session = await ort.InferenceSession.create(policyPath, { executionProviders: ["cpu"] });
   const obs = new ort.Tensor("float32", Float32Array.from(rows.flat()), [rows.length, obsDim]);
