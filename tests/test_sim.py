@@ -185,6 +185,12 @@ def test_vector_env_same_step_autoreset():
   assert np.all(np.abs(obs[:, :2]) < 0.2)
   assert np.all(infos["final_obs"][:, :2] > 0.15)
   assert np.allclose(infos["final_com_xy"], infos["final_obs"][:, :2]) and np.allclose(infos["com_xy"], obs[:, :2])
+  # final_info holds the terminal infos, masked as Gymnasium's SyncVectorEnv masks them.
+  final = infos["final_info"]
+  assert infos["_final_info"].all() and final["_com_xy"].all() and np.array_equal(final["com_xy"], infos["final_com_xy"])
+  assert np.array_equal(final["reward_ctrl"], infos["reward_ctrl"]) and set(final) >= {"x_velocity", "unstable"}
+  _, _, _, _, infos = venv.step(np.ones((3, 2), np.float32))
+  assert not infos["_final_info"].any() and not infos["final_info"]["_x_velocity"].any()
   made = gym.make_vec(gym_id("point_nav"), num_envs=2, vectorization_mode="vector_entry_point", device="cpu")
   assert isinstance(made, WarpVectorEnv) and made.reset(seed=0)[0].shape == (2, 4)
   # Two envs reset without a seed start apart (as Gymnasium's own do); a config seed is kept.

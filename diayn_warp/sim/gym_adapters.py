@@ -7,8 +7,10 @@ returned observation is the first of its new episode, and the terminal observati
 observation (for envs that did not finish it equals the returned observation);
 ``infos["_final_obs"]`` masks the envs that finished. Worlds whose physics diverged are reset
 with ``truncated=True`` and flagged in ``infos["unstable"]``, their final observation zeros: drop those transitions.
-The other infos (reward terms, x_velocity, unstable) are the step's own, also for finished envs (there is no
-``final_info``); ``com_xy`` is the new episode's, ``final_com_xy`` the terminal one. Gymnasium 1.4's vector
+The other infos (reward terms, x_velocity, unstable) are the step's own, also for finished envs;
+``com_xy`` is the new episode's, ``final_com_xy`` the terminal one. As in Gymnasium, ``infos["final_info"]``
+holds a finished env's terminal infos (``com_xy`` there is the terminal one), each key masked by its
+``_key`` entry, and ``infos["_final_info"]`` masks the envs that finished. Gymnasium 1.4's vector
 observation wrappers (NormalizeObservation, TransformObservation, ...) refuse SAME_STEP envs; its reward
 and action wrappers and RecordEpisodeStatistics work.
 """
@@ -100,7 +102,12 @@ class WarpVectorEnv(VectorEnv):
     infos = _infos(env)
     infos["final_obs"] = env.final_obs.cpu().numpy().copy()
     infos["final_com_xy"] = env.final_com_xy.cpu().numpy().copy()
-    infos["_final_obs"] = env.done.cpu().numpy().copy()
+    done = env.done.cpu().numpy().copy()
+    infos["_final_obs"] = done
+    final_info = {**{k: v for k, v in infos.items() if k.startswith("reward_") or k in ("x_velocity", "unstable")},
+                  "com_xy": infos["final_com_xy"]}  # fmt: skip
+    infos["final_info"] = {**final_info, **{f"_{k}": done for k in final_info}}
+    infos["_final_info"] = done
     return (
       env.obs.cpu().numpy().copy(),
       env.reward.cpu().numpy().copy(),
