@@ -138,11 +138,11 @@ class SkillLibrary:
   # ---------------------------------------------------------------------------------- policy
   def _inputs(self, obs, skill) -> tuple[np.ndarray, np.ndarray, bool]:
     obs = np.asarray(obs, dtype=np.float32)
-    single = obs.ndim == 1
+    given_shape, single = obs.shape, obs.ndim == 1
     if single:
       obs = obs[None]
     if obs.ndim != 2 or obs.shape[1] != self.obs_dim or obs.shape[0] == 0:
-      raise ValueError(f"obs must be [batch, {self.obs_dim}] (batch >= 1) or [{self.obs_dim}] (got shape {obs.shape})")
+      raise ValueError(f"obs must be [batch, {self.obs_dim}] (batch >= 1) or [{self.obs_dim}] (got shape {given_shape})")
     if _is_index(skill):
       if not 0 <= skill < self.num_skills:
         raise ValueError(f"skill must lie in [0, {self.num_skills}) (got {skill})")
@@ -150,13 +150,17 @@ class SkillLibrary:
     given = np.asarray(skill)
     if given.dtype.kind not in "iu":  # a float would be truncated to another skill, a bool read as 0 or 1
       raise TypeError(f"skill must be an integer or integers (got {type(skill).__name__} of dtype {given.dtype})")
+    if given.ndim > 1:  # flattening [[0, 1], [2, 3]] would pair skills with observations by accident
+      raise ValueError(f"skill must be one integer or [batch] integers (got shape {given.shape})")
+    if given.size == 0:
+      raise ValueError(f"got 0 skills for {obs.shape[0]} observations")
+    if given.min() < 0 or given.max() >= self.num_skills:  # before the int64 cast, which wraps a large uint64
+      raise ValueError(f"skill must lie in [0, {self.num_skills}) (got {given.min()}..{given.max()})")
     skill = given.astype(np.int64).reshape(-1)
     if skill.shape[0] == 1 and obs.shape[0] > 1:
       skill = np.repeat(skill, obs.shape[0])
     if skill.shape[0] != obs.shape[0]:
       raise ValueError(f"got {skill.shape[0]} skills for {obs.shape[0]} observations")
-    if skill.min() < 0 or skill.max() >= self.num_skills:
-      raise ValueError(f"skill must lie in [0, {self.num_skills}) (got {skill.min()}..{skill.max()})")
     return obs, skill, single
 
   def act(self, obs, skill) -> np.ndarray:

@@ -257,6 +257,13 @@ def test_skills_must_be_integers_and_batches_non_empty(trained):
     lib.sample(obs, 1, rng="seed")
   with pytest.raises(ValueError, match=r"^obs must be \[batch, 4\] \(batch >= 1\) or \[4\] \(got shape \(0, 4\)\)$"):
     lib.act(np.zeros((0, 4)), [])
+  # The shape passed is named (not its batched form); a skill grid is not flattened; a large uint64 does not wrap to -1.
+  with pytest.raises(ValueError, match=r"^obs must be \[batch, 4\] \(batch >= 1\) or \[4\] \(got shape \(3,\)\)$"):
+    lib.act(np.zeros(3), np.array([0]))
+  with pytest.raises(ValueError, match=r"^skill must be one integer or \[batch\] integers \(got shape \(2, 2\)\)$"):
+    lib.act(np.zeros((4, 4)), np.array([[0, 1], [2, 3]]))
+  with pytest.raises(ValueError, match=r"^skill must lie in \[0, 4\) \(got 18446744073709551615\.\.18446744073709551615\)$"):
+    lib.act(np.zeros((1, 4)), np.array([2**64 - 1], dtype=np.uint64))
   with pytest.raises(ValueError, match=r"^features must be \[batch, 4\] \(batch >= 1\) or \[4\] \(got shape \(2, 4, 4\)\)$"):
     lib.skill_logits(np.zeros((2, 4, 4)))
   with pytest.raises(ValueError, match=r"^an empty trajectory: infer_skill needs features of one state or more"):
