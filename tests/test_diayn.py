@@ -748,3 +748,29 @@ def test_evaluation_scores_each_worlds_first_episode_only():
   assert torch.allclose(torch.tensor(result["eval/per_skill_end_xy"]), xy[2], atol=1e-6)
   assert result["eval/per_skill_x_velocity"] == pytest.approx(torch.stack(velocity).mean(0).tolist())
   assert result["eval/coverage_cells"] == len({tuple(c) for c in torch.floor(torch.cat(xy)).tolist()})
+
+
+def test_throughput_leaves_out_checkpoint_saves(tmp_path, monkeypatch):
+  """env steps/s counts the loop's own time: a save inside an interval (~25% of a short one) is left
+  out, as evaluation is. A clock that moves 1 s per collection and 1000 s per save tells them apart."""
+  import time
+
+  clock = [0.0]
+  collect, save = Runner.collect, Runner.save
+
+  def timed(method, seconds):
+    def run(self, *args, **kwargs):
+      out = method(self, *args, **kwargs)
+      clock[0] += seconds
+      return out
+
+    return run
+
+  monkeypatch.setattr(time, "perf_counter", lambda: clock[0])
+  monkeypatch.setattr(Runner, "collect", timed(collect, 1.0))
+  monkeypatch.setattr(Runner, "save", timed(save, 1000.0))
+  runner = Runner(_small(tmp_path, run_name="clock", skills=3, worlds=4, steps=1_600, log_interval=400,
+                         checkpoint_interval=400, learning_starts=200, batch_size=32, eval_steps=5))  # fmt: skip
+  runner.train()
+  rates = [r["perf/env_steps_per_s"] for r in runner.logger.records()]
+  assert len(rates) == 4 and rates == [4.0] * 4  # 4 worlds' steps per collection second, saves or not
