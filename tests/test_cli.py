@@ -2,6 +2,7 @@
 
 import pathlib
 import re
+import warnings
 
 import pytest
 
@@ -220,7 +221,8 @@ def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
   np.savez(tmp_path / "huge.npz", obs=np.full((3, 4), 1e300), com_xy=np.zeros((3, 2)))  # inf as float32
   for name in ("nan.npz", "huge.npz"):
     with pytest.raises(ValueError, match=rf"{name}: obs must hold finite numbers \(it has dtype float(32|64) and NaN, infinite "
-                                         r"or beyond-float32 entries\)$"):  # fmt: skip
+                                         r"or beyond-float32 entries\)$"), warnings.catch_warnings():  # fmt: skip
+      warnings.simplefilter("error")  # the float32 cast's overflow warning was a second line on stderr
       load_expert(tmp_path / name)
   ok = {"obs": np.ones((3, 4), np.float32), "com_xy": np.zeros((3, 2), np.float32)}
   bad = {

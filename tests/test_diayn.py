@@ -748,6 +748,21 @@ def test_evaluation_scores_each_worlds_first_episode_only():
   assert torch.allclose(torch.tensor(result["eval/per_skill_end_xy"]), xy[2], atol=1e-6)
   assert result["eval/per_skill_x_velocity"] == pytest.approx(torch.stack(velocity).mean(0).tolist())
   assert result["eval/coverage_cells"] == len({tuple(c) for c in torch.floor(torch.cat(xy)).tolist()})
+  # A world whose episode ends before the others' (a hopper that falls) is scored up to its end only.
+  xy.clear()
+  velocity.clear()
+
+  def first_world_ends_at_once(action):
+    recorded_step(action)
+    if len(xy) == 1:
+      evaluator.env.done[0] = True
+
+  evaluator.env.step = first_world_ends_at_once
+  result = evaluator.run()
+  assert len(xy) == 3
+  assert result["eval/per_skill_end_xy"][0] == pytest.approx(xy[0][0].tolist(), abs=1e-6)
+  assert result["eval/per_skill_x_velocity"][0] == pytest.approx(float(velocity[0][0]))
+  assert result["eval/per_skill_x_velocity"][1:] == pytest.approx(torch.stack(velocity).mean(0)[1:].tolist())
 
 
 def test_throughput_leaves_out_checkpoint_saves(tmp_path, monkeypatch):

@@ -243,7 +243,9 @@ def test_gym_adapters_first_reset_uses_the_config_seed_and_close_releases_the_wo
   given = WarpVectorEnv("point_nav", num_envs=2, device="cpu")
   assert np.array_equal(configured.reset()[0], given.reset(seed=3)[0])
   assert configured.np_random_seed == given.np_random_seed == 3
-  assert np.array_equal(WarpEnv("point_nav", seed=3).reset()[0], WarpEnv("point_nav").reset(seed=3)[0])
+  single_configured, single_given = WarpEnv("point_nav", seed=3), WarpEnv("point_nav")
+  assert np.array_equal(single_configured.reset()[0], single_given.reset(seed=3)[0])
+  assert single_configured.np_random_seed == single_given.np_random_seed == 3  # as the vector env's
   for env, action in ((given, np.zeros((2, 2), np.float32)), (WarpEnv("point_nav"), np.zeros(2, np.float32))):
     env.reset(seed=0)
     env.close()

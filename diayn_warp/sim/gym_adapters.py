@@ -104,10 +104,11 @@ class WarpVectorEnv(VectorEnv):
     infos["final_com_xy"] = env.final_com_xy.cpu().numpy().copy()
     done = env.done.cpu().numpy().copy()
     infos["_final_obs"] = done
-    final_info = {**{k: v for k, v in infos.items() if k.startswith("reward_") or k in ("x_velocity", "unstable")},
-                  "com_xy": infos["final_com_xy"]}  # fmt: skip
-    infos["final_info"] = {**final_info, **{f"_{k}": done for k in final_info}}
-    infos["_final_info"] = done
+    # Arrays of their own, as Gymnasium's are: a wrapper that edits one in place leaves the others.
+    final_info = {**{k: v.copy() for k, v in infos.items() if k.startswith("reward_") or k in ("x_velocity", "unstable")},
+                  "com_xy": infos["final_com_xy"].copy()}  # fmt: skip
+    infos["final_info"] = {**final_info, **{f"_{k}": done.copy() for k in final_info}}
+    infos["_final_info"] = done.copy()
     return (
       env.obs.cpu().numpy().copy(),
       env.reward.cpu().numpy().copy(),
@@ -132,11 +133,11 @@ class WarpEnv(gym.Env):
     self._config, self._seeded = config, False
 
   def reset(self, *, seed: int | None = None, options: dict | None = None):
-    super().reset(seed=seed)
     env = _check_open(self)
     if not self._seeded:
       seed, self._seeded = _first_seed(seed, self._config), True
     env.reset(seed=seed)
+    super().reset(seed=None if seed is None else int(seed))  # after _first_seed: a config seed seeds np_random too
     return env.obs[0].cpu().numpy().copy(), {}
 
   def step(self, action):

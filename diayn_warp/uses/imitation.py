@@ -71,6 +71,11 @@ class MakeExpertsConfig:
     output_folder("out", self.out)
 
 
+def _finite_as_float32(x: np.ndarray) -> bool:
+  with np.errstate(over="ignore", invalid="ignore"):  # the cast's RuntimeWarning would be a second line of the error
+    return bool(np.isfinite(x.astype(np.float32)).all())
+
+
 def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
   path = pathlib.Path(path)
   if not path.is_file():
@@ -94,7 +99,7 @@ def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     if traj[key].ndim != 2:
       raise ValueError(f"{path}: {key} has shape {traj[key].shape} (expected obs [T, obs_dim] and com_xy [T, 2])")
     # Checked as float32, what the discriminator reads: 1e300 in a float64 file would become inf there.
-    if traj[key].dtype.kind not in "fiu" or not np.isfinite(traj[key].astype(np.float32)).all():
+    if traj[key].dtype.kind not in "fiu" or not _finite_as_float32(traj[key]):
       raise ValueError(f"{path}: {key} must hold finite numbers (it has dtype {traj[key].dtype}"
                        f"{'' if traj[key].dtype.kind not in 'fiu' else ' and NaN, infinite or beyond-float32 entries'})")  # fmt: skip
   if traj["com_xy"].shape[1] != 2:
