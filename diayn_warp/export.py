@@ -53,7 +53,7 @@ def obs_clip(env_info: dict) -> list[float | None]:
   except UnknownEnvError:
     return [None] * len(names)
   bounds = {b.name: b.clip for b in blocks}
-  clip = [bounds.get(re.match(r"[A-Za-z_]*", n).group(), float("inf")) for n in names]
+  clip = [bounds.get(re.split(r"[[:]", n)[0], float("inf")) for n in names]  # "qvel[3]:thigh" is in block "qvel"
   return [c if np.isfinite(c) else None for c in clip]
 
 
