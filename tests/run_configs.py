@@ -1,4 +1,4 @@
-"""Small configs the CPU tests train with."""
+"""Small configs the CPU tests train with, and a made-up env description for bundles of untrained agents."""
 
 from diayn_warp.diayn import DiscriminatorConfig, SACConfig
 from diayn_warp.train import TrainConfig
@@ -16,3 +16,12 @@ def tiny_sac():
 
 def tiny_disc():
   return DiscriminatorConfig(hidden=(64, 64))
+
+
+def bundle_env_info(obs_dim, act_dim):
+  return {
+    "name": "half_cheetah", "gym_id": "HalfCheetah-v5", "mjcf_sha256": "0" * 64, "frame_skip": 5, "timestep": 0.01,
+    "control_dt": 0.05, "max_episode_steps": 1000, "include_xy": False,
+    "obs_names": [f"o{i}" for i in range(obs_dim)], "action_names": [f"a{i}" for i in range(act_dim)],
+    "action_low": [-1.0] * act_dim, "action_high": [1.0] * act_dim,
+  }  # fmt: skip

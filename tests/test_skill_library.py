@@ -1,8 +1,7 @@
-"""Skill bundles: export parity with torch, a torch-free round trip, tampering, the CLI, Node.js."""
+"""Skill bundles read without torch: a torch-free round trip, sampling and inference, input checks, tampering, the CLI, Node.js."""
 
 import hashlib
 import json
-import os
 import pathlib
 import re
 import shutil
@@ -20,112 +19,9 @@ from diayn_warp.export import write_bundle
 from diayn_warp.train import TrainConfig
 from skill_library import BundleError, SkillLibrary
 from skill_library.cli import main as skill_cli
+from tests.run_configs import bundle_env_info as _env_info
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-
-def _env_info(obs_dim, act_dim):
-  return {
-    "name": "half_cheetah", "gym_id": "HalfCheetah-v5", "mjcf_sha256": "0" * 64, "frame_skip": 5, "timestep": 0.01,
-    "control_dt": 0.05, "max_episode_steps": 1000, "include_xy": False,
-    "obs_names": [f"o{i}" for i in range(obs_dim)], "action_names": [f"a{i}" for i in range(act_dim)],
-    "action_low": [-1.0] * act_dim, "action_high": [1.0] * act_dim,
-  }  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def untrained(tmp_path_factory):
-  """An untrained half_cheetah-sized agent (17 obs, 6 actions, 50 skills, 2 x 300) and its bundle."""
-  torch.manual_seed(0)
-  cfg = TrainConfig(env="half_cheetah", skills=50)
-  features = FeatureSpec.resolve(cfg.disc, _env_info(17, 6)["obs_names"])
-  agent = DIAYNAgent(17, 6, 50, features, -np.ones(6), np.ones(6), SACConfig(), DiscriminatorConfig(), "cpu")
-  path = write_bundle(agent, _env_info(17, 6), cfg, {}, tmp_path_factory.mktemp("b") / "cheetah.skills")
-  return agent, path
-
-
-@pytest.mark.parametrize("batch", [1, 4096])
-def test_onnx_matches_torch(untrained, batch):
-  agent, path = untrained
-  lib = SkillLibrary.load(path)
-  gen = torch.Generator().manual_seed(batch)
-  obs = torch.randn(batch, 17, generator=gen) * 3
-  skill = torch.randint(0, 50, (batch,), generator=gen)
-  with torch.no_grad():
-    x = policy_input(obs, skill, 50)
-    mean, log_std = agent.actor.distribution_params(x)
-    action = agent.actor.deterministic(x)
-    logits = agent.discriminator(obs)
-  got_mean, got_log_std = lib.distribution(obs.numpy(), skill.numpy())
-  assert np.abs(lib.act(obs.numpy(), skill.numpy()) - action.numpy()).max() <= 1e-5
-  assert np.abs(got_mean - mean.numpy()).max() <= 1e-5
-  assert np.abs(got_log_std - log_std.numpy()).max() <= 1e-5
-  assert np.abs(lib.skill_logits(obs.numpy()) - logits.numpy()).max() <= 1e-5
-
-
-def test_onnx_rescales_to_non_unit_action_bounds(tmp_path):
-  """Unit bounds export without the rescale nodes; other bounds keep them (humanoid: +-0.4)."""
-  torch.manual_seed(1)
-  low, high = np.array([-0.4, -0.4, 0.0]), np.array([0.4, 0.8, 2.0])
-  info = {**_env_info(5, 3), "action_low": low.tolist(), "action_high": high.tolist()}
-  cfg = TrainConfig(env="half_cheetah", skills=4)
-  agent = DIAYNAgent(5, 3, 4, FeatureSpec.resolve(cfg.disc, info["obs_names"]), low, high, SACConfig(),
-                     DiscriminatorConfig(), "cpu")  # fmt: skip
-  lib = SkillLibrary.load(write_bundle(agent, info, cfg, {}, tmp_path / "bounds.skills"))
-  obs, skill = torch.randn(64, 5) * 3, torch.arange(64) % 4
-  with torch.no_grad():
-    expected = agent.actor.deterministic(policy_input(obs, skill, 4)).numpy()
-  got = lib.act(obs.numpy(), skill.numpy())
-  assert np.abs(got - expected).max() <= 1e-5
-  assert (got >= low - 1e-6).all() and (got <= high + 1e-6).all() and got[:, 2].min() >= 0.0
-
-
-_HOPPER_OBS = ["qpos[1]:rootz", "qpos[2]:rooty", "qpos[3]:thigh_joint", "qpos[4]:leg_joint", "qpos[5]:foot_joint",
-               "qvel[0]:rootx", "qvel[1]:rootz", "qvel[2]:rooty", "qvel[3]:thigh_joint", "qvel[4]:leg_joint",
-               "qvel[5]:foot_joint"]  # fmt: skip
-
-
-@pytest.mark.parametrize("recorded", [True, False])  # by describe(), or (older checkpoints) from the registry
-def test_the_envs_observation_clip_is_stated_and_baked_into_both_models(tmp_path, recorded):
-  """hopper clips its velocities to +-10 before the networks see them: a caller feeding raw MuJoCo
-  values used to get another action (ant's contact forces, clipped to +-1: up to 2.0 apart)."""
-  torch.manual_seed(2)
-  clip = [None] * 5 + [10.0] * 6
-  info = {**_env_info(11, 3), "name": "hopper", "gym_id": "Hopper-v5", "obs_names": _HOPPER_OBS,
-          **({"obs_clip": clip} if recorded else {})}  # fmt: skip
-  cfg = TrainConfig(env="hopper", skills=4, disc=DiscriminatorConfig(input="indices", indices=(0, 7, 8)))
-  features = FeatureSpec.resolve(cfg.disc, _HOPPER_OBS)
-  agent = DIAYNAgent(11, 3, 4, features, -np.ones(3), np.ones(3), SACConfig(), cfg.disc, "cpu")
-  with torch.no_grad():
-    for p in agent.parameters():
-      p.mul_(3)
-  path = write_bundle(agent, info, cfg, {}, tmp_path / "hopper.skills")
-  lib = SkillLibrary.load(path)
-  assert lib.manifest["observation"]["clip"] == clip
-  obs = np.random.default_rng(0).standard_normal((64, 11)).astype(np.float32) * 50
-  seen = np.clip(obs, -np.array([np.inf] * 5 + [10.0] * 6), np.array([np.inf] * 5 + [10.0] * 6)).astype(np.float32)
-  skill = np.arange(64) % 4
-  with torch.no_grad():
-    x = policy_input(torch.from_numpy(seen), torch.from_numpy(skill), 4)
-    expected = agent.actor.deterministic(x).numpy()
-    logits = agent.discriminator(torch.from_numpy(seen[:, [0, 7, 8]])).numpy()
-  assert np.abs(lib.act(obs, skill) - expected).max() <= 1e-5
-  assert np.abs(lib.act(obs[3], 3) - expected[3]).max() <= 1e-5  # the bound batch-one path
-  assert np.abs(lib.skill_logits(lib.features(obs=obs)) - logits).max() <= 1e-5 * np.abs(logits).max()  # float32
-  # The clip is one of the facts baked into the models: an edited manifest is refused.
-  m = json.loads((path / "manifest.json").read_text())
-  m["observation"]["clip"] = [None] * 11
-  (path / "manifest.json").write_text(json.dumps(m))
-  with pytest.raises(BundleError, match=r"^policy.onnx: its diayn_warp.obs_clip .* disagrees with manifest.json's"):
-    SkillLibrary.load(path)
-  m["observation"]["clip"] = [0.0] * 11
-  (path / "manifest.json").write_text(json.dumps(m))
-  with pytest.raises(BundleError, match=r"^manifest.json: observation.clip must be a list of 11 finite numbers > 0 or nulls"):
-    SkillLibrary.load(path)
-  m["observation"]["clip"], m["observation"]["names"] = clip, ["x"]
-  (path / "manifest.json").write_text(json.dumps(m))
-  with pytest.raises(BundleError, match=r"^manifest.json: observation.names must be a list of 11 strings \(got \['x'\]\)"):
-    SkillLibrary.load(path)
 
 
 def test_features_refuse_observations_of_another_width(tmp_path):
@@ -138,43 +34,6 @@ def test_features_refuse_observations_of_another_width(tmp_path):
   for shape in ((2, 4), (1, 9), (2, 2, 5)):
     with pytest.raises(ValueError, match="^" + re.escape(f"obs must be [batch, 5] or [5] (got shape {shape})") + "$"):
       lib.features(obs=np.zeros(shape))
-
-
-def test_onnx_files_are_self_contained_and_portable(untrained):
-  import onnx
-
-  _, path = untrained
-  for name in ("policy.onnx", "discriminator.onnx"):
-    raw = (path / name).read_bytes()
-    model = onnx.load_from_string(raw)
-    assert model.opset_import[0].version >= 18 and model.ir_version <= 10
-    assert not any(t.data_location == onnx.TensorProto.EXTERNAL for t in model.graph.initializer)
-    for needle in (str(ROOT), os.path.expanduser("~"), "site-packages", "/tmp/"):
-      assert needle.encode() not in raw, f"{name} embeds {needle}"
-    meta = {p.key: json.loads(p.value) for p in model.metadata_props}
-    assert meta["diayn_warp.num_skills"] == 50 and meta["diayn_warp.obs_dim"] == 17
-    assert meta["diayn_warp.discriminator"]["on"] == "next_state"
-  manifest = json.loads((path / "manifest.json").read_text())
-  for name, digest in manifest["files"].items():
-    assert hashlib.sha256((path / name).read_bytes()).hexdigest() == digest
-  assert manifest["skills"]["prior"] == pytest.approx([0.02] * 50)
-  assert set(manifest["versions"]) >= {"mujoco", "mujoco_warp", "warp", "torch"}
-
-
-def test_written_files_get_the_umask_mode_not_mkstemps_0600(untrained, tmp_path):
-  import os
-  import stat
-
-  from diayn_warp.atomic import write_text
-
-  umask = os.umask(0)
-  os.umask(umask)
-  write_text(tmp_path / "facts.json", "{}")
-  assert stat.S_IMODE((tmp_path / "facts.json").stat().st_mode) == 0o666 & ~umask
-  bundle = untrained[1]
-  assert stat.S_IMODE(bundle.stat().st_mode) == 0o777 & ~umask
-  for f in bundle.iterdir():
-    assert stat.S_IMODE(f.stat().st_mode) == 0o666 & ~umask, f.name
 
 
 _NO_TORCH = """
@@ -419,77 +278,6 @@ def test_thread_count_is_an_argument_an_env_var_or_a_clear_error(trained, tmp_pa
   assert exited.value.code == 2
   assert capsys.readouterr().err.strip() == ("skill-library run: error: argument --threads: must be an integer >= 1, "
                                              "not '0' (see skill-library run --help)")
-
-
-def test_export_cli_writes_zip(trained, tmp_path):
-  from diayn_warp.cli import main
-
-  result, _ = trained
-  assert main(["export", str(result.run_dir), "--out", str(tmp_path / "x.skills.zip")]) == 0
-  assert SkillLibrary.load(tmp_path / "x.skills.zip").num_skills == 4
-  assert main(["export", str(tmp_path / "nothing"), "--out", str(tmp_path / "y.skills")]) == 2
-
-
-def test_export_replaces_only_a_bundle_of_the_same_form(trained, tmp_path, capsys):
-  from diayn_warp.cli import main
-
-  result, _ = trained
-  run = str(result.run_dir)
-  keep = tmp_path / "notes.skills"
-  keep.mkdir()
-  (keep / "data.txt").write_text("mine")
-  (tmp_path / "text.skills.zip").write_text("not a zip")
-  refused = {
-    str(keep): "exists and is not a .skills bundle directory; remove it or choose another path",
-    str(tmp_path / "text.skills.zip"): "exists and is not a .skills.zip bundle; remove it or choose another path",
-    str(tmp_path / "e6.bundle"): "a bundle path ends in .skills (a directory) or .skills.zip (one file)",
-    run: "a bundle path ends in .skills",
-  }
-  for out, message in refused.items():
-    assert main(["export", run, "--out", out]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith(f"diayn-warp: error: --out {out}: ") and message in err and "\n" not in err
-  assert (keep / "data.txt").read_text() == "mine" and (result.run_dir / "checkpoints").is_dir()
-  # A run directory named like a bundle is still not replaced by its own export.
-  named = tmp_path / "run.skills"
-  shutil.copytree(result.run_dir, named)
-  assert main(["export", str(named), "--out", str(named)]) == 2
-  assert "would replace the source" in capsys.readouterr().err and (named / "checkpoints").is_dir()
-  # Bundles are replaced, in either form; and a bundle may go inside the run directory.
-  inside = result.run_dir / "again.skills"
-  try:
-    for out in (tmp_path / "x.skills", tmp_path / "x.skills.zip", inside):
-      assert main(["export", run, "--out", str(out)]) == 0
-      assert main(["export", run, "--out", str(out)]) == 0
-      assert SkillLibrary.load(out).num_skills == 4
-  finally:
-    shutil.rmtree(inside, ignore_errors=True)  # the run is shared: a second bundle in it changes other tests' messages
-
-
-def test_an_interrupted_re_export_keeps_the_old_bundle_at_its_path(trained, tmp_path, monkeypatch):
-  """Replacing a bundle directory takes two renames; a signal between them used to leave none."""
-  import os
-
-  import diayn_warp.export as export_module
-
-  result, _ = trained
-  out = tmp_path / "lib.skills"
-  export_module.export(result.run_dir, out)
-  before = (out / "manifest.json").read_bytes()
-  renames = []
-
-  def rename_then_ctrl_c(src, dst):
-    renames.append(dst)
-    if len(renames) == 2:  # the old bundle is aside, the new one not yet in place
-      raise KeyboardInterrupt
-    os.rename(src, dst)
-
-  monkeypatch.setattr(export_module.os, "replace", rename_then_ctrl_c)
-  with pytest.raises(KeyboardInterrupt):
-    export_module.export(result.run_dir, out)
-  monkeypatch.undo()
-  assert (out / "manifest.json").read_bytes() == before and SkillLibrary.load(out).num_skills == 4
-  assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.skills"]
 
 
 NODE_DIR = ROOT / "examples" / "node"
