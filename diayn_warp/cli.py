@@ -28,8 +28,8 @@ class CliError(Exception):
 class ExportConfig:
   """Export trained skills as a bundle (ONNX policy and discriminator, weights, manifest)."""
 
-  source: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="RUN|CHECKPOINT")]]
-  """A run directory (its latest checkpoint is used) or a checkpoint file."""
+  source: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="RUN|CHECKPOINT|BUNDLE")]]
+  """A run directory (its latest checkpoint is used), a checkpoint file, or a bundle to write again with this version (an older one gains the observation clip newer bundles state)."""
   out: str
   """Bundle path: NAME.skills (a directory) or NAME.skills.zip (one file)."""
 

@@ -22,7 +22,7 @@ import zipfile
 import numpy as np
 import onnx
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from diayn_warp.atomic import FILE_MODE, atomic_path, hidden_name, writable_folder
@@ -53,7 +53,7 @@ def obs_clip(env_info: dict) -> list[float | None]:
   except UnknownEnvError:
     return [None] * len(names)
   bounds = {b.name: b.clip for b in blocks}
-  clip = [bounds.get(re.split(r"[[:]", n)[0], float("inf")) for n in names]  # "qvel[3]:thigh" is in block "qvel"
+  clip = [bounds.get(re.split(r"[\[:]", n)[0], float("inf")) for n in names]  # "qvel[3]:thigh" is in block "qvel"
   return [c if np.isfinite(c) else None for c in clip]
 
 
@@ -315,11 +315,14 @@ def _replace_dir(src: pathlib.Path, dst: pathlib.Path) -> None:
 
 
 def export(source: str | os.PathLike, out: str | os.PathLike) -> pathlib.Path:
-  """Export from a run directory (its latest checkpoint) or a checkpoint file."""
+  """Export from a run directory (its latest checkpoint), a checkpoint file, or a bundle (written
+  again by this version: an older bundle gains what newer ones state, such as the observation clip)."""
   source = pathlib.Path(source)
   if not source.exists():
-    raise FileNotFoundError(f"{source} does not exist; pass a run directory or a checkpoint .pt file")
+    raise FileNotFoundError(f"{source} does not exist; pass a run directory, a checkpoint .pt file or a bundle")
   check_bundle_out(pathlib.Path(out), source)
+  if source.name.endswith((".skills", ".skills.zip")):
+    return _export_bundle(source, pathlib.Path(out))
   path = ckpt.latest(source, "export") if source.is_dir() else source
   state = ckpt.load(path, "cpu")
   config = TrainConfig.from_json(state["config"], source=f"the config in {path}")
@@ -340,3 +343,38 @@ def agent_from_state(state: dict, config: TrainConfig, env_info: dict) -> DIAYNA
     raise ValueError(f"the checkpoint's networks do not match its config ({one_line(exc)}); export from an unedited "
                      "checkpoint") from None  # fmt: skip
   return agent
+
+
+def _export_bundle(source: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
+  """Rebuild the agent from a bundle's weights and manifest, and write it as this version would."""
+  from skill_library import SkillLibrary
+
+  from diayn_warp.uses.frozen import load_prefixed, training_config
+
+  lib = SkillLibrary.load(source)
+  m = lib.manifest
+  if "names" not in m["observation"]:
+    raise ValueError(f"{source}: its manifest has no observation.names, which a new export needs; export from its run directory")
+  config = training_config(lib)
+  env_info = {**m["env"], "obs_names": m["observation"]["names"], "action_names": m["action"]["names"],
+              "action_low": m["action"]["low"], "action_high": m["action"]["high"]}  # fmt: skip
+  if "clip" in m["observation"]:
+    env_info["obs_clip"] = m["observation"]["clip"]
+  features = FeatureSpec.resolve(config.disc, env_info["obs_names"])
+  agent = DIAYNAgent(lib.obs_dim, lib.act_dim, lib.num_skills, features, lib.action_low, lib.action_high, config.sac,
+                     config.disc, "cpu")  # fmt: skip
+  weights = load_file(str(lib.path / "weights.safetensors"))
+  with torch.no_grad():
+    for name in ("actor", "critic", "critic_target", "discriminator"):
+      load_prefixed(getattr(agent, name), weights, name)
+    if "log_alpha" in weights:
+      agent.log_alpha.copy_(weights["log_alpha"].reshape(()))
+  metrics = m.get("metrics", {})
+  record = dict(metrics.get("summary", {}))
+  rows = metrics.get("per_skill", [])
+  for key, column in (("accuracy", "eval/per_skill_accuracy"), ("x_velocity", "eval/per_skill_x_velocity"),
+                      ("end_xy", "eval/per_skill_end_xy")):  # fmt: skip
+    if len(rows) == lib.num_skills and all(isinstance(r, dict) and r.get(key) is not None for r in rows):
+      record[column] = [r[key] for r in rows]
+  training = {k: v for k, v in m["training"].items() if k != "config"}
+  return write_bundle(agent, env_info, config, record, out, training)

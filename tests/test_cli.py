@@ -314,13 +314,13 @@ _HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]
     (["train", "--worlds"], "--worlds needs a value (see diayn-warp train --help)"),
     (["train", "--sac.update-order", "bogus"],
      "--sac.update-order takes one of simultaneous, sequential, not 'bogus' (see diayn-warp train --help)"),
-    (["export"], "missing RUN|CHECKPOINT and --out (see diayn-warp export --help)"),
+    (["export"], "missing RUN|CHECKPOINT|BUNDLE and --out (see diayn-warp export --help)"),
     (["hrl", "--task", "point_nav_goal"], "missing BUNDLE (see diayn-warp hrl --help)"),
     (["report"], "missing RUN (see diayn-warp report --help)"),
     # an unknown flag behind a missing argument is named first
     (["best-skill", "b.skills", "--tsk", "run"],
      "unknown option for best-skill: --tsk (did you mean --task?); missing --task (see diayn-warp best-skill --help)"),
-    (["export", "--bogus"], "unknown option for export: --bogus; missing RUN|CHECKPOINT (see diayn-warp export --help)"),
+    (["export", "--bogus"], "unknown option for export: --bogus; missing RUN|CHECKPOINT|BUNDLE (see diayn-warp export --help)"),
     (["train", "--seed", "1", "--seed", "abc"], "--seed takes an integer, not 'abc' (see diayn-warp train --help)"),  # the last counts
     (["train", "--seed="], "--seed needs a value (see diayn-warp train --help)"),
     (["train", "--progress", "yes"], "--progress is a switch and takes no value (got 'yes'); use --progress or "

@@ -220,3 +220,44 @@ def test_an_interrupted_re_export_keeps_the_old_bundle_at_its_path(trained, tmp_
   monkeypatch.undo()
   assert (out / "manifest.json").read_bytes() == before and SkillLibrary.load(out).num_skills == 4
   assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.skills"]
+
+
+def test_an_old_bundle_exported_again_gains_the_clip_and_keeps_its_skills(tmp_path):
+  """A bundle written before observation.clip existed states no clip and applies none:
+  `diayn-warp export OLD.skills --out NEW` writes it again from its own weights, clip included."""
+  import onnx
+  from safetensors.numpy import load_file
+
+  from diayn_warp.cli import main
+
+  torch.manual_seed(2)
+  info = {**_env_info(11, 3), "name": "hopper", "gym_id": "Hopper-v5", "obs_names": _HOPPER_OBS, "obs_clip": [None] * 11}
+  cfg = TrainConfig(env="hopper", skills=4, disc=DiscriminatorConfig(input="indices", indices=(0, 7, 8)))
+  agent = DIAYNAgent(11, 3, 4, FeatureSpec.resolve(cfg.disc, _HOPPER_OBS), -np.ones(3), np.ones(3), SACConfig(),
+                     cfg.disc, "cpu")  # fmt: skip
+  record = {"eval/accuracy": 0.5, "eval/per_skill_accuracy": [0.1, 0.2, 0.3, 0.4], "eval/per_skill_x_velocity": [1.0] * 4,
+            "eval/per_skill_end_xy": [[0.0, 1.0]] * 4}  # fmt: skip
+  old = write_bundle(agent, info, cfg, record, tmp_path / "old.skills", {"env_steps": 1000, "updates": 10})
+  m = json.loads((old / "manifest.json").read_text())
+  del m["observation"]["clip"]  # as written before the field: in neither the manifest nor the models
+  for name in ("policy.onnx", "discriminator.onnx"):
+    model = onnx.load(str(old / name))
+    kept = [p for p in model.metadata_props if p.key != "diayn_warp.obs_clip"]
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    (old / name).write_bytes(model.SerializeToString())
+    m["files"][name] = hashlib.sha256((old / name).read_bytes()).hexdigest()
+  (old / "manifest.json").write_text(json.dumps(m))
+  before = SkillLibrary.load(old)
+  assert main(["export", str(old), "--out", str(tmp_path / "new.skills.zip")]) == 0
+  after = SkillLibrary.load(tmp_path / "new.skills.zip")
+  bound = np.array([np.inf] * 5 + [10.0] * 6, np.float32)
+  assert after.manifest["observation"]["clip"] == [None] * 5 + [10.0] * 6
+  raw = np.random.default_rng(0).standard_normal((32, 11)).astype(np.float32) * 50
+  skill = np.arange(32) % 4
+  assert np.abs(after.act(raw, skill) - before.act(np.clip(raw, -bound, bound), skill)).max() <= 1e-6
+  assert np.abs(after.act(raw / 50, skill) - before.act(raw / 50, skill)).max() <= 1e-6  # within the bounds: alike
+  for key in ("metrics", "training", "discriminator", "action", "env"):
+    assert after.manifest[key] == before.manifest[key], key
+  old_weights, new_weights = load_file(str(old / "weights.safetensors")), load_file(str(after.path / "weights.safetensors"))
+  assert old_weights.keys() == new_weights.keys() and all(np.array_equal(old_weights[k], new_weights[k]) for k in old_weights)
