@@ -321,7 +321,7 @@ def export(source: str | os.PathLike, out: str | os.PathLike) -> pathlib.Path:
   if not source.exists():
     raise FileNotFoundError(f"{source} does not exist; pass a run directory, a checkpoint .pt file or a bundle")
   check_bundle_out(pathlib.Path(out), source)
-  if source.name.endswith((".skills", ".skills.zip")):
+  if source.name.endswith(".skills.zip") or (source / "manifest.json").is_file():  # a run may be named NAME.skills
     return _export_bundle(source, pathlib.Path(out))
   path = ckpt.latest(source, "export") if source.is_dir() else source
   state = ckpt.load(path, "cpu")

@@ -185,6 +185,7 @@ def test_export_replaces_only_a_bundle_of_the_same_form(trained, tmp_path, capsy
   shutil.copytree(result.run_dir, named)
   assert main(["export", str(named), "--out", str(named)]) == 2
   assert "would replace the source" in capsys.readouterr().err and (named / "checkpoints").is_dir()
+  assert main(["export", str(named), "--out", str(tmp_path / "from_named.skills")]) == 0  # a run, not a bundle
   # Bundles are replaced, in either form; and a bundle may go inside the run directory.
   inside = result.run_dir / "again.skills"
   try:
@@ -250,6 +251,7 @@ def test_an_old_bundle_exported_again_gains_the_clip_and_keeps_its_skills(tmp_pa
   (old / "manifest.json").write_text(json.dumps(m))
   before = SkillLibrary.load(old)
   assert main(["export", str(old), "--out", str(tmp_path / "new.skills.zip")]) == 0
+  assert main(["export", str(tmp_path / "new.skills.zip"), "--out", str(tmp_path / "again.skills")]) == 0  # a zip too
   after = SkillLibrary.load(tmp_path / "new.skills.zip")
   bound = np.array([np.inf] * 5 + [10.0] * 6, np.float32)
   assert after.manifest["observation"]["clip"] == [None] * 5 + [10.0] * 6
