@@ -1,0 +1,121 @@
+"""The command line's parsing: one-line parse errors, the flags tyro makes, help text for every option."""
+
+import re
+
+import pytest
+
+from diayn_warp.cli import main
+from tests.cli_errors import one_line_error as _one_line_error
+
+
+def test_help_needs_no_gl_backend():
+  for command in ("render", "report"):
+    with pytest.raises(SystemExit) as exit_:
+      main([command, "--help"])
+    assert exit_.value.code == 0
+
+
+_HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]), "on_parse_error")
+
+
+@pytest.mark.skipif(not _HAS_PARSE_HOOK, reason="this tyro has no parse-error hook: its boxed messages stand")
+@pytest.mark.parametrize(
+  "argv, message",
+  [
+    (["trian"], "unknown command 'trian'; did you mean train? the commands are train, export, best-skill, finetune, "
+                "hrl, imitate, make-experts, render, report, bench-env (see diayn-warp --help)"),
+    ([], "no command given; choose one of train, export, best-skill, finetune, hrl, imitate, make-experts, render, "
+         "report, bench-env (see diayn-warp --help)"),
+    (["train", "--wrolds", "3"], "unknown option for train: --wrolds (did you mean --worlds?) (see diayn-warp train --help)"),
+    (["train", "--no-exprot"], "unknown option for train: --no-exprot (did you mean --no-export?) (see diayn-warp train --help)"),
+    (["train", "--sac.lrr=3"], "unknown option for train: --sac.lrr=3 (did you mean --sac.lr?) (see diayn-warp train --help)"),
+    (["export", "run", "--out", "a.skills", "--sac.lr", "3"], "unknown option for export: --sac.lr (see diayn-warp export --help)"),
+    (["train", "--worlds", "abc"], "--worlds takes an integer, not 'abc' (see diayn-warp train --help)"),
+    (["train", "--sac.lr=fast"], "--sac.lr takes a number, not 'fast' (see diayn-warp train --help)"),
+    (["train", "--sac.hidden", "3", "x"], "--sac.hidden takes integers, not 'x' (in '3 x') (see diayn-warp train --help)"),
+    (["train", "--sac.hidden", "a", "b"], "--sac.hidden takes integers, not 'a b' (see diayn-warp train --help)"),
+    (["train", "--worlds"], "--worlds needs a value (see diayn-warp train --help)"),
+    (["train", "--sac.update-order", "bogus"],
+     "--sac.update-order takes one of simultaneous, sequential, not 'bogus' (see diayn-warp train --help)"),
+    (["export"], "missing RUN|CHECKPOINT|BUNDLE and --out (see diayn-warp export --help)"),
+    (["hrl", "--task", "point_nav_goal"], "missing BUNDLE (see diayn-warp hrl --help)"),
+    (["report"], "missing RUN (see diayn-warp report --help)"),
+    # an unknown flag behind a missing argument is named first
+    (["best-skill", "b.skills", "--tsk", "run"],
+     "unknown option for best-skill: --tsk (did you mean --task?); missing --task (see diayn-warp best-skill --help)"),
+    (["export", "--bogus"], "unknown option for export: --bogus; missing RUN|CHECKPOINT|BUNDLE (see diayn-warp export --help)"),
+    (["train", "--seed", "1", "--seed", "abc"], "--seed takes an integer, not 'abc' (see diayn-warp train --help)"),  # the last counts
+    (["train", "--seed="], "--seed needs a value (see diayn-warp train --help)"),
+    (["train", "--progress", "yes"], "--progress is a switch and takes no value (got 'yes'); use --progress or "
+                                     "--no-progress (see diayn-warp train --help)"),
+    (["train", "--sac.autotune-alpha=yes"], "--sac.autotune-alpha is a switch and takes no value (got 'yes'); use "
+                                            "--sac.autotune-alpha or --sac.no-autotune-alpha (see diayn-warp train --help)"),
+    (["--seed", "1", "train"], "options go after the command: diayn-warp train --seed ... (see diayn-warp --help)"),
+    (["--out", "a.skills", "export", "run"], "options go after the command: diayn-warp export --out ... (see diayn-warp --help)"),
+    (["train", "--bogus"], "unknown option for train: --bogus (see diayn-warp train --help)"),  # no far-fetched guess
+    (["train", "--sac.alpha", "auto"], "--sac.alpha takes a number, not 'auto'; to tune it, pass --sac.autotune-alpha "
+                                       "(see diayn-warp train --help)"),  # fmt: skip
+    (["train", "--alpha", "auto"], "unknown option for train: --alpha (to tune it, pass --sac.autotune-alpha) "
+                                   "(see diayn-warp train --help)"),  # fmt: skip
+    (["train", "--sac"], "unknown option for train: --sac (a group: use --sac.NAME) (see diayn-warp train --help)"),
+  ],
+)
+def test_parse_errors_are_one_line_with_the_fix(argv, message, capsys, tmp_path, monkeypatch):
+  assert _one_line_error(capsys, argv, tmp_path, monkeypatch) == message
+
+
+@pytest.mark.skipif(not _HAS_PARSE_HOOK, reason="this tyro has no parse-error hook")
+def test_a_hook_that_cannot_read_an_event_leaves_it_to_tyro():
+  from tyro import _errors
+
+  from diayn_warp.cli_parse import _ErrorWords
+
+  event = _errors.UnrecognizedArgs.__new__(_errors.UnrecognizedArgs)  # no fields, as a changed tyro might send
+  assert _ErrorWords({"train": object}, "diayn-warp", ["train"])(event) is None
+
+
+def test_the_flags_we_suggest_are_the_flags_tyro_makes():
+  import warnings
+
+  import tyro
+
+  if not hasattr(tyro.extras, "get_parser"):
+    pytest.skip("this tyro has no get_parser to list its flags")
+  from diayn_warp.cli import _commands
+  from diayn_warp.cli_parse import _flags_of
+
+  for name, config in _commands().items():
+    with warnings.catch_warnings():
+      warnings.simplefilter("ignore", DeprecationWarning)  # get_parser is deprecated; fine for a check
+      parser = tyro.extras.get_parser(config)
+    made = {flag for action in parser._actions for flag in action.option_strings} - {"-h", "--help"}
+    assert _flags_of(config) == made, name
+
+
+def test_every_option_of_every_command_has_help_text():
+  import dataclasses
+  import inspect
+
+  from diayn_warp.cli import _commands
+  from diayn_warp.diayn import DiscriminatorConfig, SACConfig
+
+  undocumented = []
+  for config in [*_commands().values(), SACConfig, DiscriminatorConfig]:
+    lines = inspect.getsource(config).splitlines()
+    for field in dataclasses.fields(config):
+      at = next(i for i, line in enumerate(lines) if re.match(rf"  {field.name}\s*:", line))
+      group = field.default_factory is not dataclasses.MISSING  # --sac.* and --disc.*: checked as their own classes
+      if not group and not lines[at + 1].strip().startswith('"""'):
+        undocumented.append(f"{config.__name__}.{field.name}")
+  assert undocumented == []
+
+
+def test_the_train_help_states_the_device_presets():
+  import inspect
+
+  from diayn_warp.train.config import _PRESETS, TrainConfig
+
+  source = inspect.getsource(TrainConfig)
+  for name in _PRESETS["cpu"]:
+    doc = re.search(rf'  {name}: .*\n  """(.*?)"""', source).group(1).replace(",", "")
+    assert f"{_PRESETS['cuda'][name]} on CUDA" in doc and f"{_PRESETS['cpu'][name]} on CPU" in doc, name
