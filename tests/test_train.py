@@ -44,11 +44,14 @@ def test_resume_continues_exactly(tmp_path):
     train(TrainConfig(resume=str(cut.run_dir), steps=1_000, progress=False))
   with pytest.raises(ValueError, match=r"^--resume '': pass the directory of the run to continue"):
     train(TrainConfig(resume="", progress=False))
+  saved = checkpoint.load(cut.checkpoint, "cpu", ("elapsed_s",))["elapsed_s"]  # before a later save replaces it
   resumed = train(TrainConfig(resume=str(cut.run_dir), progress=False))
   assert not resumed.interrupted and not unfinished.exists()
   a = [json.loads(x) for x in (full.run_dir / "metrics.jsonl").read_text().splitlines()]
   b = [json.loads(x) for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()]
   assert [r["env_steps"] for r in b] == [800, 1_600, 2_400] and not any("stale" in r for r in b)
+  # The clocks go on from the checkpoint's: time_s and wall_s restarted at 0 in the resumed invocation.
+  assert b[0]["time_s"] < saved["loop"] < b[1]["time_s"] < b[2]["time_s"] and b[0]["wall_s"] < saved["wall"] < b[1]["wall_s"]
   for ra, rb in zip(a[1:], b[1:]):  # the records after the interruption
     for key in ra:
       if key.startswith(("eval/", "loss/", "train/")) or key in ("alpha", "updates"):

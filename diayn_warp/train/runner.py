@@ -46,6 +46,8 @@ class Runner:
     """`given`: the config fields the command line set (the CLI's), which a --resume refuses even
     at their default values where they differ from the saved run's."""
     self._created = time.perf_counter()  # wall time includes kernel compilation and graph capture
+    # Seconds of the run's earlier invocations (a resume continues its clocks) and this loop's start.
+    self._loop_s_before, self._wall_s_before, self._loop_start = 0.0, 0.0, None
     if config.resume is not None:
       cfg, run_dir, resume_from = _resumed(config, given)
     else:
@@ -206,6 +208,7 @@ class Runner:
   def train(self) -> RunResult:
     cfg = self.cfg
     start, last_record = time.perf_counter(), {}
+    self._loop_start = start
     last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, start
     next_log = (self.env_steps // cfg.log_interval + 1) * cfg.log_interval
     next_ckpt = (self.env_steps // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
@@ -259,8 +262,8 @@ class Runner:
     self._stop.requested = True
 
   def _log(self, env_steps_per_s: float, updates_per_s: float, elapsed: float) -> dict:
-    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": elapsed,
-              "wall_s": time.perf_counter() - self._created}
+    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": self._loop_s_before + elapsed,
+              "wall_s": self._wall_s_before + time.perf_counter() - self._created}
     if self.sums:
       if self.sum_count:  # no update since the last record (a resume refilling its buffer): no means to log
         record.update({k: v / self.sum_count for k, v in zip(self.sums, self._sum_vector.tolist())})
@@ -293,10 +296,17 @@ class Runner:
       "config": cfg.to_json(),
       "env_info": json.dumps(self.env.describe()),
       "last_eval": json.dumps(self.last_record),
+      "elapsed_s": self._elapsed(),
     }
     if cfg.save_buffer:
       state["replay"] = self.replay.state_dict()
     return state
+
+  def _elapsed(self) -> dict[str, float]:
+    """The run's training-loop and wall seconds so far, over every invocation (metrics' time_s and wall_s)."""
+    now = time.perf_counter()
+    loop = 0.0 if self._loop_start is None else now - self._loop_start
+    return {"loop": self._loop_s_before + loop, "wall": self._wall_s_before + now - self._created}
 
   def save(self) -> pathlib.Path:
     return checkpoint.save(self.run_dir, self.env_steps, self.state_dict(), self.cfg.keep_checkpoints)
@@ -324,6 +334,8 @@ class Runner:
     self.random_until = int(state["random_until"])
     self.updates_from = int(state["updates_from"])
     self.last_record = json.loads(state.get("last_eval", "{}"))
+    elapsed = state.get("elapsed_s", {})  # absent from checkpoints written before it: the clocks restart
+    self._loop_s_before, self._wall_s_before = float(elapsed.get("loop", 0.0)), float(elapsed.get("wall", 0.0))
     if "replay" in state:
       self.replay.load_state_dict(state["replay"])
     else:
