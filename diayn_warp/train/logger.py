@@ -67,7 +67,8 @@ def summary(record: dict, run_dir: pathlib.Path) -> str:
   k = len(record.get("eval/per_skill_accuracy", []))
   lines = [
     f"run: {run_dir}",
-    # wall_s counts from the Runner's build (kernel compilation, graph capture); time_s the loop; both over every invocation (a resume goes on)
+    # wall_s counts from the Runner's build (kernel compilation, graph capture), time_s the loop;
+    # both over every invocation of the run (a resume goes on)
     f"env steps {record['env_steps']:,}  updates {record['updates']:,}  "
     f"wall {record.get('wall_s', record['time_s']):.0f} s (training loop {record['time_s']:.0f} s)",
     f"discriminator accuracy {record['eval/accuracy']:.3f} (normalized {record['eval/accuracy_normalized']:.3f}) over {k} skills",
