@@ -22,7 +22,7 @@ import zipfile
 import numpy as np
 import onnx
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from diayn_warp.atomic import FILE_MODE, atomic_path, hidden_name, writable_folder
@@ -349,7 +349,7 @@ def _export_bundle(source: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
   """Rebuild the agent from a bundle's weights and manifest, and write it as this version would."""
   from skill_library import SkillLibrary
 
-  from diayn_warp.uses.frozen import load_prefixed, training_config
+  from diayn_warp.uses.frozen import load_agent_weights, training_config
 
   lib = SkillLibrary.load(source)
   m = lib.manifest
@@ -363,12 +363,7 @@ def _export_bundle(source: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
   features = FeatureSpec.resolve(config.disc, env_info["obs_names"])
   agent = DIAYNAgent(lib.obs_dim, lib.act_dim, lib.num_skills, features, lib.action_low, lib.action_high, config.sac,
                      config.disc, "cpu")  # fmt: skip
-  weights = load_file(str(lib.path / "weights.safetensors"))
-  with torch.no_grad():
-    for name in ("actor", "critic", "critic_target", "discriminator"):
-      load_prefixed(getattr(agent, name), weights, name)
-    if "log_alpha" in weights:
-      agent.log_alpha.copy_(weights["log_alpha"].reshape(()))
+  load_agent_weights(agent, lib, ("actor", "critic", "critic_target", "discriminator"))
   metrics = m.get("metrics", {})
   record = dict(metrics.get("summary", {}))
   rows = metrics.get("per_skill", [])

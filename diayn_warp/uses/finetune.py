@@ -18,7 +18,7 @@ from typing import Annotated, Callable
 
 import torch
 import tyro
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from diayn_warp.atomic import atomic_path
 from diayn_warp.checks import at_least, batch_fits_buffer, output_folder, seed_in_range
@@ -32,7 +32,7 @@ from diayn_warp.sim.inputs import offset_seed
 from diayn_warp.interrupt import StopOnSignal
 from diayn_warp.train.memory import check_fits, free_bytes
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
-from diayn_warp.uses.frozen import FrozenSkills, load_prefixed, training_config
+from diayn_warp.uses.frozen import FrozenSkills, load_agent_weights, training_config
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import Task, make_task, task_env_name
 
@@ -121,12 +121,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   agent = DIAYNAgent(obs_dim, env.act_dim, frozen.num_skills, features, env.action_low, env.action_high,
                      trained.sac, DiscriminatorConfig(hidden=trained.disc.hidden), env.torch_device)  # fmt: skip
   if not cfg.from_scratch:
-    weights = load_file(str(frozen.library.path / "weights.safetensors"), device=str(env.torch_device))
-    for name in ("actor", "critic", "critic_target"):
-      load_prefixed(getattr(agent, name), weights, name)
-    if "log_alpha" in weights:  # the temperature the soft critics were learnt under, tuned or fixed
-      with torch.no_grad():
-        agent.log_alpha.copy_(weights["log_alpha"].reshape(()))
+    load_agent_weights(agent, frozen.library, ("actor", "critic", "critic_target"), env.torch_device)
   rows = max(min(steps, cfg.buffer_size), worlds)
   row_bytes = ReplayBuffer.bytes_per_row(obs_dim, features.dim, env.act_dim, store_reward=True)
   check_fits({"replay buffer": (rows * row_bytes, "--buffer-size or --steps")}, device, free_bytes(device))
@@ -202,7 +197,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
 
 
 def _save_weights(agent: DIAYNAgent, path: pathlib.Path, facts: dict) -> None:
-  """actor.*, critic.*, critic_target.* as in a bundle's weights.safetensors (load_prefixed reads them)."""
+  """actor.*, critic.*, critic_target.* as in a bundle's weights.safetensors (load_agent_weights reads them)."""
   tensors = agent.prefixed_tensors(("actor", "critic", "critic_target"))
   with atomic_path(path) as tmp:
     text = {key: value if isinstance(value, str) else json.dumps(value) for key, value in facts.items()}

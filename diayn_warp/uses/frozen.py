@@ -34,6 +34,16 @@ def load_prefixed(module: torch.nn.Module, weights: dict[str, torch.Tensor], pre
                      f"({one_line(exc)}); re-export the bundle with this version") from None  # fmt: skip
 
 
+def load_agent_weights(agent, lib: SkillLibrary, names: tuple[str, ...], device: str | torch.device = "cpu") -> None:
+  """Load a bundle's weights into the named networks of a DIAYNAgent, and its temperature."""
+  weights = load_file(str(lib.path / "weights.safetensors"), device=str(device))
+  for name in names:
+    load_prefixed(getattr(agent, name), weights, name)
+  if "log_alpha" in weights:  # the temperature the soft critics were learnt under, tuned or fixed
+    with torch.no_grad():
+      agent.log_alpha.copy_(weights["log_alpha"].reshape(()))
+
+
 @dataclasses.dataclass
 class FrozenSkills:
   library: SkillLibrary
