@@ -180,6 +180,7 @@ def _feature_dim_ok(v, m: dict) -> bool:
   return _integer(v) and (v >= 1 if _feature_dim(m) is None else v == _feature_dim(m))
 
 
+_PRIOR_ENTRIES = _list_of("skills.count", "finite numbers > 0", lambda x, i, m: _finite(x) and x > 0)
 _SHA256 = _Field("a sha256 digest (64 lowercase hex digits)",
                  lambda v, m: isinstance(v, str) and re.fullmatch("[0-9a-f]{64}", v) is not None)
 
@@ -207,7 +208,8 @@ MANIFEST_FIELDS: dict[str | tuple[str, ...], _Field] = {
                           lambda x, i, m: _finite(x) and x >= m["action"]["low"][i]),
   "skills": _object(),
   "skills.count": _count(),
-  "skills.prior": _list_of("skills.count", "finite numbers > 0", lambda x, i, m: _finite(x) and x > 0),
+  "skills.prior": _Field(lambda m: _PRIOR_ENTRIES.want(m) + " that sum to 1",
+                         lambda v, m: _PRIOR_ENTRIES.ok(v, m) and abs(math.fsum(v) - 1) <= 1e-6),
   "discriminator": _object(),
   "discriminator.on": _one_of("next_state", "state"),
   "discriminator.input": _object(),

@@ -36,6 +36,11 @@ def test_masked_reset_touches_only_chosen_worlds(cheetah):
   qpos0 = torch.as_tensor(cheetah.mj_model.qpos0, dtype=torch.float32)
   assert torch.all((cheetah.qpos[mask] - qpos0).abs() <= 0.1 + 1e-6)
   assert not torch.allclose(cheetah.qpos[mask], before_qpos[mask])
+  # Indices or 0/1 numbers would cast to booleans naming other worlds: refused, as is a wrong length.
+  with pytest.raises(ValueError, match=r"reset mask must be booleans, one per world \(got dtype torch.int64\)"):
+    cheetah.reset(mask=[1, 3, 0, 0])
+  with pytest.raises(ValueError, match=r"reset mask must have shape \(4,\), got \(2,\)"):
+    cheetah.reset(mask=np.array([True, False]))
 
 
 def test_reset_noise_follows_the_seed(cheetah):

@@ -333,7 +333,10 @@ class BatchedEnv:
     if seed is not None:
       seed = check_seed(seed)
     if mask is not None:
-      mask = torch.as_tensor(mask, dtype=torch.bool, device=self.torch_device)
+      mask = torch.as_tensor(mask, device=self.torch_device)
+      if mask.dtype != torch.bool:  # an index list or 0/1 floats would cast to a different set of worlds
+        raise ValueError(f"reset mask must be booleans, one per world (got dtype {mask.dtype}); pass e.g. "
+                         "np.array([True, False, ...]) or `done`")  # fmt: skip
       if mask.shape != (self.num_worlds,):
         raise ValueError(f"reset mask must have shape ({self.num_worlds},), got {tuple(mask.shape)}")
     self.synchronize()
