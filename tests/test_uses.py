@@ -251,6 +251,24 @@ def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
   assert not torch.equal(tuned_actor, load_file(str(bundle / "weights.safetensors"))["actor.trunk.0.weight"])  # it trained
 
 
+def test_finetune_takes_the_skills_actor_and_fresh_critics_unless_asked(bundle, tmp_path):
+  """The paper's fine-tuning starts the critics fresh: critics fitted to the DIAYN reward value the
+  skill's own behaviour (on point_nav they held a skill 2 m from the goal in place for 4k env steps)."""
+  from safetensors.torch import load_file
+
+  trained = load_file(str(bundle / "weights.safetensors"))
+  kw = dict(task="point_nav_goal", skill=1, steps=32, eval_interval=32, learning_starts=10_000, device="cpu")  # no update
+  for pretrained in (False, True):
+    curve = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), pretrained_critics=pretrained, **kw))
+    assert curve[0]["pretrained_critics"] is pretrained
+    start = load_file(str(tmp_path / "ft" / "finetune.safetensors"))
+    for key in start:
+      same = torch.equal(start[key], trained[key])
+      assert same if key.startswith("actor.") or pretrained else not same, key
+  with pytest.raises(ValueError, match="--pretrained-critics loads a skill's critics, which --from-scratch does not use"):
+    FinetuneConfig(str(bundle), "point_nav_goal", from_scratch=True, pretrained_critics=True).validate()
+
+
 def test_finetune_starts_at_the_bundles_tuned_alpha(bundle, tmp_path, monkeypatch):
   import hashlib
   import math
@@ -311,7 +329,8 @@ def test_finetune_reads_a_version_1_bundle(bundle, tmp_path):
   load_prefixed(from_v2, stacked, "critic")
   for a, b in zip(from_v1.parameters(), from_v2.parameters()):
     assert torch.equal(a, b)
-  kw = dict(task="point_nav_goal", skill=1, steps=64, eval_interval=64, learning_starts=32, batch_size=32, device="cpu")
+  kw = dict(task="point_nav_goal", skill=1, steps=64, eval_interval=64, learning_starts=32, batch_size=32, device="cpu",
+            pretrained_critics=True)  # fmt: skip
   v1 = finetune(FinetuneConfig(str(old), out=str(tmp_path / "ft1"), **kw))
   v2 = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft2"), **kw))
   assert [r["eval_return"] for r in v1] == [r["eval_return"] for r in v2]
