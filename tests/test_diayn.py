@@ -193,3 +193,51 @@ def test_replay_stores_the_features_before_and_after_the_step(tmp_path, disc_inp
     assert torch.equal(store["feat"][rows], runner.features.extract(obs_before, com_before))
     assert torch.equal(store["next_feat"][rows], runner.features.extract(env.final_obs, env.final_com_xy))
     assert not torch.equal(store["feat"][rows], store["next_feat"][rows])  # the point moved
+
+
+@pytest.mark.parametrize("on", ["next_state", "state"])
+def test_collection_at_an_episode_end_stores_the_terminal_state_and_redraws_the_skill(tmp_path, on):
+  """Episodes of 3 steps in 32 worlds, 50 skills: every row of an episode carries the skill drawn at
+  its start; the step that ends it stores the terminal state (not the reset one), truncated and not
+  terminated (a time limit bootstraps), and its world then gets a new skill in its policy input.
+  A reward stored at collection is log q(z|x) - log p(z) of the x the discriminator trains on."""
+  from diayn_warp.diayn import DiscriminatorConfig
+
+  disc = DiscriminatorConfig(input="xy", hidden=(16, 16), on=on, reward_at_collection=True)
+  runner = Runner(TrainConfig(env="point_nav", worlds=32, skills=50, steps=96, max_episode_steps=3, device="cpu",
+                              out=str(tmp_path), run_name="r", progress=False, export=False, disc=disc))  # fmt: skip
+  env, store, skills = runner.env, runner.replay.storage, runner.skills
+  first = skills.skill.clone()
+  for step in range(3):
+    runner.collect()
+    rows = slice(32 * step, 32 * step + 32)
+    assert torch.equal(store["skill"][rows], first.long()), f"step {step}: a skill changed inside its episode"
+    assert bool(env.done.all()) == (step == 2)
+  assert store["truncated"][rows].tolist() == [1.0] * 32 and store["terminated"][rows].tolist() == [0.0] * 32
+  assert (env.final_obs - env.obs).abs().max() > 0.05  # the terminal and the reset states differ
+  assert torch.equal(store["next_obs"][rows], env.final_obs)
+  assert torch.equal(store["next_feat"][rows], env.final_com_xy)
+  assert (skills.skill != first).float().mean() > 0.8  # 50 skills: about 98% of redraws differ
+  one_hot = torch.nn.functional.one_hot(skills.skill.long(), 50).float()
+  assert torch.equal(skills.policy_obs, torch.cat([env.obs, one_hot], dim=1))
+  scored, other = ("next_feat", "feat") if on == "next_state" else ("feat", "next_feat")
+  z = store["skill"][:96]
+  expected = runner.agent.reward(store[scored][:96], z)
+  assert torch.allclose(store["reward"][:96], expected, atol=1e-6)
+  assert (store["reward"][:96] - runner.agent.reward(store[other][:96], z)).abs().max() > 1e-4  # tells them apart
+
+
+def test_replay_samples_keep_each_rows_skill_with_its_columns():
+  """The skill of a sampled row is the one stored with that row's observation (they live in two tensors)."""
+  from diayn_warp.diayn.replay import ReplayBuffer
+
+  replay = ReplayBuffer(8, obs_dim=1, feat_dim=1, act_dim=1, device="cpu")
+  skill_of = torch.tensor([3, 1, 4, 0, 5, 2, 6])
+  n = len(skill_of)
+  replay.add(obs=torch.arange(n, dtype=torch.float32)[:, None], next_obs=torch.zeros(n, 1), feat=torch.zeros(n, 1),
+             next_feat=torch.zeros(n, 1), action=torch.zeros(n, 1), skill=skill_of, terminated=torch.zeros(n),
+             truncated=torch.zeros(n), valid=torch.ones(n))  # fmt: skip
+  torch.manual_seed(0)
+  batch = replay.sample(700)
+  assert set(batch["obs"][:, 0].long().tolist()) == set(range(n))
+  assert torch.equal(batch["skill"], skill_of[batch["obs"][:, 0].long()])

@@ -109,3 +109,31 @@ def test_evaluation_scores_each_worlds_first_episode_only():
   assert result["eval/per_skill_end_xy"][0] == pytest.approx(xy[0][0].tolist(), abs=1e-6)
   assert result["eval/per_skill_x_velocity"][0] == pytest.approx(float(velocity[0][0]))
   assert result["eval/per_skill_x_velocity"][1:] == pytest.approx(torch.stack(velocity).mean(0)[1:].tolist())
+
+
+def test_evaluation_metrics_of_a_discriminator_that_always_guesses_skill_0():
+  """q(z|s) = (0.5, 0.25, 0.25) for every state, 3 skills, one world each: accuracy 1/3 (normalized 0),
+  per-skill accuracy (1, 0, 0), I(S;Z) bound mean_z log q(z|s) + log 3 = log 3 - (4/3) log 2 (0.1744 nats),
+  and one effective skill (every guess is skill 0)."""
+  import math
+
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.train.evaluate import Evaluator
+
+  class Fixed(torch.nn.Module):
+    def forward(self, x):
+      return torch.log(torch.tensor([0.5, 0.25, 0.25])).expand(x.shape[0], 3)
+
+  disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
+  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
+  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
+                     env.action_high, tiny_sac(), disc, "cpu")  # fmt: skip
+  agent.discriminator = Fixed()
+  result = Evaluator("point_nav", agent, 1, 4, "cpu", 7, env.max_episode_steps, None, use_graph=False).run()
+  assert result["eval/accuracy"] == pytest.approx(1 / 3)
+  assert result["eval/accuracy_normalized"] == pytest.approx(0.0, abs=1e-6)
+  assert result["eval/per_skill_accuracy"] == pytest.approx([1.0, 0.0, 0.0])
+  mi = (math.log(0.5) + 2 * math.log(0.25)) / 3 + math.log(3)
+  assert result["eval/mi_bound_nats"] == pytest.approx(mi, rel=1e-5)
+  assert result["eval/mi_bound_fraction"] == pytest.approx(mi / math.log(3), rel=1e-5)
+  assert result["eval/effective_skills"] == pytest.approx(1.0)

@@ -270,3 +270,42 @@ def test_a_masked_reset_with_a_seed_reseeds_only_the_worlds_it_resets():
   fresh.reset(seed=5)
   assert env.rng_state[1] == kept_stream
   assert env.rng_state[0] == fresh.rng_state[0] and torch.equal(env.obs[0], fresh.obs[0])  # as a full reset with 5
+
+
+def _mass_center_xy(env, qpos):
+  """The x-y centre of mass C MuJoCo's kinematics put each world at, from its qpos alone."""
+  import mujoco
+
+  m, d = env.mj_model, mujoco.MjData(env.mj_model)
+  out = []
+  for q in np.asarray(qpos, dtype=np.float64):
+    d.qpos[:] = q
+    mujoco.mj_kinematics(m, d)
+    out.append((m.body_mass[:, None] * d.xipos).sum(0)[:2] / m.body_mass.sum())
+  return np.array(out)
+
+
+def test_a_reset_worlds_centre_of_mass_comes_from_its_new_pose():
+  """A reset world's com_xy (DIAYN+prior's feature, and the first s of its next transition) is read
+  after a forward pass of its new qpos, at a step's autoreset and at reset(): skipped, it kept the
+  body frames of the pose it left (half_cheetah's com is its bodies' mass centre, not qpos[:2])."""
+  env = BatchedEnv(name="half_cheetah", num_worlds=3, device="cpu", seed=4, max_episode_steps=6)
+  for _ in range(6):
+    env.step(torch.full((3, 6), 0.7))
+  assert bool(env.done.all())  # every world reset in its sixth step
+  moved = np.abs(env.final_com_xy.numpy() - _mass_center_xy(env, env.qpos.numpy())).max()
+  assert moved > 1e-2  # the terminal and the new pose are far enough apart to tell
+  np.testing.assert_allclose(env.com_xy.numpy(), _mass_center_xy(env, env.qpos.numpy()), atol=1e-5)
+  for _ in range(3):
+    env.step(torch.full((3, 6), 0.7))
+  mask = np.array([True, False, True])
+  env.reset(mask=mask, seed=9)
+  np.testing.assert_allclose(env.com_xy.numpy()[mask], _mass_center_xy(env, env.qpos.numpy()[mask]), atol=1e-5)
+
+
+def test_a_time_limit_truncates_and_never_terminates():
+  """Truncation (a time limit) must not read as termination: SAC would stop bootstrapping there."""
+  env = BatchedEnv(name="half_cheetah", num_worlds=2, device="cpu", max_episode_steps=3)
+  for _ in range(3):
+    env.step(torch.zeros(2, 6))
+  assert env.truncated.tolist() == [True, True] and env.terminated.tolist() == [False, False]

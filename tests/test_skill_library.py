@@ -361,3 +361,23 @@ def test_infer_skill_sums_log_posteriors_over_the_states(trained):
   assert np.allclose(scores, expected, atol=1e-6) and z == int(np.argmax(expected))
   both = expected - expected.max()  # a uniform prior: the posterior is softmax of the summed log q
   assert np.allclose(posterior, np.exp(both) / np.exp(both).sum(), atol=1e-9)
+
+
+def test_infer_skill_takes_the_manifests_non_uniform_prior(trained, tmp_path):
+  """posterior = softmax(sum_t log q(z|s_t) - (T-1) log p(z)) with the manifest's p(z): a uniform
+  prior cancels in the softmax, so only a non-uniform one shows which prior (and how often) is used."""
+  _, bundle = trained
+  folder = shutil.copytree(bundle, tmp_path / "prior.skills")
+  m = json.loads((folder / "manifest.json").read_text())
+  prior = [0.4, 0.3, 0.2, 0.1]
+  m["skills"]["prior"] = prior
+  (folder / "manifest.json").write_text(json.dumps(m))
+  lib = SkillLibrary.load(folder)
+  assert np.allclose(lib.log_prior, np.log(prior))
+  # three states near the start: a posterior far from one-hot, where the prior's weight shows
+  feats = lib.features(obs=np.random.default_rng(0).normal(0, 0.5, (3, 4)).astype(np.float32))
+  z, scores, posterior = lib.infer_skill(feats)
+  evidence = np.log(lib.skill_posterior(feats)).sum(0) - 2 * np.log(prior)
+  expected = np.exp(evidence - evidence.max())
+  assert posterior.max() < 0.99 and np.allclose(posterior, expected / expected.sum(), atol=1e-9)
+  assert z == int(np.argmax(scores))  # z* is the argmax of the summed log q, whatever the prior
