@@ -28,3 +28,15 @@ def trained(tmp_path_factory):
   result = train(cfg)
   bundle = export(result.run_dir, result.run_dir / "library.skills")
   return result, bundle
+
+
+@pytest.fixture(scope="session")
+def bundle(tmp_path_factory):
+  """Six point_nav skills trained to normalized accuracy >= 0.9 (as the trainer test asserts), for the uses' tests."""
+  from diayn_warp.export import export
+  from diayn_warp.train import TrainConfig, train
+
+  out = tmp_path_factory.mktemp("uses")
+  result = train(TrainConfig(env="point_nav", device="cpu", out=str(out), run_name="pn", skills=6, steps=9_600,
+                             log_interval=4_800, progress=False))  # fmt: skip
+  return export(result.run_dir, out / "pn.skills")

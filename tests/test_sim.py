@@ -309,3 +309,29 @@ def test_a_time_limit_truncates_and_never_terminates():
   for _ in range(3):
     env.step(torch.zeros(2, 6))
   assert env.truncated.tolist() == [True, True] and env.terminated.tolist() == [False, False]
+
+
+def test_the_single_world_adapter_truncates_at_its_time_limit_without_terminating():
+  """A time limit is truncation alone (terminated=True there would stop a learner's bootstrap)."""
+  from diayn_warp.sim.gym_adapters import WarpEnv
+
+  env = WarpEnv("point_nav", max_episode_steps=3)
+  env.reset(seed=0)
+  flags = [env.step(np.ones(2, np.float32))[2:4] for _ in range(4)]
+  assert flags == [(False, False), (False, False), (False, True), (False, False)]
+
+
+def test_a_vector_env_reset_mask_resets_only_those_envs_and_final_obs_masks_the_finished():
+  """options={"reset_mask": ...} restarts only the masked envs' episodes; afterwards the envs finish on
+  different steps, and _final_obs flags exactly the ones that finished on each."""
+  venv = WarpVectorEnv("point_nav", num_envs=2, device="cpu", max_episode_steps=3)
+  venv.reset(seed=0)
+  kept = venv.step(np.ones((2, 2), np.float32))[0]
+  obs, _ = venv.reset(options={"reset_mask": np.array([True, False])})
+  assert np.array_equal(obs[1], kept[1]) and not np.array_equal(obs[0], kept[0])
+  seen = []
+  for _ in range(3):
+    _, _, terminated, truncated, infos = venv.step(np.ones((2, 2), np.float32))
+    assert not terminated.any()
+    seen.append((truncated.tolist(), infos["_final_obs"].tolist(), infos["_final_info"].tolist()))
+  assert seen == [([False, False],) * 3, ([False, True],) * 3, ([True, False],) * 3]

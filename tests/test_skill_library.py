@@ -325,6 +325,24 @@ def test_node_program_matches_python(trained, tmp_path, node_example):
                            "each a list of 4 finite numbers\n")
 
 
+def test_node_program_refuses_a_skill_past_the_last_and_a_changed_policy(trained, tmp_path, node_example):
+  """Skill K passes the whole-number check but is no skill (the policy's one-hot would be all zeros), and a
+  policy.onnx that is not the one the manifest hashes is refused before onnxruntime reads it."""
+  _, bundle = trained
+  (tmp_path / "obs.json").write_text(json.dumps([[0.0, 0.0, 0.0, 0.0]]))
+  run = ["node", str(node_example / "run_skill.js")]
+  proc = subprocess.run([*run, str(bundle), "4", str(tmp_path / "obs.json")], capture_output=True, text=True, timeout=120)
+  assert (proc.returncode, proc.stdout) == (2, "")
+  assert proc.stderr == "run_skill: error: skill must lie in [0, 4) (got 4)\n"
+  changed = tmp_path / "changed.skills"
+  shutil.copytree(bundle, changed)
+  with (changed / "policy.onnx").open("ab") as f:
+    f.write(b"\0")
+  proc = subprocess.run([*run, str(changed), "1", str(tmp_path / "obs.json")], capture_output=True, text=True, timeout=120)
+  assert (proc.returncode, proc.stdout) == (2, "")
+  assert proc.stderr == "run_skill: error: policy.onnx does not match its sha256 in manifest.json\n"
+
+
 def test_a_model_newer_than_onnx_or_onnxruntime_names_the_upgrade_not_a_re_export(trained, tmp_path):
   """Exporting again writes the same IR version and opset: the fix for a reader too old to load them is an upgrade."""
   import onnx

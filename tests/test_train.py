@@ -489,3 +489,36 @@ def test_throughput_leaves_out_checkpoint_saves(tmp_path, monkeypatch):
   runner.train()
   rates = [r["perf/env_steps_per_s"] for r in runner.logger.records()]
   assert len(rates) == 4 and rates == [4.0] * 4  # 4 worlds' steps per collection second, saves or not
+
+
+def test_a_save_keeps_only_the_newest_checkpoints(tmp_path):
+  """--keep-checkpoints N: each save deletes all but the N newest (by env steps), or a long run fills its disk."""
+  for steps in (800, 1_600, 9_600, 12_000):
+    checkpoint.save(tmp_path, steps, {"env_steps": steps}, keep=2)
+  assert [p.name for p in checkpoint.checkpoints(tmp_path)] == ["step_000000009600.pt", "step_000000012000.pt"]
+  checkpoint.save(tmp_path, 12_800, {"env_steps": 12_800}, keep=1)
+  assert [checkpoint.env_steps_of(p) for p in (tmp_path / "checkpoints").iterdir()] == [12_800]
+
+
+def test_resume_continues_the_skill_samplers_stream(tmp_path):
+  """Episodes of 10 steps: by the cut every world has drawn 7 new skills, and the checkpoint's draw
+  stream must go on from there (the 100-step episodes of the exact-resume test end after its cut)."""
+  kw = dict(skills=4, steps=1_600, log_interval=800, learning_starts=400, batch_size=64, eval_steps=10,
+            eval_episodes_per_skill=1, max_episode_steps=10, sac=tiny_sac(), disc=tiny_disc())  # fmt: skip
+  full = Runner(small_run_config(tmp_path, run_name="full", **kw))
+  full.train()
+
+  def stop_at_1200(runner):
+    if runner.env_steps == 1_200:
+      runner.request_stop()
+
+  cut = Runner(small_run_config(tmp_path, run_name="cut", **kw), callback=stop_at_1200)
+  cut.train()
+  fresh = Runner(small_run_config(tmp_path, run_name="fresh", **kw))
+  resumed = Runner(TrainConfig(resume=str(cut.run_dir), progress=False))
+  assert torch.equal(resumed.skills.rng_state, cut.skills.rng_state)
+  assert not torch.equal(resumed.skills.rng_state, fresh.skills.rng_state)
+  resumed.train()
+  assert resumed.env_steps == full.env_steps == 1_600
+  assert torch.equal(resumed.skills.skill, full.skills.skill)
+  assert torch.equal(resumed.skills.rng_state, full.skills.rng_state)

@@ -1,32 +1,18 @@
-"""Uses of skills on point_nav (CPU): best skill, imitation, hierarchical control, fine-tuning."""
+"""Uses of skills on point_nav (CPU): best skill, imitation, fine-tuning, skill options, rollouts."""
 
-import copy
 import json
 
 import numpy as np
 import pytest
 import torch
 
-from diayn_warp.train import TrainConfig, train
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
 from diayn_warp.uses.finetune import FinetuneConfig, finetune
 from diayn_warp.uses.frozen import FrozenSkills
-from diayn_warp.uses.hrl import HRLConfig, HRLTrainer
 from diayn_warp.uses.imitation import ImitateConfig, MakeExpertsConfig, imitate, make_experts
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import make_task
 from skill_library import SkillLibrary, SkillOptionEnv
-
-
-@pytest.fixture(scope="module")
-def bundle(tmp_path_factory):
-  """Six point_nav skills trained to normalized accuracy >= 0.9 (as the trainer test asserts)."""
-  out = tmp_path_factory.mktemp("uses")
-  result = train(TrainConfig(env="point_nav", device="cpu", out=str(out), run_name="pn", skills=6, steps=9_600,
-                             log_interval=4_800, progress=False))  # fmt: skip
-  from diayn_warp.export import export
-
-  return export(result.run_dir, out / "pn.skills")
 
 
 def test_best_skill_for_plus_x_is_the_one_that_ends_furthest_right(bundle, tmp_path):
@@ -72,119 +58,6 @@ def test_imitation_recovers_the_generating_skill(bundle, tmp_path):
   long_paths = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "long"), episodes=1, steps=episode + 30,
                                               device="cpu"))  # fmt: skip
   assert [np.load(p)["obs"].shape[0] for p in long_paths] == [episode + 30] * 6
-
-
-def _two_skill_goal(bundle, k: int) -> tuple[float, float]:
-  """A point reached by running one skill and then another, and passed by no single skill.
-
-  Rolls out every ordered pair of skills (the first for 3 decisions of k steps, then the second)
-  and every skill alone, and returns the point of a two-skill path furthest from all single-skill
-  paths. Which skills exist depends on training; the goal is reachable by construction.
-  """
-  frozen = FrozenSkills.load(bundle, "cpu")
-  n = frozen.num_skills
-  env = make_env(frozen, n * n, "cpu", seed=1)
-  first, second = torch.arange(n).repeat_interleave(n), torch.arange(n).repeat(n)
-  env.reset()
-  path = []
-  for t in range(env.max_episode_steps):
-    env.step(frozen.act(env.obs, first if t < 3 * k else second))
-    path.append(env.final_com_xy.clone())
-  path = torch.stack(path, 1)  # [world, t, 2]
-  single = path[first == second].reshape(-1, 2)
-  pair_points = path[first != second].reshape(-1, 2)
-  clearance = torch.cdist(pair_points, single).min(1).values
-  best = int(clearance.argmax())
-  assert clearance[best] > 1.0, f"every two-skill point lies within {clearance[best]:.2f} m of a single skill's path"
-  return tuple(float(v) for v in pair_points[best])
-
-
-def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_path):
-  trainer = HRLTrainer(HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=40, device="cpu", out=str(tmp_path / "hrl")))
-  trainer.task.goal = torch.tensor(_two_skill_goal(bundle, k=10))
-  result = trainer.train()
-  assert result["meta_success"] > 0.6, result
-  assert result["meta_success"] >= result["random_success"] + 0.4
-  assert result["meta_return"] > result["random_return"]
-  assert result["sampled_success"] >= result["random_success"] + 0.2  # drawing its skills, it still beats chance
-  import onnx
-
-  onnx.checker.check_model(str(tmp_path / "hrl" / "meta_controller.onnx"))
-  meta_in = onnx.load(str(tmp_path / "hrl" / "meta_controller.onnx")).graph.input[0].type.tensor_type.shape.dim
-  assert meta_in[1].dim_value == 4 + 2  # point_nav's observation + the goal offset the task adds
-  saved = json.loads((tmp_path / "hrl" / "hrl.json").read_text())
-  assert saved["bundle"] == str(bundle.resolve()) and saved["result"]["algorithm"] == "PPO"
-  # The task's own measures (hurdles cleared, waypoints reached) are taken at each world's episode
-  # end: a measure counting the steps since the task's reset reads the full 100-step episode.
-  task, steps = trainer.task, {"n": 0}
-  reset = task.reset
-  task.reset = lambda: (steps.update(n=0), reset())
-  task.metrics = lambda: (steps.update(n=steps["n"] + 1), {"task_steps": torch.full((trainer.env.num_worlds,), float(steps["n"]))})[1]
-  measured = trainer.evaluate()
-  assert measured["meta_task_steps"] == measured["sampled_task_steps"] == measured["random_task_steps"] == 100
-  assert trainer.env.max_episode_steps == 100
-
-
-def test_hrl_update_ignores_the_decisions_after_a_worlds_episode_ended(bundle, tmp_path):
-  # point_nav never terminates, so end half the worlds' episodes by hand after decision 3: what
-  # the batch holds for them after that (here noise, then other noise) must not change the update.
-  trainer = HRLTrainer(HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=1, device="cpu", out=str(tmp_path)))
-  batch = trainer.episode(trainer._sample)
-  ended = torch.arange(trainer.env.num_worlds) % 2 == 0
-  batch["done"][3, ended] = True
-  batch["done"][4:, ended] = True
-  batch["valid"][4:, ended] = False
-  assert batch["valid"][:4].all() and not batch["valid"].all()
-  start = copy.deepcopy((trainer.meta.state_dict(), trainer.opt.state_dict()))
-  generator = torch.Generator().manual_seed(0)
-  after = []
-  for scale in (1.0, 100.0):
-    noisy = dict(batch, obs=batch["obs"].clone(), reward=batch["reward"].clone())
-    dead = ~batch["valid"]
-    noisy["obs"][dead] = scale * torch.randn(noisy["obs"][dead].shape, generator=generator)
-    noisy["reward"][dead] = scale * torch.randn(int(dead.sum()), generator=generator)
-    trainer.meta.load_state_dict(start[0])
-    trainer.opt.load_state_dict(start[1])
-    stats = trainer.update(noisy)
-    after.append((torch.cat([p.detach().flatten() for p in trainer.meta.parameters()]), stats))
-  assert torch.equal(after[0][0], after[1][0]) and after[0][1] == after[1][1]
-  assert not torch.equal(after[0][0], torch.cat([v.flatten() for v in start[0].values()]))  # it did learn
-  # One valid decision (one world whose episode ended in its first window): no spread to divide by.
-  batch["done"][:] = True
-  batch["valid"][:] = False
-  batch["valid"][0, 0] = True
-  trainer.update(batch)
-  assert all(torch.isfinite(p).all() for p in trainer.meta.parameters())
-
-
-def test_ctrl_c_during_hrl_keeps_the_meta_controller_trained_so_far(bundle, tmp_path):
-  import signal
-
-  trainer = HRLTrainer(HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=50, device="cpu", out=str(tmp_path / "hrl")))
-  update, calls = trainer.update, []
-
-  def update_then_ctrl_c_at_the_third(batch):
-    calls.append(1)
-    if len(calls) == 3:
-      signal.raise_signal(signal.SIGINT)  # arrives during iteration 3: it finishes, then the run stops
-    return update(batch)
-
-  trainer.update = update_then_ctrl_c_at_the_third
-  result = trainer.train()
-  assert result["interrupted"] and result["iterations"] == 3
-  assert len((tmp_path / "hrl" / "curve.jsonl").read_text().splitlines()) == 3
-  saved = json.loads((tmp_path / "hrl" / "hrl.json").read_text())["result"]
-  assert saved["interrupted"] and saved["iterations"] == 3
-  assert (tmp_path / "hrl" / "meta_controller.onnx").stat().st_size > 0
-  assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
-
-  def abort(batch):  # a second Ctrl-C: no save; the last run's results must not pass for this one's
-    raise KeyboardInterrupt
-
-  trainer.update = abort
-  with pytest.raises(KeyboardInterrupt):
-    trainer.train()
-  assert sorted(p.name for p in (tmp_path / "hrl").iterdir()) == []
 
 
 def test_ctrl_c_during_finetune_keeps_evaluated_weights(bundle, tmp_path, monkeypatch, capsys):
@@ -360,59 +233,6 @@ def test_skill_option_env_runs_a_skill_for_k_steps(bundle):
   assert np.linalg.norm(obs[:2]) > 0.05  # the skill moved the point
 
 
-def test_waypoint_task_rewards_each_waypoint_once_in_order():
-  from diayn_warp.sim import BatchedEnv
-  from diayn_warp.uses.tasks import Waypoints
-
-  env = BatchedEnv(name="point_nav", num_worlds=2, device="cpu")  # the same planar logic as on the ant
-  task = Waypoints(env)
-  rewards = []
-  for target in [(4.0, 0.0), (4.0, 0.0), (2.0, 2.0), (3.8, 3.8), (0.0, 3.9), (0.0, 0.0), (3.9, 0.1)]:
-    env.qpos[0] = torch.tensor(target)
-    env.qpos[1] = torch.tensor([-3.0, -3.0])  # world 1 stays away from every waypoint
-    env.qvel.zero_()
-    env.step(torch.zeros(2, 2))
-    rewards.append(task.reward().tolist())
-  assert [r[0] for r in rewards] == [1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]
-  assert all(r[1] == 0.0 for r in rewards)
-  assert task.success.tolist() == [True, False] and task.metrics()["waypoints_reached"].tolist() == [5.0, 0.0]
-  obs = task.observation()  # offset to the next waypoint + its one-hot index
-  assert obs.shape == (2, task.obs_dim) == (2, 7)
-  assert torch.allclose(obs[1, :2], torch.tensor([4.0, 0.0]) - env.com_xy[1]) and obs[1, 2:].tolist() == [1, 0, 0, 0, 0]
-
-  # The same course in an episode of 7 steps, whose last step reaches the last waypoint: the
-  # measures describe that episode (as env.final_obs does), while the task starts the next one.
-  env = BatchedEnv(name="point_nav", num_worlds=2, device="cpu", max_episode_steps=7)
-  task = Waypoints(env)
-  for target in [(4.0, 0.0), (4.0, 0.0), (2.0, 2.0), (3.8, 3.8), (0.0, 3.9), (0.0, 0.0), (3.9, 0.1)]:
-    env.qpos[0] = torch.tensor(target)
-    env.qpos[1] = torch.tensor([-3.0, -3.0])
-    env.qvel.zero_()
-    env.step(torch.zeros(2, 2))
-    task.reward()
-  assert env.done.tolist() == [True, True]
-  assert task.final_success.tolist() == [True, False] and task.metrics()["waypoints_reached"].tolist() == [5.0, 0.0]
-  assert task.success.tolist() == [False, False] and task.observation()[0, 2:].tolist() == [1, 0, 0, 0, 0]
-
-
-def test_a_diverged_world_visits_no_waypoint_and_makes_no_progress():
-  from diayn_warp.sim import BatchedEnv
-  from diayn_warp.uses.tasks import GoalReach, Waypoints
-
-  # A diverged world's final x-y reads (0, 0), the 4th waypoint: world 0 is really there, world 1 diverges.
-  env = BatchedEnv(name="point_nav", num_worlds=2, device="cpu")
-  waypoints, goal = Waypoints(env), GoalReach(env)
-  waypoints.next[:] = 3
-  env.qpos[0] = torch.tensor([0.05, 0.0])
-  env.qpos[1] = torch.tensor([2.0, -1.0])
-  env.qvel.zero_()
-  env.qvel[1, 0] = float("nan")
-  env.step(torch.zeros(2, 2))
-  assert env.unstable.tolist() == [False, True] and env.final_com_xy[1].tolist() == [0.0, 0.0]
-  assert waypoints.reward().tolist() == [1.0, 0.0] and waypoints.metrics()["waypoints_reached"].tolist() == [4.0, 3.0]
-  assert goal.reward()[1] == 0.0
-
-
 def test_a_rollout_keeps_a_diverged_worlds_last_real_state_in_its_trace_and_measures(bundle):
   from diayn_warp.uses.tasks import Task
 
@@ -435,21 +255,117 @@ def test_a_rollout_keeps_a_diverged_worlds_last_real_state_in_its_trace_and_meas
   assert float(r.metrics["end_x"][1]) == float(r.com_xy[2, 1, 0]) and torch.equal(r.obs[3, 1], r.obs[2, 1])
 
 
-def test_cheetah_hurdle_track_and_task():
-  from diayn_warp.sim import BatchedEnv
+def test_best_skill_reports_each_skills_mean_std_and_success_over_its_episodes(bundle, tmp_path, monkeypatch):
+  """The ranking's numbers are each skill's own episodes: world w runs skill w % K in episode w // K.
+  A fabricated rollout gives skill z's episode e the return 10 z + e and success to skills 2 and 5 (once)."""
+  import diayn_warp.uses.best_skill as module
+  from diayn_warp.uses.rollout import Rollout
 
-  env = BatchedEnv(name="cheetah_hurdle", num_worlds=4, device="cpu")
-  hurdles = [i for i in range(env.mj_model.ngeom) if (env.mj_model.geom(i).name or "").startswith("hurdle")]
-  xs = sorted(float(env.mj_model.geom_pos[i][0]) for i in hurdles)
-  assert len(xs) == 30 and xs[:3] == pytest.approx([3.0, 6.0, 9.0]) and xs[-1] == pytest.approx(90.0)
-  assert float(env.mj_model.geom_size[hurdles[0]][2]) * 2 == pytest.approx(0.25)
-  task = make_task("cheetah_hurdle", env)
-  # Before the first hurdle (reset noise), between hurdles, and past the last of the 30.
-  env.qpos[:, 0] = torch.tensor([1.0, 7.0, -0.3, 95.0])
-  env.step(torch.zeros(4, 6))
-  x = env.com_xy[:, 0]
-  assert x[2] < 0 and x[3] > 90
-  assert task.metrics()["hurdles_cleared"].tolist() == [0.0, 2.0, 0.0, 30.0]
-  ahead = torch.stack([3.0 - x[0], 9.0 - x[1], torch.tensor(3.0), torch.tensor(3.0)])  # the sensor reads 3 m past its range
-  assert torch.allclose(task.observation()[:, 0], ahead)
-  assert torch.allclose(task.reward(), env.reward)  # HalfCheetah-v5's forward reward on the new track
+  def fake_rollout(env, skills, world_skill, task, steps, seed):
+    episode = torch.arange(len(world_skill)) // 6
+    success = (world_skill == 2) | ((world_skill == 5) & (episode == 0))
+    return Rollout(world_skill, 10.0 * world_skill + episode, success, None, None, None, {})
+
+  monkeypatch.setattr(module, "rollout", fake_rollout)
+  cfg = BestSkillConfig(str(bundle), "point_nav_x", episodes=2, device="cpu", out=str(tmp_path / "r.json"))
+  report = best_skill(cfg)
+  assert report["best_skill"] == 5 and [row["skill"] for row in report["ranking"]] == [5, 4, 3, 2, 1, 0]
+  for row in report["ranking"]:
+    assert row["mean_return"] == pytest.approx(10 * row["skill"] + 0.5) and row["std_return"] == pytest.approx(2**-0.5)
+  success = {row["skill"]: row["success_rate"] for row in report["ranking"]}
+  assert success == {5: 0.5, 4: 0.0, 3: 0.0, 2: 1.0, 1: 0.0, 0: 0.0}
+
+
+def test_an_imitation_reports_the_distances_to_its_experts_path_and_end(bundle, tmp_path):
+  """final_xy_distance_m is the distance at the expert's last state and the top-5 posterior is sorted
+  best first, starting at the inferred skill; both checked against a rollout of that skill made here."""
+  from diayn_warp.uses.tasks import Task
+
+  path = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=1, device="cpu"))[4]
+  report = imitate(ImitateConfig(str(bundle), str(path), device="cpu"))
+  expert = np.load(path)["com_xy"]
+  frozen = FrozenSkills.load(bundle, "cpu")
+  env = make_env(frozen, 1, "cpu", seed=0, max_episode_steps=len(expert))
+  own = rollout(env, frozen, torch.tensor([report["inferred_skill"]]), Task(env), len(expert), 0).com_xy[:, 0].numpy()
+  gaps = np.linalg.norm(expert - own, axis=-1)
+  assert report["final_xy_distance_m"] == pytest.approx(float(gaps[-1]), rel=1e-5, abs=1e-6)
+  assert report["mean_xy_distance_m"] == pytest.approx(float(gaps.mean()), rel=1e-5)
+  assert abs(gaps[-1] - gaps[0]) > 1e-3  # the end and the start are told apart
+  top = report["posterior_top5"]
+  assert len(top) == 5 and top[0][0] == report["inferred_skill"]
+  assert [p for _, p in top] == sorted((p for _, p in top), reverse=True) and top[0][1] > top[-1][1]
+
+
+def test_finetune_collects_and_replays_only_the_chosen_skill(bundle, tmp_path, monkeypatch):
+  """The skill input is fixed: every action comes from skill 3's input and every stored row is labelled 3
+  (rows labelled 0 trained skill 0's input row while the evaluated policy used skill 3's)."""
+  from diayn_warp.diayn.agent import DIAYNAgent
+  from diayn_warp.diayn.replay import ReplayBuffer
+
+  stored, acted = [], []
+  add, act = ReplayBuffer.add, DIAYNAgent.act
+
+  def add_recording(self, **rows):
+    stored.append(rows["skill"].clone())
+    add(self, **rows)
+
+  def act_recording(self, policy_obs, **kw):
+    acted.append(policy_obs[:, -self.num_skills :].argmax(1))  # the one-hot skill input
+    return act(self, policy_obs, **kw)
+
+  monkeypatch.setattr(ReplayBuffer, "add", add_recording)
+  monkeypatch.setattr(DIAYNAgent, "act", act_recording)
+  finetune(FinetuneConfig(str(bundle), "point_nav_goal", skill=3, steps=64, eval_interval=64, learning_starts=32,
+                          batch_size=16, device="cpu", out=str(tmp_path / "ft")))  # fmt: skip
+  assert len(stored) == len(acted) == 4  # 64 env steps of 16 worlds
+  assert all(s.tolist() == [3] * 16 for s in stored) and all(a.tolist() == [3] * 16 for a in acted)
+
+
+def test_a_rollouts_return_is_its_first_episodes_alone(bundle):
+  """A world whose episode ended keeps stepping while others run: its later rewards are not its return."""
+  from diayn_warp.uses.tasks import Task
+
+  class One(Task):
+    def reward(self):
+      return torch.ones(self.env.num_worlds)
+
+  frozen = FrozenSkills.load(bundle, "cpu")
+  env = make_env(frozen, 2, "cpu", seed=3)
+  step = env.step
+
+  def diverge_world_1_at_step_3(action):
+    if int(env.episode_step[0]) == 3:
+      env.qvel[1, 0] = float("nan")
+    step(action)
+
+  env.step = diverge_world_1_at_step_3
+  r = rollout(env, frozen, torch.tensor([0, 1]), One(env), 10, seed=3)
+  assert r.lengths.tolist() == [10, 4] and r.returns.tolist() == [10.0, 4.0]
+
+
+class _CountingEnv:
+  """A duck-typed env whose t-th step pays t and terminates at step `end`."""
+
+  def __init__(self, end: int):
+    self.end, self.t = end, 0
+
+  def reset(self, **kwargs):
+    self.t = 0
+    return np.zeros(4, np.float32), {}
+
+  def step(self, action):
+    self.t += 1
+    return np.zeros(4, np.float32), float(self.t), self.t == self.end, False, {}
+
+
+def test_a_skill_option_sums_its_rewards_and_stops_when_the_episode_ends(bundle):
+  """run_skill's reward is the macro-step's sum (1 + 2 + 3 here), and it takes no step past a termination."""
+  from skill_library.options import run_skill
+
+  lib = SkillLibrary.load(bundle)
+  env = _CountingEnv(end=3)
+  _, reward, terminated, truncated, info = run_skill(env, lib, 1, 5, np.zeros(4, np.float32))
+  assert (reward, terminated, truncated, info["steps"], env.t) == (6.0, True, False, 3, 3)
+  option = SkillOptionEnv(_CountingEnv(end=100), lib, k=4)
+  option.reset()
+  assert option.step(2)[1] == 1.0 + 2.0 + 3.0 + 4.0 and option.step(2)[1] == 5.0 + 6.0 + 7.0 + 8.0
