@@ -2,12 +2,12 @@
 
 From a skill: the actor (its skill input fixed to z) starts from the bundle's weights.safetensors
 and acts from the first step; the critics start fresh, as in the paper's fine-tuning, unless
---pretrained-critics (critics fitted to the DIAYN reward value the skill's own behaviour and can hold
-the policy there). From scratch: random weights and random actions until learning starts. Both write an evaluation curve
-(deterministic return on fresh episodes) to OUT/finetune.jsonl or OUT/scratch.jsonl, the SAC
-weights at every evaluation to OUT/finetune.safetensors or OUT/scratch.safetensors (what an
-interrupted run keeps), and at the end the policy as ONNX, OUT/finetune_policy.onnx or
-OUT/scratch_policy.onnx (inputs obs and skill, as a bundle's policy.onnx).
+--pretrained-critics (critics fitted to the DIAYN reward value the skill's own behaviour and can
+hold the policy there). From scratch: random weights and random actions until learning starts.
+Both write an evaluation curve (deterministic return on fresh episodes) to OUT/finetune.jsonl or
+OUT/scratch.jsonl, the SAC weights at every evaluation to OUT/finetune.safetensors or
+OUT/scratch.safetensors (what an interrupted run keeps), and at the end the policy as ONNX,
+OUT/finetune_policy.onnx or OUT/scratch_policy.onnx (inputs obs and skill, as a bundle's policy.onnx).
 """
 
 from __future__ import annotations
