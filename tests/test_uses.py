@@ -234,9 +234,14 @@ def test_skill_option_env_runs_a_skill_for_k_steps(bundle):
 
 
 def test_a_rollout_keeps_a_diverged_worlds_last_real_state_in_its_trace_and_measures(bundle):
+  """World 1 diverges at step 3 while world 0 runs on: its trace, measures and return stop there
+  (a world whose episode ended keeps stepping, and its later rewards are not its return)."""
   from diayn_warp.uses.tasks import Task
 
   class EndX(Task):
+    def reward(self):
+      return torch.ones(self.env.num_worlds)
+
     def metrics(self):
       return {"end_x": self.env.final_com_xy[:, 0].clone()}
 
@@ -253,6 +258,7 @@ def test_a_rollout_keeps_a_diverged_worlds_last_real_state_in_its_trace_and_meas
   r = rollout(env, frozen, torch.tensor([0, 1]), EndX(env), 10, seed=3)
   assert int(r.lengths[1]) == 4 and r.com_xy[3, 1].tolist() == r.com_xy[2, 1].tolist() != [0.0, 0.0]
   assert float(r.metrics["end_x"][1]) == float(r.com_xy[2, 1, 0]) and torch.equal(r.obs[3, 1], r.obs[2, 1])
+  assert r.lengths.tolist() == [10, 4] and r.returns.tolist() == [10.0, 4.0]
 
 
 def test_best_skill_reports_each_skills_mean_std_and_success_over_its_episodes(bundle, tmp_path, monkeypatch):
@@ -319,28 +325,6 @@ def test_finetune_collects_and_replays_only_the_chosen_skill(bundle, tmp_path, m
                           batch_size=16, device="cpu", out=str(tmp_path / "ft")))  # fmt: skip
   assert len(stored) == len(acted) == 4  # 64 env steps of 16 worlds
   assert all(s.tolist() == [3] * 16 for s in stored) and all(a.tolist() == [3] * 16 for a in acted)
-
-
-def test_a_rollouts_return_is_its_first_episodes_alone(bundle):
-  """A world whose episode ended keeps stepping while others run: its later rewards are not its return."""
-  from diayn_warp.uses.tasks import Task
-
-  class One(Task):
-    def reward(self):
-      return torch.ones(self.env.num_worlds)
-
-  frozen = FrozenSkills.load(bundle, "cpu")
-  env = make_env(frozen, 2, "cpu", seed=3)
-  step = env.step
-
-  def diverge_world_1_at_step_3(action):
-    if int(env.episode_step[0]) == 3:
-      env.qvel[1, 0] = float("nan")
-    step(action)
-
-  env.step = diverge_world_1_at_step_3
-  r = rollout(env, frozen, torch.tensor([0, 1]), One(env), 10, seed=3)
-  assert r.lengths.tolist() == [10, 4] and r.returns.tolist() == [10.0, 4.0]
 
 
 class _CountingEnv:
