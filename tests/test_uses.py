@@ -124,22 +124,21 @@ def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
   assert not torch.equal(tuned_actor, load_file(str(bundle / "weights.safetensors"))["actor.trunk.0.weight"])  # it trained
 
 
-def test_finetune_takes_the_skills_actor_and_fresh_critics_unless_asked(bundle, tmp_path):
-  """The paper's fine-tuning starts the critics fresh: critics fitted to the DIAYN reward value the
-  skill's own behaviour (on point_nav they held a skill 2 m from the goal in place for 4k env steps)."""
+def test_finetune_takes_the_skills_actor_and_critics_or_fresh_critics(bundle, tmp_path):
+  """By default every SAC network starts from the bundle; --fresh-critics (the paper's fine-tuning
+  script) keeps only the actor. Each wins on some task (docs/results.md), so both must do what they say."""
   from safetensors.torch import load_file
 
   trained = load_file(str(bundle / "weights.safetensors"))
   kw = dict(task="point_nav_goal", skill=1, steps=32, eval_interval=32, learning_starts=10_000, device="cpu")  # no update
-  for pretrained in (False, True):
-    curve = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), pretrained_critics=pretrained, **kw))
-    assert curve[0]["pretrained_critics"] is pretrained
+  for fresh in (False, True):
+    curve = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), fresh_critics=fresh, **kw))
+    assert curve[0]["critics"] == ("fresh" if fresh else "bundle")
     start = load_file(str(tmp_path / "ft" / "finetune.safetensors"))
+    assert {key.split(".")[0] for key in start} == {"actor", "critic", "critic_target"}
     for key in start:
       same = torch.equal(start[key], trained[key])
-      assert same if key.startswith("actor.") or pretrained else not same, key
-  with pytest.raises(ValueError, match="--pretrained-critics loads a skill's critics, which --from-scratch does not use"):
-    FinetuneConfig(str(bundle), "point_nav_goal", from_scratch=True, pretrained_critics=True).validate()
+      assert same if key.startswith("actor.") or not fresh else not same, key
 
 
 def test_finetune_starts_at_the_bundles_tuned_alpha(bundle, tmp_path, monkeypatch):
@@ -202,8 +201,7 @@ def test_finetune_reads_a_version_1_bundle(bundle, tmp_path):
   load_prefixed(from_v2, stacked, "critic")
   for a, b in zip(from_v1.parameters(), from_v2.parameters()):
     assert torch.equal(a, b)
-  kw = dict(task="point_nav_goal", skill=1, steps=64, eval_interval=64, learning_starts=32, batch_size=32, device="cpu",
-            pretrained_critics=True)  # fmt: skip
+  kw = dict(task="point_nav_goal", skill=1, steps=64, eval_interval=64, learning_starts=32, batch_size=32, device="cpu")
   v1 = finetune(FinetuneConfig(str(old), out=str(tmp_path / "ft1"), **kw))
   v2 = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft2"), **kw))
   assert [r["eval_return"] for r in v1] == [r["eval_return"] for r in v2]

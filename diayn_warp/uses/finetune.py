@@ -1,9 +1,11 @@
 """Fine-tune one skill on a task reward with SAC, or train SAC from scratch with the same budget.
 
-From a skill: the actor (its skill input fixed to z) starts from the bundle's weights.safetensors
-and acts from the first step; the critics start fresh, as in the paper's fine-tuning, unless
---pretrained-critics (critics fitted to the DIAYN reward value the skill's own behaviour and can
-hold the policy there). From scratch: random weights and random actions until learning starts.
+From a skill: the actor (its skill input fixed to z), both critics and their targets start from
+the bundle's weights.safetensors, and the policy acts from the first step; --fresh-critics starts
+the critics from random weights, as the paper's fine-tuning script does. Neither is right for every
+task (docs/results.md: on half_cheetah the bundle's critics pass a return of 1,000 within 12k env
+steps where fresh ones stay below 25; on point_nav's goal they hold the skill where it was trained
+to go, and fresh ones reach the goal). From scratch: random weights and random actions until learning starts.
 Both write an evaluation curve (deterministic return on fresh episodes) to OUT/finetune.jsonl or
 OUT/scratch.jsonl, the SAC weights at every evaluation to OUT/finetune.safetensors or
 OUT/scratch.safetensors (what an interrupted run keeps), and at the end the policy as ONNX,
@@ -22,7 +24,7 @@ import tyro
 from safetensors.torch import save_file
 
 from diayn_warp.atomic import atomic_path
-from diayn_warp.checks import at_least, batch_fits_buffer, flag, output_folder, seed_in_range
+from diayn_warp.checks import at_least, batch_fits_buffer, output_folder, seed_in_range
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.config import DiscriminatorConfig
 from diayn_warp.diayn.features import FeatureSpec
@@ -50,8 +52,8 @@ class FinetuneConfig:
   """Skill to start from; default: the best one on the task (ranked first)."""
   from_scratch: bool = False
   """Random initial weights instead of the skill's (same budget and schedule otherwise)."""
-  pretrained_critics: bool = False
-  """Start the critics (and their targets) from the bundle too; default: fresh critics, only the actor is the skill's."""
+  fresh_critics: bool = False
+  """Start the critics from random weights instead of the bundle's (only the actor is the skill's)."""
   steps: int | None = None
   """Env steps over all worlds; default: 8000 on CPU, 20M on CUDA."""
   worlds: int | None = None
@@ -83,9 +85,6 @@ class FinetuneConfig:
     batch_fits_buffer(self.batch_size, self.buffer_size)
     seed_in_range(self.seed)
     output_folder("out", self.out)
-    if self.from_scratch and self.pretrained_critics:
-      raise ValueError(f"{flag('pretrained_critics')} loads a skill's critics, which {flag('from_scratch')} does not "
-                       "use; drop one of them")  # fmt: skip
 
 
 class _Policy:
@@ -127,7 +126,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   agent = DIAYNAgent(obs_dim, env.act_dim, frozen.num_skills, features, env.action_low, env.action_high,
                      trained.sac, DiscriminatorConfig(hidden=trained.disc.hidden), env.torch_device)  # fmt: skip
   if not cfg.from_scratch:
-    loaded = ("actor", "critic", "critic_target") if cfg.pretrained_critics else ("actor",)
+    loaded = ("actor",) if cfg.fresh_critics else ("actor", "critic", "critic_target")
     load_agent_weights(agent, frozen.library, loaded, env.torch_device)
   rows = max(min(steps, cfg.buffer_size), worlds)
   row_bytes = ReplayBuffer.bytes_per_row(obs_dim, features.dim, env.act_dim, store_reward=True)
@@ -150,16 +149,16 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   for stale in (curve_path, weights_path, policy_path):  # a previous run's files must not sit beside this run's
     stale.unlink(missing_ok=True)
   # The policy's skill input must be this skill: from scratch, only its row of the first layer learns.
+  critics = "fresh" if cfg.from_scratch or cfg.fresh_critics else "bundle"
   facts = {"task": cfg.task, "env": env_name, "skill": z, "from_scratch": cfg.from_scratch,
-           "pretrained_critics": cfg.pretrained_critics,
+           "critics": critics,
            "obs": f"env observation ({env.obs_dim})" + (f" + task observation ({task.obs_dim})" if cfg.from_scratch else "")}  # fmt: skip
 
   def evaluate(env_steps: int) -> dict:
     r = rollout(eval_env, policy, eval_skill, eval_task, eval_env.max_episode_steps, offset_seed(cfg.seed, 1))
     measures = {key: float(value.float().mean()) for key, value in r.metrics.items()}  # hurdles cleared...
     record = {"env_steps": env_steps, "eval_return": float(r.returns.mean()), "success": float(r.success.float().mean()),
-              "skill": z, "from_scratch": cfg.from_scratch, "pretrained_critics": cfg.pretrained_critics,
-              **measures}  # fmt: skip
+              "skill": z, "from_scratch": cfg.from_scratch, "critics": critics, **measures}  # fmt: skip
     with curve_path.open("a") as f:
       f.write(json.dumps(record) + "\n")
     _save_weights(agent, weights_path, {**facts, "env_steps": env_steps})
@@ -197,7 +196,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     with atomic_path(policy_path) as tmp:
       _export_onnx(PolicyGraph(agent.to("cpu")), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
                    ["action", "mean", "log_std"], tmp, {"diayn_warp.finetuned": {**facts, "env_steps": env_steps}})  # fmt: skip
-  kind = "from scratch" if cfg.from_scratch else f"from skill {z}" + (" and its critics" if cfg.pretrained_critics else "")
+  kind = "from scratch" if cfg.from_scratch else f"from skill {z}" + (" with fresh critics" if cfg.fresh_critics else "")
   extra = "".join(f", {key.replace('_', ' ')} {curve[-1][key]:.2f}" for key in eval_task.metrics())
   print(f"{cfg.task} {kind}: eval return {curve[0]['eval_return']:.2f} at start -> {curve[-1]['eval_return']:.2f} "
         f"after {env_steps:,} env steps{extra}{'' if env_steps >= steps else ' (stopped early)'}; curve {curve_path}, "
