@@ -5,11 +5,12 @@ the bundle's weights.safetensors, and the policy acts from the first step; --fre
 the critics from random weights, as the paper's fine-tuning script does. Neither is right for every
 task (docs/results.md: on half_cheetah the bundle's critics pass a return of 1,000 within 12k env
 steps where fresh ones stay below 25; on point_nav's goal they hold the skill where it was trained
-to go, and fresh ones reach the goal). From scratch: random weights and random actions until learning starts.
-Both write an evaluation curve (deterministic return on fresh episodes) to OUT/finetune.jsonl or
-OUT/scratch.jsonl, the SAC weights at every evaluation to OUT/finetune.safetensors or
-OUT/scratch.safetensors (what an interrupted run keeps), and at the end the policy as ONNX,
-OUT/finetune_policy.onnx or OUT/scratch_policy.onnx (inputs obs and skill, as a bundle's policy.onnx).
+to go, and fresh ones reach the goal). From scratch: random weights and random actions until
+learning starts. Both write an evaluation curve (deterministic return on fresh episodes) to
+OUT/finetune.jsonl or OUT/scratch.jsonl, the SAC weights at every evaluation to
+OUT/finetune.safetensors or OUT/scratch.safetensors (what an interrupted run keeps), and at the end
+the policy as ONNX, OUT/finetune_policy.onnx or OUT/scratch_policy.onnx (inputs obs and skill, as a
+bundle's policy.onnx).
 """
 
 from __future__ import annotations
@@ -150,8 +151,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     stale.unlink(missing_ok=True)
   # The policy's skill input must be this skill: from scratch, only its row of the first layer learns.
   critics = "fresh" if cfg.from_scratch or cfg.fresh_critics else "bundle"
-  facts = {"task": cfg.task, "env": env_name, "skill": z, "from_scratch": cfg.from_scratch,
-           "critics": critics,
+  facts = {"task": cfg.task, "env": env_name, "skill": z, "from_scratch": cfg.from_scratch, "critics": critics,
            "obs": f"env observation ({env.obs_dim})" + (f" + task observation ({task.obs_dim})" if cfg.from_scratch else "")}  # fmt: skip
 
   def evaluate(env_steps: int) -> dict:
