@@ -124,7 +124,7 @@ def test_resume_without_replay_refills_before_updating(tmp_path):
     runner.collect()
     runner.update()
   assert runner.updates == updates_before  # still refilling
-  refilling = runner._log(0.0, 0.0, 1.0)  # an interval without updates has no loss means (they read 0.0)
+  refilling = runner._log(0.0, 0.0)  # an interval without updates has no loss means (they read 0.0)
   assert not any(key.startswith(("loss/", "train/")) for key in refilling) and refilling["updates"] == updates_before
   runner.collect()
   runner.update()
@@ -370,7 +370,7 @@ def test_metric_sums_add_every_update_and_restart_at_each_log(tmp_path):
   assert list(runner.sums) == list(runner.agent.METRICS)  # the agent adds into them from the second update on
   for key, value in runner.sums.items():
     assert abs(float(value) - sum(s[key] for s in seen)) <= 1e-5 * max(1.0, abs(float(value))), key
-  record = runner._log(0.0, 0.0, 0.0)
+  record = runner._log(0.0, 0.0)
   assert abs(record["loss/critic"] - sum(s["loss/critic"] for s in seen) / len(seen)) <= 1e-5 * max(1.0, record["loss/critic"])
   assert all(float(v) == 0.0 for v in runner.sums.values()) and runner.sum_count == 0
 

@@ -224,7 +224,7 @@ class Runner:
         if self.env_steps >= next_log or self.env_steps >= cfg.steps:
           now = time.perf_counter()
           last_record = self._log(
-            (self.env_steps - last_log_steps) / (now - last_log_time), (self.updates - last_log_updates) / (now - last_log_time), now - start
+            (self.env_steps - last_log_steps) / (now - last_log_time), (self.updates - last_log_updates) / (now - last_log_time)
           )
           last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, time.perf_counter()
           bar.set_postfix(acc=f"{last_record['eval/accuracy_normalized']:.3f}", steps_s=f"{last_record['perf/env_steps_per_s']:.0f}")
@@ -261,9 +261,9 @@ class Runner:
     """Finish the current step, write a checkpoint and return (what Ctrl-C does)."""
     self._stop.requested = True
 
-  def _log(self, env_steps_per_s: float, updates_per_s: float, elapsed: float) -> dict:
-    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": self._loop_s_before + elapsed,
-              "wall_s": self._wall_s_before + time.perf_counter() - self._created}
+  def _log(self, env_steps_per_s: float, updates_per_s: float) -> dict:
+    clocks = self._elapsed()
+    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": clocks["loop"], "wall_s": clocks["wall"]}
     if self.sums:
       if self.sum_count:  # no update since the last record (a resume refilling its buffer): no means to log
         record.update({k: v / self.sum_count for k, v in zip(self.sums, self._sum_vector.tolist())})
