@@ -50,10 +50,12 @@ def test_onnx_matches_torch(untrained, batch):
   assert np.abs(lib.skill_logits(obs.numpy()) - logits.numpy()).max() <= 1e-5
 
 
-def test_onnx_rescales_to_non_unit_action_bounds(tmp_path):
-  """Unit bounds export without the rescale nodes; other bounds keep them (humanoid: +-0.4)."""
+@pytest.mark.parametrize("low, high", [([-0.4, -0.4, 0.0], [0.4, 0.8, 2.0]), ([-0.4] * 3, [0.4] * 3)])
+def test_onnx_rescales_to_non_unit_action_bounds(tmp_path, low, high):
+  """Unit bounds export without the rescale nodes; other bounds keep them (humanoid: +-0.4, scale 0.4 and offset 0).
+  sample() follows the manifest's formula within the same bounds."""
   torch.manual_seed(1)
-  low, high = np.array([-0.4, -0.4, 0.0]), np.array([0.4, 0.8, 2.0])
+  low, high = np.array(low), np.array(high)
   info = {**_env_info(5, 3), "action_low": low.tolist(), "action_high": high.tolist()}
   cfg = TrainConfig(env="half_cheetah", skills=4)
   agent = DIAYNAgent(5, 3, 4, FeatureSpec.resolve(cfg.disc, info["obs_names"]), low, high, SACConfig(),
@@ -64,7 +66,11 @@ def test_onnx_rescales_to_non_unit_action_bounds(tmp_path):
     expected = agent.actor.deterministic(policy_input(obs, skill, 4)).numpy()
   got = lib.act(obs.numpy(), skill.numpy())
   assert np.abs(got - expected).max() <= 1e-5
-  assert (got >= low - 1e-6).all() and (got <= high + 1e-6).all() and got[:, 2].min() >= 0.0
+  assert (got >= low - 1e-6).all() and (got <= high + 1e-6).all() and got[:, 2].min() >= low[2]
+  mean, log_std = lib.distribution(obs.numpy(), skill.numpy())
+  eps = np.random.default_rng(5).standard_normal(mean.shape).astype(np.float32)
+  formula = low + (high - low) * (np.tanh(mean + np.exp(log_std) * eps) + 1) / 2  # as the manifest's policy.sampling
+  assert np.abs(lib.sample(obs.numpy(), skill.numpy(), rng=5) - formula).max() <= 1e-5
 
 
 _HOPPER_OBS = ["qpos[1]:rootz", "qpos[2]:rooty", "qpos[3]:thigh_joint", "qpos[4]:leg_joint", "qpos[5]:foot_joint",
@@ -153,11 +159,15 @@ def test_written_files_get_the_umask_mode_not_mkstemps_0600(untrained, tmp_path)
 
 def test_export_cli_writes_zip(trained, tmp_path):
   from diayn_warp.cli import main
+  from diayn_warp.train import checkpoint
 
   result, _ = trained
   assert main(["export", str(result.run_dir), "--out", str(tmp_path / "x.skills.zip")]) == 0
   assert SkillLibrary.load(tmp_path / "x.skills.zip").num_skills == 4
   assert main(["export", str(tmp_path / "nothing"), "--out", str(tmp_path / "y.skills")]) == 2
+  state = checkpoint.load(result.checkpoint, "cpu")  # the manifest states how long the skills trained
+  training = SkillLibrary.load(tmp_path / "x.skills.zip").manifest["training"]
+  assert (training["env_steps"], training["updates"]) == (state["env_steps"], state["updates"]) == (1_600, 152)
 
 
 def test_export_replaces_only_a_bundle_of_the_same_form(trained, tmp_path, capsys):
@@ -173,6 +183,7 @@ def test_export_replaces_only_a_bundle_of_the_same_form(trained, tmp_path, capsy
     str(keep): "exists and is not a .skills bundle directory; remove it or choose another path",
     str(tmp_path / "text.skills.zip"): "exists and is not a .skills.zip bundle; remove it or choose another path",
     str(tmp_path / "e6.bundle"): "a bundle path ends in .skills (a directory) or .skills.zip (one file)",
+    str(tmp_path / ".skills"): "a bundle path ends in .skills (a directory) or .skills.zip (one file)",  # no NAME
     run: "a bundle path ends in .skills",
   }
   for out, message in refused.items():
@@ -185,6 +196,9 @@ def test_export_replaces_only_a_bundle_of_the_same_form(trained, tmp_path, capsy
   shutil.copytree(result.run_dir, named)
   assert main(["export", str(named), "--out", str(named)]) == 2
   assert "would replace the source" in capsys.readouterr().err and (named / "checkpoints").is_dir()
+  inner = named / result.checkpoint.relative_to(result.run_dir)  # nor by an export of a checkpoint inside it
+  assert main(["export", str(inner), "--out", str(named)]) == 2
+  assert "would replace the source" in capsys.readouterr().err and inner.is_file()
   assert main(["export", str(named), "--out", str(tmp_path / "from_named.skills")]) == 0  # a run, not a bundle
   # Bundles are replaced, in either form; and a bundle may go inside the run directory.
   inside = result.run_dir / "again.skills"
@@ -193,6 +207,10 @@ def test_export_replaces_only_a_bundle_of_the_same_form(trained, tmp_path, capsy
       assert main(["export", run, "--out", str(out)]) == 0
       assert main(["export", run, "--out", str(out)]) == 0
       assert SkillLibrary.load(out).num_skills == 4
+    # The replaced bundles went: no copy set aside beside them.
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["from_named.skills", "notes.skills", "run.skills",
+                                                          "text.skills.zip", "x.skills", "x.skills.zip"]  # fmt: skip
+    assert not list(result.run_dir.glob(".again.skills*"))
   finally:
     shutil.rmtree(inside, ignore_errors=True)  # the run is shared: a second bundle in it changes other tests' messages
 
@@ -221,6 +239,51 @@ def test_an_interrupted_re_export_keeps_the_old_bundle_at_its_path(trained, tmp_
   monkeypatch.undo()
   assert (out / "manifest.json").read_bytes() == before and SkillLibrary.load(out).num_skills == 4
   assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.skills"]
+
+
+def test_a_re_export_to_a_zip_that_fails_half_way_keeps_the_old_zip(trained, tmp_path, monkeypatch):
+  """The zip is written beside its path and renamed into place: a full disk part-way left half a zip."""
+  import zipfile
+
+  import diayn_warp.export as export_module
+
+  result, bundle = trained
+  out = tmp_path / "lib.skills.zip"
+  with zipfile.ZipFile(out, "w") as zf:  # the bundle of an earlier export
+    for f in sorted(bundle.iterdir()):
+      zf.write(f, arcname=f.name)
+  before = out.read_bytes()
+  write = zipfile.ZipFile.write
+
+  def disk_full_after_one_member(self, *args, **kwargs):
+    if len(self.filelist) == 1:
+      raise OSError(28, "No space left on device")
+    return write(self, *args, **kwargs)
+
+  monkeypatch.setattr(zipfile.ZipFile, "write", disk_full_after_one_member)
+  with pytest.raises(OSError, match="No space left on device"):
+    export_module.export(result.run_dir, out)
+  monkeypatch.undo()
+  assert out.read_bytes() == before and SkillLibrary.load(out).num_skills == 4
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.skills.zip"]  # and no temporary file or folder left
+
+
+def test_an_xy_bundle_loads_and_its_discriminator_reads_the_centre_of_mass(tmp_path):
+  """DIAYN+prior (--disc.input xy): the discriminator reads the x-y centre of mass, which is no observation entry, so
+  the input states no indices (read_manifest checks indices for kind "indices" only) and no observation clip."""
+  torch.manual_seed(4)
+  cfg = TrainConfig(env="half_cheetah", skills=3, sac=SACConfig(hidden=(32, 32)),
+                    disc=DiscriminatorConfig(input="xy", hidden=(32, 32)))  # fmt: skip
+  agent = DIAYNAgent(5, 2, 3, FeatureSpec.resolve(cfg.disc, _env_info(5, 2)["obs_names"]), -np.ones(2), np.ones(2),
+                     cfg.sac, cfg.disc, "cpu")  # fmt: skip
+  lib = SkillLibrary.load(write_bundle(agent, _env_info(5, 2), cfg, {}, tmp_path / "xy.skills"))
+  assert lib.manifest["discriminator"]["input"]["kind"] == "xy" and lib.feat_dim == 2
+  com_xy = np.array([[0.5, -1.0], [30.0, 4.0]], np.float32)
+  with torch.no_grad():
+    logits = agent.discriminator(torch.from_numpy(com_xy)).numpy()
+  assert np.abs(lib.skill_logits(lib.features(com_xy=com_xy)) - logits).max() <= 1e-5
+  with pytest.raises(ValueError, match=r"^this library's discriminator reads the x-y centre of mass: pass com_xy$"):
+    lib.features(obs=np.zeros(5))
 
 
 def test_an_old_bundle_exported_again_gains_the_clip_and_keeps_its_skills(tmp_path):

@@ -127,7 +127,26 @@ def test_skills_must_be_integers_and_batches_non_empty(trained):
     lib.skill_logits(np.zeros((2, 4, 4)))
   with pytest.raises(ValueError, match=r"^an empty trajectory: infer_skill needs features of one state or more"):
     lib.infer_skill(np.zeros((0, 4)))
+  # Skill K is one past the last (the policy has no row for it): refused, one or in a batch, not an onnxruntime error.
+  with pytest.raises(ValueError, match=r"^skill must lie in \[0, 4\) \(got 4\)$"):
+    lib.act(obs, 4)
+  with pytest.raises(ValueError, match=r"^skill must lie in \[0, 4\) \(got 0\.\.4\)$"):
+    lib.act(np.zeros((2, 4), np.float32), np.array([0, 4]))
   assert SkillLibrary.load(bundle, threads=np.int64(2)).threads == 2
+
+
+def test_act_takes_one_observation_or_a_batch_and_one_skill_or_one_per_row(trained):
+  """One observation gives one action [act_dim], a batch one per row; one skill runs every row; and the batch-1 path's
+  result is the caller's own array, not the buffer the next call writes."""
+  lib = SkillLibrary.load(trained[1])
+  obs = np.random.default_rng(1).uniform(-4, 4, (3, 4)).astype(np.float32)
+  each = lib.act(obs, np.array([0, 1, 3]))
+  assert lib.act(obs[0], 0).shape == (2,) and lib.act(obs[:1], 0).shape == (1, 2) and each.shape == (3, 2)
+  assert np.array_equal(lib.act(obs, np.array([2])), lib.act(obs, 2))  # [1] skill for [3] observations
+  first = lib.act(obs[0], 0)
+  second = lib.act(obs[2], 3)
+  assert not np.array_equal(first, second)
+  assert np.abs(first - each[0]).max() <= 1e-6 and np.abs(second - each[2]).max() <= 1e-6
 
 
 def _tamper(bundle, tmp_path, how):
@@ -147,6 +166,10 @@ def _tamper(bundle, tmp_path, how):
     m = json.loads((target / "manifest.json").read_text())
     del m["skills"]["count"]
     (target / "manifest.json").write_text(json.dumps(m))
+  elif how == "schema":
+    m = json.loads((target / "manifest.json").read_text())
+    m["schema"] = "other.skills"
+    (target / "manifest.json").write_text(json.dumps(m))
   elif how == "no_manifest":
     (target / "manifest.json").unlink()
   return target
@@ -158,6 +181,7 @@ def _tamper(bundle, tmp_path, how):
     ("changed_byte", r"policy.onnx: sha256 .* does not match the manifest"),
     ("missing_file", r"discriminator.onnx: missing from the bundle"),
     ("schema_version", r"manifest.json: schema_version 99 is not supported"),
+    ("schema", r"^manifest.json: schema is 'other.skills', expected 'diayn-warp.skills'$"),
     ("no_skill_count", r"^manifest.json: missing skills.count; export the bundle again with diayn-warp export$"),
     ("no_manifest", r"^manifest.json: missing from .*no_manifest.skills; is it a bundle written by diayn-warp export\?$"),
   ],
@@ -192,7 +216,18 @@ def test_hostile_zips_are_refused(trained, tmp_path, monkeypatch):
   with pytest.raises(BundleError, match=r"member '[a-z]+\.onnx' is \d+ bytes, over the 1000 limit"):
     SkillLibrary.load(_zip(bundle, tmp_path / "big.skills.zip"))
   assert not (tmp_path.parent / "evil.txt").exists()
+  monkeypatch.setattr(bundle_mod, "MAX_TOTAL_BYTES", 1000)  # members each under the limit of one, together over all's
+  with zipfile.ZipFile(tmp_path / "sum.skills.zip", "w") as zf:
+    zf.writestr("a.txt", "x" * 600)
+    zf.writestr("b.txt", "x" * 600)
+  with pytest.raises(BundleError, match=r"^sum.skills.zip: members add up to over 1000 bytes$"):
+    SkillLibrary.load(tmp_path / "sum.skills.zip")
   monkeypatch.undo()
+  with zipfile.ZipFile(tmp_path / "crowded.skills.zip", "w") as zf:
+    for i in range(17):
+      zf.writestr(f"f{i}.txt", "x")
+  with pytest.raises(BundleError, match=r"^crowded.skills.zip: 17 members, more than the 16 a bundle may hold$"):
+    SkillLibrary.load(tmp_path / "crowded.skills.zip")
   # A damaged member (one flipped byte of its compressed data) is a bundle error, not zipfile's.
   damaged = tmp_path / "crc.skills.zip"
   _zip(bundle, damaged)
@@ -242,6 +277,7 @@ def test_cli_inspect_verify_run(trained, tmp_path, capsys):
   assert skill_cli(["inspect", str(bundle)]) == 0
   out = capsys.readouterr().out
   assert "point_nav" in out and "K=4" in out and "skill  accuracy" in out
+  assert {"skills      K=4, uniform prior", "obs / act   4 / 2   action bounds [-1, 1]"} <= set(out.splitlines())
   assert skill_cli(["inspect", str(_zip(bundle, tmp_path / "b.skills.zip"))]) == 0
   assert capsys.readouterr().out.splitlines()[0] == f"bundle      {tmp_path / 'b.skills.zip'}"  # not the extracted copy
   assert skill_cli(["verify", str(bundle)]) == 0
@@ -251,6 +287,8 @@ def test_cli_inspect_verify_run(trained, tmp_path, capsys):
   printed = np.loadtxt(capsys.readouterr().out.splitlines())
   assert printed.shape == (3, 2)
   assert np.allclose(printed, SkillLibrary.load(bundle).act(np.zeros((3, 4)), 1), atol=1e-6)
+  assert skill_cli(["run", str(bundle), "--skill", "4", "--obs", str(tmp_path / "o.npy")]) == 2
+  assert capsys.readouterr().err == "skill-library: error: skill must lie in [0, 4) (got 4)\n"
   assert skill_cli(["verify", str(_tamper(bundle, tmp_path, "missing_file"))]) == 2
   assert "discriminator.onnx: missing" in capsys.readouterr().err
 

@@ -108,6 +108,8 @@ _BAD_MANIFESTS = {
   "prior zero": (_set("skills", "prior", value=[0.5, 0.5, 0.0, 0.0]), r"skills.prior must be .* > 0 that sum to 1 \(got \[0.5"),
   "prior not summing to 1": (_set("skills", "prior", value=[1.0, 1.0, 1.0, 1.0]),
                              r"skills.prior must be a list of 4 finite numbers > 0 that sum to 1 \(got \[1.0, 1.0"),
+  "prior summing to 1.001": (_set("skills", "prior", value=[0.25, 0.25, 0.25, 0.251]),
+                             r"skills.prior must be .* that sum to 1 \(got \[0.25, 0.25, 0.25, 0.251\]\)"),
   "low a string": (_set("action", "low", value="x"), r"action.low must be a list of 2 finite numbers \(got 'x'\)"),
   "low empty": (_set("action", "low", value=[]), r"action.low must be a list of 2 finite numbers \(got \[\]\)"),
   "low nan": (_set("action", "low", value=[float("nan"), -1.0]), r"action.low must be a list of 2 finite numbers"),
@@ -125,6 +127,8 @@ _BAD_MANIFESTS = {
                r"discriminator.input.dim must be 2, the width of input kind 'xy' \(got 4\)"),
   "index out of range": (_indices([0, 9], 2),
                          r"discriminator.input.indices must be a list of 2 integers in \[0, 4\) \(got \[0, 9\]\)"),
+  "index one past the last": (_indices([0, 4], 2),
+                              r"discriminator.input.indices must be a list of 2 integers in \[0, 4\) \(got \[0, 4\]\)"),
   "indices too few": (_indices([0], 2), r"discriminator.input.indices must be a list of 2 integers in \[0, 4\)"),
   "no indices": (lambda m: _indices(None, 2)(m) or m["discriminator"]["input"].pop("indices"),
                  r"missing discriminator.input.indices"),
@@ -186,6 +190,11 @@ def test_manifests_json_cannot_read_and_edits_the_models_contradict_are_one_line
   assert _one_error(capsys) == ("skill-library: error: policy.onnx: its diayn_warp.action_low [-1.0, -1.0] disagrees with "
                                 "manifest.json's [0.0, 0.0]; the manifest was changed: export the bundle again with "
                                 "diayn-warp export")  # fmt: skip
+  renamed = _edited(trained[1], tmp_path / "renamed", _set("env", "name", value="hopper"))  # the env they would run on
+  assert skill_cli(["verify", str(renamed)]) == 2
+  assert _one_error(capsys) == ("skill-library: error: policy.onnx: its diayn_warp.env 'point_nav' disagrees with "
+                                "manifest.json's 'hopper'; the manifest was changed: export the bundle again with "
+                                "diayn-warp export")  # fmt: skip
 
   def drop_sampling_outputs(m):
     model = onnx.load(str(target / "policy.onnx"))
@@ -200,6 +209,18 @@ def test_manifests_json_cannot_read_and_edits_the_models_contradict_are_one_line
   assert skill_cli(["verify", str(target)]) == 2
   assert _one_error(capsys) == ("skill-library: error: policy.onnx: no output named 'mean' (has ['action']); export the bundle "
                                 "again with diayn-warp export")
+
+  def widen_action(m):
+    model = onnx.load(str(target / "policy.onnx"))
+    next(o for o in model.graph.output if o.name == "action").type.tensor_type.shape.dim[1].dim_value = 3
+    onnx.save(model, str(target / "policy.onnx"))
+    m["files"]["policy.onnx"] = hashlib.sha256((target / "policy.onnx").read_bytes()).hexdigest()
+
+  target = tmp_path / "wide" / "edited.skills"
+  assert _edited(trained[1], tmp_path / "wide", widen_action) == target
+  assert skill_cli(["verify", str(target)]) == 2
+  assert _one_error(capsys) == ("skill-library: error: policy.onnx: output 'action' has shape [None, 3], the manifest "
+                                "implies [None, 2]; export the bundle again with diayn-warp export")
 
 
 _NOT_NPY = r"not a .npy array file \(save one with numpy.save\)$"

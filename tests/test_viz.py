@@ -163,6 +163,29 @@ def test_report_references_files_that_exist(two_skills):
           "the summary, table, plots and videos show the bundle&#x27;s policy; export the run again") in page  # fmt: skip
 
 
+def test_a_report_whose_metrics_lack_the_bundles_evaluation_shows_the_manifests(two_skills, tmp_path, monkeypatch):
+  """metrics.jsonl holds only a later evaluation (200 env steps) than the bundle's (100): the summary and table come
+  from the bundle's manifest, as its plots do; rollouts default to min(episode length, 200) steps (point_nav: 100)."""
+  import shutil
+
+  import diayn_warp.viz.report as report_module
+
+  run = tmp_path / "run"
+  shutil.copytree(two_skills, run)
+  (run / "metrics.jsonl").write_text((run / "metrics.jsonl").read_text().splitlines()[1] + "\n")
+  record_states, lengths = report_module.record_states, []
+
+  def recorded(frozen, skills, steps, *args, **kwargs):
+    lengths.append(steps)
+    return record_states(frozen, skills, steps, *args, **kwargs)
+
+  monkeypatch.setattr(report_module, "record_states", recorded)
+  page = report_module.report(report_module.ReportConfig(str(run), videos=False, episodes=1, device="cpu")).read_text()
+  assert lengths == [100]
+  assert "<p>100 env steps, 10 updates; normalized accuracy 0.500" in page and "metrics.jsonl runs to 200" in page
+  assert "<tr><td>1</td><td>0.800</td><td>-0.100</td><td>(-1.000, 0.000)</td></tr>" in page
+
+
 def test_report_refuses_lines_that_are_not_metrics_records(two_skills, tmp_path):
   """Valid JSON that no run writes was a TypeError or KeyError traceback."""
   import shutil
