@@ -41,6 +41,7 @@ def test_every_command_checks_its_device_first(command, capsys, tmp_path, monkey
     ("hrl", ["--iterations", "-3"], "--iterations must be >= 1 (got -3)"),
     ("hrl", ["--gamma", "5"], "--gamma must lie in [0.0, 1.0] (got 5.0)"),
     ("hrl", ["--lr", "-1"], "--lr must be > 0 (got -1.0)"),
+    ("hrl", ["--lr", "0"], "--lr must be > 0 (got 0.0)"),
     ("hrl", ["--hidden", "0"], "--hidden needs one or more positive widths (got (0,))"),
     ("make-experts", ["--noise", "-1"], "--noise must be >= 0 (got -1.0)"),
     ("make-experts", ["--noise", "nan"], "--noise must be >= 0 (got nan)"),
@@ -58,6 +59,25 @@ def test_out_of_range_values_name_their_flag(command, flags, message, capsys, tm
   assert err == message
 
 
+def test_the_ranges_include_their_ends(tmp_path):
+  """--gamma and --gae-lambda take 0 and 1 (one-step TD, Monte Carlo), a batch may be the whole buffer,
+  and a file appended to is probed without leaving one behind or changing one that is there."""
+  from diayn_warp.checks import appendable_file
+  from diayn_warp.uses.finetune import FinetuneConfig
+  from diayn_warp.uses.hrl import HRLConfig
+
+  for gamma, gae_lambda in ((0.0, 1.0), (1.0, 0.0)):
+    HRLConfig(MISSING, "point_nav_goal", gamma=gamma, gae_lambda=gae_lambda).validate()
+  with pytest.raises(ValueError, match=r"^--gae-lambda must lie in \[0.0, 1.0\] \(got -0.01\)$"):
+    HRLConfig(MISSING, "point_nav_goal", gae_lambda=-0.01).validate()
+  FinetuneConfig(MISSING, "point_nav_x", batch_size=100, buffer_size=100, out=str(tmp_path / "ft")).validate()
+  appendable_file("out", tmp_path / "new" / "bench.jsonl")
+  assert list((tmp_path / "new").iterdir()) == []  # its folder made, the probe's file removed
+  (tmp_path / "old.jsonl").write_text('{"a": 1}\n')
+  appendable_file("out", tmp_path / "old.jsonl")
+  assert (tmp_path / "old.jsonl").read_text() == '{"a": 1}\n'
+
+
 def test_output_paths_are_checked_before_any_work(capsys, tmp_path, monkeypatch):
   work = tmp_path / "work"
   work.mkdir()
@@ -73,6 +93,8 @@ def test_output_paths_are_checked_before_any_work(capsys, tmp_path, monkeypatch)
     (["make-experts", "afile.txt", "--out", "afile.txt"], "--out afile.txt: is a file; pass a folder"),
     (["train", "--out", ""], "--out '': pass a folder (an unset shell variable?)"),  # it wrote the run into the cwd
     (["best-skill", "--out", "", *COMMANDS["best-skill"]], "--out '': pass the path of a file to write (an unset shell variable?)"),
+    (["best-skill", "--out", " ", *COMMANDS["best-skill"]],
+     "--out ' ': pass the path of a file to write (an unset shell variable?)"),
   ]
   monkeypatch.chdir(work)
   for argv, message in cases:
@@ -327,6 +349,32 @@ def test_a_sigterm_outside_a_loop_is_one_line_exits_143_and_leaves_no_temp_files
   assert signal.getsignal(signal.SIGTERM) is before  # main() leaves the caller's handler as it was
 
 
+def test_train_exports_and_reports_only_a_run_that_finished(monkeypatch, tmp_path):
+  """An interrupted run (a --resume continues it) gets no bundle, nor one stopped before its first
+  evaluation; the report reads the bundle, so --no-export skips it too."""
+  import diayn_warp.export
+  import diayn_warp.train
+  import diayn_warp.viz.report
+  from diayn_warp.train.runner import RunResult
+
+  done = []
+  monkeypatch.setattr(diayn_warp.export, "export", lambda src, out: done.append(("export", src.name, out.name)) or out)
+  monkeypatch.setattr(diayn_warp.viz.report, "report", lambda cfg: done.append(("report", cfg.run_dir, cfg.videos)))
+  run = tmp_path / "r"
+  for interrupted, record, flags, expected in (
+    (False, {"env_steps": 800}, [], [("export", "step_1.pt", "library.skills"), ("report", str(run), False)]),
+    (False, {"env_steps": 800}, ["--no-report"], [("export", "step_1.pt", "library.skills")]),
+    (False, {"env_steps": 800}, ["--no-export"], []),
+    (True, {"env_steps": 800}, [], []),
+    (False, {}, [], []),
+  ):  # fmt: skip
+    done.clear()
+    result = RunResult(run, record, interrupted, run / "step_1.pt")
+    monkeypatch.setattr(diayn_warp.train, "train", lambda cfg, given: result)
+    assert main(["train", "--device", "cpu", *flags]) == 0
+    assert done == expected, (interrupted, record, flags)
+
+
 def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden(capsys, monkeypatch):
   import diayn_warp.cli as cli
 
@@ -379,6 +427,7 @@ def test_the_gl_backend_is_read_in_both_spellings_before_mujoco_is_imported():
   assert _last_value(["render", "b.skills", "--gl=egl"], "--gl") == "egl"
   assert _last_value(["render", "--gl", "osmesa", "--gl=egl"], "--gl") == "egl"  # the last counts, as in the parser
   assert _last_value(["render", "--gl=egl", "--gl", "osmesa"], "--gl") == "osmesa"
+  assert _last_value(["render", "--gl", "egl", "runs/x"], "--gl") == "egl"  # not the RUN after it
   assert _last_value(["render", "--gl"], "--gl") is None and _last_value(["render", "--glx=1"], "--gl") is None
 
 
@@ -394,6 +443,8 @@ def test_a_path_the_system_refuses_is_named_with_a_fix(tmp_path):
     "cannot use /x/a.skills: permission denied; choose another path, or change its permissions")  # fmt: skip
   assert _os_error_line(OSError(errno.ENOSPC, "No space left on device", "a.skills", None, "b.skills")) == (
     "cannot use b.skills: no space left on device; free some space, or choose a path on another disk")  # fmt: skip
+  assert _os_error_line(OSError(errno.ENOENT, "No such file or directory", "/x/a.skills")) == (
+    "cannot use /x/a.skills: no such file or directory; check the path")  # fmt: skip
   assert _os_error_line(OSError(errno.EIO, "Input/output error", "a.pt")) == "cannot use a.pt: input/output error"
   assert _os_error_line(FileNotFoundError("no checkpoint in r/checkpoints; nothing to export")) == (
     "no checkpoint in r/checkpoints; nothing to export")  # fmt: skip

@@ -58,6 +58,17 @@ _HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]
     (["train", "--alpha", "auto"], "unknown option for train: --alpha (to tune it, pass --sac.autotune-alpha) "
                                    "(see diayn-warp train --help)"),  # fmt: skip
     (["train", "--sac"], "unknown option for train: --sac (a group: use --sac.NAME) (see diayn-warp train --help)"),
+    (["train", "--sac.alpha", "Auto"], "--sac.alpha takes a number, not 'Auto'; to tune it, pass --sac.autotune-alpha "
+                                       "(see diayn-warp train --help)"),  # fmt: skip
+    (["train", "--wrolds", "3", "--bogus"], "unknown options for train: --wrolds (did you mean --worlds?), --bogus "
+                                            "(see diayn-warp train --help)"),  # fmt: skip
+    # a switch before an unknown flag: the flag is not the switch's value
+    (["train", "--progress", "--wrolds", "3"], "unknown option for train: --wrolds (did you mean --worlds?) "
+                                               "(see diayn-warp train --help)"),  # fmt: skip
+    (["train", "--sac.hidden", "3", "1.5"], "--sac.hidden takes integers, not '1.5' (in '3 1.5') "
+                                            "(see diayn-warp train --help)"),  # fmt: skip
+    (["export", "--out=a.skills", "--bogus"], "unknown option for export: --bogus; missing RUN|CHECKPOINT|BUNDLE "
+                                              "(see diayn-warp export --help)"),  # fmt: skip
   ],
 )
 def test_parse_errors_are_one_line_with_the_fix(argv, message, capsys, tmp_path, monkeypatch):

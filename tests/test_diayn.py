@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -45,6 +46,15 @@ def test_discriminator_features_cut_the_declared_inputs():
   assert picked.extract(obs + 1, com_xy).tolist() == [[4.0, 1.0], [8.0, 5.0]]  # cached index tensor reused
   assert FeatureSpec.resolve(DiscriminatorConfig(input="xy"), names).extract(obs, com_xy) is com_xy
   assert FeatureSpec.resolve(DiscriminatorConfig(), names).extract(obs, com_xy) is obs
+  # what a bundle's manifest states of them
+  assert FeatureSpec.resolve(DiscriminatorConfig(input="xy"), names).to_json() == {
+    "kind": "xy", "dim": 2, "indices": [], "names": ["com_x", "com_y"]}  # fmt: skip
+  assert FeatureSpec.resolve(DiscriminatorConfig(), names).to_json() == {
+    "kind": "obs", "dim": 4, "indices": [0, 1, 2, 3], "names": names}  # fmt: skip
+  for indices in ((4,), (0, -1)):  # one past the last, and negative (torch would read it from the end)
+    message = f"--disc.indices must lie in [0, 4) for this env (got {indices})"
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+      FeatureSpec.resolve(DiscriminatorConfig(input="indices", indices=indices), names)
 
 
 def _draws(seed, rounds=40, k=8):

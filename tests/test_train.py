@@ -170,6 +170,17 @@ def test_resume_without_replay_refills_before_updating(tmp_path):
     (["--sac.target-entropy", "-2"], "--sac.target-entropy is what --sac.autotune-alpha tunes alpha towards: pass both"),
     (["--bf16"], "--bf16 is bfloat16 autocast on CUDA and does nothing on cpu: drop it, or use --device cuda"),
     (["--cublaslt"], "--cublaslt chooses the CUDA matrix-product library: use it with --device cuda, or drop it"),
+    (["--sac.gamma", "1"], "--sac.gamma must be in [0, 1) (got 1.0)"),  # no discount: Q grows without bound
+    (["--sac.log-std-min", "2", "--sac.log-std-max", "2"],
+     "--sac.log-std-min (2.0) must be below --sac.log-std-max (2.0)"),
+    (["--updates-per-iteration", "-1"], "--updates-per-iteration must be >= 0 (got -1)"),
+    (["--keep-checkpoints", "0"], "--keep-checkpoints must be >= 1 (got 0)"),
+    (["--eval-episodes-per-skill", "0"], "--eval-episodes-per-skill must be >= 1 (got 0)"),
+    (["--worlds", "32", "--buffer-size", "16", "--batch-size", "8"],
+     "--buffer-size (16) must hold one step of every world (32)"),
+    (["--compile-autotune"], "--compile-autotune tunes the compiled update: pass --compile-update too"),
+    (["--run-name", ".."], "--run-name '..': a run name is one folder name under --out"),
+    (["--run-name", "a\\b"], "--run-name 'a\\\\b': a run name is one folder name under --out"),
   ],
 )
 def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):
@@ -197,6 +208,8 @@ def test_unusable_run_files_and_folders_are_one_line_exit_2(capsys, tmp_path):
     (folder / "config.json").write_text(text)
   cases = {
     ("--out", str(tmp_path / "afile.txt")): f"--out {tmp_path / 'afile.txt'}: is a file; pass a folder",
+    ("--out", str(tmp_path), "--run-name", "afile.txt"): f"--run-name afile.txt: {tmp_path / 'afile.txt'} is a file; "
+                                                         "choose another run name",
     ("--resume", str(bad_json)): f"{bad_json / 'config.json'}: not valid JSON",
     ("--resume", str(not_ours)): f"{not_ours / 'config.json'}: not a diayn-warp train config (no field 'sac')",
     ("--resume", str(newer)): f"{newer / 'config.json'}: not a diayn-warp train config (unknown field sac.zeta: saved by "
@@ -400,11 +413,38 @@ def test_a_config_built_in_python_is_held_to_the_command_lines_types_and_choices
                         (DiscriminatorConfig(on="bogus"), "--disc.on must be one of next_state, state (got 'bogus')")):  # fmt: skip
     with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
       small_run_config(tmp_path, disc=disc).resolved()
+  with pytest.raises(ValueError, match=r"^--sac.update-order must be one of simultaneous, sequential \(got 'bogus'\)$"):
+    small_run_config(tmp_path, sac=SACConfig(update_order="bogus")).resolved()
   for changes, message in ((dict(seed=1.5), "--seed must be an integer (got float 1.5)"),
                            (dict(steps="x"), "--steps must be an integer (got str 'x')"),
                            (dict(worlds=True), "--worlds must be an integer (got bool True)")):  # fmt: skip
     with pytest.raises(TypeError, match=f"^{re.escape(message)}$"):
       small_run_config(tmp_path, **changes).resolved()
+  assert not list(tmp_path.iterdir())
+
+
+def test_the_defaults_are_the_papers_and_fill_in_for_the_env_and_the_run(tmp_path):
+  """DIAYN's appendix: SAC of 2 x 300 units, lr 3e-4, discount 0.99, Polyak 0.01, alpha 0.1, the
+  discriminator on s', 50 skills; point_nav's small run; the intervals from --steps and --worlds."""
+  sac, disc = SACConfig(), TrainConfig().disc
+  assert (sac.hidden, sac.lr, sac.gamma, sac.tau, sac.alpha) == ((300, 300), 3e-4, 0.99, 0.01, 0.1)
+  assert (disc.input, disc.on, disc.hidden, disc.lr) == ("obs", "next_state", (300, 300), 3e-4)
+  cheetah = small_run_config(tmp_path, env="half_cheetah").resolved()
+  assert (cheetah.skills, cheetah.steps, cheetah.log_interval, cheetah.eval_steps) == (50, 50_000_000, 5_000_000, 1000)
+  short = small_run_config(tmp_path, env="half_cheetah", steps=100).resolved()
+  assert (short.log_interval, short.checkpoint_interval) == (16, 16)  # a log interval of at least one step of 16 worlds
+  point = small_run_config(tmp_path, log_interval=1_000, max_episode_steps=30).resolved()
+  assert (point.skills, point.steps, point.checkpoint_interval, point.eval_steps) == (6, 20_000, 1_000, 30)
+
+
+def test_a_config_at_the_ends_of_its_ranges_is_accepted(tmp_path):
+  """No updates (collection only), updates from the first step, a batch as large as the buffer,
+  gamma 0 and a Polyak rate of 1 (hard target copies)."""
+  cfg = small_run_config(tmp_path, updates_per_iteration=0, learning_starts=0, batch_size=16, buffer_size=16,
+                         sac=SACConfig(gamma=0.0, tau=1.0)).resolved()  # fmt: skip
+  assert (cfg.updates_per_iteration, cfg.learning_starts, cfg.batch_size, cfg.sac.tau) == (0, 0, 16, 1.0)
+  with pytest.raises(ValueError, match=r"^--sac.tau must be in \(0, 1\] \(got 0.0\)$"):
+    small_run_config(tmp_path, sac=SACConfig(tau=0.0)).resolved()
   assert not list(tmp_path.iterdir())
 
 

@@ -76,6 +76,8 @@ def test_the_grid_is_filled_a_skill_at_a_time_and_shrinks_its_tiles_past_1920_px
     many.add(np.full((2, 240, 320, 3), z, dtype=np.uint8), f"skill {z}")
   assert many.frames[0, 120 * 6 + 60, 160 * 1 + 80, 0] == 49  # skill 49: row 6, column 1, every other pixel
   assert many.frames[0, 60, 160 * 7 + 80, 0] == 7
+  odd = Grid(49, steps=1, height=240, width=322)  # 7 tiles of 161 px: 1127, one more for H.264
+  assert odd.stride == 2 and odd.frames.shape == (1, 840, 1128, 3)
 
 
 def test_a_world_whose_episode_ends_holds_its_last_pose_and_terminal_point(monkeypatch):
@@ -118,11 +120,42 @@ def test_an_unknown_camera_or_an_oversized_frame_fails_before_any_output(two_ski
   from diayn_warp.viz.render import RenderConfig, render
 
   for changes, message in (({"camera": "nope"}, "no camera 'nope' in this model$"),
+                           ({"skills": (1, -1)}, r"^--skills must lie in \[0, 2\) \(got \[-1\]\)$"),
+                           ({"skills": (2,)}, r"^--skills must lie in \[0, 2\) \(got \[2\]\)$"),
                            ({"width": 100_000}, "--width 100000 --height 48: no offscreen framebuffer of that size")):  # fmt: skip
     settings = dict(steps=2, width=64, height=48, device="cpu", out=str(tmp_path / "out"))
     with pytest.raises(ValueError, match=message):
       render(RenderConfig(str(two_skills), **{**settings, **changes}))
     assert not (tmp_path / "out").exists()
+
+
+@needs_gl
+def test_a_render_defaults_to_one_episode_in_real_time(two_skills, tmp_path, monkeypatch):
+  """point_nav: episodes of 100 steps (under the cap of 200 frames) of 0.1 s, so 10 frames a second."""
+  import diayn_warp.viz.render as render_module
+
+  seen, record = {"fps": set()}, render_module.record_states
+
+  def two_steps(frozen, skills, steps, device, seed):
+    seen["steps"] = steps
+    return record(frozen, skills, 2, device, seed)
+
+  monkeypatch.setattr(render_module, "record_states", two_steps)
+  monkeypatch.setattr(render_module, "write_video", lambda path, frames, fps: seen["fps"].add(fps))
+  cfg = render_module.RenderConfig(str(two_skills), width=64, height=48, device="cpu", out=str(tmp_path))
+  render_module.render(cfg)
+  assert seen == {"steps": 100, "fps": {10}}
+
+
+def test_point_nav_is_filmed_from_its_top_camera_and_a_robot_by_a_tracking_one():
+  import mujoco
+
+  from diayn_warp.sim.assets import gymnasium_xml, point_nav_xml
+  from diayn_warp.viz.render import _camera
+
+  assert _camera(mujoco, mujoco.MjModel.from_xml_string(point_nav_xml()), None) == "top"  # its only camera, id 0
+  tracking = _camera(mujoco, mujoco.MjModel.from_xml_string(gymnasium_xml("half_cheetah.xml")), None)
+  assert tracking.type == mujoco.mjtCamera.mjCAMERA_TRACKING
 
 
 def test_trace_plot_is_a_png_with_one_line_per_skill(tmp_path):
