@@ -196,29 +196,32 @@ def test_manifests_json_cannot_read_and_edits_the_models_contradict_are_one_line
                                 "manifest.json's 'hopper'; the manifest was changed: export the bundle again with "
                                 "diayn-warp export")  # fmt: skip
 
-  def drop_sampling_outputs(m):
-    model = onnx.load(str(target / "policy.onnx"))
-    keep = [o for o in model.graph.output if o.name == "action"]
-    del model.graph.output[:]
-    model.graph.output.extend(keep)
-    onnx.save(model, str(target / "policy.onnx"))
-    m["files"]["policy.onnx"] = hashlib.sha256((target / "policy.onnx").read_bytes()).hexdigest()
+  def edited_policy(name, edit_outputs):
+    """A copy whose policy.onnx has its outputs edited, with the manifest's hash of it updated to match."""
+    target = tmp_path / name / "edited.skills"
 
-  target = tmp_path / "no_mean" / "edited.skills"
-  assert _edited(trained[1], tmp_path / "no_mean", drop_sampling_outputs) == target
-  assert skill_cli(["verify", str(target)]) == 2
+    def edit(m):
+      model = onnx.load(str(target / "policy.onnx"))
+      edit_outputs(model.graph.output)
+      onnx.save(model, str(target / "policy.onnx"))
+      m["files"]["policy.onnx"] = hashlib.sha256((target / "policy.onnx").read_bytes()).hexdigest()
+
+    assert _edited(trained[1], tmp_path / name, edit) == target
+    return target
+
+  def drop_sampling_outputs(outputs):
+    keep = [o for o in outputs if o.name == "action"]
+    del outputs[:]
+    outputs.extend(keep)
+
+  assert skill_cli(["verify", str(edited_policy("no_mean", drop_sampling_outputs))]) == 2
   assert _one_error(capsys) == ("skill-library: error: policy.onnx: no output named 'mean' (has ['action']); export the bundle "
                                 "again with diayn-warp export")
 
-  def widen_action(m):
-    model = onnx.load(str(target / "policy.onnx"))
-    next(o for o in model.graph.output if o.name == "action").type.tensor_type.shape.dim[1].dim_value = 3
-    onnx.save(model, str(target / "policy.onnx"))
-    m["files"]["policy.onnx"] = hashlib.sha256((target / "policy.onnx").read_bytes()).hexdigest()
+  def widen_action(outputs):
+    next(o for o in outputs if o.name == "action").type.tensor_type.shape.dim[1].dim_value = 3
 
-  target = tmp_path / "wide" / "edited.skills"
-  assert _edited(trained[1], tmp_path / "wide", widen_action) == target
-  assert skill_cli(["verify", str(target)]) == 2
+  assert skill_cli(["verify", str(edited_policy("wide", widen_action))]) == 2
   assert _one_error(capsys) == ("skill-library: error: policy.onnx: output 'action' has shape [None, 3], the manifest "
                                 "implies [None, 2]; export the bundle again with diayn-warp export")
 
