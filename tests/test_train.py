@@ -180,7 +180,7 @@ def test_resume_without_replay_refills_before_updating(tmp_path):
      "--buffer-size (16) must hold one step of every world (32)"),
     (["--compile-autotune"], "--compile-autotune tunes the compiled update: pass --compile-update too"),
     (["--run-name", ".."], "--run-name '..': a run name is one folder name under --out"),
-    (["--run-name", "a\\b"], "--run-name 'a\\\\b': a run name is one folder name under --out"),
+    (["--run-name", "a\\b"], "--run-name 'a\\\\b': a run name is one folder name under --out (no '/' or '\\', not"),
   ],
 )
 def test_bad_train_config_is_one_line_exit_2(args, message, capsys, tmp_path):

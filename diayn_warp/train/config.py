@@ -102,7 +102,7 @@ class TrainConfig:
     at_least(max_episode_steps=(self.max_episode_steps, 1), log_interval=(self.log_interval, 1),
              checkpoint_interval=(self.checkpoint_interval, 1), eval_steps=(self.eval_steps, 1))  # fmt: skip
     if self.run_name is not None and (not self.run_name or self.run_name in (".", "..") or "/" in self.run_name or "\\" in self.run_name):
-      raise ValueError(f"--run-name {self.run_name!r}: a run name is one folder name under --out (no '/', not '.' or '..')")
+      raise ValueError(f"--run-name {self.run_name!r}: a run name is one folder name under --out (no '/' or '\\', not '.' or '..')")
     preset = dict(_PRESETS["cuda" if device.startswith("cuda") else "cpu"])
     preset.update(skills=50, steps=50_000_000)
     if self.env == "point_nav":
