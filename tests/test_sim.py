@@ -107,12 +107,14 @@ def test_overflow_gives_a_clear_error():
   env.check_overflow()
 
 
-def test_episode_time_limit_truncates():
-  env = BatchedEnv(name="point_nav", num_worlds=3, device="cpu", max_episode_steps=5)
-  for t in range(5):
-    env.step(torch.zeros(3, 2))
-    assert bool(env.truncated.all()) == (t == 4)
-  assert torch.all(env.episode_step == 0)
+def test_episode_time_limit_truncates_and_never_terminates():
+  """Truncation (a time limit) must not read as termination: SAC would stop bootstrapping there."""
+  for name, act_dim in (("point_nav", 2), ("half_cheetah", 6)):
+    env = BatchedEnv(name=name, num_worlds=3, device="cpu", max_episode_steps=5)
+    for t in range(5):
+      env.step(torch.zeros(3, act_dim))
+      assert bool(env.truncated.all()) == (t == 4) and not bool(env.terminated.any())
+    assert torch.all(env.episode_step == 0)
 
 
 def test_captured_cpu_step_replays_the_eager_launches_bitwise():
@@ -301,14 +303,6 @@ def test_a_reset_worlds_centre_of_mass_comes_from_its_new_pose():
   mask = np.array([True, False, True])
   env.reset(mask=mask, seed=9)
   np.testing.assert_allclose(env.com_xy.numpy()[mask], _mass_center_xy(env, env.qpos.numpy()[mask]), atol=1e-5)
-
-
-def test_a_time_limit_truncates_and_never_terminates():
-  """Truncation (a time limit) must not read as termination: SAC would stop bootstrapping there."""
-  env = BatchedEnv(name="half_cheetah", num_worlds=2, device="cpu", max_episode_steps=3)
-  for _ in range(3):
-    env.step(torch.zeros(2, 6))
-  assert env.truncated.tolist() == [True, True] and env.terminated.tolist() == [False, False]
 
 
 def test_the_single_world_adapter_truncates_at_its_time_limit_without_terminating():
