@@ -28,9 +28,11 @@ def test_reward_kernel_equals_torch_log_softmax():
     assert error <= (torch_f32.double() - ref).abs().max().item()
     if scale == 1:
       assert error <= 1e-6
-  # Extreme logits stay finite (the kernel subtracts the row maximum).
-  big = torch.tensor([[1000.0, -1000.0]])
-  assert torch.isfinite(diayn_reward(big, torch.tensor([1]), -math.log(2))).all()
+  # Extreme logits stay finite and exact (the kernel subtracts the row maximum, wherever it lies: the last
+  # column too, where exp(2000) would overflow to inf).
+  big = torch.tensor([[1000.0, -1000.0, 0.0], [-1000.0, 0.0, 1000.0], [0.0, -1000.0, 1000.0]])
+  reward = diayn_reward(big, torch.tensor([1, 2, 0]), -math.log(3))
+  assert reward.tolist() == pytest.approx([-2000 + math.log(3), math.log(3), -1000 + math.log(3)], abs=1e-3)
 
 
 def test_discriminator_features_cut_the_declared_inputs():
@@ -98,6 +100,44 @@ def test_only_finished_worlds_get_new_skills():
   assert not torch.equal(sampler.skill[16:], before[16:])
 
 
+def test_a_new_sampler_draws_every_worlds_first_skill_and_its_inputs_match_the_torch_ones():
+  """Each world gets its first skill when the sampler is built (not skill 0 everywhere until an episode
+  ends); the Warp-written policy input equals policy_input(), the one the update builds for replayed rows,
+  also after set_skills. One skill is refused (nothing to discriminate)."""
+  from diayn_warp.diayn import policy_input
+
+  env = BatchedEnv(name="point_nav", num_worlds=64, device="cpu")
+  sampler = SkillSampler(env, 8, seed=1)
+  assert torch.unique(sampler.skill).numel() == 8  # 64 draws of 8 skills: every one comes up
+  assert torch.equal(sampler.policy_obs, policy_input(env.obs, sampler.skill, 8))
+  fixed = torch.arange(64) % 8
+  sampler.set_skills(fixed)
+  assert torch.equal(sampler.skill.long(), fixed)
+  assert torch.equal(sampler.policy_obs, policy_input(env.obs, fixed, 8))
+  assert torch.equal(sampler.policy_obs[:3, -8:], torch.eye(8)[:3])
+  with pytest.raises(ValueError, match=r"^skills must be >= 2 \(got 1\)$"):
+    SkillSampler(env, 1, seed=0)
+
+
+def test_skill_streams_are_not_the_envs_reset_noise_streams():
+  """The runner seeds the env and the skill sampler with one seed: the skills must come from other streams
+  than the reset noise, or each world's skill draws would be the very numbers its start state was made of."""
+  import warp as wp
+
+  from diayn_warp.diayn import kernels as diayn_kernels
+  from diayn_warp.sim import kernels as sim_kernels
+
+  wp.init()
+  n, seed = 256, 7
+  noise, skills = (wp.zeros(n, dtype=wp.uint32, device="cpu") for _ in range(2))
+  every = wp.full(n, True, dtype=wp.bool, device="cpu")
+  wp.launch(sim_kernels.init_rng, n, inputs=[seed, every], outputs=[noise], device="cpu")  # as reset(seed) seeds them
+  wp.launch(diayn_kernels.init_skill_rng, n, inputs=[seed], outputs=[skills], device="cpu")
+  noise, skills = noise.numpy(), skills.numpy()
+  assert len(set(noise.tolist())) == len(set(skills.tolist())) == n  # one stream per world in each
+  assert not set(noise.tolist()) & set(skills.tolist())
+
+
 def test_point_nav_six_skills_become_distinguishable(tmp_path):
   result = train(small_run_config(tmp_path, run_name="learn", skills=6, steps=9_600, log_interval=3_200))
   rec = result.last_record
@@ -131,12 +171,14 @@ def test_half_cheetah_fifty_skills_smoke(tmp_path):
 def test_replay_ring_counters_live_on_the_device():
   from diayn_warp.diayn.replay import ReplayBuffer
 
-  replay = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
-  for start in (0, 4, 8):  # three batches of 4 rows: the third wraps around
-    rows = dict(obs=torch.full((4, 2), float(start)) + torch.arange(4.0)[:, None], next_obs=torch.zeros(4, 2),
+  def rows(start):
+    return dict(obs=torch.full((4, 2), float(start)) + torch.arange(4.0)[:, None], next_obs=torch.zeros(4, 2),
                 feat=torch.zeros(4, 2), next_feat=torch.zeros(4, 2), action=torch.zeros(4, 1),
                 skill=torch.arange(4), terminated=torch.zeros(4), truncated=torch.zeros(4), valid=torch.ones(4))  # fmt: skip
-    replay.write(**rows)
+
+  replay = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
+  for start in (0, 4, 8):  # three batches of 4 rows: the third wraps around
+    replay.write(**rows(start))
     replay.count(4)
   assert (replay.size, replay.ptr) == (10, 2) == (int(replay._size), int(replay._ptr))
   assert replay.storage["obs"][:, 0].tolist() == [10, 11, 2, 3, 4, 5, 6, 7, 8, 9]  # rows 8..11 wrapped to 8, 9, 0, 1
@@ -158,6 +200,18 @@ def test_replay_ring_counters_live_on_the_device():
   again = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
   again.load_state_dict(full)
   assert all(torch.equal(again.storage[k], v) for k, v in replay.storage.items()) and (again.size, again.ptr) == (10, 2)
+  # A loaded buffer writes on where the saved one left off, on the device as on the host.
+  half.add(**rows(20))
+  assert half.storage["obs"][:7, 0].tolist() == [10, 11, 2, 20, 21, 22, 23] and int(half._ptr) == half.ptr == 7
+  again.add(**rows(20))
+  assert again.storage["obs"][:, 0].tolist() == [10, 11, 20, 21, 22, 23, 6, 7, 8, 9] and int(again._ptr) == 6
+  # No capacity, or a batch larger than the ring (its rows would overwrite each other), is refused.
+  with pytest.raises(ValueError, match=r"^replay capacity must be >= 1 \(got 0\)$"):
+    ReplayBuffer(0, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
+  small = ReplayBuffer(3, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
+  with pytest.raises(ValueError, match=r"^a batch of 4 rows does not fit a replay buffer of 3$"):
+    small.add(**rows(0))
+  assert (small.size, small.ptr, int(small._size)) == (0, 0, 0)
 
 
 def test_replay_draws_reach_every_row_of_a_buffer_past_two_to_the_24():

@@ -18,6 +18,8 @@ env step around the physics. All three hold at 1e-4, the Ant included, so no loo
 needed.
 """
 
+import math
+
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -95,21 +97,118 @@ def test_one_step_matches_gymnasium(name):
         assert abs(got - expected) <= REWARD_ATOL, f"reward term {key}: ours {got} vs gymnasium {expected}"
       assert abs(float(env.reward[world]) - reward) <= REWARD_ATOL
       assert bool(env.terminated[world]) == terminated
+      # The x-y velocity of the forward reward; the planar runners report no y velocity, and ours is 0 there.
+      velocity = env.xy_velocity[world].tolist()
+      assert abs(velocity[0] - info["x_velocity"]) <= REWARD_ATOL
+      assert abs(velocity[1] - info.get("y_velocity", 0.0)) <= REWARD_ATOL
   assert contact_states >= NUM_STATES // 8, "the trajectory should exercise contacts"
 
 
-@pytest.mark.parametrize("name", ["half_cheetah", "ant"])
+@pytest.mark.parametrize("name", ["half_cheetah", "ant", "humanoid"])
 def test_reset_observation_matches_gymnasium(name):
-  """After our masked reset, the observation equals Gymnasium's reset observation of that state."""
+  """After our masked reset, the observation equals Gymnasium's reset observation of that state: the
+  contact forces (ant, humanoid) and actuator forces (humanoid) of the episode the world left are gone."""
   spec = get_spec(name)
   gym_env = gym.make(spec.gym_id).unwrapped
   gym_env.reset(seed=0)
   env = BatchedEnv(name=name, num_worlds=3, device="cpu", seed=11)
-  for _ in range(3):
+  for _ in range(4):  # the ant lands on the 4th step
     env.step(np.random.default_rng(0).uniform(-1, 1, (3, env.act_dim)).astype(np.float32))
+  forces = np.array([n.startswith(("cfrc_ext", "qfrc_actuator")) for n in env.obs_names])
+  if forces.any():
+    assert np.abs(env.obs[1].numpy()[forces]).max() > 0.1  # world 1 leaves forces behind
   env.reset(mask=np.array([False, True, False]))
   qpos, qvel = env.qpos[1].numpy().astype(np.float64), env.qvel[1].numpy().astype(np.float64)
   mujoco.mj_resetData(gym_env.model, gym_env.data)
   gym_env.set_state(qpos, qvel)
   expected = gym_env._get_obs()
   assert np.abs(env.obs[1].numpy() - expected).max() <= 1e-5
+
+
+# One step, with zero action, from states just past each health bound and a few just inside one:
+# (qpos edits, qvel edits, terminated as Gymnasium says). z, pitch and the hopper's state range, both sides.
+_PAST_THE_BOUNDS = {
+  "hopper": [({2: 0.3}, {}, True), ({2: -0.3}, {}, True), ({1: 0.6}, {}, True), ({}, {0: 150.0}, True),
+             ({}, {0: -150.0}, True), ({}, {5: 150.0}, True), ({}, {0: 50.0}, False)],
+  "walker2d": [({1: 2.1}, {}, True), ({1: 0.75}, {}, True), ({2: 1.1}, {}, True), ({2: -1.1}, {}, True)],
+  "ant": [({2: 1.1}, {}, True), ({2: 0.9}, {}, False)],
+  "humanoid": [({2: 2.1}, {}, True), ({2: 0.9}, {}, True), ({2: 1.2}, {}, False)],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(_PAST_THE_BOUNDS))
+def test_one_step_past_each_health_bound_matches_gymnasium(name):
+  """The random trajectories above rarely leave the healthy ranges; these states do, on each side of each
+  rule: termination, the healthy reward an unhealthy state does not earn, the observation (the hopper's
+  clipped velocities) and the humanoid's contact cost at its cap of 10 (a body sunk into the floor)."""
+  spec = get_spec(name)
+  gym_env = gym.make(spec.gym_id).unwrapped
+  if name == "humanoid":
+    gym_env.model.opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
+  if CONE[name] == "elliptic":
+    gym_env.model.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+  env = BatchedEnv(name=name, num_worlds=1, device="cpu", cone=CONE[name])
+  contact = np.array([n.startswith("cfrc_ext") for n in env.obs_names])
+  action = np.zeros(gym_env.action_space.shape, np.float32)
+  contact_costs = []
+  for qpos_edit, qvel_edit, expected in _PAST_THE_BOUNDS[name]:
+    qpos, qvel = gym_env.init_qpos.copy(), gym_env.init_qvel.copy()
+    qpos[list(qpos_edit)], qvel[list(qvel_edit)] = list(qpos_edit.values()), list(qvel_edit.values())
+    qpos, qvel = _as_float32(qpos), _as_float32(qvel)
+    gym_env.reset(seed=0)
+    gym_env.set_state(qpos, qvel)
+    env.set_state(qpos, qvel)
+    obs, reward, terminated, _, info = gym_env.step(action)
+    env.step(action[None])
+    case = f"{name} qpos {qpos_edit} qvel {qvel_edit}"
+    assert terminated == expected, f"{case}: Gymnasium terminates={terminated}"
+    assert bool(env.terminated[0]) == terminated, case
+    for key, value in _reward_terms(info).items():
+      assert abs(float(env.reward_terms[key][0]) - value) <= REWARD_ATOL, f"{case}: reward term {key}"
+    assert abs(float(env.reward[0]) - reward) <= REWARD_ATOL, case
+    err = np.where(contact, 0.0, np.abs(env.final_obs[0].numpy() - obs))
+    assert err.max() <= OBS_ATOL, f"{case}: obs differ at {env.obs_names[int(err.argmax())]}"
+    contact_costs.append(float(env.reward_terms["contact"][0]))
+  if name == "humanoid":  # z 0.9: at the cap; z 1.2: feet pressed into the floor, below it
+    assert contact_costs[1] == -10.0 and -10.0 < contact_costs[2] < -0.5
+
+
+def test_registry_numbers_are_gymnasium_v5_defaults():
+  """frame_skip, time limit, reset noise, reward weights and health ranges of each env equal the values its
+  Gymnasium 1.4 v5 twin is built with (its constructor's defaults)."""
+  for name in ("half_cheetah", "hopper", "walker2d", "ant", "humanoid"):
+    spec, gym_env = get_spec(name), gym.make(get_spec(name).gym_id).unwrapped
+    h, r = spec.health, spec.reward
+    assert spec.frame_skip == gym_env.frame_skip, name
+    assert spec.max_episode_steps == gym.spec(spec.gym_id).max_episode_steps == 1000, name
+    assert spec.reset_noise_scale == gym_env._reset_noise_scale, name
+    assert (r.forward_weight, r.ctrl_cost_weight) == (gym_env._forward_reward_weight, gym_env._ctrl_cost_weight), name
+    assert r.healthy_reward == getattr(gym_env, "_healthy_reward", 0.0), name
+    assert r.contact_cost_weight == getattr(gym_env, "_contact_cost_weight", 0.0), name
+    assert h.terminate_when_unhealthy == getattr(gym_env, "_terminate_when_unhealthy", False), name
+    if hasattr(gym_env, "_healthy_z_range"):
+      assert tuple(h.z_range) == tuple(gym_env._healthy_z_range), name
+    assert tuple(h.angle_range) == tuple(getattr(gym_env, "_healthy_angle_range", (-math.inf, math.inf))), name
+    assert tuple(h.state_range) == tuple(getattr(gym_env, "_healthy_state_range", (-math.inf, math.inf))), name
+  ant, humanoid = gym.make("Ant-v5").unwrapped, gym.make("Humanoid-v5").unwrapped
+  assert get_spec("ant").reward.contact_force_clip == ant._contact_force_range[1] == -ant._contact_force_range[0] == 1.0
+  assert get_spec("ant").reward.main_body == ant._main_body
+  assert get_spec("humanoid").reward.contact_cost_max == humanoid._contact_cost_range[1] == 10.0
+
+
+@pytest.mark.parametrize("name", ["half_cheetah", "hopper", "walker2d", "ant", "humanoid"])
+def test_reset_noise_matches_gymnasium(name):
+  """The spread of 64 fresh starts matches 64 of Gymnasium's: qpos + U(-s, s) everywhere, qvel + U(-s, s)
+  (hopper, walker2d, humanoid) or s * N(0, 1) (half_cheetah, ant), with each env's own s."""
+  gym_env = gym.make(get_spec(name).gym_id).unwrapped
+  ours = BatchedEnv(name=name, num_worlds=64, device="cpu", seed=0, use_graph=False)
+  theirs = {"qpos": [], "qvel": []}
+  for seed in range(64):
+    gym_env.reset(seed=seed)
+    theirs["qpos"].append(gym_env.data.qpos.copy())
+    theirs["qvel"].append(gym_env.data.qvel.copy())
+  for field, our, start in (("qpos", ours.qpos, gym_env.init_qpos), ("qvel", ours.qvel, gym_env.init_qvel)):
+    a, b = (our.numpy() - start).ravel(), (np.array(theirs[field]) - start).ravel()
+    assert 0.8 < a.std() / b.std() < 1.25, f"{name} {field}: noise std {a.std():.2e} vs Gymnasium's {b.std():.2e}"
+    largest = np.abs(a).max(), np.abs(b).max()
+    assert 0.8 < largest[0] / largest[1] < 1.25, f"{name} {field}: largest noise {largest[0]:.2e} vs {largest[1]:.2e}"

@@ -1,12 +1,24 @@
 """Behaviour of the batched env on Warp's CPU device: resets, noise, the guard, overflow, adapters."""
 
+import dataclasses
+import re
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from diayn_warp.sim import BatchedEnv, SimulationOverflowError, UnknownEnvError, WarpVectorEnv, env_names, gym_id
+from diayn_warp.sim import (
+  BatchedEnv,
+  SimulationOverflowError,
+  UnknownEnvError,
+  WarpVectorEnv,
+  env_names,
+  get_spec,
+  gym_id,
+  register,
+)
 
 
 @pytest.fixture(scope="module")
@@ -18,6 +30,10 @@ def test_registry_lists_the_paper_envs():
   assert {"half_cheetah", "hopper", "walker2d", "ant", "humanoid", "point_nav"} <= set(env_names())
   with pytest.raises(UnknownEnvError, match="unknown env 'cheeta'; choose one of"):
     BatchedEnv(name="cheeta", device="cpu")
+  # A user env under a taken name is refused, not swapped in for the registered one.
+  with pytest.raises(ValueError, match=r"^env 'hopper' is already registered$"):
+    register(dataclasses.replace(get_spec("walker2d"), name="hopper"))
+  assert get_spec("hopper").gym_id == "Hopper-v5"
 
 
 def test_masked_reset_touches_only_chosen_worlds(cheetah):
@@ -86,9 +102,10 @@ def test_nan_in_one_world_resets_that_world_only(cheetah):
   assert cheetah.final_obs[2].abs().sum() == 0 and cheetah.final_com_xy[2].tolist() == [0.0, 0.0]
   assert (cheetah.final_obs[[0, 1, 3]].abs().sum(1) > 0).all()
   cheetah.qpos[1, 0] = 1e20  # finite, past the instability limit
+  cheetah.qvel[3, 0] = 1e11  # the same in an entry the observation holds (x is left out of it); physics keeps it finite
   cheetah.step(torch.zeros(4, 6))
-  assert cheetah.unstable.tolist() == [False, True, False, False]
-  assert cheetah.final_obs[1].abs().sum() == 0 and cheetah.final_com_xy[1].tolist() == [0.0, 0.0]
+  assert cheetah.unstable.tolist() == [False, True, False, True]
+  assert cheetah.final_obs[[1, 3]].abs().sum() == 0 and cheetah.final_com_xy[[1, 3]].abs().sum() == 0
   cheetah.step(torch.zeros(4, 6))
   assert not cheetah.unstable.any()
 
@@ -100,6 +117,8 @@ def test_overflow_gives_a_clear_error():
   with pytest.raises(SimulationOverflowError, match=r"half_cheetah: contacts overflowed .* rebuild the env with nconmax=\d+") as err:
     env.check_overflow()
   suggested = int(str(err.value).rsplit("=", 1)[1])
+  total = int(re.search(r"contacts overflowed \((\d+) over 2 worlds", str(err.value)).group(1))
+  assert suggested < total  # an allocation per world, not the count over both worlds (x4096 worlds: out of memory)
   # The suggested allocation fits the same rollout.
   env = BatchedEnv(name="half_cheetah", num_worlds=2, device="cpu", nconmax=suggested, overflow_check_interval=1000)
   for _ in range(40):
@@ -329,3 +348,143 @@ def test_a_vector_env_reset_mask_resets_only_those_envs_and_final_obs_masks_the_
     assert not terminated.any()
     seen.append((truncated.tolist(), infos["_final_obs"].tolist(), infos["_final_info"].tolist()))
   assert seen == [([False, False],) * 3, ([False, True],) * 3, ([True, False],) * 3]
+
+
+def test_constraint_overflow_suggests_an_njmax_with_headroom_that_fits():
+  env = BatchedEnv(name="half_cheetah", num_worlds=1, device="cpu", njmax=4, overflow_check_interval=1000)
+  for _ in range(10):
+    env.step(torch.zeros(1, 6))
+  with pytest.raises(SimulationOverflowError, match=r"^half_cheetah: constraint rows overflowed \(a world needed (\d+) "
+                     r"with njmax=4 per world\); rebuild the env with njmax=\d+$") as err:  # fmt: skip
+    env.check_overflow()
+  needed = int(re.search(r"needed (\d+)", str(err.value)).group(1))
+  suggested = int(str(err.value).rsplit("=", 1)[1])
+  assert needed > 4 and suggested > needed  # headroom over the peak it saw
+  env = BatchedEnv(name="half_cheetah", num_worlds=1, device="cpu", njmax=suggested, overflow_check_interval=1000)
+  for _ in range(10):
+    env.step(torch.zeros(1, 6))
+  env.check_overflow()
+
+
+def test_an_unstable_world_is_cut_off_without_reward_even_where_it_would_terminate():
+  """A hopper with a NaN is unhealthy too (its state leaves the healthy range): it must read as truncated,
+  never terminated. One whose x (outside the health rules) diverged is still healthy: it must earn nothing,
+  not its healthy reward. An acceleration past 1e10 alone (MuJoCo's mj_checkAcc) marks a world diverged,
+  though its velocity and position are still finite."""
+  import warp as wp
+
+  env = BatchedEnv(name="hopper", num_worlds=3, device="cpu", seed=1)
+  env.step(torch.zeros(3, 3))
+  env.qvel[1, 4] = float("nan")
+  env.qpos[2, 0] = 1e20
+  env.step(torch.zeros(3, 3))
+  assert env.unstable.tolist() == [False, True, True] and env.truncated.tolist() == [False, True, True]
+  assert env.terminated.tolist() == [False, False, False]
+  assert float(env.reward[0]) > 0.9  # the stable world earns its 1.0 for standing
+  for world in (1, 2):
+    assert [float(env.reward_terms[k][world]) for k in ("forward", "ctrl", "contact", "healthy")] == [0.0] * 4
+    assert float(env.reward[world]) == 0.0
+  point = BatchedEnv(name="point_nav", num_worlds=2, device="cpu", seed=1)
+  wp.to_torch(point.data.qfrc_applied)[1, 0] = 5e10  # unit mass, dt 0.1: qacc 5e10, qvel 5e9, x 5e8
+  point.step(torch.zeros(2, 2))
+  assert point.unstable.tolist() == [False, True] and point.truncated.tolist() == [False, True]
+  assert int(point.episode_step[1]) == 0 and float(point.qpos[1].abs().max()) <= 0.1 + 1e-6  # reset to a fresh start
+  assert float(wp.to_torch(point.data.qfrc_applied)[1].abs().max()) == 0.0  # the force went with the reset
+  point.step(torch.zeros(2, 2))
+  assert not point.unstable.any()
+
+
+def test_unfinished_worlds_observe_their_terminal_state_and_reset_clears_the_step_flags():
+  """A world that did not finish starts its next step where this one ended: obs is final_obs and com_xy
+  is final_com_xy (half_cheetah's com is its mass centre, not qpos), even on steps where another world
+  reset and the body frames were recomputed. After building the env and after reset() the same holds,
+  and no world is left flagged done."""
+  env = BatchedEnv(name="half_cheetah", num_worlds=3, device="cpu", seed=2, max_episode_steps=4)
+  assert torch.equal(env.final_obs, env.obs) and torch.equal(env.final_com_xy, env.com_xy)
+  env.step(torch.full((3, 6), 0.5))
+  env.reset(mask=np.array([True, False, False]))  # world 0 now ends its episodes a step after the others
+  assert not (env.done.any() or env.truncated.any() or env.terminated.any() or env.unstable.any())
+  assert torch.equal(env.final_obs, env.obs) and torch.equal(env.final_com_xy, env.com_xy)
+  gen = torch.Generator().manual_seed(0)
+  ends = 0
+  for _ in range(8):
+    env.step(torch.rand(3, 6, generator=gen) * 2 - 1)
+    going = ~env.done
+    assert torch.equal(env.obs[going], env.final_obs[going]) and torch.equal(env.com_xy[going], env.final_com_xy[going])
+    if env.done.any():
+      ends += 1
+      assert going.any()  # some world went on through the reset of another
+      assert (env.obs[env.done] - env.final_obs[env.done]).abs().max() > 1e-3  # a finished world starts afresh
+  assert ends == 4 and env.truncated.tolist() == [True, False, False]  # worlds 1, 2 end at steps 3, 7; world 0 at 4, 8
+  env.reset(mask=np.array([False, True, True]))
+  assert not (env.done.any() or env.truncated.any())  # world 0's end is not reported again
+  assert torch.equal(env.final_obs, env.obs) and torch.equal(env.final_com_xy, env.com_xy)
+
+
+def test_a_reset_world_forgets_its_previous_episode():
+  """Reset to the same start, a world follows the same trajectory bit for bit whatever it did before:
+  the solver's warm start, actuator and contact forces of the last episode are cleared with it. The ant
+  observes its contact forces, so a stale one would show in its first observation."""
+  actions = torch.rand(12, 1, 8, generator=torch.Generator().manual_seed(0)) * 2 - 1
+  used, fresh = (BatchedEnv(name="ant", num_worlds=1, device="cpu", seed=3) for _ in range(2))
+  for a in actions[:4]:
+    used.step(a)
+  contact = torch.tensor([n.startswith("cfrc_ext") for n in used.obs_names])
+  assert float(used.obs[0, contact].abs().max()) > 0.1  # it landed: contact forces in its observation
+  traces = []
+  for env in (used, fresh):
+    env.reset(seed=5)
+    trace = [env.obs.clone()]
+    for a in actions:
+      env.step(a)
+      trace += [env.final_obs.clone(), env.reward.clone()]
+    traces.append(trace)
+  assert torch.equal(traces[0][0], traces[1][0])  # the first observation
+  assert all(torch.equal(a, b) for a, b in zip(traces[0], traces[1]))
+
+
+def test_each_episode_of_a_world_starts_from_new_reset_noise():
+  """The noise stream moves on with every reset: a world's episodes start apart, after a time limit and
+  after reset() without a seed, as a Gymnasium env's do."""
+  env = BatchedEnv(name="point_nav", num_worlds=2, device="cpu", seed=0, max_episode_steps=2)
+  starts = [env.qvel.clone()]
+  for _ in range(3):
+    env.step(torch.zeros(2, 2))
+    env.step(torch.zeros(2, 2))
+    assert bool(env.done.all())
+    starts.append(env.qvel.clone())
+  env.reset()
+  starts.append(env.qvel.clone())
+  starts = torch.stack(starts)  # [episode, world, dof]
+  for w in range(2):
+    assert torch.unique(starts[:, w, 0]).numel() == len(starts), f"world {w} repeated a start: {starts[:, w, 0]}"
+
+
+def test_include_xy_overrides_the_envs_default():
+  """half_cheetah leaves x out of its observation (v5) unless asked; point_nav keeps its x-y unless told not to."""
+  cheetah = BatchedEnv(name="half_cheetah", num_worlds=2, device="cpu", include_xy=True)
+  assert cheetah.include_xy and cheetah.obs_dim == 18 and cheetah.obs_names[0].startswith("qpos[0]")
+  cheetah.step(torch.full((2, 6), 0.5))
+  assert torch.equal(cheetah.obs[:, :9], cheetah.qpos) and torch.equal(cheetah.obs[:, 9:], cheetah.qvel)
+  point = BatchedEnv(name="point_nav", num_worlds=2, device="cpu", include_xy=False)
+  assert not point.include_xy and point.obs_dim == 2
+  point.step(torch.ones(2, 2))
+  assert torch.equal(point.obs, point.qvel)
+
+
+def test_a_loaded_state_continues_the_episodes_exactly():
+  """load_state_dict() into an env elsewhere in its own episodes: the next steps equal the saved env's, the
+  first one's reward too (its x velocity differentiates against the position before the step), and the
+  time-limit resets with their noise."""
+  actions = torch.rand(9, 2, 6, generator=torch.Generator().manual_seed(0)) * 2 - 1
+  saved, loaded = (BatchedEnv(name="half_cheetah", num_worlds=2, device="cpu", seed=seed, max_episode_steps=4)
+                   for seed in (1, 2))  # fmt: skip
+  for a in actions[:2]:
+    saved.step(a)
+  loaded.step(-actions[0])
+  loaded.load_state_dict(saved.state_dict())
+  for a in actions[2:]:
+    saved.step(a)
+    loaded.step(a)
+    for key in ("obs", "final_obs", "reward", "xy_velocity", "com_xy", "final_com_xy", "done", "episode_step"):
+      assert torch.equal(getattr(saved, key), getattr(loaded, key)), key
