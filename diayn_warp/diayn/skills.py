@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 import warp as wp
 
@@ -19,7 +17,6 @@ class SkillSampler:
       raise ValueError(f"skills must be >= 2 (got {num_skills})")
     self.env = env
     self.num_skills = num_skills
-    self.log_p_z = -math.log(num_skills)  # uniform prior
     n, device = env.num_worlds, env._wp_device
     self._skill = wp.zeros(n, dtype=wp.int32, device=device)
     self._rng = wp.zeros(n, dtype=wp.uint32, device=device)
