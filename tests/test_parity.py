@@ -63,15 +63,19 @@ def _reward_terms(info):
   }
 
 
-@pytest.mark.parametrize("name", ["half_cheetah", "hopper", "walker2d", "ant", "humanoid"])
-def test_one_step_matches_gymnasium(name):
-  spec = get_spec(name)
-  gym_env = gym.make(spec.gym_id).unwrapped
+def _twins(name, num_worlds):
+  """Gymnasium's v5 env and ours, with the solver (humanoid: Newton, which MuJoCo-Warp needs) and cone ours use."""
+  gym_env = gym.make(get_spec(name).gym_id).unwrapped
   if name == "humanoid":
     gym_env.model.opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
   if CONE[name] == "elliptic":
     gym_env.model.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
-  env = BatchedEnv(name=name, num_worlds=2, device="cpu", cone=CONE[name])
+  return gym_env, BatchedEnv(name=name, num_worlds=num_worlds, device="cpu", cone=CONE[name])
+
+
+@pytest.mark.parametrize("name", ["half_cheetah", "hopper", "walker2d", "ant", "humanoid"])
+def test_one_step_matches_gymnasium(name):
+  gym_env, env = _twins(name, num_worlds=2)
   assert env.obs_dim == gym_env.observation_space.shape[0]
   rng = np.random.default_rng(0)
   contact_states = 0
@@ -141,13 +145,7 @@ def test_one_step_past_each_health_bound_matches_gymnasium(name):
   """The random trajectories above rarely leave the healthy ranges; these states do, on each side of each
   rule: termination, the healthy reward an unhealthy state does not earn, the observation (the hopper's
   clipped velocities) and the humanoid's contact cost at its cap of 10 (a body sunk into the floor)."""
-  spec = get_spec(name)
-  gym_env = gym.make(spec.gym_id).unwrapped
-  if name == "humanoid":
-    gym_env.model.opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
-  if CONE[name] == "elliptic":
-    gym_env.model.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
-  env = BatchedEnv(name=name, num_worlds=1, device="cpu", cone=CONE[name])
+  gym_env, env = _twins(name, num_worlds=1)
   contact = np.array([n.startswith("cfrc_ext") for n in env.obs_names])
   action = np.zeros(gym_env.action_space.shape, np.float32)
   contact_costs = []
