@@ -175,7 +175,8 @@ def test_registry_numbers_are_gymnasium_v5_defaults():
   """frame_skip, time limit, reset noise, reward weights and health ranges of each env equal the values its
   Gymnasium 1.4 v5 twin is built with (its constructor's defaults)."""
   for name in ("half_cheetah", "hopper", "walker2d", "ant", "humanoid"):
-    spec, gym_env = get_spec(name), gym.make(get_spec(name).gym_id).unwrapped
+    spec = get_spec(name)
+    gym_env = gym.make(spec.gym_id).unwrapped
     h, r = spec.health, spec.reward
     assert spec.frame_skip == gym_env.frame_skip, name
     assert spec.max_episode_steps == gym.spec(spec.gym_id).max_episode_steps == 1000, name
