@@ -214,6 +214,19 @@ def test_replay_ring_counters_live_on_the_device():
   assert (small.size, small.ptr, int(small._size)) == (0, 0, 0)
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_replay_takes_a_cuda_device_without_an_index():
+  """`--device cuda` reaches the buffer as torch.device("cuda"), whose index is None: Warp's
+  device_from_torch indexes its CUDA devices by it (a TypeError from 60a4564 until 2026-12-20)."""
+  from diayn_warp.diayn.replay import ReplayBuffer
+
+  replay = ReplayBuffer(8, obs_dim=2, feat_dim=2, act_dim=1, device="cuda")
+  rows = dict(obs=torch.arange(8.0)[:, None].repeat(1, 2), next_obs=torch.zeros(8, 2), feat=torch.zeros(8, 2), next_feat=torch.zeros(8, 2),
+              action=torch.zeros(8, 1), skill=torch.arange(8), terminated=torch.zeros(8), truncated=torch.zeros(8), valid=torch.ones(8))  # fmt: skip
+  replay.add(**{key: column.cuda() for key, column in rows.items()})
+  assert set(replay.sample(256)["obs"][:, 0].tolist()) == set(map(float, range(8)))
+
+
 def test_replay_draws_reach_every_row_of_a_buffer_past_two_to_the_24():
   """Rows were floor(u * size) with a float32 u, which takes only 2**24 values: past 16.8 M rows most
   were never drawn, and at 1 M each was drawn 16 or 17 times in 2**24 (6% apart). Now a row is an
