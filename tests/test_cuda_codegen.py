@@ -6,6 +6,7 @@ machine, which is scarce. Warp's Linux wheels carry NVRTC, which compiles a modu
 for an architecture with no driver present; here each module goes to an sm_90 (H100, H200) cubin.
 """
 
+import re
 import sys
 from pathlib import Path
 
@@ -40,3 +41,17 @@ def test_timeline_stamp_reads_the_global_timer_in_cuda_code(tmp_path):
   wp.compile_aot_module(update_timeline, arch=90, module_dir=tmp_path, use_ptx=True)
   (ptx,) = tmp_path.glob("*.sm90.ptx")
   assert ptx.read_text().count("%globaltimer") >= 1
+
+
+def test_update_kernels_keep_their_state_in_registers(tmp_path):
+  """No forward kernel of the update touches local memory: a vector indexed by a loop variable
+  spills there, and that made the Adam step's kernel ~4x slower on an H200 (docs/benchmarks.md,
+  2026-12-20). (The env's observe and reset_worlds kernels do use some; they run per world.)"""
+  module = diayn_kernels
+  wp.compile_aot_module(module, arch=90, module_dir=tmp_path, use_ptx=True)
+  (ptx,) = tmp_path.glob("*.sm90.ptx")
+  entries = re.findall(r"\.visible \.entry (\w+)(.*?)(?=\.visible \.entry |\Z)", ptx.read_text(), re.S)
+  forward = {name: body for name, body in entries if name.endswith("_cuda_kernel_forward")}
+  assert len(forward) == len([k for k in vars(module).values() if isinstance(k, wp.Kernel)])
+  spilling = sorted(name for name, body in forward.items() if re.search(r"\b(?:ld|st)\.local\b", body))
+  assert not spilling, f"local memory in {spilling}"

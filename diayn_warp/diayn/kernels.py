@@ -161,14 +161,20 @@ def adam_update(
   gradient); the alignment padding after each has none.
   """
   i = wp.tid()
-  seg = int(0)
-  for k in range(1, num_segments):
-    if i >= grad_start[k]:
-      seg = k
-  local = i - grad_start[seg]
+  # Unrolled with constant indices: a vector indexed by a loop variable spills to local memory,
+  # which made this step ~4x slower on an H200 (docs/benchmarks.md).
+  ptr = grad_ptr[0]
+  start = grad_start[0]
+  size = grad_size[0]
+  for k in range(1, wp.static(ADAM_GRAD_SEGMENTS)):
+    if k < num_segments and i >= grad_start[k]:
+      ptr = grad_ptr[k]
+      start = grad_start[k]
+      size = grad_size[k]
+  local = i - start
   g = float(0.0)
-  if local < grad_size[seg] and grad_ptr[seg] != wp.uint64(0):
-    grad = wp.array(ptr=grad_ptr[seg], shape=(grad_size[seg],), dtype=float)
+  if local < size and ptr != wp.uint64(0):
+    grad = wp.array(ptr=ptr, shape=(size,), dtype=float)
     g = grad[local]
   m = beta1 * exp_avg_out[i] + (1.0 - beta1) * g
   v = beta2 * exp_avg_sq_out[i] + (1.0 - beta2) * g * g
