@@ -30,7 +30,7 @@ def largest_magnitude(t) -> float:
   would pass on a broken run)."""
   import torch
 
-  magnitude = t.float().abs()
+  magnitude = t.detach().float().abs()  # a parameter: float() of one that requires grad warns
   return float(torch.nan_to_num(magnitude, nan=float("inf")).max()) if magnitude.numel() else 0.0
 
 
