@@ -488,3 +488,25 @@ def test_a_loaded_state_continues_the_episodes_exactly():
     loaded.step(a)
     for key in ("obs", "final_obs", "reward", "xy_velocity", "com_xy", "final_com_xy", "done", "episode_step"):
       assert torch.equal(getattr(saved, key), getattr(loaded, key)), key
+
+
+def test_warp_device_gives_an_indexless_cuda_device_the_current_index(monkeypatch):
+  """`--device cuda` is torch.device("cuda"), index None: Warp's device_from_torch indexes its CUDA
+  devices by it and raised a TypeError on every GPU run from 60a4564 to cb0eab6, which no CPU test
+  reached. Every Warp device the package and its tools take from torch goes through warp_device."""
+  from pathlib import Path
+
+  import warp as wp
+
+  from diayn_warp.sim.streams import warp_device
+
+  assert warp_device("cpu") == wp.get_device("cpu") == warp_device(torch.device("cpu"))
+  asked = []
+  monkeypatch.setattr(wp, "device_from_torch", lambda device: asked.append(device) or device)
+  monkeypatch.setattr(torch.cuda, "current_device", lambda: 1)
+  assert [warp_device("cuda"), warp_device("cuda:0"), warp_device(torch.device("cuda"))] == asked
+  assert asked == [torch.device("cuda", 1), torch.device("cuda", 0), torch.device("cuda", 1)]
+  root = Path(__file__).resolve().parents[1]
+  callers = sorted(str(f.relative_to(root)) for folder in ("diayn_warp", "tools") for f in (root / folder).rglob("*.py")
+                   if "device_from_torch(" in f.read_text())  # fmt: skip
+  assert callers == ["diayn_warp/sim/streams.py"]

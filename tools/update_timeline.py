@@ -25,7 +25,7 @@ import torch
 import warp as wp
 
 from diayn_warp.diayn import agent as agent_module
-from diayn_warp.sim.streams import launch_stream
+from diayn_warp.sim.streams import launch_stream, warp_device
 
 _GLOBALTIMER = """
 #if defined(__CUDA_ARCH__)
@@ -54,7 +54,7 @@ class UpdateTimeline:
     self.device = torch.device(device)
     self.stamps = torch.zeros(slots, dtype=torch.int64, device=self.device)
     self._stamps_wp = wp.from_torch(self.stamps, dtype=wp.int64)
-    self._wp_device = wp.device_from_torch(self.stamps.device)  # torch.device("cuda") has no index; a tensor's has
+    self._wp_device = warp_device(self.device)
     self.marks: list[tuple[str, int]] = []  # (name, CUDA stream handle), in slot order
     self._main = 0
     self._patch(agent)

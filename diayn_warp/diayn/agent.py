@@ -17,18 +17,17 @@ from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.networks import Actor, Discriminator, TwinQ, upgrade_twin_q_adam_state
 from diayn_warp.diayn.optim import FlatAdam, FlatParameters
 from diayn_warp.diayn.skills import policy_input
-from diayn_warp.sim.streams import launch_stream
+from diayn_warp.sim.streams import launch_stream, warp_device
 
 
 def diayn_reward(logits: torch.Tensor, skill: torch.Tensor, log_p_z: float, out: torch.Tensor | None = None) -> torch.Tensor:
   """log_softmax(logits)[z] - log p(z), computed by our Warp kernel on the tensors' device (into
   `out`, float32 [batch], when given)."""
-  wp.init()  # no-op once Warp is up; the reward may be the first Warp call of a process
   logits = logits.detach().float().contiguous()
   skill = skill.detach().long().contiguous()
   if out is None:
     out = torch.empty(logits.shape[0], dtype=torch.float32, device=logits.device)
-  wp_device = wp.device_from_torch(logits.device)
+  wp_device = warp_device(logits.device)
   stream = launch_stream(logits.device)
   wp.launch(
     kernels.diayn_reward,

@@ -19,7 +19,7 @@ import warp as wp
 from torch.optim.adam import adam
 
 from diayn_warp.diayn import kernels
-from diayn_warp.sim.streams import launch_stream
+from diayn_warp.sim.streams import launch_stream, warp_device
 
 # Element alignment of each parameter inside a flat buffer: 256 bytes, so every view keeps the
 # alignment cuBLAS and Triton kernels expect of a fresh allocation.
@@ -106,8 +106,7 @@ class FlatAdam(torch.optim.Optimizer):
     self._step = torch.zeros(1, dtype=torch.float32, device=buffer.device)
     self._coef = torch.zeros(2, dtype=torch.float32, device=buffer.device)
     self.warp_kernel = buffer.is_cuda if warp_kernel is None else warp_kernel
-    wp.init()
-    self._wp_device = wp.device_from_torch(buffer.device)
+    self._wp_device = warp_device(buffer.device)
     self._arrays = {name: wp.from_torch(t) for name, t in (("param", buffer), ("grad", self._grad), ("exp_avg", self._exp_avg),
                                                            ("exp_avg_sq", self._exp_avg_sq), ("step", self._step), ("coef", self._coef))}  # fmt: skip
     self._target: FlatParameters | None = None

@@ -11,7 +11,7 @@ import torch
 import warp as wp
 
 from diayn_warp.diayn import kernels
-from diayn_warp.sim.streams import launch_stream
+from diayn_warp.sim.streams import launch_stream, warp_device
 
 DRAW_LIMIT = 2**62  # replay draws are integers in [0, DRAW_LIMIT), reduced mod the filled size on the device
 
@@ -38,8 +38,7 @@ class ReplayBuffer:
     self.size = 0
     self._ptr = torch.zeros((), dtype=torch.int64, device=self.device)
     self._size = torch.zeros((), dtype=torch.int64, device=self.device)
-    wp.init()  # no-op once Warp is up
-    self._wp_device = wp.device_from_torch(self.rows.device)  # a tensor's device has its index; torch.device("cuda") has none
+    self._wp_device = warp_device(self.device)
     self._wp_rows = wp.from_torch(self.rows)
     self._wp_skills = wp.from_torch(self.skills, dtype=wp.int64)
     self._wp_size = wp.from_torch(self._size.view(1), dtype=wp.int64)

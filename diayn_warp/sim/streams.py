@@ -1,4 +1,4 @@
-"""Warp handles on torch's CUDA streams, made once per stream and kept for the process.
+"""Warp handles on torch's devices and CUDA streams (the streams' made once and kept for the process).
 
 A `wp.Stream` made by `wp.stream_from_torch` unregisters its CUDA stream from Warp when it is
 garbage collected, and with it any Warp capture open on that stream: a temporary handle made for
@@ -12,6 +12,17 @@ import torch
 import warp as wp
 
 _handles: dict[tuple[int, int], wp.Stream] = {}
+
+
+def warp_device(device: torch.device | str):
+  """Warp's device for a torch device. `--device cuda` arrives as torch.device("cuda"), whose
+  index is None, and wp.device_from_torch indexes Warp's CUDA devices by it (a TypeError, which
+  CPU tests never reach): no index means torch's current CUDA device."""
+  wp.init()  # no-op once Warp is up; this may be a process's first Warp call
+  device = torch.device(device)
+  if device.type == "cuda" and device.index is None:
+    device = torch.device("cuda", torch.cuda.current_device())
+  return wp.device_from_torch(device)
 
 
 def warp_stream(stream: torch.cuda.Stream) -> wp.Stream:

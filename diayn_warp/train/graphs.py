@@ -20,7 +20,7 @@ from typing import Callable
 import torch
 import warp as wp
 
-from diayn_warp.sim.streams import current_warp_stream
+from diayn_warp.sim.streams import current_warp_stream, warp_device
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +100,7 @@ class CapturedStep:
 @contextlib.contextmanager
 def _warp_on_torch_stream(device: torch.device):
   """Warp launches go to torch's current stream, in order with the torch kernels around them."""
-  wp_device = wp.device_from_torch(device)
+  wp_device = warp_device(device)
   stream = current_warp_stream(device)
   with wp.ScopedDevice(wp_device), wp.ScopedStream(stream, sync_enter=False, sync_exit=False):
     yield wp_device, stream
