@@ -45,7 +45,7 @@ def test_timeline_stamp_reads_the_global_timer_in_cuda_code(tmp_path):
 
 def test_update_kernels_keep_their_state_in_registers(tmp_path):
   """No forward kernel of the update touches local memory: a vector indexed by a loop variable
-  spills there, and that made the Adam step's kernel ~4x slower on an H200 (docs/benchmarks.md,
+  spills there, and that made the Adam step's kernel ~3x slower on an H200 (docs/benchmarks.md,
   2026-12-20). (The env's observe and reset_worlds kernels do use some; they run per world.)"""
   module = diayn_kernels
   wp.compile_aot_module(module, arch=90, module_dir=tmp_path, use_ptx=True)
