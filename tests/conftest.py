@@ -40,3 +40,34 @@ def bundle(tmp_path_factory):
   result = train(TrainConfig(env="point_nav", device="cpu", out=str(out), run_name="pn", skills=6, steps=9_600,
                              log_interval=4_800, progress=False))  # fmt: skip
   return export(result.run_dir, out / "pn.skills")
+
+
+@pytest.fixture
+def unscoped_warp_launches(monkeypatch):
+  """Names of the Warp kernels launched with no device, no stream and outside any wp.ScopedDevice.
+
+  Such a launch runs on Warp's default device: the CPU here, but cuda:0 on a machine with a GPU,
+  whatever device the arrays are on (an error for a CPU env there, or for one on cuda:1). CPU tests
+  see no difference in the results, so they check where each launch was scoped instead."""
+  depth, unscoped = [0], []
+
+  class Tracked(wp.ScopedDevice):
+    def __enter__(self):
+      depth[0] += 1
+      return super().__enter__()
+
+    def __exit__(self, *exc):
+      depth[0] -= 1
+      return super().__exit__(*exc)
+
+  launch = wp.launch
+
+  def tracked_launch(kernel, *args, **kwargs):
+    device, stream = (kwargs.get(key, args[i] if len(args) > i else None) for key, i in (("device", 5), ("stream", 6)))
+    if not depth[0] and device is None and stream is None:
+      unscoped.append(getattr(kernel, "key", str(kernel)))
+    return launch(kernel, *args, **kwargs)
+
+  monkeypatch.setattr(wp, "ScopedDevice", Tracked)
+  monkeypatch.setattr(wp, "launch", tracked_launch)
+  return unscoped

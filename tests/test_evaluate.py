@@ -137,3 +137,19 @@ def test_evaluation_metrics_of_a_discriminator_that_always_guesses_skill_0():
   assert result["eval/mi_bound_nats"] == pytest.approx(mi, rel=1e-5)
   assert result["eval/mi_bound_fraction"] == pytest.approx(mi / math.log(3), rel=1e-5)
   assert result["eval/effective_skills"] == pytest.approx(1.0)
+
+
+def test_evaluation_launches_its_kernels_on_its_envs_device(unscoped_warp_launches):
+  """The policy input of each evaluation step was written by a Warp launch outside the env's
+  device scope and stream: on a machine with a GPU it ran on cuda:0 (an error for a `--device cpu`
+  or cuda:1 run at its first evaluation), and not on the stream order the env keeps with torch's."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.train.evaluate import Evaluator
+
+  disc = DiscriminatorConfig(hidden=(16, 16))
+  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
+  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
+                     env.action_high, tiny_sac(), disc, "cpu")  # fmt: skip
+  evaluator = Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None)
+  assert evaluator.run()["eval/coverage_cells"] >= 1
+  assert unscoped_warp_launches == []

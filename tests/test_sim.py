@@ -510,3 +510,18 @@ def test_warp_device_gives_an_indexless_cuda_device_the_current_index(monkeypatc
   callers = sorted(str(f.relative_to(root)) for folder in ("diayn_warp", "tools") for f in (root / folder).rglob("*.py")
                    if "device_from_torch(" in f.read_text())  # fmt: skip
   assert callers == ["diayn_warp/sim/streams.py"]
+
+
+def test_a_captured_env_and_its_bare_physics_launch_on_the_envs_device(unscoped_warp_launches):
+  """The env step's capture and bench-env's bare-physics capture issued MuJoCo-Warp's launches,
+  which name no device, outside the env's device scope: on a machine with a GPU they went to
+  cuda:0, so a `--device cpu` (or cuda:1) env lost its graph to a failed capture (20-70x slower
+  steps) and bench-env failed. The CPU tests saw the same device either way."""
+  from diayn_warp.sim.bench import bare_physics
+
+  env = BatchedEnv(name="point_nav", num_worlds=2, device="cpu")
+  assert env.captured
+  env.step(torch.zeros(2, env.act_dim))
+  env.reset(seed=1)
+  bare_physics(env)()
+  assert unscoped_warp_launches == []

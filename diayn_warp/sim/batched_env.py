@@ -151,10 +151,12 @@ class BatchedEnv:
     # Conditional graph nodes (skip the forward pass when no world finished) need CUDA 12.4+;
     # without them the forward pass runs every step, and without capture at all we run eagerly.
     # On the CPU, Warp records the launches (and the branch) and replays them from native code.
+    # The capture names no device for the launches inside it (MuJoCo-Warp's name none): without the
+    # scope they go to Warp's default device, cuda:0 on a machine with a GPU, whatever this env's.
     for conditional in (True, False):
       self._conditional_forward = conditional
       try:
-        with wp.ScopedCapture(device=self._wp_device, stream=self._stream) as capture:
+        with wp.ScopedDevice(self._wp_device), wp.ScopedCapture(device=self._wp_device, stream=self._stream) as capture:
           self._step_body()
         self._graph = capture.graph
         return

@@ -63,8 +63,8 @@ def bare_physics(env: BatchedEnv) -> Callable[[], None]:
   when the env step is (so the two are compared like with like)."""
   if not env.captured:
     return lambda: env._run(env._physics)
-  with wp.ScopedCapture(device=env._wp_device, stream=env._stream) as capture:
-    env._physics()
+  with wp.ScopedDevice(env._wp_device), wp.ScopedCapture(device=env._wp_device, stream=env._stream) as capture:
+    env._physics()  # MuJoCo-Warp's launches name no device: the scope's, not Warp's default (cuda:0 on a GPU machine)
   graph = capture.graph
   return lambda: env._run(lambda: wp.capture_launch(graph, stream=env._stream))
 
@@ -116,7 +116,7 @@ def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, wa
   result = {
     "env": name,
     "worlds": num_worlds,
-    "device": torch.cuda.get_device_name() if env.is_cuda else "cpu",
+    "device": torch.cuda.get_device_name(env.torch_device) if env.is_cuda else "cpu",
     "frame_skip": fs,
     "graph": env.captured,
     "bare_physics_steps_per_s": num_worlds * fs * steps / bare_t,
