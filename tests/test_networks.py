@@ -105,3 +105,23 @@ def test_compiled_twin_q_computes_its_output_layer_as_a_dot_product():
     assert torch.allclose(eager, traced, atol=1e-5, rtol=1e-5)
   products = [node for node in traced_graphs[0].graph.nodes if node.target is torch.bmm]
   assert len(products) == critic.num_layers - 1  # the two hidden layers; the output layer is no product
+
+
+def test_twin_q_keeps_its_activations_in_the_autocast_dtype(monkeypatch):
+  """Under bf16 autocast (--bf16, CUDA only) each layer's float32 bias was cast to the layer's
+  float32 input, not to its bf16 product: the sum was promoted to float32, so the critics' hidden
+  activations (and their saved copies) were float32 and each next product cast them back. CPU
+  autocast runs the same ops as CUDA's; the activations must match nn.Linear's, the actor's."""
+  seen = []
+  relu = torch.relu
+  monkeypatch.setattr(torch, "relu", lambda x: seen.append(x.dtype) or relu(x))
+  critic, linear = TwinQ(5, 2, (16, 16)), torch.nn.Linear(7, 16)
+  x, a = torch.randn(4, 5), torch.randn(4, 2)
+  with torch.autocast("cpu", dtype=torch.bfloat16):
+    q1, q2 = critic(x, a)
+    reference = linear(torch.cat([x, a], -1)).dtype
+  assert reference == torch.bfloat16 and seen == [reference, reference]
+  assert q1.dtype == q2.dtype == torch.float32  # the Q values are float32 for the losses
+  seen.clear()
+  critic(x, a)  # without autocast: float32 throughout
+  assert seen == [torch.float32, torch.float32]

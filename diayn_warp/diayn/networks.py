@@ -165,7 +165,10 @@ class TwinQ(nn.Module):
     for weight, bias in zip(weights[:-1], biases[:-1]):
       # bmm then the bias, not baddbmm: baddbmm first copies the broadcast bias into its output
       # (a full [2, batch, width] pass per layer on CUDA); an add fuses into the ReLU when compiled.
-      h = torch.relu(torch.bmm(h, weight) + bias.to(h.dtype))  # bf16 under autocast, like the product
+      # The bias in the product's dtype (bf16 under autocast): cast to the input's, float32, the
+      # sum was promoted to float32, and every next product cast it back.
+      h = torch.bmm(h, weight)
+      h = torch.relu(h + bias.to(h.dtype))
     weight, bias = weights[-1], biases[-1]
     if torch.compiler.is_compiling():
       # The 1-wide output as a float32 dot product per row: compiled (on any device), it fuses into
@@ -174,7 +177,8 @@ class TwinQ(nn.Module):
       # Under bf16 the Q values are thus float32, not rounded to bf16 as the eager product's.
       q = (h.float() * weight.float().transpose(1, 2)).sum(-1) + bias.float()[:, :, 0]
     else:
-      q = (torch.bmm(h, weight) + bias.to(h.dtype)).squeeze(-1).float()
+      q = torch.bmm(h, weight)
+      q = (q + bias.to(q.dtype)).squeeze(-1).float()
     return q[0], q[1]
 
 
