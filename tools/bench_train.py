@@ -161,7 +161,7 @@ def bench(args, num_worlds: int) -> dict:
   tmp = tempfile.TemporaryDirectory()
   runner = make_runner(args, num_worlds, tmp.name)
   env, agent = runner.env, runner.agent
-  sync = torch.cuda.synchronize if cuda else (lambda: None)
+  sync = (lambda: torch.cuda.synchronize(device)) if cuda else (lambda: None)  # the run's device, not the current one
   for _ in range(args.warmup):  # leave the initial pose (throughput depends on the state)
     runner.collect()
   fill_replay(runner, args.batch)  # else "end-to-end training" would time collection alone
@@ -219,7 +219,7 @@ def bench(args, num_worlds: int) -> dict:
 
   result = {
     "env": args.env, "worlds": num_worlds, "skills": args.skills, "hidden": list(hidden), "batch": args.batch,
-    "device": torch.cuda.get_device_name() if cuda else "cpu", "graphs": runner.graph_status,
+    "device": torch.cuda.get_device_name(device) if cuda else "cpu", "graphs": runner.graph_status,
     "frame_skip": env.spec.frame_skip, "env_steps_per_s": {}, "updates_per_s": {},
   }  # fmt: skip
   for name in stages:

@@ -49,7 +49,7 @@ def check_collection(args, tmp) -> bool:
   for _ in range(args.steps):
     for r in runners:
       r.collect()
-  torch.cuda.synchronize()
+  torch.cuda.synchronize(args.device)
   status = [r.graph_status["collection"] for r in runners]
   n = runners[0].replay.size
 
@@ -85,7 +85,12 @@ def _captured_vs_eager(fn, tensors, device, updates: int, name: str) -> tuple[bo
   from diayn_warp.train.graphs import CapturedStep
 
   cuda = torch.device(device).type == "cuda"
-  get_rng, set_rng = (torch.cuda.get_rng_state, torch.cuda.set_rng_state) if cuda else (torch.get_rng_state, torch.set_rng_state)
+  # The generator of `device` (cuda:N), not of the current device, which torch.cuda's defaults take.
+  if cuda:
+    get_rng = lambda: torch.cuda.get_rng_state(device)
+    set_rng = lambda state: torch.cuda.set_rng_state(state, device)
+  else:
+    get_rng, set_rng = torch.get_rng_state, torch.set_rng_state
   fn()  # creates the optimizer state and metric sums, so the shared start includes them
   start = [t.detach().clone() for t in tensors()]
   rng = get_rng()
@@ -110,7 +115,7 @@ def _captured_vs_eager(fn, tensors, device, updates: int, name: str) -> tuple[bo
   for _ in range(updates):
     step()
   if cuda:
-    torch.cuda.synchronize()
+    torch.cuda.synchronize(device)
   rel = _max_rel(tensors(), eager)
   return step.captured, rel
 

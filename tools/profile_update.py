@@ -127,7 +127,7 @@ def _captured(fn, device, name: str, priorities: dict[str, int]):
 
 def profile_update(args) -> dict:
   cuda = args.device.startswith("cuda")
-  sync = torch.cuda.synchronize if cuda else (lambda: None)
+  sync = (lambda: torch.cuda.synchronize(args.device)) if cuda else (lambda: None)  # the run's device, not cuda:0
   tmp = tempfile.TemporaryDirectory()
   runner = make_runner(args, args.worlds, tmp.name)
   fill_replay(runner, args.batch)  # rows to sample from
@@ -162,10 +162,11 @@ def profile_update(args) -> dict:
   n = args.updates
   rows = _per_update_rows(totals, n)
   matmul = [row for row in rows if any(tag in row["name"].lower() for tag in _MATMUL)]
+  device_name = torch.cuda.get_device_name(args.device) if cuda else "cpu"
   result = {
     "env": args.env, "batch": args.batch, "hidden": list(args.hidden), "skills": args.skills, "compile": args.compile,
     "update_order": args.update_order, "autotune": args.autotune, "cublaslt": args.cublaslt, "inductor": args.inductor_config,
-    "stream_priorities": args.priorities, "bf16": agent.bf16, "device": torch.cuda.get_device_name() if cuda else "cpu",
+    "stream_priorities": args.priorities, "bf16": agent.bf16, "device": device_name,
     "kernels_per_update": sum(row["per_update"] for row in rows),
     "busy_us_per_update": sum(row["us_per_update"] for row in rows),
     "matmul_kernels_per_update": sum(row["per_update"] for row in matmul),
