@@ -562,3 +562,33 @@ def test_resume_continues_the_skill_samplers_stream(tmp_path):
   assert resumed.env_steps == full.env_steps == 1_600
   assert torch.equal(resumed.skills.skill, full.skills.skill)
   assert torch.equal(resumed.skills.rng_state, full.skills.rng_state)
+
+
+def test_a_checkpoint_written_on_a_gpu_resumes_and_exports_on_the_cpu(tmp_path, monkeypatch):
+  """A GPU run's checkpoint holds CUDA tensors (storages tagged cuda:0) and the CUDA generators'
+  states; export and --resume --device cpu read it onto the host, on a machine without a GPU.
+  Written here as a GPU run writes it (its bf16 config too, which the CPU runs in float32)."""
+  import torch.serialization
+
+  from diayn_warp.export import export
+
+  kw = dict(skills=4, steps=800, log_interval=400, learning_starts=200, batch_size=64, eval_steps=10,
+            eval_episodes_per_skill=1, sac=tiny_sac(), disc=tiny_disc(), export=False)  # fmt: skip
+  first = Runner(small_run_config(tmp_path, run_name="gpu", **kw),
+                 callback=lambda r: r.request_stop() if r.env_steps == 400 else None).train()  # fmt: skip
+  state = torch.load(first.checkpoint, weights_only=True)
+  state["config"] = {**state["config"], "device": "cuda", "bf16": True}
+  state["rng"]["torch"]["cuda"] = [torch.zeros(16, dtype=torch.uint8)]  # one GPU's generator (seed, offset)
+  with monkeypatch.context() as m:
+    m.setattr(torch.serialization, "location_tag", lambda storage: "cuda:0")
+    torch.save(state, first.checkpoint)
+  config = json.loads((first.run_dir / "config.json").read_text())
+  (first.run_dir / "config.json").write_text(json.dumps({**config, "device": "cuda", "bf16": True}))
+  if not torch.cuda.is_available():  # without map_location the file is what a CPU machine refuses
+    with pytest.raises(RuntimeError, match="on a CUDA device but torch.cuda.is_available"):
+      torch.load(first.checkpoint, weights_only=True)
+  bundle = export(first.checkpoint, tmp_path / "gpu.skills")
+  assert json.loads((bundle / "manifest.json").read_text())["training"]["env_steps"] == 400
+  resumed = train(TrainConfig(resume=str(first.run_dir), device="cpu", progress=False))
+  assert resumed.checkpoint.name == "step_000000000800.pt" and not resumed.interrupted
+  assert [json.loads(x)["env_steps"] for x in (first.run_dir / "metrics.jsonl").read_text().splitlines()] == [400, 800]
