@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import logging
@@ -22,6 +23,37 @@ _VERBOSE = bool(os.environ.get("DIAYN_WARP_VERBOSE"))
 
 class CliError(Exception):
   """A bad input the user can fix; printed as one line, exit code 2."""
+
+
+class _StdoutOutlivingItsReader:
+  """sys.stdout while a command runs: once its reader has gone (`diayn-warp train | head`), the rest
+  of what it prints goes to /dev/null and the command still finishes (a run writes its bundle and
+  report), where the BrokenPipeError of a print would have stopped it."""
+
+  def __init__(self, stream):
+    self._stream, self.reader_gone = stream, False
+
+  def write(self, text: str) -> int:
+    try:
+      return self._stream.write(text)
+    except BrokenPipeError:
+      self._lose_reader()
+      return len(text)
+
+  def flush(self) -> None:
+    try:
+      self._stream.flush()
+    except BrokenPipeError:
+      self._lose_reader()
+
+  def _lose_reader(self) -> None:
+    from skill_library.cli import quiet_stdout
+
+    self.reader_gone = True
+    quiet_stdout()
+
+  def __getattr__(self, name):
+    return getattr(self._stream, name)
 
 
 @dataclasses.dataclass
@@ -136,8 +168,10 @@ def _main(argv: list[str] | None) -> int:
     return 2
 
   interrupt.clear_stopped_by()
+  stdout = _StdoutOutlivingItsReader(sys.stdout)
   try:
-    _dispatch(config, args)
+    with contextlib.redirect_stdout(stdout):
+      _dispatch(config, args)
   except (CliError, ValueError, BundleError, NoGLError) as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2
@@ -152,6 +186,10 @@ def _main(argv: list[str] | None) -> int:
     return 2
   # Stopped early by Ctrl-C or SIGTERM, after saving: not a success to `cmd && next`.
   signum = interrupt.stopped_by()
+  if signum is None and stdout.reader_gone:
+    from skill_library.cli import BROKEN_PIPE_EXIT
+
+    return BROKEN_PIPE_EXIT
   return 0 if signum is None else 128 + signum
 
 

@@ -492,3 +492,38 @@ def test_without_gl_a_command_line_error_comes_before_the_missing_library(capsys
   assert _one_line_error(capsys, ["report"], tmp_path, monkeypatch) == "missing RUN (see diayn-warp report --help)"
   err = _one_line_error(capsys, ["report", "runs/x"], tmp_path, monkeypatch)
   assert err.startswith("no OSMesa library for MUJOCO_GL=osmesa: install it (Debian: apt-get install libosmesa6)"), err
+
+
+def test_a_train_whose_reader_left_still_writes_its_bundle_and_report(tmp_path):
+  """`diayn-warp train | head` stopped at the first print after head left (a BrokenPipeError, printed
+  as an error, exit 2), before the report or even the bundle. Now the rest goes to /dev/null, the
+  run finishes its files and exits 141, as a shell reports a writer whose reader went away."""
+  import subprocess
+  import sys
+
+  child = f"""
+import sys
+from pathlib import Path
+import diayn_warp.export, diayn_warp.train, diayn_warp.viz.report
+from diayn_warp.cli import main
+from diayn_warp.train.runner import RunResult
+
+run = Path({str(tmp_path)!r})
+def train(cfg, given):
+  print("run:", run, flush=True)
+  sys.stdin.readline()  # the reader has closed its end by now
+  print("summary", flush=True)
+  return RunResult(run, {{"env_steps": 800}}, False, run / "step_1.pt")
+diayn_warp.train.train = train
+diayn_warp.export.export = lambda src, out: (run / "bundle").write_text("b") and out
+diayn_warp.viz.report.report = lambda cfg: (run / "report").write_text("r")
+sys.exit(main(["train", "--device", "cpu"]))
+"""
+  proc = subprocess.Popen([sys.executable, "-c", child], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+  assert proc.stdout.readline() == f"run: {tmp_path}\n".encode()
+  proc.stdout.close()  # what head does after its lines
+  proc.stdin.write(b"go\n")
+  proc.stdin.close()
+  assert proc.wait(timeout=300) == 141
+  assert proc.stderr.read().decode().strip() == ""
+  assert (tmp_path / "bundle").read_text() == "b" and (tmp_path / "report").read_text() == "r"
