@@ -348,6 +348,14 @@ def test_a_vector_env_reset_mask_resets_only_those_envs_and_final_obs_masks_the_
     assert not terminated.any()
     seen.append((truncated.tolist(), infos["_final_obs"].tolist(), infos["_final_info"].tolist()))
   assert seen == [([False, False],) * 3, ([False, True],) * 3, ([True, False],) * 3]
+  # As Gymnasium's SyncVectorEnv: a mask of no env is refused, and nothing is reset.
+  venv.step(np.ones((2, 2), np.float32))
+  steps = venv.env.episode_step.tolist()
+  with pytest.raises(ValueError, match=r"^options\['reset_mask'\] must hold at least one True; to reset no env, do not call reset$"):
+    venv.reset(options={"reset_mask": np.zeros(2, bool)})
+  with pytest.raises(ValueError, match="at least one True"):
+    gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 2).reset(options={"reset_mask": np.zeros(2, bool)})
+  assert venv.env.episode_step.tolist() == steps and min(steps) > 0
 
 
 def test_constraint_overflow_suggests_an_njmax_with_headroom_that_fits():
