@@ -1,5 +1,8 @@
 """Networks: the twin critics' layouts, aligned layers and the actor's draws, on the CPU."""
 
+import math
+
+import pytest
 import torch
 
 from diayn_warp.diayn.networks import Actor, AlignedLinear, TwinQ, mlp, trunk, upgrade_twin_q_adam_state
@@ -125,3 +128,88 @@ def test_twin_q_keeps_its_activations_in_the_autocast_dtype(monkeypatch):
   seen.clear()
   critic(x, a)  # without autocast: float32 throughout
   assert seen == [torch.float32, torch.float32]
+
+
+def test_alignment_pads_to_multiples_of_8_on_cuda_only_and_outputs_only_when_compiled():
+  """The padded widths themselves (the products are the same either way): a 67-wide input gets 5
+  zero features, a 73-wide 7, a 64-wide none; eagerly on CUDA only the inputs, compiled on CUDA
+  the narrow outputs as well, and on the CPU nothing unless forced."""
+  from types import SimpleNamespace
+
+  from diayn_warp.diayn.networks import _align_outputs, _align_pad
+
+  cuda, cpu = SimpleNamespace(is_cuda=True), torch.zeros(1)
+  assert [_align_pad(width, cuda, None) for width in (67, 73, 64, 1)] == [5, 7, 0, 7]
+  assert _align_pad(67, cpu, None) == 0 and _align_pad(67, cpu, True) == 5 and _align_pad(67, cuda, False) == 0
+  assert _align_outputs(cuda, None) is False  # eagerly
+  assert _align_outputs(cpu, True) is True and _align_outputs(cuda, False) is False
+  compiled = torch.compile(lambda x: x + 1 if _align_outputs(x, None) else x - 1, backend="eager", fullgraph=True)
+  assert compiled(torch.zeros(2)).tolist() == [-1.0, -1.0]  # compiled, but on the CPU: no output padding
+  shapes = []
+  linear = torch.nn.functional.linear
+
+  def recording_linear(x, weight, bias=None):
+    shapes.append((tuple(x.shape), tuple(weight.shape)))
+    return linear(x, weight, bias)
+
+  first, logits = AlignedLinear(67, 64), AlignedLinear(32, 50)
+  first.align = logits.align = True
+  torch.nn.functional.linear = recording_linear
+  try:
+    first(torch.randn(4, 67))
+    logits(torch.randn(4, 32))
+  finally:
+    torch.nn.functional.linear = linear
+  assert shapes == [((4, 72), (64, 72)), ((4, 32), (56, 32))]  # 67 inputs padded to 72, 50 outputs to 56
+
+
+def test_actors_deterministic_action_is_the_squashed_mean():
+  actor = Actor(3, 2, (8,), [-2.0, 0.0], [2.0, 1.0])
+  with torch.no_grad():
+    actor.mean.weight.zero_()
+    actor.mean.bias.copy_(torch.tensor([3.0, -0.5]))
+  action = actor.deterministic(torch.randn(5, 3))
+  expected = torch.tensor([2.0 * math.tanh(3.0), 0.5 + 0.5 * math.tanh(-0.5)])  # scale * tanh(mean) + bias
+  assert torch.allclose(action, expected.expand(5, 2), atol=1e-6)
+  assert torch.equal(actor(torch.randn(5, 3)), action)
+
+
+def test_twin_q_layers_and_the_actors_heads_are_initialised_like_nn_linear():
+  """Each critic's slice of layer i uniform in +-1/sqrt(fan_in), as nn.Linear's default, and so
+  are the actor's two heads (not zero: the initial policy's mean varies with the state)."""
+  torch.manual_seed(0)
+  actor = Actor(7, 6, (64,), [-1.0] * 6, [1.0] * 6)
+  for head in (actor.mean, actor.log_std):
+    assert 0.9 / 8 < head.weight.abs().max() <= 1 / 8
+  critic = TwinQ(20, 5, (64, 32))
+  for i, fan_in in enumerate((25, 64, 32)):
+    bound = 1 / math.sqrt(fan_in)
+    weight, bias = getattr(critic, f"weight_{i}"), getattr(critic, f"bias_{i}")
+    assert bias.abs().max() <= bound and weight.abs().max() <= bound and weight.abs().max() > 0.9 * bound
+    assert abs(weight.std().item() - bound / math.sqrt(3)) < 0.1 * bound  # uniform(-b, b): std b / sqrt(3)
+
+
+def test_critic_adam_states_of_other_layouts_are_refused_and_an_unstepped_one_converts():
+  legacy = torch.nn.ModuleDict({"q1": mlp(7, (16, 16), 1), "q2": mlp(7, (16, 16), 1)})
+  fresh = upgrade_twin_q_adam_state(torch.optim.Adam(legacy.parameters(), lr=1e-2).state_dict())
+  assert fresh["state"] == {} and fresh["param_groups"][0]["params"] == [0, 1, 2, 3, 4, 5]
+  stacked = TwinQ(5, 2, (16, 16))
+  opt = torch.optim.Adam(stacked.parameters(), lr=1e-2)
+  opt.load_state_dict(fresh)
+  assert opt.param_groups[0]["lr"] == 1e-2 and not opt.state
+  with pytest.raises(ValueError, match="neither the stacked nor the per-critic layout"):
+    upgrade_twin_q_adam_state(torch.optim.Adam(mlp(7, (16, 16), 1).parameters()).state_dict())  # one critic: 6
+
+
+def test_critics_saved_unstacked_load_into_a_twin_q_inside_a_larger_module():
+  """A checkpoint's agent state names the critics under a prefix (critic.q1.0.weight, ...): loading
+  the parent rewrites the prefixed keys into the stacked layout too."""
+  torch.manual_seed(0)
+  x, a = torch.randn(8, 5), torch.randn(8, 2)
+  legacy = torch.nn.ModuleDict({"critic": torch.nn.ModuleDict({"q1": mlp(7, (16, 16), 1), "q2": mlp(7, (16, 16), 1)})})
+  parent = torch.nn.ModuleDict({"critic": TwinQ(5, 2, (16, 16))})
+  parent.load_state_dict(legacy.state_dict())
+  q1, q2 = parent["critic"](x, a)
+  xa = torch.cat([x, a], -1)
+  assert torch.allclose(q1, legacy["critic"]["q1"](xa).squeeze(-1), atol=1e-6)
+  assert torch.allclose(q2, legacy["critic"]["q2"](xa).squeeze(-1), atol=1e-6)

@@ -181,7 +181,8 @@ def test_checkpoints_of_torch_adam_resume_into_the_agents_flat_adam():
       assert torch.allclose(p, ref, atol=1e-7, rtol=0), name
 
 
-@pytest.mark.parametrize("layers", [2, 9], ids=["grads-in-place", "gathered-past-16-parameters"])
+@pytest.mark.parametrize("layers", [2, 8, 9],
+                         ids=["grads-in-place", "gathered-at-17-parameters", "gathered-past-16-parameters"])
 def test_flat_adam_kernel_reads_gradients_in_place_and_steps_a_missing_one_as_zero(layers):
   """The Warp step reads each parameter's gradient where autograd left it (up to 16 parameters;
   a deeper network's are concatenated first): torch Adam's steps either way. A parameter without
@@ -248,3 +249,138 @@ def test_flat_adam_begun_step_counts_once_and_a_forgotten_one_is_begun_again():
   _train(ref, ref_opt, 1)
   assert float(opt.state[ours[0].weight]["step"]) == 4.0
   assert _max_diff(ours, ref) < 2e-6
+
+
+def test_flat_parameters_refuse_no_parameters_and_mixed_dtypes():
+  with pytest.raises(ValueError, match="at least one parameter"):
+    FlatParameters([])
+  with pytest.raises(ValueError, match="one dtype and device"):
+    FlatParameters([torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(3, dtype=torch.float64))])
+
+
+def test_flat_adam_refuses_two_groups_and_targets_shaped_otherwise():
+  a, b = torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(2))
+  with pytest.raises(ValueError, match="one parameter group"):
+    FlatAdam([{"params": [a]}, {"params": [b], "lr": 0.1}])
+  opt = FlatAdam([torch.nn.Parameter(torch.zeros(3, 3)), torch.nn.Parameter(torch.zeros(3))])
+  other = FlatParameters([torch.nn.Parameter(torch.zeros(9)), torch.nn.Parameter(torch.zeros(3))])
+  assert other.offsets == opt.flat.offsets and other.buffer.shape == opt.flat.buffer.shape  # only the shapes differ
+  with pytest.raises(ValueError, match="laid out like"):
+    opt.track(other, 0.5)
+
+
+@pytest.mark.parametrize("warp_kernel", [True, False], ids=["warp-kernels", "torch-ops"])
+def test_flat_adam_tracks_at_tau_1_as_a_copy_and_refuses_tau_above_1(warp_kernel):
+  net, target = _net(0), _net(5)
+  opt = FlatAdam(net.parameters(), lr=1e-2, warp_kernel=warp_kernel)
+  flat_target = FlatParameters(target.parameters())
+  with pytest.raises(ValueError, match=r"tau=1.5 must be in \(0, 1\]"):
+    opt.track(flat_target, 1.5)
+  opt.track(flat_target, 1.0)  # a hard copy after each step
+  _train(net, opt, 2)
+  assert _max_diff(net, _net(0)) > 1e-3
+  assert _max_diff(target, net) < 1e-6  # the kernel: target + 1 * (p - target), to rounding
+
+
+def test_flat_adam_refuses_a_weight_decay_state():
+  net = _net(0)
+  ref_opt = torch.optim.Adam(net.parameters(), lr=1e-2, weight_decay=0.01)
+  _train(net, ref_opt, 1)
+  opt = FlatAdam(_net(0).parameters(), lr=1e-2)
+  with pytest.raises(ValueError, match="weight_decay=0.01 is not supported"):
+    opt.load_state_dict(ref_opt.state_dict())
+
+
+def test_flat_adam_loading_a_state_without_a_parameters_moments_zeroes_them():
+  """torch's Adam keeps no state for a parameter it never stepped (it had no gradient): loaded,
+  that parameter's moments are zero again, not what FlatAdam had before, and its steps go on as torch's."""
+  torch.manual_seed(0)
+  net, idle = torch.nn.Linear(4, 3), torch.nn.Parameter(torch.full((2,), 0.5))
+  opt = FlatAdam([*net.parameters(), idle], lr=1e-2)
+  for _ in range(3):  # every moment nonzero, idle's included
+    opt.zero_grad()
+    (net(torch.ones(1, 4)).sum() + idle.sum()).backward()
+    opt.step()
+  assert opt.state[idle]["exp_avg"].abs().min() > 0.1
+  ref_opt = torch.optim.Adam([*net.parameters(), idle], lr=1e-2)
+  for _ in range(2):
+    ref_opt.zero_grad()
+    net(torch.ones(1, 4)).sum().backward()  # idle gets no gradient: torch's Adam keeps no state for it
+    ref_opt.step()
+  assert idle not in ref_opt.state
+  opt.load_state_dict(ref_opt.state_dict())
+  assert float(opt.state[net.weight]["step"]) == 2.0
+  for key in ("exp_avg", "exp_avg_sq"):
+    assert torch.equal(opt.state[idle][key], torch.zeros(2)), key
+  assert torch.equal(opt.state[net.bias]["exp_avg"], ref_opt.state[net.bias]["exp_avg"])
+
+
+def test_flat_adam_refuses_a_state_at_two_step_counts_and_restarts_an_unstepped_one():
+  a, b = torch.nn.Parameter(torch.ones(3)), torch.nn.Parameter(torch.ones(2))
+  ref_opt = torch.optim.Adam([a, b], lr=1e-2)
+  fresh = ref_opt.state_dict()  # no step taken yet: no state
+  a.grad = torch.ones(3)
+  ref_opt.step()  # b had no gradient: a at step 1, then both
+  b.grad = torch.ones(2)
+  ref_opt.step()
+  opt = FlatAdam([torch.nn.Parameter(torch.ones(3)), torch.nn.Parameter(torch.ones(2))], lr=1e-2, warp_kernel=True)
+  with pytest.raises(ValueError, match=r"different step counts \[1.0, 2.0\]"):
+    opt.load_state_dict(ref_opt.state_dict())
+  x, y = opt.param_groups[0]["params"]
+  for _ in range(2):
+    x.grad, y.grad = torch.ones(3), torch.ones(2)
+    opt.step()
+  opt.load_state_dict(fresh)
+  assert float(opt.state[x]["step"]) == 0.0
+  x.grad, y.grad = torch.full((3,), 0.3), torch.full((2,), 0.3)
+  before = x.detach().clone()
+  opt.step()  # Adam's first step again: lr * sign(grad), bias corrected
+  assert torch.allclose(before - x.detach(), torch.full((3,), 1e-2), atol=1e-7, rtol=0)
+
+
+@pytest.mark.parametrize("warp_kernel", [True, False], ids=["warp-kernels", "torch-ops"])
+def test_flat_adam_refuses_a_tracked_target_whose_parameter_left_its_buffer(warp_kernel):
+  net, target = _net(0), _net(5)
+  opt = FlatAdam(net.parameters(), lr=1e-2, warp_kernel=warp_kernel)
+  opt.track(FlatParameters(target.parameters()), 0.1)
+  target[0].bias.data = target[0].bias.data.clone()  # would no longer follow
+  with pytest.raises(RuntimeError, match="no longer live in their flat buffer"):
+    _train(net, opt, 1)
+
+
+@pytest.mark.parametrize("warp_kernel", [True, False], ids=["warp-kernels", "torch-ops"])
+def test_flat_adam_state_after_a_load_is_the_stepped_state(warp_kernel):
+  """After load_state_dict the optimizer's state is its flat buffers again: the next steps count
+  there and the next state_dict (a resumed run's checkpoint) saves them, not the loaded copies."""
+  ours, ref = _net(0), _net(0)
+  ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-2)
+  _train(ref, ref_opt, 2)
+  ours.load_state_dict(ref.state_dict())
+  opt = FlatAdam(ours.parameters(), lr=1e-2, warp_kernel=warp_kernel)
+  opt.load_state_dict(ref_opt.state_dict())
+  _train(ours, opt, 3, seed=2)
+  _train(ref, ref_opt, 3, seed=2)
+  saved = opt.state_dict()["state"]
+  assert float(opt.state[ours[0].weight]["step"]) == 5.0 and float(saved[1]["step"]) == 5.0
+  assert torch.allclose(saved[1]["exp_avg"], ref_opt.state[ref[0].weight]["exp_avg"], rtol=1e-5, atol=1e-9)
+  assert opt.state[ours[0].weight]["exp_avg"].data_ptr() == opt._exp_avg.data_ptr() + 4 * opt.flat.offsets[1]
+
+
+@pytest.mark.parametrize("warp_kernel", [True, False], ids=["warp-kernels", "torch-ops"])
+def test_flat_adam_steps_at_the_groups_current_learning_rate(warp_kernel):
+  """A learning rate set on the param group after construction (a schedule, a loaded state) is the
+  one the next steps take, as in torch's Adam; the CPU's default is the torch ops."""
+  assert FlatAdam(_net(0).parameters()).warp_kernel is False
+  ours, ref = _net(0), _net(0)
+  opt = FlatAdam(ours.parameters(), lr=1e-2, warp_kernel=warp_kernel)
+  ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-2)
+  _train(ours, opt, 2)
+  _train(ref, ref_opt, 2)
+  opt.param_groups[0]["lr"] = ref_opt.param_groups[0]["lr"] = 5e-2
+  _train(ours, opt, 2, seed=3)
+  _train(ref, ref_opt, 2, seed=3)
+  assert _max_diff(ours, ref) < 2e-6
+  opt.param_groups[0]["lr"] = 0.0
+  before = [p.detach().clone() for p in ours.parameters()]
+  _train(ours, opt, 1)
+  assert all(torch.equal(p, b) for p, b in zip(ours.parameters(), before))

@@ -592,3 +592,49 @@ def test_a_checkpoint_written_on_a_gpu_resumes_and_exports_on_the_cpu(tmp_path, 
   resumed = train(TrainConfig(resume=str(first.run_dir), device="cpu", progress=False))
   assert resumed.checkpoint.name == "step_000000000800.pt" and not resumed.interrupted
   assert [json.loads(x)["env_steps"] for x in (first.run_dir / "metrics.jsonl").read_text().splitlines()] == [400, 800]
+
+
+def test_a_runs_planned_bytes_by_part(monkeypatch):
+  """planned_bytes against hand counts: a world's Warp arrays (1000 bytes, stubbed) and its policy
+  input, the model (50,000 bytes) once per env, the replay rows, five float32 copies of every
+  network's weights plus the target critics, and the evaluation worlds with their x-y traces."""
+  from types import SimpleNamespace
+
+  from diayn_warp.diayn import DiscriminatorConfig, SACConfig
+  from diayn_warp.diayn.agent import DIAYNAgent
+  from diayn_warp.diayn.features import FeatureSpec
+  from diayn_warp.train import memory
+
+  monkeypatch.setattr(memory, "world_bytes", lambda env: 1000.0)
+  monkeypatch.setattr(memory, "array_bytes", lambda model: 50_000)
+  cfg = TrainConfig(env="point_nav", skills=7, worlds=10, buffer_size=1000, eval_episodes_per_skill=2, eval_steps=20,
+                    sac=SACConfig(hidden=(32, 16)), disc=DiscriminatorConfig(hidden=(8,)))  # fmt: skip
+  probe = SimpleNamespace(obs_dim=5, act_dim=2, model=None)  # world_bytes and array_bytes stubbed
+  parts = memory.planned_bytes(cfg, probe, feat_dim=3)
+  per_world = 1000 + 4 * (5 + 7)
+  assert parts["training worlds"] == (10 * per_world + 50_000, "--worlds")
+  assert parts["replay buffer"] == (1000 * (4 * 21 + 8), "--buffer-size")
+  assert parts["evaluation worlds"][0] == 7 * 2 * (per_world + 8 * 20) + 50_000 == 66_912
+  features = FeatureSpec("obs", 3, (0, 1, 2), tuple("abc"))
+  agent = DIAYNAgent(5, 2, 7, features, -np.ones(2), np.ones(2), cfg.sac, cfg.disc, "cpu")
+  trained = sum(p.numel() for net in (agent.actor, agent.critic, agent.discriminator) for p in net.parameters())
+  critics = sum(p.numel() for p in agent.critic.parameters())
+  assert parts["networks and optimizer state"][0] == 4 * (5 * trained + critics) == 71_340
+  cfg.disc.reward_at_collection = True  # a reward column more per row
+  assert memory.planned_bytes(cfg, probe, 3)["replay buffer"][0] == 1000 * (4 * 22 + 8)
+
+
+def test_the_cpus_free_memory_is_meminfos_available_bytes(monkeypatch):
+  import io
+
+  from diayn_warp.train import memory
+
+  meminfo = "MemTotal:       1000 kB\nMemFree:          10 kB\nMemAvailable:     37 kB\nBuffers:           5 kB\n"
+  monkeypatch.setattr(memory, "open", lambda path: io.StringIO(meminfo), raising=False)
+  assert memory.free_bytes("cpu") == 37 * 1024
+
+  def unreadable(path):
+    raise PermissionError(path)
+
+  monkeypatch.setattr(memory, "open", unreadable, raising=False)
+  assert memory.free_bytes("cpu") is None
