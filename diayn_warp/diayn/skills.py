@@ -53,6 +53,10 @@ class SkillSampler:
   def set_skills(self, skills: torch.Tensor) -> None:
     """Fix each world's skill (evaluation, rendering) and rewrite the policy input."""
     self.skill.copy_(skills.to(self.skill))
+    self.rewrite_policy_input()
+
+  def rewrite_policy_input(self) -> None:
+    """Rewrite the policy input from the env's current observations, on the env's device and stream."""
     self.env._run(self.write_policy_input)
 
 

@@ -74,7 +74,7 @@ class Evaluator:
       in_first_episode &= ~env.done
       if not bool(in_first_episode.any()):
         break
-      self.env._run(self.skills.write_policy_input)  # on the env's device and stream, ordered with torch's
+      self.skills.rewrite_policy_input()
     per_world_acc = correct / count.clamp_min(1)
     per_skill = lambda x: torch.zeros(k, device=x.device).index_add_(0, z, x) / torch.bincount(z, minlength=k)  # noqa: E731
     accuracy = float(per_world_acc.mean())
