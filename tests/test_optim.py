@@ -384,3 +384,33 @@ def test_flat_adam_steps_at_the_groups_current_learning_rate(warp_kernel):
   before = [p.detach().clone() for p in ours.parameters()]
   _train(ours, opt, 1)
   assert all(torch.equal(p, b) for p, b in zip(ours.parameters(), before))
+
+
+def test_flat_adam_left_as_it_was_by_a_refused_state_and_a_load_drops_a_begun_step():
+  """A refused state was refused after it had replaced the settings (a weight-decay state left
+  weight_decay=0.01 behind) or the moments (two step counts); and a step begun before a load took
+  the old count's bias corrections and did not count itself."""
+  ours, ref = _net(0), _net(0)
+  opt = FlatAdam(ours.parameters(), lr=1e-2, warp_kernel=True)
+  _train(ours, opt, 2)
+  kept = copy.deepcopy(opt.state_dict())
+  decayed = torch.optim.Adam(_net(0).parameters(), lr=5e-3, weight_decay=0.01)
+  uneven = copy.deepcopy(kept)
+  first = next(iter(uneven["state"]))
+  uneven["state"][first]["step"] = torch.tensor(7.0)
+  for refused, message in ((decayed.state_dict(), "weight_decay=0.01 is not supported"), (uneven, r"step counts \[2.0, 7.0\]")):
+    with pytest.raises(ValueError, match=message):
+      opt.load_state_dict(refused)
+    now = opt.state_dict()
+    assert now["param_groups"] == kept["param_groups"]
+    assert all(torch.equal(now["state"][i][key], kept["state"][i][key]) for i in kept["state"] for key in kept["state"][i])
+  # A step begun, then a load, then the step: as the load and the step alone.
+  ref_opt = FlatAdam(ref.parameters(), lr=1e-2, warp_kernel=True)
+  _train(ref, ref_opt, 2)
+  opt.begin_step()
+  for o in (opt, ref_opt):
+    o.load_state_dict(kept)
+  _train(ours, opt, 1, seed=3)
+  _train(ref, ref_opt, 1, seed=3)
+  assert float(opt.state[ours[0].weight]["step"]) == float(ref_opt.state[ref[0].weight]["step"]) == 3.0
+  assert _max_diff(ours, ref) == 0.0

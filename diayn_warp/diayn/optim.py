@@ -143,22 +143,23 @@ class FlatAdam(torch.optim.Optimizer):
     return state
 
   def load_state_dict(self, state_dict: dict) -> None:
+    # Refused before anything is loaded: a refused state leaves this optimizer as it was.
+    for group in state_dict.get("param_groups", []):
+      for key in ("weight_decay", "amsgrad", "maximize"):
+        if group.get(key):
+          raise ValueError(f"optimizer state: {key}={group[key]} is not supported by FlatAdam")
+    steps = {float(saved["step"]) for saved in state_dict.get("state", {}).values() if "step" in saved}
+    if len(steps) > 1:
+      raise ValueError(f"optimizer state: parameters at different step counts {sorted(steps)}; FlatAdam keeps one")
     super().load_state_dict(state_dict)  # checks the groups and maps the saved state onto our parameters
     loaded = self.state
-    for key in ("weight_decay", "amsgrad", "maximize"):
-      if self.param_groups[0].get(key):
-        raise ValueError(f"optimizer state: {key}={self.param_groups[0][key]} is not supported by FlatAdam")
-    steps = set()
     with torch.no_grad():
       for p, m, v in self._moments():
         saved = loaded.get(p, {})
         for moment, key in ((m, "exp_avg"), (v, "exp_avg_sq")):  # a parameter never stepped has no moments yet
           moment.copy_(saved[key]) if key in saved else moment.zero_()
-        if "step" in saved:
-          steps.add(float(saved["step"]))
-      if len(steps) > 1:
-        raise ValueError(f"optimizer state: parameters at different step counts {sorted(steps)}; FlatAdam keeps one")
       self._step.fill_(steps.pop() if steps else 0.0)
+    self._coefficients_pending = False  # a begun step's bias corrections were for the old count
     self._bind_state()
 
   @torch.no_grad()
