@@ -151,19 +151,23 @@ class BatchedEnv:
     # Conditional graph nodes (skip the forward pass when no world finished) need CUDA 12.4+;
     # without them the forward pass runs every step, and without capture at all we run eagerly.
     # On the CPU, Warp records the launches (and the branch) and replays them from native code.
-    # The capture names no device for the launches inside it (MuJoCo-Warp's name none): without the
-    # scope they go to Warp's default device, cuda:0 on a machine with a GPU, whatever this env's.
     for conditional in (True, False):
       self._conditional_forward = conditional
       try:
-        with wp.ScopedDevice(self._wp_device), wp.ScopedCapture(device=self._wp_device, stream=self._stream) as capture:
-          self._step_body()
-        self._graph = capture.graph
+        self._graph = self._record_graph(self._step_body)
         return
       except Exception as exc:  # pragma: no cover - depends on the driver
         log.warning("graph capture on %s (conditional forward=%s) failed: %s", self.device, conditional, exc)
     self._conditional_forward = True
     self.use_graph = False
+
+  def _record_graph(self, body):
+    """`body`'s launches captured on this env's stream, as a Warp graph. The launches inside name no
+    device (MuJoCo-Warp's name none): without the scope they would go to Warp's default device,
+    cuda:0 on a machine with a GPU, whatever this env's."""
+    with wp.ScopedDevice(self._wp_device), wp.ScopedCapture(device=self._wp_device, stream=self._stream) as capture:
+      body()
+    return capture.graph
 
   def _torch_stream(self) -> wp.Stream:
     """Warp's (kept) handle on torch's current stream."""

@@ -63,9 +63,7 @@ def bare_physics(env: BatchedEnv) -> Callable[[], None]:
   when the env step is (so the two are compared like with like)."""
   if not env.captured:
     return lambda: env._run(env._physics)
-  with wp.ScopedDevice(env._wp_device), wp.ScopedCapture(device=env._wp_device, stream=env._stream) as capture:
-    env._physics()  # MuJoCo-Warp's launches name no device: the scope's, not Warp's default (cuda:0 on a GPU machine)
-  graph = capture.graph
+  graph = env._record_graph(env._physics)
   return lambda: env._run(lambda: wp.capture_launch(graph, stream=env._stream))
 
 

@@ -14,15 +14,20 @@ import warp as wp
 _handles: dict[tuple[int, int], wp.Stream] = {}
 
 
-def warp_device(device: torch.device | str):
-  """Warp's device for a torch device. `--device cuda` arrives as torch.device("cuda"), whose
-  index is None, and wp.device_from_torch indexes Warp's CUDA devices by it (a TypeError, which
-  CPU tests never reach): no index means torch's current CUDA device."""
-  wp.init()  # no-op once Warp is up; this may be a process's first Warp call
+def indexed_device(device: torch.device | str) -> torch.device:
+  """The torch device with its index: `--device cuda` arrives as torch.device("cuda"), index None,
+  which Warp cannot map; no index means torch's current CUDA device."""
   device = torch.device(device)
   if device.type == "cuda" and device.index is None:
     device = torch.device("cuda", torch.cuda.current_device())
-  return wp.device_from_torch(device)
+  return device
+
+
+def warp_device(device: torch.device | str):
+  """Warp's device for a torch device. wp.device_from_torch indexes Warp's CUDA devices by the
+  torch index, so an indexless one was a TypeError, which CPU tests never reach."""
+  wp.init()  # no-op once Warp is up; this may be a process's first Warp call
+  return wp.device_from_torch(indexed_device(device))
 
 
 def warp_stream(stream: torch.cuda.Stream) -> wp.Stream:

@@ -20,7 +20,7 @@ from typing import Callable
 import torch
 import warp as wp
 
-from diayn_warp.sim.streams import current_warp_stream, warp_device
+from diayn_warp.sim.streams import current_warp_stream, indexed_device, warp_device
 
 log = logging.getLogger(__name__)
 
@@ -31,11 +31,9 @@ class CapturedStep:
   def __init__(self, fn: Callable[[], None], device: torch.device, name: str, warmup: int = 2, priority: int = 0):
     """priority: the CUDA priority of the stream it captures on (lower goes first where kernels of
     several streams contend; 0 is torch's default and the lowest)."""
-    device = torch.device(device)
+    device = indexed_device(device)  # Warp maps torch devices by index
     if device.type != "cuda":
       raise ValueError(f"{name}: CUDA graphs need a CUDA device (got {device})")
-    if device.index is None:  # Warp maps torch devices by index
-      device = torch.device("cuda", torch.cuda.current_device())
     self.fn, self.device, self.name = fn, device, name
     self.warmup_left = warmup
     self.graph: torch.cuda.CUDAGraph | None = None
