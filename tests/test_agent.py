@@ -120,7 +120,7 @@ def test_a_stored_reward_replaces_the_discriminators():
   def agent():
     torch.manual_seed(0)
     return DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                      SACConfig(hidden=(16, 16), lr=1e-2), disc, "cpu")  # fmt: skip
+                      SACConfig(hidden=(16, 16), lr=1e-2, autotune_alpha=True), disc, "cpu")  # fmt: skip
 
   g = torch.Generator().manual_seed(3)
   batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
@@ -192,3 +192,42 @@ def test_stream_priorities_name_the_side_streams_only():
   assert agent._side_streams(torch.device("cpu")) == (None, None, None)  # the CPU runs the branches in order
   with pytest.raises(ValueError, match=r"unknown streams \['main'\]; the side streams are actor, disc, target"):
     agent.use_stream_priorities({"main": -1})
+
+
+def test_an_eager_update_cut_short_after_its_steps_began_counts_them_once_on_retry():
+  """An eager update interrupted after the optimizers' bias corrections (a second Ctrl-C) has
+  counted its steps on the device; the retry takes them, as one update would (a failed CUDA
+  graph capture ran none of them and begins them again: the capture path, CUDA only)."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+
+  disc = DiscriminatorConfig(hidden=(16,))
+
+  def agent():
+    torch.manual_seed(0)
+    made = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                      SACConfig(hidden=(16, 16), lr=1e-2, autotune_alpha=True), disc, "cpu")  # fmt: skip
+    for opt in (made.actor_opt, made.critic_opt, made.disc_opt, made.alpha_opt):
+      opt.warp_kernel = True  # the GPU's step: counts and bias corrections begun early, by a kernel
+    return made
+
+  g = torch.Generator().manual_seed(1)
+  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
+               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32),
+               noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g))  # fmt: skip
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  once, cut = agent(), agent()
+  once.update(batch)
+  disc_stage = cut.stages["disc"]
+
+  def interrupted(*args):
+    cut.stages["disc"] = disc_stage
+    raise KeyboardInterrupt
+
+  cut.stages["disc"] = interrupted
+  with pytest.raises(KeyboardInterrupt):
+    cut.update(batch)
+  cut.update(batch)
+  for name in ("actor", "critic", "disc", "alpha"):
+    opt = getattr(cut, f"{name}_opt")
+    assert float(opt._step) == 1.0, name
+    assert (opt.flat.buffer - getattr(once, f"{name}_opt").flat.buffer).abs().max().item() < 1e-6, name

@@ -83,6 +83,11 @@ def _current_stream(device: torch.device):
   return torch.cuda.current_stream(device) if device.type == "cuda" else None
 
 
+def _capturing(main) -> bool:
+  """Whether main, the current stream, is recording a CUDA graph (an invalidated capture too: it has not ended)."""
+  return main is not None and torch.cuda.is_current_stream_capturing()
+
+
 def _on(stream):
   return torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext()
 
@@ -256,8 +261,11 @@ class DIAYNAgent(nn.Module):
           _wait(sums_stream, disc_metrics)
           sums.add_(torch.stack([value.float() for value in metrics.values()]))
     except BaseException:
-      for opt in stepped:  # a failed capture ran none of it; its eager retry begins them again
-        opt.forget_begun_step()
+      # A failed capture ran none of it, so its eager retry begins the steps again. An eager update
+      # counted them already: the begun ones are kept for the retry, not counted twice.
+      if _capturing(main):
+        for opt in stepped:
+          opt.forget_begun_step()
       raise
     finally:  # joined even on an error: later work on main must not overtake a branch
       _join(main, actor_stream, disc_stream, target_stream)
