@@ -25,3 +25,35 @@ def bundle_env_info(obs_dim, act_dim):
     "obs_names": [f"o{i}" for i in range(obs_dim)], "action_names": [f"a{i}" for i in range(act_dim)],
     "action_low": [-1.0] * act_dim, "action_high": [1.0] * act_dim,
   }  # fmt: skip
+
+
+def small_agent(warp_kernel: bool | None = None, **sac):
+  """A DIAYN agent on the CPU for 4-dim observations, 2-dim actions and 3 skills, 16-wide networks,
+  seeded; warp_kernel=True steps its optimizers with the GPU's Warp kernels."""
+  import torch
+
+  from diayn_warp.diayn import DIAYNAgent, FeatureSpec
+
+  disc = DiscriminatorConfig(hidden=(16,))
+  torch.manual_seed(0)
+  agent = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
+                     SACConfig(**{"hidden": (16, 16), **sac}), disc, "cpu")  # fmt: skip
+  if warp_kernel is not None:
+    for opt in (agent.actor_opt, agent.critic_opt, agent.disc_opt, agent.alpha_opt):
+      if opt is not None:
+        opt.warp_kernel = warp_kernel
+  return agent
+
+
+def small_agent_batch(seed: int, noise: bool = True):
+  """32 rows for small_agent's update (features the observations), with noise columns unless
+  noise=False; and the generator that drew them, for more columns."""
+  import torch
+
+  g = torch.Generator().manual_seed(seed)
+  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
+               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32))  # fmt: skip
+  if noise:
+    batch.update(noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g))
+  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  return batch, g

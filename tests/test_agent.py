@@ -5,6 +5,8 @@ import math
 import pytest
 import torch
 
+from tests.run_configs import small_agent, small_agent_batch
+
 
 @pytest.mark.parametrize("rows, partial", [(8192, True), (100, False)])
 def test_compiled_batch_sum_is_partial_sums_of_128_rows(rows, partial):
@@ -31,21 +33,12 @@ def test_compiled_batch_sum_is_partial_sums_of_128_rows(rows, partial):
 def test_update_order_decides_which_critic_the_actor_loss_reads(order):
   """simultaneous: the actor's gradient comes from the critic before this update's step (the paper's
   code); sequential: from the critic just stepped. The critic's step is the same either way."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
   from diayn_warp.diayn.skills import policy_input
 
-  disc = DiscriminatorConfig(hidden=(16,))
-
   def agent(update_order):
-    torch.manual_seed(0)
-    return DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                      SACConfig(hidden=(16, 16), lr=1e-2, update_order=update_order), disc, "cpu")  # fmt: skip
+    return small_agent(lr=1e-2, update_order=update_order)
 
-  g = torch.Generator().manual_seed(0)
-  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
-               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32),
-               noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g))  # fmt: skip
-  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  batch, _ = small_agent_batch(0)
   trained = agent(order)
   trained.update(batch)
 
@@ -80,19 +73,11 @@ def test_update_order_decides_which_critic_the_actor_loss_reads(order):
 def test_fresh_noise_is_drawn_next_state_first_as_from_the_global_generator(order):
   """Without noise columns the update draws noise_next, then noise_pi, from torch's generator (each
   on the stream that reads it on CUDA): the same update as one given those two draws as columns."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
-
-  disc = DiscriminatorConfig(hidden=(16,))
 
   def agent():
-    torch.manual_seed(0)
-    return DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                      SACConfig(hidden=(16, 16), lr=1e-2, update_order=order), disc, "cpu")  # fmt: skip
+    return small_agent(lr=1e-2, update_order=order)
 
-  g = torch.Generator().manual_seed(1)
-  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
-               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32))  # fmt: skip
-  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  batch, _ = small_agent_batch(1, noise=False)
   fresh, given, swapped = agent(), agent(), agent()
   torch.manual_seed(7)
   fresh.update(batch)
@@ -112,22 +97,13 @@ def test_fresh_noise_is_drawn_next_state_first_as_from_the_global_generator(orde
 def test_a_stored_reward_replaces_the_discriminators():
   """With a "reward" column (a task reward for fine-tuning, or one stored at collection) the critic
   learns from it: the same critic step as a by-hand one from that reward, not the discriminator's."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
   from diayn_warp.diayn.skills import policy_input
 
-  disc = DiscriminatorConfig(hidden=(16,))
-
   def agent():
-    torch.manual_seed(0)
-    return DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                      SACConfig(hidden=(16, 16), lr=1e-2, autotune_alpha=True), disc, "cpu")  # fmt: skip
+    return small_agent(lr=1e-2, autotune_alpha=True)
 
-  g = torch.Generator().manual_seed(3)
-  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
-               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32),
-               noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g),
-               reward=torch.rand(32, generator=g) * 5 + 10)  # fmt: skip
-  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  batch, g = small_agent_batch(3)
+  batch["reward"] = torch.rand(32, generator=g) * 5 + 10
   trained, ref = agent(), agent()
   metrics = trained.update(batch)
   assert abs(float(metrics["train/reward"]) - batch["reward"].mean().item()) < 1e-5  # not a log-probability (<= log 3)
@@ -143,24 +119,17 @@ def test_alpha_steps_on_the_gradient_of_its_loss():
   """Auto-tuned alpha: the actor's stage returns alpha's loss, -log_alpha * (log pi + target
   entropy) averaged over the valid rows, and its gradient; the step is torch Adam's on that loss.
   A fixed alpha is not stepped and its loss reads 0."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
   from diayn_warp.diayn.skills import policy_input
 
-  disc = DiscriminatorConfig(hidden=(16,))
-  sac = SACConfig(hidden=(16, 16), lr=0.05, alpha=0.2, autotune_alpha=True)
-  torch.manual_seed(0)
-  agent = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0], sac, disc, "cpu")
-  g = torch.Generator().manual_seed(0)
-  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
-               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=(torch.arange(32) % 5 != 0).float(),
-               noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g))  # fmt: skip
-  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  agent = small_agent(lr=0.05, alpha=0.2, autotune_alpha=True)
+  batch, _ = small_agent_batch(0)
+  batch["valid"] = (torch.arange(32) % 5 != 0).float()
   with torch.no_grad():
     _, logp = agent.actor.sample(policy_input(batch["obs"], batch["skill"], 3), batch["noise_pi"])
   log_alpha = agent.log_alpha.detach().clone().requires_grad_(True)
   valid = batch["valid"].bool()
   loss = -(log_alpha * (logp[valid] + agent.target_entropy)).mean()
-  reference = torch.optim.Adam([log_alpha], lr=sac.lr)
+  reference = torch.optim.Adam([log_alpha], lr=0.05)
   loss.backward()
   reference.step()
   metrics = agent.update(batch)
@@ -172,8 +141,7 @@ def test_alpha_steps_on_the_gradient_of_its_loss():
   assert abs(stepped - float(log_alpha.detach())) <= 1e-6
   assert abs(stepped - math.log(0.2)) > 0.04  # one step of lr 0.05 moved it
   # a fixed alpha stays put and reports no loss
-  fixed = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                     SACConfig(hidden=(16, 16), alpha=0.2), disc, "cpu")  # fmt: skip
+  fixed = small_agent(alpha=0.2)
   for _ in range(2):
     assert float(fixed.update(batch)["loss/alpha"]) == 0.0
   assert float(fixed.log_alpha.detach()) == float(torch.tensor(math.log(0.2))) and fixed.log_alpha.grad is None
@@ -183,11 +151,8 @@ def test_alpha_steps_on_the_gradient_of_its_loss():
 
 def test_stream_priorities_name_the_side_streams_only():
   """The capturing stream's priority is CapturedStep's; the agent takes its side streams' by name."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
 
-  disc = DiscriminatorConfig(hidden=(16,))
-  agent = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                     SACConfig(hidden=(16, 16)), disc, "cpu")  # fmt: skip
+  agent = small_agent()
   agent.use_stream_priorities({"actor": -1, "target": -1})
   assert agent._side_streams(torch.device("cpu")) == (None, None, None)  # the CPU runs the branches in order
   with pytest.raises(ValueError, match=r"unknown streams \['main'\]; the side streams are actor, disc, target"):
@@ -198,24 +163,10 @@ def test_an_eager_update_cut_short_after_its_steps_began_counts_them_once_on_ret
   """An eager update interrupted after the optimizers' bias corrections (a second Ctrl-C) has
   counted its steps on the device; the retry takes them, as one update would (a failed CUDA
   graph capture ran none of them and begins them again: the capture path, CUDA only)."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
 
-  disc = DiscriminatorConfig(hidden=(16,))
-
-  def agent():
-    torch.manual_seed(0)
-    made = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                      SACConfig(hidden=(16, 16), lr=1e-2, autotune_alpha=True), disc, "cpu")  # fmt: skip
-    for opt in (made.actor_opt, made.critic_opt, made.disc_opt, made.alpha_opt):
-      opt.warp_kernel = True  # the GPU's step: counts and bias corrections begun early, by a kernel
-    return made
-
-  g = torch.Generator().manual_seed(1)
-  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
-               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32),
-               noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g))  # fmt: skip
-  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
-  once, cut = agent(), agent()
+  batch, _ = small_agent_batch(1)
+  # warp_kernel: the GPU's step, whose counts and bias corrections a kernel begins early
+  once, cut = (small_agent(warp_kernel=True, lr=1e-2, autotune_alpha=True) for _ in range(2))
   once.update(batch)
   disc_stage = cut.stages["disc"]
 

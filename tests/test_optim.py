@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from diayn_warp.diayn.optim import FlatAdam, FlatParameters
+from tests.run_configs import small_agent, small_agent_batch
 
 
 def _net(seed: int) -> torch.nn.Sequential:
@@ -91,19 +92,12 @@ def test_flat_parameters_are_views_that_module_loading_writes_through():
 
 
 def test_agent_target_critic_follows_by_polyak_averaging():
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
-
-  disc = DiscriminatorConfig(hidden=(16,))
-  agent = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                     SACConfig(hidden=(16, 16), tau=0.1), disc, "cpu")  # fmt: skip
+  agent = small_agent(tau=0.1)
   with torch.no_grad():
     for p in agent.critic_target.parameters():
       p.add_(0.5)  # target and critic apart, so the average shows
   before = [p.clone() for p in agent.critic_target.parameters()]
-  g = torch.Generator().manual_seed(0)
-  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
-               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32))  # fmt: skip
-  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  batch, _ = small_agent_batch(0, noise=False)
   agent.update(batch)
   for old, target, online in zip(before, agent.critic_target.parameters(), agent.critic.parameters()):
     assert torch.allclose(target, 0.9 * old + 0.1 * online, atol=1e-6)
@@ -114,24 +108,9 @@ def test_agent_target_critic_follows_by_polyak_averaging():
 
 def test_agent_trains_alike_with_the_cuda_default_warp_kernels():
   """The agent's optimizers on the Warp kernels (CUDA's default) train like the CPU's torch path."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
-
-  disc = DiscriminatorConfig(hidden=(16,))
-
-  def agent(warp_kernel):
-    torch.manual_seed(0)
-    a = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                   SACConfig(hidden=(16, 16), autotune_alpha=True), disc, "cpu")  # fmt: skip
-    for opt in (a.actor_opt, a.critic_opt, a.disc_opt, a.alpha_opt):
-      opt.warp_kernel = warp_kernel
-    return a
-
-  kernels, ops = agent(True), agent(False)
+  kernels, ops = small_agent(warp_kernel=True, autotune_alpha=True), small_agent(warp_kernel=False, autotune_alpha=True)
   start = [p.clone() for p in ops.parameters()]
-  g = torch.Generator().manual_seed(0)
-  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
-               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32))  # fmt: skip
-  batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
+  batch, _ = small_agent_batch(0, noise=False)
   for i in range(5):
     torch.manual_seed(i)
     kernels.update(batch)
@@ -146,12 +125,7 @@ def test_checkpoints_of_torch_adam_resume_into_the_agents_flat_adam():
   """Checkpoints written before FlatAdam hold torch.optim.Adam states (fused, capturable groups,
   one step tensor per parameter): agent.load_optimizer_state takes them and the next step is the
   one torch's Adam would have taken."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
-
-  disc = DiscriminatorConfig(hidden=(16,))
-  torch.manual_seed(0)
-  agent = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                     SACConfig(hidden=(16, 16), autotune_alpha=True), disc, "cpu")  # fmt: skip
+  agent = small_agent(autotune_alpha=True)
   g = torch.Generator().manual_seed(1)
   old, refs, state = {}, {}, {}
   for name, module in (("actor", agent.actor), ("critic", agent.critic), ("disc", agent.discriminator), ("alpha", None)):
