@@ -130,7 +130,7 @@ def test_twin_q_keeps_its_activations_in_the_autocast_dtype(monkeypatch):
   assert seen == [torch.float32, torch.float32]
 
 
-def test_alignment_pads_to_multiples_of_8_on_cuda_only_and_outputs_only_when_compiled():
+def test_alignment_pads_to_multiples_of_8_on_cuda_only_and_outputs_only_when_compiled(monkeypatch):
   """The padded widths themselves (the products are the same either way): a 67-wide input gets 5
   zero features, a 73-wide 7, a 64-wide none; eagerly on CUDA only the inputs, compiled on CUDA
   the narrow outputs as well, and on the CPU nothing unless forced."""
@@ -154,12 +154,9 @@ def test_alignment_pads_to_multiples_of_8_on_cuda_only_and_outputs_only_when_com
 
   first, logits = AlignedLinear(67, 64), AlignedLinear(32, 50)
   first.align = logits.align = True
-  torch.nn.functional.linear = recording_linear
-  try:
-    first(torch.randn(4, 67))
-    logits(torch.randn(4, 32))
-  finally:
-    torch.nn.functional.linear = linear
+  monkeypatch.setattr(torch.nn.functional, "linear", recording_linear)
+  first(torch.randn(4, 67))
+  logits(torch.randn(4, 32))
   assert shapes == [((4, 72), (64, 72)), ((4, 32), (56, 32))]  # 67 inputs padded to 72, 50 outputs to 56
 
 

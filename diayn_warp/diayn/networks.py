@@ -165,8 +165,8 @@ class TwinQ(nn.Module):
     for weight, bias in zip(weights[:-1], biases[:-1]):
       # bmm then the bias, not baddbmm: baddbmm first copies the broadcast bias into its output
       # (a full [2, batch, width] pass per layer on CUDA); an add fuses into the ReLU when compiled.
-      # The bias in the product's dtype (bf16 under autocast): cast to the input's, float32, the
-      # sum was promoted to float32, and every next product cast it back.
+      # The bias in the product's dtype (bf16 under autocast), as nn.Linear adds it: in the input's
+      # (float32) it would promote every activation to float32, for the next product to cast back.
       h = torch.bmm(h, weight)
       h = torch.relu(h + bias.to(h.dtype))
     weight, bias = weights[-1], biases[-1]

@@ -89,7 +89,8 @@ class WarpVectorEnv(VectorEnv):
       raise TypeError(f"seed must be one integer for all worlds (got {type(seed).__name__}); the worlds draw "
                       "their own streams from it")  # fmt: skip
     env = _check_open(self)
-    if mask is not None and np.asarray(mask).dtype == np.bool_ and not np.asarray(mask).any():
+    given = None if mask is None else np.asarray(mask)
+    if given is not None and given.dtype == np.bool_ and not given.any():
       # As Gymnasium's vector envs: a reset of no env is a caller's mistake (the env's own reset checks the rest).
       raise ValueError("options['reset_mask'] must hold at least one True; to reset no env, do not call reset")
     if not self._seeded:  # as WarpEnv: two envs made without a seed do not start alike
