@@ -188,3 +188,36 @@ def test_bench_fills_the_replay_to_a_batch_before_timing_training(tmp_path):
   runner.collect()
   runner.update()
   assert runner.updates > before
+
+
+def test_collection_kernels_are_split_by_the_first_stage_that_launches_them():
+  """Bare physics' kernel names are the physics in every stage, the env step's others its own
+  kernels, the collection's others its own; per env step, over the profiled steps."""
+  from profile_collection import split_by_stage
+
+  totals = {
+    "bare physics": {"solver": [40, 3000.0], "collision": [20, 1000.0]},
+    "env step": {"solver": [40, 3100.0], "collision": [20, 1000.0], "observe": [40, 320.0]},
+    "collection": {"solver": [44, 3200.0], "collision": [20, 1000.0], "observe": [40, 300.0], "gemm": [60, 1200.0],
+                   "tanh": [40, 40.0]},
+  }  # fmt: skip
+  parts = split_by_stage(totals, steps=20)
+  assert list(parts["bare physics"]) == ["physics"]
+  assert parts["env step"]["env kernels"]["kernels"] == 2.0 and parts["env step"]["env kernels"]["busy_us"] == 16.0
+  own = parts["collection"]["collection's own"]
+  assert own["kernels"] == 5.0 and own["busy_us"] == 62.0
+  assert [row["name"] for row in own["rows"]] == ["gemm", "tanh"]  # the longest first
+  assert parts["collection"]["physics"]["kernels"] == 3.2 and parts["collection"]["physics"]["busy_us"] == 210.0
+
+
+def test_collection_profile_runs_each_stage_on_the_cpu():
+  """On the CPU the three stages run eagerly (aten ops profiled, no graph timings); the collection's own
+  ops are the actor's products, among others."""
+  from profile_collection import profile_collection
+
+  args = SimpleNamespace(env="point_nav", skills=4, batch=1, hidden=[16], update_order="simultaneous", cublaslt=False,
+                         device="cpu", worlds=4, steps=2, warmup=1)  # fmt: skip
+  r = profile_collection(args)
+  own = r["kernels"]["collection"]["collection's own"]
+  assert "aten::addmm" in {row["name"] for row in own["rows"]}
+  assert own["kernels"] > 10 and "us_per_step" not in r

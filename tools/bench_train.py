@@ -4,7 +4,9 @@
     python tools/bench_train.py --env half_cheetah --worlds 16384 --batch 8192 --device cuda
 
 For each world count it builds one training Runner and times, in alternating rounds on the same
-worlds: bare graph-captured physics (mjw.step x frame_skip), the full env step, collection with
+worlds: bare graph-captured physics (mjw.step x frame_skip) with the ctrl left as it is and with
+fresh uniform actions written first (the physics' cost depends on the actions and on the state
+they lead to, and the rounds share the worlds), the full env step, collection with
 the policy (actor forward + env step + discriminator features + replay insert + skill
 resampling) eager and as one CUDA graph, gradient updates at --batch (eager, captured, captured
 with bf16 autocast; with --compile also captured with the update's stages under torch.compile, in
@@ -167,6 +169,11 @@ def bench(args, num_worlds: int) -> dict:
   fill_replay(runner, args.batch)  # else "end-to-end training" would time collection alone
 
   bare = bare_physics(env)
+  ctrl = wp.to_torch(env.data.ctrl)
+
+  def bare_fresh_actions():  # the physics' cost depends on the actions: held ones make it cheaper
+    ctrl.uniform_(-1, 1)
+    bare()
 
   def env_step():
     env.action.uniform_(-1, 1)
@@ -181,7 +188,8 @@ def bench(args, num_worlds: int) -> dict:
     runner.collect()
     runner.update()
 
-  stages = {"bare physics": bare, "full env step": env_step, "collection, eager": collect_eager}
+  stages = {"bare physics": bare, "bare physics, fresh actions": bare_fresh_actions, "full env step": env_step,
+            "collection, eager": collect_eager}  # fmt: skip
   if cuda:
     stages["collection, one CUDA graph"] = runner.collect
   stages["end-to-end training"] = iteration
