@@ -9,7 +9,8 @@
 #
 #   bash tools/gpu_results.sh check RUNS    # captured vs eager collection and update
 #   bash tools/gpu_results.sh bench RUNS    # bench_train: half_cheetah, ant, humanoid
-#   bash tools/gpu_results.sh profile RUNS  # profile_update: kernels and busy time of one update
+#   bash tools/gpu_results.sh profile RUNS  # profile_update / profile_collection: kernels and busy time of one
+#                                           # update and of one collection step
 #
 # With COLLECT=DIR every small result file (json, jsonl, txt, .skills.zip, .onnx) is also copied
 # into DIR after each step, flattened to one level (a/b.json -> a__b.json), for machines that
@@ -83,7 +84,7 @@ if [ "$stage" = check ]; then
   [ "$check" = 0 ] || { echo "gpu_results.sh check: captured and eager differ (see above)" >&2; exit 1; }
 fi
 if [ "$stage" = bench ]; then
-  python tools/bench_train.py --env half_cheetah --worlds 16384 --device "$DEVICE" --compile --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_half_cheetah.txt"
+  python tools/bench_train.py --env half_cheetah --worlds 16384 --device "$DEVICE" --compile --cublaslt --out "$RUNS/bench_train.jsonl" | tee "$RUNS/bench_half_cheetah.txt"
   python tools/bench_train.py --env half_cheetah --worlds 4096 --device "$DEVICE" --out "$RUNS/bench_train.jsonl" | tee -a "$RUNS/bench_half_cheetah.txt"
   collect
   for env in ant humanoid; do
@@ -93,13 +94,16 @@ if [ "$stage" = bench ]; then
 fi
 if [ "$stage" = profile ]; then
   # The captured update's time against its kernels' busy time: launches and gaps vs arithmetic.
-  for flags in "" "--compile" "--compile --bf16"; do
+  for flags in "" "--compile" "--compile --bf16" "--compile --bf16 --cublaslt"; do
     for batch in 8192 1024; do
       # shellcheck disable=SC2086
       python tools/profile_update.py --env half_cheetah --device "$DEVICE" --batch $batch $flags --out "$RUNS/profile_update.jsonl" \
         | tee -a "$RUNS/profile_update.txt"
     done
   done
+  # The collection step against bare physics, kernel by kernel, and its graphs timed.
+  python tools/profile_collection.py --env half_cheetah --worlds 16384 --device "$DEVICE" --out "$RUNS/profile_collection.jsonl" \
+    | tee "$RUNS/profile_collection.txt"
   collect
 fi
 HC="$RUNS/half_cheetah.skills.zip"
