@@ -210,3 +210,26 @@ def test_critics_saved_unstacked_load_into_a_twin_q_inside_a_larger_module():
   xa = torch.cat([x, a], -1)
   assert torch.allclose(q1, legacy["critic"]["q1"](xa).squeeze(-1), atol=1e-6)
   assert torch.allclose(q2, legacy["critic"]["q2"](xa).squeeze(-1), atol=1e-6)
+
+
+def test_merged_heads_compute_the_two_heads_products_and_merge_only_where_that_aligns_rows(monkeypatch):
+  """Acting on CUDA runs the heads as one product when two side by side have 16-byte rows and one
+  alone has not (6-wide float32: yes; 8-wide: already aligned; 17-wide: still not; 6-wide bf16: 12
+  values, not 8's multiple). The merged product gives the separate heads' values."""
+  from diayn_warp.diayn import networks
+
+  assert [networks.merging_aligns(w, 4) for w in (6, 8, 17, 2)] == [True, False, False, True]
+  assert [networks.merging_aligns(w, 2) for w in (6, 4, 8)] == [False, True, False]
+  assert networks._merge_heads(torch.zeros(3, 8), 6) is False  # the CPU keeps the separate heads
+  actor = Actor(7, 6, (32,), [-1.0] * 6, [1.0] * 6)
+  x = torch.randn(64, 7, generator=torch.Generator().manual_seed(3))
+  with torch.no_grad():
+    separate = actor.distribution_params(x)
+    monkeypatch.setattr(networks, "_merge_heads", lambda h, width: True)
+    weights = []
+    linear = torch.nn.functional.linear
+    monkeypatch.setattr(torch.nn.functional, "linear", lambda x, w, b=None: weights.append(tuple(w.shape)) or linear(x, w, b))
+    merged = actor.distribution_params(x)
+  assert weights == [(32, 7), (12, 32)]  # the trunk's layer, then both heads in one product
+  assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(separate, merged))
+  assert merged[0].shape == merged[1].shape == (64, 6)

@@ -108,6 +108,40 @@ def gather_replay_rows(
 
 
 @wp.kernel
+def scatter_replay_rows(
+  # In:
+  capacity: wp.int64,
+  ptr_in: wp.array(dtype=wp.int64),
+  rows_in: wp.array2d(dtype=float),
+  skills_in: wp.array(dtype=wp.int32),
+  # Out:
+  rows_out: wp.array2d(dtype=float),
+  skills_out: wp.array(dtype=wp.int64),
+):
+  """Row r of a written batch goes to replay row (ptr + r) mod capacity, all columns and the skill in
+  one pass (the ring's write; advance_replay moves ptr afterwards)."""
+  r, col = wp.tid()
+  dst = (ptr_in[0] + wp.int64(r)) % capacity
+  rows_out[dst, col] = rows_in[r, col]
+  if col == 0:
+    skills_out[dst] = wp.int64(skills_in[r])
+
+
+@wp.kernel
+def advance_replay(
+  # In:
+  rows: wp.int64,
+  capacity: wp.int64,
+  # Out:
+  ptr_out: wp.array(dtype=wp.int64),
+  size_out: wp.array(dtype=wp.int64),
+):
+  """The write position and fill level after `rows` rows were written (one thread)."""
+  ptr_out[0] = (ptr_out[0] + rows) % capacity
+  size_out[0] = wp.min(size_out[0] + rows, capacity)
+
+
+@wp.kernel
 def adam_coefficients(
   # Params:
   lr: float,

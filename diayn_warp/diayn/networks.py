@@ -27,6 +27,19 @@ def _align_outputs(x: torch.Tensor, align: bool | None) -> bool:
   return (x.is_cuda and torch.compiler.is_compiling()) if align is None else align
 
 
+def merging_aligns(width: int, element_size: int) -> bool:
+  """Whether two `width`-wide outputs side by side have 16-byte rows where one alone has not."""
+  per_16_bytes = 16 // element_size
+  return width % per_16_bytes != 0 and 2 * width % per_16_bytes == 0
+
+
+def _merge_heads(h: torch.Tensor, width: int) -> bool:
+  """Whether the actor's two heads run as one product: when acting on CUDA (no autograd) and that
+  aligns their rows. 6-wide float32 heads took cuBLAS's unaligned kernels, 12 us each at 16384
+  rows; one 12-wide product is aligned, for two small concatenations of the weights."""
+  return h.is_cuda and not torch.is_grad_enabled() and merging_aligns(width, h.element_size())
+
+
 def aligned_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, align: bool | None = None) -> torch.Tensor:
   """x @ weight.T + bias through cuBLAS's aligned kernels: the input's features (on CUDA) and the
   outputs (when compiled) zero-padded to multiples of 8, with zero weights alike; the same product."""
@@ -89,6 +102,11 @@ class Actor(nn.Module):
 
   def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     if not _align_outputs(h, self.align):
+      if _merge_heads(h, self.mean.out_features):
+        weight = torch.cat([self.mean.weight, self.log_std.weight])
+        bias = torch.cat([self.mean.bias, self.log_std.bias])
+        mean, raw_log_std = nn.functional.linear(h, weight, bias).split(self.mean.out_features, dim=-1)
+        return mean, self.squash_log_std(raw_log_std)
       return self.mean(h), self.squash_log_std(self.log_std(h))
     # Compiled on CUDA: both heads as one product, 2 x act_dim outputs padded to a multiple of 8
     # (6-wide heads sent each of their products to cuBLAS's slow unaligned kernels).

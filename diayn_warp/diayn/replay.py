@@ -42,6 +42,7 @@ class ReplayBuffer:
     self._wp_rows = wp.from_torch(self.rows)
     self._wp_skills = wp.from_torch(self.skills, dtype=wp.int64)
     self._wp_size = wp.from_torch(self._size.view(1), dtype=wp.int64)
+    self._wp_ptr = wp.from_torch(self._ptr.view(1), dtype=wp.int64)
 
   @staticmethod
   def _layout(obs_dim: int, feat_dim: int, act_dim: int, store_reward: bool) -> tuple[dict[str, tuple[int, int | None]], int]:
@@ -78,12 +79,16 @@ class ReplayBuffer:
     n = next(iter(rows.values())).shape[0]
     if n > self.capacity:
       raise ValueError(f"a batch of {n} rows does not fit a replay buffer of {self.capacity}")
-    idx = torch.remainder(torch.arange(n, device=self.device) + self._ptr, self.capacity)
-    packed = torch.cat([rows[key].reshape(n, 1 if width is None else width) for key, (_, width) in self._columns.items()], dim=1)
-    self.rows.index_copy_(0, idx, packed.to(torch.float32))  # cat promotes bool columns to float
-    self.skills.index_copy_(0, idx, rows["skill"].reshape(n).to(torch.int64))
-    self._ptr.add_(n).remainder_(self.capacity)
-    self._size.add_(n).clamp_(max=self.capacity)
+    # One dtype for all: a cat of mixed dtypes copies its inputs one kernel each, not in one batch.
+    packed = torch.cat([rows[key].reshape(n, 1 if width is None else width).to(torch.float32)
+                        for key, (_, width) in self._columns.items()], dim=1)  # fmt: skip
+    skills = rows["skill"].reshape(n).to(torch.int32)  # the env's skills are int32 already: no kernel
+    stream = launch_stream(self.device)
+    wp.launch(kernels.scatter_replay_rows, packed.shape,
+              inputs=[self.capacity, self._wp_ptr, wp.from_torch(packed), wp.from_torch(skills, dtype=wp.int32)],
+              outputs=[self._wp_rows, self._wp_skills], device=self._wp_device, stream=stream)  # fmt: skip
+    wp.launch(kernels.advance_replay, 1, inputs=[n, self.capacity], outputs=[self._wp_ptr, self._wp_size],
+              device=self._wp_device, stream=stream)  # fmt: skip
 
   def count(self, n: int) -> None:
     """The host half of `add`: advance the host mirrors by n rows written on the device."""
