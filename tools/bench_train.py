@@ -89,6 +89,16 @@ def fill_replay(runner, batch: int) -> None:
     runner.collect()
 
 
+def with_fresh_actions(actions: torch.Tensor, step):
+  """`step` after fresh uniform actions in [-1, 1] are written into `actions` (one torch kernel)."""
+
+  def stepped():
+    actions.uniform_(-1, 1)
+    step()
+
+  return stepped
+
+
 def append_record(path: str | None, record: dict) -> None:
   """Append a result as one JSON line (nothing without a path)."""
   if path:
@@ -169,15 +179,8 @@ def bench(args, num_worlds: int) -> dict:
   fill_replay(runner, args.batch)  # else "end-to-end training" would time collection alone
 
   bare = bare_physics(env)
-  ctrl = wp.to_torch(env.data.ctrl)
-
-  def bare_fresh_actions():  # the physics' cost depends on the actions: held ones make it cheaper
-    ctrl.uniform_(-1, 1)
-    bare()
-
-  def env_step():
-    env.action.uniform_(-1, 1)
-    env.step()
+  bare_fresh_actions = with_fresh_actions(wp.to_torch(env.data.ctrl), bare)  # held actions make physics cheaper
+  env_step = with_fresh_actions(env.action, env.step)
 
   def collect_eager():
     runner._use_graphs = False

@@ -10,7 +10,9 @@ step and the collection step under torch.profiler, each as training runs it (one
 CUDA), and splits the kernels of each by the first of the three that launches one of its name:
 physics, the env's own kernels, the collection's own. So it shows, kernel by kernel, what
 bench_train.py's "x bare" column measures, and whether the physics itself costs more under the
-policy's actions. On CUDA it also times the three graphs in interleaved rounds. On the CPU the tables
+policy's actions. On CUDA it also times, in interleaved rounds, the three graphs, variants of them
+(the env step captured as the collection is, the collection without its physics or split in two)
+and bare physics and the env step with fresh uniform actions. On the CPU the tables
 list aten op calls and their self time (Warp's CPU kernels are not profiled).
 """
 
@@ -25,7 +27,7 @@ from torch.profiler import ProfilerActivity, profile
 
 import tool_args
 from diayn_warp.diayn import SACConfig
-from bench_train import _timed, append_record, check_train_config, make_runner
+from bench_train import _timed, append_record, check_train_config, make_runner, with_fresh_actions
 from profile_update import gpu_kernel_totals
 
 
@@ -107,9 +109,10 @@ def profile_collection(args) -> dict:
     "graphs": runner.graph_status, "kernels": split_by_stage(totals, args.steps),
   }  # fmt: skip
   if cuda:
-    # Two more graphs, timed only, that tell the env step's cost inside the collection's graph apart
-    # from the torch work around it: the env step alone captured the way the collection is (torch's
-    # capture with Warp's inside it, not Warp's own), and the collection with the physics left out.
+    # More stages, timed only, that tell the env step's cost inside the collection's graph apart from
+    # the torch work around it: the env step alone captured the way the collection is (torch's
+    # capture with Warp's inside it, not Warp's own), the collection with the physics left out, and
+    # its torch work as a graph of its own followed by the env's graph.
     stages["env step, torch-captured"] = CapturedStep(env.launch_step, env.torch_device, "env step", warmup=3)
     stages["collection w/o physics"] = CapturedStep(_without(runner, "_physics"), env.torch_device, "no physics", warmup=3)
     around_env = CapturedStep(_without(runner, "launch_step"), env.torch_device, "around the env step", warmup=3)
@@ -119,20 +122,10 @@ def profile_collection(args) -> dict:
       env.step()
 
     stages["torch graph + env graph"] = split
-    # Physics whose cost depends on the actions: the same graphs with fresh uniform actions written
-    # first (one torch kernel), as bench_train.py's "full env step" row does.
-    ctrl = wp.to_torch(env.data.ctrl)
-
-    def bare_fresh():
-      ctrl.uniform_(-1, 1)
-      stages["bare physics"]()
-
-    def env_step_fresh():
-      env.action.uniform_(-1, 1)
-      env.step()
-
-    stages["bare physics, fresh actions"] = bare_fresh
-    stages["env step, fresh actions"] = env_step_fresh
+    # The physics' cost depends on the actions: the same graphs with fresh uniform actions written
+    # first, as bench_train.py's "full env step" row does.
+    stages["bare physics, fresh actions"] = with_fresh_actions(wp.to_torch(env.data.ctrl), stages["bare physics"])
+    stages["env step, fresh actions"] = with_fresh_actions(env.action, env.step)
     for fn in list(stages.values())[3:]:
       for _ in range(4):
         fn()
