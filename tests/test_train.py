@@ -638,3 +638,82 @@ def test_the_cpus_free_memory_is_meminfos_available_bytes(monkeypatch):
 
   monkeypatch.setattr(memory, "open", unreadable, raising=False)
   assert memory.free_bytes("cpu") is None
+
+
+def _gated_saves(monkeypatch, error: BaseException | None = None):
+  """checkpoint.save held until the returned event is set (then raising `error`, if given)."""
+  import threading
+
+  gate, write = threading.Event(), checkpoint.save
+
+  def held(*args, **kwargs):
+    assert gate.wait(30), "the test never let the save go"
+    if error is not None:
+      raise error
+    return write(*args, **kwargs)
+
+  monkeypatch.setattr(checkpoint, "save", held)
+  return gate
+
+
+def test_a_loop_checkpoint_is_written_beside_the_run_from_a_copy_of_that_moment(tmp_path, monkeypatch):
+  """The loop's saves return before the file is written (1M replay rows took ~3 s on the GPU
+  machine): the file holds the networks and the replay as they were at the save, though the run
+  went on changing both in place while it was being written."""
+  runner = Runner(small_run_config(tmp_path, run_name="bg", skills=3, worlds=4, buffer_size=64, learning_starts=8,
+                                   batch_size=8, sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+  while runner.replay.size < runner.replay.capacity:  # a full CPU buffer: saved from a copy, not the live rows
+    runner.collect()
+  gate = _gated_saves(monkeypatch)
+  actor = {k: v.clone() for k, v in runner.agent.actor.state_dict().items()}
+  obs = runner.replay.storage["obs"].clone()
+  path = runner.save(wait=False)
+  assert not path.exists()  # still being written
+  with torch.no_grad():
+    for p in runner.agent.actor.parameters():
+      p.add_(1.0)
+  for _ in range(20):  # 80 rows: every row of the ring rewritten
+    runner.collect()
+  assert not torch.equal(runner.replay.storage["obs"], obs)
+  gate.set()
+  runner._saver.wait()
+  saved = torch.load(path, weights_only=True)
+  saved_actor = {k.removeprefix("actor."): v for k, v in saved["agent"].items() if k.startswith("actor.")}
+  assert saved_actor.keys() == actor.keys() and all(torch.equal(saved_actor[k], v) for k, v in actor.items())
+  assert torch.equal(saved["replay"]["obs"], obs)
+  runner._lock.release()
+
+
+def test_a_checkpoint_that_could_not_be_written_fails_the_next_save(tmp_path, monkeypatch):
+  """A write error on the saving thread (a full disk) is raised by the save after it, not lost: a
+  run trained on would have no checkpoint to resume from."""
+  runner = Runner(small_run_config(tmp_path, run_name="full", skills=3, worlds=4, learning_starts=8, batch_size=8,
+                                   sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+  gate = _gated_saves(monkeypatch, OSError(28, "No space left on device"))
+  runner.save(wait=False)
+  gate.set()
+  with pytest.raises(OSError, match="No space left on device"):
+    runner.save()
+  runner._lock.release()
+
+
+def test_a_run_cut_short_lets_go_of_its_folder_once_the_checkpoint_being_written_is_whole(tmp_path, monkeypatch):
+  """A second Ctrl-C (or any error) right after a loop save: train() waits for the file before the
+  run's lock is released, so the run can be resumed from it at once."""
+  import threading
+
+  cfg = small_run_config(tmp_path, run_name="cut", skills=3, worlds=4, steps=400, checkpoint_interval=40,
+                         learning_starts=8, batch_size=8, sac=tiny_sac(), disc=tiny_disc())  # fmt: skip
+  runner = Runner(cfg)
+  gate = _gated_saves(monkeypatch)
+
+  def abort(runner):
+    if runner.env_steps >= 40:  # just after the first loop save was handed to its thread
+      threading.Timer(0.5, gate.set).start()
+      raise KeyboardInterrupt
+
+  runner.callback = abort
+  with pytest.raises(KeyboardInterrupt):
+    runner.train()
+  assert [checkpoint.env_steps_of(p) for p in checkpoint.checkpoints(tmp_path / "cut")] == [40]
+  Runner(TrainConfig(resume=str(tmp_path / "cut"), progress=False))._lock.release()  # not refused as in use

@@ -105,11 +105,12 @@ class ReplayBuffer:
               stream=launch_stream(self.device))  # fmt: skip
     return {**self._split(rows), "skill": skills}
 
-  def state_dict(self) -> dict:
+  def state_dict(self, own: bool = False) -> dict:
     """The filled rows, for saving now, as column views of one host block: a GPU buffer's rows are
     copied to the host in one contiguous copy (a device copy, or a column's strided one, would take
-    device memory beside the plan's largest part), and a full CPU buffer is passed as itself."""
-    full = self.size == self.capacity and self.device.type == "cpu"
+    device memory beside the plan's largest part), and a full CPU buffer is passed as itself unless
+    `own` asks for a copy (one written on a thread while the run goes on writing the buffer)."""
+    full = self.size == self.capacity and self.device.type == "cpu" and not own
     rows, skills = (self.rows, self.skills) if full else (t[: self.size].to("cpu", copy=True) for t in (self.rows, self.skills))
     return {"ptr": self.ptr, "size": self.size, **self._split(rows), "skill": skills}
 

@@ -5,9 +5,11 @@ Everything is stored as tensors and plain containers so `torch.load(weights_only
 
 from __future__ import annotations
 
+import logging
 import pathlib
 import pickle
 import re
+import threading
 
 import numpy as np
 import torch
@@ -15,6 +17,7 @@ import torch
 from diayn_warp.atomic import atomic_path
 from diayn_warp.checks import one_line
 
+log = logging.getLogger(__name__)
 _NAME = re.compile(r"step_(\d+)\.pt$")
 
 
@@ -44,14 +47,64 @@ def set_torch_rng_state(state: dict) -> None:
     torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"][: torch.cuda.device_count()]])
 
 
+def path_of(run_dir: pathlib.Path, env_steps: int) -> pathlib.Path:
+  return pathlib.Path(run_dir) / "checkpoints" / f"step_{env_steps:012d}.pt"
+
+
 def save(run_dir: pathlib.Path, env_steps: int, state: dict, keep: int) -> pathlib.Path:
-  folder = pathlib.Path(run_dir) / "checkpoints"
-  path = folder / f"step_{env_steps:012d}.pt"
+  path = path_of(run_dir, env_steps)
   with atomic_path(path) as tmp:
     torch.save(state, tmp)
   for old in checkpoints(run_dir)[:-keep]:
     old.unlink(missing_ok=True)
   return path
+
+
+def host_copy(state):
+  """`state` with every tensor copied to the host: a snapshot the run may go on changing beside."""
+  if isinstance(state, torch.Tensor):
+    return state.detach().to("cpu", copy=True)
+  if isinstance(state, dict):
+    return {key: host_copy(value) for key, value in state.items()}
+  if isinstance(state, (list, tuple)):
+    return type(state)(host_copy(value) for value in state)
+  return state
+
+
+class BackgroundSaver:
+  """Writes checkpoints on a thread, one at a time, so the training loop goes on meanwhile (a
+  replay of 1M rows took ~3 s to write on the GPU machine). The states it gets must be host copies
+  (host_copy). A save waits for the one before it; a failed one raises at the next save or wait.
+  The thread is not a daemon: a process that ends mid-write still finishes the file."""
+
+  def __init__(self):
+    self._thread: threading.Thread | None = None
+    self._error: BaseException | None = None
+
+  def submit(self, run_dir: pathlib.Path, env_steps: int, state: dict, keep: int) -> pathlib.Path:
+    self.wait()
+
+    def write():
+      try:
+        save(run_dir, env_steps, state, keep)
+      except BaseException as exc:  # noqa: BLE001 - handed to the training thread by wait()
+        self._error = exc
+
+    self._thread = threading.Thread(target=write, name=f"checkpoint {env_steps}")
+    self._thread.start()
+    return path_of(run_dir, env_steps)
+
+  def wait(self, reraise: bool = True) -> None:
+    """Return once the last checkpoint submitted is on disk; raise what stopped it from being written
+    (with reraise False, log it: an error already on its way out stays the one raised)."""
+    if self._thread is not None:
+      self._thread.join()
+      self._thread = None
+    error, self._error = self._error, None
+    if error is not None and reraise:
+      raise error
+    if error is not None:
+      log.warning("a checkpoint could not be written: %s", one_line(error))
 
 
 def remove_unfinished(run_dir: pathlib.Path) -> list[pathlib.Path]:

@@ -60,7 +60,7 @@ class TrainConfig:
   log_interval: int | None = None
   """Env steps between evaluations / log lines; default: 4,000 on point_nav, else max(steps / 10, worlds)."""
   checkpoint_interval: int | None = None
-  """Env steps between checkpoints; default: the log interval."""
+  """Env steps between checkpoints; default: the log interval. The loop pauses only to copy the state to the host; the file is written on a thread."""
   keep_checkpoints: int = 2
   """Checkpoints kept in RUN_DIR/checkpoints (older ones are removed)."""
   save_buffer: bool = True

@@ -118,6 +118,7 @@ class Runner:
     self._collect_graph: CapturedStep | None = None
     self._update_graph: CapturedStep | None = None
     self._stop = StopOnSignal()
+    self._saver = checkpoint.BackgroundSaver()
     self.stopped_by_time = False
     self.last_record: dict = {}
     self.logger = RunLogger(run_dir)
@@ -207,35 +208,15 @@ class Runner:
   # ------------------------------------------------------------------------------ the loop
   def train(self) -> RunResult:
     cfg = self.cfg
-    start, last_record = time.perf_counter(), {}
-    self._loop_start = start
-    last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, start
-    next_log = (self.env_steps // cfg.log_interval + 1) * cfg.log_interval
-    next_ckpt = (self.env_steps // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
     bar = tqdm.tqdm(total=cfg.steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
     # Ctrl-C: finish this step, then checkpoint below. The run is let go however the loop ends (a
     # notebook that caught a second Ctrl-C can resume it in the same process).
     with self._lock, self._stop, bar:
-      while self.env_steps < cfg.steps and not self.stop_requested and not self._out_of_time():
-        before = self.env_steps
-        self.collect()
-        self.update()
-        bar.update(self.env_steps - before)
-        if self.env_steps >= next_log or self.env_steps >= cfg.steps:
-          now = time.perf_counter()
-          last_record = self._log(
-            (self.env_steps - last_log_steps) / (now - last_log_time), (self.updates - last_log_updates) / (now - last_log_time)
-          )
-          last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, time.perf_counter()
-          bar.set_postfix(acc=f"{last_record['eval/accuracy_normalized']:.3f}", steps_s=f"{last_record['perf/env_steps_per_s']:.0f}")
-          next_log += cfg.log_interval
-        if self.env_steps >= next_ckpt:
-          saving = time.perf_counter()
-          self.save()
-          last_log_time += time.perf_counter() - saving  # like evaluation, not part of the interval's throughput
-          next_ckpt += cfg.checkpoint_interval
-        if self.callback is not None:
-          self.callback(self)
+      try:
+        last_record = self._loop(bar)
+      except BaseException:
+        self._saver.wait(reraise=False)  # the run stays locked until a checkpoint being written is whole
+        raise
       path = self.save()  # under the handlers: a repeat within a second can't cut this save short
     self.logger.close()
     if not last_record:
@@ -247,6 +228,37 @@ class Runner:
       why = "interrupted" if self.stop_requested else f"time limit of {cfg.time_limit:g} s reached"
       print(f"{why} at {self.env_steps:,} env steps; checkpoint {path}; continue with: diayn-warp train --resume {self.run_dir}")
     return RunResult(self.run_dir, last_record, self.stop_requested, path)
+
+  def _loop(self, bar: tqdm.tqdm) -> dict:
+    """Collect, update, log and checkpoint until the run's steps are done, a stop is asked for or the
+    time is up; returns the last record logged (none: {})."""
+    cfg = self.cfg
+    start, last_record = time.perf_counter(), {}
+    self._loop_start = start
+    last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, start
+    next_log = (self.env_steps // cfg.log_interval + 1) * cfg.log_interval
+    next_ckpt = (self.env_steps // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
+    while self.env_steps < cfg.steps and not self.stop_requested and not self._out_of_time():
+      before = self.env_steps
+      self.collect()
+      self.update()
+      bar.update(self.env_steps - before)
+      if self.env_steps >= next_log or self.env_steps >= cfg.steps:
+        now = time.perf_counter()
+        last_record = self._log(
+          (self.env_steps - last_log_steps) / (now - last_log_time), (self.updates - last_log_updates) / (now - last_log_time)
+        )
+        last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, time.perf_counter()
+        bar.set_postfix(acc=f"{last_record['eval/accuracy_normalized']:.3f}", steps_s=f"{last_record['perf/env_steps_per_s']:.0f}")
+        next_log += cfg.log_interval
+      if self.env_steps >= next_ckpt:
+        saving = time.perf_counter()
+        self.save(wait=False)  # the host copy only: the file is written on a thread while the loop goes on
+        last_log_time += time.perf_counter() - saving  # like evaluation, not part of the interval's throughput
+        next_ckpt += cfg.checkpoint_interval
+      if self.callback is not None:
+        self.callback(self)
+    return last_record
 
   def _out_of_time(self) -> bool:
     if self.cfg.time_limit is not None and time.perf_counter() - self._created >= self.cfg.time_limit:
@@ -279,7 +291,9 @@ class Runner:
     return record
 
   # ------------------------------------------------------------------------- checkpoints
-  def state_dict(self) -> dict:
+  def state_dict(self, snapshot: bool = False) -> dict:
+    """What a checkpoint holds; with `snapshot`, as host copies the run may go on changing beside
+    (a checkpoint written on a thread)."""
     cfg = self.cfg
     state = {
       "format": 1,
@@ -298,8 +312,10 @@ class Runner:
       "last_eval": json.dumps(self.last_record),
       "elapsed_s": self._elapsed(),
     }
+    if snapshot:
+      state = checkpoint.host_copy(state)
     if cfg.save_buffer:
-      state["replay"] = self.replay.state_dict()
+      state["replay"] = self.replay.state_dict(own=snapshot)  # its rows copied to the host once
     return state
 
   def _elapsed(self) -> dict[str, float]:
@@ -308,8 +324,13 @@ class Runner:
     loop = 0.0 if self._loop_start is None else now - self._loop_start
     return {"loop": self._loop_s_before + loop, "wall": self._wall_s_before + now - self._created}
 
-  def save(self) -> pathlib.Path:
-    return checkpoint.save(self.run_dir, self.env_steps, self.state_dict(), self.cfg.keep_checkpoints)
+  def save(self, wait: bool = True) -> pathlib.Path:
+    """Checkpoint this moment: a host copy of the state, written on a thread (after the previous
+    save has finished); returns once it is on disk, or at once with wait=False (the loop's saves)."""
+    path = self._saver.submit(self.run_dir, self.env_steps, self.state_dict(snapshot=True), self.cfg.keep_checkpoints)
+    if wait:
+      self._saver.wait()
+    return path
 
   def _restore(self, path: pathlib.Path) -> None:
     older = checkpoint.checkpoints(self.run_dir)[:-1]
