@@ -23,25 +23,11 @@ import tempfile
 
 import torch
 import warp as wp
-from torch.profiler import ProfilerActivity, profile
 
 import tool_args
 from diayn_warp.diayn import SACConfig
 from bench_train import _timed, append_record, check_train_config, make_runner, with_fresh_actions
-from profile_update import gpu_kernel_totals
-
-
-def _kernel_totals(fn, calls: int, cuda: bool, sync) -> dict[str, list[float]]:
-  """name -> [calls, self microseconds] over `calls` calls of fn: CUDA kernels, or aten ops on the CPU."""
-  activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
-  with profile(activities=activities) as prof:
-    for _ in range(calls):
-      fn()
-    sync()
-  events = prof.key_averages()
-  if cuda:
-    return gpu_kernel_totals(events)
-  return {e.key: [e.count, e.self_cpu_time_total] for e in events if e.key.startswith("aten::")}
+from profile_update import kernel_totals, profiled_events
 
 
 PARTS = ("physics", "env kernels", "collection's own")
@@ -102,7 +88,7 @@ def profile_collection(args) -> dict:
     for _ in range(3):
       fn()
   sync()
-  totals = {name: _kernel_totals(fn, args.steps, cuda, sync) for name, fn in stages.items()}
+  totals = {name: kernel_totals(profiled_events(fn, args.steps, cuda, sync), cuda) for name, fn in stages.items()}
   result = {
     "env": args.env, "worlds": args.worlds, "skills": args.skills, "hidden": list(args.hidden),
     "device": torch.cuda.get_device_name(args.device) if cuda else "cpu", "frame_skip": env.spec.frame_skip,

@@ -56,6 +56,24 @@ def gpu_kernel_totals(events) -> dict[str, list[float]]:
   }
 
 
+def profiled_events(fn, calls: int, cuda: bool, sync):
+  """torch.profiler's averaged events over `calls` calls of fn (CPU, and CUDA when `cuda`)."""
+  activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+  with profile(activities=activities) as prof:
+    for _ in range(calls):
+      fn()
+    sync()
+  return prof.key_averages()
+
+
+def kernel_totals(events, cuda: bool) -> dict[str, list[float]]:
+  """name -> [calls, self microseconds]: the CUDA kernels, or on the CPU, its counterpart, the aten
+  op calls (composite ones included) with their self time."""
+  if cuda:
+    return gpu_kernel_totals(events)
+  return {e.key: [e.count, e.self_cpu_time_total] for e in events if e.key.startswith("aten::")}
+
+
 def _per_update_rows(totals: dict[str, list[float]], updates: int) -> list[dict]:
   """name -> [calls, microseconds] over `updates` updates as rows per update, the longest first."""
   rows = [{"name": name, "per_update": calls / updates, "us_per_update": us / updates} for name, (calls, us) in totals.items()]
@@ -140,25 +158,15 @@ def profile_update(args) -> dict:
     update()
   sync()
 
-  activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
-  with profile(activities=activities) as prof:
-    for _ in range(args.updates):
-      update()
-    sync()
-  totals: dict[str, list[float]] = {}  # name -> [calls, self microseconds]
+  events = profiled_events(update, args.updates, cuda, sync)
+  totals = kernel_totals(events, cuda)  # name -> [calls, self microseconds]
   op_totals: dict[str, list[float]] = {}  # aten op -> [calls, microseconds of the kernels it launched]
   if cuda:
-    events = prof.key_averages()
-    totals = gpu_kernel_totals(events)
     # Which torch ops own that time: each op's kernels, launched by the op itself (self) -- names a
     # kernel row like "direct_copy" or "reduce_kernel" by the op that made it.
     for e in events:
       if e.device_type == torch.autograd.DeviceType.CPU and e.key.startswith("aten::") and _self_time_us(e) > 0:
         op_totals[e.key] = [e.count, _self_time_us(e)]
-  else:  # aten op calls (composite ones included) with their self time: the CPU's counterpart
-    for e in prof.key_averages():
-      if e.key.startswith("aten::"):
-        totals[e.key] = [e.count, e.self_cpu_time_total]
   n = args.updates
   rows = _per_update_rows(totals, n)
   matmul = [row for row in rows if any(tag in row["name"].lower() for tag in _MATMUL)]
