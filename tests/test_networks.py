@@ -233,3 +233,30 @@ def test_merged_heads_compute_the_two_heads_products_and_merge_only_where_that_a
   assert weights == [(32, 7), (12, 32)]  # the trunk's layer, then both heads in one product
   assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(separate, merged))
   assert merged[0].shape == merged[1].shape == (64, 6)
+
+
+def test_a_trunk_acting_on_cuda_fuses_each_relu_into_its_product_with_the_same_values(monkeypatch):
+  """On CUDA without autograd each Linear + ReLU is one product with a bias-ReLU epilogue
+  (torch._addmm_activation, on the CPU its addmm and ReLU). Forced on here: the same activations
+  as the layers one by one, the first layer's padding kept, and a slice starting at a ReLU (the
+  bundle's trunk after its first layer) still applies that ReLU."""
+  from diayn_warp.diayn import networks
+
+  assert networks._fuses_relu(torch.zeros(3, 8)) is False  # the CPU runs the layers one by one
+  net = trunk(67, (32, 16))
+  net[0].align = True  # as on CUDA: 67 features padded to 72
+  x = torch.randn(40, 67, generator=torch.Generator().manual_seed(4))
+  with torch.no_grad():
+    layers = net[1](net[0](x))
+    layers = net[3](net[2](layers))
+    sliced_ref = net[1:](torch.randn(40, 32, generator=torch.Generator().manual_seed(5)) - 0.5)
+    monkeypatch.setattr(networks, "_fuses_relu", lambda x: True)
+    calls = []
+    fused_op = torch._addmm_activation
+    monkeypatch.setattr(torch, "_addmm_activation", lambda b, m1, m2: calls.append(tuple(m1.shape)) or fused_op(b, m1, m2))
+    fused = net(x)
+    sliced = net[1:](torch.randn(40, 32, generator=torch.Generator().manual_seed(5)) - 0.5)
+  assert calls == [(40, 72), (40, 32), (40, 32)]  # padded first layer, second layer; the slice's second layer
+  assert torch.allclose(fused, layers, atol=1e-6) and (fused == 0).any() and (fused > 0).any()
+  assert torch.allclose(sliced, sliced_ref, atol=1e-6) and (sliced_ref == 0).any()
+  assert isinstance(net[1:], networks.Trunk) and list(net.state_dict()) == ["0.weight", "0.bias", "2.weight", "2.bias"]

@@ -40,17 +40,35 @@ def _merge_heads(h: torch.Tensor, width: int) -> bool:
   return h.is_cuda and not torch.is_grad_enabled() and merging_aligns(width, h.element_size())
 
 
-def aligned_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, align: bool | None = None) -> torch.Tensor:
-  """x @ weight.T + bias through cuBLAS's aligned kernels: the input's features (on CUDA) and the
-  outputs (when compiled) zero-padded to multiples of 8, with zero weights alike; the same product."""
+def _fuses_relu(x: torch.Tensor) -> bool:
+  """Whether a Linear + ReLU runs as one product with a bias-ReLU epilogue: when acting on CUDA (no
+  autograd, no autocast, not compiled). 16384 x 256 float32 activations took a 7.7 us ReLU kernel
+  per layer of a collection step on an H100, a pass over memory that the product's epilogue does
+  while its outputs are in registers."""
+  return (x.is_cuda and x.dim() == 2 and not torch.is_grad_enabled() and not torch.is_autocast_enabled(x.device.type)
+          and not torch.compiler.is_compiling())  # fmt: skip
+
+
+def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu: bool) -> torch.Tensor:
+  if relu and bias is not None and _fuses_relu(x):
+    return torch._addmm_activation(bias, x, weight.t())  # cuBLASLt's RELU_BIAS epilogue
+  y = nn.functional.linear(x, weight, bias)
+  return torch.relu(y) if relu else y
+
+
+def aligned_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, align: bool | None = None,
+                   relu: bool = False) -> torch.Tensor:  # fmt: skip
+  """x @ weight.T + bias (then a ReLU, with `relu`) through cuBLAS's aligned kernels: the input's
+  features (on CUDA) and the outputs (when compiled) zero-padded to multiples of 8, with zero
+  weights alike; the same product."""
   out_features, in_features = weight.shape
   pad_in = _align_pad(in_features, x, align)
   pad_out = _align_pad(out_features, x, True) if _align_outputs(x, align) else 0
   if not (pad_in or pad_out):
-    return nn.functional.linear(x, weight, bias)
+    return _linear(x, weight, bias, relu)
   x = nn.functional.pad(x, (0, pad_in)) if pad_in else x
   bias = nn.functional.pad(bias, (0, pad_out)) if bias is not None else None
-  y = nn.functional.linear(x, nn.functional.pad(weight, (0, pad_in, 0, pad_out)), bias)
+  y = _linear(x, nn.functional.pad(weight, (0, pad_in, 0, pad_out)), bias, relu)
   return y[..., :out_features] if pad_out else y
 
 
@@ -64,14 +82,33 @@ class AlignedLinear(nn.Linear):
     return aligned_linear(x, self.weight, self.bias, self.align)
 
 
-def trunk(in_dim: int, hidden: tuple[int, ...]) -> nn.Sequential:
+class Trunk(nn.Sequential):
+  """Linear + ReLU layers (nn.Sequential's modules and state dict); when acting on CUDA, each pair
+  is one product whose epilogue applies the bias and the ReLU (`_fuses_relu`)."""
+
+  def forward(self, x: torch.Tensor) -> torch.Tensor:
+    if not _fuses_relu(x):
+      return super().forward(x)
+    layers, i = list(self), 0
+    while i < len(layers):
+      layer = layers[i]
+      if isinstance(layer, nn.Linear) and i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU):
+        x = aligned_linear(x, layer.weight, layer.bias, getattr(layer, "align", False), relu=True)
+        i += 2
+      else:  # a slice of a trunk may start with its ReLU
+        x = layer(x)
+        i += 1
+    return x
+
+
+def trunk(in_dim: int, hidden: tuple[int, ...]) -> Trunk:
   """Linear + ReLU layers of the given widths (the first one's input aligned on CUDA; the hidden
   widths are left as they are)."""
   layers: list[nn.Module] = []
   for i, width in enumerate(hidden):
     layers += [(AlignedLinear if i == 0 else nn.Linear)(in_dim, width), nn.ReLU()]
     in_dim = width
-  return nn.Sequential(*layers)
+  return Trunk(*layers)
 
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
@@ -100,19 +137,22 @@ class Actor(nn.Module):
 
   align: bool | None = None  # as AlignedLinear (True / False force the merged heads; tests)
 
-  def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+  def raw_heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mean and the log-std head before `squash_log_std`."""
     if not _align_outputs(h, self.align):
       if _merge_heads(h, self.mean.out_features):
         weight = torch.cat([self.mean.weight, self.log_std.weight])
         bias = torch.cat([self.mean.bias, self.log_std.bias])
-        mean, raw_log_std = nn.functional.linear(h, weight, bias).split(self.mean.out_features, dim=-1)
-        return mean, self.squash_log_std(raw_log_std)
-      return self.mean(h), self.squash_log_std(self.log_std(h))
+        return nn.functional.linear(h, weight, bias).split(self.mean.out_features, dim=-1)
+      return self.mean(h), self.log_std(h)
     # Compiled on CUDA: both heads as one product, 2 x act_dim outputs padded to a multiple of 8
     # (6-wide heads sent each of their products to cuBLAS's slow unaligned kernels).
     weight = torch.cat([self.mean.weight, self.log_std.weight])
     bias = torch.cat([self.mean.bias, self.log_std.bias])
-    mean, raw_log_std = aligned_linear(h, weight, bias, self.align).split(self.mean.out_features, dim=-1)
+    return aligned_linear(h, weight, bias, self.align).split(self.mean.out_features, dim=-1)
+
+  def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    mean, raw_log_std = self.raw_heads(h)
     return mean, self.squash_log_std(raw_log_std)
 
   def distribution_params(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
