@@ -132,7 +132,7 @@ def test_skill_streams_are_not_the_envs_reset_noise_streams():
   noise, skills = (wp.zeros(n, dtype=wp.uint32, device="cpu") for _ in range(2))
   every = wp.full(n, True, dtype=wp.bool, device="cpu")
   wp.launch(sim_kernels.init_rng, n, inputs=[seed, every], outputs=[noise], device="cpu")  # as reset(seed) seeds them
-  wp.launch(diayn_kernels.init_skill_rng, n, inputs=[seed], outputs=[skills], device="cpu")
+  wp.launch(diayn_kernels.init_world_rng, n, inputs=[seed, diayn_kernels.SKILL_STREAM], outputs=[skills], device="cpu")
   noise, skills = noise.numpy(), skills.numpy()
   assert len(set(noise.tolist())) == len(set(skills.tolist())) == n  # one stream per world in each
   assert not set(noise.tolist()) & set(skills.tolist())
@@ -212,6 +212,31 @@ def test_replay_ring_counters_live_on_the_device():
   with pytest.raises(ValueError, match=r"^a batch of 4 rows does not fit a replay buffer of 3$"):
     small.add(**rows(0))
   assert (small.size, small.ptr, int(small._size)) == (0, 0, 0)
+
+
+def test_replay_writes_each_column_where_it_lies():
+  """The collection passes the env's own arrays: bool flags, features that are a strided view of
+  the observations, int32 skills and a reward. They land in the ring's rows as the layout says
+  (flags as 0 / 1, a nonzero float flag as 1), the batch wrapping around the ring's end."""
+  from diayn_warp.diayn.replay import ReplayBuffer
+
+  replay = ReplayBuffer(5, obs_dim=3, feat_dim=2, act_dim=1, device="cpu", store_reward=True)
+  replay.add(**{key: torch.zeros(3, *shape) for key, shape in
+                dict(obs=(3,), next_obs=(3,), feat=(2,), next_feat=(2,), action=(1,), terminated=(), truncated=(),
+                     valid=(), reward=(), skill=()).items()})  # fmt: skip
+  obs = torch.arange(12.0).reshape(4, 3)
+  next_obs = 100 + obs
+  replay.add(obs=obs, next_obs=next_obs, feat=obs[:, 1:], next_feat=next_obs[:, 1:], action=-obs[:, :1],
+             terminated=torch.tensor([True, False, False, True]), truncated=torch.tensor([False, True, False, False]),
+             valid=torch.tensor([1.0, 1.0, 0.0, 0.25]), reward=torch.tensor([0.5, 1.5, 2.5, 3.5]),
+             skill=torch.tensor([3, 1, 4, 1], dtype=torch.int32))  # fmt: skip
+  expected = torch.tensor([
+    [*obs[i], *next_obs[i], *obs[i, 1:], *next_obs[i, 1:], -obs[i, 0], t, u, v, r]
+    for i, (t, u, v, r) in enumerate([(1, 0, 1, 0.5), (0, 1, 1, 1.5), (0, 0, 0, 2.5), (1, 0, 1, 3.5)])
+  ])  # fmt: skip
+  assert torch.equal(replay.rows[[3, 4, 0, 1]], expected)  # after 3 zero rows: transitions 0..3 at rows 3, 4, 0, 1
+  assert replay.skills.tolist() == [4, 1, 0, 3, 1] and replay.storage["reward"].tolist() == [2.5, 3.5, 0, 0.5, 1.5]
+  assert replay.rows[2].abs().sum() == 0 and (replay.ptr, replay.size, int(replay._ptr)) == (2, 5, 2)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

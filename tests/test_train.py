@@ -540,7 +540,7 @@ def test_a_save_keeps_only_the_newest_checkpoints(tmp_path):
   assert [checkpoint.env_steps_of(p) for p in (tmp_path / "checkpoints").iterdir()] == [12_800]
 
 
-def test_resume_continues_the_skill_samplers_stream(tmp_path):
+def test_resume_continues_the_skill_and_action_streams(tmp_path):
   """Episodes of 10 steps: by the cut every world has drawn 7 new skills, and the checkpoint's draw
   stream must go on from there (the 100-step episodes of the exact-resume test end after its cut)."""
   kw = dict(skills=4, steps=1_600, log_interval=800, learning_starts=400, batch_size=64, eval_steps=10,
@@ -556,12 +556,14 @@ def test_resume_continues_the_skill_samplers_stream(tmp_path):
   cut.train()
   fresh = Runner(small_run_config(tmp_path, run_name="fresh", **kw))
   resumed = Runner(TrainConfig(resume=str(cut.run_dir), progress=False))
-  assert torch.equal(resumed.skills.rng_state, cut.skills.rng_state)
-  assert not torch.equal(resumed.skills.rng_state, fresh.skills.rng_state)
+  for stream in ("skills", "acting"):  # the skills' draws and the action noise's
+    assert torch.equal(getattr(resumed, stream).rng_state, getattr(cut, stream).rng_state)
+    assert not torch.equal(getattr(resumed, stream).rng_state, getattr(fresh, stream).rng_state)
   resumed.train()
   assert resumed.env_steps == full.env_steps == 1_600
   assert torch.equal(resumed.skills.skill, full.skills.skill)
   assert torch.equal(resumed.skills.rng_state, full.skills.rng_state)
+  assert torch.equal(resumed.acting.rng_state, full.acting.rng_state)
 
 
 def test_a_checkpoint_written_on_a_gpu_resumes_and_exports_on_the_cpu(tmp_path, monkeypatch):

@@ -27,7 +27,10 @@ def test_best_skill_for_plus_x_is_the_one_that_ends_furthest_right(bundle, tmp_p
   longer = best_skill(BestSkillConfig(str(bundle), "point_nav_x", steps=2 * report["steps"], device="cpu",
                                       out=str(tmp_path / "rank2.json")))  # fmt: skip
   assert longer["steps"] == 2 * report["steps"]
-  assert longer["ranking"][0]["mean_return"] != pytest.approx(report["ranking"][0]["mean_return"], abs=1e-3)
+  # Returns change with the longer episodes, except a skill's that has stopped at the arena's wall.
+  before = {row["skill"]: row["mean_return"] for row in report["ranking"]}
+  changed = [row["skill"] for row in longer["ranking"] if row["mean_return"] != pytest.approx(before[row["skill"]], abs=1e-3)]
+  assert len(changed) >= 3, changed
   # A task of another env is refused before any env is built (it used to fail in a matrix product).
   with pytest.raises(ValueError, match=r"^task 'cheetah_hurdle' runs on env 'cheetah_hurdle', but the skills were trained "
                                        r"on 'point_nav'; choose one of: point_nav_goal, point_nav_v5, point_nav_x$"):

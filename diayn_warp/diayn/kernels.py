@@ -9,11 +9,16 @@ from __future__ import annotations
 import warp as wp
 
 
+# Offsets of the per-world streams, so skill and action draws never coincide with each other's or
+# with the env's reset-noise draws (stream 0).
+SKILL_STREAM = 1000003
+ACTION_STREAM = 2000003
+
+
 @wp.kernel
-def init_skill_rng(seed: int, rng_out: wp.array(dtype=wp.uint32)):
+def init_world_rng(seed: int, stream: int, rng_out: wp.array(dtype=wp.uint32)):
   worldid = wp.tid()
-  # Offset the stream so skill draws never coincide with the env's reset-noise draws.
-  rng_out[worldid] = wp.rand_init(seed, worldid + 1000003)
+  rng_out[worldid] = wp.rand_init(seed, worldid + stream)
 
 
 @wp.kernel
@@ -53,6 +58,37 @@ def write_policy_input(
     policy_obs_out[worldid, j] = 1.0
   else:
     policy_obs_out[worldid, j] = 0.0
+
+
+@wp.kernel
+def sample_actions(
+  # Params:
+  log_std_min: float,
+  log_std_max: float,
+  # In:
+  mean_in: wp.array2d(dtype=float),
+  raw_log_std_in: wp.array2d(dtype=float),
+  action_scale_in: wp.array(dtype=float),
+  action_bias_in: wp.array(dtype=float),
+  # Data out:
+  rng_out: wp.array(dtype=wp.uint32),
+  action_out: wp.array2d(dtype=float),
+):
+  """a = tanh(mean + exp(log_std) * eps) * scale + bias, eps ~ N(0, 1), for every action of a world:
+  the actor's `sample_action` after its heads, with the log-std head squashed as in
+  `Actor.squash_log_std`. One kernel, where torch took eleven (of ~2 us each on an H100 at
+  16384 worlds, most of it launch gaps)."""
+  worldid = wp.tid()
+  state = rng_out[worldid]
+  half_range = 0.5 * (log_std_max - log_std_min)
+  for j in range(mean_in.shape[1]):
+    log_std = wp.tanh(raw_log_std_in[worldid, j]) * half_range + (log_std_min + half_range)
+    # eps by the inverse CDF of a uniform on (0, 1) (randf's 2**24 steps, offset half a step): wp.randn's
+    # Box-Muller cosine compiles the slow path of CUDA's trig argument reduction into local memory.
+    eps = wp.sqrt(2.0) * wp.erfinv(2.0 * (wp.randf(state) + 2.98023224e-08) - 1.0)
+    u = mean_in[worldid, j] + wp.exp(log_std) * eps
+    action_out[worldid, j] = wp.tanh(u) * action_scale_in[j] + action_bias_in[j]
+  rng_out[worldid] = state
 
 
 @wp.kernel
@@ -108,23 +144,60 @@ def gather_replay_rows(
 
 
 @wp.kernel
-def scatter_replay_rows(
+def scatter_transitions(
   # In:
   capacity: wp.int64,
   ptr_in: wp.array(dtype=wp.int64),
-  rows_in: wp.array2d(dtype=float),
-  skills_in: wp.array(dtype=wp.int32),
+  obs_in: wp.array2d(dtype=float),
+  next_obs_in: wp.array2d(dtype=float),
+  feat_in: wp.array2d(dtype=float),
+  next_feat_in: wp.array2d(dtype=float),
+  action_in: wp.array2d(dtype=float),
+  terminated_in: wp.array(dtype=wp.bool),
+  truncated_in: wp.array(dtype=wp.bool),
+  valid_in: wp.array(dtype=wp.bool),
+  reward_in: wp.array(dtype=float),
+  skill_in: wp.array(dtype=wp.int32),
   # Out:
   rows_out: wp.array2d(dtype=float),
   skills_out: wp.array(dtype=wp.int64),
 ):
-  """Row r of a written batch goes to replay row (ptr + r) mod capacity, all columns and the skill in
-  one pass (the ring's write; advance_replay moves ptr afterwards)."""
+  """Transition r goes to replay row (ptr + r) mod capacity, read from its columns where they lie:
+  [obs | next_obs | feat | next_feat | action | terminated | truncated | valid | reward (when
+  reward_in has rows)], flags as 0 / 1, and the skill. One kernel per write: packing the columns
+  first took a cat and a conversion per flag, 6 kernels more per collection step."""
   r, col = wp.tid()
-  dst = (ptr_in[0] + wp.int64(r)) % capacity
-  rows_out[dst, col] = rows_in[r, col]
+  dst = ptr_in[0] + wp.int64(r)
+  if dst >= capacity:  # ptr < capacity and r < rows <= capacity: one wrap at most (an int64 % costs ~40 instructions)
+    dst -= capacity
   if col == 0:
-    skills_out[dst] = wp.int64(skills_in[r])
+    skills_out[dst] = wp.int64(skill_in[r])
+  # Where each column block ends
+  obs_end = obs_in.shape[1]
+  next_obs_end = obs_end + next_obs_in.shape[1]
+  feat_end = next_obs_end + feat_in.shape[1]
+  next_feat_end = feat_end + next_feat_in.shape[1]
+  action_end = next_feat_end + action_in.shape[1]
+  value = float(0.0)
+  if col < obs_end:
+    value = obs_in[r, col]
+  elif col < next_obs_end:
+    value = next_obs_in[r, col - obs_end]
+  elif col < feat_end:
+    value = feat_in[r, col - next_obs_end]
+  elif col < next_feat_end:
+    value = next_feat_in[r, col - feat_end]
+  elif col < action_end:
+    value = action_in[r, col - next_feat_end]
+  elif col == action_end:
+    value = wp.where(terminated_in[r], 1.0, 0.0)
+  elif col == action_end + 1:
+    value = wp.where(truncated_in[r], 1.0, 0.0)
+  elif col == action_end + 2:
+    value = wp.where(valid_in[r], 1.0, 0.0)
+  else:
+    value = reward_in[r]
+  rows_out[dst, col] = value
 
 
 @wp.kernel

@@ -20,8 +20,8 @@ class ReplayBuffer:
   """Rows of (obs, next_obs, feat, next_feat, skill, action, terminated, truncated, valid[, reward]).
 
   The float columns sit side by side in one [capacity, width] tensor and the skill in an int64
-  one, so a write is one cat and two index copies and a sample a uniform draw and one gather
-  kernel, however many columns there are (on the GPU the kernel count, not the bytes, sets the
+  one, so a write is one scatter kernel (and one for the counters) and a sample a uniform draw and
+  one gather kernel, however many columns there are (on the GPU the kernel count, not the bytes, sets the
   pace: the sample starts every update). `storage[key]` are views.
   """
 
@@ -43,6 +43,7 @@ class ReplayBuffer:
     self._wp_skills = wp.from_torch(self.skills, dtype=wp.int64)
     self._wp_size = wp.from_torch(self._size.view(1), dtype=wp.int64)
     self._wp_ptr = wp.from_torch(self._ptr.view(1), dtype=wp.int64)
+    self._no_reward = torch.zeros(0, dtype=torch.float32, device=self.device)  # a buffer without the column
 
   @staticmethod
   def _layout(obs_dim: int, feat_dim: int, act_dim: int, store_reward: bool) -> tuple[dict[str, tuple[int, int | None]], int]:
@@ -75,17 +76,21 @@ class ReplayBuffer:
     self.count(next(iter(rows.values())).shape[0])
 
   def write(self, **rows: torch.Tensor) -> None:
-    """The device half of `add`: store the rows and advance the device counters (capturable)."""
+    """The device half of `add`: store the rows and advance the device counters (capturable).
+
+    Flags (terminated, truncated, valid) are stored as 0 / 1: a nonzero value counts as true."""
     n = next(iter(rows.values())).shape[0]
     if n > self.capacity:
       raise ValueError(f"a batch of {n} rows does not fit a replay buffer of {self.capacity}")
-    # One dtype for all: a cat of mixed dtypes copies its inputs one kernel each, not in one batch.
-    packed = torch.cat([rows[key].reshape(n, 1 if width is None else width).to(torch.float32)
-                        for key, (_, width) in self._columns.items()], dim=1)  # fmt: skip
+    # Each column is read where it lies (a view, any strides) by one kernel: no packed copy first.
+    vectors = [wp.from_torch(rows[key].reshape(n, width).to(torch.float32))
+               for key, (_, width) in self._columns.items() if width is not None]  # fmt: skip
+    flags = [wp.from_torch(_as_flags(rows[key].reshape(n)), dtype=wp.bool) for key in ("terminated", "truncated", "valid")]
+    reward = rows["reward"].reshape(n).to(torch.float32) if "reward" in self._columns else self._no_reward
     skills = rows["skill"].reshape(n).to(torch.int32)  # the env's skills are int32 already: no kernel
     stream = launch_stream(self.device)
-    wp.launch(kernels.scatter_replay_rows, packed.shape,
-              inputs=[self.capacity, self._wp_ptr, wp.from_torch(packed), wp.from_torch(skills, dtype=wp.int32)],
+    wp.launch(kernels.scatter_transitions, (n, self.rows.shape[1]),
+              inputs=[self.capacity, self._wp_ptr, *vectors, *flags, wp.from_torch(reward), wp.from_torch(skills, dtype=wp.int32)],
               outputs=[self._wp_rows, self._wp_skills], device=self._wp_device, stream=stream)  # fmt: skip
     wp.launch(kernels.advance_replay, 1, inputs=[n, self.capacity], outputs=[self._wp_ptr, self._wp_size],
               device=self._wp_device, stream=stream)  # fmt: skip
@@ -124,3 +129,8 @@ class ReplayBuffer:
       column.copy_(state[key])
     self.rows[: self.size].copy_(host)
     self.skills[: self.size].copy_(state["skill"])
+
+
+def _as_flags(column: torch.Tensor) -> torch.Tensor:
+  """A flag column as bool (the env's are bool already: no kernel)."""
+  return column if column.dtype == torch.bool else column != 0

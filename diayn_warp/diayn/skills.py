@@ -25,7 +25,7 @@ class SkillSampler:
     self.skill = wp.to_torch(self._skill)
     self.rng_state = wp.to_torch(self._rng)
     self.policy_obs = wp.to_torch(self._policy_obs)
-    wp.launch(kernels.init_skill_rng, n, inputs=[seed], outputs=[self._rng], device=device)
+    wp.launch(kernels.init_world_rng, n, inputs=[seed, kernels.SKILL_STREAM], outputs=[self._rng], device=device)
     self.resample(everywhere=True)
 
   def resample(self, everywhere: bool = False) -> None:

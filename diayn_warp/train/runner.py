@@ -15,6 +15,7 @@ import torch
 import tqdm
 
 from diayn_warp.atomic import write_text
+from diayn_warp.diayn.acting import ActionSampler
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.replay import ReplayBuffer
@@ -81,6 +82,7 @@ class Runner:
     if cfg.compile_update:
       self.agent.stages = self.agent.compiled_stages(autotune=cfg.compile_autotune)
     self.skills = SkillSampler(env, cfg.skills, cfg.seed)
+    self.acting = ActionSampler(self.agent.actor, env.num_worlds, env.torch_device, cfg.seed)
     self.replay = ReplayBuffer(
       cfg.buffer_size, env.obs_dim, self.features.dim, env.act_dim, env.torch_device, cfg.disc.reward_at_collection
     )
@@ -147,14 +149,13 @@ class Runner:
     if self.features.kind == "xy":
       feat = feat.clone()  # the other kinds are (cut from) the clone above
     if random_actions:
-      action = self.action_low + (self.action_high - self.action_low) * torch.rand_like(env.action)
+      env.action.copy_(self.action_low + (self.action_high - self.action_low) * torch.rand_like(env.action))
     else:
-      action = agent.act(self.skills.policy_obs)
-    env.action.copy_(action)
+      self.acting.launch(self.skills.policy_obs, env.action)  # the draw written into the env's actions
     env.launch_step()
     next_feat = self.features.extract(env.final_obs, env.final_com_xy)
     rows = dict(
-      obs=obs, next_obs=env.final_obs, feat=feat, next_feat=next_feat, action=action, skill=self.skills.skill,
+      obs=obs, next_obs=env.final_obs, feat=feat, next_feat=next_feat, action=env.action, skill=self.skills.skill,
       terminated=env.terminated, truncated=env.truncated, valid=~env.unstable,
     )  # fmt: skip
     if cfg.disc.reward_at_collection:
@@ -306,6 +307,7 @@ class Runner:
       "rng": {"torch": checkpoint.torch_rng_state(), "numpy": checkpoint.numpy_rng_state()},
       "env": self.env.state_dict(),
       "skills": {"skill": self.skills.skill.clone(), "rng_state": self.skills.rng_state.clone()},
+      "acting": {"rng_state": self.acting.rng_state.clone()},
       "metric_sums": {"count": self.sum_count, **{k: v.clone() for k, v in self.sums.items()}},
       "config": cfg.to_json(),
       "env_info": json.dumps(self.env.describe()),
@@ -348,6 +350,8 @@ class Runner:
     self.skills.skill.copy_(state["skills"]["skill"])
     self.skills.rng_state.copy_(state["skills"]["rng_state"])
     self.env._run(self.skills.write_policy_input)
+    if "acting" in state:  # absent before the action noise had its own streams: they start from the seed
+      self.acting.rng_state.copy_(state["acting"]["rng_state"])
     sums = dict(state["metric_sums"])
     self.sum_count = int(sums.pop("count"))
     if sums:
