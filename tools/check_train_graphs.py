@@ -39,8 +39,20 @@ def _runner(args, tmp, name, graphs, update_settings=False):
                     sac=SACConfig(hidden=(64, 64), autotune_alpha=True), disc=DiscriminatorConfig(hidden=(64, 64)))  # fmt: skip
   runner = Runner(cfg)
   actor = runner.agent.actor
-  # no policy noise in this check (and no autograd history into the replay rows)
+  # The worlds step on the noiseless action (noise would let the runs' float differences grow into
+  # different trajectories); the collection's noisy draw still runs, into a buffer of its own whose
+  # running sum is compared too (a draw frozen into the graph would differ from the eager one's).
   runner.agent.act = torch.no_grad()(lambda x, deterministic=False: actor.deterministic(x))
+  drawn, runner.drawn_sum = torch.zeros_like(runner.env.action), torch.zeros_like(runner.env.action)
+  draw = runner.acting.launch
+
+  @torch.no_grad()
+  def launch(policy_obs, action_out):
+    draw(policy_obs, drawn)
+    runner.drawn_sum.add_(drawn)
+    action_out.copy_(actor.deterministic(policy_obs))
+
+  runner.acting.launch = launch
   return runner
 
 
@@ -61,7 +73,13 @@ def check_collection(args, tmp) -> bool:
   ok = status[1] == "graph" and vs_eager <= max(1e-4, 10 * floor)
   print(f"collection ({status}): {n} replay rows, max |graph - eager| {vs_eager:.3g}, "
         f"max |graph - graph| {floor:.3g} -> {'ok' if ok else 'MISMATCH'}")  # fmt: skip
-  return ok
+  # The draws: the same noise streams, advanced alike, and the same sum of drawn actions.
+  same_streams = all(torch.equal(r.acting.rng_state, eager.acting.rng_state) for r in runners)
+  draws_vs_eager, draws_floor = (tool_args.largest_difference(graph.drawn_sum, r.drawn_sum) for r in (eager, again))
+  drawn_ok = same_streams and draws_vs_eager <= max(1e-4 * args.steps, 10 * draws_floor)
+  print(f"collection's action draws: noise streams {'equal' if same_streams else 'DIFFERENT'}, sum over {args.steps} steps "
+        f"max |graph - eager| {draws_vs_eager:.3g}, max |graph - graph| {draws_floor:.3g} -> {'ok' if drawn_ok else 'MISMATCH'}")  # fmt: skip
+  return ok and drawn_ok
 
 
 def _max_rel(tensors, reference) -> float:
