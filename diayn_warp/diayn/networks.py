@@ -174,8 +174,8 @@ class Actor(nn.Module):
     return torch.tanh(u) * self.action_scale + self.action_bias, log_prob
 
   def sample_action(self, x: torch.Tensor) -> torch.Tensor:
-    """A draw of `sample` without its log-probability (acting needs none): half the kernels of a
-    collection step's policy, with the same random draw."""
+    """A draw of `sample` without its log-probability (acting needs none), with the same random draw
+    from torch's generator. (The trainer's collection draws in a Warp kernel instead: ActionSampler.)"""
     mean, log_std = (t.float() for t in self.distribution_params(x))
     u = mean + log_std.exp() * torch.randn_like(mean)
     return torch.tanh(u) * self.action_scale + self.action_bias
