@@ -42,7 +42,6 @@ def _runner(args, tmp, name, graphs, update_settings=False):
   # The worlds step on the noiseless action (noise would let the runs' float differences grow into
   # different trajectories); the collection's noisy draw still runs, into a buffer of its own whose
   # running sum is compared too (a draw frozen into the graph would differ from the eager one's).
-  runner.agent.act = torch.no_grad()(lambda x, deterministic=False: actor.deterministic(x))
   drawn, runner.drawn_sum = torch.zeros_like(runner.env.action), torch.zeros_like(runner.env.action)
   draw = runner.acting.launch
 

@@ -139,14 +139,11 @@ class Actor(nn.Module):
 
   def raw_heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The mean and the log-std head before `squash_log_std`."""
-    if not _align_outputs(h, self.align):
-      if _merge_heads(h, self.mean.out_features):
-        weight = torch.cat([self.mean.weight, self.log_std.weight])
-        bias = torch.cat([self.mean.bias, self.log_std.bias])
-        return nn.functional.linear(h, weight, bias).split(self.mean.out_features, dim=-1)
+    if not _align_outputs(h, self.align) and not _merge_heads(h, self.mean.out_features):
       return self.mean(h), self.log_std(h)
-    # Compiled on CUDA: both heads as one product, 2 x act_dim outputs padded to a multiple of 8
-    # (6-wide heads sent each of their products to cuBLAS's slow unaligned kernels).
+    # Both heads as one product: compiled on CUDA, 2 x act_dim outputs padded to a multiple of 8;
+    # acting on CUDA, merged where that alone aligns the rows (6-wide heads sent each of their
+    # products to cuBLAS's slow unaligned kernels).
     weight = torch.cat([self.mean.weight, self.log_std.weight])
     bias = torch.cat([self.mean.bias, self.log_std.bias])
     return aligned_linear(h, weight, bias, self.align).split(self.mean.out_features, dim=-1)

@@ -13,6 +13,7 @@ import warp as wp
 from diayn_warp.diayn import kernels
 from diayn_warp.sim.streams import launch_stream, warp_device
 
+FLAGS = ("terminated", "truncated", "valid")  # the 0 / 1 columns, in their order after the vectors
 DRAW_LIMIT = 2**62  # replay draws are integers in [0, DRAW_LIMIT), reduced mod the filled size on the device
 
 
@@ -49,7 +50,7 @@ class ReplayBuffer:
   def _layout(obs_dim: int, feat_dim: int, act_dim: int, store_reward: bool) -> tuple[dict[str, tuple[int, int | None]], int]:
     """key -> (first column, width; None: a scalar) of the float rows, and the rows' width."""
     widths = {"obs": obs_dim, "next_obs": obs_dim, "feat": feat_dim, "next_feat": feat_dim, "action": act_dim}
-    scalars = ["terminated", "truncated", "valid"] + (["reward"] if store_reward else [])
+    scalars = [*FLAGS, *(["reward"] if store_reward else [])]
     columns, offset = {}, 0
     for key, width in [*widths.items(), *((key, None) for key in scalars)]:
       columns[key] = (offset, width)
@@ -85,7 +86,7 @@ class ReplayBuffer:
     # Each column is read where it lies (a view, any strides) by one kernel: no packed copy first.
     vectors = [wp.from_torch(rows[key].reshape(n, width).to(torch.float32))
                for key, (_, width) in self._columns.items() if width is not None]  # fmt: skip
-    flags = [wp.from_torch(_as_flags(rows[key].reshape(n)), dtype=wp.bool) for key in ("terminated", "truncated", "valid")]
+    flags = [wp.from_torch(_as_flags(rows[key].reshape(n)), dtype=wp.bool) for key in FLAGS]
     reward = rows["reward"].reshape(n).to(torch.float32) if "reward" in self._columns else self._no_reward
     skills = rows["skill"].reshape(n).to(torch.int32)  # the env's skills are int32 already: no kernel
     stream = launch_stream(self.device)
