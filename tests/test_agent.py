@@ -12,7 +12,7 @@ from tests.run_configs import small_agent, small_agent_batch
 def test_compiled_batch_sum_is_partial_sums_of_128_rows(rows, partial):
   """Under torch.compile a loss's masked mean sums 128-row partials first (inductor would run a
   batch sum of <= 8192 rows in one GPU program); the value stays the eager sum's."""
-  from diayn_warp.diayn.agent import _weighted_sum
+  from diayn_warp.diayn.losses import weighted_mean
 
   graphs = []
 
@@ -22,10 +22,10 @@ def test_compiled_batch_sum_is_partial_sums_of_128_rows(rows, partial):
 
   g = torch.Generator().manual_seed(3)
   x, w = torch.randn(rows, generator=g), torch.rand(rows, generator=g)
-  compiled = torch.compile(_weighted_sum, backend=keep_graph, fullgraph=True, dynamic=False)(x, w)
+  compiled = torch.compile(weighted_mean, backend=keep_graph, fullgraph=True, dynamic=False)(x, w)
   exact = (x.double() * w.double()).sum().item()
   assert abs(compiled.item() - exact) <= 1e-4 * max(1.0, abs(exact))
-  assert abs(_weighted_sum(x, w).item() - exact) <= 1e-4 * max(1.0, abs(exact))
+  assert abs(weighted_mean(x, w).item() - exact) <= 1e-4 * max(1.0, abs(exact))
   assert ("reshape" in graphs[0]) == partial
 
 
@@ -49,13 +49,13 @@ def test_update_order_decides_which_critic_the_actor_loss_reads(order):
     weights = torch.full((32,), 1 / 32)
     if critic_first:
       reward = ref.reward(batch["next_feat"], batch["skill"])
-      q1, q2 = ref._critic_q(x, batch["action"])
-      bootstrap = ref._critic_targets(x_next, batch["terminated"], ref.alpha, batch["noise_next"])
-      loss = ref._critic_loss(q1, q2, bootstrap, reward, weights)[0]
+      q1, q2 = ref.stages["critic_q"](x, batch["action"])
+      bootstrap = ref.stages["critic_targets"](x_next, batch["terminated"], ref.alpha, batch["noise_next"])
+      loss = ref.stages["critic_loss"](q1, q2, bootstrap, reward, weights)[0]
       loss.backward()
       ref.critic_opt.step()
     ref.critic.requires_grad_(False)
-    loss = ref._actor_loss(x, weights, ref.log_alpha.detach(), batch["noise_pi"])[0]
+    loss = ref.stages["actor"](x, weights, ref.log_alpha.detach(), batch["noise_pi"])[0]
     loss.backward()
     ref.actor_opt.step()
     return ref
@@ -108,9 +108,9 @@ def test_a_stored_reward_replaces_the_discriminators():
   metrics = trained.update(batch)
   assert abs(float(metrics["train/reward"]) - batch["reward"].mean().item()) < 1e-5  # not a log-probability (<= log 3)
   x, x_next = (policy_input(batch[key], batch["skill"], 3) for key in ("obs", "next_obs"))
-  q1, q2 = ref._critic_q(x, batch["action"])
-  bootstrap = ref._critic_targets(x_next, batch["terminated"], ref.alpha, batch["noise_next"])
-  ref._critic_loss(q1, q2, bootstrap, batch["reward"], torch.full((32,), 1 / 32))[0].backward()
+  q1, q2 = ref.stages["critic_q"](x, batch["action"])
+  bootstrap = ref.stages["critic_targets"](x_next, batch["terminated"], ref.alpha, batch["noise_next"])
+  ref.stages["critic_loss"](q1, q2, bootstrap, batch["reward"], torch.full((32,), 1 / 32))[0].backward()
   ref.critic_opt.step()
   assert max((a - b).abs().max().item() for a, b in zip(trained.critic.parameters(), ref.critic.parameters())) < 1e-6
 
@@ -146,7 +146,7 @@ def test_alpha_steps_on_the_gradient_of_its_loss():
     assert float(fixed.update(batch)["loss/alpha"]) == 0.0
   assert float(fixed.log_alpha.detach()) == float(torch.tensor(math.log(0.2))) and fixed.log_alpha.grad is None
   # each backward pass starts from the agents' made-once unit gradient: nothing wrote into it
-  assert float(agent._unit_grad) == 1.0 and float(fixed._unit_grad) == 1.0
+  assert float(agent.unit_grad) == 1.0 and float(fixed.unit_grad) == 1.0
 
 
 def test_stream_priorities_name_the_side_streams_only():
@@ -154,7 +154,7 @@ def test_stream_priorities_name_the_side_streams_only():
 
   agent = small_agent()
   agent.use_stream_priorities({"actor": -1, "target": -1})
-  assert agent._side_streams(torch.device("cpu")) == (None, None, None)  # the CPU runs the branches in order
+  assert agent.schedule.side_streams(torch.device("cpu")) == (None, None, None)  # the CPU runs the branches in order
   with pytest.raises(ValueError, match=r"unknown streams \['main'\]; the side streams are actor, disc, target"):
     agent.use_stream_priorities({"main": -1})
 

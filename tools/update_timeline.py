@@ -24,7 +24,7 @@ if __name__ == "__main__":  # before the heavy imports: this is a library module
 import torch
 import warp as wp
 
-from diayn_warp.diayn import agent as agent_module
+from diayn_warp.diayn import losses as losses_module
 from diayn_warp.sim.streams import launch_stream, warp_device
 
 _GLOBALTIMER = """
@@ -92,8 +92,8 @@ class UpdateTimeline:
       opt = getattr(agent, name)
       if opt is not None:  # an instance attribute shadows the class's step
         opt.step = self._around(name.replace("_opt", " step"), opt.step)
-    reward = agent_module.diayn_reward
-    agent_module.diayn_reward = self._around("reward kernel", reward)
+    reward = losses_module.diayn_reward
+    losses_module.diayn_reward = self._around("reward kernel", reward)
 
   def read(self) -> list[int]:
     torch.cuda.synchronize(self.device)

@@ -1,0 +1,251 @@
+"""How one update runs: the losses of losses.py as stages (eager or compiled), their backward
+passes and FlatAdam steps, on CUDA streams ordered by events, capturable as one CUDA graph.
+
+In program order (the order of a single stream: the CPU, or `UpdateSchedule(streams="single")`):
+
+  1. inputs          x, x' (policy inputs), the masked-mean weights, alpha
+  2. disc            the discriminator's loss and logits -> the DIAYN reward (Warp kernel); its step
+  3. critic_targets  the bootstrap from the actor at s' and the target critic
+  4. critic_q        Q1, Q2 at (s, z, a); critic_loss against reward + bootstrap; the critic's step
+                     (its kernel also moves the target critic)
+  5. actor           the actor's and alpha's losses; their steps. update_order=simultaneous reads
+                     the critic before its step (the paper's code), sequential after it (CleanRL)
+  6. the metric sums, on the main stream once every branch has joined
+
+With streams="side" (the default) on CUDA, 2, 3 and (simultaneous) 5 run on their own streams
+beside 4. Events order every cross-stream read: the critic's loss waits for the reward and the
+bootstrap; the actor's step for the bootstrap (which reads the actor); the critic's step for the
+actor's backward pass (which reads the critic); every step for its bias corrections, computed
+first on the discriminator's stream. docs/benchmarks.md gives what the side streams buy.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from typing import Literal
+
+import torch
+
+from diayn_warp.diayn import losses
+from diayn_warp.diayn.skills import policy_input
+
+Streams = Literal["side", "single"]
+SIDE_STREAMS = ("actor", "disc", "target")
+METRICS = ("loss/critic", "loss/actor", "loss/alpha", "loss/discriminator", "train/reward", "train/entropy",
+           "train/disc_accuracy", "train/q")  # fmt: skip
+
+
+def eager_stages(agent) -> dict:
+  """The update's stages on `agent`'s networks: losses.py's functions under the agent's autocast.
+  Free of optimizer steps and host syncs, so that torch.compile can fuse each one's forward and backward."""
+  sac, autocast = agent.sac_cfg, agent.autocast
+
+  def inputs(obs, next_obs, skill, valid, log_alpha):
+    k = agent.num_skills
+    return policy_input(obs, skill, k), policy_input(next_obs, skill, k), losses.mean_weights(valid), log_alpha.exp()
+
+  def critic_targets(x_next, terminated, alpha, noise_next):
+    with autocast():
+      return losses.soft_bootstrap(agent.actor, agent.critic_target, x_next, terminated, alpha, sac.gamma, noise_next)
+
+  def critic_q(x, action):
+    with autocast():
+      return agent.critic(x, action)
+
+  def actor(x, weights, log_alpha, noise_pi):
+    with autocast():
+      return losses.actor_loss(agent.actor, agent.critic, x, weights, log_alpha, agent.target_entropy, noise_pi)
+
+  def disc(disc_x, skill, weights):
+    with autocast():
+      return losses.discriminator_loss(agent.discriminator, disc_x, skill, weights)
+
+  return {"inputs": inputs, "critic_targets": critic_targets, "critic_q": critic_q, "critic_loss": losses.critic_loss,
+          "actor": actor, "disc": disc}  # fmt: skip
+
+
+def compiled_stages(agent, backend: str = "inductor", autotune: bool = False, inductor: dict | None = None) -> dict:
+  """eager_stages under torch.compile (each compiled at its first call, so a captured update
+  replays compiled kernels). Same math, but for the critics' 1-wide output layer, a float32 dot
+  product when compiled (under bf16 its Q values are not rounded to bf16 as the eager product's).
+  Inductor runs independent small kernels as one (combo kernels), and with `autotune` (CUDA only)
+  benchmarks Triton matrix-product templates with fused epilogues against cuBLAS at compile time.
+  `inductor`: further inductor settings, over these."""
+  cuda = agent.device_type == "cuda"
+  if backend == "inductor" and cuda and not _has_triton():
+    raise ValueError("--compile-update on CUDA needs Triton (pip install triton, or run without --compile-update)")
+  if autotune and not cuda:
+    raise ValueError("--compile-autotune tunes CUDA matrix products: use it with --device cuda")
+  options = None
+  if backend == "inductor":  # torch.compile's options override the global inductor config
+    import torch._inductor.config as inductor_config
+
+    # a setting that an older torch (pyproject allows >= 2.4) lacks is left out, not an error
+    ours = {"combo_kernels": True, "max_autotune_gemm": autotune}
+    options = {**{key: value for key, value in ours.items() if hasattr(inductor_config, key)}, **(inductor or {})}
+  return {name: torch.compile(fn, backend=backend, dynamic=False, fullgraph=True, options=options)
+          for name, fn in eager_stages(agent).items()}  # fmt: skip
+
+
+def _has_triton() -> bool:
+  try:
+    from torch.utils._triton import has_triton
+  except ImportError:
+    return False
+  return has_triton()
+
+
+def _noise(batch: dict[str, torch.Tensor], key: str) -> torch.Tensor:
+  """The batch's standard-normal column `key` when it has one, else fresh noise of the action's shape."""
+  return batch[key] if key in batch else torch.randn_like(batch["action"])
+
+
+# Stream helpers: with no stream (the CPU, or one stream) each is a no-op and the work runs in order.
+def _on(stream):
+  return torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext()
+
+
+def _record(stream):
+  return stream.record_event() if stream is not None else None
+
+
+def _wait(stream, event) -> None:
+  if stream is not None and event is not None:
+    stream.wait_event(event)
+
+
+class UpdateSchedule:
+  """Runs one update of a DIAYNAgent's stages: on one stream, or (CUDA, streams="side") its
+  independent branches on side streams."""
+
+  def __init__(self, streams: Streams = "side", priorities: dict[str, int] | None = None):
+    """priorities: CUDA priorities of the side streams by name in SIDE_STREAMS (lower goes first
+    where kernels contend; 0 is the default and the lowest)."""
+    if streams not in ("side", "single"):
+      raise ValueError(f"update streams must be 'side' or 'single' (got {streams!r})")
+    unknown = set(priorities or {}) - set(SIDE_STREAMS)
+    if unknown:
+      raise ValueError(f"stream priorities: unknown streams {sorted(unknown)}; the side streams are {', '.join(SIDE_STREAMS)}")
+    self.streams, self.priorities = streams, dict(priorities or {})
+    self._side: tuple[torch.cuda.Stream, ...] | None = None
+
+  def side_streams(self, device: torch.device) -> tuple:
+    """(actor, discriminator, critic targets) CUDA streams of this device, made once; Nones on the
+    CPU and with streams="single"."""
+    if device.type != "cuda" or self.streams == "single":
+      return None, None, None
+    if self._side is None or self._side[0].device != device:
+      self._side = tuple(torch.cuda.Stream(device, priority=self.priorities.get(name, 0)) for name in SIDE_STREAMS)
+    return self._side
+
+  def run(self, agent, batch: dict[str, torch.Tensor], update_discriminator: bool = True,
+          sums: torch.Tensor | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
+    """One update (DIAYNAgent.update says what it takes and returns)."""
+    stages, skill = agent.stages, batch["skill"]
+    log_alpha = agent.log_alpha.detach()  # a view: its readers run before alpha's step on their stream
+    x, x_next, weights, alpha = stages["inputs"](batch["obs"], batch["next_obs"], skill, batch["valid"], log_alpha)
+    stored_reward = "reward" in batch
+    # The discriminator's branch writes the reward into this main-stream block, which the critic reads.
+    reward = batch["reward"] if stored_reward else torch.empty_like(weights)
+    main = torch.cuda.current_stream(x.device) if x.device.type == "cuda" else None
+    actor_stream, disc_stream, target_stream = self.side_streams(x.device)
+    sequential = agent.sac_cfg.update_order == "sequential"
+    if sequential:
+      actor_stream = None
+    side = [s for s in (actor_stream, disc_stream, target_stream) if s is not None]
+    stepped = [opt for opt in (agent.critic_opt, agent.actor_opt, agent.alpha_opt, agent.disc_opt if update_discriminator else None)
+               if opt is not None]  # fmt: skip
+    for stream in side:
+      stream.wait_stream(main)
+    try:
+      with _on(disc_stream):
+        # The steps' bias corrections first, off the steps' streams: each step is then one kernel.
+        for opt in stepped:
+          opt.begin_step()
+        coefficients = _record(disc_stream)
+        # The reward from the logits of the discriminator's loss: its weights before the step.
+        disc_loss, disc_acc, logits = stages["disc"](agent.disc_input(batch), skill, weights)
+        reward_ready = None
+        if not stored_reward:
+          losses.diayn_reward(logits, skill, agent.log_p_z, out=reward)
+          reward_ready = _record(disc_stream)
+        if update_discriminator:
+          agent.disc_opt.zero_grad(set_to_none=True)
+          disc_loss.backward(agent.unit_grad)
+          agent.disc_opt.step()
+      with _on(target_stream):
+        # Noise is drawn on the stream that reads it (not before the fork, where every branch would
+        # wait for it); noise_next before noise_pi in both orders: the draws of an up-front order.
+        bootstrap = stages["critic_targets"](x_next, batch["terminated"], alpha, _noise(batch, "noise_next"))
+        targets_ready = _record(target_stream)
+
+      def critic_loss():
+        q1, q2 = stages["critic_q"](x, batch["action"])
+        _wait(main, reward_ready)
+        _wait(main, targets_ready)
+        return stages["critic_loss"](q1, q2, bootstrap, reward, weights)
+
+      def critic_step(loss, actor_read=None):
+        agent.critic_opt.zero_grad(set_to_none=True)
+        loss.backward(agent.unit_grad)
+        _wait(main, actor_read)
+        _wait(main, coefficients)
+        agent.critic_opt.step()
+
+      actor_backward = functools.partial(self._actor_backward, agent, x, weights, log_alpha, batch)
+      if sequential:
+        q_loss, q_mean, reward_mean = critic_loss()
+        critic_step(q_loss)
+        pi_loss, entropy, alpha_loss, alpha_grad = actor_backward()
+        agent.actor_opt.step()
+        alpha_loss = self._alpha_step(agent, alpha_loss, alpha_grad)
+      else:
+        with _on(actor_stream):
+          pi_loss, entropy, alpha_loss, alpha_grad = actor_backward()
+          critic_read = _record(actor_stream)
+        q_loss, q_mean, reward_mean = critic_loss()
+        with _on(actor_stream):
+          _wait(actor_stream, targets_ready)  # the bootstrap read the actor
+          _wait(actor_stream, coefficients)
+          agent.actor_opt.step()
+          alpha_loss = self._alpha_step(agent, alpha_loss, alpha_grad)
+        critic_step(q_loss, critic_read)
+    except BaseException:
+      # A failed capture ran none of it, so its eager retry begins the steps again. An eager update
+      # counted them already: the begun ones are kept for the retry, not counted twice.
+      if main is not None and torch.cuda.is_current_stream_capturing():
+        for opt in stepped:
+          opt.forget_begun_step()
+      raise
+    finally:  # joined even on an error: later work on main must not overtake a branch
+      for stream in side:
+        main.wait_stream(stream)
+    values = (q_loss, pi_loss, alpha_loss, disc_loss, reward_mean, entropy, disc_acc, q_mean)
+    metrics = {key: value.detach() for key, value in zip(METRICS, values)}
+    if sums is not None:  # after the join: every branch's metrics are written
+      sums.add_(torch.stack([value.float() for value in metrics.values()]))
+    return metrics
+
+  @staticmethod
+  def _actor_backward(agent, x, weights, log_alpha, batch):
+    """The actor's loss and its gradient (the critic's weights get none), the entropy, alpha's loss
+    and gradient; on the current stream, which draws the policy's noise."""
+    noise_pi = _noise(batch, "noise_pi")
+    agent.critic.requires_grad_(False)  # the actor loss needs gradients through Q's input only
+    try:  # a failed capture must not leave the critic frozen for the eager fallback
+      loss, entropy, alpha_loss, alpha_grad = agent.stages["actor"](x, weights, log_alpha, noise_pi)
+      agent.actor_opt.zero_grad(set_to_none=True)
+      loss.backward(agent.unit_grad)
+    finally:
+      agent.critic.requires_grad_(True)
+    return loss, entropy, alpha_loss, alpha_grad
+
+  @staticmethod
+  def _alpha_step(agent, alpha_loss, alpha_grad) -> torch.Tensor:
+    """Adam on log alpha from the actor stage's gradient; alpha's loss, or zero when alpha is fixed."""
+    if agent.alpha_opt is None:
+      return agent.fixed_alpha_loss
+    agent.log_alpha.grad = alpha_grad
+    agent.alpha_opt.step()
+    return alpha_loss
