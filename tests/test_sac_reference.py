@@ -14,6 +14,7 @@ boolean indexing, not weighted by zero. update_order=simultaneous takes the acto
 the critic before its step (the paper's code); sequential from the critic just stepped (CleanRL).
 """
 
+import dataclasses
 import functools
 import math
 
@@ -58,8 +59,10 @@ class Reference:
     prefixes = {"actor": ("actor.",), "critic": ("q0.", "q1."), "disc": ("disc.",), "alpha": ("log_alpha",)}
     self.groups = {name: [v for k, v in self.p.items() if k.startswith(p)] for name, p in prefixes.items()}
     self.opt = {name: torch.optim.Adam(g, lr=disc.lr if name == "disc" else sac.lr) for name, g in self.groups.items()}
-    self.target_entropy = -float(ACT) if sac.target_entropy is None else sac.target_entropy
+    self.target_entropy = agent.target_entropy
     self.layers = len(sac.hidden) + 1
+    self.scale, self.bias = agent.actor.action_scale.double(), agent.actor.action_bias.double()
+    self.num_skills, self.disc_layers = agent.num_skills, len(disc.hidden) + 1
 
   def mlp(self, x, prefix, layers):
     for i in range(layers):
@@ -73,8 +76,7 @@ class Reference:
     mean, raw = (h @ self.p[f"actor.{head}.w"].T + self.p[f"actor.{head}.b"] for head in ("mean", "log_std"))
     lo, hi = self.sac.log_std_min, self.sac.log_std_max
     std = (lo + 0.5 * (hi - lo) * (torch.tanh(raw) + 1)).exp()  # CleanRL's log-std squash
-    scale, bias = ((HIGH - LOW) / 2).double(), ((HIGH + LOW) / 2).double()
-    squash = [TanhTransform(cache_size=1), AffineTransform(bias, scale, cache_size=1)]
+    squash = [TanhTransform(cache_size=1), AffineTransform(self.bias, self.scale, cache_size=1)]
     a = mean + std * noise
     for t in squash:
       a = t(a)  # cached: log_prob inverts through the cache, not atanh
@@ -93,12 +95,12 @@ class Reference:
     b = {k: v.double() if v.is_floating_point() else v for k, v in batch.items()}
     valid = b["valid"] > 0.5
     b = {k: v[valid] for k, v in b.items()}  # the valid rows only
-    z = F.one_hot(b["skill"], K).double()
+    z = F.one_hot(b["skill"], self.num_skills).double()
     x, x_next = torch.cat([b["obs"], z], -1), torch.cat([b["next_obs"], z], -1)
     alpha = self.p["log_alpha"].detach().exp()
-    logits = self.mlp(b["next_feat" if self.disc_on == "next_state" else "feat"], "disc", self.layers)
+    logits = self.mlp(b["next_feat" if self.disc_on == "next_state" else "feat"], "disc", self.disc_layers)
     disc_loss = F.cross_entropy(logits, b["skill"])
-    reward = F.log_softmax(logits, -1).detach().gather(1, b["skill"][:, None]).squeeze(1) - math.log(1 / K)
+    reward = F.log_softmax(logits, -1).detach().gather(1, b["skill"][:, None]).squeeze(1) - math.log(1 / self.num_skills)
     with torch.no_grad():
       a_next, logp_next = self.pi(x_next, b["noise_next"])
       soft_v = torch.min(*self.qs(x_next, a_next, "q_target")) - alpha * logp_next
@@ -186,3 +188,51 @@ def test_update_matches_a_plain_pytorch_sac_reference(order, autotune, on):
       for name, value in ref.p.items():
         torch.testing.assert_close(agent_now[name].detach().double(), value.detach(), atol=2e-6, rtol=1e-5,
                                    msg=lambda m, where=f"{name} after {step} update(s)": f"{where}: {m}")  # fmt: skip
+
+
+def reference_metrics(agent: DIAYNAgent, sac: SACConfig, disc: DiscriminatorConfig, batch) -> dict[str, float]:
+  """The reference's losses and metrics for one update of `agent` as it stands (online and target
+  weights, alpha) on `batch`."""
+  ref = Reference(sac, disc, agent)
+  now = agent_params(agent)
+  with torch.no_grad():
+    for name in ref.targets:
+      ref.p[name].copy_(now[name].detach().double())
+    ref.p["log_alpha"].copy_(agent.log_alpha.detach().double())
+  return {key: float(value) for key, value in ref.update({k: v.detach().clone() for k, v in batch.items()}).items()}
+
+
+def test_a_runs_logged_metrics_are_the_losses_recomputed_from_its_batches(tmp_path):
+  """What a run logs (the device sums of every update since the last record, over their count) is
+  the mean of the reference's losses and metrics, each recomputed from the batch that update drew
+  and the weights it started from."""
+  from diayn_warp.train import Runner
+  from tests.run_configs import small_run_config, tiny_disc, tiny_sac
+
+  sac, disc = dataclasses.replace(tiny_sac(), autotune_alpha=True), tiny_disc()
+  runner = Runner(small_run_config(tmp_path, worlds=4, skills=3, learning_starts=0, batch_size=32, sac=sac, disc=disc,
+                                   updates_per_iteration=2, export=False))  # fmt: skip
+  sample, update, g = runner.replay.sample, runner.agent.update, torch.Generator().manual_seed(5)
+  expected = []
+
+  def sample_with_noise(n):
+    batch = sample(n)
+    act = batch["action"].shape[1]
+    return {**batch, "noise_next": torch.randn(n, act, generator=g), "noise_pi": torch.randn(n, act, generator=g)}
+
+  def checked_update(batch, update_discriminator=True, sums=None):
+    expected.append(reference_metrics(runner.agent, runner.cfg.sac, runner.cfg.disc, batch))
+    return update(batch, update_discriminator, sums)
+
+  runner.replay.sample, runner.agent.update = sample_with_noise, checked_update
+  while runner.replay.size < 32:
+    runner.collect()
+  for _ in range(3):
+    runner.collect()
+    runner.update()
+  record = runner._log(0.0, 0.0)
+  assert len(expected) == 6
+  for key in DIAYNAgent.METRICS:
+    mean = sum(e[key] for e in expected) / len(expected)
+    assert record[key] == pytest.approx(mean, rel=1e-5, abs=1e-6), key
+  assert max(abs(e["loss/critic"] - expected[0]["loss/critic"]) for e in expected) > 1e-3  # six different updates
