@@ -221,3 +221,33 @@ def test_collection_profile_runs_each_stage_on_the_cpu():
   own = r["kernels"]["collection"]["collection's own"]
   assert "aten::addmm" in {row["name"] for row in own["rows"]}
   assert own["kernels"] > 10 and "us_per_step" not in r
+
+
+def test_check_update_passes_the_update_and_catches_metric_sums_that_read_too_early(monkeypatch):
+  """check_update's comparison on the CPU (eager, one stream): the update as trained matches the
+  single-stream recomputation; sums that add the previous update's critic loss (what a read racing
+  ahead of its writer returns) fail it."""
+  from types import SimpleNamespace as Args
+
+  import check_update
+  import torch
+
+  from diayn_warp.diayn.update import UpdateSchedule
+
+  args = Args(device="cpu", updates=3, batch=64, skills=4, obs_dim=5, act_dim=2, hidden=[16], seed=0)
+  batches = check_update.make_batches(args, args.updates)
+  mode = check_update.Mode.parse("fp32-eager-cublas-simultaneous")
+  assert check_update.check_mode(args, mode, batches)
+  run = UpdateSchedule.run
+  previous = {}
+
+  def stale_critic_loss(self, agent, batch, update_discriminator=True, sums=None):
+    metrics = run(self, agent, batch, update_discriminator, None)
+    if sums is not None:
+      stale = {**metrics, "loss/critic": previous.get("loss/critic", torch.zeros(()))}
+      sums.add_(torch.stack([stale[key].float() for key in agent.METRICS]))
+    previous.update(metrics)
+    return metrics
+
+  monkeypatch.setattr(UpdateSchedule, "run", stale_critic_loss)
+  assert not check_update.check_mode(args, mode, batches)

@@ -7,7 +7,8 @@
 # (train-hc, train-ant, uses-hc and uses-ant run one half of a stage.) Two more stages hold the
 # speed measurements of docs/benchmarks.md (issue #7):
 #
-#   bash tools/gpu_results.sh check RUNS    # captured vs eager collection and update
+#   bash tools/gpu_results.sh check RUNS    # captured vs eager collection and update; check_update's 16
+#                                           # modes; compute-sanitizer racecheck and synccheck
 #   bash tools/gpu_results.sh bench RUNS    # bench_train: half_cheetah, ant, humanoid
 #   bash tools/gpu_results.sh profile RUNS  # profile_update / profile_collection: kernels and busy time of one
 #                                           # update and of one collection step
@@ -81,6 +82,16 @@ if [ "$stage" = check ]; then
   check=0
   python tools/check_train_graphs.py --env half_cheetah --worlds 1024 --device "$DEVICE" | tee "$RUNS/check_train_graphs.txt" || check=1
   python tools/check_train_graphs.py --env half_cheetah --worlds 1024 --device "$DEVICE" --compile | tee "$RUNS/check_train_graphs-compiled.txt" || check=1
+  # The update in all 16 modes against eager single-stream recomputations, weights and metrics.
+  python tools/check_update.py --device "$DEVICE" | tee "$RUNS/check_update.txt" || check=1
+  # The fast path under the sanitizer's race and sync checks (small: every access is instrumented).
+  if command -v compute-sanitizer >/dev/null; then
+    for tool in racecheck synccheck; do
+      compute-sanitizer --tool $tool --error-exitcode 3 python tools/check_update.py --device "$DEVICE" --batch 1024 \
+        --updates 2 --modes bf16-compiled-cublaslt-simultaneous fp32-eager-cublas-sequential 2>&1 | tail -n 4 | tee "$RUNS/sanitizer-$tool.txt" \
+        || check=1
+    done
+  fi
   [ "$check" = 0 ] || { echo "gpu_results.sh check: captured and eager differ (see above)" >&2; exit 1; }
 fi
 if [ "$stage" = bench ]; then

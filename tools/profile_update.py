@@ -153,6 +153,10 @@ def profile_update(args) -> dict:
   if args.compile:
     agent.stages = agent.compiled_stages(autotune=args.autotune, inductor=args.inductor_config)
   agent.bf16 = args.bf16 and cuda
+  if args.streams != "side":
+    from diayn_warp.diayn.update import UpdateSchedule
+
+    agent.schedule = UpdateSchedule(args.streams)
   update = runner._update_launches
   for _ in range(5):  # compile and warm up outside the profile
     update()
@@ -172,7 +176,7 @@ def profile_update(args) -> dict:
   matmul = [row for row in rows if any(tag in row["name"].lower() for tag in _MATMUL)]
   device_name = torch.cuda.get_device_name(args.device) if cuda else "cpu"
   result = {
-    "env": args.env, "batch": args.batch, "hidden": list(args.hidden), "skills": args.skills, "compile": args.compile,
+    "env": args.env, "batch": args.batch, "hidden": list(args.hidden), "skills": args.skills, "compile": args.compile, "streams": args.streams,
     "update_order": args.update_order, "autotune": args.autotune, "cublaslt": args.cublaslt, "inductor": args.inductor_config,
     "stream_priorities": args.priorities, "bf16": agent.bf16, "device": device_name,
     "kernels_per_update": sum(row["per_update"] for row in rows),
@@ -225,7 +229,7 @@ def report(r: dict) -> None:
   unit = "kernels" if r["device"] != "cpu" else "aten op calls"
   print(f"{r['env']}, batch {r['batch']}, hidden {tuple(r['hidden'])}, {r['skills']} skills, {r['device']}, "
         f"compiled stages {r['compile']} (autotune {r['autotune']}), bf16 {r['bf16']}, cuBLASLt {r['cublaslt']}, "
-        f"inductor {r.get('inductor') or 'defaults'}, stream priorities {r.get('stream_priorities') or 'defaults'}")  # fmt: skip
+        f"streams {r.get('streams', 'side')}, inductor {r.get('inductor') or 'defaults'}, stream priorities {r.get('stream_priorities') or 'defaults'}")  # fmt: skip
   print(f"{unit} per update: {r['kernels_per_update']:.0f} ({r['matmul_kernels_per_update']:.0f} matrix products)")
   print(f"busy per update: {r['busy_us_per_update']:.1f} us ({r['matmul_us_per_update']:.1f} us in matrix products)")
   if "graph_us_per_update" in r:
@@ -263,6 +267,8 @@ def main() -> int:
   parser.add_argument("--priority", action="append", default=[], metavar="STREAM=INT",
                       help="(CUDA) a priority for one of the update's streams (main, actor, disc, target): lower runs first "
                            "when their kernels contend, 0 is the default; repeatable")
+  parser.add_argument("--streams", choices=("side", "single"), default="side",
+                      help="the update's branches on side streams (the trainer's) or all on one stream")
   parser.add_argument("--top", type=int, default=15, help="kernels listed")
   parser.add_argument("--out", default=None, help="append the result as a JSON line to this file")
   args = parser.parse_args()
