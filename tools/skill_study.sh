@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# The locomotion study of docs/results.md: arms of `diayn-warp train` run side by side on one GPU,
+# each for SECONDS of its own clock (--time-limit; compile and capture included), then one table
+# row per arm from its last evaluation (tools/skill_study.py).
+#
+#   bash tools/skill_study.sh RUNS SECONDS ARM [ARM ...]
+#   bash tools/skill_study.sh runs/study 480 hc-obs hc-xy hc-vx hc-vx-alpha0.1 ant-xy ant-vxy
+#
+# Arms run concurrently and share the card, so each gets a fraction of it: compare arms of one
+# call with each other, not with a run that had the card alone.
+set -euo pipefail
+[ $# -ge 3 ] || { echo "usage: skill_study.sh RUNS SECONDS ARM [ARM ...]" >&2; exit 2; }
+RUNS=$1 SECONDS_LIMIT=$2; shift 2
+[[ $SECONDS_LIMIT =~ ^[0-9]+$ ]] || { echo "skill_study.sh: SECONDS must be whole seconds (got '$SECONDS_LIMIT')" >&2; exit 2; }
+DEVICE=${DEVICE:-cuda}
+# 1024 worlds x 8 updates per collected batch: the update-to-data ratio that made ant skills walk
+# apart (docs/results.md); the fast update (compiled, bf16, cuBLASLt).
+read -r -a FAST <<< "${FAST---compile-update --bf16 --cublaslt}"  # FAST= on the CPU
+COMMON=(--device "$DEVICE" --worlds "${WORLDS:-1024}" --updates-per-iteration "${UTD:-8}" "${FAST[@]}" --no-save-buffer --eval-episodes-per-skill 1 --eval-steps 1000 --log-interval "${LOG_INTERVAL:-2000000}"
+        --no-progress --no-report --time-limit "$SECONDS_LIMIT" --out "$RUNS")
+HC=(--env half_cheetah --skills 50)
+ANT=(--env ant --skills 10)
+# x-velocity of the root: half_cheetah's observation entry 8 (qvel[0]); ant's 13 and 14 (qvel[0:2]).
+declare -A ARMS=(
+  [hc-obs]="${HC[*]} --sac.autotune-alpha"
+  [hc-obs-alpha0.1]="${HC[*]}"
+  [hc-xy]="${HC[*]} --disc.input xy --sac.autotune-alpha"
+  [hc-vx]="${HC[*]} --disc.input indices --disc.indices 8 --sac.autotune-alpha"
+  [hc-vx-alpha0.1]="${HC[*]} --disc.input indices --disc.indices 8"
+  [hc-obsxy]="${HC[*]} --include-xy --sac.autotune-alpha"
+  [ant-xy]="${ANT[*]} --disc.input xy --sac.autotune-alpha"
+  [ant-vxy]="${ANT[*]} --disc.input indices --disc.indices 13 14 --sac.autotune-alpha"
+  [ant-xy-alpha0.1]="${ANT[*]} --disc.input xy"
+)
+for arm in "$@"; do
+  [ -n "${ARMS[$arm]:-}" ] || { echo "skill_study.sh: unknown arm '$arm' (arms: ${!ARMS[*]})" >&2; exit 2; }
+done
+mkdir -p "$RUNS"
+pids=()
+for arm in "$@"; do
+  # shellcheck disable=SC2086
+  python -m diayn_warp.cli train ${ARMS[$arm]} ${EXTRA:-} "${COMMON[@]}" --run-name "$arm" > "$RUNS/$arm.log" 2>&1 &
+  pids+=($!)
+done
+status=0
+for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+runs=()
+for arm in "$@"; do runs+=("$RUNS/$arm"); tail -n 3 "$RUNS/$arm.log"; done
+python tools/skill_study.py "${runs[@]}" | tee "$RUNS/study.md"
+exit $status
