@@ -326,3 +326,25 @@ def test_an_old_bundle_exported_again_gains_the_clip_and_keeps_its_skills(tmp_pa
     assert after.manifest[key] == before.manifest[key], key
   old_weights, new_weights = load_file(str(old / "weights.safetensors")), load_file(str(after.path / "weights.safetensors"))
   assert old_weights.keys() == new_weights.keys() and all(np.array_equal(old_weights[k], new_weights[k]) for k in old_weights)
+
+
+def test_a_normalized_discriminator_exports_its_statistics(tmp_path):
+  """disc.normalize: the running statistics travel in discriminator.onnx and weights.safetensors;
+  the ONNX logits and the torch-side loader's are the trained agent's."""
+  from diayn_warp.uses.frozen import FrozenSkills
+
+  torch.manual_seed(2)
+  disc = DiscriminatorConfig(hidden=(32,), normalize=True)
+  cfg = TrainConfig(env="half_cheetah", skills=4, disc=disc, sac=SACConfig(hidden=(32,)))
+  features = FeatureSpec.resolve(disc, _env_info(5, 3)["obs_names"])
+  agent = DIAYNAgent(5, 3, 4, features, -np.ones(3), np.ones(3), cfg.sac, disc, "cpu")
+  for _ in range(1000):
+    agent.discriminator.observe(torch.randn(64, 5) * 0.02 + 3.0, torch.full((64,), 1 / 64))
+  path = write_bundle(agent, _env_info(5, 3), cfg, {}, tmp_path / "n.skills")
+  obs = torch.randn(16, 5) * 0.02 + 3.0
+  with torch.no_grad():
+    logits = agent.discriminator(obs)
+    loaded = FrozenSkills.load(path, "cpu").discriminator(obs)
+  assert float(agent.discriminator.feature_var.max()) < 1e-3  # far from the identity's 1
+  assert np.abs(SkillLibrary.load(path).skill_logits(obs.numpy()) - logits.numpy()).max() <= 1e-4
+  assert torch.allclose(loaded, logits, atol=1e-6)

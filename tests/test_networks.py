@@ -260,3 +260,29 @@ def test_a_trunk_acting_on_cuda_fuses_each_relu_into_its_product_with_the_same_v
   assert torch.allclose(fused, layers, atol=1e-6) and (fused == 0).any() and (fused > 0).any()
   assert torch.allclose(sliced, sliced_ref, atol=1e-6) and (sliced_ref == 0).any()
   assert isinstance(net[1:], networks.Trunk) and list(net.state_dict()) == ["0.weight", "0.bias", "2.weight", "2.bias"]
+
+
+def test_a_normalized_discriminator_standardizes_its_input_with_running_statistics():
+  """disc.normalize: observe() moves the running mean and variance 1% of the way to each batch's
+  masked statistics; logits are those of the standardized features, so features 100x smaller
+  with a shifted mean give the same logits once the statistics have followed them."""
+  from diayn_warp.diayn.networks import Discriminator
+
+  torch.manual_seed(0)
+  disc = Discriminator(2, 5, (16,), normalize=True)
+  g = torch.Generator().manual_seed(1)
+  x = torch.randn(512, 2, generator=g) * torch.tensor([0.01, 0.03]) + torch.tensor([2.0, -1.0])
+  weights = torch.full((512,), 1 / 500)
+  weights[500:] = 0.0  # masked rows count in no statistic
+  x[500:] = 1e6
+  disc.observe(x, weights)
+  assert torch.allclose(disc.feature_mean, 0.01 * x[:500].mean(0), rtol=1e-5)
+  for _ in range(2000):
+    disc.observe(x, weights)
+  assert torch.allclose(disc.feature_mean, x[:500].mean(0), rtol=1e-4)
+  assert torch.allclose(disc.feature_var, x[:500].var(0, unbiased=False), rtol=1e-3)
+  plain = Discriminator(2, 5, (16,))
+  plain.net.load_state_dict(disc.net.state_dict())
+  standardized = (x[:500] - x[:500].mean(0)) / x[:500].std(0, unbiased=False)
+  assert torch.allclose(disc(x[:500]), plain(standardized), atol=1e-3)
+  assert set(Discriminator(2, 5, (16,)).state_dict()) == set(plain.state_dict())  # off: no buffers, old bundles load

@@ -25,10 +25,13 @@ declare -A ARMS=(
   [hc-obs]="${HC[*]} --sac.autotune-alpha"
   [hc-obs-alpha0.1]="${HC[*]}"
   [hc-xy]="${HC[*]} --disc.input xy --sac.autotune-alpha"
+  [hc-xy-norm]="${HC[*]} --disc.input xy --disc.normalize --sac.autotune-alpha"
+  [hc-vx-norm]="${HC[*]} --disc.input indices --disc.indices 8 --disc.normalize --sac.autotune-alpha"
   [hc-vx]="${HC[*]} --disc.input indices --disc.indices 8 --sac.autotune-alpha"
   [hc-vx-alpha0.1]="${HC[*]} --disc.input indices --disc.indices 8"
   [hc-obsxy]="${HC[*]} --include-xy --sac.autotune-alpha"
   [ant-xy]="${ANT[*]} --disc.input xy --sac.autotune-alpha"
+  [ant-xy-norm]="${ANT[*]} --disc.input xy --disc.normalize --sac.autotune-alpha"
   [ant-vxy]="${ANT[*]} --disc.input indices --disc.indices 13 14 --sac.autotune-alpha"
   [ant-xy-alpha0.1]="${ANT[*]} --disc.input xy"
 )

@@ -45,7 +45,7 @@ class DIAYNAgent(nn.Module):
     self.actor = Actor(in_dim, act_dim, sac.hidden, action_low, action_high, (sac.log_std_min, sac.log_std_max))
     self.critic = TwinQ(in_dim, act_dim, sac.hidden)
     self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-    self.discriminator = Discriminator(features.dim, num_skills, disc.hidden)
+    self.discriminator = Discriminator(features.dim, num_skills, disc.hidden, disc.normalize)
     self.log_alpha = nn.Parameter(torch.tensor(math.log(sac.alpha)), requires_grad=sac.autotune_alpha)
     self.target_entropy = sac.target_entropy if sac.target_entropy is not None else -float(act_dim)
     self.to(device)

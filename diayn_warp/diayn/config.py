@@ -72,6 +72,8 @@ class DiscriminatorConfig:
   """Hidden layer widths."""
   lr: float = 3e-4
   """Adam learning rate."""
+  normalize: bool = False
+  """Standardize the features with running statistics of the batches it trains on: a feature of small spread (a centre of mass that has barely left the start) comes in at unit scale."""
   reward_at_collection: bool = False
   """Store the reward computed when the transition was collected instead of recomputing it."""
 

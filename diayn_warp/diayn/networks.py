@@ -273,11 +273,32 @@ def upgrade_twin_q_adam_state(state: dict) -> dict:
 
 
 class Discriminator(nn.Module):
-  """q(z | features): logits over the K skills."""
+  """q(z | features): logits over the K skills; with `normalize`, of the features standardized by
+  running statistics (buffers, so the exported graph and the bundle's weights carry them)."""
 
-  def __init__(self, feat_dim: int, num_skills: int, hidden):
+  STATS_RATE = 0.01  # per update: the statistics follow features that spread as skills learn to move
+
+  def __init__(self, feat_dim: int, num_skills: int, hidden, normalize: bool = False):
     super().__init__()
     self.net = mlp(feat_dim, hidden, num_skills)
+    self.normalize = normalize
+    if normalize:
+      self.register_buffer("feature_mean", torch.zeros(feat_dim))
+      self.register_buffer("feature_var", torch.ones(feat_dim))
 
   def forward(self, features: torch.Tensor) -> torch.Tensor:
+    if self.normalize:
+      features = (features - self.feature_mean) * torch.rsqrt(self.feature_var + 1e-8)  # small: features of 1 cm spread stay unit-scale
     return self.net(features)
+
+  @torch.no_grad()
+  def observe(self, features: torch.Tensor, weights: torch.Tensor) -> None:
+    """Moves the running mean and variance towards a batch's (weights: the update's masked-mean
+    weights, summing to 1); in place on the device, so it can be captured. No-op unless normalize."""
+    if not self.normalize:
+      return
+    w = weights[:, None].to(self.feature_mean.dtype)
+    mean = (features.float() * w).sum(0)
+    var = ((features.float() - mean) ** 2 * w).sum(0)
+    self.feature_mean.lerp_(mean, self.STATS_RATE)
+    self.feature_var.lerp_(var, self.STATS_RATE)

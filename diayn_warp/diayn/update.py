@@ -4,7 +4,8 @@ passes and FlatAdam steps, on CUDA streams ordered by events, capturable as one 
 In program order (the order of a single stream: the CPU, or `UpdateSchedule(streams="single")`):
 
   1. inputs          x, x' (policy inputs), the masked-mean weights, alpha
-  2. disc            the discriminator's loss and logits -> the DIAYN reward (Warp kernel); its step
+  2. disc            (its input statistics, with disc.normalize) the discriminator's loss and logits ->
+                     the DIAYN reward (Warp kernel); its step
   3. critic_targets  the bootstrap from the actor at s' and the target critic
   4. critic_q        Q1, Q2 at (s, z, a); critic_loss against reward + bootstrap; the critic's step
                      (its kernel also moves the target critic)
@@ -165,7 +166,9 @@ class UpdateSchedule:
           opt.begin_step()
         coefficients = _record(disc_stream)
         # The reward from the logits of the discriminator's loss: its weights before the step.
-        disc_loss, disc_acc, logits = stages["disc"](agent.disc_input(batch), skill, weights)
+        disc_x = agent.disc_input(batch)
+        agent.discriminator.observe(disc_x, weights)  # its input statistics, with --disc.normalize
+        disc_loss, disc_acc, logits = stages["disc"](disc_x, skill, weights)
         reward_ready = None
         if not stored_reward:
           losses.diayn_reward(logits, skill, agent.log_p_z, out=reward)

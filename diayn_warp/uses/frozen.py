@@ -58,7 +58,7 @@ class FrozenSkills:
     in_dim = lib.obs_dim + lib.num_skills
     actor = Actor(in_dim, lib.act_dim, cfg.sac.hidden, lib.action_low, lib.action_high,
                   (cfg.sac.log_std_min, cfg.sac.log_std_max))  # fmt: skip
-    discriminator = Discriminator(lib.feat_dim, lib.num_skills, cfg.disc.hidden)
+    discriminator = Discriminator(lib.feat_dim, lib.num_skills, cfg.disc.hidden, cfg.disc.normalize)
     weights = load_file(str(lib.path / "weights.safetensors"))
     load_prefixed(actor, weights, "actor")
     load_prefixed(discriminator, weights, "discriminator")
