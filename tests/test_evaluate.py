@@ -81,9 +81,11 @@ def test_evaluation_scores_each_worlds_first_episode_only():
   agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
                      env.action_high, tiny_sac(), disc, "cpu")  # fmt: skip
   evaluator = Evaluator("point_nav", agent, 1, 8, "cpu", 7, 3, None, use_graph=False)  # episodes of 3 steps
-  step, xy, velocity = evaluator.env.step, [], []
+  step, xy, velocity, start = evaluator.env.step, [], [], []
 
   def recorded_step(action):
+    if not xy:
+      start.append(evaluator.env.com_xy.clone())  # where the evaluation's reset put them
     step(action)
     xy.append(evaluator.env.final_com_xy.clone())
     velocity.append(evaluator.env.xy_velocity[:, 0].clone())
@@ -93,6 +95,7 @@ def test_evaluation_scores_each_worlds_first_episode_only():
   assert len(xy) == 3  # every world's episode ended at step 3: the rollout stops there
   assert torch.allclose(torch.tensor(result["eval/per_skill_end_xy"]), xy[2], atol=1e-6)
   assert result["eval/per_skill_x_velocity"] == pytest.approx(torch.stack(velocity).mean(0).tolist())
+  assert result["eval/per_skill_end_distance"] == pytest.approx((xy[2] - start[0]).norm(dim=1).tolist(), abs=1e-6)
   assert result["eval/coverage_cells"] == len({tuple(c) for c in torch.floor(torch.cat(xy)).tolist()})
   # A world whose episode ends before the others' (a hopper that falls) is scored up to its end only.
   xy.clear()
@@ -107,6 +110,7 @@ def test_evaluation_scores_each_worlds_first_episode_only():
   result = evaluator.run()
   assert len(xy) == 3
   assert result["eval/per_skill_end_xy"][0] == pytest.approx(xy[0][0].tolist(), abs=1e-6)
+  assert result["eval/per_skill_end_distance"][0] == pytest.approx(float((xy[0][0] - start[-1][0]).norm()), abs=1e-6)
   assert result["eval/per_skill_x_velocity"][0] == pytest.approx(float(velocity[0][0]))
   assert result["eval/per_skill_x_velocity"][1:] == pytest.approx(torch.stack(velocity).mean(0)[1:].tolist())
 
@@ -153,3 +157,67 @@ def test_evaluation_launches_its_kernels_on_its_envs_device(unscoped_warp_launch
   evaluator = Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None)
   assert evaluator.run()["eval/coverage_cells"] >= 1
   assert unscoped_warp_launches == []
+
+
+def test_octants_are_centred_on_the_compass_points():
+  """E covers (-22.5, 22.5) degrees: a runner along +x that sways to either side stays in E. Due
+  west is W whichever sign its zero y has (atan2 gives +pi or -pi)."""
+  import math
+
+  from diayn_warp.train.evaluate import OCTANTS, octant
+
+  degrees = [0, 45, 90, 135, 180, -135, -90, -45, 22.4, 22.6, -22.4, -22.6, 157.6, -157.6, 157.4, 67.6]
+  directions = torch.tensor([[math.cos(math.radians(a)), math.sin(math.radians(a))] for a in degrees])
+  names = [OCTANTS[i] for i in octant(directions).tolist()]
+  assert names == ["E", "NE", "N", "NW", "W", "SW", "S", "SE", "E", "NE", "E", "SE", "W", "W", "NW", "N"]
+  assert octant(torch.tensor([[-1.0, 0.0], [-1.0, -0.0], [6.0, -0.25]])).tolist() == [4, 4, 0]
+
+
+def test_movement_metrics_of_synthetic_ends():
+  """Ten skills starting at (1, -1), one rollout each but skill 9's two, which end 3 m either side
+  of the start: a skill's end distance is that of its mean end (0 m here), as eval/per_skill_end_xy.
+  Six end >= 5 m away, in 5 octants (skills 0 and 5 both east); by end distance >= 2 m eight move
+  (skill 7 at exactly 2 m does), by |mean x-velocity| >= 1 m/s four (0.99 m/s does not)."""
+  from diayn_warp.sim.types import MovingMeasure, MovingRule
+  from diayn_warp.train.evaluate import movement_metrics
+
+  displacement = torch.tensor([[6.0, -0.25], [3.0, 4.0], [0.0, -5.0], [-5.0, 0.0], [4.0, -3.0], [5.0, 0.5],
+                               [1.5, 1.5], [2.0, 0.0], [1.0, 1.0], [3.0, 0.0], [-3.0, 0.0]])  # fmt: skip
+  world_skill = torch.tensor([0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9])
+  velocity = torch.tensor([-3.5, 6.25, 0.5, -1.0, 1.0, 0.99, 0.0, 0.0, 0.0, 2.0, -1.0])
+  start = torch.tensor([1.0, -1.0]).expand(11, 2)
+  roams, runs = MovingRule(MovingMeasure.END_DISTANCE, 2.0), MovingRule(MovingMeasure.X_VELOCITY, 1.0)
+  by_distance = movement_metrics(start, start + displacement, velocity, world_skill, 10, roams)
+  distances = [6.0 * (1 + (0.25 / 6) ** 2) ** 0.5, 5.0, 5.0, 5.0, 5.0, 25.25**0.5, 4.5**0.5, 2.0, 2**0.5, 0.0]
+  assert by_distance["eval/per_skill_end_distance"] == pytest.approx(distances, rel=1e-6)
+  assert by_distance["eval/per_skill_x_velocity"] == pytest.approx([-3.5, 6.25, 0.5, -1.0, 1.0, 0.99, 0, 0, 0, 0.5])
+  assert by_distance["eval/moving_skills"] == 8
+  assert (by_distance["eval/x_velocity_min"], by_distance["eval/x_velocity_max"]) == (-3.5, 6.25)
+  assert (by_distance["eval/far_skills"], by_distance["eval/far_skill_octants"]) == (6, 5)
+  by_velocity = movement_metrics(start, start + displacement, velocity, world_skill, 10, runs)
+  assert by_velocity["eval/moving_skills"] == 4
+  assert {k: v for k, v in by_velocity.items() if k != "eval/moving_skills"} == {
+    k: v for k, v in by_distance.items() if k != "eval/moving_skills"}  # fmt: skip
+  # Nothing far: no octant either.
+  near = movement_metrics(start, start + displacement / 10, velocity, world_skill, 10, roams)
+  assert (near["eval/far_skills"], near["eval/far_skill_octants"], near["eval/moving_skills"]) == (0, 0, 0)
+
+
+def test_each_env_declares_when_its_skills_move():
+  """issue 41's counts: runners on a track by |mean x-velocity| >= 1 m/s, robots on a plane by end
+  distance >= 2 m; the Evaluator reads its env's rule."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.sim import get_spec
+  from diayn_warp.sim.types import MovingMeasure, MovingRule
+  from diayn_warp.train.evaluate import Evaluator
+
+  runs, roams = MovingRule(MovingMeasure.X_VELOCITY, 1.0), MovingRule(MovingMeasure.END_DISTANCE, 2.0)
+  for name in ("half_cheetah", "cheetah_hurdle", "hopper", "walker2d"):
+    assert get_spec(name).moving == runs, name
+  assert get_spec("ant").moving == get_spec("humanoid").moving == get_spec("point_nav").moving == roams
+  assert runs.describe() == "|mean x-velocity| >= 1 m/s" and roams.describe() == "end distance >= 2 m"
+  disc = DiscriminatorConfig(hidden=(16, 16))
+  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
+  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
+                     env.action_high, tiny_sac(), disc, "cpu")  # fmt: skip
+  assert Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None, use_graph=False).moving == roams

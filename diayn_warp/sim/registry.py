@@ -14,6 +14,8 @@ from diayn_warp.sim import assets
 from diayn_warp.sim.types import (
   EnvSpec,
   HealthSpec,
+  MovingMeasure,
+  MovingRule,
   NoiseKind,
   ObsBlock,
   ObsSource,
@@ -23,6 +25,10 @@ from diayn_warp.sim.types import (
 )
 
 _REGISTRY: dict[str, EnvSpec] = {}
+
+
+# A planar runner moves when it keeps up 1 m/s either way (issue 41's half_cheetah count).
+_RUNS = MovingRule(MovingMeasure.X_VELOCITY, 1.0)
 
 
 def register(spec: EnvSpec) -> EnvSpec:
@@ -80,6 +86,7 @@ register(
     nconmax=48,
     njmax=160,
     gym_id="HalfCheetah-v5",
+    moving=_RUNS,
     description="planar cheetah runner (Gymnasium HalfCheetah-v5)",
   )
 )
@@ -116,6 +123,7 @@ register(
     nconmax=16,
     njmax=64,
     gym_id="Hopper-v5",
+    moving=_RUNS,
     description="planar one-legged hopper (Gymnasium Hopper-v5)",
   )
 )
@@ -133,6 +141,7 @@ register(
     nconmax=24,
     njmax=96,
     gym_id="Walker2d-v5",
+    moving=_RUNS,
     description="planar biped walker (Gymnasium Walker2d-v5)",
   )
 )
@@ -159,6 +168,7 @@ register(
     njmax=192,
     gym_id="Ant-v5",
     needs_cfrc_ext=True,
+    moving=MovingRule(MovingMeasure.END_DISTANCE, 2.0),  # issue 41's ant count
     description="quadruped on a plane (Gymnasium Ant-v5)",
   )
 )
@@ -203,6 +213,9 @@ register(
     planar_xy=True,
     include_xy_default=True,
     max_episode_steps=100,
+    # Half the 4 m from the start to a wall: an untrained policy drifts 0.2-0.9 m in its 10 s
+    # episode, a learnt skill (up to 1 m/s) reaches a wall (tests/test_diayn.py measures both).
+    moving=MovingRule(MovingMeasure.END_DISTANCE, 2.0),
     description="2-D point mass on a bounded 8 m x 8 m plane, actions are target velocities",
   )
 )

@@ -82,6 +82,26 @@ class RewardSpec:
   main_body: int = 1  # for BODY_XPOS
 
 
+class MovingMeasure(enum.Enum):
+  """What an evaluation measures of a skill to call it moving."""
+
+  X_VELOCITY = "x_velocity"  # |mean x-velocity| over its rollouts (m/s): runners on a track
+  END_DISTANCE = "end_distance"  # mean distance of its rollouts' ends from their starts (m): robots on a plane
+
+
+@dataclasses.dataclass(frozen=True)
+class MovingRule:
+  """A skill counts as moving when its measure reaches the threshold."""
+
+  measure: MovingMeasure
+  threshold: float
+
+  def describe(self) -> str:
+    if self.measure is MovingMeasure.X_VELOCITY:
+      return f"|mean x-velocity| >= {self.threshold:g} m/s"
+    return f"end distance >= {self.threshold:g} m"
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvSpec:
   """A registered environment: an MJCF plus its Gymnasium v5 semantics."""
@@ -102,6 +122,8 @@ class EnvSpec:
   max_episode_steps: int = 1000  # Gymnasium v5's TimeLimit
   include_xy_default: bool = False
   needs_cfrc_ext: bool = False  # run rne_postconstraint after the physics steps
+  # When an evaluated skill counts as moving (eval/moving_skills); the default suits a robot on a plane.
+  moving: MovingRule = MovingRule(MovingMeasure.END_DISTANCE, 2.0)
   description: str = ""
 
 

@@ -7,8 +7,9 @@ for a discriminator on next_state, s (the state before it) for one on state:
 accuracy (raw and normalized), the I(S;Z) lower bound E[log q(z|s) - log p(z)], per-skill
 accuracy, the effective number of skills exp(H(argmax_z q)) (how evenly the discriminator's
 guesses spread over the skills: K when even, right or wrong; accuracy tells which), x-y coverage
-(1 m cells), and per skill mean x-velocity and end position. A diverged world's step (its
-features zeros, its x-y a placeholder) counts in none of them.
+(1 m cells), and per skill mean x-velocity, end position and end distance from the start, with
+what shows movement (movement_metrics). A diverged world's step (its features zeros, its x-y a
+placeholder) counts in none of them.
 """
 
 from __future__ import annotations
@@ -20,6 +21,45 @@ import torch
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.skills import SkillSampler
 from diayn_warp.sim import BatchedEnv
+from diayn_warp.sim.types import MovingMeasure, MovingRule
+
+FAR_DISTANCE = 5.0  # m: issue 41's ant target counts the skills that end this far from the start
+OCTANTS = ("E", "NE", "N", "NW", "W", "SW", "S", "SE")  # 45-degree sectors centred on the compass points
+
+
+def octant(displacement: torch.Tensor) -> torch.Tensor:
+  """The compass octant (index into OCTANTS) of each x-y displacement [n, 2]. Sectors are centred
+  on the compass points, so a skill running along an axis stays in one whatever its sway."""
+  angle = torch.atan2(displacement[:, 1], displacement[:, 0])
+  return torch.floor(angle / (math.pi / 4) + 0.5).long() % 8
+
+
+def skill_means(x: torch.Tensor, world_skill: torch.Tensor, k: int) -> torch.Tensor:
+  """The mean of x [n, ...] over each skill's worlds: [k, ...]."""
+  sums = torch.zeros((k, *x.shape[1:]), dtype=x.dtype, device=x.device).index_add_(0, world_skill, x)
+  return sums / torch.bincount(world_skill, minlength=k).view(-1, *[1] * (x.dim() - 1))
+
+
+def movement_metrics(start: torch.Tensor, end: torch.Tensor, x_velocity: torch.Tensor, world_skill: torch.Tensor,
+                     k: int, moving: MovingRule) -> dict:  # fmt: skip
+  """Per skill its mean x-velocity and end distance (the norm of its rollouts' mean end - start
+  displacement, the end of eval/per_skill_end_xy), and over the skills: how many move by the env's
+  rule, the x-velocity span, how many end >= FAR_DISTANCE from the start and in how many octants
+  those ends lie. start, end [n, 2] and x_velocity [n] (each rollout's mean) are per world."""
+  velocity = skill_means(x_velocity, world_skill, k)
+  displacement = skill_means(end - start, world_skill, k)
+  distance = displacement.norm(dim=1)
+  measure = velocity.abs() if moving.measure is MovingMeasure.X_VELOCITY else distance
+  far = distance >= FAR_DISTANCE
+  return {
+    "eval/moving_skills": int((measure >= moving.threshold).sum()),
+    "eval/x_velocity_min": float(velocity.min()),
+    "eval/x_velocity_max": float(velocity.max()),
+    "eval/far_skills": int(far.sum()),
+    "eval/far_skill_octants": int(torch.unique(octant(displacement[far])).numel()),
+    "eval/per_skill_x_velocity": velocity.tolist(),
+    "eval/per_skill_end_distance": distance.tolist(),
+  }
 
 
 class Evaluator:
@@ -34,6 +74,7 @@ class Evaluator:
       name=env_name, num_worlds=n, device=device, seed=seed, max_episode_steps=max_episode_steps, include_xy=include_xy,
       use_graph=use_graph,
     )
+    self.moving = self.env.spec.moving
     self.skills = SkillSampler(self.env, self.num_skills, seed)
     self.world_skill = torch.arange(n, device=self.env.torch_device) % self.num_skills
 
@@ -50,7 +91,8 @@ class Evaluator:
     trace = torch.zeros(self.steps, env.num_worlds, 2, device=env.torch_device)
     kept = torch.zeros(self.steps, env.num_worlds, dtype=torch.bool, device=env.torch_device)
     count = torch.zeros(env.num_worlds, device=env.torch_device)
-    end = env.com_xy.clone()  # a world that diverges at once ends where it started
+    start = env.com_xy.clone()
+    end = start.clone()  # a world that diverges at once ends where it started
     on_state = agent.disc_cfg.on == "state"
     in_first_episode = torch.ones(env.num_worlds, dtype=torch.bool, device=env.torch_device)
     for t in range(self.steps):
@@ -76,13 +118,11 @@ class Evaluator:
         break
       self.skills.rewrite_policy_input()
     per_world_acc = correct / count.clamp_min(1)
-    per_skill = lambda x: torch.zeros(k, device=x.device).index_add_(0, z, x) / torch.bincount(z, minlength=k)  # noqa: E731
     accuracy = float(per_world_acc.mean())
     marginal = predicted / predicted.sum()
     entropy = float(-(marginal * marginal.clamp_min(1e-12).log()).sum())
     mi = float((log_q / count.clamp_min(1)).mean()) + math.log(k)
     cells = torch.unique(torch.floor(trace[kept]), dim=0).shape[0]
-    end_xy = torch.stack([per_skill(end[:, 0]), per_skill(end[:, 1])], dim=1)
     return {
       "eval/accuracy": accuracy,
       "eval/accuracy_normalized": (accuracy - 1 / k) / (1 - 1 / k),
@@ -90,7 +130,7 @@ class Evaluator:
       "eval/mi_bound_fraction": mi / math.log(k),
       "eval/effective_skills": math.exp(entropy),
       "eval/coverage_cells": int(cells),
-      "eval/per_skill_accuracy": per_skill(per_world_acc).tolist(),
-      "eval/per_skill_x_velocity": per_skill(x_velocity / count.clamp_min(1)).tolist(),
-      "eval/per_skill_end_xy": end_xy.tolist(),
+      "eval/per_skill_accuracy": skill_means(per_world_acc, z, k).tolist(),
+      "eval/per_skill_end_xy": skill_means(end, z, k).tolist(),
+      **movement_metrics(start, end, x_velocity / count.clamp_min(1), z, k, self.moving),
     }
