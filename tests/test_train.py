@@ -497,12 +497,30 @@ def test_a_diverged_world_in_a_prior_run_leaves_every_network_finite(tmp_path, r
 
 
 def test_the_summary_states_wall_time_with_the_build_and_the_training_loop_apart(trained):
+  from diayn_warp.sim import get_spec
   from diayn_warp.train.logger import summary
 
   record = trained[0].last_record
   assert record["wall_s"] > record["time_s"] > 0  # the build (kernels, graphs) is in wall_s only
-  line = summary(record, trained[0].run_dir).splitlines()[1]
+  line = summary(record, trained[0].run_dir, get_spec("point_nav").moving).splitlines()[1]
   assert line.endswith(f"wall {record['wall_s']:.0f} s (training loop {record['time_s']:.0f} s)")
+
+
+def test_the_summary_states_what_moved(trained):
+  """The movement line and the end-distance column, by the env's rule; a record logged before the
+  evaluation measured movement (a resumed older run's last) gets neither."""
+  from diayn_warp.sim.types import MovingMeasure, MovingRule
+  from diayn_warp.train.logger import summary
+
+  record = {**trained[0].last_record, "eval/moving_skills": 3, "eval/x_velocity_min": -1.234, "eval/x_velocity_max": 6.5,
+            "eval/far_skills": 2, "eval/far_skill_octants": 1, "eval/per_skill_end_distance": [0.5, 2.25, 5.0, 7.125]}  # fmt: skip
+  lines = summary(record, trained[0].run_dir, MovingRule(MovingMeasure.X_VELOCITY, 1.0)).splitlines()
+  assert lines[6] == ("moving skills 3 of 4 (|mean x-velocity| >= 1 m/s)   mean x-velocity -1.23 .. 6.50 m/s   "
+                      "2 ending >= 5 m away, in 1 of 8 octants")  # fmt: skip
+  assert lines[8].endswith("end distance") and [line[-12:].strip() for line in lines[9:13]] == ["0.50", "2.25", "5.00", "7.12"]
+  older = {k: v for k, v in record.items() if k not in ("eval/moving_skills", "eval/per_skill_end_distance")}
+  lines = summary(older, trained[0].run_dir, MovingRule(MovingMeasure.X_VELOCITY, 1.0)).splitlines()
+  assert not any("moving" in line or "end distance" in line for line in lines)
 
 
 def test_throughput_leaves_out_checkpoint_saves(tmp_path, monkeypatch):

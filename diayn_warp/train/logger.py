@@ -7,6 +7,8 @@ import math
 import pathlib
 
 from diayn_warp.atomic import write_text
+from diayn_warp.sim.types import MovingRule
+from diayn_warp.train.evaluate import FAR_DISTANCE
 
 
 class RunLogger:
@@ -62,8 +64,19 @@ def _logged_after(line: str, env_steps: int) -> bool:
   return isinstance(record, dict) and isinstance(record.get("env_steps"), int) and record["env_steps"] > env_steps
 
 
-def summary(record: dict, run_dir: pathlib.Path) -> str:
-  """The one-screen end-of-run summary."""
+def movement_line(record: dict, moving: MovingRule) -> str | None:
+  """What the evaluation says of movement, or None for a record logged before it measured it."""
+  if "eval/moving_skills" not in record:
+    return None
+  k = len(record["eval/per_skill_x_velocity"])
+  far, octants = record["eval/far_skills"], record["eval/far_skill_octants"]
+  return (f"moving skills {record['eval/moving_skills']} of {k} ({moving.describe()})   "
+          f"mean x-velocity {record['eval/x_velocity_min']:.2f} .. {record['eval/x_velocity_max']:.2f} m/s   "
+          f"{far} ending >= {FAR_DISTANCE:g} m away, in {octants} of 8 octants")  # fmt: skip
+
+
+def summary(record: dict, run_dir: pathlib.Path, moving: MovingRule) -> str:
+  """The one-screen end-of-run summary; `moving` is the env's rule for a moving skill."""
   k = len(record.get("eval/per_skill_accuracy", []))
   lines = [
     f"run: {run_dir}",
@@ -76,16 +89,21 @@ def summary(record: dict, run_dir: pathlib.Path) -> str:
     f"effective skills {record['eval/effective_skills']:.1f}   x-y cells visited {record['eval/coverage_cells']}",
     f"alpha {record['alpha']:.4f}   env steps/s {record['perf/env_steps_per_s']:,.0f}   updates/s {record['perf/updates_per_s']:,.1f}",
   ]
+  movement = movement_line(record, moving)
+  if movement:
+    lines.append(movement)
   if "graphs" in record:
     lines.append("graphs: " + ", ".join(f"{k} {v}" for k, v in record["graphs"].items()))
   accs = record.get("eval/per_skill_accuracy", [])
   vels = record.get("eval/per_skill_x_velocity", [])
   ends = record.get("eval/per_skill_end_xy", [])
+  distances = record.get("eval/per_skill_end_distance")
   shown = min(k, 12)
   if shown:
-    lines.append("skill  accuracy  x-velocity  end x-y")
+    lines.append("skill  accuracy  x-velocity  end x-y" + ("  end distance" if distances else ""))
     for z in range(shown):
-      lines.append(f"{z:>5}  {accs[z]:>8.3f}  {vels[z]:>10.3f}  ({ends[z][0]:.2f}, {ends[z][1]:.2f})")
+      distance = f"  {distances[z]:>12.2f}" if distances else ""
+      lines.append(f"{z:>5}  {accs[z]:>8.3f}  {vels[z]:>10.3f}  ({ends[z][0]:.2f}, {ends[z][1]:.2f}){distance}")
     if k > shown:
       lines.append(f"  ... {k - shown} more in metrics.jsonl")
   return "\n".join(lines)

@@ -223,7 +223,7 @@ class Runner:
     if not last_record:
       last_record = self.logger.records()[-1] if self.logger.records() else {}
     if last_record:
-      print(summary(last_record, self.run_dir), flush=True)
+      print(summary(last_record, self.run_dir, self.env.spec.moving), flush=True)
 
     if self.stop_requested or self.stopped_by_time:
       why = "interrupted" if self.stop_requested else f"time limit of {cfg.time_limit:g} s reached"
