@@ -100,10 +100,11 @@ def summary(record: dict, run_dir: pathlib.Path, moving: MovingRule) -> str:
   distances = record.get("eval/per_skill_end_distance")
   shown = min(k, 12)
   if shown:
-    lines.append("skill  accuracy  x-velocity  end x-y" + ("  end distance" if distances else ""))
+    lines.append("skill  accuracy  x-velocity  end x-y" + ("           end distance" if distances else ""))
     for z in range(shown):
-      distance = f"  {distances[z]:>12.2f}" if distances else ""
-      lines.append(f"{z:>5}  {accs[z]:>8.3f}  {vels[z]:>10.3f}  ({ends[z][0]:.2f}, {ends[z][1]:.2f}){distance}")
+      end = f"({ends[z][0]:.2f}, {ends[z][1]:.2f})"
+      distance = f"{end:<16}  {distances[z]:>12.2f}" if distances else end  # padded: the column lines up
+      lines.append(f"{z:>5}  {accs[z]:>8.3f}  {vels[z]:>10.3f}  {distance}")
     if k > shown:
       lines.append(f"  ... {k - shown} more in metrics.jsonl")
   return "\n".join(lines)
