@@ -207,7 +207,9 @@ def _per_skill(record: dict, k: int) -> list[dict]:
   acc = record.get("eval/per_skill_accuracy") or [None] * k
   vel = record.get("eval/per_skill_x_velocity") or [None] * k
   end = record.get("eval/per_skill_end_xy") or [None] * k
-  return [{"skill": z, "accuracy": acc[z], "x_velocity": vel[z], "end_xy": end[z]} for z in range(k)]
+  distance = record.get("eval/per_skill_end_distance") or [None] * k
+  return [{"skill": z, "accuracy": acc[z], "x_velocity": vel[z], "end_xy": end[z], "end_distance": distance[z]}
+          for z in range(k)]  # fmt: skip
 
 
 def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record: dict, out: str | os.PathLike,
@@ -368,7 +370,7 @@ def _export_bundle(source: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
   record = dict(metrics.get("summary", {}))
   rows = metrics.get("per_skill", [])
   for key, column in (("accuracy", "eval/per_skill_accuracy"), ("x_velocity", "eval/per_skill_x_velocity"),
-                      ("end_xy", "eval/per_skill_end_xy")):  # fmt: skip
+                      ("end_xy", "eval/per_skill_end_xy"), ("end_distance", "eval/per_skill_end_distance")):  # fmt: skip
     if len(rows) == lib.num_skills and all(isinstance(r, dict) and r.get(key) is not None for r in rows):
       record[column] = [r[key] for r in rows]
   training = {k: v for k, v in m["training"].items() if k != "config"}

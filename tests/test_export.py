@@ -300,7 +300,7 @@ def test_an_old_bundle_exported_again_gains_the_clip_and_keeps_its_skills(tmp_pa
   agent = DIAYNAgent(11, 3, 4, FeatureSpec.resolve(cfg.disc, _HOPPER_OBS), -np.ones(3), np.ones(3), SACConfig(),
                      cfg.disc, "cpu")  # fmt: skip
   record = {"eval/accuracy": 0.5, "eval/per_skill_accuracy": [0.1, 0.2, 0.3, 0.4], "eval/per_skill_x_velocity": [1.0] * 4,
-            "eval/per_skill_end_xy": [[0.0, 1.0]] * 4}  # fmt: skip
+            "eval/per_skill_end_xy": [[0.0, 1.0]] * 4, "eval/per_skill_end_distance": [1.0, 2.0, 3.0, 4.0]}  # fmt: skip
   old = write_bundle(agent, info, cfg, record, tmp_path / "old.skills", {"env_steps": 1000, "updates": 10})
   m = json.loads((old / "manifest.json").read_text())
   del m["observation"]["clip"]  # as written before the field: in neither the manifest nor the models
@@ -324,5 +324,6 @@ def test_an_old_bundle_exported_again_gains_the_clip_and_keeps_its_skills(tmp_pa
   assert np.abs(after.act(raw / 50, skill) - before.act(raw / 50, skill)).max() <= 1e-6  # within the bounds: alike
   for key in ("metrics", "training", "discriminator", "action", "env"):
     assert after.manifest[key] == before.manifest[key], key
+  assert [row["end_distance"] for row in after.manifest["metrics"]["per_skill"]] == [1.0, 2.0, 3.0, 4.0]
   old_weights, new_weights = load_file(str(old / "weights.safetensors")), load_file(str(after.path / "weights.safetensors"))
   assert old_weights.keys() == new_weights.keys() and all(np.array_equal(old_weights[k], new_weights[k]) for k in old_weights)
