@@ -33,6 +33,8 @@ def two_skills(tmp_path_factory):
   record = {"env_steps": 100, "updates": 10, "eval/accuracy_normalized": 0.5, "eval/mi_bound_nats": 0.3,
             "eval/mi_bound_fraction": 0.4, "eval/effective_skills": 2.0, "eval/per_skill_accuracy": [0.7, 0.8],
             "eval/per_skill_x_velocity": [0.1, -0.1], "eval/per_skill_end_xy": [[1, 0], [-1, 0]], "alpha": 0.1,
+            "eval/per_skill_end_distance": [1.0, 2.5], "eval/moving_skills": 1, "eval/x_velocity_min": -0.1,
+            "eval/x_velocity_max": 0.1, "eval/far_skills": 0, "eval/far_skill_octants": 0, "eval/coverage_cells": 3,
             "loss/critic": 1.0, "loss/actor": 0.5, "loss/discriminator": 0.6, "perf/env_steps_per_s": 100.0}  # fmt: skip
   run.mkdir(parents=True)
   (run / "metrics.jsonl").write_text(json.dumps(record) + "\n" + json.dumps({**record, "env_steps": 200}) + "\n")
@@ -192,6 +194,12 @@ def test_report_references_files_that_exist(two_skills):
   # metrics.jsonl runs to 200 env steps, the bundle is from 100 (a resume stopped before it exported):
   # the summary and table are the bundle's evaluation, which the plots and videos show, and say so.
   assert "<p>100 env steps, 10 updates; normalized accuracy 0.500" in page
+  # the movement panel, with point_nav's rule, and each skill's end distance and whether it moved by it
+  for row in (("moving skills", "1 of 2 (end distance &gt;= 2 m)"), ("mean x-velocity span", "-0.10 .. 0.10 m/s"),
+              ("skills ending &ge; 5 m from the start", "0, in 0 of 8 compass octants"),
+              ("x-y coverage", "3 cells of 1 m &times; 1 m visited")):  # fmt: skip
+    assert f'<tr><th style="text-align:left">{row[0]}</th><td>{row[1]}</td></tr>' in page
+  assert re.search(r"<tr><td>0</td><td>0.700</td><td>0.100</td><td>\(1.000, 0.000\)</td><td>1.000</td><td>no</td>", page)
   assert (f"<strong>Note:</strong> {two_skills / 'library.skills'} is from 100 env steps and metrics.jsonl runs to 200: "
           "the summary, table, plots and videos show the bundle&#x27;s policy; export the run again") in page  # fmt: skip
 
@@ -216,7 +224,17 @@ def test_a_report_whose_metrics_lack_the_bundles_evaluation_shows_the_manifests(
   page = report_module.report(report_module.ReportConfig(str(run), videos=False, episodes=1, device="cpu")).read_text()
   assert lengths == [100]
   assert "<p>100 env steps, 10 updates; normalized accuracy 0.500" in page and "metrics.jsonl runs to 200" in page
-  assert "<tr><td>1</td><td>0.800</td><td>-0.100</td><td>(-1.000, 0.000)</td></tr>" in page
+  assert "<tr><td>1</td><td>0.800</td><td>-0.100</td><td>(-1.000, 0.000)</td><td>2.500</td><td>yes</td></tr>" in page
+
+
+def test_a_record_from_before_movement_was_measured_shows_no_movement_panel_and_dashes():
+  from diayn_warp.sim.types import MovingMeasure, MovingRule
+  from diayn_warp.viz.report import _movement, _moves
+
+  runs, roams = MovingRule(MovingMeasure.X_VELOCITY, 1.0), MovingRule(MovingMeasure.END_DISTANCE, 2.0)
+  assert _movement({"eval/accuracy": 0.5}, 4, runs) == ""
+  assert _moves(-1.5, None, runs) == "yes" and _moves(0.99, 9.0, runs) == "no" and _moves(None, 9.0, runs) == "-"
+  assert _moves(9.0, None, roams) == "-" and _moves(0.0, 2.0, roams) == "yes" and _moves(9.0, 1.9, roams) == "no"
 
 
 def test_report_refuses_lines_that_are_not_metrics_records(two_skills, tmp_path):

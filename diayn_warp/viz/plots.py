@@ -80,6 +80,8 @@ def x_over_time(xy: np.ndarray, world_skill: np.ndarray, k: int, dt: float, path
 CURVES = [
   ("eval/accuracy_normalized", "normalized discriminator accuracy"),
   ("eval/mi_bound_nats", "I(S;Z) lower bound (nats)"),
+  ("eval/moving_skills", "moving skills"),
+  ("eval/coverage_cells", "x-y cells visited (1 m)"),
   ("alpha", "alpha"),
   ("loss/critic", "critic loss"),
   ("loss/actor", "actor loss"),
@@ -88,14 +90,20 @@ CURVES = [
 ]
 
 
+COUNTS = {"eval/moving_skills", "eval/coverage_cells"}  # whole numbers: no 4.2 skills on the axis
+
+
 def training_curves(records: list[dict], path: pathlib.Path) -> pathlib.Path:
   plt = _pyplot()
-  fig, axes = plt.subplots(2, 4, figsize=(14, 6))
+  from matplotlib.ticker import MaxNLocator
+
+  fig, axes = plt.subplots(3, 3, figsize=(12, 9))
   steps = [r["env_steps"] for r in records]
   for ax, (key, label) in zip(axes.flat, CURVES):
-    values = [r.get(key, np.nan) for r in records]
+    values = [r.get(key, np.nan) for r in records]  # a record without it (no update yet, an older run): a gap
     ax.plot(steps, values, marker="o", ms=3)
     ax.set_title(label, fontsize=9), ax.set_xlabel("env steps", fontsize=8), ax.tick_params(labelsize=7)
-  axes.flat[-1].axis("off")
+    if key in COUNTS:
+      ax.yaxis.set_major_locator(MaxNLocator(integer=True))
   fig.tight_layout()
   return _save(fig, path)

@@ -15,7 +15,9 @@ import tyro
 
 from diayn_warp.atomic import write_text
 from diayn_warp.checks import at_least, even
-from diayn_warp.sim import resolve_device
+from diayn_warp.sim import get_spec, resolve_device
+from diayn_warp.sim.types import MovingMeasure, MovingRule
+from diayn_warp.train.evaluate import FAR_DISTANCE
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.viz import plots
 from diayn_warp.viz.render import RenderConfig, record_states, render, resolve_bundle
@@ -120,21 +122,50 @@ def _as_record(metrics: dict) -> dict:
   rows = metrics.get("per_skill", [])
   return {**metrics["summary"], "eval/per_skill_accuracy": [r.get("accuracy") for r in rows],
           "eval/per_skill_x_velocity": [r.get("x_velocity") for r in rows],
-          "eval/per_skill_end_xy": [r.get("end_xy") or [None, None] for r in rows]}  # fmt: skip
+          "eval/per_skill_end_xy": [r.get("end_xy") or [None, None] for r in rows],
+          "eval/per_skill_end_distance": [r.get("end_distance") for r in rows]}  # fmt: skip
 
 
 def _rel(run: pathlib.Path, p: pathlib.Path) -> str:
   return html.escape(os.path.relpath(p, run))
 
 
+def _moves(velocity: float | None, distance: float | None, moving: MovingRule) -> str:
+  """'yes' or 'no' by the env's rule; '-' where the record lacks its measure."""
+  value = velocity if moving.measure is MovingMeasure.X_VELOCITY else distance
+  return "-" if value is None else ("yes" if abs(value) >= moving.threshold else "no")
+
+
+def _movement(last: dict, k: int, moving: MovingRule) -> str:
+  """The movement panel: what moved in the evaluation, each row where the record has its numbers."""
+  rows = []
+  if isinstance(last.get("eval/moving_skills"), int):
+    rows.append(("moving skills", f"{last['eval/moving_skills']} of {k} ({html.escape(moving.describe())})"))
+  low, high = last.get("eval/x_velocity_min"), last.get("eval/x_velocity_max")
+  if isinstance(low, (int, float)) and isinstance(high, (int, float)):
+    rows.append(("mean x-velocity span", f"{low:.2f} .. {high:.2f} m/s"))
+  far, octants = last.get("eval/far_skills"), last.get("eval/far_skill_octants")
+  if isinstance(far, int) and isinstance(octants, int):
+    rows.append((f"skills ending &ge; {FAR_DISTANCE:g} m from the start", f"{far}, in {octants} of 8 compass octants"))
+  if isinstance(last.get("eval/coverage_cells"), int):
+    rows.append(("x-y coverage", f"{last['eval/coverage_cells']} cells of 1 m &times; 1 m visited"))
+  if not rows:
+    return ""
+  body = "\n".join(f'<tr><th style="text-align:left">{name}</th><td>{value}</td></tr>' for name, value in rows)
+  return f"<h2>Movement</h2><table>\n{body}</table>"
+
+
 def _html(run, last: dict, images: dict, videos: dict, frozen: FrozenSkills, note: str = "") -> str:
   k = frozen.num_skills
+  moving = get_spec(frozen.env_name).moving
   acc = last.get("eval/per_skill_accuracy", [None] * k)
   vel = last.get("eval/per_skill_x_velocity", [None] * k)
   end = last.get("eval/per_skill_end_xy", [[None, None]] * k)
+  distance = last.get("eval/per_skill_end_distance") or [None] * k
   fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
   rows = "\n".join(
     f"<tr><td>{z}</td><td>{fmt(acc[z])}</td><td>{fmt(vel[z])}</td><td>({fmt(end[z][0])}, {fmt(end[z][1])})</td>"
+    f"<td>{fmt(distance[z])}</td><td>{_moves(vel[z], distance[z], moving)}</td>"
     + (f'<td><video src="{_rel(run, videos[f"skill_{z:02d}"])}" width="160" muted loop controls></video></td>' if f"skill_{z:02d}" in videos else "")
     + "</tr>"
     for z in range(k)
@@ -154,9 +185,11 @@ def _html(run, last: dict, images: dict, videos: dict, frozen: FrozenSkills, not
 table{{border-collapse:collapse}} td,th{{border:1px solid #ccc;padding:2px 8px;text-align:right}}</style></head>
 <body><h1>{html.escape(run.name)}: {k} skills on {html.escape(frozen.env_name)}</h1>
 <p>{summary}</p>{note_html}
+{_movement(last, k, moving)}
 <h2>Training</h2>{figs}
 {grid}
-<h2>Skills</h2><table><tr><th>skill</th><th>accuracy</th><th>mean x-velocity</th><th>end x-y</th>{video_head}</tr>
+<h2>Skills</h2><table><tr><th>skill</th><th>accuracy</th><th>mean x-velocity</th><th>end x-y</th><th>end distance</th>
+<th>moving</th>{video_head}</tr>
 {rows}</table>
 </body></html>
 """
