@@ -138,8 +138,18 @@ def test_skill_streams_are_not_the_envs_reset_noise_streams():
   assert not set(noise.tolist()) & set(skills.tolist())
 
 
-def test_point_nav_six_skills_become_distinguishable(tmp_path):
-  result = train(small_run_config(tmp_path, run_name="learn", skills=6, steps=9_600, log_interval=3_200))
+@pytest.fixture(scope="module")
+def six_skills(tmp_path_factory):
+  """Six point_nav skills trained for 9,600 env steps (the CPU defaults otherwise), and the same
+  agent's evaluation before its first step: (untrained record, RunResult)."""
+  cfg = small_run_config(tmp_path_factory.mktemp("learn"), run_name="learn", skills=6, steps=9_600, log_interval=3_200)
+  runner = Runner(cfg)
+  untrained = runner.evaluator.run()  # its own env and deterministic actions: the run is unchanged by it
+  return untrained, runner.train()
+
+
+def test_point_nav_six_skills_become_distinguishable(six_skills):
+  _, result = six_skills
   rec = result.last_record
   assert rec["eval/accuracy_normalized"] >= 0.9, rec["eval/accuracy_normalized"]
   assert rec["eval/mi_bound_fraction"] > 0.5  # early states near the common start blur every skill
@@ -151,6 +161,25 @@ def test_point_nav_six_skills_become_distinguishable(tmp_path):
   assert [r["env_steps"] for r in records] == [3_200, 6_400, 9_600]
   assert records[0]["eval/accuracy_normalized"] < rec["eval/accuracy_normalized"]
   assert (result.run_dir / "config.json").exists() and list((result.run_dir / "tensorboard").iterdir())
+
+
+def test_point_nav_skills_spread_where_untrained_ones_stay_put(six_skills):
+  """The movement metrics tell learnt skills from the untrained agent's. Measured at seeds 0-3:
+  untrained, 0 of 6 moving (ends 0.24-0.93 m from the start, the rule 2 m), 4 cells visited and a
+  mean x-velocity span under 0.09 m/s; trained, 5-6 moving, their ends in 4-6 compass octants,
+  27-34 cells and a span of 0.62-0.81 m/s."""
+  from diayn_warp.sim import get_spec
+  from diayn_warp.train.evaluate import octant
+
+  untrained, result = six_skills
+  trained = result.last_record
+  span = lambda r: r["eval/x_velocity_max"] - r["eval/x_velocity_min"]  # noqa: E731
+  assert untrained["eval/moving_skills"] <= 1 and trained["eval/moving_skills"] >= 4, (untrained, trained)
+  assert untrained["eval/coverage_cells"] <= 8 and trained["eval/coverage_cells"] >= 18
+  assert span(untrained) <= 0.2 and span(trained) >= 0.4, (span(untrained), span(trained))
+  # the moving skills head different ways (the starts lie within 0.1 m of the origin)
+  ends, distance = torch.tensor(trained["eval/per_skill_end_xy"]), torch.tensor(trained["eval/per_skill_end_distance"])
+  assert torch.unique(octant(ends[distance >= get_spec("point_nav").moving.threshold])).numel() >= 3
 
 
 def test_half_cheetah_fifty_skills_smoke(tmp_path):
