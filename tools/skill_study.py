@@ -3,17 +3,16 @@
 
     python tools/skill_study.py runs/study/*          # markdown rows for docs/results.md
 
-Each row: the run's name and the flags that differ from train's defaults, env steps, updates, wall
-time, normalized accuracy, the span of the skills' mean x-velocities, and the moving skills: for
-half_cheetah those with |mean x-velocity| >= 1 m/s; for ant those ending >= 2 m from the start
-(also >= 5 m, and how many of the 8 compass octants those end in). The evaluation is the run's own
-(fresh deterministic rollouts of every skill, --eval-steps long), not training-time numbers.
+Each row: the run's name and the settings the study varies, env steps, updates, wall time,
+normalized accuracy, the span of the skills' mean x-velocities, and the moving skills by the env's
+rule (half_cheetah: |mean x-velocity| >= 1 m/s; ant: ending >= 2 m from the start), with those
+ending >= 5 m away and the compass octants they end in. The evaluation is the run's own (fresh
+deterministic rollouts of every skill), not training-time numbers.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import pathlib
 import sys
 
@@ -22,24 +21,6 @@ import tool_args
 SETTINGS = ("skills", "worlds", "updates_per_iteration", "batch_size", "max_episode_steps", "include_xy", "seed", "bf16",
             "compile_update")  # fmt: skip
 NESTED = ("sac", "disc")
-
-
-def octant(x: float, y: float) -> int:
-  """The compass octant (0..7, counter-clockwise from +x) of a direction."""
-  return int(((math.atan2(y, x) + 2 * math.pi) % (2 * math.pi)) // (math.pi / 4)) % 8
-
-
-def motion(env: str, record: dict) -> dict:
-  """Moving-skill figures of one evaluation record."""
-  vx = record.get("eval/per_skill_x_velocity", [])
-  ends = record.get("eval/per_skill_end_xy", [])
-  dist = [math.hypot(x, y) for x, y in ends]
-  far = [(x, y) for (x, y), d in zip(ends, dist) if d >= 5.0]
-  out = {"vx_min": min(vx, default=math.nan), "vx_max": max(vx, default=math.nan),
-         "fast": sum(abs(v) >= 1.0 for v in vx), "end_2m": sum(d >= 2.0 for d in dist), "end_5m": len(far),
-         "octants_5m": len({octant(x, y) for x, y in far}), "end_max": max(dist, default=math.nan)}  # fmt: skip
-  out["moving"] = out["end_2m"] if env.startswith("ant") else out["fast"]
-  return out
 
 
 def settings(config: dict) -> str:
@@ -62,11 +43,12 @@ def row(run: pathlib.Path) -> str:
   if not records:
     raise ValueError(f"{run}: no evaluation logged yet")
   last, env = records[-1], config["env"]
-  m = motion(env, last)
-  moving = (f"{m['moving']} (>= 2 m); {m['end_5m']} >= 5 m in {m['octants_5m']} octants; farthest {m['end_max']:.1f} m"
-            if env.startswith("ant") else f"{m['moving']} (abs vx >= 1 m/s)")  # fmt: skip
+  farthest = max(last["eval/per_skill_end_distance"])
+  moving = (f"{last['eval/moving_skills']}; {last['eval/far_skills']} end >= 5 m away, in {last['eval/far_skill_octants']} "
+            f"octants; farthest {farthest:.1f} m")  # fmt: skip
   return (f"| {run.name} | {env}, {settings(config)} | {last['env_steps'] / 1e6:.1f} M | {last['updates'] / 1e3:.1f} k | "
-          f"{last['wall_s']:.0f} s | {last['eval/accuracy_normalized']:.2f} | {m['vx_min']:.2f} .. {m['vx_max']:.2f} | {moving} |")
+          f"{last['wall_s']:.0f} s | {last['eval/accuracy_normalized']:.2f} | {last['eval/x_velocity_min']:.2f} .. "
+          f"{last['eval/x_velocity_max']:.2f} | {moving} |")
 
 
 def main() -> int:
@@ -79,7 +61,10 @@ def main() -> int:
   for run in map(pathlib.Path, args.runs):
     try:
       print(row(run))
-    except (OSError, ValueError, KeyError) as exc:
+    except KeyError as exc:
+      print(f"skill_study.py: {run}: its last evaluation has no {exc}: a run of an older diayn-warp", file=sys.stderr)
+      failed = 1
+    except (OSError, ValueError) as exc:
       print(f"skill_study.py: {run}: {exc}", file=sys.stderr)
       failed = 1
   return failed
