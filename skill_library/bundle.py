@@ -19,8 +19,14 @@ SCHEMA = "diayn-warp.skills"
 SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # they differ only in weights.safetensors, which this package never reads
 MODEL_FILES = ("policy.onnx", "discriminator.onnx", "weights.safetensors")
 MAX_ZIP_MEMBERS = 16
+# The size limits hold for a folder's files as for a zip's members: a reader never reads more than this.
 MAX_MEMBER_BYTES = 512 * 1024 * 1024
 MAX_TOTAL_BYTES = 1024 * 1024 * 1024
+MAX_MANIFEST_BYTES = 16 * 1024 * 1024  # parsed whole: JSON of this size takes ~10x as much memory
+# Observation, action and feature widths and the skill count: far past any env (humanoid has 348 observations), and
+# small enough that what a load allocates from them (a bound [1, obs_dim] input) stays small.
+MAX_DIM = 65536
+_CHUNK = 1 << 20
 
 
 class BundleError(ValueError):
@@ -84,13 +90,44 @@ def extract_zip(path: pathlib.Path, into: pathlib.Path) -> pathlib.Path:
   return into
 
 
+_KINDS = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a named pipe"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def file_kind(mode: int) -> str:
+  """What a stat mode that is not a regular file is, in words."""
+  return next((words for test, words in _KINDS if test(mode)), "not a regular file")
+
+
+def regular_file_size(path: pathlib.Path, name: str, limit: int = MAX_MEMBER_BYTES) -> int:
+  """The size of a bundle file, refused unless it is a regular file of at most `limit` bytes: a FIFO
+  would block its reader and /dev/zero never end."""
+  try:
+    st = os.stat(path)
+  except FileNotFoundError:
+    raise BundleError(f"{name}: missing from the bundle") from None
+  except OSError as exc:
+    raise BundleError(f"{name}: cannot be read ({(exc.strerror or str(exc)).lower()})") from None
+  if not stat.S_ISREG(st.st_mode):
+    raise BundleError(f"{name}: is {file_kind(st.st_mode)}, not a regular file; {_FIX}")
+  if st.st_size > limit:
+    raise BundleError(f"{name}: is {st.st_size} bytes, over the {limit} limit of a bundle file")
+  return st.st_size
+
+
 def open_bundle(path: str | os.PathLike) -> tuple[pathlib.Path, tempfile.TemporaryDirectory | None]:
   """The bundle's directory (a zip is extracted into a temporary one, returned for cleanup)."""
   path = pathlib.Path(path)
-  if not path.exists():
-    raise BundleError(f"{path}: no such bundle (expected NAME.skills/ or NAME.skills.zip)")
-  if path.is_dir():
+  try:
+    mode = os.stat(path).st_mode
+  except FileNotFoundError:
+    raise BundleError(f"{path}: no such bundle (expected NAME.skills/ or NAME.skills.zip)") from None
+  except OSError as exc:
+    raise BundleError(f"{path}: cannot be read ({(exc.strerror or str(exc)).lower()})") from None
+  if stat.S_ISDIR(mode):
     return path, None
+  if not stat.S_ISREG(mode):  # /dev/zero would be read forever, a FIFO block the reader
+    raise BundleError(f"{path}: is {file_kind(mode)}; a bundle is a NAME.skills folder or a NAME.skills.zip file")
   tmp = tempfile.TemporaryDirectory(prefix="skills-")
   try:
     return extract_zip(path, pathlib.Path(tmp.name)), tmp
@@ -138,6 +175,10 @@ def _count(low: int = 1) -> _Field:
   return _Field(f"an integer >= {low}", lambda v, m: _integer(v) and v >= low)
 
 
+def _dim() -> _Field:
+  return _Field(f"an integer in [1, {MAX_DIM}]", lambda v, m: _integer(v) and 1 <= v <= MAX_DIM)
+
+
 def _one_of(*choices: str) -> _Field:
   return _Field("one of " + ", ".join(map(repr, choices)), lambda v, m: isinstance(v, str) and v in choices)
 
@@ -173,11 +214,11 @@ def _feature_dim(m: dict) -> int | None:
 
 
 def _feature_dim_want(m: dict) -> str:
-  return "an integer >= 1" if _feature_dim(m) is None else f"{_feature_dim(m)}, the width of input kind {_kind(m)!r}"
+  return f"an integer in [1, {MAX_DIM}]" if _feature_dim(m) is None else f"{_feature_dim(m)}, the width of input kind {_kind(m)!r}"
 
 
 def _feature_dim_ok(v, m: dict) -> bool:
-  return _integer(v) and (v >= 1 if _feature_dim(m) is None else v == _feature_dim(m))
+  return _integer(v) and (1 <= v <= MAX_DIM if _feature_dim(m) is None else v == _feature_dim(m))
 
 
 _PRIOR_ENTRIES = _list_of("skills.count", "finite numbers > 0", lambda x, i, m: _finite(x) and x > 0)
@@ -196,18 +237,18 @@ MANIFEST_FIELDS: dict[str | tuple[str, ...], _Field] = {
   "env.max_episode_steps": _count(),
   "env.include_xy": _Field("true or false", lambda v, m: isinstance(v, bool)),
   "observation": _object(),
-  "observation.dim": _count(),
+  "observation.dim": _dim(),
   "observation.names": _list_of("observation.dim", "strings", lambda x, i, m: isinstance(x, str), optional=True),
   # optional: bundles exported before it was recorded lack it (their models clip nothing either)
   "observation.clip": _list_of("observation.dim", "finite numbers > 0 or nulls",
                                lambda x, i, m: x is None or (_finite(x) and x > 0), optional=True),
   "action": _object(),
-  "action.dim": _count(),
+  "action.dim": _dim(),
   "action.low": _list_of("action.dim", "finite numbers", lambda x, i, m: _finite(x)),
   "action.high": _list_of("action.dim", "finite numbers, each >= its action.low",
                           lambda x, i, m: _finite(x) and x >= m["action"]["low"][i]),
   "skills": _object(),
-  "skills.count": _count(),
+  "skills.count": _dim(),
   "skills.prior": _Field(lambda m: _PRIOR_ENTRIES.want(m) + " that sum to 1",
                          lambda v, m: _PRIOR_ENTRIES.ok(v, m) and abs(math.fsum(v) - 1) <= 1e-6),
   "discriminator": _object(),
@@ -265,12 +306,13 @@ def manifest_problem(manifest: dict) -> str | None:
 def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None) -> dict:
   """The checked manifest of an opened bundle; `source`, the path the user gave, names it in errors."""
   path = folder / "manifest.json"
-  if not path.is_file():
+  if not path.exists():
     given = pathlib.Path(source or folder)
     inside = sorted(p.name for p in folder.glob("*.skills*") if p.name.endswith((".skills", ".skills.zip")))
     if inside and given.is_dir():  # a training run's folder, which holds its exported library.skills
       raise BundleError(f"manifest.json: missing from {given}, which holds the bundle {inside[0]}: pass {given / inside[0]}")
     raise BundleError(f"manifest.json: missing from {source or folder}; is it a bundle written by diayn-warp export?")
+  regular_file_size(path, "manifest.json", MAX_MANIFEST_BYTES)
   try:
     manifest = json.loads(path.read_text())
   except (ValueError, RecursionError) as exc:  # bad JSON or UTF-8, an integer of thousands of digits, deep nesting
@@ -291,14 +333,25 @@ def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None)
   return manifest
 
 
+def file_sha256(path: pathlib.Path) -> str:
+  """A file's sha256, read in chunks (a weights file may be hundreds of MB)."""
+  digest = hashlib.sha256()
+  with open(path, "rb") as f:
+    while chunk := f.read(_CHUNK):
+      digest.update(chunk)
+  return digest.hexdigest()
+
+
 def check_files(folder: pathlib.Path, manifest: dict) -> None:
-  """Every model file present and matching its sha256 in the manifest."""
+  """Every model file present, a regular file within the size limits, and matching its sha256 in the manifest."""
   declared = manifest["files"]  # read_manifest checked that it lists a sha256 for each
+  total = 0
+  for name in MODEL_FILES:  # every size first: none is hashed when one of them is too large
+    total += regular_file_size(folder / name, name)
+  if total > MAX_TOTAL_BYTES:
+    raise BundleError(f"the bundle's files add up to {total} bytes, over the {MAX_TOTAL_BYTES} limit of a bundle")
   for name in MODEL_FILES:
-    path = folder / name
-    if not path.is_file():
-      raise BundleError(f"{name}: missing from the bundle")
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    digest = file_sha256(folder / name)
     if digest != declared[name]:
       raise BundleError(f"{name}: sha256 {digest[:12]}... does not match the manifest's {declared[name][:12]}...; the file was changed")
 
@@ -343,7 +396,15 @@ def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
   }
   for name, (inputs, outputs) in expected.items():
     try:
-      model = onnx.load(str(folder / name))
+      # Never what lies beside the file: the sha256s cover the model files alone.
+      model = onnx.load(str(folder / name), load_external_data=False)
+    except Exception as exc:
+      raise BundleError(f"{name}: not a valid ONNX model ({first_line(exc)}); {_FIX}") from None
+    external = external_tensors(model)
+    if external:
+      raise BundleError(f"{name}: keeps tensor {external[0]!r} in an external file; a bundle's models are self-contained, "
+                        f"so that their sha256s cover every weight: {_FIX}")  # fmt: skip
+    try:
       onnx.checker.check_model(model)
     except Exception as exc:
       text = first_line(exc)
@@ -357,3 +418,38 @@ def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
           raise BundleError(f"{name}: no {kind} named {tensor!r} (has {sorted(shapes)}); {_FIX}")
         if shapes[tensor] != shape:
           raise BundleError(f"{name}: {kind} {tensor!r} has shape {shapes[tensor]}, the manifest implies {shape}; {_FIX}")
+
+
+def external_tensors(model) -> list[str]:
+  """The names of the tensors of an ONNX model (initializers, constants, in subgraphs and functions too)
+  whose data lies in another file."""
+  import onnx
+
+  found: list[str] = []
+
+  def tensors(tensor_protos):
+    for t in tensor_protos:
+      if t.data_location == onnx.TensorProto.EXTERNAL or len(t.external_data):
+        found.append(t.name)
+
+  def sparse(sparse_protos):
+    for s in sparse_protos:
+      tensors((s.values, s.indices))
+
+  def nodes(node_protos):
+    for node in node_protos:
+      for attr in node.attribute:
+        tensors([attr.t, *attr.tensors])
+        sparse([attr.sparse_tensor, *attr.sparse_tensors])
+        for g in (attr.g, *attr.graphs):
+          graph(g)
+
+  def graph(g):
+    tensors(g.initializer)
+    sparse(g.sparse_initializer)
+    nodes(g.node)
+
+  graph(model.graph)
+  for fn in model.functions:
+    nodes(fn.node)
+  return found
