@@ -16,7 +16,7 @@ import zlib
 from collections.abc import Callable
 
 SCHEMA = "diayn-warp.skills"
-SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # they differ only in weights.safetensors, which this package never reads
+SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # they differ only in the critics of weights.safetensors, which this package does not read
 MODEL_FILES = ("policy.onnx", "discriminator.onnx", "weights.safetensors")
 MAX_ZIP_MEMBERS = 16
 # The size limits hold for a folder's files as for a zip's members: a reader never reads more than this.

@@ -147,7 +147,7 @@ def _parser(strict: bool = True) -> tuple[_OneLineErrors, dict[str, _OneLineErro
   path = {"nargs": None if strict else "?", "help": "NAME.skills directory or NAME.skills.zip"}
   commands = {}
   for name, summary in (("inspect", "human summary: env, K, dims, per-skill metrics"),
-                        ("verify", "check hashes, ONNX validity and declared shapes"),
+                        ("verify", "check hashes, ONNX validity, shapes, and the models against weights.safetensors"),
                         ("run", "print the actions of one skill for observations from a .npy file")):  # fmt: skip
     commands[name] = sub.add_parser(name, help=summary, description=summary[0].upper() + summary[1:] + ".")
   for p in commands.values():
@@ -189,7 +189,8 @@ def _main(argv: list[str] | None) -> int:
     if args.command == "inspect":
       print(_inspect(lib))
     elif args.command == "verify":
-      print(f"ok: {args.path} ({lib.num_skills} skills, every file matches its sha256, ONNX models valid)")
+      print(f"ok: {args.path} ({lib.num_skills} skills, every file matches its sha256, ONNX models valid and the same "
+            "networks as weights.safetensors)")
     else:
       np.savetxt(sys.stdout, np.atleast_2d(lib.act(_read_obs(args.obs), args.skill)), fmt="%.6f")
   except (BundleError, ValueError) as exc:

@@ -12,6 +12,7 @@ import numpy as np
 import onnxruntime as ort
 
 from skill_library.bundle import UPGRADE, BundleError, check_files, check_onnx, first_line, open_bundle, read_manifest
+from skill_library.weights import check_weights
 
 THREADS_PER_CPU = 4  # onnxruntime starts every thread it is given: a huge count hangs, and past the cores none help
 
@@ -124,16 +125,27 @@ class SkillLibrary:
       if verify:
         check_files(folder, manifest)
         check_onnx(folder, manifest)
-      return cls(folder, manifest, tmp, source=path, threads=threads)
+      lib = cls(folder, manifest, tmp, source=path, threads=threads)
+      if verify:
+        lib._check_weights()
+      return lib
     except BaseException:
       if tmp is not None:
         tmp.cleanup()
       raise
 
   def verify(self) -> None:
-    """Re-check every file against the manifest (raises BundleError)."""
+    """Re-check every file against the manifest, and the ONNX models against weights.safetensors (raises BundleError)."""
     check_files(self.path, self.manifest)
     check_onnx(self.path, self.manifest)
+    self._check_weights()
+
+  def _check_weights(self) -> None:
+    def run_policy(obs, skill):
+      outputs = ["action", "mean", "log_std"]
+      return dict(zip(outputs, self._policy.run(outputs, {"obs": obs, "skill": skill})))
+
+    check_weights(self.path, self.manifest, run_policy, lambda features: self._disc.run(["logits"], {"features": features})[0])
 
   # ---------------------------------------------------------------------------------- policy
   def _inputs(self, obs, skill) -> tuple[np.ndarray, np.ndarray, bool]:

@@ -6,6 +6,7 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from skill_library import BundleError, SkillLibrary
@@ -21,6 +22,50 @@ def test_a_policy_with_external_data_is_refused_even_though_its_hash_matches(tra
   (bundle / "policy.data").write_bytes(bytes(len((bundle / "policy.data").read_bytes())))
   with pytest.raises(BundleError, match="in an external file"):
     SkillLibrary.load(bundle)
+
+
+@pytest.mark.parametrize(
+  "make, message",
+  [
+    (hostile.nan_weights, r"^weights.safetensors: tensor 'actor.mean.bias' holds NaN or infinite values; export"),
+    (hostile.other_policy_weights, r"^policy.onnx and weights.safetensors are different networks: their action differ by "
+                                   r"up to [\d.e-]+ on the same inputs; export the bundle again"),
+    (hostile.other_discriminator_weights, r"^discriminator.onnx and weights.safetensors are different networks: their "
+                                          r"logits differ"),
+  ],
+)
+def test_weights_that_are_not_the_onnx_models_network_are_refused(trained, tmp_path, make, message):
+  """best-skill and finetune read weights.safetensors, onnxruntime the ONNX models: a bundle whose two disagree (or
+  whose weights are NaN) passed verify, acted with one network and was ranked with the other."""
+  bundle = make(trained[1], tmp_path / "w.skills")
+  with pytest.raises(BundleError, match=message):
+    SkillLibrary.load(bundle)
+  lib = SkillLibrary.load(bundle, verify=False)
+  with pytest.raises(BundleError, match=message):
+    lib.verify()
+
+
+def test_the_weights_check_follows_the_models_clip_feature_kinds_and_log_std_range(trained, tmp_path):
+  """The numpy pass is the ONNX graph's: a bundle as exported passes, whatever its clip, features and log-std range."""
+  import torch
+
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
+  from diayn_warp.export import write_bundle
+  from diayn_warp.train import TrainConfig
+  from tests.run_configs import bundle_env_info
+
+  torch.manual_seed(3)
+  info = {**bundle_env_info(6, 3), "obs_clip": [None, 1.0, None, 0.5, None, 2.0], "action_low": [-0.4, 0.0, -2.0],
+          "action_high": [0.4, 1.0, 2.0]}  # fmt: skip
+  for disc in (DiscriminatorConfig(input="indices", indices=(1, 3), hidden=(16,)), DiscriminatorConfig(input="xy", hidden=(8, 8))):
+    cfg = TrainConfig(env="half_cheetah", skills=5, sac=SACConfig(hidden=(16, 16), log_std_min=-3.0, log_std_max=1.0), disc=disc)
+    agent = DIAYNAgent(6, 3, 5, FeatureSpec.resolve(disc, info["obs_names"]), np.array(info["action_low"]),
+                       np.array(info["action_high"]), cfg.sac, disc, "cpu")  # fmt: skip
+    with torch.no_grad():
+      for p in agent.parameters():
+        p.mul_(4)  # saturated tanh and clipped inputs, where a wrong clip or range would show
+    lib = SkillLibrary.load(write_bundle(agent, info, cfg, {}, tmp_path / f"{disc.input}.skills"))
+    lib.verify()
 
 
 def test_absurd_dims_are_refused_before_anything_is_allocated(trained, tmp_path):
