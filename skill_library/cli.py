@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import math
 import os
+import stat
 import sys
 
 import numpy as np
 
-from skill_library.bundle import BundleError, first_line
-from skill_library.library import SkillLibrary, thread_count_problem
+from skill_library.bundle import BundleError, file_kind, first_line
+from skill_library.library import SkillLibrary, real_array, thread_count_problem
 
 NPY_MAGIC = b"\x93NUMPY"
 BROKEN_PIPE_EXIT = 141  # 128 + SIGPIPE, what a shell reports for a writer whose reader went away
@@ -77,27 +79,42 @@ def _inspect(lib: SkillLibrary) -> str:
 
 
 def _read_obs(path: str) -> np.ndarray:
-  """--obs: a .npy file of numbers."""
+  """--obs: a .npy file of numbers, its header checked against the file before numpy allocates what it declares."""
   try:
+    st = os.stat(path)
+    if not stat.S_ISREG(st.st_mode):  # a FIFO would block the read, /dev/zero be read as zeros
+      raise ValueError(f"{path}: is {file_kind(st.st_mode)}; pass a .npy file (save one with numpy.save)")
     with open(path, "rb") as f:
-      is_npy = f.read(len(NPY_MAGIC)) == NPY_MAGIC
-    obs = np.load(path, allow_pickle=False) if is_npy else None
+      if f.read(len(NPY_MAGIC)) != NPY_MAGIC:
+        raise ValueError(f"{path}: not a .npy array file (save one with numpy.save)")
+      f.seek(0)
+      version = np.lib.format.read_magic(f)
+      # Versions 2.0 and 3.0 share the 4-byte header length (3.0 allows UTF-8 in field names).
+      read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+      shape, _, dtype = read_header(f)
+      data_bytes = st.st_size - f.tell()
+  except ValueError as exc:
+    if str(exc).startswith(f"{path}: "):
+      raise
+    raise ValueError(f"{path}: cannot read as .npy ({first_line(exc)})") from None
+  except (OSError, EOFError) as exc:
+    raise ValueError(f"{path}: cannot read as .npy ({first_line(exc)})") from None
+  if dtype.hasobject:
+    raise ValueError(f"{path}: cannot read as .npy (Object arrays cannot be loaded when allow_pickle=False)")
+  if dtype.kind not in "biuf":
+    raise ValueError(f"{path}: obs must be numbers (got dtype {dtype}); save a float array with numpy.save")
+  declared = math.prod(shape) * dtype.itemsize
+  if declared > data_bytes:  # numpy would allocate the declared array (16 TiB for shape (2**40, 4)), then fail
+    raise ValueError(f"{path}: its header declares shape {shape} of {dtype} ({declared:,} bytes), but the file holds "
+                     f"{data_bytes:,} bytes of data; save it again with numpy.save")  # fmt: skip
+  try:
+    obs = np.load(path, allow_pickle=False)
   except (OSError, ValueError, EOFError) as exc:
     raise ValueError(f"{path}: cannot read as .npy ({first_line(exc)})") from None
-  if obs is None:
-    raise ValueError(f"{path}: not a .npy array file (save one with numpy.save)")
-  if obs.dtype.kind not in "biuf":
-    raise ValueError(f"{path}: obs must be numbers (got dtype {obs.dtype}); save a float array with numpy.save")
-  if not np.isfinite(obs).all():  # a policy maps NaN to NaN actions: say where it came from instead
-    at = np.argwhere(~np.isfinite(obs))[0]
-    raise ValueError(f"{path}: obs must be finite (entry {tuple(int(i) for i in at)} is {obs[tuple(at)]})")
-  with np.errstate(over="ignore"):
-    beyond = ~np.isfinite(obs.astype(np.float32))  # the policy reads float32: 1e39 would become inf, then NaN actions
-  if beyond.any():
-    at = np.argwhere(beyond)[0]
-    raise ValueError(f"{path}: obs must fit float32, which the policy reads (entry {tuple(int(i) for i in at)} is "
-                     f"{obs[tuple(at)]}, beyond +-{np.finfo(np.float32).max:.4g})")  # fmt: skip
-  return obs
+  try:
+    return real_array(obs, "obs", "the policy")
+  except ValueError as exc:  # a policy maps NaN to NaN actions: say where it came from instead
+    raise ValueError(f"{path}: {exc}") from None
 
 
 class _OneLineErrors(argparse.ArgumentParser):
@@ -195,6 +212,9 @@ def _main(argv: list[str] | None) -> int:
       np.savetxt(sys.stdout, np.atleast_2d(lib.act(_read_obs(args.obs), args.skill)), fmt="%.6f")
   except (BundleError, ValueError) as exc:
     print(f"skill-library: error: {exc}", file=sys.stderr)
+    return 2
+  except MemoryError:  # every size a bundle or --obs declares is checked first: this is the machine's own limit
+    print("skill-library: error: out of memory; pass fewer observations, or free some memory", file=sys.stderr)
     return 2
   return 0
 

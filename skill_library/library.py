@@ -22,6 +22,28 @@ def _is_index(value) -> bool:
   return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
+def real_array(value, name: str, reader: str = "the model") -> np.ndarray:
+  """`value` as the float32 array a model reads, refused (naming `name`) unless it holds real, finite numbers
+  that float32 holds: a string would be parsed, a complex number lose its imaginary part, and NaN, inf or 1e39
+  (inf as float32) give NaN actions."""
+  try:
+    given = np.asarray(value)
+  except ValueError as exc:  # a ragged list
+    raise ValueError(f"{name} must be an array of numbers ({first_line(exc)})") from None
+  if given.dtype.kind not in "biuf":
+    raise TypeError(f"{name} must be real numbers (got {type(value).__name__} of dtype {given.dtype})")
+  with np.errstate(over="ignore", invalid="ignore"):
+    array = given.astype(np.float32, copy=False)
+  finite = np.isfinite(array)
+  if not finite.all():
+    at = tuple(int(i) for i in np.argwhere(~finite)[0])
+    if not np.isfinite(given[at]):
+      raise ValueError(f"{name} must be finite (entry {at} is {given[at]})")
+    raise ValueError(f"{name} must fit float32, which {reader} reads (entry {at} is {given[at]}, beyond "
+                     f"+-{np.finfo(np.float32).max:.4g})")  # fmt: skip
+  return array
+
+
 def thread_count_problem(threads) -> str | None:
   """What is wrong with a thread count ("must be ..."), or None: the one rule for the threads argument,
   $SKILL_LIBRARY_THREADS and `skill-library run --threads`."""
@@ -149,7 +171,7 @@ class SkillLibrary:
 
   # ---------------------------------------------------------------------------------- policy
   def _inputs(self, obs, skill) -> tuple[np.ndarray, np.ndarray, bool]:
-    obs = np.asarray(obs, dtype=np.float32)
+    obs = real_array(obs, "obs", "the policy")
     given_shape, single = obs.shape, obs.ndim == 1
     if single:
       obs = obs[None]
@@ -179,10 +201,9 @@ class SkillLibrary:
     """Deterministic action tanh(mean), scaled to the action bounds; obs [B, obs_dim] or [obs_dim]."""
     if _is_index(skill) and 0 <= skill < self.num_skills:
       shape = np.shape(obs)  # the control-loop case: one observation, one skill
-      if shape == (self.obs_dim,):
-        return self._one.act(obs, skill)[0]
-      if shape == (1, self.obs_dim):
-        return self._one.act(obs, skill)
+      if shape in ((self.obs_dim,), (1, self.obs_dim)):
+        one = self._one.act(real_array(obs, "obs", "the policy"), skill)
+        return one[0] if len(shape) == 1 else one
     obs, skill, single = self._inputs(obs, skill)
     action = self._policy.run(["action"], {"obs": obs, "skill": skill})[0]
     return action[0] if single else action
@@ -218,19 +239,22 @@ class SkillLibrary:
     if spec["kind"] == "xy":
       if com_xy is None:
         raise ValueError("this library's discriminator reads the x-y centre of mass: pass com_xy")
-      return np.atleast_2d(np.asarray(com_xy, dtype=np.float32))
+      return np.atleast_2d(real_array(com_xy, "com_xy", "the discriminator"))
     if obs is None:
       raise ValueError("pass obs")
-    obs = np.atleast_2d(np.asarray(obs, dtype=np.float32))
+    obs = np.atleast_2d(real_array(obs, "obs", "the discriminator"))
     if obs.ndim != 2 or obs.shape[1] != self.obs_dim:  # indices would cut another layout, or raise IndexError
       raise ValueError(f"obs must be [batch, {self.obs_dim}] or [{self.obs_dim}] (got shape {obs.shape})")
     return obs[:, spec["indices"]] if spec["kind"] == "indices" else obs
 
   def skill_logits(self, features) -> np.ndarray:
     """Discriminator logits [B, K] for features [B, feat_dim]."""
-    features = np.atleast_2d(np.asarray(features, dtype=np.float32))
+    return self._logits(features, "features")
+
+  def _logits(self, features, name: str) -> np.ndarray:
+    features = np.atleast_2d(real_array(features, name, "the discriminator"))
     if features.ndim != 2 or features.shape[1] != self.feat_dim or features.shape[0] == 0:
-      raise ValueError(f"features must be [batch, {self.feat_dim}] (batch >= 1) or [{self.feat_dim}] (got shape {features.shape})")
+      raise ValueError(f"{name} must be [batch, {self.feat_dim}] (batch >= 1) or [{self.feat_dim}] (got shape {features.shape})")
     return self._disc.run(["logits"], {"features": features})[0]
 
   def skill_posterior(self, features) -> np.ndarray:
@@ -247,7 +271,7 @@ class SkillLibrary:
     """
     if np.shape(trajectory)[:1] == (0,):
       raise ValueError("an empty trajectory: infer_skill needs features of one state or more, [T >= 1, feat_dim]")
-    logits = self.skill_logits(trajectory).astype(np.float64)
+    logits = self._logits(trajectory, "trajectory").astype(np.float64)
     logq = logits - logits.max(axis=1, keepdims=True)
     logq -= np.log(np.exp(logq).sum(axis=1, keepdims=True))
     scores = logq.sum(axis=0)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from skill_library import BundleError, SkillLibrary
+from skill_library.cli import main as skill_cli
 from tests import hostile
 
 
@@ -104,3 +105,52 @@ def test_a_bundle_that_is_not_a_file_or_a_folder_is_refused_without_reading_it(t
     bundle = hostile.fifo_in_place_of(trained[1], tmp_path / f"{name}.skills", name)
     with pytest.raises(BundleError, match=f"^{re.escape(name)}: is a named pipe, not a regular file; export"):
       SkillLibrary.load(bundle)
+
+
+def test_an_npy_whose_header_declares_a_huge_shape_is_refused_before_numpy_allocates_it(trained, tmp_path, capsys):
+  """np.load allocated what the header declared: a MemoryError traceback for (2**40, 4), 4 GiB for (2**28, 4)."""
+  for shape in ((2**40, 4), (2**28, 4), (2**62, 4)):
+    path = hostile.npy_declaring(tmp_path / "huge.npy", shape)
+    assert skill_cli(["run", str(trained[1]), "--skill", "0", "--obs", str(path)]) == 2
+    err = capsys.readouterr().err
+    declared = np.prod(shape, dtype=object) * 4
+    assert err == (f"skill-library: error: {path}: its header declares shape {shape} of float32 ({declared:,} bytes), "
+                   "but the file holds 64 bytes of data; save it again with numpy.save\n")  # fmt: skip
+  os.mkfifo(tmp_path / "pipe.npy")
+  assert skill_cli(["run", str(trained[1]), "--skill", "0", "--obs", str(tmp_path / "pipe.npy")]) == 2
+  assert capsys.readouterr().err == (f"skill-library: error: {tmp_path / 'pipe.npy'}: is a named pipe; pass a .npy file "
+                                     "(save one with numpy.save)\n")  # fmt: skip
+
+
+@pytest.mark.parametrize(
+  "value, error, message",
+  [
+    (np.array([0.0, np.nan, 0.0, 0.0]), ValueError, r"must be finite \(entry \(1,\) is nan\)$"),
+    ([[0.0, 0.0, -np.inf, 0.0]], ValueError, r"must be finite \(entry \(0, 2\) is -inf\)$"),
+    ([0.0, 1e39, 0.0, 0.0], ValueError, r"must fit float32, which the (policy|discriminator) reads \(entry \(1,\) is 1e\+39"),
+    (np.array([1 + 2j, 0, 0, 0]), TypeError, r"must be real numbers \(got ndarray of dtype complex128\)$"),
+    (np.array(["1", "2", "3", "4"]), TypeError, r"must be real numbers \(got ndarray of dtype <U1\)$"),
+    ("1234", TypeError, r"must be real numbers \(got str of dtype <U4\)$"),
+    ([0.0, None, 0.0, 0.0], TypeError, r"must be real numbers \(got list of dtype object\)$"),
+  ],
+)
+def test_the_librarys_inputs_must_be_real_finite_numbers_and_errors_name_the_argument(trained, value, error, message):
+  """act ran NaN to NaN actions, parsed strings and dropped imaginary parts (with a ComplexWarning); skill_logits
+  and infer_skill alike. Each call names its own argument; the batch-1 fast path of act checks too."""
+  lib = SkillLibrary.load(trained[1])
+  calls = {"obs": [lambda v: lib.act(v, 1), lambda v: lib.act(v, np.array([1])), lambda v: lib.sample(v, 2, rng=0),
+                   lambda v: lib.features(obs=v)],
+           "features": [lib.skill_logits, lib.skill_posterior], "trajectory": [lib.infer_skill]}  # fmt: skip
+  for name, functions in calls.items():
+    for call in functions:
+      with pytest.raises(error, match=f"^{name} {message}"):
+        call(value)
+
+
+def test_integer_skills_of_any_width_are_cast_to_the_policys_int64(trained):
+  lib = SkillLibrary.load(trained[1])
+  obs = np.random.default_rng(2).standard_normal((4, 4)).astype(np.float32)
+  want = lib.act(obs, np.array([0, 1, 2, 3], dtype=np.int64))
+  for dtype in (np.int32, np.int16, np.uint8, np.uint32):
+    assert np.array_equal(lib.act(obs, np.array([0, 1, 2, 3], dtype=dtype)), want)
+    assert np.array_equal(lib.act(obs[1], dtype(1)), want[1])

@@ -233,7 +233,7 @@ _NOT_NPY = r"not a .npy array file \(save one with numpy.save\)$"
   "content, message",
   [
     (b"", _NOT_NPY),
-    ("/dev/null", _NOT_NPY),
+    ("/dev/null", r"is a character device; pass a .npy file \(save one with numpy.save\)$"),  # not a regular file
     (b"0.1 0.2 0.3 0.4\n", _NOT_NPY),  # text
     ({"obs": np.zeros(4)}, _NOT_NPY),  # .npz
     (b"\x93NUMPY", r"cannot read as .npy \("),  # the magic, then nothing: a truncated .npy
