@@ -22,7 +22,7 @@ import zipfile
 import numpy as np
 import onnx
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import save as safetensors_bytes
 from torch import nn
 
 from diayn_warp.atomic import FILE_MODE, atomic_path, hidden_name, writable_folder
@@ -32,6 +32,7 @@ from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.sim.registry import UnknownEnvError, get_spec
 from diayn_warp.train import checkpoint as ckpt
 from diayn_warp.train.config import TrainConfig
+from skill_library.bundle import DISCRIMINATOR_DTYPES, MODEL_FILES, POLICY_DTYPES
 
 SCHEMA = "diayn-warp.skills"
 SCHEMA_VERSION = 2  # 2: twin-critic tensors stacked per layer (1: critic.q1.*, critic.q2.*)
@@ -190,6 +191,20 @@ def _sha256(path: pathlib.Path) -> str:
   return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def canonical_safetensors(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:
+  """safetensors' serialisation with the header's __metadata__ in sorted key order: the library writes
+  that map in hash order, which differs from call to call, so two exports of one checkpoint differed."""
+  raw = safetensors_bytes(tensors, metadata=metadata)
+  size = int.from_bytes(raw[:8], "little")
+  header = json.loads(raw[8 : 8 + size])
+  header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+  # The same entries reordered: as long as the original once padded with spaces, and the data offsets still hold.
+  text = json.dumps(header, separators=(",", ":")).encode()
+  if len(text) > size:
+    raise RuntimeError(f"safetensors header grew from {size} to {len(text)} bytes when sorted")
+  return raw[:8] + text.ljust(size) + raw[8 + size :]
+
+
 def _versions() -> dict:
   import mujoco
   import mujoco_warp
@@ -238,7 +253,7 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
     _export_onnx(DiscriminatorGraph(agent, clip), (torch.zeros(2, feat.dim),), ["features"], ["logits"], tmp / "discriminator.onnx", key_facts)
     tensors = agent.prefixed_tensors(("actor", "critic", "critic_target", "discriminator"))
     tensors["log_alpha"] = agent.log_alpha.detach().reshape(1).contiguous()
-    save_file(tensors, str(tmp / "weights.safetensors"), metadata={"format": "pt", "schema": SCHEMA})
+    (tmp / "weights.safetensors").write_bytes(canonical_safetensors(tensors, {"format": "pt", "schema": SCHEMA}))
     manifest = {
       "schema": SCHEMA,
       "schema_version": SCHEMA_VERSION,
@@ -249,10 +264,11 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
       "action": {"dim": agent.act_dim, "names": env_info["action_names"], "low": env_info["action_low"],
                  "high": env_info["action_high"]},  # fmt: skip
       "skills": {"count": k, "prior": [1.0 / k] * k},
-      "discriminator": {"on": config.disc.on, "input": feat.to_json()},
+      "discriminator": {"on": config.disc.on, "input": feat.to_json(), "dtypes": DISCRIMINATOR_DTYPES},
       "policy": {"inputs": {"obs": ["batch", obs_dim], "skill": ["batch"]},
                  "outputs": {"action": ["batch", agent.act_dim], "mean": ["batch", agent.act_dim],
                              "log_std": ["batch", agent.act_dim]},
+                 "dtypes": POLICY_DTYPES,
                  "sampling": "action = low + (high - low) * (tanh(mean + exp(log_std) * eps) + 1) / 2, eps ~ N(0, I)"},
       "training": {"config": config.to_json(), **(training or {})},
       "metrics": {
@@ -260,7 +276,7 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
         "per_skill": _per_skill(record, k),
       },
       "versions": _versions(),
-      "files": {name: _sha256(tmp / name) for name in ("policy.onnx", "discriminator.onnx", "weights.safetensors")},
+      "files": {name: _sha256(tmp / name) for name in MODEL_FILES},
     }  # fmt: skip
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
     for f in tmp.iterdir():  # safetensors writes 0600; a bundle is meant to be shared

@@ -18,6 +18,9 @@ from collections.abc import Callable
 SCHEMA = "diayn-warp.skills"
 SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # they differ only in the critics of weights.safetensors, which this package does not read
 MODEL_FILES = ("policy.onnx", "discriminator.onnx", "weights.safetensors")
+# The element types of the models' inputs and outputs, as the manifest states them for readers in other languages.
+POLICY_DTYPES = {"obs": "float32", "skill": "int64", "action": "float32", "mean": "float32", "log_std": "float32"}
+DISCRIMINATOR_DTYPES = {"features": "float32", "logits": "float32"}
 MAX_ZIP_MEMBERS = 16
 # The size limits hold for a folder's files as for a zip's members: a reader never reads more than this.
 MAX_MEMBER_BYTES = 512 * 1024 * 1024
@@ -259,6 +262,9 @@ MANIFEST_FIELDS: dict[str | tuple[str, ...], _Field] = {
   "discriminator.input.indices": _list_of("discriminator.input.dim", "integers in [0, {obs_dim})",
                                           lambda x, i, m: _integer(x) and 0 <= x < m["observation"]["dim"],
                                           when=lambda m: _kind(m) == "indices"),
+  # optional: bundles exported before they were stated lack them (their models' types are the same)
+  "policy.dtypes": _Field(repr(POLICY_DTYPES), lambda v, m: v == POLICY_DTYPES, optional=True),
+  "discriminator.dtypes": _Field(repr(DISCRIMINATOR_DTYPES), lambda v, m: v == DISCRIMINATOR_DTYPES, optional=True),
   "files": _object(),
   **{("files", name): _SHA256 for name in MODEL_FILES},
   "training": _object(),
@@ -385,6 +391,7 @@ def _check_model_facts(name: str, model, manifest: dict) -> None:
 
 def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
   """onnx.checker, the declared input/output shapes, and the facts export baked into each model."""
+  import numpy as np
   import onnx
 
   obs_dim, act_dim = manifest["observation"]["dim"], manifest["action"]["dim"]
@@ -411,13 +418,21 @@ def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
       raise BundleError(f"{name}: not a valid ONNX model ({text}); "
                         f"{UPGRADE if 'higher than the checker' in text else _FIX}") from None  # fmt: skip
     _check_model_facts(name, model, manifest)
+    dtypes = POLICY_DTYPES if name == "policy.onnx" else DISCRIMINATOR_DTYPES
     for kind, values, want in (("input", model.graph.input, inputs), ("output", model.graph.output, outputs)):
       shapes = {v.name: [d.dim_value if d.HasField("dim_value") else None for d in v.type.tensor_type.shape.dim] for v in values}
+      types = {v.name: v.type.tensor_type.elem_type for v in values}
       for tensor, shape in want.items():
         if tensor not in shapes:
           raise BundleError(f"{name}: no {kind} named {tensor!r} (has {sorted(shapes)}); {_FIX}")
         if shapes[tensor] != shape:
           raise BundleError(f"{name}: {kind} {tensor!r} has shape {shapes[tensor]}, the manifest implies {shape}; {_FIX}")
+        if types[tensor] != onnx.helper.np_dtype_to_tensor_dtype(np.dtype(dtypes[tensor])):
+          try:
+            got = onnx.helper.tensor_dtype_to_np_dtype(types[tensor]).name
+          except (KeyError, ValueError):  # no numpy twin (undefined, a string)
+            got = onnx.TensorProto.DataType.Name(types[tensor]).lower() if types[tensor] in onnx.TensorProto.DataType.values() else "untyped"
+          raise BundleError(f"{name}: {kind} {tensor!r} is {got}, where a bundle's is {dtypes[tensor]}; {_FIX}")
 
 
 def external_tensors(model) -> list[str]:

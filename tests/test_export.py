@@ -15,6 +15,7 @@ from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACCo
 from diayn_warp.export import write_bundle
 from diayn_warp.train import TrainConfig
 from skill_library import BundleError, SkillLibrary
+from tests import hostile
 from tests.run_configs import bundle_env_info as _env_info
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -326,3 +327,50 @@ def test_an_old_bundle_exported_again_gains_the_clip_and_keeps_its_skills(tmp_pa
     assert after.manifest[key] == before.manifest[key], key
   old_weights, new_weights = load_file(str(old / "weights.safetensors")), load_file(str(after.path / "weights.safetensors"))
   assert old_weights.keys() == new_weights.keys() and all(np.array_equal(old_weights[k], new_weights[k]) for k in old_weights)
+
+
+def _stub_onnx(module, args, inputs, outputs, path, meta):
+  path.write_bytes(b"onnx")  # the weights file is what these tests read; the ONNX export takes seconds
+
+
+def test_weights_safetensors_is_the_same_bytes_for_the_same_networks(untrained, tmp_path, monkeypatch):
+  """safetensors writes its metadata map in hash order, which changed between exports of one checkpoint (and
+  between calls in one process): the bytes, and their sha256 in the manifest, differed."""
+  import diayn_warp.export as export_module
+  from safetensors import safe_open
+
+  agent, _ = untrained
+  monkeypatch.setattr(export_module, "_export_onnx", _stub_onnx)
+  cfg = TrainConfig(env="half_cheetah", skills=50)
+  written = [(write_bundle(agent, _env_info(17, 6), cfg, {}, tmp_path / f"{i}.skills") / "weights.safetensors").read_bytes()
+             for i in range(8)]  # fmt: skip
+  assert all(raw == written[0] for raw in written)
+  size = int.from_bytes(written[0][:8], "little")
+  assert list(json.loads(written[0][8 : 8 + size])["__metadata__"]) == ["format", "schema"]  # sorted, as written
+  with safe_open(str(tmp_path / "0.skills" / "weights.safetensors"), framework="numpy") as f:
+    assert f.metadata() == {"format": "pt", "schema": "diayn-warp.skills"}
+    assert np.array_equal(f.get_tensor("actor.mean.weight"), agent.actor.mean.weight.detach().numpy())
+
+
+def test_the_manifest_states_the_models_input_and_output_dtypes_and_the_reader_holds_the_models_to_them(untrained, tmp_path):
+  """Another language needs them to build its tensors (float32 observations, int64 skills)."""
+  import onnx
+
+  _, path = untrained
+  manifest = json.loads((path / "manifest.json").read_text())
+  assert manifest["policy"]["dtypes"] == {"obs": "float32", "skill": "int64", "action": "float32", "mean": "float32",
+                                          "log_std": "float32"}  # fmt: skip
+  assert manifest["discriminator"]["dtypes"] == {"features": "float32", "logits": "float32"}
+  for name, model in (("policy.onnx", onnx.load(str(path / "policy.onnx"))), ("discriminator.onnx", onnx.load(str(path / "discriminator.onnx")))):
+    stated = manifest["policy" if name == "policy.onnx" else "discriminator"]["dtypes"]
+    for value in (*model.graph.input, *model.graph.output):
+      assert onnx.helper.tensor_dtype_to_np_dtype(value.type.tensor_type.elem_type).name == stated[value.name]
+  edited = hostile.edited_manifest(path, tmp_path / "int32.skills", lambda m: m["policy"]["dtypes"].update(skill="int32"))
+  with pytest.raises(BundleError, match=r"^manifest.json: policy.dtypes must be \{'obs': 'float32', 'skill': 'int64', "):
+    SkillLibrary.load(edited)
+  retyped = hostile.copy(path, tmp_path / "double.skills")
+  model = onnx.load(str(retyped / "discriminator.onnx"))
+  model.graph.output[0].type.tensor_type.elem_type = onnx.TensorProto.DOUBLE
+  onnx.save(model, str(retyped / "discriminator.onnx"))
+  with pytest.raises(BundleError, match=r"^discriminator.onnx: output 'logits' is float64, where a bundle's is float32; export"):
+    SkillLibrary.load(hostile.rehash(retyped, "discriminator.onnx"))
