@@ -14,8 +14,7 @@ import logging
 import os
 import pathlib
 import re
-import shutil
-import tempfile
+import stat
 import warnings
 import zipfile
 
@@ -25,6 +24,7 @@ import torch
 from safetensors.torch import save as safetensors_bytes
 from torch import nn
 
+from diayn_warp import staging
 from diayn_warp.atomic import FILE_MODE, atomic_path, hidden_name, writable_folder
 from diayn_warp.checks import one_line, output_file, output_folder
 from diayn_warp.diayn.agent import DIAYNAgent
@@ -32,13 +32,16 @@ from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.sim.registry import UnknownEnvError, get_spec
 from diayn_warp.train import checkpoint as ckpt
 from diayn_warp.train.config import TrainConfig
-from skill_library.bundle import DISCRIMINATOR_DTYPES, MODEL_FILES, POLICY_DTYPES
+from skill_library.bundle import DISCRIMINATOR_DTYPES, MAX_MANIFEST_BYTES, MODEL_FILES, POLICY_DTYPES
+
+log = logging.getLogger(__name__)
 
 SCHEMA = "diayn-warp.skills"
 SCHEMA_VERSION = 2  # 2: twin-critic tensors stacked per layer (1: critic.q1.*, critic.q2.*)
 OPSET = 18
 IR_VERSION = 10  # accepted by onnxruntime >= 1.18 (1.16 and 1.17 read IR <= 9)
 _ABS_PATH = re.compile(rb"(/(home|root|tmp|usr|work|opt|Users|private)/|site-packages|[A-Za-z]:\\\\)")
+BUNDLE_FILES = ("manifest.json", *MODEL_FILES)  # everything an export writes, and all it may replace
 
 
 def obs_clip(env_info: dict) -> list[float | None]:
@@ -242,9 +245,9 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
   }  # fmt: skip
   with writable_folder(out.parent):
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = tempfile.TemporaryDirectory(prefix=".export-", dir=out.parent)
-  with staging as tmp_name:
-    tmp = pathlib.Path(tmp_name) / "bundle"
+  staging.remove_stale(out.parent, BUNDLE_FILES)  # a killed export's
+  with staging.staging_folder(out.parent) as stage:
+    tmp = stage / "bundle"
     tmp.mkdir()
     _export_onnx(
       PolicyGraph(agent, clip), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
@@ -282,6 +285,9 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
     for f in tmp.iterdir():  # safetensors writes 0600; a bundle is meant to be shared
       os.chmod(f, FILE_MODE)
     if as_zip:
+      problem = _not_a_bundle_we_wrote(out) if out.exists() or out.is_symlink() else None
+      if problem:  # checked again: it may have changed while the bundle was made
+        raise ValueError(f"--out {out}: {problem}; remove it or choose another path")
       with atomic_path(out) as zip_tmp:
         with zipfile.ZipFile(zip_tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
           for name in sorted(os.listdir(tmp)):
@@ -306,17 +312,74 @@ def check_bundle_out(out: pathlib.Path, source: pathlib.Path | None = None) -> N
       raise ValueError(f"--out {out}: would replace the source {source}; choose a path that does not hold it")
   if not out.exists() and not out.is_symlink():
     return
-  if out.name.endswith(".zip"):
+  problem = _not_a_bundle_we_wrote(out)
+  if problem:
+    raise ValueError(f"--out {out}: {problem}; remove it or choose another path")
+
+
+def _listed(names: list[str]) -> str:
+  shown = ", ".join(names[:3])
+  return shown + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+
+
+def _not_a_bundle_we_wrote(out: pathlib.Path) -> str | None:
+  """Why what is at `out` is not exactly a bundle an export wrote (its files, and nothing else), which is all an
+  export may replace; None when it is one. A user's folder with a manifest.json beside their own files was
+  replaced, and their files deleted."""
+  if out.is_symlink():
+    return "is a symbolic link; pass the bundle's own path"
+  zipped = out.name.endswith(".zip")
+  if zipped:
     if not out.is_file() or not zipfile.is_zipfile(out):
-      raise ValueError(f"--out {out}: exists and is not a .skills.zip bundle; remove it or choose another path")
+      return "exists and is not a .skills.zip bundle"
+    try:
+      with zipfile.ZipFile(out) as zf:
+        names = zf.namelist()
+        manifest = zf.read("manifest.json") if "manifest.json" in names else None
+    except (zipfile.BadZipFile, OSError, RuntimeError, EOFError, NotImplementedError) as exc:
+      return f"exists and is not a readable .skills.zip bundle ({one_line(exc, 120)})"
   elif not out.is_dir() or not (out / "manifest.json").is_file():
-    raise ValueError(f"--out {out}: exists and is not a .skills bundle directory; remove it or choose another path")
+    return "exists and is not a .skills bundle directory"
+  else:
+    names = os.listdir(out)
+  extra = sorted(set(names) - set(BUNDLE_FILES))
+  if extra:
+    where = "members" if zipped else "files"
+    return (f"holds {_listed(extra)} besides a bundle's {where} ({', '.join(BUNDLE_FILES)}), and an export replaces it "
+            "whole")  # fmt: skip
+  if not zipped:
+    odd = sorted(name for name in names if not stat.S_ISREG(os.lstat(out / name).st_mode))
+    if odd:  # a folder or link named like a bundle file
+      return f"its {odd[0]} is not a regular file, as a bundle's files are"
+    size = (out / "manifest.json").stat().st_size
+    manifest = (out / "manifest.json").read_bytes() if size <= MAX_MANIFEST_BYTES else None
+  try:
+    schema = json.loads(manifest).get("schema") if manifest is not None else None
+  except (ValueError, AttributeError):
+    schema = None
+  if schema != SCHEMA:
+    return f"has a manifest.json that is not a {SCHEMA} bundle's"
+  return None
+
+
+def _remove_bundle(folder: pathlib.Path) -> None:
+  """Delete a bundle folder's own files, then the folder: never anything else (rmtree would take all)."""
+  for name in BUNDLE_FILES:
+    (folder / name).unlink(missing_ok=True)
+  try:
+    folder.rmdir()
+  except OSError:
+    log.warning("left %s in place: it holds files no bundle does", folder)
 
 
 def _replace_dir(src: pathlib.Path, dst: pathlib.Path) -> None:
   """Move a finished directory into place; an existing bundle is swapped out, then removed. A
   directory can't be renamed over another in one step: if the second rename fails or a signal
   lands between the two, the old bundle goes back to its path."""
+  if dst.exists() or dst.is_symlink():
+    problem = _not_a_bundle_we_wrote(dst)  # checked again: it may have changed while the bundle was made
+    if problem:
+      raise ValueError(f"--out {dst}: {problem}; remove it or choose another path")
   old = dst.with_name(hidden_name(dst, f".old-{os.getpid()}")) if dst.exists() else None
   try:
     if old is not None:
@@ -327,7 +390,7 @@ def _replace_dir(src: pathlib.Path, dst: pathlib.Path) -> None:
       os.replace(old, dst)
     raise
   if old is not None:
-    shutil.rmtree(old, ignore_errors=True)
+    _remove_bundle(old)
 
 
 def export(source: str | os.PathLike, out: str | os.PathLike) -> pathlib.Path:

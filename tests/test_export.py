@@ -6,6 +6,7 @@ import os
 import pathlib
 import shutil
 import stat
+import zipfile
 
 import numpy as np
 import pytest
@@ -374,3 +375,74 @@ def test_the_manifest_states_the_models_input_and_output_dtypes_and_the_reader_h
   onnx.save(model, str(retyped / "discriminator.onnx"))
   with pytest.raises(BundleError, match=r"^discriminator.onnx: output 'logits' is float64, where a bundle's is float32; export"):
     SkillLibrary.load(hostile.rehash(retyped, "discriminator.onnx"))
+
+
+def test_an_export_never_replaces_a_folder_or_zip_holding_anything_but_a_bundles_files(trained, tmp_path, capsys):
+  """`export RUN --out mine.skills` onto a folder with a manifest.json and the user's own files exited 0, and the
+  other files were gone. What an export replaces is exactly a bundle it wrote; the rest is refused, left as it was."""
+  from diayn_warp.cli import main
+
+  result, bundle = trained
+  theirs = tmp_path / "mine.skills"
+  theirs.mkdir()
+  (theirs / "manifest.json").write_text('{"mine": true}')
+  (theirs / "notes.txt").write_text("my notes")
+  beside = hostile.copy(bundle, tmp_path / "beside.skills")
+  (beside / "README.md").write_text("read me")
+  (beside / "plots").mkdir()
+  foreign = hostile.copy(bundle, tmp_path / "foreign.skills")
+  (foreign / "manifest.json").write_text('{"schema": "someone-else"}')
+  linked = tmp_path / "link.skills"
+  linked.symlink_to(bundle)
+  zipped = tmp_path / "extra.skills.zip"
+  with zipfile.ZipFile(zipped, "w") as zf:
+    for f in sorted(bundle.iterdir()):
+      zf.write(f, arcname=f.name)
+    zf.writestr("thesis.pdf", "mine")
+  refused = {
+    theirs: "holds notes.txt besides a bundle's files (manifest.json, policy.onnx, discriminator.onnx, "
+            "weights.safetensors), and an export replaces it whole; remove it or choose another path",
+    beside: "holds README.md, plots besides a bundle's files",
+    foreign: "has a manifest.json that is not a diayn-warp.skills bundle's; remove it",
+    linked: "is a symbolic link; pass the bundle's own path; remove it",
+    zipped: "holds thesis.pdf besides a bundle's members",
+  }  # fmt: skip
+  before = hostile.tree(tmp_path)
+  for out, message in refused.items():
+    assert main(["export", str(result.run_dir), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"diayn-warp: error: --out {out}: {message}") and err.count("\n") == 1, err
+  assert hostile.tree(tmp_path) == before
+  # A bundle as an export wrote it, in either form, is replaced (and only its own files removed).
+  for out in (hostile.copy(bundle, tmp_path / "ours.skills"), tmp_path / "ours.skills.zip"):
+    assert main(["export", str(result.run_dir), "--out", str(out)]) == 0
+    assert main(["export", str(result.run_dir), "--out", str(out)]) == 0
+    assert SkillLibrary.load(out).num_skills == 4
+
+
+def test_a_killed_exports_staging_folder_is_removed_by_the_next_export_and_a_live_ones_is_not(trained, tmp_path):
+  """A kill during an export left `.export-*` beside the bundle for good."""
+  import fcntl
+
+  from diayn_warp.export import export
+
+  result, _ = trained
+
+  def staging(name, files=("policy.onnx",)):
+    folder = tmp_path / name
+    (folder / "bundle").mkdir(parents=True)
+    (folder / ".lock").write_text("")
+    for f in files:
+      (folder / "bundle" / f).write_bytes(b"x")
+    return folder
+
+  stale = staging(".export-abc_1234")
+  live = staging(".export-live5678")
+  theirs = staging(".export-notes123", files=("notes.txt",))  # the name, not the layout
+  named = tmp_path / ".export-photos"  # not tempfile's 8 characters
+  named.mkdir()
+  with open(live / ".lock") as held:
+    fcntl.flock(held, fcntl.LOCK_EX)  # as the export that made it holds it
+    export(result.run_dir, tmp_path / "new.skills")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".export-live5678", ".export-notes123", ".export-photos", "new.skills"]
+  assert not stale.exists() and live.is_dir() and (theirs / "bundle" / "notes.txt").exists() and named.is_dir()
