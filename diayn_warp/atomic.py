@@ -53,6 +53,13 @@ def atomic_path(path: str | os.PathLike):
       os.fsync(f.fileno())
     os.chmod(tmp, FILE_MODE)
     os.replace(tmp, path)
+  except OSError as exc:
+    with contextlib.suppress(FileNotFoundError):
+      os.unlink(tmp)
+    # A write on a full disk names no file, and the temp file is not one the user knows: name the target.
+    if exc.errno is not None and (exc.filename is None or os.fspath(exc.filename) == tmp):
+      raise OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path)) from None
+    raise
   except BaseException:
     with contextlib.suppress(FileNotFoundError):
       os.unlink(tmp)

@@ -239,6 +239,8 @@ _OS_ERROR_FIXES = {
   errno.EPERM: "choose another path, or change its permissions", errno.EROFS: "choose a path on a writable disk",
   errno.ENOSPC: "free some space, or choose a path on another disk", errno.EISDIR: "pass a file, not a folder",
   errno.ENAMETOOLONG: "choose a shorter name (at most 255 bytes)",
+  errno.EFBIG: "raise the file size limit (ulimit -f), or choose a path on another disk",
+  errno.EDQUOT: "free some space under your quota, or choose a path on another disk",
 }  # fmt: skip
 
 

@@ -132,6 +132,8 @@ class PolicyGraph(nn.Module):
 
 
 def _export_onnx(module: nn.Module, args: tuple, inputs: list[str], outputs: list[str], path: pathlib.Path, meta: dict):
+  """Export to an in-memory model (the exporter's own writes would fail in its own words on a full disk), scrub
+  it, and write it to `path`."""
   batch = torch.export.Dim("batch", min=1)
   # The exporter narrates its passes on stdout/stderr and through logging; keep the CLI quiet.
   quiet = [logging.getLogger(name) for name in ("onnxscript", "onnx_ir", "torch.onnx")]
@@ -140,13 +142,13 @@ def _export_onnx(module: nn.Module, args: tuple, inputs: list[str], outputs: lis
     q.setLevel(logging.ERROR)
   with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
     warnings.simplefilter("ignore")
-    torch.onnx.export(
-      module.eval(), args, str(path), input_names=inputs, output_names=outputs,
-      dynamic_shapes={name: {0: batch} for name in inputs}, opset_version=OPSET, external_data=False, dynamo=True,
+    program = torch.onnx.export(
+      module.eval(), args, None, input_names=inputs, output_names=outputs,
+      dynamic_shapes={name: {0: batch} for name in inputs}, opset_version=OPSET, dynamo=True,
     )  # fmt: skip
   for q, level in zip(quiet, levels):
     q.setLevel(level)
-  model = onnx.load(str(path))
+  model = program.model_proto
   _scrub(model)
   model.ir_version = min(model.ir_version, IR_VERSION)
   for key, value in meta.items():
@@ -208,6 +210,18 @@ def canonical_safetensors(tensors: dict[str, torch.Tensor], metadata: dict[str, 
   return raw[:8] + text.ljust(size) + raw[8 + size :]
 
 
+@contextlib.contextmanager
+def _naming(path: pathlib.Path, inside: pathlib.Path):
+  """OSErrors of writing a bundle name the bundle's path: a full disk's write errors name no file, and
+  the files being written lie in a staging folder the user never chose."""
+  try:
+    yield
+  except OSError as exc:
+    if exc.errno is not None and (exc.filename is None or os.fspath(exc.filename).startswith(os.fspath(inside))):
+      raise OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path)) from None
+    raise
+
+
 def _versions() -> dict:
   import mujoco
   import mujoco_warp
@@ -246,7 +260,7 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
   with writable_folder(out.parent):
     out.parent.mkdir(parents=True, exist_ok=True)
   staging.remove_stale(out.parent, BUNDLE_FILES)  # a killed export's
-  with staging.staging_folder(out.parent) as stage:
+  with staging.staging_folder(out.parent) as stage, _naming(out, stage):
     tmp = stage / "bundle"
     tmp.mkdir()
     _export_onnx(

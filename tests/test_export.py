@@ -446,3 +446,31 @@ def test_a_killed_exports_staging_folder_is_removed_by_the_next_export_and_a_liv
     export(result.run_dir, tmp_path / "new.skills")
     assert sorted(p.name for p in tmp_path.iterdir()) == [".export-live5678", ".export-notes123", ".export-photos", "new.skills"]
   assert not stale.exists() and live.is_dir() and (theirs / "bundle" / "notes.txt").exists() and named.is_dir()
+
+
+def test_an_export_onto_a_full_disk_names_the_bundle_it_was_writing(trained, tmp_path, capsys):
+  """A write past the disk's room (here: past RLIMIT_FSIZE, which fails the same writes with EFBIG) named no path,
+  or was a traceback from the serialiser; the staging folder is removed and an old bundle kept."""
+  import resource
+  import signal
+
+  from diayn_warp.cli import main
+
+  result, bundle = trained
+  old = hostile.copy(bundle, tmp_path / "kept.skills")
+  before = sorted(p.name for p in tmp_path.iterdir())
+  soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+  previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # else the kernel stops the process
+  try:
+    for out in (tmp_path / "full.skills", tmp_path / "full.skills.zip", old):
+      resource.setrlimit(resource.RLIMIT_FSIZE, (16 * 1024, hard))
+      try:
+        code = main(["export", str(result.run_dir), "--out", str(out)])
+      finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+      assert code == 2
+      assert capsys.readouterr().err == (f"diayn-warp: error: cannot use {out}: file too large; raise the file size limit "
+                                         "(ulimit -f), or choose a path on another disk\n")  # fmt: skip
+  finally:
+    signal.signal(signal.SIGXFSZ, previous)
+  assert sorted(p.name for p in tmp_path.iterdir()) == before and SkillLibrary.load(old).num_skills == 4

@@ -719,3 +719,35 @@ def test_a_run_cut_short_lets_go_of_its_folder_once_the_checkpoint_being_written
     runner.train()
   assert [checkpoint.env_steps_of(p) for p in checkpoint.checkpoints(tmp_path / "cut")] == [40]
   Runner(TrainConfig(resume=str(tmp_path / "cut"), progress=False))._lock.release()  # not refused as in use
+
+
+def test_a_train_on_a_full_disk_is_one_line_naming_the_file_it_could_not_write(tmp_path, monkeypatch, capsys):
+  """torch.save reports a failed write as a RuntimeError about stream positions: the run ended in a 46-line
+  traceback naming no file. The disk fills when the first checkpoint is handed over (RLIMIT_FSIZE fails the
+  writes past it with EFBIG, as a full disk fails them with ENOSPC); the run stops at its next save."""
+  import resource
+  import signal
+
+  from diayn_warp.cli import main
+
+  soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+  submit = checkpoint.BackgroundSaver.submit
+
+  def fill_the_disk(self, *args):
+    resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, hard))  # the checkpoint is ~400 KB, the rest far less
+    return submit(self, *args)
+
+  monkeypatch.setattr(checkpoint.BackgroundSaver, "submit", fill_the_disk)
+  previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # else the kernel stops the process
+  try:
+    code = main(["train", "--device", "cpu", "--out", str(tmp_path), "--run-name", "full", "--skills", "3", "--steps", "1600",
+                 "--log-interval", "800", "--learning-starts", "400", "--batch-size", "64", "--eval-steps", "10",
+                 "--eval-episodes-per-skill", "1", "--sac.hidden", "32", "32", "--disc.hidden", "32", "--no-progress"])  # fmt: skip
+  finally:
+    resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    signal.signal(signal.SIGXFSZ, previous)
+  path = checkpoint.path_of(tmp_path / "full", 800)
+  assert code == 2
+  assert capsys.readouterr().err == (f"diayn-warp: error: cannot use {path}: file too large; raise the file size limit "
+                                     "(ulimit -f), or choose a path on another disk\n")  # fmt: skip
+  assert checkpoint.checkpoints(tmp_path / "full") == [] and not list((tmp_path / "full" / "checkpoints").iterdir())

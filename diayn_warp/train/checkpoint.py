@@ -51,10 +51,34 @@ def path_of(run_dir: pathlib.Path, env_steps: int) -> pathlib.Path:
   return pathlib.Path(run_dir) / "checkpoints" / f"step_{env_steps:012d}.pt"
 
 
+class _WriteErrors:
+  """A file torch.save writes through, keeping the OSError of a failed write: torch reports one (a full
+  disk) as a RuntimeError about stream positions, naming neither the file nor the cause."""
+
+  def __init__(self, f):
+    self.f, self.error = f, None
+
+  def write(self, data) -> int:
+    try:
+      return self.f.write(data)
+    except OSError as exc:
+      self.error = exc
+      raise
+
+  def flush(self) -> None:
+    self.f.flush()
+
+
 def save(run_dir: pathlib.Path, env_steps: int, state: dict, keep: int) -> pathlib.Path:
   path = path_of(run_dir, env_steps)
-  with atomic_path(path) as tmp:
-    torch.save(state, tmp)
+  with atomic_path(path) as tmp, open(tmp, "wb") as f:
+    out = _WriteErrors(f)
+    try:
+      torch.save(state, out)
+    except RuntimeError:
+      if out.error is None:
+        raise
+      raise out.error from None  # atomic_path names the checkpoint
   for old in checkpoints(run_dir)[:-keep]:
     old.unlink(missing_ok=True)
   return path

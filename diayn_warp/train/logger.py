@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import pathlib
 
 from diayn_warp.atomic import write_text
@@ -21,15 +23,16 @@ class RunLogger:
 
   def log(self, record: dict) -> None:
     # Appending a line is atomic enough: a crash loses at most the line being written.
-    with self.metrics_path.open("a") as f:
+    with _naming(self.metrics_path), self.metrics_path.open("a") as f:
       f.write(json.dumps(record) + "\n")
       f.flush()
     if self.writer is not None:
       step = record["env_steps"]
-      for key, value in record.items():
-        if isinstance(value, (int, float)) and key != "env_steps" and math.isfinite(value):
-          self.writer.add_scalar(key, value, step)
-      self.writer.flush()
+      with _naming(self.run_dir / "tensorboard"):
+        for key, value in record.items():
+          if isinstance(value, (int, float)) and key != "env_steps" and math.isfinite(value):
+            self.writer.add_scalar(key, value, step)
+        self.writer.flush()
 
   def keep_until(self, env_steps: int) -> None:
     """For a resume from a checkpoint at `env_steps`: drop the records logged after it (the resumed
@@ -52,6 +55,17 @@ class RunLogger:
   def close(self) -> None:
     if self.writer is not None:
       self.writer.close()
+
+
+@contextlib.contextmanager
+def _naming(path: pathlib.Path):
+  """Write errors name the file or folder written: a full disk's name none."""
+  try:
+    yield
+  except OSError as exc:
+    if exc.errno is not None and exc.filename is None:
+      raise OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path)) from None
+    raise
 
 
 def _logged_after(line: str, env_steps: int) -> bool:
