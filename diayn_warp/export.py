@@ -32,7 +32,7 @@ from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.sim.registry import UnknownEnvError, get_spec
 from diayn_warp.train import checkpoint as ckpt
 from diayn_warp.train.config import TrainConfig
-from skill_library.bundle import DISCRIMINATOR_DTYPES, MAX_MANIFEST_BYTES, MODEL_FILES, POLICY_DTYPES
+from skill_library.bundle import BUNDLE_FILES, DISCRIMINATOR_DTYPES, MAX_MANIFEST_BYTES, MODEL_FILES, POLICY_DTYPES
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +41,6 @@ SCHEMA_VERSION = 2  # 2: twin-critic tensors stacked per layer (1: critic.q1.*, 
 OPSET = 18
 IR_VERSION = 10  # accepted by onnxruntime >= 1.18 (1.16 and 1.17 read IR <= 9)
 _ABS_PATH = re.compile(rb"(/(home|root|tmp|usr|work|opt|Users|private)/|site-packages|[A-Za-z]:\\\\)")
-BUNDLE_FILES = ("manifest.json", *MODEL_FILES)  # everything an export writes, and all it may replace
 
 
 def obs_clip(env_info: dict) -> list[float | None]:

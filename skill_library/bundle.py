@@ -18,6 +18,7 @@ from collections.abc import Callable
 SCHEMA = "diayn-warp.skills"
 SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # they differ only in the critics of weights.safetensors, which this package does not read
 MODEL_FILES = ("policy.onnx", "discriminator.onnx", "weights.safetensors")
+BUNDLE_FILES = ("manifest.json", *MODEL_FILES)  # all a bundle holds
 # The element types of the models' inputs and outputs, as the manifest states them for readers in other languages.
 POLICY_DTYPES = {"obs": "float32", "skill": "int64", "action": "float32", "mean": "float32", "log_std": "float32"}
 DISCRIMINATOR_DTYPES = {"features": "float32", "logits": "float32"}

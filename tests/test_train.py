@@ -751,3 +751,75 @@ def test_a_train_on_a_full_disk_is_one_line_naming_the_file_it_could_not_write(t
   assert capsys.readouterr().err == (f"diayn-warp: error: cannot use {path}: file too large; raise the file size limit "
                                      "(ulimit -f), or choose a path on another disk\n")  # fmt: skip
   assert checkpoint.checkpoints(tmp_path / "full") == [] and not list((tmp_path / "full" / "checkpoints").iterdir())
+
+
+def test_a_refused_resume_changes_nothing_in_the_run(trained, tmp_path, capsys):
+  """A truncated or empty checkpoint was refused only after config.json was rewritten and a TensorBoard events
+  file started; a checkpoint whose tensors do not fit the run was a traceback. All are refused before anything is
+  built or written: the run's files (the lock file too) are as they were."""
+  import shutil
+
+  from diayn_warp.cli import main
+  from tests import hostile
+
+  run = tmp_path / "run"
+  shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
+  latest = checkpoint.checkpoints(run)[-1]
+  whole = latest.read_bytes()
+  state = torch.load(latest, weights_only=True)
+  state["agent"]["actor.mean.weight"] = torch.zeros(3, 3)
+  cases = {
+    "truncated": (whole[: len(whole) // 2], f"cannot read checkpoint {latest} ("),
+    "empty": (b"", f"cannot read checkpoint {latest} (the file is empty or cut short); move it out of {latest.parent} "
+                   f"to resume from {checkpoint.checkpoints(run)[0].name}, the one before it"),
+    "misfit": (None, f"cannot resume from {latest}: its state does not fit the run (Error(s) in loading state_dict for "),
+  }  # fmt: skip
+  for case, (raw, message) in cases.items():
+    if raw is None:
+      torch.save(state, latest)
+    else:
+      latest.write_bytes(raw)
+    before = hostile.tree(run)
+    assert main(["train", "--resume", str(run), "--device", "cpu", "--no-progress"]) == 2, case
+    err = capsys.readouterr().err
+    assert err.startswith(f"diayn-warp: error: {message}") and err.count("\n") == 1, (case, err)
+    assert hostile.tree(run) == before, case
+
+
+def test_a_resume_removes_the_staging_folder_a_killed_final_export_left_in_the_run(trained, tmp_path):
+  import shutil
+
+  run = tmp_path / "run"
+  shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
+  (run / ".export-k1lled00" / "bundle").mkdir(parents=True)
+  (run / ".export-k1lled00" / ".lock").write_text("")
+  (run / ".export-k1lled00" / "bundle" / "policy.onnx").write_bytes(b"half")
+  Runner(TrainConfig(resume=str(run), device="cpu", progress=False))._lock.release()
+  assert not (run / ".export-k1lled00").exists()
+
+
+def test_a_saved_config_of_the_wrong_type_names_the_file_and_the_field_not_a_flag(trained, tmp_path, capsys):
+  """"worlds": "16" in config.json was a TypeError traceback naming --worlds, which the user never passed."""
+  import shutil
+
+  from diayn_warp.cli import main
+  from tests import hostile
+
+  run = tmp_path / "run"
+  shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
+  saved = json.loads((run / "config.json").read_text())
+  for edit, message in (
+    (lambda c: c.update(worlds="16"), "field worlds must be an integer or null (got str '16')"),
+    (lambda c: c.update(seed=1.5), "field seed must be an integer (got float 1.5)"),
+    (lambda c: c["sac"].update(lr="fast"), "field sac.lr must be a number (got str 'fast')"),
+    (lambda c: c["sac"].update(hidden=[64, "64"]), "field sac.hidden must be a list of integers (got tuple (64, '64'))"),
+    (lambda c: c["disc"].update(on="later"), "field disc.on must be one of 'next_state', 'state' (got str 'later')"),
+    (lambda c: c.update(save_buffer="yes"), "field save_buffer must be a boolean (true or false) (got str 'yes')"),
+  ):  # fmt: skip
+    config = json.loads(json.dumps(saved))
+    edit(config)
+    (run / "config.json").write_text(json.dumps(config))
+    before = hostile.tree(run)
+    assert main(["train", "--resume", str(run), "--device", "cpu"]) == 2
+    assert capsys.readouterr().err == f"diayn-warp: error: {run / 'config.json'}: {message}\n"
+    assert hostile.tree(run) == before

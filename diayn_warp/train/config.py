@@ -6,7 +6,9 @@ import dataclasses
 import json
 import pathlib
 import time
-from collections.abc import Collection
+import types
+import typing
+from collections.abc import Callable, Collection
 
 from diayn_warp.checks import at_least, at_most, batch_fits_buffer, flag, output_folder, seed_in_range
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
@@ -224,11 +226,18 @@ class TrainConfig:
       data = _known_fields(cls, data, "")
       sac, disc = (kind(**_known_fields(kind, data.pop(name), f"{name}."))
                    for name, kind in (("sac", SACConfig), ("disc", DiscriminatorConfig)))  # fmt: skip
-      return cls(**data, sac=sac, disc=disc)
+      config = cls(**data, sac=sac, disc=disc)
     except KeyError as exc:
       raise ValueError(f"{source}: not a diayn-warp train config (no field {exc})") from None
     except TypeError as exc:
       raise ValueError(f"{source}: not a diayn-warp train config ({exc})") from None
+    # Here, not later: validate() would name a command-line flag for a value that came from the file.
+    for prefix, group in (("", config), ("sac.", config.sac), ("disc.", config.disc)):
+      problem = _type_problem(group)
+      if problem:
+        name, want, value = problem
+        raise ValueError(f"{source}: field {prefix}{name} must be {want} (got {type(value).__name__} {value!r})")
+    return config
 
   def filled_in(self, data: dict) -> list[str]:
     """This config's fields (`name = value`) that `data`, the JSON it was read from, lacks: ones
@@ -262,3 +271,40 @@ def _known_fields(kind, data, prefix: str) -> dict:
   if unknown:
     raise TypeError(f"unknown field {', '.join(prefix + name for name in unknown)}: saved by another diayn-warp version?")
   return {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()}
+
+
+def _wanted(hint) -> tuple[str, Callable[[object], bool]]:
+  """What a value of a config field's type annotation must be, in words, and its test (JSON's types)."""
+  origin, args = typing.get_origin(hint), typing.get_args(hint)
+  if hint is type(None):
+    return "null", lambda v: v is None
+  if hint is bool:
+    return "a boolean (true or false)", lambda v: isinstance(v, bool)
+  if hint is int:
+    return "an integer", lambda v: isinstance(v, int) and not isinstance(v, bool)
+  if hint is float:
+    return "a number", lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
+  if hint is str:
+    return "a string", lambda v: isinstance(v, str)
+  if origin is typing.Literal:
+    return "one of " + ", ".join(map(repr, args)), lambda v: isinstance(v, str) and v in args
+  if origin is tuple:
+    each, ok = _wanted(args[0])
+    return f"a list of {each.removeprefix('an ').removeprefix('a ')}s", lambda v: isinstance(v, tuple) and all(map(ok, v))
+  if origin in (typing.Union, types.UnionType):
+    parts = [_wanted(a) for a in args]
+    return " or ".join(w for w, _ in parts), lambda v: any(ok(v) for _, ok in parts)
+  return str(hint), lambda v: True  # a nested config: checked field by field
+
+
+def _type_problem(config) -> tuple[str, str, object] | None:
+  """The first field of a config dataclass whose value is not of its declared type: (name, wanted, value)."""
+  hints = typing.get_type_hints(type(config))
+  for field in dataclasses.fields(config):
+    value = getattr(config, field.name)
+    if dataclasses.is_dataclass(value):
+      continue
+    want, ok = _wanted(hints[field.name])
+    if not ok(value):
+      return field.name, want, value
+  return None

@@ -14,7 +14,9 @@ import numpy as np
 import torch
 import tqdm
 
+from diayn_warp import staging
 from diayn_warp.atomic import write_text
+from diayn_warp.checks import one_line
 from diayn_warp.diayn.acting import ActionSampler
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.features import FeatureSpec
@@ -30,6 +32,7 @@ from diayn_warp.train.graphs import CapturedStep
 from diayn_warp.train.run_lock import RunInUse, RunLock
 from diayn_warp.train.logger import RunLogger, summary
 from diayn_warp.train.memory import check_fits, free_bytes, planned_bytes
+from skill_library.bundle import BUNDLE_FILES
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +52,9 @@ class Runner:
     self._created = time.perf_counter()  # wall time includes kernel compilation and graph capture
     # Seconds of the run's earlier invocations (a resume continues its clocks) and this loop's start.
     self._loop_s_before, self._wall_s_before, self._loop_start = 0.0, 0.0, None
+    resume_from, state = None, None
     if config.resume is not None:
-      cfg, run_dir, resume_from = _resumed(config, given)
+      cfg, run_dir, resume_from, state = _resumed(config, given)
     else:
       cfg = config.resolved()
       run_dir = pathlib.Path(cfg.out) / cfg.run_name
@@ -92,23 +96,6 @@ class Runner:
     )  # fmt: skip
     self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)
     self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
-    # The run directory appears once everything above was built: a refused config leaves none behind.
-    self._lock = RunLock(run_dir)
-    try:
-      _check_unchanged_while_building(run_dir, resume_from if cfg.resume else None)
-    except RunInUse:
-      self._lock.release()
-      raise
-    for path in checkpoint.remove_unfinished(run_dir):
-      log.info("removed %s, the temp file of a save that did not finish", path)
-    # After every check: a refused run gets its one-line error alone. Updates start once the env
-    # steps, counted in whole steps of every world, reach --learning-starts.
-    last_env_steps = -(-cfg.steps // cfg.worlds) * cfg.worlds
-    if cfg.learning_starts > last_env_steps:
-      log.warning("--learning-starts %d > the run's %d env steps (--steps %d, rounded up to whole steps of %d worlds): "
-                  "no gradient update will run, and the skills stay untrained",
-                  cfg.learning_starts, last_env_steps, cfg.steps, cfg.worlds)  # fmt: skip
-    write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
     self.env_steps = 0
     self.updates = 0
     self.random_until = cfg.learning_starts  # random actions before this many env steps
@@ -123,9 +110,36 @@ class Runner:
     self._saver = checkpoint.BackgroundSaver()
     self.stopped_by_time = False
     self.last_record: dict = {}
+    if state is not None:
+      try:  # into memory only: a checkpoint it refuses leaves the run as it was
+        self._restore(state)
+      except torch.OutOfMemoryError:
+        raise
+      except (RuntimeError, KeyError, TypeError, ValueError) as exc:  # a checkpoint edited, or of another run
+        raise ValueError(f"cannot resume from {resume_from}: its state does not fit the run ({one_line(exc, 200)})") from None
+      del state
+    # The run directory appears once everything above was built: a refused config leaves none behind.
+    self._lock = RunLock(run_dir)
+    try:
+      _check_unchanged_while_building(run_dir, resume_from)
+    except RunInUse:
+      self._lock.release()
+      raise
+    for path in checkpoint.remove_unfinished(run_dir):
+      log.info("removed %s, the temp file of a save that did not finish", path)
+    staging.remove_stale(run_dir, BUNDLE_FILES)  # of a final export a kill cut short
+    # After every check: a refused run gets its one-line error alone. Updates start once the env
+    # steps, counted in whole steps of every world, reach --learning-starts.
+    last_env_steps = -(-cfg.steps // cfg.worlds) * cfg.worlds
+    if cfg.learning_starts > last_env_steps:
+      log.warning("--learning-starts %d > the run's %d env steps (--steps %d, rounded up to whole steps of %d worlds): "
+                  "no gradient update will run, and the skills stay untrained",
+                  cfg.learning_starts, last_env_steps, cfg.steps, cfg.worlds)  # fmt: skip
+    write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
     self.logger = RunLogger(run_dir)
-    if cfg.resume:
-      self._restore(resume_from)
+    if resume_from is not None:
+      self.logger.keep_until(self.env_steps)
+      log.info("resumed %s at %s env steps", resume_from, f"{self.env_steps:,}")
 
   # ------------------------------------------------------------------------------ one step
   def collect(self) -> None:
@@ -334,13 +348,8 @@ class Runner:
       self._saver.wait()
     return path
 
-  def _restore(self, path: pathlib.Path) -> None:
-    older = checkpoint.checkpoints(self.run_dir)[:-1]
-    fix = (f"move it out of {path.parent} to resume from {older[-1].name}, the one before it" if older
-           else "no older checkpoint is left to resume from: start a new run")  # fmt: skip
-    # On the host: every entry is copied into what this run has allocated (a saved replay loaded
-    # onto the GPU would sit beside the buffer it fills).
-    state = checkpoint.load(path, "cpu", checkpoint.RESUME_KEYS, fix)
+  def _restore(self, state: dict) -> None:
+    """Put a checkpoint's state (checkpoint.load's, on the host) into what this run has allocated."""
     self.env_steps, self.updates = int(state["env_steps"]), int(state["updates"])
     self.agent.load_state_dict(state["agent"])
     self.agent.load_optimizer_state(state["optimizers"])
@@ -366,13 +375,11 @@ class Runner:
     else:
       # No buffer saved: refill it with the restored policy before updates restart.
       self.updates_from = self.env_steps + max(self.cfg.learning_starts, self.cfg.batch_size)
-    self.logger.keep_until(self.env_steps)
-    log.info("resumed %s at %s env steps", path, f"{self.env_steps:,}")
 
 
-def _resumed(command: TrainConfig, given: Collection[str]) -> tuple[TrainConfig, pathlib.Path, pathlib.Path]:
-  """The config a --resume command continues its run with, the run directory and the checkpoint to
-  restore, checked before anything is built or rewritten."""
+def _resumed(command: TrainConfig, given: Collection[str]) -> tuple[TrainConfig, pathlib.Path, pathlib.Path, dict]:
+  """The config a --resume command continues its run with, the run directory, the checkpoint to
+  restore and its state, all read and checked before anything is built or rewritten."""
   if not command.resume.strip():  # an unset shell variable: never start a new run instead
     raise ValueError("--resume '': pass the directory of the run to continue (OUT/RUN_NAME)")
   run_dir = pathlib.Path(command.resume)
@@ -384,10 +391,17 @@ def _resumed(command: TrainConfig, given: Collection[str]) -> tuple[TrainConfig,
     raise ValueError(f"--steps {command.steps} is fewer than the {done:,} env steps {run_dir} has run: pass more to continue "
                      f"it, or export it as it is (diayn-warp export {run_dir} --out NAME.skills)")  # fmt: skip
   resumed = saved.resumed_by(command, given)  # a refused command gets its error alone
+  older = checkpoint.checkpoints(run_dir)[:-1]
+  fix = (f"move it out of {resume_from.parent} to resume from {older[-1].name}, the one before it" if older
+         else "no older checkpoint is left to resume from: start a new run")  # fmt: skip
+  # Read now, before the build: a truncated or empty checkpoint is refused before config.json is
+  # rewritten or a TensorBoard events file started. On the host: every entry is copied into what the
+  # run allocates (a saved replay loaded onto the GPU would sit beside the buffer it fills).
+  state = checkpoint.load(resume_from, "cpu", checkpoint.RESUME_KEYS, fix)
   if filled:  # the run may have used other values for them
     log.warning("%s lacks %s (saved by an older diayn-warp): the run continues with this version's defaults",
                 run_dir / "config.json", ", ".join(filled))  # fmt: skip
-  return resumed, run_dir, resume_from
+  return resumed, run_dir, resume_from, state
 
 
 def _check_unchanged_while_building(run_dir: pathlib.Path, resume_from: pathlib.Path | None) -> None:
