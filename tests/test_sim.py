@@ -533,3 +533,23 @@ def test_a_captured_env_and_its_bare_physics_launch_on_the_envs_device(unscoped_
   env.reset(seed=1)
   bare_physics(env)()
   assert unscoped_warp_launches == []
+
+
+def test_a_non_finite_or_huge_action_is_a_diverged_world_never_a_non_finite_reward():
+  """A NaN, inf or 1e30 action gave a NaN or -inf reward (its ctrl cost) with no world flagged: the ctrl was
+  clipped, so the state stayed finite, and every task reward built on it was poisoned. Such a world is now flagged,
+  truncated, earns 0 and is reset; the other worlds step exactly as without it."""
+  bad = BatchedEnv(name="point_nav", num_worlds=5, device="cpu", seed=3)
+  good = BatchedEnv(name="point_nav", num_worlds=5, device="cpu", seed=3)
+  actions = torch.full((5, 2), 0.5)
+  good.step(actions)
+  actions[0, 0], actions[1, 1], actions[2, 0], actions[3, 1] = float("nan"), float("inf"), 1e30, -1e12
+  bad.step(actions)
+  assert bad.unstable.tolist() == [True, True, True, True, False] and bad.truncated.tolist()[:4] == [True] * 4
+  assert torch.isfinite(bad.reward).all() and bad.reward[:4].tolist() == [0.0] * 4
+  assert all(torch.isfinite(term).all() for term in bad.reward_terms.values())
+  assert bad.episode_step[:4].tolist() == [0] * 4 and torch.isfinite(bad.obs).all() and torch.isfinite(bad.qpos).all()
+  assert torch.equal(bad.reward[4], good.reward[4]) and torch.equal(bad.obs[4], good.obs[4])
+  assert torch.equal(bad.final_obs[:4], torch.zeros(4, 4))  # as a diverged world's terminal observation
+  bad.step(torch.full((5, 2), 0.5))
+  assert not bad.unstable.any()

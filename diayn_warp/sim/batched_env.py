@@ -304,7 +304,9 @@ class BatchedEnv:
     `self.action` in place. Afterwards `final_obs` / `final_com_xy` hold each world's state at the
     end of the step (terminal for finished worlds), `obs` / `com_xy` the one the next step starts
     from. A world whose physics diverged (`unstable`, reported as truncated) has zeros there: it
-    reached no state worth keeping.
+    reached no state worth keeping. An action entry that is NaN, infinite or beyond 1e10 in
+    magnitude counts the same (flagged, truncated, reward 0, reset), as its ctrl cost would be NaN
+    or -inf: no world ever reports a non-finite reward.
     """
     if action is not None:
       self.action.copy_(as_actions(action, self.num_worlds, self.act_dim), non_blocking=True)

@@ -5,8 +5,9 @@ returned observation is the first of its new episode, and the terminal observati
 ``infos["final_obs"]``. Unlike Gymnasium's own vector envs, which store an object array,
 ``final_obs`` here is a dense float32 array [num_envs, obs_dim] holding every env's end-of-step
 observation (for envs that did not finish it equals the returned observation);
-``infos["_final_obs"]`` masks the envs that finished. Worlds whose physics diverged are reset
-with ``truncated=True`` and flagged in ``infos["unstable"]``, their final observation zeros: drop those transitions.
+``infos["_final_obs"]`` masks the envs that finished. Worlds whose physics diverged, or whose action
+held a NaN, an infinity or an entry beyond 1e10, are reset with ``truncated=True``, reward 0, and
+flagged in ``infos["unstable"]``, their final observation zeros: drop those transitions.
 The other infos (reward terms, x_velocity, unstable) are the step's own, also for finished envs;
 ``com_xy`` is the new episode's, ``final_com_xy`` the terminal one. As in Gymnasium, ``infos["final_info"]``
 holds a finished env's terminal infos (``com_xy`` there is the terminal one), each key masked by its

@@ -161,7 +161,9 @@ def evaluate_step(
   overflow_seen_out: wp.array(dtype=int),
   peak_counts_out: wp.array(dtype=int),
 ):
-  """Rewards, health, termination and the instability guard after the physics steps.
+  """Rewards, health, termination and the instability guard after the physics steps: a world whose
+  state or action holds a NaN, an infinity or a value past INSTABILITY_LIMIT is flagged unstable,
+  reported truncated, earns 0 and is reset (its reward is never non-finite).
 
   prev_xy_out is read (position before the step) and overwritten (position after it).
   peak_counts_out holds the running maxima of [nacon, ncollision, nefc].
@@ -179,6 +181,10 @@ def evaluate_step(
     x = qvel_in[worldid, i]
     finite = finite and wp.isfinite(x)
     unstable = unstable or _is_bad(x) or _is_bad(qacc_in[worldid, i])
+  # An action entry that is NaN, infinite or past the limit (1e30: its square is inf in float32) is a
+  # diverged world too: the ctrl cost would be NaN or -inf, and the clipped ctrl hide it from the state.
+  for i in range(nu):
+    unstable = unstable or _is_bad(action_in[worldid, i])
 
   # Health, as Gymnasium v5 defines it per env.
   healthy = bool(True)
@@ -222,6 +228,8 @@ def evaluate_step(
   step = episode_step_in[worldid] + 1
   terminated = terminate_when_unhealthy and not healthy
   truncated = step >= max_episode_steps
+  # Never a non-finite reward: a term that overflowed anyway is a diverged world's.
+  unstable = unstable or not wp.isfinite(forward + survive - ctrl_cost - contact_cost)
   if unstable:
     # A diverged world carries no usable transition: report it as cut off, never as terminal.
     terminated = False
