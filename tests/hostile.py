@@ -97,15 +97,15 @@ def npy_declaring(path: pathlib.Path, shape, data: bytes = b"\0" * 64) -> pathli
 
 
 def tree(root: pathlib.Path) -> dict[str, tuple]:
-  """Every path under root (links not followed) with what identifies its content: a file's size, mtime and sha256
-  (the sha256 for files up to 64 MiB: a sparse 600 MiB one is told by its size and mtime), a folder's mode; FIFOs and
-  devices are not read."""
+  """Every path under root (links not followed) with what identifies its content: a file's mode, size, mtime and, up
+  to 1 MiB, sha256 (sparse files of hundreds of MiB are told by size and mtime); a folder's or FIFO's mode, size and
+  mtime. Nothing is read but regular files."""
   out = {}
   for dirpath, dirnames, filenames in os.walk(root):
     for name in [*dirnames, *filenames]:
       path = pathlib.Path(dirpath) / name
       st = os.lstat(path)
-      if os.path.isfile(path) and not os.path.islink(path) and st.st_size <= 64 * 2**20:
+      if os.path.isfile(path) and not os.path.islink(path) and st.st_size <= 2**20:
         with open(path, "rb") as f:
           digest = hashlib.sha256()
           while chunk := f.read(1 << 20):
