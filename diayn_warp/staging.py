@@ -73,9 +73,10 @@ def remove_stale(parent: pathlib.Path, known: tuple[str, ...]) -> list[pathlib.P
   for folder in sorted(parent.glob(PREFIX + "*")):
     if not _NAME.fullmatch(folder.name) or folder.is_symlink() or not folder.is_dir():
       continue
-    inside = set(os.listdir(folder))
     bundle = folder / "bundle"
-    if not inside <= {LOCK, "bundle"} or (bundle.exists() and (bundle.is_symlink() or not set(os.listdir(bundle)) <= set(known))):
+    if not set(os.listdir(folder)) <= {LOCK, "bundle"}:
+      continue
+    if bundle.exists() and (bundle.is_symlink() or not set(os.listdir(bundle)) <= set(known)):
       continue
     try:
       if _in_use(folder):

@@ -16,7 +16,7 @@ import zlib
 from collections.abc import Callable
 
 SCHEMA = "diayn-warp.skills"
-SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # they differ only in the critics of weights.safetensors, which this package does not read
+SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # they differ only in weights.safetensors' critics, which this package never reads
 MODEL_FILES = ("policy.onnx", "discriminator.onnx", "weights.safetensors")
 BUNDLE_FILES = ("manifest.json", *MODEL_FILES)  # all a bundle holds
 # The element types of the models' inputs and outputs, as the manifest states them for readers in other languages.
@@ -218,7 +218,9 @@ def _feature_dim(m: dict) -> int | None:
 
 
 def _feature_dim_want(m: dict) -> str:
-  return f"an integer in [1, {MAX_DIM}]" if _feature_dim(m) is None else f"{_feature_dim(m)}, the width of input kind {_kind(m)!r}"
+  if _feature_dim(m) is None:
+    return f"an integer in [1, {MAX_DIM}]"
+  return f"{_feature_dim(m)}, the width of input kind {_kind(m)!r}"
 
 
 def _feature_dim_ok(v, m: dict) -> bool:
@@ -410,8 +412,8 @@ def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
       raise BundleError(f"{name}: not a valid ONNX model ({first_line(exc)}); {_FIX}") from None
     external = external_tensors(model)
     if external:
-      raise BundleError(f"{name}: keeps tensor {external[0]!r} in an external file; a bundle's models are self-contained, "
-                        f"so that their sha256s cover every weight: {_FIX}")  # fmt: skip
+      raise BundleError(f"{name}: keeps tensor {external[0]!r} in an external file; a bundle's models are "
+                        f"self-contained, so that their sha256s cover every weight: {_FIX}")  # fmt: skip
     try:
       onnx.checker.check_model(model)
     except Exception as exc:
@@ -432,7 +434,8 @@ def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
           try:
             got = onnx.helper.tensor_dtype_to_np_dtype(types[tensor]).name
           except (KeyError, ValueError):  # no numpy twin (undefined, a string)
-            got = onnx.TensorProto.DataType.Name(types[tensor]).lower() if types[tensor] in onnx.TensorProto.DataType.values() else "untyped"
+            known = types[tensor] in onnx.TensorProto.DataType.values()
+            got = onnx.TensorProto.DataType.Name(types[tensor]).lower() if known else "untyped"
           raise BundleError(f"{name}: {kind} {tensor!r} is {got}, where a bundle's is {dtypes[tensor]}; {_FIX}")
 
 

@@ -157,7 +157,7 @@ class SkillLibrary:
       raise
 
   def verify(self) -> None:
-    """Re-check every file against the manifest, and the ONNX models against weights.safetensors (raises BundleError)."""
+    """Re-check every file against the manifest and the ONNX models against weights.safetensors (BundleError)."""
     check_files(self.path, self.manifest)
     check_onnx(self.path, self.manifest)
     self._check_weights()
@@ -167,7 +167,10 @@ class SkillLibrary:
       outputs = ["action", "mean", "log_std"]
       return dict(zip(outputs, self._policy.run(outputs, {"obs": obs, "skill": skill})))
 
-    check_weights(self.path, self.manifest, run_policy, lambda features: self._disc.run(["logits"], {"features": features})[0])
+    def run_discriminator(features):
+      return self._disc.run(["logits"], {"features": features})[0]
+
+    check_weights(self.path, self.manifest, run_policy, run_discriminator)
 
   # ---------------------------------------------------------------------------------- policy
   def _inputs(self, obs, skill) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -254,7 +257,8 @@ class SkillLibrary:
   def _logits(self, features, name: str) -> np.ndarray:
     features = np.atleast_2d(real_array(features, name, "the discriminator"))
     if features.ndim != 2 or features.shape[1] != self.feat_dim or features.shape[0] == 0:
-      raise ValueError(f"{name} must be [batch, {self.feat_dim}] (batch >= 1) or [{self.feat_dim}] (got shape {features.shape})")
+      raise ValueError(f"{name} must be [batch, {self.feat_dim}] (batch >= 1) or [{self.feat_dim}] "
+                       f"(got shape {features.shape})")  # fmt: skip
     return self._disc.run(["logits"], {"features": features})[0]
 
   def skill_posterior(self, features) -> np.ndarray:

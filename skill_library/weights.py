@@ -54,8 +54,8 @@ def _tensor(weights: dict[str, np.ndarray], key: str) -> np.ndarray:
 
 def _linear(name: str, weight: np.ndarray, bias: np.ndarray, x: np.ndarray) -> np.ndarray:
   if weight.ndim != 2 or weight.shape[1] != x.shape[1] or bias.shape != (weight.shape[0],):
-    raise BundleError(f"weights.safetensors: {name} has shape {list(weight.shape)} (bias {list(bias.shape)}), which does not "
-                      f"take the {x.shape[1]} inputs the manifest implies; {_FIX}")  # fmt: skip
+    raise BundleError(f"weights.safetensors: {name} has shape {list(weight.shape)} (bias {list(bias.shape)}), which "
+                      f"does not take the {x.shape[1]} inputs the manifest implies; {_FIX}")  # fmt: skip
   return x @ weight.T.astype(np.float64) + bias
 
 
@@ -78,14 +78,14 @@ def policy(weights: dict[str, np.ndarray], manifest: dict, obs: np.ndarray, skil
   obs_dim, k = manifest["observation"]["dim"], manifest["skills"]["count"]
   (name, weight, bias), *rest = _layers(weights, "actor.trunk")
   if weight.ndim != 2 or weight.shape[1] != obs_dim + k:
-    raise BundleError(f"weights.safetensors: {name} has shape {list(weight.shape)}, but the policy's input is {obs_dim} "
-                      f"observations and {k} skills wide; {_FIX}")  # fmt: skip
+    raise BundleError(f"weights.safetensors: {name} has shape {list(weight.shape)}, but the policy's input is "
+                      f"{obs_dim} observations and {k} skills wide; {_FIX}")  # fmt: skip
   # The skill's one-hot column of the first layer, as the ONNX graph's skill table holds it.
   h = np.maximum(_linear(name, weight[:, :obs_dim], bias, obs) + weight[:, obs_dim + skill].T, 0.0)
   for name, weight, bias in rest:
     h = np.maximum(_linear(name, weight, bias, h), 0.0)
-  mean = _linear("actor.mean.weight", _tensor(weights, "actor.mean.weight"), _tensor(weights, "actor.mean.bias"), h)
-  raw = _linear("actor.log_std.weight", _tensor(weights, "actor.log_std.weight"), _tensor(weights, "actor.log_std.bias"), h)
+  mean, raw = (_linear(f"actor.{head}.weight", _tensor(weights, f"actor.{head}.weight"),
+                       _tensor(weights, f"actor.{head}.bias"), h) for head in ("mean", "log_std"))  # fmt: skip
   low, high = (np.asarray(manifest["action"][end], dtype=np.float64) for end in ("low", "high"))
   out = {"action": np.tanh(mean) * (high - low) / 2 + (high + low) / 2, "mean": mean}
   sac = manifest["training"]["config"].get("sac")
@@ -100,7 +100,8 @@ def discriminator(weights: dict[str, np.ndarray], manifest: dict, features: np.n
   """What discriminator.onnx computes (export.DiscriminatorGraph): logits."""
   spec = manifest["discriminator"]["input"]
   h = features.astype(np.float64)
-  bound = None if spec["kind"] == "xy" else _clip_bound(manifest, spec.get("indices") if spec["kind"] == "indices" else None)
+  columns = spec.get("indices") if spec["kind"] == "indices" else None
+  bound = None if spec["kind"] == "xy" else _clip_bound(manifest, columns)
   if bound is not None:
     h = np.clip(h, -bound, bound)
   *hidden, last = _layers(weights, "discriminator.net")

@@ -4,7 +4,6 @@ it reads)."""
 
 import json
 import os
-import pathlib
 import shutil
 import warnings
 import zipfile

@@ -290,7 +290,8 @@ def _wanted(hint) -> tuple[str, Callable[[object], bool]]:
     return "one of " + ", ".join(map(repr, args)), lambda v: isinstance(v, str) and v in args
   if origin is tuple:
     each, ok = _wanted(args[0])
-    return f"a list of {each.removeprefix('an ').removeprefix('a ')}s", lambda v: isinstance(v, tuple) and all(map(ok, v))
+    items = each.removeprefix("an ").removeprefix("a ") + "s"
+    return f"a list of {items}", lambda v: isinstance(v, tuple) and all(map(ok, v))
   if origin in (typing.Union, types.UnionType):
     parts = [_wanted(a) for a in args]
     return " or ".join(w for w, _ in parts), lambda v: any(ok(v) for _, ok in parts)

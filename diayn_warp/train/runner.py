@@ -116,7 +116,8 @@ class Runner:
       except torch.OutOfMemoryError:
         raise
       except (RuntimeError, KeyError, TypeError, ValueError) as exc:  # a checkpoint edited, or of another run
-        raise ValueError(f"cannot resume from {resume_from}: its state does not fit the run ({one_line(exc, 200)})") from None
+        why = one_line(exc, 200)
+        raise ValueError(f"cannot resume from {resume_from}: its state does not fit the run ({why})") from None
       del state
     # The run directory appears once everything above was built: a refused config leaves none behind.
     self._lock = RunLock(run_dir)

@@ -1,8 +1,9 @@
 """Frozen skills on the training device: the bundle's actor and discriminator as torch modules.
 
 Rollouts of thousands of worlds want the policy on the GPU beside the physics, so uses of a
-bundle rebuild its networks from weights.safetensors (checked against the manifest's sha256)
-instead of going through onnxruntime.
+bundle rebuild its networks from weights.safetensors (checked against the manifest's sha256, and
+by SkillLibrary.load against the ONNX models: the same networks, finite) instead of going through
+onnxruntime.
 """
 
 from __future__ import annotations
