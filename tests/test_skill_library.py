@@ -437,3 +437,16 @@ def test_infer_skill_takes_the_manifests_non_uniform_prior(trained, tmp_path):
   expected = np.exp(evidence - evidence.max())
   assert posterior.max() < 0.99 and np.allclose(posterior, expected / expected.sum(), atol=1e-9)
   assert z == int(np.argmax(scores))  # z* is the argmax of the summed log q, whatever the prior
+
+
+def test_node_program_reads_the_input_dtypes_the_manifest_states(trained, tmp_path, node_example):
+  """It fed float32 and int64 whatever the bundle said; a bundle stating others is refused, not misfed."""
+  from tests import hostile
+
+  (tmp_path / "obs.json").write_text(json.dumps([[0.0, 0.0, 0.0, 0.0]]))
+  assert json.loads((trained[1] / "manifest.json").read_text())["policy"]["dtypes"]["skill"] == "int64"
+  other = hostile.edited_manifest(trained[1], tmp_path / "int32.skills", lambda m: m["policy"]["dtypes"].update(skill="int32"))
+  proc = subprocess.run(["node", str(node_example / "run_skill.js"), str(other), "1", str(tmp_path / "obs.json")],
+                        capture_output=True, text=True, timeout=120)  # fmt: skip
+  assert (proc.returncode, proc.stdout) == (2, "")
+  assert proc.stderr == "run_skill: error: policy inputs of dtypes obs float32, skill int32: this program feeds float32 and int64\n"

@@ -44,9 +44,14 @@ async function main() {
     fail(`${obsFile}: expected a non-empty list of observations, each a list of ${obsDim} finite numbers`);
   }
 
+  // The inputs' element types as the manifest states them (bundles before they were stated: these same ones).
+  const dtypes = (manifest.policy && manifest.policy.dtypes) || { obs: "float32", skill: "int64" };
+  if (dtypes.obs !== "float32" || dtypes.skill !== "int64") {
+    fail(`policy inputs of dtypes obs ${dtypes.obs}, skill ${dtypes.skill}: this program feeds float32 and int64`);
+  }
   const session = await ort.InferenceSession.create(policyPath, { executionProviders: ["cpu"] });
-  const obs = new ort.Tensor("float32", Float32Array.from(rows.flat()), [rows.length, obsDim]);
-  const skills = new ort.Tensor("int64", BigInt64Array.from(rows.map(() => BigInt(skill))), [rows.length]);
+  const obs = new ort.Tensor(dtypes.obs, Float32Array.from(rows.flat()), [rows.length, obsDim]);
+  const skills = new ort.Tensor(dtypes.skill, BigInt64Array.from(rows.map(() => BigInt(skill))), [rows.length]);
   const { action } = await session.run({ obs, skill: skills }, ["action"]);
   const actions = [];
   for (let i = 0; i < rows.length; i++) actions.push(Array.from(action.data.slice(i * actDim, (i + 1) * actDim)));
