@@ -14,17 +14,17 @@ import logging
 import os
 import pathlib
 import re
-import shutil
-import tempfile
+import stat
 import warnings
 import zipfile
 
 import numpy as np
 import onnx
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import save as safetensors_bytes
 from torch import nn
 
+from diayn_warp import staging
 from diayn_warp.atomic import FILE_MODE, atomic_path, hidden_name, writable_folder
 from diayn_warp.checks import one_line, output_file, output_folder
 from diayn_warp.diayn.agent import DIAYNAgent
@@ -32,6 +32,9 @@ from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.sim.registry import UnknownEnvError, get_spec
 from diayn_warp.train import checkpoint as ckpt
 from diayn_warp.train.config import TrainConfig
+from skill_library.bundle import BUNDLE_FILES, DISCRIMINATOR_DTYPES, MAX_MANIFEST_BYTES, MODEL_FILES, POLICY_DTYPES
+
+log = logging.getLogger(__name__)
 
 SCHEMA = "diayn-warp.skills"
 SCHEMA_VERSION = 2  # 2: twin-critic tensors stacked per layer (1: critic.q1.*, critic.q2.*)
@@ -128,6 +131,8 @@ class PolicyGraph(nn.Module):
 
 
 def _export_onnx(module: nn.Module, args: tuple, inputs: list[str], outputs: list[str], path: pathlib.Path, meta: dict):
+  """Export to an in-memory model (the exporter's own writes would fail in its own words on a full disk), scrub
+  it, and write it to `path`."""
   batch = torch.export.Dim("batch", min=1)
   # The exporter narrates its passes on stdout/stderr and through logging; keep the CLI quiet.
   quiet = [logging.getLogger(name) for name in ("onnxscript", "onnx_ir", "torch.onnx")]
@@ -136,13 +141,13 @@ def _export_onnx(module: nn.Module, args: tuple, inputs: list[str], outputs: lis
     q.setLevel(logging.ERROR)
   with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
     warnings.simplefilter("ignore")
-    torch.onnx.export(
-      module.eval(), args, str(path), input_names=inputs, output_names=outputs,
-      dynamic_shapes={name: {0: batch} for name in inputs}, opset_version=OPSET, external_data=False, dynamo=True,
+    program = torch.onnx.export(
+      module.eval(), args, None, input_names=inputs, output_names=outputs,
+      dynamic_shapes={name: {0: batch} for name in inputs}, opset_version=OPSET, dynamo=True,
     )  # fmt: skip
   for q, level in zip(quiet, levels):
     q.setLevel(level)
-  model = onnx.load(str(path))
+  model = program.model_proto
   _scrub(model)
   model.ir_version = min(model.ir_version, IR_VERSION)
   for key, value in meta.items():
@@ -190,6 +195,32 @@ def _sha256(path: pathlib.Path) -> str:
   return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def canonical_safetensors(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:
+  """safetensors' serialisation with the header's __metadata__ in sorted key order: the library writes
+  that map in hash order, which differs from call to call, so two exports of one checkpoint differed."""
+  raw = safetensors_bytes(tensors, metadata=metadata)
+  size = int.from_bytes(raw[:8], "little")
+  header = json.loads(raw[8 : 8 + size])
+  header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+  # The same entries reordered: as long as the original once padded with spaces, and the data offsets still hold.
+  text = json.dumps(header, separators=(",", ":")).encode()
+  if len(text) > size:
+    raise RuntimeError(f"safetensors header grew from {size} to {len(text)} bytes when sorted")
+  return raw[:8] + text.ljust(size) + raw[8 + size :]
+
+
+@contextlib.contextmanager
+def _naming(path: pathlib.Path, inside: pathlib.Path):
+  """OSErrors of writing a bundle name the bundle's path: a full disk's write errors name no file, and
+  the files being written lie in a staging folder the user never chose."""
+  try:
+    yield
+  except OSError as exc:
+    if exc.errno is not None and (exc.filename is None or os.fspath(exc.filename).startswith(os.fspath(inside))):
+      raise OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(path)) from None
+    raise
+
+
 def _versions() -> dict:
   import mujoco
   import mujoco_warp
@@ -229,9 +260,9 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
   }  # fmt: skip
   with writable_folder(out.parent):
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = tempfile.TemporaryDirectory(prefix=".export-", dir=out.parent)
-  with staging as tmp_name:
-    tmp = pathlib.Path(tmp_name) / "bundle"
+  staging.remove_stale(out.parent, BUNDLE_FILES)  # a killed export's
+  with staging.staging_folder(out.parent) as stage, _naming(out, stage):
+    tmp = stage / "bundle"
     tmp.mkdir()
     _export_onnx(
       PolicyGraph(agent, clip), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
@@ -240,7 +271,7 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
     _export_onnx(DiscriminatorGraph(agent, clip), (torch.zeros(2, feat.dim),), ["features"], ["logits"], tmp / "discriminator.onnx", key_facts)
     tensors = agent.prefixed_tensors(("actor", "critic", "critic_target", "discriminator"))
     tensors["log_alpha"] = agent.log_alpha.detach().reshape(1).contiguous()
-    save_file(tensors, str(tmp / "weights.safetensors"), metadata={"format": "pt", "schema": SCHEMA})
+    (tmp / "weights.safetensors").write_bytes(canonical_safetensors(tensors, {"format": "pt", "schema": SCHEMA}))
     manifest = {
       "schema": SCHEMA,
       "schema_version": SCHEMA_VERSION,
@@ -251,10 +282,11 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
       "action": {"dim": agent.act_dim, "names": env_info["action_names"], "low": env_info["action_low"],
                  "high": env_info["action_high"]},  # fmt: skip
       "skills": {"count": k, "prior": [1.0 / k] * k},
-      "discriminator": {"on": config.disc.on, "input": feat.to_json()},
+      "discriminator": {"on": config.disc.on, "input": feat.to_json(), "dtypes": DISCRIMINATOR_DTYPES},
       "policy": {"inputs": {"obs": ["batch", obs_dim], "skill": ["batch"]},
                  "outputs": {"action": ["batch", agent.act_dim], "mean": ["batch", agent.act_dim],
                              "log_std": ["batch", agent.act_dim]},
+                 "dtypes": POLICY_DTYPES,
                  "sampling": "action = low + (high - low) * (tanh(mean + exp(log_std) * eps) + 1) / 2, eps ~ N(0, I)"},
       "training": {"config": config.to_json(), **(training or {})},
       "metrics": {
@@ -262,12 +294,15 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
         "per_skill": _per_skill(record, k),
       },
       "versions": _versions(),
-      "files": {name: _sha256(tmp / name) for name in ("policy.onnx", "discriminator.onnx", "weights.safetensors")},
+      "files": {name: _sha256(tmp / name) for name in MODEL_FILES},
     }  # fmt: skip
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
     for f in tmp.iterdir():  # safetensors writes 0600; a bundle is meant to be shared
       os.chmod(f, FILE_MODE)
     if as_zip:
+      problem = _not_a_bundle_we_wrote(out) if out.exists() or out.is_symlink() else None
+      if problem:  # checked again: it may have changed while the bundle was made
+        raise ValueError(f"--out {out}: {problem}; remove it or choose another path")
       with atomic_path(out) as zip_tmp:
         with zipfile.ZipFile(zip_tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
           for name in sorted(os.listdir(tmp)):
@@ -292,17 +327,74 @@ def check_bundle_out(out: pathlib.Path, source: pathlib.Path | None = None) -> N
       raise ValueError(f"--out {out}: would replace the source {source}; choose a path that does not hold it")
   if not out.exists() and not out.is_symlink():
     return
-  if out.name.endswith(".zip"):
+  problem = _not_a_bundle_we_wrote(out)
+  if problem:
+    raise ValueError(f"--out {out}: {problem}; remove it or choose another path")
+
+
+def _listed(names: list[str]) -> str:
+  shown = ", ".join(names[:3])
+  return shown + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+
+
+def _not_a_bundle_we_wrote(out: pathlib.Path) -> str | None:
+  """Why what is at `out` is not exactly a bundle an export wrote (its files, and nothing else), which is all an
+  export may replace; None when it is one. A user's folder with a manifest.json beside their own files was
+  replaced, and their files deleted."""
+  if out.is_symlink():
+    return "is a symbolic link; pass the bundle's own path"
+  zipped = out.name.endswith(".zip")
+  if zipped:
     if not out.is_file() or not zipfile.is_zipfile(out):
-      raise ValueError(f"--out {out}: exists and is not a .skills.zip bundle; remove it or choose another path")
+      return "exists and is not a .skills.zip bundle"
+    try:
+      with zipfile.ZipFile(out) as zf:
+        names = zf.namelist()
+        manifest = zf.read("manifest.json") if "manifest.json" in names else None
+    except (zipfile.BadZipFile, OSError, RuntimeError, EOFError, NotImplementedError) as exc:
+      return f"exists and is not a readable .skills.zip bundle ({one_line(exc, 120)})"
   elif not out.is_dir() or not (out / "manifest.json").is_file():
-    raise ValueError(f"--out {out}: exists and is not a .skills bundle directory; remove it or choose another path")
+    return "exists and is not a .skills bundle directory"
+  else:
+    names = os.listdir(out)
+  extra = sorted(set(names) - set(BUNDLE_FILES))
+  if extra:
+    where = "members" if zipped else "files"
+    return (f"holds {_listed(extra)} besides a bundle's {where} ({', '.join(BUNDLE_FILES)}), and an export replaces it "
+            "whole")  # fmt: skip
+  if not zipped:
+    odd = sorted(name for name in names if not stat.S_ISREG(os.lstat(out / name).st_mode))
+    if odd:  # a folder or link named like a bundle file
+      return f"its {odd[0]} is not a regular file, as a bundle's files are"
+    size = (out / "manifest.json").stat().st_size
+    manifest = (out / "manifest.json").read_bytes() if size <= MAX_MANIFEST_BYTES else None
+  try:
+    schema = json.loads(manifest).get("schema") if manifest is not None else None
+  except (ValueError, AttributeError):
+    schema = None
+  if schema != SCHEMA:
+    return f"has a manifest.json that is not a {SCHEMA} bundle's"
+  return None
+
+
+def _remove_bundle(folder: pathlib.Path) -> None:
+  """Delete a bundle folder's own files, then the folder: never anything else (rmtree would take all)."""
+  for name in BUNDLE_FILES:
+    (folder / name).unlink(missing_ok=True)
+  try:
+    folder.rmdir()
+  except OSError:
+    log.warning("left %s in place: it holds files no bundle does", folder)
 
 
 def _replace_dir(src: pathlib.Path, dst: pathlib.Path) -> None:
   """Move a finished directory into place; an existing bundle is swapped out, then removed. A
   directory can't be renamed over another in one step: if the second rename fails or a signal
   lands between the two, the old bundle goes back to its path."""
+  if dst.exists() or dst.is_symlink():
+    problem = _not_a_bundle_we_wrote(dst)  # checked again: it may have changed while the bundle was made
+    if problem:
+      raise ValueError(f"--out {dst}: {problem}; remove it or choose another path")
   old = dst.with_name(hidden_name(dst, f".old-{os.getpid()}")) if dst.exists() else None
   try:
     if old is not None:
@@ -313,7 +405,7 @@ def _replace_dir(src: pathlib.Path, dst: pathlib.Path) -> None:
       os.replace(old, dst)
     raise
   if old is not None:
-    shutil.rmtree(old, ignore_errors=True)
+    _remove_bundle(old)
 
 
 def export(source: str | os.PathLike, out: str | os.PathLike) -> pathlib.Path:

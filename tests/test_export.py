@@ -6,6 +6,7 @@ import os
 import pathlib
 import shutil
 import stat
+import zipfile
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACCo
 from diayn_warp.export import write_bundle
 from diayn_warp.train import TrainConfig
 from skill_library import BundleError, SkillLibrary
+from tests import hostile
 from tests.run_configs import bundle_env_info as _env_info
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -349,3 +351,149 @@ def test_a_normalized_discriminator_exports_its_statistics(tmp_path):
   assert float(agent.discriminator.feature_var.max()) < 1e-3  # far from the identity's 1
   assert np.abs(SkillLibrary.load(path).skill_logits(obs.numpy()) - logits.numpy()).max() <= 1e-4
   assert torch.allclose(loaded, logits, atol=1e-6)
+
+
+def _stub_onnx(module, args, inputs, outputs, path, meta):
+  path.write_bytes(b"onnx")  # the weights file is what these tests read; the ONNX export takes seconds
+
+
+def test_weights_safetensors_is_the_same_bytes_for_the_same_networks(untrained, tmp_path, monkeypatch):
+  """safetensors writes its metadata map in hash order, which changed between exports of one checkpoint (and
+  between calls in one process): the bytes, and their sha256 in the manifest, differed."""
+  import diayn_warp.export as export_module
+  from safetensors import safe_open
+
+  agent, _ = untrained
+  monkeypatch.setattr(export_module, "_export_onnx", _stub_onnx)
+  cfg = TrainConfig(env="half_cheetah", skills=50)
+  written = [(write_bundle(agent, _env_info(17, 6), cfg, {}, tmp_path / f"{i}.skills") / "weights.safetensors").read_bytes()
+             for i in range(8)]  # fmt: skip
+  assert all(raw == written[0] for raw in written)
+  size = int.from_bytes(written[0][:8], "little")
+  assert list(json.loads(written[0][8 : 8 + size])["__metadata__"]) == ["format", "schema"]  # sorted, as written
+  with safe_open(str(tmp_path / "0.skills" / "weights.safetensors"), framework="numpy") as f:
+    assert f.metadata() == {"format": "pt", "schema": "diayn-warp.skills"}
+    assert np.array_equal(f.get_tensor("actor.mean.weight"), agent.actor.mean.weight.detach().numpy())
+
+
+def test_the_manifest_states_the_models_input_and_output_dtypes_and_the_reader_holds_the_models_to_them(untrained, tmp_path):
+  """Another language needs them to build its tensors (float32 observations, int64 skills)."""
+  import onnx
+
+  _, path = untrained
+  manifest = json.loads((path / "manifest.json").read_text())
+  assert manifest["policy"]["dtypes"] == {"obs": "float32", "skill": "int64", "action": "float32", "mean": "float32",
+                                          "log_std": "float32"}  # fmt: skip
+  assert manifest["discriminator"]["dtypes"] == {"features": "float32", "logits": "float32"}
+  for name, model in (("policy.onnx", onnx.load(str(path / "policy.onnx"))), ("discriminator.onnx", onnx.load(str(path / "discriminator.onnx")))):
+    stated = manifest["policy" if name == "policy.onnx" else "discriminator"]["dtypes"]
+    for value in (*model.graph.input, *model.graph.output):
+      assert onnx.helper.tensor_dtype_to_np_dtype(value.type.tensor_type.elem_type).name == stated[value.name]
+  edited = hostile.edited_manifest(path, tmp_path / "int32.skills", lambda m: m["policy"]["dtypes"].update(skill="int32"))
+  with pytest.raises(BundleError, match=r"^manifest.json: policy.dtypes must be \{'obs': 'float32', 'skill': 'int64', "):
+    SkillLibrary.load(edited)
+  retyped = hostile.copy(path, tmp_path / "double.skills")
+  model = onnx.load(str(retyped / "discriminator.onnx"))
+  model.graph.output[0].type.tensor_type.elem_type = onnx.TensorProto.DOUBLE
+  onnx.save(model, str(retyped / "discriminator.onnx"))
+  with pytest.raises(BundleError, match=r"^discriminator.onnx: output 'logits' is float64, where a bundle's is float32; export"):
+    SkillLibrary.load(hostile.rehash(retyped, "discriminator.onnx"))
+
+
+def test_an_export_never_replaces_a_folder_or_zip_holding_anything_but_a_bundles_files(trained, tmp_path, capsys):
+  """`export RUN --out mine.skills` onto a folder with a manifest.json and the user's own files exited 0, and the
+  other files were gone. What an export replaces is exactly a bundle it wrote; the rest is refused, left as it was."""
+  from diayn_warp.cli import main
+
+  result, bundle = trained
+  theirs = tmp_path / "mine.skills"
+  theirs.mkdir()
+  (theirs / "manifest.json").write_text('{"mine": true}')
+  (theirs / "notes.txt").write_text("my notes")
+  beside = hostile.copy(bundle, tmp_path / "beside.skills")
+  (beside / "README.md").write_text("read me")
+  (beside / "plots").mkdir()
+  foreign = hostile.copy(bundle, tmp_path / "foreign.skills")
+  (foreign / "manifest.json").write_text('{"schema": "someone-else"}')
+  linked = tmp_path / "link.skills"
+  linked.symlink_to(bundle)
+  zipped = tmp_path / "extra.skills.zip"
+  with zipfile.ZipFile(zipped, "w") as zf:
+    for f in sorted(bundle.iterdir()):
+      zf.write(f, arcname=f.name)
+    zf.writestr("thesis.pdf", "mine")
+  refused = {
+    theirs: "holds notes.txt besides a bundle's files (manifest.json, policy.onnx, discriminator.onnx, "
+            "weights.safetensors), and an export replaces it whole; remove it or choose another path",
+    beside: "holds README.md, plots besides a bundle's files",
+    foreign: "has a manifest.json that is not a diayn-warp.skills bundle's; remove it",
+    linked: "is a symbolic link; pass the bundle's own path; remove it",
+    zipped: "holds thesis.pdf besides a bundle's members",
+  }  # fmt: skip
+  before = hostile.tree(tmp_path)
+  for out, message in refused.items():
+    assert main(["export", str(result.run_dir), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"diayn-warp: error: --out {out}: {message}") and err.count("\n") == 1, err
+  assert hostile.tree(tmp_path) == before
+  # A bundle as an export wrote it, in either form, is replaced (and only its own files removed).
+  for out in (hostile.copy(bundle, tmp_path / "ours.skills"), tmp_path / "ours.skills.zip"):
+    assert main(["export", str(result.run_dir), "--out", str(out)]) == 0
+    assert main(["export", str(result.run_dir), "--out", str(out)]) == 0
+    assert SkillLibrary.load(out).num_skills == 4
+
+
+def test_a_killed_exports_staging_folder_is_removed_by_the_next_export_and_a_live_ones_is_not(trained, tmp_path):
+  """A kill during an export left `.export-*` beside the bundle for good."""
+  import fcntl
+
+  from diayn_warp.export import export
+
+  result, _ = trained
+
+  def staging(name, files=("policy.onnx",)):
+    folder = tmp_path / name
+    (folder / "bundle").mkdir(parents=True)
+    (folder / ".lock").write_text("")
+    for f in files:
+      (folder / "bundle" / f).write_bytes(b"x")
+    return folder
+
+  stale = staging(".export-abc_1234")
+  live = staging(".export-live5678")
+  theirs = staging(".export-notes123", files=("notes.txt",))  # the name, not the layout
+  named = tmp_path / ".export-photos"  # not tempfile's 8 characters
+  named.mkdir()
+  with open(live / ".lock") as held:
+    fcntl.flock(held, fcntl.LOCK_EX)  # as the export that made it holds it
+    export(result.run_dir, tmp_path / "new.skills")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".export-live5678", ".export-notes123", ".export-photos", "new.skills"]
+  assert not stale.exists() and live.is_dir() and (theirs / "bundle" / "notes.txt").exists() and named.is_dir()
+
+
+def test_an_export_onto_a_full_disk_names_the_bundle_it_was_writing(trained, tmp_path, capsys):
+  """A write past the disk's room (here: past RLIMIT_FSIZE, which fails the same writes with EFBIG) named no path,
+  or was a traceback from the serialiser; the staging folder is removed and an old bundle kept."""
+  import resource
+  import signal
+
+  from diayn_warp.cli import main
+
+  result, bundle = trained
+  old = hostile.copy(bundle, tmp_path / "kept.skills")
+  before = sorted(p.name for p in tmp_path.iterdir())
+  soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+  previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # else the kernel stops the process
+  try:
+    for out in (tmp_path / "full.skills", tmp_path / "full.skills.zip", old):
+      resource.setrlimit(resource.RLIMIT_FSIZE, (16 * 1024, hard))
+      try:
+        code = main(["export", str(result.run_dir), "--out", str(out)])
+      finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+      assert code == 2
+      assert capsys.readouterr().err == (f"diayn-warp: error: cannot use {out}: file too large; raise the file size limit "
+                                         "(ulimit -f), or choose a path on another disk\n")  # fmt: skip
+  finally:
+    signal.signal(signal.SIGXFSZ, previous)
+  assert sorted(p.name for p in tmp_path.iterdir()) == before and SkillLibrary.load(old).num_skills == 4

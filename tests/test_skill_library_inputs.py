@@ -115,8 +115,8 @@ _BAD_MANIFESTS = {
   "low nan": (_set("action", "low", value=[float("nan"), -1.0]), r"action.low must be a list of 2 finite numbers"),
   "high below low": (_set("action", "high", value=[1.0, -2.0]),
                      r"action.high must be a list of 2 finite numbers, each >= its action.low \(got \[1.0, -2.0\]\)"),
-  "count a bool": (_set("skills", "count", value=True), r"skills.count must be an integer >= 1 \(got True\)"),
-  "obs dim a float": (_set("observation", "dim", value=4.0), r"observation.dim must be an integer >= 1 \(got 4.0\)"),
+  "count a bool": (_set("skills", "count", value=True), r"skills.count must be an integer in \[1, 65536\] \(got True\)"),
+  "obs dim a float": (_set("observation", "dim", value=4.0), r"observation.dim must be an integer in \[1, 65536\] \(got 4.0\)"),
   "on unknown": (_set("discriminator", "on", value="later"),
                  r"discriminator.on must be one of 'next_state', 'state' \(got 'later'\)"),
   "kind unknown": (_set("discriminator", "input", "kind", value="pixels"),
@@ -233,7 +233,7 @@ _NOT_NPY = r"not a .npy array file \(save one with numpy.save\)$"
   "content, message",
   [
     (b"", _NOT_NPY),
-    ("/dev/null", _NOT_NPY),
+    ("/dev/null", r"is a character device; pass a .npy file \(save one with numpy.save\)$"),  # not a regular file
     (b"0.1 0.2 0.3 0.4\n", _NOT_NPY),  # text
     ({"obs": np.zeros(4)}, _NOT_NPY),  # .npz
     (b"\x93NUMPY", r"cannot read as .npy \("),  # the magic, then nothing: a truncated .npy
