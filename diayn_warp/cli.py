@@ -89,6 +89,11 @@ def _dispatch(config, args: list[str]) -> None:
   from diayn_warp.sim.bench import BenchEnvConfig, run
   from diayn_warp.train import TrainConfig, train
 
+  if not isinstance(config, TrainConfig):  # a run sets its own, from --torch-threads
+    from diayn_warp import cpu_threads
+    from diayn_warp.sim import resolve_device
+
+    cpu_threads.use_for(resolve_device(getattr(config, "device", "cpu")))  # beside Warp's single-threaded CPU kernels
   if isinstance(config, TrainConfig):
     result = train(config, given=fields_given(args[1:]))  # a --resume refuses what the command line sets
     # Nothing to export before the first evaluation (a time limit shorter than one log interval).

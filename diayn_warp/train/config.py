@@ -44,7 +44,7 @@ class TrainConfig:
   time_limit: float | None = None
   """Stop after this many seconds of wall time from the run's start (kernel compilation and graph capture included): the step in flight finishes, a checkpoint is written and the bundle exported (leave a margin for that and for imports); --resume continues. For jobs with a time slot."""
   resume: str | None = None
-  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit, --device, --progress, --export, --report, --keep-checkpoints, --save-buffer and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command; other flags are refused)."""
+  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit, --device, --progress, --export, --report, --keep-checkpoints, --save-buffer, --torch-threads and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command; other flags are refused)."""
   max_episode_steps: int | None = None
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None
@@ -89,6 +89,8 @@ class TrainConfig:
   """With --compile-update on CUDA: benchmark Triton matrix-product templates with fused epilogues against cuBLAS while compiling (inductor's max_autotune_gemm; a few minutes more compile; faster at 9e48847, slower since 238b469 on an H100: docs/benchmarks.md)."""
   cublaslt: bool = False
   """On CUDA, prefer cuBLASLt to cuBLAS for matrix products (torch.backends.cuda.preferred_blas_library; for the whole process)."""
+  torch_threads: int | None = None
+  """torch's CPU threads on a CPU run (for the whole process); default: $DIAYN_WARP_TORCH_THREADS, else 1, beside Warp's single-threaded CPU kernels (docs/benchmarks.md). GPU runs keep torch's default."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 
@@ -145,7 +147,7 @@ class TrainConfig:
              buffer_size=(self.buffer_size, 1), log_interval=(self.log_interval, 1),
              checkpoint_interval=(self.checkpoint_interval, 1), keep_checkpoints=(self.keep_checkpoints, 1),
              eval_episodes_per_skill=(self.eval_episodes_per_skill, 1), max_episode_steps=(self.max_episode_steps, 1),
-             eval_steps=(self.eval_steps, 1))  # fmt: skip
+             eval_steps=(self.eval_steps, 1), torch_threads=(self.torch_threads, 1))  # fmt: skip
     seed_in_range(self.seed)
     at_most(max_episode_steps=(self.max_episode_steps, 2**31 - 1))  # Warp kernels count episode steps in int32
     if self.compile_autotune and not self.compile_update:
@@ -164,7 +166,7 @@ class TrainConfig:
 
   # What a --resume command may set: how and where the run continues. The rest is the saved run's.
   RESUME_SETTINGS = ("steps", "time_limit", "device", "progress", "export", "report", "keep_checkpoints", "save_buffer",
-                     "cuda_graphs", "env_graph", "compile_update", "compile_autotune", "cublaslt")  # fmt: skip
+                     "cuda_graphs", "env_graph", "compile_update", "compile_autotune", "cublaslt", "torch_threads")  # fmt: skip
   _RESUME_HOUSEKEEPING = ("keep_checkpoints", "save_buffer")
 
   def resumed_by(self, command: TrainConfig, given: Collection[str] = ()) -> TrainConfig:

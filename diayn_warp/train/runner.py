@@ -14,6 +14,7 @@ import numpy as np
 import torch
 import tqdm
 
+from diayn_warp import cpu_threads
 from diayn_warp.atomic import write_text
 from diayn_warp.diayn.acting import ActionSampler
 from diayn_warp.diayn.agent import DIAYNAgent
@@ -63,6 +64,7 @@ class Runner:
       torch.backends.cudnn.allow_tf32 = cfg.tf32
       if cfg.cublaslt:
         torch.backends.cuda.preferred_blas_library("cublaslt")
+    cpu_threads.use_for(cfg.device, cfg.torch_threads)  # beside Warp's single-threaded CPU kernels
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     env_kwargs = dict(name=cfg.env, device=cfg.device, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps,
