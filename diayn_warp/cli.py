@@ -17,10 +17,6 @@ import tyro
 from diayn_warp import interrupt
 from diayn_warp.cli_parse import ParseError, fields_given, parse, values_of
 
-# Kernel-cache chatter is noise on a terminal; set DIAYN_WARP_VERBOSE=1 to see it.
-_VERBOSE = bool(os.environ.get("DIAYN_WARP_VERBOSE"))
-
-
 class CliError(Exception):
   """A bad input the user can fix; printed as one line, exit code 2."""
 
@@ -67,15 +63,9 @@ class ExportConfig:
 
 
 def _commands():
-  from diayn_warp.sim.bench import BenchEnvConfig
+  from diayn_warp.cli_configs import (BenchEnvConfig, BestSkillConfig, FinetuneConfig, HRLConfig, ImitateConfig,
+                                      MakeExpertsConfig, RenderConfig, ReportConfig)  # fmt: skip
   from diayn_warp.train.config import TrainConfig
-
-  from diayn_warp.uses.best_skill import BestSkillConfig
-  from diayn_warp.uses.finetune import FinetuneConfig
-  from diayn_warp.uses.hrl import HRLConfig
-  from diayn_warp.uses.imitation import ImitateConfig, MakeExpertsConfig
-  from diayn_warp.viz.render import RenderConfig
-  from diayn_warp.viz.report import ReportConfig
 
   return {
     "train": TrainConfig, "export": ExportConfig, "best-skill": BestSkillConfig, "finetune": FinetuneConfig, "hrl": HRLConfig,
@@ -85,8 +75,9 @@ def _commands():
 
 
 def _dispatch(config, args: list[str]) -> None:
+  from diayn_warp.cli_configs import BenchEnvConfig
   from diayn_warp.export import export
-  from diayn_warp.sim.bench import BenchEnvConfig, run
+  from diayn_warp.sim.bench import run
   from diayn_warp.train import TrainConfig, train
 
   if not isinstance(config, TrainConfig):  # a run sets its own, from --torch-threads
@@ -141,10 +132,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-  import warp as wp
-
+  # Only what parsing needs is imported before the command line is parsed: --help and a usage error
+  # answer without torch, warp or mujoco (docs/benchmarks.md, "Start-up"); the command imports its own.
   from diayn_warp.viz.gl import NoGLError, choose_backend
-  from skill_library import BundleError
 
   args = sys.argv[1:] if argv is None else argv
   asks_help = any(a in ("-h", "--help") for a in args)
@@ -157,12 +147,6 @@ def _main(argv: list[str] | None) -> int:
       if args[0] == "render" or "--no-videos" not in args and args[0] == "report":
         gl_error = exc  # told after the command line's own errors, which come first
 
-  if not _VERBOSE:
-    wp.config.quiet = True
-    wp.config.log_level = wp.LOG_WARNING
-    _init_warp_without_driver_notice(wp)
-  logging.basicConfig(level=logging.INFO, format="%(message)s")
-  logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's "No OpenGL_accelerate module" at import
   try:
     config = parse(_commands(), args, prog="diayn-warp", description="Unsupervised skill discovery on MuJoCo-Warp.")
   except ParseError as exc:
@@ -172,6 +156,13 @@ def _main(argv: list[str] | None) -> int:
     print(f"diayn-warp: error: {gl_error}", file=sys.stderr)
     return 2
 
+  logging.basicConfig(level=logging.INFO, format="%(message)s")
+  logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's "No OpenGL_accelerate module" at import
+  from skill_library import BundleError
+
+  from diayn_warp.sim import quiet  # Warp's banner, module-load lines and no-driver notice stay off
+
+  quiet.quiet_warp()
   interrupt.clear_stopped_by()
   stdout = _StdoutOutlivingItsReader(sys.stdout)
   try:
@@ -219,24 +210,6 @@ def _failed_allocation(exc: RuntimeError) -> str:
     return f"an allocation of {size.group(1)} failed"
   warp_bytes = re.search(r"Failed to allocate (\d+) bytes", str(exc))  # Warp's words
   return f"an allocation of {int(warp_bytes.group(1)):,} bytes failed" if warp_bytes else "an allocation failed"
-
-
-def _init_warp_without_driver_notice(wp) -> None:
-  """wp.init() where torch sees no GPU, with stderr closed for the call: Warp's native code prints a
-  notice that no CUDA driver was found, which would come before every message of a CPU run."""
-  import torch
-
-  if torch.cuda.is_available():
-    return  # Warp initialises when first used, and has nothing to say
-  sys.stderr.flush()
-  saved = os.dup(2)
-  try:
-    with open(os.devnull, "w") as null:
-      os.dup2(null.fileno(), 2)
-      wp.init()
-  finally:
-    os.dup2(saved, 2)
-    os.close(saved)
 
 
 _OS_ERROR_FIXES = {

@@ -307,7 +307,7 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
                                      r"another --run-name$"):  # fmt: skip
     Runner(cfg)
   first.save()
-  with pytest.raises(RunInUse, match=r"r is being written by .*"):
+  with pytest.raises(RunInUse, match=r"r is being written by diayn-warp train \(pid \d+\); wait for it to finish, then resume it$"):
     Runner(TrainConfig(resume=str(tmp_path / "r"), progress=False))
   def abort(runner):  # a second Ctrl-C, caught (a notebook): the run is let go all the same
     raise KeyboardInterrupt
@@ -325,6 +325,32 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
     _check_unchanged_while_building(tmp_path / "r", checkpoint.checkpoints(tmp_path / "r")[0])
   with pytest.raises(RunInUse, match=r"got a checkpoint from another process while this run was starting"):
     _check_unchanged_while_building(tmp_path / "r", None)
+
+
+def test_the_run_lock_is_checked_before_anything_is_built(trained, tmp_path, monkeypatch):
+  """A second --resume of a run in progress was refused only after its env was built (19 s)."""
+  import shutil
+
+  from diayn_warp.train import runner as runner_module
+  from diayn_warp.train.run_lock import RunInUse, RunLock
+
+  run = tmp_path / "busy"
+  shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
+
+  def no_building(*args, **kwargs):
+    raise AssertionError("built an env for a run that is in use")
+
+  monkeypatch.setattr(runner_module, "BatchedEnv", no_building)
+  with RunLock(run):
+    with pytest.raises(RunInUse) as refused:
+      Runner(TrainConfig(resume=str(run), progress=False))
+  assert "--run-name" not in str(refused.value)
+  # A new run refused while building leaves no folder behind (the lock's is removed again).
+  monkeypatch.undo()  # building again
+  monkeypatch.setattr(runner_module, "check_fits", lambda *a: (_ for _ in ()).throw(ValueError("too big")))
+  with pytest.raises(ValueError, match="too big"):
+    Runner(TrainConfig(env="point_nav", device="cpu", out=str(tmp_path / "new" / "runs"), run_name="r", progress=False))
+  assert not (tmp_path / "new").exists()
 
 
 def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path):

@@ -1,10 +1,14 @@
-"""DIAYN: skill sampling and reward kernels, SAC + discriminator, replay."""
+"""DIAYN: skill sampling and reward kernels, SAC + discriminator, replay.
 
-from diayn_warp.diayn.agent import DIAYNAgent, diayn_reward
-from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
-from diayn_warp.diayn.features import FeatureSpec
-from diayn_warp.diayn.replay import ReplayBuffer
-from diayn_warp.diayn.skills import SkillSampler, policy_input
+The names are imported when first used: `diayn_warp.diayn.config` (what the CLI parses with)
+loads without torch or warp."""
+
+import importlib
+
+_WHERE = {
+  "DIAYNAgent": "agent", "diayn_reward": "agent", "DiscriminatorConfig": "config", "SACConfig": "config",
+  "FeatureSpec": "features", "ReplayBuffer": "replay", "SkillSampler": "skills", "policy_input": "skills",
+}  # fmt: skip
 
 __all__ = [
   "DIAYNAgent",
@@ -16,3 +20,9 @@ __all__ = [
   "diayn_reward",
   "policy_input",
 ]
+
+
+def __getattr__(name: str):
+  if name in _WHERE:
+    return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+  raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

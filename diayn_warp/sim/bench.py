@@ -6,7 +6,6 @@ are measured in alternating rounds on the same worlds and the medians compared.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import statistics
 import time
@@ -15,38 +14,9 @@ from typing import Callable
 import torch
 import warp as wp
 
-from diayn_warp.checks import appendable_file, at_least
 from diayn_warp.sim.batched_env import BatchedEnv
 from diayn_warp.sim.devices import resolve_device
-from diayn_warp.sim.registry import get_spec
-
-
-@dataclasses.dataclass
-class BenchEnvConfig:
-  """Measure env steps/s and physics steps/s for a list of world counts."""
-
-  envs: tuple[str, ...] = ("point_nav",)
-  """Registered env names."""
-  worlds: tuple[int, ...] = (16,)
-  """World counts to measure."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  steps: int = 20
-  """Env steps per timed round."""
-  rounds: int = 5
-  """Alternating rounds (bare physics, full env step) per measurement."""
-  warmup: int = 10
-  """Untimed env steps before measuring (compiles kernels, leaves the initial pose)."""
-  out: str | None = None
-  """Write the results as JSON lines to this file."""
-
-  def validate(self) -> None:
-    if not self.envs or not self.worlds:
-      raise ValueError("--envs and --worlds need one or more values each")
-    at_least(worlds=(min(self.worlds), 1), steps=(self.steps, 1), rounds=(self.rounds, 1), warmup=(self.warmup, 0))
-    for name in self.envs:  # every name before the first measurement
-      get_spec(name)
-    appendable_file("out", self.out)
+from diayn_warp.cli_configs import BenchEnvConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 def _timed(fn, steps: int, sync) -> float:

@@ -10,7 +10,6 @@ from collections.abc import Collection
 
 from diayn_warp.checks import at_least, at_most, batch_fits_buffer, flag, output_folder, seed_in_range
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
-from diayn_warp.sim import get_spec, resolve_device
 
 # Small CPU defaults that learn point_nav in a couple of minutes on 2 cores; GPU defaults for
 # thousands of worlds. Every value can be overridden on the command line.
@@ -96,6 +95,8 @@ class TrainConfig:
 
   def resolved(self) -> TrainConfig:
     """A copy with every default filled in for this env and device, validated."""
+    from diayn_warp.sim import get_spec, resolve_device  # here: the CLI parses with this module before importing warp
+
     spec = get_spec(self.env)  # raises UnknownEnvError naming the choices
     self._check_integers()  # before the defaults' arithmetic
     device = resolve_device(self.device)
@@ -177,6 +178,8 @@ class TrainConfig:
     if conflicts:
       raise ValueError(f"--resume continues {command.resume} as it was configured: drop {', '.join(conflicts)} "
                        f"(a resume takes only {', '.join(map(flag, self.RESUME_SETTINGS))}), or start a new run")  # fmt: skip
+    from diayn_warp.sim import resolve_device
+
     if command.device is not None:
       device = resolve_device(command.device)
     else:

@@ -22,7 +22,8 @@ class RunLock:
   """An advisory lock on RUN/.train.lock, held while the object lives (the OS drops it when the
   process ends, however it ends, so a killed run never leaves a stale lock)."""
 
-  def __init__(self, run_dir: pathlib.Path):
+  def __init__(self, run_dir: pathlib.Path, resume: bool = False):
+    """`resume`: the lock is taken to continue the run (its refusal says to wait, not to rename)."""
     self.path = pathlib.Path(run_dir) / LOCK_NAME
     self._file = None
     if fcntl is None:
@@ -35,7 +36,8 @@ class RunLock:
       f.seek(0)
       holder = f.read().strip() or "another process"
       f.close()
-      raise RunInUse(f"{run_dir} is being written by {holder}; wait for it to finish, or pass another --run-name") from None
+      fix = "wait for it to finish, then resume it" if resume else "wait for it to finish, or pass another --run-name"
+      raise RunInUse(f"{run_dir} is being written by {holder}; {fix}") from None
     f.seek(0)
     f.truncate()
     f.write(f"diayn-warp train (pid {os.getpid()})")

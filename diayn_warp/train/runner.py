@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -28,7 +29,7 @@ from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
-from diayn_warp.train.run_lock import RunInUse, RunLock
+from diayn_warp.train.run_lock import LOCK_NAME, RunInUse, RunLock
 from diayn_warp.train.logger import RunLogger, summary
 from diayn_warp.train.memory import check_fits, free_bytes, planned_bytes
 
@@ -53,12 +54,28 @@ class Runner:
     if config.resume is not None:
       cfg, run_dir, resume_from = _resumed(config, given)
     else:
-      cfg = config.resolved()
+      cfg, resume_from = config.resolved(), None
       run_dir = pathlib.Path(cfg.out) / cfg.run_name
       if checkpoint.checkpoints(run_dir):
         raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
     self.cfg, self.run_dir, self.callback = cfg, run_dir, callback
+    # The run is locked before anything is built (a second train into it is refused at once, not
+    # after its kernels compiled); a new run's folder made for the lock goes again if building fails.
+    made = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]
+    self._lock = RunLock(run_dir, resume=cfg.resume is not None)
+    try:
+      self._build(cfg, run_dir, resume_from)
+    except BaseException:
+      self._lock.release()
+      if made:
+        (run_dir / LOCK_NAME).unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+          for folder in made:
+            folder.rmdir()  # only folders that nothing else was written into
+      raise
+    print(f"{'resuming' if cfg.resume else 'training'} {cfg.env} in {run_dir}", flush=True)
 
+  def _build(self, cfg: TrainConfig, run_dir: pathlib.Path, resume_from: pathlib.Path | None) -> None:
     if cfg.device.startswith("cuda"):
       torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
       torch.backends.cudnn.allow_tf32 = cfg.tf32
@@ -94,13 +111,7 @@ class Runner:
     )  # fmt: skip
     self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)
     self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
-    # The run directory appears once everything above was built: a refused config leaves none behind.
-    self._lock = RunLock(run_dir)
-    try:
-      _check_unchanged_while_building(run_dir, resume_from if cfg.resume else None)
-    except RunInUse:
-      self._lock.release()
-      raise
+    _check_unchanged_while_building(run_dir, resume_from if cfg.resume else None)
     for path in checkpoint.remove_unfinished(run_dir):
       log.info("removed %s, the temp file of a save that did not finish", path)
     # After every check: a refused run gets its one-line error alone. Updates start once the env

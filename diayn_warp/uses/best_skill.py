@@ -2,45 +2,17 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
-from typing import Annotated
 
 import torch
-import tyro
 
 from diayn_warp.atomic import write_text
-from diayn_warp.checks import at_least, output_file, seed_in_range
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import make_task, task_env_name
-
-
-@dataclasses.dataclass
-class BestSkillConfig:
-  """Rank a bundle's skills by the return they get on a task reward they never saw."""
-
-  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
-  """Skill bundle (NAME.skills or NAME.skills.zip)."""
-  task: str
-  """Task: <env>_v5 (the env's own reward), point_nav_x, point_nav_goal, cheetah_hurdle, ant_navigation."""
-  episodes: int = 4
-  """Episodes per skill (parallel worlds, different reset noise)."""
-  steps: int | None = None
-  """Episode length; default: the bundle's."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
-  """Seed of the reset noise."""
-  out: str | None = None
-  """Write the ranking as JSON here; default: BUNDLE's folder / best_skill-TASK.json."""
-
-  def validate(self) -> None:
-    at_least(episodes=(self.episodes, 1), steps=(self.steps, 1))
-    seed_in_range(self.seed)
-    output_file("out", self.out)
+from diayn_warp.cli_configs import BestSkillConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 def best_skill(cfg: BestSkillConfig) -> dict:

@@ -15,17 +15,14 @@ bundle's policy.onnx).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
-from typing import Annotated, Callable
+from typing import Callable
 
 import torch
-import tyro
 from safetensors.torch import save_file
 
 from diayn_warp.atomic import atomic_path
-from diayn_warp.checks import at_least, batch_fits_buffer, output_folder, seed_in_range
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.config import DiscriminatorConfig
 from diayn_warp.diayn.features import FeatureSpec
@@ -39,53 +36,7 @@ from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
 from diayn_warp.uses.frozen import FrozenSkills, load_agent_weights, training_config
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import Task, make_task, task_env_name
-
-
-@dataclasses.dataclass
-class FinetuneConfig:
-  """Fine-tune a skill on a task reward (or, with --from-scratch, train SAC from random weights)."""
-
-  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
-  """Skill bundle (NAME.skills or NAME.skills.zip)."""
-  task: str
-  """Task (see best-skill)."""
-  skill: int | None = None
-  """Skill to start from; default: the best one on the task (ranked first)."""
-  from_scratch: bool = False
-  """Random initial weights instead of the skill's (same budget and schedule otherwise)."""
-  fresh_critics: bool = False
-  """Start the critics from random weights instead of the bundle's (only the actor is the skill's)."""
-  steps: int | None = None
-  """Env steps over all worlds; default: 8000 on CPU, 20M on CUDA."""
-  worlds: int | None = None
-  """Parallel worlds; default: 16 on CPU, 4096 on CUDA."""
-  eval_interval: int | None = None
-  """Env steps between evaluations; default: steps / 8."""
-  eval_episodes: int = 4
-  """Fresh episodes per evaluation."""
-  batch_size: int = 256
-  """Replayed rows per gradient update."""
-  updates_per_iteration: int = 2
-  """Gradient updates per collected batch (one env step of every world)."""
-  learning_starts: int = 1000
-  """Transitions before updates (from scratch: collected with random actions)."""
-  buffer_size: int = 2_000_000
-  """Replay capacity in transitions (at most the step budget)."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
-  """Seed of torch, the envs' reset noise and the best-skill search."""
-  out: str = "runs/finetune"
-  """Run directory: the curve (finetune.jsonl / scratch.jsonl), weights (.safetensors) and policy (_policy.onnx)."""
-
-  def validate(self) -> None:
-    at_least(steps=(self.steps, 1), worlds=(self.worlds, 1), eval_interval=(self.eval_interval, 1),
-             eval_episodes=(self.eval_episodes, 1), batch_size=(self.batch_size, 1),
-             updates_per_iteration=(self.updates_per_iteration, 0), learning_starts=(self.learning_starts, 0),
-             buffer_size=(self.buffer_size, 1))  # fmt: skip
-    batch_fits_buffer(self.batch_size, self.buffer_size)
-    seed_in_range(self.seed)
-    output_folder("out", self.out)
+from diayn_warp.cli_configs import FinetuneConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 class _Policy:

@@ -9,70 +9,20 @@ ends (no bootstrap), a small bias for time-limited tasks.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
-from typing import Annotated
 
 import torch
-import tyro
 from torch import nn
 
 from diayn_warp.atomic import atomic_path, write_text
-from diayn_warp.checks import at_least, output_folder, positive, seed_in_range, within
 from diayn_warp.diayn.networks import mlp
 from diayn_warp.sim import resolve_device
 from diayn_warp.interrupt import StopOnSignal
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
 from diayn_warp.uses.tasks import make_task, task_env_name
-
-
-@dataclasses.dataclass
-class HRLConfig:
-  """Train a meta-controller over a bundle's frozen skills on a task reward."""
-
-  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
-  """Skill bundle (NAME.skills or NAME.skills.zip)."""
-  task: str
-  """Task (see best-skill)."""
-  k: int = 10
-  """Env steps each chosen skill runs before the next choice."""
-  worlds: int | None = None
-  """Parallel worlds; default: 2048 on CUDA, 16 on CPU."""
-  iterations: int = 60
-  """PPO iterations (each collects one meta-episode per world)."""
-  hidden: tuple[int, ...] = (64, 64)
-  """Meta-controller hidden widths."""
-  lr: float = 3e-3
-  """Adam learning rate of the meta-controller."""
-  gamma: float = 0.99
-  """Discount per decision (one every k env steps)."""
-  gae_lambda: float = 0.95
-  """GAE's lambda: 0 is one-step TD advantages, 1 Monte Carlo returns."""
-  clip: float = 0.2
-  """PPO's clip range of the probability ratio."""
-  epochs: int = 4
-  """Gradient steps on each collected batch (the whole batch each time)."""
-  entropy: float = 0.01
-  """Entropy bonus coefficient."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
-  """Seed of torch, the env's reset noise and the random chooser."""
-  out: str = "runs/hrl"
-  """Run directory: meta_controller.onnx, hrl.json, curve.jsonl."""
-
-  def validate(self) -> None:
-    at_least(k=(self.k, 1), worlds=(self.worlds, 1), iterations=(self.iterations, 1), epochs=(self.epochs, 1),
-             entropy=(self.entropy, 0))  # fmt: skip
-    if not self.hidden or min(self.hidden) < 1:
-      raise ValueError(f"--hidden needs one or more positive widths (got {self.hidden})")
-    positive(lr=self.lr, clip=self.clip)
-    within("gamma", self.gamma, 0.0, 1.0)
-    seed_in_range(self.seed)
-    within("gae_lambda", self.gae_lambda, 0.0, 1.0)
-    output_folder("out", self.out)
+from diayn_warp.cli_configs import HRLConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 class MetaController(nn.Module):

@@ -8,67 +8,19 @@ of every skill with Gaussian action noise, labelled with the skill that produced
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
 import zipfile
-from typing import Annotated
 
 import numpy as np
 import torch
-import tyro
 
 from diayn_warp.atomic import atomic_path, write_text
-from diayn_warp.checks import at_least, output_file, output_folder, seed_in_range
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import Task
-
-
-@dataclasses.dataclass
-class ImitateConfig:
-  """Infer which skill an expert's states came from, report the posterior, and imitate it."""
-
-  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
-  """Skill bundle (NAME.skills or NAME.skills.zip)."""
-  expert: str
-  """Expert trajectory .npz with obs [T, obs_dim] and com_xy [T, 2], or a folder of them."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
-  """Seed of the imitation rollout's reset noise."""
-  out: str | None = None
-  """Write the report as JSON here; default: beside the expert file (folder: FOLDER/imitation.json)."""
-
-  def validate(self) -> None:
-    seed_in_range(self.seed)
-    output_file("out", self.out)
-
-
-@dataclasses.dataclass
-class MakeExpertsConfig:
-  """Write scripted expert trajectories: noisy rollouts of every skill of a bundle."""
-
-  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
-  """Skill bundle."""
-  out: str
-  """Folder for expert_SKILL_EPISODE.npz files."""
-  episodes: int = 3
-  """Trajectories per skill."""
-  noise: float = 0.3
-  """Std of the Gaussian action noise (in action units)."""
-  steps: int | None = None
-  """Trajectory length; default: the bundle's episode length."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 1000
-  """Seed (use one the evaluation did not, so the experts are held out)."""
-
-  def validate(self) -> None:
-    at_least(episodes=(self.episodes, 1), noise=(self.noise, 0), steps=(self.steps, 1))
-    seed_in_range(self.seed)
-    output_folder("out", self.out)
+from diayn_warp.cli_configs import ImitateConfig, MakeExpertsConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 def _finite_as_float32(x: np.ndarray) -> bool:

@@ -6,55 +6,18 @@ those states, so rendering needs no GPU physics and works the same on CUDA and C
 
 from __future__ import annotations
 
-import dataclasses
 import pathlib
-from typing import Annotated
 
 import numpy as np
 import torch
 import tqdm
-import tyro
 
 from diayn_warp.atomic import atomic_path
-from diayn_warp.checks import at_least, even, output_folder, seed_in_range
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
 from diayn_warp.viz.gl import choose_backend
-
-
-@dataclasses.dataclass
-class RenderConfig:
-  """Render skills of a bundle (or of a run directory's library.skills) to mp4 videos."""
-
-  source: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE|RUN")]]
-  """A bundle or a run directory (its library.skills is used)."""
-  skills: tuple[int, ...] = ()
-  """Skills to render; default: all."""
-  steps: int | None = None
-  """Frames per video (env steps); default: min(episode length, 200)."""
-  width: int = 320
-  """Video width in pixels (even, for H.264)."""
-  height: int = 240
-  """Video height in pixels (even, for H.264)."""
-  camera: str | None = None
-  """MJCF camera name; default: tracking the torso (point_nav: the fixed top view)."""
-  fps: int | None = None
-  """Video frame rate; default: real time (1 / control dt)."""
-  gl: str | None = None
-  """Offscreen GL backend, egl or osmesa; default: egl with an NVIDIA GPU, else osmesa."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
-  """Seed of the env's reset noise."""
-  out: str | None = None
-  """Output folder; default: the run directory's (or bundle's folder's) render/."""
-
-  def validate(self) -> None:
-    at_least(steps=(self.steps, 1), width=(self.width, 2), height=(self.height, 2), fps=(self.fps, 1))
-    even(width=self.width, height=self.height)
-    seed_in_range(self.seed)
-    output_folder("out", self.out)
+from diayn_warp.cli_configs import RenderConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 def resolve_bundle(source: str | pathlib.Path) -> pathlib.Path:

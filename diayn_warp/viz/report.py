@@ -2,56 +2,26 @@
 
 from __future__ import annotations
 
-import dataclasses
 import html
 import json
 import logging
 import os
 import pathlib
-from typing import Annotated
 
 import numpy as np
-import tyro
 
 from diayn_warp.atomic import write_text
-from diayn_warp.checks import at_least, even
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.viz import plots
 from diayn_warp.viz.render import RenderConfig, record_states, render, resolve_bundle
+from diayn_warp.cli_configs import ReportConfig  # noqa: F401  (the command's config, importable without torch)
 
 log = logging.getLogger(__name__)
 
 # What the page's summary line reads from a record; every record a run logs has them.
 SUMMARY_KEYS = ("env_steps", "updates", "eval/accuracy_normalized", "eval/mi_bound_nats", "eval/mi_bound_fraction",
                 "eval/effective_skills")  # fmt: skip
-
-
-@dataclasses.dataclass
-class ReportConfig:
-  """Write RUN_DIR/report.html (training curves, per-skill table, trace plot, videos)."""
-
-  run_dir: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="RUN")]]
-  """A run directory written by diayn-warp train."""
-  videos: bool = True
-  """Render per-skill videos (needs an offscreen GL backend) and embed them."""
-  episodes: int = 3
-  """Rollouts per skill in the trace plot."""
-  steps: int | None = None
-  """Rollout length; default: min(episode length, 200)."""
-  width: int = 240
-  """Video width in pixels (even, for H.264)."""
-  height: int = 180
-  """Video height in pixels (even, for H.264)."""
-  gl: str | None = None
-  """Offscreen GL backend for the videos, egl or osmesa; default: egl with an NVIDIA GPU, else osmesa."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-
-  def validate(self) -> None:
-    at_least(episodes=(self.episodes, 1), steps=(self.steps, 1), width=(self.width, 2), height=(self.height, 2))
-    if self.videos:
-      even(width=self.width, height=self.height)
 
 
 def report(cfg: ReportConfig) -> pathlib.Path:

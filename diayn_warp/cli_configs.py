@@ -1,0 +1,267 @@
+"""The configs of the commands besides train and export, importable without torch, warp or mujoco:
+the CLI parses a command line (and answers --help or a usage error) before it imports what the
+command needs. Each command's module re-exports its config (diayn_warp.uses.hrl.HRLConfig, ...)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Annotated
+
+import tyro
+
+from diayn_warp.checks import appendable_file, at_least, batch_fits_buffer, even, output_file, output_folder, positive, seed_in_range, within
+
+
+@dataclasses.dataclass
+class BestSkillConfig:
+  """Rank a bundle's skills by the return they get on a task reward they never saw."""
+
+  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
+  """Skill bundle (NAME.skills or NAME.skills.zip)."""
+  task: str
+  """Task: <env>_v5 (the env's own reward), point_nav_x, point_nav_goal, cheetah_hurdle, ant_navigation."""
+  episodes: int = 4
+  """Episodes per skill (parallel worlds, different reset noise)."""
+  steps: int | None = None
+  """Episode length; default: the bundle's."""
+  device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
+  seed: int = 0
+  """Seed of the reset noise."""
+  out: str | None = None
+  """Write the ranking as JSON here; default: BUNDLE's folder / best_skill-TASK.json."""
+
+  def validate(self) -> None:
+    at_least(episodes=(self.episodes, 1), steps=(self.steps, 1))
+    seed_in_range(self.seed)
+    output_file("out", self.out)
+
+
+@dataclasses.dataclass
+class FinetuneConfig:
+  """Fine-tune a skill on a task reward (or, with --from-scratch, train SAC from random weights)."""
+
+  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
+  """Skill bundle (NAME.skills or NAME.skills.zip)."""
+  task: str
+  """Task (see best-skill)."""
+  skill: int | None = None
+  """Skill to start from; default: the best one on the task (ranked first)."""
+  from_scratch: bool = False
+  """Random initial weights instead of the skill's (same budget and schedule otherwise)."""
+  fresh_critics: bool = False
+  """Start the critics from random weights instead of the bundle's (only the actor is the skill's)."""
+  steps: int | None = None
+  """Env steps over all worlds; default: 8000 on CPU, 20M on CUDA."""
+  worlds: int | None = None
+  """Parallel worlds; default: 16 on CPU, 4096 on CUDA."""
+  eval_interval: int | None = None
+  """Env steps between evaluations; default: steps / 8."""
+  eval_episodes: int = 4
+  """Fresh episodes per evaluation."""
+  batch_size: int = 256
+  """Replayed rows per gradient update."""
+  updates_per_iteration: int = 2
+  """Gradient updates per collected batch (one env step of every world)."""
+  learning_starts: int = 1000
+  """Transitions before updates (from scratch: collected with random actions)."""
+  buffer_size: int = 2_000_000
+  """Replay capacity in transitions (at most the step budget)."""
+  device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
+  seed: int = 0
+  """Seed of torch, the envs' reset noise and the best-skill search."""
+  out: str = "runs/finetune"
+  """Run directory: the curve (finetune.jsonl / scratch.jsonl), weights (.safetensors) and policy (_policy.onnx)."""
+
+  def validate(self) -> None:
+    at_least(steps=(self.steps, 1), worlds=(self.worlds, 1), eval_interval=(self.eval_interval, 1),
+             eval_episodes=(self.eval_episodes, 1), batch_size=(self.batch_size, 1),
+             updates_per_iteration=(self.updates_per_iteration, 0), learning_starts=(self.learning_starts, 0),
+             buffer_size=(self.buffer_size, 1))  # fmt: skip
+    batch_fits_buffer(self.batch_size, self.buffer_size)
+    seed_in_range(self.seed)
+    output_folder("out", self.out)
+
+
+@dataclasses.dataclass
+class HRLConfig:
+  """Train a meta-controller over a bundle's frozen skills on a task reward."""
+
+  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
+  """Skill bundle (NAME.skills or NAME.skills.zip)."""
+  task: str
+  """Task (see best-skill)."""
+  k: int = 10
+  """Env steps each chosen skill runs before the next choice."""
+  worlds: int | None = None
+  """Parallel worlds; default: 2048 on CUDA, 16 on CPU."""
+  iterations: int = 60
+  """PPO iterations (each collects one meta-episode per world)."""
+  hidden: tuple[int, ...] = (64, 64)
+  """Meta-controller hidden widths."""
+  lr: float = 3e-3
+  """Adam learning rate of the meta-controller."""
+  gamma: float = 0.99
+  """Discount per decision (one every k env steps)."""
+  gae_lambda: float = 0.95
+  """GAE's lambda: 0 is one-step TD advantages, 1 Monte Carlo returns."""
+  clip: float = 0.2
+  """PPO's clip range of the probability ratio."""
+  epochs: int = 4
+  """Gradient steps on each collected batch (the whole batch each time)."""
+  entropy: float = 0.01
+  """Entropy bonus coefficient."""
+  device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
+  seed: int = 0
+  """Seed of torch, the env's reset noise and the random chooser."""
+  out: str = "runs/hrl"
+  """Run directory: meta_controller.onnx, hrl.json, curve.jsonl."""
+
+  def validate(self) -> None:
+    at_least(k=(self.k, 1), worlds=(self.worlds, 1), iterations=(self.iterations, 1), epochs=(self.epochs, 1),
+             entropy=(self.entropy, 0))  # fmt: skip
+    if not self.hidden or min(self.hidden) < 1:
+      raise ValueError(f"--hidden needs one or more positive widths (got {self.hidden})")
+    positive(lr=self.lr, clip=self.clip)
+    within("gamma", self.gamma, 0.0, 1.0)
+    seed_in_range(self.seed)
+    within("gae_lambda", self.gae_lambda, 0.0, 1.0)
+    output_folder("out", self.out)
+
+
+@dataclasses.dataclass
+class ImitateConfig:
+  """Infer which skill an expert's states came from, report the posterior, and imitate it."""
+
+  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
+  """Skill bundle (NAME.skills or NAME.skills.zip)."""
+  expert: str
+  """Expert trajectory .npz with obs [T, obs_dim] and com_xy [T, 2], or a folder of them."""
+  device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
+  seed: int = 0
+  """Seed of the imitation rollout's reset noise."""
+  out: str | None = None
+  """Write the report as JSON here; default: beside the expert file (folder: FOLDER/imitation.json)."""
+
+  def validate(self) -> None:
+    seed_in_range(self.seed)
+    output_file("out", self.out)
+
+
+@dataclasses.dataclass
+class MakeExpertsConfig:
+  """Write scripted expert trajectories: noisy rollouts of every skill of a bundle."""
+
+  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
+  """Skill bundle."""
+  out: str
+  """Folder for expert_SKILL_EPISODE.npz files."""
+  episodes: int = 3
+  """Trajectories per skill."""
+  noise: float = 0.3
+  """Std of the Gaussian action noise (in action units)."""
+  steps: int | None = None
+  """Trajectory length; default: the bundle's episode length."""
+  device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
+  seed: int = 1000
+  """Seed (use one the evaluation did not, so the experts are held out)."""
+
+  def validate(self) -> None:
+    at_least(episodes=(self.episodes, 1), noise=(self.noise, 0), steps=(self.steps, 1))
+    seed_in_range(self.seed)
+    output_folder("out", self.out)
+
+
+@dataclasses.dataclass
+class RenderConfig:
+  """Render skills of a bundle (or of a run directory's library.skills) to mp4 videos."""
+
+  source: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE|RUN")]]
+  """A bundle or a run directory (its library.skills is used)."""
+  skills: tuple[int, ...] = ()
+  """Skills to render; default: all."""
+  steps: int | None = None
+  """Frames per video (env steps); default: min(episode length, 200)."""
+  width: int = 320
+  """Video width in pixels (even, for H.264)."""
+  height: int = 240
+  """Video height in pixels (even, for H.264)."""
+  camera: str | None = None
+  """MJCF camera name; default: tracking the torso (point_nav: the fixed top view)."""
+  fps: int | None = None
+  """Video frame rate; default: real time (1 / control dt)."""
+  gl: str | None = None
+  """Offscreen GL backend, egl or osmesa; default: egl with an NVIDIA GPU, else osmesa."""
+  device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
+  seed: int = 0
+  """Seed of the env's reset noise."""
+  out: str | None = None
+  """Output folder; default: the run directory's (or bundle's folder's) render/."""
+
+  def validate(self) -> None:
+    at_least(steps=(self.steps, 1), width=(self.width, 2), height=(self.height, 2), fps=(self.fps, 1))
+    even(width=self.width, height=self.height)
+    seed_in_range(self.seed)
+    output_folder("out", self.out)
+
+
+@dataclasses.dataclass
+class ReportConfig:
+  """Write RUN_DIR/report.html (training curves, per-skill table, trace plot, videos)."""
+
+  run_dir: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="RUN")]]
+  """A run directory written by diayn-warp train."""
+  videos: bool = True
+  """Render per-skill videos (needs an offscreen GL backend) and embed them."""
+  episodes: int = 3
+  """Rollouts per skill in the trace plot."""
+  steps: int | None = None
+  """Rollout length; default: min(episode length, 200)."""
+  width: int = 240
+  """Video width in pixels (even, for H.264)."""
+  height: int = 180
+  """Video height in pixels (even, for H.264)."""
+  gl: str | None = None
+  """Offscreen GL backend for the videos, egl or osmesa; default: egl with an NVIDIA GPU, else osmesa."""
+  device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
+
+  def validate(self) -> None:
+    at_least(episodes=(self.episodes, 1), steps=(self.steps, 1), width=(self.width, 2), height=(self.height, 2))
+    if self.videos:
+      even(width=self.width, height=self.height)
+
+
+@dataclasses.dataclass
+class BenchEnvConfig:
+  """Measure env steps/s and physics steps/s for a list of world counts."""
+
+  envs: tuple[str, ...] = ("point_nav",)
+  """Registered env names."""
+  worlds: tuple[int, ...] = (16,)
+  """World counts to measure."""
+  device: str | None = None
+  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
+  steps: int = 20
+  """Env steps per timed round."""
+  rounds: int = 5
+  """Alternating rounds (bare physics, full env step) per measurement."""
+  warmup: int = 10
+  """Untimed env steps before measuring (compiles kernels, leaves the initial pose)."""
+  out: str | None = None
+  """Write the results as JSON lines to this file."""
+
+  def validate(self) -> None:
+    if not self.envs or not self.worlds:
+      raise ValueError("--envs and --worlds need one or more values each")
+    at_least(worlds=(min(self.worlds), 1), steps=(self.steps, 1), rounds=(self.rounds, 1), warmup=(self.warmup, 0))
+    from diayn_warp.sim.registry import get_spec
+
+    for name in self.envs:  # every name before the first measurement
+      get_spec(name)
+    appendable_file("out", self.out)
