@@ -163,6 +163,7 @@ def _main(argv: list[str] | None) -> int:
   from diayn_warp.sim import quiet  # Warp's banner, module-load lines and no-driver notice stay off
 
   quiet.quiet_warp()
+  quiet.route_mujoco_warnings()  # to the log, not into MUJOCO_LOG.TXT in the working directory
   interrupt.clear_stopped_by()
   stdout = _StdoutOutlivingItsReader(sys.stdout)
   try:

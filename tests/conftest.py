@@ -2,12 +2,16 @@ import pytest
 import warp as wp
 
 from diayn_warp import cpu_threads
+from diayn_warp.sim import quiet
 from diayn_warp.viz.gl import NoGLError, choose_backend
 
 # torch's CPU threads as the commands set them beside Warp's single-threaded kernels
 # (DIAYN_WARP_TORCH_THREADS, else 1): on a busy 2-core machine torch's default of one per core
 # made the suite many times slower.
 cpu_threads.use_for("cpu")
+
+# MuJoCo's warnings (Gymnasium's own half_cheetah in the parity tests) to the log, not MUJOCO_LOG.TXT.
+quiet.route_mujoco_warnings()
 
 # Module-load timings from Warp's kernel cache drown test output; keep warnings.
 wp.config.quiet = True

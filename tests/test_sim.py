@@ -9,6 +9,7 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
+from diayn_warp.sim import quiet
 from diayn_warp.sim import (
   BatchedEnv,
   SimulationOverflowError,
@@ -533,3 +534,47 @@ def test_a_captured_env_and_its_bare_physics_launch_on_the_envs_device(unscoped_
   env.reset(seed=1)
   bare_physics(env)()
   assert unscoped_warp_launches == []
+
+
+def test_half_cheetahs_settotalmass_is_applied_without_mujocos_warning():
+  """Gymnasium's half_cheetah.xml sets settotalmass="14", which MuJoCo deprecates with a warning at
+  every compile: compile_model applies it to the compiled model instead, with the same masses."""
+  import mujoco
+
+  from diayn_warp.sim.assets import cheetah_hurdle_xml, compile_model, gymnasium_xml
+
+  warned = []
+  mujoco.set_mju_user_warning(warned.append)
+  try:
+    for xml in (gymnasium_xml("half_cheetah.xml"), cheetah_hurdle_xml()):
+      assert 'settotalmass="14"' in xml
+      ours = compile_model(xml)
+      assert warned == []
+      theirs = mujoco.MjModel.from_xml_string(xml)  # MuJoCo's compiler scaling, with its warning
+      assert [w for w in warned if "settotalmass" in w] and warned.clear() is None
+      assert ours.body_mass.sum() == pytest.approx(14.0)
+      for name in ("body_mass", "body_inertia", "body_subtreemass", "dof_invweight0", "body_invweight0", "actuator_acc0"):
+        np.testing.assert_array_equal(getattr(ours, name), getattr(theirs, name), err_msg=name)
+  finally:
+    quiet.route_mujoco_warnings()  # the session's handler again (tests/conftest.py)
+
+
+def test_the_library_is_quiet(tmp_path):
+  """gym.make printed Warp's banner, its no-driver notice, ~50 'Module ... load' lines and MuJoCo's
+  settotalmass warning (twice), and MuJoCo wrote MUJOCO_LOG.TXT into the working directory."""
+  import os
+  import pathlib
+  import subprocess
+  import sys
+
+  script = ("import gymnasium as gym\n"
+            "env = gym.make('diayn_warp.sim:diayn_warp/half_cheetah-v0')\n"
+            "env.reset(seed=0)\n"
+            "env.step(env.action_space.sample())\n")  # fmt: skip
+  root = str(pathlib.Path(__file__).resolve().parents[1])
+  env = {key: value for key, value in os.environ.items() if key != "DIAYN_WARP_VERBOSE"}
+  env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+  proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+  assert proc.returncode == 0, proc.stderr
+  assert proc.stdout == "" and proc.stderr == ""
+  assert list(tmp_path.iterdir()) == []  # no MUJOCO_LOG.TXT

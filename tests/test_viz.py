@@ -150,11 +150,11 @@ def test_a_render_defaults_to_one_episode_in_real_time(two_skills, tmp_path, mon
 def test_point_nav_is_filmed_from_its_top_camera_and_a_robot_by_a_tracking_one():
   import mujoco
 
-  from diayn_warp.sim.assets import gymnasium_xml, point_nav_xml
+  from diayn_warp.sim.assets import compile_model, gymnasium_xml, point_nav_xml
   from diayn_warp.viz.render import _camera
 
   assert _camera(mujoco, mujoco.MjModel.from_xml_string(point_nav_xml()), None) == "top"  # its only camera, id 0
-  tracking = _camera(mujoco, mujoco.MjModel.from_xml_string(gymnasium_xml("half_cheetah.xml")), None)
+  tracking = _camera(mujoco, compile_model(gymnasium_xml("half_cheetah.xml")), None)
   assert tracking.type == mujoco.mjtCamera.mjCAMERA_TRACKING
 
 
@@ -237,10 +237,10 @@ def test_report_refuses_lines_that_are_not_metrics_records(two_skills, tmp_path)
 def test_tracking_camera_frames_the_robot_not_the_floor():
   import mujoco
 
-  from diayn_warp.sim.assets import gymnasium_xml
+  from diayn_warp.sim.assets import compile_model, gymnasium_xml
   from diayn_warp.viz.render import render_frames
 
-  model = mujoco.MjModel.from_xml_string(gymnasium_xml("half_cheetah.xml"))
+  model = compile_model(gymnasium_xml("half_cheetah.xml"))
   qpos, qvel = model.qpos0[None].copy(), np.zeros((1, model.nv))
   with_robot = render_frames(model, qpos, qvel, 96, 72, None, "robot")[0]
   model.geom_rgba[model.geom_bodyid > 0, 3] = 0.0  # hide the robot, keep the floor

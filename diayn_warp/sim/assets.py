@@ -24,6 +24,27 @@ def gymnasium_xml(filename: str) -> str:
   return (gymnasium_asset_dir() / filename).read_text()
 
 
+_SETTOTALMASS = re.compile(r'\s+settotalmass="([^"]*)"')
+
+
+def compile_model(xml: str):
+  """The mujoco.MjModel of an MJCF text. A `settotalmass` compiler attribute (half_cheetah's, which
+  MuJoCo deprecates with a warning at every compile) is applied to the compiled model instead, as
+  MuJoCo's warning advises: mj_setTotalmass then mj_setConst, the same masses and inertias bit for
+  bit (tests/test_sim.py). The text itself, which bundles hash, stays as it is."""
+  import mujoco
+
+  match = _SETTOTALMASS.search(xml)
+  if match is None:
+    return mujoco.MjModel.from_xml_string(xml)
+  model = mujoco.MjModel.from_xml_string(xml[: match.start()] + xml[match.end() :])
+  total = float(match.group(1))
+  if total > 0:  # MuJoCo's own rule: a value <= 0 leaves the masses as they are
+    mujoco.mj_setTotalmass(model, total)
+    mujoco.mj_setConst(model, mujoco.MjData(model))
+  return model
+
+
 def humanoid_xml() -> str:
   """Gymnasium's humanoid.xml with its PGS solver switched to Newton.
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from diayn_warp.sim import kernels
+from diayn_warp.sim import assets, kernels
 from diayn_warp.sim.devices import resolve_device
 from diayn_warp.sim.env_config import EnvConfig
 from diayn_warp.sim.inputs import as_actions, check_seed
@@ -57,7 +57,7 @@ class BatchedEnv:
     self.njmax = config.njmax or self.spec.njmax
 
     self.xml = self.spec.load_xml()
-    self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
+    self.mj_model = assets.compile_model(self.xml)  # half_cheetah's settotalmass without MuJoCo's warning
     mjm = self.mj_model
     if config.cone is not None:
       mjm.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC if config.cone == "elliptic" else mujoco.mjtCone.mjCONE_PYRAMIDAL

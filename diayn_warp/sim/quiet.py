@@ -50,4 +50,15 @@ def _init_without_driver_notice(wp) -> None:
     os.close(saved)
 
 
+def route_mujoco_warnings() -> None:
+  """MuJoCo's warnings to Python's logging: without a handler MuJoCo prints them and appends them
+  to MUJOCO_LOG.TXT in the working directory (the CLI and the tests install this)."""
+  import logging
+
+  import mujoco
+
+  log = logging.getLogger("mujoco")
+  mujoco.set_mju_user_warning(lambda message: log.warning("MuJoCo warning: %s", message))
+
+
 quiet_warp()  # on import: diayn_warp.sim imports this module first
