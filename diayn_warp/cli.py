@@ -74,6 +74,14 @@ def _commands():
   }  # fmt: skip
 
 
+# train's switches of how fast a run goes, not what it learns, under a heading of their own in --help.
+_PERFORMANCE = (
+  "Performance: how fast a run goes, not what it learns (the same math either way). The GPU switches "
+  "act on CUDA only; --torch-threads and --no-env-graph on a CPU too (docs/benchmarks.md).",
+  ("cuda_graphs", "env_graph", "tf32", "bf16", "compile_update", "compile_autotune", "cublaslt", "torch_threads"),
+)
+
+
 def _dispatch(config, args: list[str]) -> None:
   from diayn_warp.cli_configs import BenchEnvConfig
   from diayn_warp.export import export
@@ -148,7 +156,9 @@ def _main(argv: list[str] | None) -> int:
         gl_error = exc  # told after the command line's own errors, which come first
 
   try:
-    config = parse(_commands(), args, prog="diayn-warp", description="Unsupervised skill discovery on MuJoCo-Warp.")
+    commands = _commands()
+    config = parse(commands, args, prog="diayn-warp", description="Unsupervised skill discovery on MuJoCo-Warp.",
+                   groups={commands["train"]: {"performance": _PERFORMANCE}})  # fmt: skip
   except ParseError as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2

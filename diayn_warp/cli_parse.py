@@ -25,17 +25,114 @@ class ParseError(Exception):
   """A command line tyro rejected, as one line."""
 
 
-def parse(commands: dict[str, type], args: list[str] | None, prog: str, description: str):
-  """The config of the chosen subcommand; raises ParseError (one line) for the parse errors it words."""
+def parse(commands: dict[str, type], args: list[str] | None, prog: str, description: str,
+          groups: dict[type, dict[str, tuple[str, tuple[str, ...]]]] | None = None):  # fmt: skip
+  """The config of the chosen subcommand; raises ParseError (one line) for the parse errors it words.
+
+  tyro parses a view of each config (cli_view): one default per flag, and the fields `groups` names
+  for a config shown under a heading of their own, flags unchanged."""
+  groups = groups or {}
+  views = {name: cli_view(config, groups.get(config, {})) for name, config in commands.items()}
   try:
     from tyro import _errors
   except ImportError:  # pragma: no cover - a tyro without the hook: its own boxes
     _errors = None
   if _errors is None or not hasattr(_errors, "on_parse_error"):  # pragma: no cover
-    return tyro.extras.subcommand_cli_from_dict(commands, args=args, prog=prog, description=description)
-  words = _ErrorWords(commands, prog, list(args or []))
-  with _errors.on_parse_error(words):
-    return tyro.extras.subcommand_cli_from_dict(commands, args=args, prog=prog, description=description)
+    parsed = tyro.extras.subcommand_cli_from_dict(views, args=args, prog=prog, description=description)
+  else:
+    words = _ErrorWords(commands, prog, list(args or []))
+    with _errors.on_parse_error(words):
+      parsed = tyro.extras.subcommand_cli_from_dict(views, args=args, prog=prog, description=description)
+  return from_view(parsed)
+
+
+def field_docs(config: type) -> dict[str, str]:
+  """The docstrings under a dataclass's fields (what tyro shows as their help), by field name."""
+  import ast
+  import inspect
+  import textwrap
+
+  docs = {}
+  for klass in reversed(config.__mro__):
+    if not dataclasses.is_dataclass(klass):
+      continue
+    try:
+      tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+    except (OSError, TypeError, SyntaxError):  # pragma: no cover - no source: no help
+      continue
+    body = tree.body[0].body
+    for node, after in zip(body, body[1:]):
+      if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
+          and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):  # fmt: skip
+        docs[node.target.id] = inspect.cleandoc(after.value.value)
+  return docs
+
+
+_METAVARS = {int: "INT", float: "FLOAT", str: "STR"}
+
+
+def cli_view(config: type, groups: dict[str, tuple[str, tuple[str, ...]]] | None = None) -> type:
+  """A dataclass tyro parses in place of `config`: each field's help its docstring, where the
+  default is None (the docstring says what applies) no second "(default: None)" and no "{None}|"
+  in the metavar; the fields of each group (name -> (heading text, fields)) in a nested dataclass
+  whose flags keep their names (tyro.conf.OmitArgPrefixes), shown after the others. from_view
+  turns a parsed view back into the config."""
+  groups = groups or {}
+  hints = typing.get_type_hints(config, include_extras=True)
+  docs = field_docs(config)
+  grouped = {name: group for group, (_, names) in groups.items() for name in names}
+  top, inner = [], {group: [] for group in groups}
+  for field in dataclasses.fields(config):
+    hint, doc = hints[field.name], docs.get(field.name, "")
+    inner_type = typing.get_args(hint)[0] if typing.get_origin(hint) is typing.Annotated else hint
+    if dataclasses.is_dataclass(inner_type):
+      view = cli_view(inner_type)
+      default = field.default_factory() if field.default_factory is not dataclasses.MISSING else field.default
+      spec = (field.name, view, dataclasses.field(default_factory=lambda view=view, default=default: _to_view(view, default)))
+    else:
+      arg = dict(help=doc) if doc else {}
+      # The docstring's own "default: ..." stands where tyro's "(default: None)" or "(default: )"
+      # would (tyro joins help and hint with a space: an empty hint would leave one at the end).
+      head, said, rest = doc.rpartition("default:")
+      if said and head.strip():
+        arg.update(help=head.rstrip(), help_behavior_hint=said + rest)
+      elif field.default is None:
+        arg["help_behavior_hint"] = "(unset by default)"
+      if field.default is None:
+        plain = [t for t in typing.get_args(hint) if t is not type(None)]
+        if len(plain) == 1 and plain[0] in _METAVARS:
+          arg["metavar"] = _METAVARS[plain[0]]
+      default = {"default": field.default} if field.default is not dataclasses.MISSING else {}
+      if field.default_factory is not dataclasses.MISSING:
+        default = {"default_factory": field.default_factory}
+      spec = (field.name, typing.Annotated[hint, tyro.conf.arg(**arg)], dataclasses.field(**default))
+    (inner[grouped[field.name]] if field.name in grouped else top).append(spec)
+  for group, (heading, _) in groups.items():
+    view = dataclasses.make_dataclass(f"{config.__name__}_{group}", inner[group])
+    view.__doc__ = heading
+    top.append((group, typing.Annotated[view, tyro.conf.OmitArgPrefixes], dataclasses.field(default_factory=view)))
+  view = dataclasses.make_dataclass(config.__name__, top)
+  view.__doc__, view._config, view._groups = config.__doc__, config, dict(groups)
+  return view
+
+
+def _to_view(view: type, config) -> object:
+  return view(**{f.name: getattr(config, f.name) for f in dataclasses.fields(config)})
+
+
+def from_view(parsed):
+  """The config a parsed view stands for (nested views and groups included)."""
+  config, groups = parsed._config, parsed._groups
+  values = {}
+  for field in dataclasses.fields(parsed):
+    value = getattr(parsed, field.name)
+    if field.name in groups:
+      values.update({f.name: getattr(value, f.name) for f in dataclasses.fields(value)})
+    elif hasattr(type(value), "_config"):
+      values[field.name] = from_view(value)
+    else:
+      values[field.name] = value
+  return config(**values)
 
 
 class _ErrorWords:

@@ -130,3 +130,48 @@ def test_the_train_help_states_the_device_presets():
   for name in _PRESETS["cpu"]:
     doc = re.search(rf'  {name}: .*\n  """(.*?)"""', source).group(1).replace(",", "")
     assert f"{_PRESETS['cuda'][name]} on CUDA" in doc and f"{_PRESETS['cpu'][name]} on CPU" in doc, name
+
+
+def _help(capsys, argv) -> str:
+  with pytest.raises(SystemExit) as exit_:
+    main(argv)
+  assert exit_.value.code == 0
+  return re.sub(r"\x1b\[[0-9;]*m", "", capsys.readouterr().out)
+
+
+@pytest.mark.parametrize("command", ["train", "export", "best-skill", "finetune", "hrl", "imitate", "make-experts",
+                                     "render", "report", "bench-env"])  # fmt: skip
+def test_every_flag_shows_one_default(command, capsys):
+  """A field whose default is None said its real default and then tyro's '(default: None)'."""
+  text = _help(capsys, [command, "--help"])
+  assert "(default: None)" not in text and "{None}|" not in text
+  for piece in re.split(r"\s(?=--[a-z])", " ".join(text.split())):  # one flag's help, or part of it
+    assert not ("(default:" in piece and re.search(r"[^(]default:", piece)), f"two defaults: {piece}"
+
+
+def test_train_help_shows_the_common_flags_first_and_the_performance_switches_apart(capsys):
+  lines = _help(capsys, ["train", "--help"]).splitlines()
+  first_screen = "\n".join(lines[:40])
+  for common in ("--env", "--skills", "--worlds", "--steps", "--device", "--out", "--run-name", "--resume"):
+    assert common in first_screen, common
+  # a flag's own line starts with it (help text that names a flag is indented past the flag column)
+  flags = lambda part: {m.group(1).rstrip(",") for m in map(re.compile(r"^[│ ]{0,2}(--[a-z][^ ]*)").match, part) if m}  # noqa: E731
+  start = next(i for i, line in enumerate(lines) if "performance options" in line)
+  main_box = flags(lines[: next(i for i, line in enumerate(lines) if "sac options" in line)])
+  performance = flags(lines[start:])
+  assert performance == {"--cuda-graphs", "--env-graph", "--tf32", "--bf16", "--compile-update", "--compile-autotune",
+                         "--cublaslt", "--torch-threads"}  # fmt: skip
+  assert not performance & main_box and {"--env", "--steps", "--resume"} <= main_box
+
+
+def test_the_grouped_switches_keep_their_flags_and_fields():
+  from diayn_warp.cli import _PERFORMANCE, _commands
+  from diayn_warp.cli_parse import parse
+  from diayn_warp.train.config import TrainConfig
+
+  commands = _commands()
+  config = parse(commands, ["train", "--bf16", "--no-cuda-graphs", "--torch-threads", "3", "--sac.lr", "0.001", "--skills", "4"],
+                 "diayn-warp", "", groups={TrainConfig: {"performance": _PERFORMANCE}})  # fmt: skip
+  assert type(config) is TrainConfig and config.bf16 and not config.cuda_graphs and config.torch_threads == 3
+  assert config.sac.lr == 0.001 and config.skills == 4 and config.steps is None and config.env_graph
+  assert parse(commands, ["train"], "diayn-warp", "", groups={TrainConfig: {"performance": _PERFORMANCE}}) == TrainConfig()
