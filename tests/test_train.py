@@ -745,3 +745,37 @@ def test_a_run_cut_short_lets_go_of_its_folder_once_the_checkpoint_being_written
     runner.train()
   assert [checkpoint.env_steps_of(p) for p in checkpoint.checkpoints(tmp_path / "cut")] == [40]
   Runner(TrainConfig(resume=str(tmp_path / "cut"), progress=False))._lock.release()  # not refused as in use
+
+
+def test_steps_not_a_multiple_of_the_worlds_are_said_and_counted_by_the_bar(tmp_path, caplog, capsys):
+  """--steps 3000 on 16 worlds ran 3,008 steps, and the progress bar lost its total past 3,000."""
+  import logging
+
+  with caplog.at_level(logging.INFO):
+    runner = Runner(small_run_config(tmp_path, run_name="odd", skills=2, worlds=16, steps=100, learning_starts=32,
+                                     batch_size=32, log_interval=64, eval_steps=5, eval_episodes_per_skill=1, progress=True,
+                                     sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+  assert runner.last_env_steps == 112
+  assert "--steps 100 runs 112 env steps: whole steps of all 16 worlds (7 of each)" in caplog.messages
+  result = runner.train()
+  assert result.last_record["env_steps"] == 112
+  err = capsys.readouterr().err
+  assert "112/112" in err and "/100 " not in err
+
+
+def test_a_run_whose_end_is_hours_away_says_so_early_with_the_flags_that_shorten_it(tmp_path, monkeypatch, capsys):
+  """On a CPU, train --env ant starts a 50 M-step run with an ETA of 1,244 hours and said nothing."""
+  monkeypatch.setattr(Runner, "ETA_MEASURED_FOR_S", 0.0)
+  monkeypatch.setattr(Runner, "ETA_WARN_ABOVE_S", 0.0)  # any run is "long" here
+  runner = Runner(small_run_config(tmp_path, run_name="long", skills=2, worlds=16, steps=320, learning_starts=32,
+                                   batch_size=32, log_interval=320, eval_steps=5, eval_episodes_per_skill=1,
+                                   sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+  runner.train()
+  warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: at ")]
+  assert len(warnings) == 1, warnings
+  assert re.search(r"this run's 320 env steps take about .* on cpu; for about an hour pass --steps \d+ \(or --time-limit "
+                   r"SECONDS, which stops with a checkpoint that --resume continues\)$", warnings[0]), warnings[0]  # fmt: skip
+  monkeypatch.setattr(Runner, "ETA_WARN_ABOVE_S", 3600.0)  # a short run: not a word
+  Runner(small_run_config(tmp_path, run_name="short", skills=2, worlds=16, steps=320, learning_starts=32, batch_size=32,
+                          log_interval=320, eval_steps=5, eval_episodes_per_skill=1, sac=tiny_sac(), disc=tiny_disc())).train()  # fmt: skip
+  assert "warning: at " not in capsys.readouterr().err

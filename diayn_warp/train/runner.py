@@ -7,6 +7,7 @@ import dataclasses
 import json
 import logging
 import pathlib
+import sys
 import time
 from collections.abc import Collection
 from typing import Callable
@@ -116,11 +117,14 @@ class Runner:
       log.info("removed %s, the temp file of a save that did not finish", path)
     # After every check: a refused run gets its one-line error alone. Updates start once the env
     # steps, counted in whole steps of every world, reach --learning-starts.
-    last_env_steps = -(-cfg.steps // cfg.worlds) * cfg.worlds
+    last_env_steps = self.last_env_steps = -(-cfg.steps // cfg.worlds) * cfg.worlds
     if cfg.learning_starts > last_env_steps:
       log.warning("--learning-starts %d > the run's %d env steps (--steps %d, rounded up to whole steps of %d worlds): "
                   "no gradient update will run, and the skills stay untrained",
                   cfg.learning_starts, last_env_steps, cfg.steps, cfg.worlds)  # fmt: skip
+    if last_env_steps != cfg.steps:  # the progress bar counts to this total, not past --steps
+      log.info("--steps %s runs %s env steps: whole steps of all %d worlds (%s of each)", f"{cfg.steps:,}",
+               f"{last_env_steps:,}", cfg.worlds, f"{last_env_steps // cfg.worlds:,}")  # fmt: skip
     write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
     self.env_steps = 0
     self.updates = 0
@@ -135,6 +139,7 @@ class Runner:
     self._stop = StopOnSignal()
     self._saver = checkpoint.BackgroundSaver()
     self.stopped_by_time = False
+    self._pace = None  # (time, env steps) once updates run: the start of the pace _warn_if_long measures
     self.last_record: dict = {}
     self.logger = RunLogger(run_dir)
     if cfg.resume:
@@ -222,7 +227,7 @@ class Runner:
   # ------------------------------------------------------------------------------ the loop
   def train(self) -> RunResult:
     cfg = self.cfg
-    bar = tqdm.tqdm(total=cfg.steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
+    bar = tqdm.tqdm(total=self.last_env_steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
     # Ctrl-C: finish this step, then checkpoint below. The run is let go however the loop ends (a
     # notebook that caught a second Ctrl-C can resume it in the same process).
     with self._lock, self._stop, bar:
@@ -257,6 +262,7 @@ class Runner:
       self.collect()
       self.update()
       bar.update(self.env_steps - before)
+      self._warn_if_long()
       if self.env_steps >= next_log or self.env_steps >= cfg.steps:
         now = time.perf_counter()
         last_record = self._log(
@@ -273,6 +279,31 @@ class Runner:
       if self.callback is not None:
         self.callback(self)
     return last_record
+
+  # A run whose pace, measured once updates run, puts its end this far off is told so early.
+  ETA_MEASURED_FOR_S = 20.0  # seconds of training (with updates) the pace is measured over
+  ETA_WARN_ABOVE_S = 2 * 3600.0
+
+  def _warn_if_long(self) -> None:
+    """One warning, early in a run, where its pace puts its end hours away (a GPU-sized --steps on a
+    CPU: ant's 50 M steps took an ETA of 1,244 h and no word), naming the flags that shorten it."""
+    if self._pace is False or self.env_steps < self.updates_from or self.updates == 0:
+      return
+    now = time.perf_counter()
+    if self._pace is None:
+      self._pace = (now, self.env_steps)
+      return
+    started, steps_then = self._pace
+    if now - started < self.ETA_MEASURED_FOR_S or self.env_steps == steps_then:
+      return
+    self._pace = False  # measured once
+    rate = (self.env_steps - steps_then) / (now - started)
+    eta = (self.last_env_steps - self.env_steps) / rate
+    if eta > self.ETA_WARN_ABOVE_S and not self.cfg.time_limit:
+      hour = max(self.cfg.worlds, int(rate * 3600) // self.cfg.worlds * self.cfg.worlds)
+      tqdm.tqdm.write(f"warning: at {rate:,.0f} env steps/s this run's {self.last_env_steps:,} env steps take about "
+                      f"{_duration(eta)} on {self.cfg.device}; for about an hour pass --steps {hour} (or --time-limit "
+                      f"SECONDS, which stops with a checkpoint that --resume continues)", file=sys.stderr)  # fmt: skip
 
   def _out_of_time(self) -> bool:
     if self.cfg.time_limit is not None and time.perf_counter() - self._created >= self.cfg.time_limit:
@@ -381,6 +412,11 @@ class Runner:
       self.updates_from = self.env_steps + max(self.cfg.learning_starts, self.cfg.batch_size)
     self.logger.keep_until(self.env_steps)
     log.info("resumed %s at %s env steps", path, f"{self.env_steps:,}")
+
+
+def _duration(seconds: float) -> str:
+  hours = seconds / 3600
+  return f"{hours:,.0f} h" if hours >= 10 else f"{hours:.1f} h" if hours >= 1 else f"{seconds / 60:.0f} min"
 
 
 def _resumed(command: TrainConfig, given: Collection[str]) -> tuple[TrainConfig, pathlib.Path, pathlib.Path]:
