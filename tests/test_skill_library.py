@@ -1,6 +1,7 @@
 """Skill bundles read without torch: a torch-free round trip, sampling and inference, input checks, tampering, the CLI, Node.js."""
 
 import hashlib
+import os
 import json
 import pathlib
 import re
@@ -330,8 +331,9 @@ def node_example():
     if shutil.which("npm") is None:
       pytest.skip("npm is not installed")
     try:
-      proc = subprocess.run(["npm", "install", "--no-audit", "--no-fund", "--onnxruntime-node-install=skip"],
-                            cwd=NODE_DIR, capture_output=True, text=True, timeout=300)  # fmt: skip
+      # examples/node/README.md's command: the variable, not --onnxruntime-node-install=skip, which npm 11 warns about
+      proc = subprocess.run(["npm", "install", "--no-audit", "--no-fund"], cwd=NODE_DIR, capture_output=True, text=True,
+                            timeout=300, env={**os.environ, "ONNXRUNTIME_NODE_INSTALL": "skip"})  # fmt: skip
     except subprocess.TimeoutExpired:
       pytest.skip("npm install of onnxruntime-node timed out")
     if proc.returncode != 0:

@@ -221,3 +221,13 @@ def test_collection_profile_runs_each_stage_on_the_cpu():
   own = r["kernels"]["collection"]["collection's own"]
   assert "aten::addmm" in {row["name"] for row in own["rows"]}
   assert own["kernels"] > 10 and "us_per_step" not in r
+
+
+def test_the_node_example_has_a_readme_whose_install_npm_does_not_warn_about():
+  """examples/node had only a header comment, and its `npm install --onnxruntime-node-install=skip`
+  made npm 11 warn about an unknown config; the variable ONNXRUNTIME_NODE_INSTALL=skip does the same."""
+  node = Path(__file__).resolve().parents[1] / "examples" / "node"
+  readme = (node / "README.md").read_text()
+  assert "    ONNXRUNTIME_NODE_INSTALL=skip npm install\n" in readme and "node run_skill.js BUNDLE.skills SKILL OBS.json" in readme
+  for text in (readme, (node / "run_skill.js").read_text()):
+    assert "--onnxruntime-node-install" not in text

@@ -1,7 +1,8 @@
 #!/usr/bin/env node
 // Run one skill of a diayn-warp bundle on observations from a JSON file.
 //
-//   npm install --onnxruntime-node-install=skip     (once; the CPU binaries ship in the package)
+//   ONNXRUNTIME_NODE_INSTALL=skip npm install       (once; the CPU binaries ship in the package)
+//                                                   (README.md beside this file)
 //   node run_skill.js BUNDLE.skills SKILL OBS.json  (OBS.json: [[...obs_dim numbers], ...])
 //
 // Prints {"skill": K, "actions": [[...act_dim numbers], ...]}. The obs/action layout comes from
