@@ -9,7 +9,7 @@ from typing import Annotated
 
 import tyro
 
-from diayn_warp.checks import appendable_file, at_least, batch_fits_buffer, even, output_file, output_folder, positive, seed_in_range, within
+from diayn_warp.checks import appendable_file, at_least, batch_fits_buffer, even, output_folder, positive, seed_in_range, within
 
 
 @dataclasses.dataclass
@@ -28,13 +28,19 @@ class BestSkillConfig:
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 0
   """Seed of the reset noise."""
-  out: str | None = None
-  """Write the ranking as JSON here; default: BUNDLE's folder / best_skill-TASK.json."""
+  out: str = "runs"
+  """Folder that holds the result folders."""
+  run_name: str | None = None
+  """Result folder under --out; default: best-skill-TASK-DATE-TIME (it holds best_skill.json)."""
+  overwrite: bool = False
+  """Write into an existing --run-name that holds an earlier result (otherwise refused)."""
+  progress: bool = True
+  """Show a progress bar."""
 
   def validate(self) -> None:
     at_least(episodes=(self.episodes, 1), steps=(self.steps, 1))
     seed_in_range(self.seed)
-    output_file("out", self.out)
+    _output(self)
 
 
 @dataclasses.dataclass
@@ -71,8 +77,14 @@ class FinetuneConfig:
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 0
   """Seed of torch, the envs' reset noise and the best-skill search."""
-  out: str = "runs/finetune"
-  """Run directory: the curve (finetune.jsonl / scratch.jsonl), weights (.safetensors) and policy (_policy.onnx)."""
+  out: str = "runs"
+  """Folder that holds the result folders."""
+  run_name: str | None = None
+  """Result folder under --out; default: finetune-TASK-DATE-TIME (scratch-TASK-... with --from-scratch), holding the curve (finetune.jsonl / scratch.jsonl), the weights (.safetensors) and the policy (_policy.onnx)."""
+  overwrite: bool = False
+  """Write into an existing --run-name that holds an earlier result (otherwise refused)."""
+  progress: bool = True
+  """Show a progress bar."""
 
   def validate(self) -> None:
     at_least(steps=(self.steps, 1), worlds=(self.worlds, 1), eval_interval=(self.eval_interval, 1),
@@ -81,7 +93,7 @@ class FinetuneConfig:
              buffer_size=(self.buffer_size, 1))  # fmt: skip
     batch_fits_buffer(self.batch_size, self.buffer_size)
     seed_in_range(self.seed)
-    output_folder("out", self.out)
+    _output(self)
 
 
 @dataclasses.dataclass
@@ -116,8 +128,14 @@ class HRLConfig:
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 0
   """Seed of torch, the env's reset noise and the random chooser."""
-  out: str = "runs/hrl"
-  """Run directory: meta_controller.onnx, hrl.json, curve.jsonl."""
+  out: str = "runs"
+  """Folder that holds the result folders."""
+  run_name: str | None = None
+  """Result folder under --out; default: hrl-TASK-DATE-TIME, holding meta_controller.onnx, hrl.json and curve.jsonl."""
+  overwrite: bool = False
+  """Write into an existing --run-name that holds an earlier result (otherwise refused)."""
+  progress: bool = True
+  """Show a progress bar."""
 
   def validate(self) -> None:
     at_least(k=(self.k, 1), worlds=(self.worlds, 1), iterations=(self.iterations, 1), epochs=(self.epochs, 1),
@@ -128,7 +146,7 @@ class HRLConfig:
     within("gamma", self.gamma, 0.0, 1.0)
     seed_in_range(self.seed)
     within("gae_lambda", self.gae_lambda, 0.0, 1.0)
-    output_folder("out", self.out)
+    _output(self)
 
 
 @dataclasses.dataclass
@@ -143,12 +161,18 @@ class ImitateConfig:
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 0
   """Seed of the imitation rollout's reset noise."""
-  out: str | None = None
-  """Write the report as JSON here; default: beside the expert file (folder: FOLDER/imitation.json)."""
+  out: str = "runs"
+  """Folder that holds the result folders."""
+  run_name: str | None = None
+  """Result folder under --out; default: imitate-BUNDLE-DATE-TIME (it holds imitation.json)."""
+  overwrite: bool = False
+  """Write into an existing --run-name that holds an earlier result (otherwise refused)."""
+  progress: bool = True
+  """Show a progress bar."""
 
   def validate(self) -> None:
     seed_in_range(self.seed)
-    output_file("out", self.out)
+    _output(self)
 
 
 @dataclasses.dataclass
@@ -169,6 +193,10 @@ class MakeExpertsConfig:
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 1000
   """Seed (use one the evaluation did not, so the experts are held out)."""
+  overwrite: bool = False
+  """Write into an --out folder that already holds expert files (otherwise refused)."""
+  progress: bool = True
+  """Show a progress bar."""
 
   def validate(self) -> None:
     at_least(episodes=(self.episodes, 1), noise=(self.noise, 0), steps=(self.steps, 1))
@@ -200,14 +228,20 @@ class RenderConfig:
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
   seed: int = 0
   """Seed of the env's reset noise."""
-  out: str | None = None
-  """Output folder; default: the run directory's (or bundle's folder's) render/."""
+  out: str = "runs"
+  """Folder that holds the result folders."""
+  run_name: str | None = None
+  """Result folder under --out; default: render-RUN-DATE-TIME (render-BUNDLE-... for a bundle), holding one mp4 per skill, grid.mp4 and contact_sheet.png."""
+  overwrite: bool = False
+  """Write into an existing --run-name that holds an earlier result (otherwise refused)."""
+  progress: bool = True
+  """Show a progress bar."""
 
   def validate(self) -> None:
     at_least(steps=(self.steps, 1), width=(self.width, 2), height=(self.height, 2), fps=(self.fps, 1))
     even(width=self.width, height=self.height)
     seed_in_range(self.seed)
-    output_folder("out", self.out)
+    _output(self)
 
 
 @dataclasses.dataclass
@@ -230,6 +264,8 @@ class ReportConfig:
   """Offscreen GL backend for the videos, egl or osmesa; default: egl with an NVIDIA GPU, else osmesa."""
   device: str | None = None
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
+  progress: bool = True
+  """Show a progress bar."""
 
   def validate(self) -> None:
     at_least(episodes=(self.episodes, 1), steps=(self.steps, 1), width=(self.width, 2), height=(self.height, 2))
@@ -265,3 +301,14 @@ class BenchEnvConfig:
     for name in self.envs:  # every name before the first measurement
       get_spec(name)
     appendable_file("out", self.out)
+
+
+def _output(cfg) -> None:
+  """--out (a folder) and --run-name (one folder name under it), checked before any work."""
+  from diayn_warp.outputs import check_run_name
+
+  output_folder("out", cfg.out)
+  if cfg.out.endswith(".json"):
+    raise ValueError(f"--out {cfg.out}: --out is the folder that holds result folders (default runs); "
+                     "name the result folder with --run-name")  # fmt: skip
+  check_run_name(cfg.run_name)

@@ -2,7 +2,6 @@ import pytest
 import warp as wp
 
 from diayn_warp import cpu_threads
-from diayn_warp.sim import quiet
 from diayn_warp.viz.gl import NoGLError, choose_backend
 
 # torch's CPU threads as the commands set them beside Warp's single-threaded kernels
@@ -10,8 +9,6 @@ from diayn_warp.viz.gl import NoGLError, choose_backend
 # made the suite many times slower.
 cpu_threads.use_for("cpu")
 
-# MuJoCo's warnings (Gymnasium's own half_cheetah in the parity tests) to the log, not MUJOCO_LOG.TXT.
-quiet.route_mujoco_warnings()
 
 # Module-load timings from Warp's kernel cache drown test output; keep warnings.
 wp.config.quiet = True
@@ -22,6 +19,12 @@ try:
   GL_BACKEND = choose_backend()
 except NoGLError:
   GL_BACKEND = None
+
+# After the GL backend (importing the sim imports mujoco): MuJoCo's warnings (Gymnasium's own
+# half_cheetah in the parity tests) to the log, not to MUJOCO_LOG.TXT in the working directory.
+from diayn_warp.sim import quiet  # noqa: E402
+
+quiet.route_mujoco_warnings()
 
 
 @pytest.fixture(scope="session")

@@ -82,26 +82,37 @@ def test_output_paths_are_checked_before_any_work(capsys, tmp_path, monkeypatch)
   work = tmp_path / "work"
   work.mkdir()
   (work / "afile.txt").write_text("")
-  (work / "adir").mkdir()
+  (work / "adir" / "taken").mkdir(parents=True)
+  (work / "adir" / "taken" / "hrl.json").write_text("{}")
   cases = [
-    (["best-skill", "--out", "adir", *COMMANDS["best-skill"]], "--out adir: is a folder; pass the path of a file to write"),
-    (["imitate", "--out", "adir", *COMMANDS["imitate"]], "--out adir: is a folder; pass the path of a file to write"),
+    (["best-skill", "--out", "afile.txt", *COMMANDS["best-skill"]], "--out afile.txt: is a file; pass a folder"),
+    (["imitate", "--out", "afile.txt", *COMMANDS["imitate"]], "--out afile.txt: is a file; pass a folder"),
+    (["best-skill", "--out", "rank.json", *COMMANDS["best-skill"]],  # --out was the ranking's file once
+     "--out rank.json: --out is the folder that holds result folders (default runs); name the result folder with --run-name"),
+    (["hrl", "--run-name", "a/b", *COMMANDS["hrl"]],
+     "--run-name 'a/b': a run name is one folder name under --out (no '/' or '\\', not '.' or '..')"),
+    # An earlier result is not written over unless asked (hrl and finetune wrote runs/hrl, runs/finetune every time).
+    (["hrl", "--out", "adir", "--run-name", "taken", *COMMANDS["hrl"]],
+     "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it"),
+    (["finetune", "--out", "adir", "--run-name", "taken", *COMMANDS["finetune"]],
+     "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it"),
+    (["best-skill", "--out", "adir", "--run-name", "taken", *COMMANDS["best-skill"]],
+     "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it"),
     (["bench-env", "--out", "afile.txt/x.jsonl", *COMMANDS["bench-env"]],
      "--out afile.txt/x.jsonl: afile.txt is a file, not a folder; choose another path"),
     (["finetune", "--out", "afile.txt", *COMMANDS["finetune"]], "--out afile.txt: is a file; pass a folder"),
     (["hrl", "--out", "afile.txt/run", *COMMANDS["hrl"]], "--out afile.txt/run: afile.txt is a file, not a folder; choose another path"),
     (["make-experts", "afile.txt", "--out", "afile.txt"], "--out afile.txt: is a file; pass a folder"),
     (["train", "--out", ""], "--out '': pass a folder (an unset shell variable?)"),  # it wrote the run into the cwd
-    (["best-skill", "--out", "", *COMMANDS["best-skill"]], "--out '': pass the path of a file to write (an unset shell variable?)"),
-    (["best-skill", "--out", " ", *COMMANDS["best-skill"]],
-     "--out ' ': pass the path of a file to write (an unset shell variable?)"),
+    (["best-skill", "--out", "", *COMMANDS["best-skill"]], "--out '': pass a folder (an unset shell variable?)"),
+    (["best-skill", "--out", " ", *COMMANDS["best-skill"]], "--out ' ': pass a folder (an unset shell variable?)"),
   ]
   monkeypatch.chdir(work)
   for argv, message in cases:
     assert main([argv[0], "--device", "cpu", *argv[1:]]) == 2, argv
     err = capsys.readouterr().err.strip()
     assert err == f"diayn-warp: error: {message}", (argv, err)
-  assert sorted(p.name for p in work.iterdir()) == ["adir", "afile.txt"] and not list((work / "adir").iterdir())
+  assert sorted(p.name for p in work.iterdir()) == ["adir", "afile.txt"] and [p.name for p in (work / "adir").iterdir()] == ["taken"]
 
 
 def test_render_and_report_check_sizes_before_any_rollout(capsys, tmp_path, monkeypatch):

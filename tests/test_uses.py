@@ -16,16 +16,16 @@ from skill_library import SkillLibrary, SkillOptionEnv
 
 
 def test_best_skill_for_plus_x_is_the_one_that_ends_furthest_right(bundle, tmp_path):
-  report = best_skill(BestSkillConfig(str(bundle), "point_nav_x", device="cpu", out=str(tmp_path / "rank.json")))
+  report = best_skill(BestSkillConfig(str(bundle), "point_nav_x", device="cpu", out=str(tmp_path), run_name="rank"))
   per_skill = json.loads((bundle / "manifest.json").read_text())["metrics"]["per_skill"]
   furthest_right = max(per_skill, key=lambda row: row["end_xy"][0])["skill"]
   assert report["best_skill"] == furthest_right
   returns = [row["mean_return"] for row in report["ranking"]]
   assert returns == sorted(returns, reverse=True) and returns[0] > returns[-1] + 1.0
-  assert json.loads((tmp_path / "rank.json").read_text())["best_skill"] == furthest_right
+  assert json.loads((tmp_path / "rank" / "best_skill.json").read_text())["best_skill"] == furthest_right
   # --steps past the bundle's episode length runs longer episodes (it used to stop at the bundle's).
   longer = best_skill(BestSkillConfig(str(bundle), "point_nav_x", steps=2 * report["steps"], device="cpu",
-                                      out=str(tmp_path / "rank2.json")))  # fmt: skip
+                                      out=str(tmp_path), run_name="rank2"))  # fmt: skip
   assert longer["steps"] == 2 * report["steps"]
   # Returns change with the longer episodes, except a skill's that has stopped at the arena's wall.
   before = {row["skill"]: row["mean_return"] for row in report["ranking"]}
@@ -33,7 +33,7 @@ def test_best_skill_for_plus_x_is_the_one_that_ends_furthest_right(bundle, tmp_p
   assert len(changed) >= 3, changed
   # A task of another env is refused before any env is built (it used to fail in a matrix product).
   with pytest.raises(ValueError, match=r"^task 'cheetah_hurdle' runs on env 'cheetah_hurdle', but the skills were trained "
-                                       r"on 'point_nav'; choose one of: point_nav_goal, point_nav_v5, point_nav_x$"):
+                                       r"on 'point_nav'; choose one of: point_nav_goal, point_nav_x$"):
     best_skill(BestSkillConfig(str(bundle), "cheetah_hurdle", device="cpu"))
 
 
@@ -41,21 +41,25 @@ def test_imitation_recovers_the_generating_skill(bundle, tmp_path):
   paths = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=3, noise=0.3, device="cpu"))
   assert len(paths) == 18
   (tmp_path / "experts" / ".expert_000_0.npz.q1w2e3r4.tmp.npz").write_bytes(b"")  # an interrupted writer's temp file
-  report = imitate(ImitateConfig(str(bundle), str(tmp_path / "experts"), device="cpu"))  # the whole folder at once
-  assert len(report["experts"]) == 18 and (tmp_path / "experts" / "imitation.json").is_file()
+  report = imitate(ImitateConfig(str(bundle), str(tmp_path / "experts"), device="cpu", out=str(tmp_path), run_name="im"))
+  assert len(report["experts"]) == 18 and (tmp_path / "im" / "imitation.json").is_file()  # the whole folder at once
   hits = sum(e["inferred_skill"] == e["expert_label"] for e in report["experts"])
   assert hits / 18 >= 0.9 and report["accuracy"] == hits / 18, f"{hits}/18 inferred correctly"
   assert np.median([e["mean_xy_distance_m"] for e in report["experts"]]) < 0.5  # the imitation follows the expert's path
-  single = imitate(ImitateConfig(str(bundle), str(paths[4]), device="cpu"))
+  single = imitate(ImitateConfig(str(bundle), str(paths[4]), device="cpu", out=str(tmp_path / "single")))
   same = next(e for e in report["experts"] if e["expert"] == str(paths[4]))
   assert single["inferred_skill"] == same["inferred_skill"]
   assert single["log_q_sum"] == same["log_q_sum"] and single["mean_xy_distance_m"] < 0.5
   assert str(np.load(paths[4])["env"]) == "point_nav"  # an expert names its env, which imitate checks
-  # A folder's report is FOLDER/imitation.json even when it holds one expert (it was written beside the file).
-  (tmp_path / "one").mkdir()
-  (tmp_path / "one" / paths[4].name).write_bytes(paths[4].read_bytes())
-  imitate(ImitateConfig(str(bundle), str(tmp_path / "one"), device="cpu"))
-  assert {p.name for p in (tmp_path / "one").iterdir()} == {"imitation.json", paths[4].name}
+  # Reports go to a fresh folder under --out, never into the experts' folder (they were written beside them).
+  assert not any(p.name.endswith(".json") for p in (tmp_path / "experts").iterdir())
+  assert [p.name for p in (tmp_path / "single").iterdir()][0].startswith("imitate-pn-")
+  assert [p.name for p in next((tmp_path / "single").iterdir()).iterdir()] == ["imitation.json"]
+  # make-experts does not write over earlier experts unless asked.
+  with pytest.raises(ValueError, match=r"experts already holds 18 expert files; pass another --out, or --overwrite to replace them$"):
+    make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=1, device="cpu"))
+  again = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=1, device="cpu", overwrite=True))
+  assert sorted((tmp_path / "experts").glob("expert_*.npz")) == sorted(again) and len(again) == 6
   # --steps past the bundle's episode length gives trajectories of that length (they used to stop at it).
   episode = FrozenSkills.load(bundle, "cpu").env_kwargs()["max_episode_steps"]
   long_paths = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "long"), episodes=1, steps=episode + 30,
@@ -78,7 +82,7 @@ def test_ctrl_c_during_finetune_keeps_evaluated_weights(bundle, tmp_path, monkey
 
   monkeypatch.setattr(DIAYNAgent, "update", update_then_ctrl_c)
   curve = finetune(FinetuneConfig(str(bundle), task="point_nav_goal", skill=1, steps=4_800, eval_interval=2_400,
-                                  learning_starts=160, batch_size=64, device="cpu", out=str(tmp_path / "ft")))  # fmt: skip
+                                  learning_starts=160, batch_size=64, device="cpu", out=str(tmp_path), run_name="ft", overwrite=True))  # fmt: skip
   # Updates start at 160 env steps (10 steps of 16 worlds); the signal stops the run after that step.
   assert [r["env_steps"] for r in curve] == [0, 160] and len(calls) == 2  # the step's two updates finish
   assert (tmp_path / "ft" / "finetune.safetensors").stat().st_size > 0 and (tmp_path / "ft" / "finetune_policy.onnx").exists()
@@ -88,10 +92,10 @@ def test_ctrl_c_during_finetune_keeps_evaluated_weights(bundle, tmp_path, monkey
 def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
   # The task's best skill: which skill heads for the goal depends on training, and an untrained
   # policy's return is close to a skill that wanders away from it.
-  z = best_skill(BestSkillConfig(str(bundle), "point_nav_goal", device="cpu", out=str(tmp_path / "rank.json")))["best_skill"]
+  z = best_skill(BestSkillConfig(str(bundle), "point_nav_goal", device="cpu", out=str(tmp_path), run_name="rank"))["best_skill"]
   kw = dict(task="point_nav_goal", skill=z, steps=480, eval_interval=480, learning_starts=160, batch_size=64, device="cpu")
-  tuned = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), **kw))
-  scratch = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), from_scratch=True, **kw))
+  tuned = finetune(FinetuneConfig(str(bundle), out=str(tmp_path), run_name="ft", overwrite=True, **kw))
+  scratch = finetune(FinetuneConfig(str(bundle), out=str(tmp_path), run_name="ft", overwrite=True, from_scratch=True, **kw))
   frozen = FrozenSkills.load(bundle, "cpu")
   env = make_env(frozen, 4, "cpu", seed=1)
   ref = rollout(env, frozen, torch.full((4,), z), make_task("point_nav_goal", env), env.max_episode_steps, seed=1)
@@ -135,7 +139,7 @@ def test_finetune_takes_the_skills_actor_and_critics_or_fresh_critics(bundle, tm
   trained = load_file(str(bundle / "weights.safetensors"))
   kw = dict(task="point_nav_goal", skill=1, steps=32, eval_interval=32, learning_starts=10_000, device="cpu")  # no update
   for fresh in (False, True):
-    curve = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft"), fresh_critics=fresh, **kw))
+    curve = finetune(FinetuneConfig(str(bundle), out=str(tmp_path), run_name="ft", overwrite=True, fresh_critics=fresh, **kw))
     assert curve[0]["critics"] == ("fresh" if fresh else "bundle")
     start = load_file(str(tmp_path / "ft" / "finetune.safetensors"))
     assert {key.split(".")[0] for key in start} == {"actor", "critic", "critic_target"}
@@ -165,7 +169,7 @@ def test_finetune_starts_at_the_bundles_tuned_alpha(bundle, tmp_path, monkeypatc
   seen, update = [], DIAYNAgent.update
   monkeypatch.setattr(DIAYNAgent, "update", lambda self, *a, **kw: (seen.append(float(self.alpha)), update(self, *a, **kw))[1])
   finetune(FinetuneConfig(str(tuned), "point_nav_x", skill=0, steps=64, eval_interval=64, learning_starts=32, batch_size=16,
-                          device="cpu", out=str(tmp_path / "ft")))  # fmt: skip
+                          device="cpu", out=str(tmp_path), run_name="ft", overwrite=True))  # fmt: skip
   assert seen and seen[0] == pytest.approx(0.005, rel=1e-5)  # not the config's 0.1 it used to restart at
 
 
@@ -205,8 +209,8 @@ def test_finetune_reads_a_version_1_bundle(bundle, tmp_path):
   for a, b in zip(from_v1.parameters(), from_v2.parameters()):
     assert torch.equal(a, b)
   kw = dict(task="point_nav_goal", skill=1, steps=64, eval_interval=64, learning_starts=32, batch_size=32, device="cpu")
-  v1 = finetune(FinetuneConfig(str(old), out=str(tmp_path / "ft1"), **kw))
-  v2 = finetune(FinetuneConfig(str(bundle), out=str(tmp_path / "ft2"), **kw))
+  v1 = finetune(FinetuneConfig(str(old), out=str(tmp_path), run_name="ft1", overwrite=True, **kw))
+  v2 = finetune(FinetuneConfig(str(bundle), out=str(tmp_path), run_name="ft2", overwrite=True, **kw))
   assert [r["eval_return"] for r in v1] == [r["eval_return"] for r in v2]
 
 
@@ -262,25 +266,30 @@ def test_a_rollout_keeps_a_diverged_worlds_last_real_state_in_its_trace_and_meas
   assert r.lengths.tolist() == [10, 4] and r.returns.tolist() == [10.0, 4.0]
 
 
-def test_best_skill_reports_each_skills_mean_std_and_success_over_its_episodes(bundle, tmp_path, monkeypatch):
+def test_best_skill_reports_each_skills_mean_std_and_success_over_its_episodes(bundle, tmp_path, monkeypatch, capsys):
   """The ranking's numbers are each skill's own episodes: world w runs skill w % K in episode w // K.
   A fabricated rollout gives skill z's episode e the return 10 z + e and success to skills 2 and 5 (once)."""
   import diayn_warp.uses.best_skill as module
   from diayn_warp.uses.rollout import Rollout
 
-  def fake_rollout(env, skills, world_skill, task, steps, seed):
+  def fake_rollout(env, skills, world_skill, task, steps, seed, progress=None):
     episode = torch.arange(len(world_skill)) // 6
     success = (world_skill == 2) | ((world_skill == 5) & (episode == 0))
     return Rollout(world_skill, 10.0 * world_skill + episode, success, None, None, None, {})
 
   monkeypatch.setattr(module, "rollout", fake_rollout)
-  cfg = BestSkillConfig(str(bundle), "point_nav_x", episodes=2, device="cpu", out=str(tmp_path / "r.json"))
+  cfg = BestSkillConfig(str(bundle), "point_nav_goal", episodes=2, device="cpu", out=str(tmp_path), run_name="r")
   report = best_skill(cfg)
   assert report["best_skill"] == 5 and [row["skill"] for row in report["ranking"]] == [5, 4, 3, 2, 1, 0]
   for row in report["ranking"]:
     assert row["mean_return"] == pytest.approx(10 * row["skill"] + 0.5) and row["std_return"] == pytest.approx(2**-0.5)
   success = {row["skill"]: row["success_rate"] for row in report["ranking"]}
   assert success == {5: 0.5, 4: 0.0, 3: 0.0, 2: 1.0, 1: 0.0, 0: 0.0}
+  # A task without a goal (+x velocity, a v5 reward) has no success column: it read 0.00 throughout.
+  plain = best_skill(BestSkillConfig(str(bundle), "point_nav_x", episodes=2, device="cpu", out=str(tmp_path), run_name="x"))
+  assert all(row["success_rate"] is None for row in plain["ranking"])
+  headers = [line for line in capsys.readouterr().out.splitlines() if line.startswith("rank")]
+  assert headers == ["rank  skill  mean return    std  success", "rank  skill  mean return    std"]
 
 
 def test_an_imitation_reports_the_distances_to_its_experts_path_and_end(bundle, tmp_path):
@@ -289,7 +298,7 @@ def test_an_imitation_reports_the_distances_to_its_experts_path_and_end(bundle, 
   from diayn_warp.uses.tasks import Task
 
   path = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=1, device="cpu"))[4]
-  report = imitate(ImitateConfig(str(bundle), str(path), device="cpu"))
+  report = imitate(ImitateConfig(str(bundle), str(path), device="cpu", out=str(tmp_path)))
   expert = np.load(path)["com_xy"]
   frozen = FrozenSkills.load(bundle, "cpu")
   env = make_env(frozen, 1, "cpu", seed=0, max_episode_steps=len(expert))
@@ -323,7 +332,7 @@ def test_finetune_collects_and_replays_only_the_chosen_skill(bundle, tmp_path, m
   monkeypatch.setattr(ReplayBuffer, "add", add_recording)
   monkeypatch.setattr(DIAYNAgent, "act", act_recording)
   finetune(FinetuneConfig(str(bundle), "point_nav_goal", skill=3, steps=64, eval_interval=64, learning_starts=32,
-                          batch_size=16, device="cpu", out=str(tmp_path / "ft")))  # fmt: skip
+                          batch_size=16, device="cpu", out=str(tmp_path), run_name="ft", overwrite=True))  # fmt: skip
   assert len(stored) == len(acted) == 4  # 64 env steps of 16 worlds
   assert all(s.tolist() == [3] * 16 for s in stored) and all(a.tolist() == [3] * 16 for a in acted)
 

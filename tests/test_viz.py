@@ -41,23 +41,32 @@ def two_skills(tmp_path_factory):
 
 
 @needs_gl
-def test_videos_differ_between_skills_and_decode_back(two_skills):
+def test_videos_differ_between_skills_and_decode_back(two_skills, tmp_path):
   import imageio.v2 as imageio
 
   from diayn_warp.viz.render import RenderConfig, render
 
-  written = render(RenderConfig(str(two_skills), steps=12, width=64, height=48, device="cpu"))
+  written = render(RenderConfig(str(two_skills), steps=12, width=64, height=48, device="cpu", out=str(tmp_path)))
+  # A fresh folder under --out named after the run, not the run's own folder.
+  (folder,) = tmp_path.iterdir()
+  assert folder.name.startswith("render-run-") and written["grid"].parent == folder and not (two_skills / "render").exists()
   frames = {}
   for z in (0, 1):
     with imageio.get_reader(written[f"skill_{z:02d}"], format="FFMPEG") as reader:
       frames[z] = np.stack([f for f in reader])
     assert frames[z].shape == (12, 48, 64, 3)
-  assert np.abs(frames[0][-1].astype(int) - frames[1][-1].astype(int)).mean() > 0.5
+  apart = np.abs(frames[0][-1].astype(int) - frames[1][-1].astype(int))
+  assert apart.mean() > 0.2 and apart.max() > 50  # the points end in other places (a few pixels each at 64 x 48)
   assert np.abs(frames[0][0].astype(int) - frames[0][-1].astype(int)).mean() > 0.1  # the point moved
   sheet = imageio.imread(written["contact_sheet"])
   assert sheet.shape[2] == 3 and sheet.shape[0] >= 48 and sheet.shape[1] >= 128
-  again = render(RenderConfig(str(two_skills), skills=(1, 1), steps=2, width=64, height=48, device="cpu"))
+  again = render(RenderConfig(str(two_skills), skills=(1, 1), steps=2, width=64, height=48, device="cpu", out=str(tmp_path)))
   assert sorted(key for key in again if key.startswith("skill_")) == ["skill_01"]  # a repeat is one video
+  assert again["grid"].parent != folder and len(list(tmp_path.iterdir())) == 2  # never over the earlier videos
+  named = dict(skills=(1,), steps=2, width=64, height=48, device="cpu", out=str(tmp_path), run_name=folder.name)
+  with pytest.raises(ValueError, match=f"{folder} already holds an earlier result; pass another --run-name, or --overwrite"):
+    render(RenderConfig(str(two_skills), **named))
+  assert render(RenderConfig(str(two_skills), overwrite=True, **named))["grid"].parent == folder
 
 
 def test_the_grid_is_filled_a_skill_at_a_time_and_shrinks_its_tiles_past_1920_px():
@@ -136,7 +145,7 @@ def test_a_render_defaults_to_one_episode_in_real_time(two_skills, tmp_path, mon
 
   seen, record = {"fps": set()}, render_module.record_states
 
-  def two_steps(frozen, skills, steps, device, seed):
+  def two_steps(frozen, skills, steps, device, seed, progress=False):
     seen["steps"] = steps
     return record(frozen, skills, 2, device, seed)
 
@@ -189,6 +198,8 @@ def test_report_references_files_that_exist(two_skills):
   assert "http" not in page  # viewable offline
   if GL_BACKEND is not None:
     assert sum(r.endswith(".mp4") for r in refs) == 3  # two skills and the grid
+    # The report's own videos, at its size: not over the ones `diayn-warp render` made (RUN/render once).
+    assert all(r.startswith("figures/videos/") for r in refs if r.endswith(".mp4")) and not (two_skills / "render").exists()
   # metrics.jsonl runs to 200 env steps, the bundle is from 100 (a resume stopped before it exported):
   # the summary and table are the bundle's evaluation, which the plots and videos show, and say so.
   assert "<p>100 env steps, 10 updates; normalized accuracy 0.500" in page
@@ -247,3 +258,43 @@ def test_tracking_camera_frames_the_robot_not_the_floor():
   without = render_frames(model, qpos, qvel, 96, 72, None, "floor")[0]
   covered = (np.abs(with_robot.astype(int) - without.astype(int)).sum(-1) > 30).mean()
   assert covered > 0.03, f"the robot covers {covered:.2%} of the frame"
+
+
+def test_the_alpha_panel_of_a_run_with_a_fixed_alpha_says_so():
+  """A fixed alpha drew a flat line; a tuned one keeps its curve."""
+  from diayn_warp.viz.plots import curve_figure
+
+  records = [{"env_steps": s, "alpha": 0.1, "eval/accuracy_normalized": 0.5} for s in (100, 200)]
+  fixed = curve_figure(records, alpha_fixed=0.1).axes[2]
+  assert fixed.get_title() == "alpha" and not fixed.lines and [t.get_text() for t in fixed.texts] == ["fixed at 0.1"]
+  tuned = curve_figure(records).axes[2]
+  assert len(tuned.lines) == 1 and not tuned.texts
+
+
+def test_a_trail_draws_what_moved_over_the_last_frame():
+  from diayn_warp.viz.render import trail
+
+  frames = np.full((20, 10, 40, 3), 200, dtype=np.uint8)
+  for t in range(20):
+    frames[t, 4:6, 2 * t : 2 * t + 2] = (200, 30, 30)  # a red dot moving right
+  image = trail(frames, marks=5)
+  red = lambda img: (img[..., 0].astype(int) - img[..., 1] > 60).sum()  # noqa: E731
+  assert red(frames[-1]) == 4 and red(image) >= 4 * 5  # the last dot and five earlier ones
+  assert (image[:4] == 200).all() and (image[6:] == 200).all()  # the background stays as it was
+
+
+@needs_gl
+def test_point_navs_contact_sheet_shows_each_skills_path_in_even_light(two_skills, tmp_path):
+  """It was the last frame alone (one dot per skill), its centre washed to white by a highlight."""
+  import imageio.v2 as imageio
+
+  from diayn_warp.viz.render import RenderConfig, render
+
+  written = render(RenderConfig(str(two_skills), steps=30, width=160, height=120, device="cpu", out=str(tmp_path),
+                                progress=False))  # fmt: skip
+  sheet = imageio.imread(written["contact_sheet"]).astype(int)
+  with imageio.get_reader(written["grid"], format="FFMPEG") as reader:
+    last = np.stack([frame for frame in reader])[-1].astype(int)  # list(reader) asks its length: inf
+  red = lambda img: ((img[..., 0] > img[..., 1] + 40) & (img[..., 0] > img[..., 2] + 40)).sum()  # noqa: E731
+  assert red(sheet) > 3 * red(last) > 0
+  assert (sheet.min(-1) >= 245).mean() < 0.03  # 12% of a sheet was washed-out white

@@ -7,6 +7,7 @@ import pathlib
 
 import torch
 
+from diayn_warp import outputs
 from diayn_warp.atomic import write_text
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
@@ -15,31 +16,40 @@ from diayn_warp.uses.tasks import make_task, task_env_name
 from diayn_warp.cli_configs import BestSkillConfig  # noqa: F401  (the command's config, importable without torch)
 
 
-def best_skill(cfg: BestSkillConfig) -> dict:
+def best_skill(cfg: BestSkillConfig, path: pathlib.Path | None = None) -> dict:
+  """Rank the skills; the ranking goes to `path` (finetune's run directory), or by default to
+  OUT/RUN_NAME/best_skill.json, a fresh folder (outputs.run_dir)."""
   cfg.validate()
   device = resolve_device(cfg.device)
+  announce = path is None
+  if path is None:
+    path = outputs.run_dir(cfg.out, cfg.run_name, f"best-skill-{cfg.task}", cfg.overwrite) / "best_skill.json"
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills
   env_name = task_env_name(cfg.task, skills.env_name)
   env = make_env(skills, k * cfg.episodes, device, env_name, cfg.seed, max_episode_steps=cfg.steps,
                  sized_by="--episodes (per skill) or --steps")  # fmt: skip
   task = make_task(cfg.task, env)
+  if announce:
+    print(f"best-skill: ranking {k} skills on {cfg.task}, writing to {path}", flush=True)
   steps = env.max_episode_steps
   world_skill = torch.arange(k * cfg.episodes, device=env.torch_device) % k
-  result = rollout(env, skills, world_skill, task, steps, cfg.seed)
+  result = rollout(env, skills, world_skill, task, steps, cfg.seed, progress="rolling out every skill" if cfg.progress else None)
   per_skill = torch.zeros(k, cfg.episodes, device=env.torch_device)
   per_skill[world_skill, torch.arange(k * cfg.episodes, device=env.torch_device) // k] = result.returns
   mean, std = per_skill.mean(1), per_skill.std(1) if cfg.episodes > 1 else torch.zeros(k, device=env.torch_device)
   order = torch.argsort(mean, descending=True).tolist()
+  # A success rate only where the task has a goal to meet (a v5 reward or +x velocity has none).
+  success = (lambda z: float(result.success[world_skill == z].float().mean())) if task.has_success else (lambda z: None)
   rows = [{"rank": i + 1, "skill": z, "mean_return": float(mean[z]), "std_return": float(std[z]),
-           "success_rate": float(result.success[world_skill == z].float().mean())} for i, z in enumerate(order)]  # fmt: skip
+           "success_rate": success(z)} for i, z in enumerate(order)]  # fmt: skip
   report = {"bundle": str(cfg.bundle), "task": cfg.task, "env": env_name, "episodes_per_skill": cfg.episodes,
             "steps": steps, "best_skill": order[0], "ranking": rows}  # fmt: skip
-  out = pathlib.Path(cfg.out) if cfg.out else pathlib.Path(cfg.bundle).resolve().parent / f"best_skill-{cfg.task}.json"
-  write_text(out, json.dumps(report, indent=2))
+  write_text(path, json.dumps(report, indent=2))
   print(f"task {cfg.task} on {env_name}: {k} skills x {cfg.episodes} episodes of {steps} steps")
-  print("rank  skill  mean return    std  success")
+  print("rank  skill  mean return    std" + ("  success" if task.has_success else ""))
   for row in rows[: min(k, 10)]:
-    print(f"{row['rank']:>4}  {row['skill']:>5}  {row['mean_return']:>11.3f}  {row['std_return']:>5.2f}  {row['success_rate']:>7.2f}")
-  print(f"best skill: {order[0]}; ranking written to {out}")
+    line = f"{row['rank']:>4}  {row['skill']:>5}  {row['mean_return']:>11.3f}  {row['std_return']:>5.2f}"
+    print(line + (f"  {row['success_rate']:>7.2f}" if task.has_success else ""))
+  print(f"best skill: {order[0]}; ranking written to {path}")
   return report

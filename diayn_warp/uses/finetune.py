@@ -7,10 +7,10 @@ task (docs/results.md: on half_cheetah the bundle's critics pass a return of 1,0
 steps where fresh ones stay below 25; on point_nav's goal they hold the skill where it was trained
 to go, and fresh ones reach the goal). From scratch: random weights and random actions until
 learning starts. Both write an evaluation curve (deterministic return on fresh episodes) to
-OUT/finetune.jsonl or OUT/scratch.jsonl, the SAC weights at every evaluation to
-OUT/finetune.safetensors or OUT/scratch.safetensors (what an interrupted run keeps), and at the end
-the policy as ONNX, OUT/finetune_policy.onnx or OUT/scratch_policy.onnx (inputs obs and skill, as a
-bundle's policy.onnx).
+RUN/finetune.jsonl or RUN/scratch.jsonl, the SAC weights at every evaluation to
+RUN/finetune.safetensors or RUN/scratch.safetensors (what an interrupted run keeps), and at the end
+the policy as ONNX, RUN/finetune_policy.onnx or RUN/scratch_policy.onnx (inputs obs and skill, as a
+bundle's policy.onnx); RUN is a fresh folder under --out (OUT/finetune-TASK-DATE-TIME by default).
 """
 
 from __future__ import annotations
@@ -20,8 +20,10 @@ import pathlib
 from typing import Callable
 
 import torch
+import tqdm
 from safetensors.torch import save_file
 
+from diayn_warp import outputs
 from diayn_warp.atomic import atomic_path
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.config import DiscriminatorConfig
@@ -53,6 +55,8 @@ class _Policy:
 def finetune(cfg: FinetuneConfig) -> list[dict]:
   cfg.validate()
   device = resolve_device(cfg.device)
+  name = "scratch" if cfg.from_scratch else "finetune"
+  run = outputs.run_dir(cfg.out, cfg.run_name, f"{name}-{cfg.task}", cfg.overwrite)  # refused before any work
   cuda = device.startswith("cuda")
   steps = cfg.steps or (20_000_000 if cuda else 8_000)
   worlds = cfg.worlds or (4096 if cuda else 16)
@@ -85,8 +89,11 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   check_fits({"replay buffer": (rows * row_bytes, "--buffer-size or --steps")}, device, free_bytes(device))
   z = cfg.skill
   if z is None:
-    z = best_skill(BestSkillConfig(cfg.bundle, cfg.task, device=device, seed=cfg.seed,
-                                   out=str(pathlib.Path(cfg.out) / "best_skill.json")))["best_skill"]  # fmt: skip
+    print(f"finetune: {name} on {cfg.task}, writing to {run}", flush=True)
+    z = best_skill(BestSkillConfig(cfg.bundle, cfg.task, device=device, seed=cfg.seed, progress=cfg.progress),
+                   path=run / "best_skill.json")["best_skill"]  # fmt: skip
+  else:
+    print(f"finetune: {name} on {cfg.task}, writing to {run}", flush=True)
   replay = ReplayBuffer(rows, obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True)
   skill = torch.full((worlds,), z, dtype=torch.long, device=env.torch_device)
   low = torch.as_tensor(env.action_low, device=env.torch_device)
@@ -94,9 +101,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   policy = _Policy(agent, lambda obs: agent_obs(obs, eval_task))
   eval_skill = torch.full((cfg.eval_episodes,), z, dtype=torch.long, device=env.torch_device)
   interval = cfg.eval_interval or max(steps // 8, worlds)
-  run = pathlib.Path(cfg.out)
   run.mkdir(parents=True, exist_ok=True)
-  name = "scratch" if cfg.from_scratch else "finetune"
   curve_path, weights_path, policy_path = run / f"{name}.jsonl", run / f"{name}.safetensors", run / f"{name}_policy.onnx"
   for stale in (curve_path, weights_path, policy_path):  # a previous run's files must not sit beside this run's
     stale.unlink(missing_ok=True)
@@ -119,7 +124,8 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   env.reset(seed=cfg.seed)
   task.reset()
   env_steps, next_eval = 0, interval
-  with StopOnSignal() as stop:  # Ctrl-C / SIGTERM: finish this step, evaluate and save
+  bar = tqdm.tqdm(total=steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
+  with StopOnSignal() as stop, bar:  # Ctrl-C / SIGTERM: finish this step, evaluate and save
     while env_steps < steps and not stop.requested:
       obs = agent_obs(env.obs, task)
       if cfg.from_scratch and env_steps < cfg.learning_starts:
@@ -133,11 +139,13 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
       replay.add(obs=obs, next_obs=next_obs, feat=obs[:, : env.obs_dim], next_feat=env.final_obs, action=action, skill=skill,
                  terminated=env.terminated, truncated=env.truncated, valid=~env.unstable, reward=reward)  # fmt: skip
       env_steps += worlds
+      bar.update(min(worlds, steps - bar.n))
       if env_steps >= cfg.learning_starts and replay.size >= cfg.batch_size:
         for _ in range(cfg.updates_per_iteration):
           agent.update(replay.sample(cfg.batch_size), update_discriminator=False)
       if env_steps >= next_eval or env_steps >= steps:
         curve.append(evaluate(env_steps))
+        bar.set_postfix(eval_return=f"{curve[-1]['eval_return']:.2f}")
         next_eval += interval
     if curve[-1]["env_steps"] != env_steps:  # stopped between evaluations
       curve.append(evaluate(env_steps))

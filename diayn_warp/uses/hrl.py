@@ -13,8 +13,10 @@ import json
 import pathlib
 
 import torch
+import tqdm
 from torch import nn
 
+from diayn_warp import outputs
 from diayn_warp.atomic import atomic_path, write_text
 from diayn_warp.diayn.networks import mlp
 from diayn_warp.sim import resolve_device
@@ -40,6 +42,7 @@ class HRLTrainer:
     cfg.validate()
     self.cfg = cfg
     device = resolve_device(cfg.device)
+    self.run = outputs.run_dir(cfg.out, cfg.run_name, f"hrl-{cfg.task}", cfg.overwrite)  # refused before any work
     torch.manual_seed(cfg.seed)
     self.skills = FrozenSkills.load(cfg.bundle, device)
     worlds = cfg.worlds or (2048 if device.startswith("cuda") else 16)
@@ -132,13 +135,15 @@ class HRLTrainer:
     return result
 
   def train(self) -> dict:
-    cfg, run = self.cfg, pathlib.Path(self.cfg.out)
+    cfg, run = self.cfg, self.run
+    print(f"hrl: training a meta-controller on {cfg.task} in {run}", flush=True)
     run.mkdir(parents=True, exist_ok=True)
     curve = run / "curve.jsonl"
     for stale in (curve, run / "hrl.json", run / "meta_controller.onnx"):  # a previous run's must not sit beside this one's
       stale.unlink(missing_ok=True)
     done = 0
-    with StopOnSignal() as stop:  # Ctrl-C: finish this iteration, then evaluate and save what was learnt
+    bar = tqdm.tqdm(total=cfg.iterations, unit="iteration", disable=not cfg.progress, dynamic_ncols=True)
+    with StopOnSignal() as stop, bar:  # Ctrl-C: finish this iteration, then evaluate and save what was learnt
       while done < cfg.iterations and not stop.requested:
         batch = self.episode(self._sample)
         stats = self.update(batch)
@@ -147,6 +152,9 @@ class HRLTrainer:
                   "success": float(batch["success"].float().mean()), **stats}  # fmt: skip
         with curve.open("a") as f:
           f.write(json.dumps(record) + "\n")
+        bar.update()
+        bar.set_postfix(ret=f"{record['return']:.2f}")
+      bar.set_description("evaluating")
       result = {"task": cfg.task, "k": cfg.k, "worlds": self.env.num_worlds, "iterations": done,
                 "interrupted": done < cfg.iterations, "algorithm": "PPO", **self.evaluate()}  # fmt: skip
       self.save(run, result)
@@ -155,9 +163,10 @@ class HRLTrainer:
     parts = []
     for who, label in _CONTROLLERS.items():
       mine = {key[len(who) + 1 :]: value for key, value in result.items() if key.startswith(who + "_")}
-      figures = [f"{key.replace('_', ' ')} {value:.2f}" for key, value in mine.items()]
+      figures = [f"{key.replace('_', ' ')} {value:.2f}" for key, value in mine.items()
+                 if key != "success" or self.task.has_success]  # fmt: skip
       parts.append(f"{label}: " + ", ".join(figures))
-    print("; ".join(parts))
+    print("; ".join(parts) + f"; written to {run}")
     return result
 
   def save(self, run: pathlib.Path, result: dict) -> None:

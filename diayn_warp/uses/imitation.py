@@ -15,6 +15,7 @@ import zipfile
 import numpy as np
 import torch
 
+from diayn_warp import outputs
 from diayn_warp.atomic import atomic_path, write_text
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
@@ -104,6 +105,8 @@ def imitate(cfg: ImitateConfig) -> dict:
   """Infer the skill of each expert, roll out every inferred skill at once, compare the paths."""
   cfg.validate()
   device = resolve_device(cfg.device)
+  out = outputs.run_dir(cfg.out, cfg.run_name, f"imitate-{outputs.safe_stem(pathlib.Path(cfg.bundle).name)}",
+                        cfg.overwrite) / "imitation.json"  # fmt: skip
   skills = FrozenSkills.load(cfg.bundle, device)
   paths = expert_paths(cfg.expert)
   trajs = [load_expert(p) for p in paths]
@@ -112,7 +115,8 @@ def imitate(cfg: ImitateConfig) -> dict:
   env = make_env(skills, len(trajs), device, seed=cfg.seed, max_episode_steps=max(steps, 1),
                  sized_by="fewer or shorter expert trajectories")  # fmt: skip
   z = torch.tensor([i[0] for i in inferred], device=env.torch_device)
-  result = rollout(env, skills, z, Task(env), steps, cfg.seed)
+  print(f"imitate: {len(paths)} expert{'s' if len(paths) > 1 else ''}, writing to {out}", flush=True)
+  result = rollout(env, skills, z, Task(env), steps, cfg.seed, progress="imitating" if cfg.progress else None)
   imitation_xy = result.com_xy.cpu().numpy()  # [steps, experts, 2]
   experts = []
   for w, (path, traj, (zw, scores, posterior)) in enumerate(zip(paths, trajs, inferred)):
@@ -133,11 +137,6 @@ def imitate(cfg: ImitateConfig) -> dict:
   }  # fmt: skip
   if len(experts) == 1:
     report.update(experts[0])
-  if cfg.out:
-    out = pathlib.Path(cfg.out)
-  else:
-    folder = pathlib.Path(cfg.expert).is_dir()  # a folder's report is FOLDER/imitation.json, even for one expert
-    out = pathlib.Path(cfg.expert) / "imitation.json" if folder else paths[0].with_suffix(".imitation.json")
   write_text(out, json.dumps(report, indent=2))
   for e in experts if len(experts) <= 3 else []:
     label = "" if e["expert_label"] is None else f" (expert was skill {e['expert_label']})"
@@ -154,14 +153,21 @@ def imitate(cfg: ImitateConfig) -> dict:
 def make_experts(cfg: MakeExpertsConfig) -> list[pathlib.Path]:
   cfg.validate()
   device = resolve_device(cfg.device)
+  folder = pathlib.Path(cfg.out)
+  earlier = sorted(folder.glob("expert_*.npz")) if folder.is_dir() else []
+  if earlier and not cfg.overwrite:  # an imitation of the folder would read the old experts beside the new
+    raise ValueError(f"{folder} already holds {len(earlier)} expert files; pass another --out, or --overwrite to replace them")
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills
   env = make_env(skills, k * cfg.episodes, device, seed=cfg.seed, max_episode_steps=cfg.steps,
                  sized_by="--episodes (per skill) or --steps")  # fmt: skip
   steps = env.max_episode_steps
   world_skill = torch.arange(k * cfg.episodes, device=env.torch_device) % k
-  result = rollout(env, skills, world_skill, Task(env), steps, cfg.seed, noise=cfg.noise)
-  folder = pathlib.Path(cfg.out)
+  print(f"make-experts: {k} skills x {cfg.episodes} episodes, writing to {folder}", flush=True)
+  result = rollout(env, skills, world_skill, Task(env), steps, cfg.seed, noise=cfg.noise,
+                   progress="rolling out experts" if cfg.progress else None)  # fmt: skip
+  for path in earlier:  # --overwrite: none of the earlier experts stays beside the new ones
+    path.unlink(missing_ok=True)
   paths = []
   for w in range(k * cfg.episodes):
     n = int(result.lengths[w])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import torch
+import tqdm
 
 from diayn_warp.sim import BatchedEnv
 from diayn_warp.sim.bench import world_bytes
@@ -26,8 +27,9 @@ class Rollout:
 
 @torch.no_grad()
 def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, task: Task, steps: int,
-            seed: int = 0, noise: float = 0.0) -> Rollout:  # fmt: skip
-  """Run each world's skill for one episode of up to `steps` env steps (deterministic + noise)."""
+            seed: int = 0, noise: float = 0.0, progress: str | None = None) -> Rollout:  # fmt: skip
+  """Run each world's skill for one episode of up to `steps` env steps (deterministic + noise);
+  `progress`: a progress bar of the steps with this description."""
   env.reset(seed=seed)
   task.reset()
   gen = torch.Generator(device=env.torch_device).manual_seed(seed)
@@ -39,7 +41,9 @@ def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, ta
   xy_trace = torch.zeros(steps, n, 2, device=env.torch_device)
   success = torch.zeros(n, dtype=torch.bool, device=env.torch_device)
   metrics: dict[str, torch.Tensor] = {}
+  bar = tqdm.tqdm(total=steps, desc=progress, unit="step", disable=progress is None, leave=False, dynamic_ncols=True)
   for t in range(steps):
+    bar.update()
     env.step(skills.act(env.obs, world_skill, noise, gen))
     r = task.reward()
     returns += r * alive
@@ -55,6 +59,7 @@ def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, ta
     if not alive.any():
       obs_trace, xy_trace = obs_trace[: t + 1], xy_trace[: t + 1]
       break
+  bar.close()
   return Rollout(world_skill, returns, success, obs_trace, xy_trace, lengths, metrics)
 
 

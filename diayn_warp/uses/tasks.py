@@ -23,6 +23,8 @@ class Task:
 
   env_name: str = ""
   description = "the env's Gymnasium v5 reward"
+  has_success = False
+  """Whether the task has a goal that `success` flags (a v5 reward or +x velocity has none)."""
 
   def __init__(self, env: BatchedEnv):
     self.env = env
@@ -76,6 +78,7 @@ class GoalReach(Task):
   """Reach a goal in the plane: progress towards it each step, +10 the first time within the radius."""
 
   description = "reach the goal (3, -2) within 0.5 m"
+  has_success = True
 
   def __init__(self, env: BatchedEnv, goal=(3.0, -2.0), radius: float = 0.5):
     super().__init__(env)
@@ -110,6 +113,7 @@ class Waypoints(Task):
   """Ant navigation: 5 waypoints in a fixed order on a 4 m square; +1 within 0.5 m of the next one."""
 
   description = "reach 5 waypoints in order on a 4 m square (sparse +1 each)"
+  has_success = True
 
   def __init__(self, env: BatchedEnv, side: float = 4.0, radius: float = 0.5):
     super().__init__(env)
@@ -183,14 +187,25 @@ def _runs_skills_of(task_env: str, skills_env: str) -> bool:
   return skills_env == task_env or (task_env == "cheetah_hurdle" and skills_env == "half_cheetah")
 
 
+def _has_v5_twin(env_name: str) -> bool:
+  """Whether the env has a Gymnasium v5 twin whose reward `<env>_v5` is (point_nav has none)."""
+  from diayn_warp.sim import get_spec
+
+  try:
+    return get_spec(env_name).gym_id is not None
+  except UnknownEnvError:
+    return False
+
+
 def task_names(env_name: str) -> list[str]:
   """The tasks for skills trained on env_name."""
-  return sorted([name for name, (env, _) in TASKS.items() if _runs_skills_of(env, env_name)] + [f"{env_name}_v5"])
+  v5 = [f"{env_name}_v5"] if _has_v5_twin(env_name) else []
+  return sorted([name for name, (env, _) in TASKS.items() if _runs_skills_of(env, env_name)] + v5)
 
 
 def make_task(name: str, env: BatchedEnv) -> Task:
   """A task bound to an env; `<env>_v5` is the env's own reward."""
-  if name == f"{env.spec.name}_v5":
+  if name == f"{env.spec.name}_v5" and _has_v5_twin(env.spec.name):
     return Task(env)
   if name in TASKS:
     _check_skills_fit(name, env.spec.name)

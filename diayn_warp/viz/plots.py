@@ -88,14 +88,25 @@ CURVES = [
 ]
 
 
-def training_curves(records: list[dict], path: pathlib.Path) -> pathlib.Path:
+def training_curves(records: list[dict], path: pathlib.Path, alpha_fixed: float | None = None) -> pathlib.Path:
+  """The curves of a run's records as a PNG; `alpha_fixed`: the alpha of a run that did not tune
+  it, written in its panel instead of a flat line."""
+  return _save(curve_figure(records, alpha_fixed), path)
+
+
+def curve_figure(records: list[dict], alpha_fixed: float | None = None):
   plt = _pyplot()
   fig, axes = plt.subplots(2, 4, figsize=(14, 6))
   steps = [r["env_steps"] for r in records]
   for ax, (key, label) in zip(axes.flat, CURVES):
+    ax.set_title(label, fontsize=9)
+    if key == "alpha" and alpha_fixed is not None:
+      ax.text(0.5, 0.5, f"fixed at {alpha_fixed:g}", ha="center", va="center", fontsize=12, transform=ax.transAxes)
+      ax.set_xticks([]), ax.set_yticks([])
+      continue
     values = [r.get(key, np.nan) for r in records]
     ax.plot(steps, values, marker="o", ms=3)
-    ax.set_title(label, fontsize=9), ax.set_xlabel("env steps", fontsize=8), ax.tick_params(labelsize=7)
+    ax.set_xlabel("env steps", fontsize=8), ax.tick_params(labelsize=7)
   axes.flat[-1].axis("off")
   fig.tight_layout()
-  return _save(fig, path)
+  return fig

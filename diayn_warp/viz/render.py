@@ -12,6 +12,7 @@ import numpy as np
 import torch
 import tqdm
 
+from diayn_warp import outputs
 from diayn_warp.atomic import atomic_path
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
@@ -31,14 +32,15 @@ def resolve_bundle(source: str | pathlib.Path) -> pathlib.Path:
 
 
 @torch.no_grad()
-def record_states(frozen: FrozenSkills, skills: list[int], steps: int, device: str, seed: int, episodes: int = 1):
+def record_states(frozen: FrozenSkills, skills: list[int], steps: int, device: str, seed: int, episodes: int = 1,
+                  progress: bool = False):  # fmt: skip
   """qpos, qvel [T, n, *] and com_xy [T, n, 2] of deterministic rollouts; world w runs skills[w % len]."""
   env = make_env(frozen, len(skills) * episodes, device, seed=seed, max_episode_steps=steps,
                  sized_by="--steps, or fewer skills or episodes")  # fmt: skip
   z = torch.tensor(skills * episodes, device=env.torch_device)
   qpos, qvel, xy = [], [], []
   ended = torch.zeros(env.num_worlds, dtype=torch.bool, device=env.torch_device)
-  for _ in range(steps):
+  for _ in tqdm.trange(steps, desc="rolling out", unit="step", leave=False, disable=not progress):
     env.step(frozen.act(env.obs, z))
     # A world holds its last pose once its first episode ends (the env reset it in that step), and
     # its trace its terminal point: a video or trace shows one episode, not the next ones spliced on.
@@ -68,6 +70,13 @@ def _camera(mujoco, model, name: str | None):
   return cam
 
 
+def _fixed_camera(mujoco, model, camera) -> bool:
+  """Whether the camera stands still (a model's camera in mode "fixed"; not one that tracks)."""
+  if not isinstance(camera, str):
+    return False
+  return int(model.cam_mode[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)]) == int(mujoco.mjtCamLight.mjCAMLIGHT_FIXED)
+
+
 def _robot_radius(mujoco, model) -> float:
   """Radius of the robot around its centre of mass at qpos0, floor excluded.
 
@@ -94,7 +103,37 @@ def _renderer(mujoco, model, width: int, height: int):
                      "render smaller frames") from None  # fmt: skip
 
 
-def render_frames(model, qpos: np.ndarray, qvel: np.ndarray, width: int, height: int, camera, desc: str) -> np.ndarray:
+def even_light(model) -> None:
+  """Lighting for a top view of a flat arena (point_nav's): without specular highlights, the light
+  straight above the floor washed its centre out to white, and softer diffuse light. Visual
+  properties only: the physics does not read them."""
+  model.mat_specular[:] = 0.0
+  model.light_specular[:] = 0.0
+  model.light_diffuse[:] = 0.5
+  model.vis.headlight.diffuse[:] = 0.3
+  model.vis.headlight.ambient[:] = 0.3
+
+
+def trail(frames: np.ndarray, marks: int = 16) -> np.ndarray:
+  """One image [H, W, 3] of frames [T, H, W, 3] filmed by a fixed camera: the last frame with what
+  moved drawn in at `marks` earlier times, fainter the earlier (a contact sheet of the last frame
+  alone showed only where each skill ended). What moved: pixels far from the per-pixel median over
+  time, which is the still background."""
+  steps = len(frames)
+  if steps < 2:
+    return frames[-1].copy()
+  background = np.median(frames[:: max(1, steps // 64)], axis=0)
+  out = frames[-1].astype(np.float32)
+  times = np.unique(np.linspace(0, steps - 1, marks + 1).astype(int))[:-1]
+  for i, t in enumerate(times):
+    moved = np.abs(frames[t].astype(np.float32) - background).sum(-1) > 48
+    alpha = 0.3 + 0.6 * (i + 1) / len(times)
+    out[moved] = (1 - alpha) * out[moved] + alpha * frames[t][moved]
+  return out.round().astype(np.uint8)
+
+
+def render_frames(model, qpos: np.ndarray, qvel: np.ndarray, width: int, height: int, camera, desc: str,
+                  progress: bool = True) -> np.ndarray:  # fmt: skip
   """Frames [T, H, W, 3] of one world's states; the renderer is closed before returning."""
   import mujoco
 
@@ -103,7 +142,7 @@ def render_frames(model, qpos: np.ndarray, qvel: np.ndarray, width: int, height:
   try:
     cam = _camera(mujoco, model, camera)
     frames = np.empty((len(qpos), height, width, 3), dtype=np.uint8)
-    for t in tqdm.trange(len(qpos), desc=desc, leave=False, unit="frame"):
+    for t in tqdm.trange(len(qpos), desc=desc, leave=False, unit="frame", disable=not progress):
       data.qpos[:], data.qvel[:] = qpos[t], qvel[t]
       mujoco.mj_forward(model, data)
       renderer.update_scene(data, camera=cam)
@@ -163,12 +202,18 @@ class Grid:
     self._next += 1
 
 
-def render(cfg: RenderConfig) -> dict[str, pathlib.Path]:
+def render(cfg: RenderConfig, folder: pathlib.Path | None = None) -> dict[str, pathlib.Path]:
+  """The videos and contact sheet into `folder` (report's own), or by default a fresh folder under
+  --out: OUT/render-RUN-DATE-TIME, never the run's or the bundle's folder."""
   cfg.validate()
   choose_backend(cfg.gl)  # before mujoco makes a GL context
   import imageio.v2 as imageio
   import mujoco
 
+  source = pathlib.Path(cfg.source)
+  if folder is None:
+    named = source.resolve().name if source.is_dir() and not (source / "manifest.json").exists() else source.name
+    folder = outputs.run_dir(cfg.out, cfg.run_name, f"render-{outputs.safe_stem(named)}", cfg.overwrite)
   bundle = resolve_bundle(cfg.source)
   device = resolve_device(cfg.device)
   frozen = FrozenSkills.load(bundle, device)
@@ -177,23 +222,28 @@ def render(cfg: RenderConfig) -> dict[str, pathlib.Path]:
   if bad:
     raise ValueError(f"--skills must lie in [0, {frozen.num_skills}) (got {bad})")
   env, qpos, qvel, _ = record_states(frozen, skills, cfg.steps or min(frozen.env_kwargs()["max_episode_steps"], 200),
-                                     device, cfg.seed)  # fmt: skip
+                                     device, cfg.seed, progress=cfg.progress)  # fmt: skip
   # An unknown camera or a size the GL backend refuses fails before any frame, not under a progress bar.
-  _camera(mujoco, env.mj_model, cfg.camera)
+  fixed = _fixed_camera(mujoco, env.mj_model, _camera(mujoco, env.mj_model, cfg.camera))
+  if _camera(mujoco, env.mj_model, None) == "top":  # a flat arena seen from above
+    even_light(env.mj_model)
   _renderer(mujoco, env.mj_model, cfg.width, cfg.height).close()
-  out = pathlib.Path(cfg.out) if cfg.out else pathlib.Path(bundle).resolve().parent / "render"
+  out = folder
+  print(f"render: {len(skills)} skill videos, writing to {out}", flush=True)
   out.mkdir(parents=True, exist_ok=True)
   fps = cfg.fps or max(1, round(1.0 / env.dt))
   written, tiles = {}, Grid(len(skills), len(qpos), cfg.height, cfg.width)
-  for w, z in enumerate(tqdm.tqdm(skills, desc="rendering skills", unit="skill")):
-    frames = render_frames(env.mj_model, qpos[:, w], qvel[:, w], cfg.width, cfg.height, cfg.camera, f"skill {z}")
+  for w, z in enumerate(tqdm.tqdm(skills, desc="rendering skills", unit="skill", disable=not cfg.progress)):
+    frames = render_frames(env.mj_model, qpos[:, w], qvel[:, w], cfg.width, cfg.height, cfg.camera, f"skill {z}",
+                           cfg.progress)  # fmt: skip
     write_video(out / f"skill_{z:02d}.mp4", frames, fps)
     written[f"skill_{z:02d}"] = out / f"skill_{z:02d}.mp4"
     tiles.add(frames, f"skill {z}")
     del frames
   write_video(out / "grid.mp4", tiles.frames, fps)
   with atomic_path(out / "contact_sheet.png") as tmp:
-    imageio.imwrite(tmp, tiles.frames[-1], format="png")
+    # From a fixed camera, the paths the skills took; a tracking camera's frames keep no common background.
+    imageio.imwrite(tmp, trail(tiles.frames) if fixed else tiles.frames[-1], format="png")
   written.update(grid=out / "grid.mp4", contact_sheet=out / "contact_sheet.png")
   print(f"wrote {len(skills)} skill videos, grid.mp4 and contact_sheet.png to {out}")
   return written

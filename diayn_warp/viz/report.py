@@ -12,7 +12,7 @@ import numpy as np
 
 from diayn_warp.atomic import write_text
 from diayn_warp.sim import resolve_device
-from diayn_warp.uses.frozen import FrozenSkills
+from diayn_warp.uses.frozen import FrozenSkills, training_config
 from diayn_warp.viz import plots
 from diayn_warp.viz.render import RenderConfig, record_states, render, resolve_bundle
 from diayn_warp.cli_configs import ReportConfig  # noqa: F401  (the command's config, importable without torch)
@@ -50,19 +50,22 @@ def report(cfg: ReportConfig) -> pathlib.Path:
   frozen = FrozenSkills.load(bundle, device)
   k = frozen.num_skills
   steps = cfg.steps or min(frozen.env_kwargs()["max_episode_steps"], 200)
-  env, _, _, xy = record_states(frozen, list(range(k)), steps, device, seed=1, episodes=cfg.episodes)
+  print(f"report: writing {run / 'report.html'}" + (" and its videos" if cfg.videos else ""), flush=True)
+  env, _, _, xy = record_states(frozen, list(range(k)), steps, device, seed=1, episodes=cfg.episodes, progress=cfg.progress)
   world_skill = np.arange(k * cfg.episodes) % k
   figures = run / "figures"
+  sac = training_config(frozen.library).sac
   images = {
-    "curves": plots.training_curves(records, figures / "training_curves.png"),
+    "curves": plots.training_curves(records, figures / "training_curves.png", None if sac.autotune_alpha else sac.alpha),
     "trace": plots.trace_plot(xy, world_skill, k, figures / "trace_xy.png", f"{frozen.env_name}: centre of mass per skill"),
   }
   if frozen.env_name in ("half_cheetah", "cheetah_hurdle") or np.ptp(xy[..., 1]) < 1e-6:  # planar robots: y never moves
     images["x_time"] = plots.x_over_time(xy, world_skill, k, env.dt, figures / "x_over_time.png", "x-position over time")
   videos = {}
   if cfg.videos:
+    # The report's own videos (at its size), not over those `diayn-warp render` made.
     videos = render(RenderConfig(str(bundle), steps=steps, width=cfg.width, height=cfg.height, gl=cfg.gl, device=device,
-                                 out=str(run / "render")))  # fmt: skip
+                                 progress=cfg.progress), folder=figures / "videos")  # fmt: skip
   shown, note = _bundle_record(records, frozen, bundle)
   if note:
     log.warning("report: %s", note)
