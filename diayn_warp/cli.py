@@ -103,7 +103,7 @@ def _dispatch(config, args: list[str]) -> None:
       from diayn_warp.viz.report import ReportConfig, report
 
       # Curves, table and trace plot; videos need a GL backend and time: `diayn-warp report RUN_DIR`.
-      report(ReportConfig(str(result.run_dir), videos=False, device=config.device))
+      report(ReportConfig(str(result.run_dir), videos=False, device=config.device, progress=config.progress))
   elif isinstance(config, ExportConfig):
     print(f"wrote {export(config.source, config.out)}")
   elif isinstance(config, BenchEnvConfig):

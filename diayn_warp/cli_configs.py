@@ -19,7 +19,7 @@ class BestSkillConfig:
   bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
   """Skill bundle (NAME.skills or NAME.skills.zip)."""
   task: str
-  """Task: <env>_v5 (the env's own reward), point_nav_x, point_nav_goal, cheetah_hurdle, ant_navigation."""
+  """Task: <env>_v5 (the reward of the env's Gymnasium v5 twin; point_nav has none), point_nav_x, point_nav_goal, cheetah_hurdle, ant_navigation."""
   episodes: int = 4
   """Episodes per skill (parallel worlds, different reset noise)."""
   steps: int | None = None

@@ -127,23 +127,23 @@ if [ "$stage" = train ] || [ "$stage" = train-ant ]; then
   collect
 fi
 if [ "$stage" = uses ] || [ "$stage" = uses-hc ]; then
-  dw best-skill "$HC" --task half_cheetah_v5 --episodes "$EVAL_EPISODES" --steps "$BEST_STEPS" --device "$DEVICE" --out "$RUNS/best_skill-half_cheetah_v5.json"
-  best=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['best_skill'])" "$RUNS/best_skill-half_cheetah_v5.json")
+  dw best-skill "$HC" --task half_cheetah_v5 --episodes "$EVAL_EPISODES" --steps "$BEST_STEPS" --device "$DEVICE" --out "$RUNS" --run-name best_skill-half_cheetah_v5 --overwrite
+  best=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['best_skill'])" "$RUNS/best_skill-half_cheetah_v5/best_skill.json")
   for scratch in "" "--from-scratch"; do
     dw finetune "$HC" --task half_cheetah_v5 --skill "$best" --steps "$FT_STEPS" --worlds "$WORLDS" --device "$DEVICE" \
-      --eval-episodes "$EVAL_EPISODES" --out "$RUNS/finetune-half_cheetah_v5" $scratch
+      --eval-episodes "$EVAL_EPISODES" --out "$RUNS" --run-name finetune-half_cheetah_v5 --overwrite $scratch  # both in one folder
   done
-  dw make-experts "$HC" --out "$RUNS/experts-half_cheetah" --episodes 3 --noise 0.3 --steps 200 --device "$DEVICE"
-  dw imitate "$HC" --expert "$RUNS/experts-half_cheetah" --device "$DEVICE"
+  dw make-experts "$HC" --out "$RUNS/experts-half_cheetah" --overwrite --episodes 3 --noise 0.3 --steps 200 --device "$DEVICE"
+  dw imitate "$HC" --expert "$RUNS/experts-half_cheetah" --device "$DEVICE" --out "$RUNS" --run-name imitate-half_cheetah --overwrite
   collect
 fi
 for task_bundle in "cheetah_hurdle:$HC:uses-hc" "ant_navigation:$ANT:uses-ant"; do
   IFS=: read -r task bundle half <<< "$task_bundle"
   if [ "$stage" = uses ] || [ "$stage" = "$half" ]; then
     limited "$HRL_TIMEOUT" python -m diayn_warp.cli hrl "$bundle" --task "$task" --k 10 --worlds "$HRL_WORLDS" --iterations "$HRL_ITERS" --device "$DEVICE" \
-      --out "$RUNS/hrl-$task"
+      --out "$RUNS" --run-name "hrl-$task" --overwrite
     limited "$FLAT_TIMEOUT" python -m diayn_warp.cli finetune "$bundle" --task "$task" --from-scratch --steps "$FLAT_STEPS" --worlds "$WORLDS" --device "$DEVICE" \
-      --eval-episodes "$EVAL_EPISODES" --skill 0 --out "$RUNS/flat_sac-$task"
+      --eval-episodes "$EVAL_EPISODES" --skill 0 --out "$RUNS" --run-name "flat_sac-$task" --overwrite
     collect
   fi
 done
