@@ -4,7 +4,6 @@ import pytest
 import torch
 
 from diayn_warp import cpu_threads
-from diayn_warp.cli import main
 from tests.cli_errors import one_line_error
 
 

@@ -246,8 +246,6 @@ def test_report_refuses_lines_that_are_not_metrics_records(two_skills, tmp_path)
 
 @needs_gl
 def test_tracking_camera_frames_the_robot_not_the_floor():
-  import mujoco
-
   from diayn_warp.sim.assets import compile_model, gymnasium_xml
   from diayn_warp.viz.render import render_frames
 
