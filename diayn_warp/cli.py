@@ -17,6 +17,7 @@ import tyro
 from diayn_warp import interrupt
 from diayn_warp.cli_parse import ParseError, fields_given, parse, values_of
 
+
 class CliError(Exception):
   """A bad input the user can fix; printed as one line, exit code 2."""
 
