@@ -1,7 +1,14 @@
 import pytest
 import warp as wp
 
+from diayn_warp import cpu_threads
 from diayn_warp.viz.gl import NoGLError, choose_backend
+
+# torch's CPU threads as the commands set them beside Warp's single-threaded kernels
+# (DIAYN_WARP_TORCH_THREADS, else 1): on a busy 2-core machine torch's default of one per core
+# made the suite many times slower.
+cpu_threads.use_for("cpu")
+
 
 # Module-load timings from Warp's kernel cache drown test output; keep warnings.
 wp.config.quiet = True
@@ -12,6 +19,12 @@ try:
   GL_BACKEND = choose_backend()
 except NoGLError:
   GL_BACKEND = None
+
+# After the GL backend (importing the sim imports mujoco): MuJoCo's warnings (Gymnasium's own
+# half_cheetah in the parity tests) to the log, not to MUJOCO_LOG.TXT in the working directory.
+from diayn_warp.sim import quiet  # noqa: E402
+
+quiet.route_mujoco_warnings()
 
 
 @pytest.fixture(scope="session")

@@ -251,3 +251,13 @@ def test_check_update_passes_the_update_and_catches_metric_sums_that_read_too_ea
 
   monkeypatch.setattr(UpdateSchedule, "run", stale_critic_loss)
   assert not check_update.check_mode(args, mode, batches)
+
+
+def test_the_node_example_has_a_readme_whose_install_npm_does_not_warn_about():
+  """examples/node had only a header comment, and its `npm install --onnxruntime-node-install=skip`
+  made npm 11 warn about an unknown config; the variable ONNXRUNTIME_NODE_INSTALL=skip does the same."""
+  node = Path(__file__).resolve().parents[1] / "examples" / "node"
+  readme = (node / "README.md").read_text()
+  assert "    ONNXRUNTIME_NODE_INSTALL=skip npm install\n" in readme and "node run_skill.js BUNDLE.skills SKILL OBS.json" in readme
+  for text in (readme, (node / "run_skill.js").read_text()):
+    assert "--onnxruntime-node-install" not in text

@@ -307,7 +307,7 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
                                      r"another --run-name$"):  # fmt: skip
     Runner(cfg)
   first.save()
-  with pytest.raises(RunInUse, match=r"r is being written by .*"):
+  with pytest.raises(RunInUse, match=r"r is being written by diayn-warp train \(pid \d+\); wait for it to finish, then resume it$"):
     Runner(TrainConfig(resume=str(tmp_path / "r"), progress=False))
   def abort(runner):  # a second Ctrl-C, caught (a notebook): the run is let go all the same
     raise KeyboardInterrupt
@@ -325,6 +325,32 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
     _check_unchanged_while_building(tmp_path / "r", checkpoint.checkpoints(tmp_path / "r")[0])
   with pytest.raises(RunInUse, match=r"got a checkpoint from another process while this run was starting"):
     _check_unchanged_while_building(tmp_path / "r", None)
+
+
+def test_the_run_lock_is_checked_before_anything_is_built(trained, tmp_path, monkeypatch):
+  """A second --resume of a run in progress was refused only after its env was built (19 s)."""
+  import shutil
+
+  from diayn_warp.train import runner as runner_module
+  from diayn_warp.train.run_lock import RunInUse, RunLock
+
+  run = tmp_path / "busy"
+  shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
+
+  def no_building(*args, **kwargs):
+    raise AssertionError("built an env for a run that is in use")
+
+  monkeypatch.setattr(runner_module, "BatchedEnv", no_building)
+  with RunLock(run):
+    with pytest.raises(RunInUse) as refused:
+      Runner(TrainConfig(resume=str(run), progress=False))
+  assert "--run-name" not in str(refused.value)
+  # A new run refused while building leaves no folder behind (the lock's is removed again).
+  monkeypatch.undo()  # building again
+  monkeypatch.setattr(runner_module, "check_fits", lambda *a: (_ for _ in ()).throw(ValueError("too big")))
+  with pytest.raises(ValueError, match="too big"):
+    Runner(TrainConfig(env="point_nav", device="cpu", out=str(tmp_path / "new" / "runs"), run_name="r", progress=False))
+  assert not (tmp_path / "new").exists()
 
 
 def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path):
@@ -863,3 +889,37 @@ def test_a_saved_config_of_the_wrong_type_names_the_file_and_the_field_not_a_fla
     assert main(["train", "--resume", str(run), "--device", "cpu"]) == 2
     assert capsys.readouterr().err == f"diayn-warp: error: {run / 'config.json'}: {message}\n"
     assert hostile.tree(run) == before
+
+
+def test_steps_not_a_multiple_of_the_worlds_are_said_and_counted_by_the_bar(tmp_path, caplog, capsys):
+  """--steps 3000 on 16 worlds ran 3,008 steps, and the progress bar lost its total past 3,000."""
+  import logging
+
+  with caplog.at_level(logging.INFO):
+    runner = Runner(small_run_config(tmp_path, run_name="odd", skills=2, worlds=16, steps=100, learning_starts=32,
+                                     batch_size=32, log_interval=64, eval_steps=5, eval_episodes_per_skill=1, progress=True,
+                                     sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+  assert runner.last_env_steps == 112
+  assert "--steps 100 runs 112 env steps: whole steps of all 16 worlds (7 of each)" in caplog.messages
+  result = runner.train()
+  assert result.last_record["env_steps"] == 112
+  err = capsys.readouterr().err
+  assert "112/112" in err and "/100 " not in err
+
+
+def test_a_run_whose_end_is_hours_away_says_so_early_with_the_flags_that_shorten_it(tmp_path, monkeypatch, capsys):
+  """On a CPU, train --env ant starts a 50 M-step run with an ETA of 1,244 hours and said nothing."""
+  monkeypatch.setattr(Runner, "ETA_MEASURED_FOR_S", 0.0)
+  monkeypatch.setattr(Runner, "ETA_WARN_ABOVE_S", 0.0)  # any run is "long" here
+  runner = Runner(small_run_config(tmp_path, run_name="long", skills=2, worlds=16, steps=320, learning_starts=32,
+                                   batch_size=32, log_interval=320, eval_steps=5, eval_episodes_per_skill=1,
+                                   sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+  runner.train()
+  warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: at ")]
+  assert len(warnings) == 1, warnings
+  assert re.search(r"this run's 320 env steps take about .* on cpu; for about an hour pass --steps \d+ \(or --time-limit "
+                   r"SECONDS, which stops with a checkpoint that --resume continues\)$", warnings[0]), warnings[0]  # fmt: skip
+  monkeypatch.setattr(Runner, "ETA_WARN_ABOVE_S", 3600.0)  # a short run: not a word
+  Runner(small_run_config(tmp_path, run_name="short", skills=2, worlds=16, steps=320, learning_starts=32, batch_size=32,
+                          log_interval=320, eval_steps=5, eval_episodes_per_skill=1, sac=tiny_sac(), disc=tiny_disc())).train()  # fmt: skip
+  assert "warning: at " not in capsys.readouterr().err

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
 import pathlib
+import sys
 import time
 from collections.abc import Collection
 from typing import Callable
@@ -14,7 +16,7 @@ import numpy as np
 import torch
 import tqdm
 
-from diayn_warp import staging
+from diayn_warp import cpu_threads, staging
 from diayn_warp.atomic import write_text
 from diayn_warp.checks import one_line
 from diayn_warp.diayn.acting import ActionSampler
@@ -29,7 +31,7 @@ from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
-from diayn_warp.train.run_lock import RunInUse, RunLock
+from diayn_warp.train.run_lock import LOCK_NAME, RunInUse, RunLock
 from diayn_warp.train.logger import RunLogger, summary
 from diayn_warp.train.memory import check_fits, free_bytes, planned_bytes
 from skill_library.bundle import BUNDLE_FILES
@@ -61,12 +63,29 @@ class Runner:
       if checkpoint.checkpoints(run_dir):
         raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
     self.cfg, self.run_dir, self.callback = cfg, run_dir, callback
+    # The run is locked before anything is built (a second train into it is refused at once, not
+    # after its kernels compiled); a new run's folder made for the lock goes again if building fails.
+    made = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]
+    self._lock = RunLock(run_dir, resume=cfg.resume is not None)
+    try:
+      self._build(cfg, run_dir, resume_from, state)
+    except BaseException:
+      self._lock.release()
+      if made:
+        (run_dir / LOCK_NAME).unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+          for folder in made:
+            folder.rmdir()  # only folders that nothing else was written into
+      raise
+    print(f"{'resuming' if cfg.resume else 'training'} {cfg.env} in {run_dir}", flush=True)
 
+  def _build(self, cfg: TrainConfig, run_dir: pathlib.Path, resume_from: pathlib.Path | None, state: dict | None) -> None:
     if cfg.device.startswith("cuda"):
       torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
       torch.backends.cudnn.allow_tf32 = cfg.tf32
       if cfg.cublaslt:
         torch.backends.cuda.preferred_blas_library("cublaslt")
+    cpu_threads.use_for(cfg.device, cfg.torch_threads)  # beside Warp's single-threaded CPU kernels
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     env_kwargs = dict(name=cfg.env, device=cfg.device, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps,
@@ -109,6 +128,7 @@ class Runner:
     self._stop = StopOnSignal()
     self._saver = checkpoint.BackgroundSaver()
     self.stopped_by_time = False
+    self._pace = None  # (time, env steps) once updates run: the start of the pace _warn_if_long measures
     self.last_record: dict = {}
     if state is not None:
       try:  # into memory only: a checkpoint it refuses leaves the run as it was
@@ -119,23 +139,20 @@ class Runner:
         why = one_line(exc, 200)
         raise ValueError(f"cannot resume from {resume_from}: its state does not fit the run ({why})") from None
       del state
-    # The run directory appears once everything above was built: a refused config leaves none behind.
-    self._lock = RunLock(run_dir)
-    try:
-      _check_unchanged_while_building(run_dir, resume_from)
-    except RunInUse:
-      self._lock.release()
-      raise
+    _check_unchanged_while_building(run_dir, resume_from)
     for path in checkpoint.remove_unfinished(run_dir):
       log.info("removed %s, the temp file of a save that did not finish", path)
     staging.remove_stale(run_dir, BUNDLE_FILES)  # of a final export a kill cut short
     # After every check: a refused run gets its one-line error alone. Updates start once the env
     # steps, counted in whole steps of every world, reach --learning-starts.
-    last_env_steps = -(-cfg.steps // cfg.worlds) * cfg.worlds
+    last_env_steps = self.last_env_steps = -(-cfg.steps // cfg.worlds) * cfg.worlds
     if cfg.learning_starts > last_env_steps:
       log.warning("--learning-starts %d > the run's %d env steps (--steps %d, rounded up to whole steps of %d worlds): "
                   "no gradient update will run, and the skills stay untrained",
                   cfg.learning_starts, last_env_steps, cfg.steps, cfg.worlds)  # fmt: skip
+    if last_env_steps != cfg.steps:  # the progress bar counts to this total, not past --steps
+      log.info("--steps %s runs %s env steps: whole steps of all %d worlds (%s of each)", f"{cfg.steps:,}",
+               f"{last_env_steps:,}", cfg.worlds, f"{last_env_steps // cfg.worlds:,}")  # fmt: skip
     write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
     self.logger = RunLogger(run_dir)
     if resume_from is not None:
@@ -224,7 +241,7 @@ class Runner:
   # ------------------------------------------------------------------------------ the loop
   def train(self) -> RunResult:
     cfg = self.cfg
-    bar = tqdm.tqdm(total=cfg.steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
+    bar = tqdm.tqdm(total=self.last_env_steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
     # Ctrl-C: finish this step, then checkpoint below. The run is let go however the loop ends (a
     # notebook that caught a second Ctrl-C can resume it in the same process).
     with self._lock, self._stop, bar:
@@ -259,6 +276,7 @@ class Runner:
       self.collect()
       self.update()
       bar.update(self.env_steps - before)
+      self._warn_if_long()
       if self.env_steps >= next_log or self.env_steps >= cfg.steps:
         now = time.perf_counter()
         last_record = self._log(
@@ -275,6 +293,31 @@ class Runner:
       if self.callback is not None:
         self.callback(self)
     return last_record
+
+  # A run whose pace, measured once updates run, puts its end this far off is told so early.
+  ETA_MEASURED_FOR_S = 20.0  # seconds of training (with updates) the pace is measured over
+  ETA_WARN_ABOVE_S = 2 * 3600.0
+
+  def _warn_if_long(self) -> None:
+    """One warning, early in a run, where its pace puts its end hours away (a GPU-sized --steps on a
+    CPU: ant's 50 M steps took an ETA of 1,244 h and no word), naming the flags that shorten it."""
+    if self._pace is False or self.env_steps < self.updates_from or self.updates == 0:
+      return
+    now = time.perf_counter()
+    if self._pace is None:
+      self._pace = (now, self.env_steps)
+      return
+    started, steps_then = self._pace
+    if now - started < self.ETA_MEASURED_FOR_S or self.env_steps == steps_then:
+      return
+    self._pace = False  # measured once
+    rate = (self.env_steps - steps_then) / (now - started)
+    eta = (self.last_env_steps - self.env_steps) / rate
+    if eta > self.ETA_WARN_ABOVE_S and not self.cfg.time_limit:
+      hour = max(self.cfg.worlds, int(rate * 3600) // self.cfg.worlds * self.cfg.worlds)
+      tqdm.tqdm.write(f"warning: at {rate:,.0f} env steps/s this run's {self.last_env_steps:,} env steps take about "
+                      f"{_duration(eta)} on {self.cfg.device}; for about an hour pass --steps {hour} (or --time-limit "
+                      f"SECONDS, which stops with a checkpoint that --resume continues)", file=sys.stderr)  # fmt: skip
 
   def _out_of_time(self) -> bool:
     if self.cfg.time_limit is not None and time.perf_counter() - self._created >= self.cfg.time_limit:
@@ -376,6 +419,11 @@ class Runner:
     else:
       # No buffer saved: refill it with the restored policy before updates restart.
       self.updates_from = self.env_steps + max(self.cfg.learning_starts, self.cfg.batch_size)
+
+
+def _duration(seconds: float) -> str:
+  hours = seconds / 3600
+  return f"{hours:,.0f} h" if hours >= 10 else f"{hours:.1f} h" if hours >= 1 else f"{seconds / 60:.0f} min"
 
 
 def _resumed(command: TrainConfig, given: Collection[str]) -> tuple[TrainConfig, pathlib.Path, pathlib.Path, dict]:

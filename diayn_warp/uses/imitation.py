@@ -8,67 +8,20 @@ of every skill with Gaussian action noise, labelled with the skill that produced
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
 import zipfile
-from typing import Annotated
 
 import numpy as np
 import torch
-import tyro
 
+from diayn_warp import outputs
 from diayn_warp.atomic import atomic_path, write_text
-from diayn_warp.checks import at_least, output_file, output_folder, seed_in_range
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import Task
-
-
-@dataclasses.dataclass
-class ImitateConfig:
-  """Infer which skill an expert's states came from, report the posterior, and imitate it."""
-
-  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
-  """Skill bundle (NAME.skills or NAME.skills.zip)."""
-  expert: str
-  """Expert trajectory .npz with obs [T, obs_dim] and com_xy [T, 2], or a folder of them."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
-  """Seed of the imitation rollout's reset noise."""
-  out: str | None = None
-  """Write the report as JSON here; default: beside the expert file (folder: FOLDER/imitation.json)."""
-
-  def validate(self) -> None:
-    seed_in_range(self.seed)
-    output_file("out", self.out)
-
-
-@dataclasses.dataclass
-class MakeExpertsConfig:
-  """Write scripted expert trajectories: noisy rollouts of every skill of a bundle."""
-
-  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
-  """Skill bundle."""
-  out: str
-  """Folder for expert_SKILL_EPISODE.npz files."""
-  episodes: int = 3
-  """Trajectories per skill."""
-  noise: float = 0.3
-  """Std of the Gaussian action noise (in action units)."""
-  steps: int | None = None
-  """Trajectory length; default: the bundle's episode length."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 1000
-  """Seed (use one the evaluation did not, so the experts are held out)."""
-
-  def validate(self) -> None:
-    at_least(episodes=(self.episodes, 1), noise=(self.noise, 0), steps=(self.steps, 1))
-    seed_in_range(self.seed)
-    output_folder("out", self.out)
+from diayn_warp.cli_configs import ImitateConfig, MakeExpertsConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 def _finite_as_float32(x: np.ndarray) -> bool:
@@ -152,6 +105,8 @@ def imitate(cfg: ImitateConfig) -> dict:
   """Infer the skill of each expert, roll out every inferred skill at once, compare the paths."""
   cfg.validate()
   device = resolve_device(cfg.device)
+  out = outputs.run_dir(cfg.out, cfg.run_name, f"imitate-{outputs.safe_stem(pathlib.Path(cfg.bundle).name)}",
+                        cfg.overwrite) / "imitation.json"  # fmt: skip
   skills = FrozenSkills.load(cfg.bundle, device)
   paths = expert_paths(cfg.expert)
   trajs = [load_expert(p) for p in paths]
@@ -160,7 +115,8 @@ def imitate(cfg: ImitateConfig) -> dict:
   env = make_env(skills, len(trajs), device, seed=cfg.seed, max_episode_steps=max(steps, 1),
                  sized_by="fewer or shorter expert trajectories")  # fmt: skip
   z = torch.tensor([i[0] for i in inferred], device=env.torch_device)
-  result = rollout(env, skills, z, Task(env), steps, cfg.seed)
+  print(f"imitate: {len(paths)} expert{'s' if len(paths) > 1 else ''}, writing to {out}", flush=True)
+  result = rollout(env, skills, z, Task(env), steps, cfg.seed, progress="imitating" if cfg.progress else None)
   imitation_xy = result.com_xy.cpu().numpy()  # [steps, experts, 2]
   experts = []
   for w, (path, traj, (zw, scores, posterior)) in enumerate(zip(paths, trajs, inferred)):
@@ -181,11 +137,6 @@ def imitate(cfg: ImitateConfig) -> dict:
   }  # fmt: skip
   if len(experts) == 1:
     report.update(experts[0])
-  if cfg.out:
-    out = pathlib.Path(cfg.out)
-  else:
-    folder = pathlib.Path(cfg.expert).is_dir()  # a folder's report is FOLDER/imitation.json, even for one expert
-    out = pathlib.Path(cfg.expert) / "imitation.json" if folder else paths[0].with_suffix(".imitation.json")
   write_text(out, json.dumps(report, indent=2))
   for e in experts if len(experts) <= 3 else []:
     label = "" if e["expert_label"] is None else f" (expert was skill {e['expert_label']})"
@@ -202,14 +153,21 @@ def imitate(cfg: ImitateConfig) -> dict:
 def make_experts(cfg: MakeExpertsConfig) -> list[pathlib.Path]:
   cfg.validate()
   device = resolve_device(cfg.device)
+  folder = pathlib.Path(cfg.out)
+  earlier = sorted(folder.glob("expert_*.npz")) if folder.is_dir() else []
+  if earlier and not cfg.overwrite:  # an imitation of the folder would read the old experts beside the new
+    raise ValueError(f"{folder} already holds {len(earlier)} expert files; pass another --out, or --overwrite to replace them")
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills
   env = make_env(skills, k * cfg.episodes, device, seed=cfg.seed, max_episode_steps=cfg.steps,
                  sized_by="--episodes (per skill) or --steps")  # fmt: skip
   steps = env.max_episode_steps
   world_skill = torch.arange(k * cfg.episodes, device=env.torch_device) % k
-  result = rollout(env, skills, world_skill, Task(env), steps, cfg.seed, noise=cfg.noise)
-  folder = pathlib.Path(cfg.out)
+  print(f"make-experts: {k} skills x {cfg.episodes} episodes, writing to {folder}", flush=True)
+  result = rollout(env, skills, world_skill, Task(env), steps, cfg.seed, noise=cfg.noise,
+                   progress="rolling out experts" if cfg.progress else None)  # fmt: skip
+  for path in earlier:  # --overwrite: none of the earlier experts stays beside the new ones
+    path.unlink(missing_ok=True)
   paths = []
   for w in range(k * cfg.episodes):
     n = int(result.lengths[w])
