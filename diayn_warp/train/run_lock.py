@@ -29,6 +29,7 @@ class RunLock:
     if fcntl is None:
       return
     run_dir.mkdir(parents=True, exist_ok=True)
+    before = os.stat(self.path) if self.path.exists() else None
     f = open(self.path, "a+")
     try:
       fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -38,6 +39,8 @@ class RunLock:
       f.close()
       fix = "wait for it to finish, then resume it" if resume else "wait for it to finish, or pass another --run-name"
       raise RunInUse(f"{run_dir} is being written by {holder}; {fix}") from None
+    f.seek(0)
+    self._before = (before, f.read())  # what release(undo=True) puts back
     f.seek(0)
     f.truncate()
     f.write(f"diayn-warp train (pid {os.getpid()})")
@@ -50,7 +53,18 @@ class RunLock:
   def __exit__(self, *exc) -> None:
     self.release()
 
-  def release(self) -> None:
-    if self._file is not None:
-      self._file.close()  # closing drops the lock
-      self._file = None
+  def release(self, undo: bool = False) -> None:
+    """Drop the lock; `undo`: and leave the lock file as it was before (a refused run changes nothing)."""
+    if self._file is None:
+      return
+    before, text = self._before
+    if undo and before is None:
+      self.path.unlink(missing_ok=True)
+    elif undo:
+      self._file.seek(0)
+      self._file.truncate()
+      self._file.write(text)
+      self._file.flush()
+      os.utime(self.path, ns=(before.st_atime_ns, before.st_mtime_ns))
+    self._file.close()  # closing drops the lock
+    self._file = None

@@ -31,7 +31,7 @@ from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
-from diayn_warp.train.run_lock import LOCK_NAME, RunInUse, RunLock
+from diayn_warp.train.run_lock import RunInUse, RunLock
 from diayn_warp.train.logger import RunLogger, summary
 from diayn_warp.train.memory import check_fits, free_bytes, planned_bytes
 from skill_library.bundle import BUNDLE_FILES
@@ -70,9 +70,8 @@ class Runner:
     try:
       self._build(cfg, run_dir, resume_from, state)
     except BaseException:
-      self._lock.release()
+      self._lock.release(undo=True)
       if made:
-        (run_dir / LOCK_NAME).unlink(missing_ok=True)
         with contextlib.suppress(OSError):
           for folder in made:
             folder.rmdir()  # only folders that nothing else was written into
