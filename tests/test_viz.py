@@ -281,9 +281,12 @@ def test_the_alpha_panel_of_a_run_with_a_fixed_alpha_says_so():
   from diayn_warp.viz.plots import curve_figure
 
   records = [{"env_steps": s, "alpha": 0.1, "eval/accuracy_normalized": 0.5} for s in (100, 200)]
-  fixed = curve_figure(records, alpha_fixed=0.1).axes[2]
-  assert fixed.get_title() == "alpha" and not fixed.lines and [t.get_text() for t in fixed.texts] == ["fixed at 0.1"]
-  tuned = curve_figure(records).axes[2]
+  def alpha_panel(figure):
+    return next(ax for ax in figure.axes if ax.get_title() == "alpha")
+
+  fixed = alpha_panel(curve_figure(records, alpha_fixed=0.1))
+  assert not fixed.lines and [t.get_text() for t in fixed.texts] == ["fixed at 0.1"]
+  tuned = alpha_panel(curve_figure(records))
   assert len(tuned.lines) == 1 and not tuned.texts
 
 
