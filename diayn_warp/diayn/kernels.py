@@ -269,7 +269,7 @@ def adam_update(
   """
   i = wp.tid()
   # Unrolled with constant indices: a vector indexed by a loop variable spills to local memory,
-  # which made this step ~3x slower on an H200: 55.1 vs 19.3 us (docs/benchmarks.md).
+  # which made this step ~3x slower on an H200: 55.1 vs 19.3 us.
   ptr = grad_ptr[0]
   start = grad_start[0]
   size = grad_size[0]

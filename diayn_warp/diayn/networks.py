@@ -239,7 +239,7 @@ class TwinQ(nn.Module):
 
 def upgrade_twin_q_state(state: dict, prefix: str = "") -> None:
   """Rewrite, in place, a TwinQ state saved before the critics were stacked (bundle schema 1,
-  checkpoints before 3c6383d: `q1.{0,2,4}.weight` [out, in] and `.bias`, same for q2)."""
+  and checkpoints of that time: `q1.{0,2,4}.weight` [out, in] and `.bias`, same for q2)."""
   i = 0
   while f"{prefix}q1.{2 * i}.weight" in state:
     w = [state.pop(f"{prefix}q{j}.{2 * i}.weight") for j in (1, 2)]
