@@ -64,8 +64,16 @@ class ExportConfig:
 
 
 def _commands():
-  from diayn_warp.cli_configs import (BenchEnvConfig, BestSkillConfig, FinetuneConfig, HRLConfig, ImitateConfig,
-                                      MakeExpertsConfig, RenderConfig, ReportConfig)  # fmt: skip
+  from diayn_warp.cli_configs import (
+    BenchEnvConfig,
+    BestSkillConfig,
+    FinetuneConfig,
+    HRLConfig,
+    ImitateConfig,
+    MakeExpertsConfig,  # fmt: skip
+    RenderConfig,
+    ReportConfig,
+  )
   from diayn_warp.train.config import TrainConfig
 
   return {
@@ -84,8 +92,8 @@ _PERFORMANCE = (
 
 
 def _dispatch(config, args: list[str]) -> None:
+  from diayn_warp.bundle import export
   from diayn_warp.cli_configs import BenchEnvConfig
-  from diayn_warp.export import export
   from diayn_warp.sim.bench import run
   from diayn_warp.train import TrainConfig, train
 
@@ -114,7 +122,6 @@ def _dispatch(config, args: list[str]) -> None:
     from diayn_warp.uses.finetune import FinetuneConfig, finetune
     from diayn_warp.uses.hrl import HRLConfig, hrl
     from diayn_warp.uses.imitation import ImitateConfig, MakeExpertsConfig, imitate, make_experts
-
     from diayn_warp.viz.render import RenderConfig, render
     from diayn_warp.viz.report import ReportConfig, report
 
@@ -169,9 +176,8 @@ def _main(argv: list[str] | None) -> int:
 
   logging.basicConfig(level=logging.INFO, format="%(message)s")
   logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's "No OpenGL_accelerate module" at import
-  from skill_library import BundleError
-
   from diayn_warp.sim import quiet  # Warp's banner, module-load lines and no-driver notice stay off
+  from skill_library import BundleError
 
   quiet.quiet_warp()
   quiet.route_mujoco_warnings()  # to the log, not into MUJOCO_LOG.TXT in the working directory

@@ -15,13 +15,15 @@ import zipfile
 import zlib
 from collections.abc import Callable
 
-SCHEMA = "diayn-warp.skills"
-SUPPORTED_SCHEMA_VERSIONS = (1, 2)  # they differ only in weights.safetensors' critics, which this package never reads
-MODEL_FILES = ("policy.onnx", "discriminator.onnx", "weights.safetensors")
-BUNDLE_FILES = ("manifest.json", *MODEL_FILES)  # all a bundle holds
-# The element types of the models' inputs and outputs, as the manifest states them for readers in other languages.
-POLICY_DTYPES = {"obs": "float32", "skill": "int64", "action": "float32", "mean": "float32", "log_std": "float32"}
-DISCRIMINATOR_DTYPES = {"features": "float32", "logits": "float32"}
+from skill_library.schema import (  # noqa: F401  (re-exported: callers read them from here too)
+  BUNDLE_FILES,
+  DISCRIMINATOR_DTYPES,
+  MODEL_FILES,
+  POLICY_DTYPES,
+  SCHEMA,
+  SUPPORTED_SCHEMA_VERSIONS,
+)
+
 MAX_ZIP_MEMBERS = 16
 # The size limits hold for a folder's files as for a zip's members: a reader never reads more than this.
 MAX_MEMBER_BYTES = 512 * 1024 * 1024

@@ -30,8 +30,8 @@ quiet.route_mujoco_warnings()
 @pytest.fixture(scope="session")
 def trained(tmp_path_factory):
   """A tiny point_nav run trained on the CPU (4 skills) and its exported bundle: (RunResult, bundle path)."""
+  from diayn_warp.bundle import export
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
-  from diayn_warp.export import export
   from diayn_warp.train import TrainConfig, train
 
   out = tmp_path_factory.mktemp("runs")
@@ -46,7 +46,7 @@ def trained(tmp_path_factory):
 @pytest.fixture(scope="session")
 def bundle(tmp_path_factory):
   """Six point_nav skills trained to normalized accuracy >= 0.9 (as the trainer test asserts), for the uses' tests."""
-  from diayn_warp.export import export
+  from diayn_warp.bundle import export
   from diayn_warp.train import TrainConfig, train
 
   out = tmp_path_factory.mktemp("uses")

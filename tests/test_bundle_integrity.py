@@ -50,8 +50,8 @@ def test_the_weights_check_follows_the_models_clip_feature_kinds_and_log_std_ran
   """The numpy pass is the ONNX graph's: a bundle as exported passes, whatever its clip, features and log-std range."""
   import torch
 
+  from diayn_warp.bundle import write_bundle
   from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
-  from diayn_warp.export import write_bundle
   from diayn_warp.train import TrainConfig
   from tests.run_configs import bundle_env_info
 

@@ -363,13 +363,13 @@ def test_a_sigterm_outside_a_loop_is_one_line_exits_143_and_leaves_no_temp_files
 def test_train_exports_and_reports_only_a_run_that_finished(monkeypatch, tmp_path):
   """An interrupted run (a --resume continues it) gets no bundle, nor one stopped before its first
   evaluation; the report reads the bundle, so --no-export skips it too."""
-  import diayn_warp.export
+  import diayn_warp.bundle
   import diayn_warp.train
   import diayn_warp.viz.report
   from diayn_warp.train.runner import RunResult
 
   done = []
-  monkeypatch.setattr(diayn_warp.export, "export", lambda src, out: done.append(("export", src.name, out.name)) or out)
+  monkeypatch.setattr(diayn_warp.bundle, "export", lambda src, out: done.append(("export", src.name, out.name)) or out)
   monkeypatch.setattr(diayn_warp.viz.report, "report", lambda cfg: done.append(("report", cfg.run_dir, cfg.videos)))
   run = tmp_path / "r"
   for interrupted, record, flags, expected in (
@@ -381,7 +381,7 @@ def test_train_exports_and_reports_only_a_run_that_finished(monkeypatch, tmp_pat
   ):  # fmt: skip
     done.clear()
     result = RunResult(run, record, interrupted, run / "step_1.pt")
-    monkeypatch.setattr(diayn_warp.train, "train", lambda cfg, given: result)
+    monkeypatch.setattr(diayn_warp.train, "train", lambda cfg, given: result)  # noqa: B023  (called in this iteration)
     assert main(["train", "--device", "cpu", *flags]) == 0
     assert done == expected, (interrupted, record, flags)
 
@@ -515,7 +515,7 @@ def test_a_train_whose_reader_left_still_writes_its_bundle_and_report(tmp_path):
   child = f"""
 import sys
 from pathlib import Path
-import diayn_warp.export, diayn_warp.train, diayn_warp.viz.report
+import diayn_warp.bundle, diayn_warp.train, diayn_warp.viz.report
 from diayn_warp.cli import main
 from diayn_warp.train.runner import RunResult
 
@@ -526,7 +526,7 @@ def train(cfg, given):
   print("summary", flush=True)
   return RunResult(run, {{"env_steps": 800}}, False, run / "step_1.pt")
 diayn_warp.train.train = train
-diayn_warp.export.export = lambda src, out: (run / "bundle").write_text("b") and out
+diayn_warp.bundle.export = lambda src, out: (run / "bundle").write_text("b") and out
 diayn_warp.viz.report.report = lambda cfg: (run / "report").write_text("r")
 sys.exit(main(["train", "--device", "cpu"]))
 """

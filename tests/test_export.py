@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
+from diayn_warp.bundle import write_bundle
 from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig, policy_input
-from diayn_warp.export import write_bundle
 from diayn_warp.train import TrainConfig
 from skill_library import BundleError, SkillLibrary
 from tests import hostile
@@ -221,7 +221,7 @@ def test_an_interrupted_re_export_keeps_the_old_bundle_at_its_path(trained, tmp_
   """Replacing a bundle directory takes two renames; a signal between them used to leave none."""
   import os
 
-  import diayn_warp.export as export_module
+  import diayn_warp.bundle.writer as export_module
 
   result, _ = trained
   out = tmp_path / "lib.skills"
@@ -247,7 +247,7 @@ def test_a_re_export_to_a_zip_that_fails_half_way_keeps_the_old_zip(trained, tmp
   """The zip is written beside its path and renamed into place: a full disk part-way left half a zip."""
   import zipfile
 
-  import diayn_warp.export as export_module
+  import diayn_warp.bundle.writer as export_module
 
   result, bundle = trained
   out = tmp_path / "lib.skills.zip"
@@ -360,11 +360,12 @@ def _stub_onnx(module, args, inputs, outputs, path, meta):
 def test_weights_safetensors_is_the_same_bytes_for_the_same_networks(untrained, tmp_path, monkeypatch):
   """safetensors writes its metadata map in hash order, which changed between exports of one checkpoint (and
   between calls in one process): the bytes, and their sha256 in the manifest, differed."""
-  import diayn_warp.export as export_module
   from safetensors import safe_open
 
+  import diayn_warp.bundle.writer as export_module
+
   agent, _ = untrained
-  monkeypatch.setattr(export_module, "_export_onnx", _stub_onnx)
+  monkeypatch.setattr(export_module, "export_onnx", _stub_onnx)
   cfg = TrainConfig(env="half_cheetah", skills=50)
   written = [(write_bundle(agent, _env_info(17, 6), cfg, {}, tmp_path / f"{i}.skills") / "weights.safetensors").read_bytes()
              for i in range(8)]  # fmt: skip
@@ -447,7 +448,7 @@ def test_a_killed_exports_staging_folder_is_removed_by_the_next_export_and_a_liv
   """A kill during an export left `.export-*` beside the bundle for good."""
   import fcntl
 
-  from diayn_warp.export import export
+  from diayn_warp.bundle import export
 
   result, _ = trained
 

@@ -1,8 +1,8 @@
 """Skill bundles read without torch: a torch-free round trip, sampling and inference, input checks, tampering, the CLI, Node.js."""
 
 import hashlib
-import os
 import json
+import os
 import pathlib
 import re
 import shutil
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import torch
 
+from diayn_warp.bundle import write_bundle
 from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig, policy_input
-from diayn_warp.export import write_bundle
 from diayn_warp.train import TrainConfig
 from skill_library import BundleError, SkillLibrary
 from skill_library.cli import main as skill_cli
@@ -56,7 +56,7 @@ assert not any(m.split('.')[0] in ('torch', 'warp') for m in sys.modules)
 
 def test_round_trip_without_torch_or_warp(trained, tmp_path):
   result, bundle = trained
-  from diayn_warp.export import agent_from_state
+  from diayn_warp.bundle import agent_from_state
   from diayn_warp.train import checkpoint
 
   state = checkpoint.load(result.checkpoint, "cpu")

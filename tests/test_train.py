@@ -616,7 +616,7 @@ def test_a_checkpoint_written_on_a_gpu_resumes_and_exports_on_the_cpu(tmp_path, 
   Written here as a GPU run writes it (its bf16 config too, which the CPU runs in float32)."""
   import torch.serialization
 
-  from diayn_warp.export import export
+  from diayn_warp.bundle import export
 
   kw = dict(skills=4, steps=800, log_interval=400, learning_starts=200, batch_size=64, eval_steps=10,
             eval_episodes_per_skill=1, sac=tiny_sac(), disc=tiny_disc(), export=False)  # fmt: skip

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+from diayn_warp.bundle import write_bundle
 from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
-from diayn_warp.export import write_bundle
 from diayn_warp.sim import BatchedEnv
 from diayn_warp.train import TrainConfig
 from tests.conftest import GL_BACKEND

@@ -21,8 +21,8 @@ import tool_args
 def _untrained_bundle(folder: pathlib.Path) -> pathlib.Path:
   import torch
 
+  from diayn_warp.bundle import write_bundle
   from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
-  from diayn_warp.export import write_bundle
   from diayn_warp.train import TrainConfig
 
   torch.manual_seed(0)

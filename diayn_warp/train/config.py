@@ -85,7 +85,7 @@ class TrainConfig:
   progress: bool = True
   """Show a progress bar."""
   export: bool = True
-  """Write the skill bundle RUN_DIR/library.skills at the end of the run (the diayn-warp train command does; from Python, call diayn_warp.export.export(result.checkpoint, path) after train)."""
+  """Write the skill bundle RUN_DIR/library.skills at the end of the run (the diayn-warp train command does; from Python, call diayn_warp.bundle.export(result.checkpoint, path) after train)."""
   report: bool = True
   """Write RUN_DIR/report.html (curves, per-skill table, trace plot) after the export (the command does; from Python: diayn_warp.viz.report.report)."""
   cuda_graphs: bool = True

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import pathlib
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 import tqdm
@@ -25,20 +25,20 @@ from safetensors.torch import save_file
 
 from diayn_warp import outputs
 from diayn_warp.atomic import atomic_path
+from diayn_warp.cli_configs import FinetuneConfig  # noqa: F401  (the command's config, importable without torch)
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.config import DiscriminatorConfig
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.diayn.replay import ReplayBuffer
 from diayn_warp.diayn.skills import policy_input
+from diayn_warp.interrupt import StopOnSignal
 from diayn_warp.sim import resolve_device
 from diayn_warp.sim.inputs import offset_seed
-from diayn_warp.interrupt import StopOnSignal
 from diayn_warp.train.memory import check_fits, free_bytes
 from diayn_warp.uses.best_skill import BestSkillConfig, best_skill
 from diayn_warp.uses.frozen import FrozenSkills, load_agent_weights, training_config
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import Task, make_task, task_env_name
-from diayn_warp.cli_configs import FinetuneConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 class _Policy:
@@ -150,10 +150,10 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     if curve[-1]["env_steps"] != env_steps:  # stopped between evaluations
       curve.append(evaluate(env_steps))
     # Still under the handlers: a repeated signal can't leave a half-written temp file behind.
-    from diayn_warp.export import PolicyGraph, _export_onnx  # onnx and its exporter only when needed
+    from diayn_warp.bundle.graphs import PolicyGraph, export_onnx  # onnx and its exporter only when needed
 
     with atomic_path(policy_path) as tmp:
-      _export_onnx(PolicyGraph(agent.to("cpu")), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
+      export_onnx(PolicyGraph(agent.to("cpu")), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
                    ["action", "mean", "log_std"], tmp, {"diayn_warp.finetuned": {**facts, "env_steps": env_steps}})  # fmt: skip
   kind = "from scratch" if cfg.from_scratch else f"from skill {z}" + (" with fresh critics" if cfg.fresh_critics else "")
   extra = "".join(f", {key.replace('_', ' ')} {curve[-1][key]:.2f}" for key in eval_task.metrics())

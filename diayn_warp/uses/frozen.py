@@ -12,37 +12,12 @@ import dataclasses
 import pathlib
 
 import torch
-from safetensors.torch import load_file
 
-from diayn_warp.checks import one_line
+from diayn_warp.bundle.load import load_agent_weights, load_prefixed, load_weights, training_config
 from diayn_warp.diayn.networks import Actor, Discriminator
-from diayn_warp.train.config import TrainConfig
 from skill_library import SkillLibrary
 
-
-def training_config(lib: SkillLibrary) -> TrainConfig:
-  """The training config a bundle records in its manifest."""
-  return TrainConfig.from_json(lib.manifest["training"]["config"], source=f"{lib.source}: manifest.json training.config")
-
-
-def load_prefixed(module: torch.nn.Module, weights: dict[str, torch.Tensor], prefix: str) -> None:
-  """Load the `prefix.*` tensors of a bundle's weights.safetensors into a module."""
-  tensors = {k[len(prefix) + 1 :]: v for k, v in weights.items() if k.startswith(prefix + ".")}
-  try:  # modules upgrade older layouts themselves (TwinQ: schema-1 critics)
-    module.load_state_dict(tensors)
-  except RuntimeError as exc:
-    raise ValueError(f"weights.safetensors: the {prefix!r} tensors do not match this diayn-warp's network "
-                     f"({one_line(exc)}); re-export the bundle with this version") from None  # fmt: skip
-
-
-def load_agent_weights(agent, lib: SkillLibrary, names: tuple[str, ...], device: str | torch.device = "cpu") -> None:
-  """Load a bundle's weights into the named networks of a DIAYNAgent, and its temperature."""
-  weights = load_file(str(lib.path / "weights.safetensors"), device=str(device))
-  for name in names:
-    load_prefixed(getattr(agent, name), weights, name)
-  if "log_alpha" in weights:  # the temperature the soft critics were learnt under, tuned or fixed
-    with torch.no_grad():
-      agent.log_alpha.copy_(weights["log_alpha"].reshape(()))
+__all__ = ["FrozenSkills", "load_agent_weights", "load_prefixed", "training_config"]
 
 
 @dataclasses.dataclass
@@ -60,7 +35,7 @@ class FrozenSkills:
     actor = Actor(in_dim, lib.act_dim, cfg.sac.hidden, lib.action_low, lib.action_high,
                   (cfg.sac.log_std_min, cfg.sac.log_std_max))  # fmt: skip
     discriminator = Discriminator(lib.feat_dim, lib.num_skills, cfg.disc.hidden, cfg.disc.normalize)
-    weights = load_file(str(lib.path / "weights.safetensors"))
+    weights = load_weights(lib)
     load_prefixed(actor, weights, "actor")
     load_prefixed(discriminator, weights, "discriminator")
     device = torch.device(device)

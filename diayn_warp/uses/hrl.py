@@ -18,13 +18,13 @@ from torch import nn
 
 from diayn_warp import outputs
 from diayn_warp.atomic import atomic_path, write_text
+from diayn_warp.cli_configs import HRLConfig  # noqa: F401  (the command's config, importable without torch)
 from diayn_warp.diayn.networks import mlp
-from diayn_warp.sim import resolve_device
 from diayn_warp.interrupt import StopOnSignal
+from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
 from diayn_warp.uses.tasks import make_task, task_env_name
-from diayn_warp.cli_configs import HRLConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 class MetaController(nn.Module):
@@ -173,7 +173,7 @@ class HRLTrainer:
     """meta_controller.onnx (obs -> logits over skills) and hrl.json, which names the bundle it drives."""
     import onnx
 
-    from diayn_warp.export import _export_onnx
+    from diayn_warp.bundle.graphs import export_onnx
 
     meta = self.meta.to("cpu").eval()
     bundle = pathlib.Path(self.cfg.bundle).resolve()
@@ -181,7 +181,7 @@ class HRLTrainer:
                                             "obs": f"env observation ({self.env.obs_dim}) + task observation ({self.task.obs_dim})"},
              "diayn_warp.bundle_manifest_sha256": _sha(self.skills.library.path / "manifest.json")}  # fmt: skip
     with atomic_path(run / "meta_controller.onnx") as tmp:
-      _export_onnx(meta, (torch.zeros(2, self.meta_obs_dim),), ["obs"], ["logits"], tmp, facts)
+      export_onnx(meta, (torch.zeros(2, self.meta_obs_dim),), ["obs"], ["logits"], tmp, facts)
     onnx.checker.check_model(str(run / "meta_controller.onnx"))
     self.meta.to(self.env.torch_device)
     write_text(run / "hrl.json", json.dumps({"bundle": str(bundle), **facts, "result": result}, indent=2))

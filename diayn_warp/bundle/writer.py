@@ -1,6 +1,7 @@
-"""Export trained skills as a frozen bundle: ONNX policy + discriminator, safetensors, manifest.
+"""Writing skill bundles: the manifest, the weights, the models, and the bundle's atomic swap into place.
 
-The format is documented in docs/skill-library.md; `skill_library` loads it without torch or warp.
+The format is documented in docs/skill-library.md; its facts are in skill_library/schema.py, which
+`skill_library` reads too (it loads bundles without torch or warp).
 """
 
 from __future__ import annotations
@@ -8,39 +9,48 @@ from __future__ import annotations
 import contextlib
 import datetime
 import hashlib
-import io
 import json
 import logging
 import os
 import pathlib
 import re
 import stat
-import warnings
 import zipfile
 
 import numpy as np
 import onnx
 import torch
 from safetensors.torch import save as safetensors_bytes
-from torch import nn
 
 from diayn_warp import staging
 from diayn_warp.atomic import FILE_MODE, atomic_path, hidden_name, writable_folder
+from diayn_warp.bundle.graphs import DiscriminatorGraph, PolicyGraph, export_onnx
+from diayn_warp.bundle.load import agent_from_state, load_agent_weights, training_config
 from diayn_warp.checks import one_line, output_file, output_folder
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.features import FeatureSpec
 from diayn_warp.sim.registry import UnknownEnvError, get_spec
 from diayn_warp.train import checkpoint as ckpt
 from diayn_warp.train.config import TrainConfig
-from skill_library.bundle import BUNDLE_FILES, DISCRIMINATOR_DTYPES, MAX_MANIFEST_BYTES, MODEL_FILES, POLICY_DTYPES
+from skill_library.bundle import MAX_MANIFEST_BYTES
+from skill_library.schema import (
+  BUNDLE_FILES,
+  DISCRIMINATOR,
+  DISCRIMINATOR_DTYPES,
+  DISCRIMINATOR_INPUTS,
+  DISCRIMINATOR_OUTPUTS,
+  MANIFEST,
+  MODEL_FILES,
+  POLICY,
+  POLICY_DTYPES,
+  POLICY_INPUTS,
+  POLICY_OUTPUTS,
+  SCHEMA,
+  SCHEMA_VERSION,
+  WEIGHTS,
+)
 
 log = logging.getLogger(__name__)
-
-SCHEMA = "diayn-warp.skills"
-SCHEMA_VERSION = 2  # 2: twin-critic tensors stacked per layer (1: critic.q1.*, critic.q2.*)
-OPSET = 18
-IR_VERSION = 10  # accepted by onnxruntime >= 1.18 (1.16 and 1.17 read IR <= 9)
-_ABS_PATH = re.compile(rb"(/(home|root|tmp|usr|work|opt|Users|private)/|site-packages|[A-Za-z]:\\\\)")
 
 
 def obs_clip(env_info: dict) -> list[float | None]:
@@ -58,137 +68,6 @@ def obs_clip(env_info: dict) -> list[float | None]:
   bounds = {b.name: b.clip for b in blocks}
   clip = [bounds.get(re.split(r"[\[:]", n)[0], float("inf")) for n in names]  # "qvel[3]:thigh" is in block "qvel"
   return [c if np.isfinite(c) else None for c in clip]
-
-
-def _bounds(clip: list[float | None]) -> torch.Tensor | None:
-  """A [dim] float32 tensor of bounds (inf where none), or None where no entry is clipped."""
-  if all(c is None for c in clip):
-    return None
-  return torch.tensor([float("inf") if c is None else float(c) for c in clip], dtype=torch.float32)
-
-
-class _Clamp(nn.Module):
-  """clamp(x, -bound, bound) per column, as the env's observe kernel applies it (Max and Min in the graph)."""
-
-  def __init__(self, bound: torch.Tensor):
-    super().__init__()
-    self.register_buffer("bound", bound)
-
-  def forward(self, x: torch.Tensor) -> torch.Tensor:
-    return torch.minimum(torch.maximum(x, -self.bound), self.bound)
-
-
-class DiscriminatorGraph(nn.Module):
-  """features -> logits, clipping observation features as the env did before the discriminator saw them."""
-
-  def __init__(self, agent: DIAYNAgent, clip: list[float | None]):
-    super().__init__()
-    feat = agent.features
-    bound = None if feat.kind == "xy" else _bounds([clip[i] for i in (feat.indices or range(agent.obs_dim))])
-    self.clamp = _Clamp(bound) if bound is not None else nn.Identity()
-    self.discriminator = agent.discriminator
-
-  def forward(self, features: torch.Tensor) -> torch.Tensor:
-    return self.discriminator(self.clamp(features))
-
-
-class PolicyGraph(nn.Module):
-  """(obs, skill) -> deterministic action, plus the Gaussian's pre-tanh mean and log-std.
-
-  Observation entries the env clips (hopper's velocities, ant's contact forces) are clipped first,
-  so a caller that computes the observation from MuJoCo state gets the action the trained policy
-  would take.
-
-  The first layer's one-hot columns are folded into a [K, H] table that the skill indexes
-  (obs @ W_obs + table[z] equals concat(obs, one_hot(z)) @ W + b), which removes the one-hot
-  ops and a third of the first layer's work from the graph.
-  """
-
-  def __init__(self, agent: DIAYNAgent, clip: list[float | None] | None = None):
-    super().__init__()
-    actor, obs_dim = agent.actor, agent.obs_dim
-    bound = _bounds(clip or [None] * obs_dim)
-    self.clamp = _Clamp(bound) if bound is not None else nn.Identity()
-    first = actor.trunk[0]
-    self.obs_layer = nn.Linear(obs_dim, first.out_features, bias=False)
-    with torch.no_grad():
-      self.obs_layer.weight.copy_(first.weight[:, :obs_dim])
-    self.register_buffer("skill_table", (first.weight[:, obs_dim:].T + first.bias).detach().clone())
-    self.rest = actor.trunk[1:]
-    self.actor = actor  # for its heads; the trunk's first layer is replaced above
-    # Symmetric unit bounds (most envs) need no rescaling: two graph nodes fewer per call.
-    self.rescale = not (bool((actor.action_scale == 1).all()) and bool((actor.action_bias == 0).all()))
-
-  def forward(self, obs: torch.Tensor, skill: torch.Tensor):
-    # addmm exports as one Gemm whose C input is the skill's row (no separate Add node)
-    obs = self.clamp(obs)
-    first = torch.addmm(nn.functional.embedding(skill, self.skill_table), obs, self.obs_layer.weight.T)
-    mean, log_std = self.actor.heads(self.rest(first))
-    action = torch.tanh(mean)
-    if self.rescale:
-      action = action * self.actor.action_scale + self.actor.action_bias
-    return action, mean, log_std
-
-
-def _export_onnx(module: nn.Module, args: tuple, inputs: list[str], outputs: list[str], path: pathlib.Path, meta: dict):
-  """Export to an in-memory model (the exporter's own writes would fail in its own words on a full disk), scrub
-  it, and write it to `path`."""
-  batch = torch.export.Dim("batch", min=1)
-  # The exporter narrates its passes on stdout/stderr and through logging; keep the CLI quiet.
-  quiet = [logging.getLogger(name) for name in ("onnxscript", "onnx_ir", "torch.onnx")]
-  levels = [q.level for q in quiet]
-  for q in quiet:
-    q.setLevel(logging.ERROR)
-  with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-    warnings.simplefilter("ignore")
-    program = torch.onnx.export(
-      module.eval(), args, None, input_names=inputs, output_names=outputs,
-      dynamic_shapes={name: {0: batch} for name in inputs}, opset_version=OPSET, dynamo=True,
-    )  # fmt: skip
-  for q, level in zip(quiet, levels):
-    q.setLevel(level)
-  model = program.model_proto
-  _scrub(model)
-  model.ir_version = min(model.ir_version, IR_VERSION)
-  for key, value in meta.items():
-    model.metadata_props.add(key=key, value=json.dumps(value))
-  onnx.checker.check_model(model, full_check=True)
-  raw = model.SerializeToString()
-  if _ABS_PATH.search(raw):
-    raise RuntimeError(f"{path.name}: a local file path survived scrubbing; refusing to write it")
-  path.write_bytes(raw)
-
-
-def _scrub(model: onnx.ModelProto) -> None:
-  """Drop exporter debug info (stack traces, source paths, node names of the python module)."""
-  del model.metadata_props[:]
-  model.doc_string = ""
-  model.producer_name, model.producer_version = "diayn-warp", ""
-
-  def graph(g):
-    g.doc_string = ""
-    del g.metadata_props[:]
-    for v in (*g.input, *g.output, *g.value_info):
-      v.doc_string = ""
-      del v.metadata_props[:]
-    for init in g.initializer:
-      del init.metadata_props[:]
-    for node in g.node:
-      node.doc_string = ""
-      del node.metadata_props[:]
-      for attr in node.attribute:
-        if attr.g.node:
-          graph(attr.g)
-        for sub in attr.graphs:
-          graph(sub)
-
-  graph(model.graph)
-  for fn in model.functions:
-    fn.doc_string = ""
-    del fn.metadata_props[:]
-    for node in fn.node:
-      node.doc_string = ""
-      del node.metadata_props[:]
 
 
 def _sha256(path: pathlib.Path) -> str:
@@ -264,14 +143,15 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
   with staging.staging_folder(out.parent) as stage, _naming(out, stage):
     tmp = stage / "bundle"
     tmp.mkdir()
-    _export_onnx(
-      PolicyGraph(agent, clip), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
-      ["action", "mean", "log_std"], tmp / "policy.onnx", key_facts,
+    export_onnx(
+      PolicyGraph(agent, clip), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), list(POLICY_INPUTS),
+      list(POLICY_OUTPUTS), tmp / POLICY, key_facts,
     )  # fmt: skip
-    _export_onnx(DiscriminatorGraph(agent, clip), (torch.zeros(2, feat.dim),), ["features"], ["logits"], tmp / "discriminator.onnx", key_facts)
+    export_onnx(DiscriminatorGraph(agent, clip), (torch.zeros(2, feat.dim),), list(DISCRIMINATOR_INPUTS), list(DISCRIMINATOR_OUTPUTS),
+                tmp / DISCRIMINATOR, key_facts)
     tensors = agent.prefixed_tensors(("actor", "critic", "critic_target", "discriminator"))
     tensors["log_alpha"] = agent.log_alpha.detach().reshape(1).contiguous()
-    (tmp / "weights.safetensors").write_bytes(canonical_safetensors(tensors, {"format": "pt", "schema": SCHEMA}))
+    (tmp / WEIGHTS).write_bytes(canonical_safetensors(tensors, {"format": "pt", "schema": SCHEMA}))
     manifest = {
       "schema": SCHEMA,
       "schema_version": SCHEMA_VERSION,
@@ -296,7 +176,7 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
       "versions": _versions(),
       "files": {name: _sha256(tmp / name) for name in MODEL_FILES},
     }  # fmt: skip
-    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
     for f in tmp.iterdir():  # safetensors writes 0600; a bundle is meant to be shared
       os.chmod(f, FILE_MODE)
     if as_zip:
@@ -426,24 +306,9 @@ def export(source: str | os.PathLike, out: str | os.PathLike) -> pathlib.Path:
   return write_bundle(agent, env_info, config, record, out, {"env_steps": state["env_steps"], "updates": state["updates"]})
 
 
-def agent_from_state(state: dict, config: TrainConfig, env_info: dict) -> DIAYNAgent:
-  features = FeatureSpec.resolve(config.disc, env_info["obs_names"])
-  agent = DIAYNAgent(len(env_info["obs_names"]), len(env_info["action_low"]), config.skills, features,
-                     np.array(env_info["action_low"]), np.array(env_info["action_high"]), config.sac, config.disc,
-                     "cpu")  # fmt: skip
-  try:
-    agent.load_state_dict(state["agent"])
-  except RuntimeError as exc:  # networks that do not match the checkpoint's own config: a damaged or edited file
-    raise ValueError(f"the checkpoint's networks do not match its config ({one_line(exc)}); export from an unedited "
-                     "checkpoint") from None  # fmt: skip
-  return agent
-
-
 def _export_bundle(source: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
   """Rebuild the agent from a bundle's weights and manifest, and write it as this version would."""
   from skill_library import SkillLibrary
-
-  from diayn_warp.uses.frozen import load_agent_weights, training_config
 
   lib = SkillLibrary.load(source)
   m = lib.manifest
