@@ -17,7 +17,7 @@ class SkillSampler:
       raise ValueError(f"skills must be >= 2 (got {num_skills})")
     self.env = env
     self.num_skills = num_skills
-    n, device = env.num_worlds, env._wp_device
+    n, device = env.num_worlds, env.wp_device
     self._skill = wp.zeros(n, dtype=wp.int32, device=device)
     self._rng = wp.zeros(n, dtype=wp.uint32, device=device)
     self._policy_obs = wp.zeros((n, env.obs_dim + num_skills), dtype=float, device=device)
@@ -31,13 +31,13 @@ class SkillSampler:
   def resample(self, everywhere: bool = False) -> None:
     """Draw new skills for worlds that just finished (all with everywhere) and rewrite the input."""
     env = self.env
-    done = self._all if everywhere else env._done
-    env._run(lambda: self.launch_resample(done))
+    done = self._all if everywhere else env.done_flags
+    env.run(lambda: self.launch_resample(done))
 
   def launch_resample(self, done: wp.array | None = None) -> None:
     """Issue the resampling launches on the current stream (default mask: the env's done flags)."""
     env = self.env
-    done = env._done if done is None else done
+    done = env.done_flags if done is None else done
     wp.launch(kernels.resample_skills, env.num_worlds, inputs=[self.num_skills, done], outputs=[self._rng, self._skill])
     self.write_policy_input()
 
@@ -46,7 +46,7 @@ class SkillSampler:
     wp.launch(
       kernels.write_policy_input,
       (env.num_worlds, env.obs_dim + self.num_skills),
-      inputs=[env.obs_dim, env._obs, self._skill],
+      inputs=[env.obs_dim, env.obs_array, self._skill],
       outputs=[self._policy_obs],
     )
 
@@ -57,7 +57,7 @@ class SkillSampler:
 
   def rewrite_policy_input(self) -> None:
     """Rewrite the policy input from the env's current observations, on the env's device and stream."""
-    self.env._run(self.write_policy_input)
+    self.env.run(self.write_policy_input)
 
 
 def policy_input(obs: torch.Tensor, skill: torch.Tensor, num_skills: int) -> torch.Tensor:

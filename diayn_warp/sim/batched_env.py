@@ -66,9 +66,9 @@ class BatchedEnv:
     self.action_low = mjm.actuator_ctrlrange[:, 0].astype(np.float32).copy()
     self.action_high = mjm.actuator_ctrlrange[:, 1].astype(np.float32).copy()
     layout = observation_layout(self.spec, mjm, self.spec.obs_blocks_fn(include_xy))
-    self.obs_names = [row[4] for row in layout]
-    self.obs_clip = [float(row[3]) for row in layout]  # the symmetric bound of each entry (inf: none)
-    self._needs_cvel = any(row[0] == int(ObsSource.CVEL) for row in layout)
+    self.obs_names = [row.name for row in layout]
+    self.obs_clip = [float(row.clip) for row in layout]  # the symmetric bound of each entry (inf: none)
+    self._needs_cvel = any(row.source == ObsSource.CVEL for row in layout)
     self.obs_dim = len(layout)
     self.act_dim = self.nu
 
@@ -94,10 +94,10 @@ class BatchedEnv:
   # ----------------------------------------------------------------------------------- set-up
   def _allocate(self, layout) -> None:
     n = self.num_worlds
-    self._obs_source = wp.array([r[0] for r in layout], dtype=int)
-    self._obs_a = wp.array([r[1] for r in layout], dtype=int)
-    self._obs_b = wp.array([r[2] for r in layout], dtype=int)
-    self._obs_clip = wp.array([min(r[3], 3.0e38) for r in layout], dtype=float)
+    self._obs_source = wp.array([r.source for r in layout], dtype=int)
+    self._obs_a = wp.array([r.index_a for r in layout], dtype=int)
+    self._obs_b = wp.array([r.index_b for r in layout], dtype=int)
+    self._obs_clip = wp.array([min(r.clip, 3.0e38) for r in layout], dtype=float)
     self._action = wp.zeros((n, self.nu), dtype=float)
     self._obs = wp.zeros((n, self.obs_dim), dtype=float)
     self._final_obs = wp.zeros((n, self.obs_dim), dtype=float)
@@ -194,6 +194,40 @@ class BatchedEnv:
           body()
       else:
         body()
+
+  # ----------------------------------------------------------------------- seams for other modules
+  # What diayn/ (skills), train/ and sim/bench.py use of the env's Warp side, under public names.
+  @property
+  def wp_device(self) -> wp.context.Device:
+    """The Warp device the worlds live on."""
+    return self._wp_device
+
+  @property
+  def stream(self) -> wp.Stream | None:
+    """The Warp stream the env's launches and graphs run on (None on the CPU)."""
+    return self._stream
+
+  @property
+  def done_flags(self) -> wp.array:
+    """Per-world flags (Warp bool) of the worlds that finished in the last step and were reset."""
+    return self._done
+
+  @property
+  def obs_array(self) -> wp.array:
+    """The current observations as the Warp array that `obs` views."""
+    return self._obs
+
+  def run(self, body) -> None:
+    """Run Warp launches on this env's stream, ordered after and before the caller's torch work."""
+    self._run(body)
+
+  def physics(self) -> None:
+    """frame_skip bare `mjw.step`s of every world, nothing else (issue inside `run` or a capture)."""
+    self._physics()
+
+  def record_graph(self, body):
+    """`body`'s launches captured on this env's stream and device, as a Warp graph."""
+    return self._record_graph(body)
 
   # ----------------------------------------------------------------------------- the step
   def _physics(self) -> None:

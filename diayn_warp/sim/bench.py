@@ -9,14 +9,14 @@ from __future__ import annotations
 import json
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 import warp as wp
 
+from diayn_warp.cli_configs import BenchEnvConfig  # noqa: F401  (the command's config, importable without torch)
 from diayn_warp.sim.batched_env import BatchedEnv
 from diayn_warp.sim.devices import resolve_device
-from diayn_warp.cli_configs import BenchEnvConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 def _timed(fn, steps: int, sync) -> float:
@@ -32,9 +32,9 @@ def bare_physics(env: BatchedEnv) -> Callable[[], None]:
   """One call = frame_skip bare `mjw.step`s of env's worlds, nothing else; captured and replayed
   when the env step is (so the two are compared like with like)."""
   if not env.captured:
-    return lambda: env._run(env._physics)
-  graph = env._record_graph(env._physics)
-  return lambda: env._run(lambda: wp.capture_launch(graph, stream=env._stream))
+    return lambda: env.run(env.physics)
+  graph = env.record_graph(env.physics)
+  return lambda: env.run(lambda: wp.capture_launch(graph, stream=env.stream))
 
 
 def array_bytes(*objects) -> int:
