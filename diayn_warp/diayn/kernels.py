@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import warp as wp
 
+# No kernel here is differentiated: skip generating adjoint code (as mujoco_warp does), a shorter build.
+wp.set_module_options({"enable_backward": False})
+
 
 # Offsets of the per-world streams, so skill and action draws never coincide with each other's or
 # with the env's reset-noise draws (stream 0).

@@ -9,19 +9,13 @@ from __future__ import annotations
 
 import warp as wp
 
+from diayn_warp.sim.types import ObsSource, PositionSource  # IntEnums, compared to directly in the kernels
+
+# No kernel here is differentiated: skip generating adjoint code (as mujoco_warp does), a shorter build.
+wp.set_module_options({"enable_backward": False})
+
 # Beyond this magnitude a state counts as diverged, as in MuJoCo's mjMAXVAL check.
 INSTABILITY_LIMIT = 1.0e10
-
-POSITION_QPOS = wp.constant(0)
-POSITION_BODY_XPOS = wp.constant(1)
-POSITION_MASS_CENTER = wp.constant(2)
-
-SOURCE_QPOS = wp.constant(0)
-SOURCE_QVEL = wp.constant(1)
-SOURCE_CFRC_EXT = wp.constant(2)
-SOURCE_CINERT = wp.constant(3)
-SOURCE_CVEL = wp.constant(4)
-SOURCE_QFRC_ACTUATOR = wp.constant(5)
 
 
 @wp.kernel
@@ -59,10 +53,10 @@ def _world_xy(
   planar_xy: bool,
 ) -> wp.vec2:
   """The x-y position that the forward reward differentiates."""
-  if source == POSITION_BODY_XPOS:
+  if source == PositionSource.BODY_XPOS:
     p = xpos_in[worldid, main_body]
     return wp.vec2(p[0], p[1])
-  if source == POSITION_MASS_CENTER:
+  if source == PositionSource.MASS_CENTER:
     return _mass_center(body_mass, nbody, xipos_in, worldid)
   if planar_xy:
     return wp.vec2(qpos_in[worldid, 0], qpos_in[worldid, 1])
@@ -370,15 +364,15 @@ def _obs_entry(
   cvel_in: wp.array2d(dtype=wp.spatial_vector),
   qfrc_actuator_in: wp.array2d(dtype=float),
 ) -> float:
-  if source == SOURCE_QPOS:
+  if source == ObsSource.QPOS:
     return qpos_in[worldid, a]
-  if source == SOURCE_QVEL:
+  if source == ObsSource.QVEL:
     return qvel_in[worldid, a]
-  if source == SOURCE_CFRC_EXT:
+  if source == ObsSource.CFRC_EXT:
     return cfrc_ext_in[worldid, a][b]
-  if source == SOURCE_CINERT:
+  if source == ObsSource.CINERT:
     return cinert_in[worldid, a][b]
-  if source == SOURCE_CVEL:
+  if source == ObsSource.CVEL:
     return cvel_in[worldid, a][b]
   return qfrc_actuator_in[worldid, a]
 

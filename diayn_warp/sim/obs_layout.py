@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import mujoco
 import numpy as np
 
@@ -10,19 +12,29 @@ from diayn_warp.sim.types import EnvSpec, ObsBlock, ObsSource
 _PER_BODY_WIDTH = {ObsSource.CFRC_EXT: 6, ObsSource.CINERT: 10, ObsSource.CVEL: 6}
 
 
-def observation_layout(spec: EnvSpec, mjm: mujoco.MjModel, blocks: tuple[ObsBlock, ...]):
-  """Per-entry (source, index_a, index_b, clip, name) rows of the observation."""
+class ObsEntry(NamedTuple):
+  """One observation entry: where the observe kernel reads it and how it is clipped."""
+
+  source: int  # an ObsSource
+  index_a: int  # qpos / qvel index, or the body
+  index_b: int  # the component within the body's block (0 for qpos / qvel)
+  clip: float  # the symmetric bound (inf: none)
+  name: str
+
+
+def observation_layout(spec: EnvSpec, mjm: mujoco.MjModel, blocks: tuple[ObsBlock, ...]) -> list[ObsEntry]:
+  """One ObsEntry per observation entry, in order."""
   rows = []
   for block in blocks:
     if block.source in _PER_BODY_WIDTH:
       for body in range(block.start, mjm.nbody):
         body_name = mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_BODY, body) or f"body{body}"
         for k in range(_PER_BODY_WIDTH[block.source]):
-          rows.append((int(block.source), body, k, block.clip, f"{block.name}:{body_name}[{k}]"))
+          rows.append(ObsEntry(int(block.source), body, k, block.clip, f"{block.name}:{body_name}[{k}]"))
     else:
       size = mjm.nq if block.source == ObsSource.QPOS else mjm.nv
       for i in range(block.start, size):
-        rows.append((int(block.source), i, 0, block.clip, f"{block.name}[{i}]:{_dof_name(mjm, block.source, i)}"))
+        rows.append(ObsEntry(int(block.source), i, 0, block.clip, f"{block.name}[{i}]:{_dof_name(mjm, block.source, i)}"))
   return rows
 
 
