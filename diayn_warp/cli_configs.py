@@ -9,7 +9,16 @@ from typing import Annotated
 
 import tyro
 
-from diayn_warp.checks import appendable_file, at_least, batch_fits_buffer, even, output_folder, positive, seed_in_range, within
+from diayn_warp.checks import (
+  appendable_file,
+  at_least,
+  batch_fits_buffer,
+  even,
+  output_folder,
+  positive,
+  seed_in_range,
+  within,
+)
 
 
 @dataclasses.dataclass

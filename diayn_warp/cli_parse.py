@@ -16,7 +16,6 @@ import tyro
 
 from diayn_warp.checks import flag
 
-
 # Numbers whose 'auto' (as other SAC tools spell it, ent_coef='auto') is a switch of its own here.
 _AUTO_SWITCHES = {"--sac.alpha": "--sac.autotune-alpha"}
 

@@ -52,7 +52,7 @@ def staging_folder(parent: pathlib.Path):
 
 def _in_use(folder: pathlib.Path) -> bool:
   try:
-    lock = open(folder / LOCK, "r")
+    lock = open(folder / LOCK)
   except FileNotFoundError:
     return time.time() - folder.stat().st_mtime < UNLOCKED_GRACE_S
   with lock:

@@ -6,7 +6,7 @@ import os
 import pathlib
 import re
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import onnxruntime as ort

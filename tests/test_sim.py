@@ -9,7 +9,6 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from diayn_warp.sim import quiet
 from diayn_warp.sim import (
   BatchedEnv,
   SimulationOverflowError,
@@ -18,6 +17,7 @@ from diayn_warp.sim import (
   env_names,
   get_spec,
   gym_id,
+  quiet,
   register,
 )
 

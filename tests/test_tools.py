@@ -76,7 +76,6 @@ def test_update_timeline_pairs_each_parts_marks_on_its_stream_and_names_the_stre
 
 def test_stream_priorities_name_a_stream_of_the_update_and_an_int():
   import pytest
-
   from profile_update import stream_priorities
 
   assert stream_priorities(["main=-1", "actor=-2", "main=0"]) == {"main": 0, "actor": -2}

@@ -28,9 +28,9 @@ import sys
 import tempfile
 import time
 
+import tool_args
 import torch
 import warp as wp
-import tool_args
 
 
 def _timed(fn, calls: int, sync) -> float:

@@ -11,9 +11,9 @@ vs eager exceeds max(1e-5, 10 x that floor).
 
 import sys
 
+import tool_args
 import torch
 import warp as wp
-import tool_args
 
 
 def main() -> int:

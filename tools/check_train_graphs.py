@@ -20,9 +20,9 @@ for the weights, optimizer state and sums.
 import sys
 import tempfile
 
+import tool_args
 import torch
 import warp as wp
-import tool_args
 
 CHECK_BATCH = 512  # rows per update in the update checks
 

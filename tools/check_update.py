@@ -26,8 +26,8 @@ import dataclasses
 import itertools
 import sys
 
-import torch
 import tool_args
+import torch
 
 PRECISIONS, STAGES, LIBRARIES, ORDERS = ("fp32", "bf16"), ("eager", "compiled"), ("cublas", "cublaslt"), ("simultaneous", "sequential")
 # (weight-change relative norm, metric rtol, metric atol) vs `same` and vs `math`, by (precision, stages).

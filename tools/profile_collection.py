@@ -21,14 +21,13 @@ import statistics
 import sys
 import tempfile
 
+import tool_args
 import torch
 import warp as wp
-
-import tool_args
-from diayn_warp.diayn import SACConfig
 from bench_train import _timed, append_record, check_train_config, make_runner, with_fresh_actions
 from profile_update import kernel_totals, profiled_events
 
+from diayn_warp.diayn import SACConfig
 
 PARTS = ("physics", "env kernels", "collection's own")
 

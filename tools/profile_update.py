@@ -16,13 +16,18 @@ import sys
 import tempfile
 import time
 
+import tool_args
 import torch
 import warp as wp
+from bench_train import (
+  add_update_arguments,
+  append_record,
+  check_train_config,
+  check_update_arguments,
+  fill_replay,
+  make_runner,
+)
 from torch.profiler import ProfilerActivity, profile
-
-from bench_train import (add_update_arguments, append_record, check_train_config, check_update_arguments, fill_replay,
-                         make_runner)
-import tool_args
 
 # Substrings of the kernel names of cuBLAS / CUTLASS matrix products, inductor's Triton matrix-product
 # templates (autotuned; their epilogues hold the fused bias, ReLU, casts) and torch's CPU matmul ops.

@@ -7,7 +7,6 @@ import math
 import torch
 from torch import nn
 
-
 # Rows of 16 bytes in bf16: cuBLAS's fast kernels need aligned leading dimensions, and a 67-wide
 # input (17 obs + 50 skills) or 73-wide critic input sent each first layer to its slow unaligned ones.
 _ALIGN = 8

@@ -9,11 +9,11 @@ import torch
 
 from diayn_warp import outputs
 from diayn_warp.atomic import write_text
+from diayn_warp.cli_configs import BestSkillConfig  # noqa: F401  (the command's config, importable without torch)
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import make_task, task_env_name
-from diayn_warp.cli_configs import BestSkillConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 def best_skill(cfg: BestSkillConfig, path: pathlib.Path | None = None) -> dict:

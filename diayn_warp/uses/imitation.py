@@ -17,11 +17,11 @@ import torch
 
 from diayn_warp import outputs
 from diayn_warp.atomic import atomic_path, write_text
+from diayn_warp.cli_configs import ImitateConfig, MakeExpertsConfig  # noqa: F401  (the command's config, importable without torch)
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env, rollout
 from diayn_warp.uses.tasks import Task
-from diayn_warp.cli_configs import ImitateConfig, MakeExpertsConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 def _finite_as_float32(x: np.ndarray) -> bool:

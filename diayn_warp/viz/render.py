@@ -14,11 +14,11 @@ import tqdm
 
 from diayn_warp import outputs
 from diayn_warp.atomic import atomic_path
+from diayn_warp.cli_configs import RenderConfig  # noqa: F401  (the command's config, importable without torch)
 from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
 from diayn_warp.viz.gl import choose_backend
-from diayn_warp.cli_configs import RenderConfig  # noqa: F401  (the command's config, importable without torch)
 
 
 def resolve_bundle(source: str | pathlib.Path) -> pathlib.Path:

@@ -11,13 +11,13 @@ import pathlib
 import numpy as np
 
 from diayn_warp.atomic import write_text
+from diayn_warp.cli_configs import ReportConfig  # noqa: F401  (the command's config, importable without torch)
 from diayn_warp.sim import get_spec, resolve_device
 from diayn_warp.sim.types import MovingMeasure, MovingRule
 from diayn_warp.train.evaluate import FAR_DISTANCE
 from diayn_warp.uses.frozen import FrozenSkills, training_config
 from diayn_warp.viz import plots
 from diayn_warp.viz.render import RenderConfig, record_states, render, resolve_bundle
-from diayn_warp.cli_configs import ReportConfig  # noqa: F401  (the command's config, importable without torch)
 
 log = logging.getLogger(__name__)
 
