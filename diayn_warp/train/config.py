@@ -85,7 +85,7 @@ class TrainConfig:
   progress: bool = True
   """Show a progress bar."""
   export: bool = True
-  """Write the skill bundle RUN_DIR/library.skills at the end of the run (the diayn-warp train command does; from Python, call diayn_warp.export.export(result.checkpoint, path) after train)."""
+  """Write the skill bundle RUN_DIR/library.skills at the end of the run (the diayn-warp train command does; from Python, call diayn_warp.bundle.export(result.checkpoint, path) after train)."""
   report: bool = True
   """Write RUN_DIR/report.html (curves, per-skill table, trace plot) after the export (the command does; from Python: diayn_warp.viz.report.report)."""
   cuda_graphs: bool = True
@@ -99,7 +99,7 @@ class TrainConfig:
   compile_update: bool = False
   """torch.compile the update's inputs and its critic, actor and discriminator losses (fewer, fused kernels; compiling takes a minute or more at the first update)."""
   compile_autotune: bool = False
-  """With --compile-update on CUDA: benchmark Triton matrix-product templates with fused epilogues against cuBLAS while compiling (inductor's max_autotune_gemm; a few minutes more compile; faster at 9e48847, slower since 238b469 on an H100: docs/benchmarks.md)."""
+  """With --compile-update on CUDA: benchmark Triton matrix-product templates with fused epilogues against cuBLAS while compiling (inductor's max_autotune_gemm; a few minutes more compile; on an H100 the update is slower with it than without: docs/benchmarks.md)."""
   cublaslt: bool = False
   """On CUDA, prefer cuBLASLt to cuBLAS for matrix products (torch.backends.cuda.preferred_blas_library; for the whole process)."""
   torch_threads: int | None = None
