@@ -14,7 +14,6 @@ from collections.abc import Callable
 import torch
 import warp as wp
 
-from diayn_warp.cli_configs import BenchEnvConfig  # noqa: F401  (the command's config, importable without torch)
 from diayn_warp.sim.batched_env import BatchedEnv
 from diayn_warp.sim.devices import resolve_device
 
@@ -96,7 +95,8 @@ def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, wa
   return result
 
 
-def run(config: BenchEnvConfig) -> list[dict]:
+def run(config) -> list[dict]:
+  """The bench-env command (config: cli_configs.BenchEnvConfig, which sim does not import: the CLI sits above it)."""
   config.validate()
   device = resolve_device(config.device)
   results = []
