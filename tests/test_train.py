@@ -765,28 +765,6 @@ def test_a_run_cut_short_lets_go_of_its_folder_once_the_checkpoint_being_written
   Runner(TrainConfig(resume=str(tmp_path / "cut"), progress=False))._lock.release()  # not refused as in use
 
 
-def test_the_locomotion_preset_fills_what_the_command_line_left_out():
-  """--preset auto (the default) gives half_cheetah and ant on CUDA the locomotion study's settings;
-  a flag given on the command line (or, from Python, a value away from its default) wins, and the
-  preset's feature indices go only with its own --disc.input. CPU runs and point_nav keep the
-  plain defaults; asking for the preset where it does not apply is an error naming the fix."""
-  from diayn_warp.diayn import DiscriminatorConfig
-  from diayn_warp.train.config import LOCOMOTION
-
-  cheetah = TrainConfig(env="half_cheetah").with_preset("cuda")
-  assert (cheetah.worlds, cheetah.updates_per_iteration, cheetah.compile_update, cheetah.sac.autotune_alpha) == (1024, 8, True, True)
-  assert (cheetah.disc.input, cheetah.disc.indices) == (LOCOMOTION["half_cheetah"]["disc.input"], LOCOMOTION["half_cheetah"]["disc.indices"])
-  given = TrainConfig(env="half_cheetah", worlds=4096).with_preset("cuda", {"worlds", "disc.input"})
-  assert (given.worlds, given.disc.input, given.disc.indices, given.updates_per_iteration) == (4096, "obs", (), 8)
-  xy = TrainConfig(env="ant", disc=DiscriminatorConfig(input="xy")).with_preset("cuda")
-  assert (xy.disc.input, xy.disc.indices, xy.skills) == ("xy", (), 10)
-  assert TrainConfig(env="half_cheetah", preset="none").with_preset("cuda") == TrainConfig(env="half_cheetah", preset="none")
-  for env, device in (("half_cheetah", "cpu"), ("point_nav", "cuda")):
-    assert TrainConfig(env=env).with_preset(device) == TrainConfig(env=env)
-  with pytest.raises(ValueError, match="--preset locomotion is for a CUDA device"):
-    TrainConfig(env="ant", preset="locomotion").with_preset("cpu")
-
-
 def test_a_train_on_a_full_disk_is_one_line_naming_the_file_it_could_not_write(tmp_path, monkeypatch, capsys):
   """torch.save reports a failed write as a RuntimeError about stream positions: the run ended in a 46-line
   traceback naming no file. The disk fills when the first checkpoint is handed over (RLIMIT_FSIZE fails the

@@ -16,7 +16,7 @@ DEVICE=${DEVICE:-cuda}
 # 1024 worlds x 8 updates per collected batch: the update-to-data ratio that made ant skills walk
 # apart (docs/results.md); the fast update (compiled, bf16, cuBLASLt).
 read -r -a FAST <<< "${FAST---compile-update --bf16 --cublaslt}"  # FAST= on the CPU
-COMMON=(--preset none --device "$DEVICE" --worlds "${WORLDS:-1024}" --updates-per-iteration "${UTD:-8}" "${FAST[@]}" --no-save-buffer --eval-episodes-per-skill 1 --eval-steps 1000 --log-interval "${LOG_INTERVAL:-2000000}"
+COMMON=(--device "$DEVICE" --worlds "${WORLDS:-1024}" --updates-per-iteration "${UTD:-8}" "${FAST[@]}" --no-save-buffer --eval-episodes-per-skill 1 --eval-steps 1000 --log-interval "${LOG_INTERVAL:-2000000}"
         --no-progress --no-report --time-limit "$SECONDS_LIMIT" --out "$RUNS")
 HC=(--env half_cheetah --skills 50)
 ANT=(--env ant --skills 10)

@@ -9,7 +9,6 @@ import time
 import types
 import typing
 from collections.abc import Callable, Collection
-from typing import Literal, get_args
 
 from diayn_warp.checks import at_least, at_most, batch_fits_buffer, flag, output_folder, seed_in_range
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
@@ -21,17 +20,6 @@ _PRESETS = {
   "cuda": dict(worlds=4096, batch_size=4096, updates_per_iteration=1, learning_starts=100_000, buffer_size=1_000_000),
 }
 _POINT_NAV = dict(skills=6, steps=20_000, log_interval=4_000)
-# --preset locomotion, per env (CUDA only): the settings of docs/results.md's locomotion study that
-# made skills move. Top-level fields, then "sac." / "disc." ones.
-LOCOMOTION = {
-  "half_cheetah": {"worlds": 1024, "updates_per_iteration": 8, "compile_update": True, "bf16": True, "cublaslt": True,
-                   "sac.autotune_alpha": True, "disc.input": "indices", "disc.indices": (8,)},
-  "ant": {"skills": 10, "worlds": 1024, "updates_per_iteration": 8, "compile_update": True, "bf16": True, "cublaslt": True,
-          "sac.autotune_alpha": True, "disc.input": "indices", "disc.indices": (13, 14)},
-}  # fmt: skip
-LOCOMOTION["cheetah_hurdle"] = LOCOMOTION["half_cheetah"]
-Preset = Literal["auto", "locomotion", "none"]
-PRESETS: tuple[str, ...] = get_args(Preset)
 
 
 @dataclasses.dataclass
@@ -104,38 +92,11 @@ class TrainConfig:
   """On CUDA, prefer cuBLASLt to cuBLAS for matrix products (torch.backends.cuda.preferred_blas_library; for the whole process)."""
   torch_threads: int | None = None
   """torch's CPU threads on a CPU run (for the whole process); default: $DIAYN_WARP_TORCH_THREADS, else 1, beside Warp's single-threaded CPU kernels (docs/benchmarks.md). GPU runs keep torch's default."""
-  preset: Preset = "auto"
-  """Settings the run starts from, under the flags given: locomotion (skills that move, on CUDA: half_cheetah, cheetah_hurdle, ant; docs/results.md), none (this help's defaults), or auto: locomotion where it applies."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 
-  def preset_settings(self, device: str) -> dict:
-    """The preset's settings for this env on `device` ({} where none applies)."""
-    if self.preset not in PRESETS:
-      raise ValueError(f"--preset must be one of {', '.join(PRESETS)} (got {self.preset!r})")
-    applies = device.startswith("cuda") and self.env in LOCOMOTION
-    if self.preset == "locomotion" and not applies:
-      where = "a CUDA device" if self.env in LOCOMOTION else f"half_cheetah, cheetah_hurdle or ant (not {self.env})"
-      raise ValueError(f"--preset locomotion is for {where}; drop it, or pass --preset none")
-    return dict(LOCOMOTION[self.env]) if self.preset != "none" and applies else {}
-
-  def with_preset(self, device: str, given: Collection[str] = ()) -> TrainConfig:
-    """A copy with the preset's settings where the command line gave none (`given`: the fields it
-    set, as "disc.input"; from Python, where the field holds its default)."""
-    settings = self.preset_settings(device)
-    default, cfg = TrainConfig(), dataclasses.replace(self, sac=dataclasses.replace(self.sac), disc=dataclasses.replace(self.disc))
-    for key, value in settings.items():
-      group, _, name = key.rpartition(".")
-      target, base = (getattr(cfg, group), getattr(default, group)) if group else (cfg, default)
-      if key not in given and getattr(target, name) == getattr(base, name):
-        if key == "disc.indices" and cfg.disc.input != "indices":
-          continue  # the preset's feature indices go with its --disc.input only
-        setattr(target, name, value)
-    return cfg
-
-  def resolved(self, given: Collection[str] = ()) -> TrainConfig:
-    """A copy with every default filled in for this env and device (the preset's first, under the
-    fields in `given`), validated."""
+  def resolved(self) -> TrainConfig:
+    """A copy with every default filled in for this env and device, validated."""
     from diayn_warp.sim import get_spec, resolve_device  # here: the CLI parses with this module before importing warp
 
     spec = get_spec(self.env)  # raises UnknownEnvError naming the choices
@@ -151,7 +112,7 @@ class TrainConfig:
     preset.update(skills=50, steps=50_000_000)
     if self.env == "point_nav":
       preset.update(_POINT_NAV)
-    cfg = dataclasses.replace(self.with_preset(device, given), device=device)
+    cfg = dataclasses.replace(self, device=device)
     for key, value in preset.items():
       if getattr(cfg, key, None) is None:
         setattr(cfg, key, value)

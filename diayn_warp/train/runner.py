@@ -58,7 +58,7 @@ class Runner:
     if config.resume is not None:
       cfg, run_dir, resume_from, state = _resumed(config, given)
     else:
-      cfg = config.resolved(given)
+      cfg = config.resolved()
       run_dir = pathlib.Path(cfg.out) / cfg.run_name
       if checkpoint.checkpoints(run_dir):
         raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
