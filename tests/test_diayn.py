@@ -131,7 +131,7 @@ def test_skill_streams_are_not_the_envs_reset_noise_streams():
   n, seed = 256, 7
   noise, skills = (wp.zeros(n, dtype=wp.uint32, device="cpu") for _ in range(2))
   every = wp.full(n, True, dtype=wp.bool, device="cpu")
-  wp.launch(sim_kernels.init_rng, n, inputs=[seed, every], outputs=[noise], device="cpu")  # as reset(seed) seeds them
+  wp.launch(sim_kernels.init_rng, n, inputs=[seed, 0, every], outputs=[noise], device="cpu")  # as reset(seed) seeds them
   wp.launch(diayn_kernels.init_world_rng, n, inputs=[seed, diayn_kernels.SKILL_STREAM], outputs=[skills], device="cpu")
   noise, skills = noise.numpy(), skills.numpy()
   assert len(set(noise.tolist())) == len(set(skills.tolist())) == n  # one stream per world in each

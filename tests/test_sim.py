@@ -70,6 +70,21 @@ def test_reset_noise_follows_the_seed(cheetah):
   assert torch.unique(cheetah.qpos[:, 1]).numel() == 4
 
 
+def test_envs_with_first_worlds_draw_the_reset_noise_of_one_larger_env():
+  """Distributed training gives each process's env its first_world: together they start as one env
+  of all their worlds, so no two processes draw the same noise."""
+  whole = BatchedEnv(name="half_cheetah", num_worlds=4, device="cpu", seed=3)
+  parts = [BatchedEnv(name="half_cheetah", num_worlds=2, device="cpu", seed=3, first_world=first) for first in (0, 2)]
+  assert torch.equal(torch.cat([part.rng_state for part in parts]), whole.rng_state)
+  assert torch.equal(torch.cat([part.qpos for part in parts]), whole.qpos)
+  parts[1].reset(seed=5)
+  whole.reset(seed=5)
+  assert torch.equal(parts[1].qvel, whole.qvel[2:])
+  for first in (-1, 2**31 - 2, 1.0):
+    with pytest.raises(ValueError, match=r"^first_world must be an integer in \[0, 2\*\*31 - num_worlds\) "):
+      BatchedEnv(name="point_nav", num_worlds=2, device="cpu", first_world=first)
+
+
 def test_reset_noise_distribution_matches_v5():
   env = BatchedEnv(name="point_nav", num_worlds=512, device="cpu", seed=0)
   qpos0 = torch.as_tensor(env.mj_model.qpos0, dtype=torch.float32)

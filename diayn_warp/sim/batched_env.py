@@ -366,7 +366,8 @@ class BatchedEnv:
 
   def _seed_worlds(self, seed: int) -> None:
     """Seed the noise streams of the worlds whose `done` flag is set (those about to reset)."""
-    wp.launch(kernels.init_rng, self.num_worlds, inputs=[seed, self._done], outputs=[self._rng], device=self._wp_device)
+    wp.launch(kernels.init_rng, self.num_worlds, inputs=[seed, self.config.first_world, self._done], outputs=[self._rng],
+              device=self._wp_device)  # fmt: skip
 
   def set_state(self, qpos, qvel, qacc_warmstart=None) -> None:
     """Put every world in the given state (as Gymnasium's set_state) and observe it."""

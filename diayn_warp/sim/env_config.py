@@ -20,6 +20,8 @@ class EnvConfig:
   """'cuda', 'cuda:N' or 'cpu'; default: cuda when available, else cpu."""
   seed: int = 0
   """Seed of the per-world reset-noise streams."""
+  first_world: int = 0
+  """Index of the first of these worlds among the worlds of several envs, one per training process: world i draws the reset noise of world first_world + i, so no two processes repeat each other."""
   max_episode_steps: int | None = None
   """Time limit in env steps; default: the env's (1000 for the Gymnasium envs, as in v5)."""
   include_xy: bool | None = None
@@ -42,6 +44,8 @@ class EnvConfig:
       raise TypeError(f"num_worlds must be an integer (got {type(self.num_worlds).__name__} {self.num_worlds!r})")
     if self.num_worlds < 1:
       raise ValueError(f"num_worlds must be >= 1 (got {self.num_worlds})")
+    if not is_integer(self.first_world) or not 0 <= self.first_world <= 2**31 - 1 - self.num_worlds:
+      raise ValueError(f"first_world must be an integer in [0, 2**31 - num_worlds) (got {self.first_world!r})")  # int32 offsets
     if self.max_episode_steps is not None and self.max_episode_steps < 1:
       raise ValueError(f"max_episode_steps must be >= 1 (got {self.max_episode_steps})")
     for field in ("nconmax", "njmax"):

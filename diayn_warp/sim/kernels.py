@@ -25,10 +25,10 @@ SOURCE_QFRC_ACTUATOR = wp.constant(5)
 
 
 @wp.kernel
-def init_rng(seed: int, reset_in: wp.array(dtype=bool), rng_out: wp.array(dtype=wp.uint32)):
+def init_rng(seed: int, first_world: int, reset_in: wp.array(dtype=bool), rng_out: wp.array(dtype=wp.uint32)):
   worldid = wp.tid()
   if reset_in[worldid]:  # a world outside a masked reset keeps its stream
-    rng_out[worldid] = wp.rand_init(seed, worldid)
+    rng_out[worldid] = wp.rand_init(seed, first_world + worldid)
 
 
 @wp.func
