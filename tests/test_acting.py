@@ -55,6 +55,10 @@ def test_draws_go_on_from_the_streams_state_and_repeat_from_the_same_seed():
   other = torch.empty(n, 3)
   ActionSampler(actor, n, "cpu", seed=4).launch(x, other)
   assert not torch.equal(other, first)
+  # A sampler of the last 16 worlds, at first_world 48 (one process of a distributed run), draws their noise.
+  tail = torch.empty(16, 3)
+  ActionSampler(actor, 16, "cpu", seed=3, first_world=48).launch(x[48:], tail)
+  assert torch.equal(tail, first[48:])
   with pytest.raises(ValueError, match=r"^actions of shape \(64, 2\): expected \[64, 3\] \(worlds, action dims\)$"):
     sampler.launch(x, torch.empty(n, 2))
 

@@ -84,6 +84,16 @@ def test_skill_resampling_is_uniform_and_follows_the_seed():
   assert torch.equal(sampler.policy_obs, torch.cat([env.obs, one_hot], dim=1))
 
 
+def test_the_skills_of_envs_with_first_worlds_are_those_of_one_larger_env():
+  """Each process of a distributed run draws the skills of its own worlds of one large env."""
+  whole = SkillSampler(BatchedEnv(name="point_nav", num_worlds=8, device="cpu"), 5, seed=2)
+  parts = [SkillSampler(BatchedEnv(name="point_nav", num_worlds=4, device="cpu", first_world=f), 5, seed=2) for f in (0, 4)]
+  for sampler in (whole, *parts):
+    sampler.resample(everywhere=True)
+  assert torch.equal(torch.cat([part.skill for part in parts]), whole.skill)
+  assert torch.equal(torch.cat([part.rng_state for part in parts]), whole.rng_state)
+
+
 def test_only_finished_worlds_get_new_skills():
   env = BatchedEnv(name="point_nav", num_worlds=32, device="cpu", max_episode_steps=3)
   sampler = SkillSampler(env, 50, seed=0)

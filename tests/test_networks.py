@@ -286,3 +286,40 @@ def test_a_normalized_discriminator_standardizes_its_input_with_running_statisti
   standardized = (x[:500] - x[:500].mean(0)) / x[:500].std(0, unbiased=False)
   assert torch.allclose(disc(x[:500]), plain(standardized), atol=1e-3)
   assert set(Discriminator(2, 5, (16,)).state_dict()) == set(plain.state_dict())  # off: no buffers, old bundles load
+
+
+def test_a_normalized_discriminators_stats_hook_gives_the_statistics_of_batches_together():
+  """Distributed training averages observe()'s moments over the processes (stats_hook): two
+  discriminators that each see half a batch then move as one that sees all of it, for features
+  of a small spread far from zero too."""
+  import copy
+
+  from diayn_warp.diayn.networks import Discriminator
+
+  g = torch.Generator().manual_seed(2)
+  x = torch.randn(256, 3, generator=g) * torch.tensor([0.01, 1.0, 0.2]) + torch.tensor([3.0, -1.0, 0.0])
+  x[128:] += torch.tensor([0.02, 0.5, 0.0])  # the halves differ: their own statistics are not the whole's
+  halves_rows, half_weights = (x[:128], x[128:]), torch.full((128,), 1 / 128)
+  whole = Discriminator(3, 4, (8,), normalize=True)
+  halves = [Discriminator(3, 4, (8,), normalize=True) for _ in range(2)]
+
+  def moments_of(disc, rows):  # what this half hands its hook, from a copy
+    seen = []
+    probe = copy.deepcopy(disc)
+    probe.stats_hook = seen.append
+    probe.observe(rows, half_weights)
+    return seen[0]
+
+  for _ in range(300):
+    whole.observe(x, torch.full((256,), 1 / 256))
+    mean_moments = sum(moments_of(half, rows) for half, rows in zip(halves, halves_rows)) / 2
+    for half, rows in zip(halves, halves_rows):
+      half.stats_hook = lambda moments: moments.copy_(mean_moments)  # the all-reduce's average
+      half.observe(rows, half_weights)
+  for half in halves:
+    assert torch.allclose(half.feature_mean, whole.feature_mean, rtol=1e-6)
+    assert torch.allclose(half.feature_var, whole.feature_var, rtol=1e-5)
+  alone = Discriminator(3, 4, (8,), normalize=True)
+  for _ in range(300):
+    alone.observe(x[:128], half_weights)
+  assert not torch.allclose(alone.feature_var, whole.feature_var, rtol=0.1)  # one half's own statistics are not

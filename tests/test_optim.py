@@ -388,3 +388,39 @@ def test_flat_adam_left_as_it_was_by_a_refused_state_and_a_load_drops_a_begun_st
   _train(ref, ref_opt, 1, seed=3)
   assert float(opt.state[ours[0].weight]["step"]) == float(ref_opt.state[ref[0].weight]["step"]) == 3.0
   assert _max_diff(ours, ref) == 0.0
+
+
+@pytest.mark.parametrize("warp_kernel", [True, False], ids=["warp-kernels", "torch-ops"])
+def test_flat_adam_steps_with_the_flat_gradient_its_hook_rewrote(warp_kernel):
+  """grad_hook (distributed training's averaging) sees every gradient in the buffer's layout, the
+  padding zero, and the step takes what it leaves: here one weight's gradient negated and the
+  scale's zeroed, as a reference that edits its .grad before the step."""
+  hooked, ref = _net(0), _net(0)
+  opt = FlatAdam(hooked.parameters(), lr=1e-2, warp_kernel=warp_kernel)
+  seen = []
+
+  def edit(grad):
+    seen.append(grad.clone())
+    scale, weight, _, _, _ = opt.flat.views(grad)  # in the order of parameters()
+    weight.neg_()
+    scale.zero_()
+
+  opt.grad_hook = edit
+  ref_opt = FlatAdam(ref.parameters(), lr=1e-2, warp_kernel=warp_kernel)
+  g = torch.Generator().manual_seed(1)
+  for _ in range(3):
+    x = torch.randn(64, 7, generator=g)
+    for net, o in ((hooked, opt), (ref, ref_opt)):
+      o.zero_grad()
+      _loss(net, x).backward()
+      if net is ref:
+        ref[0].weight.grad.neg_()
+        ref.scale.grad.zero_()
+      o.step()
+  assert len(seen) == 3 and seen[0].shape == opt.flat.buffer.shape
+  assert all(view.abs().sum() > 0 for view in opt.flat.views(seen[0]))  # every parameter's gradient, in place
+  padding = torch.ones_like(seen[0], dtype=torch.bool)
+  for view in opt.flat.views(padding):
+    view.fill_(False)
+  assert padding.any() and not seen[0][padding].any()
+  assert _max_diff(hooked, ref) < 1e-6 and hooked.scale == torch.tensor(0.7)  # a zero gradient leaves it

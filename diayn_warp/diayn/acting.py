@@ -17,13 +17,14 @@ from diayn_warp.sim.streams import launch_stream, warp_device
 class ActionSampler:
   """a ~ pi(. | s, z) for `num_worlds` rows at once, written into a given [num_worlds, act_dim] array."""
 
-  def __init__(self, actor: Actor, num_worlds: int, device: torch.device | str, seed: int):
+  def __init__(self, actor: Actor, num_worlds: int, device: torch.device | str, seed: int, first_world: int = 0):
+    """first_world: as the env's (EnvConfig): world i draws the noise of world first_world + i."""
     self.actor = actor
     self.device = torch.device(device)
     self._wp_device = warp_device(self.device)
     self._rng = wp.zeros(num_worlds, dtype=wp.uint32, device=self._wp_device)
     self.rng_state = wp.to_torch(self._rng)
-    wp.launch(kernels.init_world_rng, num_worlds, inputs=[seed, kernels.ACTION_STREAM], outputs=[self._rng],
+    wp.launch(kernels.init_world_rng, num_worlds, inputs=[seed, kernels.ACTION_STREAM + first_world], outputs=[self._rng],
               device=self._wp_device)  # fmt: skip
 
   @torch.no_grad()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import torch
 from torch import nn
@@ -282,6 +283,9 @@ class Discriminator(nn.Module):
     super().__init__()
     self.net = mlp(feat_dim, hidden, num_skills)
     self.normalize = normalize
+    # Called with the batch's first two moments [2, feat_dim] to change in place: distributed
+    # training averages them over the processes, whose statistics then stay alike.
+    self.stats_hook: Callable[[torch.Tensor], None] | None = None
     if normalize:
       self.register_buffer("feature_mean", torch.zeros(feat_dim))
       self.register_buffer("feature_var", torch.ones(feat_dim))
@@ -300,5 +304,12 @@ class Discriminator(nn.Module):
     w = weights[:, None].to(self.feature_mean.dtype)
     mean = (features.float() * w).sum(0)
     var = ((features.float() - mean) ** 2 * w).sum(0)
+    if self.stats_hook is not None:  # the mean and variance of every process's batch together
+      # Moments about the running mean (alike on every process): small once it follows the
+      # features, so the variance is no difference of two large numbers.
+      shift = mean - self.feature_mean
+      moments = torch.stack([shift, var + shift * shift])
+      self.stats_hook(moments)
+      mean, var = self.feature_mean + moments[0], (moments[1] - moments[0] * moments[0]).clamp_min(0.0)
     self.feature_mean.lerp_(mean, self.STATS_RATE)
     self.feature_var.lerp_(var, self.STATS_RATE)

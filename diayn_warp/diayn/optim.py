@@ -13,6 +13,7 @@ on another stream, off the update's critical path.
 from __future__ import annotations
 
 from collections import defaultdict
+from typing import Callable
 
 import torch
 import warp as wp
@@ -87,6 +88,11 @@ class FlatAdam(torch.optim.Optimizer):
   given new Parameter objects needs a new optimizer. Its state_dict has torch.optim.Adam's layout
   (per-parameter step, exp_avg, exp_avg_sq), so checkpoints load either way. The step count lives
   on the device and the step makes no host sync: a CUDA graph can capture it.
+
+  `grad_hook`, when set, is called in each step with the flat gradient (every parameter's gathered
+  into one buffer laid out like the weights), on the step's stream just before the update, and may
+  change it in place: distributed training averages it over the processes there, one collective
+  per network and step.
   """
 
   def __init__(self, params, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
@@ -114,6 +120,7 @@ class FlatAdam(torch.optim.Optimizer):
     self._tau = 0.0
     self._coefficients_pending = False
     self._grads_read: list[torch.Tensor] = []  # kept until the next step: the kernel reads them in place
+    self.grad_hook: Callable[[torch.Tensor], None] | None = None
     self._bind_state()
 
   def track(self, target: FlatParameters, tau: float) -> None:
@@ -193,7 +200,7 @@ class FlatAdam(torch.optim.Optimizer):
     group = self.param_groups[0]
     beta1, beta2 = group["betas"]
     if not self.warp_kernel:
-      self.flat.gather_grads(self._grad)
+      self._flat_grad()
       self._torch_step(float(group["lr"]), beta1, beta2, float(group["eps"]))
       if self._target is not None:
         self._target.buffer.lerp_(self.flat.buffer, self._tau)
@@ -212,12 +219,12 @@ class FlatAdam(torch.optim.Optimizer):
   def _grad_segments(self) -> tuple[int, list[int], list[int], list[int]]:
     """The segment count, and per segment the float32 gradient's address (0: none), its start in
     the buffer and its size, padded to the kernel's segment count. A segment is a parameter; a
-    network of more parameters than that has its gradients concatenated first (one kernel more)."""
+    network of more parameters than that, or one with a grad_hook, has its gradients concatenated
+    first (one kernel more)."""
     total = kernels.ADAM_GRAD_SEGMENTS
     params = self.flat.params
-    if len(params) > total:
-      self.flat.gather_grads(self._grad)
-      self._grads_read = [self._grad]
+    if len(params) > total or self.grad_hook is not None:
+      self._grads_read = [self._flat_grad()]
       ptrs, starts, sizes = [self._grad.data_ptr()], [0], [self._grad.numel()]
     else:
       grads = [None if p.grad is None else p.grad.detach().to(torch.float32).contiguous() for p in params]
@@ -226,6 +233,13 @@ class FlatAdam(torch.optim.Optimizer):
       starts, sizes = list(self.flat.offsets), [p.numel() for p in params]
     count, pad = len(ptrs), total - len(ptrs)
     return count, ptrs + [0] * pad, starts + [0] * pad, sizes + [0] * pad
+
+  def _flat_grad(self) -> torch.Tensor:
+    """Every parameter's gradient gathered into the flat gradient buffer, then through grad_hook."""
+    self.flat.gather_grads(self._grad)
+    if self.grad_hook is not None:
+      self.grad_hook(self._grad)
+    return self._grad
 
   def _torch_step(self, lr: float, beta1: float, beta2: float, eps: float) -> None:
     """torch's fused Adam on the flat buffers: on the CPU one multi-threaded pass (on CUDA its
