@@ -31,6 +31,13 @@ def clear_stopped_by() -> None:
   _stopped_by = None
 
 
+def note_stopped_by(signum: int) -> None:
+  """A loop stopped for a signal that reached another process of its run (distributed training)."""
+  global _stopped_by
+  if _stopped_by is None:
+    _stopped_by = signal.Signals(signum)
+
+
 class Terminated(KeyboardInterrupt):
   """SIGTERM outside a StopOnSignal loop: unwinds the program as Ctrl-C does (temp files go)."""
 
