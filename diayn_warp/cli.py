@@ -91,8 +91,9 @@ def _dispatch(config, args: list[str]) -> None:
 
   if isinstance(config, TrainConfig):
     result = train(config, given=fields_given(args[1:]))  # a --resume refuses what the command line sets
-    # Nothing to export before the first evaluation (a time limit shorter than one log interval).
-    finished = not result.interrupted and bool(result.last_record)
+    # Nothing to export before the first evaluation (a time limit shorter than one log interval);
+    # in a distributed run rank 0 exports for every rank.
+    finished = result.main and not result.interrupted and bool(result.last_record)
     if config.export and finished:
       print(f"skill bundle: {export(result.checkpoint, result.run_dir / 'library.skills')}", flush=True)
     if config.export and config.report and finished:
@@ -167,11 +168,18 @@ def _main(argv: list[str] | None) -> int:
     print(f"diayn-warp: error: {gl_error}", file=sys.stderr)
     return 2
 
+  from diayn_warp.train.distributed import PeerFailed, Refused
+
   interrupt.clear_stopped_by()
   stdout = _StdoutOutlivingItsReader(sys.stdout)
   try:
     with contextlib.redirect_stdout(stdout):
       _dispatch(config, args)
+  except Refused:  # another process of a distributed run printed the bad input's line
+    return 2
+  except PeerFailed as exc:  # not a bad input: the failing process printed its own error
+    print(f"diayn-warp: error: {exc}", file=sys.stderr)
+    return 1
   except (CliError, ValueError, BundleError, NoGLError) as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2

@@ -133,6 +133,19 @@ def latest(run_dir: pathlib.Path, purpose: str = "resume") -> pathlib.Path:
 # What an export reads from a checkpoint, and what a resume reads besides (Runner.state_dict writes all).
 EXPORT_KEYS = ("config", "env_info", "agent", "env_steps", "updates")
 RESUME_KEYS = (*EXPORT_KEYS, "optimizers", "rng", "env", "skills", "metric_sums", "random_until", "updates_from")
+# What each process of a distributed run has of its own: rank 0's at the top level, as a
+# single-process run's, and the other ranks' in the list under "ranks" (world_size: how many).
+RANK_KEYS = ("rng", "env", "skills", "acting", "metric_sums", "replay")
+
+
+def world_size_of(path: pathlib.Path) -> int | None:
+  """The number of processes that wrote a checkpoint (1 before distributed runs existed), read
+  without loading its tensors; None when it cannot be read (load() then says why)."""
+  try:
+    state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    return int(state.get("world_size", 1))
+  except Exception:  # a damaged or foreign file: the resume's load reports it with its fix
+    return None
 
 
 def env_steps_of(path: pathlib.Path) -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -14,6 +15,7 @@ import numpy as np
 import torch
 import tqdm
 
+from diayn_warp import interrupt
 from diayn_warp.atomic import write_text
 from diayn_warp.diayn.acting import ActionSampler
 from diayn_warp.diayn.agent import DIAYNAgent
@@ -25,6 +27,7 @@ from diayn_warp.sim import BatchedEnv
 from diayn_warp.sim.inputs import offset_seed
 from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
+from diayn_warp.train.distributed import PeerFailed, Ranks, join
 from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
 from diayn_warp.train.run_lock import RunInUse, RunLock
@@ -40,40 +43,70 @@ class RunResult:
   last_record: dict
   interrupted: bool
   checkpoint: pathlib.Path
+  main: bool = True  # this process wrote the run's files: the only one, or rank 0 of a distributed run
 
 
 class Runner:
   def __init__(self, config: TrainConfig, callback: Callable[[Runner], None] | None = None, given: Collection[str] = ()):
     """`given`: the config fields the command line set (the CLI's), which a --resume refuses even
-    at their default values where they differ from the saved run's."""
+    at their default values where they differ from the saved run's.
+
+    Under torchrun (WORLD_SIZE > 1) this process is one rank of a distributed run (distributed.py):
+    rank 0 resolves the config and owns the run directory; every rank builds its own worlds and
+    replay on its own device."""
     self._created = time.perf_counter()  # wall time includes kernel compilation and graph capture
     # Seconds of the run's earlier invocations (a resume continues its clocks) and this loop's start.
     self._loop_s_before, self._wall_s_before, self._loop_start = 0.0, 0.0, None
-    if config.resume is not None:
-      cfg, run_dir, resume_from = _resumed(config, given)
-    else:
-      cfg = config.resolved()
-      run_dir = pathlib.Path(cfg.out) / cfg.run_name
-      if checkpoint.checkpoints(run_dir):
-        raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
-    self.cfg, self.run_dir, self.callback = cfg, run_dir, callback
+    self.ranks = ranks = join()
+    cfg, run_dir, resume_from = ranks.from_main(lambda: _configured(config, given, ranks))
+    with ranks.together():  # a process that cannot build its part (its GPU, its memory) stops them all
+      cfg = dataclasses.replace(cfg, device=ranks.device(cfg.device))
+      self._build(cfg, run_dir, callback)
+    ranks.share_weights(self.agent)  # the weights of rank 0's seed everywhere
+    ranks.average_updates(self.agent)
+    self._lock: RunLock | None = None
+    with ranks.together():
+      if ranks.main:
+        self._claim(resume_from)
+    self.env_steps = 0
+    self.updates = 0
+    self.random_until = cfg.learning_starts  # random actions before this many env steps
+    self.updates_from = cfg.learning_starts  # no gradient updates before this many env steps
+    self.sums: dict[str, torch.Tensor] = {}  # device tensors, updated in place (inside the update graph)
+    self._sum_vector: torch.Tensor | None = None  # what the sums are views of (_bind_sums)
+    self.sum_count = 0
+    self._use_graphs = cfg.cuda_graphs and self.env.is_cuda
+    self._collect_graph: CapturedStep | None = None
+    self._update_graph: CapturedStep | None = None
+    self._stop = StopOnSignal()
+    self._saver = checkpoint.BackgroundSaver()
+    self.stopped_by_time = False
+    self.last_record: dict = {}
+    self.logger = RunLogger(run_dir) if ranks.main else None
+    if cfg.resume:
+      self._restore(resume_from)
 
+  def _build(self, cfg: TrainConfig, run_dir: pathlib.Path, callback) -> None:
+    """The run's parts on this process's device: env, agent, samplers, replay (and on rank 0 the evaluation)."""
+    self.cfg, self.run_dir, self.callback = cfg, run_dir, callback
+    ranks = self.ranks
     if cfg.device.startswith("cuda"):
       torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
       torch.backends.cudnn.allow_tf32 = cfg.tf32
       if cfg.cublaslt:
         torch.backends.cuda.preferred_blas_library("cublaslt")
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
+    torch.manual_seed(ranks.seed(cfg.seed))  # each rank its own replay draws and update noise
+    np.random.seed(ranks.seed(cfg.seed))
     env_kwargs = dict(name=cfg.env, device=cfg.device, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps,
                       include_xy=cfg.include_xy)  # fmt: skip
+    first_world = ranks.first_world(cfg.worlds)  # this rank's worlds' streams among the run's
     # A one-world env sizes a world and the features: the run's parts are checked against the free
     # memory before thousands of worlds are allocated (or the out-of-memory killer ends the run).
     probe = BatchedEnv(num_worlds=1, use_graph=False, **env_kwargs)
     self.features = FeatureSpec.resolve(cfg.disc, probe.obs_names)
     check_fits(planned_bytes(cfg, probe, self.features.dim), cfg.device, free_bytes(cfg.device))
     del probe
-    self.env = BatchedEnv(num_worlds=cfg.worlds, use_graph=cfg.env_graph, **env_kwargs)
+    self.env = BatchedEnv(num_worlds=cfg.worlds, use_graph=cfg.env_graph, first_world=first_world, **env_kwargs)
     env = self.env
     self.agent = DIAYNAgent(
       env.obs_dim, env.act_dim, cfg.skills, self.features, env.action_low, env.action_high, cfg.sac, cfg.disc,
@@ -82,17 +115,23 @@ class Runner:
     if cfg.compile_update:
       self.agent.stages = self.agent.compiled_stages(autotune=cfg.compile_autotune)
     self.skills = SkillSampler(env, cfg.skills, cfg.seed)
-    self.acting = ActionSampler(self.agent.actor, env.num_worlds, env.torch_device, cfg.seed)
+    self.acting = ActionSampler(self.agent.actor, env.num_worlds, env.torch_device, cfg.seed, first_world)
     self.replay = ReplayBuffer(
       cfg.buffer_size, env.obs_dim, self.features.dim, env.act_dim, env.torch_device, cfg.disc.reward_at_collection
     )
-    self.evaluator = Evaluator(
-      cfg.env, self.agent, cfg.eval_episodes_per_skill, cfg.eval_steps, cfg.device, offset_seed(cfg.seed, 7919),
-      cfg.max_episode_steps, cfg.include_xy, cfg.env_graph,
-    )  # fmt: skip
+    self.evaluator = None  # rank 0 evaluates for the run
+    if ranks.main:
+      self.evaluator = Evaluator(
+        cfg.env, self.agent, cfg.eval_episodes_per_skill, cfg.eval_steps, cfg.device, offset_seed(cfg.seed, 7919),
+        cfg.max_episode_steps, cfg.include_xy, cfg.env_graph,
+      )  # fmt: skip
     self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)
     self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
-    # The run directory appears once everything above was built: a refused config leaves none behind.
+
+  def _claim(self, resume_from: pathlib.Path | None) -> None:
+    """The run directory, its lock and config (rank 0's alone). It appears once everything was
+    built: a refused config leaves none behind."""
+    cfg, run_dir = self.cfg, self.run_dir
     self._lock = RunLock(run_dir)
     try:
       _check_unchanged_while_building(run_dir, resume_from if cfg.resume else None)
@@ -102,30 +141,14 @@ class Runner:
     for path in checkpoint.remove_unfinished(run_dir):
       log.info("removed %s, the temp file of a save that did not finish", path)
     # After every check: a refused run gets its one-line error alone. Updates start once the env
-    # steps, counted in whole steps of every world, reach --learning-starts.
-    last_env_steps = -(-cfg.steps // cfg.worlds) * cfg.worlds
+    # steps, counted in whole steps of every world of every rank, reach --learning-starts.
+    step = cfg.worlds * self.ranks.size
+    last_env_steps = -(-cfg.steps // step) * step
     if cfg.learning_starts > last_env_steps:
       log.warning("--learning-starts %d > the run's %d env steps (--steps %d, rounded up to whole steps of %d worlds): "
                   "no gradient update will run, and the skills stay untrained",
-                  cfg.learning_starts, last_env_steps, cfg.steps, cfg.worlds)  # fmt: skip
+                  cfg.learning_starts, last_env_steps, cfg.steps, step)  # fmt: skip
     write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
-    self.env_steps = 0
-    self.updates = 0
-    self.random_until = cfg.learning_starts  # random actions before this many env steps
-    self.updates_from = cfg.learning_starts  # no gradient updates before this many env steps
-    self.sums: dict[str, torch.Tensor] = {}  # device tensors, updated in place (inside the update graph)
-    self._sum_vector: torch.Tensor | None = None  # what the sums are views of (_bind_sums)
-    self.sum_count = 0
-    self._use_graphs = cfg.cuda_graphs and env.is_cuda
-    self._collect_graph: CapturedStep | None = None
-    self._update_graph: CapturedStep | None = None
-    self._stop = StopOnSignal()
-    self._saver = checkpoint.BackgroundSaver()
-    self.stopped_by_time = False
-    self.last_record: dict = {}
-    self.logger = RunLogger(run_dir)
-    if cfg.resume:
-      self._restore(resume_from)
 
   # ------------------------------------------------------------------------------ one step
   def collect(self) -> None:
@@ -139,7 +162,7 @@ class Runner:
       self._collect_graph()
     self.env.count_step()
     self.replay.count(self.env.num_worlds)
-    self.env_steps += self.env.num_worlds
+    self.env_steps += self.env.num_worlds * self.ranks.size  # counted over the run: every rank took this step
 
   def _collect_launches(self, random_actions: bool = False) -> None:
     """The device work of `collect`, issued on the current stream; no host syncs (capturable)."""
@@ -208,17 +231,23 @@ class Runner:
 
   # ------------------------------------------------------------------------------ the loop
   def train(self) -> RunResult:
-    cfg = self.cfg
-    bar = tqdm.tqdm(total=cfg.steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
+    cfg, main = self.cfg, self.ranks.main
+    bar = tqdm.tqdm(total=cfg.steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not (cfg.progress and main),
+                    dynamic_ncols=True)  # fmt: skip
     # Ctrl-C: finish this step, then checkpoint below. The run is let go however the loop ends (a
     # notebook that caught a second Ctrl-C can resume it in the same process).
-    with self._lock, self._stop, bar:
+    with self._lock or contextlib.nullcontext(), self._stop, bar:
       try:
         last_record = self._loop(bar)
+        path = self.save()  # under the handlers: a repeat within a second can't cut this save short
+      except PeerFailed as exc:  # no checkpoint of a step another process never finished
+        self._saver.wait(reraise=False)
+        raise PeerFailed(f"{exc}: the run stops; {self._what_to_resume()}") from None
       except BaseException:
         self._saver.wait(reraise=False)  # the run stays locked until a checkpoint being written is whole
         raise
-      path = self.save()  # under the handlers: a repeat within a second can't cut this save short
+    if not main:  # rank 0 reports for the run
+      return RunResult(self.run_dir, {}, self.stop_requested, path, main=False)
     self.logger.close()
     if not last_record:
       last_record = self.logger.records()[-1] if self.logger.records() else {}
@@ -227,8 +256,26 @@ class Runner:
 
     if self.stop_requested or self.stopped_by_time:
       why = "interrupted" if self.stop_requested else f"time limit of {cfg.time_limit:g} s reached"
-      print(f"{why} at {self.env_steps:,} env steps; checkpoint {path}; continue with: diayn-warp train --resume {self.run_dir}")
+      print(f"{why} at {self.env_steps:,} env steps; checkpoint {path}; continue with: {self._resume_command()}")
     return RunResult(self.run_dir, last_record, self.stop_requested, path)
+
+  def _resume_command(self) -> str:
+    ranks = self.ranks
+    if not ranks.spread:
+      return f"diayn-warp train --resume {self.run_dir}"
+    hosts = ranks.size // ranks.local_size
+    launch = f"torchrun --nproc-per-node {ranks.local_size}" + (f" --nnodes {hosts} (on each host)" if hosts > 1 else "")
+    return f"{launch} -m diayn_warp.cli train --resume {self.run_dir}"
+
+  def _what_to_resume(self) -> str:
+    """Where a failed run can continue from. Only rank 0 knows which of its checkpoints are on disk
+    (each written whole or not at all: atomic.py)."""
+    if not self.ranks.main:
+      return f"continue from the latest checkpoint rank 0 wrote with {self._resume_command()} once the cause is fixed"
+    latest = checkpoint.checkpoints(self.run_dir)
+    if not latest:
+      return "it wrote no checkpoint yet: start it again once the cause is fixed"
+    return f"its last checkpoint, {latest[-1]}, is whole: continue with {self._resume_command()} once the cause is fixed"
 
   def _loop(self, bar: tqdm.tqdm) -> dict:
     """Collect, update, log and checkpoint until the run's steps are done, a stop is asked for or the
@@ -239,7 +286,7 @@ class Runner:
     last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, start
     next_log = (self.env_steps // cfg.log_interval + 1) * cfg.log_interval
     next_ckpt = (self.env_steps // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
-    while self.env_steps < cfg.steps and not self.stop_requested and not self._out_of_time():
+    while self.env_steps < cfg.steps and not self._stopping():
       before = self.env_steps
       self.collect()
       self.update()
@@ -250,7 +297,8 @@ class Runner:
           (self.env_steps - last_log_steps) / (now - last_log_time), (self.updates - last_log_updates) / (now - last_log_time)
         )
         last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, time.perf_counter()
-        bar.set_postfix(acc=f"{last_record['eval/accuracy_normalized']:.3f}", steps_s=f"{last_record['perf/env_steps_per_s']:.0f}")
+        if last_record:  # rank 0's
+          bar.set_postfix(acc=f"{last_record['eval/accuracy_normalized']:.3f}", steps_s=f"{last_record['perf/env_steps_per_s']:.0f}")
         next_log += cfg.log_interval
       if self.env_steps >= next_ckpt:
         saving = time.perf_counter()
@@ -260,6 +308,20 @@ class Runner:
       if self.callback is not None:
         self.callback(self)
     return last_record
+
+  def _stopping(self) -> bool:
+    """A stop asked for (a signal, request_stop) or the time limit. The processes of a distributed
+    run agree on it at every step: one that stopped alone would leave the others waiting for it."""
+    if not self.ranks.spread:
+      return self.stop_requested or self._out_of_time()
+    signum = interrupt.stopped_by() if self.stop_requested else None
+    stop, timed, signum = self.ranks.any(self.stop_requested, self._out_of_time(), int(signum or 0))
+    if stop and not self.stop_requested:
+      self.request_stop()
+      if signum:  # the exit status of a process the signal did not reach says it too
+        interrupt.note_stopped_by(signum)
+    self.stopped_by_time = bool(timed)
+    return bool(stop or timed)
 
   def _out_of_time(self) -> bool:
     if self.cfg.time_limit is not None and time.perf_counter() - self._created >= self.cfg.time_limit:
@@ -275,13 +337,21 @@ class Runner:
     self._stop.requested = True
 
   def _log(self, env_steps_per_s: float, updates_per_s: float) -> dict:
-    clocks = self._elapsed()
-    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": clocks["loop"], "wall_s": clocks["wall"]}
+    """Evaluate and log (rank 0; the record, {} on the other ranks). env_steps count every rank's
+    worlds; an update is one step of the networks, whichever number of ranks averaged it, and its
+    metrics are means over every rank's batch."""
+    means = {}
     if self.sums:
       if self.sum_count:  # no update since the last record (a resume refilling its buffer): no means to log
-        record.update({k: v / self.sum_count for k, v in zip(self.sums, self._sum_vector.tolist())})
+        sums, count = self.ranks.sum(self._sum_vector) if self.ranks.spread else self._sum_vector, self.sum_count * self.ranks.size
+        means = {k: v / count for k, v in zip(self.sums, sums.tolist())}
       self._sum_vector.zero_()
     self.sum_count = 0
+    self.ranks.check_alike(self.agent, self.updates)
+    if not self.ranks.main:
+      return {}
+    clocks = self._elapsed()
+    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": clocks["loop"], "wall_s": clocks["wall"], **means}
     record["alpha"] = float(self.agent.alpha)
     record["perf/env_steps_per_s"] = env_steps_per_s
     record["perf/updates_per_s"] = updates_per_s
@@ -293,30 +363,43 @@ class Runner:
 
   # ------------------------------------------------------------------------- checkpoints
   def state_dict(self, snapshot: bool = False) -> dict:
-    """What a checkpoint holds; with `snapshot`, as host copies the run may go on changing beside
-    (a checkpoint written on a thread)."""
+    """What a checkpoint holds (in a distributed run: this process's, to which save() adds the
+    other ranks' own parts); with `snapshot`, as host copies the run may go on changing beside (a
+    checkpoint written on a thread)."""
+    return {**self._shared_state(snapshot), **self._rank_state(snapshot)}
+
+  def _shared_state(self, snapshot: bool) -> dict:
+    """What every rank of a run has alike: counters, networks and optimizers, config, rank 0's records."""
     cfg = self.cfg
     state = {
       "format": 1,
+      "world_size": self.ranks.size,
       "env_steps": self.env_steps,
       "updates": self.updates,
       "random_until": self.random_until,
       "updates_from": self.updates_from,
       "agent": self.agent.state_dict(),
       "optimizers": self.agent.optimizer_state(),
-      "rng": {"torch": checkpoint.torch_rng_state(), "numpy": checkpoint.numpy_rng_state()},
-      "env": self.env.state_dict(),
-      "skills": {"skill": self.skills.skill.clone(), "rng_state": self.skills.rng_state.clone()},
-      "acting": {"rng_state": self.acting.rng_state.clone()},
-      "metric_sums": {"count": self.sum_count, **{k: v.clone() for k, v in self.sums.items()}},
       "config": cfg.to_json(),
       "env_info": json.dumps(self.env.describe()),
       "last_eval": json.dumps(self.last_record),
       "elapsed_s": self._elapsed(),
     }
+    return checkpoint.host_copy(state) if snapshot else state
+
+  def _rank_state(self, snapshot: bool) -> dict:
+    """This process's own part of a checkpoint (checkpoint.RANK_KEYS): its RNG streams, worlds,
+    metric sums and replay."""
+    state = {
+      "rng": {"torch": checkpoint.torch_rng_state(), "numpy": checkpoint.numpy_rng_state()},
+      "env": self.env.state_dict(),
+      "skills": {"skill": self.skills.skill.clone(), "rng_state": self.skills.rng_state.clone()},
+      "acting": {"rng_state": self.acting.rng_state.clone()},
+      "metric_sums": {"count": self.sum_count, **{k: v.clone() for k, v in self.sums.items()}},
+    }
     if snapshot:
       state = checkpoint.host_copy(state)
-    if cfg.save_buffer:
+    if self.cfg.save_buffer:
       state["replay"] = self.replay.state_dict(own=snapshot)  # its rows copied to the host once
     return state
 
@@ -328,19 +411,42 @@ class Runner:
 
   def save(self, wait: bool = True) -> pathlib.Path:
     """Checkpoint this moment: a host copy of the state, written on a thread (after the previous
-    save has finished); returns once it is on disk, or at once with wait=False (the loop's saves)."""
-    path = self._saver.submit(self.run_dir, self.env_steps, self.state_dict(snapshot=True), self.cfg.keep_checkpoints)
-    if wait:
-      self._saver.wait()
+    save has finished); returns once it is on disk, or at once with wait=False (the loop's saves).
+    In a distributed run every rank sends rank 0 its own part, and rank 0 writes the one file."""
+    path = checkpoint.path_of(self.run_dir, self.env_steps)
+    own = self._rank_state(snapshot=True)
+    parts = self.ranks.gather(own)  # rank 0: every rank's, in rank order
+    if self.ranks.main:
+      state = {**self._shared_state(snapshot=True), **own}
+      if self.ranks.spread:
+        state["ranks"] = parts[1:]
+      path = self._saver.submit(self.run_dir, self.env_steps, state, self.cfg.keep_checkpoints)
+      if wait:
+        self._saver.wait()
     return path
 
   def _restore(self, path: pathlib.Path) -> None:
+    """Continue from a checkpoint: rank 0 reads it and hands each rank its state (the shared part
+    and that rank's own)."""
+    self._restore_state(self.ranks.from_main(lambda: self._read_states(path), scatter=True))
+    if self.ranks.main:
+      self.logger.keep_until(self.env_steps)
+      log.info("resumed %s at %s env steps", path, f"{self.env_steps:,}")
+
+  def _read_states(self, path: pathlib.Path) -> list[dict]:
+    """The checkpoint's state of each rank, in rank order."""
     older = checkpoint.checkpoints(self.run_dir)[:-1]
     fix = (f"move it out of {path.parent} to resume from {older[-1].name}, the one before it" if older
            else "no older checkpoint is left to resume from: start a new run")  # fmt: skip
     # On the host: every entry is copied into what this run has allocated (a saved replay loaded
     # onto the GPU would sit beside the buffer it fills).
     state = checkpoint.load(path, "cpu", checkpoint.RESUME_KEYS, fix)
+    _same_world_size(path, int(state.get("world_size", 1)), self.ranks.size)
+    others = state.pop("ranks", [])
+    shared = {key: value for key, value in state.items() if key not in checkpoint.RANK_KEYS}
+    return [state, *({**shared, **own} for own in others)]
+
+  def _restore_state(self, state: dict) -> None:
     self.env_steps, self.updates = int(state["env_steps"]), int(state["updates"])
     self.agent.load_state_dict(state["agent"])
     self.agent.load_optimizer_state(state["optimizers"])
@@ -364,13 +470,31 @@ class Runner:
     if "replay" in state:
       self.replay.load_state_dict(state["replay"])
     else:
-      # No buffer saved: refill it with the restored policy before updates restart.
-      self.updates_from = self.env_steps + max(self.cfg.learning_starts, self.cfg.batch_size)
-    self.logger.keep_until(self.env_steps)
-    log.info("resumed %s at %s env steps", path, f"{self.env_steps:,}")
+      # No buffer saved: every rank refills its own with the restored policy before updates restart.
+      self.updates_from = self.env_steps + max(self.cfg.learning_starts, self.cfg.batch_size * self.ranks.size)
 
 
-def _resumed(command: TrainConfig, given: Collection[str]) -> tuple[TrainConfig, pathlib.Path, pathlib.Path]:
+def _configured(config: TrainConfig, given: Collection[str], ranks: Ranks) -> tuple[TrainConfig, pathlib.Path, pathlib.Path | None]:
+  """The run's config, its directory and the checkpoint a resume continues from (rank 0's work)."""
+  ranks.check_device(config.device)
+  if config.resume is not None:
+    return _resumed(config, given, ranks.size)
+  cfg = config.resolved()
+  run_dir = pathlib.Path(cfg.out) / cfg.run_name
+  if checkpoint.checkpoints(run_dir):
+    raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
+  return cfg, run_dir, None
+
+
+def _same_world_size(path: pathlib.Path, saved: int, size: int) -> None:
+  """A run resumes with as many processes as it was trained with: each has its worlds, replay and streams."""
+  if saved != size:
+    how = "diayn-warp train --resume (one process)" if saved == 1 else f"torchrun and {saved} processes in all"
+    raise ValueError(f"{path} was written by a run of {saved} process{'es' if saved > 1 else ''}, and this one has {size}: "
+                     f"resume it with {how}")  # fmt: skip
+
+
+def _resumed(command: TrainConfig, given: Collection[str], size: int = 1) -> tuple[TrainConfig, pathlib.Path, pathlib.Path]:
   """The config a --resume command continues its run with, the run directory and the checkpoint to
   restore, checked before anything is built or rewritten."""
   if not command.resume.strip():  # an unset shell variable: never start a new run instead
@@ -378,6 +502,9 @@ def _resumed(command: TrainConfig, given: Collection[str]) -> tuple[TrainConfig,
   run_dir = pathlib.Path(command.resume)
   saved, filled = TrainConfig.load(run_dir)
   resume_from = checkpoint.latest(run_dir)
+  saved_size = checkpoint.world_size_of(resume_from)  # None: unreadable, which the restore words
+  if saved_size is not None:
+    _same_world_size(resume_from, saved_size, size)
   done = checkpoint.env_steps_of(resume_from)
   # Checked against --steps as given: a run's own total may be a few steps short of its last checkpoint.
   if command.steps is not None and command.steps < done:
