@@ -34,10 +34,10 @@ def _rank_main(rank: int, size: int, port: int, out: str, job, args) -> None:
   import warp as wp
 
   wp.config.quiet = True
-  faulthandler.dump_traceback_later(float(os.environ.get("DIAYN_TEST_DUMP_AFTER", 1e6)), exit=True)  # a deadlock's stacks
+  faulthandler.dump_traceback_later(float(os.environ.get("DIAYN_TEST_DUMP_AFTER", "1e6")), exit=True)  # a deadlock's stacks
   try:
     result = {"result": job(rank, *args)}
-  except BaseException as exc:  # handed to the test, which asserts on it
+  except BaseException as exc:  # noqa: BLE001 - handed to the test, which asserts on it
     result = {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
   torch.save(result, pathlib.Path(out) / f"rank{rank}.pt")
 
@@ -102,8 +102,8 @@ def _one_update(rank: int) -> dict:
 
 
 # ------------------------------------------------------------------------------ runs
-RUN = dict(skills=4, worlds=4, steps=1_600, log_interval=800, checkpoint_interval=400, learning_starts=400, batch_size=32,
-           eval_steps=20, eval_episodes_per_skill=1)  # fmt: skip
+RUN = {"skills": 4, "worlds": 4, "steps": 1_600, "log_interval": 800, "checkpoint_interval": 400, "learning_starts": 400,
+       "batch_size": 32, "eval_steps": 20, "eval_episodes_per_skill": 1}  # fmt: skip
 
 
 def _streams(runner) -> dict:
@@ -155,7 +155,7 @@ def _session(rank: int, out: str) -> dict:
   for name, job, args in (("update", _one_update, ()), ("runs", _runs, (out,)), ("failure", _failure, (out,))):
     try:
       done[name] = {"result": job(rank, *args)}
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - the tests assert on each job's error
       done[name] = {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
       break  # the process ends, as a failed process of a run does: the other one's next collective fails
   return done
@@ -277,7 +277,7 @@ def test_two_processes_under_torchrun_learn_point_nav_as_one_does(tmp_path):
   command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
              "-m", "diayn_warp.cli", "train", "--device", "cpu", "--out", str(tmp_path), "--run-name", "pn", "--skills", "6",
              "--steps", "6400", "--log-interval", "3200", "--worlds", "8", "--batch-size", "128", "--no-progress", "--no-report"]  # fmt: skip
-  done = subprocess.run(command, cwd=WORKTREE, capture_output=True, text=True, timeout=300,
+  done = subprocess.run(command, check=False, cwd=WORKTREE, capture_output=True, text=True, timeout=300,
                         env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
   assert done.returncode == 0, done.stderr[-3000:]
   assert done.stdout.count("discriminator accuracy") == 1 and done.stdout.count("skill bundle: ") == 1, done.stdout
