@@ -1,7 +1,14 @@
 import pytest
 import warp as wp
 
+from diayn_warp import cpu_threads
 from diayn_warp.viz.gl import NoGLError, choose_backend
+
+# torch's CPU threads as the commands set them beside Warp's single-threaded kernels
+# (DIAYN_WARP_TORCH_THREADS, else 1): on a busy 2-core machine torch's default of one per core
+# made the suite many times slower.
+cpu_threads.use_for("cpu")
+
 
 # Module-load timings from Warp's kernel cache drown test output; keep warnings.
 wp.config.quiet = True
@@ -13,12 +20,18 @@ try:
 except NoGLError:
   GL_BACKEND = None
 
+# After the GL backend (importing the sim imports mujoco): MuJoCo's warnings (Gymnasium's own
+# half_cheetah in the parity tests) to the log, not to MUJOCO_LOG.TXT in the working directory.
+from diayn_warp.sim import quiet  # noqa: E402
+
+quiet.route_mujoco_warnings()
+
 
 @pytest.fixture(scope="session")
 def trained(tmp_path_factory):
   """A tiny point_nav run trained on the CPU (4 skills) and its exported bundle: (RunResult, bundle path)."""
+  from diayn_warp.bundle import export
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
-  from diayn_warp.export import export
   from diayn_warp.train import TrainConfig, train
 
   out = tmp_path_factory.mktemp("runs")
@@ -33,7 +46,7 @@ def trained(tmp_path_factory):
 @pytest.fixture(scope="session")
 def bundle(tmp_path_factory):
   """Six point_nav skills trained to normalized accuracy >= 0.9 (as the trainer test asserts), for the uses' tests."""
-  from diayn_warp.export import export
+  from diayn_warp.bundle import export
   from diayn_warp.train import TrainConfig, train
 
   out = tmp_path_factory.mktemp("uses")

@@ -82,26 +82,37 @@ def test_output_paths_are_checked_before_any_work(capsys, tmp_path, monkeypatch)
   work = tmp_path / "work"
   work.mkdir()
   (work / "afile.txt").write_text("")
-  (work / "adir").mkdir()
+  (work / "adir" / "taken").mkdir(parents=True)
+  (work / "adir" / "taken" / "hrl.json").write_text("{}")
   cases = [
-    (["best-skill", "--out", "adir", *COMMANDS["best-skill"]], "--out adir: is a folder; pass the path of a file to write"),
-    (["imitate", "--out", "adir", *COMMANDS["imitate"]], "--out adir: is a folder; pass the path of a file to write"),
+    (["best-skill", "--out", "afile.txt", *COMMANDS["best-skill"]], "--out afile.txt: is a file; pass a folder"),
+    (["imitate", "--out", "afile.txt", *COMMANDS["imitate"]], "--out afile.txt: is a file; pass a folder"),
+    (["best-skill", "--out", "rank.json", *COMMANDS["best-skill"]],  # --out was the ranking's file once
+     "--out rank.json: --out is the folder that holds result folders (default runs); name the result folder with --run-name"),
+    (["hrl", "--run-name", "a/b", *COMMANDS["hrl"]],
+     "--run-name 'a/b': a run name is one folder name under --out (no '/' or '\\', not '.' or '..')"),
+    # An earlier result is not written over unless asked (hrl and finetune wrote runs/hrl, runs/finetune every time).
+    (["hrl", "--out", "adir", "--run-name", "taken", *COMMANDS["hrl"]],
+     "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it"),
+    (["finetune", "--out", "adir", "--run-name", "taken", *COMMANDS["finetune"]],
+     "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it"),
+    (["best-skill", "--out", "adir", "--run-name", "taken", *COMMANDS["best-skill"]],
+     "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it"),
     (["bench-env", "--out", "afile.txt/x.jsonl", *COMMANDS["bench-env"]],
      "--out afile.txt/x.jsonl: afile.txt is a file, not a folder; choose another path"),
     (["finetune", "--out", "afile.txt", *COMMANDS["finetune"]], "--out afile.txt: is a file; pass a folder"),
     (["hrl", "--out", "afile.txt/run", *COMMANDS["hrl"]], "--out afile.txt/run: afile.txt is a file, not a folder; choose another path"),
     (["make-experts", "afile.txt", "--out", "afile.txt"], "--out afile.txt: is a file; pass a folder"),
     (["train", "--out", ""], "--out '': pass a folder (an unset shell variable?)"),  # it wrote the run into the cwd
-    (["best-skill", "--out", "", *COMMANDS["best-skill"]], "--out '': pass the path of a file to write (an unset shell variable?)"),
-    (["best-skill", "--out", " ", *COMMANDS["best-skill"]],
-     "--out ' ': pass the path of a file to write (an unset shell variable?)"),
+    (["best-skill", "--out", "", *COMMANDS["best-skill"]], "--out '': pass a folder (an unset shell variable?)"),
+    (["best-skill", "--out", " ", *COMMANDS["best-skill"]], "--out ' ': pass a folder (an unset shell variable?)"),
   ]
   monkeypatch.chdir(work)
   for argv, message in cases:
     assert main([argv[0], "--device", "cpu", *argv[1:]]) == 2, argv
     err = capsys.readouterr().err.strip()
     assert err == f"diayn-warp: error: {message}", (argv, err)
-  assert sorted(p.name for p in work.iterdir()) == ["adir", "afile.txt"] and not list((work / "adir").iterdir())
+  assert sorted(p.name for p in work.iterdir()) == ["adir", "afile.txt"] and [p.name for p in (work / "adir").iterdir()] == ["taken"]
 
 
 def test_render_and_report_check_sizes_before_any_rollout(capsys, tmp_path, monkeypatch):
@@ -352,13 +363,13 @@ def test_a_sigterm_outside_a_loop_is_one_line_exits_143_and_leaves_no_temp_files
 def test_train_exports_and_reports_only_a_run_that_finished(monkeypatch, tmp_path):
   """An interrupted run (a --resume continues it) gets no bundle, nor one stopped before its first
   evaluation; the report reads the bundle, so --no-export skips it too."""
-  import diayn_warp.export
+  import diayn_warp.bundle
   import diayn_warp.train
   import diayn_warp.viz.report
   from diayn_warp.train.runner import RunResult
 
   done = []
-  monkeypatch.setattr(diayn_warp.export, "export", lambda src, out: done.append(("export", src.name, out.name)) or out)
+  monkeypatch.setattr(diayn_warp.bundle, "export", lambda src, out: done.append(("export", src.name, out.name)) or out)
   monkeypatch.setattr(diayn_warp.viz.report, "report", lambda cfg: done.append(("report", cfg.run_dir, cfg.videos)))
   run = tmp_path / "r"
   for interrupted, record, flags, expected in (
@@ -370,7 +381,7 @@ def test_train_exports_and_reports_only_a_run_that_finished(monkeypatch, tmp_pat
   ):  # fmt: skip
     done.clear()
     result = RunResult(run, record, interrupted, run / "step_1.pt")
-    monkeypatch.setattr(diayn_warp.train, "train", lambda cfg, given: result)
+    monkeypatch.setattr(diayn_warp.train, "train", lambda cfg, given: result)  # noqa: B023  (called in this iteration)
     assert main(["train", "--device", "cpu", *flags]) == 0
     assert done == expected, (interrupted, record, flags)
 
@@ -504,7 +515,7 @@ def test_a_train_whose_reader_left_still_writes_its_bundle_and_report(tmp_path):
   child = f"""
 import sys
 from pathlib import Path
-import diayn_warp.export, diayn_warp.train, diayn_warp.viz.report
+import diayn_warp.bundle, diayn_warp.train, diayn_warp.viz.report
 from diayn_warp.cli import main
 from diayn_warp.train.runner import RunResult
 
@@ -515,7 +526,7 @@ def train(cfg, given):
   print("summary", flush=True)
   return RunResult(run, {{"env_steps": 800}}, False, run / "step_1.pt")
 diayn_warp.train.train = train
-diayn_warp.export.export = lambda src, out: (run / "bundle").write_text("b") and out
+diayn_warp.bundle.export = lambda src, out: (run / "bundle").write_text("b") and out
 diayn_warp.viz.report.report = lambda cfg: (run / "report").write_text("r")
 sys.exit(main(["train", "--device", "cpu"]))
 """

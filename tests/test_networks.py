@@ -314,7 +314,7 @@ def test_a_normalized_discriminators_stats_hook_gives_the_statistics_of_batches_
     whole.observe(x, torch.full((256,), 1 / 256))
     mean_moments = sum(moments_of(half, rows) for half, rows in zip(halves, halves_rows)) / 2
     for half, rows in zip(halves, halves_rows):
-      half.stats_hook = lambda moments: moments.copy_(mean_moments)  # the all-reduce's average
+      half.stats_hook = lambda moments, mean=mean_moments: moments.copy_(mean)  # the all-reduce's average
       half.observe(rows, half_weights)
   for half in halves:
     assert torch.allclose(half.feature_mean, whole.feature_mean, rtol=1e-6)

@@ -17,6 +17,7 @@ from diayn_warp.sim import (
   env_names,
   get_spec,
   gym_id,
+  quiet,
   register,
 )
 
@@ -548,3 +549,67 @@ def test_a_captured_env_and_its_bare_physics_launch_on_the_envs_device(unscoped_
   env.reset(seed=1)
   bare_physics(env)()
   assert unscoped_warp_launches == []
+
+
+def test_a_non_finite_or_huge_action_is_a_diverged_world_never_a_non_finite_reward():
+  """A NaN, inf or 1e30 action gave a NaN or -inf reward (its ctrl cost) with no world flagged: the ctrl was
+  clipped, so the state stayed finite, and every task reward built on it was poisoned. Such a world is now flagged,
+  truncated, earns 0 and is reset; the other worlds step exactly as without it."""
+  bad = BatchedEnv(name="point_nav", num_worlds=5, device="cpu", seed=3)
+  good = BatchedEnv(name="point_nav", num_worlds=5, device="cpu", seed=3)
+  actions = torch.full((5, 2), 0.5)
+  good.step(actions)
+  actions[0, 0], actions[1, 1], actions[2, 0], actions[3, 1] = float("nan"), float("inf"), 1e30, -1e12
+  bad.step(actions)
+  assert bad.unstable.tolist() == [True, True, True, True, False] and bad.truncated.tolist()[:4] == [True] * 4
+  assert torch.isfinite(bad.reward).all() and bad.reward[:4].tolist() == [0.0] * 4
+  assert all(torch.isfinite(term).all() for term in bad.reward_terms.values())
+  assert bad.episode_step[:4].tolist() == [0] * 4 and torch.isfinite(bad.obs).all() and torch.isfinite(bad.qpos).all()
+  assert torch.equal(bad.reward[4], good.reward[4]) and torch.equal(bad.obs[4], good.obs[4])
+  assert torch.equal(bad.final_obs[:4], torch.zeros(4, 4))  # as a diverged world's terminal observation
+  bad.step(torch.full((5, 2), 0.5))
+  assert not bad.unstable.any()
+
+
+def test_half_cheetahs_settotalmass_is_applied_without_mujocos_warning():
+  """Gymnasium's half_cheetah.xml sets settotalmass="14", which MuJoCo deprecates with a warning at
+  every compile: compile_model applies it to the compiled model instead, with the same masses."""
+  import mujoco
+
+  from diayn_warp.sim.assets import cheetah_hurdle_xml, compile_model, gymnasium_xml
+
+  warned = []
+  mujoco.set_mju_user_warning(warned.append)
+  try:
+    for xml in (gymnasium_xml("half_cheetah.xml"), cheetah_hurdle_xml()):
+      assert 'settotalmass="14"' in xml
+      ours = compile_model(xml)
+      assert warned == []
+      theirs = mujoco.MjModel.from_xml_string(xml)  # MuJoCo's compiler scaling, with its warning
+      assert [w for w in warned if "settotalmass" in w] and warned.clear() is None
+      assert ours.body_mass.sum() == pytest.approx(14.0)
+      for name in ("body_mass", "body_inertia", "body_subtreemass", "dof_invweight0", "body_invweight0", "actuator_acc0"):
+        np.testing.assert_array_equal(getattr(ours, name), getattr(theirs, name), err_msg=name)
+  finally:
+    quiet.route_mujoco_warnings()  # the session's handler again (tests/conftest.py)
+
+
+def test_the_library_is_quiet(tmp_path):
+  """gym.make printed Warp's banner, its no-driver notice, ~50 'Module ... load' lines and MuJoCo's
+  settotalmass warning (twice), and MuJoCo wrote MUJOCO_LOG.TXT into the working directory."""
+  import os
+  import pathlib
+  import subprocess
+  import sys
+
+  script = ("import gymnasium as gym\n"
+            "env = gym.make('diayn_warp.sim:diayn_warp/half_cheetah-v0')\n"
+            "env.reset(seed=0)\n"
+            "env.step(env.action_space.sample())\n")  # fmt: skip
+  root = str(pathlib.Path(__file__).resolve().parents[1])
+  env = {key: value for key, value in os.environ.items() if key != "DIAYN_WARP_VERBOSE"}
+  env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+  proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+  assert proc.returncode == 0, proc.stderr
+  assert proc.stdout == "" and proc.stderr == ""
+  assert list(tmp_path.iterdir()) == []  # no MUJOCO_LOG.TXT

@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import os
 import pathlib
 import re
 import shutil
@@ -14,8 +15,8 @@ import numpy as np
 import pytest
 import torch
 
+from diayn_warp.bundle import write_bundle
 from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig, policy_input
-from diayn_warp.export import write_bundle
 from diayn_warp.train import TrainConfig
 from skill_library import BundleError, SkillLibrary
 from skill_library.cli import main as skill_cli
@@ -55,7 +56,7 @@ assert not any(m.split('.')[0] in ('torch', 'warp') for m in sys.modules)
 
 def test_round_trip_without_torch_or_warp(trained, tmp_path):
   result, bundle = trained
-  from diayn_warp.export import agent_from_state
+  from diayn_warp.bundle import agent_from_state
   from diayn_warp.train import checkpoint
 
   state = checkpoint.load(result.checkpoint, "cpu")
@@ -330,8 +331,9 @@ def node_example():
     if shutil.which("npm") is None:
       pytest.skip("npm is not installed")
     try:
-      proc = subprocess.run(["npm", "install", "--no-audit", "--no-fund", "--onnxruntime-node-install=skip"],
-                            cwd=NODE_DIR, capture_output=True, text=True, timeout=300)  # fmt: skip
+      # examples/node/README.md's command: the variable, not --onnxruntime-node-install=skip, which npm 11 warns about
+      proc = subprocess.run(["npm", "install", "--no-audit", "--no-fund"], cwd=NODE_DIR, capture_output=True, text=True,
+                            timeout=300, env={**os.environ, "ONNXRUNTIME_NODE_INSTALL": "skip"})  # fmt: skip
     except subprocess.TimeoutExpired:
       pytest.skip("npm install of onnxruntime-node timed out")
     if proc.returncode != 0:
@@ -437,3 +439,16 @@ def test_infer_skill_takes_the_manifests_non_uniform_prior(trained, tmp_path):
   expected = np.exp(evidence - evidence.max())
   assert posterior.max() < 0.99 and np.allclose(posterior, expected / expected.sum(), atol=1e-9)
   assert z == int(np.argmax(scores))  # z* is the argmax of the summed log q, whatever the prior
+
+
+def test_node_program_reads_the_input_dtypes_the_manifest_states(trained, tmp_path, node_example):
+  """It fed float32 and int64 whatever the bundle said; a bundle stating others is refused, not misfed."""
+  from tests import hostile
+
+  (tmp_path / "obs.json").write_text(json.dumps([[0.0, 0.0, 0.0, 0.0]]))
+  assert json.loads((trained[1] / "manifest.json").read_text())["policy"]["dtypes"]["skill"] == "int64"
+  other = hostile.edited_manifest(trained[1], tmp_path / "int32.skills", lambda m: m["policy"]["dtypes"].update(skill="int32"))
+  proc = subprocess.run(["node", str(node_example / "run_skill.js"), str(other), "1", str(tmp_path / "obs.json")],
+                        capture_output=True, text=True, timeout=120)  # fmt: skip
+  assert (proc.returncode, proc.stdout) == (2, "")
+  assert proc.stderr == "run_skill: error: policy inputs of dtypes obs float32, skill int32: this program feeds float32 and int64\n"

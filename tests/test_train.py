@@ -307,7 +307,7 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
                                      r"another --run-name$"):  # fmt: skip
     Runner(cfg)
   first.save()
-  with pytest.raises(RunInUse, match=r"r is being written by .*"):
+  with pytest.raises(RunInUse, match=r"r is being written by diayn-warp train \(pid \d+\); wait for it to finish, then resume it$"):
     Runner(TrainConfig(resume=str(tmp_path / "r"), progress=False))
   def abort(runner):  # a second Ctrl-C, caught (a notebook): the run is let go all the same
     raise KeyboardInterrupt
@@ -325,6 +325,32 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
     _check_unchanged_while_building(tmp_path / "r", checkpoint.checkpoints(tmp_path / "r")[0])
   with pytest.raises(RunInUse, match=r"got a checkpoint from another process while this run was starting"):
     _check_unchanged_while_building(tmp_path / "r", None)
+
+
+def test_the_run_lock_is_checked_before_anything_is_built(trained, tmp_path, monkeypatch):
+  """A second --resume of a run in progress was refused only after its env was built (19 s)."""
+  import shutil
+
+  from diayn_warp.train import runner as runner_module
+  from diayn_warp.train.run_lock import RunInUse, RunLock
+
+  run = tmp_path / "busy"
+  shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
+
+  def no_building(*args, **kwargs):
+    raise AssertionError("built an env for a run that is in use")
+
+  monkeypatch.setattr(runner_module, "BatchedEnv", no_building)
+  with RunLock(run):
+    with pytest.raises(RunInUse) as refused:
+      Runner(TrainConfig(resume=str(run), progress=False))
+  assert "--run-name" not in str(refused.value)
+  # A new run refused while building leaves no folder behind (the lock's is removed again).
+  monkeypatch.undo()  # building again
+  monkeypatch.setattr(runner_module, "check_fits", lambda *a: (_ for _ in ()).throw(ValueError("too big")))
+  with pytest.raises(ValueError, match="too big"):
+    Runner(TrainConfig(env="point_nav", device="cpu", out=str(tmp_path / "new" / "runs"), run_name="r", progress=False))
+  assert not (tmp_path / "new").exists()
 
 
 def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path):
@@ -590,7 +616,7 @@ def test_a_checkpoint_written_on_a_gpu_resumes_and_exports_on_the_cpu(tmp_path, 
   Written here as a GPU run writes it (its bf16 config too, which the CPU runs in float32)."""
   import torch.serialization
 
-  from diayn_warp.export import export
+  from diayn_warp.bundle import export
 
   kw = dict(skills=4, steps=800, log_interval=400, learning_starts=200, batch_size=64, eval_steps=10,
             eval_episodes_per_skill=1, sac=tiny_sac(), disc=tiny_disc(), export=False)  # fmt: skip
@@ -737,3 +763,163 @@ def test_a_run_cut_short_lets_go_of_its_folder_once_the_checkpoint_being_written
     runner.train()
   assert [checkpoint.env_steps_of(p) for p in checkpoint.checkpoints(tmp_path / "cut")] == [40]
   Runner(TrainConfig(resume=str(tmp_path / "cut"), progress=False))._lock.release()  # not refused as in use
+
+
+def test_the_locomotion_preset_fills_what_the_command_line_left_out():
+  """--preset auto (the default) gives half_cheetah and ant on CUDA the locomotion study's settings;
+  a flag given on the command line (or, from Python, a value away from its default) wins, and the
+  preset's feature indices go only with its own --disc.input. CPU runs and point_nav keep the
+  plain defaults; asking for the preset where it does not apply is an error naming the fix."""
+  from diayn_warp.diayn import DiscriminatorConfig
+  from diayn_warp.train.config import LOCOMOTION
+
+  cheetah = TrainConfig(env="half_cheetah").with_preset("cuda")
+  assert (cheetah.worlds, cheetah.updates_per_iteration, cheetah.compile_update, cheetah.sac.autotune_alpha) == (1024, 8, True, True)
+  assert (cheetah.disc.input, cheetah.disc.indices) == (LOCOMOTION["half_cheetah"]["disc.input"], LOCOMOTION["half_cheetah"]["disc.indices"])
+  given = TrainConfig(env="half_cheetah", worlds=4096).with_preset("cuda", {"worlds", "disc.input"})
+  assert (given.worlds, given.disc.input, given.disc.indices, given.updates_per_iteration) == (4096, "obs", (), 8)
+  xy = TrainConfig(env="ant", disc=DiscriminatorConfig(input="xy")).with_preset("cuda")
+  assert (xy.disc.input, xy.disc.indices, xy.skills) == ("xy", (), 10)
+  assert TrainConfig(env="half_cheetah", preset="none").with_preset("cuda") == TrainConfig(env="half_cheetah", preset="none")
+  for env, device in (("half_cheetah", "cpu"), ("point_nav", "cuda")):
+    assert TrainConfig(env=env).with_preset(device) == TrainConfig(env=env)
+  with pytest.raises(ValueError, match="--preset locomotion is for a CUDA device"):
+    TrainConfig(env="ant", preset="locomotion").with_preset("cpu")
+
+
+def test_a_train_on_a_full_disk_is_one_line_naming_the_file_it_could_not_write(tmp_path, monkeypatch, capsys):
+  """torch.save reports a failed write as a RuntimeError about stream positions: the run ended in a 46-line
+  traceback naming no file. The disk fills when the first checkpoint is handed over (RLIMIT_FSIZE fails the
+  writes past it with EFBIG, as a full disk fails them with ENOSPC); the run stops at its next save."""
+  import resource
+  import signal
+
+  from diayn_warp.cli import main
+
+  soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+  submit = checkpoint.BackgroundSaver.submit
+
+  def fill_the_disk(self, *args):
+    resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, hard))  # the checkpoint is ~400 KB, the rest far less
+    return submit(self, *args)
+
+  monkeypatch.setattr(checkpoint.BackgroundSaver, "submit", fill_the_disk)
+  previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # else the kernel stops the process
+  try:
+    code = main(["train", "--device", "cpu", "--out", str(tmp_path), "--run-name", "full", "--skills", "3", "--steps", "1600",
+                 "--log-interval", "800", "--learning-starts", "400", "--batch-size", "64", "--eval-steps", "10",
+                 "--eval-episodes-per-skill", "1", "--sac.hidden", "32", "32", "--disc.hidden", "32", "--no-progress"])  # fmt: skip
+  finally:
+    resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    signal.signal(signal.SIGXFSZ, previous)
+  path = checkpoint.path_of(tmp_path / "full", 800)
+  assert code == 2
+  assert capsys.readouterr().err == (f"diayn-warp: error: cannot use {path}: file too large; raise the file size limit "
+                                     "(ulimit -f), or choose a path on another disk\n")  # fmt: skip
+  assert checkpoint.checkpoints(tmp_path / "full") == [] and not list((tmp_path / "full" / "checkpoints").iterdir())
+
+
+def test_a_refused_resume_changes_nothing_in_the_run(trained, tmp_path, capsys):
+  """A truncated or empty checkpoint was refused only after config.json was rewritten and a TensorBoard events
+  file started; a checkpoint whose tensors do not fit the run was a traceback. All are refused before anything is
+  built or written: the run's files (the lock file too) are as they were."""
+  import shutil
+
+  from diayn_warp.cli import main
+  from tests import hostile
+
+  run = tmp_path / "run"
+  shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
+  latest = checkpoint.checkpoints(run)[-1]
+  whole = latest.read_bytes()
+  state = torch.load(latest, weights_only=True)
+  state["agent"]["actor.mean.weight"] = torch.zeros(3, 3)
+  cases = {
+    "truncated": (whole[: len(whole) // 2], f"cannot read checkpoint {latest} ("),
+    "empty": (b"", f"cannot read checkpoint {latest} (the file is empty or cut short); move it out of {latest.parent} "
+                   f"to resume from {checkpoint.checkpoints(run)[0].name}, the one before it"),
+    "misfit": (None, f"cannot resume from {latest}: its state does not fit the run (Error(s) in loading state_dict for "),
+  }  # fmt: skip
+  for case, (raw, message) in cases.items():
+    if raw is None:
+      torch.save(state, latest)
+    else:
+      latest.write_bytes(raw)
+    before = hostile.tree(run)
+    assert main(["train", "--resume", str(run), "--device", "cpu", "--no-progress"]) == 2, case
+    err = capsys.readouterr().err
+    assert err.startswith(f"diayn-warp: error: {message}") and err.count("\n") == 1, (case, err)
+    assert hostile.tree(run) == before, case
+
+
+def test_a_resume_removes_the_staging_folder_a_killed_final_export_left_in_the_run(trained, tmp_path):
+  import shutil
+
+  run = tmp_path / "run"
+  shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
+  (run / ".export-k1lled00" / "bundle").mkdir(parents=True)
+  (run / ".export-k1lled00" / ".lock").write_text("")
+  (run / ".export-k1lled00" / "bundle" / "policy.onnx").write_bytes(b"half")
+  Runner(TrainConfig(resume=str(run), device="cpu", progress=False))._lock.release()
+  assert not (run / ".export-k1lled00").exists()
+
+
+def test_a_saved_config_of_the_wrong_type_names_the_file_and_the_field_not_a_flag(trained, tmp_path, capsys):
+  """"worlds": "16" in config.json was a TypeError traceback naming --worlds, which the user never passed."""
+  import shutil
+
+  from diayn_warp.cli import main
+  from tests import hostile
+
+  run = tmp_path / "run"
+  shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
+  saved = json.loads((run / "config.json").read_text())
+  for edit, message in (
+    (lambda c: c.update(worlds="16"), "field worlds must be an integer or null (got str '16')"),
+    (lambda c: c.update(seed=1.5), "field seed must be an integer (got float 1.5)"),
+    (lambda c: c["sac"].update(lr="fast"), "field sac.lr must be a number (got str 'fast')"),
+    (lambda c: c["sac"].update(hidden=[64, "64"]), "field sac.hidden must be a list of integers (got tuple (64, '64'))"),
+    (lambda c: c["disc"].update(on="later"), "field disc.on must be one of 'next_state', 'state' (got str 'later')"),
+    (lambda c: c.update(save_buffer="yes"), "field save_buffer must be a boolean (true or false) (got str 'yes')"),
+  ):  # fmt: skip
+    config = json.loads(json.dumps(saved))
+    edit(config)
+    (run / "config.json").write_text(json.dumps(config))
+    before = hostile.tree(run)
+    assert main(["train", "--resume", str(run), "--device", "cpu"]) == 2
+    assert capsys.readouterr().err == f"diayn-warp: error: {run / 'config.json'}: {message}\n"
+    assert hostile.tree(run) == before
+
+
+def test_steps_not_a_multiple_of_the_worlds_are_said_and_counted_by_the_bar(tmp_path, caplog, capsys):
+  """--steps 3000 on 16 worlds ran 3,008 steps, and the progress bar lost its total past 3,000."""
+  import logging
+
+  with caplog.at_level(logging.INFO):
+    runner = Runner(small_run_config(tmp_path, run_name="odd", skills=2, worlds=16, steps=100, learning_starts=32,
+                                     batch_size=32, log_interval=64, eval_steps=5, eval_episodes_per_skill=1, progress=True,
+                                     sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+  assert runner.last_env_steps == 112
+  assert "--steps 100 runs 112 env steps: whole steps of all 16 worlds (7 of each)" in caplog.messages
+  result = runner.train()
+  assert result.last_record["env_steps"] == 112
+  err = capsys.readouterr().err
+  assert "112/112" in err and "/100 " not in err
+
+
+def test_a_run_whose_end_is_hours_away_says_so_early_with_the_flags_that_shorten_it(tmp_path, monkeypatch, capsys):
+  """On a CPU, train --env ant starts a 50 M-step run with an ETA of 1,244 hours and said nothing."""
+  monkeypatch.setattr(Runner, "ETA_MEASURED_FOR_S", 0.0)
+  monkeypatch.setattr(Runner, "ETA_WARN_ABOVE_S", 0.0)  # any run is "long" here
+  runner = Runner(small_run_config(tmp_path, run_name="long", skills=2, worlds=16, steps=320, learning_starts=32,
+                                   batch_size=32, log_interval=320, eval_steps=5, eval_episodes_per_skill=1,
+                                   sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+  runner.train()
+  warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: at ")]
+  assert len(warnings) == 1, warnings
+  assert re.search(r"this run's 320 env steps take about .* on cpu; for about an hour pass --steps \d+ \(or --time-limit "
+                   r"SECONDS, which stops with a checkpoint that --resume continues\)$", warnings[0]), warnings[0]  # fmt: skip
+  monkeypatch.setattr(Runner, "ETA_WARN_ABOVE_S", 3600.0)  # a short run: not a word
+  Runner(small_run_config(tmp_path, run_name="short", skills=2, worlds=16, steps=320, learning_starts=32, batch_size=32,
+                          log_interval=320, eval_steps=5, eval_episodes_per_skill=1, sac=tiny_sac(), disc=tiny_disc())).train()  # fmt: skip
+  assert "warning: at " not in capsys.readouterr().err

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import warp as wp
 
+# No kernel here is differentiated: skip generating adjoint code (as mujoco_warp does), a shorter build.
+wp.set_module_options({"enable_backward": False})
+
 
 # Offsets of the per-world streams, so skill and action draws never coincide with each other's or
 # with the env's reset-noise draws (stream 0).
@@ -269,7 +272,7 @@ def adam_update(
   """
   i = wp.tid()
   # Unrolled with constant indices: a vector indexed by a loop variable spills to local memory,
-  # which made this step ~3x slower on an H200: 55.1 vs 19.3 us (docs/benchmarks.md).
+  # which made this step ~3x slower on an H200: 55.1 vs 19.3 us.
   ptr = grad_ptr[0]
   start = grad_start[0]
   size = grad_size[0]

@@ -13,7 +13,7 @@ on another stream, off the update's critical path.
 from __future__ import annotations
 
 from collections import defaultdict
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 import warp as wp
@@ -68,7 +68,7 @@ class FlatParameters:
         pieces.append(pad)
     torch.cat(pieces, out=out)
 
-  def same_layout(self, other: "FlatParameters") -> bool:
+  def same_layout(self, other: FlatParameters) -> bool:
     return (self.offsets == other.offsets and self.buffer.shape == other.buffer.shape
             and [p.shape for p in self.params] == [p.shape for p in other.params])  # fmt: skip
 

@@ -6,47 +6,16 @@ are measured in alternating rounds on the same worlds and the medians compared.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 import warp as wp
 
-from diayn_warp.checks import appendable_file, at_least
 from diayn_warp.sim.batched_env import BatchedEnv
 from diayn_warp.sim.devices import resolve_device
-from diayn_warp.sim.registry import get_spec
-
-
-@dataclasses.dataclass
-class BenchEnvConfig:
-  """Measure env steps/s and physics steps/s for a list of world counts."""
-
-  envs: tuple[str, ...] = ("point_nav",)
-  """Registered env names."""
-  worlds: tuple[int, ...] = (16,)
-  """World counts to measure."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  steps: int = 20
-  """Env steps per timed round."""
-  rounds: int = 5
-  """Alternating rounds (bare physics, full env step) per measurement."""
-  warmup: int = 10
-  """Untimed env steps before measuring (compiles kernels, leaves the initial pose)."""
-  out: str | None = None
-  """Write the results as JSON lines to this file."""
-
-  def validate(self) -> None:
-    if not self.envs or not self.worlds:
-      raise ValueError("--envs and --worlds need one or more values each")
-    at_least(worlds=(min(self.worlds), 1), steps=(self.steps, 1), rounds=(self.rounds, 1), warmup=(self.warmup, 0))
-    for name in self.envs:  # every name before the first measurement
-      get_spec(name)
-    appendable_file("out", self.out)
 
 
 def _timed(fn, steps: int, sync) -> float:
@@ -62,9 +31,9 @@ def bare_physics(env: BatchedEnv) -> Callable[[], None]:
   """One call = frame_skip bare `mjw.step`s of env's worlds, nothing else; captured and replayed
   when the env step is (so the two are compared like with like)."""
   if not env.captured:
-    return lambda: env._run(env._physics)
-  graph = env._record_graph(env._physics)
-  return lambda: env._run(lambda: wp.capture_launch(graph, stream=env._stream))
+    return lambda: env.run(env.physics)
+  graph = env.record_graph(env.physics)
+  return lambda: env.run(lambda: wp.capture_launch(graph, stream=env.stream))
 
 
 def array_bytes(*objects) -> int:
@@ -126,7 +95,8 @@ def measure(name: str, num_worlds: int, device: str, steps: int, rounds: int, wa
   return result
 
 
-def run(config: BenchEnvConfig) -> list[dict]:
+def run(config) -> list[dict]:
+  """The bench-env command (config: cli_configs.BenchEnvConfig, which sim does not import: the CLI sits above it)."""
   config.validate()
   device = resolve_device(config.device)
   results = []

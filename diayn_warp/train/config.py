@@ -6,11 +6,13 @@ import dataclasses
 import json
 import pathlib
 import time
-from collections.abc import Collection
+import types
+import typing
+from collections.abc import Callable, Collection
+from typing import Literal, get_args
 
 from diayn_warp.checks import at_least, at_most, batch_fits_buffer, flag, output_folder, seed_in_range
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
-from diayn_warp.sim import get_spec, resolve_device
 
 # Small CPU defaults that learn point_nav in a couple of minutes on 2 cores; GPU defaults for
 # thousands of worlds. Every value can be overridden on the command line.
@@ -19,6 +21,17 @@ _PRESETS = {
   "cuda": dict(worlds=4096, batch_size=4096, updates_per_iteration=1, learning_starts=100_000, buffer_size=1_000_000),
 }
 _POINT_NAV = dict(skills=6, steps=20_000, log_interval=4_000)
+# --preset locomotion, per env (CUDA only): the settings of docs/results.md's locomotion study that
+# made skills move. Top-level fields, then "sac." / "disc." ones.
+LOCOMOTION = {
+  "half_cheetah": {"worlds": 1024, "updates_per_iteration": 8, "compile_update": True, "bf16": True, "cublaslt": True,
+                   "sac.autotune_alpha": True, "disc.input": "indices", "disc.indices": (8,)},
+  "ant": {"skills": 10, "worlds": 1024, "updates_per_iteration": 8, "compile_update": True, "bf16": True, "cublaslt": True,
+          "sac.autotune_alpha": True, "disc.input": "indices", "disc.indices": (13, 14)},
+}  # fmt: skip
+LOCOMOTION["cheetah_hurdle"] = LOCOMOTION["half_cheetah"]
+Preset = Literal["auto", "locomotion", "none"]
+PRESETS: tuple[str, ...] = get_args(Preset)
 
 
 @dataclasses.dataclass
@@ -44,7 +57,7 @@ class TrainConfig:
   time_limit: float | None = None
   """Stop after this many seconds of wall time from the run's start (kernel compilation and graph capture included): the step in flight finishes, a checkpoint is written and the bundle exported (leave a margin for that and for imports); --resume continues. For jobs with a time slot."""
   resume: str | None = None
-  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit, --device, --progress, --export, --report, --keep-checkpoints, --save-buffer and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command; other flags are refused)."""
+  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit, --device, --progress, --export, --report, --keep-checkpoints, --save-buffer, --torch-threads and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command; other flags are refused)."""
   max_episode_steps: int | None = None
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None
@@ -72,7 +85,7 @@ class TrainConfig:
   progress: bool = True
   """Show a progress bar."""
   export: bool = True
-  """Write the skill bundle RUN_DIR/library.skills at the end of the run (the diayn-warp train command does; from Python, call diayn_warp.export.export(result.checkpoint, path) after train)."""
+  """Write the skill bundle RUN_DIR/library.skills at the end of the run (the diayn-warp train command does; from Python, call diayn_warp.bundle.export(result.checkpoint, path) after train)."""
   report: bool = True
   """Write RUN_DIR/report.html (curves, per-skill table, trace plot) after the export (the command does; from Python: diayn_warp.viz.report.report)."""
   cuda_graphs: bool = True
@@ -86,14 +99,45 @@ class TrainConfig:
   compile_update: bool = False
   """torch.compile the update's inputs and its critic, actor and discriminator losses (fewer, fused kernels; compiling takes a minute or more at the first update)."""
   compile_autotune: bool = False
-  """With --compile-update on CUDA: benchmark Triton matrix-product templates with fused epilogues against cuBLAS while compiling (inductor's max_autotune_gemm; a few minutes more compile; faster at 9e48847, slower since 238b469 on an H100: docs/benchmarks.md)."""
+  """With --compile-update on CUDA: benchmark Triton matrix-product templates with fused epilogues against cuBLAS while compiling (inductor's max_autotune_gemm; a few minutes more compile; on an H100 the update is slower with it than without: docs/benchmarks.md)."""
   cublaslt: bool = False
   """On CUDA, prefer cuBLASLt to cuBLAS for matrix products (torch.backends.cuda.preferred_blas_library; for the whole process)."""
+  torch_threads: int | None = None
+  """torch's CPU threads on a CPU run (for the whole process); default: $DIAYN_WARP_TORCH_THREADS, else 1, beside Warp's single-threaded CPU kernels (docs/benchmarks.md). GPU runs keep torch's default."""
+  preset: Preset = "auto"
+  """Settings the run starts from, under the flags given: locomotion (skills that move, on CUDA: half_cheetah, cheetah_hurdle, ant; docs/results.md), none (this help's defaults), or auto: locomotion where it applies."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 
-  def resolved(self) -> TrainConfig:
-    """A copy with every default filled in for this env and device, validated."""
+  def preset_settings(self, device: str) -> dict:
+    """The preset's settings for this env on `device` ({} where none applies)."""
+    if self.preset not in PRESETS:
+      raise ValueError(f"--preset must be one of {', '.join(PRESETS)} (got {self.preset!r})")
+    applies = device.startswith("cuda") and self.env in LOCOMOTION
+    if self.preset == "locomotion" and not applies:
+      where = "a CUDA device" if self.env in LOCOMOTION else f"half_cheetah, cheetah_hurdle or ant (not {self.env})"
+      raise ValueError(f"--preset locomotion is for {where}; drop it, or pass --preset none")
+    return dict(LOCOMOTION[self.env]) if self.preset != "none" and applies else {}
+
+  def with_preset(self, device: str, given: Collection[str] = ()) -> TrainConfig:
+    """A copy with the preset's settings where the command line gave none (`given`: the fields it
+    set, as "disc.input"; from Python, where the field holds its default)."""
+    settings = self.preset_settings(device)
+    default, cfg = TrainConfig(), dataclasses.replace(self, sac=dataclasses.replace(self.sac), disc=dataclasses.replace(self.disc))
+    for key, value in settings.items():
+      group, _, name = key.rpartition(".")
+      target, base = (getattr(cfg, group), getattr(default, group)) if group else (cfg, default)
+      if key not in given and getattr(target, name) == getattr(base, name):
+        if key == "disc.indices" and cfg.disc.input != "indices":
+          continue  # the preset's feature indices go with its --disc.input only
+        setattr(target, name, value)
+    return cfg
+
+  def resolved(self, given: Collection[str] = ()) -> TrainConfig:
+    """A copy with every default filled in for this env and device (the preset's first, under the
+    fields in `given`), validated."""
+    from diayn_warp.sim import get_spec, resolve_device  # here: the CLI parses with this module before importing warp
+
     spec = get_spec(self.env)  # raises UnknownEnvError naming the choices
     self._check_integers()  # before the defaults' arithmetic
     device = resolve_device(self.device)
@@ -107,7 +151,7 @@ class TrainConfig:
     preset.update(skills=50, steps=50_000_000)
     if self.env == "point_nav":
       preset.update(_POINT_NAV)
-    cfg = dataclasses.replace(self, device=device)
+    cfg = dataclasses.replace(self.with_preset(device, given), device=device)
     for key, value in preset.items():
       if getattr(cfg, key, None) is None:
         setattr(cfg, key, value)
@@ -145,7 +189,7 @@ class TrainConfig:
              buffer_size=(self.buffer_size, 1), log_interval=(self.log_interval, 1),
              checkpoint_interval=(self.checkpoint_interval, 1), keep_checkpoints=(self.keep_checkpoints, 1),
              eval_episodes_per_skill=(self.eval_episodes_per_skill, 1), max_episode_steps=(self.max_episode_steps, 1),
-             eval_steps=(self.eval_steps, 1))  # fmt: skip
+             eval_steps=(self.eval_steps, 1), torch_threads=(self.torch_threads, 1))  # fmt: skip
     seed_in_range(self.seed)
     at_most(max_episode_steps=(self.max_episode_steps, 2**31 - 1))  # Warp kernels count episode steps in int32
     if self.compile_autotune and not self.compile_update:
@@ -164,7 +208,7 @@ class TrainConfig:
 
   # What a --resume command may set: how and where the run continues. The rest is the saved run's.
   RESUME_SETTINGS = ("steps", "time_limit", "device", "progress", "export", "report", "keep_checkpoints", "save_buffer",
-                     "cuda_graphs", "env_graph", "compile_update", "compile_autotune", "cublaslt")  # fmt: skip
+                     "cuda_graphs", "env_graph", "compile_update", "compile_autotune", "cublaslt", "torch_threads")  # fmt: skip
   _RESUME_HOUSEKEEPING = ("keep_checkpoints", "save_buffer")
 
   def resumed_by(self, command: TrainConfig, given: Collection[str] = ()) -> TrainConfig:
@@ -175,6 +219,8 @@ class TrainConfig:
     if conflicts:
       raise ValueError(f"--resume continues {command.resume} as it was configured: drop {', '.join(conflicts)} "
                        f"(a resume takes only {', '.join(map(flag, self.RESUME_SETTINGS))}), or start a new run")  # fmt: skip
+    from diayn_warp.sim import resolve_device
+
     if command.device is not None:
       device = resolve_device(command.device)
     else:
@@ -224,11 +270,18 @@ class TrainConfig:
       data = _known_fields(cls, data, "")
       sac, disc = (kind(**_known_fields(kind, data.pop(name), f"{name}."))
                    for name, kind in (("sac", SACConfig), ("disc", DiscriminatorConfig)))  # fmt: skip
-      return cls(**data, sac=sac, disc=disc)
+      config = cls(**data, sac=sac, disc=disc)
     except KeyError as exc:
       raise ValueError(f"{source}: not a diayn-warp train config (no field {exc})") from None
     except TypeError as exc:
       raise ValueError(f"{source}: not a diayn-warp train config ({exc})") from None
+    # Here, not later: validate() would name a command-line flag for a value that came from the file.
+    for prefix, group in (("", config), ("sac.", config.sac), ("disc.", config.disc)):
+      problem = _type_problem(group)
+      if problem:
+        name, want, value = problem
+        raise ValueError(f"{source}: field {prefix}{name} must be {want} (got {type(value).__name__} {value!r})")
+    return config
 
   def filled_in(self, data: dict) -> list[str]:
     """This config's fields (`name = value`) that `data`, the JSON it was read from, lacks: ones
@@ -262,3 +315,41 @@ def _known_fields(kind, data, prefix: str) -> dict:
   if unknown:
     raise TypeError(f"unknown field {', '.join(prefix + name for name in unknown)}: saved by another diayn-warp version?")
   return {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()}
+
+
+def _wanted(hint) -> tuple[str, Callable[[object], bool]]:
+  """What a value of a config field's type annotation must be, in words, and its test (JSON's types)."""
+  origin, args = typing.get_origin(hint), typing.get_args(hint)
+  if hint is type(None):
+    return "null", lambda v: v is None
+  if hint is bool:
+    return "a boolean (true or false)", lambda v: isinstance(v, bool)
+  if hint is int:
+    return "an integer", lambda v: isinstance(v, int) and not isinstance(v, bool)
+  if hint is float:
+    return "a number", lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
+  if hint is str:
+    return "a string", lambda v: isinstance(v, str)
+  if origin is typing.Literal:
+    return "one of " + ", ".join(map(repr, args)), lambda v: isinstance(v, str) and v in args
+  if origin is tuple:
+    each, ok = _wanted(args[0])
+    items = each.removeprefix("an ").removeprefix("a ") + "s"
+    return f"a list of {items}", lambda v: isinstance(v, tuple) and all(map(ok, v))
+  if origin in (typing.Union, types.UnionType):
+    parts = [_wanted(a) for a in args]
+    return " or ".join(w for w, _ in parts), lambda v: any(ok(v) for _, ok in parts)
+  return str(hint), lambda v: True  # a nested config: checked field by field
+
+
+def _type_problem(config) -> tuple[str, str, object] | None:
+  """The first field of a config dataclass whose value is not of its declared type: (name, wanted, value)."""
+  hints = typing.get_type_hints(type(config))
+  for field in dataclasses.fields(config):
+    value = getattr(config, field.name)
+    if dataclasses.is_dataclass(value):
+      continue
+    want, ok = _wanted(hints[field.name])
+    if not ok(value):
+      return field.name, want, value
+  return None

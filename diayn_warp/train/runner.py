@@ -7,16 +7,17 @@ import dataclasses
 import json
 import logging
 import pathlib
+import sys
 import time
-from collections.abc import Collection
-from typing import Callable
+from collections.abc import Callable, Collection
 
 import numpy as np
 import torch
 import tqdm
 
-from diayn_warp import interrupt
+from diayn_warp import cpu_threads, interrupt, staging
 from diayn_warp.atomic import write_text
+from diayn_warp.checks import one_line
 from diayn_warp.diayn.acting import ActionSampler
 from diayn_warp.diayn.agent import DIAYNAgent
 from diayn_warp.diayn.features import FeatureSpec
@@ -30,9 +31,10 @@ from diayn_warp.train.config import TrainConfig
 from diayn_warp.train.distributed import PeerFailed, Ranks, join
 from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
-from diayn_warp.train.run_lock import RunInUse, RunLock
 from diayn_warp.train.logger import RunLogger, summary
 from diayn_warp.train.memory import check_fits, free_bytes, planned_bytes
+from diayn_warp.train.run_lock import RunInUse, RunLock
+from skill_library.bundle import BUNDLE_FILES
 
 log = logging.getLogger(__name__)
 
@@ -52,39 +54,56 @@ class Runner:
     at their default values where they differ from the saved run's.
 
     Under torchrun (WORLD_SIZE > 1) this process is one rank of a distributed run (distributed.py):
-    rank 0 resolves the config and owns the run directory; every rank builds its own worlds and
-    replay on its own device."""
+    rank 0 resolves the config, reads a resume's checkpoint, locks the run directory and owns it;
+    every rank builds its own worlds and replay on its own device and restores its own part."""
     self._created = time.perf_counter()  # wall time includes kernel compilation and graph capture
     # Seconds of the run's earlier invocations (a resume continues its clocks) and this loop's start.
     self._loop_s_before, self._wall_s_before, self._loop_start = 0.0, 0.0, None
     self.ranks = ranks = join()
-    cfg, run_dir, resume_from = ranks.from_main(lambda: _configured(config, given, ranks))
-    with ranks.together():  # a process that cannot build its part (its GPU, its memory) stops them all
-      cfg = dataclasses.replace(cfg, device=ranks.device(cfg.device))
-      self._build(cfg, run_dir, callback)
-    ranks.share_weights(self.agent)  # the weights of rank 0's seed everywhere
-    ranks.average_updates(self.agent)
-    self._lock: RunLock | None = None
-    with ranks.together():
-      if ranks.main:
-        self._claim(resume_from)
-    self.env_steps = 0
-    self.updates = 0
-    self.random_until = cfg.learning_starts  # random actions before this many env steps
-    self.updates_from = cfg.learning_starts  # no gradient updates before this many env steps
-    self.sums: dict[str, torch.Tensor] = {}  # device tensors, updated in place (inside the update graph)
-    self._sum_vector: torch.Tensor | None = None  # what the sums are views of (_bind_sums)
-    self.sum_count = 0
-    self._use_graphs = cfg.cuda_graphs and self.env.is_cuda
-    self._collect_graph: CapturedStep | None = None
-    self._update_graph: CapturedStep | None = None
-    self._stop = StopOnSignal()
-    self._saver = checkpoint.BackgroundSaver()
-    self.stopped_by_time = False
-    self.last_record: dict = {}
-    self.logger = RunLogger(run_dir) if ranks.main else None
-    if cfg.resume:
-      self._restore(resume_from)
+    self._lock, self._made = None, []  # rank 0's: the run's lock and the folders made for it
+    states = []  # rank 0's: each rank's part of the checkpoint a resume continues from
+    try:
+      cfg, run_dir, resume_from = ranks.from_main(lambda: self._configure(config, given, states))
+      state = ranks.from_main(lambda: states or [None] * ranks.size, scatter=True)  # this rank's part
+      states.clear()  # rank 0 keeps only its own part
+      with ranks.together():  # a process that cannot build its part (its GPU, its memory, its state) stops them all
+        cfg = dataclasses.replace(cfg, device=ranks.device(cfg.device))
+        self._build(cfg, run_dir, callback)
+        if state is not None:
+          self._resume(state, resume_from)
+      del state
+      ranks.share_weights(self.agent)  # the weights of rank 0's seed everywhere
+      ranks.average_updates(self.agent)
+      with ranks.together():
+        if ranks.main:
+          self._claim(resume_from)
+    except BaseException:
+      self._unclaim()
+      raise
+    if ranks.main:
+      print(f"{'resuming' if cfg.resume else 'training'} {cfg.env} in {run_dir}", flush=True)
+
+  def _configure(self, config: TrainConfig, given: Collection[str], states: list) -> tuple:
+    """Rank 0's: the run's config, its directory and the checkpoint a resume continues from, with
+    that checkpoint's state read and checked into `states` (one per rank) and the run locked, all
+    before anything is built: a second train into the run is refused at once, not after its
+    kernels compiled, and a refused resume changes nothing on disk."""
+    cfg, run_dir, resume_from, state = _configured(config, given, self.ranks)
+    if state is not None:
+      states.extend(_rank_states(state))
+    self._made = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]
+    self._lock = RunLock(run_dir, resume=cfg.resume is not None)
+    return cfg, run_dir, resume_from
+
+  def _unclaim(self) -> None:
+    """A run that failed to start leaves its directory as it found it: the lock file put back, and
+    a new run's folders made for the lock removed (only folders that nothing else was written into)."""
+    if self._lock is None:
+      return
+    self._lock.release(undo=True)
+    with contextlib.suppress(OSError):
+      for folder in self._made:
+        folder.rmdir()
 
   def _build(self, cfg: TrainConfig, run_dir: pathlib.Path, callback) -> None:
     """The run's parts on this process's device: env, agent, samplers, replay (and on rank 0 the evaluation)."""
@@ -95,6 +114,7 @@ class Runner:
       torch.backends.cudnn.allow_tf32 = cfg.tf32
       if cfg.cublaslt:
         torch.backends.cuda.preferred_blas_library("cublaslt")
+    cpu_threads.use_for(cfg.device, cfg.torch_threads)  # beside Warp's single-threaded CPU kernels
     torch.manual_seed(ranks.seed(cfg.seed))  # each rank its own replay draws and update noise
     np.random.seed(ranks.seed(cfg.seed))
     env_kwargs = dict(name=cfg.env, device=cfg.device, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps,
@@ -127,28 +147,63 @@ class Runner:
       )  # fmt: skip
     self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)
     self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
+    self.env_steps = 0
+    self.updates = 0
+    self.random_until = cfg.learning_starts  # random actions before this many env steps
+    self.updates_from = cfg.learning_starts  # no gradient updates before this many env steps
+    self.sums: dict[str, torch.Tensor] = {}  # device tensors, updated in place (inside the update graph)
+    self._sum_vector: torch.Tensor | None = None  # what the sums are views of (_bind_sums)
+    self.sum_count = 0
+    self._use_graphs = cfg.cuda_graphs and env.is_cuda
+    self._collect_graph: CapturedStep | None = None
+    self._update_graph: CapturedStep | None = None
+    self._stop = StopOnSignal()
+    self._saver = checkpoint.BackgroundSaver()
+    self.stopped_by_time = False
+    self._pace = None  # (time, env steps) once updates run: the start of the pace _warn_if_long measures
+    self.last_record: dict = {}
+    self.logger: RunLogger | None = None  # rank 0's, made by _claim
+    # The run's env steps, counted in whole steps of every world of every rank.
+    self.last_env_steps = -(-cfg.steps // self._step_size) * self._step_size
+
+  @property
+  def _step_size(self) -> int:
+    """The env steps one step of the run takes: one of every world of every rank."""
+    return self.cfg.worlds * self.ranks.size
+
+  def _resume(self, state: dict, resume_from: pathlib.Path) -> None:
+    """Restore this rank's part of the checkpoint into memory only: a checkpoint it refuses leaves the run as it was."""
+    try:
+      self._restore(state)
+    except torch.OutOfMemoryError:
+      raise
+    except (RuntimeError, KeyError, TypeError, ValueError) as exc:  # a checkpoint edited, or of another run
+      why = one_line(exc, 200)
+      raise ValueError(f"cannot resume from {resume_from}: its state does not fit the run ({why})") from None
 
   def _claim(self, resume_from: pathlib.Path | None) -> None:
-    """The run directory, its lock and config (rank 0's alone). It appears once everything was
-    built: a refused config leaves none behind."""
-    cfg, run_dir = self.cfg, self.run_dir
-    self._lock = RunLock(run_dir)
-    try:
-      _check_unchanged_while_building(run_dir, resume_from if cfg.resume else None)
-    except RunInUse:
-      self._lock.release()
-      raise
+    """Rank 0's, once everything was built and restored: the run directory's checks and clean-up,
+    its config and the logger."""
+    cfg, run_dir, step = self.cfg, self.run_dir, self._step_size
+    _check_unchanged_while_building(run_dir, resume_from)
     for path in checkpoint.remove_unfinished(run_dir):
       log.info("removed %s, the temp file of a save that did not finish", path)
+    staging.remove_stale(run_dir, BUNDLE_FILES)  # of a final export a kill cut short
     # After every check: a refused run gets its one-line error alone. Updates start once the env
-    # steps, counted in whole steps of every world of every rank, reach --learning-starts.
-    step = cfg.worlds * self.ranks.size
-    last_env_steps = -(-cfg.steps // step) * step
+    # steps reach --learning-starts.
+    last_env_steps = self.last_env_steps
     if cfg.learning_starts > last_env_steps:
       log.warning("--learning-starts %d > the run's %d env steps (--steps %d, rounded up to whole steps of %d worlds): "
                   "no gradient update will run, and the skills stay untrained",
                   cfg.learning_starts, last_env_steps, cfg.steps, step)  # fmt: skip
+    if last_env_steps != cfg.steps:  # the progress bar counts to this total, not past --steps
+      log.info("--steps %s runs %s env steps: whole steps of all %d worlds (%s of each)", f"{cfg.steps:,}",
+               f"{last_env_steps:,}", step, f"{last_env_steps // step:,}")  # fmt: skip
     write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
+    self.logger = RunLogger(run_dir)
+    if resume_from is not None:
+      self.logger.keep_until(self.env_steps)
+      log.info("resumed %s at %s env steps", resume_from, f"{self.env_steps:,}")
 
   # ------------------------------------------------------------------------------ one step
   def collect(self) -> None:
@@ -232,8 +287,8 @@ class Runner:
   # ------------------------------------------------------------------------------ the loop
   def train(self) -> RunResult:
     cfg, main = self.cfg, self.ranks.main
-    bar = tqdm.tqdm(total=cfg.steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not (cfg.progress and main),
-                    dynamic_ncols=True)  # fmt: skip
+    bar = tqdm.tqdm(total=self.last_env_steps, initial=self.env_steps, unit="step", unit_scale=True,
+                    disable=not (cfg.progress and main), dynamic_ncols=True)  # fmt: skip
     # Ctrl-C: finish this step, then checkpoint below. The run is let go however the loop ends (a
     # notebook that caught a second Ctrl-C can resume it in the same process).
     with self._lock or contextlib.nullcontext(), self._stop, bar:
@@ -291,6 +346,7 @@ class Runner:
       self.collect()
       self.update()
       bar.update(self.env_steps - before)
+      self._warn_if_long()
       if self.env_steps >= next_log or self.env_steps >= cfg.steps:
         now = time.perf_counter()
         last_record = self._log(
@@ -322,6 +378,32 @@ class Runner:
         interrupt.note_stopped_by(signum)
     self.stopped_by_time = bool(timed)
     return bool(stop or timed)
+
+  # A run whose pace, measured once updates run, puts its end this far off is told so early.
+  ETA_MEASURED_FOR_S = 20.0  # seconds of training (with updates) the pace is measured over
+  ETA_WARN_ABOVE_S = 2 * 3600.0
+
+  def _warn_if_long(self) -> None:
+    """One warning, early in a run, where its pace puts its end hours away (a GPU-sized --steps on a
+    CPU: ant's 50 M steps took an ETA of 1,244 h and no word), naming the flags that shorten it."""
+    if self._pace is False or not self.ranks.main or self.env_steps < self.updates_from or self.updates == 0:
+      return
+    now = time.perf_counter()
+    if self._pace is None:
+      self._pace = (now, self.env_steps)
+      return
+    started, steps_then = self._pace
+    if now - started < self.ETA_MEASURED_FOR_S or self.env_steps == steps_then:
+      return
+    self._pace = False  # measured once
+    rate = (self.env_steps - steps_then) / (now - started)
+    eta = (self.last_env_steps - self.env_steps) / rate
+    if eta > self.ETA_WARN_ABOVE_S and not self.cfg.time_limit:
+      step = self._step_size
+      hour = max(step, int(rate * 3600) // step * step)
+      tqdm.tqdm.write(f"warning: at {rate:,.0f} env steps/s this run's {self.last_env_steps:,} env steps take about "
+                      f"{_duration(eta)} on {self.cfg.device}; for about an hour pass --steps {hour} (or --time-limit "
+                      f"SECONDS, which stops with a checkpoint that --resume continues)", file=sys.stderr)  # fmt: skip
 
   def _out_of_time(self) -> bool:
     if self.cfg.time_limit is not None and time.perf_counter() - self._created >= self.cfg.time_limit:
@@ -425,28 +507,9 @@ class Runner:
         self._saver.wait()
     return path
 
-  def _restore(self, path: pathlib.Path) -> None:
-    """Continue from a checkpoint: rank 0 reads it and hands each rank its state (the shared part
-    and that rank's own)."""
-    self._restore_state(self.ranks.from_main(lambda: self._read_states(path), scatter=True))
-    if self.ranks.main:
-      self.logger.keep_until(self.env_steps)
-      log.info("resumed %s at %s env steps", path, f"{self.env_steps:,}")
-
-  def _read_states(self, path: pathlib.Path) -> list[dict]:
-    """The checkpoint's state of each rank, in rank order."""
-    older = checkpoint.checkpoints(self.run_dir)[:-1]
-    fix = (f"move it out of {path.parent} to resume from {older[-1].name}, the one before it" if older
-           else "no older checkpoint is left to resume from: start a new run")  # fmt: skip
-    # On the host: every entry is copied into what this run has allocated (a saved replay loaded
-    # onto the GPU would sit beside the buffer it fills).
-    state = checkpoint.load(path, "cpu", checkpoint.RESUME_KEYS, fix)
-    _same_world_size(path, int(state.get("world_size", 1)), self.ranks.size)
-    others = state.pop("ranks", [])
-    shared = {key: value for key, value in state.items() if key not in checkpoint.RANK_KEYS}
-    return [state, *({**shared, **own} for own in others)]
-
-  def _restore_state(self, state: dict) -> None:
+  def _restore(self, state: dict) -> None:
+    """Put this rank's state of a checkpoint (checkpoint.load's, on the host: _rank_states) into
+    what this run has allocated."""
     self.env_steps, self.updates = int(state["env_steps"]), int(state["updates"])
     self.agent.load_state_dict(state["agent"])
     self.agent.load_optimizer_state(state["optimizers"])
@@ -474,16 +537,22 @@ class Runner:
       self.updates_from = self.env_steps + max(self.cfg.learning_starts, self.cfg.batch_size * self.ranks.size)
 
 
-def _configured(config: TrainConfig, given: Collection[str], ranks: Ranks) -> tuple[TrainConfig, pathlib.Path, pathlib.Path | None]:
-  """The run's config, its directory and the checkpoint a resume continues from (rank 0's work)."""
+def _duration(seconds: float) -> str:
+  hours = seconds / 3600
+  return f"{hours:,.0f} h" if hours >= 10 else f"{hours:.1f} h" if hours >= 1 else f"{seconds / 60:.0f} min"
+
+
+def _configured(config: TrainConfig, given: Collection[str], ranks: Ranks) -> tuple[TrainConfig, pathlib.Path, pathlib.Path | None, dict | None]:
+  """The run's config, its directory, and the checkpoint a resume continues from with its state
+  (rank 0's work)."""
   ranks.check_device(config.device)
   if config.resume is not None:
     return _resumed(config, given, ranks.size)
-  cfg = config.resolved()
+  cfg = config.resolved(given)
   run_dir = pathlib.Path(cfg.out) / cfg.run_name
   if checkpoint.checkpoints(run_dir):
     raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
-  return cfg, run_dir, None
+  return cfg, run_dir, None, None
 
 
 def _same_world_size(path: pathlib.Path, saved: int, size: int) -> None:
@@ -494,27 +563,39 @@ def _same_world_size(path: pathlib.Path, saved: int, size: int) -> None:
                      f"resume it with {how}")  # fmt: skip
 
 
-def _resumed(command: TrainConfig, given: Collection[str], size: int = 1) -> tuple[TrainConfig, pathlib.Path, pathlib.Path]:
-  """The config a --resume command continues its run with, the run directory and the checkpoint to
-  restore, checked before anything is built or rewritten."""
+def _rank_states(state: dict) -> list[dict]:
+  """A checkpoint's state of each rank, in rank order: the shared part and that rank's own."""
+  others = state.pop("ranks", [])
+  shared = {key: value for key, value in state.items() if key not in checkpoint.RANK_KEYS}
+  return [state, *({**shared, **own} for own in others)]
+
+
+def _resumed(command: TrainConfig, given: Collection[str], size: int = 1) -> tuple[TrainConfig, pathlib.Path, pathlib.Path, dict]:
+  """The config a --resume command continues its run with, the run directory, the checkpoint to
+  restore and its state, all read and checked before anything is built or rewritten."""
   if not command.resume.strip():  # an unset shell variable: never start a new run instead
     raise ValueError("--resume '': pass the directory of the run to continue (OUT/RUN_NAME)")
   run_dir = pathlib.Path(command.resume)
   saved, filled = TrainConfig.load(run_dir)
   resume_from = checkpoint.latest(run_dir)
-  saved_size = checkpoint.world_size_of(resume_from)  # None: unreadable, which the restore words
-  if saved_size is not None:
-    _same_world_size(resume_from, saved_size, size)
   done = checkpoint.env_steps_of(resume_from)
   # Checked against --steps as given: a run's own total may be a few steps short of its last checkpoint.
   if command.steps is not None and command.steps < done:
     raise ValueError(f"--steps {command.steps} is fewer than the {done:,} env steps {run_dir} has run: pass more to continue "
                      f"it, or export it as it is (diayn-warp export {run_dir} --out NAME.skills)")  # fmt: skip
   resumed = saved.resumed_by(command, given)  # a refused command gets its error alone
+  older = checkpoint.checkpoints(run_dir)[:-1]
+  fix = (f"move it out of {resume_from.parent} to resume from {older[-1].name}, the one before it" if older
+         else "no older checkpoint is left to resume from: start a new run")  # fmt: skip
+  # Read now, before the build: a truncated or empty checkpoint is refused before config.json is
+  # rewritten or a TensorBoard events file started. On the host: every entry is copied into what the
+  # run allocates (a saved replay loaded onto the GPU would sit beside the buffer it fills).
+  state = checkpoint.load(resume_from, "cpu", checkpoint.RESUME_KEYS, fix)
+  _same_world_size(resume_from, int(state.get("world_size", 1)), size)  # its per-rank parts: _rank_states
   if filled:  # the run may have used other values for them
     log.warning("%s lacks %s (saved by an older diayn-warp): the run continues with this version's defaults",
                 run_dir / "config.json", ", ".join(filled))  # fmt: skip
-  return resumed, run_dir, resume_from
+  return resumed, run_dir, resume_from, state
 
 
 def _check_unchanged_while_building(run_dir: pathlib.Path, resume_from: pathlib.Path | None) -> None:

@@ -9,70 +9,22 @@ ends (no bootstrap), a small bias for time-limited tasks.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
-from typing import Annotated
 
 import torch
-import tyro
+import tqdm
 from torch import nn
 
+from diayn_warp import outputs
 from diayn_warp.atomic import atomic_path, write_text
-from diayn_warp.checks import at_least, output_folder, positive, seed_in_range, within
+from diayn_warp.cli_configs import HRLConfig  # noqa: F401  (the command's config, importable without torch)
 from diayn_warp.diayn.networks import mlp
-from diayn_warp.sim import resolve_device
 from diayn_warp.interrupt import StopOnSignal
+from diayn_warp.sim import resolve_device
 from diayn_warp.uses.frozen import FrozenSkills
 from diayn_warp.uses.rollout import make_env
 from diayn_warp.uses.tasks import make_task, task_env_name
-
-
-@dataclasses.dataclass
-class HRLConfig:
-  """Train a meta-controller over a bundle's frozen skills on a task reward."""
-
-  bundle: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="BUNDLE")]]
-  """Skill bundle (NAME.skills or NAME.skills.zip)."""
-  task: str
-  """Task (see best-skill)."""
-  k: int = 10
-  """Env steps each chosen skill runs before the next choice."""
-  worlds: int | None = None
-  """Parallel worlds; default: 2048 on CUDA, 16 on CPU."""
-  iterations: int = 60
-  """PPO iterations (each collects one meta-episode per world)."""
-  hidden: tuple[int, ...] = (64, 64)
-  """Meta-controller hidden widths."""
-  lr: float = 3e-3
-  """Adam learning rate of the meta-controller."""
-  gamma: float = 0.99
-  """Discount per decision (one every k env steps)."""
-  gae_lambda: float = 0.95
-  """GAE's lambda: 0 is one-step TD advantages, 1 Monte Carlo returns."""
-  clip: float = 0.2
-  """PPO's clip range of the probability ratio."""
-  epochs: int = 4
-  """Gradient steps on each collected batch (the whole batch each time)."""
-  entropy: float = 0.01
-  """Entropy bonus coefficient."""
-  device: str | None = None
-  """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
-  """Seed of torch, the env's reset noise and the random chooser."""
-  out: str = "runs/hrl"
-  """Run directory: meta_controller.onnx, hrl.json, curve.jsonl."""
-
-  def validate(self) -> None:
-    at_least(k=(self.k, 1), worlds=(self.worlds, 1), iterations=(self.iterations, 1), epochs=(self.epochs, 1),
-             entropy=(self.entropy, 0))  # fmt: skip
-    if not self.hidden or min(self.hidden) < 1:
-      raise ValueError(f"--hidden needs one or more positive widths (got {self.hidden})")
-    positive(lr=self.lr, clip=self.clip)
-    within("gamma", self.gamma, 0.0, 1.0)
-    seed_in_range(self.seed)
-    within("gae_lambda", self.gae_lambda, 0.0, 1.0)
-    output_folder("out", self.out)
 
 
 class MetaController(nn.Module):
@@ -90,6 +42,7 @@ class HRLTrainer:
     cfg.validate()
     self.cfg = cfg
     device = resolve_device(cfg.device)
+    self.run = outputs.run_dir(cfg.out, cfg.run_name, f"hrl-{cfg.task}", cfg.overwrite)  # refused before any work
     torch.manual_seed(cfg.seed)
     self.skills = FrozenSkills.load(cfg.bundle, device)
     worlds = cfg.worlds or (2048 if device.startswith("cuda") else 16)
@@ -182,13 +135,15 @@ class HRLTrainer:
     return result
 
   def train(self) -> dict:
-    cfg, run = self.cfg, pathlib.Path(self.cfg.out)
+    cfg, run = self.cfg, self.run
+    print(f"hrl: training a meta-controller on {cfg.task} in {run}", flush=True)
     run.mkdir(parents=True, exist_ok=True)
     curve = run / "curve.jsonl"
     for stale in (curve, run / "hrl.json", run / "meta_controller.onnx"):  # a previous run's must not sit beside this one's
       stale.unlink(missing_ok=True)
     done = 0
-    with StopOnSignal() as stop:  # Ctrl-C: finish this iteration, then evaluate and save what was learnt
+    bar = tqdm.tqdm(total=cfg.iterations, unit="iteration", disable=not cfg.progress, dynamic_ncols=True)
+    with StopOnSignal() as stop, bar:  # Ctrl-C: finish this iteration, then evaluate and save what was learnt
       while done < cfg.iterations and not stop.requested:
         batch = self.episode(self._sample)
         stats = self.update(batch)
@@ -197,6 +152,9 @@ class HRLTrainer:
                   "success": float(batch["success"].float().mean()), **stats}  # fmt: skip
         with curve.open("a") as f:
           f.write(json.dumps(record) + "\n")
+        bar.update()
+        bar.set_postfix(ret=f"{record['return']:.2f}")
+      bar.set_description("evaluating")
       result = {"task": cfg.task, "k": cfg.k, "worlds": self.env.num_worlds, "iterations": done,
                 "interrupted": done < cfg.iterations, "algorithm": "PPO", **self.evaluate()}  # fmt: skip
       self.save(run, result)
@@ -205,16 +163,17 @@ class HRLTrainer:
     parts = []
     for who, label in _CONTROLLERS.items():
       mine = {key[len(who) + 1 :]: value for key, value in result.items() if key.startswith(who + "_")}
-      figures = [f"{key.replace('_', ' ')} {value:.2f}" for key, value in mine.items()]
+      figures = [f"{key.replace('_', ' ')} {value:.2f}" for key, value in mine.items()
+                 if key != "success" or self.task.has_success]  # fmt: skip
       parts.append(f"{label}: " + ", ".join(figures))
-    print("; ".join(parts))
+    print("; ".join(parts) + f"; written to {run}")
     return result
 
   def save(self, run: pathlib.Path, result: dict) -> None:
     """meta_controller.onnx (obs -> logits over skills) and hrl.json, which names the bundle it drives."""
     import onnx
 
-    from diayn_warp.export import _export_onnx
+    from diayn_warp.bundle.graphs import export_onnx
 
     meta = self.meta.to("cpu").eval()
     bundle = pathlib.Path(self.cfg.bundle).resolve()
@@ -222,7 +181,7 @@ class HRLTrainer:
                                             "obs": f"env observation ({self.env.obs_dim}) + task observation ({self.task.obs_dim})"},
              "diayn_warp.bundle_manifest_sha256": _sha(self.skills.library.path / "manifest.json")}  # fmt: skip
     with atomic_path(run / "meta_controller.onnx") as tmp:
-      _export_onnx(meta, (torch.zeros(2, self.meta_obs_dim),), ["obs"], ["logits"], tmp, facts)
+      export_onnx(meta, (torch.zeros(2, self.meta_obs_dim),), ["obs"], ["logits"], tmp, facts)
     onnx.checker.check_model(str(run / "meta_controller.onnx"))
     self.meta.to(self.env.torch_device)
     write_text(run / "hrl.json", json.dumps({"bundle": str(bundle), **facts, "result": result}, indent=2))

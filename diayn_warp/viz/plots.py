@@ -93,17 +93,28 @@ CURVES = [
 COUNTS = {"eval/moving_skills", "eval/coverage_cells"}  # whole numbers: no 4.2 skills on the axis
 
 
-def training_curves(records: list[dict], path: pathlib.Path) -> pathlib.Path:
+def training_curves(records: list[dict], path: pathlib.Path, alpha_fixed: float | None = None) -> pathlib.Path:
+  """The curves of a run's records as a PNG; `alpha_fixed`: the alpha of a run that did not tune
+  it, written in its panel instead of a flat line."""
+  return _save(curve_figure(records, alpha_fixed), path)
+
+
+def curve_figure(records: list[dict], alpha_fixed: float | None = None):
   plt = _pyplot()
   from matplotlib.ticker import MaxNLocator
 
   fig, axes = plt.subplots(3, 3, figsize=(12, 9))
   steps = [r["env_steps"] for r in records]
   for ax, (key, label) in zip(axes.flat, CURVES):
+    ax.set_title(label, fontsize=9)
+    if key == "alpha" and alpha_fixed is not None:
+      ax.text(0.5, 0.5, f"fixed at {alpha_fixed:g}", ha="center", va="center", fontsize=12, transform=ax.transAxes)
+      ax.set_xticks([]), ax.set_yticks([])
+      continue
     values = [r.get(key, np.nan) for r in records]  # a record without it (no update yet, an older run): a gap
     ax.plot(steps, values, marker="o", ms=3)
-    ax.set_title(label, fontsize=9), ax.set_xlabel("env steps", fontsize=8), ax.tick_params(labelsize=7)
+    ax.set_xlabel("env steps", fontsize=8), ax.tick_params(labelsize=7)
     if key in COUNTS:
       ax.yaxis.set_major_locator(MaxNLocator(integer=True))
   fig.tight_layout()
-  return _save(fig, path)
+  return fig
