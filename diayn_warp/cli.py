@@ -104,8 +104,9 @@ def _dispatch(config, args: list[str]) -> None:
     cpu_threads.use_for(resolve_device(getattr(config, "device", "cpu")))  # beside Warp's single-threaded CPU kernels
   if isinstance(config, TrainConfig):
     result = train(config, given=fields_given(args[1:]))  # a --resume refuses what the command line sets
-    # Nothing to export before the first evaluation (a time limit shorter than one log interval).
-    finished = not result.interrupted and bool(result.last_record)
+    # Nothing to export before the first evaluation (a time limit shorter than one log interval);
+    # in a distributed run rank 0 exports for every rank.
+    finished = result.main and not result.interrupted and bool(result.last_record)
     if config.export and finished:
       print(f"skill bundle: {export(result.checkpoint, result.run_dir / 'library.skills')}", flush=True)
     if config.export and config.report and finished:
@@ -177,6 +178,7 @@ def _main(argv: list[str] | None) -> int:
   logging.basicConfig(level=logging.INFO, format="%(message)s")
   logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's "No OpenGL_accelerate module" at import
   from diayn_warp.sim import quiet  # Warp's banner, module-load lines and no-driver notice stay off
+  from diayn_warp.train.distributed import PeerFailed, Refused
   from skill_library import BundleError
 
   quiet.quiet_warp()
@@ -186,6 +188,11 @@ def _main(argv: list[str] | None) -> int:
   try:
     with contextlib.redirect_stdout(stdout):
       _dispatch(config, args)
+  except Refused:  # another process of a distributed run printed the bad input's line
+    return 2
+  except PeerFailed as exc:  # not a bad input: the failing process printed its own error
+    print(f"diayn-warp: error: {exc}", file=sys.stderr)
+    return 1
   except (CliError, ValueError, BundleError, NoGLError) as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2

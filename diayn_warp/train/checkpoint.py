@@ -157,6 +157,9 @@ def latest(run_dir: pathlib.Path, purpose: str = "resume") -> pathlib.Path:
 # What an export reads from a checkpoint, and what a resume reads besides (Runner.state_dict writes all).
 EXPORT_KEYS = ("config", "env_info", "agent", "env_steps", "updates")
 RESUME_KEYS = (*EXPORT_KEYS, "optimizers", "rng", "env", "skills", "metric_sums", "random_until", "updates_from")
+# What each process of a distributed run has of its own: rank 0's at the top level, as a
+# single-process run's, and the other ranks' in the list under "ranks" (world_size: how many).
+RANK_KEYS = ("rng", "env", "skills", "acting", "metric_sums", "replay")
 
 
 def env_steps_of(path: pathlib.Path) -> int:

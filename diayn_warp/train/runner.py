@@ -9,14 +9,13 @@ import logging
 import pathlib
 import sys
 import time
-from collections.abc import Collection
-from typing import Callable
+from collections.abc import Callable, Collection
 
 import numpy as np
 import torch
 import tqdm
 
-from diayn_warp import cpu_threads, staging
+from diayn_warp import cpu_threads, interrupt, staging
 from diayn_warp.atomic import write_text
 from diayn_warp.checks import one_line
 from diayn_warp.diayn.acting import ActionSampler
@@ -29,11 +28,12 @@ from diayn_warp.sim import BatchedEnv
 from diayn_warp.sim.inputs import offset_seed
 from diayn_warp.train import checkpoint
 from diayn_warp.train.config import TrainConfig
+from diayn_warp.train.distributed import PeerFailed, Ranks, join
 from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
-from diayn_warp.train.run_lock import RunInUse, RunLock
 from diayn_warp.train.logger import RunLogger, summary
 from diayn_warp.train.memory import check_fits, free_bytes, planned_bytes
+from diayn_warp.train.run_lock import RunInUse, RunLock
 from skill_library.bundle import BUNDLE_FILES
 
 log = logging.getLogger(__name__)
@@ -45,57 +45,88 @@ class RunResult:
   last_record: dict
   interrupted: bool
   checkpoint: pathlib.Path
+  main: bool = True  # this process wrote the run's files: the only one, or rank 0 of a distributed run
 
 
 class Runner:
   def __init__(self, config: TrainConfig, callback: Callable[[Runner], None] | None = None, given: Collection[str] = ()):
     """`given`: the config fields the command line set (the CLI's), which a --resume refuses even
-    at their default values where they differ from the saved run's."""
+    at their default values where they differ from the saved run's.
+
+    Under torchrun (WORLD_SIZE > 1) this process is one rank of a distributed run (distributed.py):
+    rank 0 resolves the config, reads a resume's checkpoint, locks the run directory and owns it;
+    every rank builds its own worlds and replay on its own device and restores its own part."""
     self._created = time.perf_counter()  # wall time includes kernel compilation and graph capture
     # Seconds of the run's earlier invocations (a resume continues its clocks) and this loop's start.
     self._loop_s_before, self._wall_s_before, self._loop_start = 0.0, 0.0, None
-    resume_from, state = None, None
-    if config.resume is not None:
-      cfg, run_dir, resume_from, state = _resumed(config, given)
-    else:
-      cfg = config.resolved()
-      run_dir = pathlib.Path(cfg.out) / cfg.run_name
-      if checkpoint.checkpoints(run_dir):
-        raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
-    self.cfg, self.run_dir, self.callback = cfg, run_dir, callback
-    # The run is locked before anything is built (a second train into it is refused at once, not
-    # after its kernels compiled); a new run's folder made for the lock goes again if building fails.
-    made = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]
-    self._lock = RunLock(run_dir, resume=cfg.resume is not None)
+    self.ranks = ranks = join()
+    self._lock, self._made = None, []  # rank 0's: the run's lock and the folders made for it
+    states = []  # rank 0's: each rank's part of the checkpoint a resume continues from
     try:
-      self._build(cfg, run_dir, resume_from, state)
+      cfg, run_dir, resume_from = ranks.from_main(lambda: self._configure(config, given, states))
+      state = ranks.from_main(lambda: states or [None] * ranks.size, scatter=True)  # this rank's part
+      states.clear()  # rank 0 keeps only its own part
+      with ranks.together():  # a process that cannot build its part (its GPU, its memory, its state) stops them all
+        cfg = dataclasses.replace(cfg, device=ranks.device(cfg.device))
+        self._build(cfg, run_dir, callback)
+        if state is not None:
+          self._resume(state, resume_from)
+      del state
+      ranks.share_weights(self.agent)  # the weights of rank 0's seed everywhere
+      ranks.average_updates(self.agent)
+      with ranks.together():
+        if ranks.main:
+          self._claim(resume_from)
     except BaseException:
-      self._lock.release(undo=True)
-      if made:
-        with contextlib.suppress(OSError):
-          for folder in made:
-            folder.rmdir()  # only folders that nothing else was written into
+      self._unclaim()
       raise
-    print(f"{'resuming' if cfg.resume else 'training'} {cfg.env} in {run_dir}", flush=True)
+    if ranks.main:
+      print(f"{'resuming' if cfg.resume else 'training'} {cfg.env} in {run_dir}", flush=True)
 
-  def _build(self, cfg: TrainConfig, run_dir: pathlib.Path, resume_from: pathlib.Path | None, state: dict | None) -> None:
+  def _configure(self, config: TrainConfig, given: Collection[str], states: list) -> tuple:
+    """Rank 0's: the run's config, its directory and the checkpoint a resume continues from, with
+    that checkpoint's state read and checked into `states` (one per rank) and the run locked, all
+    before anything is built: a second train into the run is refused at once, not after its
+    kernels compiled, and a refused resume changes nothing on disk."""
+    cfg, run_dir, resume_from, state = _configured(config, given, self.ranks)
+    if state is not None:
+      states.extend(_rank_states(state))
+    self._made = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]
+    self._lock = RunLock(run_dir, resume=cfg.resume is not None)
+    return cfg, run_dir, resume_from
+
+  def _unclaim(self) -> None:
+    """A run that failed to start leaves its directory as it found it: the lock file put back, and
+    a new run's folders made for the lock removed (only folders that nothing else was written into)."""
+    if self._lock is None:
+      return
+    self._lock.release(undo=True)
+    with contextlib.suppress(OSError):
+      for folder in self._made:
+        folder.rmdir()
+
+  def _build(self, cfg: TrainConfig, run_dir: pathlib.Path, callback) -> None:
+    """The run's parts on this process's device: env, agent, samplers, replay (and on rank 0 the evaluation)."""
+    self.cfg, self.run_dir, self.callback = cfg, run_dir, callback
+    ranks = self.ranks
     if cfg.device.startswith("cuda"):
       torch.backends.cuda.matmul.allow_tf32 = cfg.tf32
       torch.backends.cudnn.allow_tf32 = cfg.tf32
       if cfg.cublaslt:
         torch.backends.cuda.preferred_blas_library("cublaslt")
     cpu_threads.use_for(cfg.device, cfg.torch_threads)  # beside Warp's single-threaded CPU kernels
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
+    torch.manual_seed(ranks.seed(cfg.seed))  # each rank its own replay draws and update noise
+    np.random.seed(ranks.seed(cfg.seed))
     env_kwargs = dict(name=cfg.env, device=cfg.device, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps,
                       include_xy=cfg.include_xy)  # fmt: skip
+    first_world = ranks.first_world(cfg.worlds)  # this rank's worlds' streams among the run's
     # A one-world env sizes a world and the features: the run's parts are checked against the free
     # memory before thousands of worlds are allocated (or the out-of-memory killer ends the run).
     probe = BatchedEnv(num_worlds=1, use_graph=False, **env_kwargs)
     self.features = FeatureSpec.resolve(cfg.disc, probe.obs_names)
     check_fits(planned_bytes(cfg, probe, self.features.dim), cfg.device, free_bytes(cfg.device))
     del probe
-    self.env = BatchedEnv(num_worlds=cfg.worlds, use_graph=cfg.env_graph, **env_kwargs)
+    self.env = BatchedEnv(num_worlds=cfg.worlds, use_graph=cfg.env_graph, first_world=first_world, **env_kwargs)
     env = self.env
     self.agent = DIAYNAgent(
       env.obs_dim, env.act_dim, cfg.skills, self.features, env.action_low, env.action_high, cfg.sac, cfg.disc,
@@ -104,14 +135,16 @@ class Runner:
     if cfg.compile_update:
       self.agent.stages = self.agent.compiled_stages(autotune=cfg.compile_autotune)
     self.skills = SkillSampler(env, cfg.skills, cfg.seed)
-    self.acting = ActionSampler(self.agent.actor, env.num_worlds, env.torch_device, cfg.seed)
+    self.acting = ActionSampler(self.agent.actor, env.num_worlds, env.torch_device, cfg.seed, first_world)
     self.replay = ReplayBuffer(
       cfg.buffer_size, env.obs_dim, self.features.dim, env.act_dim, env.torch_device, cfg.disc.reward_at_collection
     )
-    self.evaluator = Evaluator(
-      cfg.env, self.agent, cfg.eval_episodes_per_skill, cfg.eval_steps, cfg.device, offset_seed(cfg.seed, 7919),
-      cfg.max_episode_steps, cfg.include_xy, cfg.env_graph,
-    )  # fmt: skip
+    self.evaluator = None  # rank 0 evaluates for the run
+    if ranks.main:
+      self.evaluator = Evaluator(
+        cfg.env, self.agent, cfg.eval_episodes_per_skill, cfg.eval_steps, cfg.device, offset_seed(cfg.seed, 7919),
+        cfg.max_episode_steps, cfg.include_xy, cfg.env_graph,
+      )  # fmt: skip
     self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)
     self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
     self.env_steps = 0
@@ -129,29 +162,43 @@ class Runner:
     self.stopped_by_time = False
     self._pace = None  # (time, env steps) once updates run: the start of the pace _warn_if_long measures
     self.last_record: dict = {}
-    if state is not None:
-      try:  # into memory only: a checkpoint it refuses leaves the run as it was
-        self._restore(state)
-      except torch.OutOfMemoryError:
-        raise
-      except (RuntimeError, KeyError, TypeError, ValueError) as exc:  # a checkpoint edited, or of another run
-        why = one_line(exc, 200)
-        raise ValueError(f"cannot resume from {resume_from}: its state does not fit the run ({why})") from None
-      del state
+    self.logger: RunLogger | None = None  # rank 0's, made by _claim
+    # The run's env steps, counted in whole steps of every world of every rank.
+    self.last_env_steps = -(-cfg.steps // self._step_size) * self._step_size
+
+  @property
+  def _step_size(self) -> int:
+    """The env steps one step of the run takes: one of every world of every rank."""
+    return self.cfg.worlds * self.ranks.size
+
+  def _resume(self, state: dict, resume_from: pathlib.Path) -> None:
+    """Restore this rank's part of the checkpoint into memory only: a checkpoint it refuses leaves the run as it was."""
+    try:
+      self._restore(state)
+    except torch.OutOfMemoryError:
+      raise
+    except (RuntimeError, KeyError, TypeError, ValueError) as exc:  # a checkpoint edited, or of another run
+      why = one_line(exc, 200)
+      raise ValueError(f"cannot resume from {resume_from}: its state does not fit the run ({why})") from None
+
+  def _claim(self, resume_from: pathlib.Path | None) -> None:
+    """Rank 0's, once everything was built and restored: the run directory's checks and clean-up,
+    its config and the logger."""
+    cfg, run_dir, step = self.cfg, self.run_dir, self._step_size
     _check_unchanged_while_building(run_dir, resume_from)
     for path in checkpoint.remove_unfinished(run_dir):
       log.info("removed %s, the temp file of a save that did not finish", path)
     staging.remove_stale(run_dir, BUNDLE_FILES)  # of a final export a kill cut short
     # After every check: a refused run gets its one-line error alone. Updates start once the env
-    # steps, counted in whole steps of every world, reach --learning-starts.
-    last_env_steps = self.last_env_steps = -(-cfg.steps // cfg.worlds) * cfg.worlds
+    # steps reach --learning-starts.
+    last_env_steps = self.last_env_steps
     if cfg.learning_starts > last_env_steps:
       log.warning("--learning-starts %d > the run's %d env steps (--steps %d, rounded up to whole steps of %d worlds): "
                   "no gradient update will run, and the skills stay untrained",
-                  cfg.learning_starts, last_env_steps, cfg.steps, cfg.worlds)  # fmt: skip
+                  cfg.learning_starts, last_env_steps, cfg.steps, step)  # fmt: skip
     if last_env_steps != cfg.steps:  # the progress bar counts to this total, not past --steps
       log.info("--steps %s runs %s env steps: whole steps of all %d worlds (%s of each)", f"{cfg.steps:,}",
-               f"{last_env_steps:,}", cfg.worlds, f"{last_env_steps // cfg.worlds:,}")  # fmt: skip
+               f"{last_env_steps:,}", step, f"{last_env_steps // step:,}")  # fmt: skip
     write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
     self.logger = RunLogger(run_dir)
     if resume_from is not None:
@@ -170,7 +217,7 @@ class Runner:
       self._collect_graph()
     self.env.count_step()
     self.replay.count(self.env.num_worlds)
-    self.env_steps += self.env.num_worlds
+    self.env_steps += self.env.num_worlds * self.ranks.size  # counted over the run: every rank took this step
 
   def _collect_launches(self, random_actions: bool = False) -> None:
     """The device work of `collect`, issued on the current stream; no host syncs (capturable)."""
@@ -239,17 +286,23 @@ class Runner:
 
   # ------------------------------------------------------------------------------ the loop
   def train(self) -> RunResult:
-    cfg = self.cfg
-    bar = tqdm.tqdm(total=self.last_env_steps, initial=self.env_steps, unit="step", unit_scale=True, disable=not cfg.progress, dynamic_ncols=True)
+    cfg, main = self.cfg, self.ranks.main
+    bar = tqdm.tqdm(total=self.last_env_steps, initial=self.env_steps, unit="step", unit_scale=True,
+                    disable=not (cfg.progress and main), dynamic_ncols=True)  # fmt: skip
     # Ctrl-C: finish this step, then checkpoint below. The run is let go however the loop ends (a
     # notebook that caught a second Ctrl-C can resume it in the same process).
-    with self._lock, self._stop, bar:
+    with self._lock or contextlib.nullcontext(), self._stop, bar:
       try:
         last_record = self._loop(bar)
+        path = self.save()  # under the handlers: a repeat within a second can't cut this save short
+      except PeerFailed as exc:  # no checkpoint of a step another process never finished
+        self._saver.wait(reraise=False)
+        raise PeerFailed(f"{exc}: the run stops; {self._what_to_resume()}") from None
       except BaseException:
         self._saver.wait(reraise=False)  # the run stays locked until a checkpoint being written is whole
         raise
-      path = self.save()  # under the handlers: a repeat within a second can't cut this save short
+    if not main:  # rank 0 reports for the run
+      return RunResult(self.run_dir, {}, self.stop_requested, path, main=False)
     self.logger.close()
     if not last_record:
       last_record = self.logger.records()[-1] if self.logger.records() else {}
@@ -258,8 +311,26 @@ class Runner:
 
     if self.stop_requested or self.stopped_by_time:
       why = "interrupted" if self.stop_requested else f"time limit of {cfg.time_limit:g} s reached"
-      print(f"{why} at {self.env_steps:,} env steps; checkpoint {path}; continue with: diayn-warp train --resume {self.run_dir}")
+      print(f"{why} at {self.env_steps:,} env steps; checkpoint {path}; continue with: {self._resume_command()}")
     return RunResult(self.run_dir, last_record, self.stop_requested, path)
+
+  def _resume_command(self) -> str:
+    ranks = self.ranks
+    if not ranks.spread:
+      return f"diayn-warp train --resume {self.run_dir}"
+    hosts = ranks.size // ranks.local_size
+    launch = f"torchrun --nproc-per-node {ranks.local_size}" + (f" --nnodes {hosts} (on each host)" if hosts > 1 else "")
+    return f"{launch} -m diayn_warp.cli train --resume {self.run_dir}"
+
+  def _what_to_resume(self) -> str:
+    """Where a failed run can continue from. Only rank 0 knows which of its checkpoints are on disk
+    (each written whole or not at all: atomic.py)."""
+    if not self.ranks.main:
+      return f"continue from the latest checkpoint rank 0 wrote with {self._resume_command()} once the cause is fixed"
+    latest = checkpoint.checkpoints(self.run_dir)
+    if not latest:
+      return "it wrote no checkpoint yet: start it again once the cause is fixed"
+    return f"its last checkpoint, {latest[-1]}, is whole: continue with {self._resume_command()} once the cause is fixed"
 
   def _loop(self, bar: tqdm.tqdm) -> dict:
     """Collect, update, log and checkpoint until the run's steps are done, a stop is asked for or the
@@ -270,7 +341,7 @@ class Runner:
     last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, start
     next_log = (self.env_steps // cfg.log_interval + 1) * cfg.log_interval
     next_ckpt = (self.env_steps // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
-    while self.env_steps < cfg.steps and not self.stop_requested and not self._out_of_time():
+    while self.env_steps < cfg.steps and not self._stopping():
       before = self.env_steps
       self.collect()
       self.update()
@@ -282,7 +353,8 @@ class Runner:
           (self.env_steps - last_log_steps) / (now - last_log_time), (self.updates - last_log_updates) / (now - last_log_time)
         )
         last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, time.perf_counter()
-        bar.set_postfix(acc=f"{last_record['eval/accuracy_normalized']:.3f}", steps_s=f"{last_record['perf/env_steps_per_s']:.0f}")
+        if last_record:  # rank 0's
+          bar.set_postfix(acc=f"{last_record['eval/accuracy_normalized']:.3f}", steps_s=f"{last_record['perf/env_steps_per_s']:.0f}")
         next_log += cfg.log_interval
       if self.env_steps >= next_ckpt:
         saving = time.perf_counter()
@@ -293,6 +365,20 @@ class Runner:
         self.callback(self)
     return last_record
 
+  def _stopping(self) -> bool:
+    """A stop asked for (a signal, request_stop) or the time limit. The processes of a distributed
+    run agree on it at every step: one that stopped alone would leave the others waiting for it."""
+    if not self.ranks.spread:
+      return self.stop_requested or self._out_of_time()
+    signum = interrupt.stopped_by() if self.stop_requested else None
+    stop, timed, signum = self.ranks.any(self.stop_requested, self._out_of_time(), int(signum or 0))
+    if stop and not self.stop_requested:
+      self.request_stop()
+      if signum:  # the exit status of a process the signal did not reach says it too
+        interrupt.note_stopped_by(signum)
+    self.stopped_by_time = bool(timed)
+    return bool(stop or timed)
+
   # A run whose pace, measured once updates run, puts its end this far off is told so early.
   ETA_MEASURED_FOR_S = 20.0  # seconds of training (with updates) the pace is measured over
   ETA_WARN_ABOVE_S = 2 * 3600.0
@@ -300,7 +386,7 @@ class Runner:
   def _warn_if_long(self) -> None:
     """One warning, early in a run, where its pace puts its end hours away (a GPU-sized --steps on a
     CPU: ant's 50 M steps took an ETA of 1,244 h and no word), naming the flags that shorten it."""
-    if self._pace is False or self.env_steps < self.updates_from or self.updates == 0:
+    if self._pace is False or not self.ranks.main or self.env_steps < self.updates_from or self.updates == 0:
       return
     now = time.perf_counter()
     if self._pace is None:
@@ -313,7 +399,8 @@ class Runner:
     rate = (self.env_steps - steps_then) / (now - started)
     eta = (self.last_env_steps - self.env_steps) / rate
     if eta > self.ETA_WARN_ABOVE_S and not self.cfg.time_limit:
-      hour = max(self.cfg.worlds, int(rate * 3600) // self.cfg.worlds * self.cfg.worlds)
+      step = self._step_size
+      hour = max(step, int(rate * 3600) // step * step)
       tqdm.tqdm.write(f"warning: at {rate:,.0f} env steps/s this run's {self.last_env_steps:,} env steps take about "
                       f"{_duration(eta)} on {self.cfg.device}; for about an hour pass --steps {hour} (or --time-limit "
                       f"SECONDS, which stops with a checkpoint that --resume continues)", file=sys.stderr)  # fmt: skip
@@ -332,13 +419,21 @@ class Runner:
     self._stop.requested = True
 
   def _log(self, env_steps_per_s: float, updates_per_s: float) -> dict:
-    clocks = self._elapsed()
-    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": clocks["loop"], "wall_s": clocks["wall"]}
+    """Evaluate and log (rank 0; the record, {} on the other ranks). env_steps count every rank's
+    worlds; an update is one step of the networks, whichever number of ranks averaged it, and its
+    metrics are means over every rank's batch."""
+    means = {}
     if self.sums:
       if self.sum_count:  # no update since the last record (a resume refilling its buffer): no means to log
-        record.update({k: v / self.sum_count for k, v in zip(self.sums, self._sum_vector.tolist())})
+        sums, count = self.ranks.sum(self._sum_vector) if self.ranks.spread else self._sum_vector, self.sum_count * self.ranks.size
+        means = {k: v / count for k, v in zip(self.sums, sums.tolist())}
       self._sum_vector.zero_()
     self.sum_count = 0
+    self.ranks.check_alike(self.agent, self.updates)
+    if not self.ranks.main:
+      return {}
+    clocks = self._elapsed()
+    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": clocks["loop"], "wall_s": clocks["wall"], **means}
     record["alpha"] = float(self.agent.alpha)
     record["perf/env_steps_per_s"] = env_steps_per_s
     record["perf/updates_per_s"] = updates_per_s
@@ -350,30 +445,43 @@ class Runner:
 
   # ------------------------------------------------------------------------- checkpoints
   def state_dict(self, snapshot: bool = False) -> dict:
-    """What a checkpoint holds; with `snapshot`, as host copies the run may go on changing beside
-    (a checkpoint written on a thread)."""
+    """What a checkpoint holds (in a distributed run: this process's, to which save() adds the
+    other ranks' own parts); with `snapshot`, as host copies the run may go on changing beside (a
+    checkpoint written on a thread)."""
+    return {**self._shared_state(snapshot), **self._rank_state(snapshot)}
+
+  def _shared_state(self, snapshot: bool) -> dict:
+    """What every rank of a run has alike: counters, networks and optimizers, config, rank 0's records."""
     cfg = self.cfg
     state = {
       "format": 1,
+      "world_size": self.ranks.size,
       "env_steps": self.env_steps,
       "updates": self.updates,
       "random_until": self.random_until,
       "updates_from": self.updates_from,
       "agent": self.agent.state_dict(),
       "optimizers": self.agent.optimizer_state(),
-      "rng": {"torch": checkpoint.torch_rng_state(), "numpy": checkpoint.numpy_rng_state()},
-      "env": self.env.state_dict(),
-      "skills": {"skill": self.skills.skill.clone(), "rng_state": self.skills.rng_state.clone()},
-      "acting": {"rng_state": self.acting.rng_state.clone()},
-      "metric_sums": {"count": self.sum_count, **{k: v.clone() for k, v in self.sums.items()}},
       "config": cfg.to_json(),
       "env_info": json.dumps(self.env.describe()),
       "last_eval": json.dumps(self.last_record),
       "elapsed_s": self._elapsed(),
     }
+    return checkpoint.host_copy(state) if snapshot else state
+
+  def _rank_state(self, snapshot: bool) -> dict:
+    """This process's own part of a checkpoint (checkpoint.RANK_KEYS): its RNG streams, worlds,
+    metric sums and replay."""
+    state = {
+      "rng": {"torch": checkpoint.torch_rng_state(), "numpy": checkpoint.numpy_rng_state()},
+      "env": self.env.state_dict(),
+      "skills": {"skill": self.skills.skill.clone(), "rng_state": self.skills.rng_state.clone()},
+      "acting": {"rng_state": self.acting.rng_state.clone()},
+      "metric_sums": {"count": self.sum_count, **{k: v.clone() for k, v in self.sums.items()}},
+    }
     if snapshot:
       state = checkpoint.host_copy(state)
-    if cfg.save_buffer:
+    if self.cfg.save_buffer:
       state["replay"] = self.replay.state_dict(own=snapshot)  # its rows copied to the host once
     return state
 
@@ -385,14 +493,23 @@ class Runner:
 
   def save(self, wait: bool = True) -> pathlib.Path:
     """Checkpoint this moment: a host copy of the state, written on a thread (after the previous
-    save has finished); returns once it is on disk, or at once with wait=False (the loop's saves)."""
-    path = self._saver.submit(self.run_dir, self.env_steps, self.state_dict(snapshot=True), self.cfg.keep_checkpoints)
-    if wait:
-      self._saver.wait()
+    save has finished); returns once it is on disk, or at once with wait=False (the loop's saves).
+    In a distributed run every rank sends rank 0 its own part, and rank 0 writes the one file."""
+    path = checkpoint.path_of(self.run_dir, self.env_steps)
+    own = self._rank_state(snapshot=True)
+    parts = self.ranks.gather(own)  # rank 0: every rank's, in rank order
+    if self.ranks.main:
+      state = {**self._shared_state(snapshot=True), **own}
+      if self.ranks.spread:
+        state["ranks"] = parts[1:]
+      path = self._saver.submit(self.run_dir, self.env_steps, state, self.cfg.keep_checkpoints)
+      if wait:
+        self._saver.wait()
     return path
 
   def _restore(self, state: dict) -> None:
-    """Put a checkpoint's state (checkpoint.load's, on the host) into what this run has allocated."""
+    """Put this rank's state of a checkpoint (checkpoint.load's, on the host: _rank_states) into
+    what this run has allocated."""
     self.env_steps, self.updates = int(state["env_steps"]), int(state["updates"])
     self.agent.load_state_dict(state["agent"])
     self.agent.load_optimizer_state(state["optimizers"])
@@ -416,8 +533,8 @@ class Runner:
     if "replay" in state:
       self.replay.load_state_dict(state["replay"])
     else:
-      # No buffer saved: refill it with the restored policy before updates restart.
-      self.updates_from = self.env_steps + max(self.cfg.learning_starts, self.cfg.batch_size)
+      # No buffer saved: every rank refills its own with the restored policy before updates restart.
+      self.updates_from = self.env_steps + max(self.cfg.learning_starts, self.cfg.batch_size * self.ranks.size)
 
 
 def _duration(seconds: float) -> str:
@@ -425,7 +542,35 @@ def _duration(seconds: float) -> str:
   return f"{hours:,.0f} h" if hours >= 10 else f"{hours:.1f} h" if hours >= 1 else f"{seconds / 60:.0f} min"
 
 
-def _resumed(command: TrainConfig, given: Collection[str]) -> tuple[TrainConfig, pathlib.Path, pathlib.Path, dict]:
+def _configured(config: TrainConfig, given: Collection[str], ranks: Ranks) -> tuple[TrainConfig, pathlib.Path, pathlib.Path | None, dict | None]:
+  """The run's config, its directory, and the checkpoint a resume continues from with its state
+  (rank 0's work)."""
+  ranks.check_device(config.device)
+  if config.resume is not None:
+    return _resumed(config, given, ranks.size)
+  cfg = config.resolved()
+  run_dir = pathlib.Path(cfg.out) / cfg.run_name
+  if checkpoint.checkpoints(run_dir):
+    raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
+  return cfg, run_dir, None, None
+
+
+def _same_world_size(path: pathlib.Path, saved: int, size: int) -> None:
+  """A run resumes with as many processes as it was trained with: each has its worlds, replay and streams."""
+  if saved != size:
+    how = "diayn-warp train --resume (one process)" if saved == 1 else f"torchrun and {saved} processes in all"
+    raise ValueError(f"{path} was written by a run of {saved} process{'es' if saved > 1 else ''}, and this one has {size}: "
+                     f"resume it with {how}")  # fmt: skip
+
+
+def _rank_states(state: dict) -> list[dict]:
+  """A checkpoint's state of each rank, in rank order: the shared part and that rank's own."""
+  others = state.pop("ranks", [])
+  shared = {key: value for key, value in state.items() if key not in checkpoint.RANK_KEYS}
+  return [state, *({**shared, **own} for own in others)]
+
+
+def _resumed(command: TrainConfig, given: Collection[str], size: int = 1) -> tuple[TrainConfig, pathlib.Path, pathlib.Path, dict]:
   """The config a --resume command continues its run with, the run directory, the checkpoint to
   restore and its state, all read and checked before anything is built or rewritten."""
   if not command.resume.strip():  # an unset shell variable: never start a new run instead
@@ -446,6 +591,7 @@ def _resumed(command: TrainConfig, given: Collection[str]) -> tuple[TrainConfig,
   # rewritten or a TensorBoard events file started. On the host: every entry is copied into what the
   # run allocates (a saved replay loaded onto the GPU would sit beside the buffer it fills).
   state = checkpoint.load(resume_from, "cpu", checkpoint.RESUME_KEYS, fix)
+  _same_world_size(resume_from, int(state.get("world_size", 1)), size)  # its per-rank parts: _rank_states
   if filled:  # the run may have used other values for them
     log.warning("%s lacks %s (saved by an older diayn-warp): the run continues with this version's defaults",
                 run_dir / "config.json", ", ".join(filled))  # fmt: skip
