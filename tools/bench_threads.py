@@ -37,7 +37,7 @@ with tempfile.TemporaryDirectory() as out:
     start = time.perf_counter()
     runner.collect(); runner.update()
     times.append(time.perf_counter() - start)
-  runner._lock.release()
+  runner.release()
 print(json.dumps(times))
 """
 

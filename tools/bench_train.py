@@ -75,7 +75,7 @@ def _update_with(runner, **settings):
     for key, value in settings.items():
       setattr(agent, key, value)
     try:
-      runner._update_launches()
+      runner.update_launches()
     finally:
       for key, value in saved.items():
         setattr(agent, key, value)
@@ -183,9 +183,9 @@ def bench(args, num_worlds: int) -> dict:
   env_step = with_fresh_actions(env.action, env.step)
 
   def collect_eager():
-    runner._use_graphs = False
+    runner.use_graphs = False
     runner.collect()
-    runner._use_graphs = cuda
+    runner.use_graphs = cuda
 
   def iteration():
     runner.collect()
@@ -198,9 +198,9 @@ def bench(args, num_worlds: int) -> dict:
   stages["end-to-end training"] = iteration
   update_stages = {}
   if not args.no_updates:
-    update_stages["updates, eager"] = runner._update_launches
+    update_stages["updates, eager"] = runner.update_launches
     if cuda:
-      update_stages["updates, CUDA graph"] = CapturedStep(runner._update_launches, env.torch_device, "update", warmup=3)
+      update_stages["updates, CUDA graph"] = CapturedStep(runner.update_launches, env.torch_device, "update", warmup=3)
 
       update_stages["updates, CUDA graph, bf16"] = CapturedStep(_update_with(runner, bf16=True), env.torch_device,
                                                                  "update bf16", warmup=3)  # fmt: skip

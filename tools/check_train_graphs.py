@@ -161,7 +161,7 @@ def check_update(args, tmp) -> bool:
         f"difference captured vs eager {rel:.3g} -> {'ok' if good else 'MISMATCH'}")  # fmt: skip
   ok &= good
   # 2. What the Runner captures: replay sampling and policy noise from the RNG, metric sums.
-  captured, rel = _captured_vs_eager(runner._update_launches, lambda: [*snapshot(), *runner.sums.values()], device,
+  captured, rel = _captured_vs_eager(runner.update_launches, lambda: [*snapshot(), *runner.sums.values()], device,
                                      args.updates, "runner update check")  # fmt: skip
   good = captured and rel <= 1e-4
   print(f"runner update (captured={captured}): {args.updates} updates sampled from the replay, max relative weight / "

@@ -62,7 +62,7 @@ def _without(runner, method: str):
   def launches():
     setattr(env, method, lambda: None)  # an instance attribute over the method, for this call only
     try:
-      runner._collect_launches()
+      runner.collect_launches()
     finally:
       delattr(env, method)
 

@@ -162,7 +162,7 @@ def profile_update(args) -> dict:
     from diayn_warp.diayn.update import UpdateSchedule
 
     agent.schedule = UpdateSchedule(args.streams)
-  update = runner._update_launches
+  update = runner.update_launches
   for _ in range(5):  # compile and warm up outside the profile
     update()
   sync()

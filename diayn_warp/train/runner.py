@@ -154,7 +154,7 @@ class Runner:
     self.sums: dict[str, torch.Tensor] = {}  # device tensors, updated in place (inside the update graph)
     self._sum_vector: torch.Tensor | None = None  # what the sums are views of (_bind_sums)
     self.sum_count = 0
-    self._use_graphs = cfg.cuda_graphs and env.is_cuda
+    self.use_graphs = cfg.cuda_graphs and env.is_cuda  # the benchmarks turn it off to time eager launches
     self._collect_graph: CapturedStep | None = None
     self._update_graph: CapturedStep | None = None
     self._stop = StopOnSignal()
@@ -205,21 +205,26 @@ class Runner:
       self.logger.keep_until(self.env_steps)
       log.info("resumed %s at %s env steps", resume_from, f"{self.env_steps:,}")
 
+  def release(self) -> None:
+    """Let go of the run directory without training (a run built only to be measured)."""
+    if self._lock is not None:
+      self._lock.release()
+
   # ------------------------------------------------------------------------------ one step
   def collect(self) -> None:
     """One env step of every world: act, step, store the transitions, resample finished skills."""
     random_actions = self.env_steps < self.random_until
-    if random_actions or not self._use_graphs:
-      self.env.run_on_torch_stream(lambda: self._collect_launches(random_actions))
+    if random_actions or not self.use_graphs:
+      self.env.run_on_torch_stream(lambda: self.collect_launches(random_actions))
     else:
       if self._collect_graph is None:
-        self._collect_graph = CapturedStep(self._collect_launches, self.env.torch_device, "collection")
+        self._collect_graph = CapturedStep(self.collect_launches, self.env.torch_device, "collection")
       self._collect_graph()
     self.env.count_step()
     self.replay.count(self.env.num_worlds)
     self.env_steps += self.env.num_worlds * self.ranks.size  # counted over the run: every rank took this step
 
-  def _collect_launches(self, random_actions: bool = False) -> None:
+  def collect_launches(self, random_actions: bool = False) -> None:
     """The device work of `collect`, issued on the current stream; no host syncs (capturable)."""
     env, agent, cfg = self.env, self.agent, self.cfg
     obs = env.obs.clone()  # the step overwrites env.obs and env.com_xy
@@ -245,17 +250,17 @@ class Runner:
     cfg = self.cfg
     if self.env_steps < self.updates_from or self.replay.size < cfg.batch_size:
       return
-    if self._update_graph is None and self._use_graphs:
-      self._update_graph = CapturedStep(self._update_launches, self.env.torch_device, "update", warmup=3)
+    if self._update_graph is None and self.use_graphs:
+      self._update_graph = CapturedStep(self.update_launches, self.env.torch_device, "update", warmup=3)
     for _ in range(cfg.updates_per_iteration):
-      if self._use_graphs:
+      if self.use_graphs:
         self._update_graph()
       else:
-        self._update_launches()
+        self.update_launches()
       self.sum_count += 1
       self.updates += 1
 
-  def _update_launches(self) -> None:
+  def update_launches(self) -> None:
     """One SAC + discriminator update; metrics summed on the device (read at log time)."""
     if list(self.sums) != list(self.agent.METRICS):  # the first update, or sums restored from another version
       zero = torch.zeros((), device=self.env.torch_device)
@@ -276,7 +281,7 @@ class Runner:
     collection graph holds it.
     """
     def status(step):
-      if not self._use_graphs:
+      if not self.use_graphs:
         return "eager"
       if step is None:
         return "not started"
@@ -518,7 +523,7 @@ class Runner:
     self.env.load_state_dict(state["env"])
     self.skills.skill.copy_(state["skills"]["skill"])
     self.skills.rng_state.copy_(state["skills"]["rng_state"])
-    self.env._run(self.skills.write_policy_input)
+    self.env.run(self.skills.write_policy_input)
     if "acting" in state:  # absent before the action noise had its own streams: they start from the seed
       self.acting.rng_state.copy_(state["acting"]["rng_state"])
     sums = dict(state["metric_sums"])
