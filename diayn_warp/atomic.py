@@ -45,7 +45,9 @@ def atomic_path(path: str | os.PathLike):
     path.parent.mkdir(parents=True, exist_ok=True)
     # The temp name keeps the target suffix: writers such as ffmpeg pick the format from it.
     suffix = f".tmp{path.suffix}"  # after mkstemp's 8 random characters
-    fd, tmp = tempfile.mkstemp(prefix=hidden_name(path, ".", 8 + len(os.fsencode(suffix))), suffix=suffix, dir=path.parent)
+    fd, tmp = tempfile.mkstemp(
+      prefix=hidden_name(path, ".", 8 + len(os.fsencode(suffix))), suffix=suffix, dir=path.parent
+    )
   os.close(fd)
   try:
     yield pathlib.Path(tmp)

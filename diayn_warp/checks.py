@@ -99,7 +99,9 @@ def appendable_file(name: str, path: str | os.PathLike | None) -> None:
     with open(path, "a"):
       pass
   except OSError as exc:
-    raise ValueError(f"{flag(name)} {path}: cannot write it ({(exc.strerror or str(exc)).lower()}); choose another path") from None
+    raise ValueError(
+      f"{flag(name)} {path}: cannot write it ({(exc.strerror or str(exc)).lower()}); choose another path"
+    ) from None
   if not existed:
     path.unlink()
 

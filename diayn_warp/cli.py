@@ -126,8 +126,15 @@ def _dispatch(config, args: list[str]) -> None:
     from diayn_warp.viz.render import RenderConfig, render
     from diayn_warp.viz.report import ReportConfig, report
 
-    handlers = {BestSkillConfig: best_skill, FinetuneConfig: finetune, HRLConfig: hrl, ImitateConfig: imitate,
-                MakeExpertsConfig: make_experts, RenderConfig: render, ReportConfig: report}
+    handlers = {
+      BestSkillConfig: best_skill,
+      FinetuneConfig: finetune,
+      HRLConfig: hrl,
+      ImitateConfig: imitate,
+      MakeExpertsConfig: make_experts,
+      RenderConfig: render,
+      ReportConfig: report,
+    }
     handlers[type(config)](config)
 
 

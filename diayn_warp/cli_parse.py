@@ -87,7 +87,11 @@ def cli_view(config: type, groups: dict[str, tuple[str, tuple[str, ...]]] | None
     if dataclasses.is_dataclass(inner_type):
       view = cli_view(inner_type)
       default = field.default_factory() if field.default_factory is not dataclasses.MISSING else field.default
-      spec = (field.name, view, dataclasses.field(default_factory=lambda view=view, default=default: _to_view(view, default)))
+      spec = (
+        field.name,
+        view,
+        dataclasses.field(default_factory=lambda view=view, default=default: _to_view(view, default)),
+      )
     else:
       arg = dict(help=doc) if doc else {}
       # The docstring's own "default: ..." stands where tyro's "(default: None)" or "(default: )"
@@ -268,7 +272,7 @@ def values_of(args: list[str], spelled: str) -> list[str]:
       return [token.split("=", 1)[1]]
     if token == spelled:
       values = []
-      for value in args[i + 1:]:
+      for value in args[i + 1 :]:
         if value.startswith("--"):
           break
         values.append(value)
@@ -313,7 +317,11 @@ def _metavar_of(argument) -> str:
 
 def _metavar(argument) -> str:
   metavar = _metavar_of(argument)
-  for token, one, several in (("INT", "an integer", "integers"), ("FLOAT", "a number", "numbers"), ("STR", "a string", "strings")):
+  for token, one, several in (
+    ("INT", "an integer", "integers"),
+    ("FLOAT", "a number", "numbers"),
+    ("STR", "a string", "strings"),
+  ):
     if token in metavar:
       return several if "..." in metavar else one
   return metavar or "a different value"
@@ -355,5 +363,6 @@ def _flags_of(config: type, prefix: str = "") -> set[str]:
 
 def _is_positional(hint) -> bool:
   return typing.get_origin(hint) is typing.Annotated and any(
-    marker is tyro.conf.Positional or getattr(marker, "__name__", "") == "Positional" for marker in typing.get_args(hint)[1:]
+    marker is tyro.conf.Positional or getattr(marker, "__name__", "") == "Positional"
+    for marker in typing.get_args(hint)[1:]
   )

@@ -10,7 +10,9 @@ import time
 def check_run_name(run_name: str | None) -> None:
   """A --run-name is one folder name under --out."""
   if run_name is not None and (not run_name or run_name in (".", "..") or "/" in run_name or "\\" in run_name):
-    raise ValueError(f"--run-name {run_name!r}: a run name is one folder name under --out (no '/' or '\\', not '.' or '..')")
+    raise ValueError(
+      f"--run-name {run_name!r}: a run name is one folder name under --out (no '/' or '\\', not '.' or '..')"
+    )
 
 
 def run_dir(out: str, run_name: str | None, stem: str, overwrite: bool = False) -> pathlib.Path:

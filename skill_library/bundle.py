@@ -92,12 +92,19 @@ def extract_zip(path: pathlib.Path, into: pathlib.Path) -> pathlib.Path:
         raise
       # A damaged or unusual member; OSError and RuntimeError are how zipfile and the file system refuse the rest.
       except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, OSError, RuntimeError) as exc:
-        raise BundleError(f"{path.name}: member {m.filename!r} cannot be extracted ({exc}); export the bundle again") from None
+        raise BundleError(
+          f"{path.name}: member {m.filename!r} cannot be extracted ({exc}); export the bundle again"
+        ) from None
   return into
 
 
-_KINDS = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a named pipe"), (stat.S_ISCHR, "a character device"),
-          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+_KINDS = (
+  (stat.S_ISDIR, "a folder"),
+  (stat.S_ISFIFO, "a named pipe"),
+  (stat.S_ISCHR, "a character device"),
+  (stat.S_ISBLK, "a block device"),
+  (stat.S_ISSOCK, "a socket"),
+)
 
 
 def file_kind(mode: int) -> str:
@@ -230,8 +237,10 @@ def _feature_dim_ok(v, m: dict) -> bool:
 
 
 _PRIOR_ENTRIES = _list_of("skills.count", "finite numbers > 0", lambda x, i, m: _finite(x) and x > 0)
-_SHA256 = _Field("a sha256 digest (64 lowercase hex digits)",
-                 lambda v, m: isinstance(v, str) and re.fullmatch("[0-9a-f]{64}", v) is not None)
+_SHA256 = _Field(
+  "a sha256 digest (64 lowercase hex digits)",
+  lambda v, m: isinstance(v, str) and re.fullmatch("[0-9a-f]{64}", v) is not None,
+)
 
 # Every manifest field a reader uses (skill_library, `skill-library inspect`, diayn_warp.uses.frozen), checked in this
 # order, so that a field's test may read the fields above it. A key is a dotted path, or a tuple where a name has dots.
@@ -321,7 +330,9 @@ def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None)
     given = pathlib.Path(source or folder)
     inside = sorted(p.name for p in folder.glob("*.skills*") if p.name.endswith((".skills", ".skills.zip")))
     if inside and given.is_dir():  # a training run's folder, which holds its exported library.skills
-      raise BundleError(f"manifest.json: missing from {given}, which holds the bundle {inside[0]}: pass {given / inside[0]}")
+      raise BundleError(
+        f"manifest.json: missing from {given}, which holds the bundle {inside[0]}: pass {given / inside[0]}"
+      )
     raise BundleError(f"manifest.json: missing from {source or folder}; is it a bundle written by diayn-warp export?")
   regular_file_size(path, "manifest.json", MAX_MANIFEST_BYTES)
   try:
@@ -364,7 +375,9 @@ def check_files(folder: pathlib.Path, manifest: dict) -> None:
   for name in MODEL_FILES:
     digest = file_sha256(folder / name)
     if digest != declared[name]:
-      raise BundleError(f"{name}: sha256 {digest[:12]}... does not match the manifest's {declared[name][:12]}...; the file was changed")
+      raise BundleError(
+        f"{name}: sha256 {digest[:12]}... does not match the manifest's {declared[name][:12]}...; the file was changed"
+      )
 
 
 def _model_facts(manifest: dict) -> dict:
@@ -402,8 +415,10 @@ def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
   obs_dim, act_dim = manifest["observation"]["dim"], manifest["action"]["dim"]
   k, feat_dim = manifest["skills"]["count"], manifest["discriminator"]["input"]["dim"]
   expected = {
-    "policy.onnx": ({"obs": [None, obs_dim], "skill": [None]},
-                    {"action": [None, act_dim], "mean": [None, act_dim], "log_std": [None, act_dim]}),
+    "policy.onnx": (
+      {"obs": [None, obs_dim], "skill": [None]},
+      {"action": [None, act_dim], "mean": [None, act_dim], "log_std": [None, act_dim]},
+    ),
     "discriminator.onnx": ({"features": [None, feat_dim]}, {"logits": [None, k]}),
   }
   for name, (inputs, outputs) in expected.items():
@@ -425,13 +440,17 @@ def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
     _check_model_facts(name, model, manifest)
     dtypes = POLICY_DTYPES if name == "policy.onnx" else DISCRIMINATOR_DTYPES
     for kind, values, want in (("input", model.graph.input, inputs), ("output", model.graph.output, outputs)):
-      shapes = {v.name: [d.dim_value if d.HasField("dim_value") else None for d in v.type.tensor_type.shape.dim] for v in values}
+      shapes = {
+        v.name: [d.dim_value if d.HasField("dim_value") else None for d in v.type.tensor_type.shape.dim] for v in values
+      }
       types = {v.name: v.type.tensor_type.elem_type for v in values}
       for tensor, shape in want.items():
         if tensor not in shapes:
           raise BundleError(f"{name}: no {kind} named {tensor!r} (has {sorted(shapes)}); {_FIX}")
         if shapes[tensor] != shape:
-          raise BundleError(f"{name}: {kind} {tensor!r} has shape {shapes[tensor]}, the manifest implies {shape}; {_FIX}")
+          raise BundleError(
+            f"{name}: {kind} {tensor!r} has shape {shapes[tensor]}, the manifest implies {shape}; {_FIX}"
+          )
         if types[tensor] != onnx.helper.np_dtype_to_tensor_dtype(np.dtype(dtypes[tensor])):
           try:
             got = onnx.helper.tensor_dtype_to_np_dtype(types[tensor]).name

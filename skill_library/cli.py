@@ -172,8 +172,12 @@ def _parser(strict: bool = True) -> tuple[_OneLineErrors, dict[str, _OneLineErro
   p = commands["run"]
   p.add_argument("--skill", type=int, required=strict, help="skill index in [0, K)")
   p.add_argument("--obs", required=strict, help=".npy file of shape [obs_dim] or [batch, obs_dim]")
-  p.add_argument("--threads", type=_threads_option, default=None,
-                 help="onnxruntime threads (default $SKILL_LIBRARY_THREADS, else 1; more pay off for large batches)")
+  p.add_argument(
+    "--threads",
+    type=_threads_option,
+    default=None,
+    help="onnxruntime threads (default $SKILL_LIBRARY_THREADS, else 1; more pay off for large batches)",
+  )
   return parser, commands
 
 
@@ -206,8 +210,10 @@ def _main(argv: list[str] | None) -> int:
     if args.command == "inspect":
       print(_inspect(lib))
     elif args.command == "verify":
-      print(f"ok: {args.path} ({lib.num_skills} skills, every file matches its sha256, ONNX models valid and the same "
-            "networks as weights.safetensors)")
+      print(
+        f"ok: {args.path} ({lib.num_skills} skills, every file matches its sha256, ONNX models valid and the same "
+        "networks as weights.safetensors)"
+      )
     else:
       np.savetxt(sys.stdout, np.atleast_2d(lib.act(_read_obs(args.obs), args.skill)), fmt="%.6f")
   except (BundleError, ValueError) as exc:

@@ -65,7 +65,9 @@ def thread_count(threads: int | None) -> int:
     try:
       threads = int(raw)
     except ValueError:
-      raise ValueError(f"SKILL_LIBRARY_THREADS={raw!r} is not a thread count; set it to an integer >= 1 or unset it") from None
+      raise ValueError(
+        f"SKILL_LIBRARY_THREADS={raw!r} is not a thread count; set it to an integer >= 1 or unset it"
+      ) from None
     name = "SKILL_LIBRARY_THREADS"
   problem = thread_count_problem(threads)
   if problem:
@@ -179,7 +181,9 @@ class SkillLibrary:
     if single:
       obs = obs[None]
     if obs.ndim != 2 or obs.shape[1] != self.obs_dim or obs.shape[0] == 0:
-      raise ValueError(f"obs must be [batch, {self.obs_dim}] (batch >= 1) or [{self.obs_dim}] (got shape {given_shape})")
+      raise ValueError(
+        f"obs must be [batch, {self.obs_dim}] (batch >= 1) or [{self.obs_dim}] (got shape {given_shape})"
+      )
     if _is_index(skill):
       if not 0 <= skill < self.num_skills:
         raise ValueError(f"skill must lie in [0, {self.num_skills}) (got {skill})")

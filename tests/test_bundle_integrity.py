@@ -17,8 +17,11 @@ from tests import hostile
 def test_a_policy_with_external_data_is_refused_even_though_its_hash_matches(trained, tmp_path):
   """It loaded, and an overwritten policy.data changed every action while `verify` said every file matched."""
   bundle = hostile.external_data(trained[1], tmp_path / "ext.skills")
-  with pytest.raises(BundleError, match=r"^policy.onnx: keeps tensor '[\w.]+' in an external file; a bundle's models are "
-                                        r"self-contained, so that their sha256s cover every weight: export the bundle again"):
+  with pytest.raises(
+    BundleError,
+    match=r"^policy.onnx: keeps tensor '[\w.]+' in an external file; a bundle's models are "
+    r"self-contained, so that their sha256s cover every weight: export the bundle again",
+  ):
     SkillLibrary.load(bundle)
   (bundle / "policy.data").write_bytes(bytes(len((bundle / "policy.data").read_bytes())))
   with pytest.raises(BundleError, match="in an external file"):
@@ -29,10 +32,16 @@ def test_a_policy_with_external_data_is_refused_even_though_its_hash_matches(tra
   "make, message",
   [
     (hostile.nan_weights, r"^weights.safetensors: tensor 'actor.mean.bias' holds NaN or infinite values; export"),
-    (hostile.other_policy_weights, r"^policy.onnx and weights.safetensors are different networks: their action differ by "
-                                   r"up to [\d.e-]+ on the same inputs; export the bundle again"),
-    (hostile.other_discriminator_weights, r"^discriminator.onnx and weights.safetensors are different networks: their "
-                                          r"logits differ"),
+    (
+      hostile.other_policy_weights,
+      r"^policy.onnx and weights.safetensors are different networks: their action differ by "
+      r"up to [\d.e-]+ on the same inputs; export the bundle again",
+    ),
+    (
+      hostile.other_discriminator_weights,
+      r"^discriminator.onnx and weights.safetensors are different networks: their "
+      r"logits differ",
+    ),
   ],
 )
 def test_weights_that_are_not_the_onnx_models_network_are_refused(trained, tmp_path, make, message):
@@ -58,8 +67,13 @@ def test_the_weights_check_follows_the_models_clip_feature_kinds_and_log_std_ran
   torch.manual_seed(3)
   info = {**bundle_env_info(6, 3), "obs_clip": [None, 1.0, None, 0.5, None, 2.0], "action_low": [-0.4, 0.0, -2.0],
           "action_high": [0.4, 1.0, 2.0]}  # fmt: skip
-  for disc in (DiscriminatorConfig(input="indices", indices=(1, 3), hidden=(16,)), DiscriminatorConfig(input="xy", hidden=(8, 8))):
-    cfg = TrainConfig(env="half_cheetah", skills=5, sac=SACConfig(hidden=(16, 16), log_std_min=-3.0, log_std_max=1.0), disc=disc)
+  for disc in (
+    DiscriminatorConfig(input="indices", indices=(1, 3), hidden=(16,)),
+    DiscriminatorConfig(input="xy", hidden=(8, 8)),
+  ):
+    cfg = TrainConfig(
+      env="half_cheetah", skills=5, sac=SACConfig(hidden=(16, 16), log_std_min=-3.0, log_std_max=1.0), disc=disc
+    )
     agent = DIAYNAgent(6, 3, 5, FeatureSpec.resolve(disc, info["obs_names"]), np.array(info["action_low"]),
                        np.array(info["action_high"]), cfg.sac, disc, "cpu")  # fmt: skip
     with torch.no_grad():
@@ -73,8 +87,11 @@ def test_absurd_dims_are_refused_before_anything_is_allocated(trained, tmp_path)
   """obs_dim 2**40 in a manifest the models agree with allocated a [1, 2**40] float32 buffer at load (a MemoryError
   traceback; verify=False skips the models' facts, as a consistent bundle would pass them)."""
   bundle = hostile.absurd_obs_dim(trained[1], tmp_path / "wide.skills")
-  with pytest.raises(BundleError, match=r"^manifest.json: observation.dim must be an integer in \[1, 65536\] "
-                                        r"\(got 1099511627776\); export"):
+  with pytest.raises(
+    BundleError,
+    match=r"^manifest.json: observation.dim must be an integer in \[1, 65536\] "
+    r"\(got 1099511627776\); export",
+  ):
     SkillLibrary.load(bundle, verify=False)
 
 
@@ -87,7 +104,9 @@ def test_a_weights_file_past_the_size_limit_is_refused_before_it_is_read(trained
   opened = []
   real_open = builtins.open
   monkeypatch.setattr(builtins, "open", lambda file, *a, **k: opened.append(str(file)) or real_open(file, *a, **k))
-  with pytest.raises(BundleError, match=r"^weights.safetensors: is 629145600 bytes, over the 536870912 limit of a bundle file$"):
+  with pytest.raises(
+    BundleError, match=r"^weights.safetensors: is 629145600 bytes, over the 536870912 limit of a bundle file$"
+  ):
     SkillLibrary.load(bundle)
   assert not any(name.endswith("weights.safetensors") for name in opened)
 
@@ -127,7 +146,11 @@ def test_an_npy_whose_header_declares_a_huge_shape_is_refused_before_numpy_alloc
   [
     (np.array([0.0, np.nan, 0.0, 0.0]), ValueError, r"must be finite \(entry \(1,\) is nan\)$"),
     ([[0.0, 0.0, -np.inf, 0.0]], ValueError, r"must be finite \(entry \(0, 2\) is -inf\)$"),
-    ([0.0, 1e39, 0.0, 0.0], ValueError, r"must fit float32, which the (policy|discriminator) reads \(entry \(1,\) is 1e\+39"),
+    (
+      [0.0, 1e39, 0.0, 0.0],
+      ValueError,
+      r"must fit float32, which the (policy|discriminator) reads \(entry \(1,\) is 1e\+39",
+    ),
     (np.array([1 + 2j, 0, 0, 0]), TypeError, r"must be real numbers \(got ndarray of dtype complex128\)$"),
     (np.array(["1", "2", "3", "4"]), TypeError, r"must be real numbers \(got ndarray of dtype <U1\)$"),
     ("1234", TypeError, r"must be real numbers \(got str of dtype <U4\)$"),

@@ -35,8 +35,11 @@ def test_every_command_checks_its_device_first(command, capsys, tmp_path, monkey
     ("finetune", ["--batch-size", "-3"], "--batch-size must be >= 1 (got -3)"),
     ("finetune", ["--learning-starts", "-1"], "--learning-starts must be >= 0 (got -1)"),
     ("finetune", ["--eval-episodes", "0"], "--eval-episodes must be >= 1 (got 0)"),
-    ("finetune", ["--batch-size", "512", "--buffer-size", "100"],
-     "--batch-size (512) must not exceed --buffer-size (100): no update could run"),
+    (
+      "finetune",
+      ["--batch-size", "512", "--buffer-size", "100"],
+      "--batch-size (512) must not exceed --buffer-size (100): no update could run",
+    ),
     ("hrl", ["--epochs", "0"], "--epochs must be >= 1 (got 0)"),
     ("hrl", ["--iterations", "-3"], "--iterations must be >= 1 (got -3)"),
     ("hrl", ["--gamma", "5"], "--gamma must lie in [0.0, 1.0] (got 5.0)"),
@@ -87,21 +90,36 @@ def test_output_paths_are_checked_before_any_work(capsys, tmp_path, monkeypatch)
   cases = [
     (["best-skill", "--out", "afile.txt", *COMMANDS["best-skill"]], "--out afile.txt: is a file; pass a folder"),
     (["imitate", "--out", "afile.txt", *COMMANDS["imitate"]], "--out afile.txt: is a file; pass a folder"),
-    (["best-skill", "--out", "rank.json", *COMMANDS["best-skill"]],  # --out was the ranking's file once
-     "--out rank.json: --out is the folder that holds result folders (default runs); name the result folder with --run-name"),
-    (["hrl", "--run-name", "a/b", *COMMANDS["hrl"]],
-     "--run-name 'a/b': a run name is one folder name under --out (no '/' or '\\', not '.' or '..')"),
+    (
+      ["best-skill", "--out", "rank.json", *COMMANDS["best-skill"]],  # --out was the ranking's file once
+      "--out rank.json: --out is the folder that holds result folders (default runs); name the result folder with --run-name",
+    ),
+    (
+      ["hrl", "--run-name", "a/b", *COMMANDS["hrl"]],
+      "--run-name 'a/b': a run name is one folder name under --out (no '/' or '\\', not '.' or '..')",
+    ),
     # An earlier result is not written over unless asked (hrl and finetune wrote runs/hrl, runs/finetune every time).
-    (["hrl", "--out", "adir", "--run-name", "taken", *COMMANDS["hrl"]],
-     "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it"),
-    (["finetune", "--out", "adir", "--run-name", "taken", *COMMANDS["finetune"]],
-     "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it"),
-    (["best-skill", "--out", "adir", "--run-name", "taken", *COMMANDS["best-skill"]],
-     "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it"),
-    (["bench-env", "--out", "afile.txt/x.jsonl", *COMMANDS["bench-env"]],
-     "--out afile.txt/x.jsonl: afile.txt is a file, not a folder; choose another path"),
+    (
+      ["hrl", "--out", "adir", "--run-name", "taken", *COMMANDS["hrl"]],
+      "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it",
+    ),
+    (
+      ["finetune", "--out", "adir", "--run-name", "taken", *COMMANDS["finetune"]],
+      "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it",
+    ),
+    (
+      ["best-skill", "--out", "adir", "--run-name", "taken", *COMMANDS["best-skill"]],
+      "adir/taken already holds an earlier result; pass another --run-name, or --overwrite to replace it",
+    ),
+    (
+      ["bench-env", "--out", "afile.txt/x.jsonl", *COMMANDS["bench-env"]],
+      "--out afile.txt/x.jsonl: afile.txt is a file, not a folder; choose another path",
+    ),
     (["finetune", "--out", "afile.txt", *COMMANDS["finetune"]], "--out afile.txt: is a file; pass a folder"),
-    (["hrl", "--out", "afile.txt/run", *COMMANDS["hrl"]], "--out afile.txt/run: afile.txt is a file, not a folder; choose another path"),
+    (
+      ["hrl", "--out", "afile.txt/run", *COMMANDS["hrl"]],
+      "--out afile.txt/run: afile.txt is a file, not a folder; choose another path",
+    ),
     (["make-experts", "afile.txt", "--out", "afile.txt"], "--out afile.txt: is a file; pass a folder"),
     (["train", "--out", ""], "--out '': pass a folder (an unset shell variable?)"),  # it wrote the run into the cwd
     (["best-skill", "--out", "", *COMMANDS["best-skill"]], "--out '': pass a folder (an unset shell variable?)"),
@@ -112,7 +130,9 @@ def test_output_paths_are_checked_before_any_work(capsys, tmp_path, monkeypatch)
     assert main([argv[0], "--device", "cpu", *argv[1:]]) == 2, argv
     err = capsys.readouterr().err.strip()
     assert err == f"diayn-warp: error: {message}", (argv, err)
-  assert sorted(p.name for p in work.iterdir()) == ["adir", "afile.txt"] and [p.name for p in (work / "adir").iterdir()] == ["taken"]
+  assert sorted(p.name for p in work.iterdir()) == ["adir", "afile.txt"] and [
+    p.name for p in (work / "adir").iterdir()
+  ] == ["taken"]
 
 
 def test_render_and_report_check_sizes_before_any_rollout(capsys, tmp_path, monkeypatch):
@@ -134,10 +154,13 @@ def test_render_and_report_check_sizes_before_any_rollout(capsys, tmp_path, monk
 
   from diayn_warp.viz.report import SUMMARY_KEYS
 
-  (run / "metrics.jsonl").write_text(json.dumps(dict.fromkeys(SUMMARY_KEYS, 1)) + '\n{bad\n')
+  (run / "metrics.jsonl").write_text(json.dumps(dict.fromkeys(SUMMARY_KEYS, 1)) + "\n{bad\n")
   assert main(["report", "--no-videos", str(run)]) == 2
   err = capsys.readouterr().err.strip()
-  assert err == f"diayn-warp: error: {run / 'metrics.jsonl'}: line 2 is not a JSON record (Expecting property name enclosed in double quotes); a run writes one per line"
+  assert (
+    err
+    == f"diayn-warp: error: {run / 'metrics.jsonl'}: line 2 is not a JSON record (Expecting property name enclosed in double quotes); a run writes one per line"
+  )
 
 
 def test_export_names_what_is_wrong_with_its_source(capsys, tmp_path, monkeypatch):
@@ -233,12 +256,16 @@ def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
   np.savez(tmp_path / "whole.npz", obs=np.ones((3, 4), np.float32), com_xy=np.zeros((3, 2), np.float32))
   (tmp_path / "truncated.npz").write_bytes((tmp_path / "whole.npz").read_bytes()[:100])
   np.savez(tmp_path / "ok.npz", obs=np.ones((3, 4), np.float32), com_xy=np.zeros((3, 2), np.float32))
-  with pytest.raises(ValueError, match=r"empty.npz: an empty trajectory \(obs \(0, 4\), com_xy \(0, 2\)\); T must be >= 1$"):
+  with pytest.raises(
+    ValueError, match=r"empty.npz: an empty trajectory \(obs \(0, 4\), com_xy \(0, 2\)\); T must be >= 1$"
+  ):
     load_expert(tmp_path / "empty.npz")
   with pytest.raises(ValueError, match=r"scalar.npz: obs has shape \(\) \(expected obs \[T, obs_dim\]"):
     load_expert(tmp_path / "scalar.npz")
   for name in ("objects.npz", "text.npz", "truncated.npz"):
-    with pytest.raises(ValueError, match=rf"{name}: not an .npz of numeric arrays \(expected obs \[T, obs_dim\] and com_xy"):
+    with pytest.raises(
+      ValueError, match=rf"{name}: not an .npz of numeric arrays \(expected obs \[T, obs_dim\] and com_xy"
+    ):
       load_expert(tmp_path / name)
   np.savez(tmp_path / "nan.npz", obs=np.full((3, 4), np.nan, np.float32), com_xy=np.zeros((3, 2), np.float32))
   np.savez(tmp_path / "words.npz", obs=np.ones((3, 4), np.float32), com_xy=np.full((3, 2), "a"))
@@ -266,7 +293,10 @@ def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
   np.save(tmp_path / "bare.npy", np.ones((3, 4), np.float32))  # np.save, not np.savez: one unnamed array
   (tmp_path / "renamed.npz").write_bytes((tmp_path / "bare.npy").read_bytes())
   for name in ("bare.npy", "renamed.npz"):
-    with pytest.raises(ValueError, match=rf"{name}: not an .npz .*; it holds one array of shape \(3, 4\), as np.save writes: save with np.savez$"):
+    with pytest.raises(
+      ValueError,
+      match=rf"{name}: not an .npz .*; it holds one array of shape \(3, 4\), as np.save writes: save with np.savez$",
+    ):
       load_expert(tmp_path / name)
   assert load_expert(tmp_path / "ok.npz")["obs"].shape == (3, 4)
 
@@ -288,7 +318,9 @@ def test_an_expert_the_bundle_cannot_read_is_one_line_naming_the_file(trained, c
   }  # fmt: skip
   for name, (arrays, message) in cases.items():
     np.savez(experts / name, **arrays)
-    err = _one_line_error(capsys, ["imitate", str(bundle), "--expert", str(experts / name), "--device", "cpu"], tmp_path, monkeypatch)
+    err = _one_line_error(
+      capsys, ["imitate", str(bundle), "--expert", str(experts / name), "--device", "cpu"], tmp_path, monkeypatch
+    )
     assert err == f"{experts / name}: {message}", err
     (experts / name).unlink()
 
@@ -306,7 +338,9 @@ def test_a_cpu_run_prints_only_our_line(tmp_path):
           "--out", str(tmp_path)]  # fmt: skip
   proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
   assert proc.returncode == 2
-  assert proc.stderr.strip() == "diayn-warp: error: --disc.indices must lie in [0, 4) for this env (got (999,))", proc.stderr
+  assert proc.stderr.strip() == "diayn-warp: error: --disc.indices must lie in [0, 4) for this env (got (999,))", (
+    proc.stderr
+  )
 
 
 def test_a_command_stopped_by_a_signal_exits_128_plus_its_number(capsys, monkeypatch):
@@ -403,7 +437,9 @@ def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden
     "diayn-warp: error: out of memory (an allocation of 8400000000000 bytes failed); use fewer --worlds, a smaller "
     "--batch-size, or the command's other size flags"
   )
-  monkeypatch.setattr(cli, "_dispatch", allocate(RuntimeError("Failed to allocate 80016000000 bytes on device 'cpu'")))  # Warp's
+  monkeypatch.setattr(
+    cli, "_dispatch", allocate(RuntimeError("Failed to allocate 80016000000 bytes on device 'cpu'"))
+  )  # Warp's
   assert main(["export", "run", "--out", "b.skills"]) == 2
   assert "out of memory (an allocation of 80,016,000,000 bytes failed); use fewer --worlds" in capsys.readouterr().err
   monkeypatch.setattr(cli, "_dispatch", allocate(RuntimeError("a bug")))
@@ -418,12 +454,19 @@ def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden
     (["best-skill", "--task", "point_nav_x", "--steps", "10000000000"], "(its 16 rollout worlds "),  # their traces
     (["make-experts", "--out", "experts", "--episodes", "100000000"], "(its 400,000,000 rollout worlds "),
     (["hrl", "--task", "point_nav_goal", "--worlds", "1000000000"], "(its 1,000,000,000 rollout worlds "),
-    (["finetune", "--task", "point_nav_x", "--worlds", "1000000000"], "(its 1,000,000,000 rollout worlds "),  # before best-skill
-    (["finetune", "--task", "point_nav_x", "--steps", "100000000000", "--buffer-size", "100000000000"],
-     "(its replay buffer "),  # also before best-skill
+    (
+      ["finetune", "--task", "point_nav_x", "--worlds", "1000000000"],
+      "(its 1,000,000,000 rollout worlds ",
+    ),  # before best-skill
+    (
+      ["finetune", "--task", "point_nav_x", "--steps", "100000000000", "--buffer-size", "100000000000"],
+      "(its replay buffer ",
+    ),  # also before best-skill
   ],
 )
-def test_rollout_worlds_that_cannot_fit_are_refused_before_any_work(trained, argv, message, capsys, tmp_path, monkeypatch):
+def test_rollout_worlds_that_cannot_fit_are_refused_before_any_work(
+  trained, argv, message, capsys, tmp_path, monkeypatch
+):
   """Against the machine's free memory: each case needs at least a few TiB."""
   _, bundle = trained
   command, *flags = argv
@@ -478,17 +521,29 @@ def test_a_resume_refuses_a_flag_given_at_its_default_that_differs_from_the_run(
   # --seed 0 and --sac.lr 3e-4 are the defaults: they used to pass and be dropped for the run's 5 and 1e-3.
   assert main(["train", "--resume", str(run), "--seed", "0", "--sac.lr", "3e-4", "--env", "point_nav"]) == 2
   err = capsys.readouterr().err.strip()
-  assert err.startswith(f"diayn-warp: error: --resume continues {run} as it was configured: drop --seed, --sac.lr (a resume")
+  assert err.startswith(
+    f"diayn-warp: error: --resume continues {run} as it was configured: drop --seed, --sac.lr (a resume"
+  )
   assert len(err.splitlines()) == 1 and sorted(p.name for p in run.rglob("*")) == before
 
 
-def test_a_run_directory_where_a_bundle_goes_and_a_folder_inside_a_run_name_the_path_to_pass(trained, capsys, tmp_path, monkeypatch):
+def test_a_run_directory_where_a_bundle_goes_and_a_folder_inside_a_run_name_the_path_to_pass(
+  trained, capsys, tmp_path, monkeypatch
+):
   run = trained[0].run_dir
   cases = [
-    (["best-skill", str(run), "--task", "point_nav_x", "--device", "cpu"],
-     f"manifest.json: missing from {run}, which holds the bundle library.skills: pass {run / 'library.skills'}"),
-    (["train", "--resume", str(run / "checkpoints")], f"{run / 'checkpoints'} is inside the run directory {run}: pass --resume {run}"),
-    (["train", "--resume", str(run / "library.skills")], f"{run / 'library.skills'} is inside the run directory {run}: pass --resume {run}"),
+    (
+      ["best-skill", str(run), "--task", "point_nav_x", "--device", "cpu"],
+      f"manifest.json: missing from {run}, which holds the bundle library.skills: pass {run / 'library.skills'}",
+    ),
+    (
+      ["train", "--resume", str(run / "checkpoints")],
+      f"{run / 'checkpoints'} is inside the run directory {run}: pass --resume {run}",
+    ),
+    (
+      ["train", "--resume", str(run / "library.skills")],
+      f"{run / 'library.skills'} is inside the run directory {run}: pass --resume {run}",
+    ),
   ]
   for argv, message in cases:
     assert _one_line_error(capsys, argv, tmp_path, monkeypatch) == message
@@ -530,7 +585,9 @@ diayn_warp.bundle.export = lambda src, out: (run / "bundle").write_text("b") and
 diayn_warp.viz.report.report = lambda cfg: (run / "report").write_text("r")
 sys.exit(main(["train", "--device", "cpu"]))
 """
-  proc = subprocess.Popen([sys.executable, "-c", child], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+  proc = subprocess.Popen(
+    [sys.executable, "-c", child], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+  )
   assert proc.stdout.readline() == f"run: {tmp_path}\n".encode()
   proc.stdout.close()  # what head does after its lines
   proc.stdin.write(b"go\n")

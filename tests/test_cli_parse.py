@@ -22,53 +22,107 @@ _HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]
 @pytest.mark.parametrize(
   "argv, message",
   [
-    (["trian"], "unknown command 'trian'; did you mean train? the commands are train, export, best-skill, finetune, "
-                "hrl, imitate, make-experts, render, report, bench-env (see diayn-warp --help)"),
-    ([], "no command given; choose one of train, export, best-skill, finetune, hrl, imitate, make-experts, render, "
-         "report, bench-env (see diayn-warp --help)"),
-    (["train", "--wrolds", "3"], "unknown option for train: --wrolds (did you mean --worlds?) (see diayn-warp train --help)"),
-    (["train", "--no-exprot"], "unknown option for train: --no-exprot (did you mean --no-export?) (see diayn-warp train --help)"),
-    (["train", "--sac.lrr=3"], "unknown option for train: --sac.lrr=3 (did you mean --sac.lr?) (see diayn-warp train --help)"),
-    (["export", "run", "--out", "a.skills", "--sac.lr", "3"], "unknown option for export: --sac.lr (see diayn-warp export --help)"),
+    (
+      ["trian"],
+      "unknown command 'trian'; did you mean train? the commands are train, export, best-skill, finetune, "
+      "hrl, imitate, make-experts, render, report, bench-env (see diayn-warp --help)",
+    ),
+    (
+      [],
+      "no command given; choose one of train, export, best-skill, finetune, hrl, imitate, make-experts, render, "
+      "report, bench-env (see diayn-warp --help)",
+    ),
+    (
+      ["train", "--wrolds", "3"],
+      "unknown option for train: --wrolds (did you mean --worlds?) (see diayn-warp train --help)",
+    ),
+    (
+      ["train", "--no-exprot"],
+      "unknown option for train: --no-exprot (did you mean --no-export?) (see diayn-warp train --help)",
+    ),
+    (
+      ["train", "--sac.lrr=3"],
+      "unknown option for train: --sac.lrr=3 (did you mean --sac.lr?) (see diayn-warp train --help)",
+    ),
+    (
+      ["export", "run", "--out", "a.skills", "--sac.lr", "3"],
+      "unknown option for export: --sac.lr (see diayn-warp export --help)",
+    ),
     (["train", "--worlds", "abc"], "--worlds takes an integer, not 'abc' (see diayn-warp train --help)"),
     (["train", "--sac.lr=fast"], "--sac.lr takes a number, not 'fast' (see diayn-warp train --help)"),
-    (["train", "--sac.hidden", "3", "x"], "--sac.hidden takes integers, not 'x' (in '3 x') (see diayn-warp train --help)"),
+    (
+      ["train", "--sac.hidden", "3", "x"],
+      "--sac.hidden takes integers, not 'x' (in '3 x') (see diayn-warp train --help)",
+    ),
     (["train", "--sac.hidden", "a", "b"], "--sac.hidden takes integers, not 'a b' (see diayn-warp train --help)"),
     (["train", "--worlds"], "--worlds needs a value (see diayn-warp train --help)"),
-    (["train", "--sac.update-order", "bogus"],
-     "--sac.update-order takes one of simultaneous, sequential, not 'bogus' (see diayn-warp train --help)"),
+    (
+      ["train", "--sac.update-order", "bogus"],
+      "--sac.update-order takes one of simultaneous, sequential, not 'bogus' (see diayn-warp train --help)",
+    ),
     (["export"], "missing RUN|CHECKPOINT|BUNDLE and --out (see diayn-warp export --help)"),
     (["hrl", "--task", "point_nav_goal"], "missing BUNDLE (see diayn-warp hrl --help)"),
     (["report"], "missing RUN (see diayn-warp report --help)"),
     # an unknown flag behind a missing argument is named first
-    (["best-skill", "b.skills", "--tsk", "run"],
-     "unknown option for best-skill: --tsk (did you mean --task?); missing --task (see diayn-warp best-skill --help)"),
-    (["export", "--bogus"], "unknown option for export: --bogus; missing RUN|CHECKPOINT|BUNDLE (see diayn-warp export --help)"),
-    (["train", "--seed", "1", "--seed", "abc"], "--seed takes an integer, not 'abc' (see diayn-warp train --help)"),  # the last counts
+    (
+      ["best-skill", "b.skills", "--tsk", "run"],
+      "unknown option for best-skill: --tsk (did you mean --task?); missing --task (see diayn-warp best-skill --help)",
+    ),
+    (
+      ["export", "--bogus"],
+      "unknown option for export: --bogus; missing RUN|CHECKPOINT|BUNDLE (see diayn-warp export --help)",
+    ),
+    (
+      ["train", "--seed", "1", "--seed", "abc"],
+      "--seed takes an integer, not 'abc' (see diayn-warp train --help)",
+    ),  # the last counts
     (["train", "--seed="], "--seed needs a value (see diayn-warp train --help)"),
-    (["train", "--progress", "yes"], "--progress is a switch and takes no value (got 'yes'); use --progress or "
-                                     "--no-progress (see diayn-warp train --help)"),
-    (["train", "--sac.autotune-alpha=yes"], "--sac.autotune-alpha is a switch and takes no value (got 'yes'); use "
-                                            "--sac.autotune-alpha or --sac.no-autotune-alpha (see diayn-warp train --help)"),
+    (
+      ["train", "--progress", "yes"],
+      "--progress is a switch and takes no value (got 'yes'); use --progress or "
+      "--no-progress (see diayn-warp train --help)",
+    ),
+    (
+      ["train", "--sac.autotune-alpha=yes"],
+      "--sac.autotune-alpha is a switch and takes no value (got 'yes'); use "
+      "--sac.autotune-alpha or --sac.no-autotune-alpha (see diayn-warp train --help)",
+    ),
     (["--seed", "1", "train"], "options go after the command: diayn-warp train --seed ... (see diayn-warp --help)"),
-    (["--out", "a.skills", "export", "run"], "options go after the command: diayn-warp export --out ... (see diayn-warp --help)"),
+    (
+      ["--out", "a.skills", "export", "run"],
+      "options go after the command: diayn-warp export --out ... (see diayn-warp --help)",
+    ),
     (["train", "--bogus"], "unknown option for train: --bogus (see diayn-warp train --help)"),  # no far-fetched guess
-    (["train", "--sac.alpha", "auto"], "--sac.alpha takes a number, not 'auto'; to tune it, pass --sac.autotune-alpha "
-                                       "(see diayn-warp train --help)"),  # fmt: skip
-    (["train", "--alpha", "auto"], "unknown option for train: --alpha (to tune it, pass --sac.autotune-alpha) "
-                                   "(see diayn-warp train --help)"),  # fmt: skip
+    (
+      ["train", "--sac.alpha", "auto"],
+      "--sac.alpha takes a number, not 'auto'; to tune it, pass --sac.autotune-alpha (see diayn-warp train --help)",
+    ),  # fmt: skip
+    (
+      ["train", "--alpha", "auto"],
+      "unknown option for train: --alpha (to tune it, pass --sac.autotune-alpha) (see diayn-warp train --help)",
+    ),  # fmt: skip
     (["train", "--sac"], "unknown option for train: --sac (a group: use --sac.NAME) (see diayn-warp train --help)"),
-    (["train", "--sac.alpha", "Auto"], "--sac.alpha takes a number, not 'Auto'; to tune it, pass --sac.autotune-alpha "
-                                       "(see diayn-warp train --help)"),  # fmt: skip
-    (["train", "--wrolds", "3", "--bogus"], "unknown options for train: --wrolds (did you mean --worlds?), --bogus "
-                                            "(see diayn-warp train --help)"),  # fmt: skip
+    (
+      ["train", "--sac.alpha", "Auto"],
+      "--sac.alpha takes a number, not 'Auto'; to tune it, pass --sac.autotune-alpha (see diayn-warp train --help)",
+    ),  # fmt: skip
+    (
+      ["train", "--wrolds", "3", "--bogus"],
+      "unknown options for train: --wrolds (did you mean --worlds?), --bogus (see diayn-warp train --help)",
+    ),  # fmt: skip
     # a switch before an unknown flag: the flag is not the switch's value
-    (["train", "--progress", "--wrolds", "3"], "unknown option for train: --wrolds (did you mean --worlds?) "
-                                               "(see diayn-warp train --help)"),  # fmt: skip
-    (["train", "--sac.hidden", "3", "1.5"], "--sac.hidden takes integers, not '1.5' (in '3 1.5') "
-                                            "(see diayn-warp train --help)"),  # fmt: skip
-    (["export", "--out=a.skills", "--bogus"], "unknown option for export: --bogus; missing RUN|CHECKPOINT|BUNDLE "
-                                              "(see diayn-warp export --help)"),  # fmt: skip
+    (
+      ["train", "--progress", "--wrolds", "3"],
+      "unknown option for train: --wrolds (did you mean --worlds?) (see diayn-warp train --help)",
+    ),  # fmt: skip
+    (
+      ["train", "--sac.hidden", "3", "1.5"],
+      "--sac.hidden takes integers, not '1.5' (in '3 1.5') (see diayn-warp train --help)",
+    ),  # fmt: skip
+    (
+      ["export", "--out=a.skills", "--bogus"],
+      "unknown option for export: --bogus; missing RUN|CHECKPOINT|BUNDLE (see diayn-warp export --help)",
+    ),  # fmt: skip
   ],
 )
 def test_parse_errors_are_one_line_with_the_fix(argv, message, capsys, tmp_path, monkeypatch):
@@ -174,4 +228,6 @@ def test_the_grouped_switches_keep_their_flags_and_fields():
                  "diayn-warp", "", groups={TrainConfig: {"performance": _PERFORMANCE}})  # fmt: skip
   assert type(config) is TrainConfig and config.bf16 and not config.cuda_graphs and config.torch_threads == 3
   assert config.sac.lr == 0.001 and config.skills == 4 and config.steps is None and config.env_graph
-  assert parse(commands, ["train"], "diayn-warp", "", groups={TrainConfig: {"performance": _PERFORMANCE}}) == TrainConfig()
+  assert (
+    parse(commands, ["train"], "diayn-warp", "", groups={TrainConfig: {"performance": _PERFORMANCE}}) == TrainConfig()
+  )

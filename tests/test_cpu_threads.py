@@ -32,7 +32,9 @@ def test_the_test_session_runs_with_the_commands_thread_count():
 def test_a_bad_thread_count_in_the_environment_is_one_line(value, capsys, tmp_path, monkeypatch):
   monkeypatch.setenv(cpu_threads.ENV_VAR, value)
   before = torch.get_num_threads()
-  err = one_line_error(capsys, ["best-skill", "--device", "cpu", "--task", "point_nav_x", "none.skills"], tmp_path, monkeypatch)
+  err = one_line_error(
+    capsys, ["best-skill", "--device", "cpu", "--task", "point_nav_x", "none.skills"], tmp_path, monkeypatch
+  )
   assert err == f"{cpu_threads.ENV_VAR}={value!r}: set it to an integer >= 1 (torch's CPU threads), or unset it for 1"
   assert torch.get_num_threads() == before
 
@@ -48,7 +50,9 @@ def test_a_cpu_training_run_sets_its_torch_threads(tmp_path):
 
   before = torch.get_num_threads()
   try:
-    runner = Runner(small_run_config(tmp_path, run_name="t2", skills=2, steps=64, torch_threads=2, sac=tiny_sac(), disc=tiny_disc()))
+    runner = Runner(
+      small_run_config(tmp_path, run_name="t2", skills=2, steps=64, torch_threads=2, sac=tiny_sac(), disc=tiny_disc())
+    )
     assert torch.get_num_threads() == 2 and runner.cfg.torch_threads == 2
     runner._lock.release()
   finally:

@@ -87,7 +87,9 @@ def test_skill_resampling_is_uniform_and_follows_the_seed():
 def test_the_skills_of_envs_with_first_worlds_are_those_of_one_larger_env():
   """Each process of a distributed run draws the skills of its own worlds of one large env."""
   whole = SkillSampler(BatchedEnv(name="point_nav", num_worlds=8, device="cpu"), 5, seed=2)
-  parts = [SkillSampler(BatchedEnv(name="point_nav", num_worlds=4, device="cpu", first_world=f), 5, seed=2) for f in (0, 4)]
+  parts = [
+    SkillSampler(BatchedEnv(name="point_nav", num_worlds=4, device="cpu", first_world=f), 5, seed=2) for f in (0, 4)
+  ]
   for sampler in (whole, *parts):
     sampler.resample(everywhere=True)
   assert torch.equal(torch.cat([part.skill for part in parts]), whole.skill)
@@ -141,7 +143,9 @@ def test_skill_streams_are_not_the_envs_reset_noise_streams():
   n, seed = 256, 7
   noise, skills = (wp.zeros(n, dtype=wp.uint32, device="cpu") for _ in range(2))
   every = wp.full(n, True, dtype=wp.bool, device="cpu")
-  wp.launch(sim_kernels.init_rng, n, inputs=[seed, 0, every], outputs=[noise], device="cpu")  # as reset(seed) seeds them
+  wp.launch(
+    sim_kernels.init_rng, n, inputs=[seed, 0, every], outputs=[noise], device="cpu"
+  )  # as reset(seed) seeds them
   wp.launch(diayn_kernels.init_world_rng, n, inputs=[seed, diayn_kernels.SKILL_STREAM], outputs=[skills], device="cpu")
   noise, skills = noise.numpy(), skills.numpy()
   assert len(set(noise.tolist())) == len(set(skills.tolist())) == n  # one stream per world in each
@@ -194,8 +198,19 @@ def test_point_nav_skills_spread_where_untrained_ones_stay_put(six_skills):
 
 def test_half_cheetah_fifty_skills_smoke(tmp_path):
   result = train(
-    small_run_config(tmp_path, env="half_cheetah", run_name="cheetah", skills=50, worlds=4, steps=320, learning_starts=160,
-           batch_size=64, log_interval=320, eval_steps=10, eval_episodes_per_skill=1)  # fmt: skip
+    small_run_config(
+      tmp_path,
+      env="half_cheetah",
+      run_name="cheetah",
+      skills=50,
+      worlds=4,
+      steps=320,
+      learning_starts=160,
+      batch_size=64,
+      log_interval=320,
+      eval_steps=10,
+      eval_episodes_per_skill=1,
+    )  # fmt: skip
   )
   rec = result.last_record
   for key, value in rec.items():
@@ -228,13 +243,17 @@ def test_replay_ring_counters_live_on_the_device():
   assert counts.min() > 300 and counts.max() < 500  # uniform: 400 expected per row
 
   half = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
-  half.load_state_dict({k: v[:3] for k, v in replay.state_dict().items() if k not in ("ptr", "size")} | {"ptr": 3, "size": 3})
+  half.load_state_dict(
+    {k: v[:3] for k, v in replay.state_dict().items() if k not in ("ptr", "size")} | {"ptr": 3, "size": 3}
+  )
   assert int(half._size) == 3 and set(half.sample(500)["obs"][:, 0].tolist()) == {10.0, 11.0, 2.0}  # the first 3 rows
   # Saving takes no second copy of a full buffer, and a part-filled one's saved rows are its filled
   # rows only (a view would save the whole storage): one block of 3 rows its columns view.
   full, part = replay.state_dict(), half.state_dict()
   assert all(full[k].data_ptr() == v.data_ptr() for k, v in replay.storage.items())
-  assert all(part[k].shape[0] == 3 for k in half.storage) and part["obs"].untyped_storage().nbytes() == half.rows[:3].nbytes
+  assert (
+    all(part[k].shape[0] == 3 for k in half.storage) and part["obs"].untyped_storage().nbytes() == half.rows[:3].nbytes
+  )
   assert torch.equal(part["obs"], half.storage["obs"][:3]) and torch.equal(part["skill"], half.skills[:3])
   again = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
   again.load_state_dict(full)

@@ -34,7 +34,9 @@ def _rank_main(rank: int, size: int, port: int, out: str, job, args) -> None:
   import warp as wp
 
   wp.config.quiet = True
-  faulthandler.dump_traceback_later(float(os.environ.get("DIAYN_TEST_DUMP_AFTER", "1e6")), exit=True)  # a deadlock's stacks
+  faulthandler.dump_traceback_later(
+    float(os.environ.get("DIAYN_TEST_DUMP_AFTER", "1e6")), exit=True
+  )  # a deadlock's stacks
   try:
     result = {"result": job(rank, *args)}
   except BaseException as exc:  # noqa: BLE001 - handed to the test, which asserts on it
@@ -83,8 +85,15 @@ def _agent(seed: int):
 def _state(agent) -> dict[str, torch.Tensor]:
   """Weights, buffers and Adam's moments and step counts, by name."""
   state = {f"agent.{key}": value.clone() for key, value in agent.state_dict().items()}
-  for name, opt in (("actor", agent.actor_opt), ("critic", agent.critic_opt), ("disc", agent.disc_opt), ("alpha", agent.alpha_opt)):
-    state.update({f"{name}.{key}": value for key, value in opt.state_dict()["state"][0].items()})  # the first parameter's
+  for name, opt in (
+    ("actor", agent.actor_opt),
+    ("critic", agent.critic_opt),
+    ("disc", agent.disc_opt),
+    ("alpha", agent.alpha_opt),
+  ):
+    state.update(
+      {f"{name}.{key}": value for key, value in opt.state_dict()["state"][0].items()}
+    )  # the first parameter's
     state[f"{name}.exp_avg"] = opt._exp_avg.clone()
   return state
 
@@ -145,7 +154,9 @@ def _failure(rank: int, out: str) -> dict:
     if rank == 1 and runner.env_steps == 800:
       raise RuntimeError("rank 1 broke")
 
-  Runner(small_run_config(out, run_name="fail", **RUN, sac=tiny_sac(), disc=tiny_disc()), callback=rank_1_fails_at_800).train()
+  Runner(
+    small_run_config(out, run_name="fail", **RUN, sac=tiny_sac(), disc=tiny_disc()), callback=rank_1_fails_at_800
+  ).train()
 
 
 def _session(rank: int, out: str) -> dict:
@@ -185,8 +196,11 @@ def test_one_update_on_two_ranks_is_one_process_update_on_both_batches(two_ranks
     worst[key] = float((value.float() - expected[key].float()).abs().max())
   assert max(worst.values()) < 1e-6, sorted(worst.items(), key=lambda kv: -kv[1])[:3]
   # The update moved every network, and the averaged moments are not one rank's alone.
-  moved = [key for key in ("agent.actor.mean.weight", "agent.discriminator.feature_mean", "agent.log_alpha")
-           if not torch.equal(ranks[0]["start"][key], ranks[0]["end"][key])]
+  moved = [
+    key
+    for key in ("agent.actor.mean.weight", "agent.discriminator.feature_mean", "agent.log_alpha")
+    if not torch.equal(ranks[0]["start"][key], ranks[0]["end"][key])
+  ]
   assert len(moved) == 3, moved
   alone = _agent(seed=100)
   alone.update(halves[0])
@@ -224,8 +238,13 @@ def test_two_ranks_stop_together_and_resume_exactly(two_ranks):
   assert not set(ranks[0]["full"]["skills_rng"].tolist()) & set(ranks[1]["full"]["skills_rng"].tolist())
   assert not torch.equal(ranks[0]["full"]["replay"], ranks[1]["full"]["replay"])
   # One log of the run, its env steps counted over both ranks; the resumed run's as the full one's.
-  logs = {name: [json.loads(line) for line in (out / name / "metrics.jsonl").read_text().splitlines()] for name in ("full", "cut")}
-  assert [record["env_steps"] for record in logs["full"]] == [800, 1_600] == [record["env_steps"] for record in logs["cut"]]
+  logs = {
+    name: [json.loads(line) for line in (out / name / "metrics.jsonl").read_text().splitlines()]
+    for name in ("full", "cut")
+  }
+  assert (
+    [record["env_steps"] for record in logs["full"]] == [800, 1_600] == [record["env_steps"] for record in logs["cut"]]
+  )
   for key, value in logs["full"][-1].items():
     if key.startswith(("eval/", "loss/", "train/")) or key in ("alpha", "updates"):
       assert logs["cut"][-1][key] == value, key
@@ -247,7 +266,10 @@ def test_a_failing_rank_ends_the_run_and_leaves_its_last_checkpoint_whole(two_ra
   assert error.startswith("PeerFailed: lost touch with another process of the run (") and "\n" not in error
   assert error.endswith(f"the run stops; its last checkpoint, {run / 'checkpoints' / 'step_000000000800.pt'}, is whole: continue "
                         f"with torchrun --nproc-per-node 2 -m diayn_warp.cli train --resume {run} once the cause is fixed")  # fmt: skip
-  assert sorted(path.name for path in (run / "checkpoints").iterdir()) == ["step_000000000400.pt", "step_000000000800.pt"]
+  assert sorted(path.name for path in (run / "checkpoints").iterdir()) == [
+    "step_000000000400.pt",
+    "step_000000000800.pt",
+  ]
   saved = checkpoint.load(run / "checkpoints" / "step_000000000800.pt", "cpu", checkpoint.RESUME_KEYS)
   assert saved["env_steps"] == 800 and len(saved["ranks"]) == 1
 
@@ -255,13 +277,17 @@ def test_a_failing_rank_ends_the_run_and_leaves_its_last_checkpoint_whole(two_ra
 def test_torchruns_environment_and_an_explicit_gpu_are_refused_with_one_line():
   from diayn_warp.train.distributed import Ranks, join
 
-  assert join({}) == Ranks() and join({"WORLD_SIZE": "1", "RANK": "0", "LOCAL_RANK": "0"}) == Ranks()  # one process: no groups
+  assert (
+    join({}) == Ranks() and join({"WORLD_SIZE": "1", "RANK": "0", "LOCAL_RANK": "0"}) == Ranks()
+  )  # one process: no groups
   for environ, message in (({"WORLD_SIZE": "2"}, "WORLD_SIZE=2 without RANK and LOCAL_RANK: launch each process with torchrun"),
                            ({"WORLD_SIZE": "2", "RANK": "2", "LOCAL_RANK": "0"}, "RANK=2 is not below WORLD_SIZE=2"),
                            ({"WORLD_SIZE": "two"}, "WORLD_SIZE='two': torchrun's WORLD_SIZE must be a whole number")):  # fmt: skip
     with pytest.raises(ValueError, match=f"^{message}"):
       join(environ)
-  with pytest.raises(ValueError, match=r"^--device cuda:1: each of torchrun's processes uses the GPU of its LOCAL_RANK; pass "):
+  with pytest.raises(
+    ValueError, match=r"^--device cuda:1: each of torchrun's processes uses the GPU of its LOCAL_RANK; pass "
+  ):
     Ranks(rank=1, size=2, local_rank=1).check_device("cuda:1")
   Ranks(rank=1, size=2).check_device("cuda")
   Ranks().check_device("cuda:1")  # one process takes any GPU

@@ -26,8 +26,12 @@ def test_run_and_test_times_are_stated_in_one_place_with_their_commands():
   """README said about 70 s for the default run, docs/results.md 31 s, a clean run took 80-104 s."""
   readme, results = (ROOT / "README.md").read_text(), (ROOT / "docs" / "results.md").read_text()
   duration = re.compile(r"about \d[\d.,]* ?(s|seconds|min|minutes)\b|\d+ s wall on an idle")
-  assert not duration.search(_section(readme, "## Set-up")), "a time in the README's set-up: state it in docs/benchmarks.md"
-  assert not duration.search(_section(results, "## CPU, point_nav")), "the default run's time belongs in docs/benchmarks.md"
+  assert not duration.search(_section(readme, "## Set-up")), (
+    "a time in the README's set-up: state it in docs/benchmarks.md"
+  )
+  assert not duration.search(_section(results, "## CPU, point_nav")), (
+    "the default run's time belongs in docs/benchmarks.md"
+  )
   assert "docs/benchmarks.md#times-on-a-2-core-cpu" in readme
   times = _section((ROOT / "docs" / "benchmarks.md").read_text(), "## Times on a 2-core CPU")
   for command in ("diayn-warp train", "python -m pytest -q", "diayn-warp --help"):

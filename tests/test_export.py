@@ -115,11 +115,15 @@ def test_the_envs_observation_clip_is_stated_and_baked_into_both_models(tmp_path
     SkillLibrary.load(path)
   m["observation"]["clip"] = [0.0] * 11
   (path / "manifest.json").write_text(json.dumps(m))
-  with pytest.raises(BundleError, match=r"^manifest.json: observation.clip must be a list of 11 finite numbers > 0 or nulls"):
+  with pytest.raises(
+    BundleError, match=r"^manifest.json: observation.clip must be a list of 11 finite numbers > 0 or nulls"
+  ):
     SkillLibrary.load(path)
   m["observation"]["clip"], m["observation"]["names"] = clip, ["x"]
   (path / "manifest.json").write_text(json.dumps(m))
-  with pytest.raises(BundleError, match=r"^manifest.json: observation.names must be a list of 11 strings \(got \['x'\]\)"):
+  with pytest.raises(
+    BundleError, match=r"^manifest.json: observation.names must be a list of 11 strings \(got \['x'\]\)"
+  ):
     SkillLibrary.load(path)
 
 
@@ -297,7 +301,13 @@ def test_an_old_bundle_exported_again_gains_the_clip_and_keeps_its_skills(tmp_pa
   from diayn_warp.cli import main
 
   torch.manual_seed(2)
-  info = {**_env_info(11, 3), "name": "hopper", "gym_id": "Hopper-v5", "obs_names": _HOPPER_OBS, "obs_clip": [None] * 11}
+  info = {
+    **_env_info(11, 3),
+    "name": "hopper",
+    "gym_id": "Hopper-v5",
+    "obs_names": _HOPPER_OBS,
+    "obs_clip": [None] * 11,
+  }
   cfg = TrainConfig(env="hopper", skills=4, disc=DiscriminatorConfig(input="indices", indices=(0, 7, 8)))
   agent = DIAYNAgent(11, 3, 4, FeatureSpec.resolve(cfg.disc, _HOPPER_OBS), -np.ones(3), np.ones(3), SACConfig(),
                      cfg.disc, "cpu")  # fmt: skip
@@ -327,8 +337,13 @@ def test_an_old_bundle_exported_again_gains_the_clip_and_keeps_its_skills(tmp_pa
   for key in ("metrics", "training", "discriminator", "action", "env"):
     assert after.manifest[key] == before.manifest[key], key
   assert [row["end_distance"] for row in after.manifest["metrics"]["per_skill"]] == [1.0, 2.0, 3.0, 4.0]
-  old_weights, new_weights = load_file(str(old / "weights.safetensors")), load_file(str(after.path / "weights.safetensors"))
-  assert old_weights.keys() == new_weights.keys() and all(np.array_equal(old_weights[k], new_weights[k]) for k in old_weights)
+  old_weights, new_weights = (
+    load_file(str(old / "weights.safetensors")),
+    load_file(str(after.path / "weights.safetensors")),
+  )
+  assert old_weights.keys() == new_weights.keys() and all(
+    np.array_equal(old_weights[k], new_weights[k]) for k in old_weights
+  )
 
 
 def test_a_normalized_discriminator_exports_its_statistics(tmp_path):
@@ -377,7 +392,9 @@ def test_weights_safetensors_is_the_same_bytes_for_the_same_networks(untrained, 
     assert np.array_equal(f.get_tensor("actor.mean.weight"), agent.actor.mean.weight.detach().numpy())
 
 
-def test_the_manifest_states_the_models_input_and_output_dtypes_and_the_reader_holds_the_models_to_them(untrained, tmp_path):
+def test_the_manifest_states_the_models_input_and_output_dtypes_and_the_reader_holds_the_models_to_them(
+  untrained, tmp_path
+):
   """Another language needs them to build its tensors (float32 observations, int64 skills)."""
   import onnx
 
@@ -386,18 +403,27 @@ def test_the_manifest_states_the_models_input_and_output_dtypes_and_the_reader_h
   assert manifest["policy"]["dtypes"] == {"obs": "float32", "skill": "int64", "action": "float32", "mean": "float32",
                                           "log_std": "float32"}  # fmt: skip
   assert manifest["discriminator"]["dtypes"] == {"features": "float32", "logits": "float32"}
-  for name, model in (("policy.onnx", onnx.load(str(path / "policy.onnx"))), ("discriminator.onnx", onnx.load(str(path / "discriminator.onnx")))):
+  for name, model in (
+    ("policy.onnx", onnx.load(str(path / "policy.onnx"))),
+    ("discriminator.onnx", onnx.load(str(path / "discriminator.onnx"))),
+  ):
     stated = manifest["policy" if name == "policy.onnx" else "discriminator"]["dtypes"]
     for value in (*model.graph.input, *model.graph.output):
       assert onnx.helper.tensor_dtype_to_np_dtype(value.type.tensor_type.elem_type).name == stated[value.name]
-  edited = hostile.edited_manifest(path, tmp_path / "int32.skills", lambda m: m["policy"]["dtypes"].update(skill="int32"))
-  with pytest.raises(BundleError, match=r"^manifest.json: policy.dtypes must be \{'obs': 'float32', 'skill': 'int64', "):
+  edited = hostile.edited_manifest(
+    path, tmp_path / "int32.skills", lambda m: m["policy"]["dtypes"].update(skill="int32")
+  )
+  with pytest.raises(
+    BundleError, match=r"^manifest.json: policy.dtypes must be \{'obs': 'float32', 'skill': 'int64', "
+  ):
     SkillLibrary.load(edited)
   retyped = hostile.copy(path, tmp_path / "double.skills")
   model = onnx.load(str(retyped / "discriminator.onnx"))
   model.graph.output[0].type.tensor_type.elem_type = onnx.TensorProto.DOUBLE
   onnx.save(model, str(retyped / "discriminator.onnx"))
-  with pytest.raises(BundleError, match=r"^discriminator.onnx: output 'logits' is float64, where a bundle's is float32; export"):
+  with pytest.raises(
+    BundleError, match=r"^discriminator.onnx: output 'logits' is float64, where a bundle's is float32; export"
+  ):
     SkillLibrary.load(hostile.rehash(retyped, "discriminator.onnx"))
 
 
@@ -468,7 +494,12 @@ def test_a_killed_exports_staging_folder_is_removed_by_the_next_export_and_a_liv
   with open(live / ".lock") as held:
     fcntl.flock(held, fcntl.LOCK_EX)  # as the export that made it holds it
     export(result.run_dir, tmp_path / "new.skills")
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".export-live5678", ".export-notes123", ".export-photos", "new.skills"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+      ".export-live5678",
+      ".export-notes123",
+      ".export-photos",
+      "new.skills",
+    ]
   assert not stale.exists() and live.is_dir() and (theirs / "bundle" / "notes.txt").exists() and named.is_dir()
 
 

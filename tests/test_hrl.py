@@ -37,7 +37,9 @@ def _two_skill_goal(bundle, k: int) -> tuple[float, float]:
 
 
 def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_path):
-  trainer = HRLTrainer(HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=40, device="cpu", out=str(tmp_path), run_name="hrl"))
+  trainer = HRLTrainer(
+    HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=40, device="cpu", out=str(tmp_path), run_name="hrl")
+  )
   trainer.task.goal = torch.tensor(_two_skill_goal(bundle, k=10))
   result = trainer.train()
   assert result["meta_success"] > 0.6, result
@@ -56,7 +58,10 @@ def test_meta_controller_reaches_the_goal_better_than_random_skills(bundle, tmp_
   task, steps = trainer.task, {"n": 0}
   reset = task.reset
   task.reset = lambda: (steps.update(n=0), reset())
-  task.metrics = lambda: (steps.update(n=steps["n"] + 1), {"task_steps": torch.full((trainer.env.num_worlds,), float(steps["n"]))})[1]
+  task.metrics = lambda: (
+    steps.update(n=steps["n"] + 1),
+    {"task_steps": torch.full((trainer.env.num_worlds,), float(steps["n"]))},
+  )[1]
   measured = trainer.evaluate()
   assert measured["meta_task_steps"] == measured["sampled_task_steps"] == measured["random_task_steps"] == 100
   assert trainer.env.max_episode_steps == 100
@@ -97,7 +102,9 @@ def test_hrl_update_ignores_the_decisions_after_a_worlds_episode_ended(bundle, t
 def test_ctrl_c_during_hrl_keeps_the_meta_controller_trained_so_far(bundle, tmp_path):
   import signal
 
-  trainer = HRLTrainer(HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=50, device="cpu", out=str(tmp_path), run_name="hrl"))
+  trainer = HRLTrainer(
+    HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=50, device="cpu", out=str(tmp_path), run_name="hrl")
+  )
   update, calls = trainer.update, []
 
   def update_then_ctrl_c_at_the_third(batch):

@@ -78,7 +78,9 @@ def test_aligned_layers_compute_the_unpadded_products():
     y, z = layer(x), logits(h)
     mean, log_std = actor.distribution_params(x)
     total = y.square().sum() + q1.sum() + 2 * q2.sum() + (z * z.detach()).sum() + (mean * log_std).sum()
-    grads = torch.autograd.grad(total, [x, layer.weight, critic.weight_0, logits.weight, actor.log_std.weight, actor.mean.bias])
+    grads = torch.autograd.grad(
+      total, [x, layer.weight, critic.weight_0, logits.weight, actor.log_std.weight, actor.mean.bias]
+    )
     results.append((y, q1, q2, z, mean, log_std, *grads))
   for plain, padded in zip(*results):
     assert plain.shape == padded.shape
@@ -101,7 +103,11 @@ def test_compiled_twin_q_computes_its_output_layer_as_a_dot_product():
 
   def values_and_grads(fn):
     q1, q2 = fn(x, a)
-    return (q1, q2, *torch.autograd.grad(q1.square().sum() + q2.sum(), [a, critic.weight_2, critic.bias_2, critic.weight_0]))
+    return (
+      q1,
+      q2,
+      *torch.autograd.grad(q1.square().sum() + q2.sum(), [a, critic.weight_2, critic.bias_2, critic.weight_0]),
+    )
 
   compiled = torch.compile(critic.forward, backend=recording_backend, fullgraph=True)
   for eager, traced in zip(values_and_grads(critic), values_and_grads(compiled)):
@@ -228,7 +234,9 @@ def test_merged_heads_compute_the_two_heads_products_and_merge_only_where_that_a
     monkeypatch.setattr(networks, "_merge_heads", lambda h, width: True)
     weights = []
     linear = torch.nn.functional.linear
-    monkeypatch.setattr(torch.nn.functional, "linear", lambda x, w, b=None: weights.append(tuple(w.shape)) or linear(x, w, b))
+    monkeypatch.setattr(
+      torch.nn.functional, "linear", lambda x, w, b=None: weights.append(tuple(w.shape)) or linear(x, w, b)
+    )
     merged = actor.distribution_params(x)
   assert weights == [(32, 7), (12, 32)]  # the trunk's layer, then both heads in one product
   assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(separate, merged))
@@ -253,7 +261,9 @@ def test_a_trunk_acting_on_cuda_fuses_each_relu_into_its_product_with_the_same_v
     monkeypatch.setattr(networks, "_fuses_relu", lambda x: True)
     calls = []
     fused_op = torch._addmm_activation
-    monkeypatch.setattr(torch, "_addmm_activation", lambda b, m1, m2: calls.append(tuple(m1.shape)) or fused_op(b, m1, m2))
+    monkeypatch.setattr(
+      torch, "_addmm_activation", lambda b, m1, m2: calls.append(tuple(m1.shape)) or fused_op(b, m1, m2)
+    )
     fused = net(x)
     sliced = net[1:](torch.randn(40, 32, generator=torch.Generator().manual_seed(5)) - 0.5)
   assert calls == [(40, 72), (40, 32), (40, 32)]  # padded first layer, second layer; the slice's second layer

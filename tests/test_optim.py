@@ -116,7 +116,9 @@ def test_agent_trains_alike_with_the_cuda_default_warp_kernels():
     kernels.update(batch)
     torch.manual_seed(i)
     ops.update(batch)
-  assert max((p - s).abs().max().item() for p, s in zip(ops.parameters(), start)) > 1e-3  # 5 steps of lr 3e-4 moved them
+  assert (
+    max((p - s).abs().max().item() for p, s in zip(ops.parameters(), start)) > 1e-3
+  )  # 5 steps of lr 3e-4 moved them
   assert max((p - q).abs().max().item() for p, q in zip(kernels.parameters(), ops.parameters())) < 1e-5
   assert float(kernels.critic_opt.state[kernels.critic.weight_0]["step"]) == 5.0
 
@@ -128,7 +130,12 @@ def test_checkpoints_of_torch_adam_resume_into_the_agents_flat_adam():
   agent = small_agent(autotune_alpha=True)
   g = torch.Generator().manual_seed(1)
   old, refs, state = {}, {}, {}
-  for name, module in (("actor", agent.actor), ("critic", agent.critic), ("disc", agent.discriminator), ("alpha", None)):
+  for name, module in (
+    ("actor", agent.actor),
+    ("critic", agent.critic),
+    ("disc", agent.discriminator),
+    ("alpha", None),
+  ):
     params = [agent.log_alpha] if module is None else list(module.parameters())
     refs[name] = [p.detach().clone().requires_grad_(True) for p in params]
     old[name] = torch.optim.Adam(refs[name], lr=3e-4, fused=True)
@@ -155,8 +162,9 @@ def test_checkpoints_of_torch_adam_resume_into_the_agents_flat_adam():
       assert torch.allclose(p, ref, atol=1e-7, rtol=0), name
 
 
-@pytest.mark.parametrize("layers", [2, 8, 9],
-                         ids=["grads-in-place", "gathered-at-17-parameters", "gathered-past-16-parameters"])
+@pytest.mark.parametrize(
+  "layers", [2, 8, 9], ids=["grads-in-place", "gathered-at-17-parameters", "gathered-past-16-parameters"]
+)
 def test_flat_adam_kernel_reads_gradients_in_place_and_steps_a_missing_one_as_zero(layers):
   """The Warp step reads each parameter's gradient where autograd left it (up to 16 parameters;
   a deeper network's are concatenated first): torch Adam's steps either way. A parameter without
@@ -372,12 +380,17 @@ def test_flat_adam_left_as_it_was_by_a_refused_state_and_a_load_drops_a_begun_st
   uneven = copy.deepcopy(kept)
   first = next(iter(uneven["state"]))
   uneven["state"][first]["step"] = torch.tensor(7.0)
-  for refused, message in ((decayed.state_dict(), "weight_decay=0.01 is not supported"), (uneven, r"step counts \[2.0, 7.0\]")):
+  for refused, message in (
+    (decayed.state_dict(), "weight_decay=0.01 is not supported"),
+    (uneven, r"step counts \[2.0, 7.0\]"),
+  ):
     with pytest.raises(ValueError, match=message):
       opt.load_state_dict(refused)
     now = opt.state_dict()
     assert now["param_groups"] == kept["param_groups"]
-    assert all(torch.equal(now["state"][i][key], kept["state"][i][key]) for i in kept["state"] for key in kept["state"][i])
+    assert all(
+      torch.equal(now["state"][i][key], kept["state"][i][key]) for i in kept["state"] for key in kept["state"][i]
+    )
   # A step begun, then a load, then the step: as the load and the step alone.
   ref_opt = FlatAdam(ref.parameters(), lr=1e-2, warp_kernel=True)
   _train(ref, ref_opt, 2)

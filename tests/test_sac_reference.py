@@ -100,7 +100,9 @@ class Reference:
     alpha = self.p["log_alpha"].detach().exp()
     logits = self.mlp(b["next_feat" if self.disc_on == "next_state" else "feat"], "disc", self.disc_layers)
     disc_loss = F.cross_entropy(logits, b["skill"])
-    reward = F.log_softmax(logits, -1).detach().gather(1, b["skill"][:, None]).squeeze(1) - math.log(1 / self.num_skills)
+    reward = F.log_softmax(logits, -1).detach().gather(1, b["skill"][:, None]).squeeze(1) - math.log(
+      1 / self.num_skills
+    )
     with torch.no_grad():
       a_next, logp_next = self.pi(x_next, b["noise_next"])
       soft_v = torch.min(*self.qs(x_next, a_next, "q_target")) - alpha * logp_next

@@ -130,7 +130,9 @@ def test_overflow_gives_a_clear_error():
   env = BatchedEnv(name="half_cheetah", num_worlds=2, device="cpu", nconmax=1, overflow_check_interval=1000)
   for _ in range(40):
     env.step(torch.zeros(2, 6))
-  with pytest.raises(SimulationOverflowError, match=r"half_cheetah: contacts overflowed .* rebuild the env with nconmax=\d+") as err:
+  with pytest.raises(
+    SimulationOverflowError, match=r"half_cheetah: contacts overflowed .* rebuild the env with nconmax=\d+"
+  ) as err:
     env.check_overflow()
   suggested = int(str(err.value).rsplit("=", 1)[1])
   total = int(re.search(r"contacts overflowed \((\d+) over 2 worlds", str(err.value)).group(1))
@@ -229,7 +231,9 @@ def test_vector_env_same_step_autoreset():
   assert np.allclose(infos["final_com_xy"], infos["final_obs"][:, :2]) and np.allclose(infos["com_xy"], obs[:, :2])
   # final_info holds the terminal infos, masked as Gymnasium's SyncVectorEnv masks them.
   final = infos["final_info"]
-  assert infos["_final_info"].all() and final["_com_xy"].all() and np.array_equal(final["com_xy"], infos["final_com_xy"])
+  assert (
+    infos["_final_info"].all() and final["_com_xy"].all() and np.array_equal(final["com_xy"], infos["final_com_xy"])
+  )
   assert np.array_equal(final["reward_ctrl"], infos["reward_ctrl"]) and set(final) >= {"x_velocity", "unstable"}
   _, _, _, _, infos = venv.step(np.ones((3, 2), np.float32))
   assert not infos["_final_info"].any() and not infos["final_info"]["_x_velocity"].any()
@@ -367,7 +371,9 @@ def test_a_vector_env_reset_mask_resets_only_those_envs_and_final_obs_masks_the_
   # As Gymnasium's SyncVectorEnv: a mask of no env is refused, and nothing is reset.
   venv.step(np.ones((2, 2), np.float32))
   steps = venv.env.episode_step.tolist()
-  with pytest.raises(ValueError, match=r"^options\['reset_mask'\] must hold at least one True; to reset no env, do not call reset$"):
+  with pytest.raises(
+    ValueError, match=r"^options\['reset_mask'\] must hold at least one True; to reset no env, do not call reset$"
+  ):
     venv.reset(options={"reset_mask": np.zeros(2, bool)})
   with pytest.raises(ValueError, match="at least one True"):
     gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 2).reset(options={"reset_mask": np.zeros(2, bool)})
@@ -588,7 +594,14 @@ def test_half_cheetahs_settotalmass_is_applied_without_mujocos_warning():
       theirs = mujoco.MjModel.from_xml_string(xml)  # MuJoCo's compiler scaling, with its warning
       assert [w for w in warned if "settotalmass" in w] and warned.clear() is None
       assert ours.body_mass.sum() == pytest.approx(14.0)
-      for name in ("body_mass", "body_inertia", "body_subtreemass", "dof_invweight0", "body_invweight0", "actuator_acc0"):
+      for name in (
+        "body_mass",
+        "body_inertia",
+        "body_subtreemass",
+        "dof_invweight0",
+        "body_invweight0",
+        "actuator_acc0",
+      ):
         np.testing.assert_array_equal(getattr(ours, name), getattr(theirs, name), err_msg=name)
   finally:
     quiet.route_mujoco_warnings()  # the session's handler again (tests/conftest.py)
@@ -609,7 +622,9 @@ def test_the_library_is_quiet(tmp_path):
   root = str(pathlib.Path(__file__).resolve().parents[1])
   env = {key: value for key, value in os.environ.items() if key != "DIAYN_WARP_VERBOSE"}
   env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
-  proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+  proc = subprocess.run(
+    [sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
+  )
   assert proc.returncode == 0, proc.stderr
   assert proc.stdout == "" and proc.stderr == ""
   assert list(tmp_path.iterdir()) == []  # no MUJOCO_LOG.TXT

@@ -122,9 +122,13 @@ def test_skills_must_be_integers_and_batches_non_empty(trained):
     lib.act(np.zeros(3), np.array([0]))
   with pytest.raises(ValueError, match=r"^skill must be one integer or \[batch\] integers \(got shape \(2, 2\)\)$"):
     lib.act(np.zeros((4, 4)), np.array([[0, 1], [2, 3]]))
-  with pytest.raises(ValueError, match=r"^skill must lie in \[0, 4\) \(got 18446744073709551615\.\.18446744073709551615\)$"):
+  with pytest.raises(
+    ValueError, match=r"^skill must lie in \[0, 4\) \(got 18446744073709551615\.\.18446744073709551615\)$"
+  ):
     lib.act(np.zeros((1, 4)), np.array([2**64 - 1], dtype=np.uint64))
-  with pytest.raises(ValueError, match=r"^features must be \[batch, 4\] \(batch >= 1\) or \[4\] \(got shape \(2, 4, 4\)\)$"):
+  with pytest.raises(
+    ValueError, match=r"^features must be \[batch, 4\] \(batch >= 1\) or \[4\] \(got shape \(2, 4, 4\)\)$"
+  ):
     lib.skill_logits(np.zeros((2, 4, 4)))
   with pytest.raises(ValueError, match=r"^an empty trajectory: infer_skill needs features of one state or more"):
     lib.infer_skill(np.zeros((0, 4)))
@@ -184,7 +188,10 @@ def _tamper(bundle, tmp_path, how):
     ("schema_version", r"manifest.json: schema_version 99 is not supported"),
     ("schema", r"^manifest.json: schema is 'other.skills', expected 'diayn-warp.skills'$"),
     ("no_skill_count", r"^manifest.json: missing skills.count; export the bundle again with diayn-warp export$"),
-    ("no_manifest", r"^manifest.json: missing from .*no_manifest.skills; is it a bundle written by diayn-warp export\?$"),
+    (
+      "no_manifest",
+      r"^manifest.json: missing from .*no_manifest.skills; is it a bundle written by diayn-warp export\?$",
+    ),
   ],
 )
 def test_tampered_bundles_are_refused(trained, tmp_path, how, message):
@@ -202,7 +209,7 @@ def test_hostile_zips_are_refused(trained, tmp_path, monkeypatch):
   link = tmp_path / "link.skills.zip"
   with zipfile.ZipFile(link, "w") as zf:
     info = zipfile.ZipInfo("manifest.json")
-    info.external_attr = (0o120777 << 16)
+    info.external_attr = 0o120777 << 16
     zf.writestr(info, "/etc/passwd")
   with pytest.raises(BundleError, match="is a symbolic link"):
     SkillLibrary.load(link)
@@ -237,7 +244,9 @@ def test_hostile_zips_are_refused(trained, tmp_path, monkeypatch):
   raw = bytearray(damaged.read_bytes())
   raw[info.header_offset + 30 + len(info.filename) + info.compress_size // 2] ^= 0xFF
   damaged.write_bytes(bytes(raw))
-  with pytest.raises(BundleError, match=r"^crc.skills.zip: member 'discriminator.onnx' cannot be extracted \(.*\); export"):
+  with pytest.raises(
+    BundleError, match=r"^crc.skills.zip: member 'discriminator.onnx' cannot be extracted \(.*\); export"
+  ):
     SkillLibrary.load(damaged)
   # A zip without a manifest is named as the user gave it, not as the temporary folder it went to.
   bare = tmp_path / "bare.skills.zip"
@@ -305,7 +314,9 @@ def test_thread_count_is_an_argument_an_env_var_or_a_clear_error(trained, tmp_pa
   monkeypatch.setenv("SKILL_LIBRARY_THREADS", "2")
   assert SkillLibrary.load(bundle).threads == 2
   monkeypatch.setenv("SKILL_LIBRARY_THREADS", "many")
-  with pytest.raises(ValueError, match=r"SKILL_LIBRARY_THREADS='many' is not a thread count; set it to an integer >= 1"):
+  with pytest.raises(
+    ValueError, match=r"SKILL_LIBRARY_THREADS='many' is not a thread count; set it to an integer >= 1"
+  ):
     SkillLibrary.load(bundle)
   for bad in (0, -2, 1.5):
     with pytest.raises(ValueError, match=r"threads must be an integer >= 1"):
@@ -315,8 +326,9 @@ def test_thread_count_is_an_argument_an_env_var_or_a_clear_error(trained, tmp_pa
   with pytest.raises(SystemExit) as exited:
     skill_cli(["run", str(bundle), "--skill", "1", "--obs", str(tmp_path / "o.npy"), "--threads", "0"])
   assert exited.value.code == 2
-  assert capsys.readouterr().err.strip() == ("skill-library run: error: argument --threads: must be an integer >= 1, "
-                                             "not '0' (see skill-library run --help)")
+  assert capsys.readouterr().err.strip() == (
+    "skill-library run: error: argument --threads: must be an integer >= 1, not '0' (see skill-library run --help)"
+  )
 
 
 NODE_DIR = ROOT / "examples" / "node"
@@ -361,8 +373,10 @@ def test_node_program_matches_python(trained, tmp_path, node_example):
     proc = subprocess.run(["node", str(node_example / "run_skill.js"), str(bundle), "1", str(tmp_path / "bad.json")],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 2 and proc.stdout == ""
-    assert proc.stderr == (f"run_skill: error: {tmp_path / 'bad.json'}: expected a non-empty list of observations, "
-                           "each a list of 4 finite numbers\n")
+    assert proc.stderr == (
+      f"run_skill: error: {tmp_path / 'bad.json'}: expected a non-empty list of observations, "
+      "each a list of 4 finite numbers\n"
+    )
 
 
 def test_node_program_refuses_a_skill_past_the_last_and_a_changed_policy(trained, tmp_path, node_example):
@@ -371,14 +385,18 @@ def test_node_program_refuses_a_skill_past_the_last_and_a_changed_policy(trained
   _, bundle = trained
   (tmp_path / "obs.json").write_text(json.dumps([[0.0, 0.0, 0.0, 0.0]]))
   run = ["node", str(node_example / "run_skill.js")]
-  proc = subprocess.run([*run, str(bundle), "4", str(tmp_path / "obs.json")], capture_output=True, text=True, timeout=120)
+  proc = subprocess.run(
+    [*run, str(bundle), "4", str(tmp_path / "obs.json")], capture_output=True, text=True, timeout=120
+  )
   assert (proc.returncode, proc.stdout) == (2, "")
   assert proc.stderr == "run_skill: error: skill must lie in [0, 4) (got 4)\n"
   changed = tmp_path / "changed.skills"
   shutil.copytree(bundle, changed)
   with (changed / "policy.onnx").open("ab") as f:
     f.write(b"\0")
-  proc = subprocess.run([*run, str(changed), "1", str(tmp_path / "obs.json")], capture_output=True, text=True, timeout=120)
+  proc = subprocess.run(
+    [*run, str(changed), "1", str(tmp_path / "obs.json")], capture_output=True, text=True, timeout=120
+  )
   assert (proc.returncode, proc.stdout) == (2, "")
   assert proc.stderr == "run_skill: error: policy.onnx does not match its sha256 in manifest.json\n"
 
@@ -447,8 +465,13 @@ def test_node_program_reads_the_input_dtypes_the_manifest_states(trained, tmp_pa
 
   (tmp_path / "obs.json").write_text(json.dumps([[0.0, 0.0, 0.0, 0.0]]))
   assert json.loads((trained[1] / "manifest.json").read_text())["policy"]["dtypes"]["skill"] == "int64"
-  other = hostile.edited_manifest(trained[1], tmp_path / "int32.skills", lambda m: m["policy"]["dtypes"].update(skill="int32"))
+  other = hostile.edited_manifest(
+    trained[1], tmp_path / "int32.skills", lambda m: m["policy"]["dtypes"].update(skill="int32")
+  )
   proc = subprocess.run(["node", str(node_example / "run_skill.js"), str(other), "1", str(tmp_path / "obs.json")],
                         capture_output=True, text=True, timeout=120)  # fmt: skip
   assert (proc.returncode, proc.stdout) == (2, "")
-  assert proc.stderr == "run_skill: error: policy inputs of dtypes obs float32, skill int32: this program feeds float32 and int64\n"
+  assert (
+    proc.stderr
+    == "run_skill: error: policy inputs of dtypes obs float32, skill int32: this program feeds float32 and int64\n"
+  )

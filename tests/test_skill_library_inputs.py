@@ -17,25 +17,45 @@ from skill_library.cli import main as skill_cli
   "argv, message",
   [
     ([], "skill-library: error: the following arguments are required: command (see skill-library --help)"),
-    (["run", "x.skills", "--skill", "a", "--obs", "o.npy"],
-     "skill-library run: error: argument --skill: invalid int value: 'a' (see skill-library run --help)"),
-    (["run", "x.skills"], "skill-library run: error: the following arguments are required: --skill, --obs "
-                          "(see skill-library run --help)"),
-    (["run", "x.skills", "--skil", "1", "--obs", "o.npy"],  # no abbreviations; the typo named before what it left out
-     "skill-library run: error: unrecognized arguments: --skil (did you mean --skill?) (see skill-library run --help)"),
-    (["run", "--skil=1", "--obs", "o.npy"],
-     ("skill-library run: error: unrecognized arguments: --skil=1 (did you mean --skill?) "
-      "(see skill-library run --help)")),
-    (["run", "x.skills", "--skill", "1", "--ob", "o.npy", "--verbose"],
-     ("skill-library run: error: unrecognized arguments: --ob (did you mean --obs?) --verbose "
-      "(see skill-library run --help)")),
-    (["verify", "x.skills", "extra"],
-     "skill-library verify: error: unrecognized arguments: extra (see skill-library verify --help)"),
+    (
+      ["run", "x.skills", "--skill", "a", "--obs", "o.npy"],
+      "skill-library run: error: argument --skill: invalid int value: 'a' (see skill-library run --help)",
+    ),
+    (
+      ["run", "x.skills"],
+      "skill-library run: error: the following arguments are required: --skill, --obs (see skill-library run --help)",
+    ),
+    (
+      ["run", "x.skills", "--skil", "1", "--obs", "o.npy"],  # no abbreviations; the typo named before what it left out
+      "skill-library run: error: unrecognized arguments: --skil (did you mean --skill?) (see skill-library run --help)",
+    ),
+    (
+      ["run", "--skil=1", "--obs", "o.npy"],
+      (
+        "skill-library run: error: unrecognized arguments: --skil=1 (did you mean --skill?) "
+        "(see skill-library run --help)"
+      ),
+    ),
+    (
+      ["run", "x.skills", "--skill", "1", "--ob", "o.npy", "--verbose"],
+      (
+        "skill-library run: error: unrecognized arguments: --ob (did you mean --obs?) --verbose "
+        "(see skill-library run --help)"
+      ),
+    ),
+    (
+      ["verify", "x.skills", "extra"],
+      "skill-library verify: error: unrecognized arguments: extra (see skill-library verify --help)",
+    ),
     (["--bogus"], "skill-library: error: unrecognized arguments: --bogus (see skill-library --help)"),
-    (["run", "x.skills", "--bogus"],  # no suggestion: the dashes every option shares do not make it close to --obs
-     "skill-library run: error: unrecognized arguments: --bogus (see skill-library run --help)"),
-    (["verify", "--bogus", "x.skills"], "skill-library verify: error: unrecognized arguments: --bogus "
-                                        "(see skill-library verify --help)"),
+    (
+      ["run", "x.skills", "--bogus"],  # no suggestion: the dashes every option shares do not make it close to --obs
+      "skill-library run: error: unrecognized arguments: --bogus (see skill-library run --help)",
+    ),
+    (
+      ["verify", "--bogus", "x.skills"],
+      "skill-library verify: error: unrecognized arguments: --bogus (see skill-library verify --help)",
+    ),
   ],
 )
 def test_cli_usage_errors_are_one_line(argv, message, capsys):
@@ -94,44 +114,77 @@ def _indices(indices, dim):
 _BAD_MANIFESTS = {
   "top level a list": (lambda m: [m], r"the top level must be a JSON object \(got a list\)"),
   "schema_version true": (_set("schema_version", value=True), r"schema_version True is not supported"),
-  "sha256 a number": (_set("files", "policy.onnx", value=5),
-                      r"files.policy.onnx must be a sha256 digest \(64 lowercase hex digits\) \(got 5\)"),
+  "sha256 a number": (
+    _set("files", "policy.onnx", value=5),
+    r"files.policy.onnx must be a sha256 digest \(64 lowercase hex digits\) \(got 5\)",
+  ),
   "no sha256": (_drop("files", "weights.safetensors"), r"missing files.weights.safetensors"),
   "no control_dt": (_drop("env", "control_dt"), r"missing env.control_dt"),
   "no disc.on": (_drop("discriminator", "on"), r"missing discriminator.on"),
   "no input kind": (_drop("discriminator", "input", "kind"), r"missing discriminator.input.kind"),
   "metrics a list": (_set("metrics", value=[1]), r"metrics must be an object \(got \[1\]\)"),
   "per_skill of numbers": (_set("metrics", "per_skill", value=[1]), r"metrics.per_skill must be a list of objects"),
-  "prior a string": (_set("skills", "prior", value="abc"),
-                     r"skills.prior must be a list of 4 finite numbers > 0 that sum to 1 \(got 'abc'\)"),
+  "prior a string": (
+    _set("skills", "prior", value="abc"),
+    r"skills.prior must be a list of 4 finite numbers > 0 that sum to 1 \(got 'abc'\)",
+  ),
   "prior too short": (_set("skills", "prior", value=[0.5, 0.5]), r"skills.prior must be a list of 4 finite numbers"),
-  "prior zero": (_set("skills", "prior", value=[0.5, 0.5, 0.0, 0.0]), r"skills.prior must be .* > 0 that sum to 1 \(got \[0.5"),
-  "prior not summing to 1": (_set("skills", "prior", value=[1.0, 1.0, 1.0, 1.0]),
-                             r"skills.prior must be a list of 4 finite numbers > 0 that sum to 1 \(got \[1.0, 1.0"),
-  "prior summing to 1.001": (_set("skills", "prior", value=[0.25, 0.25, 0.25, 0.251]),
-                             r"skills.prior must be .* that sum to 1 \(got \[0.25, 0.25, 0.25, 0.251\]\)"),
+  "prior zero": (
+    _set("skills", "prior", value=[0.5, 0.5, 0.0, 0.0]),
+    r"skills.prior must be .* > 0 that sum to 1 \(got \[0.5",
+  ),
+  "prior not summing to 1": (
+    _set("skills", "prior", value=[1.0, 1.0, 1.0, 1.0]),
+    r"skills.prior must be a list of 4 finite numbers > 0 that sum to 1 \(got \[1.0, 1.0",
+  ),
+  "prior summing to 1.001": (
+    _set("skills", "prior", value=[0.25, 0.25, 0.25, 0.251]),
+    r"skills.prior must be .* that sum to 1 \(got \[0.25, 0.25, 0.25, 0.251\]\)",
+  ),
   "low a string": (_set("action", "low", value="x"), r"action.low must be a list of 2 finite numbers \(got 'x'\)"),
   "low empty": (_set("action", "low", value=[]), r"action.low must be a list of 2 finite numbers \(got \[\]\)"),
   "low nan": (_set("action", "low", value=[float("nan"), -1.0]), r"action.low must be a list of 2 finite numbers"),
-  "high below low": (_set("action", "high", value=[1.0, -2.0]),
-                     r"action.high must be a list of 2 finite numbers, each >= its action.low \(got \[1.0, -2.0\]\)"),
-  "count a bool": (_set("skills", "count", value=True), r"skills.count must be an integer in \[1, 65536\] \(got True\)"),
-  "obs dim a float": (_set("observation", "dim", value=4.0), r"observation.dim must be an integer in \[1, 65536\] \(got 4.0\)"),
-  "on unknown": (_set("discriminator", "on", value="later"),
-                 r"discriminator.on must be one of 'next_state', 'state' \(got 'later'\)"),
-  "kind unknown": (_set("discriminator", "input", "kind", value="pixels"),
-                   r"discriminator.input.kind must be one of 'obs', 'xy', 'indices'"),
-  "obs width": (_set("discriminator", "input", "dim", value=3),
-                r"discriminator.input.dim must be 4, the width of input kind 'obs' \(got 3\)"),
-  "xy width": (_set("discriminator", "input", "kind", value="xy"),
-               r"discriminator.input.dim must be 2, the width of input kind 'xy' \(got 4\)"),
-  "index out of range": (_indices([0, 9], 2),
-                         r"discriminator.input.indices must be a list of 2 integers in \[0, 4\) \(got \[0, 9\]\)"),
-  "index one past the last": (_indices([0, 4], 2),
-                              r"discriminator.input.indices must be a list of 2 integers in \[0, 4\) \(got \[0, 4\]\)"),
+  "high below low": (
+    _set("action", "high", value=[1.0, -2.0]),
+    r"action.high must be a list of 2 finite numbers, each >= its action.low \(got \[1.0, -2.0\]\)",
+  ),
+  "count a bool": (
+    _set("skills", "count", value=True),
+    r"skills.count must be an integer in \[1, 65536\] \(got True\)",
+  ),
+  "obs dim a float": (
+    _set("observation", "dim", value=4.0),
+    r"observation.dim must be an integer in \[1, 65536\] \(got 4.0\)",
+  ),
+  "on unknown": (
+    _set("discriminator", "on", value="later"),
+    r"discriminator.on must be one of 'next_state', 'state' \(got 'later'\)",
+  ),
+  "kind unknown": (
+    _set("discriminator", "input", "kind", value="pixels"),
+    r"discriminator.input.kind must be one of 'obs', 'xy', 'indices'",
+  ),
+  "obs width": (
+    _set("discriminator", "input", "dim", value=3),
+    r"discriminator.input.dim must be 4, the width of input kind 'obs' \(got 3\)",
+  ),
+  "xy width": (
+    _set("discriminator", "input", "kind", value="xy"),
+    r"discriminator.input.dim must be 2, the width of input kind 'xy' \(got 4\)",
+  ),
+  "index out of range": (
+    _indices([0, 9], 2),
+    r"discriminator.input.indices must be a list of 2 integers in \[0, 4\) \(got \[0, 9\]\)",
+  ),
+  "index one past the last": (
+    _indices([0, 4], 2),
+    r"discriminator.input.indices must be a list of 2 integers in \[0, 4\) \(got \[0, 4\]\)",
+  ),
   "indices too few": (_indices([0], 2), r"discriminator.input.indices must be a list of 2 integers in \[0, 4\)"),
-  "no indices": (lambda m: _indices(None, 2)(m) or m["discriminator"]["input"].pop("indices"),
-                 r"missing discriminator.input.indices"),
+  "no indices": (
+    lambda m: _indices(None, 2)(m) or m["discriminator"]["input"].pop("indices"),
+    r"missing discriminator.input.indices",
+  ),
   "gym_id a number": (_set("env", "gym_id", value=5), r"env.gym_id must be a string or null \(got 5\)"),
   "include_xy a string": (_set("env", "include_xy", value="no"), r"env.include_xy must be true or false"),
   "no training config": (_drop("training", "config"), r"missing training.config"),
@@ -167,7 +220,12 @@ def test_good_manifest_variants_still_load(trained, tmp_path, capsys):
   assert skill_cli(["inspect", str(_edited(trained[1], tmp_path / "b", _drop("metrics")))]) == 0
   assert "skill  accuracy" not in capsys.readouterr().out
   assert SkillLibrary.load(_edited(trained[1], tmp_path / "c", _indices([3, 1], 2)), verify=False).feat_dim == 2
-  assert skill_cli(["inspect", str(_edited(trained[1], tmp_path / "d", _set("skills", "prior", value=[0.1, 0.2, 0.3, 0.4])))]) == 0
+  assert (
+    skill_cli(
+      ["inspect", str(_edited(trained[1], tmp_path / "d", _set("skills", "prior", value=[0.1, 0.2, 0.3, 0.4])))]
+    )
+    == 0
+  )
   assert "skills      K=4, prior p(z) from 0.1 to 0.4" in capsys.readouterr().out.splitlines()  # was always "uniform"
 
 
@@ -215,15 +273,19 @@ def test_manifests_json_cannot_read_and_edits_the_models_contradict_are_one_line
     outputs.extend(keep)
 
   assert skill_cli(["verify", str(edited_policy("no_mean", drop_sampling_outputs))]) == 2
-  assert _one_error(capsys) == ("skill-library: error: policy.onnx: no output named 'mean' (has ['action']); export the bundle "
-                                "again with diayn-warp export")
+  assert _one_error(capsys) == (
+    "skill-library: error: policy.onnx: no output named 'mean' (has ['action']); export the bundle "
+    "again with diayn-warp export"
+  )
 
   def widen_action(outputs):
     next(o for o in outputs if o.name == "action").type.tensor_type.shape.dim[1].dim_value = 3
 
   assert skill_cli(["verify", str(edited_policy("wide", widen_action))]) == 2
-  assert _one_error(capsys) == ("skill-library: error: policy.onnx: output 'action' has shape [None, 3], the manifest "
-                                "implies [None, 2]; export the bundle again with diayn-warp export")
+  assert _one_error(capsys) == (
+    "skill-library: error: policy.onnx: output 'action' has shape [None, 3], the manifest "
+    "implies [None, 2]; export the bundle again with diayn-warp export"
+  )
 
 
 _NOT_NPY = r"not a .npy array file \(save one with numpy.save\)$"
@@ -240,8 +302,10 @@ _NOT_NPY = r"not a .npy array file \(save one with numpy.save\)$"
     (np.array(["a", "b", "c", "d"]), r"obs must be numbers \(got dtype <U1\)"),
     (np.array([{}], dtype=object), r"cannot read as .npy \(Object arrays cannot be loaded when allow_pickle=False\)$"),
     (np.array([[0.1, 0.2, 0.3, 0.4], [0.1, np.nan, 0.3, 0.4]]), r"obs must be finite \(entry \(1, 1\) is nan\)$"),
-    (np.array([[0.1, 0.2, 1e39, 0.4]]),  # finite, but inf as the float32 the policy reads: NaN actions
-     r"obs must fit float32, which the policy reads \(entry \(0, 2\) is 1e\+39, beyond \+-3.403e\+38\)$"),
+    (
+      np.array([[0.1, 0.2, 1e39, 0.4]]),  # finite, but inf as the float32 the policy reads: NaN actions
+      r"obs must fit float32, which the policy reads \(entry \(0, 2\) is 1e\+39, beyond \+-3.403e\+38\)$",
+    ),
   ],
 )
 def test_cli_run_refuses_bad_obs_files(trained, tmp_path, capsys, content, message):
@@ -289,8 +353,10 @@ def test_first_line_of_an_exception_without_a_message(trained, tmp_path, capsys,
   assert _one_error(capsys) == "skill-library: error: policy.onnx: onnxruntime cannot load it (RuntimeError)"
   monkeypatch.setattr(onnx.checker, "check_model", fail)
   assert skill_cli(["verify", str(trained[1])]) == 2
-  assert _one_error(capsys) == ("skill-library: error: policy.onnx: not a valid ONNX model (RuntimeError); export the bundle "
-                                "again with diayn-warp export")
+  assert _one_error(capsys) == (
+    "skill-library: error: policy.onnx: not a valid ONNX model (RuntimeError); export the bundle "
+    "again with diayn-warp export"
+  )
 
 
 def test_thread_count_has_a_ceiling(trained, tmp_path, capsys, monkeypatch):
@@ -317,4 +383,6 @@ def test_cli_help_is_the_strict_parsers(capsys):
   with pytest.raises(SystemExit) as exited:
     skill_cli(["run", "--help"])
   assert exited.value.code == 0
-  assert capsys.readouterr().out.startswith("usage: skill-library run [-h] --skill SKILL --obs OBS [--threads THREADS] path")
+  assert capsys.readouterr().out.startswith(
+    "usage: skill-library run [-h] --skill SKILL --obs OBS [--threads THREADS] path"
+  )

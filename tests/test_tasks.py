@@ -74,7 +74,9 @@ def test_cheetah_hurdle_track_and_task():
   x = env.com_xy[:, 0]
   assert x[2] < 0 and x[3] > 90
   assert task.metrics()["hurdles_cleared"].tolist() == [0.0, 2.0, 0.0, 30.0]
-  ahead = torch.stack([3.0 - x[0], 9.0 - x[1], torch.tensor(3.0), torch.tensor(3.0)])  # the sensor reads 3 m past its range
+  ahead = torch.stack(
+    [3.0 - x[0], 9.0 - x[1], torch.tensor(3.0), torch.tensor(3.0)]
+  )  # the sensor reads 3 m past its range
   assert torch.allclose(task.observation()[:, 0], ahead)
   assert torch.allclose(task.reward(), env.reward)  # HalfCheetah-v5's forward reward on the new track
 

@@ -16,7 +16,9 @@ def test_profile_counts_triton_kernels_and_leaves_out_annotated_ranges():
   triton = "triton_red_fused_add_mul_sum_0"
 
   def event(key, device, us, annotation=False):
-    return SimpleNamespace(key=key, device_type=device, count=2, self_device_time_total=us, is_user_annotation=annotation)
+    return SimpleNamespace(
+      key=key, device_type=device, count=2, self_device_time_total=us, is_user_annotation=annotation
+    )
 
   events = [
     event(triton, DeviceType.CPU, 0.0),  # the launch's CPU range
@@ -88,7 +90,9 @@ def test_growth_per_world_cancels_fixed_costs_and_the_replay():
   from bench_train import growth_per_world
 
   fixed, per_world = 900 * 2**20, 46 * 1024  # bytes
-  records = [{"worlds": n, "replay_bytes": 400 * n, "live_bytes": fixed + per_world * n + 400 * n} for n in (16384, 4096)]
+  records = [
+    {"worlds": n, "replay_bytes": 400 * n, "live_bytes": fixed + per_world * n + 400 * n} for n in (16384, 4096)
+  ]
   records.append({"worlds": 64})  # a CPU record: no live bytes, left out
   assert growth_per_world(records) == [(4096, 16384, per_world)]
   assert growth_per_world(records[:1]) == []
@@ -119,7 +123,8 @@ def test_tool_errors_point_to_the_help_as_the_script_was_run(capsys, monkeypatch
   with pytest.raises(SystemExit):
     parser.parse_args()
   assert capsys.readouterr().err.splitlines() == [
-    "bench_train.py: error: argument --worlds: invalid int value: 'x' (see python tools/bench_train.py --help)"]
+    "bench_train.py: error: argument --worlds: invalid int value: 'x' (see python tools/bench_train.py --help)"
+  ]
 
 
 def test_the_tools_refuse_a_bad_out_path_and_hidden_width_before_measuring(tmp_path, capsys):
@@ -129,9 +134,14 @@ def test_the_tools_refuse_a_bad_out_path_and_hidden_width_before_measuring(tmp_p
 
   (tmp_path / "afile").write_text("")
   parser = tool_args.ArgumentParser(prog="bench_train.py")
-  base = dict(env="point_nav", skills=4, batch=64, hidden=[16], update_order="simultaneous", cublaslt=False, device="cpu")
+  base = dict(
+    env="point_nav", skills=4, batch=64, hidden=[16], update_order="simultaneous", cublaslt=False, device="cpu"
+  )
   for changes, message in (
-    ({"out": str(tmp_path / "afile" / "x.jsonl")}, f"--out {tmp_path / 'afile' / 'x.jsonl'}: {tmp_path / 'afile'} is a file"),
+    (
+      {"out": str(tmp_path / "afile" / "x.jsonl")},
+      f"--out {tmp_path / 'afile' / 'x.jsonl'}: {tmp_path / 'afile'} is a file",
+    ),
     ({"out": None, "hidden": [16, 0]}, "--hidden needs positive widths (got 16 0)"),
     ({"out": None, "batch": 0}, "--batch must be >= 1 (got 0)"),  # its own flag, not the config's --batch-size
   ):
@@ -151,7 +161,9 @@ def test_an_out_file_is_probed_before_measuring_and_its_folder_made(tmp_path, ca
   from bench_train import check_train_config
 
   parser = tool_args.ArgumentParser(prog="bench_train.py")
-  base = dict(env="point_nav", skills=4, batch=64, hidden=[16], update_order="simultaneous", cublaslt=False, device="cpu")
+  base = dict(
+    env="point_nav", skills=4, batch=64, hidden=[16], update_order="simultaneous", cublaslt=False, device="cpu"
+  )
   new = tmp_path / "new" / "x.jsonl"  # its folder did not exist: results were lost after the measurements
   check_train_config(parser, SimpleNamespace(**base, out=str(new)), [4])
   assert new.parent.is_dir() and not new.exists()  # the probe leaves no file behind
@@ -257,6 +269,9 @@ def test_the_node_example_has_a_readme_whose_install_npm_does_not_warn_about():
   made npm 11 warn about an unknown config; the variable ONNXRUNTIME_NODE_INSTALL=skip does the same."""
   node = Path(__file__).resolve().parents[1] / "examples" / "node"
   readme = (node / "README.md").read_text()
-  assert "    ONNXRUNTIME_NODE_INSTALL=skip npm install\n" in readme and "node run_skill.js BUNDLE.skills SKILL OBS.json" in readme
+  assert (
+    "    ONNXRUNTIME_NODE_INSTALL=skip npm install\n" in readme
+    and "node run_skill.js BUNDLE.skills SKILL OBS.json" in readme
+  )
   for text in (readme, (node / "run_skill.js").read_text()):
     assert "--onnxruntime-node-install" not in text

@@ -51,7 +51,9 @@ def test_resume_continues_exactly(tmp_path):
   b = [json.loads(x) for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()]
   assert [r["env_steps"] for r in b] == [800, 1_600, 2_400] and not any("stale" in r for r in b)
   # The clocks go on from the checkpoint's: time_s and wall_s restarted at 0 in the resumed invocation.
-  assert b[0]["time_s"] < saved["loop"] < b[1]["time_s"] < b[2]["time_s"] and b[0]["wall_s"] < saved["wall"] < b[1]["wall_s"]
+  assert (
+    b[0]["time_s"] < saved["loop"] < b[1]["time_s"] < b[2]["time_s"] and b[0]["wall_s"] < saved["wall"] < b[1]["wall_s"]
+  )
   for ra, rb in zip(a[1:], b[1:]):  # the records after the interruption
     for key in ra:
       if key.startswith(("eval/", "loss/", "train/")) or key in ("alpha", "updates"):
@@ -87,7 +89,11 @@ def test_a_signal_or_the_time_limit_stops_at_a_checkpoint(tmp_path):
   shorter = train(TrainConfig(resume=str(timed.run_dir), steps=1_600, progress=False))
   assert shorter.checkpoint.name == "step_000000001600.pt"
   resumed = train(TrainConfig(resume=str(timed.run_dir), steps=2_400, progress=False))
-  assert [json.loads(x)["env_steps"] for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()] == [800, 1_600, 2_400]
+  assert [json.loads(x)["env_steps"] for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()] == [
+    800,
+    1_600,
+    2_400,
+  ]
   # A damaged latest checkpoint: the error names the one a resume can fall back to.
   latest = resumed.run_dir / "checkpoints" / "step_000000002400.pt"
   latest.write_bytes(latest.read_bytes()[:100])
@@ -108,13 +114,19 @@ def test_resume_without_replay_refills_before_updating(tmp_path):
   if not torch.cuda.is_available():  # a run moved from a GPU machine: its saved device is gone, --device picks another
     saved = json.loads((first.run_dir / "config.json").read_text())
     (first.run_dir / "config.json").write_text(json.dumps({**saved, "device": "cuda"}))
-    with pytest.raises(ValueError, match=r"nobuf was trained on cuda, which this machine cannot run \(--device cuda: CUDA is "
-                                         r"not available on this machine; pass --device cpu\); pass --device to continue it"):
+    with pytest.raises(
+      ValueError,
+      match=r"nobuf was trained on cuda, which this machine cannot run \(--device cuda: CUDA is "
+      r"not available on this machine; pass --device cpu\); pass --device to continue it",
+    ):
       Runner(TrainConfig(**resume))
     resume["device"] = "cpu"
   # The saved run's science stays: a flag that would change it is refused; one that repeats it is fine.
-  with pytest.raises(ValueError, match=r"--resume continues .*nobuf as it was configured: drop --worlds, --no-tf32, --sac.lr "
-                                       r"\(a resume takes only --steps, --time-limit, --device, "):
+  with pytest.raises(
+    ValueError,
+    match=r"--resume continues .*nobuf as it was configured: drop --worlds, --no-tf32, --sac.lr "
+    r"\(a resume takes only --steps, --time-limit, --device, ",
+  ):
     Runner(TrainConfig(**resume, worlds=3, skills=4, tf32=False, sac=dataclasses.replace(tiny_sac(), lr=0.5)))
   runner = Runner(TrainConfig(**resume))
   assert runner.cfg.device == "cpu"
@@ -154,7 +166,10 @@ def test_resume_without_replay_refills_before_updating(tmp_path):
     (["--seed", "-1"], "--seed must be >= 0 (got -1)"),
     (["--buffer-size", "100000000000"], "(its replay buffer 8,568.2 GiB): lower --buffer-size"),
     (["--eval-episodes-per-skill", "100000000"], "(its evaluation worlds "),
-    (["--skills", "20000", "--eval-episodes-per-skill", "50"], "(its evaluation worlds "),  # 10**6 inputs of 20,000 floats
+    (
+      ["--skills", "20000", "--eval-episodes-per-skill", "50"],
+      "(its evaluation worlds ",
+    ),  # 10**6 inputs of 20,000 floats
     (["--worlds", "300000000", "--buffer-size", "300000000"], "(its training worlds "),  # checked before they are built
     (["--sac.hidden", "1000000000"], "(its networks and optimizer state 905.2 GiB): lower --skills, --sac.hidden or"),
     (["--seed", "99999999999999999999999"], "--seed must be <= 4294967295 (got 99999999999999999999999)"),
@@ -165,19 +180,29 @@ def test_resume_without_replay_refills_before_updating(tmp_path):
     (["--device", "cuda:99"], "--device cuda:99: "),
     (["--disc.input", "indices", "--disc.indices", "999"], "999"),  # found once the env is built
     (["--disc.indices", "1", "2"], "--disc.indices is read with --disc.input indices only (got --disc.input obs)"),
-    (["--batch-size", "512", "--buffer-size", "100"], "--batch-size (512) must not exceed --buffer-size (100): no update"),
+    (
+      ["--batch-size", "512", "--buffer-size", "100"],
+      "--batch-size (512) must not exceed --buffer-size (100): no update",
+    ),
     (["--resume", ""], "--resume '': pass the directory of the run to continue"),
-    (["--sac.target-entropy", "-2"], "--sac.target-entropy is what --sac.autotune-alpha tunes alpha towards: pass both"),
+    (
+      ["--sac.target-entropy", "-2"],
+      "--sac.target-entropy is what --sac.autotune-alpha tunes alpha towards: pass both",
+    ),
     (["--bf16"], "--bf16 is bfloat16 autocast on CUDA and does nothing on cpu: drop it, or use --device cuda"),
     (["--cublaslt"], "--cublaslt chooses the CUDA matrix-product library: use it with --device cuda, or drop it"),
     (["--sac.gamma", "1"], "--sac.gamma must be in [0, 1) (got 1.0)"),  # no discount: Q grows without bound
-    (["--sac.log-std-min", "2", "--sac.log-std-max", "2"],
-     "--sac.log-std-min (2.0) must be below --sac.log-std-max (2.0)"),
+    (
+      ["--sac.log-std-min", "2", "--sac.log-std-max", "2"],
+      "--sac.log-std-min (2.0) must be below --sac.log-std-max (2.0)",
+    ),
     (["--updates-per-iteration", "-1"], "--updates-per-iteration must be >= 0 (got -1)"),
     (["--keep-checkpoints", "0"], "--keep-checkpoints must be >= 1 (got 0)"),
     (["--eval-episodes-per-skill", "0"], "--eval-episodes-per-skill must be >= 1 (got 0)"),
-    (["--worlds", "32", "--buffer-size", "16", "--batch-size", "8"],
-     "--buffer-size (16) must hold one step of every world (32)"),
+    (
+      ["--worlds", "32", "--buffer-size", "16", "--batch-size", "8"],
+      "--buffer-size (16) must hold one step of every world (32)",
+    ),
     (["--compile-autotune"], "--compile-autotune tunes the compiled update: pass --compile-update too"),
     (["--run-name", ".."], "--run-name '..': a run name is one folder name under --out"),
     (["--run-name", "a\\b"], "--run-name 'a\\\\b': a run name is one folder name under --out (no '/' or '\\', not"),
@@ -209,19 +234,27 @@ def test_unusable_run_files_and_folders_are_one_line_exit_2(capsys, tmp_path):
   cases = {
     ("--out", str(tmp_path / "afile.txt")): f"--out {tmp_path / 'afile.txt'}: is a file; pass a folder",
     ("--out", str(tmp_path), "--run-name", "afile.txt"): f"--run-name afile.txt: {tmp_path / 'afile.txt'} is a file; "
-                                                         "choose another run name",
+    "choose another run name",
     ("--resume", str(bad_json)): f"{bad_json / 'config.json'}: not valid JSON",
     ("--resume", str(not_ours)): f"{not_ours / 'config.json'}: not a diayn-warp train config (no field 'sac')",
-    ("--resume", str(newer)): f"{newer / 'config.json'}: not a diayn-warp train config (unknown field sac.zeta: saved by "
-                              "another diayn-warp version?)",
-    ("--resume", str(listed)): f"{listed / 'config.json'}: not a diayn-warp train config (it is a JSON list, not an object)",
+    (
+      "--resume",
+      str(newer),
+    ): f"{newer / 'config.json'}: not a diayn-warp train config (unknown field sac.zeta: saved by "
+    "another diayn-warp version?)",
+    (
+      "--resume",
+      str(listed),
+    ): f"{listed / 'config.json'}: not a diayn-warp train config (it is a JSON list, not an object)",
     ("--resume", str(unstarted)): f"no checkpoint in {unstarted / 'checkpoints'}; nothing to resume",
   }
   for args, message in cases.items():
     assert main(["train", "--device", "cpu", "--steps", "100", *args]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
-  assert sorted(p.name for p in unstarted.iterdir()) == ["config.json"] and (unstarted / "config.json").read_text() == saved
+  assert (
+    sorted(p.name for p in unstarted.iterdir()) == ["config.json"] and (unstarted / "config.json").read_text() == saved
+  )
   assert not list(tmp_path.glob("point_nav-*"))
 
 
@@ -252,7 +285,12 @@ def test_a_repeated_signal_is_one_request_and_a_later_one_aborts():
 def test_a_time_limit_spent_before_the_first_evaluation_exits_cleanly(capsys, tmp_path):
   from diayn_warp.cli import main
 
-  assert main(["train", "--device", "cpu", "--out", str(tmp_path), "--run-name", "t", "--time-limit", "1e-9", "--no-progress"]) == 0
+  assert (
+    main(
+      ["train", "--device", "cpu", "--out", str(tmp_path), "--run-name", "t", "--time-limit", "1e-9", "--no-progress"]
+    )
+    == 0
+  )
   out = capsys.readouterr().out
   assert "time limit of 1e-09 s reached at 0 env steps" in out and "--resume" in out
   assert (tmp_path / "t" / "checkpoints" / "step_000000000000.pt").exists()
@@ -268,16 +306,22 @@ def test_a_runs_planned_replay_and_networks_are_the_bytes_it_allocates(store_rew
   from diayn_warp.train.memory import _mlp_parameters, check_fits
 
   replay = ReplayBuffer(1000, obs_dim=5, feat_dim=3, act_dim=2, device="cpu", store_reward=store_reward)
-  assert 1000 * ReplayBuffer.bytes_per_row(5, 3, 2, store_reward) == replay.nbytes == 1000 * (4 * (21 + store_reward) + 8)
+  assert (
+    1000 * ReplayBuffer.bytes_per_row(5, 3, 2, store_reward) == replay.nbytes == 1000 * (4 * (21 + store_reward) + 8)
+  )
   sac, disc = SACConfig(hidden=(32, 16)), DiscriminatorConfig(hidden=(8,))
-  agent = DIAYNAgent(5, 2, 7, FeatureSpec("obs", 5, tuple(range(5)), tuple("abcde")), -np.ones(2), np.ones(2), sac, disc, "cpu")
+  agent = DIAYNAgent(
+    5, 2, 7, FeatureSpec("obs", 5, tuple(range(5)), tuple("abcde")), -np.ones(2), np.ones(2), sac, disc, "cpu"
+  )
   trained = sum(p.numel() for net in (agent.actor, agent.critic, agent.discriminator) for p in net.parameters())
   counted = _mlp_parameters(12, 32, 16, 4) + 2 * _mlp_parameters(14, 32, 16, 1) + _mlp_parameters(5, 8, 7)
   assert counted == trained
   parts = {"a": (600, "--a"), "b": (500, "--b")}
   check_fits(parts, "cpu", 1100)
   check_fits(parts, "cpu", None)  # free memory unknown: no check
-  with pytest.raises(ValueError, match=r"^this run needs about 0.0 GiB on cpu, more than the 0.0 GiB free \(its a 0.0 GiB\): lower --a$"):
+  with pytest.raises(
+    ValueError, match=r"^this run needs about 0.0 GiB on cpu, more than the 0.0 GiB free \(its a 0.0 GiB\): lower --a$"
+  ):
     check_fits(parts, "cpu", 1099)
 
 
@@ -307,8 +351,11 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
                                      r"another --run-name$"):  # fmt: skip
     Runner(cfg)
   first.save()
-  with pytest.raises(RunInUse, match=r"r is being written by diayn-warp train \(pid \d+\); wait for it to finish, then resume it$"):
+  with pytest.raises(
+    RunInUse, match=r"r is being written by diayn-warp train \(pid \d+\); wait for it to finish, then resume it$"
+  ):
     Runner(TrainConfig(resume=str(tmp_path / "r"), progress=False))
+
   def abort(runner):  # a second Ctrl-C, caught (a notebook): the run is let go all the same
     raise KeyboardInterrupt
 
@@ -380,7 +427,9 @@ def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path):
     torch.manual_seed(10 + i)
     m_compiled = compiled.update(batch)
   assert all(fn.__class__.__name__ != "method" for fn in compiled.stages.values())
-  assert max((a - b).abs().max().item() for a, b in zip(eager.parameters(), start)) > 5e-4  # 3 Adam steps of lr 3e-4 moved them
+  assert (
+    max((a - b).abs().max().item() for a, b in zip(eager.parameters(), start)) > 5e-4
+  )  # 3 Adam steps of lr 3e-4 moved them
   for a, b in zip(eager.state_dict().values(), compiled.state_dict().values()):
     assert torch.allclose(a, b, atol=1e-6, rtol=0)
   for key in m_eager:
@@ -410,7 +459,9 @@ def test_metric_sums_add_every_update_and_restart_at_each_log(tmp_path):
   for key, value in runner.sums.items():
     assert abs(float(value) - sum(s[key] for s in seen)) <= 1e-5 * max(1.0, abs(float(value))), key
   record = runner._log(0.0, 0.0)
-  assert abs(record["loss/critic"] - sum(s["loss/critic"] for s in seen) / len(seen)) <= 1e-5 * max(1.0, record["loss/critic"])
+  assert abs(record["loss/critic"] - sum(s["loss/critic"] for s in seen) / len(seen)) <= 1e-5 * max(
+    1.0, record["loss/critic"]
+  )
   assert all(float(v) == 0.0 for v in runner.sums.values()) and runner.sum_count == 0
 
 
@@ -419,7 +470,11 @@ def test_the_no_update_warning_counts_whole_steps_of_every_world(tmp_path, caplo
   import logging
 
   kw = dict(skills=2, worlds=16, sac=tiny_sac(), disc=tiny_disc())
-  for name, steps, starts, warned in (("a", 2_000, 2_000, False), ("b", 2_000, 2_001, True), ("c", 2_004, 2_016, False)):
+  for name, steps, starts, warned in (
+    ("a", 2_000, 2_000, False),
+    ("b", 2_000, 2_001, True),
+    ("c", 2_004, 2_016, False),
+  ):
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="diayn_warp.train.runner"):
       Runner(small_run_config(tmp_path, run_name=name, steps=steps, learning_starts=starts, **kw))
@@ -543,7 +598,12 @@ def test_the_summary_states_what_moved(trained):
   lines = summary(record, trained[0].run_dir, MovingRule(MovingMeasure.X_VELOCITY, 1.0)).splitlines()
   assert lines[6] == ("moving skills 3 of 4 (|mean x-velocity| >= 1 m/s)   mean x-velocity -1.23 .. 6.50 m/s   "
                       "2 ending >= 5 m away, in 1 of 8 octants")  # fmt: skip
-  assert lines[8].endswith("end distance") and [line[-12:].strip() for line in lines[9:13]] == ["0.50", "2.25", "5.00", "7.12"]
+  assert lines[8].endswith("end distance") and [line[-12:].strip() for line in lines[9:13]] == [
+    "0.50",
+    "2.25",
+    "5.00",
+    "7.12",
+  ]
   older = {k: v for k, v in record.items() if k not in ("eval/moving_skills", "eval/per_skill_end_distance")}
   lines = summary(older, trained[0].run_dir, MovingRule(MovingMeasure.X_VELOCITY, 1.0)).splitlines()
   assert not any("moving" in line or "end distance" in line for line in lines)
@@ -843,7 +903,7 @@ def test_a_resume_removes_the_staging_folder_a_killed_final_export_left_in_the_r
 
 
 def test_a_saved_config_of_the_wrong_type_names_the_file_and_the_field_not_a_flag(trained, tmp_path, capsys):
-  """"worlds": "16" in config.json was a TypeError traceback naming --worlds, which the user never passed."""
+  """ "worlds": "16" in config.json was a TypeError traceback naming --worlds, which the user never passed."""
   import shutil
 
   from diayn_warp.cli import main

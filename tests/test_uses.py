@@ -29,11 +29,16 @@ def test_best_skill_for_plus_x_is_the_one_that_ends_furthest_right(bundle, tmp_p
   assert longer["steps"] == 2 * report["steps"]
   # Returns change with the longer episodes, except a skill's that has stopped at the arena's wall.
   before = {row["skill"]: row["mean_return"] for row in report["ranking"]}
-  changed = [row["skill"] for row in longer["ranking"] if row["mean_return"] != pytest.approx(before[row["skill"]], abs=1e-3)]
+  changed = [
+    row["skill"] for row in longer["ranking"] if row["mean_return"] != pytest.approx(before[row["skill"]], abs=1e-3)
+  ]
   assert len(changed) >= 3, changed
   # A task of another env is refused before any env is built (it used to fail in a matrix product).
-  with pytest.raises(ValueError, match=r"^task 'cheetah_hurdle' runs on env 'cheetah_hurdle', but the skills were trained "
-                                       r"on 'point_nav'; choose one of: point_nav_goal, point_nav_x$"):
+  with pytest.raises(
+    ValueError,
+    match=r"^task 'cheetah_hurdle' runs on env 'cheetah_hurdle', but the skills were trained "
+    r"on 'point_nav'; choose one of: point_nav_goal, point_nav_x$",
+  ):
     best_skill(BestSkillConfig(str(bundle), "cheetah_hurdle", device="cpu"))
 
 
@@ -41,11 +46,15 @@ def test_imitation_recovers_the_generating_skill(bundle, tmp_path):
   paths = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=3, noise=0.3, device="cpu"))
   assert len(paths) == 18
   (tmp_path / "experts" / ".expert_000_0.npz.q1w2e3r4.tmp.npz").write_bytes(b"")  # an interrupted writer's temp file
-  report = imitate(ImitateConfig(str(bundle), str(tmp_path / "experts"), device="cpu", out=str(tmp_path), run_name="im"))
+  report = imitate(
+    ImitateConfig(str(bundle), str(tmp_path / "experts"), device="cpu", out=str(tmp_path), run_name="im")
+  )
   assert len(report["experts"]) == 18 and (tmp_path / "im" / "imitation.json").is_file()  # the whole folder at once
   hits = sum(e["inferred_skill"] == e["expert_label"] for e in report["experts"])
   assert hits / 18 >= 0.9 and report["accuracy"] == hits / 18, f"{hits}/18 inferred correctly"
-  assert np.median([e["mean_xy_distance_m"] for e in report["experts"]]) < 0.5  # the imitation follows the expert's path
+  assert (
+    np.median([e["mean_xy_distance_m"] for e in report["experts"]]) < 0.5
+  )  # the imitation follows the expert's path
   single = imitate(ImitateConfig(str(bundle), str(paths[4]), device="cpu", out=str(tmp_path / "single")))
   same = next(e for e in report["experts"] if e["expert"] == str(paths[4]))
   assert single["inferred_skill"] == same["inferred_skill"]
@@ -56,9 +65,13 @@ def test_imitation_recovers_the_generating_skill(bundle, tmp_path):
   assert [p.name for p in (tmp_path / "single").iterdir()][0].startswith("imitate-pn-")
   assert [p.name for p in next((tmp_path / "single").iterdir()).iterdir()] == ["imitation.json"]
   # make-experts does not write over earlier experts unless asked.
-  with pytest.raises(ValueError, match=r"experts already holds 18 expert files; pass another --out, or --overwrite to replace them$"):
+  with pytest.raises(
+    ValueError, match=r"experts already holds 18 expert files; pass another --out, or --overwrite to replace them$"
+  ):
     make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=1, device="cpu"))
-  again = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=1, device="cpu", overwrite=True))
+  again = make_experts(
+    MakeExpertsConfig(str(bundle), str(tmp_path / "experts"), episodes=1, device="cpu", overwrite=True)
+  )
   assert sorted((tmp_path / "experts").glob("expert_*.npz")) == sorted(again) and len(again) == 6
   # --steps past the bundle's episode length gives trajectories of that length (they used to stop at it).
   episode = FrozenSkills.load(bundle, "cpu").env_kwargs()["max_episode_steps"]
@@ -85,17 +98,25 @@ def test_ctrl_c_during_finetune_keeps_evaluated_weights(bundle, tmp_path, monkey
                                   learning_starts=160, batch_size=64, device="cpu", out=str(tmp_path), run_name="ft", overwrite=True))  # fmt: skip
   # Updates start at 160 env steps (10 steps of 16 worlds); the signal stops the run after that step.
   assert [r["env_steps"] for r in curve] == [0, 160] and len(calls) == 2  # the step's two updates finish
-  assert (tmp_path / "ft" / "finetune.safetensors").stat().st_size > 0 and (tmp_path / "ft" / "finetune_policy.onnx").exists()
+  assert (tmp_path / "ft" / "finetune.safetensors").stat().st_size > 0 and (
+    tmp_path / "ft" / "finetune_policy.onnx"
+  ).exists()
   assert "(stopped early)" in capsys.readouterr().out
 
 
 def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
   # The task's best skill: which skill heads for the goal depends on training, and an untrained
   # policy's return is close to a skill that wanders away from it.
-  z = best_skill(BestSkillConfig(str(bundle), "point_nav_goal", device="cpu", out=str(tmp_path), run_name="rank"))["best_skill"]
-  kw = dict(task="point_nav_goal", skill=z, steps=480, eval_interval=480, learning_starts=160, batch_size=64, device="cpu")
+  z = best_skill(BestSkillConfig(str(bundle), "point_nav_goal", device="cpu", out=str(tmp_path), run_name="rank"))[
+    "best_skill"
+  ]
+  kw = dict(
+    task="point_nav_goal", skill=z, steps=480, eval_interval=480, learning_starts=160, batch_size=64, device="cpu"
+  )
   tuned = finetune(FinetuneConfig(str(bundle), out=str(tmp_path), run_name="ft", overwrite=True, **kw))
-  scratch = finetune(FinetuneConfig(str(bundle), out=str(tmp_path), run_name="ft", overwrite=True, from_scratch=True, **kw))
+  scratch = finetune(
+    FinetuneConfig(str(bundle), out=str(tmp_path), run_name="ft", overwrite=True, from_scratch=True, **kw)
+  )
   frozen = FrozenSkills.load(bundle, "cpu")
   env = make_env(frozen, 4, "cpu", seed=1)
   ref = rollout(env, frozen, torch.full((4,), z), make_task("point_nav_goal", env), env.max_episode_steps, seed=1)
@@ -128,7 +149,9 @@ def test_finetune_starts_from_the_skill_and_scratch_does_not(bundle, tmp_path):
     expected = actor.deterministic(torch.cat([obs, torch.nn.functional.one_hot(skill, frozen.num_skills).float()], 1))
     np.testing.assert_allclose(onnx_action, expected.detach().numpy(), atol=1e-5)
   tuned_actor = load_file(str(tmp_path / "ft" / "finetune.safetensors"))["actor.trunk.0.weight"]
-  assert not torch.equal(tuned_actor, load_file(str(bundle / "weights.safetensors"))["actor.trunk.0.weight"])  # it trained
+  assert not torch.equal(
+    tuned_actor, load_file(str(bundle / "weights.safetensors"))["actor.trunk.0.weight"]
+  )  # it trained
 
 
 def test_finetune_takes_the_skills_actor_and_critics_or_fresh_critics(bundle, tmp_path):
@@ -137,9 +160,13 @@ def test_finetune_takes_the_skills_actor_and_critics_or_fresh_critics(bundle, tm
   from safetensors.torch import load_file
 
   trained = load_file(str(bundle / "weights.safetensors"))
-  kw = dict(task="point_nav_goal", skill=1, steps=32, eval_interval=32, learning_starts=10_000, device="cpu")  # no update
+  kw = dict(
+    task="point_nav_goal", skill=1, steps=32, eval_interval=32, learning_starts=10_000, device="cpu"
+  )  # no update
   for fresh in (False, True):
-    curve = finetune(FinetuneConfig(str(bundle), out=str(tmp_path), run_name="ft", overwrite=True, fresh_critics=fresh, **kw))
+    curve = finetune(
+      FinetuneConfig(str(bundle), out=str(tmp_path), run_name="ft", overwrite=True, fresh_critics=fresh, **kw)
+    )
     assert curve[0]["critics"] == ("fresh" if fresh else "bundle")
     start = load_file(str(tmp_path / "ft" / "finetune.safetensors"))
     assert {key.split(".")[0] for key in start} == {"actor", "critic", "critic_target"}
@@ -167,7 +194,9 @@ def test_finetune_starts_at_the_bundles_tuned_alpha(bundle, tmp_path, monkeypatc
   manifest["files"]["weights.safetensors"] = hashlib.sha256((tuned / "weights.safetensors").read_bytes()).hexdigest()
   (tuned / "manifest.json").write_text(json.dumps(manifest))
   seen, update = [], DIAYNAgent.update
-  monkeypatch.setattr(DIAYNAgent, "update", lambda self, *a, **kw: (seen.append(float(self.alpha)), update(self, *a, **kw))[1])
+  monkeypatch.setattr(
+    DIAYNAgent, "update", lambda self, *a, **kw: (seen.append(float(self.alpha)), update(self, *a, **kw))[1]
+  )
   finetune(FinetuneConfig(str(tuned), "point_nav_x", skill=0, steps=64, eval_interval=64, learning_starts=32, batch_size=16,
                           device="cpu", out=str(tmp_path), run_name="ft", overwrite=True))  # fmt: skip
   assert seen and seen[0] == pytest.approx(0.005, rel=1e-5)  # not the config's 0.1 it used to restart at
@@ -201,7 +230,9 @@ def test_finetune_reads_a_version_1_bundle(bundle, tmp_path):
   manifest["files"]["weights.safetensors"] = hashlib.sha256((old / "weights.safetensors").read_bytes()).hexdigest()
   (old / "manifest.json").write_text(json.dumps(manifest))
 
-  hidden = tuple(stacked["critic.weight_0"].shape[-1:]) * (len([k for k in stacked if k.startswith("critic.weight_")]) - 1)
+  hidden = tuple(stacked["critic.weight_0"].shape[-1:]) * (
+    len([k for k in stacked if k.startswith("critic.weight_")]) - 1
+  )
   in_dim = stacked["critic.weight_0"].shape[1]
   from_v1, from_v2 = TwinQ(in_dim - 2, 2, hidden), TwinQ(in_dim - 2, 2, hidden)
   load_prefixed(from_v1, legacy, "critic")
@@ -286,7 +317,9 @@ def test_best_skill_reports_each_skills_mean_std_and_success_over_its_episodes(b
   success = {row["skill"]: row["success_rate"] for row in report["ranking"]}
   assert success == {5: 0.5, 4: 0.0, 3: 0.0, 2: 1.0, 1: 0.0, 0: 0.0}
   # A task without a goal (+x velocity, a v5 reward) has no success column: it read 0.00 throughout.
-  plain = best_skill(BestSkillConfig(str(bundle), "point_nav_x", episodes=2, device="cpu", out=str(tmp_path), run_name="x"))
+  plain = best_skill(
+    BestSkillConfig(str(bundle), "point_nav_x", episodes=2, device="cpu", out=str(tmp_path), run_name="x")
+  )
   assert all(row["success_rate"] is None for row in plain["ranking"])
   headers = [line for line in capsys.readouterr().out.splitlines() if line.startswith("rank")]
   assert headers == ["rank  skill  mean return    std  success", "rank  skill  mean return    std"]

@@ -23,7 +23,9 @@ def two_skills(tmp_path_factory):
   run = tmp_path_factory.mktemp("viz") / "run"
   env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
   info = env.describe()
-  cfg = TrainConfig(env="point_nav", skills=2, sac=SACConfig(hidden=(32, 32)), disc=DiscriminatorConfig(hidden=(32, 32)))
+  cfg = TrainConfig(
+    env="point_nav", skills=2, sac=SACConfig(hidden=(32, 32)), disc=DiscriminatorConfig(hidden=(32, 32))
+  )
   agent = DIAYNAgent(env.obs_dim, env.act_dim, 2, FeatureSpec.resolve(cfg.disc, info["obs_names"]), env.action_low,
                      env.action_high, cfg.sac, cfg.disc, "cpu")  # fmt: skip
   with torch.no_grad():  # make the two skills head in opposite directions
@@ -51,7 +53,9 @@ def test_videos_differ_between_skills_and_decode_back(two_skills, tmp_path):
   written = render(RenderConfig(str(two_skills), steps=12, width=64, height=48, device="cpu", out=str(tmp_path)))
   # A fresh folder under --out named after the run, not the run's own folder.
   (folder,) = tmp_path.iterdir()
-  assert folder.name.startswith("render-run-") and written["grid"].parent == folder and not (two_skills / "render").exists()
+  assert (
+    folder.name.startswith("render-run-") and written["grid"].parent == folder and not (two_skills / "render").exists()
+  )
   frames = {}
   for z in (0, 1):
     with imageio.get_reader(written[f"skill_{z:02d}"], format="FFMPEG") as reader:
@@ -62,11 +66,15 @@ def test_videos_differ_between_skills_and_decode_back(two_skills, tmp_path):
   assert np.abs(frames[0][0].astype(int) - frames[0][-1].astype(int)).mean() > 0.1  # the point moved
   sheet = imageio.imread(written["contact_sheet"])
   assert sheet.shape[2] == 3 and sheet.shape[0] >= 48 and sheet.shape[1] >= 128
-  again = render(RenderConfig(str(two_skills), skills=(1, 1), steps=2, width=64, height=48, device="cpu", out=str(tmp_path)))
+  again = render(
+    RenderConfig(str(two_skills), skills=(1, 1), steps=2, width=64, height=48, device="cpu", out=str(tmp_path))
+  )
   assert sorted(key for key in again if key.startswith("skill_")) == ["skill_01"]  # a repeat is one video
   assert again["grid"].parent != folder and len(list(tmp_path.iterdir())) == 2  # never over the earlier videos
   named = dict(skills=(1,), steps=2, width=64, height=48, device="cpu", out=str(tmp_path), run_name=folder.name)
-  with pytest.raises(ValueError, match=f"{folder} already holds an earlier result; pass another --run-name, or --overwrite"):
+  with pytest.raises(
+    ValueError, match=f"{folder} already holds an earlier result; pass another --run-name, or --overwrite"
+  ):
     render(RenderConfig(str(two_skills), **named))
   assert render(RenderConfig(str(two_skills), overwrite=True, **named))["grid"].parent == folder
 
@@ -192,7 +200,9 @@ def test_trace_plot_is_a_png_with_one_line_per_skill(tmp_path):
 def test_report_references_files_that_exist(two_skills):
   from diayn_warp.viz.report import ReportConfig, report
 
-  path = report(ReportConfig(str(two_skills), videos=GL_BACKEND is not None, steps=12, width=64, height=48, device="cpu"))
+  path = report(
+    ReportConfig(str(two_skills), videos=GL_BACKEND is not None, steps=12, width=64, height=48, device="cpu")
+  )
   page = path.read_text()
   refs = re.findall(r'(?:src|href)="([^"]+)"', page)
   assert any(r.endswith("trace_xy.png") for r in refs) and any(r.endswith("training_curves.png") for r in refs)
@@ -201,7 +211,9 @@ def test_report_references_files_that_exist(two_skills):
   if GL_BACKEND is not None:
     assert sum(r.endswith(".mp4") for r in refs) == 3  # two skills and the grid
     # The report's own videos, at its size: not over the ones `diayn-warp render` made (RUN/render once).
-    assert all(r.startswith("figures/videos/") for r in refs if r.endswith(".mp4")) and not (two_skills / "render").exists()
+    assert (
+      all(r.startswith("figures/videos/") for r in refs if r.endswith(".mp4")) and not (two_skills / "render").exists()
+    )
   # metrics.jsonl runs to 200 env steps, the bundle is from 100 (a resume stopped before it exported):
   # the summary and table are the bundle's evaluation, which the plots and videos show, and say so.
   assert "<p>100 env steps, 10 updates; normalized accuracy 0.500" in page
@@ -210,7 +222,9 @@ def test_report_references_files_that_exist(two_skills):
               ("skills ending &ge; 5 m from the start", "0, in 0 of 8 compass octants"),
               ("x-y coverage", "3 cells of 1 m &times; 1 m visited")):  # fmt: skip
     assert f'<tr><th style="text-align:left">{row[0]}</th><td>{row[1]}</td></tr>' in page
-  assert re.search(r"<tr><td>0</td><td>0.700</td><td>0.100</td><td>\(1.000, 0.000\)</td><td>1.000</td><td>no</td>", page)
+  assert re.search(
+    r"<tr><td>0</td><td>0.700</td><td>0.100</td><td>\(1.000, 0.000\)</td><td>1.000</td><td>no</td>", page
+  )
   assert (f"<strong>Note:</strong> {two_skills / 'library.skills'} is from 100 env steps and metrics.jsonl runs to 200: "
           "the summary, table, plots and videos show the bundle&#x27;s policy; export the run again") in page  # fmt: skip
 
@@ -258,7 +272,9 @@ def test_report_refuses_lines_that_are_not_metrics_records(two_skills, tmp_path)
   shutil.copytree(two_skills, run)
   for text, missing in (("[1, 2]", "env_steps"), ('{"env_steps": 5}', "updates")):
     (run / "metrics.jsonl").write_text((run / "metrics.jsonl").read_text().splitlines()[0] + "\n" + text + "\n")
-    with pytest.raises(ValueError, match=rf"metrics.jsonl: line 2 is not a metrics record \(no number '{missing}'\); pass"):
+    with pytest.raises(
+      ValueError, match=rf"metrics.jsonl: line 2 is not a metrics record \(no number '{missing}'\); pass"
+    ):
       report(ReportConfig(str(run), videos=False, device="cpu"))
 
 
@@ -281,6 +297,7 @@ def test_the_alpha_panel_of_a_run_with_a_fixed_alpha_says_so():
   from diayn_warp.viz.plots import curve_figure
 
   records = [{"env_steps": s, "alpha": 0.1, "eval/accuracy_normalized": 0.5} for s in (100, 200)]
+
   def alpha_panel(figure):
     return next(ax for ax in figure.axes if ax.get_title() == "alpha")
 

@@ -111,9 +111,14 @@ def add_update_arguments(parser: argparse.ArgumentParser) -> None:
   from diayn_warp.diayn.config import UPDATE_ORDERS, SACConfig
 
   parser.add_argument("--update-order", default=SACConfig.update_order, choices=UPDATE_ORDERS, help="sac.update_order")
-  parser.add_argument("--cublaslt", action="store_true", help="prefer cuBLASLt for matrix products (TrainConfig.cublaslt)")
-  parser.add_argument("--autotune", action="store_true",
-                      help="compiled updates with max-autotuned matrix products (TrainConfig.compile_autotune)")
+  parser.add_argument(
+    "--cublaslt", action="store_true", help="prefer cuBLASLt for matrix products (TrainConfig.cublaslt)"
+  )
+  parser.add_argument(
+    "--autotune",
+    action="store_true",
+    help="compiled updates with max-autotuned matrix products (TrainConfig.compile_autotune)",
+  )
 
 
 def check_update_arguments(parser: argparse.ArgumentParser, args) -> None:
@@ -210,7 +215,9 @@ def bench(args, num_worlds: int) -> dict:
       except ValueError as exc:
         print(f"--compile: {exc}; the compiled-update row is skipped")
       else:
-        name = ("updates, CUDA graph, compiled" if cuda else "updates, compiled") + (", autotuned" if args.autotune else "")
+        name = ("updates, CUDA graph, compiled" if cuda else "updates, compiled") + (
+          ", autotuned" if args.autotune else ""
+        )
         update_stages[name] = CapturedStep(update, env.torch_device, "update compiled", warmup=3) if cuda else update
         if cuda:  # its own compiled stages: autocast is part of what gets compiled
           update = _update_with(runner, stages=agent.compiled_stages(autotune=args.autotune), bf16=True)
@@ -285,7 +292,11 @@ def main() -> int:
   parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds (medians reported)")
   parser.add_argument("--warmup", type=int, default=100, help="untimed collection steps first")
   parser.add_argument("--no-updates", action="store_true", help="skip the update-rate rows")
-  parser.add_argument("--compile", action="store_true", help="add rows with the update's stages under torch.compile (on CUDA: fp32 and bf16)")
+  parser.add_argument(
+    "--compile",
+    action="store_true",
+    help="add rows with the update's stages under torch.compile (on CUDA: fp32 and bf16)",
+  )
   parser.add_argument("--out", default=None, help="append results as JSON lines to this file")
   args = parser.parse_args()
   args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")

@@ -37,7 +37,9 @@ def main() -> int:
   kw = dict(name=args.env, num_worlds=args.worlds, device="cuda", seed=5, max_episode_steps=50)
   graph, eager, again = BatchedEnv(**kw), BatchedEnv(**kw, use_graph=False), BatchedEnv(**kw)
   if not graph.captured or eager.captured:
-    print(f"the env step was not captured as a graph (captured {graph.captured}, eager {eager.captured}): nothing to compare")
+    print(
+      f"the env step was not captured as a graph (captured {graph.captured}, eager {eager.captured}): nothing to compare"
+    )
     return 1
   gen = torch.Generator().manual_seed(0)
   worst = {"graph vs eager": 0.0, "graph vs graph": 0.0}
@@ -52,14 +54,19 @@ def main() -> int:
     for env in (graph, eager, again):
       env.step(action)
     for key, other in (("graph vs eager", eager), ("graph vs graph", again)):
-      diff = max(tool_args.largest_difference(graph.obs, other.obs), tool_args.largest_difference(graph.reward, other.reward))
+      diff = max(
+        tool_args.largest_difference(graph.obs, other.obs), tool_args.largest_difference(graph.reward, other.reward)
+      )
       worst[key] = max(worst[key], diff)
     if not torch.equal(graph.done, eager.done):
       print(f"MISMATCH: graph and eager ended different episodes ({int((graph.done != eager.done).sum())} worlds)")
       return 1
     resets += int(graph.done.sum())
-  print(f"{args.env} x{args.worlds}, {args.steps} steps from shared states, {resets} resets: "
-        + ", ".join(f"max |diff| {k} {v:.2e}" for k, v in worst.items()) + f"; conditional refresh {graph._conditional_forward}")
+  print(
+    f"{args.env} x{args.worlds}, {args.steps} steps from shared states, {resets} resets: "
+    + ", ".join(f"max |diff| {k} {v:.2e}" for k, v in worst.items())
+    + f"; conditional refresh {graph._conditional_forward}"
+  )
   return 0 if worst["graph vs eager"] <= max(1e-5, 10 * worst["graph vs graph"]) else 1
 
 

@@ -83,9 +83,12 @@ def check_collection(args, tmp) -> bool:
 
 def _max_rel(tensors, reference) -> float:
   """The largest max |a - b| / max |b| over tensor pairs; inf where a NaN or inf appears."""
+
   def relative(a, b) -> float:
     diff = tool_args.largest_difference(a, b)
-    return diff if diff == float("inf") else diff / max(tool_args.largest_magnitude(b), 1e-6)  # NaN in b: inf, not inf/inf
+    return (
+      diff if diff == float("inf") else diff / max(tool_args.largest_magnitude(b), 1e-6)
+    )  # NaN in b: inf, not inf/inf
 
   return max(relative(a, b) for a, b in zip(tensors, reference))
 
@@ -149,7 +152,7 @@ def check_update(args, tmp) -> bool:
   def snapshot():
     tensors = [*agent.parameters(), *agent.buffers()]
     for opt in (agent.actor_opt, agent.critic_opt, agent.disc_opt, agent.alpha_opt):
-      for state in (opt.state.values() if opt is not None else ()):
+      for state in opt.state.values() if opt is not None else ():
         tensors += [v for v in state.values() if torch.is_tensor(v)]
     return tensors
 
@@ -176,7 +179,9 @@ def main() -> int:
   parser.add_argument("--steps", type=int, default=50)
   parser.add_argument("--updates", type=int, default=20)
   parser.add_argument("--device", default="cuda", help="CUDA device (cuda or cuda:N)")
-  parser.add_argument("--compile", action="store_true", help="the update checks run the update's stages under torch.compile")
+  parser.add_argument(
+    "--compile", action="store_true", help="the update checks run the update's stages under torch.compile"
+  )
   parser.add_argument("--autotune", action="store_true", help="with --compile: max-autotuned matrix products")
   parser.add_argument("--bf16", action="store_true", help="the update checks run under bf16 autocast")
   parser.add_argument("--cublaslt", action="store_true", help="prefer cuBLASLt for matrix products")

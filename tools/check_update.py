@@ -29,7 +29,12 @@ import sys
 import tool_args
 import torch
 
-PRECISIONS, STAGES, LIBRARIES, ORDERS = ("fp32", "bf16"), ("eager", "compiled"), ("cublas", "cublaslt"), ("simultaneous", "sequential")
+PRECISIONS, STAGES, LIBRARIES, ORDERS = (
+  ("fp32", "bf16"),
+  ("eager", "compiled"),
+  ("cublas", "cublaslt"),
+  ("simultaneous", "sequential"),
+)
 # (weight-change relative norm, metric rtol, metric atol) vs `same` and vs `math`, by (precision, stages).
 # vs same: the schedule must not change the arithmetic (streams and graphs reorder no reduction).
 # vs math: compiled stages fuse float32 reductions in another order (2e-6 to 7e-6 measured, 4
@@ -185,7 +190,9 @@ def check_mode(args, mode: Mode, batches) -> bool:
   for name, (ref_bf16, ref_compiled) in (("same", (bf16, compiled)), ("math", (False, False))):
     ref = make_agent(args, mode, ref_bf16, ref_compiled)
     single_stream(ref)
-    good, line = compare(run, run_metrics, start, ref, run_eager(ref, batches), TOLERANCES[mode.precision, mode.stages][name])
+    good, line = compare(
+      run, run_metrics, start, ref, run_eager(ref, batches), TOLERANCES[mode.precision, mode.stages][name]
+    )
     ok &= good
     lines.append(f"vs {name}: {line}")
   print(f"{mode.name}: {' | '.join(lines)} -> {'ok' if ok else 'MISMATCH'}", flush=True)
@@ -195,13 +202,20 @@ def check_mode(args, mode: Mode, batches) -> bool:
 def main() -> int:
   parser = tool_args.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--device", default="cuda", help="cuda, cuda:N, or cpu (eager fp32 modes only: a smoke run)")
-  parser.add_argument("--modes", nargs="+", default=None, help="modes to check (default: all 16 on CUDA, the eager fp32 cuBLAS two on the CPU)")
+  parser.add_argument(
+    "--modes",
+    nargs="+",
+    default=None,
+    help="modes to check (default: all 16 on CUDA, the eager fp32 cuBLAS two on the CPU)",
+  )
   parser.add_argument("--updates", type=int, default=8)
   parser.add_argument("--batch", type=int, default=8192)
   parser.add_argument("--skills", type=int, default=50)
   parser.add_argument("--obs-dim", type=int, default=17, help="half_cheetah's")
   parser.add_argument("--act-dim", type=int, default=6, help="half_cheetah's")
-  parser.add_argument("--hidden", type=int, nargs="+", default=[300, 300], help="widths of every network (the defaults')")
+  parser.add_argument(
+    "--hidden", type=int, nargs="+", default=[300, 300], help="widths of every network (the defaults')"
+  )
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args()
   for flag in ("updates", "batch", "skills", "obs_dim", "act_dim"):
@@ -219,7 +233,11 @@ def main() -> int:
   except ValueError as exc:
     parser.error(str(exc))
   if modes is None:
-    modes = ALL_MODES if cuda else [m for m in ALL_MODES if m.precision == "fp32" and m.stages == "eager" and m.library == "cublas"]
+    modes = (
+      ALL_MODES
+      if cuda
+      else [m for m in ALL_MODES if m.precision == "fp32" and m.stages == "eager" and m.library == "cublas"]
+    )
   if not cuda and any(m.precision == "bf16" or m.stages == "compiled" or m.library == "cublaslt" for m in modes):
     parser.error("on the CPU only fp32-eager-cublas-* modes run (bf16, compiled stages and cuBLASLt are the GPU's)")
   if cuda:

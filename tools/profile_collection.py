@@ -99,7 +99,9 @@ def profile_collection(args) -> dict:
     # capture with Warp's inside it, not Warp's own), the collection with the physics left out, and
     # its torch work as a graph of its own followed by the env's graph.
     stages["env step, torch-captured"] = CapturedStep(env.launch_step, env.torch_device, "env step", warmup=3)
-    stages["collection w/o physics"] = CapturedStep(_without(runner, "_physics"), env.torch_device, "no physics", warmup=3)
+    stages["collection w/o physics"] = CapturedStep(
+      _without(runner, "_physics"), env.torch_device, "no physics", warmup=3
+    )
     around_env = CapturedStep(_without(runner, "launch_step"), env.torch_device, "around the env step", warmup=3)
 
     def split():  # the same work as the collection's, as the torch part's graph and the env's own
@@ -126,8 +128,10 @@ def profile_collection(args) -> dict:
 
 def report(r: dict, top: int) -> None:
   unit = "kernels" if r["device"] != "cpu" else "aten op calls"
-  print(f"{r['env']}, {r['worlds']} worlds, {r['skills']} skills, hidden {tuple(r['hidden'])}, {r['device']}, "
-        f"frame_skip {r['frame_skip']}, graphs {r['graphs']}")
+  print(
+    f"{r['env']}, {r['worlds']} worlds, {r['skills']} skills, hidden {tuple(r['hidden'])}, {r['device']}, "
+    f"frame_skip {r['frame_skip']}, graphs {r['graphs']}"
+  )
   print(f"{'stage':<14}{'part':<18}{unit + '/step':>16}{'busy us/step':>14}")
   for stage, parts in r["kernels"].items():
     for part, value in parts.items():

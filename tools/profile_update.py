@@ -81,7 +81,9 @@ def kernel_totals(events, cuda: bool) -> dict[str, list[float]]:
 
 def _per_update_rows(totals: dict[str, list[float]], updates: int) -> list[dict]:
   """name -> [calls, microseconds] over `updates` updates as rows per update, the longest first."""
-  rows = [{"name": name, "per_update": calls / updates, "us_per_update": us / updates} for name, (calls, us) in totals.items()]
+  rows = [
+    {"name": name, "per_update": calls / updates, "us_per_update": us / updates} for name, (calls, us) in totals.items()
+  ]
   return sorted(rows, key=lambda row: -row["us_per_update"])
 
 
@@ -256,7 +258,9 @@ def report(r: dict) -> None:
 def main() -> int:
   parser = tool_args.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--env", default="half_cheetah")
-  parser.add_argument("--worlds", type=int, default=1024, help="worlds that fill the replay (the update's cost does not depend on them)")
+  parser.add_argument(
+    "--worlds", type=int, default=1024, help="worlds that fill the replay (the update's cost does not depend on them)"
+  )
   parser.add_argument("--skills", type=int, default=50)
   parser.add_argument("--batch", type=int, default=8192)
   parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
@@ -265,15 +269,32 @@ def main() -> int:
   parser.add_argument("--updates", type=int, default=20, help="updates profiled (and graph replays timed)")
   parser.add_argument("--compile", action="store_true", help="the update's stages under torch.compile")
   parser.add_argument("--bf16", action="store_true", help="bf16 autocast (CUDA only)")
-  parser.add_argument("--inductor", action="append", default=[], metavar="KEY=VALUE",
-                      help="a torch._inductor.config setting for the compiled stages, over theirs (e.g. combo_kernels=False); repeatable")
-  parser.add_argument("--timeline", action="store_true",
-                      help="(CUDA) also replay the update with GPU timer stamps around its parts: which stream runs what, when")
-  parser.add_argument("--priority", action="append", default=[], metavar="STREAM=INT",
-                      help="(CUDA) a priority for one of the update's streams (main, actor, disc, target): lower runs first "
-                           "when their kernels contend, 0 is the default; repeatable")
-  parser.add_argument("--streams", choices=("side", "single"), default="side",
-                      help="the update's branches on side streams (the trainer's) or all on one stream")
+  parser.add_argument(
+    "--inductor",
+    action="append",
+    default=[],
+    metavar="KEY=VALUE",
+    help="a torch._inductor.config setting for the compiled stages, over theirs (e.g. combo_kernels=False); repeatable",
+  )
+  parser.add_argument(
+    "--timeline",
+    action="store_true",
+    help="(CUDA) also replay the update with GPU timer stamps around its parts: which stream runs what, when",
+  )
+  parser.add_argument(
+    "--priority",
+    action="append",
+    default=[],
+    metavar="STREAM=INT",
+    help="(CUDA) a priority for one of the update's streams (main, actor, disc, target): lower runs first "
+    "when their kernels contend, 0 is the default; repeatable",
+  )
+  parser.add_argument(
+    "--streams",
+    choices=("side", "single"),
+    default="side",
+    help="the update's branches on side streams (the trainer's) or all on one stream",
+  )
   parser.add_argument("--top", type=int, default=15, help="kernels listed")
   parser.add_argument("--out", default=None, help="append the result as a JSON line to this file")
   args = parser.parse_args()
@@ -281,7 +302,9 @@ def main() -> int:
   if args.updates < 1 or args.batch < 1 or args.top < 1:
     parser.error(f"--updates, --batch and --top must be >= 1 (got {args.updates}, {args.batch}, {args.top})")
   if args.bf16 and not args.device.startswith("cuda"):
-    parser.error(f"--bf16 autocasts CUDA matrix products and does nothing on {args.device}: drop it, or use --device cuda")
+    parser.error(
+      f"--bf16 autocasts CUDA matrix products and does nothing on {args.device}: drop it, or use --device cuda"
+    )
   check_update_arguments(parser, args)
   if args.timeline and not args.device.startswith("cuda"):
     parser.error("--timeline stamps a captured CUDA graph: use it with --device cuda")

@@ -33,7 +33,9 @@ def settings(config: dict) -> str:
   default = json.loads(json.dumps(dataclasses.asdict(TrainConfig())))  # tuples as the saved config's lists
   parts = [f"{k}={config[k]}" for k in SETTINGS if config.get(k) is not None]
   for group in NESTED:
-    parts += [f"{group}.{k}={v}" for k, v in config.get(group, {}).items() if default[group].get(k) != v and k in default[group]]
+    parts += [
+      f"{group}.{k}={v}" for k, v in config.get(group, {}).items() if default[group].get(k) != v and k in default[group]
+    ]
   return ", ".join(parts)
 
 
@@ -46,16 +48,20 @@ def row(run: pathlib.Path) -> str:
   farthest = max(last["eval/per_skill_end_distance"])
   moving = (f"{last['eval/moving_skills']}; {last['eval/far_skills']} end >= 5 m away, in {last['eval/far_skill_octants']} "
             f"octants; farthest {farthest:.1f} m")  # fmt: skip
-  return (f"| {run.name} | {env}, {settings(config)} | {last['env_steps'] / 1e6:.1f} M | {last['updates'] / 1e3:.1f} k | "
-          f"{last['wall_s']:.0f} s | {last['eval/accuracy_normalized']:.2f} | {last['eval/x_velocity_min']:.2f} .. "
-          f"{last['eval/x_velocity_max']:.2f} | {moving} |")
+  return (
+    f"| {run.name} | {env}, {settings(config)} | {last['env_steps'] / 1e6:.1f} M | {last['updates'] / 1e3:.1f} k | "
+    f"{last['wall_s']:.0f} s | {last['eval/accuracy_normalized']:.2f} | {last['eval/x_velocity_min']:.2f} .. "
+    f"{last['eval/x_velocity_max']:.2f} | {moving} |"
+  )
 
 
 def main() -> int:
   parser = tool_args.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("runs", nargs="+", help="run directories (each with config.json and metrics.jsonl)")
   args = parser.parse_args()
-  print("| run | settings | env steps | updates | wall | normalized accuracy | skills' mean x-velocity, m/s | moving skills |")
+  print(
+    "| run | settings | env steps | updates | wall | normalized accuracy | skills' mean x-velocity, m/s | moving skills |"
+  )
   print("| --- | --- | ---: | ---: | ---: | ---: | --- | --- |")
   failed = 0
   for run in map(pathlib.Path, args.runs):

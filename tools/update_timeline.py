@@ -17,8 +17,11 @@ import statistics
 import sys
 
 if __name__ == "__main__":  # before the heavy imports: this is a library module, not a command
-  print("update_timeline.py: error: a module of profile_update.py, not a command: run "
-        "python tools/profile_update.py --device cuda ... --timeline", file=sys.stderr)
+  print(
+    "update_timeline.py: error: a module of profile_update.py, not a command: run "
+    "python tools/profile_update.py --device cuda ... --timeline",
+    file=sys.stderr,
+  )
   sys.exit(2)
 
 import torch
@@ -122,4 +125,6 @@ def print_table(rows: list[dict], plain_us: float, stamped_us: float) -> None:
   print(f"update timeline (median over replays; stamped replay {stamped_us:.1f} us vs {plain_us:.1f} us plain)")
   print(f"{'stream':>8} {'start':>8} {'end':>8} {'us':>7}  part")
   for row in rows:
-    print(f"{row['stream']:>8} {row['start_us']:8.1f} {row['end_us']:8.1f} {row['end_us'] - row['start_us']:7.1f}  {row['name']}")
+    print(
+      f"{row['stream']:>8} {row['start_us']:8.1f} {row['end_us']:8.1f} {row['end_us'] - row['start_us']:7.1f}  {row['name']}"
+    )

@@ -16,7 +16,9 @@ from skill_library import SkillLibrary, schema
 
 def training_config(lib: SkillLibrary) -> TrainConfig:
   """The training config a bundle records in its manifest."""
-  return TrainConfig.from_json(lib.manifest["training"]["config"], source=f"{lib.source}: manifest.json training.config")
+  return TrainConfig.from_json(
+    lib.manifest["training"]["config"], source=f"{lib.source}: manifest.json training.config"
+  )
 
 
 def load_prefixed(module: torch.nn.Module, weights: dict[str, torch.Tensor], prefix: str) -> None:

@@ -147,8 +147,14 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
       PolicyGraph(agent, clip), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), list(POLICY_INPUTS),
       list(POLICY_OUTPUTS), tmp / POLICY, key_facts,
     )  # fmt: skip
-    export_onnx(DiscriminatorGraph(agent, clip), (torch.zeros(2, feat.dim),), list(DISCRIMINATOR_INPUTS), list(DISCRIMINATOR_OUTPUTS),
-                tmp / DISCRIMINATOR, key_facts)
+    export_onnx(
+      DiscriminatorGraph(agent, clip),
+      (torch.zeros(2, feat.dim),),
+      list(DISCRIMINATOR_INPUTS),
+      list(DISCRIMINATOR_OUTPUTS),
+      tmp / DISCRIMINATOR,
+      key_facts,
+    )
     tensors = agent.prefixed_tensors(("actor", "critic", "critic_target", "discriminator"))
     tensors["log_alpha"] = agent.log_alpha.detach().reshape(1).contiguous()
     (tmp / WEIGHTS).write_bytes(canonical_safetensors(tensors, {"format": "pt", "schema": SCHEMA}))
@@ -303,7 +309,9 @@ def export(source: str | os.PathLike, out: str | os.PathLike) -> pathlib.Path:
   env_info = json.loads(state["env_info"])
   record = json.loads(state.get("last_eval", "{}"))
   agent = agent_from_state(state, config, env_info)
-  return write_bundle(agent, env_info, config, record, out, {"env_steps": state["env_steps"], "updates": state["updates"]})
+  return write_bundle(
+    agent, env_info, config, record, out, {"env_steps": state["env_steps"], "updates": state["updates"]}
+  )
 
 
 def _export_bundle(source: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
@@ -313,7 +321,9 @@ def _export_bundle(source: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
   lib = SkillLibrary.load(source)
   m = lib.manifest
   if "names" not in m["observation"]:
-    raise ValueError(f"{source}: its manifest has no observation.names, which a new export needs; export from its run directory")
+    raise ValueError(
+      f"{source}: its manifest has no observation.names, which a new export needs; export from its run directory"
+    )
   config = training_config(lib)
   env_info = {**m["env"], "obs_names": m["observation"]["names"], "action_names": m["action"]["names"],
               "action_low": m["action"]["low"], "action_high": m["action"]["high"]}  # fmt: skip

@@ -58,7 +58,9 @@ class DIAYNAgent(nn.Module):
     self.critic_opt = FlatAdam(self.critic.parameters(), lr=sac.lr)
     self.disc_opt = FlatAdam(self.discriminator.parameters(), lr=disc.lr)
     self.alpha_opt = FlatAdam([self.log_alpha], lr=sac.lr) if sac.autotune_alpha else None
-    self.critic_opt.track(FlatParameters(self.critic_target.parameters()), sac.tau)  # the soft update, in the critic's step
+    self.critic_opt.track(
+      FlatParameters(self.critic_target.parameters()), sac.tau
+    )  # the soft update, in the critic's step
     # Made once, not filled in every update: the gradient each backward pass starts from, and the
     # alpha loss reported when alpha is fixed. Read only, which autograd does not enforce: a 0-dim
     # parameter whose loss is such a root would take the buffer as its .grad and accumulate into it.
@@ -121,7 +123,11 @@ class DIAYNAgent(nn.Module):
             for name in names for key, value in getattr(self, name).state_dict().items()}  # fmt: skip
 
   def optimizer_state(self) -> dict:
-    state = {"actor": self.actor_opt.state_dict(), "critic": self.critic_opt.state_dict(), "disc": self.disc_opt.state_dict()}
+    state = {
+      "actor": self.actor_opt.state_dict(),
+      "critic": self.critic_opt.state_dict(),
+      "disc": self.disc_opt.state_dict(),
+    }
     if self.alpha_opt is not None:
       state["alpha"] = self.alpha_opt.state_dict()
     return state

@@ -53,9 +53,13 @@ class SACConfig:
       if value is not None and not math.isfinite(value):
         raise ValueError(f"{flag('sac.' + name)} must be a finite number (got {value})")
     if not self.log_std_min < self.log_std_max:
-      raise ValueError(f"{flag('sac.log_std_min')} ({self.log_std_min}) must be below {flag('sac.log_std_max')} ({self.log_std_max})")
+      raise ValueError(
+        f"{flag('sac.log_std_min')} ({self.log_std_min}) must be below {flag('sac.log_std_max')} ({self.log_std_max})"
+      )
     if self.update_order not in UPDATE_ORDERS:
-      raise ValueError(f"{flag('sac.update_order')} must be one of {', '.join(UPDATE_ORDERS)} (got {self.update_order!r})")
+      raise ValueError(
+        f"{flag('sac.update_order')} must be one of {', '.join(UPDATE_ORDERS)} (got {self.update_order!r})"
+      )
 
 
 @dataclasses.dataclass
@@ -83,7 +87,9 @@ class DiscriminatorConfig:
       if getattr(self, name) not in choices:
         raise ValueError(f"{flag('disc.' + name)} must be one of {', '.join(choices)} (got {getattr(self, name)!r})")
     if self.indices and self.input != "indices":
-      raise ValueError(f"--disc.indices is read with --disc.input indices only (got --disc.input {self.input}); pass both, or drop it")
+      raise ValueError(
+        f"--disc.indices is read with --disc.input indices only (got --disc.input {self.input}); pass both, or drop it"
+      )
     if self.input == "indices":
       if not self.indices:
         raise ValueError("--disc.input indices needs --disc.indices I [I ...]")

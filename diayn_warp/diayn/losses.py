@@ -45,7 +45,9 @@ def weighted_mean(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
   return batch_sum(x * weights)
 
 
-def diayn_reward(logits: torch.Tensor, skill: torch.Tensor, log_p_z: float, out: torch.Tensor | None = None) -> torch.Tensor:
+def diayn_reward(
+  logits: torch.Tensor, skill: torch.Tensor, log_p_z: float, out: torch.Tensor | None = None
+) -> torch.Tensor:
   """r = log_softmax(logits)[z] - log p(z), computed by our Warp kernel on the tensors' device and
   current stream (into `out`, float32 [batch], when given)."""
   logits = logits.detach().float().contiguous()
@@ -81,7 +83,9 @@ def soft_bootstrap(actor, critic_target, x_next: torch.Tensor, terminated: torch
   return gamma * (1.0 - terminated) * (torch.min(q1, q2) - alpha * next_logp)
 
 
-def critic_loss(q1: torch.Tensor, q2: torch.Tensor, bootstrap: torch.Tensor, reward: torch.Tensor, weights: torch.Tensor):
+def critic_loss(
+  q1: torch.Tensor, q2: torch.Tensor, bootstrap: torch.Tensor, reward: torch.Tensor, weights: torch.Tensor
+):
   """(the twin critics' squared TD error against reward + bootstrap, mean Q1, mean reward)."""
   target = reward + bootstrap
   loss = weighted_mean((q1 - target) ** 2 + (q2 - target) ** 2, weights)

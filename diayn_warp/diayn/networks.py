@@ -291,7 +291,9 @@ class Discriminator(nn.Module):
 
   def forward(self, features: torch.Tensor) -> torch.Tensor:
     if self.normalize:
-      features = (features - self.feature_mean) * torch.rsqrt(self.feature_var + 1e-8)  # small: features of 1 cm spread stay unit-scale
+      features = (features - self.feature_mean) * torch.rsqrt(
+        self.feature_var + 1e-8
+      )  # small: features of 1 cm spread stay unit-scale
     return self.net(features)
 
   @torch.no_grad()

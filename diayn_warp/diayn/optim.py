@@ -127,7 +127,9 @@ class FlatAdam(torch.optim.Optimizer):
     """After each step, move `target` (laid out like these parameters: a target network) a
     fraction tau toward them: target += tau * (params - target), in the step's own kernel."""
     if not self.flat.same_layout(target):
-      raise ValueError("FlatAdam.track: the target's parameters must be laid out like the optimizer's (a copy of the network)")
+      raise ValueError(
+        "FlatAdam.track: the target's parameters must be laid out like the optimizer's (a copy of the network)"
+      )
     if not 0.0 < tau <= 1.0:
       raise ValueError(f"FlatAdam.track: tau={tau} must be in (0, 1]")
     self._target, self._target_array, self._tau = target, wp.from_torch(target.buffer), float(tau)

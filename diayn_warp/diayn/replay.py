@@ -47,7 +47,9 @@ class ReplayBuffer:
     self._no_reward = torch.zeros(0, dtype=torch.float32, device=self.device)  # a buffer without the column
 
   @staticmethod
-  def _layout(obs_dim: int, feat_dim: int, act_dim: int, store_reward: bool) -> tuple[dict[str, tuple[int, int | None]], int]:
+  def _layout(
+    obs_dim: int, feat_dim: int, act_dim: int, store_reward: bool
+  ) -> tuple[dict[str, tuple[int, int | None]], int]:
     """key -> (first column, width; None: a scalar) of the float rows, and the rows' width."""
     widths = {"obs": obs_dim, "next_obs": obs_dim, "feat": feat_dim, "next_feat": feat_dim, "action": act_dim}
     scalars = [*FLAGS, *(["reward"] if store_reward else [])]
@@ -117,7 +119,9 @@ class ReplayBuffer:
     device memory beside the plan's largest part), and a full CPU buffer is passed as itself unless
     `own` asks for a copy (one written on a thread while the run goes on writing the buffer)."""
     full = self.size == self.capacity and self.device.type == "cpu" and not own
-    rows, skills = (self.rows, self.skills) if full else (t[: self.size].to("cpu", copy=True) for t in (self.rows, self.skills))
+    rows, skills = (
+      (self.rows, self.skills) if full else (t[: self.size].to("cpu", copy=True) for t in (self.rows, self.skills))
+    )
     return {"ptr": self.ptr, "size": self.size, **self._split(rows), "skill": skills}
 
   def load_state_dict(self, state: dict) -> None:

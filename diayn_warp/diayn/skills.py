@@ -27,7 +27,9 @@ class SkillSampler:
     self.policy_obs = wp.to_torch(self._policy_obs)
     # the env's first_world: the skill streams of its worlds' places in a run spread over processes
     first = env.config.first_world
-    wp.launch(kernels.init_world_rng, n, inputs=[seed, kernels.SKILL_STREAM + first], outputs=[self._rng], device=device)
+    wp.launch(
+      kernels.init_world_rng, n, inputs=[seed, kernels.SKILL_STREAM + first], outputs=[self._rng], device=device
+    )
     self.resample(everywhere=True)
 
   def resample(self, everywhere: bool = False) -> None:

@@ -127,7 +127,9 @@ class UpdateSchedule:
       raise ValueError(f"update streams must be 'side' or 'single' (got {streams!r})")
     unknown = set(priorities or {}) - set(SIDE_STREAMS)
     if unknown:
-      raise ValueError(f"stream priorities: unknown streams {sorted(unknown)}; the side streams are {', '.join(SIDE_STREAMS)}")
+      raise ValueError(
+        f"stream priorities: unknown streams {sorted(unknown)}; the side streams are {', '.join(SIDE_STREAMS)}"
+      )
     self.streams, self.priorities = streams, dict(priorities or {})
     self._side: tuple[torch.cuda.Stream, ...] | None = None
 

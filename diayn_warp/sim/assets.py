@@ -54,7 +54,7 @@ def humanoid_xml() -> str:
   text = gymnasium_xml("humanoid.xml")
   patched, count = re.subn(r'solver="PGS"', 'solver="Newton"', text)
   if count != 1:
-    raise ValueError("gymnasium's humanoid.xml no longer declares solver=\"PGS\"; update humanoid_xml()")
+    raise ValueError('gymnasium\'s humanoid.xml no longer declares solver="PGS"; update humanoid_xml()')
   return patched
 
 

@@ -316,7 +316,9 @@ class BatchedEnv:
       outputs=[self._prev_xy, self._com_xy],
     )  # fmt: skip
 
-  def _observe(self, out: wp.array, mask: wp.array | None, fallback: wp.array | None = None, zero_unstable: bool = False) -> None:
+  def _observe(
+    self, out: wp.array, mask: wp.array | None, fallback: wp.array | None = None, zero_unstable: bool = False
+  ) -> None:
     d = self.data
     wp.launch(
       kernels.observe,
@@ -440,7 +442,9 @@ class BatchedEnv:
       "include_xy": self.include_xy,
       "obs_names": list(self.obs_names),
       "obs_clip": [c if math.isfinite(c) else None for c in self.obs_clip],  # JSON has no inf
-      "action_names": [mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_ACTUATOR, i) or f"actuator{i}" for i in range(mjm.nu)],
+      "action_names": [
+        mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_ACTUATOR, i) or f"actuator{i}" for i in range(mjm.nu)
+      ],
       "action_low": self.action_low.tolist(),
       "action_high": self.action_high.tolist(),
     }

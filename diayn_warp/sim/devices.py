@@ -19,7 +19,9 @@ def resolve_device(device: str | None) -> str:
   if not re.fullmatch(r"cpu|cuda(:\d+)?", device):
     raise ValueError(f"--device {device!r}: use 'cpu', 'cuda' or 'cuda:N'")
   if device != "cpu":
-    if not (torch.cuda.is_available() and wp.is_cuda_available()):  # torch first: it asks no driver when built without CUDA
+    if not (
+      torch.cuda.is_available() and wp.is_cuda_available()
+    ):  # torch first: it asks no driver when built without CUDA
       raise ValueError(f"--device {device}: CUDA is not available on this machine; pass --device cpu")
     count = torch.cuda.device_count()
     if int(device.partition(":")[2] or 0) >= count:

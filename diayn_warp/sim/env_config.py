@@ -45,7 +45,9 @@ class EnvConfig:
     if self.num_worlds < 1:
       raise ValueError(f"num_worlds must be >= 1 (got {self.num_worlds})")
     if not is_integer(self.first_world) or not 0 <= self.first_world <= 2**31 - 1 - self.num_worlds:
-      raise ValueError(f"first_world must be an integer in [0, 2**31 - num_worlds) (got {self.first_world!r})")  # int32 offsets
+      raise ValueError(
+        f"first_world must be an integer in [0, 2**31 - num_worlds) (got {self.first_world!r})"
+      )  # int32 offsets
     if self.max_episode_steps is not None and self.max_episode_steps < 1:
       raise ValueError(f"max_episode_steps must be >= 1 (got {self.max_episode_steps})")
     for field in ("nconmax", "njmax"):

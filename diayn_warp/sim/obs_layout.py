@@ -34,7 +34,9 @@ def observation_layout(spec: EnvSpec, mjm: mujoco.MjModel, blocks: tuple[ObsBloc
     else:
       size = mjm.nq if block.source == ObsSource.QPOS else mjm.nv
       for i in range(block.start, size):
-        rows.append(ObsEntry(int(block.source), i, 0, block.clip, f"{block.name}[{i}]:{_dof_name(mjm, block.source, i)}"))
+        rows.append(
+          ObsEntry(int(block.source), i, 0, block.clip, f"{block.name}[{i}]:{_dof_name(mjm, block.source, i)}")
+        )
   return rows
 
 

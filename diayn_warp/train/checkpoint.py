@@ -23,7 +23,13 @@ _NAME = re.compile(r"step_(\d+)\.pt$")
 
 def numpy_rng_state() -> dict:
   name, keys, pos, has_gauss, cached = np.random.get_state()
-  return {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": pos, "has_gauss": has_gauss, "cached": cached}
+  return {
+    "name": name,
+    "keys": torch.from_numpy(keys.astype(np.int64)),
+    "pos": pos,
+    "has_gauss": has_gauss,
+    "cached": cached,
+  }
 
 
 def set_numpy_rng_state(state: dict) -> None:

@@ -106,8 +106,12 @@ class TrainConfig:
     # Explicit values are checked before defaults fill the rest: a 0 must not read as "the default".
     at_least(max_episode_steps=(self.max_episode_steps, 1), log_interval=(self.log_interval, 1),
              checkpoint_interval=(self.checkpoint_interval, 1), eval_steps=(self.eval_steps, 1))  # fmt: skip
-    if self.run_name is not None and (not self.run_name or self.run_name in (".", "..") or "/" in self.run_name or "\\" in self.run_name):
-      raise ValueError(f"--run-name {self.run_name!r}: a run name is one folder name under --out (no '/' or '\\', not '.' or '..')")
+    if self.run_name is not None and (
+      not self.run_name or self.run_name in (".", "..") or "/" in self.run_name or "\\" in self.run_name
+    ):
+      raise ValueError(
+        f"--run-name {self.run_name!r}: a run name is one folder name under --out (no '/' or '\\', not '.' or '..')"
+      )
     preset = dict(_PRESETS["cuda" if device.startswith("cuda") else "cpu"])
     preset.update(skills=50, steps=50_000_000)
     if self.env == "point_nav":
@@ -128,11 +132,15 @@ class TrainConfig:
       cfg.run_name = f"{cfg.env}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     # Settings that would do nothing, refused for a new run only (a saved one may continue on a CPU).
     if cfg.bf16 and not device.startswith("cuda"):
-      raise ValueError(f"--bf16 is bfloat16 autocast on CUDA and does nothing on {device}: drop it, or use --device cuda")
+      raise ValueError(
+        f"--bf16 is bfloat16 autocast on CUDA and does nothing on {device}: drop it, or use --device cuda"
+      )
     if cfg.sac.target_entropy is not None and not cfg.sac.autotune_alpha:
       raise ValueError("--sac.target-entropy is what --sac.autotune-alpha tunes alpha towards: pass both, or drop it")
     if (pathlib.Path(cfg.out) / cfg.run_name).is_file():
-      raise ValueError(f"--run-name {cfg.run_name}: {pathlib.Path(cfg.out) / cfg.run_name} is a file; choose another run name")
+      raise ValueError(
+        f"--run-name {cfg.run_name}: {pathlib.Path(cfg.out) / cfg.run_name} is a file; choose another run name"
+      )
     cfg.validate()
     return cfg
 
@@ -140,7 +148,11 @@ class TrainConfig:
     # The command line parses these as integers; a config built in Python may hold 1.5 or "4".
     for field in dataclasses.fields(self):
       value = getattr(self, field.name)
-      if field.type in ("int", "int | None") and value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+      if (
+        field.type in ("int", "int | None")
+        and value is not None
+        and (isinstance(value, bool) or not isinstance(value, int))
+      ):
         raise TypeError(f"{flag(field.name)} must be an integer (got {type(value).__name__} {value!r})")
 
   def validate(self) -> None:
@@ -263,7 +275,9 @@ class TrainConfig:
     try:
       data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
-      raise ValueError(f"{path}: not valid JSON ({exc}); restore it from a checkpoint's config or start a new run") from None
+      raise ValueError(
+        f"{path}: not valid JSON ({exc}); restore it from a checkpoint's config or start a new run"
+      ) from None
     config = cls.from_json(data, source=str(path))
     return config, config.filled_in(data)
 
@@ -274,7 +288,9 @@ def _known_fields(kind, data, prefix: str) -> dict:
     raise TypeError(f"{prefix.rstrip('.') or 'it'} is a JSON {type(data).__name__}, not an object")
   unknown = sorted(set(data) - {field.name for field in dataclasses.fields(kind)})
   if unknown:
-    raise TypeError(f"unknown field {', '.join(prefix + name for name in unknown)}: saved by another diayn-warp version?")
+    raise TypeError(
+      f"unknown field {', '.join(prefix + name for name in unknown)}: saved by another diayn-warp version?"
+    )
   return {key: tuple(value) if isinstance(value, list) else value for key, value in data.items()}
 
 

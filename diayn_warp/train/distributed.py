@@ -250,14 +250,18 @@ def join(environ=os.environ) -> Ranks:
   for key in _ENV:
     text = environ.get(key)
     if text is not None and not re.fullmatch(r"\d+", text.strip()):
-      raise ValueError(f"{key}={text!r}: torchrun's {key} must be a whole number; launch with torchrun (docs/distributed.md)")
+      raise ValueError(
+        f"{key}={text!r}: torchrun's {key} must be a whole number; launch with torchrun (docs/distributed.md)"
+      )
     values[key] = None if text is None else int(text)
   size = values["WORLD_SIZE"] or 1
   if size == 1:
     return Ranks()
   rank, local_rank = values["RANK"], values["LOCAL_RANK"]
   if rank is None or local_rank is None:
-    raise ValueError(f"WORLD_SIZE={size} without RANK and LOCAL_RANK: launch each process with torchrun (docs/distributed.md)")
+    raise ValueError(
+      f"WORLD_SIZE={size} without RANK and LOCAL_RANK: launch each process with torchrun (docs/distributed.md)"
+    )
   if rank >= size:
     raise ValueError(f"RANK={rank} is not below WORLD_SIZE={size}: launch with torchrun (docs/distributed.md)")
   if _joined is not None:
@@ -274,7 +278,9 @@ def join(environ=os.environ) -> Ranks:
                        "(docs/distributed.md)") from None  # fmt: skip
     atexit.register(_leave)
   elif (dist.get_rank(), dist.get_world_size()) != (rank, size):
-    raise ValueError(f"torch.distributed is set up as rank {dist.get_rank()} of {dist.get_world_size()}, not RANK={rank} of WORLD_SIZE={size}")
+    raise ValueError(
+      f"torch.distributed is set up as rank {dist.get_rank()} of {dist.get_world_size()}, not RANK={rank} of WORLD_SIZE={size}"
+    )
   control = dist.new_group(backend="gloo")
   _joined = Ranks(rank, size, local_rank, values["LOCAL_WORLD_SIZE"] or size, control)
   return _joined

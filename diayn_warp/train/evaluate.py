@@ -71,7 +71,12 @@ class Evaluator:
     self.seed = seed
     n = self.num_skills * episodes_per_skill
     self.env = BatchedEnv(
-      name=env_name, num_worlds=n, device=device, seed=seed, max_episode_steps=max_episode_steps, include_xy=include_xy,
+      name=env_name,
+      num_worlds=n,
+      device=device,
+      seed=seed,
+      max_episode_steps=max_episode_steps,
+      include_xy=include_xy,
       use_graph=use_graph,
     )
     self.moving = self.env.spec.moving

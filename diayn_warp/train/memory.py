@@ -52,7 +52,10 @@ def planned_bytes(cfg: TrainConfig, probe: BatchedEnv, feat_dim: int) -> dict[st
     "training worlds": (int(cfg.worlds * per_world + array_bytes(probe.model)), "--worlds"),
     "replay buffer": (replay, "--buffer-size"),
     "networks and optimizer state": (networks, "--skills, --sac.hidden or --disc.hidden"),
-    "evaluation worlds": (evaluation, "--eval-episodes-per-skill, --eval-steps (default: the episode length) or --skills"),
+    "evaluation worlds": (
+      evaluation,
+      "--eval-episodes-per-skill, --eval-steps (default: the episode length) or --skills",
+    ),
   }
 
 

@@ -49,7 +49,9 @@ class RunResult:
 
 
 class Runner:
-  def __init__(self, config: TrainConfig, callback: Callable[[Runner], None] | None = None, given: Collection[str] = ()):
+  def __init__(
+    self, config: TrainConfig, callback: Callable[[Runner], None] | None = None, given: Collection[str] = ()
+  ):
     """`given`: the config fields the command line set (the CLI's), which a --resume refuses even
     at their default values where they differ from the saved run's.
 
@@ -280,12 +282,14 @@ class Runner:
     'env' is the env step on its own (a CUDA graph, or Warp's replay on the CPU); on CUDA the
     collection graph holds it.
     """
+
     def status(step):
       if not self.use_graphs:
         return "eager"
       if step is None:
         return "not started"
       return "graph" if step.captured else (f"eager ({step.failed})" if step.failed else "warming up")
+
     env = "graph" if self.env.captured else "eager"
     return {"env": env, "collection": status(self._collect_graph), "update": status(self._update_graph)}
 
@@ -324,7 +328,9 @@ class Runner:
     if not ranks.spread:
       return f"diayn-warp train --resume {self.run_dir}"
     hosts = ranks.size // ranks.local_size
-    launch = f"torchrun --nproc-per-node {ranks.local_size}" + (f" --nnodes {hosts} (on each host)" if hosts > 1 else "")
+    launch = f"torchrun --nproc-per-node {ranks.local_size}" + (
+      f" --nnodes {hosts} (on each host)" if hosts > 1 else ""
+    )
     return f"{launch} -m diayn_warp.cli train --resume {self.run_dir}"
 
   def _what_to_resume(self) -> str:
@@ -335,7 +341,9 @@ class Runner:
     latest = checkpoint.checkpoints(self.run_dir)
     if not latest:
       return "it wrote no checkpoint yet: start it again once the cause is fixed"
-    return f"its last checkpoint, {latest[-1]}, is whole: continue with {self._resume_command()} once the cause is fixed"
+    return (
+      f"its last checkpoint, {latest[-1]}, is whole: continue with {self._resume_command()} once the cause is fixed"
+    )
 
   def _loop(self, bar: tqdm.tqdm) -> dict:
     """Collect, update, log and checkpoint until the run's steps are done, a stop is asked for or the
@@ -355,11 +363,14 @@ class Runner:
       if self.env_steps >= next_log or self.env_steps >= cfg.steps:
         now = time.perf_counter()
         last_record = self._log(
-          (self.env_steps - last_log_steps) / (now - last_log_time), (self.updates - last_log_updates) / (now - last_log_time)
+          (self.env_steps - last_log_steps) / (now - last_log_time),
+          (self.updates - last_log_updates) / (now - last_log_time),
         )
         last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, time.perf_counter()
         if last_record:  # rank 0's
-          bar.set_postfix(acc=f"{last_record['eval/accuracy_normalized']:.3f}", steps_s=f"{last_record['perf/env_steps_per_s']:.0f}")
+          bar.set_postfix(
+            acc=f"{last_record['eval/accuracy_normalized']:.3f}", steps_s=f"{last_record['perf/env_steps_per_s']:.0f}"
+          )
         next_log += cfg.log_interval
       if self.env_steps >= next_ckpt:
         saving = time.perf_counter()
@@ -430,7 +441,10 @@ class Runner:
     means = {}
     if self.sums:
       if self.sum_count:  # no update since the last record (a resume refilling its buffer): no means to log
-        sums, count = self.ranks.sum(self._sum_vector) if self.ranks.spread else self._sum_vector, self.sum_count * self.ranks.size
+        sums, count = (
+          self.ranks.sum(self._sum_vector) if self.ranks.spread else self._sum_vector,
+          self.sum_count * self.ranks.size,
+        )
         means = {k: v / count for k, v in zip(self.sums, sums.tolist())}
       self._sum_vector.zero_()
     self.sum_count = 0
@@ -438,7 +452,13 @@ class Runner:
     if not self.ranks.main:
       return {}
     clocks = self._elapsed()
-    record = {"env_steps": self.env_steps, "updates": self.updates, "time_s": clocks["loop"], "wall_s": clocks["wall"], **means}
+    record = {
+      "env_steps": self.env_steps,
+      "updates": self.updates,
+      "time_s": clocks["loop"],
+      "wall_s": clocks["wall"],
+      **means,
+    }
     record["alpha"] = float(self.agent.alpha)
     record["perf/env_steps_per_s"] = env_steps_per_s
     record["perf/updates_per_s"] = updates_per_s
@@ -547,7 +567,9 @@ def _duration(seconds: float) -> str:
   return f"{hours:,.0f} h" if hours >= 10 else f"{hours:.1f} h" if hours >= 1 else f"{seconds / 60:.0f} min"
 
 
-def _configured(config: TrainConfig, given: Collection[str], ranks: Ranks) -> tuple[TrainConfig, pathlib.Path, pathlib.Path | None, dict | None]:
+def _configured(
+  config: TrainConfig, given: Collection[str], ranks: Ranks
+) -> tuple[TrainConfig, pathlib.Path, pathlib.Path | None, dict | None]:
   """The run's config, its directory, and the checkpoint a resume continues from with its state
   (rank 0's work)."""
   ranks.check_device(config.device)
@@ -575,7 +597,9 @@ def _rank_states(state: dict) -> list[dict]:
   return [state, *({**shared, **own} for own in others)]
 
 
-def _resumed(command: TrainConfig, given: Collection[str], size: int = 1) -> tuple[TrainConfig, pathlib.Path, pathlib.Path, dict]:
+def _resumed(
+  command: TrainConfig, given: Collection[str], size: int = 1
+) -> tuple[TrainConfig, pathlib.Path, pathlib.Path, dict]:
   """The config a --resume command continues its run with, the run directory, the checkpoint to
   restore and its state, all read and checked before anything is built or rewritten."""
   if not command.resume.strip():  # an unset shell variable: never start a new run instead
@@ -607,10 +631,14 @@ def _check_unchanged_while_building(run_dir: pathlib.Path, resume_from: pathlib.
   """Building takes a while (kernels compile): another process may have written the run meanwhile."""
   latest = checkpoint.checkpoints(run_dir)
   if resume_from is None and latest:
-    raise RunInUse(f"{run_dir} got a checkpoint from another process while this run was starting; pass another --run-name")
+    raise RunInUse(
+      f"{run_dir} got a checkpoint from another process while this run was starting; pass another --run-name"
+    )
   if resume_from is not None and latest and latest[-1] != resume_from:
     raise RunInUse(f"{run_dir} moved on to {latest[-1].name} while this resume was starting; resume it again")
 
 
-def train(config: TrainConfig, callback: Callable[[Runner], None] | None = None, given: Collection[str] = ()) -> RunResult:
+def train(
+  config: TrainConfig, callback: Callable[[Runner], None] | None = None, given: Collection[str] = ()
+) -> RunResult:
   return Runner(config, callback, given).train()

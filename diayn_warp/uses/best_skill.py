@@ -34,7 +34,9 @@ def best_skill(cfg: BestSkillConfig, path: pathlib.Path | None = None) -> dict:
     print(f"best-skill: ranking {k} skills on {cfg.task}, writing to {path}", flush=True)
   steps = env.max_episode_steps
   world_skill = torch.arange(k * cfg.episodes, device=env.torch_device) % k
-  result = rollout(env, skills, world_skill, task, steps, cfg.seed, progress="rolling out every skill" if cfg.progress else None)
+  result = rollout(
+    env, skills, world_skill, task, steps, cfg.seed, progress="rolling out every skill" if cfg.progress else None
+  )
   per_skill = torch.zeros(k, cfg.episodes, device=env.torch_device)
   per_skill[world_skill, torch.arange(k * cfg.episodes, device=env.torch_device) // k] = result.returns
   mean, std = per_skill.mean(1), per_skill.std(1) if cfg.episodes > 1 else torch.zeros(k, device=env.torch_device)

@@ -73,6 +73,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
 
   trained = training_config(frozen.library)
   features = FeatureSpec.resolve(DiscriminatorConfig(), env.obs_names)
+
   # From scratch, SAC also sees the task's own observation (what the HRL meta-controller sees);
   # a skill's actor keeps the input it was trained on.
   def agent_obs(env_obs: torch.Tensor, of: Task) -> torch.Tensor:
@@ -102,7 +103,11 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   eval_skill = torch.full((cfg.eval_episodes,), z, dtype=torch.long, device=env.torch_device)
   interval = cfg.eval_interval or max(steps // 8, worlds)
   run.mkdir(parents=True, exist_ok=True)
-  curve_path, weights_path, policy_path = run / f"{name}.jsonl", run / f"{name}.safetensors", run / f"{name}_policy.onnx"
+  curve_path, weights_path, policy_path = (
+    run / f"{name}.jsonl",
+    run / f"{name}.safetensors",
+    run / f"{name}_policy.onnx",
+  )
   for stale in (curve_path, weights_path, policy_path):  # a previous run's files must not sit beside this run's
     stale.unlink(missing_ok=True)
   # The policy's skill input must be this skill: from scratch, only its row of the first layer learns.
@@ -155,7 +160,9 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     with atomic_path(policy_path) as tmp:
       export_onnx(PolicyGraph(agent.to("cpu")), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
                    ["action", "mean", "log_std"], tmp, {"diayn_warp.finetuned": {**facts, "env_steps": env_steps}})  # fmt: skip
-  kind = "from scratch" if cfg.from_scratch else f"from skill {z}" + (" with fresh critics" if cfg.fresh_critics else "")
+  kind = (
+    "from scratch" if cfg.from_scratch else f"from skill {z}" + (" with fresh critics" if cfg.fresh_critics else "")
+  )
   extra = "".join(f", {key.replace('_', ' ')} {curve[-1][key]:.2f}" for key in eval_task.metrics())
   print(f"{cfg.task} {kind}: eval return {curve[0]['eval_return']:.2f} at start -> {curve[-1]['eval_return']:.2f} "
         f"after {env_steps:,} env steps{extra}{'' if env_steps >= steps else ' (stopped early)'}; curve {curve_path}, "

@@ -67,4 +67,3 @@ class FrozenSkills:
   def env_kwargs(self) -> dict:
     env = self.library.manifest["env"]
     return {"name": env["name"], "max_episode_steps": env["max_episode_steps"], "include_xy": env["include_xy"]}
-

@@ -116,8 +116,11 @@ class HRLTrainer:
       loss.backward()
       nn.utils.clip_grad_norm_(self.meta.parameters(), 1.0)
       self.opt.step()
-    return {"policy_loss": float(policy_loss.detach()), "value_loss": float(value_loss.detach()),
-            "entropy": float(entropy.detach())}
+    return {
+      "policy_loss": float(policy_loss.detach()),
+      "value_loss": float(value_loss.detach()),
+      "entropy": float(entropy.detach()),
+    }
 
   def evaluate(self) -> dict[str, float]:
     greedy = self.episode(lambda o: self.meta(o).argmax(-1))
@@ -139,7 +142,11 @@ class HRLTrainer:
     print(f"hrl: training a meta-controller on {cfg.task} in {run}", flush=True)
     run.mkdir(parents=True, exist_ok=True)
     curve = run / "curve.jsonl"
-    for stale in (curve, run / "hrl.json", run / "meta_controller.onnx"):  # a previous run's must not sit beside this one's
+    for stale in (
+      curve,
+      run / "hrl.json",
+      run / "meta_controller.onnx",
+    ):  # a previous run's must not sit beside this one's
       stale.unlink(missing_ok=True)
     done = 0
     bar = tqdm.tqdm(total=cfg.iterations, unit="iteration", disable=not cfg.progress, dynamic_ncols=True)
@@ -199,4 +206,3 @@ def _sha(path: pathlib.Path) -> str:
 
 def hrl(cfg: HRLConfig) -> dict:
   return HRLTrainer(cfg).train()
-

@@ -56,11 +56,17 @@ def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
       raise ValueError(f"{path}: {key} must hold finite numbers (it has dtype {traj[key].dtype}"
                        f"{'' if traj[key].dtype.kind not in 'fiu' else ' and NaN, infinite or beyond-float32 entries'})")  # fmt: skip
   if traj["com_xy"].shape[1] != 2:
-    raise ValueError(f"{path}: com_xy has shape {traj['com_xy'].shape} (expected [T, 2], the x-y centre of mass per state)")
+    raise ValueError(
+      f"{path}: com_xy has shape {traj['com_xy'].shape} (expected [T, 2], the x-y centre of mass per state)"
+    )
   if len(traj["obs"]) < 1 or len(traj["com_xy"]) < 1:
-    raise ValueError(f"{path}: an empty trajectory (obs {traj['obs'].shape}, com_xy {traj['com_xy'].shape}); T must be >= 1")
+    raise ValueError(
+      f"{path}: an empty trajectory (obs {traj['obs'].shape}, com_xy {traj['com_xy'].shape}); T must be >= 1"
+    )
   if len(traj["obs"]) != len(traj["com_xy"]):
-    raise ValueError(f"{path}: obs has {len(traj['obs'])} states but com_xy {len(traj['com_xy'])}; both must hold the same T states")
+    raise ValueError(
+      f"{path}: obs has {len(traj['obs'])} states but com_xy {len(traj['com_xy'])}; both must hold the same T states"
+    )
   if "skill" in traj and (traj["skill"].shape != () or traj["skill"].dtype.kind not in "iu"):
     raise ValueError(f"{path}: skill (the label of the skill that made it) must be one integer "
                      f"(got dtype {traj['skill'].dtype}, shape {traj['skill'].shape}); drop it if the skill is unknown")  # fmt: skip
@@ -70,7 +76,9 @@ def load_expert(path: str | pathlib.Path) -> dict[str, np.ndarray]:
   return traj
 
 
-def infer(skills: FrozenSkills, traj: dict[str, np.ndarray], path: str | pathlib.Path = "expert") -> tuple[int, np.ndarray, np.ndarray]:
+def infer(
+  skills: FrozenSkills, traj: dict[str, np.ndarray], path: str | pathlib.Path = "expert"
+) -> tuple[int, np.ndarray, np.ndarray]:
   lib = skills.library
   if "env" in traj and str(traj["env"]) != skills.env_name:
     raise ValueError(f"{path}: recorded on env {str(traj['env'])!r}, but the skills were trained on {skills.env_name!r}; "
@@ -79,7 +87,9 @@ def infer(skills: FrozenSkills, traj: dict[str, np.ndarray], path: str | pathlib
     raise ValueError(f"{path}: obs has shape {traj['obs'].shape}, but this bundle's {skills.env_name!r} observations are "
                      f"[T, {lib.obs_dim}]; is it an expert of another env?")  # fmt: skip
   if "skill" in traj and not 0 <= int(traj["skill"]) < lib.num_skills:
-    raise ValueError(f"{path}: skill label {int(traj['skill'])} is not one of this bundle's skills [0, {lib.num_skills})")
+    raise ValueError(
+      f"{path}: skill label {int(traj['skill'])} is not one of this bundle's skills [0, {lib.num_skills})"
+    )
   return lib.infer_skill(lib.features(obs=traj["obs"], com_xy=traj["com_xy"]))
 
 
@@ -156,7 +166,9 @@ def make_experts(cfg: MakeExpertsConfig) -> list[pathlib.Path]:
   folder = pathlib.Path(cfg.out)
   earlier = sorted(folder.glob("expert_*.npz")) if folder.is_dir() else []
   if earlier and not cfg.overwrite:  # an imitation of the folder would read the old experts beside the new
-    raise ValueError(f"{folder} already holds {len(earlier)} expert files; pass another --out, or --overwrite to replace them")
+    raise ValueError(
+      f"{folder} already holds {len(earlier)} expert files; pass another --out, or --overwrite to replace them"
+    )
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills
   env = make_env(skills, k * cfg.episodes, device, seed=cfg.seed, max_episode_steps=cfg.steps,

@@ -77,7 +77,9 @@ def _check_worlds_fit(env_kwargs: dict, num_worlds: int, device: str, sized_by: 
   # A one-world env gives the size of a world, before thousands are allocated or the
   # out-of-memory killer ends the run.
   probe = BatchedEnv(num_worlds=1, device=device, use_graph=False, **env_kwargs)
-  per_world = world_bytes(probe) + 4 * env_kwargs["max_episode_steps"] * (probe.obs_dim + 2)  # its arrays, obs and x-y traces
+  per_world = world_bytes(probe) + 4 * env_kwargs["max_episode_steps"] * (
+    probe.obs_dim + 2
+  )  # its arrays, obs and x-y traces
   check_fits({f"{num_worlds:,} rollout worlds": (num_worlds * per_world, sized_by)}, device, free_bytes(device))
 
 

@@ -210,7 +210,9 @@ def make_task(name: str, env: BatchedEnv) -> Task:
   if name in TASKS:
     _check_skills_fit(name, env.spec.name)
     return TASKS[name][1](env)
-  raise UnknownEnvError(f"unknown task {name!r} for env {env.spec.name!r}; choose one of: {', '.join(task_names(env.spec.name))}")
+  raise UnknownEnvError(
+    f"unknown task {name!r} for env {env.spec.name!r}; choose one of: {', '.join(task_names(env.spec.name))}"
+  )
 
 
 def _check_skills_fit(task: str, skills_env: str) -> None:
@@ -227,4 +229,3 @@ def task_env_name(name: str, skills_env: str) -> str:
     _check_skills_fit(name, skills_env)
     return TASKS[name][0]
   return skills_env
-

@@ -23,7 +23,9 @@ def choose_backend(preferred: str | None = None) -> str:
     raise NoGLError(f"GL backend {backend!r} is not supported for offscreen rendering; use egl or osmesa")
   lib, package = _NEEDS[backend]
   if ctypes.util.find_library(lib) is None:
-    other = next((name for name, (other_lib, _) in _NEEDS.items() if name != backend and ctypes.util.find_library(other_lib)), None)
+    other = next(
+      (name for name, (other_lib, _) in _NEEDS.items() if name != backend and ctypes.util.find_library(other_lib)), None
+    )
     hint = f" or pass --gl {other}" if other else ""
     raise NoGLError(f"no {lib} library for MUJOCO_GL={backend}: install it (Debian: apt-get install {package}){hint}")
   import sys

@@ -63,7 +63,9 @@ def trace_plot(xy: np.ndarray, world_skill: np.ndarray, k: int, path: pathlib.Pa
   return _save(fig, path)
 
 
-def x_over_time(xy: np.ndarray, world_skill: np.ndarray, k: int, dt: float, path: pathlib.Path, title: str) -> pathlib.Path:
+def x_over_time(
+  xy: np.ndarray, world_skill: np.ndarray, k: int, dt: float, path: pathlib.Path, title: str
+) -> pathlib.Path:
   """x-position over time per world (forward and backward runners separate)."""
   plt = _pyplot()
   colors = skill_colors(k)

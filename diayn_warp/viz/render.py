@@ -74,7 +74,9 @@ def _fixed_camera(mujoco, model, camera) -> bool:
   """Whether the camera stands still (a model's camera in mode "fixed"; not one that tracks)."""
   if not isinstance(camera, str):
     return False
-  return int(model.cam_mode[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)]) == int(mujoco.mjtCamLight.mjCAMLIGHT_FIXED)
+  return int(model.cam_mode[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)]) == int(
+    mujoco.mjtCamLight.mjCAMLIGHT_FIXED
+  )
 
 
 def _robot_radius(mujoco, model) -> float:
@@ -162,7 +164,9 @@ def write_video(path: pathlib.Path, frames: np.ndarray, fps: int) -> None:
       for frame in frames:
         writer.append_data(frame)
     if tmp.stat().st_size == 0:  # imageio does not raise when ffmpeg fails; nothing empty is put in place
-      raise ValueError(f"{path.name}: ffmpeg wrote no video (its messages are above); check --width, --height and --fps")
+      raise ValueError(
+        f"{path.name}: ffmpeg wrote no video (its messages are above); check --width, --height and --fps"
+      )
 
 
 def stamp(frames: np.ndarray, text: str) -> np.ndarray:

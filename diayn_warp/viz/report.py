@@ -39,8 +39,12 @@ def report(cfg: ReportConfig) -> pathlib.Path:
     try:
       record = json.loads(line)
     except json.JSONDecodeError as exc:
-      raise ValueError(f"{metrics}: line {number} is not a JSON record ({exc.msg}); a run writes one per line") from None
-    missing = [key for key in SUMMARY_KEYS if not isinstance(record, dict) or not isinstance(record.get(key), (int, float))]
+      raise ValueError(
+        f"{metrics}: line {number} is not a JSON record ({exc.msg}); a run writes one per line"
+      ) from None
+    missing = [
+      key for key in SUMMARY_KEYS if not isinstance(record, dict) or not isinstance(record.get(key), (int, float))
+    ]
     if missing:
       raise ValueError(f"{metrics}: line {number} is not a metrics record (no number {missing[0]!r}); pass a run "
                        "directory written by diayn-warp train")  # fmt: skip
@@ -53,16 +57,24 @@ def report(cfg: ReportConfig) -> pathlib.Path:
   k = frozen.num_skills
   steps = cfg.steps or min(frozen.env_kwargs()["max_episode_steps"], 200)
   print(f"report: writing {run / 'report.html'}" + (" and its videos" if cfg.videos else ""), flush=True)
-  env, _, _, xy = record_states(frozen, list(range(k)), steps, device, seed=1, episodes=cfg.episodes, progress=cfg.progress)
+  env, _, _, xy = record_states(
+    frozen, list(range(k)), steps, device, seed=1, episodes=cfg.episodes, progress=cfg.progress
+  )
   world_skill = np.arange(k * cfg.episodes) % k
   figures = run / "figures"
   sac = training_config(frozen.library).sac
   images = {
-    "curves": plots.training_curves(records, figures / "training_curves.png", None if sac.autotune_alpha else sac.alpha),
-    "trace": plots.trace_plot(xy, world_skill, k, figures / "trace_xy.png", f"{frozen.env_name}: centre of mass per skill"),
+    "curves": plots.training_curves(
+      records, figures / "training_curves.png", None if sac.autotune_alpha else sac.alpha
+    ),
+    "trace": plots.trace_plot(
+      xy, world_skill, k, figures / "trace_xy.png", f"{frozen.env_name}: centre of mass per skill"
+    ),
   }
   if frozen.env_name in ("half_cheetah", "cheetah_hurdle") or np.ptp(xy[..., 1]) < 1e-6:  # planar robots: y never moves
-    images["x_time"] = plots.x_over_time(xy, world_skill, k, env.dt, figures / "x_over_time.png", "x-position over time")
+    images["x_time"] = plots.x_over_time(
+      xy, world_skill, k, env.dt, figures / "x_over_time.png", "x-position over time"
+    )
   videos = {}
   if cfg.videos:
     # The report's own videos (at its size), not over those `diayn-warp render` made.
@@ -148,8 +160,15 @@ def _html(run, last: dict, images: dict, videos: dict, frozen: FrozenSkills, not
     f"{last['eval/accuracy_normalized']:.3f}, I(S;Z) &ge; {last['eval/mi_bound_nats']:.3f} nats "
     f"({last['eval/mi_bound_fraction']:.0%} of log K), effective skills {last['eval/effective_skills']:.1f}"
   )
-  figs = "\n".join(f'<figure><img src="{_rel(run, p)}" alt="{name}"><figcaption>{name}</figcaption></figure>' for name, p in images.items())
-  grid = f'<h2>All skills</h2><video src="{_rel(run, videos["grid"])}" controls muted loop></video>' if "grid" in videos else ""
+  figs = "\n".join(
+    f'<figure><img src="{_rel(run, p)}" alt="{name}"><figcaption>{name}</figcaption></figure>'
+    for name, p in images.items()
+  )
+  grid = (
+    f'<h2>All skills</h2><video src="{_rel(run, videos["grid"])}" controls muted loop></video>'
+    if "grid" in videos
+    else ""
+  )
   video_head = "<th>video</th>" if videos else ""
   note_html = f"<p><strong>Note:</strong> {html.escape(note)}</p>" if note else ""
   return f"""<!doctype html>
