@@ -23,6 +23,7 @@ import tempfile
 import tool_args
 import torch
 import warp as wp
+from check_update import state_tensors
 
 CHECK_BATCH = 512  # rows per update in the update checks
 
@@ -150,11 +151,7 @@ def check_update(args, tmp) -> bool:
     batch[key] = torch.randn(CHECK_BATCH, agent.act_dim, device=batch["obs"].device)
 
   def snapshot():
-    tensors = [*agent.parameters(), *agent.buffers()]
-    for opt in (agent.actor_opt, agent.critic_opt, agent.disc_opt, agent.alpha_opt):
-      for state in opt.state.values() if opt is not None else ():
-        tensors += [v for v in state.values() if torch.is_tensor(v)]
-    return tensors
+    return state_tensors(agent)
 
   ok = True
   # 1. The SAC + discriminator step alone, on one fixed batch with fixed policy noise.

@@ -277,6 +277,7 @@ class Discriminator(nn.Module):
   running statistics (buffers, so the exported graph and the bundle's weights carry them)."""
 
   STATS_RATE = 0.01  # per update: the statistics follow features that spread as skills learn to move
+  VAR_EPS = 1e-8  # small: features of 1 cm spread stay unit-scale (skill_library/weights.py mirrors it)
 
   def __init__(self, feat_dim: int, num_skills: int, hidden, normalize: bool = False):
     super().__init__()
@@ -291,9 +292,7 @@ class Discriminator(nn.Module):
 
   def forward(self, features: torch.Tensor) -> torch.Tensor:
     if self.normalize:
-      features = (features - self.feature_mean) * torch.rsqrt(
-        self.feature_var + 1e-8
-      )  # small: features of 1 cm spread stay unit-scale
+      features = (features - self.feature_mean) * torch.rsqrt(self.feature_var + self.VAR_EPS)
     return self.net(features)
 
   @torch.no_grad()
