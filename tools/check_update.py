@@ -40,12 +40,13 @@ PRECISIONS, STAGES, LIBRARIES, ORDERS = (
 # vs math: compiled stages fuse float32 reductions in another order (2e-6 to 7e-6 measured, 4
 # updates at batch 8192 on an H200); bf16 rounds every product's inputs to 8 bits, and Adam's first
 # steps move each weight by about lr x sign(gradient), so weights whose gradients are near zero step
-# apart: 6.1e-2 to 6.2e-2 measured, metrics within 0.16 of their tolerance.
+# apart: 6.1e-2 to 6.2e-2 measured at batch 8192 (H100 and H200), 9.6e-2 at batch 1024 (fewer rows
+# average the rounding out), metrics within 0.16 of their tolerance; 0.2 leaves room for both.
 TOLERANCES = {
   ("fp32", "eager"): {"same": (1e-5, 1e-5, 1e-6), "math": (1e-5, 1e-5, 1e-6)},
   ("fp32", "compiled"): {"same": (1e-5, 1e-5, 1e-6), "math": (2e-3, 1e-4, 1e-5)},
-  ("bf16", "eager"): {"same": (1e-5, 1e-5, 1e-6), "math": (0.1, 2e-2, 2e-3)},
-  ("bf16", "compiled"): {"same": (1e-5, 1e-5, 1e-6), "math": (0.1, 2e-2, 2e-3)},
+  ("bf16", "eager"): {"same": (1e-5, 1e-5, 1e-6), "math": (0.2, 2e-2, 2e-3)},
+  ("bf16", "compiled"): {"same": (1e-5, 1e-5, 1e-6), "math": (0.2, 2e-2, 2e-3)},
 }
 
 
