@@ -86,10 +86,13 @@ if [ "$stage" = check ]; then
   python tools/check_update.py --device "$DEVICE" | tee "$RUNS/check_update.txt" || check=1
   # The fast path under the sanitizer's race and sync checks (small: every access is instrumented).
   if command -v compute-sanitizer >/dev/null; then
+    small=(python tools/check_update.py --device "$DEVICE" --batch 1024 --updates 2 --modes bf16-compiled-cublaslt-simultaneous
+           fp32-eager-cublas-sequential)
+    # Once without the sanitizer: the compiled stages then load from inductor's on-disk cache instead
+    # of compiling and benchmarking Triton configs under it (racecheck of a cold compile ran past 470 s).
+    "${small[@]}" > "$RUNS/sanitizer-warmup.txt" 2>&1 || check=1
     for tool in racecheck synccheck; do
-      compute-sanitizer --tool $tool --error-exitcode 3 python tools/check_update.py --device "$DEVICE" --batch 1024 \
-        --updates 2 --modes bf16-compiled-cublaslt-simultaneous fp32-eager-cublas-sequential 2>&1 | tail -n 4 | tee "$RUNS/sanitizer-$tool.txt" \
-        || check=1
+      compute-sanitizer --tool $tool --error-exitcode 3 "${small[@]}" 2>&1 | tail -n 4 | tee "$RUNS/sanitizer-$tool.txt" || check=1
     done
   fi
   [ "$check" = 0 ] || { echo "gpu_results.sh check: captured and eager differ (see above)" >&2; exit 1; }
