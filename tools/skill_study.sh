@@ -6,6 +6,7 @@
 #   bash tools/skill_study.sh RUNS SECONDS ARM [ARM ...]
 #   bash tools/skill_study.sh runs/study 480 hc-obs hc-xy hc-vx hc-vx-alpha0.1 ant-xy ant-vxy
 #
+# EXTRA="--flag value ..." comes last, so it overrides the flags above.
 # Arms run concurrently and share the card, so each gets a fraction of it: compare arms of one
 # call with each other, not with a run that had the card alone.
 set -euo pipefail
@@ -29,11 +30,13 @@ declare -A ARMS=(
   [hc-vx-norm]="${HC[*]} --disc.input indices --disc.indices 8 --disc.normalize --sac.autotune-alpha"
   [hc-vx]="${HC[*]} --disc.input indices --disc.indices 8 --sac.autotune-alpha"
   [hc-vx-alpha0.1]="${HC[*]} --disc.input indices --disc.indices 8"
-  [hc-obsxy]="${HC[*]} --include-xy --sac.autotune-alpha"
+  [hc-obsxy]="${HC[*]} --include-xy True --sac.autotune-alpha"
+  [hc-xy-seen]="${HC[*]} --disc.input xy --include-xy True --sac.autotune-alpha"
   [ant-xy]="${ANT[*]} --disc.input xy --sac.autotune-alpha"
   [ant-xy-norm]="${ANT[*]} --disc.input xy --disc.normalize --sac.autotune-alpha"
   [ant-vxy]="${ANT[*]} --disc.input indices --disc.indices 13 14 --sac.autotune-alpha"
   [ant-xy-alpha0.1]="${ANT[*]} --disc.input xy"
+  [ant-xy-seen]="${ANT[*]} --disc.input xy --include-xy True --sac.autotune-alpha"
 )
 for arm in "$@"; do
   [ -n "${ARMS[$arm]:-}" ] || { echo "skill_study.sh: unknown arm '$arm' (arms: ${!ARMS[*]})" >&2; exit 2; }
@@ -42,7 +45,7 @@ mkdir -p "$RUNS"
 pids=()
 for arm in "$@"; do
   # shellcheck disable=SC2086
-  python -m diayn_warp.cli train ${ARMS[$arm]} ${EXTRA:-} "${COMMON[@]}" --run-name "$arm" > "$RUNS/$arm.log" 2>&1 &
+  python -m diayn_warp.cli train ${ARMS[$arm]} "${COMMON[@]}" ${EXTRA:-} --run-name "$arm" > "$RUNS/$arm.log" 2>&1 &
   pids+=($!)
 done
 status=0
