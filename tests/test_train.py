@@ -82,6 +82,7 @@ def test_a_signal_or_the_time_limit_stops_at_a_checkpoint(tmp_path):
   timed = Runner(small_run_config(tmp_path, run_name="timed", time_limit=600.0, **kw),
                  callback=at_1200(lambda r: setattr(r, "_created", r._created - 601))).train()  # fmt: skip
   assert not timed.interrupted and timed.checkpoint.name == "step_000000001200.pt"
+  assert timed.last_record["env_steps"] == 1_200  # evaluated where it stopped, not at the last interval (800)
   # A resume takes its limit from its own command: one already spent takes no step, none runs on.
   spent = train(TrainConfig(resume=str(timed.run_dir), time_limit=1e-9, progress=False))
   assert spent.checkpoint.name == "step_000000001200.pt" and not spent.interrupted
@@ -91,6 +92,7 @@ def test_a_signal_or_the_time_limit_stops_at_a_checkpoint(tmp_path):
   resumed = train(TrainConfig(resume=str(timed.run_dir), steps=2_400, progress=False))
   assert [json.loads(x)["env_steps"] for x in (resumed.run_dir / "metrics.jsonl").read_text().splitlines()] == [
     800,
+    1_200,
     1_600,
     2_400,
   ]

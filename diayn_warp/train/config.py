@@ -43,7 +43,7 @@ class TrainConfig:
   run_name: str | None = None
   """Run directory name under --out; default: ENV-seedSEED-DATE-TIME."""
   time_limit: float | None = None
-  """Stop after this many seconds of wall time from the run's start (kernel compilation and graph capture included): the step in flight finishes, a checkpoint is written and the bundle exported (leave a margin for that and for imports); --resume continues. For jobs with a time slot."""
+  """Stop after this many seconds of wall time from the run's start (kernel compilation and graph capture included): the step in flight finishes, the skills are evaluated once more, a checkpoint is written and the bundle exported (leave a margin for that and for imports); --resume continues. For jobs with a time slot."""
   resume: str | None = None
   """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit, --device, --progress, --export, --report, --keep-checkpoints, --save-buffer, --torch-threads and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command; other flags are refused)."""
   max_episode_steps: int | None = None

@@ -379,6 +379,14 @@ class Runner:
         next_ckpt += cfg.checkpoint_interval
       if self.callback is not None:
         self.callback(self)
+    if self.stopped_by_time and self.env_steps > last_log_steps:
+      # The bundle exported next holds these weights: its run's last record should measure them.
+      now = time.perf_counter()
+      record = self._log(
+        (self.env_steps - last_log_steps) / (now - last_log_time),
+        (self.updates - last_log_updates) / (now - last_log_time),
+      )
+      last_record = record or last_record
     return last_record
 
   def _stopping(self) -> bool:
