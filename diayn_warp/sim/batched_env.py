@@ -31,7 +31,7 @@ from diayn_warp.sim.inputs import as_actions, check_seed
 from diayn_warp.sim.obs_layout import observation_layout
 from diayn_warp.sim.registry import get_spec
 from diayn_warp.sim.streams import current_warp_stream
-from diayn_warp.sim.types import EnvSpec, NoiseKind, ObsSource, SimulationOverflowError
+from diayn_warp.sim.types import EnvSpec, ObsSource, SimulationOverflowError
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +72,9 @@ class BatchedEnv:
     self.obs_dim = len(layout)
     self.act_dim = self.nu
 
+    # The env's constant parameters, one struct that the evaluate, reset and after-reset kernels take.
+    self._params = kernels.env_params(self.spec, self.dt, self.max_episode_steps)
+
     self._wp_device = wp.get_device(self.device)
     self.torch_device = torch.device(self.device)
     with wp.ScopedDevice(self._wp_device):
@@ -97,7 +100,7 @@ class BatchedEnv:
     self._obs_source = wp.array([r.source for r in layout], dtype=int)
     self._obs_a = wp.array([r.index_a for r in layout], dtype=int)
     self._obs_b = wp.array([r.index_b for r in layout], dtype=int)
-    self._obs_clip = wp.array([min(r.clip, 3.0e38) for r in layout], dtype=float)
+    self._obs_clip = wp.array([min(r.clip, kernels.FLOAT32_BIG) for r in layout], dtype=float)
     self._action = wp.zeros((n, self.nu), dtype=float)
     self._obs = wp.zeros((n, self.obs_dim), dtype=float)
     self._final_obs = wp.zeros((n, self.obs_dim), dtype=float)
@@ -253,7 +256,7 @@ class BatchedEnv:
       mjw.com_vel(self.model, self.data)
 
   def _step_body(self) -> None:
-    m, d, spec, h, r = self.model, self.data, self.spec, self.spec.health, self.spec.reward
+    m, d = self.model, self.data
     wp.copy(d.ctrl, self._action)
     self._physics()
     self._any_done.zero_()
@@ -262,12 +265,7 @@ class BatchedEnv:
       self.num_worlds,
       inputs=[
         m.body_mass, self.nbody, self.nq, self.nv, self.nu,
-        self.dt, int(r.position_source), r.main_body, spec.planar_xy,
-        r.forward_weight, r.ctrl_cost_weight, r.healthy_reward,
-        r.contact_cost_weight, min(r.contact_force_clip, 3.0e38), min(r.contact_cost_max, 3.0e38),
-        h.z_index, *_finite_range(h.z_range), h.angle_index, *_finite_range(h.angle_range),
-        h.state_start, *_finite_range(h.state_range), h.require_finite, h.inclusive,
-        h.terminate_when_unhealthy, self.max_episode_steps,
+        self._params,
         d.qpos, d.qvel, d.qacc, d.xpos, d.xipos, d.cfrc_ext, d.nacon, d.ncollision, d.nefc, d.overflow,
         self._action, self._episode_step,
       ],
@@ -290,7 +288,8 @@ class BatchedEnv:
       self.num_worlds,
       inputs=[
         m.qpos0, self.nq, self.nv, self.nu, self.na, self.nbody,
-        self.spec.reset_noise_scale, self.spec.qvel_noise == NoiseKind.NORMAL, self._done,
+        self._params,
+        self._done,
       ],
       outputs=[
         self._rng, d.qpos, d.qvel, d.qacc, d.qacc_warmstart, d.qfrc_applied, d.ctrl, d.act, d.act_dot,
@@ -307,12 +306,11 @@ class BatchedEnv:
 
   def _after_reset(self) -> None:
     """Reference x-y positions of the worlds in self._done, from their fresh forward pass."""
-    m, d, r = self.model, self.data, self.spec.reward
+    m, d = self.model, self.data
     wp.launch(
       kernels.after_reset,
       self.num_worlds,
-      inputs=[m.body_mass, self.nbody, int(r.position_source), r.main_body, self.spec.planar_xy,
-              d.qpos, d.xpos, d.xipos, self._done],
+      inputs=[m.body_mass, self.nbody, self._params, d.qpos, d.xpos, d.xipos, self._done],
       outputs=[self._prev_xy, self._com_xy],
     )  # fmt: skip
 
@@ -507,13 +505,6 @@ class BatchedEnv:
   @property
   def captured(self) -> bool:
     return self._graph is not None
-
-
-def _finite_range(bounds: tuple[float, float]) -> tuple[float, float]:
-  """Warp kernels take float32 parameters: map infinities to the largest float32."""
-  lo, hi = bounds
-  big = 3.0e38
-  return (max(lo, -big) if math.isfinite(lo) else -big, min(hi, big) if math.isfinite(hi) else big)
 
 
 def _round_up(x: float, multiple: int = 8) -> int:

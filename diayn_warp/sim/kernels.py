@@ -1,21 +1,103 @@
 """Warp kernels of the env step: evaluation (rewards, health, guard), masked reset, observation.
 
 Conventions follow mujoco_warp: inputs grouped as model / data in / data out with `_in` / `_out`
-suffixes. Per-world random state lives in a uint32 device array (one stream per world), so a
-captured CUDA graph keeps drawing fresh numbers on every replay.
+suffixes; the env's constant parameters travel as one `EnvParams` struct. Per-world random state
+lives in a uint32 device array (one stream per world), so a captured CUDA graph keeps drawing fresh
+numbers on every replay.
 """
 
 from __future__ import annotations
 
+import math
+
 import warp as wp
 
-from diayn_warp.sim.types import ObsSource, PositionSource  # IntEnums, compared to directly in the kernels
+# ObsSource and PositionSource are IntEnums: the kernels compare against their members directly.
+from diayn_warp.sim.types import EnvSpec, NoiseKind, ObsSource, PositionSource
 
 # No kernel here is differentiated: skip generating adjoint code (as mujoco_warp does), a shorter build.
 wp.set_module_options({"enable_backward": False})
 
 # Beyond this magnitude a state counts as diverged, as in MuJoCo's mjMAXVAL check.
 INSTABILITY_LIMIT = 1.0e10
+
+# Warp's float parameters are float32: an infinite bound of the spec is passed as the largest float32.
+FLOAT32_BIG = 3.0e38
+
+
+@wp.struct
+class EnvParams:
+  """An env's constant parameters: its EnvSpec's numbers, the control dt and the time limit.
+
+  Built once per env (`env_params`) and passed by value, one kernel argument instead of two dozen.
+  """
+
+  dt: float  # control dt: timestep * frame_skip
+  max_episode_steps: int
+  # Forward reward: the x-y position it differentiates.
+  position_source: int  # a PositionSource
+  main_body: int  # for PositionSource.BODY_XPOS
+  planar_xy: bool  # qpos[0:2] are x and y
+  # Task-reward weights.
+  forward_weight: float
+  ctrl_cost_weight: float
+  healthy_reward: float
+  contact_cost_weight: float
+  contact_force_clip: float
+  contact_cost_max: float
+  # Health rules (an index of -1 turns its rule off).
+  z_index: int
+  z_lo: float
+  z_hi: float
+  angle_index: int
+  angle_lo: float
+  angle_hi: float
+  state_start: int
+  state_lo: float
+  state_hi: float
+  require_finite: bool
+  inclusive: bool
+  terminate_when_unhealthy: bool
+  # Reset noise.
+  reset_noise_scale: float
+  qvel_normal: bool  # qvel noise scale * N(0, 1), else U(-scale, scale)
+
+
+def _finite_range(bounds: tuple[float, float]) -> tuple[float, float]:
+  """A spec's (lo, hi) with infinities as the largest float32."""
+  lo, hi = bounds
+  lo = max(lo, -FLOAT32_BIG) if math.isfinite(lo) else -FLOAT32_BIG
+  hi = min(hi, FLOAT32_BIG) if math.isfinite(hi) else FLOAT32_BIG
+  return lo, hi
+
+
+def env_params(spec: EnvSpec, dt: float, max_episode_steps: int) -> EnvParams:
+  """The EnvParams of one env: `spec`'s numbers, its control `dt` and its time limit."""
+  h, r = spec.health, spec.reward
+  p = EnvParams()
+  p.dt = dt
+  p.max_episode_steps = max_episode_steps
+  p.position_source = int(r.position_source)
+  p.main_body = r.main_body
+  p.planar_xy = spec.planar_xy
+  p.forward_weight = r.forward_weight
+  p.ctrl_cost_weight = r.ctrl_cost_weight
+  p.healthy_reward = r.healthy_reward
+  p.contact_cost_weight = r.contact_cost_weight
+  p.contact_force_clip = min(r.contact_force_clip, FLOAT32_BIG)
+  p.contact_cost_max = min(r.contact_cost_max, FLOAT32_BIG)
+  p.z_index = h.z_index
+  p.z_lo, p.z_hi = _finite_range(h.z_range)
+  p.angle_index = h.angle_index
+  p.angle_lo, p.angle_hi = _finite_range(h.angle_range)
+  p.state_start = h.state_start
+  p.state_lo, p.state_hi = _finite_range(h.state_range)
+  p.require_finite = h.require_finite
+  p.inclusive = h.inclusive
+  p.terminate_when_unhealthy = h.terminate_when_unhealthy
+  p.reset_noise_scale = spec.reset_noise_scale
+  p.qvel_normal = spec.qvel_noise == NoiseKind.NORMAL
+  return p
 
 
 @wp.kernel
@@ -42,23 +124,22 @@ def _world_xy(
   # Model:
   body_mass: wp.array2d(dtype=float),
   nbody: int,
+  # Env parameters:
+  params: EnvParams,
   # Data in:
   qpos_in: wp.array2d(dtype=float),
   xpos_in: wp.array2d(dtype=wp.vec3),
   xipos_in: wp.array2d(dtype=wp.vec3),
   # In:
   worldid: int,
-  source: int,
-  main_body: int,
-  planar_xy: bool,
 ) -> wp.vec2:
   """The x-y position that the forward reward differentiates."""
-  if source == PositionSource.BODY_XPOS:
-    p = xpos_in[worldid, main_body]
+  if params.position_source == PositionSource.BODY_XPOS:
+    p = xpos_in[worldid, params.main_body]
     return wp.vec2(p[0], p[1])
-  if source == PositionSource.MASS_CENTER:
+  if params.position_source == PositionSource.MASS_CENTER:
     return _mass_center(body_mass, nbody, xipos_in, worldid)
-  if planar_xy:
+  if params.planar_xy:
     return wp.vec2(qpos_in[worldid, 0], qpos_in[worldid, 1])
   return wp.vec2(qpos_in[worldid, 0], 0.0)
 
@@ -100,29 +181,7 @@ def evaluate_step(
   nv: int,
   nu: int,
   # Env parameters:
-  dt: float,
-  position_source: int,
-  main_body: int,
-  planar_xy: bool,
-  forward_weight: float,
-  ctrl_cost_weight: float,
-  healthy_reward: float,
-  contact_cost_weight: float,
-  contact_force_clip: float,
-  contact_cost_max: float,
-  z_index: int,
-  z_lo: float,
-  z_hi: float,
-  angle_index: int,
-  angle_lo: float,
-  angle_hi: float,
-  state_start: int,
-  state_lo: float,
-  state_hi: float,
-  require_finite: bool,
-  inclusive: bool,
-  terminate_when_unhealthy: bool,
-  max_episode_steps: int,
+  params: EnvParams,
   # Data in:
   qpos_in: wp.array2d(dtype=float),
   qvel_in: wp.array2d(dtype=float),
@@ -182,46 +241,48 @@ def evaluate_step(
 
   # Health, as Gymnasium v5 defines it per env.
   healthy = bool(True)
-  if require_finite:
+  if params.require_finite:
     healthy = healthy and finite
-  if z_index >= 0:
-    healthy = healthy and _in_range(qpos_in[worldid, z_index], z_lo, z_hi, inclusive)
-  if angle_index >= 0:
-    healthy = healthy and _in_range(qpos_in[worldid, angle_index], angle_lo, angle_hi, inclusive)
-  if state_start >= 0:
+  if params.z_index >= 0:
+    z = qpos_in[worldid, params.z_index]
+    healthy = healthy and _in_range(z, params.z_lo, params.z_hi, params.inclusive)
+  if params.angle_index >= 0:
+    angle = qpos_in[worldid, params.angle_index]
+    healthy = healthy and _in_range(angle, params.angle_lo, params.angle_hi, params.inclusive)
+  if params.state_start >= 0:
     # state_vector() = concat(qpos, qvel); entries from state_start on must lie in the range.
-    for i in range(state_start, nq + nv):
+    for i in range(params.state_start, nq + nv):
       x = float(0.0)
       if i < nq:
         x = qpos_in[worldid, i]
       else:
         x = qvel_in[worldid, i - nq]
-      healthy = healthy and _in_range(x, state_lo, state_hi, inclusive)
+      healthy = healthy and _in_range(x, params.state_lo, params.state_hi, params.inclusive)
 
   # Task-reward terms.
-  xy = _world_xy(body_mass, nbody, qpos_in, xpos_in, xipos_in, worldid, position_source, main_body, planar_xy)
-  xy_velocity = (xy - prev_xy_out[worldid]) / dt
+  xy = _world_xy(body_mass, nbody, params, qpos_in, xpos_in, xipos_in, worldid)
+  xy_velocity = (xy - prev_xy_out[worldid]) / params.dt
   ctrl_cost = float(0.0)
   for i in range(nu):
     a = action_in[worldid, i]
     ctrl_cost += a * a
-  ctrl_cost *= ctrl_cost_weight
+  ctrl_cost *= params.ctrl_cost_weight
   contact_cost = float(0.0)
-  if contact_cost_weight > 0.0:
+  if params.contact_cost_weight > 0.0:
     for b in range(nbody):
       f = cfrc_ext_in[worldid, b]
       for k in range(6):
-        c = wp.clamp(f[k], -contact_force_clip, contact_force_clip)
+        c = wp.clamp(f[k], -params.contact_force_clip, params.contact_force_clip)
         contact_cost += c * c
-    contact_cost = wp.min(contact_cost * contact_cost_weight, contact_cost_max)
+    contact_cost = wp.min(contact_cost * params.contact_cost_weight, params.contact_cost_max)
   survive = float(0.0)
   if healthy:
-    survive = healthy_reward
-  forward = forward_weight * xy_velocity[0]
+    survive = params.healthy_reward
+  forward = params.forward_weight * xy_velocity[0]
 
   step = episode_step_in[worldid] + 1
-  terminated = terminate_when_unhealthy and not healthy
-  truncated = step >= max_episode_steps
+  terminated = params.terminate_when_unhealthy and not healthy
+  truncated = step >= params.max_episode_steps
   # Never a non-finite reward: a term that overflowed anyway is a diverged world's.
   unstable = unstable or not wp.isfinite(forward + survive - ctrl_cost - contact_cost)
   if unstable:
@@ -242,7 +303,7 @@ def evaluate_step(
   reward_out[worldid] = forward + survive - ctrl_cost - contact_cost
   xy_velocity_out[worldid] = xy_velocity
   prev_xy_out[worldid] = xy
-  com = _com_xy(body_mass, nbody, qpos_in, xipos_in, worldid, planar_xy)
+  com = _com_xy(body_mass, nbody, qpos_in, xipos_in, worldid, params.planar_xy)
   if unstable:
     com = wp.vec2(0.0)  # a diverged world's x-y (a DIAYN+prior feature) must not poison a replay buffer
   com_xy_out[worldid] = com  # a reset below overwrites it for finished worlds
@@ -273,8 +334,7 @@ def reset_worlds(
   na: int,
   nbody: int,
   # Env parameters:
-  noise_scale: float,
-  qvel_normal: bool,
+  params: EnvParams,
   # In:
   reset_in: wp.array(dtype=wp.bool),
   # Data out:
@@ -298,11 +358,12 @@ def reset_worlds(
   if not reset_in[worldid]:
     return
   state = rng_out[worldid]
+  noise_scale = params.reset_noise_scale
   mid = worldid % qpos0.shape[0]
   for i in range(nq):
     qpos_out[worldid, i] = qpos0[mid, i] + noise_scale * (2.0 * wp.randf(state) - 1.0)
   for i in range(nv):
-    if qvel_normal:
+    if params.qvel_normal:
       qvel_out[worldid, i] = noise_scale * wp.randn(state)
     else:
       qvel_out[worldid, i] = noise_scale * (2.0 * wp.randf(state) - 1.0)
@@ -329,9 +390,7 @@ def after_reset(
   body_mass: wp.array2d(dtype=float),
   nbody: int,
   # Env parameters:
-  position_source: int,
-  main_body: int,
-  planar_xy: bool,
+  params: EnvParams,
   # Data in:
   qpos_in: wp.array2d(dtype=float),
   xpos_in: wp.array2d(dtype=wp.vec3),
@@ -345,10 +404,8 @@ def after_reset(
   worldid = wp.tid()
   if not reset_in[worldid]:
     return
-  prev_xy_out[worldid] = _world_xy(
-    body_mass, nbody, qpos_in, xpos_in, xipos_in, worldid, position_source, main_body, planar_xy
-  )
-  com_xy_out[worldid] = _com_xy(body_mass, nbody, qpos_in, xipos_in, worldid, planar_xy)
+  prev_xy_out[worldid] = _world_xy(body_mass, nbody, params, qpos_in, xpos_in, xipos_in, worldid)
+  com_xy_out[worldid] = _com_xy(body_mass, nbody, qpos_in, xipos_in, worldid, params.planar_xy)
 
 
 @wp.func
