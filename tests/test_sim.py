@@ -17,9 +17,11 @@ from diayn_warp.sim import (
   env_names,
   get_spec,
   gym_id,
+  kernels,
   quiet,
   register,
 )
+from diayn_warp.sim.types import NoiseKind
 
 
 @pytest.fixture(scope="module")
@@ -152,6 +154,31 @@ def test_episode_time_limit_truncates_and_never_terminates():
       env.step(torch.zeros(3, act_dim))
       assert bool(env.truncated.all()) == (t == 4) and not bool(env.terminated.any())
     assert torch.all(env.episode_step == 0)
+
+
+def test_the_kernels_env_params_carry_each_registered_spec_as_float32():
+  """One EnvParams struct per env replaces two dozen launch arguments; every number of the spec lands
+  in its field, rounded to float32 as a kernel argument was, an infinite bound as the largest float32."""
+  big = np.float32(kernels.FLOAT32_BIG)
+  for name in env_names():
+    spec = get_spec(name)
+    h, r = spec.health, spec.reward
+    p = kernels.env_params(spec, dt=0.05, max_episode_steps=17)
+    assert (p.dt, p.max_episode_steps) == (np.float32(0.05), 17)
+    assert (p.position_source, p.main_body, p.planar_xy) == (int(r.position_source), r.main_body, spec.planar_xy)
+    for field in ("forward_weight", "ctrl_cost_weight", "healthy_reward", "contact_cost_weight"):
+      assert getattr(p, field) == np.float32(getattr(r, field)), (name, field)
+    assert p.contact_force_clip == np.float32(min(r.contact_force_clip, big))
+    assert p.contact_cost_max == np.float32(min(r.contact_cost_max, big))
+    for rule in ("z", "angle", "state"):
+      lo, hi = getattr(h, f"{rule}_range")
+      assert getattr(p, f"{rule}_lo") == (np.float32(lo) if np.isfinite(lo) else -big), (name, rule)
+      assert getattr(p, f"{rule}_hi") == (np.float32(hi) if np.isfinite(hi) else big), (name, rule)
+    assert (p.z_index, p.angle_index, p.state_start) == (h.z_index, h.angle_index, h.state_start)
+    assert (p.require_finite, p.inclusive, p.terminate_when_unhealthy) == (
+      h.require_finite, h.inclusive, h.terminate_when_unhealthy)  # fmt: skip
+    assert p.reset_noise_scale == np.float32(spec.reset_noise_scale)
+    assert p.qvel_normal == (spec.qvel_noise == NoiseKind.NORMAL)
 
 
 def test_captured_cpu_step_replays_the_eager_launches_bitwise():
