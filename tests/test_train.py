@@ -342,6 +342,8 @@ def test_cuda_graph_steps_refuse_the_cpu_and_the_cpu_runs_eagerly(tmp_path):
 
 def test_a_run_another_runner_is_writing_is_refused(tmp_path):
   """Two trains into one run directory both went ahead and interleaved metrics and checkpoints."""
+  import os
+
   from diayn_warp.train.run_lock import RunInUse
 
   cfg = TrainConfig(env="point_nav", worlds=4, steps=40, device="cpu", out=str(tmp_path), run_name="r",
@@ -350,6 +352,8 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
   with pytest.raises(RunInUse, match=r"r is being written by diayn-warp train \(pid \d+\); wait for it to finish, or pass "
                                      r"another --run-name$"):  # fmt: skip
     Runner(cfg)
+  holder = (tmp_path / "r" / ".train.lock").read_text()
+  assert holder == f"diayn-warp train (pid {os.getpid()})"  # the refused run left it whole
   first.save()
   with pytest.raises(
     RunInUse, match=r"r is being written by diayn-warp train \(pid \d+\); wait for it to finish, then resume it$"
