@@ -1,15 +1,20 @@
 """Command-line parsing with tyro, its parse errors as one line each (the house rule for bad input).
 
-tyro draws a multi-line box for a bad flag. Where this tyro has its parse-error hook
-(`tyro._errors.on_parse_error`, 1.0 on, marked unstable by tyro), the hook turns the common cases
-into one line naming the problem and the fix; any other case, or a tyro without the hook, keeps
-tyro's box. Either way the exit code is 2 and there is no traceback.
+tyro parses. A command line it refuses (it draws a box and exits 2) is worded here in one line, from
+the command line and the config it is for: an unknown command or option (with the nearest spelling),
+a value that does not parse, a missing value or argument. One these words do not cover gets the
+first line of tyro's box. Either way the exit code is 2 and there is no traceback.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import difflib
+import io
+import re
+import sys
+import types
 import typing
 
 import tyro
@@ -25,23 +30,31 @@ class ParseError(Exception):
 
 
 def parse(commands: dict[str, type], args: list[str] | None, prog: str, description: str,
-          groups: dict[type, dict[str, tuple[str, tuple[str, ...]]]] | None = None):  # fmt: skip
-  """The config of the chosen subcommand; raises ParseError (one line) for the parse errors it words.
+          groups: dict[type, dict[str, tuple[str, tuple[str, ...]]]] | None = None, default=None):  # fmt: skip
+  """The config of the chosen subcommand (args[0]); raises ParseError (one line) for a command line
+  tyro refuses. `default`: a config of that subcommand whose values stand for the flags not given.
 
   tyro parses a view of each config (cli_view): one default per flag, and the fields `groups` names
   for a config shown under a heading of their own, flags unchanged."""
-  groups = groups or {}
+  args, groups = list(sys.argv[1:] if args is None else args), groups or {}
   views = {name: cli_view(config, groups.get(config, {})) for name, config in commands.items()}
-  try:
-    from tyro import _errors
-  except ImportError:  # pragma: no cover - a tyro without the hook: its own boxes
-    _errors = None
-  if _errors is None or not hasattr(_errors, "on_parse_error"):  # pragma: no cover
-    parsed = tyro.extras.subcommand_cli_from_dict(views, args=args, prog=prog, description=description)
+  if default is None:
+    run = lambda: tyro.extras.subcommand_cli_from_dict(views, args=args, prog=prog, description=description)  # noqa: E731
   else:
-    words = _ErrorWords(commands, prog, list(args or []))
-    with _errors.on_parse_error(words):
-      parsed = tyro.extras.subcommand_cli_from_dict(views, args=args, prog=prog, description=description)
+    view = views[args[0]]
+    run = lambda: tyro.cli(view, args=args[1:], prog=f"{prog} {args[0]}", default=to_view(view, default))  # noqa: E731
+  told = io.StringIO()  # what tyro prints to stderr: its error box, or warnings to pass on
+  try:
+    with contextlib.redirect_stderr(told):
+      parsed = run()
+  except SystemExit as exc:
+    if exc.code in (0, None):  # --help
+      sys.stderr.write(told.getvalue())
+      raise
+    command = args[0] if args and args[0] in commands else None
+    line = _line(commands, prog, args) or _first_line(told.getvalue())
+    raise ParseError(f"{line} (see {prog}{f' {command}' if command else ''} --help)") from None
+  sys.stderr.write(told.getvalue())
   return from_view(parsed)
 
 
@@ -75,7 +88,7 @@ def cli_view(config: type, groups: dict[str, tuple[str, tuple[str, ...]]] | None
   default is None (the docstring says what applies) no second "(default: None)" and no "{None}|"
   in the metavar; the fields of each group (name -> (heading text, fields)) in a nested dataclass
   whose flags keep their names (tyro.conf.OmitArgPrefixes), shown after the others. from_view
-  turns a parsed view back into the config."""
+  turns a parsed view back into the config, to_view a config into a view."""
   groups = groups or {}
   hints = typing.get_type_hints(config, include_extras=True)
   docs = field_docs(config)
@@ -83,14 +96,13 @@ def cli_view(config: type, groups: dict[str, tuple[str, tuple[str, ...]]] | None
   top, inner = [], {group: [] for group in groups}
   for field in dataclasses.fields(config):
     hint, doc = hints[field.name], docs.get(field.name, "")
-    inner_type = typing.get_args(hint)[0] if typing.get_origin(hint) is typing.Annotated else hint
-    if dataclasses.is_dataclass(inner_type):
-      view = cli_view(inner_type)
+    if dataclasses.is_dataclass(_plain(hint)):
+      view = cli_view(_plain(hint))
       default = field.default_factory() if field.default_factory is not dataclasses.MISSING else field.default
       spec = (
         field.name,
         view,
-        dataclasses.field(default_factory=lambda view=view, default=default: _to_view(view, default)),
+        dataclasses.field(default_factory=lambda view=view, default=default: to_view(view, default)),
       )
     else:
       arg = dict(help=doc) if doc else {}
@@ -119,8 +131,18 @@ def cli_view(config: type, groups: dict[str, tuple[str, tuple[str, ...]]] | None
   return view
 
 
-def _to_view(view: type, config) -> object:
-  return view(**{f.name: getattr(config, f.name) for f in dataclasses.fields(config)})
+def to_view(view: type, config) -> object:
+  """The view (of cli_view) that stands for `config`."""
+  values = {}
+  for field in dataclasses.fields(view):
+    kind = _plain(field.type)
+    if field.name in view._groups:
+      values[field.name] = kind(**{f.name: getattr(config, f.name) for f in dataclasses.fields(kind)})
+    elif hasattr(kind, "_config"):
+      values[field.name] = to_view(kind, getattr(config, field.name))
+    else:
+      values[field.name] = getattr(config, field.name)
+  return view(**values)
 
 
 def from_view(parsed):
@@ -138,118 +160,181 @@ def from_view(parsed):
   return config(**values)
 
 
-class _ErrorWords:
-  """The hook: raises ParseError with one line for the events it knows, returns None for the rest."""
+_WORDS = {int: ("an integer", "integers"), float: ("a number", "numbers"), str: ("a string", "strings")}
 
-  def __init__(self, commands: dict[str, type], prog: str, args: list[str]):
-    self.commands, self.prog, self.args = commands, prog, args
 
-  def __call__(self, event) -> None:
+@dataclasses.dataclass
+class _Option:
+  """A field as the command line spells it (its flag, or a positional's metavar) and the values it takes."""
+
+  spelled: str
+  item: object  # the type of one value
+  many: bool  # a tuple: any number of values
+  optional: bool  # None is a value too
+  required: bool
+  positional: bool
+
+  def __post_init__(self):
+    literal = typing.get_origin(self.item) is typing.Literal
+    self.choices = (
+      ["True", "False"] if self.item is bool else [str(c) for c in typing.get_args(self.item)] if literal else None
+    )
+    self.switch = self.item is bool and not (self.many or self.optional)
+
+  def takes(self, token: str) -> bool:
+    if self.optional and token == "None":
+      return True
+    if self.choices is not None:
+      return token in self.choices
     try:
-      line = self._line(event)
-    except Exception:  # tyro's event fields may change in any release: then its own box
-      return None
-    if line is not None:
-      raise ParseError(f"{line} (see {self._help()})")
+      (self.item if self.item in (int, float) else str)(token)
+    except ValueError:
+      return False
+    return True
 
-  def _line(self, event) -> str | None:
-    from tyro import _errors
+  def what(self) -> str:
+    if self.choices is not None:
+      return f"one of {', '.join(self.choices + ['None'] * self.optional)}"
+    one, several = _WORDS.get(self.item, _WORDS[str])
+    return several if self.many else one
 
-    if isinstance(event, _errors.UnrecognizedArgs):
-      return self._unrecognized(event.tokens)
-    if isinstance(event, _errors.MissingSubcommand):
-      return f"no command given; choose one of {', '.join(self.commands)}"
-    if isinstance(event, _errors.InvalidChoice):
-      return f"{_flag(event.argument)} takes one of {', '.join(map(str, event.choices))}, not {event.value!r}"
-    if isinstance(event, (_errors.MissingArgs, _errors.BadValue)):
-      misplaced = self._option_before_command()
-      if misplaced:  # `--out a.skills export RUN`: the flag went to the top level, so the command lacks it
-        return misplaced
-      unknown = self._unknown_flags()
-      if isinstance(event, _errors.MissingArgs):
-        line = f"missing {' and '.join(_flag(arg_ctx.arg) for arg_ctx in event.missing_arguments)}"
-      elif event.offending_value is None:
-        spelled = _flag(event.argument)
-        line = f"{spelled} needs a value" if spelled.startswith("-") else f"missing {spelled}"  # a positional
+
+def _plain(hint):
+  return typing.get_args(hint)[0] if typing.get_origin(hint) is typing.Annotated else hint
+
+
+def _options(config: type, prefix: str = "") -> list[_Option]:
+  """The options and positionals tyro makes of a config dataclass (nested ones as --outer.inner), in field order."""
+  options = []
+  hints = typing.get_type_hints(config, include_extras=True)
+  for field in dataclasses.fields(config):
+    hint, inner = hints[field.name], _plain(hints[field.name])
+    if dataclasses.is_dataclass(inner):
+      options += _options(inner, f"{prefix}{field.name}.")
+      continue
+    markers = typing.get_args(hint)[1:] if hint is not inner else ()
+    parts = typing.get_args(inner) if typing.get_origin(inner) in (typing.Union, types.UnionType) else (inner,)
+    kind = next(part for part in parts if part is not type(None))
+    many = typing.get_origin(kind) is tuple
+    positional = any(m is tyro.conf.Positional or getattr(m, "__name__", "") == "Positional" for m in markers)
+    metavar = next((m.metavar for m in markers if getattr(m, "metavar", None)), field.name.upper())
+    required = field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING
+    options.append(_Option(metavar if positional else flag(prefix + field.name), typing.get_args(kind)[0] if many else kind,
+                           many, type(None) in parts, required, positional))  # fmt: skip
+  return options
+
+
+def _flags_of(config: type) -> set[str]:
+  """The --flags tyro makes of a config dataclass: nested dataclasses as --outer.inner, switches
+  with their --no- forms."""
+  named = [o for o in _options(config) if not o.positional]
+  return {o.spelled for o in named} | {_switch_forms(o.spelled)[1] for o in named if o.switch}
+
+
+def _canonical(name: str) -> str:
+  """An option as its flag is spelled: tyro takes - or _ in names (--eval_steps)."""
+  return name[:2] + name[2:].replace("_", "-")
+
+
+def _flag_like(token: str) -> bool:
+  """Whether tyro reads the token as an option, not a value (a negative number is a value)."""
+  if not token.startswith("-") or token == "-":
+    return False
+  rest = token[1:]
+  return rest.startswith("-") or not (rest[0].isdigit() or rest[0] == "." or rest.lower() in ("inf", "infinity", "nan"))
+
+
+def _line(commands: dict[str, type], prog: str, args: list[str]) -> str | None:
+  """The one line for a command line tyro refused; None where these words have none for it."""
+  if not args:
+    return f"no command given; choose one of {', '.join(commands)}"
+  command = args[0]
+  if command not in commands:
+    later = next((a for a in args if a in commands), None)
+    if command.startswith("-") and later is not None:  # `--out a.skills export RUN`
+      return f"options go after the command: {prog} {later} {command} ..."
+    close = difflib.get_close_matches(command, list(commands), n=1)
+    hint = f"did you mean {close[0]}? " if close else ""
+    return f"unknown command {command!r}; {hint}the commands are {', '.join(commands)}"
+  options = _options(commands[command])
+  named = {o.spelled: o for o in options if not o.positional}
+  named.update({_switch_forms(o.spelled)[1]: o for o in options if o.switch})
+  positionals = [o for o in options if o.positional]
+  unknown, extra, switched, given, placed = [], [], [], {}, 0
+  tokens, i = args[1:], 0
+  while i < len(tokens):
+    token, before = tokens[i], named.get(_canonical(tokens[i - 1])) if i else None
+    i += 1
+    if token in ("-h", "--help"):
+      continue
+    if not _flag_like(token):
+      if placed < len(positionals):
+        given[positionals[placed].spelled], placed = [token], placed + 1
+      elif before is not None and before.switch:  # `--progress yes`: tyro passes on the value
+        switched.append((_canonical(tokens[i - 2]), token))
       else:
-        line = f"{_flag(event.argument)} cannot be set on the command line (got {event.offending_value!r})"
-      # an unknown flag is the likelier mistake: name it first ('export --bogus' is not a missing source)
-      return f"{self._unrecognized(unknown)}; {line}" if unknown else line
-    if isinstance(event, _errors.InstantiationFailure) and event.argument is not None:
-      spelled = _flag(event.argument)
-      given = self._values_of(spelled)
-      if not given or given == [""]:
-        return f"{spelled} needs a value"
-      kind = _metavar(event.argument)
-      bad = [token for token in given if not _parses_as(token, event.argument)]
-      if len(given) > 1 and 0 < len(bad) < len(given):  # name the culprits of a list ('3 x': x)
-        return f"{spelled} takes {kind}, not {' '.join(bad)!r} (in {' '.join(given)!r})"
-      auto = _AUTO_SWITCHES.get(spelled) if [t.lower() for t in given] == ["auto"] else None
-      return f"{spelled} takes {kind}, not {' '.join(given)!r}" + (f"; to tune it, pass {auto}" if auto else "")
-    return None
+        extra.append(token)
+      continue
+    name, eq, value = token.partition("=")
+    option = named.get(_canonical(name))
+    if option is None:
+      unknown.append(token)
+    elif option.switch:
+      if eq:
+        switched.append((_canonical(name), value))
+    else:
+      values = [value] if eq else []
+      while i < len(tokens) and not _flag_like(tokens[i]) and (option.many or not (eq or values)):
+        values.append(tokens[i])
+        i += 1
+      given.pop(option.spelled, None)  # the last one counts, in its place
+      given[option.spelled] = values
+  missing = [o.spelled for o in options if o.required and o.spelled not in given]
+  needs = [spelled for spelled, values in given.items()
+           if spelled in named and (values == [""] or values == [] and not named[spelled].many)]  # fmt: skip
+  words = []
+  if unknown:
+    words.append(_unknown(command, unknown, named, args))
+  elif switched:
+    switch, value = switched[0]
+    on, off = _switch_forms(switch)
+    words.append(f"{switch} is a switch and takes no value (got {value!r}); use {on} or {off}")
+  elif extra:
+    words.append(f"unknown argument{'s' if len(extra) > 1 else ''} for {command}: {', '.join(extra)}")
+  if needs:
+    words.append(f"{needs[0]} needs a value")
+  elif missing:  # behind an unknown option (the likelier mistake), the first thing missing
+    words.append(f"missing {' and '.join(missing[:1] if words else missing)}")
+  if words:
+    return "; ".join(words)
+  for spelled, values in given.items():
+    option = named.get(spelled)
+    bad = [v for v in values if option is not None and not option.takes(v)]
+    if not bad:
+      continue
+    if len(values) > 1 and len(bad) < len(values):  # name the culprits of a list ('3 x': x)
+      return f"{spelled} takes {option.what()}, not {' '.join(bad)!r} (in {' '.join(values)!r})"
+    auto = _AUTO_SWITCHES.get(spelled) if [v.lower() for v in values] == ["auto"] else None
+    return f"{spelled} takes {option.what()}, not {' '.join(values)!r}" + (f"; to tune it, pass {auto}" if auto else "")
+  return None
 
-  def _unknown_flags(self) -> list[str]:
-    """Flags on the command line that its command lacks: behind a missing argument, they are the
-    likelier mistake (tyro reads 'export --bogus' as a source that lacks its value)."""
-    command = self._command()
-    if command is None:
-      return []
-    known = _flags_of(self.commands[command]) | {"-h", "--help"}
-    return [t for t in self.args[1:] if t.startswith("-") and t.split("=", 1)[0] not in known]
 
-  def _option_before_command(self) -> str | None:
-    """The line for a command line that starts with an option and names its command later."""
-    later = next((a for a in self.args if a in self.commands), None)
-    if self.args and self.args[0].startswith("-") and later is not None:
-      return f"options go after the command: {self.prog} {later} {self.args[0]} ..."
-    return None
+def _unknown(command: str, tokens: list[str], named: dict[str, _Option], args: list[str]) -> str:
+  words = []
+  for token in tokens:
+    hint = _hint(token, set(named))
+    auto = _AUTO_SWITCHES.get(hint.removeprefix("did you mean ").rstrip("?"))
+    if auto and [t.lower() for t in values_of(args, token.split("=", 1)[0])] == ["auto"]:
+      hint = f"to tune it, pass {auto}"  # `--alpha auto`, as other SAC tools spell it
+    words.append(f"{token} ({hint})" if hint else token)
+  return f"unknown option{'s' if len(tokens) > 1 else ''} for {command}: {', '.join(words)}"
 
-  def _unrecognized(self, tokens: list[str]) -> str:
-    command = self._command()
-    if command is None:
-      token = tokens[0]
-      misplaced = self._option_before_command()
-      if misplaced and token == self.args[0]:
-        return misplaced
-      close = difflib.get_close_matches(token, list(self.commands), n=1)
-      hint = f"did you mean {close[0]}? " if close else ""
-      return f"unknown command {token!r}; {hint}the commands are {', '.join(self.commands)}"
-    known = _flags_of(self.commands[command])
-    switches = {name for name in known if set(_switch_forms(name)) <= known}
-    for token in tokens:  # a value after a switch, `--progress yes` or `--progress=yes`: tyro passes on the value
-      before = self._token_before(token)
-      if not token.startswith("-") and before in switches:
-        on, off = _switch_forms(before)
-        return f"{before} is a switch and takes no value (got {token!r}); use {on} or {off}"
-    flags = [t for t in tokens if t.startswith("-")]
-    words = []
-    for token in flags or tokens:
-      hint = _hint(token, known) if token.startswith("-") else ""
-      auto = _AUTO_SWITCHES.get(hint.removeprefix("did you mean ").rstrip("?"))
-      if auto and [t.lower() for t in values_of(self.args, token.split("=", 1)[0])] == ["auto"]:
-        hint = f"to tune it, pass {auto}"  # `--alpha auto`, as other SAC tools spell it
-      words.append(f"{token} ({hint})" if hint else token)
-    what = "option" if flags else "argument"
-    return f"unknown {what}{'s' if len(flags or tokens) > 1 else ''} for {command}: {', '.join(words)}"
 
-  def _token_before(self, token: str) -> str | None:
-    """The flag that `token` followed, as `--flag token` or `--flag=token`."""
-    for i, arg in enumerate(self.args):
-      if arg == token and i > 0:
-        return self.args[i - 1]
-      if arg.startswith("-") and arg.endswith("=" + token):
-        return arg.split("=", 1)[0]
-    return None
-
-  def _command(self) -> str | None:
-    return self.args[0] if self.args and self.args[0] in self.commands else None
-
-  def _help(self) -> str:
-    command = self._command()
-    return f"{self.prog} {command} --help" if command else f"{self.prog} --help"
-
-  def _values_of(self, spelled: str) -> list[str]:
-    return values_of(self.args, spelled)
+def _first_line(box: str) -> str:
+  """The first line of what tyro's error box says, below its title."""
+  lines = [line.strip(" │╭╮╰╯─") for line in re.sub(r"\x1b\[[0-9;]*m", "", box).splitlines()]
+  lines = [line for line in lines if line.strip("-─")]
+  return lines[1] if len(lines) > 1 else lines[0] if lines else "the command line was refused"
 
 
 def fields_given(args: list[str]) -> set[str]:
@@ -295,74 +380,3 @@ def _switch_forms(switch: str) -> tuple[str, str]:
   group, _, leaf = switch[2:].rpartition(".")
   name = (f"{group}." if group else "") + leaf.removeprefix("no-")
   return flag(name), flag(name, False)
-
-
-def _flag(argument) -> str:
-  """The argument as the user spells it: its flags, or if positional its metavar (its name in
-  capitals where the metavar is only a type)."""
-  lowered = getattr(argument, "lowered", None)
-  flags = list(getattr(lowered, "name_or_flags", None) or ())
-  if flags and flags[0].startswith("-"):
-    return "/".join(flags)
-  metavar = str(getattr(lowered, "metavar", None) or "")
-  if metavar and metavar not in ("STR", "INT", "FLOAT"):
-    return metavar
-  name = argument.display_name() if hasattr(argument, "display_name") else "argument"
-  return name.upper()
-
-
-def _metavar_of(argument) -> str:
-  return str(getattr(getattr(argument, "lowered", None), "metavar", None) or "")
-
-
-def _metavar(argument) -> str:
-  metavar = _metavar_of(argument)
-  for token, one, several in (
-    ("INT", "an integer", "integers"),
-    ("FLOAT", "a number", "numbers"),
-    ("STR", "a string", "strings"),
-  ):
-    if token in metavar:
-      return several if "..." in metavar else one
-  return metavar or "a different value"
-
-
-def _parses_as(token: str, argument) -> bool:
-  """Whether `token` reads as one value of the argument's type (INT or FLOAT in its metavar); True
-  where we cannot tell."""
-  metavar = _metavar_of(argument)
-  parse = int if "INT" in metavar else float if "FLOAT" in metavar else None
-  if parse is None:
-    return True
-  try:
-    parse(token)
-  except ValueError:
-    return False
-  return True
-
-
-def _flags_of(config: type, prefix: str = "") -> set[str]:
-  """The --flags tyro makes of a config dataclass: nested dataclasses as --outer.inner, switches
-  with their --no- forms."""
-  flags = set()
-  hints = typing.get_type_hints(config, include_extras=True)
-  for field in dataclasses.fields(config):
-    hint = hints.get(field.name, field.type)
-    if _is_positional(hint):
-      continue
-    name = prefix + field.name
-    inner = typing.get_args(hint)[0] if typing.get_origin(hint) is typing.Annotated else hint
-    if dataclasses.is_dataclass(inner):
-      flags |= _flags_of(inner, name + ".")
-      continue
-    flags.add(flag(name))
-    if inner is bool:
-      flags.add(flag(name, False))
-  return flags
-
-
-def _is_positional(hint) -> bool:
-  return typing.get_origin(hint) is typing.Annotated and any(
-    marker is tyro.conf.Positional or getattr(marker, "__name__", "") == "Positional"
-    for marker in typing.get_args(hint)[1:]
-  )

@@ -15,10 +15,6 @@ def test_help_needs_no_gl_backend():
     assert exit_.value.code == 0
 
 
-_HAS_PARSE_HOOK = hasattr(__import__("tyro._errors", fromlist=["on_parse_error"]), "on_parse_error")
-
-
-@pytest.mark.skipif(not _HAS_PARSE_HOOK, reason="this tyro has no parse-error hook: its boxed messages stand")
 @pytest.mark.parametrize(
   "argv, message",
   [
@@ -129,14 +125,26 @@ def test_parse_errors_are_one_line_with_the_fix(argv, message, capsys, tmp_path,
   assert _one_line_error(capsys, argv, tmp_path, monkeypatch) == message
 
 
-@pytest.mark.skipif(not _HAS_PARSE_HOOK, reason="this tyro has no parse-error hook")
-def test_a_hook_that_cannot_read_an_event_leaves_it_to_tyro():
-  from tyro import _errors
+def test_a_refusal_without_words_of_ours_is_tyros_own_message_in_one_line(capsys, tmp_path, monkeypatch):
+  from diayn_warp import cli_parse
 
-  from diayn_warp.cli_parse import _ErrorWords
+  monkeypatch.setattr(cli_parse, "_line", lambda *args: None)  # a refusal these words do not cover
+  line = _one_line_error(capsys, ["train", "--worlds", "abc"], tmp_path, monkeypatch)
+  assert line.startswith("Error parsing --worlds: ") and line.endswith("(see diayn-warp train --help)"), line
 
-  event = _errors.UnrecognizedArgs.__new__(_errors.UnrecognizedArgs)  # no fields, as a changed tyro might send
-  assert _ErrorWords({"train": object}, "diayn-warp", ["train"])(event) is None
+
+def test_cli_parse_uses_no_private_tyro_module():
+  import ast
+  import inspect
+
+  from diayn_warp import cli, cli_parse
+
+  for module in (cli, cli_parse):
+    tree = ast.parse(inspect.getsource(module))
+    names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    names += [f"{n.module}.{a.name}" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module
+              for a in n.names]  # fmt: skip
+    assert not [name for name in names if name.startswith("tyro") and "._" in name], module.__name__
 
 
 def test_the_flags_we_suggest_are_the_flags_tyro_makes():
