@@ -51,9 +51,8 @@ def parse(commands: dict[str, type], args: list[str] | None, prog: str, descript
     if exc.code in (0, None):  # --help
       sys.stderr.write(told.getvalue())
       raise
-    command = args[0] if args and args[0] in commands else None
-    line = _line(commands, prog, args) or _first_line(told.getvalue())
-    raise ParseError(f"{line} (see {prog}{f' {command}' if command else ''} --help)") from None
+    where = f"{prog} {args[0]}" if args and args[0] in commands else prog
+    raise ParseError(f"{_line(commands, prog, args) or _first_line(told.getvalue())} (see {where} --help)") from None
   sys.stderr.write(told.getvalue())
   return from_view(parsed)
 
@@ -225,8 +224,7 @@ def _options(config: type, prefix: str = "") -> list[_Option]:
 
 
 def _flags_of(config: type) -> set[str]:
-  """The --flags tyro makes of a config dataclass: nested dataclasses as --outer.inner, switches
-  with their --no- forms."""
+  """The --flags tyro makes of a config dataclass: nested ones as --outer.inner, switches with their --no- forms."""
   named = [o for o in _options(config) if not o.positional]
   return {o.spelled for o in named} | {_switch_forms(o.spelled)[1] for o in named if o.switch}
 
@@ -238,10 +236,9 @@ def _canonical(name: str) -> str:
 
 def _flag_like(token: str) -> bool:
   """Whether tyro reads the token as an option, not a value (a negative number is a value)."""
-  if not token.startswith("-") or token == "-":
-    return False
   rest = token[1:]
-  return rest.startswith("-") or not (rest[0].isdigit() or rest[0] == "." or rest.lower() in ("inf", "infinity", "nan"))
+  number = rest[:1].isdigit() or rest[:1] == "." or rest.lower() in ("inf", "infinity", "nan")
+  return token.startswith("-") and rest != "" and (rest.startswith("-") or not number)
 
 
 def _line(commands: dict[str, type], prog: str, args: list[str]) -> str | None:
@@ -260,8 +257,7 @@ def _line(commands: dict[str, type], prog: str, args: list[str]) -> str | None:
   named = {o.spelled: o for o in options if not o.positional}
   named.update({_switch_forms(o.spelled)[1]: o for o in options if o.switch})
   positionals = [o for o in options if o.positional]
-  unknown, extra, switched, given, placed = [], [], [], {}, 0
-  tokens, i = args[1:], 0
+  unknown, extra, switched, given, placed, tokens, i = [], [], [], {}, 0, args[1:], 0
   while i < len(tokens):
     token, before = tokens[i], named.get(_canonical(tokens[i - 1])) if i else None
     i += 1
@@ -332,8 +328,8 @@ def _unknown(command: str, tokens: list[str], named: dict[str, _Option], args: l
 
 def _first_line(box: str) -> str:
   """The first line of what tyro's error box says, below its title."""
-  lines = [line.strip(" │╭╮╰╯─") for line in re.sub(r"\x1b\[[0-9;]*m", "", box).splitlines()]
-  lines = [line for line in lines if line.strip("-─")]
+  lines = [line for line in (raw.strip(" │╭╮╰╯─") for raw in re.sub(r"\x1b\[[0-9;]*m", "", box).splitlines())
+           if line.strip("-─")]  # fmt: skip
   return lines[1] if len(lines) > 1 else lines[0] if lines else "the command line was refused"
 
 
