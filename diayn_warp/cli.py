@@ -15,7 +15,7 @@ from typing import Annotated
 import tyro
 
 from diayn_warp import interrupt
-from diayn_warp.cli_parse import ParseError, fields_given, parse, values_of
+from diayn_warp.cli_parse import ParseError, parse, values_of
 
 
 class CliError(Exception):
@@ -91,7 +91,7 @@ _PERFORMANCE = (
 )
 
 
-def _dispatch(config, args: list[str]) -> None:
+def _dispatch(config, given: set[str]) -> None:
   from diayn_warp.bundle import export
   from diayn_warp.cli_configs import BenchEnvConfig
   from diayn_warp.sim.bench import run
@@ -103,7 +103,7 @@ def _dispatch(config, args: list[str]) -> None:
 
     cpu_threads.use_for(resolve_device(getattr(config, "device", "cpu")))  # beside Warp's single-threaded CPU kernels
   if isinstance(config, TrainConfig):
-    result = train(config, given=fields_given(args[1:]))  # a --resume refuses what the command line sets
+    result = train(config, given=given)  # a --resume refuses what the command line changes
     # Nothing to export before the first evaluation (a time limit shorter than one log interval);
     # in a distributed run rank 0 exports for every rank.
     finished = result.main and not result.interrupted and bool(result.last_record)
@@ -173,8 +173,13 @@ def _main(argv: list[str] | None) -> int:
 
   try:
     commands = _commands()
-    config = parse(commands, args, prog="diayn-warp", description="Unsupervised skill discovery on MuJoCo-Warp.",
-                   groups={commands["train"]: {"performance": _PERFORMANCE}})  # fmt: skip
+    how = dict(prog="diayn-warp", description="Unsupervised skill discovery on MuJoCo-Warp.",
+               groups={commands["train"]: {"performance": _PERFORMANCE}})  # fmt: skip
+    config, given = parse(commands, args, **how), set()
+    start = _resume_start(config)
+    if start is not None:  # parsed again over the run's config: a flag not given keeps the run's value
+      config = parse(commands, args, **how, default=start)
+      given = config.differences(start)  # what the command line changes, which the resume may refuse
   except ParseError as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2
@@ -194,7 +199,7 @@ def _main(argv: list[str] | None) -> int:
   stdout = _StdoutOutlivingItsReader(sys.stdout)
   try:
     with contextlib.redirect_stdout(stdout):
-      _dispatch(config, args)
+      _dispatch(config, given)
   except Refused:  # another process of a distributed run printed the bad input's line
     return 2
   except PeerFailed as exc:  # not a bad input: the failing process printed its own error
@@ -219,6 +224,20 @@ def _main(argv: list[str] | None) -> int:
 
     return BROKEN_PIPE_EXIT
   return 0 if signum is None else 128 + signum
+
+
+def _resume_start(config):
+  """For `train --resume RUN`, the config its command line is read over (TrainConfig.resume_command);
+  None for other commands, and where RUN's config cannot be read (train then says why)."""
+  from diayn_warp.train.config import TrainConfig
+
+  if not isinstance(config, TrainConfig) or not config.resume:
+    return None
+  try:
+    saved, _ = TrainConfig.load(config.resume)
+  except (OSError, ValueError):
+    return None
+  return saved.resume_command(config.resume)
 
 
 def _last_value(args: list[str], name: str) -> str | None:

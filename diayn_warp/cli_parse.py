@@ -333,18 +333,6 @@ def _first_line(box: str) -> str:
   return lines[1] if len(lines) > 1 else lines[0] if lines else "the command line was refused"
 
 
-def fields_given(args: list[str]) -> set[str]:
-  """The config fields a command line sets, as dotted field names: `--sac.lr 1e-3 --no-export
-  --eval_steps=5` -> {"sac.lr", "export", "eval_steps"} (tyro takes - or _ in names)."""
-  fields = set()
-  for token in args:
-    if token.startswith("--") and len(token) > 2:
-      group, _, leaf = token[2:].split("=", 1)[0].rpartition(".")
-      leaf = leaf[3:] if leaf.startswith(("no-", "no_")) else leaf
-      fields.add(((f"{group}." if group else "") + leaf).replace("-", "_"))
-  return fields
-
-
 def values_of(args: list[str], spelled: str) -> list[str]:
   """The tokens the user gave after the last `spelled` flag (or `spelled=`): argparse keeps the last."""
   for i in reversed(range(len(args))):

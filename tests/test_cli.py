@@ -508,10 +508,6 @@ def test_a_resume_refuses_a_flag_given_at_its_default_that_differs_from_the_run(
   import json
   import shutil
 
-  from diayn_warp.cli_parse import fields_given
-
-  assert fields_given(["--sac.lr", "1e-3", "--no-export", "--eval_steps=5", "--sac.no-autotune-alpha", "--no_bf16",
-                       "--sac.no_autotune_alpha", "x"]) == {"sac.lr", "export", "eval_steps", "sac.autotune_alpha", "bf16"}  # fmt: skip
   run = tmp_path / "run"
   shutil.copytree(trained[0].run_dir, run, ignore=shutil.ignore_patterns("library.skills"))
   saved = json.loads((run / "config.json").read_text())
@@ -525,6 +521,54 @@ def test_a_resume_refuses_a_flag_given_at_its_default_that_differs_from_the_run(
     f"diayn-warp: error: --resume continues {run} as it was configured: drop --seed, --sac.lr (a resume"
   )
   assert len(err.splitlines()) == 1 and sorted(p.name for p in run.rglob("*")) == before
+
+
+def test_a_resume_keeps_the_runs_switches_unless_given_and_refuses_a_flag_in_one_line(capsys, tmp_path):
+  """A run trained with a switch away from its default (--no-env-graph) and resumed without it kept
+  to it; given on the resume, the flag sets it. A flag a resume does not take is refused in one line."""
+  import json
+
+  from diayn_warp.train import checkpoint
+
+  env_graph = lambda: json.loads((tmp_path / "r" / "config.json").read_text())["env_graph"]  # noqa: E731
+  quiet = ["--no-progress", "--no-export", "--no-report"]
+  assert main(["train", "--env", "point_nav", "--device", "cpu", "--worlds", "4", "--steps", "40", "--skills", "2",
+               "--learning-starts", "8", "--batch-size", "8", "--log-interval", "20", "--eval-steps", "5",
+               "--eval-episodes-per-skill", "1", "--sac.hidden", "16", "--disc.hidden", "16", "--out", str(tmp_path),
+               "--run-name", "r", "--no-env-graph", *quiet]) == 0  # fmt: skip
+  run = tmp_path / "r"
+  assert env_graph() is False
+  assert main(["train", "--resume", str(run), "--steps", "60", *quiet]) == 0
+  assert env_graph() is False and json.loads((run / "config.json").read_text())["steps"] == 60
+  assert main(["train", "--resume", str(run), "--steps", "80", "--env-graph", *quiet]) == 0
+  assert env_graph() is True
+  capsys.readouterr()
+  assert main(["train", "--resume", str(run), "--steps", "100", "--worlds", "8", "--no-tf32"]) == 2
+  err = capsys.readouterr().err
+  assert err.startswith(f"diayn-warp: error: --resume continues {run} as it was configured: drop --worlds, --no-tf32 "
+                        "(a resume takes only --steps, ") and err.count("\n") == 1, err  # fmt: skip
+  assert checkpoint.env_steps_of(checkpoint.latest(run)) == 80
+
+
+def test_a_resume_from_python_keeps_the_runs_switches_and_drops_cuda_only_ones_off_cuda(tmp_path):
+  """TrainConfig.resumed_by: a kept switch is the run's unless the command sets it (away from its
+  default, or named in `given`); --cublaslt and --compile-autotune of a CUDA run go off on the CPU."""
+  import dataclasses
+
+  from diayn_warp.train import TrainConfig
+
+  saved = TrainConfig(env="point_nav", device="cpu", worlds=4, steps=40, run_name="r", out=str(tmp_path),
+                      env_graph=False, compile_update=True, keep_checkpoints=5).resolved()  # fmt: skip
+  command = TrainConfig(resume=str(tmp_path / "r"))
+  resumed = saved.resumed_by(command)
+  assert (resumed.env_graph, resumed.compile_update, resumed.keep_checkpoints) == (False, True, 5)
+  resumed = saved.resumed_by(
+    TrainConfig(resume=command.resume, keep_checkpoints=2), given={"compile_update", "keep_checkpoints"}
+  )
+  assert (resumed.env_graph, resumed.compile_update, resumed.keep_checkpoints) == (False, False, 2)
+  on_cuda = dataclasses.replace(saved, device="cuda", cublaslt=True, compile_autotune=True)
+  resumed = on_cuda.resumed_by(TrainConfig(resume=command.resume, device="cpu"))
+  assert (resumed.cublaslt, resumed.compile_autotune, resumed.compile_update) == (False, False, True)
 
 
 def test_a_run_directory_where_a_bundle_goes_and_a_folder_inside_a_run_name_the_path_to_pass(

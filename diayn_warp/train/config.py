@@ -45,7 +45,7 @@ class TrainConfig:
   time_limit: float | None = None
   """Stop after this many seconds of wall time from the run's start (kernel compilation and graph capture included): the step in flight finishes, a checkpoint is written and the bundle exported (leave a margin for that and for imports); --resume continues. For jobs with a time slot."""
   resume: str | None = None
-  """Continue the run in this directory from its latest checkpoint (its saved config is used, except --steps, --time-limit, --device, --progress, --export, --report, --keep-checkpoints, --save-buffer, --torch-threads and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches, which come from this command; other flags are refused)."""
+  """Continue the run in this directory from its latest checkpoint, with the config it saved: a flag not given keeps the run's value, except --time-limit, --progress, --export, --report and --torch-threads (their defaults apply). A resume takes only --steps, --time-limit, --device, --progress, --export, --report, --keep-checkpoints, --save-buffer, --torch-threads and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches; other flags are refused."""
   max_episode_steps: int | None = None
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None
@@ -182,12 +182,37 @@ class TrainConfig:
   # What a --resume command may set: how and where the run continues. The rest is the saved run's.
   RESUME_SETTINGS = ("steps", "time_limit", "device", "progress", "export", "report", "keep_checkpoints", "save_buffer",
                      "cuda_graphs", "env_graph", "compile_update", "compile_autotune", "cublaslt", "torch_threads")  # fmt: skip
-  _RESUME_HOUSEKEEPING = ("keep_checkpoints", "save_buffer")
+  # Of those, the ones a resume keeps from the run unless its command sets them (the others are the command's own).
+  _RESUME_KEPT = ("keep_checkpoints", "save_buffer", "cuda_graphs", "env_graph", "compile_update", "compile_autotune",
+                  "cublaslt")  # fmt: skip
+  _CUDA_ONLY = ("compile_autotune", "cublaslt")  # validate() refuses them on another device
+
+  def resume_command(self, run_dir: str) -> TrainConfig:
+    """The config a --resume of this saved run starts from before its command line is read (the
+    CLI parses with it as the default): the run's, except the settings each resume takes from its own
+    command (RESUME_SETTINGS less the kept ones), which are at their defaults."""
+    default = TrainConfig()
+    own = {name: getattr(default, name) for name in self.RESUME_SETTINGS if name not in self._RESUME_KEPT}
+    return dataclasses.replace(self, resume=str(run_dir), **own)
+
+  def differences(self, other: TrainConfig) -> set[str]:
+    """The fields whose values differ between this config and `other`, dotted for the groups ("sac.lr")."""
+    names = set()
+    for field in dataclasses.fields(self):
+      mine, theirs = getattr(self, field.name), getattr(other, field.name)
+      if dataclasses.is_dataclass(mine):
+        names |= {f"{field.name}.{f.name}" for f in dataclasses.fields(mine)
+                  if getattr(mine, f.name) != getattr(theirs, f.name)}  # fmt: skip
+      elif mine != theirs:
+        names.add(field.name)
+    return names
 
   def resumed_by(self, command: TrainConfig, given: Collection[str] = ()) -> TrainConfig:
     """This saved run's config as a --resume `command` continues it: the run's science stays; how
     and where it executes comes from the command (RESUME_SETTINGS). A flag that would change the
-    science is refused; `given` names the fields set on the command line (see resume_conflicts)."""
+    science is refused; `given` names the fields set on the command line (see resume_conflicts).
+    The switches and housekeeping in _RESUME_KEPT are the command's where it sets them (given, or
+    away from their defaults), else the run's: a run compiled with --compile-update stays compiled."""
     conflicts = command.resume_conflicts(self, given)
     if conflicts:
       raise ValueError(f"--resume continues {command.resume} as it was configured: drop {', '.join(conflicts)} "
@@ -203,14 +228,14 @@ class TrainConfig:
         raise ValueError(f"{command.resume} was trained on {self.device}, which this machine cannot run ({exc.args[0]}); "
                          "pass --device to continue it on another") from None  # fmt: skip
     default = TrainConfig()
-    # keep_checkpoints and save_buffer: the command's where it sets them, else the run's (a run that
-    # chose not to save its buffer keeps not saving it).
-    housekeeping = {name: getattr(command if getattr(command, name) != getattr(default, name) else self, name)
-                    for name in self._RESUME_HOUSEKEEPING}  # fmt: skip
-    execution = {name: getattr(command, name) for name in self.RESUME_SETTINGS
-                 if name not in ("steps", "device", *self._RESUME_HOUSEKEEPING)}  # fmt: skip
+    sets = lambda name: name in given or getattr(command, name) != getattr(default, name)  # noqa: E731
+    kept = {name: getattr(command if sets(name) else self, name) for name in self._RESUME_KEPT}
+    if not device.startswith("cuda"):  # a CUDA run continued elsewhere: its CUDA-only switches do nothing there
+      kept.update({name: False for name in self._CUDA_ONLY if not sets(name)})
+    own = {name: getattr(command, name) for name in self.RESUME_SETTINGS
+           if name not in ("steps", "device", *self._RESUME_KEPT)}  # fmt: skip
     steps = self.steps if command.steps is None else command.steps  # a new total moves the run's end
-    cfg = dataclasses.replace(self, steps=steps, resume=command.resume, device=device, **housekeeping, **execution)
+    cfg = dataclasses.replace(self, steps=steps, resume=command.resume, device=device, **kept, **own)
     cfg.validate()
     return cfg
 
