@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 import pathlib
+import typing
 
 
 def flag(name: str, value=None) -> str:
@@ -11,6 +14,52 @@ def flag(name: str, value=None) -> str:
   tyro's off form, --no-progress, --sac.no-autotune-alpha."""
   group, _, leaf = name.replace("_", "-").rpartition(".")
   return "--" + (f"{group}." if group else "") + ("no-" if value is False else "") + leaf
+
+
+@dataclasses.dataclass(frozen=True)
+class Limit:
+  """A config field's range, declared beside the field: `steps: Annotated[int | None, Limit(low=1)]`.
+  check_limits reads it; None (not given: a default applies) passes. An open end excludes its
+  bound; `finite` also refuses inf."""
+
+  low: float | None = None
+  high: float | None = None
+  low_open: bool = False
+  high_open: bool = False
+  finite: bool = False
+
+  def check(self, name: str, value) -> None:
+    if value is None:
+      return
+    low, high = self.low, self.high
+    if low is not None and high is not None and (self.low_open or self.high_open):
+      if not ((low < value if self.low_open else low <= value) and (value < high if self.high_open else value <= high)):
+        interval = f"{'(' if self.low_open else '['}{low:g}, {high:g}{')' if self.high_open else ']'}"
+        raise ValueError(f"{flag(name)} must be in {interval} (got {value})")
+      return
+    if low is not None and self.low_open and not (low < value and (not self.finite or math.isfinite(value))):
+      raise ValueError(f"{flag(name)} must be {'a finite number ' if self.finite else ''}> {low:g} (got {value})")
+    if low is not None and not self.low_open:
+      at_least(**{name: (value, low)})
+    if high is not None:
+      at_most(**{name: (value, high)})
+
+
+# --seed as the envs' noise streams (sim.inputs.SEED_LIMIT) and numpy take it: 32 bits.
+SEED_LIMIT = Limit(low=0, high=2**32 - 1)
+
+
+def check_limits(config, prefix: str = "") -> None:
+  """Check every field of a dataclass config against the Limit declared beside it, its flag named
+  with `prefix` ("sac." for --sac.lr); raise a ValueError naming the first one out of range."""
+  hints = typing.get_type_hints(type(config), include_extras=True)
+  for field in dataclasses.fields(config):
+    hint = hints[field.name]
+    # `Annotated[int, Limit(...)] | None`: the limit sits inside the union (tyro shows it as INT).
+    for part in (hint, *typing.get_args(hint)):
+      for mark in getattr(part, "__metadata__", ()):
+        if isinstance(mark, Limit):
+          mark.check(prefix + field.name, getattr(config, field.name))
 
 
 def at_least(**fields: tuple[float | None, float]) -> None:
@@ -49,9 +98,8 @@ def within(name: str, value: float, low: float, high: float) -> None:
 
 
 def seed_in_range(seed: int) -> None:
-  """--seed as the envs' noise streams (sim.inputs.SEED_LIMIT) and numpy take it: 32 bits."""
-  at_least(seed=(seed, 0))
-  at_most(seed=(seed, 2**32 - 1))
+  """SEED_LIMIT, for configs that check --seed by hand."""
+  SEED_LIMIT.check("seed", seed)
 
 
 def batch_fits_buffer(batch_size: int, buffer_size: int) -> None:

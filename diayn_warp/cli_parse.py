@@ -113,7 +113,7 @@ def cli_view(config: type, groups: dict[str, tuple[str, tuple[str, ...]]] | None
       elif field.default is None:
         arg["help_behavior_hint"] = "(unset by default)"
       if field.default is None:
-        plain = [t for t in typing.get_args(hint) if t is not type(None)]
+        plain = [_plain(t) for t in typing.get_args(hint) if t is not type(None)]  # Annotated[int, Limit]
         if len(plain) == 1 and plain[0] in _METAVARS:
           arg["metavar"] = _METAVARS[plain[0]]
       default = {"default": field.default} if field.default is not dataclasses.MISSING else {}
@@ -213,7 +213,7 @@ def _options(config: type, prefix: str = "") -> list[_Option]:
       continue
     markers = typing.get_args(hint)[1:] if hint is not inner else ()
     parts = typing.get_args(inner) if typing.get_origin(inner) in (typing.Union, types.UnionType) else (inner,)
-    kind = next(part for part in parts if part is not type(None))
+    kind = _plain(next(part for part in parts if part is not type(None)))  # Annotated[int, Limit] | None
     many = typing.get_origin(kind) is tuple
     positional = any(m is tyro.conf.Positional or getattr(m, "__name__", "") == "Positional" for m in markers)
     metavar = next((m.metavar for m in markers if getattr(m, "metavar", None)), field.name.upper())

@@ -239,3 +239,25 @@ def test_the_grouped_switches_keep_their_flags_and_fields():
   assert (
     parse(commands, ["train"], "diayn-warp", "", groups={TrainConfig: {"performance": _PERFORMANCE}}) == TrainConfig()
   )
+
+
+def test_a_limit_declared_beside_a_field_is_checked_and_kept_out_of_the_help():
+  import dataclasses
+  from typing import Annotated
+
+  from diayn_warp.checks import Limit, check_limits
+  from diayn_warp.train import TrainConfig
+
+  @dataclasses.dataclass
+  class Config:
+    count: Annotated[int, Limit(low=1)] | None = None
+    rate: Annotated[float, Limit(low=0, high=1, high_open=True)] = 0.5
+
+  check_limits(Config())  # None: a default applies later
+  with pytest.raises(ValueError, match=r"^--count must be >= 1 \(got 0\)$"):
+    check_limits(Config(count=0))
+  with pytest.raises(ValueError, match=r"^--x.rate must be in \[0, 1\) \(got nan\)$"):
+    check_limits(Config(rate=float("nan")), "x.")
+  # A config built in Python is refused as the command line's is.
+  with pytest.raises(ValueError, match=r"^--keep-checkpoints must be >= 1 \(got 0\)$"):
+    TrainConfig(keep_checkpoints=0, device="cpu").resolved()

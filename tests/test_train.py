@@ -166,6 +166,10 @@ def test_resume_without_replay_refills_before_updating(tmp_path):
     (["--log-interval", "0"], "--log-interval must be >= 1 (got 0)"),
     (["--max-episode-steps", "9999999999999"], "--max-episode-steps must be <= 2147483647 (got 9999999999999)"),
     (["--seed", "-1"], "--seed must be >= 0 (got -1)"),
+    (["--seed", "4294967296"], "--seed must be <= 4294967295 (got 4294967296)"),
+    (["--sac.gamma", "1"], "--sac.gamma must be in [0, 1) (got 1.0)"),
+    (["--sac.tau", "0"], "--sac.tau must be in (0, 1] (got 0.0)"),
+    (["--eval-steps", "0"], "--eval-steps must be >= 1 (got 0)"),
     (["--buffer-size", "100000000000"], "(its replay buffer 8,568.2 GiB): lower --buffer-size"),
     (["--eval-episodes-per-skill", "100000000"], "(its evaluation worlds "),
     (

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal, get_args
+from typing import Annotated, Literal, get_args
 
-from diayn_warp.checks import flag
+from diayn_warp.checks import Limit, check_limits, flag
 
+FINITE_POSITIVE = Limit(low=0, low_open=True, finite=True)
 UpdateOrder = Literal["simultaneous", "sequential"]
 UPDATE_ORDERS: tuple[str, ...] = get_args(UpdateOrder)
 DiscriminatorInput = Literal["obs", "xy", "indices"]
@@ -20,13 +21,13 @@ class SACConfig:
 
   hidden: tuple[int, ...] = (300, 300)
   """Hidden layer widths of actor and critics (paper: 2 x 300)."""
-  lr: float = 3e-4
+  lr: Annotated[float, FINITE_POSITIVE] = 3e-4
   """Adam learning rate of actor, critics and alpha."""
-  gamma: float = 0.99
+  gamma: Annotated[float, Limit(low=0, high=1, high_open=True)] = 0.99
   """Discount factor."""
-  tau: float = 0.01
+  tau: Annotated[float, Limit(low=0, high=1, low_open=True)] = 0.01
   """Polyak rate of the target critics."""
-  alpha: float = 0.1
+  alpha: Annotated[float, FINITE_POSITIVE] = 0.1
   """Entropy scale (paper: 0.1; ablations 0.01, 1, 10); the initial value when auto-tuned."""
   autotune_alpha: bool = False
   """Tune alpha towards a target entropy instead of keeping it fixed."""
@@ -41,13 +42,7 @@ class SACConfig:
 
   def validate(self) -> None:
     _widths("sac.hidden", self.hidden)
-    for name in ("lr", "alpha"):
-      if not 0 < getattr(self, name) < math.inf:  # NaN too
-        raise ValueError(f"{flag('sac.' + name)} must be a finite number > 0 (got {getattr(self, name)})")
-    if not 0 <= self.gamma < 1:
-      raise ValueError(f"{flag('sac.gamma')} must be in [0, 1) (got {self.gamma})")
-    if not 0 < self.tau <= 1:
-      raise ValueError(f"{flag('sac.tau')} must be in (0, 1] (got {self.tau})")
+    check_limits(self, "sac.")
     for name in ("log_std_min", "log_std_max", "target_entropy"):
       value = getattr(self, name)
       if value is not None and not math.isfinite(value):
@@ -74,7 +69,7 @@ class DiscriminatorConfig:
   """Score the next state s' (default) or the state s the action was taken in."""
   hidden: tuple[int, ...] = (300, 300)
   """Hidden layer widths."""
-  lr: float = 3e-4
+  lr: Annotated[float, FINITE_POSITIVE] = 3e-4
   """Adam learning rate."""
   normalize: bool = False
   """Standardize the features with running statistics of the batches it trains on: a feature of small spread (a centre of mass that has barely left the start) comes in at unit scale."""
@@ -96,8 +91,7 @@ class DiscriminatorConfig:
       if obs_dim is not None and (min(self.indices) < 0 or max(self.indices) >= obs_dim):
         raise ValueError(f"--disc.indices must lie in [0, {obs_dim}) for this env (got {self.indices})")
     _widths("disc.hidden", self.hidden)
-    if not 0 < self.lr < math.inf:
-      raise ValueError(f"{flag('disc.lr')} must be a finite number > 0 (got {self.lr})")
+    check_limits(self, "disc.")
 
 
 def _widths(name: str, hidden: tuple[int, ...]) -> None:

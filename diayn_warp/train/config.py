@@ -9,8 +9,9 @@ import time
 import types
 import typing
 from collections.abc import Callable, Collection
+from typing import Annotated
 
-from diayn_warp.checks import at_least, at_most, batch_fits_buffer, flag, output_folder, seed_in_range
+from diayn_warp.checks import SEED_LIMIT, Limit, batch_fits_buffer, check_limits, flag, output_folder
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
 
 # Small CPU defaults that learn point_nav in a couple of minutes on 2 cores; GPU defaults for
@@ -28,15 +29,15 @@ class TrainConfig:
 
   env: str = "point_nav"
   """Registered env: point_nav, half_cheetah, hopper, walker2d, ant, humanoid, cheetah_hurdle (half_cheetah on the hurdle track of the cheetah_hurdle task)."""
-  skills: int | None = None
+  skills: Annotated[int, Limit(low=2)] | None = None
   """Number of skills K, p(z) uniform; default: 50 (paper), 6 on point_nav."""
-  worlds: int | None = None
+  worlds: Annotated[int, Limit(low=1)] | None = None
   """Parallel worlds; default: 4096 on CUDA, 16 on CPU."""
-  steps: int | None = None
+  steps: Annotated[int, Limit(low=1)] | None = None
   """Total env steps (transitions over all worlds); default: 20k on point_nav, 50M elsewhere (on --resume: the run's, and a new value moves its end)."""
   device: str | None = None
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
+  seed: Annotated[int, SEED_LIMIT] = 0
   """Seed of torch, the env's reset noise and the skill draws."""
   out: str = "runs"
   """Folder that holds run directories."""
@@ -46,29 +47,29 @@ class TrainConfig:
   """Stop after this many seconds of wall time from the run's start (kernel compilation and graph capture included): the step in flight finishes, the skills are evaluated once more, a checkpoint is written and the bundle exported (leave a margin for that and for imports); --resume continues. For jobs with a time slot."""
   resume: str | None = None
   """Continue the run in this directory from its latest checkpoint, with the config it saved: a flag not given keeps the run's value, except --time-limit, --progress, --export, --report and --torch-threads (their defaults apply). A resume takes only --steps, --time-limit, --device, --progress, --export, --report, --keep-checkpoints, --save-buffer, --torch-threads and the --cuda-graphs / --env-graph / --compile-update / --compile-autotune / --cublaslt switches; other flags are refused."""
-  max_episode_steps: int | None = None
+  max_episode_steps: Annotated[int, Limit(low=1, high=2**31 - 1)] | None = None  # Warp counts steps in int32
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None
   """Keep x-y positions in the observation; default: the env's (v5 excludes them)."""
-  batch_size: int | None = None
+  batch_size: Annotated[int, Limit(low=1)] | None = None
   """Replayed rows per gradient update; default: 4096 on CUDA, 256 on CPU."""
-  updates_per_iteration: int | None = None
+  updates_per_iteration: Annotated[int, Limit(low=0)] | None = None
   """Gradient updates per collected batch (one env step of every world); default: 1 on CUDA, 2 on CPU."""
-  learning_starts: int | None = None
+  learning_starts: Annotated[int, Limit(low=0)] | None = None
   """Transitions collected with random actions before updates begin; default: 100,000 on CUDA, 2,000 on CPU."""
-  buffer_size: int | None = None
+  buffer_size: Annotated[int, Limit(low=1)] | None = None
   """Replay capacity in transitions; default: 1,000,000 on CUDA, 200,000 on CPU."""
-  log_interval: int | None = None
+  log_interval: Annotated[int, Limit(low=1)] | None = None
   """Env steps between evaluations / log lines; default: 4,000 on point_nav, else max(steps / 10, worlds)."""
-  checkpoint_interval: int | None = None
+  checkpoint_interval: Annotated[int, Limit(low=1)] | None = None
   """Env steps between checkpoints; default: the log interval. The loop pauses only to copy the state to the host; the file is written on a thread."""
-  keep_checkpoints: int = 2
+  keep_checkpoints: Annotated[int, Limit(low=1)] = 2
   """Checkpoints kept in RUN_DIR/checkpoints (older ones are removed)."""
   save_buffer: bool = True
   """Put the replay buffer into checkpoints (off for very large runs; a resume then refills it)."""
-  eval_episodes_per_skill: int = 2
+  eval_episodes_per_skill: Annotated[int, Limit(low=1)] = 2
   """Fresh rollouts per skill at every evaluation (deterministic actions)."""
-  eval_steps: int | None = None
+  eval_steps: Annotated[int, Limit(low=1)] | None = None
   """Env steps per evaluation rollout at most (each world scores its first episode only); default: the episode length."""
   progress: bool = True
   """Show a progress bar."""
@@ -90,7 +91,7 @@ class TrainConfig:
   """With --compile-update on CUDA: benchmark Triton matrix-product templates with fused epilogues against cuBLAS while compiling (inductor's max_autotune_gemm; a few minutes more compile; on an H100 the update is slower with it than without: docs/benchmarks.md)."""
   cublaslt: bool = False
   """On CUDA, prefer cuBLASLt to cuBLAS for matrix products (torch.backends.cuda.preferred_blas_library; for the whole process)."""
-  torch_threads: int | None = None
+  torch_threads: Annotated[int, Limit(low=1)] | None = None
   """torch's CPU threads on a CPU run (for the whole process); default: $DIAYN_WARP_TORCH_THREADS, else 1, beside Warp's single-threaded CPU kernels (docs/benchmarks.md). GPU runs keep torch's default."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
@@ -104,8 +105,7 @@ class TrainConfig:
     device = resolve_device(self.device)
     output_folder("out", self.out)
     # Explicit values are checked before defaults fill the rest: a 0 must not read as "the default".
-    at_least(max_episode_steps=(self.max_episode_steps, 1), log_interval=(self.log_interval, 1),
-             checkpoint_interval=(self.checkpoint_interval, 1), eval_steps=(self.eval_steps, 1))  # fmt: skip
+    check_limits(self)
     if self.run_name is not None and (
       not self.run_name or self.run_name in (".", "..") or "/" in self.run_name or "\\" in self.run_name
     ):
@@ -146,10 +146,11 @@ class TrainConfig:
 
   def _check_integers(self) -> None:
     # The command line parses these as integers; a config built in Python may hold 1.5 or "4".
+    hints = typing.get_type_hints(type(self))  # Annotated's limits stripped
     for field in dataclasses.fields(self):
       value = getattr(self, field.name)
       if (
-        field.type in ("int", "int | None")
+        hints[field.name] in (int, int | None)
         and value is not None
         and (isinstance(value, bool) or not isinstance(value, int))
       ):
@@ -157,14 +158,7 @@ class TrainConfig:
 
   def validate(self) -> None:
     self._check_integers()
-    at_least(skills=(self.skills, 2), worlds=(self.worlds, 1), steps=(self.steps, 1), batch_size=(self.batch_size, 1),
-             updates_per_iteration=(self.updates_per_iteration, 0), learning_starts=(self.learning_starts, 0),
-             buffer_size=(self.buffer_size, 1), log_interval=(self.log_interval, 1),
-             checkpoint_interval=(self.checkpoint_interval, 1), keep_checkpoints=(self.keep_checkpoints, 1),
-             eval_episodes_per_skill=(self.eval_episodes_per_skill, 1), max_episode_steps=(self.max_episode_steps, 1),
-             eval_steps=(self.eval_steps, 1), torch_threads=(self.torch_threads, 1))  # fmt: skip
-    seed_in_range(self.seed)
-    at_most(max_episode_steps=(self.max_episode_steps, 2**31 - 1))  # Warp kernels count episode steps in int32
+    check_limits(self)  # the ranges declared beside the fields
     if self.compile_autotune and not self.compile_update:
       raise ValueError("--compile-autotune tunes the compiled update: pass --compile-update too")
     if self.compile_autotune and not self.device.startswith("cuda"):
