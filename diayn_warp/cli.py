@@ -70,17 +70,24 @@ def _commands():
     FinetuneConfig,
     HRLConfig,
     ImitateConfig,
-    MakeExpertsConfig,  # fmt: skip
+    MakeExpertsConfig,
     RenderConfig,
     ReportConfig,
   )
   from diayn_warp.train.config import TrainConfig
 
   return {
-    "train": TrainConfig, "export": ExportConfig, "best-skill": BestSkillConfig, "finetune": FinetuneConfig, "hrl": HRLConfig,
-    "imitate": ImitateConfig, "make-experts": MakeExpertsConfig, "render": RenderConfig,
-    "report": ReportConfig, "bench-env": BenchEnvConfig,
-  }  # fmt: skip
+    "train": TrainConfig,
+    "export": ExportConfig,
+    "best-skill": BestSkillConfig,
+    "finetune": FinetuneConfig,
+    "hrl": HRLConfig,
+    "imitate": ImitateConfig,
+    "make-experts": MakeExpertsConfig,
+    "render": RenderConfig,
+    "report": ReportConfig,
+    "bench-env": BenchEnvConfig,
+  }
 
 
 # train's switches of how fast a run goes, not what it learns, under a heading of their own in --help.
@@ -173,8 +180,11 @@ def _main(argv: list[str] | None) -> int:
 
   try:
     commands = _commands()
-    how = dict(prog="diayn-warp", description="Unsupervised skill discovery on MuJoCo-Warp.",
-               groups={commands["train"]: {"performance": _PERFORMANCE}})  # fmt: skip
+    how = dict(
+      prog="diayn-warp",
+      description="Unsupervised skill discovery on MuJoCo-Warp.",
+      groups={commands["train"]: {"performance": _PERFORMANCE}},
+    )
     config, given = parse(commands, args, **how), set()
     start = _resume_start(config)
     if start is not None:  # parsed again over the run's config: a flag not given keeps the run's value
@@ -214,8 +224,11 @@ def _main(argv: list[str] | None) -> int:
   except RuntimeError as exc:
     if not _out_of_memory(exc):
       raise
-    print(f"diayn-warp: error: out of memory ({_failed_allocation(exc)}); use fewer --worlds, a smaller --batch-size, "
-          "or the command's other size flags", file=sys.stderr)  # fmt: skip
+    print(
+      f"diayn-warp: error: out of memory ({_failed_allocation(exc)}); use fewer --worlds, a smaller --batch-size, "
+      "or the command's other size flags",
+      file=sys.stderr,
+    )
     return 2
   # Stopped early by Ctrl-C or SIGTERM, after saving: not a success to `cmd && next`.
   signum = interrupt.stopped_by()
@@ -264,13 +277,16 @@ def _failed_allocation(exc: RuntimeError) -> str:
 
 
 _OS_ERROR_FIXES = {
-  errno.ENOENT: "check the path", errno.EACCES: "choose another path, or change its permissions",
-  errno.EPERM: "choose another path, or change its permissions", errno.EROFS: "choose a path on a writable disk",
-  errno.ENOSPC: "free some space, or choose a path on another disk", errno.EISDIR: "pass a file, not a folder",
+  errno.ENOENT: "check the path",
+  errno.EACCES: "choose another path, or change its permissions",
+  errno.EPERM: "choose another path, or change its permissions",
+  errno.EROFS: "choose a path on a writable disk",
+  errno.ENOSPC: "free some space, or choose a path on another disk",
+  errno.EISDIR: "pass a file, not a folder",
   errno.ENAMETOOLONG: "choose a shorter name (at most 255 bytes)",
   errno.EFBIG: "raise the file size limit (ulimit -f), or choose a path on another disk",
   errno.EDQUOT: "free some space under your quota, or choose a path on another disk",
-}  # fmt: skip
+}
 
 
 def _os_error_line(exc: OSError) -> str:

@@ -29,8 +29,14 @@ class ParseError(Exception):
   """A command line tyro rejected, as one line."""
 
 
-def parse(commands: dict[str, type], args: list[str] | None, prog: str, description: str,
-          groups: dict[type, dict[str, tuple[str, tuple[str, ...]]]] | None = None, default=None):  # fmt: skip
+def parse(
+  commands: dict[str, type],
+  args: list[str] | None,
+  prog: str,
+  description: str,
+  groups: dict[type, dict[str, tuple[str, tuple[str, ...]]]] | None = None,
+  default=None,
+):
   """The config of the chosen subcommand (args[0]); raises ParseError (one line) for a command line
   tyro refuses. `default`: a config of that subcommand whose values stand for the flags not given.
 
@@ -73,8 +79,13 @@ def field_docs(config: type) -> dict[str, str]:
       continue
     body = tree.body[0].body
     for node, after in zip(body, body[1:]):
-      if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
-          and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):  # fmt: skip
+      if (
+        isinstance(node, ast.AnnAssign)
+        and isinstance(node.target, ast.Name)
+        and isinstance(after, ast.Expr)
+        and isinstance(after.value, ast.Constant)
+        and isinstance(after.value.value, str)
+      ):
         docs[node.target.id] = inspect.cleandoc(after.value.value)
   return docs
 
@@ -218,8 +229,16 @@ def _options(config: type, prefix: str = "") -> list[_Option]:
     positional = any(m is tyro.conf.Positional or getattr(m, "__name__", "") == "Positional" for m in markers)
     metavar = next((m.metavar for m in markers if getattr(m, "metavar", None)), field.name.upper())
     required = field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING
-    options.append(_Option(metavar if positional else flag(prefix + field.name), typing.get_args(kind)[0] if many else kind,
-                           many, type(None) in parts, required, positional))  # fmt: skip
+    options.append(
+      _Option(
+        metavar if positional else flag(prefix + field.name),
+        typing.get_args(kind)[0] if many else kind,
+        many,
+        type(None) in parts,
+        required,
+        positional,
+      )
+    )
   return options
 
 
@@ -286,8 +305,11 @@ def _line(commands: dict[str, type], prog: str, args: list[str]) -> str | None:
       given.pop(option.spelled, None)  # the last one counts, in its place
       given[option.spelled] = values
   missing = [o.spelled for o in options if o.required and o.spelled not in given]
-  needs = [spelled for spelled, values in given.items()
-           if spelled in named and (values == [""] or values == [] and not named[spelled].many)]  # fmt: skip
+  needs = [
+    spelled
+    for spelled, values in given.items()
+    if spelled in named and (values == [""] or values == [] and not named[spelled].many)
+  ]
   words = []
   if unknown:
     words.append(_unknown(command, unknown, named, args))
@@ -328,8 +350,11 @@ def _unknown(command: str, tokens: list[str], named: dict[str, _Option], args: l
 
 def _first_line(box: str) -> str:
   """The first line of what tyro's error box says, below its title."""
-  lines = [line for line in (raw.strip(" │╭╮╰╯─") for raw in re.sub(r"\x1b\[[0-9;]*m", "", box).splitlines())
-           if line.strip("-─")]  # fmt: skip
+  lines = [
+    line
+    for line in (raw.strip(" │╭╮╰╯─") for raw in re.sub(r"\x1b\[[0-9;]*m", "", box).splitlines())
+    if line.strip("-─")
+  ]
   return lines[1] if len(lines) > 1 else lines[0] if lines else "the command line was refused"
 
 

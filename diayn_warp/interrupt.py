@@ -98,5 +98,7 @@ class StopOnSignal:
       self._first_at = now
       self.requested = True
       _stopped_by = signal.Signals(signum)
-      log.warning("%s: finishing the current step, then saving (again, a second or more later, to abort without saving)",
-                  signal.Signals(signum).name)  # fmt: skip
+      log.warning(
+        "%s: finishing the current step, then saving (again, a second or more later, to abort without saving)",
+        signal.Signals(signum).name,
+      )

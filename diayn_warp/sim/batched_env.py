@@ -264,19 +264,45 @@ class BatchedEnv:
       kernels.evaluate_step,
       self.num_worlds,
       inputs=[
-        m.body_mass, self.nbody, self.nq, self.nv, self.nu,
+        m.body_mass,
+        self.nbody,
+        self.nq,
+        self.nv,
+        self.nu,
         self._params,
-        d.qpos, d.qvel, d.qacc, d.xpos, d.xipos, d.cfrc_ext, d.nacon, d.ncollision, d.nefc, d.overflow,
-        self._action, self._episode_step,
+        d.qpos,
+        d.qvel,
+        d.qacc,
+        d.xpos,
+        d.xipos,
+        d.cfrc_ext,
+        d.nacon,
+        d.ncollision,
+        d.nefc,
+        d.overflow,
+        self._action,
+        self._episode_step,
       ],
       outputs=[
-        self._rewards["total"], self._rewards["forward"], self._rewards["ctrl"],
-        self._rewards["contact"], self._rewards["healthy"],
-        self._xy_velocity, self._prev_xy, self._com_xy, self._final_com_xy,
-        self._terminated, self._truncated, self._unstable, self._done, self._episode_step,
-        self._any_done, self._overflow_seen, self._peak_counts,
+        self._rewards["total"],
+        self._rewards["forward"],
+        self._rewards["ctrl"],
+        self._rewards["contact"],
+        self._rewards["healthy"],
+        self._xy_velocity,
+        self._prev_xy,
+        self._com_xy,
+        self._final_com_xy,
+        self._terminated,
+        self._truncated,
+        self._unstable,
+        self._done,
+        self._episode_step,
+        self._any_done,
+        self._overflow_seen,
+        self._peak_counts,
       ],
-    )  # fmt: skip
+    )
     self._observe(self._final_obs, mask=None, zero_unstable=True)
     self._reset_body(conditional=True)
 
@@ -287,15 +313,32 @@ class BatchedEnv:
       kernels.reset_worlds,
       self.num_worlds,
       inputs=[
-        m.qpos0, self.nq, self.nv, self.nu, self.na, self.nbody,
+        m.qpos0,
+        self.nq,
+        self.nv,
+        self.nu,
+        self.na,
+        self.nbody,
         self._params,
         self._done,
       ],
       outputs=[
-        self._rng, d.qpos, d.qvel, d.qacc, d.qacc_warmstart, d.qfrc_applied, d.ctrl, d.act, d.act_dot,
-        d.xfrc_applied, d.cfrc_ext, d.qfrc_actuator, d.time, self._episode_step,
+        self._rng,
+        d.qpos,
+        d.qvel,
+        d.qacc,
+        d.qacc_warmstart,
+        d.qfrc_applied,
+        d.ctrl,
+        d.act,
+        d.act_dot,
+        d.xfrc_applied,
+        d.cfrc_ext,
+        d.qfrc_actuator,
+        d.time,
+        self._episode_step,
       ],
-    )  # fmt: skip
+    )
     if conditional and self._conditional_forward:
       # Skip the refresh on steps where no world finished (a graph-side branch on CUDA).
       wp.capture_if(self._any_done, on_true=self._refresh)
@@ -312,7 +355,7 @@ class BatchedEnv:
       self.num_worlds,
       inputs=[m.body_mass, self.nbody, self._params, d.qpos, d.xpos, d.xipos, self._done],
       outputs=[self._prev_xy, self._com_xy],
-    )  # fmt: skip
+    )
 
   def _observe(
     self, out: wp.array, mask: wp.array | None, fallback: wp.array | None = None, zero_unstable: bool = False
@@ -322,13 +365,24 @@ class BatchedEnv:
       kernels.observe,
       (self.num_worlds, self.obs_dim),
       inputs=[
-        self._obs_source, self._obs_a, self._obs_b, self._obs_clip,
-        d.qpos, d.qvel, d.cfrc_ext, d.cinert, d.cvel, d.qfrc_actuator,
-        mask is not None, mask if mask is not None else self._done,
-        fallback if fallback is not None else out, zero_unstable, self._unstable,
+        self._obs_source,
+        self._obs_a,
+        self._obs_b,
+        self._obs_clip,
+        d.qpos,
+        d.qvel,
+        d.cfrc_ext,
+        d.cinert,
+        d.cvel,
+        d.qfrc_actuator,
+        mask is not None,
+        mask if mask is not None else self._done,
+        fallback if fallback is not None else out,
+        zero_unstable,
+        self._unstable,
       ],
       outputs=[out],
-    )  # fmt: skip
+    )
 
   # --------------------------------------------------------------------------- public API
   def step(self, action: torch.Tensor | np.ndarray | None = None) -> None:
@@ -377,8 +431,10 @@ class BatchedEnv:
     if mask is not None:
       mask = torch.as_tensor(mask, device=self.torch_device)
       if mask.dtype != torch.bool:  # an index list or 0/1 floats would cast to a different set of worlds
-        raise ValueError(f"reset mask must be booleans, one per world (got dtype {mask.dtype}); pass e.g. "
-                         "np.array([True, False, ...]) or `done`")  # fmt: skip
+        raise ValueError(
+          f"reset mask must be booleans, one per world (got dtype {mask.dtype}); pass e.g. "
+          "np.array([True, False, ...]) or `done`"
+        )
       if mask.shape != (self.num_worlds,):
         raise ValueError(f"reset mask must have shape ({self.num_worlds},), got {tuple(mask.shape)}")
     self.synchronize()
@@ -402,8 +458,13 @@ class BatchedEnv:
 
   def _seed_worlds(self, seed: int) -> None:
     """Seed the noise streams of the worlds whose `done` flag is set (those about to reset)."""
-    wp.launch(kernels.init_rng, self.num_worlds, inputs=[seed, self.config.first_world, self._done], outputs=[self._rng],
-              device=self._wp_device)  # fmt: skip
+    wp.launch(
+      kernels.init_rng,
+      self.num_worlds,
+      inputs=[seed, self.config.first_world, self._done],
+      outputs=[self._rng],
+      device=self._wp_device,
+    )
 
   def set_state(self, qpos, qvel, qacc_warmstart=None) -> None:
     """Put every world in the given state (as Gymnasium's set_state) and observe it."""

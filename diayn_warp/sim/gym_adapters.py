@@ -40,8 +40,10 @@ def _spaces(env: BatchedEnv) -> tuple[gym.spaces.Box, gym.spaces.Box]:
 
 def _check_render_mode(render_mode: str | None) -> None:
   if render_mode is not None:
-    raise ValueError(f"render_mode {render_mode!r}: these envs do not render; pass render_mode=None, and render "
-                     "trained skills with diayn-warp render")  # fmt: skip
+    raise ValueError(
+      f"render_mode {render_mode!r}: these envs do not render; pass render_mode=None, and render "
+      "trained skills with diayn-warp render"
+    )
 
 
 def _first_seed(seed, config: dict):
@@ -74,8 +76,14 @@ class WarpVectorEnv(VectorEnv):
 
   metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
-  def __init__(self, name: str = "point_nav", num_envs: int = 16, device: str | None = None,
-               render_mode: str | None = None, **config):  # fmt: skip
+  def __init__(
+    self,
+    name: str = "point_nav",
+    num_envs: int = 16,
+    device: str | None = None,
+    render_mode: str | None = None,
+    **config,
+  ):
     _check_render_mode(render_mode)
     self.env = BatchedEnv(EnvConfig(name=name, num_worlds=num_envs, device=device, **config))
     self._config, self._seeded = config, False
@@ -87,8 +95,10 @@ class WarpVectorEnv(VectorEnv):
   def reset(self, *, seed: int | None = None, options: dict | None = None):
     mask = (options or {}).get("reset_mask")
     if isinstance(seed, (list, tuple, np.ndarray)):  # Gymnasium's vector API allows one per env
-      raise TypeError(f"seed must be one integer for all worlds (got {type(seed).__name__}); the worlds draw "
-                      "their own streams from it")  # fmt: skip
+      raise TypeError(
+        f"seed must be one integer for all worlds (got {type(seed).__name__}); the worlds draw "
+        "their own streams from it"
+      )
     env = _check_open(self)
     given = None if mask is None else np.asarray(mask)
     if given is not None and given.dtype == np.bool_ and not given.any():
@@ -110,8 +120,10 @@ class WarpVectorEnv(VectorEnv):
     done = env.done.cpu().numpy().copy()
     infos["_final_obs"] = done
     # Arrays of their own, as Gymnasium's are: a wrapper that edits one in place leaves the others.
-    final_info = {**{k: v.copy() for k, v in infos.items() if k.startswith("reward_") or k in ("x_velocity", "unstable")},
-                  "com_xy": infos["final_com_xy"].copy()}  # fmt: skip
+    final_info = {
+      **{k: v.copy() for k, v in infos.items() if k.startswith("reward_") or k in ("x_velocity", "unstable")},
+      "com_xy": infos["final_com_xy"].copy(),
+    }
     infos["final_info"] = {**final_info, **{f"_{k}": done.copy() for k in final_info}}
     infos["_final_info"] = done.copy()
     return (
