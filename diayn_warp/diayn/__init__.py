@@ -6,9 +6,15 @@ loads without torch or warp."""
 import importlib
 
 _WHERE = {
-  "DIAYNAgent": "agent", "diayn_reward": "losses", "DiscriminatorConfig": "config", "SACConfig": "config",
-  "FeatureSpec": "features", "ReplayBuffer": "replay", "SkillSampler": "skills", "policy_input": "skills",
-}  # fmt: skip
+  "DIAYNAgent": "agent",
+  "diayn_reward": "losses",
+  "DiscriminatorConfig": "config",
+  "SACConfig": "config",
+  "FeatureSpec": "features",
+  "ReplayBuffer": "replay",
+  "SkillSampler": "skills",
+  "policy_input": "skills",
+}
 
 __all__ = [
   "DIAYNAgent",

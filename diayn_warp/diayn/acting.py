@@ -24,23 +24,36 @@ class ActionSampler:
     self._wp_device = warp_device(self.device)
     self._rng = wp.zeros(num_worlds, dtype=wp.uint32, device=self._wp_device)
     self.rng_state = wp.to_torch(self._rng)
-    wp.launch(kernels.init_world_rng, num_worlds, inputs=[seed, kernels.ACTION_STREAM + first_world], outputs=[self._rng],
-              device=self._wp_device)  # fmt: skip
+    wp.launch(
+      kernels.init_world_rng,
+      num_worlds,
+      inputs=[seed, kernels.ACTION_STREAM + first_world],
+      outputs=[self._rng],
+      device=self._wp_device,
+    )
 
   @torch.no_grad()
   def launch(self, policy_obs: torch.Tensor, action_out: torch.Tensor) -> None:
     """Issue the draw on the current stream, writing `action_out` in place (capturable: no host sync)."""
     if action_out.shape != (self.rng_state.shape[0], self.actor.mean.out_features):
-      raise ValueError(f"actions of shape {tuple(action_out.shape)}: expected "
-                       f"[{self.rng_state.shape[0]}, {self.actor.mean.out_features}] (worlds, action dims)")  # fmt: skip
+      raise ValueError(
+        f"actions of shape {tuple(action_out.shape)}: expected "
+        f"[{self.rng_state.shape[0]}, {self.actor.mean.out_features}] (worlds, action dims)"
+      )
     actor = self.actor
     mean, raw_log_std = (t.float() for t in actor.raw_heads(actor.trunk(policy_obs)))
     wp.launch(
       kernels.sample_actions,
       self._rng.shape[0],
-      inputs=[float(actor.log_std_min), float(actor.log_std_max), wp.from_torch(mean), wp.from_torch(raw_log_std),
-              wp.from_torch(actor.action_scale), wp.from_torch(actor.action_bias)],
+      inputs=[
+        float(actor.log_std_min),
+        float(actor.log_std_max),
+        wp.from_torch(mean),
+        wp.from_torch(raw_log_std),
+        wp.from_torch(actor.action_scale),
+        wp.from_torch(actor.action_bias),
+      ],
       outputs=[self._rng, wp.from_torch(action_out)],
       device=self._wp_device,
       stream=launch_stream(self.device),
-    )  # fmt: skip
+    )

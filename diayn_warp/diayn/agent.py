@@ -89,8 +89,9 @@ class DIAYNAgent(nn.Module):
   METRICS = schedule.METRICS
   SIDE_STREAMS = schedule.SIDE_STREAMS
 
-  def update(self, batch: dict[str, torch.Tensor], update_discriminator: bool = True,
-             sums: torch.Tensor | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
+  def update(
+    self, batch: dict[str, torch.Tensor], update_discriminator: bool = True, sums: torch.Tensor | None = None
+  ) -> dict[str, torch.Tensor]:
     """One gradient step of critics, actor, alpha and discriminator (the losses of losses.py, run by
     self.schedule); returns detached metrics (keyed as METRICS) and, given `sums` (float32
     [len(METRICS)]), adds them into it on the device.
@@ -119,8 +120,11 @@ class DIAYNAgent(nn.Module):
     """`name.key` -> CPU tensor for the named sub-networks: the layout of a bundle's
     weights.safetensors (uses.frozen.load_prefixed reads it back)."""
     # copies: the weights are views into flat buffers, which safetensors would refuse as shared memory
-    return {f"{name}.{key}": value.detach().to("cpu", copy=True)
-            for name in names for key, value in getattr(self, name).state_dict().items()}  # fmt: skip
+    return {
+      f"{name}.{key}": value.detach().to("cpu", copy=True)
+      for name in names
+      for key, value in getattr(self, name).state_dict().items()
+    }
 
   def optimizer_state(self) -> dict:
     state = {

@@ -75,8 +75,15 @@ def discriminator_loss(discriminator: nn.Module, features: torch.Tensor, skill: 
 
 
 @torch.no_grad()
-def soft_bootstrap(actor, critic_target, x_next: torch.Tensor, terminated: torch.Tensor, alpha: torch.Tensor,
-                   gamma: float, noise: torch.Tensor) -> torch.Tensor:  # fmt: skip
+def soft_bootstrap(
+  actor,
+  critic_target,
+  x_next: torch.Tensor,
+  terminated: torch.Tensor,
+  alpha: torch.Tensor,
+  gamma: float,
+  noise: torch.Tensor,
+) -> torch.Tensor:
   """gamma * (1 - terminated) * V(s', z), V the soft value of the target critic under the policy."""
   next_action, next_logp = actor.sample(x_next, noise)
   q1, q2 = critic_target(x_next, next_action)
@@ -92,8 +99,15 @@ def critic_loss(
   return loss, weighted_mean(q1.detach(), weights), weighted_mean(reward.detach(), weights)
 
 
-def actor_loss(actor, critic, x: torch.Tensor, weights: torch.Tensor, log_alpha: torch.Tensor, target_entropy: float,
-               noise: torch.Tensor):  # fmt: skip
+def actor_loss(
+  actor,
+  critic,
+  x: torch.Tensor,
+  weights: torch.Tensor,
+  log_alpha: torch.Tensor,
+  target_entropy: float,
+  noise: torch.Tensor,
+):
   """(the actor's loss, the policy's entropy, alpha's loss, alpha's gradient in log alpha).
 
   log_alpha is detached here; alpha's gradient is returned rather than back-propagated, so its

@@ -45,8 +45,13 @@ def _fuses_relu(x: torch.Tensor) -> bool:
   autograd, no autocast, not compiled). 16384 x 256 float32 activations took a 7.7 us ReLU kernel
   per layer of a collection step on an H100, a pass over memory that the product's epilogue does
   while its outputs are in registers."""
-  return (x.is_cuda and x.dim() == 2 and not torch.is_grad_enabled() and not torch.is_autocast_enabled(x.device.type)
-          and not torch.compiler.is_compiling())  # fmt: skip
+  return (
+    x.is_cuda
+    and x.dim() == 2
+    and not torch.is_grad_enabled()
+    and not torch.is_autocast_enabled(x.device.type)
+    and not torch.compiler.is_compiling()
+  )
 
 
 def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu: bool) -> torch.Tensor:
@@ -56,8 +61,9 @@ def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu: boo
   return torch.relu(y) if relu else y
 
 
-def aligned_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, align: bool | None = None,
-                   relu: bool = False) -> torch.Tensor:  # fmt: skip
+def aligned_linear(
+  x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, align: bool | None = None, relu: bool = False
+) -> torch.Tensor:
   """x @ weight.T + bias (then a ReLU, with `relu`) through cuBLAS's aligned kernels: the input's
   features (on CUDA) and the outputs (when compiled) zero-padded to multiples of 8, with zero
   weights alike; the same product."""

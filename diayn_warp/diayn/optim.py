@@ -47,8 +47,10 @@ class FlatParameters:
     # read-only zeros: the padding's gradient, and the gradient of a parameter that got none
     self._zeros = torch.zeros(max(p.numel() for p in self.params) + _ALIGN, dtype=first.dtype, device=first.device)
     ends = [*self.offsets[1:], total]
-    self._pads = [self._zeros[: end - o - p.numel()] if end - o > p.numel() else None
-                  for p, o, end in zip(self.params, self.offsets, ends)]  # fmt: skip
+    self._pads = [
+      self._zeros[: end - o - p.numel()] if end - o > p.numel() else None
+      for p, o, end in zip(self.params, self.offsets, ends)
+    ]
     with torch.no_grad():
       for p, view in zip(self.params, self.views(self.buffer)):
         view.copy_(p)
@@ -69,14 +71,19 @@ class FlatParameters:
     torch.cat(pieces, out=out)
 
   def same_layout(self, other: FlatParameters) -> bool:
-    return (self.offsets == other.offsets and self.buffer.shape == other.buffer.shape
-            and [p.shape for p in self.params] == [p.shape for p in other.params])  # fmt: skip
+    return (
+      self.offsets == other.offsets
+      and self.buffer.shape == other.buffer.shape
+      and [p.shape for p in self.params] == [p.shape for p in other.params]
+    )
 
   def check_bound(self) -> None:
     base, size = self.buffer.data_ptr(), self.buffer.element_size()
     if any(p.data_ptr() != base + size * o for p, o in zip(self.params, self.offsets)):
-      raise RuntimeError("the parameters no longer live in their flat buffer (a module .to() or a parameter replaced "
-                         "after the optimizer was built): build the optimizer after moving the network")  # fmt: skip
+      raise RuntimeError(
+        "the parameters no longer live in their flat buffer (a module .to() or a parameter replaced "
+        "after the optimizer was built): build the optimizer after moving the network"
+      )
 
 
 class FlatAdam(torch.optim.Optimizer):
@@ -95,14 +102,30 @@ class FlatAdam(torch.optim.Optimizer):
   per network and step.
   """
 
-  def __init__(self, params, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
-               warp_kernel: bool | None = None):  # fmt: skip
+  def __init__(
+    self,
+    params,
+    lr: float = 1e-3,
+    betas: tuple[float, float] = (0.9, 0.999),
+    eps: float = 1e-8,
+    warp_kernel: bool | None = None,
+  ):
     """warp_kernel: step with the Warp kernels (default on CUDA) or with torch ops on the flat
     buffers (default on the CPU, where Warp's kernels run on one thread and torch's on all)."""
     params = list(params)
     # torch.optim.Adam's group keys, so either optimizer loads the other's state_dict
-    defaults = dict(lr=lr, betas=tuple(betas), eps=eps, weight_decay=0.0, amsgrad=False, maximize=False, foreach=None,
-                    capturable=False, differentiable=False, fused=None)  # fmt: skip
+    defaults = dict(
+      lr=lr,
+      betas=tuple(betas),
+      eps=eps,
+      weight_decay=0.0,
+      amsgrad=False,
+      maximize=False,
+      foreach=None,
+      capturable=False,
+      differentiable=False,
+      fused=None,
+    )
     super().__init__(params, defaults)
     if len(self.param_groups) != 1:
       raise ValueError("FlatAdam takes one parameter group")
@@ -113,8 +136,17 @@ class FlatAdam(torch.optim.Optimizer):
     self._coef = torch.zeros(2, dtype=torch.float32, device=buffer.device)
     self.warp_kernel = buffer.is_cuda if warp_kernel is None else warp_kernel
     self._wp_device = warp_device(buffer.device)
-    self._arrays = {name: wp.from_torch(t) for name, t in (("param", buffer), ("grad", self._grad), ("exp_avg", self._exp_avg),
-                                                           ("exp_avg_sq", self._exp_avg_sq), ("step", self._step), ("coef", self._coef))}  # fmt: skip
+    self._arrays = {
+      name: wp.from_torch(t)
+      for name, t in (
+        ("param", buffer),
+        ("grad", self._grad),
+        ("exp_avg", self._exp_avg),
+        ("exp_avg_sq", self._exp_avg_sq),
+        ("step", self._step),
+        ("coef", self._coef),
+      )
+    }
     self._target: FlatParameters | None = None
     self._target_array = self._arrays["param"]  # the kernel's target: itself (untouched at tau 0) until track()
     self._tau = 0.0
@@ -180,9 +212,14 @@ class FlatAdam(torch.optim.Optimizer):
       return  # torch's Adam counts its own steps
     group = self.param_groups[0]
     beta1, beta2 = group["betas"]
-    wp.launch(kernels.adam_coefficients, 1, inputs=[float(group["lr"]), float(beta1), float(beta2)],
-              outputs=[self._arrays["step"], self._arrays["coef"]], device=self._wp_device,
-              stream=launch_stream(self.flat.buffer.device))  # fmt: skip
+    wp.launch(
+      kernels.adam_coefficients,
+      1,
+      inputs=[float(group["lr"]), float(beta1), float(beta2)],
+      outputs=[self._arrays["step"], self._arrays["coef"]],
+      device=self._wp_device,
+      stream=launch_stream(self.flat.buffer.device),
+    )
     self._coefficients_pending = True
 
   def forget_begun_step(self) -> None:
@@ -210,11 +247,24 @@ class FlatAdam(torch.optim.Optimizer):
     self.begin_step()
     count, ptrs, starts, sizes = self._grad_segments()
     a = self._arrays
-    wp.launch(kernels.adam_update, self.flat.buffer.numel(),
-              inputs=[float(beta1), float(beta2), float(group["eps"]), self._tau, count,
-                      kernels.adam_grad_ptrs(*ptrs), kernels.adam_grad_ints(*starts), kernels.adam_grad_ints(*sizes), a["coef"]],
-              outputs=[a["param"], a["exp_avg"], a["exp_avg_sq"], self._target_array],
-              device=self._wp_device, stream=launch_stream(self.flat.buffer.device))  # fmt: skip
+    wp.launch(
+      kernels.adam_update,
+      self.flat.buffer.numel(),
+      inputs=[
+        float(beta1),
+        float(beta2),
+        float(group["eps"]),
+        self._tau,
+        count,
+        kernels.adam_grad_ptrs(*ptrs),
+        kernels.adam_grad_ints(*starts),
+        kernels.adam_grad_ints(*sizes),
+        a["coef"],
+      ],
+      outputs=[a["param"], a["exp_avg"], a["exp_avg_sq"], self._target_array],
+      device=self._wp_device,
+      stream=launch_stream(self.flat.buffer.device),
+    )
     self._coefficients_pending = False
     return loss
 
@@ -246,5 +296,19 @@ class FlatAdam(torch.optim.Optimizer):
   def _torch_step(self, lr: float, beta1: float, beta2: float, eps: float) -> None:
     """torch's fused Adam on the flat buffers: on the CPU one multi-threaded pass (on CUDA its
     65536-element chunks are what the Warp kernel avoids)."""
-    adam([self.flat.buffer], [self._grad], [self._exp_avg], [self._exp_avg_sq], [], [self._step.view(())], fused=True,
-         amsgrad=False, beta1=beta1, beta2=beta2, lr=lr, weight_decay=0.0, eps=eps, maximize=False)  # fmt: skip
+    adam(
+      [self.flat.buffer],
+      [self._grad],
+      [self._exp_avg],
+      [self._exp_avg_sq],
+      [],
+      [self._step.view(())],
+      fused=True,
+      amsgrad=False,
+      beta1=beta1,
+      beta2=beta2,
+      lr=lr,
+      weight_decay=0.0,
+      eps=eps,
+      maximize=False,
+    )

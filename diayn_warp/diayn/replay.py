@@ -66,8 +66,10 @@ class ReplayBuffer:
 
   def _split(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
     """Column views of a [n, width] block: [n, dim] for vectors, [n] for scalars."""
-    return {key: rows[:, start] if width is None else rows[:, start : start + width]
-            for key, (start, width) in self._columns.items()}  # fmt: skip
+    return {
+      key: rows[:, start] if width is None else rows[:, start : start + width]
+      for key, (start, width) in self._columns.items()
+    }
 
   @property
   def nbytes(self) -> int:
@@ -86,17 +88,38 @@ class ReplayBuffer:
     if n > self.capacity:
       raise ValueError(f"a batch of {n} rows does not fit a replay buffer of {self.capacity}")
     # Each column is read where it lies (a view, any strides) by one kernel: no packed copy first.
-    vectors = [wp.from_torch(rows[key].reshape(n, width).to(torch.float32))
-               for key, (_, width) in self._columns.items() if width is not None]  # fmt: skip
+    vectors = [
+      wp.from_torch(rows[key].reshape(n, width).to(torch.float32))
+      for key, (_, width) in self._columns.items()
+      if width is not None
+    ]
     flags = [wp.from_torch(_as_flags(rows[key].reshape(n)), dtype=wp.bool) for key in FLAGS]
     reward = rows["reward"].reshape(n).to(torch.float32) if "reward" in self._columns else self._no_reward
     skills = rows["skill"].reshape(n).to(torch.int32)  # the env's skills are int32 already: no kernel
     stream = launch_stream(self.device)
-    wp.launch(kernels.scatter_transitions, (n, self.rows.shape[1]),
-              inputs=[self.capacity, self._wp_ptr, *vectors, *flags, wp.from_torch(reward), wp.from_torch(skills, dtype=wp.int32)],
-              outputs=[self._wp_rows, self._wp_skills], device=self._wp_device, stream=stream)  # fmt: skip
-    wp.launch(kernels.advance_replay, 1, inputs=[n, self.capacity], outputs=[self._wp_ptr, self._wp_size],
-              device=self._wp_device, stream=stream)  # fmt: skip
+    wp.launch(
+      kernels.scatter_transitions,
+      (n, self.rows.shape[1]),
+      inputs=[
+        self.capacity,
+        self._wp_ptr,
+        *vectors,
+        *flags,
+        wp.from_torch(reward),
+        wp.from_torch(skills, dtype=wp.int32),
+      ],
+      outputs=[self._wp_rows, self._wp_skills],
+      device=self._wp_device,
+      stream=stream,
+    )
+    wp.launch(
+      kernels.advance_replay,
+      1,
+      inputs=[n, self.capacity],
+      outputs=[self._wp_ptr, self._wp_size],
+      device=self._wp_device,
+      stream=stream,
+    )
 
   def count(self, n: int) -> None:
     """The host half of `add`: advance the host mirrors by n rows written on the device."""
@@ -108,9 +131,14 @@ class ReplayBuffer:
     draws = torch.randint(0, DRAW_LIMIT, (batch_size,), dtype=torch.int64, device=self.device)
     rows = torch.empty(batch_size, self.rows.shape[1], dtype=torch.float32, device=self.device)
     skills = torch.empty(batch_size, dtype=torch.int64, device=self.device)
-    wp.launch(kernels.gather_replay_rows, rows.shape, inputs=[wp.from_torch(draws, dtype=wp.int64), self._wp_size, self._wp_rows, self._wp_skills],
-              outputs=[wp.from_torch(rows), wp.from_torch(skills, dtype=wp.int64)], device=self._wp_device,
-              stream=launch_stream(self.device))  # fmt: skip
+    wp.launch(
+      kernels.gather_replay_rows,
+      rows.shape,
+      inputs=[wp.from_torch(draws, dtype=wp.int64), self._wp_size, self._wp_rows, self._wp_skills],
+      outputs=[wp.from_torch(rows), wp.from_torch(skills, dtype=wp.int64)],
+      device=self._wp_device,
+      stream=launch_stream(self.device),
+    )
     return {**self._split(rows), "skill": skills}
 
   def state_dict(self, own: bool = False) -> dict:

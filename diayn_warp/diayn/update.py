@@ -33,8 +33,16 @@ from diayn_warp.diayn.skills import policy_input
 
 Streams = Literal["side", "single"]
 SIDE_STREAMS = ("actor", "disc", "target")
-METRICS = ("loss/critic", "loss/actor", "loss/alpha", "loss/discriminator", "train/reward", "train/entropy",
-           "train/disc_accuracy", "train/q")  # fmt: skip
+METRICS = (
+  "loss/critic",
+  "loss/actor",
+  "loss/alpha",
+  "loss/discriminator",
+  "train/reward",
+  "train/entropy",
+  "train/disc_accuracy",
+  "train/q",
+)
 
 
 def eager_stages(agent) -> dict:
@@ -62,8 +70,14 @@ def eager_stages(agent) -> dict:
     with autocast():
       return losses.discriminator_loss(agent.discriminator, disc_x, skill, weights)
 
-  return {"inputs": inputs, "critic_targets": critic_targets, "critic_q": critic_q, "critic_loss": losses.critic_loss,
-          "actor": actor, "disc": disc}  # fmt: skip
+  return {
+    "inputs": inputs,
+    "critic_targets": critic_targets,
+    "critic_q": critic_q,
+    "critic_loss": losses.critic_loss,
+    "actor": actor,
+    "disc": disc,
+  }
 
 
 def compiled_stages(agent, backend: str = "inductor", autotune: bool = False, inductor: dict | None = None) -> dict:
@@ -85,8 +99,10 @@ def compiled_stages(agent, backend: str = "inductor", autotune: bool = False, in
     # a setting that an older torch (pyproject allows >= 2.4) lacks is left out, not an error
     ours = {"combo_kernels": True, "max_autotune_gemm": autotune}
     options = {**{key: value for key, value in ours.items() if hasattr(inductor_config, key)}, **(inductor or {})}
-  return {name: torch.compile(fn, backend=backend, dynamic=False, fullgraph=True, options=options)
-          for name, fn in eager_stages(agent).items()}  # fmt: skip
+  return {
+    name: torch.compile(fn, backend=backend, dynamic=False, fullgraph=True, options=options)
+    for name, fn in eager_stages(agent).items()
+  }
 
 
 def _has_triton() -> bool:
@@ -142,8 +158,9 @@ class UpdateSchedule:
       self._side = tuple(torch.cuda.Stream(device, priority=self.priorities.get(name, 0)) for name in SIDE_STREAMS)
     return self._side
 
-  def run(self, agent, batch: dict[str, torch.Tensor], update_discriminator: bool = True,
-          sums: torch.Tensor | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
+  def run(
+    self, agent, batch: dict[str, torch.Tensor], update_discriminator: bool = True, sums: torch.Tensor | None = None
+  ) -> dict[str, torch.Tensor]:
     """One update (DIAYNAgent.update says what it takes and returns)."""
     stages, skill = agent.stages, batch["skill"]
     log_alpha = agent.log_alpha.detach()  # a view: its readers run before alpha's step on their stream
@@ -157,8 +174,11 @@ class UpdateSchedule:
     if sequential:
       actor_stream = None
     side = [s for s in (actor_stream, disc_stream, target_stream) if s is not None]
-    stepped = [opt for opt in (agent.critic_opt, agent.actor_opt, agent.alpha_opt, agent.disc_opt if update_discriminator else None)
-               if opt is not None]  # fmt: skip
+    stepped = [
+      opt
+      for opt in (agent.critic_opt, agent.actor_opt, agent.alpha_opt, agent.disc_opt if update_discriminator else None)
+      if opt is not None
+    ]
     for stream in side:
       stream.wait_stream(main)
     try:
