@@ -5,8 +5,12 @@ loads without torch or warp."""
 
 import importlib
 
-_WHERE = {"TrainConfig": "diayn_warp.train.config", "Runner": "diayn_warp.train.runner",
-          "RunResult": "diayn_warp.train.runner", "train": "diayn_warp.train.runner"}  # fmt: skip
+_WHERE = {
+  "TrainConfig": "diayn_warp.train.config",
+  "Runner": "diayn_warp.train.runner",
+  "RunResult": "diayn_warp.train.runner",
+  "train": "diayn_warp.train.runner",
+}
 
 __all__ = ["RunResult", "Runner", "TrainConfig", "train"]
 

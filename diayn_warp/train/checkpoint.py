@@ -173,8 +173,12 @@ def env_steps_of(path: pathlib.Path) -> int:
   return int(_NAME.search(pathlib.Path(path).name).group(1))
 
 
-def load(path: pathlib.Path, device, needs: tuple[str, ...] = EXPORT_KEYS,
-         fix: str = "pass a step_*.pt file written by diayn-warp train") -> dict:  # fmt: skip
+def load(
+  path: pathlib.Path,
+  device,
+  needs: tuple[str, ...] = EXPORT_KEYS,
+  fix: str = "pass a step_*.pt file written by diayn-warp train",
+) -> dict:
   """A checkpoint written by diayn-warp train, with the entries `needs` names; `fix` ends the error
   an unreadable one gets."""
   try:

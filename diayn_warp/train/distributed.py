@@ -65,8 +65,10 @@ class Ranks:
   def check_device(self, requested: str | None) -> None:
     """A --device the command line may give: under torchrun each process takes cuda:LOCAL_RANK."""
     if self.spread and requested is not None and re.fullmatch(r"cuda:\d+", requested):
-      raise ValueError(f"--device {requested}: each of torchrun's processes uses the GPU of its LOCAL_RANK; "
-                       "pass --device cuda (or leave it out), and CUDA_VISIBLE_DEVICES to choose a host's GPUs")  # fmt: skip
+      raise ValueError(
+        f"--device {requested}: each of torchrun's processes uses the GPU of its LOCAL_RANK; "
+        "pass --device cuda (or leave it out), and CUDA_VISIBLE_DEVICES to choose a host's GPUs"
+      )
 
   def device(self, resolved: str) -> str:
     """This process's device for a run resolved to `resolved` ('cpu', 'cuda' or 'cuda:N')."""
@@ -74,8 +76,10 @@ class Ranks:
       return resolved
     count = torch.cuda.device_count()
     if self.local_rank >= count:
-      raise ValueError(f"LOCAL_RANK {self.local_rank}: this host has {count} CUDA device(s); start at most {count} "
-                       "processes on it (torchrun --nproc-per-node)")  # fmt: skip
+      raise ValueError(
+        f"LOCAL_RANK {self.local_rank}: this host has {count} CUDA device(s); start at most {count} "
+        "processes on it (torchrun --nproc-per-node)"
+      )
     torch.cuda.set_device(self.local_rank)  # what NCCL and torch take "cuda" to be in this process
     return f"cuda:{self.local_rank}"
 
@@ -128,8 +132,10 @@ class Ranks:
     for rank, other in enumerate(every):
       differ = [name for name, a, b in zip(names, every[0].tolist(), other.tolist()) if a != b]
       if differ:
-        raise RuntimeError(f"after {updates:,} updates the weights of rank {rank} differ from rank 0's ({', '.join(differ[:3])}"
-                           f"{', ...' if len(differ) > 3 else ''}): a bug in keeping the processes alike; please report it")  # fmt: skip
+        raise RuntimeError(
+          f"after {updates:,} updates the weights of rank {rank} differ from rank 0's ({', '.join(differ[:3])}"
+          f"{', ...' if len(differ) > 3 else ''}): a bug in keeping the processes alike; please report it"
+        )
 
   # ------------------------------------------------------------------------- host agreements
   def any(self, *values: int) -> list[int]:
@@ -274,12 +280,15 @@ def join(environ=os.environ) -> Ranks:
     try:
       dist.init_process_group(backend, init_method="env://", rank=rank, world_size=size)
     except (RuntimeError, ValueError) as exc:
-      raise ValueError(f"cannot join the run as rank {rank} of {size} ({one_line(exc, 200)}); launch with torchrun "
-                       "(docs/distributed.md)") from None  # fmt: skip
+      raise ValueError(
+        f"cannot join the run as rank {rank} of {size} ({one_line(exc, 200)}); launch with torchrun "
+        "(docs/distributed.md)"
+      ) from None
     atexit.register(_leave)
   elif (dist.get_rank(), dist.get_world_size()) != (rank, size):
     raise ValueError(
-      f"torch.distributed is set up as rank {dist.get_rank()} of {dist.get_world_size()}, not RANK={rank} of WORLD_SIZE={size}"
+      f"torch.distributed is set up as rank {dist.get_rank()} of {dist.get_world_size()}, "
+      f"not RANK={rank} of WORLD_SIZE={size}"
     )
   control = dist.new_group(backend="gloo")
   _joined = Ranks(rank, size, local_rank, values["LOCAL_WORLD_SIZE"] or size, control)

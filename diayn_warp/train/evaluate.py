@@ -40,8 +40,14 @@ def skill_means(x: torch.Tensor, world_skill: torch.Tensor, k: int) -> torch.Ten
   return sums / torch.bincount(world_skill, minlength=k).view(-1, *[1] * (x.dim() - 1))
 
 
-def movement_metrics(start: torch.Tensor, end: torch.Tensor, x_velocity: torch.Tensor, world_skill: torch.Tensor,
-                     k: int, moving: MovingRule) -> dict:  # fmt: skip
+def movement_metrics(
+  start: torch.Tensor,
+  end: torch.Tensor,
+  x_velocity: torch.Tensor,
+  world_skill: torch.Tensor,
+  k: int,
+  moving: MovingRule,
+) -> dict:
   """Per skill its mean x-velocity and end distance (the norm of its rollouts' mean end - start
   displacement, the end of eval/per_skill_end_xy), and over the skills: how many move by the env's
   rule, the x-velocity span, how many end >= FAR_DISTANCE from the start and in how many octants
@@ -63,8 +69,18 @@ def movement_metrics(start: torch.Tensor, end: torch.Tensor, x_velocity: torch.T
 
 
 class Evaluator:
-  def __init__(self, env_name: str, agent: DIAYNAgent, episodes_per_skill: int, steps: int, device: str, seed: int,
-               max_episode_steps: int, include_xy: bool | None, use_graph: bool = True):  # fmt: skip
+  def __init__(
+    self,
+    env_name: str,
+    agent: DIAYNAgent,
+    episodes_per_skill: int,
+    steps: int,
+    device: str,
+    seed: int,
+    max_episode_steps: int,
+    include_xy: bool | None,
+    use_graph: bool = True,
+  ):
     self.agent = agent
     self.num_skills = agent.num_skills
     self.steps = steps

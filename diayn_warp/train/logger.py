@@ -84,9 +84,11 @@ def movement_line(record: dict, moving: MovingRule) -> str | None:
     return None
   k = len(record["eval/per_skill_x_velocity"])
   far, octants = record["eval/far_skills"], record["eval/far_skill_octants"]
-  return (f"moving skills {record['eval/moving_skills']} of {k} ({moving.describe()})   "
-          f"mean x-velocity {record['eval/x_velocity_min']:.2f} .. {record['eval/x_velocity_max']:.2f} m/s   "
-          f"{far} ending >= {FAR_DISTANCE:g} m away, in {octants} of 8 octants")  # fmt: skip
+  return (
+    f"moving skills {record['eval/moving_skills']} of {k} ({moving.describe()})   "
+    f"mean x-velocity {record['eval/x_velocity_min']:.2f} .. {record['eval/x_velocity_max']:.2f} m/s   "
+    f"{far} ending >= {FAR_DISTANCE:g} m away, in {octants} of 8 octants"
+  )
 
 
 def summary(record: dict, run_dir: pathlib.Path, moving: MovingRule) -> str:
@@ -98,10 +100,12 @@ def summary(record: dict, run_dir: pathlib.Path, moving: MovingRule) -> str:
     # both over every invocation of the run (a resume goes on)
     f"env steps {record['env_steps']:,}  updates {record['updates']:,}  "
     f"wall {record.get('wall_s', record['time_s']):.0f} s (training loop {record['time_s']:.0f} s)",
-    f"discriminator accuracy {record['eval/accuracy']:.3f} (normalized {record['eval/accuracy_normalized']:.3f}) over {k} skills",
+    f"discriminator accuracy {record['eval/accuracy']:.3f} "
+    f"(normalized {record['eval/accuracy_normalized']:.3f}) over {k} skills",
     f"I(S;Z) >= {record['eval/mi_bound_nats']:.3f} nats ({record['eval/mi_bound_fraction']:.0%} of log K)",
     f"effective skills {record['eval/effective_skills']:.1f}   x-y cells visited {record['eval/coverage_cells']}",
-    f"alpha {record['alpha']:.4f}   env steps/s {record['perf/env_steps_per_s']:,.0f}   updates/s {record['perf/updates_per_s']:,.1f}",
+    f"alpha {record['alpha']:.4f}   env steps/s {record['perf/env_steps_per_s']:,.0f}   "
+    f"updates/s {record['perf/updates_per_s']:,.1f}",
   ]
   movement = movement_line(record, moving)
   if movement:

@@ -65,8 +65,10 @@ def check_fits(parts: dict[str, tuple[int, str]], device: str, free: int | None)
   if free is None or total <= free:
     return
   label, (size, flags) = max(parts.items(), key=lambda part: part[1][0])
-  raise ValueError(f"this run needs about {_gib(total)} on {device}, more than the {_gib(free)} free (its {label} "
-                   f"{_gib(size)}): lower {flags}")  # fmt: skip
+  raise ValueError(
+    f"this run needs about {_gib(total)} on {device}, more than the {_gib(free)} free (its {label} "
+    f"{_gib(size)}): lower {flags}"
+  )
 
 
 def _gib(size: float) -> str:

@@ -27,8 +27,9 @@ class RunLock:
     run_dir.mkdir(parents=True, exist_ok=True)
     before = os.stat(self.path) if self.path.exists() else None
     self._before = (before, self._text() if before else "")  # what release(undo=True) puts back
-    self._lock = filelock.FileLock(self.path, timeout=0, thread_local=False, preserve_lock_file=True,
-                                   on_acquired=_name_the_holder)  # fmt: skip
+    self._lock = filelock.FileLock(
+      self.path, timeout=0, thread_local=False, preserve_lock_file=True, on_acquired=_name_the_holder
+    )
     try:
       self._lock.acquire()
     except filelock.Timeout:

@@ -119,8 +119,9 @@ class Runner:
     cpu_threads.use_for(cfg.device, cfg.torch_threads)  # beside Warp's single-threaded CPU kernels
     torch.manual_seed(ranks.seed(cfg.seed))  # each rank its own replay draws and update noise
     np.random.seed(ranks.seed(cfg.seed))
-    env_kwargs = dict(name=cfg.env, device=cfg.device, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps,
-                      include_xy=cfg.include_xy)  # fmt: skip
+    env_kwargs = dict(
+      name=cfg.env, device=cfg.device, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps, include_xy=cfg.include_xy
+    )
     first_world = ranks.first_world(cfg.worlds)  # this rank's worlds' streams among the run's
     # A one-world env sizes a world and the features: the run's parts are checked against the free
     # memory before thousands of worlds are allocated (or the out-of-memory killer ends the run).
@@ -131,9 +132,17 @@ class Runner:
     self.env = BatchedEnv(num_worlds=cfg.worlds, use_graph=cfg.env_graph, first_world=first_world, **env_kwargs)
     env = self.env
     self.agent = DIAYNAgent(
-      env.obs_dim, env.act_dim, cfg.skills, self.features, env.action_low, env.action_high, cfg.sac, cfg.disc,
-      env.torch_device, bf16=cfg.bf16,
-    )  # fmt: skip
+      env.obs_dim,
+      env.act_dim,
+      cfg.skills,
+      self.features,
+      env.action_low,
+      env.action_high,
+      cfg.sac,
+      cfg.disc,
+      env.torch_device,
+      bf16=cfg.bf16,
+    )
     if cfg.compile_update:
       self.agent.stages = self.agent.compiled_stages(autotune=cfg.compile_autotune)
     self.skills = SkillSampler(env, cfg.skills, cfg.seed)
@@ -144,9 +153,16 @@ class Runner:
     self.evaluator = None  # rank 0 evaluates for the run
     if ranks.main:
       self.evaluator = Evaluator(
-        cfg.env, self.agent, cfg.eval_episodes_per_skill, cfg.eval_steps, cfg.device, offset_seed(cfg.seed, 7919),
-        cfg.max_episode_steps, cfg.include_xy, cfg.env_graph,
-      )  # fmt: skip
+        cfg.env,
+        self.agent,
+        cfg.eval_episodes_per_skill,
+        cfg.eval_steps,
+        cfg.device,
+        offset_seed(cfg.seed, 7919),
+        cfg.max_episode_steps,
+        cfg.include_xy,
+        cfg.env_graph,
+      )
     self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)
     self.action_high = torch.as_tensor(env.action_high, device=env.torch_device)
     self.env_steps = 0
@@ -195,12 +211,22 @@ class Runner:
     # steps reach --learning-starts.
     last_env_steps = self.last_env_steps
     if cfg.learning_starts > last_env_steps:
-      log.warning("--learning-starts %d > the run's %d env steps (--steps %d, rounded up to whole steps of %d worlds): "
-                  "no gradient update will run, and the skills stay untrained",
-                  cfg.learning_starts, last_env_steps, cfg.steps, step)  # fmt: skip
+      log.warning(
+        "--learning-starts %d > the run's %d env steps (--steps %d, rounded up to whole steps of %d worlds): "
+        "no gradient update will run, and the skills stay untrained",
+        cfg.learning_starts,
+        last_env_steps,
+        cfg.steps,
+        step,
+      )
     if last_env_steps != cfg.steps:  # the progress bar counts to this total, not past --steps
-      log.info("--steps %s runs %s env steps: whole steps of all %d worlds (%s of each)", f"{cfg.steps:,}",
-               f"{last_env_steps:,}", step, f"{last_env_steps // step:,}")  # fmt: skip
+      log.info(
+        "--steps %s runs %s env steps: whole steps of all %d worlds (%s of each)",
+        f"{cfg.steps:,}",
+        f"{last_env_steps:,}",
+        step,
+        f"{last_env_steps // step:,}",
+      )
     write_text(run_dir / "config.json", json.dumps(cfg.to_json(), indent=2))
     self.logger = RunLogger(run_dir)
     if resume_from is not None:
@@ -240,9 +266,16 @@ class Runner:
     env.launch_step()
     next_feat = self.features.extract(env.final_obs, env.final_com_xy)
     rows = dict(
-      obs=obs, next_obs=env.final_obs, feat=feat, next_feat=next_feat, action=env.action, skill=self.skills.skill,
-      terminated=env.terminated, truncated=env.truncated, valid=~env.unstable,
-    )  # fmt: skip
+      obs=obs,
+      next_obs=env.final_obs,
+      feat=feat,
+      next_feat=next_feat,
+      action=env.action,
+      skill=self.skills.skill,
+      terminated=env.terminated,
+      truncated=env.truncated,
+      valid=~env.unstable,
+    )
     if cfg.disc.reward_at_collection:
       rows["reward"] = agent.reward(next_feat if cfg.disc.on == "next_state" else feat, self.skills.skill)
     self.replay.write(**rows)
@@ -296,8 +329,14 @@ class Runner:
   # ------------------------------------------------------------------------------ the loop
   def train(self) -> RunResult:
     cfg, main = self.cfg, self.ranks.main
-    bar = tqdm.tqdm(total=self.last_env_steps, initial=self.env_steps, unit="step", unit_scale=True,
-                    disable=not (cfg.progress and main), dynamic_ncols=True)  # fmt: skip
+    bar = tqdm.tqdm(
+      total=self.last_env_steps,
+      initial=self.env_steps,
+      unit="step",
+      unit_scale=True,
+      disable=not (cfg.progress and main),
+      dynamic_ncols=True,
+    )
     # Ctrl-C: finish this step, then checkpoint below. The run is let go however the loop ends (a
     # notebook that caught a second Ctrl-C can resume it in the same process).
     with self._lock or contextlib.nullcontext(), self._stop, bar:
@@ -425,9 +464,12 @@ class Runner:
     if eta > self.ETA_WARN_ABOVE_S and not self.cfg.time_limit:
       step = self._step_size
       hour = max(step, int(rate * 3600) // step * step)
-      tqdm.tqdm.write(f"warning: at {rate:,.0f} env steps/s this run's {self.last_env_steps:,} env steps take about "
-                      f"{_duration(eta)} on {self.cfg.device}; for about an hour pass --steps {hour} (or --time-limit "
-                      f"SECONDS, which stops with a checkpoint that --resume continues)", file=sys.stderr)  # fmt: skip
+      tqdm.tqdm.write(
+        f"warning: at {rate:,.0f} env steps/s this run's {self.last_env_steps:,} env steps take about "
+        f"{_duration(eta)} on {self.cfg.device}; for about an hour pass --steps {hour} (or --time-limit "
+        f"SECONDS, which stops with a checkpoint that --resume continues)",
+        file=sys.stderr,
+      )
 
   def _out_of_time(self) -> bool:
     if self.cfg.time_limit is not None and time.perf_counter() - self._created >= self.cfg.time_limit:
@@ -594,8 +636,10 @@ def _same_world_size(path: pathlib.Path, saved: int, size: int) -> None:
   """A run resumes with as many processes as it was trained with: each has its worlds, replay and streams."""
   if saved != size:
     how = "diayn-warp train --resume (one process)" if saved == 1 else f"torchrun and {saved} processes in all"
-    raise ValueError(f"{path} was written by a run of {saved} process{'es' if saved > 1 else ''}, and this one has {size}: "
-                     f"resume it with {how}")  # fmt: skip
+    raise ValueError(
+      f"{path} was written by a run of {saved} process{'es' if saved > 1 else ''}, and this one has {size}: "
+      f"resume it with {how}"
+    )
 
 
 def _rank_states(state: dict) -> list[dict]:
@@ -618,20 +662,28 @@ def _resumed(
   done = checkpoint.env_steps_of(resume_from)
   # Checked against --steps as given: a run's own total may be a few steps short of its last checkpoint.
   if command.steps is not None and command.steps < done:
-    raise ValueError(f"--steps {command.steps} is fewer than the {done:,} env steps {run_dir} has run: pass more to continue "
-                     f"it, or export it as it is (diayn-warp export {run_dir} --out NAME.skills)")  # fmt: skip
+    raise ValueError(
+      f"--steps {command.steps} is fewer than the {done:,} env steps {run_dir} has run: pass more to continue "
+      f"it, or export it as it is (diayn-warp export {run_dir} --out NAME.skills)"
+    )
   resumed = saved.resumed_by(command, given)  # a refused command gets its error alone
   older = checkpoint.checkpoints(run_dir)[:-1]
-  fix = (f"move it out of {resume_from.parent} to resume from {older[-1].name}, the one before it" if older
-         else "no older checkpoint is left to resume from: start a new run")  # fmt: skip
+  fix = (
+    f"move it out of {resume_from.parent} to resume from {older[-1].name}, the one before it"
+    if older
+    else "no older checkpoint is left to resume from: start a new run"
+  )
   # Read now, before the build: a truncated or empty checkpoint is refused before config.json is
   # rewritten or a TensorBoard events file started. On the host: every entry is copied into what the
   # run allocates (a saved replay loaded onto the GPU would sit beside the buffer it fills).
   state = checkpoint.load(resume_from, "cpu", checkpoint.RESUME_KEYS, fix)
   _same_world_size(resume_from, int(state.get("world_size", 1)), size)  # its per-rank parts: _rank_states
   if filled:  # the run may have used other values for them
-    log.warning("%s lacks %s (saved by an older diayn-warp): the run continues with this version's defaults",
-                run_dir / "config.json", ", ".join(filled))  # fmt: skip
+    log.warning(
+      "%s lacks %s (saved by an older diayn-warp): the run continues with this version's defaults",
+      run_dir / "config.json",
+      ", ".join(filled),
+    )
   return resumed, run_dir, resume_from, state
 
 
