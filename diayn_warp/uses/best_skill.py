@@ -27,8 +27,15 @@ def best_skill(cfg: BestSkillConfig, path: pathlib.Path | None = None) -> dict:
   skills = FrozenSkills.load(cfg.bundle, device)
   k = skills.num_skills
   env_name = task_env_name(cfg.task, skills.env_name)
-  env = make_env(skills, k * cfg.episodes, device, env_name, cfg.seed, max_episode_steps=cfg.steps,
-                 sized_by="--episodes (per skill) or --steps")  # fmt: skip
+  env = make_env(
+    skills,
+    k * cfg.episodes,
+    device,
+    env_name,
+    cfg.seed,
+    max_episode_steps=cfg.steps,
+    sized_by="--episodes (per skill) or --steps",
+  )
   task = make_task(cfg.task, env)
   if announce:
     print(f"best-skill: ranking {k} skills on {cfg.task}, writing to {path}", flush=True)
@@ -43,10 +50,19 @@ def best_skill(cfg: BestSkillConfig, path: pathlib.Path | None = None) -> dict:
   order = torch.argsort(mean, descending=True).tolist()
   # A success rate only where the task has a goal to meet (a v5 reward or +x velocity has none).
   success = (lambda z: float(result.success[world_skill == z].float().mean())) if task.has_success else (lambda z: None)
-  rows = [{"rank": i + 1, "skill": z, "mean_return": float(mean[z]), "std_return": float(std[z]),
-           "success_rate": success(z)} for i, z in enumerate(order)]  # fmt: skip
-  report = {"bundle": str(cfg.bundle), "task": cfg.task, "env": env_name, "episodes_per_skill": cfg.episodes,
-            "steps": steps, "best_skill": order[0], "ranking": rows}  # fmt: skip
+  rows = [
+    {"rank": i + 1, "skill": z, "mean_return": float(mean[z]), "std_return": float(std[z]), "success_rate": success(z)}
+    for i, z in enumerate(order)
+  ]
+  report = {
+    "bundle": str(cfg.bundle),
+    "task": cfg.task,
+    "env": env_name,
+    "episodes_per_skill": cfg.episodes,
+    "steps": steps,
+    "best_skill": order[0],
+    "ranking": rows,
+  }
   write_text(path, json.dumps(report, indent=2))
   print(f"task {cfg.task} on {env_name}: {k} skills x {cfg.episodes} episodes of {steps} steps")
   print("rank  skill  mean return    std" + ("  success" if task.has_success else ""))

@@ -80,8 +80,17 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     return of.augment(env_obs) if cfg.from_scratch else env_obs.clone()
 
   obs_dim = env.obs_dim + (task.obs_dim if cfg.from_scratch else 0)
-  agent = DIAYNAgent(obs_dim, env.act_dim, frozen.num_skills, features, env.action_low, env.action_high,
-                     trained.sac, DiscriminatorConfig(hidden=trained.disc.hidden), env.torch_device)  # fmt: skip
+  agent = DIAYNAgent(
+    obs_dim,
+    env.act_dim,
+    frozen.num_skills,
+    features,
+    env.action_low,
+    env.action_high,
+    trained.sac,
+    DiscriminatorConfig(hidden=trained.disc.hidden),
+    env.torch_device,
+  )
   if not cfg.from_scratch:
     loaded = ("actor",) if cfg.fresh_critics else ("actor", "critic", "critic_target")
     load_agent_weights(agent, frozen.library, loaded, env.torch_device)
@@ -91,8 +100,10 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   z = cfg.skill
   if z is None:
     print(f"finetune: {name} on {cfg.task}, writing to {run}", flush=True)
-    z = best_skill(BestSkillConfig(cfg.bundle, cfg.task, device=device, seed=cfg.seed, progress=cfg.progress),
-                   path=run / "best_skill.json")["best_skill"]  # fmt: skip
+    z = best_skill(
+      BestSkillConfig(cfg.bundle, cfg.task, device=device, seed=cfg.seed, progress=cfg.progress),
+      path=run / "best_skill.json",
+    )["best_skill"]
   else:
     print(f"finetune: {name} on {cfg.task}, writing to {run}", flush=True)
   replay = ReplayBuffer(rows, obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True)
@@ -112,14 +123,27 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     stale.unlink(missing_ok=True)
   # The policy's skill input must be this skill: from scratch, only its row of the first layer learns.
   critics = "fresh" if cfg.from_scratch or cfg.fresh_critics else "bundle"
-  facts = {"task": cfg.task, "env": env_name, "skill": z, "from_scratch": cfg.from_scratch, "critics": critics,
-           "obs": f"env observation ({env.obs_dim})" + (f" + task observation ({task.obs_dim})" if cfg.from_scratch else "")}  # fmt: skip
+  facts = {
+    "task": cfg.task,
+    "env": env_name,
+    "skill": z,
+    "from_scratch": cfg.from_scratch,
+    "critics": critics,
+    "obs": f"env observation ({env.obs_dim})" + (f" + task observation ({task.obs_dim})" if cfg.from_scratch else ""),
+  }
 
   def evaluate(env_steps: int) -> dict:
     r = rollout(eval_env, policy, eval_skill, eval_task, eval_env.max_episode_steps, offset_seed(cfg.seed, 1))
     measures = {key: float(value.float().mean()) for key, value in r.metrics.items()}  # hurdles cleared...
-    record = {"env_steps": env_steps, "eval_return": float(r.returns.mean()), "success": float(r.success.float().mean()),
-              "skill": z, "from_scratch": cfg.from_scratch, "critics": critics, **measures}  # fmt: skip
+    record = {
+      "env_steps": env_steps,
+      "eval_return": float(r.returns.mean()),
+      "success": float(r.success.float().mean()),
+      "skill": z,
+      "from_scratch": cfg.from_scratch,
+      "critics": critics,
+      **measures,
+    }
     with curve_path.open("a") as f:
       f.write(json.dumps(record) + "\n")
     _save_weights(agent, weights_path, {**facts, "env_steps": env_steps})
@@ -141,8 +165,18 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
       reward = task.reward()
       # For finished worlds the task part is already the next episode's (a small bias at time limits).
       next_obs = agent_obs(env.final_obs, task)
-      replay.add(obs=obs, next_obs=next_obs, feat=obs[:, : env.obs_dim], next_feat=env.final_obs, action=action, skill=skill,
-                 terminated=env.terminated, truncated=env.truncated, valid=~env.unstable, reward=reward)  # fmt: skip
+      replay.add(
+        obs=obs,
+        next_obs=next_obs,
+        feat=obs[:, : env.obs_dim],
+        next_feat=env.final_obs,
+        action=action,
+        skill=skill,
+        terminated=env.terminated,
+        truncated=env.truncated,
+        valid=~env.unstable,
+        reward=reward,
+      )
       env_steps += worlds
       bar.update(min(worlds, steps - bar.n))
       if env_steps >= cfg.learning_starts and replay.size >= cfg.batch_size:
@@ -158,15 +192,23 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     from diayn_warp.bundle.graphs import PolicyGraph, export_onnx  # onnx and its exporter only when needed
 
     with atomic_path(policy_path) as tmp:
-      export_onnx(PolicyGraph(agent.to("cpu")), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), ["obs", "skill"],
-                   ["action", "mean", "log_std"], tmp, {"diayn_warp.finetuned": {**facts, "env_steps": env_steps}})  # fmt: skip
+      export_onnx(
+        PolicyGraph(agent.to("cpu")),
+        (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)),
+        ["obs", "skill"],
+        ["action", "mean", "log_std"],
+        tmp,
+        {"diayn_warp.finetuned": {**facts, "env_steps": env_steps}},
+      )
   kind = (
     "from scratch" if cfg.from_scratch else f"from skill {z}" + (" with fresh critics" if cfg.fresh_critics else "")
   )
   extra = "".join(f", {key.replace('_', ' ')} {curve[-1][key]:.2f}" for key in eval_task.metrics())
-  print(f"{cfg.task} {kind}: eval return {curve[0]['eval_return']:.2f} at start -> {curve[-1]['eval_return']:.2f} "
-        f"after {env_steps:,} env steps{extra}{'' if env_steps >= steps else ' (stopped early)'}; curve {curve_path}, "
-        f"weights {weights_path}, policy {policy_path}")  # fmt: skip
+  print(
+    f"{cfg.task} {kind}: eval return {curve[0]['eval_return']:.2f} at start -> {curve[-1]['eval_return']:.2f} "
+    f"after {env_steps:,} env steps{extra}{'' if env_steps >= steps else ' (stopped early)'}; curve {curve_path}, "
+    f"weights {weights_path}, policy {policy_path}"
+  )
   return curve
 
 

@@ -32,15 +32,17 @@ class FrozenSkills:
     lib = SkillLibrary.load(path)
     cfg = training_config(lib)
     in_dim = lib.obs_dim + lib.num_skills
-    actor = Actor(in_dim, lib.act_dim, cfg.sac.hidden, lib.action_low, lib.action_high,
-                  (cfg.sac.log_std_min, cfg.sac.log_std_max))  # fmt: skip
+    actor = Actor(
+      in_dim, lib.act_dim, cfg.sac.hidden, lib.action_low, lib.action_high, (cfg.sac.log_std_min, cfg.sac.log_std_max)
+    )
     discriminator = Discriminator(lib.feat_dim, lib.num_skills, cfg.disc.hidden, cfg.disc.normalize)
     weights = load_weights(lib)
     load_prefixed(actor, weights, "actor")
     load_prefixed(discriminator, weights, "discriminator")
     device = torch.device(device)
-    return cls(lib, actor.to(device).eval().requires_grad_(False),
-               discriminator.to(device).eval().requires_grad_(False), device)  # fmt: skip
+    return cls(
+      lib, actor.to(device).eval().requires_grad_(False), discriminator.to(device).eval().requires_grad_(False), device
+    )
 
   @property
   def num_skills(self) -> int:
@@ -60,8 +62,10 @@ class FrozenSkills:
     action = self.actor.deterministic(self.policy_input(obs, skill))
     if noise > 0:
       action = action + noise * torch.randn(action.shape, device=action.device, generator=generator)
-      action = torch.max(torch.min(action, self.actor.action_bias + self.actor.action_scale),
-                         self.actor.action_bias - self.actor.action_scale)  # fmt: skip
+      action = torch.max(
+        torch.min(action, self.actor.action_bias + self.actor.action_scale),
+        self.actor.action_bias - self.actor.action_scale,
+      )
     return action
 
   def env_kwargs(self) -> dict:

@@ -78,8 +78,15 @@ class HRLTrainer:
         ended |= env.done
       obs.append(o), skills.append(z), rewards.append(window), dones.append(ended | ~alive), valid.append(alive.clone())
       alive &= ~ended
-    return {"obs": torch.stack(obs), "skill": torch.stack(skills), "reward": torch.stack(rewards),
-            "done": torch.stack(dones), "valid": torch.stack(valid), "success": success, "metrics": metrics}  # fmt: skip
+    return {
+      "obs": torch.stack(obs),
+      "skill": torch.stack(skills),
+      "reward": torch.stack(rewards),
+      "done": torch.stack(dones),
+      "valid": torch.stack(valid),
+      "success": success,
+      "metrics": metrics,
+    }
 
   def _sample(self, obs: torch.Tensor) -> torch.Tensor:
     return torch.distributions.Categorical(logits=self.meta(obs)).sample()
@@ -155,23 +162,37 @@ class HRLTrainer:
         batch = self.episode(self._sample)
         stats = self.update(batch)
         done += 1
-        record = {"iteration": done, "return": float(batch["reward"].sum(0).mean()),
-                  "success": float(batch["success"].float().mean()), **stats}  # fmt: skip
+        record = {
+          "iteration": done,
+          "return": float(batch["reward"].sum(0).mean()),
+          "success": float(batch["success"].float().mean()),
+          **stats,
+        }
         with curve.open("a") as f:
           f.write(json.dumps(record) + "\n")
         bar.update()
         bar.set_postfix(ret=f"{record['return']:.2f}")
       bar.set_description("evaluating")
-      result = {"task": cfg.task, "k": cfg.k, "worlds": self.env.num_worlds, "iterations": done,
-                "interrupted": done < cfg.iterations, "algorithm": "PPO", **self.evaluate()}  # fmt: skip
+      result = {
+        "task": cfg.task,
+        "k": cfg.k,
+        "worlds": self.env.num_worlds,
+        "iterations": done,
+        "interrupted": done < cfg.iterations,
+        "algorithm": "PPO",
+        **self.evaluate(),
+      }
       self.save(run, result)
     if result["interrupted"]:
       print(f"interrupted after {done} of {cfg.iterations} iterations; meta-controller saved in {run}")
     parts = []
     for who, label in _CONTROLLERS.items():
       mine = {key[len(who) + 1 :]: value for key, value in result.items() if key.startswith(who + "_")}
-      figures = [f"{key.replace('_', ' ')} {value:.2f}" for key, value in mine.items()
-                 if key != "success" or self.task.has_success]  # fmt: skip
+      figures = [
+        f"{key.replace('_', ' ')} {value:.2f}"
+        for key, value in mine.items()
+        if key != "success" or self.task.has_success
+      ]
       parts.append(f"{label}: " + ", ".join(figures))
     print("; ".join(parts) + f"; written to {run}")
     return result
@@ -184,9 +205,15 @@ class HRLTrainer:
 
     meta = self.meta.to("cpu").eval()
     bundle = pathlib.Path(self.cfg.bundle).resolve()
-    facts = {"diayn_warp.meta_controller": {"k": self.cfg.k, "num_skills": self.skills.num_skills, "task": self.cfg.task,
-                                            "obs": f"env observation ({self.env.obs_dim}) + task observation ({self.task.obs_dim})"},
-             "diayn_warp.bundle_manifest_sha256": _sha(self.skills.library.path / "manifest.json")}  # fmt: skip
+    facts = {
+      "diayn_warp.meta_controller": {
+        "k": self.cfg.k,
+        "num_skills": self.skills.num_skills,
+        "task": self.cfg.task,
+        "obs": f"env observation ({self.env.obs_dim}) + task observation ({self.task.obs_dim})",
+      },
+      "diayn_warp.bundle_manifest_sha256": _sha(self.skills.library.path / "manifest.json"),
+    }
     with atomic_path(run / "meta_controller.onnx") as tmp:
       export_onnx(meta, (torch.zeros(2, self.meta_obs_dim),), ["obs"], ["logits"], tmp, facts)
     onnx.checker.check_model(str(run / "meta_controller.onnx"))

@@ -26,8 +26,16 @@ class Rollout:
 
 
 @torch.no_grad()
-def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, task: Task, steps: int,
-            seed: int = 0, noise: float = 0.0, progress: str | None = None) -> Rollout:  # fmt: skip
+def rollout(
+  env: BatchedEnv,
+  skills: FrozenSkills,
+  world_skill: torch.Tensor,
+  task: Task,
+  steps: int,
+  seed: int = 0,
+  noise: float = 0.0,
+  progress: str | None = None,
+) -> Rollout:
   """Run each world's skill for one episode of up to `steps` env steps (deterministic + noise);
   `progress`: a progress bar of the steps with this description."""
   env.reset(seed=seed)
@@ -63,8 +71,15 @@ def rollout(env: BatchedEnv, skills: FrozenSkills, world_skill: torch.Tensor, ta
   return Rollout(world_skill, returns, success, obs_trace, xy_trace, lengths, metrics)
 
 
-def make_env(skills: FrozenSkills, num_worlds: int, device: str, env_name: str | None = None, seed: int = 0,
-             max_episode_steps: int | None = None, sized_by: str = "--worlds") -> BatchedEnv:  # fmt: skip
+def make_env(
+  skills: FrozenSkills,
+  num_worlds: int,
+  device: str,
+  env_name: str | None = None,
+  seed: int = 0,
+  max_episode_steps: int | None = None,
+  sized_by: str = "--worlds",
+) -> BatchedEnv:
   """The bundle's env with `num_worlds` worlds (episodes of `max_episode_steps`, default the bundle's),
   once they and their rollout traces of an episode fit the device's free memory; a ValueError names
   `sized_by` (the flags that set them) if they do not."""

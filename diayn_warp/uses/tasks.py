@@ -218,8 +218,10 @@ def make_task(name: str, env: BatchedEnv) -> Task:
 def _check_skills_fit(task: str, skills_env: str) -> None:
   env_name = TASKS[task][0]
   if not _runs_skills_of(env_name, skills_env):
-    raise ValueError(f"task {task!r} runs on env {env_name!r}, but the skills were trained on {skills_env!r}; "
-                     f"choose one of: {', '.join(task_names(skills_env))}")  # fmt: skip
+    raise ValueError(
+      f"task {task!r} runs on env {env_name!r}, but the skills were trained on {skills_env!r}; "
+      f"choose one of: {', '.join(task_names(skills_env))}"
+    )
 
 
 def task_env_name(name: str, skills_env: str) -> str:
