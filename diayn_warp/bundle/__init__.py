@@ -8,12 +8,20 @@ The names below load their submodule on first use, so that loading weights does 
 import importlib
 
 _WHERE = {
-  "DiscriminatorGraph": "graphs", "PolicyGraph": "graphs", "export_onnx": "graphs",
-  "agent_from_state": "load", "load_agent_weights": "load", "load_prefixed": "load", "load_weights": "load",
+  "DiscriminatorGraph": "graphs",
+  "PolicyGraph": "graphs",
+  "export_onnx": "graphs",
+  "agent_from_state": "load",
+  "load_agent_weights": "load",
+  "load_prefixed": "load",
+  "load_weights": "load",
   "training_config": "load",
-  "canonical_safetensors": "writer", "check_bundle_out": "writer", "export": "writer", "obs_clip": "writer",
+  "canonical_safetensors": "writer",
+  "check_bundle_out": "writer",
+  "export": "writer",
+  "obs_clip": "writer",
   "write_bundle": "writer",
-}  # fmt: skip
+}
 __all__ = sorted(_WHERE)
 
 

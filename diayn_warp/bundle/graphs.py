@@ -106,9 +106,15 @@ def export_onnx(module: nn.Module, args: tuple, inputs: list[str], outputs: list
   with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
     warnings.simplefilter("ignore")
     program = torch.onnx.export(
-      module.eval(), args, None, input_names=inputs, output_names=outputs,
-      dynamic_shapes={name: {0: batch} for name in inputs}, opset_version=schema.OPSET, dynamo=True,
-    )  # fmt: skip
+      module.eval(),
+      args,
+      None,
+      input_names=inputs,
+      output_names=outputs,
+      dynamic_shapes={name: {0: batch} for name in inputs},
+      opset_version=schema.OPSET,
+      dynamo=True,
+    )
   for q, level in zip(quiet, levels):
     q.setLevel(level)
   model = program.model_proto

@@ -27,8 +27,10 @@ def load_prefixed(module: torch.nn.Module, weights: dict[str, torch.Tensor], pre
   try:  # modules upgrade older layouts themselves (TwinQ: schema-1 critics)
     module.load_state_dict(tensors)
   except RuntimeError as exc:
-    raise ValueError(f"weights.safetensors: the {prefix!r} tensors do not match this diayn-warp's network "
-                     f"({one_line(exc)}); re-export the bundle with this version") from None  # fmt: skip
+    raise ValueError(
+      f"weights.safetensors: the {prefix!r} tensors do not match this diayn-warp's network "
+      f"({one_line(exc)}); re-export the bundle with this version"
+    ) from None
 
 
 def load_weights(lib: SkillLibrary, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
@@ -48,12 +50,21 @@ def load_agent_weights(agent, lib: SkillLibrary, names: tuple[str, ...], device:
 
 def agent_from_state(state: dict, config: TrainConfig, env_info: dict) -> DIAYNAgent:
   features = FeatureSpec.resolve(config.disc, env_info["obs_names"])
-  agent = DIAYNAgent(len(env_info["obs_names"]), len(env_info["action_low"]), config.skills, features,
-                     np.array(env_info["action_low"]), np.array(env_info["action_high"]), config.sac, config.disc,
-                     "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    len(env_info["obs_names"]),
+    len(env_info["action_low"]),
+    config.skills,
+    features,
+    np.array(env_info["action_low"]),
+    np.array(env_info["action_high"]),
+    config.sac,
+    config.disc,
+    "cpu",
+  )
   try:
     agent.load_state_dict(state["agent"])
   except RuntimeError as exc:  # networks that do not match the checkpoint's own config: a damaged or edited file
-    raise ValueError(f"the checkpoint's networks do not match its config ({one_line(exc)}); export from an unedited "
-                     "checkpoint") from None  # fmt: skip
+    raise ValueError(
+      f"the checkpoint's networks do not match its config ({one_line(exc)}); export from an unedited checkpoint"
+    ) from None
   return agent

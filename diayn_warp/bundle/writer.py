@@ -108,9 +108,13 @@ def _versions() -> dict:
   import diayn_warp
 
   return {
-    "diayn_warp": diayn_warp.__version__, "mujoco": mujoco.__version__, "mujoco_warp": mujoco_warp.__version__,
-    "warp": warp.__version__, "torch": torch.__version__, "onnx": onnx.__version__,
-  }  # fmt: skip
+    "diayn_warp": diayn_warp.__version__,
+    "mujoco": mujoco.__version__,
+    "mujoco_warp": mujoco_warp.__version__,
+    "warp": warp.__version__,
+    "torch": torch.__version__,
+    "onnx": onnx.__version__,
+  }
 
 
 def _per_skill(record: dict, k: int) -> list[dict]:
@@ -118,12 +122,20 @@ def _per_skill(record: dict, k: int) -> list[dict]:
   vel = record.get("eval/per_skill_x_velocity") or [None] * k
   end = record.get("eval/per_skill_end_xy") or [None] * k
   distance = record.get("eval/per_skill_end_distance") or [None] * k
-  return [{"skill": z, "accuracy": acc[z], "x_velocity": vel[z], "end_xy": end[z], "end_distance": distance[z]}
-          for z in range(k)]  # fmt: skip
+  return [
+    {"skill": z, "accuracy": acc[z], "x_velocity": vel[z], "end_xy": end[z], "end_distance": distance[z]}
+    for z in range(k)
+  ]
 
 
-def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record: dict, out: str | os.PathLike,
-                 training: dict | None = None) -> pathlib.Path:  # fmt: skip
+def write_bundle(
+  agent: DIAYNAgent,
+  env_info: dict,
+  config: TrainConfig,
+  record: dict,
+  out: str | os.PathLike,
+  training: dict | None = None,
+) -> pathlib.Path:
   """Write NAME.skills/ (a directory) or NAME.skills.zip atomically; returns the path."""
   out = pathlib.Path(out)
   check_bundle_out(out)
@@ -132,11 +144,16 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
   k, obs_dim, feat = agent.num_skills, agent.obs_dim, agent.features
   clip = obs_clip(env_info)
   key_facts = {
-    "diayn_warp.schema_version": SCHEMA_VERSION, "diayn_warp.env": env_info["name"], "diayn_warp.num_skills": k,
-    "diayn_warp.obs_dim": obs_dim, "diayn_warp.act_dim": agent.act_dim,
-    "diayn_warp.action_low": env_info["action_low"], "diayn_warp.action_high": env_info["action_high"],
-    "diayn_warp.discriminator": {"on": config.disc.on, **feat.to_json()}, "diayn_warp.obs_clip": clip,
-  }  # fmt: skip
+    "diayn_warp.schema_version": SCHEMA_VERSION,
+    "diayn_warp.env": env_info["name"],
+    "diayn_warp.num_skills": k,
+    "diayn_warp.obs_dim": obs_dim,
+    "diayn_warp.act_dim": agent.act_dim,
+    "diayn_warp.action_low": env_info["action_low"],
+    "diayn_warp.action_high": env_info["action_high"],
+    "diayn_warp.discriminator": {"on": config.disc.on, **feat.to_json()},
+    "diayn_warp.obs_clip": clip,
+  }
   with writable_folder(out.parent):
     out.parent.mkdir(parents=True, exist_ok=True)
   staging.remove_stale(out.parent, BUNDLE_FILES)  # a killed export's
@@ -144,9 +161,13 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
     tmp = stage / "bundle"
     tmp.mkdir()
     export_onnx(
-      PolicyGraph(agent, clip), (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)), list(POLICY_INPUTS),
-      list(POLICY_OUTPUTS), tmp / POLICY, key_facts,
-    )  # fmt: skip
+      PolicyGraph(agent, clip),
+      (torch.zeros(2, obs_dim), torch.zeros(2, dtype=torch.int64)),
+      list(POLICY_INPUTS),
+      list(POLICY_OUTPUTS),
+      tmp / POLICY,
+      key_facts,
+    )
     export_onnx(
       DiscriminatorGraph(agent, clip),
       (torch.zeros(2, feat.dim),),
@@ -162,18 +183,38 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
       "schema": SCHEMA,
       "schema_version": SCHEMA_VERSION,
       "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-      "env": {k2: env_info[k2] for k2 in ("name", "gym_id", "mjcf_sha256", "frame_skip", "timestep", "control_dt",
-                                          "max_episode_steps", "include_xy")},  # fmt: skip
+      "env": {
+        k2: env_info[k2]
+        for k2 in (
+          "name",
+          "gym_id",
+          "mjcf_sha256",
+          "frame_skip",
+          "timestep",
+          "control_dt",
+          "max_episode_steps",
+          "include_xy",
+        )
+      },
       "observation": {"dim": obs_dim, "names": env_info["obs_names"], "indices": list(range(obs_dim)), "clip": clip},
-      "action": {"dim": agent.act_dim, "names": env_info["action_names"], "low": env_info["action_low"],
-                 "high": env_info["action_high"]},  # fmt: skip
+      "action": {
+        "dim": agent.act_dim,
+        "names": env_info["action_names"],
+        "low": env_info["action_low"],
+        "high": env_info["action_high"],
+      },
       "skills": {"count": k, "prior": [1.0 / k] * k},
       "discriminator": {"on": config.disc.on, "input": feat.to_json(), "dtypes": DISCRIMINATOR_DTYPES},
-      "policy": {"inputs": {"obs": ["batch", obs_dim], "skill": ["batch"]},
-                 "outputs": {"action": ["batch", agent.act_dim], "mean": ["batch", agent.act_dim],
-                             "log_std": ["batch", agent.act_dim]},
-                 "dtypes": POLICY_DTYPES,
-                 "sampling": "action = low + (high - low) * (tanh(mean + exp(log_std) * eps) + 1) / 2, eps ~ N(0, I)"},
+      "policy": {
+        "inputs": {"obs": ["batch", obs_dim], "skill": ["batch"]},
+        "outputs": {
+          "action": ["batch", agent.act_dim],
+          "mean": ["batch", agent.act_dim],
+          "log_std": ["batch", agent.act_dim],
+        },
+        "dtypes": POLICY_DTYPES,
+        "sampling": "action = low + (high - low) * (tanh(mean + exp(log_std) * eps) + 1) / 2, eps ~ N(0, I)",
+      },
       "training": {"config": config.to_json(), **(training or {})},
       "metrics": {
         "summary": {key: v for key, v in record.items() if isinstance(v, (int, float))},
@@ -181,7 +222,7 @@ def write_bundle(agent: DIAYNAgent, env_info: dict, config: TrainConfig, record:
       },
       "versions": _versions(),
       "files": {name: _sha256(tmp / name) for name in MODEL_FILES},
-    }  # fmt: skip
+    }
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
     for f in tmp.iterdir():  # safetensors writes 0600; a bundle is meant to be shared
       os.chmod(f, FILE_MODE)
@@ -246,8 +287,9 @@ def _not_a_bundle_we_wrote(out: pathlib.Path) -> str | None:
   extra = sorted(set(names) - set(BUNDLE_FILES))
   if extra:
     where = "members" if zipped else "files"
-    return (f"holds {_listed(extra)} besides a bundle's {where} ({', '.join(BUNDLE_FILES)}), and an export replaces it "
-            "whole")  # fmt: skip
+    return (
+      f"holds {_listed(extra)} besides a bundle's {where} ({', '.join(BUNDLE_FILES)}), and an export replaces it whole"
+    )
   if not zipped:
     odd = sorted(name for name in names if not stat.S_ISREG(os.lstat(out / name).st_mode))
     if odd:  # a folder or link named like a bundle file
@@ -325,19 +367,29 @@ def _export_bundle(source: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
       f"{source}: its manifest has no observation.names, which a new export needs; export from its run directory"
     )
   config = training_config(lib)
-  env_info = {**m["env"], "obs_names": m["observation"]["names"], "action_names": m["action"]["names"],
-              "action_low": m["action"]["low"], "action_high": m["action"]["high"]}  # fmt: skip
+  env_info = {
+    **m["env"],
+    "obs_names": m["observation"]["names"],
+    "action_names": m["action"]["names"],
+    "action_low": m["action"]["low"],
+    "action_high": m["action"]["high"],
+  }
   if "clip" in m["observation"]:
     env_info["obs_clip"] = m["observation"]["clip"]
   features = FeatureSpec.resolve(config.disc, env_info["obs_names"])
-  agent = DIAYNAgent(lib.obs_dim, lib.act_dim, lib.num_skills, features, lib.action_low, lib.action_high, config.sac,
-                     config.disc, "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    lib.obs_dim, lib.act_dim, lib.num_skills, features, lib.action_low, lib.action_high, config.sac, config.disc, "cpu"
+  )
   load_agent_weights(agent, lib, ("actor", "critic", "critic_target", "discriminator"))
   metrics = m.get("metrics", {})
   record = dict(metrics.get("summary", {}))
   rows = metrics.get("per_skill", [])
-  for key, column in (("accuracy", "eval/per_skill_accuracy"), ("x_velocity", "eval/per_skill_x_velocity"),
-                      ("end_xy", "eval/per_skill_end_xy"), ("end_distance", "eval/per_skill_end_distance")):  # fmt: skip
+  for key, column in (
+    ("accuracy", "eval/per_skill_accuracy"),
+    ("x_velocity", "eval/per_skill_x_velocity"),
+    ("end_xy", "eval/per_skill_end_xy"),
+    ("end_distance", "eval/per_skill_end_distance"),
+  ):
     if len(rows) == lib.num_skills and all(isinstance(r, dict) and r.get(key) is not None for r in rows):
       record[column] = [r[key] for r in rows]
   training = {k: v for k, v in m["training"].items() if k != "config"}
