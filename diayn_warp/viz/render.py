@@ -32,11 +32,18 @@ def resolve_bundle(source: str | pathlib.Path) -> pathlib.Path:
 
 
 @torch.no_grad()
-def record_states(frozen: FrozenSkills, skills: list[int], steps: int, device: str, seed: int, episodes: int = 1,
-                  progress: bool = False):  # fmt: skip
+def record_states(
+  frozen: FrozenSkills, skills: list[int], steps: int, device: str, seed: int, episodes: int = 1, progress: bool = False
+):
   """qpos, qvel [T, n, *] and com_xy [T, n, 2] of deterministic rollouts; world w runs skills[w % len]."""
-  env = make_env(frozen, len(skills) * episodes, device, seed=seed, max_episode_steps=steps,
-                 sized_by="--steps, or fewer skills or episodes")  # fmt: skip
+  env = make_env(
+    frozen,
+    len(skills) * episodes,
+    device,
+    seed=seed,
+    max_episode_steps=steps,
+    sized_by="--steps, or fewer skills or episodes",
+  )
   z = torch.tensor(skills * episodes, device=env.torch_device)
   qpos, qvel, xy = [], [], []
   ended = torch.zeros(env.num_worlds, dtype=torch.bool, device=env.torch_device)
@@ -101,8 +108,9 @@ def _renderer(mujoco, model, width: int, height: int):
   try:
     return mujoco.Renderer(model, height=height, width=width)
   except mujoco.FatalError as exc:  # the GL backend's framebuffer size limit
-    raise ValueError(f"--width {width} --height {height}: no offscreen framebuffer of that size ({exc}); "
-                     "render smaller frames") from None  # fmt: skip
+    raise ValueError(
+      f"--width {width} --height {height}: no offscreen framebuffer of that size ({exc}); render smaller frames"
+    ) from None
 
 
 def even_light(model) -> None:
@@ -134,8 +142,9 @@ def trail(frames: np.ndarray, marks: int = 16) -> np.ndarray:
   return out.round().astype(np.uint8)
 
 
-def render_frames(model, qpos: np.ndarray, qvel: np.ndarray, width: int, height: int, camera, desc: str,
-                  progress: bool = True) -> np.ndarray:  # fmt: skip
+def render_frames(
+  model, qpos: np.ndarray, qvel: np.ndarray, width: int, height: int, camera, desc: str, progress: bool = True
+) -> np.ndarray:
   """Frames [T, H, W, 3] of one world's states; the renderer is closed before returning."""
   import mujoco
 
@@ -159,8 +168,16 @@ def write_video(path: pathlib.Path, frames: np.ndarray, fps: int) -> None:
 
   with atomic_path(path) as tmp:
     # macro_block_size=1: no resizing to multiples of 16; yuv420p (even sizes, checked) plays in every browser.
-    with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", macro_block_size=1,
-                            pixelformat="yuv420p", output_params=["-movflags", "+faststart"]) as writer:  # fmt: skip
+    with imageio.get_writer(
+      tmp,
+      format="FFMPEG",
+      mode="I",
+      fps=fps,
+      codec="libx264",
+      macro_block_size=1,
+      pixelformat="yuv420p",
+      output_params=["-movflags", "+faststart"],
+    ) as writer:
       for frame in frames:
         writer.append_data(frame)
     if tmp.stat().st_size == 0:  # imageio does not raise when ffmpeg fails; nothing empty is put in place
@@ -225,8 +242,14 @@ def render(cfg: RenderConfig, folder: pathlib.Path | None = None) -> dict[str, p
   bad = [z for z in skills if not 0 <= z < frozen.num_skills]
   if bad:
     raise ValueError(f"--skills must lie in [0, {frozen.num_skills}) (got {bad})")
-  env, qpos, qvel, _ = record_states(frozen, skills, cfg.steps or min(frozen.env_kwargs()["max_episode_steps"], 200),
-                                     device, cfg.seed, progress=cfg.progress)  # fmt: skip
+  env, qpos, qvel, _ = record_states(
+    frozen,
+    skills,
+    cfg.steps or min(frozen.env_kwargs()["max_episode_steps"], 200),
+    device,
+    cfg.seed,
+    progress=cfg.progress,
+  )
   # An unknown camera or a size the GL backend refuses fails before any frame, not under a progress bar.
   fixed = _fixed_camera(mujoco, env.mj_model, _camera(mujoco, env.mj_model, cfg.camera))
   if _camera(mujoco, env.mj_model, None) == "top":  # a flat arena seen from above
@@ -238,8 +261,9 @@ def render(cfg: RenderConfig, folder: pathlib.Path | None = None) -> dict[str, p
   fps = cfg.fps or max(1, round(1.0 / env.dt))
   written, tiles = {}, Grid(len(skills), len(qpos), cfg.height, cfg.width)
   for w, z in enumerate(tqdm.tqdm(skills, desc="rendering skills", unit="skill", disable=not cfg.progress)):
-    frames = render_frames(env.mj_model, qpos[:, w], qvel[:, w], cfg.width, cfg.height, cfg.camera, f"skill {z}",
-                           cfg.progress)  # fmt: skip
+    frames = render_frames(
+      env.mj_model, qpos[:, w], qvel[:, w], cfg.width, cfg.height, cfg.camera, f"skill {z}", cfg.progress
+    )
     write_video(out / f"skill_{z:02d}.mp4", frames, fps)
     written[f"skill_{z:02d}"] = out / f"skill_{z:02d}.mp4"
     tiles.add(frames, f"skill {z}")

@@ -22,8 +22,14 @@ from diayn_warp.viz.render import RenderConfig, record_states, render, resolve_b
 log = logging.getLogger(__name__)
 
 # What the page's summary line reads from a record; every record a run logs has them.
-SUMMARY_KEYS = ("env_steps", "updates", "eval/accuracy_normalized", "eval/mi_bound_nats", "eval/mi_bound_fraction",
-                "eval/effective_skills")  # fmt: skip
+SUMMARY_KEYS = (
+  "env_steps",
+  "updates",
+  "eval/accuracy_normalized",
+  "eval/mi_bound_nats",
+  "eval/mi_bound_fraction",
+  "eval/effective_skills",
+)
 
 
 def report(cfg: ReportConfig) -> pathlib.Path:
@@ -46,8 +52,10 @@ def report(cfg: ReportConfig) -> pathlib.Path:
       key for key in SUMMARY_KEYS if not isinstance(record, dict) or not isinstance(record.get(key), (int, float))
     ]
     if missing:
-      raise ValueError(f"{metrics}: line {number} is not a metrics record (no number {missing[0]!r}); pass a run "
-                       "directory written by diayn-warp train")  # fmt: skip
+      raise ValueError(
+        f"{metrics}: line {number} is not a metrics record (no number {missing[0]!r}); pass a run "
+        "directory written by diayn-warp train"
+      )
     records.append(record)
   if not records:
     raise ValueError(f"{metrics} holds no evaluation yet; train longer than one log interval")
@@ -78,8 +86,12 @@ def report(cfg: ReportConfig) -> pathlib.Path:
   videos = {}
   if cfg.videos:
     # The report's own videos (at its size), not over those `diayn-warp render` made.
-    videos = render(RenderConfig(str(bundle), steps=steps, width=cfg.width, height=cfg.height, gl=cfg.gl, device=device,
-                                 progress=cfg.progress), folder=figures / "videos")  # fmt: skip
+    videos = render(
+      RenderConfig(
+        str(bundle), steps=steps, width=cfg.width, height=cfg.height, gl=cfg.gl, device=device, progress=cfg.progress
+      ),
+      folder=figures / "videos",
+    )
   shown, note = _bundle_record(records, frozen, bundle)
   if note:
     log.warning("report: %s", note)
@@ -97,18 +109,23 @@ def _bundle_record(records: list[dict], frozen: FrozenSkills, bundle: pathlib.Pa
   if not isinstance(steps, int) or steps == last["env_steps"]:
     return last, ""
   at_bundle = [r for r in records if r["env_steps"] == steps]
-  note = (f"{bundle} is from {steps:,} env steps and metrics.jsonl runs to {last['env_steps']:,}: the summary, table, "
-          f"plots and videos show the bundle's policy; export the run again to report its latest")  # fmt: skip
+  note = (
+    f"{bundle} is from {steps:,} env steps and metrics.jsonl runs to {last['env_steps']:,}: the summary, table, "
+    f"plots and videos show the bundle's policy; export the run again to report its latest"
+  )
   return (at_bundle[-1] if at_bundle else _as_record(frozen.library.manifest["metrics"])), note
 
 
 def _as_record(metrics: dict) -> dict:
   """A manifest's metrics in the shape of a metrics.jsonl record."""
   rows = metrics.get("per_skill", [])
-  return {**metrics["summary"], "eval/per_skill_accuracy": [r.get("accuracy") for r in rows],
-          "eval/per_skill_x_velocity": [r.get("x_velocity") for r in rows],
-          "eval/per_skill_end_xy": [r.get("end_xy") or [None, None] for r in rows],
-          "eval/per_skill_end_distance": [r.get("end_distance") for r in rows]}  # fmt: skip
+  return {
+    **metrics["summary"],
+    "eval/per_skill_accuracy": [r.get("accuracy") for r in rows],
+    "eval/per_skill_x_velocity": [r.get("x_velocity") for r in rows],
+    "eval/per_skill_end_xy": [r.get("end_xy") or [None, None] for r in rows],
+    "eval/per_skill_end_distance": [r.get("end_distance") for r in rows],
+  }
 
 
 def _rel(run: pathlib.Path, p: pathlib.Path) -> str:
@@ -151,10 +168,14 @@ def _html(run, last: dict, images: dict, videos: dict, frozen: FrozenSkills, not
   rows = "\n".join(
     f"<tr><td>{z}</td><td>{fmt(acc[z])}</td><td>{fmt(vel[z])}</td><td>({fmt(end[z][0])}, {fmt(end[z][1])})</td>"
     f"<td>{fmt(distance[z])}</td><td>{_moves(vel[z], distance[z], moving)}</td>"
-    + (f'<td><video src="{_rel(run, videos[f"skill_{z:02d}"])}" width="160" muted loop controls></video></td>' if f"skill_{z:02d}" in videos else "")
+    + (
+      f'<td><video src="{_rel(run, videos[f"skill_{z:02d}"])}" width="160" muted loop controls></video></td>'
+      if f"skill_{z:02d}" in videos
+      else ""
+    )
     + "</tr>"
     for z in range(k)
-  )  # fmt: skip
+  )
   summary = (
     f"{last['env_steps']:,} env steps, {last['updates']:,} updates; normalized accuracy "
     f"{last['eval/accuracy_normalized']:.3f}, I(S;Z) &ge; {last['eval/mi_bound_nats']:.3f} nats "
