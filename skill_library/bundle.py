@@ -257,25 +257,32 @@ MANIFEST_FIELDS: dict[str | tuple[str, ...], _Field] = {
   "observation.dim": _dim(),
   "observation.names": _list_of("observation.dim", "strings", lambda x, i, m: isinstance(x, str), optional=True),
   # optional: bundles exported before it was recorded lack it (their models clip nothing either)
-  "observation.clip": _list_of("observation.dim", "finite numbers > 0 or nulls",
-                               lambda x, i, m: x is None or (_finite(x) and x > 0), optional=True),
+  "observation.clip": _list_of(
+    "observation.dim", "finite numbers > 0 or nulls", lambda x, i, m: x is None or (_finite(x) and x > 0), optional=True
+  ),
   "action": _object(),
   "action.dim": _dim(),
   "action.low": _list_of("action.dim", "finite numbers", lambda x, i, m: _finite(x)),
-  "action.high": _list_of("action.dim", "finite numbers, each >= its action.low",
-                          lambda x, i, m: _finite(x) and x >= m["action"]["low"][i]),
+  "action.high": _list_of(
+    "action.dim", "finite numbers, each >= its action.low", lambda x, i, m: _finite(x) and x >= m["action"]["low"][i]
+  ),
   "skills": _object(),
   "skills.count": _dim(),
-  "skills.prior": _Field(lambda m: _PRIOR_ENTRIES.want(m) + " that sum to 1",
-                         lambda v, m: _PRIOR_ENTRIES.ok(v, m) and abs(math.fsum(v) - 1) <= 1e-6),
+  "skills.prior": _Field(
+    lambda m: _PRIOR_ENTRIES.want(m) + " that sum to 1",
+    lambda v, m: _PRIOR_ENTRIES.ok(v, m) and abs(math.fsum(v) - 1) <= 1e-6,
+  ),
   "discriminator": _object(),
   "discriminator.on": _one_of("next_state", "state"),
   "discriminator.input": _object(),
   "discriminator.input.kind": _one_of("obs", "xy", "indices"),
   "discriminator.input.dim": _Field(_feature_dim_want, _feature_dim_ok),
-  "discriminator.input.indices": _list_of("discriminator.input.dim", "integers in [0, {obs_dim})",
-                                          lambda x, i, m: _integer(x) and 0 <= x < m["observation"]["dim"],
-                                          when=lambda m: _kind(m) == "indices"),
+  "discriminator.input.indices": _list_of(
+    "discriminator.input.dim",
+    "integers in [0, {obs_dim})",
+    lambda x, i, m: _integer(x) and 0 <= x < m["observation"]["dim"],
+    when=lambda m: _kind(m) == "indices",
+  ),
   # optional: bundles exported before they were stated lack them (their models' types are the same)
   "policy.dtypes": _Field(repr(POLICY_DTYPES), lambda v, m: v == POLICY_DTYPES, optional=True),
   "discriminator.dtypes": _Field(repr(DISCRIMINATOR_DTYPES), lambda v, m: v == DISCRIMINATOR_DTYPES, optional=True),
@@ -286,7 +293,7 @@ MANIFEST_FIELDS: dict[str | tuple[str, ...], _Field] = {
   "metrics": _object(optional=True),  # informative only: `inspect` prints what it finds
   "metrics.summary": _object(optional=True),
   "metrics.per_skill": _Field("a list of objects", _rows, optional=True),
-}  # fmt: skip
+}
 
 
 def _parts(key: str | tuple[str, ...]) -> tuple[str, ...]:
@@ -346,7 +353,8 @@ def read_manifest(folder: pathlib.Path, source: str | os.PathLike | None = None)
   version = manifest.get("schema_version")
   if not _integer(version) or version not in SUPPORTED_SCHEMA_VERSIONS:
     raise BundleError(
-      f"manifest.json: schema_version {version!r} is not supported (this skill_library reads {SUPPORTED_SCHEMA_VERSIONS}); "
+      f"manifest.json: schema_version {version!r} is not supported "
+      f"(this skill_library reads {SUPPORTED_SCHEMA_VERSIONS}); "
       "upgrade skill_library, or export the bundle with a diayn-warp of this version"
     )
   problem = manifest_problem(manifest)
@@ -383,12 +391,15 @@ def check_files(folder: pathlib.Path, manifest: dict) -> None:
 def _model_facts(manifest: dict) -> dict:
   """What export writes into each model's metadata_props, as the manifest states it."""
   return {
-    "diayn_warp.env": manifest["env"]["name"], "diayn_warp.num_skills": manifest["skills"]["count"],
-    "diayn_warp.obs_dim": manifest["observation"]["dim"], "diayn_warp.act_dim": manifest["action"]["dim"],
-    "diayn_warp.action_low": manifest["action"]["low"], "diayn_warp.action_high": manifest["action"]["high"],
+    "diayn_warp.env": manifest["env"]["name"],
+    "diayn_warp.num_skills": manifest["skills"]["count"],
+    "diayn_warp.obs_dim": manifest["observation"]["dim"],
+    "diayn_warp.act_dim": manifest["action"]["dim"],
+    "diayn_warp.action_low": manifest["action"]["low"],
+    "diayn_warp.action_high": manifest["action"]["high"],
     "diayn_warp.discriminator": {"on": manifest["discriminator"]["on"], **manifest["discriminator"]["input"]},
     "diayn_warp.obs_clip": manifest["observation"].get("clip"),
-  }  # fmt: skip
+  }
 
 
 def _check_model_facts(name: str, model, manifest: dict) -> None:
@@ -403,8 +414,10 @@ def _check_model_facts(name: str, model, manifest: dict) -> None:
     except ValueError:
       raise BundleError(f"{name}: metadata {key} is not JSON; {_FIX}") from None
     if baked != stated:
-      raise BundleError(f"{name}: its {key} {_shown(baked)} disagrees with manifest.json's {_shown(stated)}; the manifest "
-                        f"was changed: {_FIX}")  # fmt: skip
+      raise BundleError(
+        f"{name}: its {key} {_shown(baked)} disagrees with manifest.json's {_shown(stated)}; the manifest "
+        f"was changed: {_FIX}"
+      )
 
 
 def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
@@ -429,14 +442,17 @@ def check_onnx(folder: pathlib.Path, manifest: dict) -> None:
       raise BundleError(f"{name}: not a valid ONNX model ({first_line(exc)}); {_FIX}") from None
     external = external_tensors(model)
     if external:
-      raise BundleError(f"{name}: keeps tensor {external[0]!r} in an external file; a bundle's models are "
-                        f"self-contained, so that their sha256s cover every weight: {_FIX}")  # fmt: skip
+      raise BundleError(
+        f"{name}: keeps tensor {external[0]!r} in an external file; a bundle's models are "
+        f"self-contained, so that their sha256s cover every weight: {_FIX}"
+      )
     try:
       onnx.checker.check_model(model)
     except Exception as exc:
       text = first_line(exc)
-      raise BundleError(f"{name}: not a valid ONNX model ({text}); "
-                        f"{UPGRADE if 'higher than the checker' in text else _FIX}") from None  # fmt: skip
+      raise BundleError(
+        f"{name}: not a valid ONNX model ({text}); {UPGRADE if 'higher than the checker' in text else _FIX}"
+      ) from None
     _check_model_facts(name, model, manifest)
     dtypes = POLICY_DTYPES if name == "policy.onnx" else DISCRIMINATOR_DTYPES
     for kind, values, want in (("input", model.graph.input, inputs), ("output", model.graph.output, outputs)):

@@ -52,8 +52,10 @@ def _metrics_lines(metrics: dict) -> list[str]:
   if per_skill and per_skill[0].get("accuracy") is not None:
     lines.append("skill  accuracy  x-velocity  end x-y")
     for row in per_skill:
-      lines.append(f"{_num(row.get('skill'), 'd'):>5}  {_num(row.get('accuracy'), '.3f'):>8}  "
-                   f"{_num(row.get('x_velocity'), '.3f'):>10}  {_xy(row.get('end_xy'))}")  # fmt: skip
+      lines.append(
+        f"{_num(row.get('skill'), 'd'):>5}  {_num(row.get('accuracy'), '.3f'):>8}  "
+        f"{_num(row.get('x_velocity'), '.3f'):>10}  {_xy(row.get('end_xy'))}"
+      )
   return lines
 
 
@@ -105,8 +107,10 @@ def _read_obs(path: str) -> np.ndarray:
     raise ValueError(f"{path}: obs must be numbers (got dtype {dtype}); save a float array with numpy.save")
   declared = math.prod(shape) * dtype.itemsize
   if declared > data_bytes:  # numpy would allocate the declared array (16 TiB for shape (2**40, 4)), then fail
-    raise ValueError(f"{path}: its header declares shape {shape} of {dtype} ({declared:,} bytes), but the file holds "
-                     f"{data_bytes:,} bytes of data; save it again with numpy.save")  # fmt: skip
+    raise ValueError(
+      f"{path}: its header declares shape {shape} of {dtype} ({declared:,} bytes), but the file holds "
+      f"{data_bytes:,} bytes of data; save it again with numpy.save"
+    )
   try:
     obs = np.load(path, allow_pickle=False)
   except (OSError, ValueError, EOFError) as exc:
@@ -163,9 +167,11 @@ def _parser(strict: bool = True) -> tuple[_OneLineErrors, dict[str, _OneLineErro
   sub = parser.add_subparsers(dest="command", required=strict)
   path = {"nargs": None if strict else "?", "help": "NAME.skills directory or NAME.skills.zip"}
   commands = {}
-  for name, summary in (("inspect", "human summary: env, K, dims, per-skill metrics"),
-                        ("verify", "check hashes, ONNX validity, shapes, and the models against weights.safetensors"),
-                        ("run", "print the actions of one skill for observations from a .npy file")):  # fmt: skip
+  for name, summary in (
+    ("inspect", "human summary: env, K, dims, per-skill metrics"),
+    ("verify", "check hashes, ONNX validity, shapes, and the models against weights.safetensors"),
+    ("run", "print the actions of one skill for observations from a .npy file"),
+  ):
     commands[name] = sub.add_parser(name, help=summary, description=summary[0].upper() + summary[1:] + ".")
   for p in commands.values():
     p.add_argument("path", **path)

@@ -39,8 +39,10 @@ def real_array(value, name: str, reader: str = "the model") -> np.ndarray:
     at = tuple(int(i) for i in np.argwhere(~finite)[0])
     if not np.isfinite(given[at]):
       raise ValueError(f"{name} must be finite (entry {at} is {given[at]})")
-    raise ValueError(f"{name} must fit float32, which {reader} reads (entry {at} is {given[at]}, beyond "
-                     f"+-{np.finfo(np.float32).max:.4g})")  # fmt: skip
+    raise ValueError(
+      f"{name} must fit float32, which {reader} reads (entry {at} is {given[at]}, beyond "
+      f"+-{np.finfo(np.float32).max:.4g})"
+    )
   return array
 
 
@@ -51,8 +53,10 @@ def thread_count_problem(threads) -> str | None:
     return "must be an integer >= 1"
   cpus = os.cpu_count() or 1
   if threads > THREADS_PER_CPU * cpus:
-    return (f"must be at most {THREADS_PER_CPU * cpus}, {THREADS_PER_CPU} x this machine's {cpus} CPUs "
-            "(onnxruntime starts every thread it is given; more than the cores only slow it down)")  # fmt: skip
+    return (
+      f"must be at most {THREADS_PER_CPU * cpus}, {THREADS_PER_CPU} x this machine's {cpus} CPUs "
+      "(onnxruntime starts every thread it is given; more than the cores only slow it down)"
+    )
   return None
 
 
@@ -118,8 +122,14 @@ class _BoundBatchOne:
 class SkillLibrary:
   """A loaded, verified bundle: K frozen skills, their policy and their discriminator."""
 
-  def __init__(self, folder: pathlib.Path, manifest: dict, tmp=None, source: str | os.PathLike | None = None,
-               threads: int | None = None):  # fmt: skip
+  def __init__(
+    self,
+    folder: pathlib.Path,
+    manifest: dict,
+    tmp=None,
+    source: str | os.PathLike | None = None,
+    threads: int | None = None,
+  ):
     self.path = folder  # the bundle's files (for a zip: where it was extracted)
     self.source = pathlib.Path(source) if source is not None else folder  # what was loaded: the folder or the zip
     self.manifest = manifest
@@ -261,8 +271,9 @@ class SkillLibrary:
   def _logits(self, features, name: str) -> np.ndarray:
     features = np.atleast_2d(real_array(features, name, "the discriminator"))
     if features.ndim != 2 or features.shape[1] != self.feat_dim or features.shape[0] == 0:
-      raise ValueError(f"{name} must be [batch, {self.feat_dim}] (batch >= 1) or [{self.feat_dim}] "
-                       f"(got shape {features.shape})")  # fmt: skip
+      raise ValueError(
+        f"{name} must be [batch, {self.feat_dim}] (batch >= 1) or [{self.feat_dim}] (got shape {features.shape})"
+      )
     return self._disc.run(["logits"], {"features": features})[0]
 
   def skill_posterior(self, features) -> np.ndarray:

@@ -54,8 +54,10 @@ def _tensor(weights: dict[str, np.ndarray], key: str) -> np.ndarray:
 
 def _linear(name: str, weight: np.ndarray, bias: np.ndarray, x: np.ndarray) -> np.ndarray:
   if weight.ndim != 2 or weight.shape[1] != x.shape[1] or bias.shape != (weight.shape[0],):
-    raise BundleError(f"weights.safetensors: {name} has shape {list(weight.shape)} (bias {list(bias.shape)}), which "
-                      f"does not take the {x.shape[1]} inputs the manifest implies; {_FIX}")  # fmt: skip
+    raise BundleError(
+      f"weights.safetensors: {name} has shape {list(weight.shape)} (bias {list(bias.shape)}), which "
+      f"does not take the {x.shape[1]} inputs the manifest implies; {_FIX}"
+    )
   return x @ weight.T.astype(np.float64) + bias
 
 
@@ -78,14 +80,18 @@ def policy(weights: dict[str, np.ndarray], manifest: dict, obs: np.ndarray, skil
   obs_dim, k = manifest["observation"]["dim"], manifest["skills"]["count"]
   (name, weight, bias), *rest = _layers(weights, "actor.trunk")
   if weight.ndim != 2 or weight.shape[1] != obs_dim + k:
-    raise BundleError(f"weights.safetensors: {name} has shape {list(weight.shape)}, but the policy's input is "
-                      f"{obs_dim} observations and {k} skills wide; {_FIX}")  # fmt: skip
+    raise BundleError(
+      f"weights.safetensors: {name} has shape {list(weight.shape)}, but the policy's input is "
+      f"{obs_dim} observations and {k} skills wide; {_FIX}"
+    )
   # The skill's one-hot column of the first layer, as the ONNX graph's skill table holds it.
   h = np.maximum(_linear(name, weight[:, :obs_dim], bias, obs) + weight[:, obs_dim + skill].T, 0.0)
   for name, weight, bias in rest:
     h = np.maximum(_linear(name, weight, bias, h), 0.0)
-  mean, raw = (_linear(f"actor.{head}.weight", _tensor(weights, f"actor.{head}.weight"),
-                       _tensor(weights, f"actor.{head}.bias"), h) for head in ("mean", "log_std"))  # fmt: skip
+  mean, raw = (
+    _linear(f"actor.{head}.weight", _tensor(weights, f"actor.{head}.weight"), _tensor(weights, f"actor.{head}.bias"), h)
+    for head in ("mean", "log_std")
+  )
   low, high = (np.asarray(manifest["action"][end], dtype=np.float64) for end in ("low", "high"))
   out = {"action": np.tanh(mean) * (high - low) / 2 + (high + low) / 2, "mean": mean}
   sac = manifest["training"]["config"].get("sac")
@@ -107,27 +113,34 @@ def discriminator(weights: dict[str, np.ndarray], manifest: dict, features: np.n
   if "discriminator.feature_mean" in weights:  # trained with disc.normalize: its running statistics
     mean, var = weights["discriminator.feature_mean"], _tensor(weights, "discriminator.feature_var")
     if mean.shape != (h.shape[1],) or var.shape != (h.shape[1],):
-      raise BundleError(f"weights.safetensors: the discriminator's feature statistics have shapes {list(mean.shape)} and "
-                        f"{list(var.shape)}, not the {h.shape[1]} features the manifest states; {_FIX}")  # fmt: skip
+      raise BundleError(
+        f"weights.safetensors: the discriminator's feature statistics have shapes {list(mean.shape)} and "
+        f"{list(var.shape)}, not the {h.shape[1]} features the manifest states; {_FIX}"
+      )
     h = (h - mean) / np.sqrt(var.astype(np.float64) + 1e-8)  # networks.Discriminator.forward
   *hidden, last = _layers(weights, "discriminator.net")
   for name, weight, bias in hidden:
     h = np.maximum(_linear(name, weight, bias, h), 0.0)
   logits = _linear(*last, h)
   if logits.shape[1] != manifest["skills"]["count"]:
-    raise BundleError(f"weights.safetensors: {last[0]} gives {logits.shape[1]} logits for the manifest's "
-                      f"{manifest['skills']['count']} skills; {_FIX}")  # fmt: skip
+    raise BundleError(
+      f"weights.safetensors: {last[0]} gives {logits.shape[1]} logits for the manifest's "
+      f"{manifest['skills']['count']} skills; {_FIX}"
+    )
   return logits
 
 
 def _compare(model: str, output: str, got: np.ndarray, want: np.ndarray) -> None:
   if not np.isfinite(got).all():
-    raise BundleError(f"{model}: its {output} is not finite for finite inputs, where weights.safetensors gives finite "
-                      f"values; {_FIX}")  # fmt: skip
+    raise BundleError(
+      f"{model}: its {output} is not finite for finite inputs, where weights.safetensors gives finite values; {_FIX}"
+    )
   gap = np.abs(got.astype(np.float64) - want)
   if not (gap <= TOLERANCE * (1 + np.abs(want))).all():
-    raise BundleError(f"{model} and weights.safetensors are different networks: their {output} differ by up to "
-                      f"{gap.max():.3g} on the same inputs; {_FIX}")  # fmt: skip
+    raise BundleError(
+      f"{model} and weights.safetensors are different networks: their {output} differ by up to "
+      f"{gap.max():.3g} on the same inputs; {_FIX}"
+    )
 
 
 def check_weights(folder: pathlib.Path, manifest: dict, run_policy: Callable, run_discriminator: Callable) -> None:
