@@ -27,13 +27,31 @@ def _untrained_bundle(folder: pathlib.Path) -> pathlib.Path:
 
   torch.manual_seed(0)
   info = {
-    "name": "half_cheetah", "gym_id": "HalfCheetah-v5", "mjcf_sha256": "0" * 64, "frame_skip": 5, "timestep": 0.01,
-    "control_dt": 0.05, "max_episode_steps": 1000, "include_xy": False, "obs_names": [f"o{i}" for i in range(17)],
-    "action_names": [f"a{i}" for i in range(6)], "action_low": [-1.0] * 6, "action_high": [1.0] * 6,
-  }  # fmt: skip
+    "name": "half_cheetah",
+    "gym_id": "HalfCheetah-v5",
+    "mjcf_sha256": "0" * 64,
+    "frame_skip": 5,
+    "timestep": 0.01,
+    "control_dt": 0.05,
+    "max_episode_steps": 1000,
+    "include_xy": False,
+    "obs_names": [f"o{i}" for i in range(17)],
+    "action_names": [f"a{i}" for i in range(6)],
+    "action_low": [-1.0] * 6,
+    "action_high": [1.0] * 6,
+  }
   cfg = TrainConfig(env="half_cheetah", skills=50)
-  agent = DIAYNAgent(17, 6, 50, FeatureSpec.resolve(cfg.disc, info["obs_names"]), -np.ones(6), np.ones(6),
-                     SACConfig(), DiscriminatorConfig(), "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    17,
+    6,
+    50,
+    FeatureSpec.resolve(cfg.disc, info["obs_names"]),
+    -np.ones(6),
+    np.ones(6),
+    SACConfig(),
+    DiscriminatorConfig(),
+    "cpu",
+  )
   return write_bundle(agent, info, cfg, {}, folder / "bench.skills")
 
 

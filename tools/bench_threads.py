@@ -58,16 +58,32 @@ def main() -> None:
     for threads in args.threads:
       spinners = [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(busy)]
       try:
-        out = subprocess.run([sys.executable, "-c", _CHILD, str(threads), args.env, str(args.iterations)], env=env,
-                             cwd=tempfile.gettempdir(), capture_output=True, text=True, check=True).stdout  # fmt: skip
+        out = subprocess.run(
+          [sys.executable, "-c", _CHILD, str(threads), args.env, str(args.iterations)],
+          env=env,
+          cwd=tempfile.gettempdir(),
+          capture_output=True,
+          text=True,
+          check=True,
+        ).stdout
       finally:
         for spinner in spinners:
           spinner.kill()
           spinner.wait()
       times = sorted(json.loads(out.strip().splitlines()[-1]))
-      print(json.dumps({"env": args.env, "busy": busy, "torch_threads": threads, "iterations": len(times),
-                        "median_ms": round(1e3 * statistics.median(times), 2),
-                        "p90_ms": round(1e3 * times[int(0.9 * (len(times) - 1))], 2)}), flush=True)  # fmt: skip
+      print(
+        json.dumps(
+          {
+            "env": args.env,
+            "busy": busy,
+            "torch_threads": threads,
+            "iterations": len(times),
+            "median_ms": round(1e3 * statistics.median(times), 2),
+            "p90_ms": round(1e3 * times[int(0.9 * (len(times) - 1))], 2),
+          }
+        ),
+        flush=True,
+      )
 
 
 if __name__ == "__main__":

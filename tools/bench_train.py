@@ -61,8 +61,15 @@ def growth_per_world(records: list[dict]) -> list[tuple[int, int, float]]:
   allocations, replay excluded: the fixed costs (networks, the update's graph pool, the CUDA context)
   cancel, so this is what a world costs."""
   rows = sorted((r for r in records if "live_bytes" in r), key=lambda r: r["worlds"])
-  return [(a["worlds"], b["worlds"], ((b["live_bytes"] - b["replay_bytes"]) - (a["live_bytes"] - a["replay_bytes"]))
-           / (b["worlds"] - a["worlds"])) for a, b in zip(rows, rows[1:]) if b["worlds"] > a["worlds"]]  # fmt: skip
+  return [
+    (
+      a["worlds"],
+      b["worlds"],
+      ((b["live_bytes"] - b["replay_bytes"]) - (a["live_bytes"] - a["replay_bytes"])) / (b["worlds"] - a["worlds"]),
+    )
+    for a, b in zip(rows, rows[1:])
+    if b["worlds"] > a["worlds"]
+  ]
 
 
 def _update_with(runner, **settings):
@@ -136,10 +143,24 @@ def train_config(args, num_worlds: int, out_dir: str):
   from diayn_warp.train import TrainConfig
 
   hidden = tuple(args.hidden)
-  cfg = TrainConfig(env=args.env, skills=args.skills, worlds=num_worlds, device=args.device, out=out_dir, run_name="bench",
-                    batch_size=args.batch, learning_starts=0, buffer_size=max(4 * num_worlds, args.batch),
-                    progress=False, export=False, eval_steps=1, eval_episodes_per_skill=1, cublaslt=args.cublaslt,
-                    sac=SACConfig(hidden=hidden, update_order=args.update_order), disc=DiscriminatorConfig(hidden=hidden))  # fmt: skip
+  cfg = TrainConfig(
+    env=args.env,
+    skills=args.skills,
+    worlds=num_worlds,
+    device=args.device,
+    out=out_dir,
+    run_name="bench",
+    batch_size=args.batch,
+    learning_starts=0,
+    buffer_size=max(4 * num_worlds, args.batch),
+    progress=False,
+    export=False,
+    eval_steps=1,
+    eval_episodes_per_skill=1,
+    cublaslt=args.cublaslt,
+    sac=SACConfig(hidden=hidden, update_order=args.update_order),
+    disc=DiscriminatorConfig(hidden=hidden),
+  )
   return cfg
 
 
@@ -196,8 +217,12 @@ def bench(args, num_worlds: int) -> dict:
     runner.collect()
     runner.update()
 
-  stages = {"bare physics": bare, "bare physics, fresh actions": bare_fresh_actions, "full env step": env_step,
-            "collection, eager": collect_eager}  # fmt: skip
+  stages = {
+    "bare physics": bare,
+    "bare physics, fresh actions": bare_fresh_actions,
+    "full env step": env_step,
+    "collection, eager": collect_eager,
+  }
   if cuda:
     stages["collection, one CUDA graph"] = runner.collect
   stages["end-to-end training"] = iteration
@@ -207,8 +232,9 @@ def bench(args, num_worlds: int) -> dict:
     if cuda:
       update_stages["updates, CUDA graph"] = CapturedStep(runner.update_launches, env.torch_device, "update", warmup=3)
 
-      update_stages["updates, CUDA graph, bf16"] = CapturedStep(_update_with(runner, bf16=True), env.torch_device,
-                                                                 "update bf16", warmup=3)  # fmt: skip
+      update_stages["updates, CUDA graph, bf16"] = CapturedStep(
+        _update_with(runner, bf16=True), env.torch_device, "update bf16", warmup=3
+      )
     if args.compile:
       try:
         update = _update_with(runner, stages=agent.compiled_stages(autotune=args.autotune))
@@ -236,10 +262,17 @@ def bench(args, num_worlds: int) -> dict:
   env.check_overflow()
 
   result = {
-    "env": args.env, "worlds": num_worlds, "skills": args.skills, "hidden": list(hidden), "batch": args.batch,
-    "device": torch.cuda.get_device_name(device) if cuda else "cpu", "graphs": runner.graph_status,
-    "frame_skip": env.spec.frame_skip, "env_steps_per_s": {}, "updates_per_s": {},
-  }  # fmt: skip
+    "env": args.env,
+    "worlds": num_worlds,
+    "skills": args.skills,
+    "hidden": list(hidden),
+    "batch": args.batch,
+    "device": torch.cuda.get_device_name(device) if cuda else "cpu",
+    "graphs": runner.graph_status,
+    "frame_skip": env.spec.frame_skip,
+    "env_steps_per_s": {},
+    "updates_per_s": {},
+  }
   for name in stages:
     result["env_steps_per_s"][name] = num_worlds * args.steps / statistics.median(times[name])
   for name in update_stages:
@@ -261,20 +294,29 @@ def bench(args, num_worlds: int) -> dict:
 
 def report(r: dict) -> None:
   bare = r["env_steps_per_s"]["bare physics"]
-  print(f"\n{r['env']}, {r['worlds']} worlds, {r['skills']} skills, hidden {tuple(r['hidden'])}, batch {r['batch']}, "
-        f"{r['device']}, graphs {r['graphs']}")  # fmt: skip
+  print(
+    f"\n{r['env']}, {r['worlds']} worlds, {r['skills']} skills, hidden {tuple(r['hidden'])}, batch {r['batch']}, "
+    f"{r['device']}, graphs {r['graphs']}"
+  )
   print(f"{'stage':<34}{'env steps/s':>14}{'x bare':>8}{'physics steps/s':>17}")
   for name, value in r["env_steps_per_s"].items():
     print(f"{name:<34}{value:>14,.0f}{value / bare:>8.2f}{value * r['frame_skip']:>17,.0f}")
   for name, value in r["updates_per_s"].items():
     print(f"{name + ' (batch ' + str(r['batch']) + ')':<34}{value:>14,.1f} updates/s")
-  print(f"env arrays per world (MuJoCo-Warp data and model, our buffers): {r['env_array_bytes_per_world'] / 1024:,.1f} KiB; "
-        f"replay {r['replay_bytes'] / 2**20:,.0f} MiB")  # fmt: skip
+  print(
+    f"env arrays per world (MuJoCo-Warp data and model, our buffers): "
+    f"{r['env_array_bytes_per_world'] / 1024:,.1f} KiB; "
+    f"replay {r['replay_bytes'] / 2**20:,.0f} MiB"
+  )
   if "gpu_bytes_per_world" in r:
-    print(f"device memory in use per world (replay excluded; allocator caches, graphs and context included): "
-          f"{r['gpu_bytes_per_world'] / 1024:,.1f} KiB")  # fmt: skip
-    print(f"live allocations per world (torch tensors and graph pools, Warp's pool; replay excluded): "
-          f"{r['live_bytes_per_world'] / 1024:,.1f} KiB")  # fmt: skip
+    print(
+      f"device memory in use per world (replay excluded; allocator caches, graphs and context included): "
+      f"{r['gpu_bytes_per_world'] / 1024:,.1f} KiB"
+    )
+    print(
+      f"live allocations per world (torch tensors and graph pools, Warp's pool; replay excluded): "
+      f"{r['live_bytes_per_world'] / 1024:,.1f} KiB"
+    )
   sys.stdout.flush()
 
 

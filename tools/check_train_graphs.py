@@ -32,12 +32,30 @@ def _runner(args, tmp, name, graphs, update_settings=False):
   from diayn_warp.diayn import DiscriminatorConfig, SACConfig
   from diayn_warp.train import Runner, TrainConfig
 
-  cfg = TrainConfig(env=args.env, skills=8, worlds=args.worlds, device=args.device, out=tmp, run_name=name, batch_size=CHECK_BATCH,
-                    learning_starts=0, buffer_size=args.worlds * (args.steps + 1), progress=False, export=False,
-                    eval_steps=1, eval_episodes_per_skill=1, max_episode_steps=20, cuda_graphs=graphs, tf32=False,
-                    compile_update=update_settings and args.compile, compile_autotune=update_settings and args.autotune,
-                    bf16=update_settings and args.bf16, cublaslt=args.cublaslt,
-                    sac=SACConfig(hidden=(64, 64), autotune_alpha=True), disc=DiscriminatorConfig(hidden=(64, 64)))  # fmt: skip
+  cfg = TrainConfig(
+    env=args.env,
+    skills=8,
+    worlds=args.worlds,
+    device=args.device,
+    out=tmp,
+    run_name=name,
+    batch_size=CHECK_BATCH,
+    learning_starts=0,
+    buffer_size=args.worlds * (args.steps + 1),
+    progress=False,
+    export=False,
+    eval_steps=1,
+    eval_episodes_per_skill=1,
+    max_episode_steps=20,
+    cuda_graphs=graphs,
+    tf32=False,
+    compile_update=update_settings and args.compile,
+    compile_autotune=update_settings and args.autotune,
+    bf16=update_settings and args.bf16,
+    cublaslt=args.cublaslt,
+    sac=SACConfig(hidden=(64, 64), autotune_alpha=True),
+    disc=DiscriminatorConfig(hidden=(64, 64)),
+  )
   runner = Runner(cfg)
   actor = runner.agent.actor
   # The worlds step on the noiseless action (noise would let the runs' float differences grow into
@@ -71,14 +89,19 @@ def check_collection(args, tmp) -> bool:
   eager, graph, again = runners
   vs_eager, floor = diff(graph, eager), diff(graph, again)
   ok = status[1] == "graph" and vs_eager <= max(1e-4, 10 * floor)
-  print(f"collection ({status}): {n} replay rows, max |graph - eager| {vs_eager:.3g}, "
-        f"max |graph - graph| {floor:.3g} -> {'ok' if ok else 'MISMATCH'}")  # fmt: skip
+  print(
+    f"collection ({status}): {n} replay rows, max |graph - eager| {vs_eager:.3g}, "
+    f"max |graph - graph| {floor:.3g} -> {'ok' if ok else 'MISMATCH'}"
+  )
   # The draws: the same noise streams, advanced alike, and the same sum of drawn actions.
   same_streams = all(torch.equal(r.acting.rng_state, eager.acting.rng_state) for r in runners)
   draws_vs_eager, draws_floor = (tool_args.largest_difference(graph.drawn_sum, r.drawn_sum) for r in (eager, again))
   drawn_ok = same_streams and draws_vs_eager <= max(1e-4 * args.steps, 10 * draws_floor)
-  print(f"collection's action draws: noise streams {'equal' if same_streams else 'DIFFERENT'}, sum over {args.steps} steps "
-        f"max |graph - eager| {draws_vs_eager:.3g}, max |graph - graph| {draws_floor:.3g} -> {'ok' if drawn_ok else 'MISMATCH'}")  # fmt: skip
+  print(
+    f"collection's action draws: noise streams {'equal' if same_streams else 'DIFFERENT'}, sum over {args.steps} steps "
+    f"max |graph - eager| {draws_vs_eager:.3g}, max |graph - graph| {draws_floor:.3g} "
+    f"-> {'ok' if drawn_ok else 'MISMATCH'}"
+  )
   return ok and drawn_ok
 
 
@@ -157,15 +180,20 @@ def check_update(args, tmp) -> bool:
   # 1. The SAC + discriminator step alone, on one fixed batch with fixed policy noise.
   captured, rel = _captured_vs_eager(lambda: agent.update(batch), snapshot, device, args.updates, "update check")
   good = captured and rel <= 1e-4
-  print(f"update (captured={captured}): {args.updates} updates on one batch, max relative weight / optimizer-state "
-        f"difference captured vs eager {rel:.3g} -> {'ok' if good else 'MISMATCH'}")  # fmt: skip
+  print(
+    f"update (captured={captured}): {args.updates} updates on one batch, max relative weight / optimizer-state "
+    f"difference captured vs eager {rel:.3g} -> {'ok' if good else 'MISMATCH'}"
+  )
   ok &= good
   # 2. What the Runner captures: replay sampling and policy noise from the RNG, metric sums.
-  captured, rel = _captured_vs_eager(runner.update_launches, lambda: [*snapshot(), *runner.sums.values()], device,
-                                     args.updates, "runner update check")  # fmt: skip
+  captured, rel = _captured_vs_eager(
+    runner.update_launches, lambda: [*snapshot(), *runner.sums.values()], device, args.updates, "runner update check"
+  )
   good = captured and rel <= 1e-4
-  print(f"runner update (captured={captured}): {args.updates} updates sampled from the replay, max relative weight / "
-        f"optimizer-state / metric-sum difference captured vs eager {rel:.3g} -> {'ok' if good else 'MISMATCH'}")  # fmt: skip
+  print(
+    f"runner update (captured={captured}): {args.updates} updates sampled from the replay, max relative weight / "
+    f"optimizer-state / metric-sum difference captured vs eager {rel:.3g} -> {'ok' if good else 'MISMATCH'}"
+  )
   return ok and good
 
 
@@ -187,8 +215,10 @@ def main() -> int:
     if value < 1:
       parser.error(f"{flag} must be >= 1 (got {value})")
   if args.worlds * (args.steps + 1) < CHECK_BATCH:
-    parser.error(f"--worlds x (--steps + 1) must be at least {CHECK_BATCH}, the update checks' batch "
-                 f"(got {args.worlds} x {args.steps + 1}); collect more")  # fmt: skip
+    parser.error(
+      f"--worlds x (--steps + 1) must be at least {CHECK_BATCH}, the update checks' batch "
+      f"(got {args.worlds} x {args.steps + 1}); collect more"
+    )
   if args.autotune and not args.compile:
     parser.error("--autotune tunes the compiled update: pass --compile too")
   if not args.device.startswith("cuda"):

@@ -66,8 +66,10 @@ class Mode:
     parts = name.split("-")
     choices = (PRECISIONS, STAGES, LIBRARIES, ORDERS)
     if len(parts) != 4 or any(p not in c for p, c in zip(parts, choices)):
-      raise ValueError(f"mode {name!r}: write PRECISION-STAGES-LIBRARY-ORDER, e.g. bf16-compiled-cublaslt-simultaneous "
-                       f"({' / '.join('|'.join(c) for c in choices)})")  # fmt: skip
+      raise ValueError(
+        f"mode {name!r}: write PRECISION-STAGES-LIBRARY-ORDER, e.g. bf16-compiled-cublaslt-simultaneous "
+        f"({' / '.join('|'.join(c) for c in choices)})"
+      )
     return cls(*parts)
 
 
@@ -84,8 +86,18 @@ def make_agent(args, mode: Mode, bf16: bool, compiled: bool):
   sac = SACConfig(hidden=hidden, autotune_alpha=True, update_order=mode.order)
   torch.manual_seed(args.seed)
   features = FeatureSpec.resolve(disc, [f"o{i}" for i in range(args.obs_dim)])
-  agent = DIAYNAgent(args.obs_dim, args.act_dim, args.skills, features, [-1.0] * args.act_dim, [1.0] * args.act_dim, sac,
-                     disc, args.device, bf16=bf16)  # fmt: skip
+  agent = DIAYNAgent(
+    args.obs_dim,
+    args.act_dim,
+    args.skills,
+    features,
+    [-1.0] * args.act_dim,
+    [1.0] * args.act_dim,
+    sac,
+    disc,
+    args.device,
+    bf16=bf16,
+  )
   if compiled:
     agent.stages = agent.compiled_stages()
   return agent
@@ -102,10 +114,17 @@ def make_batches(args, n: int) -> list[dict[str, torch.Tensor]]:
 
   batches = []
   for _ in range(n):
-    b = dict(obs=randn(rows, obs), next_obs=randn(rows, obs), action=torch.rand(rows, act, generator=g) * 2 - 1,
-             skill=torch.randint(args.skills, (rows,), generator=g), terminated=(torch.rand(rows, generator=g) < 0.05).float(),
-             truncated=(torch.rand(rows, generator=g) < 0.05).float(), valid=(torch.rand(rows, generator=g) > 0.02).float(),
-             noise_next=randn(rows, act), noise_pi=randn(rows, act))  # fmt: skip
+    b = dict(
+      obs=randn(rows, obs),
+      next_obs=randn(rows, obs),
+      action=torch.rand(rows, act, generator=g) * 2 - 1,
+      skill=torch.randint(args.skills, (rows,), generator=g),
+      terminated=(torch.rand(rows, generator=g) < 0.05).float(),
+      truncated=(torch.rand(rows, generator=g) < 0.05).float(),
+      valid=(torch.rand(rows, generator=g) > 0.02).float(),
+      noise_next=randn(rows, act),
+      noise_pi=randn(rows, act),
+    )
     b["feat"], b["next_feat"] = b["obs"], b["next_obs"]
     batches.append({k: v.to(args.device) for k, v in b.items()})
   return batches

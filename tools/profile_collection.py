@@ -89,10 +89,15 @@ def profile_collection(args) -> dict:
   sync()
   totals = {name: kernel_totals(profiled_events(fn, args.steps, cuda, sync), cuda) for name, fn in stages.items()}
   result = {
-    "env": args.env, "worlds": args.worlds, "skills": args.skills, "hidden": list(args.hidden),
-    "device": torch.cuda.get_device_name(args.device) if cuda else "cpu", "frame_skip": env.spec.frame_skip,
-    "graphs": runner.graph_status, "kernels": split_by_stage(totals, args.steps),
-  }  # fmt: skip
+    "env": args.env,
+    "worlds": args.worlds,
+    "skills": args.skills,
+    "hidden": list(args.hidden),
+    "device": torch.cuda.get_device_name(args.device) if cuda else "cpu",
+    "frame_skip": env.spec.frame_skip,
+    "graphs": runner.graph_status,
+    "kernels": split_by_stage(totals, args.steps),
+  }
   if cuda:
     # More stages, timed only, that tell the env step's cost inside the collection's graph apart from
     # the torch work around it: the env step alone captured the way the collection is (torch's
@@ -165,8 +170,10 @@ def main() -> int:
   args = parser.parse_args()
   args.device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
   if min(args.steps, args.rounds, args.top, args.worlds) < 1 or args.warmup < 0:
-    parser.error(f"--steps, --rounds, --top and --worlds must be >= 1 and --warmup >= 0 "
-                 f"(got {args.steps}, {args.rounds}, {args.top}, {args.worlds}, {args.warmup})")  # fmt: skip
+    parser.error(
+      f"--steps, --rounds, --top and --worlds must be >= 1 and --warmup >= 0 "
+      f"(got {args.steps}, {args.rounds}, {args.top}, {args.worlds}, {args.warmup})"
+    )
   # What make_runner's TrainConfig reads beside these: the update's settings, unused here.
   args.batch, args.update_order, args.cublaslt = 1, SACConfig.update_order, False
   wp.config.quiet = True

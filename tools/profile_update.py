@@ -31,8 +31,21 @@ from torch.profiler import ProfilerActivity, profile
 
 # Substrings of the kernel names of cuBLAS / CUTLASS matrix products, inductor's Triton matrix-product
 # templates (autotuned; their epilogues hold the fused bias, ReLU, casts) and torch's CPU matmul ops.
-_MATMUL = ("gemm", "cutlass", "nvjet", "xmma", "sm90_", "sm80_", "ampere_", "cublas", "triton_tem_", "aten::mm",
-           "aten::addmm", "aten::bmm", "aten::baddbmm")  # fmt: skip
+_MATMUL = (
+  "gemm",
+  "cutlass",
+  "nvjet",
+  "xmma",
+  "sm90_",
+  "sm80_",
+  "ampere_",
+  "cublas",
+  "triton_tem_",
+  "aten::mm",
+  "aten::addmm",
+  "aten::bmm",
+  "aten::baddbmm",
+)
 
 
 def _self_time_us(event) -> float:
@@ -183,16 +196,26 @@ def profile_update(args) -> dict:
   matmul = [row for row in rows if any(tag in row["name"].lower() for tag in _MATMUL)]
   device_name = torch.cuda.get_device_name(args.device) if cuda else "cpu"
   result = {
-    "env": args.env, "batch": args.batch, "hidden": list(args.hidden), "skills": args.skills, "compile": args.compile, "streams": args.streams,
-    "update_order": args.update_order, "autotune": args.autotune, "cublaslt": args.cublaslt, "inductor": args.inductor_config,
-    "stream_priorities": args.priorities, "bf16": agent.bf16, "device": device_name,
+    "env": args.env,
+    "batch": args.batch,
+    "hidden": list(args.hidden),
+    "skills": args.skills,
+    "compile": args.compile,
+    "streams": args.streams,
+    "update_order": args.update_order,
+    "autotune": args.autotune,
+    "cublaslt": args.cublaslt,
+    "inductor": args.inductor_config,
+    "stream_priorities": args.priorities,
+    "bf16": agent.bf16,
+    "device": device_name,
     "kernels_per_update": sum(row["per_update"] for row in rows),
     "busy_us_per_update": sum(row["us_per_update"] for row in rows),
     "matmul_kernels_per_update": sum(row["per_update"] for row in matmul),
     "matmul_us_per_update": sum(row["us_per_update"] for row in matmul),
     "top": rows[: args.top],
     "top_ops": _per_update_rows(op_totals, n)[: args.top],
-  }  # fmt: skip
+  }
   if cuda:
     side = {name: p for name, p in args.priorities.items() if name != "main"}
     if side:
@@ -234,15 +257,21 @@ def _timeline(runner, update, replays: int, sync, priorities: dict[str, int]) ->
 
 def report(r: dict) -> None:
   unit = "kernels" if r["device"] != "cpu" else "aten op calls"
-  print(f"{r['env']}, batch {r['batch']}, hidden {tuple(r['hidden'])}, {r['skills']} skills, {r['device']}, "
-        f"compiled stages {r['compile']} (autotune {r['autotune']}), bf16 {r['bf16']}, cuBLASLt {r['cublaslt']}, "
-        f"streams {r.get('streams', 'side')}, inductor {r.get('inductor') or 'defaults'}, stream priorities {r.get('stream_priorities') or 'defaults'}")  # fmt: skip
+  print(
+    f"{r['env']}, batch {r['batch']}, hidden {tuple(r['hidden'])}, {r['skills']} skills, {r['device']}, "
+    f"compiled stages {r['compile']} (autotune {r['autotune']}), bf16 {r['bf16']}, cuBLASLt {r['cublaslt']}, "
+    f"streams {r.get('streams', 'side')}, inductor {r.get('inductor') or 'defaults'}, "
+    f"stream priorities {r.get('stream_priorities') or 'defaults'}"
+  )
   print(f"{unit} per update: {r['kernels_per_update']:.0f} ({r['matmul_kernels_per_update']:.0f} matrix products)")
   print(f"busy per update: {r['busy_us_per_update']:.1f} us ({r['matmul_us_per_update']:.1f} us in matrix products)")
   if "graph_us_per_update" in r:
     idle = r["graph_us_per_update"] - r["busy_us_per_update"]
-    print(f"one CUDA graph replay per update: {r['graph_us_per_update']:.1f} us ({1e6 / r['graph_us_per_update']:.0f} updates/s; "
-          f"captured {r['graph_captured']}); not busy {idle:.1f} us, {idle / r['kernels_per_update']:.2f} us per kernel")  # fmt: skip
+    print(
+      f"one CUDA graph replay per update: {r['graph_us_per_update']:.1f} us "
+      f"({1e6 / r['graph_us_per_update']:.0f} updates/s; "
+      f"captured {r['graph_captured']}); not busy {idle:.1f} us, {idle / r['kernels_per_update']:.2f} us per kernel"
+    )
   if "timeline" in r:
     from update_timeline import print_table
 

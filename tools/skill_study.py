@@ -18,8 +18,17 @@ import sys
 
 import tool_args
 
-SETTINGS = ("skills", "worlds", "updates_per_iteration", "batch_size", "max_episode_steps", "include_xy", "seed", "bf16",
-            "compile_update")  # fmt: skip
+SETTINGS = (
+  "skills",
+  "worlds",
+  "updates_per_iteration",
+  "batch_size",
+  "max_episode_steps",
+  "include_xy",
+  "seed",
+  "bf16",
+  "compile_update",
+)
 NESTED = ("sac", "disc")
 
 
@@ -46,8 +55,10 @@ def row(run: pathlib.Path) -> str:
     raise ValueError(f"{run}: no evaluation logged yet")
   last, env = records[-1], config["env"]
   farthest = max(last["eval/per_skill_end_distance"])
-  moving = (f"{last['eval/moving_skills']}; {last['eval/far_skills']} end >= 5 m away, in {last['eval/far_skill_octants']} "
-            f"octants; farthest {farthest:.1f} m")  # fmt: skip
+  moving = (
+    f"{last['eval/moving_skills']}; {last['eval/far_skills']} end >= 5 m away, in {last['eval/far_skill_octants']} "
+    f"octants; farthest {farthest:.1f} m"
+  )
   return (
     f"| {run.name} | {env}, {settings(config)} | {last['env_steps'] / 1e6:.1f} M | {last['updates'] / 1e3:.1f} k | "
     f"{last['wall_s']:.0f} s | {last['eval/accuracy_normalized']:.2f} | {last['eval/x_velocity_min']:.2f} .. "
@@ -60,7 +71,8 @@ def main() -> int:
   parser.add_argument("runs", nargs="+", help="run directories (each with config.json and metrics.jsonl)")
   args = parser.parse_args()
   print(
-    "| run | settings | env steps | updates | wall | normalized accuracy | skills' mean x-velocity, m/s | moving skills |"
+    "| run | settings | env steps | updates | wall | normalized accuracy "
+    "| skills' mean x-velocity, m/s | moving skills |"
   )
   print("| --- | --- | ---: | ---: | ---: | ---: | --- | --- |")
   failed = 0

@@ -67,8 +67,9 @@ class UpdateTimeline:
     if slot >= self.stamps.numel():
       raise RuntimeError(f"update timeline: more than {self.stamps.numel()} marks in one update")
     self.marks.append((name, torch.cuda.current_stream(self.device).cuda_stream))
-    wp.launch(_stamp, 1, inputs=[slot], outputs=[self._stamps_wp], device=self._wp_device,
-              stream=launch_stream(self.device))  # fmt: skip
+    wp.launch(
+      _stamp, 1, inputs=[slot], outputs=[self._stamps_wp], device=self._wp_device, stream=launch_stream(self.device)
+    )
 
   def instrument(self, update):
     def stamped_update():
@@ -126,5 +127,6 @@ def print_table(rows: list[dict], plain_us: float, stamped_us: float) -> None:
   print(f"{'stream':>8} {'start':>8} {'end':>8} {'us':>7}  part")
   for row in rows:
     print(
-      f"{row['stream']:>8} {row['start_us']:8.1f} {row['end_us']:8.1f} {row['end_us'] - row['start_us']:7.1f}  {row['name']}"
+      f"{row['stream']:>8} {row['start_us']:8.1f} {row['end_us']:8.1f} "
+      f"{row['end_us'] - row['start_us']:7.1f}  {row['name']}"
     )
