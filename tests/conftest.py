@@ -35,9 +35,22 @@ def trained(tmp_path_factory):
   from diayn_warp.train import TrainConfig, train
 
   out = tmp_path_factory.mktemp("runs")
-  cfg = TrainConfig(env="point_nav", device="cpu", out=str(out), run_name="tiny", skills=4, steps=1_600,
-                    learning_starts=400, batch_size=64, log_interval=800, eval_steps=20, eval_episodes_per_skill=1,
-                    progress=False, sac=SACConfig(hidden=(64, 64)), disc=DiscriminatorConfig(hidden=(64, 64)))  # fmt: skip
+  cfg = TrainConfig(
+    env="point_nav",
+    device="cpu",
+    out=str(out),
+    run_name="tiny",
+    skills=4,
+    steps=1_600,
+    learning_starts=400,
+    batch_size=64,
+    log_interval=800,
+    eval_steps=20,
+    eval_episodes_per_skill=1,
+    progress=False,
+    sac=SACConfig(hidden=(64, 64)),
+    disc=DiscriminatorConfig(hidden=(64, 64)),
+  )
   result = train(cfg)
   bundle = export(result.run_dir, result.run_dir / "library.skills")
   return result, bundle
@@ -50,8 +63,18 @@ def bundle(tmp_path_factory):
   from diayn_warp.train import TrainConfig, train
 
   out = tmp_path_factory.mktemp("uses")
-  result = train(TrainConfig(env="point_nav", device="cpu", out=str(out), run_name="pn", skills=6, steps=9_600,
-                             log_interval=4_800, progress=False))  # fmt: skip
+  result = train(
+    TrainConfig(
+      env="point_nav",
+      device="cpu",
+      out=str(out),
+      run_name="pn",
+      skills=6,
+      steps=9_600,
+      log_interval=4_800,
+      progress=False,
+    )
+  )
   return export(result.run_dir, out / "pn.skills")
 
 

@@ -29,8 +29,14 @@ def external_data(bundle, target) -> pathlib.Path:
 
   target = copy(bundle, target)
   model = onnx.load(str(target / "policy.onnx"))
-  onnx.save_model(model, str(target / "policy.onnx"), save_as_external_data=True, all_tensors_to_one_file=True,
-                  location="policy.data", size_threshold=0)  # fmt: skip
+  onnx.save_model(
+    model,
+    str(target / "policy.onnx"),
+    save_as_external_data=True,
+    all_tensors_to_one_file=True,
+    location="policy.data",
+    size_threshold=0,
+  )
   return rehash(target, "policy.onnx")
 
 

@@ -20,11 +20,19 @@ def tiny_disc():
 
 def bundle_env_info(obs_dim, act_dim):
   return {
-    "name": "half_cheetah", "gym_id": "HalfCheetah-v5", "mjcf_sha256": "0" * 64, "frame_skip": 5, "timestep": 0.01,
-    "control_dt": 0.05, "max_episode_steps": 1000, "include_xy": False,
-    "obs_names": [f"o{i}" for i in range(obs_dim)], "action_names": [f"a{i}" for i in range(act_dim)],
-    "action_low": [-1.0] * act_dim, "action_high": [1.0] * act_dim,
-  }  # fmt: skip
+    "name": "half_cheetah",
+    "gym_id": "HalfCheetah-v5",
+    "mjcf_sha256": "0" * 64,
+    "frame_skip": 5,
+    "timestep": 0.01,
+    "control_dt": 0.05,
+    "max_episode_steps": 1000,
+    "include_xy": False,
+    "obs_names": [f"o{i}" for i in range(obs_dim)],
+    "action_names": [f"a{i}" for i in range(act_dim)],
+    "action_low": [-1.0] * act_dim,
+    "action_high": [1.0] * act_dim,
+  }
 
 
 def small_agent(warp_kernel: bool | None = None, **sac):
@@ -36,8 +44,17 @@ def small_agent(warp_kernel: bool | None = None, **sac):
 
   disc = DiscriminatorConfig(hidden=(16,))
   torch.manual_seed(0)
-  agent = DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                     SACConfig(**{"hidden": (16, 16), **sac}), disc, "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    4,
+    2,
+    3,
+    FeatureSpec.resolve(disc, ["a", "b", "c", "d"]),
+    [-1.0, -1.0],
+    [1.0, 1.0],
+    SACConfig(**{"hidden": (16, 16), **sac}),
+    disc,
+    "cpu",
+  )
   if warp_kernel is not None:
     for opt in (agent.actor_opt, agent.critic_opt, agent.disc_opt, agent.alpha_opt):
       if opt is not None:
@@ -51,8 +68,14 @@ def small_agent_batch(seed: int, noise: bool = True):
   import torch
 
   g = torch.Generator().manual_seed(seed)
-  batch = dict(obs=torch.randn(32, 4, generator=g), next_obs=torch.randn(32, 4, generator=g), action=torch.rand(32, 2, generator=g),
-               skill=torch.randint(0, 3, (32,), generator=g), terminated=torch.zeros(32), valid=torch.ones(32))  # fmt: skip
+  batch = dict(
+    obs=torch.randn(32, 4, generator=g),
+    next_obs=torch.randn(32, 4, generator=g),
+    action=torch.rand(32, 2, generator=g),
+    skill=torch.randint(0, 3, (32,), generator=g),
+    terminated=torch.zeros(32),
+    valid=torch.ones(32),
+  )
   if noise:
     batch.update(noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g))
   batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]

@@ -65,8 +65,12 @@ def test_the_weights_check_follows_the_models_clip_feature_kinds_and_log_std_ran
   from tests.run_configs import bundle_env_info
 
   torch.manual_seed(3)
-  info = {**bundle_env_info(6, 3), "obs_clip": [None, 1.0, None, 0.5, None, 2.0], "action_low": [-0.4, 0.0, -2.0],
-          "action_high": [0.4, 1.0, 2.0]}  # fmt: skip
+  info = {
+    **bundle_env_info(6, 3),
+    "obs_clip": [None, 1.0, None, 0.5, None, 2.0],
+    "action_low": [-0.4, 0.0, -2.0],
+    "action_high": [0.4, 1.0, 2.0],
+  }
   for disc in (
     DiscriminatorConfig(input="indices", indices=(1, 3), hidden=(16,)),
     DiscriminatorConfig(input="xy", hidden=(8, 8)),
@@ -74,8 +78,17 @@ def test_the_weights_check_follows_the_models_clip_feature_kinds_and_log_std_ran
     cfg = TrainConfig(
       env="half_cheetah", skills=5, sac=SACConfig(hidden=(16, 16), log_std_min=-3.0, log_std_max=1.0), disc=disc
     )
-    agent = DIAYNAgent(6, 3, 5, FeatureSpec.resolve(disc, info["obs_names"]), np.array(info["action_low"]),
-                       np.array(info["action_high"]), cfg.sac, disc, "cpu")  # fmt: skip
+    agent = DIAYNAgent(
+      6,
+      3,
+      5,
+      FeatureSpec.resolve(disc, info["obs_names"]),
+      np.array(info["action_low"]),
+      np.array(info["action_high"]),
+      cfg.sac,
+      disc,
+      "cpu",
+    )
     with torch.no_grad():
       for p in agent.parameters():
         p.mul_(4)  # saturated tanh and clipped inputs, where a wrong clip or range would show
@@ -133,12 +146,15 @@ def test_an_npy_whose_header_declares_a_huge_shape_is_refused_before_numpy_alloc
     assert skill_cli(["run", str(trained[1]), "--skill", "0", "--obs", str(path)]) == 2
     err = capsys.readouterr().err
     declared = np.prod(shape, dtype=object) * 4
-    assert err == (f"skill-library: error: {path}: its header declares shape {shape} of float32 ({declared:,} bytes), "
-                   "but the file holds 64 bytes of data; save it again with numpy.save\n")  # fmt: skip
+    assert err == (
+      f"skill-library: error: {path}: its header declares shape {shape} of float32 ({declared:,} bytes), "
+      "but the file holds 64 bytes of data; save it again with numpy.save\n"
+    )
   os.mkfifo(tmp_path / "pipe.npy")
   assert skill_cli(["run", str(trained[1]), "--skill", "0", "--obs", str(tmp_path / "pipe.npy")]) == 2
-  assert capsys.readouterr().err == (f"skill-library: error: {tmp_path / 'pipe.npy'}: is a named pipe; pass a .npy file "
-                                     "(save one with numpy.save)\n")  # fmt: skip
+  assert capsys.readouterr().err == (
+    f"skill-library: error: {tmp_path / 'pipe.npy'}: is a named pipe; pass a .npy file (save one with numpy.save)\n"
+  )
 
 
 @pytest.mark.parametrize(
@@ -161,9 +177,16 @@ def test_the_librarys_inputs_must_be_real_finite_numbers_and_errors_name_the_arg
   """act ran NaN to NaN actions, parsed strings and dropped imaginary parts (with a ComplexWarning); skill_logits
   and infer_skill alike. Each call names its own argument; the batch-1 fast path of act checks too."""
   lib = SkillLibrary.load(trained[1])
-  calls = {"obs": [lambda v: lib.act(v, 1), lambda v: lib.act(v, np.array([1])), lambda v: lib.sample(v, 2, rng=0),
-                   lambda v: lib.features(obs=v)],
-           "features": [lib.skill_logits, lib.skill_posterior], "trajectory": [lib.infer_skill]}  # fmt: skip
+  calls = {
+    "obs": [
+      lambda v: lib.act(v, 1),
+      lambda v: lib.act(v, np.array([1])),
+      lambda v: lib.sample(v, 2, rng=0),
+      lambda v: lib.features(obs=v),
+    ],
+    "features": [lib.skill_logits, lib.skill_posterior],
+    "trajectory": [lib.infer_skill],
+  }
   for name, functions in calls.items():
     for call in functions:
       with pytest.raises(error, match=f"^{name} {message}"):

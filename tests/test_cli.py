@@ -140,10 +140,13 @@ def test_render_and_report_check_sizes_before_any_rollout(capsys, tmp_path, monk
 
   # render picks its GL backend before mujoco is imported, which this test process already did;
   # its checks come first in render() itself, before any GL or bundle is touched.
-  for kw, message in [({"width": 0}, "--width must be >= 2 (got 0)"), ({"fps": 0}, "--fps must be >= 1 (got 0)"),
-                      ({"steps": -1}, "--steps must be >= 1 (got -1)"),
-                      ({"width": 321}, "--width must be even for an H.264 video (got 321); pass 320 or 322"),
-                      ({"height": 75}, "--height must be even for an H.264 video (got 75); pass 74 or 76")]:  # fmt: skip
+  for kw, message in [
+    ({"width": 0}, "--width must be >= 2 (got 0)"),
+    ({"fps": 0}, "--fps must be >= 1 (got 0)"),
+    ({"steps": -1}, "--steps must be >= 1 (got -1)"),
+    ({"width": 321}, "--width must be even for an H.264 video (got 321); pass 320 or 322"),
+    ({"height": 75}, "--height must be even for an H.264 video (got 75); pass 74 or 76"),
+  ]:
     with pytest.raises(ValueError, match=f"^{message}$".replace("(", r"\(").replace(")", r"\)")):
       render(RenderConfig(MISSING, gl="nosuch", **kw))
   err = _one_line_error(capsys, ["report", "--no-videos", "--episodes", "0", "run"], tmp_path, monkeypatch)
@@ -178,8 +181,9 @@ def test_export_names_what_is_wrong_with_its_source(capsys, tmp_path, monkeypatc
   (tmp_path / "afile").write_text("")
   for out in ("afile/b.skills", "afile/b.skills.zip"):
     assert main(["export", "fake.pt", "--out", str(tmp_path / out)]) == 2
-    assert capsys.readouterr().err.strip() == (f"diayn-warp: error: --out {tmp_path / out}: {tmp_path / 'afile'} is a file, "
-                                               "not a folder; choose another path")  # fmt: skip
+    assert capsys.readouterr().err.strip() == (
+      f"diayn-warp: error: --out {tmp_path / out}: {tmp_path / 'afile'} is a file, not a folder; choose another path"
+    )
 
 
 @pytest.mark.skipif(not pathlib.Path("/proc/self").is_dir(), reason="needs Linux's /proc, where no file can be made")
@@ -217,8 +221,9 @@ def test_export_refuses_empty_foreign_and_edited_checkpoints_in_one_line(capsys,
 
   monkeypatch.chdir(tmp_path)
   config = TrainConfig(device="cpu", skills=3, run_name="x").resolved().to_json()
-  env_info = json.dumps({"name": "point_nav", "obs_names": ["x", "y", "vx", "vy"], "action_low": [-1.0, -1.0],
-                         "action_high": [1.0, 1.0]})  # fmt: skip
+  env_info = json.dumps(
+    {"name": "point_nav", "obs_names": ["x", "y", "vx", "vy"], "action_low": [-1.0, -1.0], "action_high": [1.0, 1.0]}
+  )
   newer = {**config, "sac": {**config["sac"], "zeta": 1}}
   full = {"config": config, "env_info": env_info, "agent": {}, "env_steps": 0, "updates": 0}
   pathlib.Path("empty.pt").write_bytes(b"")
@@ -227,16 +232,27 @@ def test_export_refuses_empty_foreign_and_edited_checkpoints_in_one_line(capsys,
   torch.save({**full, "config": newer}, "newer.pt")
   torch.save(full, "no_weights.pt")
   expected = {
-    "empty.pt": "cannot read checkpoint empty.pt (the file is empty or cut short); pass a step_*.pt file written by diayn-warp train",
-    "list.pt": "list.pt is not a diayn-warp training checkpoint (no config, env_info, agent, env_steps, updates); pass a "
-               "step_*.pt file written by diayn-warp train",
-    "partial.pt": "partial.pt is not a diayn-warp training checkpoint (no config, env_info, env_steps, updates); pass a "
-                  "step_*.pt file written by diayn-warp train",
-    "newer.pt": "the config in newer.pt: not a diayn-warp train config (unknown field sac.zeta: saved by another "
-                "diayn-warp version?)",
-    "no_weights.pt": "the checkpoint's networks do not match its config (Error(s) in loading state_dict for DIAYNAgent: "
-                     "Missing key(s) in state_dict: ",
-  }  # fmt: skip
+    "empty.pt": (
+      "cannot read checkpoint empty.pt (the file is empty or cut short); pass a step_*.pt file written by diayn-warp "
+      "train"
+    ),
+    "list.pt": (
+      "list.pt is not a diayn-warp training checkpoint (no config, env_info, agent, env_steps, updates); pass a "
+      "step_*.pt file written by diayn-warp train"
+    ),
+    "partial.pt": (
+      "partial.pt is not a diayn-warp training checkpoint (no config, env_info, env_steps, updates); pass a "
+      "step_*.pt file written by diayn-warp train"
+    ),
+    "newer.pt": (
+      "the config in newer.pt: not a diayn-warp train config (unknown field sac.zeta: saved by another "
+      "diayn-warp version?)"
+    ),
+    "no_weights.pt": (
+      "the checkpoint's networks do not match its config (Error(s) in loading state_dict for DIAYNAgent: "
+      "Missing key(s) in state_dict: "
+    ),
+  }
   for name, message in expected.items():
     assert main(["export", name, "--out", "b.skills"]) == 2
     err = capsys.readouterr().err.strip()
@@ -271,8 +287,14 @@ def test_expert_files_are_checked_for_arrays_and_length(tmp_path):
   np.savez(tmp_path / "words.npz", obs=np.ones((3, 4), np.float32), com_xy=np.full((3, 2), "a"))
   np.savez(tmp_path / "huge.npz", obs=np.full((3, 4), 1e300), com_xy=np.zeros((3, 2)))  # inf as float32
   for name in ("nan.npz", "huge.npz"):
-    with pytest.raises(ValueError, match=rf"{name}: obs must hold finite numbers \(it has dtype float(32|64) and NaN, infinite "
-                                         r"or beyond-float32 entries\)$"), warnings.catch_warnings():  # fmt: skip
+    with (
+      pytest.raises(
+        ValueError,
+        match=rf"{name}: obs must hold finite numbers \(it has dtype float(32|64) and NaN, infinite "
+        r"or beyond-float32 entries\)$",
+      ),
+      warnings.catch_warnings(),
+    ):
       warnings.simplefilter("error")  # the float32 cast's overflow warning was a second line on stderr
       load_expert(tmp_path / name)
   ok = {"obs": np.ones((3, 4), np.float32), "com_xy": np.zeros((3, 2), np.float32)}
@@ -310,12 +332,16 @@ def test_an_expert_the_bundle_cannot_read_is_one_line_naming_the_file(trained, c
   experts.mkdir()
   ok = {"obs": np.zeros((5, 4), np.float32), "com_xy": np.zeros((5, 2), np.float32)}
   cases = {
-    "wide.npz": ({**ok, "obs": np.zeros((5, 17), np.float32)}, "obs has shape (5, 17), but this bundle's 'point_nav' "
-                                                               "observations are [T, 4]; is it an expert of another env?"),
-    "cheetah.npz": ({**ok, "env": "half_cheetah"}, "recorded on env 'half_cheetah', but the skills were trained on "
-                                                   "'point_nav'; pass an expert of the bundle's env"),
+    "wide.npz": (
+      {**ok, "obs": np.zeros((5, 17), np.float32)},
+      "obs has shape (5, 17), but this bundle's 'point_nav' observations are [T, 4]; is it an expert of another env?",
+    ),
+    "cheetah.npz": (
+      {**ok, "env": "half_cheetah"},
+      "recorded on env 'half_cheetah', but the skills were trained on 'point_nav'; pass an expert of the bundle's env",
+    ),
     "label.npz": ({**ok, "skill": 4}, "skill label 4 is not one of this bundle's skills [0, 4)"),
-  }  # fmt: skip
+  }
   for name, (arrays, message) in cases.items():
     np.savez(experts / name, **arrays)
     err = _one_line_error(
@@ -334,8 +360,20 @@ def test_a_cpu_run_prints_only_our_line(tmp_path):
 
   if torch.cuda.is_available():
     pytest.skip("a GPU machine has a CUDA driver: Warp prints no notice there")
-  argv = [sys.executable, "-m", "diayn_warp.cli", "train", "--device", "cpu", "--disc.input", "indices", "--disc.indices", "999",
-          "--out", str(tmp_path)]  # fmt: skip
+  argv = [
+    sys.executable,
+    "-m",
+    "diayn_warp.cli",
+    "train",
+    "--device",
+    "cpu",
+    "--disc.input",
+    "indices",
+    "--disc.indices",
+    "999",
+    "--out",
+    str(tmp_path),
+  ]
   proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
   assert proc.returncode == 2
   assert proc.stderr.strip() == "diayn-warp: error: --disc.indices must lie in [0, 4) for this env (got (999,))", (
@@ -412,7 +450,7 @@ def test_train_exports_and_reports_only_a_run_that_finished(monkeypatch, tmp_pat
     (False, {"env_steps": 800}, ["--no-export"], []),
     (True, {"env_steps": 800}, [], []),
     (False, {}, [], []),
-  ):  # fmt: skip
+  ):
     done.clear()
     result = RunResult(run, record, interrupted, run / "step_1.pt")
     monkeypatch.setattr(diayn_warp.train, "train", lambda cfg, given: result)  # noqa: B023  (called in this iteration)
@@ -429,9 +467,17 @@ def test_a_failed_allocation_is_one_line_and_other_runtime_errors_are_not_hidden
 
     return dispatch
 
-  monkeypatch.setattr(cli, "_dispatch", allocate(RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. "
-                                                              "DefaultCPUAllocator: can't allocate memory: you tried to "
-                                                              "allocate 8400000000000 bytes. Error code 12")))  # fmt: skip
+  monkeypatch.setattr(
+    cli,
+    "_dispatch",
+    allocate(
+      RuntimeError(
+        "[enforce fail at alloc_cpu.cpp:127] err == 0. "
+        "DefaultCPUAllocator: can't allocate memory: you tried to "
+        "allocate 8400000000000 bytes. Error code 12"
+      )
+    ),
+  )
   assert main(["export", "run", "--out", "b.skills"]) == 2
   assert capsys.readouterr().err.strip() == (
     "diayn-warp: error: out of memory (an allocation of 8400000000000 bytes failed); use fewer --worlds, a smaller "
@@ -471,8 +517,11 @@ def test_rollout_worlds_that_cannot_fit_are_refused_before_any_work(
   _, bundle = trained
   command, *flags = argv
   err = _one_line_error(capsys, [command, str(bundle), "--device", "cpu", *flags], tmp_path, monkeypatch)
-  assert err.startswith("this run needs about ") and message in err and err.endswith(("--episodes (per skill) or --steps",
-                                                                                       "--worlds", "--buffer-size or --steps"))  # fmt: skip
+  assert (
+    err.startswith("this run needs about ")
+    and message in err
+    and err.endswith(("--episodes (per skill) or --steps", "--worlds", "--buffer-size or --steps"))
+  )
 
 
 def test_the_gl_backend_is_read_in_both_spellings_before_mujoco_is_imported():
@@ -492,16 +541,21 @@ def test_a_path_the_system_refuses_is_named_with_a_fix(tmp_path):
 
   folder = str(tmp_path)  # as /proc answers mkstemp: a folder that exists, ENOENT
   assert _os_error_line(OSError(errno.ENOENT, "No such file or directory", folder)) == (
-    f"cannot create files in {folder} (its file system refuses them): choose another folder")  # fmt: skip
+    f"cannot create files in {folder} (its file system refuses them): choose another folder"
+  )
   assert _os_error_line(OSError(errno.EACCES, "Permission denied", "/x/a.skills")) == (
-    "cannot use /x/a.skills: permission denied; choose another path, or change its permissions")  # fmt: skip
+    "cannot use /x/a.skills: permission denied; choose another path, or change its permissions"
+  )
   assert _os_error_line(OSError(errno.ENOSPC, "No space left on device", "a.skills", None, "b.skills")) == (
-    "cannot use b.skills: no space left on device; free some space, or choose a path on another disk")  # fmt: skip
+    "cannot use b.skills: no space left on device; free some space, or choose a path on another disk"
+  )
   assert _os_error_line(OSError(errno.ENOENT, "No such file or directory", "/x/a.skills")) == (
-    "cannot use /x/a.skills: no such file or directory; check the path")  # fmt: skip
+    "cannot use /x/a.skills: no such file or directory; check the path"
+  )
   assert _os_error_line(OSError(errno.EIO, "Input/output error", "a.pt")) == "cannot use a.pt: input/output error"
   assert _os_error_line(FileNotFoundError("no checkpoint in r/checkpoints; nothing to export")) == (
-    "no checkpoint in r/checkpoints; nothing to export")  # fmt: skip
+    "no checkpoint in r/checkpoints; nothing to export"
+  )
 
 
 def test_a_resume_refuses_a_flag_given_at_its_default_that_differs_from_the_run(trained, capsys, tmp_path):
@@ -532,10 +586,44 @@ def test_a_resume_keeps_the_runs_switches_unless_given_and_refuses_a_flag_in_one
 
   env_graph = lambda: json.loads((tmp_path / "r" / "config.json").read_text())["env_graph"]  # noqa: E731
   quiet = ["--no-progress", "--no-export", "--no-report"]
-  assert main(["train", "--env", "point_nav", "--device", "cpu", "--worlds", "4", "--steps", "40", "--skills", "2",
-               "--learning-starts", "8", "--batch-size", "8", "--log-interval", "20", "--eval-steps", "5",
-               "--eval-episodes-per-skill", "1", "--sac.hidden", "16", "--disc.hidden", "16", "--out", str(tmp_path),
-               "--run-name", "r", "--no-env-graph", *quiet]) == 0  # fmt: skip
+  assert (
+    main(
+      [
+        "train",
+        "--env",
+        "point_nav",
+        "--device",
+        "cpu",
+        "--worlds",
+        "4",
+        "--steps",
+        "40",
+        "--skills",
+        "2",
+        "--learning-starts",
+        "8",
+        "--batch-size",
+        "8",
+        "--log-interval",
+        "20",
+        "--eval-steps",
+        "5",
+        "--eval-episodes-per-skill",
+        "1",
+        "--sac.hidden",
+        "16",
+        "--disc.hidden",
+        "16",
+        "--out",
+        str(tmp_path),
+        "--run-name",
+        "r",
+        "--no-env-graph",
+        *quiet,
+      ]
+    )
+    == 0
+  )
   run = tmp_path / "r"
   assert env_graph() is False
   assert main(["train", "--resume", str(run), "--steps", "60", *quiet]) == 0
@@ -545,8 +633,13 @@ def test_a_resume_keeps_the_runs_switches_unless_given_and_refuses_a_flag_in_one
   capsys.readouterr()
   assert main(["train", "--resume", str(run), "--steps", "100", "--worlds", "8", "--no-tf32"]) == 2
   err = capsys.readouterr().err
-  assert err.startswith(f"diayn-warp: error: --resume continues {run} as it was configured: drop --worlds, --no-tf32 "
-                        "(a resume takes only --steps, ") and err.count("\n") == 1, err  # fmt: skip
+  assert (
+    err.startswith(
+      f"diayn-warp: error: --resume continues {run} as it was configured: drop --worlds, --no-tf32 "
+      "(a resume takes only --steps, "
+    )
+    and err.count("\n") == 1
+  ), err
   assert checkpoint.env_steps_of(checkpoint.latest(run)) == 80
 
 
@@ -557,8 +650,17 @@ def test_a_resume_from_python_keeps_the_runs_switches_and_drops_cuda_only_ones_o
 
   from diayn_warp.train import TrainConfig
 
-  saved = TrainConfig(env="point_nav", device="cpu", worlds=4, steps=40, run_name="r", out=str(tmp_path),
-                      env_graph=False, compile_update=True, keep_checkpoints=5).resolved()  # fmt: skip
+  saved = TrainConfig(
+    env="point_nav",
+    device="cpu",
+    worlds=4,
+    steps=40,
+    run_name="r",
+    out=str(tmp_path),
+    env_graph=False,
+    compile_update=True,
+    keep_checkpoints=5,
+  ).resolved()
   command = TrainConfig(resume=str(tmp_path / "r"))
   resumed = saved.resumed_by(command)
   assert (resumed.env_graph, resumed.compile_update, resumed.keep_checkpoints) == (False, True, 5)

@@ -92,33 +92,33 @@ def test_help_needs_no_gl_backend():
     (
       ["train", "--sac.alpha", "auto"],
       "--sac.alpha takes a number, not 'auto'; to tune it, pass --sac.autotune-alpha (see diayn-warp train --help)",
-    ),  # fmt: skip
+    ),
     (
       ["train", "--alpha", "auto"],
       "unknown option for train: --alpha (to tune it, pass --sac.autotune-alpha) (see diayn-warp train --help)",
-    ),  # fmt: skip
+    ),
     (["train", "--sac"], "unknown option for train: --sac (a group: use --sac.NAME) (see diayn-warp train --help)"),
     (
       ["train", "--sac.alpha", "Auto"],
       "--sac.alpha takes a number, not 'Auto'; to tune it, pass --sac.autotune-alpha (see diayn-warp train --help)",
-    ),  # fmt: skip
+    ),
     (
       ["train", "--wrolds", "3", "--bogus"],
       "unknown options for train: --wrolds (did you mean --worlds?), --bogus (see diayn-warp train --help)",
-    ),  # fmt: skip
+    ),
     # a switch before an unknown flag: the flag is not the switch's value
     (
       ["train", "--progress", "--wrolds", "3"],
       "unknown option for train: --wrolds (did you mean --worlds?) (see diayn-warp train --help)",
-    ),  # fmt: skip
+    ),
     (
       ["train", "--sac.hidden", "3", "1.5"],
       "--sac.hidden takes integers, not '1.5' (in '3 1.5') (see diayn-warp train --help)",
-    ),  # fmt: skip
+    ),
     (
       ["export", "--out=a.skills", "--bogus"],
       "unknown option for export: --bogus; missing RUN|CHECKPOINT|BUNDLE (see diayn-warp export --help)",
-    ),  # fmt: skip
+    ),
   ],
 )
 def test_parse_errors_are_one_line_with_the_fix(argv, message, capsys, tmp_path, monkeypatch):
@@ -142,8 +142,9 @@ def test_cli_parse_uses_no_private_tyro_module():
   for module in (cli, cli_parse):
     tree = ast.parse(inspect.getsource(module))
     names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
-    names += [f"{n.module}.{a.name}" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module
-              for a in n.names]  # fmt: skip
+    names += [
+      f"{n.module}.{a.name}" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module for a in n.names
+    ]
     assert not [name for name in names if name.startswith("tyro") and "._" in name], module.__name__
 
 
@@ -201,8 +202,10 @@ def _help(capsys, argv) -> str:
   return re.sub(r"\x1b\[[0-9;]*m", "", capsys.readouterr().out)
 
 
-@pytest.mark.parametrize("command", ["train", "export", "best-skill", "finetune", "hrl", "imitate", "make-experts",
-                                     "render", "report", "bench-env"])  # fmt: skip
+@pytest.mark.parametrize(
+  "command",
+  ["train", "export", "best-skill", "finetune", "hrl", "imitate", "make-experts", "render", "report", "bench-env"],
+)
 def test_every_flag_shows_one_default(command, capsys):
   """A field whose default is None said its real default and then tyro's '(default: None)'."""
   text = _help(capsys, [command, "--help"])
@@ -221,8 +224,16 @@ def test_train_help_shows_the_common_flags_first_and_the_performance_switches_ap
   start = next(i for i, line in enumerate(lines) if "performance options" in line)
   main_box = flags(lines[: next(i for i, line in enumerate(lines) if "sac options" in line)])
   performance = flags(lines[start:])
-  assert performance == {"--cuda-graphs", "--env-graph", "--tf32", "--bf16", "--compile-update", "--compile-autotune",
-                         "--cublaslt", "--torch-threads"}  # fmt: skip
+  assert performance == {
+    "--cuda-graphs",
+    "--env-graph",
+    "--tf32",
+    "--bf16",
+    "--compile-update",
+    "--compile-autotune",
+    "--cublaslt",
+    "--torch-threads",
+  }
   assert not performance & main_box and {"--env", "--steps", "--resume"} <= main_box
 
 
@@ -232,8 +243,13 @@ def test_the_grouped_switches_keep_their_flags_and_fields():
   from diayn_warp.train.config import TrainConfig
 
   commands = _commands()
-  config = parse(commands, ["train", "--bf16", "--no-cuda-graphs", "--torch-threads", "3", "--sac.lr", "0.001", "--skills", "4"],
-                 "diayn-warp", "", groups={TrainConfig: {"performance": _PERFORMANCE}})  # fmt: skip
+  config = parse(
+    commands,
+    ["train", "--bf16", "--no-cuda-graphs", "--torch-threads", "3", "--sac.lr", "0.001", "--skills", "4"],
+    "diayn-warp",
+    "",
+    groups={TrainConfig: {"performance": _PERFORMANCE}},
+  )
   assert type(config) is TrainConfig and config.bf16 and not config.cuda_graphs and config.torch_threads == 3
   assert config.sac.lr == 0.001 and config.skills == 4 and config.steps is None and config.env_graph
   assert (

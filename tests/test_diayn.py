@@ -50,9 +50,17 @@ def test_discriminator_features_cut_the_declared_inputs():
   assert FeatureSpec.resolve(DiscriminatorConfig(), names).extract(obs, com_xy) is obs
   # what a bundle's manifest states of them
   assert FeatureSpec.resolve(DiscriminatorConfig(input="xy"), names).to_json() == {
-    "kind": "xy", "dim": 2, "indices": [], "names": ["com_x", "com_y"]}  # fmt: skip
+    "kind": "xy",
+    "dim": 2,
+    "indices": [],
+    "names": ["com_x", "com_y"],
+  }
   assert FeatureSpec.resolve(DiscriminatorConfig(), names).to_json() == {
-    "kind": "obs", "dim": 4, "indices": [0, 1, 2, 3], "names": names}  # fmt: skip
+    "kind": "obs",
+    "dim": 4,
+    "indices": [0, 1, 2, 3],
+    "names": names,
+  }
   for indices in ((4,), (0, -1)):  # one past the last, and negative (torch would read it from the end)
     message = f"--disc.indices must lie in [0, 4) for this env (got {indices})"
     with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
@@ -210,7 +218,7 @@ def test_half_cheetah_fifty_skills_smoke(tmp_path):
       log_interval=320,
       eval_steps=10,
       eval_episodes_per_skill=1,
-    )  # fmt: skip
+    )
   )
   rec = result.last_record
   for key, value in rec.items():
@@ -226,9 +234,17 @@ def test_replay_ring_counters_live_on_the_device():
   from diayn_warp.diayn.replay import ReplayBuffer
 
   def rows(start):
-    return dict(obs=torch.full((4, 2), float(start)) + torch.arange(4.0)[:, None], next_obs=torch.zeros(4, 2),
-                feat=torch.zeros(4, 2), next_feat=torch.zeros(4, 2), action=torch.zeros(4, 1),
-                skill=torch.arange(4), terminated=torch.zeros(4), truncated=torch.zeros(4), valid=torch.ones(4))  # fmt: skip
+    return dict(
+      obs=torch.full((4, 2), float(start)) + torch.arange(4.0)[:, None],
+      next_obs=torch.zeros(4, 2),
+      feat=torch.zeros(4, 2),
+      next_feat=torch.zeros(4, 2),
+      action=torch.zeros(4, 1),
+      skill=torch.arange(4),
+      terminated=torch.zeros(4),
+      truncated=torch.zeros(4),
+      valid=torch.ones(4),
+    )
 
   replay = ReplayBuffer(10, obs_dim=2, feat_dim=2, act_dim=1, device="cpu")
   for start in (0, 4, 8):  # three batches of 4 rows: the third wraps around
@@ -279,19 +295,43 @@ def test_replay_writes_each_column_where_it_lies():
   from diayn_warp.diayn.replay import ReplayBuffer
 
   replay = ReplayBuffer(5, obs_dim=3, feat_dim=2, act_dim=1, device="cpu", store_reward=True)
-  replay.add(**{key: torch.zeros(3, *shape) for key, shape in
-                dict(obs=(3,), next_obs=(3,), feat=(2,), next_feat=(2,), action=(1,), terminated=(), truncated=(),
-                     valid=(), reward=(), skill=()).items()})  # fmt: skip
+  replay.add(
+    **{
+      key: torch.zeros(3, *shape)
+      for key, shape in dict(
+        obs=(3,),
+        next_obs=(3,),
+        feat=(2,),
+        next_feat=(2,),
+        action=(1,),
+        terminated=(),
+        truncated=(),
+        valid=(),
+        reward=(),
+        skill=(),
+      ).items()
+    }
+  )
   obs = torch.arange(12.0).reshape(4, 3)
   next_obs = 100 + obs
-  replay.add(obs=obs, next_obs=next_obs, feat=obs[:, 1:], next_feat=next_obs[:, 1:], action=-obs[:, :1],
-             terminated=torch.tensor([True, False, False, True]), truncated=torch.tensor([False, True, False, False]),
-             valid=torch.tensor([1.0, 1.0, 0.0, 0.25]), reward=torch.tensor([0.5, 1.5, 2.5, 3.5]),
-             skill=torch.tensor([3, 1, 4, 1], dtype=torch.int32))  # fmt: skip
-  expected = torch.tensor([
-    [*obs[i], *next_obs[i], *obs[i, 1:], *next_obs[i, 1:], -obs[i, 0], t, u, v, r]
-    for i, (t, u, v, r) in enumerate([(1, 0, 1, 0.5), (0, 1, 1, 1.5), (0, 0, 0, 2.5), (1, 0, 1, 3.5)])
-  ])  # fmt: skip
+  replay.add(
+    obs=obs,
+    next_obs=next_obs,
+    feat=obs[:, 1:],
+    next_feat=next_obs[:, 1:],
+    action=-obs[:, :1],
+    terminated=torch.tensor([True, False, False, True]),
+    truncated=torch.tensor([False, True, False, False]),
+    valid=torch.tensor([1.0, 1.0, 0.0, 0.25]),
+    reward=torch.tensor([0.5, 1.5, 2.5, 3.5]),
+    skill=torch.tensor([3, 1, 4, 1], dtype=torch.int32),
+  )
+  expected = torch.tensor(
+    [
+      [*obs[i], *next_obs[i], *obs[i, 1:], *next_obs[i, 1:], -obs[i, 0], t, u, v, r]
+      for i, (t, u, v, r) in enumerate([(1, 0, 1, 0.5), (0, 1, 1, 1.5), (0, 0, 0, 2.5), (1, 0, 1, 3.5)])
+    ]
+  )
   assert torch.equal(replay.rows[[3, 4, 0, 1]], expected)  # after 3 zero rows: transitions 0..3 at rows 3, 4, 0, 1
   assert replay.skills.tolist() == [4, 1, 0, 3, 1] and replay.storage["reward"].tolist() == [2.5, 3.5, 0, 0.5, 1.5]
   assert replay.rows[2].abs().sum() == 0 and (replay.ptr, replay.size, int(replay._ptr)) == (2, 5, 2)
@@ -304,8 +344,17 @@ def test_replay_takes_a_cuda_device_without_an_index():
   from diayn_warp.diayn.replay import ReplayBuffer
 
   replay = ReplayBuffer(8, obs_dim=2, feat_dim=2, act_dim=1, device="cuda")
-  rows = dict(obs=torch.arange(8.0)[:, None].repeat(1, 2), next_obs=torch.zeros(8, 2), feat=torch.zeros(8, 2), next_feat=torch.zeros(8, 2),
-              action=torch.zeros(8, 1), skill=torch.arange(8), terminated=torch.zeros(8), truncated=torch.zeros(8), valid=torch.ones(8))  # fmt: skip
+  rows = dict(
+    obs=torch.arange(8.0)[:, None].repeat(1, 2),
+    next_obs=torch.zeros(8, 2),
+    feat=torch.zeros(8, 2),
+    next_feat=torch.zeros(8, 2),
+    action=torch.zeros(8, 1),
+    skill=torch.arange(8),
+    terminated=torch.zeros(8),
+    truncated=torch.zeros(8),
+    valid=torch.ones(8),
+  )
   replay.add(**{key: column.cuda() for key, column in rows.items()})
   assert set(replay.sample(256)["obs"][:, 0].tolist()) == set(map(float, range(8)))
 
@@ -329,10 +378,18 @@ def test_replay_draws_reach_every_row_of_a_buffer_past_two_to_the_24():
   rows_in[expected, 0] = stand_in[:, 0] + 100
   out = torch.empty(len(draws), 1)
   skills_out = torch.empty(len(draws), dtype=torch.int64)
-  wp.launch(kernels.gather_replay_rows, out.shape, inputs=[wp.from_torch(draws, dtype=wp.int64),
-            wp.from_torch(torch.tensor([size]), dtype=wp.int64), wp.from_torch(rows_in),
-            wp.from_torch(torch.zeros(len(rows_in), dtype=torch.int64), dtype=wp.int64)],
-            outputs=[wp.from_torch(out), wp.from_torch(skills_out, dtype=wp.int64)], device="cpu")  # fmt: skip
+  wp.launch(
+    kernels.gather_replay_rows,
+    out.shape,
+    inputs=[
+      wp.from_torch(draws, dtype=wp.int64),
+      wp.from_torch(torch.tensor([size]), dtype=wp.int64),
+      wp.from_torch(rows_in),
+      wp.from_torch(torch.zeros(len(rows_in), dtype=torch.int64), dtype=wp.int64),
+    ],
+    outputs=[wp.from_torch(out), wp.from_torch(skills_out, dtype=wp.int64)],
+    device="cpu",
+  )
   assert out[:, 0].tolist() == (stand_in[:, 0] + 100).tolist()  # batch row i read stored row draws[i] % size
 
 
@@ -343,8 +400,19 @@ def test_replay_stores_the_features_before_and_after_the_step(tmp_path, disc_inp
   from diayn_warp.diayn import DiscriminatorConfig
 
   disc = DiscriminatorConfig(input=disc_input, indices=(3, 0) if disc_input == "indices" else ())
-  runner = Runner(TrainConfig(env="point_nav", worlds=4, steps=40, device="cpu", out=str(tmp_path), run_name="r",
-                              progress=False, export=False, disc=disc))  # fmt: skip
+  runner = Runner(
+    TrainConfig(
+      env="point_nav",
+      worlds=4,
+      steps=40,
+      device="cpu",
+      out=str(tmp_path),
+      run_name="r",
+      progress=False,
+      export=False,
+      disc=disc,
+    )
+  )
   env, store = runner.env, runner.replay.storage
   for step in range(6):
     obs_before, com_before = env.obs.clone(), env.com_xy.clone()
@@ -364,8 +432,21 @@ def test_collection_at_an_episode_end_stores_the_terminal_state_and_redraws_the_
   from diayn_warp.diayn import DiscriminatorConfig
 
   disc = DiscriminatorConfig(input="xy", hidden=(16, 16), on=on, reward_at_collection=True)
-  runner = Runner(TrainConfig(env="point_nav", worlds=32, skills=50, steps=96, max_episode_steps=3, device="cpu",
-                              out=str(tmp_path), run_name="r", progress=False, export=False, disc=disc))  # fmt: skip
+  runner = Runner(
+    TrainConfig(
+      env="point_nav",
+      worlds=32,
+      skills=50,
+      steps=96,
+      max_episode_steps=3,
+      device="cpu",
+      out=str(tmp_path),
+      run_name="r",
+      progress=False,
+      export=False,
+      disc=disc,
+    )
+  )
   env, store, skills = runner.env, runner.replay.storage, runner.skills
   first = skills.skill.clone()
   for step in range(3):
@@ -394,9 +475,17 @@ def test_replay_samples_keep_each_rows_skill_with_its_columns():
   replay = ReplayBuffer(8, obs_dim=1, feat_dim=1, act_dim=1, device="cpu")
   skill_of = torch.tensor([3, 1, 4, 0, 5, 2, 6])
   n = len(skill_of)
-  replay.add(obs=torch.arange(n, dtype=torch.float32)[:, None], next_obs=torch.zeros(n, 1), feat=torch.zeros(n, 1),
-             next_feat=torch.zeros(n, 1), action=torch.zeros(n, 1), skill=skill_of, terminated=torch.zeros(n),
-             truncated=torch.zeros(n), valid=torch.ones(n))  # fmt: skip
+  replay.add(
+    obs=torch.arange(n, dtype=torch.float32)[:, None],
+    next_obs=torch.zeros(n, 1),
+    feat=torch.zeros(n, 1),
+    next_feat=torch.zeros(n, 1),
+    action=torch.zeros(n, 1),
+    skill=skill_of,
+    terminated=torch.zeros(n),
+    truncated=torch.zeros(n),
+    valid=torch.ones(n),
+  )
   torch.manual_seed(0)
   batch = replay.sample(700)
   assert set(batch["obs"][:, 0].long().tolist()) == set(range(n))

@@ -27,8 +27,14 @@ def _free_port() -> int:
 
 def _rank_main(rank: int, size: int, port: int, out: str, job, args) -> None:
   """A spawned rank: torchrun's environment, then job(rank, *args); its result (or its error) in out/rankR.pt."""
-  os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(size),
-                    LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(size))  # fmt: skip
+  os.environ.update(
+    MASTER_ADDR="127.0.0.1",
+    MASTER_PORT=str(port),
+    RANK=str(rank),
+    WORLD_SIZE=str(size),
+    LOCAL_RANK=str(rank),
+    LOCAL_WORLD_SIZE=str(size),
+  )
   import faulthandler
 
   import warp as wp
@@ -78,8 +84,17 @@ def _agent(seed: int):
 
   disc = DiscriminatorConfig(hidden=(16,), normalize=True)
   torch.manual_seed(seed)
-  return DIAYNAgent(4, 2, 3, FeatureSpec.resolve(disc, ["a", "b", "c", "d"]), [-1.0, -1.0], [1.0, 1.0],
-                    SACConfig(hidden=(16, 16), autotune_alpha=True), disc, "cpu")  # fmt: skip
+  return DIAYNAgent(
+    4,
+    2,
+    3,
+    FeatureSpec.resolve(disc, ["a", "b", "c", "d"]),
+    [-1.0, -1.0],
+    [1.0, 1.0],
+    SACConfig(hidden=(16, 16), autotune_alpha=True),
+    disc,
+    "cpu",
+  )
 
 
 def _state(agent) -> dict[str, torch.Tensor]:
@@ -111,16 +126,31 @@ def _one_update(rank: int) -> dict:
 
 
 # ------------------------------------------------------------------------------ runs
-RUN = {"skills": 4, "worlds": 4, "steps": 1_600, "log_interval": 800, "checkpoint_interval": 400, "learning_starts": 400,
-       "batch_size": 32, "eval_steps": 20, "eval_episodes_per_skill": 1}  # fmt: skip
+RUN = {
+  "skills": 4,
+  "worlds": 4,
+  "steps": 1_600,
+  "log_interval": 800,
+  "checkpoint_interval": 400,
+  "learning_starts": 400,
+  "batch_size": 32,
+  "eval_steps": 20,
+  "eval_episodes_per_skill": 1,
+}
 
 
 def _streams(runner) -> dict:
   """What a run's next steps depend on, of this rank: its weights, replay and RNG streams."""
-  return {"agent": {key: value.clone() for key, value in runner.agent.state_dict().items()},
-          "replay": runner.replay.rows[: runner.replay.size].clone(), "env_rng": runner.env.rng_state.clone(),
-          "skills_rng": runner.skills.rng_state.clone(), "acting_rng": runner.acting.rng_state.clone(),
-          "torch_rng": torch.get_rng_state(), "env_steps": runner.env_steps, "updates": runner.updates}  # fmt: skip
+  return {
+    "agent": {key: value.clone() for key, value in runner.agent.state_dict().items()},
+    "replay": runner.replay.rows[: runner.replay.size].clone(),
+    "env_rng": runner.env.rng_state.clone(),
+    "skills_rng": runner.skills.rng_state.clone(),
+    "acting_rng": runner.acting.rng_state.clone(),
+    "torch_rng": torch.get_rng_state(),
+    "env_steps": runner.env_steps,
+    "updates": runner.updates,
+  }
 
 
 def _runs(rank: int, out: str) -> dict:
@@ -185,8 +215,11 @@ def test_one_update_on_two_ranks_is_one_process_update_on_both_batches(two_ranks
   (the mean of two equal-sized batches' mean gradients is the mean gradient of both)."""
   ranks = _results([rank["update"] for rank in two_ranks["ranks"]])
   single = _agent(seed=100)
-  assert all(torch.equal(single.state_dict()[key[len("agent."):]], value) for key, value in ranks[1]["start"].items()
-             if key.startswith("agent."))  # fmt: skip
+  assert all(
+    torch.equal(single.state_dict()[key[len("agent.") :]], value)
+    for key, value in ranks[1]["start"].items()
+    if key.startswith("agent.")
+  )
   halves = [small_agent_batch(seed=rank)[0] for rank in (0, 1)]
   single.update({key: torch.cat([half[key] for half in halves]) for key in halves[0]})
   expected = _state(single)
@@ -248,8 +281,10 @@ def test_two_ranks_stop_together_and_resume_exactly(two_ranks):
   for key, value in logs["full"][-1].items():
     if key.startswith(("eval/", "loss/", "train/")) or key in ("alpha", "updates"):
       assert logs["cut"][-1][key] == value, key
-  message = (r"step_000000001600.pt was written by a run of 2 processes, and this one has 1: resume it with torchrun "
-             r"and 2 processes in all$")  # fmt: skip
+  message = (
+    r"step_000000001600.pt was written by a run of 2 processes, and this one has 1: resume it with torchrun "
+    r"and 2 processes in all$"
+  )
   with pytest.raises(ValueError, match=message):
     Runner(TrainConfig(resume=str(out / "cut"), steps=2_000, progress=False))
 
@@ -264,8 +299,10 @@ def test_a_failing_rank_ends_the_run_and_leaves_its_last_checkpoint_whole(two_ra
   error = ranks[0]["failure"]["error"]
   run = two_ranks["out"] / "fail"
   assert error.startswith("PeerFailed: lost touch with another process of the run (") and "\n" not in error
-  assert error.endswith(f"the run stops; its last checkpoint, {run / 'checkpoints' / 'step_000000000800.pt'}, is whole: continue "
-                        f"with torchrun --nproc-per-node 2 -m diayn_warp.cli train --resume {run} once the cause is fixed")  # fmt: skip
+  assert error.endswith(
+    f"the run stops; its last checkpoint, {run / 'checkpoints' / 'step_000000000800.pt'}, is whole: continue "
+    f"with torchrun --nproc-per-node 2 -m diayn_warp.cli train --resume {run} once the cause is fixed"
+  )
   assert sorted(path.name for path in (run / "checkpoints").iterdir()) == [
     "step_000000000400.pt",
     "step_000000000800.pt",
@@ -280,9 +317,11 @@ def test_torchruns_environment_and_an_explicit_gpu_are_refused_with_one_line():
   assert (
     join({}) == Ranks() and join({"WORLD_SIZE": "1", "RANK": "0", "LOCAL_RANK": "0"}) == Ranks()
   )  # one process: no groups
-  for environ, message in (({"WORLD_SIZE": "2"}, "WORLD_SIZE=2 without RANK and LOCAL_RANK: launch each process with torchrun"),
-                           ({"WORLD_SIZE": "2", "RANK": "2", "LOCAL_RANK": "0"}, "RANK=2 is not below WORLD_SIZE=2"),
-                           ({"WORLD_SIZE": "two"}, "WORLD_SIZE='two': torchrun's WORLD_SIZE must be a whole number")):  # fmt: skip
+  for environ, message in (
+    ({"WORLD_SIZE": "2"}, "WORLD_SIZE=2 without RANK and LOCAL_RANK: launch each process with torchrun"),
+    ({"WORLD_SIZE": "2", "RANK": "2", "LOCAL_RANK": "0"}, "RANK=2 is not below WORLD_SIZE=2"),
+    ({"WORLD_SIZE": "two"}, "WORLD_SIZE='two': torchrun's WORLD_SIZE must be a whole number"),
+  ):
     with pytest.raises(ValueError, match=f"^{message}"):
       join(environ)
   with pytest.raises(
@@ -300,11 +339,44 @@ def test_two_processes_under_torchrun_learn_point_nav_as_one_does(tmp_path):
   3,200 steps 0.34 to 0.42); the bar, at seed 0, is the one-process learning test's 0.9. Rank 0
   alone logs, prints the summary and exports; env steps and updates are counted as one process of
   16 worlds counts them."""
-  command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-             "-m", "diayn_warp.cli", "train", "--device", "cpu", "--out", str(tmp_path), "--run-name", "pn", "--skills", "6",
-             "--steps", "6400", "--log-interval", "3200", "--worlds", "8", "--batch-size", "128", "--no-progress", "--no-report"]  # fmt: skip
-  done = subprocess.run(command, check=False, cwd=WORKTREE, capture_output=True, text=True, timeout=300,
-                        env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+  command = [
+    sys.executable,
+    "-m",
+    "torch.distributed.run",
+    "--standalone",
+    "--nproc-per-node",
+    "2",
+    "-m",
+    "diayn_warp.cli",
+    "train",
+    "--device",
+    "cpu",
+    "--out",
+    str(tmp_path),
+    "--run-name",
+    "pn",
+    "--skills",
+    "6",
+    "--steps",
+    "6400",
+    "--log-interval",
+    "3200",
+    "--worlds",
+    "8",
+    "--batch-size",
+    "128",
+    "--no-progress",
+    "--no-report",
+  ]
+  done = subprocess.run(
+    command,
+    check=False,
+    cwd=WORKTREE,
+    capture_output=True,
+    text=True,
+    timeout=300,
+    env={**os.environ, "OMP_NUM_THREADS": "1"},
+  )
   assert done.returncode == 0, done.stderr[-3000:]
   assert done.stdout.count("discriminator accuracy") == 1 and done.stdout.count("skill bundle: ") == 1, done.stdout
   records = [json.loads(line) for line in (tmp_path / "pn" / "metrics.jsonl").read_text().splitlines()]

@@ -17,8 +17,10 @@ def _section(text: str, heading: str) -> str:
 def test_the_readme_keeps_exactly_two_set_up_commands():
   setup = _section((ROOT / "README.md").read_text(), "## Set-up")
   commands = [line.strip() for line in setup.splitlines() if line.startswith("    ")]
-  assert commands == ['pip install torch==2.13.0 && pip install -e . && diayn-warp train',
-                      'pip install torch==2.13.0 && pip install -e ".[test]" && python -m pytest -q']  # fmt: skip
+  assert commands == [
+    "pip install torch==2.13.0 && pip install -e . && diayn-warp train",
+    'pip install torch==2.13.0 && pip install -e ".[test]" && python -m pytest -q',
+  ]
   assert commands[1] in (ROOT / ".ci" / "run").read_text()  # CI runs the README's test command
 
 

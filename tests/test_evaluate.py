@@ -15,8 +15,17 @@ def test_evaluation_scores_the_states_training_scores(on):
 
   disc = DiscriminatorConfig(hidden=(16, 16), on=on)
   env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
-                     env.action_high, tiny_sac(), disc, "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    env.obs_dim,
+    env.act_dim,
+    3,
+    FeatureSpec.resolve(disc, env.obs_names),
+    env.action_low,
+    env.action_high,
+    tiny_sac(),
+    disc,
+    "cpu",
+  )
   evaluator = Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None, use_graph=False)
   before, after, scored = [], [], []
   step = evaluator.env.step
@@ -43,8 +52,17 @@ def test_evaluation_leaves_out_a_diverged_worlds_step():
 
   disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
   env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
-                     env.action_high, tiny_sac(), disc, "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    env.obs_dim,
+    env.act_dim,
+    3,
+    FeatureSpec.resolve(disc, env.obs_names),
+    env.action_low,
+    env.action_high,
+    tiny_sac(),
+    disc,
+    "cpu",
+  )
   evaluator = Evaluator("point_nav", agent, 1, 6, "cpu", 7, env.max_episode_steps, None, use_graph=False)
   step, xy, velocity, diverge = evaluator.env.step, [], [], [False]
 
@@ -78,8 +96,17 @@ def test_evaluation_scores_each_worlds_first_episode_only():
 
   disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
   env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
-                     env.action_high, tiny_sac(), disc, "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    env.obs_dim,
+    env.act_dim,
+    3,
+    FeatureSpec.resolve(disc, env.obs_names),
+    env.action_low,
+    env.action_high,
+    tiny_sac(),
+    disc,
+    "cpu",
+  )
   evaluator = Evaluator("point_nav", agent, 1, 8, "cpu", 7, 3, None, use_graph=False)  # episodes of 3 steps
   step, xy, velocity, start = evaluator.env.step, [], [], []
 
@@ -130,8 +157,17 @@ def test_evaluation_metrics_of_a_discriminator_that_always_guesses_skill_0():
 
   disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
   env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
-                     env.action_high, tiny_sac(), disc, "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    env.obs_dim,
+    env.act_dim,
+    3,
+    FeatureSpec.resolve(disc, env.obs_names),
+    env.action_low,
+    env.action_high,
+    tiny_sac(),
+    disc,
+    "cpu",
+  )
   agent.discriminator = Fixed()
   result = Evaluator("point_nav", agent, 1, 4, "cpu", 7, env.max_episode_steps, None, use_graph=False).run()
   assert result["eval/accuracy"] == pytest.approx(1 / 3)
@@ -152,8 +188,17 @@ def test_evaluation_launches_its_kernels_on_its_envs_device(unscoped_warp_launch
 
   disc = DiscriminatorConfig(hidden=(16, 16))
   env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
-                     env.action_high, tiny_sac(), disc, "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    env.obs_dim,
+    env.act_dim,
+    3,
+    FeatureSpec.resolve(disc, env.obs_names),
+    env.action_low,
+    env.action_high,
+    tiny_sac(),
+    disc,
+    "cpu",
+  )
   evaluator = Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None)
   assert evaluator.run()["eval/coverage_cells"] >= 1
   assert unscoped_warp_launches == []
@@ -181,8 +226,21 @@ def test_movement_metrics_of_synthetic_ends():
   from diayn_warp.sim.types import MovingMeasure, MovingRule
   from diayn_warp.train.evaluate import movement_metrics
 
-  displacement = torch.tensor([[6.0, -0.25], [3.0, 4.0], [0.0, -5.0], [-5.0, 0.0], [4.0, -3.0], [5.0, 0.5],
-                               [1.5, 1.5], [2.0, 0.0], [1.0, 1.0], [3.0, 0.0], [-3.0, 0.0]])  # fmt: skip
+  displacement = torch.tensor(
+    [
+      [6.0, -0.25],
+      [3.0, 4.0],
+      [0.0, -5.0],
+      [-5.0, 0.0],
+      [4.0, -3.0],
+      [5.0, 0.5],
+      [1.5, 1.5],
+      [2.0, 0.0],
+      [1.0, 1.0],
+      [3.0, 0.0],
+      [-3.0, 0.0],
+    ]
+  )
   world_skill = torch.tensor([0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9])
   velocity = torch.tensor([-3.5, 6.25, 0.5, -1.0, 1.0, 0.99, 0.0, 0.0, 0.0, 2.0, -1.0])
   start = torch.tensor([1.0, -1.0]).expand(11, 2)
@@ -197,7 +255,8 @@ def test_movement_metrics_of_synthetic_ends():
   by_velocity = movement_metrics(start, start + displacement, velocity, world_skill, 10, runs)
   assert by_velocity["eval/moving_skills"] == 4
   assert {k: v for k, v in by_velocity.items() if k != "eval/moving_skills"} == {
-    k: v for k, v in by_distance.items() if k != "eval/moving_skills"}  # fmt: skip
+    k: v for k, v in by_distance.items() if k != "eval/moving_skills"
+  }
   # Nothing far: no octant either.
   near = movement_metrics(start, start + displacement / 10, velocity, world_skill, 10, roams)
   assert (near["eval/far_skills"], near["eval/far_skill_octants"], near["eval/moving_skills"]) == (0, 0, 0)
@@ -218,6 +277,15 @@ def test_each_env_declares_when_its_skills_move():
   assert runs.describe() == "|mean x-velocity| >= 1 m/s" and roams.describe() == "end distance >= 2 m"
   disc = DiscriminatorConfig(hidden=(16, 16))
   env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, FeatureSpec.resolve(disc, env.obs_names), env.action_low,
-                     env.action_high, tiny_sac(), disc, "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    env.obs_dim,
+    env.act_dim,
+    3,
+    FeatureSpec.resolve(disc, env.obs_names),
+    env.action_low,
+    env.action_high,
+    tiny_sac(),
+    disc,
+    "cpu",
+  )
   assert Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None, use_graph=False).moving == roams

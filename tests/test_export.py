@@ -60,8 +60,9 @@ def test_onnx_rescales_to_non_unit_action_bounds(tmp_path, low, high):
   low, high = np.array(low), np.array(high)
   info = {**_env_info(5, 3), "action_low": low.tolist(), "action_high": high.tolist()}
   cfg = TrainConfig(env="half_cheetah", skills=4)
-  agent = DIAYNAgent(5, 3, 4, FeatureSpec.resolve(cfg.disc, info["obs_names"]), low, high, SACConfig(),
-                     DiscriminatorConfig(), "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    5, 3, 4, FeatureSpec.resolve(cfg.disc, info["obs_names"]), low, high, SACConfig(), DiscriminatorConfig(), "cpu"
+  )
   lib = SkillLibrary.load(write_bundle(agent, info, cfg, {}, tmp_path / "bounds.skills"))
   obs, skill = torch.randn(64, 5) * 3, torch.arange(64) % 4
   with torch.no_grad():
@@ -75,9 +76,19 @@ def test_onnx_rescales_to_non_unit_action_bounds(tmp_path, low, high):
   assert np.abs(lib.sample(obs.numpy(), skill.numpy(), rng=5) - formula).max() <= 1e-5
 
 
-_HOPPER_OBS = ["qpos[1]:rootz", "qpos[2]:rooty", "qpos[3]:thigh_joint", "qpos[4]:leg_joint", "qpos[5]:foot_joint",
-               "qvel[0]:rootx", "qvel[1]:rootz", "qvel[2]:rooty", "qvel[3]:thigh_joint", "qvel[4]:leg_joint",
-               "qvel[5]:foot_joint"]  # fmt: skip
+_HOPPER_OBS = [
+  "qpos[1]:rootz",
+  "qpos[2]:rooty",
+  "qpos[3]:thigh_joint",
+  "qpos[4]:leg_joint",
+  "qpos[5]:foot_joint",
+  "qvel[0]:rootx",
+  "qvel[1]:rootz",
+  "qvel[2]:rooty",
+  "qvel[3]:thigh_joint",
+  "qvel[4]:leg_joint",
+  "qvel[5]:foot_joint",
+]
 
 
 @pytest.mark.parametrize("recorded", [True, False])  # by describe(), or (older checkpoints) from the registry
@@ -86,8 +97,13 @@ def test_the_envs_observation_clip_is_stated_and_baked_into_both_models(tmp_path
   values used to get another action (ant's contact forces, clipped to +-1: up to 2.0 apart)."""
   torch.manual_seed(2)
   clip = [None] * 5 + [10.0] * 6
-  info = {**_env_info(11, 3), "name": "hopper", "gym_id": "Hopper-v5", "obs_names": _HOPPER_OBS,
-          **({"obs_clip": clip} if recorded else {})}  # fmt: skip
+  info = {
+    **_env_info(11, 3),
+    "name": "hopper",
+    "gym_id": "Hopper-v5",
+    "obs_names": _HOPPER_OBS,
+    **({"obs_clip": clip} if recorded else {}),
+  }
   cfg = TrainConfig(env="hopper", skills=4, disc=DiscriminatorConfig(input="indices", indices=(0, 7, 8)))
   features = FeatureSpec.resolve(cfg.disc, _HOPPER_OBS)
   agent = DIAYNAgent(11, 3, 4, features, -np.ones(3), np.ones(3), SACConfig(), cfg.disc, "cpu")
@@ -214,8 +230,14 @@ def test_export_replaces_only_a_bundle_of_the_same_form(trained, tmp_path, capsy
       assert main(["export", run, "--out", str(out)]) == 0
       assert SkillLibrary.load(out).num_skills == 4
     # The replaced bundles went: no copy set aside beside them.
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["from_named.skills", "notes.skills", "run.skills",
-                                                          "text.skills.zip", "x.skills", "x.skills.zip"]  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+      "from_named.skills",
+      "notes.skills",
+      "run.skills",
+      "text.skills.zip",
+      "x.skills",
+      "x.skills.zip",
+    ]
     assert not list(result.run_dir.glob(".again.skills*"))
   finally:
     shutil.rmtree(inside, ignore_errors=True)  # the run is shared: a second bundle in it changes other tests' messages
@@ -278,10 +300,20 @@ def test_an_xy_bundle_loads_and_its_discriminator_reads_the_centre_of_mass(tmp_p
   """DIAYN+prior (--disc.input xy): the discriminator reads the x-y centre of mass, which is no observation entry, so
   the input states no indices (read_manifest checks indices for kind "indices" only) and no observation clip."""
   torch.manual_seed(4)
-  cfg = TrainConfig(env="half_cheetah", skills=3, sac=SACConfig(hidden=(32, 32)),
-                    disc=DiscriminatorConfig(input="xy", hidden=(32, 32)))  # fmt: skip
-  agent = DIAYNAgent(5, 2, 3, FeatureSpec.resolve(cfg.disc, _env_info(5, 2)["obs_names"]), -np.ones(2), np.ones(2),
-                     cfg.sac, cfg.disc, "cpu")  # fmt: skip
+  cfg = TrainConfig(
+    env="half_cheetah", skills=3, sac=SACConfig(hidden=(32, 32)), disc=DiscriminatorConfig(input="xy", hidden=(32, 32))
+  )
+  agent = DIAYNAgent(
+    5,
+    2,
+    3,
+    FeatureSpec.resolve(cfg.disc, _env_info(5, 2)["obs_names"]),
+    -np.ones(2),
+    np.ones(2),
+    cfg.sac,
+    cfg.disc,
+    "cpu",
+  )
   lib = SkillLibrary.load(write_bundle(agent, _env_info(5, 2), cfg, {}, tmp_path / "xy.skills"))
   assert lib.manifest["discriminator"]["input"]["kind"] == "xy" and lib.feat_dim == 2
   com_xy = np.array([[0.5, -1.0], [30.0, 4.0]], np.float32)
@@ -309,10 +341,16 @@ def test_an_old_bundle_exported_again_gains_the_clip_and_keeps_its_skills(tmp_pa
     "obs_clip": [None] * 11,
   }
   cfg = TrainConfig(env="hopper", skills=4, disc=DiscriminatorConfig(input="indices", indices=(0, 7, 8)))
-  agent = DIAYNAgent(11, 3, 4, FeatureSpec.resolve(cfg.disc, _HOPPER_OBS), -np.ones(3), np.ones(3), SACConfig(),
-                     cfg.disc, "cpu")  # fmt: skip
-  record = {"eval/accuracy": 0.5, "eval/per_skill_accuracy": [0.1, 0.2, 0.3, 0.4], "eval/per_skill_x_velocity": [1.0] * 4,
-            "eval/per_skill_end_xy": [[0.0, 1.0]] * 4, "eval/per_skill_end_distance": [1.0, 2.0, 3.0, 4.0]}  # fmt: skip
+  agent = DIAYNAgent(
+    11, 3, 4, FeatureSpec.resolve(cfg.disc, _HOPPER_OBS), -np.ones(3), np.ones(3), SACConfig(), cfg.disc, "cpu"
+  )
+  record = {
+    "eval/accuracy": 0.5,
+    "eval/per_skill_accuracy": [0.1, 0.2, 0.3, 0.4],
+    "eval/per_skill_x_velocity": [1.0] * 4,
+    "eval/per_skill_end_xy": [[0.0, 1.0]] * 4,
+    "eval/per_skill_end_distance": [1.0, 2.0, 3.0, 4.0],
+  }
   old = write_bundle(agent, info, cfg, record, tmp_path / "old.skills", {"env_steps": 1000, "updates": 10})
   m = json.loads((old / "manifest.json").read_text())
   del m["observation"]["clip"]  # as written before the field: in neither the manifest nor the models
@@ -382,8 +420,10 @@ def test_weights_safetensors_is_the_same_bytes_for_the_same_networks(untrained, 
   agent, _ = untrained
   monkeypatch.setattr(export_module, "export_onnx", _stub_onnx)
   cfg = TrainConfig(env="half_cheetah", skills=50)
-  written = [(write_bundle(agent, _env_info(17, 6), cfg, {}, tmp_path / f"{i}.skills") / "weights.safetensors").read_bytes()
-             for i in range(8)]  # fmt: skip
+  written = [
+    (write_bundle(agent, _env_info(17, 6), cfg, {}, tmp_path / f"{i}.skills") / "weights.safetensors").read_bytes()
+    for i in range(8)
+  ]
   assert all(raw == written[0] for raw in written)
   size = int.from_bytes(written[0][:8], "little")
   assert list(json.loads(written[0][8 : 8 + size])["__metadata__"]) == ["format", "schema"]  # sorted, as written
@@ -400,8 +440,13 @@ def test_the_manifest_states_the_models_input_and_output_dtypes_and_the_reader_h
 
   _, path = untrained
   manifest = json.loads((path / "manifest.json").read_text())
-  assert manifest["policy"]["dtypes"] == {"obs": "float32", "skill": "int64", "action": "float32", "mean": "float32",
-                                          "log_std": "float32"}  # fmt: skip
+  assert manifest["policy"]["dtypes"] == {
+    "obs": "float32",
+    "skill": "int64",
+    "action": "float32",
+    "mean": "float32",
+    "log_std": "float32",
+  }
   assert manifest["discriminator"]["dtypes"] == {"features": "float32", "logits": "float32"}
   for name, model in (
     ("policy.onnx", onnx.load(str(path / "policy.onnx"))),
@@ -450,13 +495,15 @@ def test_an_export_never_replaces_a_folder_or_zip_holding_anything_but_a_bundles
       zf.write(f, arcname=f.name)
     zf.writestr("thesis.pdf", "mine")
   refused = {
-    theirs: "holds notes.txt besides a bundle's files (manifest.json, policy.onnx, discriminator.onnx, "
-            "weights.safetensors), and an export replaces it whole; remove it or choose another path",
+    theirs: (
+      "holds notes.txt besides a bundle's files (manifest.json, policy.onnx, discriminator.onnx, "
+      "weights.safetensors), and an export replaces it whole; remove it or choose another path"
+    ),
     beside: "holds README.md, plots besides a bundle's files",
     foreign: "has a manifest.json that is not a diayn-warp.skills bundle's; remove it",
     linked: "is a symbolic link; pass the bundle's own path; remove it",
     zipped: "holds thesis.pdf besides a bundle's members",
-  }  # fmt: skip
+  }
   before = hostile.tree(tmp_path)
   for out, message in refused.items():
     assert main(["export", str(result.run_dir), "--out", str(out)]) == 2
@@ -524,8 +571,10 @@ def test_an_export_onto_a_full_disk_names_the_bundle_it_was_writing(trained, tmp
       finally:
         resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
       assert code == 2
-      assert capsys.readouterr().err == (f"diayn-warp: error: cannot use {out}: file too large; raise the file size limit "
-                                         "(ulimit -f), or choose a path on another disk\n")  # fmt: skip
+      assert capsys.readouterr().err == (
+        f"diayn-warp: error: cannot use {out}: file too large; raise the file size limit "
+        "(ulimit -f), or choose a path on another disk\n"
+      )
   finally:
     signal.signal(signal.SIGXFSZ, previous)
   assert sorted(p.name for p in tmp_path.iterdir()) == before and SkillLibrary.load(old).num_skills == 4

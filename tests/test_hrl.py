@@ -158,16 +158,31 @@ def test_an_hrl_decision_holds_its_skill_for_k_steps_and_sums_their_rewards(bund
 def test_hrl_advantages_are_gae_with_the_configured_gamma_and_lambda(bundle, tmp_path):
   """With a constant value head (V = 1) and one epoch, the first value loss is the mean squared GAE
   advantage over the valid decisions, worked out by hand (lambda = 1 gives 5.75 instead of 4.05)."""
-  trainer = HRLTrainer(HRLConfig(str(bundle), "point_nav_goal", k=10, worlds=2, iterations=1, epochs=1, gamma=0.5,
-                                 gae_lambda=0.5, device="cpu", out=str(tmp_path)))  # fmt: skip
+  trainer = HRLTrainer(
+    HRLConfig(
+      str(bundle),
+      "point_nav_goal",
+      k=10,
+      worlds=2,
+      iterations=1,
+      epochs=1,
+      gamma=0.5,
+      gae_lambda=0.5,
+      device="cpu",
+      out=str(tmp_path),
+    )
+  )
   with torch.no_grad():
     trainer.meta.value[-1].weight.zero_()
     trainer.meta.value[-1].bias.fill_(1.0)
   # World 0 runs 3 decisions (r = 1, 2, 4, then its episode ends); world 1 ends in its first (r = 2).
-  batch = {"obs": torch.zeros(3, 2, trainer.meta_obs_dim), "skill": torch.zeros(3, 2, dtype=torch.long),
-           "reward": torch.tensor([[1.0, 2.0], [2.0, 0.0], [4.0, 0.0]]),
-           "done": torch.tensor([[False, True], [False, True], [True, True]]),
-           "valid": torch.tensor([[True, True], [True, False], [True, False]])}  # fmt: skip
+  batch = {
+    "obs": torch.zeros(3, 2, trainer.meta_obs_dim),
+    "skill": torch.zeros(3, 2, dtype=torch.long),
+    "reward": torch.tensor([[1.0, 2.0], [2.0, 0.0], [4.0, 0.0]]),
+    "done": torch.tensor([[False, True], [False, True], [True, True]]),
+    "valid": torch.tensor([[True, True], [True, False], [True, False]]),
+  }
   # world 0: delta = (0.5, 1.5, 3), A = (0.5 + 0.25 * 2.25, 1.5 + 0.25 * 3, 3) = (1.0625, 2.25, 3); world 1: A = 1.
   stats = trainer.update(batch)
   assert stats["value_loss"] == pytest.approx((1.0625**2 + 2.25**2 + 3**2 + 1**2) / 4, rel=1e-5)

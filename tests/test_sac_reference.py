@@ -51,8 +51,11 @@ class Reference:
 
   def __init__(self, sac: SACConfig, disc: DiscriminatorConfig, agent: DIAYNAgent):
     self.sac, self.disc_on = sac, disc.on
-    self.p = {k: torch.nn.Parameter(v.detach().double().clone()) for k, v in agent_params(agent).items()
-              if not k.startswith("q_target")}  # fmt: skip
+    self.p = {
+      k: torch.nn.Parameter(v.detach().double().clone())
+      for k, v in agent_params(agent).items()
+      if not k.startswith("q_target")
+    }
     self.p["log_alpha"] = torch.nn.Parameter(torch.tensor(math.log(sac.alpha), dtype=torch.float64))
     self.targets = {k.replace("q", "q_target", 1): k for k in self.p if k.startswith("q")}  # target -> online
     self.p.update({target: self.p[online].detach().clone() for target, online in self.targets.items()})
@@ -130,9 +133,16 @@ class Reference:
       self.step("alpha", alpha_loss)
     self.step("disc", disc_loss)
     accuracy = (logits.argmax(-1) == b["skill"]).double().mean()
-    metrics = {"loss/critic": critic_loss, "loss/actor": loss_pi, "loss/alpha": alpha_loss,
-               "loss/discriminator": disc_loss, "train/reward": reward.mean(), "train/entropy": -logp.mean(),
-               "train/disc_accuracy": accuracy, "train/q": q0.mean()}  # fmt: skip
+    metrics = {
+      "loss/critic": critic_loss,
+      "loss/actor": loss_pi,
+      "loss/alpha": alpha_loss,
+      "loss/discriminator": disc_loss,
+      "train/reward": reward.mean(),
+      "train/entropy": -logp.mean(),
+      "train/disc_accuracy": accuracy,
+      "train/q": q0.mean(),
+    }
     return {key: value.detach() for key, value in metrics.items()}
 
 
@@ -142,10 +152,19 @@ def make_batch(seed):
   g = torch.Generator().manual_seed(1000 + seed)
   randn = functools.partial(torch.randn, generator=g)
   flags, action = torch.rand(3, BATCH, generator=g), torch.rand(BATCH, ACT, generator=g) * (HIGH - LOW) + LOW
-  b = dict(obs=randn(BATCH, OBS), next_obs=randn(BATCH, OBS), feat=randn(BATCH, OBS), next_feat=randn(BATCH, OBS),
-           action=action, skill=torch.randint(K, (BATCH,), generator=g),
-           terminated=(flags[0] < 0.25).float(), truncated=(flags[1] < 0.25).float(), valid=(flags[2] > 0.2).float(),
-           noise_next=randn(BATCH, ACT), noise_pi=randn(BATCH, ACT))  # fmt: skip
+  b = dict(
+    obs=randn(BATCH, OBS),
+    next_obs=randn(BATCH, OBS),
+    feat=randn(BATCH, OBS),
+    next_feat=randn(BATCH, OBS),
+    action=action,
+    skill=torch.randint(K, (BATCH,), generator=g),
+    terminated=(flags[0] < 0.25).float(),
+    truncated=(flags[1] < 0.25).float(),
+    valid=(flags[2] > 0.2).float(),
+    noise_next=randn(BATCH, ACT),
+    noise_pi=randn(BATCH, ACT),
+  )
   invalid = b["valid"] == 0
   for key in ("obs", "next_obs", "feat", "next_feat"):
     b[key][invalid] = b[key][invalid] * 10 + 20
@@ -188,8 +207,13 @@ def test_update_matches_a_plain_pytorch_sac_reference(order, autotune, on):
       agent_now = agent_params(agent)
       assert agent_now.keys() == ref.p.keys()
       for name, value in ref.p.items():
-        torch.testing.assert_close(agent_now[name].detach().double(), value.detach(), atol=2e-6, rtol=1e-5,
-                                   msg=lambda m, where=f"{name} after {step} update(s)": f"{where}: {m}")  # fmt: skip
+        torch.testing.assert_close(
+          agent_now[name].detach().double(),
+          value.detach(),
+          atol=2e-6,
+          rtol=1e-5,
+          msg=lambda m, where=f"{name} after {step} update(s)": f"{where}: {m}",
+        )
 
 
 def reference_metrics(agent: DIAYNAgent, sac: SACConfig, disc: DiscriminatorConfig, batch) -> dict[str, float]:
@@ -212,8 +236,19 @@ def test_a_runs_logged_metrics_are_the_losses_recomputed_from_its_batches(tmp_pa
   from tests.run_configs import small_run_config, tiny_disc, tiny_sac
 
   sac, disc = dataclasses.replace(tiny_sac(), autotune_alpha=True), tiny_disc()
-  runner = Runner(small_run_config(tmp_path, worlds=4, skills=3, learning_starts=0, batch_size=32, sac=sac, disc=disc,
-                                   updates_per_iteration=2, export=False))  # fmt: skip
+  runner = Runner(
+    small_run_config(
+      tmp_path,
+      worlds=4,
+      skills=3,
+      learning_starts=0,
+      batch_size=32,
+      sac=sac,
+      disc=disc,
+      updates_per_iteration=2,
+      export=False,
+    )
+  )
   sample, update, g = runner.replay.sample, runner.agent.update, torch.Generator().manual_seed(5)
   expected = []
 

@@ -176,15 +176,20 @@ def test_the_kernels_env_params_carry_each_registered_spec_as_float32():
       assert getattr(p, f"{rule}_hi") == (np.float32(hi) if np.isfinite(hi) else big), (name, rule)
     assert (p.z_index, p.angle_index, p.state_start) == (h.z_index, h.angle_index, h.state_start)
     assert (p.require_finite, p.inclusive, p.terminate_when_unhealthy) == (
-      h.require_finite, h.inclusive, h.terminate_when_unhealthy)  # fmt: skip
+      h.require_finite,
+      h.inclusive,
+      h.terminate_when_unhealthy,
+    )
     assert p.reset_noise_scale == np.float32(spec.reset_noise_scale)
     assert p.qvel_normal == (spec.qvel_noise == NoiseKind.NORMAL)
 
 
 def test_captured_cpu_step_replays_the_eager_launches_bitwise():
   """Warp's CPU graph replay runs the same kernels as the eager step, resets and branch included."""
-  envs = [BatchedEnv(name="half_cheetah", num_worlds=4, device="cpu", seed=5, max_episode_steps=7, use_graph=g)
-          for g in (False, True)]  # fmt: skip
+  envs = [
+    BatchedEnv(name="half_cheetah", num_worlds=4, device="cpu", seed=5, max_episode_steps=7, use_graph=g)
+    for g in (False, True)
+  ]
   assert [e.captured for e in envs] == [False, True]
   gen = torch.Generator().manual_seed(0)
   resets = 0
@@ -296,9 +301,11 @@ def test_batched_env_takes_one_action_row_per_world_and_32_bit_seeds():
       env.step(action)
   env.step(torch.zeros(3, 2, requires_grad=True))
   assert not env.action.requires_grad  # a policy's output is copied, not tracked
-  for seed, error, message in ((2**32, ValueError, r"seed must lie in \[0, 2\*\*32\) \(got 4294967296\)"),
-                               (-1, ValueError, r"seed must lie in \[0, 2\*\*32\) \(got -1\)"),
-                               (1.5, TypeError, r"seed must be an integer in \[0, 2\*\*32\) \(got float 1.5\)")):  # fmt: skip
+  for seed, error, message in (
+    (2**32, ValueError, r"seed must lie in \[0, 2\*\*32\) \(got 4294967296\)"),
+    (-1, ValueError, r"seed must lie in \[0, 2\*\*32\) \(got -1\)"),
+    (1.5, TypeError, r"seed must be an integer in \[0, 2\*\*32\) \(got float 1.5\)"),
+  ):
     with pytest.raises(error, match=f"^{message}"):
       env.reset(seed=seed)
   env.reset(seed=np.int64(5))
@@ -411,8 +418,11 @@ def test_constraint_overflow_suggests_an_njmax_with_headroom_that_fits():
   env = BatchedEnv(name="half_cheetah", num_worlds=1, device="cpu", njmax=4, overflow_check_interval=1000)
   for _ in range(10):
     env.step(torch.zeros(1, 6))
-  with pytest.raises(SimulationOverflowError, match=r"^half_cheetah: constraint rows overflowed \(a world needed (\d+) "
-                     r"with njmax=4 per world\); rebuild the env with njmax=\d+$") as err:  # fmt: skip
+  with pytest.raises(
+    SimulationOverflowError,
+    match=r"^half_cheetah: constraint rows overflowed \(a world needed (\d+) "
+    r"with njmax=4 per world\); rebuild the env with njmax=\d+$",
+  ) as err:
     env.check_overflow()
   needed = int(re.search(r"needed (\d+)", str(err.value)).group(1))
   suggested = int(str(err.value).rsplit("=", 1)[1])
@@ -534,8 +544,9 @@ def test_a_loaded_state_continues_the_episodes_exactly():
   first one's reward too (its x velocity differentiates against the position before the step), and the
   time-limit resets with their noise."""
   actions = torch.rand(9, 2, 6, generator=torch.Generator().manual_seed(0)) * 2 - 1
-  saved, loaded = (BatchedEnv(name="half_cheetah", num_worlds=2, device="cpu", seed=seed, max_episode_steps=4)
-                   for seed in (1, 2))  # fmt: skip
+  saved, loaded = (
+    BatchedEnv(name="half_cheetah", num_worlds=2, device="cpu", seed=seed, max_episode_steps=4) for seed in (1, 2)
+  )
   for a in actions[:2]:
     saved.step(a)
   loaded.step(-actions[0])
@@ -564,8 +575,12 @@ def test_warp_device_gives_an_indexless_cuda_device_the_current_index(monkeypatc
   assert [warp_device("cuda"), warp_device("cuda:0"), warp_device(torch.device("cuda"))] == asked
   assert asked == [torch.device("cuda", 1), torch.device("cuda", 0), torch.device("cuda", 1)]
   root = Path(__file__).resolve().parents[1]
-  callers = sorted(str(f.relative_to(root)) for folder in ("diayn_warp", "tools") for f in (root / folder).rglob("*.py")
-                   if "device_from_torch(" in f.read_text())  # fmt: skip
+  callers = sorted(
+    str(f.relative_to(root))
+    for folder in ("diayn_warp", "tools")
+    for f in (root / folder).rglob("*.py")
+    if "device_from_torch(" in f.read_text()
+  )
   assert callers == ["diayn_warp/sim/streams.py"]
 
 
@@ -642,10 +657,12 @@ def test_the_library_is_quiet(tmp_path):
   import subprocess
   import sys
 
-  script = ("import gymnasium as gym\n"
-            "env = gym.make('diayn_warp.sim:diayn_warp/half_cheetah-v0')\n"
-            "env.reset(seed=0)\n"
-            "env.step(env.action_space.sample())\n")  # fmt: skip
+  script = (
+    "import gymnasium as gym\n"
+    "env = gym.make('diayn_warp.sim:diayn_warp/half_cheetah-v0')\n"
+    "env.reset(seed=0)\n"
+    "env.step(env.action_space.sample())\n"
+  )
   root = str(pathlib.Path(__file__).resolve().parents[1])
   env = {key: value for key, value in os.environ.items() if key != "DIAYN_WARP_VERBOSE"}
   env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")

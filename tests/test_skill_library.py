@@ -28,8 +28,17 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 def test_features_refuse_observations_of_another_width(tmp_path):
   """Kind "indices" picked its columns out of any array at least that wide (a 9-wide one for 5 entries)."""
   cfg = TrainConfig(env="half_cheetah", skills=3, disc=DiscriminatorConfig(input="indices", indices=(1, 3)))
-  agent = DIAYNAgent(5, 2, 3, FeatureSpec.resolve(cfg.disc, _env_info(5, 2)["obs_names"]), -np.ones(2), np.ones(2),
-                     SACConfig(), cfg.disc, "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    5,
+    2,
+    3,
+    FeatureSpec.resolve(cfg.disc, _env_info(5, 2)["obs_names"]),
+    -np.ones(2),
+    np.ones(2),
+    SACConfig(),
+    cfg.disc,
+    "cpu",
+  )
   lib = SkillLibrary.load(write_bundle(agent, _env_info(5, 2), cfg, {}, tmp_path / "idx.skills"))
   assert np.array_equal(lib.features(obs=np.arange(5.0)), [[1.0, 3.0]])
   for shape in ((2, 4), (1, 9), (2, 2, 5)):
@@ -64,8 +73,12 @@ def test_round_trip_without_torch_or_warp(trained, tmp_path):
   obs = np.random.default_rng(0).uniform(-4, 4, (32, 4)).astype(np.float32)
   np.save(tmp_path / "obs.npy", obs)
   for source in (bundle, _zip(bundle, tmp_path / "tiny.skills.zip")):
-    proc = subprocess.run([sys.executable, "-c", _NO_TORCH, str(source), str(tmp_path / "obs.npy"), str(tmp_path / "act.npy")],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    proc = subprocess.run(
+      [sys.executable, "-c", _NO_TORCH, str(source), str(tmp_path / "obs.npy"), str(tmp_path / "act.npy")],
+      capture_output=True,
+      text=True,
+      timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     actions = np.load(tmp_path / "act.npy")
     for k in range(4):
@@ -344,8 +357,14 @@ def node_example():
       pytest.skip("npm is not installed")
     try:
       # examples/node/README.md's command: the variable, not --onnxruntime-node-install=skip, which npm 11 warns about
-      proc = subprocess.run(["npm", "install", "--no-audit", "--no-fund"], cwd=NODE_DIR, capture_output=True, text=True,
-                            timeout=300, env={**os.environ, "ONNXRUNTIME_NODE_INSTALL": "skip"})  # fmt: skip
+      proc = subprocess.run(
+        ["npm", "install", "--no-audit", "--no-fund"],
+        cwd=NODE_DIR,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "ONNXRUNTIME_NODE_INSTALL": "skip"},
+      )
     except subprocess.TimeoutExpired:
       pytest.skip("npm install of onnxruntime-node timed out")
     if proc.returncode != 0:
@@ -357,21 +376,33 @@ def test_node_program_matches_python(trained, tmp_path, node_example):
   _, bundle = trained
   obs = np.random.default_rng(3).uniform(-4, 4, (5, 4)).astype(np.float32)
   (tmp_path / "obs.json").write_text(json.dumps(obs.tolist()))
-  proc = subprocess.run(["node", str(node_example / "run_skill.js"), str(bundle), "2", str(tmp_path / "obs.json")],
-                        capture_output=True, text=True, timeout=120)  # fmt: skip
+  proc = subprocess.run(
+    ["node", str(node_example / "run_skill.js"), str(bundle), "2", str(tmp_path / "obs.json")],
+    capture_output=True,
+    text=True,
+    timeout=120,
+  )
   assert proc.returncode == 0, proc.stderr
   actions = np.array(json.loads(proc.stdout)["actions"])
   assert np.abs(actions - SkillLibrary.load(bundle).act(obs, 2)).max() <= 1e-6
   for skill in ("1.9", "2abc", "-1"):  # parseInt read the first two as skills 1 and 2
-    proc = subprocess.run(["node", str(node_example / "run_skill.js"), str(bundle), skill, str(tmp_path / "obs.json")],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    proc = subprocess.run(
+      ["node", str(node_example / "run_skill.js"), str(bundle), skill, str(tmp_path / "obs.json")],
+      capture_output=True,
+      text=True,
+      timeout=120,
+    )
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr == f"run_skill: error: skill must be a whole number in [0, 4) (got {skill})\n"
   # A string or null used to run as NaN (null actions, exit 0); a non-list was "rows.every is not a function".
   for rows in ([[0, 1, 2, "x"]], [[0, 1, 2, None]], {"obs": 1}, []):
     (tmp_path / "bad.json").write_text(json.dumps(rows))
-    proc = subprocess.run(["node", str(node_example / "run_skill.js"), str(bundle), "1", str(tmp_path / "bad.json")],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    proc = subprocess.run(
+      ["node", str(node_example / "run_skill.js"), str(bundle), "1", str(tmp_path / "bad.json")],
+      capture_output=True,
+      text=True,
+      timeout=120,
+    )
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr == (
       f"run_skill: error: {tmp_path / 'bad.json'}: expected a non-empty list of observations, "
@@ -407,9 +438,11 @@ def test_a_model_newer_than_onnx_or_onnxruntime_names_the_upgrade_not_a_re_expor
 
   from skill_library.bundle import UPGRADE
 
-  for field, value, verify, said in (("ir_version", 99, True, "higher than the checker's"),
-                                     ("ir_version", onnx.IR_VERSION + 1, False, "IR version"),
-                                     ("opset", 99, True, "opset")):  # fmt: skip
+  for field, value, verify, said in (
+    ("ir_version", 99, True, "higher than the checker's"),
+    ("ir_version", onnx.IR_VERSION + 1, False, "IR version"),
+    ("opset", 99, True, "opset"),
+  ):
     target = tmp_path / f"{field}{value}{verify}.skills"
     shutil.copytree(trained[1], target)
     model = onnx.load(str(target / "policy.onnx"))
@@ -468,8 +501,12 @@ def test_node_program_reads_the_input_dtypes_the_manifest_states(trained, tmp_pa
   other = hostile.edited_manifest(
     trained[1], tmp_path / "int32.skills", lambda m: m["policy"]["dtypes"].update(skill="int32")
   )
-  proc = subprocess.run(["node", str(node_example / "run_skill.js"), str(other), "1", str(tmp_path / "obs.json")],
-                        capture_output=True, text=True, timeout=120)  # fmt: skip
+  proc = subprocess.run(
+    ["node", str(node_example / "run_skill.js"), str(other), "1", str(tmp_path / "obs.json")],
+    capture_output=True,
+    text=True,
+    timeout=120,
+  )
   assert (proc.returncode, proc.stdout) == (2, "")
   assert (
     proc.stderr

@@ -206,8 +206,10 @@ def test_bad_manifest_fields_are_one_line_errors(trained, tmp_path, capsys, case
 
 def test_good_manifest_variants_still_load(trained, tmp_path, capsys):
   """Metrics are optional and informative: nulls and non-numbers print as '-'; kind indices reads its indices."""
-  rows = [{"skill": 0, "accuracy": 0.5, "x_velocity": None, "end_xy": None},
-          {"skill": "one", "accuracy": "high", "x_velocity": 1.5, "end_xy": [1, "far"]}]  # fmt: skip
+  rows = [
+    {"skill": 0, "accuracy": 0.5, "x_velocity": None, "end_xy": None},
+    {"skill": "one", "accuracy": "high", "x_velocity": 1.5, "end_xy": [1, "far"]},
+  ]
 
   def edit(m):
     m["metrics"] = {"summary": {"eval/accuracy_normalized": None, "env_steps": "many"}, "per_skill": rows}
@@ -245,14 +247,18 @@ def test_manifests_json_cannot_read_and_edits_the_models_contradict_are_one_line
     assert re.match(r"^skill-library: error: manifest.json: not valid JSON \(.+\)" + _FIX, _one_error(capsys))
   bounds = _edited(trained[1], tmp_path / "bounds", _set("action", "low", value=[0.0, 0.0]))
   assert skill_cli(["verify", str(bounds)]) == 2
-  assert _one_error(capsys) == ("skill-library: error: policy.onnx: its diayn_warp.action_low [-1.0, -1.0] disagrees with "
-                                "manifest.json's [0.0, 0.0]; the manifest was changed: export the bundle again with "
-                                "diayn-warp export")  # fmt: skip
+  assert _one_error(capsys) == (
+    "skill-library: error: policy.onnx: its diayn_warp.action_low [-1.0, -1.0] disagrees with "
+    "manifest.json's [0.0, 0.0]; the manifest was changed: export the bundle again with "
+    "diayn-warp export"
+  )
   renamed = _edited(trained[1], tmp_path / "renamed", _set("env", "name", value="hopper"))  # the env they would run on
   assert skill_cli(["verify", str(renamed)]) == 2
-  assert _one_error(capsys) == ("skill-library: error: policy.onnx: its diayn_warp.env 'point_nav' disagrees with "
-                                "manifest.json's 'hopper'; the manifest was changed: export the bundle again with "
-                                "diayn-warp export")  # fmt: skip
+  assert _one_error(capsys) == (
+    "skill-library: error: policy.onnx: its diayn_warp.env 'point_nav' disagrees with "
+    "manifest.json's 'hopper'; the manifest was changed: export the bundle again with "
+    "diayn-warp export"
+  )
 
   def edited_policy(name, edit_outputs):
     """A copy whose policy.onnx has its outputs edited, with the manifest's hash of it updated to match."""
@@ -328,8 +334,21 @@ def test_cli_run_into_a_closed_pipe_stops_quietly(trained, tmp_path):
   import sys
 
   np.save(tmp_path / "many.npy", np.zeros((100_000, 4), np.float32))
-  proc = subprocess.Popen([sys.executable, "-m", "skill_library.cli", "run", str(trained[1]), "--skill", "1", "--obs",
-                           str(tmp_path / "many.npy")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+  proc = subprocess.Popen(
+    [
+      sys.executable,
+      "-m",
+      "skill_library.cli",
+      "run",
+      str(trained[1]),
+      "--skill",
+      "1",
+      "--obs",
+      str(tmp_path / "many.npy"),
+    ],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+  )
   first = proc.stdout.readline()
   proc.stdout.close()  # what head does after its line
   assert proc.wait(timeout=120) == 141 and proc.stderr.read() == b""

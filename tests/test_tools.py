@@ -39,9 +39,12 @@ def test_profile_without_annotation_marks_matches_ranges_by_name_but_keeps_trito
   def event(key, device, us):
     return SimpleNamespace(key=key, device_type=device, count=1, self_device_time_total=us)
 
-  events = [event(triton, DeviceType.CPU, 0.0), event(triton, DeviceType.CUDA, 9.0),
-            event("Optimizer.step#FlatAdam.step", DeviceType.CPU, 0.0),
-            event("Optimizer.step#FlatAdam.step", DeviceType.CUDA, 300.0)]  # fmt: skip
+  events = [
+    event(triton, DeviceType.CPU, 0.0),
+    event(triton, DeviceType.CUDA, 9.0),
+    event("Optimizer.step#FlatAdam.step", DeviceType.CPU, 0.0),
+    event("Optimizer.step#FlatAdam.step", DeviceType.CUDA, 300.0),
+  ]
   assert gpu_kernel_totals(events) == {triton: [1, 9.0]}
 
 
@@ -49,9 +52,16 @@ def test_inductor_settings_take_literals_of_each_settings_type_and_name_the_wron
   import pytest
 
   assert inductor_settings(["combo_kernels=True", "max_autotune_gemm=False", "inductor_default_autotune_rep=50"]) == {
-    "combo_kernels": True, "max_autotune_gemm": False, "inductor_default_autotune_rep": 50}  # fmt: skip
-  for pair, message in (("no_such_setting=1", "a torch._inductor.config setting"), ("combo_kernels", "KEY=VALUE"),
-                        ("combo_kernels=yes", "combo_kernels takes a bool"), ("combo_kernels=1", "takes a bool")):  # fmt: skip
+    "combo_kernels": True,
+    "max_autotune_gemm": False,
+    "inductor_default_autotune_rep": 50,
+  }
+  for pair, message in (
+    ("no_such_setting=1", "a torch._inductor.config setting"),
+    ("combo_kernels", "KEY=VALUE"),
+    ("combo_kernels=yes", "combo_kernels takes a bool"),
+    ("combo_kernels=1", "takes a bool"),
+  ):
     with pytest.raises(ValueError, match=message):
       inductor_settings([pair])
 
@@ -64,16 +74,31 @@ def test_update_timeline_pairs_each_parts_marks_on_its_stream_and_names_the_stre
   timeline = UpdateTimeline.__new__(UpdateTimeline)
   main, disc, actor = 11, 22, 33
   timeline._main = main
-  timeline.marks = [("update", main), ("disc", disc), ("critic_q", main), ("disc", disc), ("reward kernel", disc),
-                    ("critic_q", main), ("reward kernel", disc), ("actor", actor), ("actor", actor), ("update", main)]  # fmt: skip
+  timeline.marks = [
+    ("update", main),
+    ("disc", disc),
+    ("critic_q", main),
+    ("disc", disc),
+    ("reward kernel", disc),
+    ("critic_q", main),
+    ("reward kernel", disc),
+    ("actor", actor),
+    ("actor", actor),
+    ("update", main),
+  ]
   # Two replays in nanoseconds from an arbitrary clock origin; the second 2 us slower throughout.
   first = [1_000, 2_000, 2_500, 9_000, 9_500, 12_000, 13_000, 3_000, 20_000, 30_000]
   second = [50_000 + t + (2_000 if i else 0) for i, t in enumerate(first)]
   third = [90_000 + t for t in first]
   rows = timeline.table([first, second, third])
   as_tuples = [(r["name"], r["stream"], r["start_us"], r["end_us"]) for r in rows]
-  assert as_tuples == [("update", "main", 0.0, 29.0), ("disc", "side 1", 1.0, 8.0), ("critic_q", "main", 1.5, 11.0),
-                       ("actor", "side 2", 2.0, 19.0), ("reward kernel", "side 1", 8.5, 12.0)]  # fmt: skip
+  assert as_tuples == [
+    ("update", "main", 0.0, 29.0),
+    ("disc", "side 1", 1.0, 8.0),
+    ("critic_q", "main", 1.5, 11.0),
+    ("actor", "side 2", 2.0, 19.0),
+    ("reward kernel", "side 1", 8.5, 12.0),
+  ]
 
 
 def test_stream_priorities_name_a_stream_of_the_update_and_an_int():
@@ -104,9 +129,11 @@ def test_tool_errors_are_one_line_naming_the_help(capsys):
 
   parser = ArgumentParser(prog="bench_train.py")
   parser.add_argument("--worlds", type=int)
-  for argv, message in ((["--worlds", "x"], "argument --worlds: invalid int value: 'x'"),
-                        (["--wrolds", "3"], "unrecognized arguments: --wrolds 3"),
-                        (["--world", "3"], "unrecognized arguments: --world 3")):  # no abbreviations  # fmt: skip
+  for argv, message in (
+    (["--worlds", "x"], "argument --worlds: invalid int value: 'x'"),
+    (["--wrolds", "3"], "unrecognized arguments: --wrolds 3"),
+    (["--world", "3"], "unrecognized arguments: --world 3"),
+  ):  # no abbreviations
     with pytest.raises(SystemExit) as exited:
       parser.parse_args(argv)
     assert exited.value.code == 2
@@ -190,8 +217,9 @@ def test_bench_fills_the_replay_to_a_batch_before_timing_training(tmp_path):
   """With fewer rows than one batch, Runner.update does nothing: "end-to-end training" timed collection alone."""
   from bench_train import fill_replay, make_runner
 
-  args = SimpleNamespace(env="point_nav", skills=4, batch=100, hidden=[16], update_order="simultaneous", cublaslt=False,
-                         device="cpu")  # fmt: skip
+  args = SimpleNamespace(
+    env="point_nav", skills=4, batch=100, hidden=[16], update_order="simultaneous", cublaslt=False, device="cpu"
+  )
   runner = make_runner(args, 8, str(tmp_path))
   fill_replay(runner, args.batch)
   assert runner.replay.size >= 100
@@ -226,8 +254,18 @@ def test_collection_profile_runs_each_stage_on_the_cpu():
   ops are the actor's products, among others."""
   from profile_collection import profile_collection
 
-  args = SimpleNamespace(env="point_nav", skills=4, batch=1, hidden=[16], update_order="simultaneous", cublaslt=False,
-                         device="cpu", worlds=4, steps=2, warmup=1)  # fmt: skip
+  args = SimpleNamespace(
+    env="point_nav",
+    skills=4,
+    batch=1,
+    hidden=[16],
+    update_order="simultaneous",
+    cublaslt=False,
+    device="cpu",
+    worlds=4,
+    steps=2,
+    warmup=1,
+  )
   r = profile_collection(args)
   own = r["kernels"]["collection"]["collection's own"]
   assert "aten::addmm" in {row["name"] for row in own["rows"]}

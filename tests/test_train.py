@@ -25,8 +25,17 @@ def test_the_resume_help_names_every_flag_a_resume_takes():
 
 
 def test_resume_continues_exactly(tmp_path):
-  kw = dict(skills=4, steps=2_400, log_interval=800, learning_starts=400, batch_size=64, eval_steps=30,
-            eval_episodes_per_skill=1, sac=tiny_sac(), disc=tiny_disc())  # fmt: skip
+  kw = dict(
+    skills=4,
+    steps=2_400,
+    log_interval=800,
+    learning_starts=400,
+    batch_size=64,
+    eval_steps=30,
+    eval_episodes_per_skill=1,
+    sac=tiny_sac(),
+    disc=tiny_disc(),
+  )
   full = train(small_run_config(tmp_path, run_name="full", **kw))
 
   def stop_at_1200(runner):
@@ -63,8 +72,17 @@ def test_resume_continues_exactly(tmp_path):
 def test_a_signal_or_the_time_limit_stops_at_a_checkpoint(tmp_path):
   import signal
 
-  kw = dict(skills=4, steps=2_400, log_interval=800, learning_starts=400, batch_size=64, eval_steps=30,
-            eval_episodes_per_skill=1, sac=tiny_sac(), disc=tiny_disc())  # fmt: skip
+  kw = dict(
+    skills=4,
+    steps=2_400,
+    log_interval=800,
+    learning_starts=400,
+    batch_size=64,
+    eval_steps=30,
+    eval_episodes_per_skill=1,
+    sac=tiny_sac(),
+    disc=tiny_disc(),
+  )
 
   def at_1200(action):
     return lambda runner: action(runner) if runner.env_steps == 1_200 else None
@@ -79,8 +97,10 @@ def test_a_signal_or_the_time_limit_stops_at_a_checkpoint(tmp_path):
     assert cut.interrupted and cut.checkpoint.name == "step_000000001200.pt", sig
     assert signal.getsignal(sig) in (signal.SIG_DFL, signal.default_int_handler)  # handlers put back
   # The time limit: the run's clock is moved past it at 1,200 env steps; it stops there, not interrupted.
-  timed = Runner(small_run_config(tmp_path, run_name="timed", time_limit=600.0, **kw),
-                 callback=at_1200(lambda r: setattr(r, "_created", r._created - 601))).train()  # fmt: skip
+  timed = Runner(
+    small_run_config(tmp_path, run_name="timed", time_limit=600.0, **kw),
+    callback=at_1200(lambda r: setattr(r, "_created", r._created - 601)),
+  ).train()
   assert not timed.interrupted and timed.checkpoint.name == "step_000000001200.pt"
   assert timed.last_record["env_steps"] == 1_200  # evaluated where it stopped, not at the last interval (800)
   # A resume takes its limit from its own command: one already spent takes no step, none runs on.
@@ -99,16 +119,29 @@ def test_a_signal_or_the_time_limit_stops_at_a_checkpoint(tmp_path):
   # A damaged latest checkpoint: the error names the one a resume can fall back to.
   latest = resumed.run_dir / "checkpoints" / "step_000000002400.pt"
   latest.write_bytes(latest.read_bytes()[:100])
-  with pytest.raises(ValueError, match=r"step_000000002400.pt \(.*\); move it out of .*checkpoints to resume from "
-                                       r"step_000000001600.pt, the one before it$"):  # fmt: skip
+  with pytest.raises(
+    ValueError,
+    match=r"step_000000002400.pt \(.*\); move it out of .*checkpoints to resume from "
+    r"step_000000001600.pt, the one before it$",
+  ):
     train(TrainConfig(resume=str(timed.run_dir), progress=False))
   with pytest.raises(ValueError, match="--time-limit must be a positive"):
     small_run_config(tmp_path, run_name="bad", time_limit=0.0).resolved()
 
 
 def test_resume_without_replay_refills_before_updating(tmp_path):
-  kw = dict(skills=4, steps=800, log_interval=400, learning_starts=200, batch_size=64, eval_steps=10,
-            eval_episodes_per_skill=1, save_buffer=False, sac=tiny_sac(), disc=tiny_disc())  # fmt: skip
+  kw = dict(
+    skills=4,
+    steps=800,
+    log_interval=400,
+    learning_starts=200,
+    batch_size=64,
+    eval_steps=10,
+    eval_episodes_per_skill=1,
+    save_buffer=False,
+    sac=tiny_sac(),
+    disc=tiny_disc(),
+  )
   first = train(small_run_config(tmp_path, run_name="nobuf", **kw))
   state = checkpoint.load(first.checkpoint, "cpu")
   assert "replay" not in state
@@ -229,21 +262,29 @@ def test_unusable_run_files_and_folders_are_one_line_exit_2(capsys, tmp_path):
   saved = json.dumps(TrainConfig(device="cpu", out=str(tmp_path), run_name="unstarted").resolved().to_json())
   from_newer = json.loads(saved)
   from_newer["sac"]["zeta"] = 1
-  for folder, text in ((bad_json, "{bad"), (not_ours, '{"env": "point_nav"}'), (unstarted, saved),
-                       (newer, json.dumps(from_newer)), (listed, "[1, 2]")):  # fmt: skip
+  for folder, text in (
+    (bad_json, "{bad"),
+    (not_ours, '{"env": "point_nav"}'),
+    (unstarted, saved),
+    (newer, json.dumps(from_newer)),
+    (listed, "[1, 2]"),
+  ):
     folder.mkdir()
     (folder / "config.json").write_text(text)
   cases = {
     ("--out", str(tmp_path / "afile.txt")): f"--out {tmp_path / 'afile.txt'}: is a file; pass a folder",
-    ("--out", str(tmp_path), "--run-name", "afile.txt"): f"--run-name afile.txt: {tmp_path / 'afile.txt'} is a file; "
-    "choose another run name",
+    ("--out", str(tmp_path), "--run-name", "afile.txt"): (
+      f"--run-name afile.txt: {tmp_path / 'afile.txt'} is a file; choose another run name"
+    ),
     ("--resume", str(bad_json)): f"{bad_json / 'config.json'}: not valid JSON",
     ("--resume", str(not_ours)): f"{not_ours / 'config.json'}: not a diayn-warp train config (no field 'sac')",
     (
       "--resume",
       str(newer),
-    ): f"{newer / 'config.json'}: not a diayn-warp train config (unknown field sac.zeta: saved by "
-    "another diayn-warp version?)",
+    ): (
+      f"{newer / 'config.json'}: not a diayn-warp train config (unknown field sac.zeta: saved by "
+      "another diayn-warp version?)"
+    ),
     (
       "--resume",
       str(listed),
@@ -332,8 +373,20 @@ def test_cuda_graph_steps_refuse_the_cpu_and_the_cpu_runs_eagerly(tmp_path):
 
   with pytest.raises(ValueError, match="CUDA graphs need a CUDA device"):
     CapturedStep(lambda: None, torch.device("cpu"), "collection")
-  runner = Runner(TrainConfig(env="point_nav", worlds=4, steps=40, device="cpu", out=str(tmp_path), run_name="r",
-                              learning_starts=8, batch_size=8, progress=False, export=False))  # fmt: skip
+  runner = Runner(
+    TrainConfig(
+      env="point_nav",
+      worlds=4,
+      steps=40,
+      device="cpu",
+      out=str(tmp_path),
+      run_name="r",
+      learning_starts=8,
+      batch_size=8,
+      progress=False,
+      export=False,
+    )
+  )
   for _ in range(4):
     runner.collect()
     runner.update()
@@ -348,11 +401,24 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
 
   from diayn_warp.train.run_lock import RunInUse
 
-  cfg = TrainConfig(env="point_nav", worlds=4, steps=40, device="cpu", out=str(tmp_path), run_name="r",
-                    learning_starts=8, batch_size=8, progress=False, export=False)  # fmt: skip
+  cfg = TrainConfig(
+    env="point_nav",
+    worlds=4,
+    steps=40,
+    device="cpu",
+    out=str(tmp_path),
+    run_name="r",
+    learning_starts=8,
+    batch_size=8,
+    progress=False,
+    export=False,
+  )
   first = Runner(cfg)
-  with pytest.raises(RunInUse, match=r"r is being written by diayn-warp train \(pid \d+\); wait for it to finish, or pass "
-                                     r"another --run-name$"):  # fmt: skip
+  with pytest.raises(
+    RunInUse,
+    match=r"r is being written by diayn-warp train \(pid \d+\); wait for it to finish, or pass "
+    r"another --run-name$",
+  ):
     Runner(cfg)
   holder = (tmp_path / "r" / ".train.lock").read_text()
   assert holder == f"diayn-warp train (pid {os.getpid()})"  # the refused run left it whole
@@ -416,13 +482,19 @@ def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path):
 
   def agent():
     torch.manual_seed(0)
-    return DIAYNAgent(4, 2, 4, features, [-1.0, -1.0], [1.0, 1.0], SACConfig(hidden=(32, 32), autotune_alpha=True),
-                      disc, "cpu")  # fmt: skip
+    return DIAYNAgent(
+      4, 2, 4, features, [-1.0, -1.0], [1.0, 1.0], SACConfig(hidden=(32, 32), autotune_alpha=True), disc, "cpu"
+    )
 
   g = torch.Generator().manual_seed(1)
-  batch = dict(obs=torch.randn(64, 4, generator=g), next_obs=torch.randn(64, 4, generator=g),
-               action=torch.rand(64, 2, generator=g) * 2 - 1, skill=torch.randint(0, 4, (64,), generator=g),
-               terminated=(torch.rand(64, generator=g) < 0.2).float(), valid=torch.ones(64))  # fmt: skip
+  batch = dict(
+    obs=torch.randn(64, 4, generator=g),
+    next_obs=torch.randn(64, 4, generator=g),
+    action=torch.rand(64, 2, generator=g) * 2 - 1,
+    skill=torch.randint(0, 4, (64,), generator=g),
+    terminated=(torch.rand(64, generator=g) < 0.2).float(),
+    valid=torch.ones(64),
+  )
   batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
   eager, compiled = agent(), agent()
   start = [p.clone() for p in eager.parameters()]
@@ -440,14 +512,28 @@ def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path):
     assert torch.allclose(a, b, atol=1e-6, rtol=0)
   for key in m_eager:
     assert abs(float(m_eager[key]) - float(m_compiled[key])) <= 1e-6, key
-  runner = Runner(TrainConfig(env="point_nav", worlds=4, steps=40, device="cpu", out=str(tmp_path), run_name="r",
-                              progress=False, export=False, compile_update=True))  # fmt: skip
+  runner = Runner(
+    TrainConfig(
+      env="point_nav",
+      worlds=4,
+      steps=40,
+      device="cpu",
+      out=str(tmp_path),
+      run_name="r",
+      progress=False,
+      export=False,
+      compile_update=True,
+    )
+  )
   assert all(fn.__class__.__name__ != "method" for fn in runner.agent.stages.values())  # --compile-update wires them in
 
 
 def test_metric_sums_add_every_update_and_restart_at_each_log(tmp_path):
-  runner = Runner(small_run_config(tmp_path, worlds=4, skills=3, learning_starts=0, batch_size=32, sac=tiny_sac(), disc=tiny_disc(),
-                         export=False))  # fmt: skip
+  runner = Runner(
+    small_run_config(
+      tmp_path, worlds=4, skills=3, learning_starts=0, batch_size=32, sac=tiny_sac(), disc=tiny_disc(), export=False
+    )
+  )
   update, seen = runner.agent.update, []
 
   def recorded(batch, sums=None):
@@ -490,21 +576,26 @@ def test_the_no_update_warning_counts_whole_steps_of_every_world(tmp_path, caplo
     Runner(small_run_config(tmp_path, run_name="d", steps=2_004, learning_starts=2_017, **kw))
   assert [r.getMessage() for r in caplog.records] == [
     "--learning-starts 2017 > the run's 2016 env steps (--steps 2004, rounded up to whole steps of 16 worlds): "
-    "no gradient update will run, and the skills stay untrained"]  # fmt: skip
+    "no gradient update will run, and the skills stay untrained"
+  ]
 
 
 def test_a_config_built_in_python_is_held_to_the_command_lines_types_and_choices(tmp_path):
   from diayn_warp.diayn import DiscriminatorConfig
 
-  for disc, message in ((DiscriminatorConfig(input="bogus"), "--disc.input must be one of obs, xy, indices (got 'bogus')"),
-                        (DiscriminatorConfig(on="bogus"), "--disc.on must be one of next_state, state (got 'bogus')")):  # fmt: skip
+  for disc, message in (
+    (DiscriminatorConfig(input="bogus"), "--disc.input must be one of obs, xy, indices (got 'bogus')"),
+    (DiscriminatorConfig(on="bogus"), "--disc.on must be one of next_state, state (got 'bogus')"),
+  ):
     with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
       small_run_config(tmp_path, disc=disc).resolved()
   with pytest.raises(ValueError, match=r"^--sac.update-order must be one of simultaneous, sequential \(got 'bogus'\)$"):
     small_run_config(tmp_path, sac=SACConfig(update_order="bogus")).resolved()
-  for changes, message in ((dict(seed=1.5), "--seed must be an integer (got float 1.5)"),
-                           (dict(steps="x"), "--steps must be an integer (got str 'x')"),
-                           (dict(worlds=True), "--worlds must be an integer (got bool True)")):  # fmt: skip
+  for changes, message in (
+    (dict(seed=1.5), "--seed must be an integer (got float 1.5)"),
+    (dict(steps="x"), "--steps must be an integer (got str 'x')"),
+    (dict(worlds=True), "--worlds must be an integer (got bool True)"),
+  ):
     with pytest.raises(TypeError, match=f"^{re.escape(message)}$"):
       small_run_config(tmp_path, **changes).resolved()
   assert not list(tmp_path.iterdir())
@@ -527,8 +618,14 @@ def test_the_defaults_are_the_papers_and_fill_in_for_the_env_and_the_run(tmp_pat
 def test_a_config_at_the_ends_of_its_ranges_is_accepted(tmp_path):
   """No updates (collection only), updates from the first step, a batch as large as the buffer,
   gamma 0 and a Polyak rate of 1 (hard target copies)."""
-  cfg = small_run_config(tmp_path, updates_per_iteration=0, learning_starts=0, batch_size=16, buffer_size=16,
-                         sac=SACConfig(gamma=0.0, tau=1.0)).resolved()  # fmt: skip
+  cfg = small_run_config(
+    tmp_path,
+    updates_per_iteration=0,
+    learning_starts=0,
+    batch_size=16,
+    buffer_size=16,
+    sac=SACConfig(gamma=0.0, tau=1.0),
+  ).resolved()
   assert (cfg.updates_per_iteration, cfg.learning_starts, cfg.batch_size, cfg.sac.tau) == (0, 0, 16, 1.0)
   with pytest.raises(ValueError, match=r"^--sac.tau must be in \(0, 1\] \(got 0.0\)$"):
     small_run_config(tmp_path, sac=SACConfig(tau=0.0)).resolved()
@@ -561,16 +658,26 @@ def test_a_saved_config_without_a_newer_field_resumes_with_a_warning_naming_it(t
     Runner(TrainConfig(resume=str(run), progress=False))
   assert [r.getMessage() for r in caplog.records] == [
     f"{run / 'config.json'} lacks cublaslt = False, sac.update_order = {SACConfig().update_order!r} (saved by an "
-    "older diayn-warp): the run continues with this version's defaults"]  # fmt: skip
+    "older diayn-warp): the run continues with this version's defaults"
+  ]
 
 
 @pytest.mark.parametrize("reward_at_collection", [False, True])
 def test_a_diverged_world_in_a_prior_run_leaves_every_network_finite(tmp_path, reward_at_collection):
   from diayn_warp.diayn import DiscriminatorConfig
 
-  runner = Runner(small_run_config(tmp_path, run_name=f"nan{reward_at_collection}", skills=4, batch_size=64, learning_starts=256,
-                         buffer_size=2048, sac=tiny_sac(),
-                         disc=DiscriminatorConfig(input="xy", hidden=(32, 32), reward_at_collection=reward_at_collection)))  # fmt: skip
+  runner = Runner(
+    small_run_config(
+      tmp_path,
+      run_name=f"nan{reward_at_collection}",
+      skills=4,
+      batch_size=64,
+      learning_starts=256,
+      buffer_size=2048,
+      sac=tiny_sac(),
+      disc=DiscriminatorConfig(input="xy", hidden=(32, 32), reward_at_collection=reward_at_collection),
+    )
+  )
   while runner.updates < 20:
     runner.collect()
     runner.update()
@@ -599,11 +706,20 @@ def test_the_summary_states_what_moved(trained):
   from diayn_warp.sim.types import MovingMeasure, MovingRule
   from diayn_warp.train.logger import summary
 
-  record = {**trained[0].last_record, "eval/moving_skills": 3, "eval/x_velocity_min": -1.234, "eval/x_velocity_max": 6.5,
-            "eval/far_skills": 2, "eval/far_skill_octants": 1, "eval/per_skill_end_distance": [0.5, 2.25, 5.0, 7.125]}  # fmt: skip
+  record = {
+    **trained[0].last_record,
+    "eval/moving_skills": 3,
+    "eval/x_velocity_min": -1.234,
+    "eval/x_velocity_max": 6.5,
+    "eval/far_skills": 2,
+    "eval/far_skill_octants": 1,
+    "eval/per_skill_end_distance": [0.5, 2.25, 5.0, 7.125],
+  }
   lines = summary(record, trained[0].run_dir, MovingRule(MovingMeasure.X_VELOCITY, 1.0)).splitlines()
-  assert lines[6] == ("moving skills 3 of 4 (|mean x-velocity| >= 1 m/s)   mean x-velocity -1.23 .. 6.50 m/s   "
-                      "2 ending >= 5 m away, in 1 of 8 octants")  # fmt: skip
+  assert lines[6] == (
+    "moving skills 3 of 4 (|mean x-velocity| >= 1 m/s)   mean x-velocity -1.23 .. 6.50 m/s   "
+    "2 ending >= 5 m away, in 1 of 8 octants"
+  )
   assert lines[8].endswith("end distance") and [line[-12:].strip() for line in lines[9:13]] == [
     "0.50",
     "2.25",
@@ -634,8 +750,20 @@ def test_throughput_leaves_out_checkpoint_saves(tmp_path, monkeypatch):
   monkeypatch.setattr(time, "perf_counter", lambda: clock[0])
   monkeypatch.setattr(Runner, "collect", timed(collect, 1.0))
   monkeypatch.setattr(Runner, "save", timed(save, 1000.0))
-  runner = Runner(small_run_config(tmp_path, run_name="clock", skills=3, worlds=4, steps=1_600, log_interval=400,
-                         checkpoint_interval=400, learning_starts=200, batch_size=32, eval_steps=5))  # fmt: skip
+  runner = Runner(
+    small_run_config(
+      tmp_path,
+      run_name="clock",
+      skills=3,
+      worlds=4,
+      steps=1_600,
+      log_interval=400,
+      checkpoint_interval=400,
+      learning_starts=200,
+      batch_size=32,
+      eval_steps=5,
+    )
+  )
   runner.train()
   rates = [r["perf/env_steps_per_s"] for r in runner.logger.records()]
   assert len(rates) == 4 and rates == [4.0] * 4  # 4 worlds' steps per collection second, saves or not
@@ -653,8 +781,18 @@ def test_a_save_keeps_only_the_newest_checkpoints(tmp_path):
 def test_resume_continues_the_skill_and_action_streams(tmp_path):
   """Episodes of 10 steps: by the cut every world has drawn 7 new skills, and the checkpoint's draw
   stream must go on from there (the 100-step episodes of the exact-resume test end after its cut)."""
-  kw = dict(skills=4, steps=1_600, log_interval=800, learning_starts=400, batch_size=64, eval_steps=10,
-            eval_episodes_per_skill=1, max_episode_steps=10, sac=tiny_sac(), disc=tiny_disc())  # fmt: skip
+  kw = dict(
+    skills=4,
+    steps=1_600,
+    log_interval=800,
+    learning_starts=400,
+    batch_size=64,
+    eval_steps=10,
+    eval_episodes_per_skill=1,
+    max_episode_steps=10,
+    sac=tiny_sac(),
+    disc=tiny_disc(),
+  )
   full = Runner(small_run_config(tmp_path, run_name="full", **kw))
   full.train()
 
@@ -684,10 +822,22 @@ def test_a_checkpoint_written_on_a_gpu_resumes_and_exports_on_the_cpu(tmp_path, 
 
   from diayn_warp.bundle import export
 
-  kw = dict(skills=4, steps=800, log_interval=400, learning_starts=200, batch_size=64, eval_steps=10,
-            eval_episodes_per_skill=1, sac=tiny_sac(), disc=tiny_disc(), export=False)  # fmt: skip
-  first = Runner(small_run_config(tmp_path, run_name="gpu", **kw),
-                 callback=lambda r: r.request_stop() if r.env_steps == 400 else None).train()  # fmt: skip
+  kw = dict(
+    skills=4,
+    steps=800,
+    log_interval=400,
+    learning_starts=200,
+    batch_size=64,
+    eval_steps=10,
+    eval_episodes_per_skill=1,
+    sac=tiny_sac(),
+    disc=tiny_disc(),
+    export=False,
+  )
+  first = Runner(
+    small_run_config(tmp_path, run_name="gpu", **kw),
+    callback=lambda r: r.request_stop() if r.env_steps == 400 else None,
+  ).train()
   state = torch.load(first.checkpoint, weights_only=True)
   state["config"] = {**state["config"], "device": "cuda", "bf16": True}
   state["rng"]["torch"]["cuda"] = [torch.zeros(16, dtype=torch.uint8)]  # one GPU's generator (seed, offset)
@@ -719,8 +869,16 @@ def test_a_runs_planned_bytes_by_part(monkeypatch):
 
   monkeypatch.setattr(memory, "world_bytes", lambda env: 1000.0)
   monkeypatch.setattr(memory, "array_bytes", lambda model: 50_000)
-  cfg = TrainConfig(env="point_nav", skills=7, worlds=10, buffer_size=1000, eval_episodes_per_skill=2, eval_steps=20,
-                    sac=SACConfig(hidden=(32, 16)), disc=DiscriminatorConfig(hidden=(8,)))  # fmt: skip
+  cfg = TrainConfig(
+    env="point_nav",
+    skills=7,
+    worlds=10,
+    buffer_size=1000,
+    eval_episodes_per_skill=2,
+    eval_steps=20,
+    sac=SACConfig(hidden=(32, 16)),
+    disc=DiscriminatorConfig(hidden=(8,)),
+  )
   probe = SimpleNamespace(obs_dim=5, act_dim=2, model=None)  # world_bytes and array_bytes stubbed
   parts = memory.planned_bytes(cfg, probe, feat_dim=3)
   per_world = 1000 + 4 * (5 + 7)
@@ -772,8 +930,19 @@ def test_a_loop_checkpoint_is_written_beside_the_run_from_a_copy_of_that_moment(
   """The loop's saves return before the file is written (1M replay rows took ~3 s on the GPU
   machine): the file holds the networks and the replay as they were at the save, though the run
   went on changing both in place while it was being written."""
-  runner = Runner(small_run_config(tmp_path, run_name="bg", skills=3, worlds=4, buffer_size=64, learning_starts=8,
-                                   batch_size=8, sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+  runner = Runner(
+    small_run_config(
+      tmp_path,
+      run_name="bg",
+      skills=3,
+      worlds=4,
+      buffer_size=64,
+      learning_starts=8,
+      batch_size=8,
+      sac=tiny_sac(),
+      disc=tiny_disc(),
+    )
+  )
   while runner.replay.size < runner.replay.capacity:  # a full CPU buffer: saved from a copy, not the live rows
     runner.collect()
   gate = _gated_saves(monkeypatch)
@@ -799,8 +968,11 @@ def test_a_loop_checkpoint_is_written_beside_the_run_from_a_copy_of_that_moment(
 def test_a_checkpoint_that_could_not_be_written_fails_the_next_save(tmp_path, monkeypatch):
   """A write error on the saving thread (a full disk) is raised by the save after it, not lost: a
   run trained on would have no checkpoint to resume from."""
-  runner = Runner(small_run_config(tmp_path, run_name="full", skills=3, worlds=4, learning_starts=8, batch_size=8,
-                                   sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+  runner = Runner(
+    small_run_config(
+      tmp_path, run_name="full", skills=3, worlds=4, learning_starts=8, batch_size=8, sac=tiny_sac(), disc=tiny_disc()
+    )
+  )
   gate = _gated_saves(monkeypatch, OSError(28, "No space left on device"))
   runner.save(wait=False)
   gate.set()
@@ -814,8 +986,18 @@ def test_a_run_cut_short_lets_go_of_its_folder_once_the_checkpoint_being_written
   run's lock is released, so the run can be resumed from it at once."""
   import threading
 
-  cfg = small_run_config(tmp_path, run_name="cut", skills=3, worlds=4, steps=400, checkpoint_interval=40,
-                         learning_starts=8, batch_size=8, sac=tiny_sac(), disc=tiny_disc())  # fmt: skip
+  cfg = small_run_config(
+    tmp_path,
+    run_name="cut",
+    skills=3,
+    worlds=4,
+    steps=400,
+    checkpoint_interval=40,
+    learning_starts=8,
+    batch_size=8,
+    sac=tiny_sac(),
+    disc=tiny_disc(),
+  )
   runner = Runner(cfg)
   gate = _gated_saves(monkeypatch)
 
@@ -850,16 +1032,46 @@ def test_a_train_on_a_full_disk_is_one_line_naming_the_file_it_could_not_write(t
   monkeypatch.setattr(checkpoint.BackgroundSaver, "submit", fill_the_disk)
   previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # else the kernel stops the process
   try:
-    code = main(["train", "--device", "cpu", "--out", str(tmp_path), "--run-name", "full", "--skills", "3", "--steps", "1600",
-                 "--log-interval", "800", "--learning-starts", "400", "--batch-size", "64", "--eval-steps", "10",
-                 "--eval-episodes-per-skill", "1", "--sac.hidden", "32", "32", "--disc.hidden", "32", "--no-progress"])  # fmt: skip
+    code = main(
+      [
+        "train",
+        "--device",
+        "cpu",
+        "--out",
+        str(tmp_path),
+        "--run-name",
+        "full",
+        "--skills",
+        "3",
+        "--steps",
+        "1600",
+        "--log-interval",
+        "800",
+        "--learning-starts",
+        "400",
+        "--batch-size",
+        "64",
+        "--eval-steps",
+        "10",
+        "--eval-episodes-per-skill",
+        "1",
+        "--sac.hidden",
+        "32",
+        "32",
+        "--disc.hidden",
+        "32",
+        "--no-progress",
+      ]
+    )
   finally:
     resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
     signal.signal(signal.SIGXFSZ, previous)
   path = checkpoint.path_of(tmp_path / "full", 800)
   assert code == 2
-  assert capsys.readouterr().err == (f"diayn-warp: error: cannot use {path}: file too large; raise the file size limit "
-                                     "(ulimit -f), or choose a path on another disk\n")  # fmt: skip
+  assert capsys.readouterr().err == (
+    f"diayn-warp: error: cannot use {path}: file too large; raise the file size limit "
+    "(ulimit -f), or choose a path on another disk\n"
+  )
   assert checkpoint.checkpoints(tmp_path / "full") == [] and not list((tmp_path / "full" / "checkpoints").iterdir())
 
 
@@ -880,10 +1092,16 @@ def test_a_refused_resume_changes_nothing_in_the_run(trained, tmp_path, capsys):
   state["agent"]["actor.mean.weight"] = torch.zeros(3, 3)
   cases = {
     "truncated": (whole[: len(whole) // 2], f"cannot read checkpoint {latest} ("),
-    "empty": (b"", f"cannot read checkpoint {latest} (the file is empty or cut short); move it out of {latest.parent} "
-                   f"to resume from {checkpoint.checkpoints(run)[0].name}, the one before it"),
-    "misfit": (None, f"cannot resume from {latest}: its state does not fit the run (Error(s) in loading state_dict for "),
-  }  # fmt: skip
+    "empty": (
+      b"",
+      f"cannot read checkpoint {latest} (the file is empty or cut short); move it out of {latest.parent} "
+      f"to resume from {checkpoint.checkpoints(run)[0].name}, the one before it",
+    ),
+    "misfit": (
+      None,
+      f"cannot resume from {latest}: its state does not fit the run (Error(s) in loading state_dict for ",
+    ),
+  }
   for case, (raw, message) in cases.items():
     if raw is None:
       torch.save(state, latest)
@@ -940,9 +1158,23 @@ def test_steps_not_a_multiple_of_the_worlds_are_said_and_counted_by_the_bar(tmp_
   import logging
 
   with caplog.at_level(logging.INFO):
-    runner = Runner(small_run_config(tmp_path, run_name="odd", skills=2, worlds=16, steps=100, learning_starts=32,
-                                     batch_size=32, log_interval=64, eval_steps=5, eval_episodes_per_skill=1, progress=True,
-                                     sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+    runner = Runner(
+      small_run_config(
+        tmp_path,
+        run_name="odd",
+        skills=2,
+        worlds=16,
+        steps=100,
+        learning_starts=32,
+        batch_size=32,
+        log_interval=64,
+        eval_steps=5,
+        eval_episodes_per_skill=1,
+        progress=True,
+        sac=tiny_sac(),
+        disc=tiny_disc(),
+      )
+    )
   assert runner.last_env_steps == 112
   assert "--steps 100 runs 112 env steps: whole steps of all 16 worlds (7 of each)" in caplog.messages
   result = runner.train()
@@ -955,15 +1187,45 @@ def test_a_run_whose_end_is_hours_away_says_so_early_with_the_flags_that_shorten
   """On a CPU, train --env ant starts a 50 M-step run with an ETA of 1,244 hours and said nothing."""
   monkeypatch.setattr(Runner, "ETA_MEASURED_FOR_S", 0.0)
   monkeypatch.setattr(Runner, "ETA_WARN_ABOVE_S", 0.0)  # any run is "long" here
-  runner = Runner(small_run_config(tmp_path, run_name="long", skills=2, worlds=16, steps=320, learning_starts=32,
-                                   batch_size=32, log_interval=320, eval_steps=5, eval_episodes_per_skill=1,
-                                   sac=tiny_sac(), disc=tiny_disc()))  # fmt: skip
+  runner = Runner(
+    small_run_config(
+      tmp_path,
+      run_name="long",
+      skills=2,
+      worlds=16,
+      steps=320,
+      learning_starts=32,
+      batch_size=32,
+      log_interval=320,
+      eval_steps=5,
+      eval_episodes_per_skill=1,
+      sac=tiny_sac(),
+      disc=tiny_disc(),
+    )
+  )
   runner.train()
   warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: at ")]
   assert len(warnings) == 1, warnings
-  assert re.search(r"this run's 320 env steps take about .* on cpu; for about an hour pass --steps \d+ \(or --time-limit "
-                   r"SECONDS, which stops with a checkpoint that --resume continues\)$", warnings[0]), warnings[0]  # fmt: skip
+  assert re.search(
+    r"this run's 320 env steps take about .* on cpu; for about an hour pass --steps \d+ \(or --time-limit "
+    r"SECONDS, which stops with a checkpoint that --resume continues\)$",
+    warnings[0],
+  ), warnings[0]
   monkeypatch.setattr(Runner, "ETA_WARN_ABOVE_S", 3600.0)  # a short run: not a word
-  Runner(small_run_config(tmp_path, run_name="short", skills=2, worlds=16, steps=320, learning_starts=32, batch_size=32,
-                          log_interval=320, eval_steps=5, eval_episodes_per_skill=1, sac=tiny_sac(), disc=tiny_disc())).train()  # fmt: skip
+  Runner(
+    small_run_config(
+      tmp_path,
+      run_name="short",
+      skills=2,
+      worlds=16,
+      steps=320,
+      learning_starts=32,
+      batch_size=32,
+      log_interval=320,
+      eval_steps=5,
+      eval_episodes_per_skill=1,
+      sac=tiny_sac(),
+      disc=tiny_disc(),
+    )
+  ).train()
   assert "warning: at " not in capsys.readouterr().err

@@ -24,8 +24,11 @@ def test_best_skill_for_plus_x_is_the_one_that_ends_furthest_right(bundle, tmp_p
   assert returns == sorted(returns, reverse=True) and returns[0] > returns[-1] + 1.0
   assert json.loads((tmp_path / "rank" / "best_skill.json").read_text())["best_skill"] == furthest_right
   # --steps past the bundle's episode length runs longer episodes (it used to stop at the bundle's).
-  longer = best_skill(BestSkillConfig(str(bundle), "point_nav_x", steps=2 * report["steps"], device="cpu",
-                                      out=str(tmp_path), run_name="rank2"))  # fmt: skip
+  longer = best_skill(
+    BestSkillConfig(
+      str(bundle), "point_nav_x", steps=2 * report["steps"], device="cpu", out=str(tmp_path), run_name="rank2"
+    )
+  )
   assert longer["steps"] == 2 * report["steps"]
   # Returns change with the longer episodes, except a skill's that has stopped at the arena's wall.
   before = {row["skill"]: row["mean_return"] for row in report["ranking"]}
@@ -75,8 +78,9 @@ def test_imitation_recovers_the_generating_skill(bundle, tmp_path):
   assert sorted((tmp_path / "experts").glob("expert_*.npz")) == sorted(again) and len(again) == 6
   # --steps past the bundle's episode length gives trajectories of that length (they used to stop at it).
   episode = FrozenSkills.load(bundle, "cpu").env_kwargs()["max_episode_steps"]
-  long_paths = make_experts(MakeExpertsConfig(str(bundle), str(tmp_path / "long"), episodes=1, steps=episode + 30,
-                                              device="cpu"))  # fmt: skip
+  long_paths = make_experts(
+    MakeExpertsConfig(str(bundle), str(tmp_path / "long"), episodes=1, steps=episode + 30, device="cpu")
+  )
   assert [np.load(p)["obs"].shape[0] for p in long_paths] == [episode + 30] * 6
 
 
@@ -94,8 +98,21 @@ def test_ctrl_c_during_finetune_keeps_evaluated_weights(bundle, tmp_path, monkey
     return update(self, batch, **kw)
 
   monkeypatch.setattr(DIAYNAgent, "update", update_then_ctrl_c)
-  curve = finetune(FinetuneConfig(str(bundle), task="point_nav_goal", skill=1, steps=4_800, eval_interval=2_400,
-                                  learning_starts=160, batch_size=64, device="cpu", out=str(tmp_path), run_name="ft", overwrite=True))  # fmt: skip
+  curve = finetune(
+    FinetuneConfig(
+      str(bundle),
+      task="point_nav_goal",
+      skill=1,
+      steps=4_800,
+      eval_interval=2_400,
+      learning_starts=160,
+      batch_size=64,
+      device="cpu",
+      out=str(tmp_path),
+      run_name="ft",
+      overwrite=True,
+    )
+  )
   # Updates start at 160 env steps (10 steps of 16 worlds); the signal stops the run after that step.
   assert [r["env_steps"] for r in curve] == [0, 160] and len(calls) == 2  # the step's two updates finish
   assert (tmp_path / "ft" / "finetune.safetensors").stat().st_size > 0 and (
@@ -197,8 +214,21 @@ def test_finetune_starts_at_the_bundles_tuned_alpha(bundle, tmp_path, monkeypatc
   monkeypatch.setattr(
     DIAYNAgent, "update", lambda self, *a, **kw: (seen.append(float(self.alpha)), update(self, *a, **kw))[1]
   )
-  finetune(FinetuneConfig(str(tuned), "point_nav_x", skill=0, steps=64, eval_interval=64, learning_starts=32, batch_size=16,
-                          device="cpu", out=str(tmp_path), run_name="ft", overwrite=True))  # fmt: skip
+  finetune(
+    FinetuneConfig(
+      str(tuned),
+      "point_nav_x",
+      skill=0,
+      steps=64,
+      eval_interval=64,
+      learning_starts=32,
+      batch_size=16,
+      device="cpu",
+      out=str(tmp_path),
+      run_name="ft",
+      overwrite=True,
+    )
+  )
   assert seen and seen[0] == pytest.approx(0.005, rel=1e-5)  # not the config's 0.1 it used to restart at
 
 
@@ -364,8 +394,21 @@ def test_finetune_collects_and_replays_only_the_chosen_skill(bundle, tmp_path, m
 
   monkeypatch.setattr(ReplayBuffer, "add", add_recording)
   monkeypatch.setattr(DIAYNAgent, "act", act_recording)
-  finetune(FinetuneConfig(str(bundle), "point_nav_goal", skill=3, steps=64, eval_interval=64, learning_starts=32,
-                          batch_size=16, device="cpu", out=str(tmp_path), run_name="ft", overwrite=True))  # fmt: skip
+  finetune(
+    FinetuneConfig(
+      str(bundle),
+      "point_nav_goal",
+      skill=3,
+      steps=64,
+      eval_interval=64,
+      learning_starts=32,
+      batch_size=16,
+      device="cpu",
+      out=str(tmp_path),
+      run_name="ft",
+      overwrite=True,
+    )
+  )
   assert len(stored) == len(acted) == 4  # 64 env steps of 16 worlds
   assert all(s.tolist() == [3] * 16 for s in stored) and all(a.tolist() == [3] * 16 for a in acted)
 

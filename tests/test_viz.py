@@ -26,18 +26,44 @@ def two_skills(tmp_path_factory):
   cfg = TrainConfig(
     env="point_nav", skills=2, sac=SACConfig(hidden=(32, 32)), disc=DiscriminatorConfig(hidden=(32, 32))
   )
-  agent = DIAYNAgent(env.obs_dim, env.act_dim, 2, FeatureSpec.resolve(cfg.disc, info["obs_names"]), env.action_low,
-                     env.action_high, cfg.sac, cfg.disc, "cpu")  # fmt: skip
+  agent = DIAYNAgent(
+    env.obs_dim,
+    env.act_dim,
+    2,
+    FeatureSpec.resolve(cfg.disc, info["obs_names"]),
+    env.action_low,
+    env.action_high,
+    cfg.sac,
+    cfg.disc,
+    "cpu",
+  )
   with torch.no_grad():  # make the two skills head in opposite directions
     agent.actor.mean.bias.copy_(torch.tensor([3.0, 0.0]))
     agent.actor.trunk[0].weight[:, env.obs_dim :] = 0
     agent.actor.mean.weight.zero_()
-  record = {"env_steps": 100, "updates": 10, "eval/accuracy_normalized": 0.5, "eval/mi_bound_nats": 0.3,
-            "eval/mi_bound_fraction": 0.4, "eval/effective_skills": 2.0, "eval/per_skill_accuracy": [0.7, 0.8],
-            "eval/per_skill_x_velocity": [0.1, -0.1], "eval/per_skill_end_xy": [[1, 0], [-1, 0]], "alpha": 0.1,
-            "eval/per_skill_end_distance": [1.0, 2.5], "eval/moving_skills": 1, "eval/x_velocity_min": -0.1,
-            "eval/x_velocity_max": 0.1, "eval/far_skills": 0, "eval/far_skill_octants": 0, "eval/coverage_cells": 3,
-            "loss/critic": 1.0, "loss/actor": 0.5, "loss/discriminator": 0.6, "perf/env_steps_per_s": 100.0}  # fmt: skip
+  record = {
+    "env_steps": 100,
+    "updates": 10,
+    "eval/accuracy_normalized": 0.5,
+    "eval/mi_bound_nats": 0.3,
+    "eval/mi_bound_fraction": 0.4,
+    "eval/effective_skills": 2.0,
+    "eval/per_skill_accuracy": [0.7, 0.8],
+    "eval/per_skill_x_velocity": [0.1, -0.1],
+    "eval/per_skill_end_xy": [[1, 0], [-1, 0]],
+    "alpha": 0.1,
+    "eval/per_skill_end_distance": [1.0, 2.5],
+    "eval/moving_skills": 1,
+    "eval/x_velocity_min": -0.1,
+    "eval/x_velocity_max": 0.1,
+    "eval/far_skills": 0,
+    "eval/far_skill_octants": 0,
+    "eval/coverage_cells": 3,
+    "loss/critic": 1.0,
+    "loss/actor": 0.5,
+    "loss/discriminator": 0.6,
+    "perf/env_steps_per_s": 100.0,
+  }
   run.mkdir(parents=True)
   (run / "metrics.jsonl").write_text(json.dumps(record) + "\n" + json.dumps({**record, "env_steps": 200}) + "\n")
   write_bundle(agent, info, cfg, record, run / "library.skills")
@@ -138,10 +164,12 @@ def test_a_world_whose_episode_ends_holds_its_last_pose_and_terminal_point(monke
 def test_an_unknown_camera_or_an_oversized_frame_fails_before_any_output(two_skills, tmp_path):
   from diayn_warp.viz.render import RenderConfig, render
 
-  for changes, message in (({"camera": "nope"}, "no camera 'nope' in this model$"),
-                           ({"skills": (1, -1)}, r"^--skills must lie in \[0, 2\) \(got \[-1\]\)$"),
-                           ({"skills": (2,)}, r"^--skills must lie in \[0, 2\) \(got \[2\]\)$"),
-                           ({"width": 100_000}, "--width 100000 --height 48: no offscreen framebuffer of that size")):  # fmt: skip
+  for changes, message in (
+    ({"camera": "nope"}, "no camera 'nope' in this model$"),
+    ({"skills": (1, -1)}, r"^--skills must lie in \[0, 2\) \(got \[-1\]\)$"),
+    ({"skills": (2,)}, r"^--skills must lie in \[0, 2\) \(got \[2\]\)$"),
+    ({"width": 100_000}, "--width 100000 --height 48: no offscreen framebuffer of that size"),
+  ):
     settings = dict(steps=2, width=64, height=48, device="cpu", out=str(tmp_path / "out"))
     with pytest.raises(ValueError, match=message):
       render(RenderConfig(str(two_skills), **{**settings, **changes}))
@@ -218,15 +246,20 @@ def test_report_references_files_that_exist(two_skills):
   # the summary and table are the bundle's evaluation, which the plots and videos show, and say so.
   assert "<p>100 env steps, 10 updates; normalized accuracy 0.500" in page
   # the movement panel, with point_nav's rule, and each skill's end distance and whether it moved by it
-  for row in (("moving skills", "1 of 2 (end distance &gt;= 2 m)"), ("mean x-velocity span", "-0.10 .. 0.10 m/s"),
-              ("skills ending &ge; 5 m from the start", "0, in 0 of 8 compass octants"),
-              ("x-y coverage", "3 cells of 1 m &times; 1 m visited")):  # fmt: skip
+  for row in (
+    ("moving skills", "1 of 2 (end distance &gt;= 2 m)"),
+    ("mean x-velocity span", "-0.10 .. 0.10 m/s"),
+    ("skills ending &ge; 5 m from the start", "0, in 0 of 8 compass octants"),
+    ("x-y coverage", "3 cells of 1 m &times; 1 m visited"),
+  ):
     assert f'<tr><th style="text-align:left">{row[0]}</th><td>{row[1]}</td></tr>' in page
   assert re.search(
     r"<tr><td>0</td><td>0.700</td><td>0.100</td><td>\(1.000, 0.000\)</td><td>1.000</td><td>no</td>", page
   )
-  assert (f"<strong>Note:</strong> {two_skills / 'library.skills'} is from 100 env steps and metrics.jsonl runs to 200: "
-          "the summary, table, plots and videos show the bundle&#x27;s policy; export the run again") in page  # fmt: skip
+  assert (
+    f"<strong>Note:</strong> {two_skills / 'library.skills'} is from 100 env steps and metrics.jsonl runs to 200: "
+    "the summary, table, plots and videos show the bundle&#x27;s policy; export the run again"
+  ) in page
 
 
 def test_a_report_whose_metrics_lack_the_bundles_evaluation_shows_the_manifests(two_skills, tmp_path, monkeypatch):
@@ -326,8 +359,9 @@ def test_point_navs_contact_sheet_shows_each_skills_path_in_even_light(two_skill
 
   from diayn_warp.viz.render import RenderConfig, render
 
-  written = render(RenderConfig(str(two_skills), steps=30, width=160, height=120, device="cpu", out=str(tmp_path),
-                                progress=False))  # fmt: skip
+  written = render(
+    RenderConfig(str(two_skills), steps=30, width=160, height=120, device="cpu", out=str(tmp_path), progress=False)
+  )
   sheet = imageio.imread(written["contact_sheet"]).astype(int)
   with imageio.get_reader(written["grid"], format="FFMPEG") as reader:
     last = np.stack([frame for frame in reader])[-1].astype(int)  # list(reader) asks its length: inf
