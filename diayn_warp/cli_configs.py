@@ -96,10 +96,16 @@ class FinetuneConfig:
   """Show a progress bar."""
 
   def validate(self) -> None:
-    at_least(steps=(self.steps, 1), worlds=(self.worlds, 1), eval_interval=(self.eval_interval, 1),
-             eval_episodes=(self.eval_episodes, 1), batch_size=(self.batch_size, 1),
-             updates_per_iteration=(self.updates_per_iteration, 0), learning_starts=(self.learning_starts, 0),
-             buffer_size=(self.buffer_size, 1))  # fmt: skip
+    at_least(
+      steps=(self.steps, 1),
+      worlds=(self.worlds, 1),
+      eval_interval=(self.eval_interval, 1),
+      eval_episodes=(self.eval_episodes, 1),
+      batch_size=(self.batch_size, 1),
+      updates_per_iteration=(self.updates_per_iteration, 0),
+      learning_starts=(self.learning_starts, 0),
+      buffer_size=(self.buffer_size, 1),
+    )
     batch_fits_buffer(self.batch_size, self.buffer_size)
     seed_in_range(self.seed)
     _output(self)
@@ -147,8 +153,13 @@ class HRLConfig:
   """Show a progress bar."""
 
   def validate(self) -> None:
-    at_least(k=(self.k, 1), worlds=(self.worlds, 1), iterations=(self.iterations, 1), epochs=(self.epochs, 1),
-             entropy=(self.entropy, 0))  # fmt: skip
+    at_least(
+      k=(self.k, 1),
+      worlds=(self.worlds, 1),
+      iterations=(self.iterations, 1),
+      epochs=(self.epochs, 1),
+      entropy=(self.entropy, 0),
+    )
     if not self.hidden or min(self.hidden) < 1:
       raise ValueError(f"--hidden needs one or more positive widths (got {self.hidden})")
     positive(lr=self.lr, clip=self.clip)
@@ -318,6 +329,8 @@ def _output(cfg) -> None:
 
   output_folder("out", cfg.out)
   if cfg.out.endswith(".json"):
-    raise ValueError(f"--out {cfg.out}: --out is the folder that holds result folders (default runs); "
-                     "name the result folder with --run-name")  # fmt: skip
+    raise ValueError(
+      f"--out {cfg.out}: --out is the folder that holds result folders (default runs); "
+      "name the result folder with --run-name"
+    )
   check_run_name(cfg.run_name)

@@ -174,11 +174,32 @@ class TrainConfig:
     self.disc.validate()
 
   # What a --resume command may set: how and where the run continues. The rest is the saved run's.
-  RESUME_SETTINGS = ("steps", "time_limit", "device", "progress", "export", "report", "keep_checkpoints", "save_buffer",
-                     "cuda_graphs", "env_graph", "compile_update", "compile_autotune", "cublaslt", "torch_threads")  # fmt: skip
+  RESUME_SETTINGS = (
+    "steps",
+    "time_limit",
+    "device",
+    "progress",
+    "export",
+    "report",
+    "keep_checkpoints",
+    "save_buffer",
+    "cuda_graphs",
+    "env_graph",
+    "compile_update",
+    "compile_autotune",
+    "cublaslt",
+    "torch_threads",
+  )
   # Of those, the ones a resume keeps from the run unless its command sets them (the others are the command's own).
-  _RESUME_KEPT = ("keep_checkpoints", "save_buffer", "cuda_graphs", "env_graph", "compile_update", "compile_autotune",
-                  "cublaslt")  # fmt: skip
+  _RESUME_KEPT = (
+    "keep_checkpoints",
+    "save_buffer",
+    "cuda_graphs",
+    "env_graph",
+    "compile_update",
+    "compile_autotune",
+    "cublaslt",
+  )
   _CUDA_ONLY = ("compile_autotune", "cublaslt")  # validate() refuses them on another device
 
   def resume_command(self, run_dir: str) -> TrainConfig:
@@ -195,8 +216,9 @@ class TrainConfig:
     for field in dataclasses.fields(self):
       mine, theirs = getattr(self, field.name), getattr(other, field.name)
       if dataclasses.is_dataclass(mine):
-        names |= {f"{field.name}.{f.name}" for f in dataclasses.fields(mine)
-                  if getattr(mine, f.name) != getattr(theirs, f.name)}  # fmt: skip
+        names |= {
+          f"{field.name}.{f.name}" for f in dataclasses.fields(mine) if getattr(mine, f.name) != getattr(theirs, f.name)
+        }
       elif mine != theirs:
         names.add(field.name)
     return names
@@ -209,8 +231,10 @@ class TrainConfig:
     away from their defaults), else the run's: a run compiled with --compile-update stays compiled."""
     conflicts = command.resume_conflicts(self, given)
     if conflicts:
-      raise ValueError(f"--resume continues {command.resume} as it was configured: drop {', '.join(conflicts)} "
-                       f"(a resume takes only {', '.join(map(flag, self.RESUME_SETTINGS))}), or start a new run")  # fmt: skip
+      raise ValueError(
+        f"--resume continues {command.resume} as it was configured: drop {', '.join(conflicts)} "
+        f"(a resume takes only {', '.join(map(flag, self.RESUME_SETTINGS))}), or start a new run"
+      )
     from diayn_warp.sim import resolve_device
 
     if command.device is not None:
@@ -219,15 +243,20 @@ class TrainConfig:
       try:
         device = resolve_device(self.device)
       except ValueError as exc:
-        raise ValueError(f"{command.resume} was trained on {self.device}, which this machine cannot run ({exc.args[0]}); "
-                         "pass --device to continue it on another") from None  # fmt: skip
+        raise ValueError(
+          f"{command.resume} was trained on {self.device}, which this machine cannot run ({exc.args[0]}); "
+          "pass --device to continue it on another"
+        ) from None
     default = TrainConfig()
     sets = lambda name: name in given or getattr(command, name) != getattr(default, name)  # noqa: E731
     kept = {name: getattr(command if sets(name) else self, name) for name in self._RESUME_KEPT}
     if not device.startswith("cuda"):  # a CUDA run continued elsewhere: its CUDA-only switches do nothing there
       kept.update({name: False for name in self._CUDA_ONLY if not sets(name)})
-    own = {name: getattr(command, name) for name in self.RESUME_SETTINGS
-           if name not in ("steps", "device", *self._RESUME_KEPT)}  # fmt: skip
+    own = {
+      name: getattr(command, name)
+      for name in self.RESUME_SETTINGS
+      if name not in ("steps", "device", *self._RESUME_KEPT)
+    }
     steps = self.steps if command.steps is None else command.steps  # a new total moves the run's end
     cfg = dataclasses.replace(self, steps=steps, resume=command.resume, device=device, **kept, **own)
     cfg.validate()
@@ -244,9 +273,12 @@ class TrainConfig:
         continue
       mine, base, kept = getattr(self, name), getattr(default, name), getattr(saved, name)
       if dataclasses.is_dataclass(mine):  # sac. / disc.: flag by flag
-        conflicts += [flag(f"{name}.{f.name}", getattr(mine, f.name)) for f in dataclasses.fields(mine)
-                      if (getattr(mine, f.name) != getattr(base, f.name) or f"{name}.{f.name}" in given)
-                      and getattr(mine, f.name) != getattr(kept, f.name)]  # fmt: skip
+        conflicts += [
+          flag(f"{name}.{f.name}", getattr(mine, f.name))
+          for f in dataclasses.fields(mine)
+          if (getattr(mine, f.name) != getattr(base, f.name) or f"{name}.{f.name}" in given)
+          and getattr(mine, f.name) != getattr(kept, f.name)
+        ]
       elif (mine != base or name in given) and mine != kept:
         conflicts.append(flag(name, mine))
     return conflicts
@@ -260,8 +292,10 @@ class TrainConfig:
     or damaged one gets."""
     try:
       data = _known_fields(cls, data, "")
-      sac, disc = (kind(**_known_fields(kind, data.pop(name), f"{name}."))
-                   for name, kind in (("sac", SACConfig), ("disc", DiscriminatorConfig)))  # fmt: skip
+      sac, disc = (
+        kind(**_known_fields(kind, data.pop(name), f"{name}."))
+        for name, kind in (("sac", SACConfig), ("disc", DiscriminatorConfig))
+      )
       config = cls(**data, sac=sac, disc=disc)
     except KeyError as exc:
       raise ValueError(f"{source}: not a diayn-warp train config (no field {exc})") from None
@@ -278,9 +312,16 @@ class TrainConfig:
   def filled_in(self, data: dict) -> list[str]:
     """This config's fields (`name = value`) that `data`, the JSON it was read from, lacks: ones
     added since the run was saved, at this version's defaults."""
-    return [f"{prefix}{f.name} = {getattr(group, f.name)!r}"
-            for prefix, group, saved in (("", self, data), ("sac.", self.sac, data["sac"]), ("disc.", self.disc, data["disc"]))
-            for f in dataclasses.fields(group) if f.name not in saved]  # fmt: skip
+    return [
+      f"{prefix}{f.name} = {getattr(group, f.name)!r}"
+      for prefix, group, saved in (
+        ("", self, data),
+        ("sac.", self.sac, data["sac"]),
+        ("disc.", self.disc, data["disc"]),
+      )
+      for f in dataclasses.fields(group)
+      if f.name not in saved
+    ]
 
   @classmethod
   def load(cls, run_dir: str | pathlib.Path) -> tuple[TrainConfig, list[str]]:
