@@ -77,13 +77,6 @@ def at_most(**fields: tuple[float | None, float]) -> None:
       raise ValueError(f"{flag(name)} must be <= {highest} (got {value})")
 
 
-def positive(**fields: float | None) -> None:
-  """Raise a ValueError naming the first field that is not > 0 (None passes)."""
-  for name, value in fields.items():
-    if value is not None and not value > 0:
-      raise ValueError(f"{flag(name)} must be > 0 (got {value})")
-
-
 def even(**fields: int) -> None:
   """Video frame sizes: H.264 in yuv420p (what browsers play) stores colour per 2 x 2 pixels."""
   for name, value in fields.items():
@@ -95,11 +88,6 @@ def within(name: str, value: float, low: float, high: float) -> None:
   """Raise a ValueError unless low <= value <= high."""
   if not low <= value <= high:
     raise ValueError(f"{flag(name)} must lie in [{low}, {high}] (got {value})")
-
-
-def seed_in_range(seed: int) -> None:
-  """SEED_LIMIT, for configs that check --seed by hand."""
-  SEED_LIMIT.check("seed", seed)
 
 
 def batch_fits_buffer(batch_size: int, buffer_size: int) -> None:

@@ -10,13 +10,14 @@ from typing import Annotated
 import tyro
 
 from diayn_warp.checks import (
+  SEED_LIMIT,
+  Limit,
   appendable_file,
   at_least,
   batch_fits_buffer,
+  check_limits,
   even,
   output_folder,
-  positive,
-  seed_in_range,
   within,
 )
 
@@ -29,13 +30,13 @@ class BestSkillConfig:
   """Skill bundle (NAME.skills or NAME.skills.zip)."""
   task: str
   """Task: <env>_v5 (the reward of the env's Gymnasium v5 twin; point_nav has none), point_nav_x, point_nav_goal, cheetah_hurdle, ant_navigation."""
-  episodes: int = 4
+  episodes: Annotated[int, Limit(low=1)] = 4
   """Episodes per skill (parallel worlds, different reset noise)."""
-  steps: int | None = None
+  steps: Annotated[int, Limit(low=1)] | None = None
   """Episode length; default: the bundle's."""
   device: str | None = None
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
+  seed: Annotated[int, SEED_LIMIT] = 0
   """Seed of the reset noise."""
   out: str = "runs"
   """Folder that holds the result folders."""
@@ -47,8 +48,7 @@ class BestSkillConfig:
   """Show a progress bar."""
 
   def validate(self) -> None:
-    at_least(episodes=(self.episodes, 1), steps=(self.steps, 1))
-    seed_in_range(self.seed)
+    check_limits(self)
     _output(self)
 
 
@@ -66,25 +66,25 @@ class FinetuneConfig:
   """Random initial weights instead of the skill's (same budget and schedule otherwise)."""
   fresh_critics: bool = False
   """Start the critics from random weights instead of the bundle's (only the actor is the skill's)."""
-  steps: int | None = None
+  steps: Annotated[int, Limit(low=1)] | None = None
   """Env steps over all worlds; default: 8000 on CPU, 20M on CUDA."""
-  worlds: int | None = None
+  worlds: Annotated[int, Limit(low=1)] | None = None
   """Parallel worlds; default: 16 on CPU, 4096 on CUDA."""
-  eval_interval: int | None = None
+  eval_interval: Annotated[int, Limit(low=1)] | None = None
   """Env steps between evaluations; default: steps / 8."""
-  eval_episodes: int = 4
+  eval_episodes: Annotated[int, Limit(low=1)] = 4
   """Fresh episodes per evaluation."""
-  batch_size: int = 256
+  batch_size: Annotated[int, Limit(low=1)] = 256
   """Replayed rows per gradient update."""
-  updates_per_iteration: int = 2
+  updates_per_iteration: Annotated[int, Limit(low=0)] = 2
   """Gradient updates per collected batch (one env step of every world)."""
-  learning_starts: int = 1000
+  learning_starts: Annotated[int, Limit(low=0)] = 1000
   """Transitions before updates (from scratch: collected with random actions)."""
-  buffer_size: int = 2_000_000
+  buffer_size: Annotated[int, Limit(low=1)] = 2_000_000
   """Replay capacity in transitions (at most the step budget)."""
   device: str | None = None
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
+  seed: Annotated[int, SEED_LIMIT] = 0
   """Seed of torch, the envs' reset noise and the best-skill search."""
   out: str = "runs"
   """Folder that holds the result folders."""
@@ -96,18 +96,8 @@ class FinetuneConfig:
   """Show a progress bar."""
 
   def validate(self) -> None:
-    at_least(
-      steps=(self.steps, 1),
-      worlds=(self.worlds, 1),
-      eval_interval=(self.eval_interval, 1),
-      eval_episodes=(self.eval_episodes, 1),
-      batch_size=(self.batch_size, 1),
-      updates_per_iteration=(self.updates_per_iteration, 0),
-      learning_starts=(self.learning_starts, 0),
-      buffer_size=(self.buffer_size, 1),
-    )
+    check_limits(self)
     batch_fits_buffer(self.batch_size, self.buffer_size)
-    seed_in_range(self.seed)
     _output(self)
 
 
@@ -119,29 +109,29 @@ class HRLConfig:
   """Skill bundle (NAME.skills or NAME.skills.zip)."""
   task: str
   """Task (see best-skill)."""
-  k: int = 10
+  k: Annotated[int, Limit(low=1)] = 10
   """Env steps each chosen skill runs before the next choice."""
-  worlds: int | None = None
+  worlds: Annotated[int, Limit(low=1)] | None = None
   """Parallel worlds; default: 2048 on CUDA, 16 on CPU."""
-  iterations: int = 60
+  iterations: Annotated[int, Limit(low=1)] = 60
   """PPO iterations (each collects one meta-episode per world)."""
   hidden: tuple[int, ...] = (64, 64)
   """Meta-controller hidden widths."""
-  lr: float = 3e-3
+  lr: Annotated[float, Limit(low=0, low_open=True)] = 3e-3
   """Adam learning rate of the meta-controller."""
   gamma: float = 0.99
   """Discount per decision (one every k env steps)."""
   gae_lambda: float = 0.95
   """GAE's lambda: 0 is one-step TD advantages, 1 Monte Carlo returns."""
-  clip: float = 0.2
+  clip: Annotated[float, Limit(low=0, low_open=True)] = 0.2
   """PPO's clip range of the probability ratio."""
-  epochs: int = 4
+  epochs: Annotated[int, Limit(low=1)] = 4
   """Gradient steps on each collected batch (the whole batch each time)."""
-  entropy: float = 0.01
+  entropy: Annotated[float, Limit(low=0)] = 0.01
   """Entropy bonus coefficient."""
   device: str | None = None
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
+  seed: Annotated[int, SEED_LIMIT] = 0
   """Seed of torch, the env's reset noise and the random chooser."""
   out: str = "runs"
   """Folder that holds the result folders."""
@@ -153,18 +143,10 @@ class HRLConfig:
   """Show a progress bar."""
 
   def validate(self) -> None:
-    at_least(
-      k=(self.k, 1),
-      worlds=(self.worlds, 1),
-      iterations=(self.iterations, 1),
-      epochs=(self.epochs, 1),
-      entropy=(self.entropy, 0),
-    )
+    check_limits(self)
     if not self.hidden or min(self.hidden) < 1:
       raise ValueError(f"--hidden needs one or more positive widths (got {self.hidden})")
-    positive(lr=self.lr, clip=self.clip)
     within("gamma", self.gamma, 0.0, 1.0)
-    seed_in_range(self.seed)
     within("gae_lambda", self.gae_lambda, 0.0, 1.0)
     _output(self)
 
@@ -179,7 +161,7 @@ class ImitateConfig:
   """Expert trajectory .npz with obs [T, obs_dim] and com_xy [T, 2], or a folder of them."""
   device: str | None = None
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
+  seed: Annotated[int, SEED_LIMIT] = 0
   """Seed of the imitation rollout's reset noise."""
   out: str = "runs"
   """Folder that holds the result folders."""
@@ -191,7 +173,7 @@ class ImitateConfig:
   """Show a progress bar."""
 
   def validate(self) -> None:
-    seed_in_range(self.seed)
+    check_limits(self)
     _output(self)
 
 
@@ -203,15 +185,15 @@ class MakeExpertsConfig:
   """Skill bundle."""
   out: str
   """Folder for expert_SKILL_EPISODE.npz files."""
-  episodes: int = 3
+  episodes: Annotated[int, Limit(low=1)] = 3
   """Trajectories per skill."""
-  noise: float = 0.3
+  noise: Annotated[float, Limit(low=0)] = 0.3
   """Std of the Gaussian action noise (in action units)."""
-  steps: int | None = None
+  steps: Annotated[int, Limit(low=1)] | None = None
   """Trajectory length; default: the bundle's episode length."""
   device: str | None = None
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 1000
+  seed: Annotated[int, SEED_LIMIT] = 1000
   """Seed (use one the evaluation did not, so the experts are held out)."""
   overwrite: bool = False
   """Write into an --out folder that already holds expert files (otherwise refused)."""
@@ -219,8 +201,7 @@ class MakeExpertsConfig:
   """Show a progress bar."""
 
   def validate(self) -> None:
-    at_least(episodes=(self.episodes, 1), noise=(self.noise, 0), steps=(self.steps, 1))
-    seed_in_range(self.seed)
+    check_limits(self)
     output_folder("out", self.out)
 
 
@@ -232,21 +213,21 @@ class RenderConfig:
   """A bundle or a run directory (its library.skills is used)."""
   skills: tuple[int, ...] = ()
   """Skills to render; default: all."""
-  steps: int | None = None
+  steps: Annotated[int, Limit(low=1)] | None = None
   """Frames per video (env steps); default: min(episode length, 200)."""
-  width: int = 320
+  width: Annotated[int, Limit(low=2)] = 320
   """Video width in pixels (even, for H.264)."""
-  height: int = 240
+  height: Annotated[int, Limit(low=2)] = 240
   """Video height in pixels (even, for H.264)."""
   camera: str | None = None
   """MJCF camera name; default: tracking the torso (point_nav: the fixed top view)."""
-  fps: int | None = None
+  fps: Annotated[int, Limit(low=1)] | None = None
   """Video frame rate; default: real time (1 / control dt)."""
   gl: str | None = None
   """Offscreen GL backend, egl or osmesa; default: egl with an NVIDIA GPU, else osmesa."""
   device: str | None = None
   """'cpu', 'cuda' or 'cuda:N'; default: cuda if available, else cpu."""
-  seed: int = 0
+  seed: Annotated[int, SEED_LIMIT] = 0
   """Seed of the env's reset noise."""
   out: str = "runs"
   """Folder that holds the result folders."""
@@ -258,9 +239,8 @@ class RenderConfig:
   """Show a progress bar."""
 
   def validate(self) -> None:
-    at_least(steps=(self.steps, 1), width=(self.width, 2), height=(self.height, 2), fps=(self.fps, 1))
+    check_limits(self)
     even(width=self.width, height=self.height)
-    seed_in_range(self.seed)
     _output(self)
 
 
@@ -272,13 +252,13 @@ class ReportConfig:
   """A run directory written by diayn-warp train."""
   videos: bool = True
   """Render per-skill videos (needs an offscreen GL backend) and embed them."""
-  episodes: int = 3
+  episodes: Annotated[int, Limit(low=1)] = 3
   """Rollouts per skill in the trace plot."""
-  steps: int | None = None
+  steps: Annotated[int, Limit(low=1)] | None = None
   """Rollout length; default: min(episode length, 200)."""
-  width: int = 240
+  width: Annotated[int, Limit(low=2)] = 240
   """Video width in pixels (even, for H.264)."""
-  height: int = 180
+  height: Annotated[int, Limit(low=2)] = 180
   """Video height in pixels (even, for H.264)."""
   gl: str | None = None
   """Offscreen GL backend for the videos, egl or osmesa; default: egl with an NVIDIA GPU, else osmesa."""
@@ -288,7 +268,7 @@ class ReportConfig:
   """Show a progress bar."""
 
   def validate(self) -> None:
-    at_least(episodes=(self.episodes, 1), steps=(self.steps, 1), width=(self.width, 2), height=(self.height, 2))
+    check_limits(self)
     if self.videos:
       even(width=self.width, height=self.height)
 
