@@ -333,3 +333,23 @@ def test_a_normalized_discriminators_stats_hook_gives_the_statistics_of_batches_
   for _ in range(300):
     alone.observe(x[:128], half_weights)
   assert not torch.allclose(alone.feature_var, whole.feature_var, rtol=0.1)  # one half's own statistics are not
+
+
+def test_layer_norm_critics_standardize_each_hidden_layer_and_keep_the_parameters():
+  torch.manual_seed(0)
+  plain, normed = TwinQ(5, 2, (16, 8)), TwinQ(5, 2, (16, 8), layer_norm=True)
+  normed.load_state_dict(plain.state_dict())  # the same parameters: no gain or shift of its own
+  assert list(normed.state_dict()) == list(plain.state_dict())
+  x, a = torch.randn(64, 5), torch.rand(64, 2) * 2 - 1
+  # Reference in float64: each critic's hidden pre-activations standardized over the width
+  # (biased variance, eps 1e-5 as torch's layer_norm), then ReLU.
+  for critic, q in enumerate(normed(x, a)):
+    h = torch.cat([x, a], dim=-1).double()
+    for i in range(normed.num_layers - 1):
+      h = h @ getattr(normed, f"weight_{i}")[critic].double() + getattr(normed, f"bias_{i}")[critic].double()
+      h = torch.relu((h - h.mean(-1, keepdim=True)) / torch.sqrt(h.var(-1, unbiased=False, keepdim=True) + 1e-5))
+    last = normed.num_layers - 1
+    want = h @ getattr(normed, f"weight_{last}")[critic].double() + getattr(normed, f"bias_{last}")[critic].double()
+    torch.testing.assert_close(q.double(), want.squeeze(-1), rtol=1e-5, atol=1e-5)
+  # Off, the same weights give other values: the option changes the function, not the layout.
+  assert not torch.allclose(plain(x, a)[0], normed(x, a)[0])

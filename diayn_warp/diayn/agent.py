@@ -43,7 +43,7 @@ class DIAYNAgent(nn.Module):
     self.log_p_z = -math.log(num_skills)
     in_dim = obs_dim + num_skills
     self.actor = Actor(in_dim, act_dim, sac.hidden, action_low, action_high, (sac.log_std_min, sac.log_std_max))
-    self.critic = TwinQ(in_dim, act_dim, sac.hidden)
+    self.critic = TwinQ(in_dim, act_dim, sac.hidden, sac.critic_layer_norm)
     self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
     self.discriminator = Discriminator(features.dim, num_skills, disc.hidden, disc.normalize)
     self.log_alpha = nn.Parameter(torch.tensor(math.log(sac.alpha)), requires_grad=sac.autotune_alpha)

@@ -37,6 +37,8 @@ class SACConfig:
   """Lower end of the policy's log-std range (the network's output is squashed into it by tanh, as in CleanRL)."""
   log_std_max: float = 2.0
   """Upper end of the policy's log-std range (tanh-squashed, see --sac.log-std-min)."""
+  critic_layer_norm: bool = False
+  """Standardize each hidden layer of the critics over its width before the ReLU (LayerNorm without gain or shift), as large-batch parallel off-policy recipes do to keep high update-to-data ratios stable."""
   update_order: UpdateOrder = "simultaneous"
   """simultaneous: all losses of an update read the same weights, as in the paper's code (on CUDA: parallel streams); sequential: the actor's loss sees the critic just stepped (CleanRL)."""
 

@@ -196,13 +196,16 @@ class TwinQ(nn.Module):
 
   Layer i holds both critics' weights stacked, `weight_i` [2, in, out] and `bias_i` [2, 1, out]:
   one kernel per layer instead of two halves the critic launches of an update (the update's pace
-  is set by its kernel count on the GPU). Each slice is initialised like nn.Linear.
+  is set by its kernel count on the GPU). Each slice is initialised like nn.Linear. With
+  `layer_norm`, each hidden layer's pre-activations are standardized over its width before the ReLU
+  (no learnt gain or shift, so the parameters are the same either way).
   """
 
-  def __init__(self, in_dim: int, act_dim: int, hidden):
+  def __init__(self, in_dim: int, act_dim: int, hidden, layer_norm: bool = False):
     super().__init__()
     widths = [in_dim + act_dim, *hidden, 1]
     self.num_layers = len(widths) - 1
+    self.layer_norm = layer_norm
     for i, (fan_in, fan_out) in enumerate(zip(widths[:-1], widths[1:])):
       bound = 1 / math.sqrt(fan_in)
       self.register_parameter(f"weight_{i}", nn.Parameter(torch.empty(2, fan_in, fan_out).uniform_(-bound, bound)))
@@ -229,7 +232,10 @@ class TwinQ(nn.Module):
       # The bias in the product's dtype (bf16 under autocast), as nn.Linear adds it: in the input's
       # (float32) it would promote every activation to float32, for the next product to cast back.
       h = torch.bmm(h, weight)
-      h = torch.relu(h + bias.to(h.dtype))
+      h = h + bias.to(h.dtype)  # the product's dtype: h is the product here
+      if self.layer_norm:
+        h = nn.functional.layer_norm(h, h.shape[-1:])
+      h = torch.relu(h)
     weight, bias = weights[-1], biases[-1]
     if torch.compiler.is_compiling():
       # The 1-wide output as a float32 dot product per row: compiled (on any device), it fuses into
