@@ -476,9 +476,11 @@ def test_the_run_lock_is_checked_before_anything_is_built(trained, tmp_path, mon
   assert not (tmp_path / "new").exists()
 
 
-def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path):
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path, layer_norm):
   """agent.compiled_stages() (what --compile-update swaps in) traces each stage as one graph
-  (fullgraph) and, run through AOTAutograd without a code generator, reproduces the eager update."""
+  (fullgraph) and, run through AOTAutograd without a code generator, reproduces the eager update
+  (with --sac.critic-layer-norm too)."""
   from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
 
   disc = DiscriminatorConfig(hidden=(32, 32))
@@ -487,7 +489,15 @@ def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path):
   def agent():
     torch.manual_seed(0)
     return DIAYNAgent(
-      4, 2, 4, features, [-1.0, -1.0], [1.0, 1.0], SACConfig(hidden=(32, 32), autotune_alpha=True), disc, "cpu"
+      4,
+      2,
+      4,
+      features,
+      [-1.0, -1.0],
+      [1.0, 1.0],
+      SACConfig(hidden=(32, 32), autotune_alpha=True, critic_layer_norm=layer_norm),
+      disc,
+      "cpu",
     )
 
   g = torch.Generator().manual_seed(1)
@@ -516,6 +526,8 @@ def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path):
     assert torch.allclose(a, b, atol=1e-6, rtol=0)
   for key in m_eager:
     assert abs(float(m_eager[key]) - float(m_compiled[key])) <= 1e-6, key
+  if layer_norm:
+    return  # the Runner's compiled path below is the same with either critic
   runner = Runner(
     TrainConfig(
       env="point_nav",
