@@ -27,15 +27,16 @@ class Limit:
   low_open: bool = False
   high_open: bool = False
   finite: bool = False
+  interval: bool = False  # a closed range worded as one interval too: "must lie in [0.0, 1.0]"
 
   def check(self, name: str, value) -> None:
     if value is None:
       return
     low, high = self.low, self.high
-    if low is not None and high is not None and (self.low_open or self.high_open):
+    if low is not None and high is not None and (self.low_open or self.high_open or self.interval):
       if not ((low < value if self.low_open else low <= value) and (value < high if self.high_open else value <= high)):
-        interval = f"{'(' if self.low_open else '['}{low:g}, {high:g}{')' if self.high_open else ']'}"
-        raise ValueError(f"{flag(name)} must be in {interval} (got {value})")
+        interval = f"{'(' if self.low_open else '['}{low}, {high}{')' if self.high_open else ']'}"
+        raise ValueError(f"{flag(name)} must {'lie' if self.interval else 'be'} in {interval} (got {value})")
       return
     if low is not None and self.low_open and not (low < value and (not self.finite or math.isfinite(value))):
       raise ValueError(f"{flag(name)} must be {'a finite number ' if self.finite else ''}> {low:g} (got {value})")
@@ -82,12 +83,6 @@ def even(**fields: int) -> None:
   for name, value in fields.items():
     if value % 2:
       raise ValueError(f"{flag(name)} must be even for an H.264 video (got {value}); pass {value - 1} or {value + 1}")
-
-
-def within(name: str, value: float, low: float, high: float) -> None:
-  """Raise a ValueError unless low <= value <= high."""
-  if not low <= value <= high:
-    raise ValueError(f"{flag(name)} must lie in [{low}, {high}] (got {value})")
 
 
 def batch_fits_buffer(batch_size: int, buffer_size: int) -> None:

@@ -18,7 +18,6 @@ from diayn_warp.checks import (
   check_limits,
   even,
   output_folder,
-  within,
 )
 
 
@@ -119,9 +118,9 @@ class HRLConfig:
   """Meta-controller hidden widths."""
   lr: Annotated[float, Limit(low=0, low_open=True)] = 3e-3
   """Adam learning rate of the meta-controller."""
-  gamma: float = 0.99
+  gamma: Annotated[float, Limit(low=0.0, high=1.0, interval=True)] = 0.99
   """Discount per decision (one every k env steps)."""
-  gae_lambda: float = 0.95
+  gae_lambda: Annotated[float, Limit(low=0.0, high=1.0, interval=True)] = 0.95
   """GAE's lambda: 0 is one-step TD advantages, 1 Monte Carlo returns."""
   clip: Annotated[float, Limit(low=0, low_open=True)] = 0.2
   """PPO's clip range of the probability ratio."""
@@ -146,8 +145,6 @@ class HRLConfig:
     check_limits(self)
     if not self.hidden or min(self.hidden) < 1:
       raise ValueError(f"--hidden needs one or more positive widths (got {self.hidden})")
-    within("gamma", self.gamma, 0.0, 1.0)
-    within("gae_lambda", self.gae_lambda, 0.0, 1.0)
     _output(self)
 
 
