@@ -78,6 +78,14 @@ def policy(weights: dict[str, np.ndarray], manifest: dict, obs: np.ndarray, skil
   if bound is not None:
     obs = np.clip(obs, -bound, bound)
   obs_dim, k = manifest["observation"]["dim"], manifest["skills"]["count"]
+  if "actor.obs_mean" in weights:  # trained with sac.normalize_obs: the actor's running statistics
+    mean, var = _tensor(weights, "actor.obs_mean"), _tensor(weights, "actor.obs_var")
+    if mean.shape != (obs_dim,) or var.shape != (obs_dim,):
+      raise BundleError(
+        f"weights.safetensors: the policy's observation statistics have shapes {list(mean.shape)} and "
+        f"{list(var.shape)}, not the {obs_dim} observations the manifest states; {_FIX}"
+      )
+    obs = (obs - mean) / np.sqrt(var.astype(np.float64) + 1e-8)  # networks.Actor.standardize
   (name, weight, bias), *rest = _layers(weights, "actor.trunk")
   if weight.ndim != 2 or weight.shape[1] != obs_dim + k:
     raise BundleError(

@@ -578,3 +578,37 @@ def test_an_export_onto_a_full_disk_names_the_bundle_it_was_writing(trained, tmp
   finally:
     signal.signal(signal.SIGXFSZ, previous)
   assert sorted(p.name for p in tmp_path.iterdir()) == before and SkillLibrary.load(old).num_skills == 4
+
+
+def test_a_policy_trained_with_normalized_observations_exports_its_statistics(tmp_path):
+  """--sac.normalize-obs: the actor standardizes s by running statistics; the ONNX graph and the
+  numpy check of skill_library (run at export) apply the same frozen statistics."""
+  torch.manual_seed(2)
+  info = _env_info(5, 3)
+  cfg = TrainConfig(env="half_cheetah", skills=4, sac=SACConfig(normalize_obs=True))
+  agent = DIAYNAgent(
+    5,
+    3,
+    4,
+    FeatureSpec.resolve(cfg.disc, info["obs_names"]),
+    -np.ones(3),
+    np.ones(3),
+    cfg.sac,
+    DiscriminatorConfig(),
+    "cpu",
+  )
+  # Observations of x-y-like scale: the first step's statistics are taken whole, later ones move slowly.
+  first = torch.randn(256, 5) * torch.tensor([50.0, 20.0, 1.0, 1.0, 0.1]) + 10.0
+  agent.actor.observe(first)
+  torch.testing.assert_close(agent.actor.obs_mean, first.mean(0))
+  torch.testing.assert_close(agent.actor.obs_var, first.var(0, unbiased=False))
+  agent.actor.observe(torch.zeros(256, 5))
+  torch.testing.assert_close(agent.actor.obs_mean, first.mean(0) * (1 - agent.actor.STATS_RATE))
+  obs, skill = first[:64], torch.arange(64) % 4
+  x = policy_input(obs, skill, 4)
+  standardized = (obs - agent.actor.obs_mean) / torch.sqrt(agent.actor.obs_var + agent.actor.VAR_EPS)
+  torch.testing.assert_close(agent.actor.standardize(x)[:, :5], standardized)
+  lib = SkillLibrary.load(write_bundle(agent, info, cfg, {}, tmp_path / "normalized.skills"))
+  with torch.no_grad():
+    expected = agent.actor.deterministic(x).numpy()
+  assert np.abs(lib.act(obs.numpy(), skill.numpy()) - expected).max() <= 1e-5

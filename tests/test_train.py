@@ -476,11 +476,11 @@ def test_the_run_lock_is_checked_before_anything_is_built(trained, tmp_path, mon
   assert not (tmp_path / "new").exists()
 
 
-@pytest.mark.parametrize("layer_norm", [False, True])
-def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path, layer_norm):
+@pytest.mark.parametrize("options", [False, True])
+def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path, options):
   """agent.compiled_stages() (what --compile-update swaps in) traces each stage as one graph
   (fullgraph) and, run through AOTAutograd without a code generator, reproduces the eager update
-  (with --sac.critic-layer-norm too)."""
+  (with --sac.critic-layer-norm and --sac.normalize-obs too)."""
   from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec, SACConfig
 
   disc = DiscriminatorConfig(hidden=(32, 32))
@@ -495,7 +495,7 @@ def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path, layer_norm)
       features,
       [-1.0, -1.0],
       [1.0, 1.0],
-      SACConfig(hidden=(32, 32), autotune_alpha=True, critic_layer_norm=layer_norm),
+      SACConfig(hidden=(32, 32), autotune_alpha=True, critic_layer_norm=options, normalize_obs=options),
       disc,
       "cpu",
     )
@@ -511,6 +511,8 @@ def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path, layer_norm)
   )
   batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
   eager, compiled = agent(), agent()
+  for a in (eager, compiled):  # statistics away from (0, 1), as collection leaves them (no-op when off)
+    a.actor.observe(batch["obs"] * 3 + 1)
   start = [p.clone() for p in eager.parameters()]
   compiled.stages = compiled.compiled_stages(backend="aot_eager")
   for i in range(3):
@@ -526,8 +528,8 @@ def test_compiled_stages_train_exactly_like_the_eager_ones(tmp_path, layer_norm)
     assert torch.allclose(a, b, atol=1e-6, rtol=0)
   for key in m_eager:
     assert abs(float(m_eager[key]) - float(m_compiled[key])) <= 1e-6, key
-  if layer_norm:
-    return  # the Runner's compiled path below is the same with either critic
+  if options:
+    return  # the Runner's compiled path below is the same with these options
   runner = Runner(
     TrainConfig(
       env="point_nav",

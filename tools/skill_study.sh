@@ -33,12 +33,14 @@ declare -A ARMS=(
   [hc-obsxy]="${HC[*]} --include-xy True --sac.autotune-alpha"
   [hc-xy-seen]="${HC[*]} --disc.input xy --include-xy True --sac.autotune-alpha"
   [hc-xy-seen-ln]="${HC[*]} --disc.input xy --include-xy True --sac.autotune-alpha --sac.critic-layer-norm"
+  [hc-xy-seen-norm]="${HC[*]} --disc.input xy --include-xy True --sac.autotune-alpha --sac.normalize-obs --sac.critic-layer-norm"
   [hc-vx-ln]="${HC[*]} --disc.input indices --disc.indices 8 --sac.autotune-alpha --sac.critic-layer-norm"
   [ant-xy]="${ANT[*]} --disc.input xy --sac.autotune-alpha"
   [ant-xy-norm]="${ANT[*]} --disc.input xy --disc.normalize --sac.autotune-alpha"
   [ant-vxy]="${ANT[*]} --disc.input indices --disc.indices 13 14 --sac.autotune-alpha"
   [ant-xy-alpha0.1]="${ANT[*]} --disc.input xy"
   [ant-xy-seen]="${ANT[*]} --disc.input xy --include-xy True --sac.autotune-alpha"
+  [ant-xy-seen-norm]="${ANT[*]} --disc.input xy --include-xy True --sac.autotune-alpha --sac.normalize-obs --sac.critic-layer-norm"
 )
 for arm in "$@"; do
   [ -n "${ARMS[$arm]:-}" ] || { echo "skill_study.sh: unknown arm '$arm' (arms: ${!ARMS[*]})" >&2; exit 2; }

@@ -73,6 +73,10 @@ class PolicyGraph(nn.Module):
     actor, obs_dim = agent.actor, agent.obs_dim
     bound = _bounds(clip or [None] * obs_dim)
     self.clamp = _Clamp(bound) if bound is not None else nn.Identity()
+    self.standardize = bool(actor.normalize_obs)  # the actor's running statistics, frozen into the graph
+    if self.standardize:
+      self.register_buffer("obs_mean", actor.obs_mean.detach().clone())
+      self.register_buffer("obs_inv_std", torch.rsqrt(actor.obs_var + actor.VAR_EPS).detach().clone())
     first = actor.trunk[0]
     self.obs_layer = nn.Linear(obs_dim, first.out_features, bias=False)
     with torch.no_grad():
@@ -86,6 +90,8 @@ class PolicyGraph(nn.Module):
   def forward(self, obs: torch.Tensor, skill: torch.Tensor):
     # addmm exports as one Gemm whose C input is the skill's row (no separate Add node)
     obs = self.clamp(obs)
+    if self.standardize:
+      obs = (obs - self.obs_mean) * self.obs_inv_std
     first = torch.addmm(nn.functional.embedding(skill, self.skill_table), obs, self.obs_layer.weight.T)
     mean, log_std = self.actor.heads(self.rest(first))
     action = torch.tanh(mean)

@@ -41,7 +41,7 @@ class ActionSampler:
         f"[{self.rng_state.shape[0]}, {self.actor.mean.out_features}] (worlds, action dims)"
       )
     actor = self.actor
-    mean, raw_log_std = (t.float() for t in actor.raw_heads(actor.trunk(policy_obs)))
+    mean, raw_log_std = (t.float() for t in actor.raw_heads(actor.features(policy_obs)))
     wp.launch(
       kernels.sample_actions,
       self._rng.shape[0],

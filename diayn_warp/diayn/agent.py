@@ -42,7 +42,15 @@ class DIAYNAgent(nn.Module):
     self.features, self.sac_cfg, self.disc_cfg = features, sac, disc
     self.log_p_z = -math.log(num_skills)
     in_dim = obs_dim + num_skills
-    self.actor = Actor(in_dim, act_dim, sac.hidden, action_low, action_high, (sac.log_std_min, sac.log_std_max))
+    self.actor = Actor(
+      in_dim,
+      act_dim,
+      sac.hidden,
+      action_low,
+      action_high,
+      (sac.log_std_min, sac.log_std_max),
+      normalize_obs=obs_dim if sac.normalize_obs else 0,
+    )
     self.critic = TwinQ(in_dim, act_dim, sac.hidden, sac.critic_layer_norm)
     self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
     self.discriminator = Discriminator(features.dim, num_skills, disc.hidden, disc.normalize)

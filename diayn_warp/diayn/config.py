@@ -37,6 +37,8 @@ class SACConfig:
   """Lower end of the policy's log-std range (the network's output is squashed into it by tanh, as in CleanRL)."""
   log_std_max: float = 2.0
   """Upper end of the policy's log-std range (tanh-squashed, see --sac.log-std-min)."""
+  normalize_obs: bool = False
+  """Standardize the observation part of the policy's input by running statistics of the collected observations (the critics see it raw): entries that grow without bound, such as the x-y position --include-xy keeps, come in at unit scale. Not with torchrun yet."""
   critic_layer_norm: bool = False
   """Standardize each hidden layer of the critics over its width before the ReLU (LayerNorm without gain or shift), as large-batch parallel off-policy recipes do to keep high update-to-data ratios stable."""
   update_order: UpdateOrder = "simultaneous"

@@ -123,10 +123,22 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
 
 
 class Actor(nn.Module):
-  """pi(a | s, z): tanh-squashed Gaussian, scaled to the action bounds."""
+  """pi(a | s, z): tanh-squashed Gaussian, scaled to the action bounds. With `normalize_obs` (the
+  width of s in the input [s, one_hot(z)]), s is standardized by running statistics that the
+  collection moves (`observe`): buffers, so checkpoints, the ONNX graph and the bundle carry them."""
 
-  def __init__(self, in_dim: int, act_dim: int, hidden, action_low, action_high, log_std_range=(-5.0, 2.0)):
+  STATS_RATE = 0.001  # per collection step of every world: slow, so the input drifts under the update gently
+  VAR_EPS = 1e-8  # as the discriminator's (skill_library/weights.py mirrors it)
+
+  def __init__(
+    self, in_dim: int, act_dim: int, hidden, action_low, action_high, log_std_range=(-5.0, 2.0), normalize_obs: int = 0
+  ):
     super().__init__()
+    self.normalize_obs = normalize_obs
+    if normalize_obs:
+      self.register_buffer("obs_mean", torch.zeros(normalize_obs))
+      self.register_buffer("obs_var", torch.ones(normalize_obs))
+      self.register_buffer("obs_seen", torch.zeros((), dtype=torch.bool))
     self.trunk = trunk(in_dim, hidden)
     self.mean = nn.Linear(hidden[-1], act_dim)
     self.log_std = nn.Linear(hidden[-1], act_dim)
@@ -158,8 +170,33 @@ class Actor(nn.Module):
     mean, raw_log_std = self.raw_heads(h)
     return mean, self.squash_log_std(raw_log_std)
 
+  def standardize(self, x: torch.Tensor) -> torch.Tensor:
+    """The policy input with its observation part standardized (unchanged unless normalize_obs)."""
+    if not self.normalize_obs:
+      return x
+    n = self.normalize_obs
+    obs = (x[:, :n] - self.obs_mean.to(x.dtype)) * torch.rsqrt(self.obs_var + self.VAR_EPS).to(x.dtype)
+    return torch.cat([obs, x[:, n:]], dim=-1)
+
+  def features(self, x: torch.Tensor) -> torch.Tensor:
+    """The trunk's output for the policy input x = [s, one_hot(z)]."""
+    return self.trunk(self.standardize(x))
+
+  @torch.no_grad()
+  def observe(self, obs: torch.Tensor) -> None:
+    """Moves the running mean and variance of s towards those of a collection step's rows (the first
+    step's are taken whole); in place on the device, so it can be captured. No-op unless normalize_obs."""
+    if not self.normalize_obs:
+      return
+    obs = obs.float()
+    mean, var = obs.mean(0), obs.var(0, unbiased=False)
+    rate = torch.where(self.obs_seen, self.STATS_RATE, 1.0)
+    self.obs_mean.lerp_(mean, rate)
+    self.obs_var.lerp_(var, rate)
+    self.obs_seen.fill_(True)
+
   def distribution_params(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    return self.heads(self.trunk(x))
+    return self.heads(self.features(x))
 
   def sample(self, x: torch.Tensor, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Reparameterised action and its log-probability (from the pre-tanh sample).

@@ -119,6 +119,8 @@ class Runner:
     cpu_threads.use_for(cfg.device, cfg.torch_threads)  # beside Warp's single-threaded CPU kernels
     torch.manual_seed(ranks.seed(cfg.seed))  # each rank its own replay draws and update noise
     np.random.seed(ranks.seed(cfg.seed))
+    if ranks.spread and cfg.sac.normalize_obs:  # each process would follow the statistics of its own worlds
+      raise ValueError("--sac.normalize-obs keeps its statistics in one process: drop it under torchrun")
     env_kwargs = dict(
       name=cfg.env, device=cfg.device, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps, include_xy=cfg.include_xy
     )
@@ -256,6 +258,7 @@ class Runner:
     """The device work of `collect`, issued on the current stream; no host syncs (capturable)."""
     env, agent, cfg = self.env, self.agent, self.cfg
     obs = env.obs.clone()  # the step overwrites env.obs and env.com_xy
+    self.agent.actor.observe(obs)  # the policy's input statistics, with --sac.normalize-obs
     feat = self.features.extract(obs, env.com_xy)
     if self.features.kind == "xy":
       feat = feat.clone()  # the other kinds are (cut from) the clone above
