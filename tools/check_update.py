@@ -83,7 +83,13 @@ def make_agent(args, mode: Mode, bf16: bool, compiled: bool):
 
   hidden = tuple(args.hidden)
   disc = DiscriminatorConfig(hidden=hidden)
-  sac = SACConfig(hidden=hidden, autotune_alpha=True, update_order=mode.order)
+  sac = SACConfig(
+    hidden=hidden,
+    autotune_alpha=True,
+    update_order=mode.order,
+    normalize_obs=args.normalize_obs,
+    critic_layer_norm=args.critic_layer_norm,
+  )
   torch.manual_seed(args.seed)
   features = FeatureSpec.resolve(disc, [f"o{i}" for i in range(args.obs_dim)])
   agent = DIAYNAgent(
@@ -98,6 +104,9 @@ def make_agent(args, mode: Mode, bf16: bool, compiled: bool):
     args.device,
     bf16=bf16,
   )
+  if args.normalize_obs:  # statistics away from (0, 1), as a collection leaves them
+    g = torch.Generator().manual_seed(args.seed + 2)
+    agent.actor.observe((torch.randn(1024, args.obs_dim, generator=g) * 3 + 1).to(args.device))
   if compiled:
     agent.stages = agent.compiled_stages()
   return agent
@@ -237,6 +246,8 @@ def main() -> int:
     "--hidden", type=int, nargs="+", default=[300, 300], help="widths of every network (the defaults')"
   )
   parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--normalize-obs", action="store_true", help="the agents' sac.normalize_obs")
+  parser.add_argument("--critic-layer-norm", action="store_true", help="the agents' sac.critic_layer_norm")
   args = parser.parse_args()
   for flag in ("updates", "batch", "skills", "obs_dim", "act_dim"):
     if getattr(args, flag) < 1:
