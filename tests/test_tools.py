@@ -283,7 +283,18 @@ def test_check_update_passes_the_update_and_catches_metric_sums_that_read_too_ea
 
   from diayn_warp.diayn.update import UpdateSchedule
 
-  args = Args(device="cpu", updates=3, batch=64, skills=4, obs_dim=5, act_dim=2, hidden=[16], seed=0)
+  args = Args(
+    device="cpu",
+    updates=3,
+    batch=64,
+    skills=4,
+    obs_dim=5,
+    act_dim=2,
+    hidden=[16],
+    seed=0,
+    normalize_obs=False,
+    critic_layer_norm=False,
+  )
   batches = check_update.make_batches(args, args.updates)
   mode = check_update.Mode.parse("fp32-eager-cublas-simultaneous")
   assert check_update.check_mode(args, mode, batches)
