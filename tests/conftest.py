@@ -57,13 +57,15 @@ def trained(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def bundle(tmp_path_factory):
-  """Six point_nav skills trained to normalized accuracy >= 0.9 (as the trainer test asserts), for the uses' tests."""
+def six_skills(tmp_path_factory):
+  """Six point_nav skills trained for 9,600 env steps (the CPU defaults otherwise), the same agent's
+  evaluation before its first step, and the run's bundle: (untrained record, RunResult, bundle path).
+  One run for the learning tests (test_diayn) and the uses' tests, which read the bundle."""
   from diayn_warp.bundle import export
-  from diayn_warp.train import TrainConfig, train
+  from diayn_warp.train import Runner, TrainConfig
 
   out = tmp_path_factory.mktemp("uses")
-  result = train(
+  runner = Runner(
     TrainConfig(
       env="point_nav",
       device="cpu",
@@ -71,11 +73,19 @@ def bundle(tmp_path_factory):
       run_name="pn",
       skills=6,
       steps=9_600,
-      log_interval=4_800,
+      log_interval=3_200,
       progress=False,
     )
   )
-  return export(result.run_dir, out / "pn.skills")
+  untrained = runner.evaluator.run()  # its own env and deterministic actions: the run is unchanged by it
+  result = runner.train()
+  return untrained, result, export(result.run_dir, out / "pn.skills")
+
+
+@pytest.fixture(scope="session")
+def bundle(six_skills):
+  """The six skills' bundle, trained to normalized accuracy >= 0.9 (as test_diayn asserts)."""
+  return six_skills[2]
 
 
 @pytest.fixture

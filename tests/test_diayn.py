@@ -160,18 +160,8 @@ def test_skill_streams_are_not_the_envs_reset_noise_streams():
   assert not set(noise.tolist()) & set(skills.tolist())
 
 
-@pytest.fixture(scope="module")
-def six_skills(tmp_path_factory):
-  """Six point_nav skills trained for 9,600 env steps (the CPU defaults otherwise), and the same
-  agent's evaluation before its first step: (untrained record, RunResult)."""
-  cfg = small_run_config(tmp_path_factory.mktemp("learn"), run_name="learn", skills=6, steps=9_600, log_interval=3_200)
-  runner = Runner(cfg)
-  untrained = runner.evaluator.run()  # its own env and deterministic actions: the run is unchanged by it
-  return untrained, runner.train()
-
-
 def test_point_nav_six_skills_become_distinguishable(six_skills):
-  _, result = six_skills
+  _, result, _ = six_skills
   rec = result.last_record
   assert rec["eval/accuracy_normalized"] >= 0.9, rec["eval/accuracy_normalized"]
   assert rec["eval/mi_bound_fraction"] > 0.5  # early states near the common start blur every skill
@@ -193,7 +183,7 @@ def test_point_nav_skills_spread_where_untrained_ones_stay_put(six_skills):
   from diayn_warp.sim import get_spec
   from diayn_warp.train.evaluate import octant
 
-  untrained, result = six_skills
+  untrained, result, _ = six_skills
   trained = result.last_record
   span = lambda r: r["eval/x_velocity_max"] - r["eval/x_velocity_min"]  # noqa: E731
   assert untrained["eval/moving_skills"] <= 1 and trained["eval/moving_skills"] >= 4, (untrained, trained)
