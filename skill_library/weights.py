@@ -52,6 +52,20 @@ def _tensor(weights: dict[str, np.ndarray], key: str) -> np.ndarray:
   return weights[key]
 
 
+def _standardized(weights: dict[str, np.ndarray], prefix: str, x: np.ndarray, what: str, items: str) -> np.ndarray:
+  """x standardized by the running statistics PREFIX_mean / PREFIX_var a network was trained with
+  (networks.Actor.standardize, networks.Discriminator.forward); x as it is without them."""
+  if f"{prefix}_mean" not in weights:
+    return x
+  mean, var = _tensor(weights, f"{prefix}_mean"), _tensor(weights, f"{prefix}_var")
+  if mean.shape != (x.shape[1],) or var.shape != (x.shape[1],):
+    raise BundleError(
+      f"weights.safetensors: the {what} statistics have shapes {list(mean.shape)} and "
+      f"{list(var.shape)}, not the {x.shape[1]} {items} the manifest states; {_FIX}"
+    )
+  return (x - mean) / np.sqrt(var.astype(np.float64) + 1e-8)
+
+
 def _linear(name: str, weight: np.ndarray, bias: np.ndarray, x: np.ndarray) -> np.ndarray:
   if weight.ndim != 2 or weight.shape[1] != x.shape[1] or bias.shape != (weight.shape[0],):
     raise BundleError(
@@ -78,14 +92,7 @@ def policy(weights: dict[str, np.ndarray], manifest: dict, obs: np.ndarray, skil
   if bound is not None:
     obs = np.clip(obs, -bound, bound)
   obs_dim, k = manifest["observation"]["dim"], manifest["skills"]["count"]
-  if "actor.obs_mean" in weights:  # trained with sac.normalize_obs: the actor's running statistics
-    mean, var = _tensor(weights, "actor.obs_mean"), _tensor(weights, "actor.obs_var")
-    if mean.shape != (obs_dim,) or var.shape != (obs_dim,):
-      raise BundleError(
-        f"weights.safetensors: the policy's observation statistics have shapes {list(mean.shape)} and "
-        f"{list(var.shape)}, not the {obs_dim} observations the manifest states; {_FIX}"
-      )
-    obs = (obs - mean) / np.sqrt(var.astype(np.float64) + 1e-8)  # networks.Actor.standardize
+  obs = _standardized(weights, "actor.obs", obs, "policy's observation", "observations")  # sac.normalize_obs
   (name, weight, bias), *rest = _layers(weights, "actor.trunk")
   if weight.ndim != 2 or weight.shape[1] != obs_dim + k:
     raise BundleError(
@@ -118,14 +125,7 @@ def discriminator(weights: dict[str, np.ndarray], manifest: dict, features: np.n
   bound = None if spec["kind"] == "xy" else _clip_bound(manifest, columns)
   if bound is not None:
     h = np.clip(h, -bound, bound)
-  if "discriminator.feature_mean" in weights:  # trained with disc.normalize: its running statistics
-    mean, var = weights["discriminator.feature_mean"], _tensor(weights, "discriminator.feature_var")
-    if mean.shape != (h.shape[1],) or var.shape != (h.shape[1],):
-      raise BundleError(
-        f"weights.safetensors: the discriminator's feature statistics have shapes {list(mean.shape)} and "
-        f"{list(var.shape)}, not the {h.shape[1]} features the manifest states; {_FIX}"
-      )
-    h = (h - mean) / np.sqrt(var.astype(np.float64) + 1e-8)  # networks.Discriminator.forward
+  h = _standardized(weights, "discriminator.feature", h, "discriminator's feature", "features")  # disc.normalize
   *hidden, last = _layers(weights, "discriminator.net")
   for name, weight, bias in hidden:
     h = np.maximum(_linear(name, weight, bias, h), 0.0)

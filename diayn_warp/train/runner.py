@@ -396,6 +396,11 @@ class Runner:
     last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, start
     next_log = (self.env_steps // cfg.log_interval + 1) * cfg.log_interval
     next_ckpt = (self.env_steps // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
+
+    def log() -> dict:  # one record, with the throughput since the last one
+      elapsed = time.perf_counter() - last_log_time
+      return self._log((self.env_steps - last_log_steps) / elapsed, (self.updates - last_log_updates) / elapsed)
+
     while self.env_steps < cfg.steps and not self._stopping():
       before = self.env_steps
       self.collect()
@@ -403,11 +408,7 @@ class Runner:
       bar.update(self.env_steps - before)
       self._warn_if_long()
       if self.env_steps >= next_log or self.env_steps >= cfg.steps:
-        now = time.perf_counter()
-        last_record = self._log(
-          (self.env_steps - last_log_steps) / (now - last_log_time),
-          (self.updates - last_log_updates) / (now - last_log_time),
-        )
+        last_record = log()
         last_log_steps, last_log_updates, last_log_time = self.env_steps, self.updates, time.perf_counter()
         if last_record:  # rank 0's
           bar.set_postfix(
@@ -423,12 +424,7 @@ class Runner:
         self.callback(self)
     if self.stopped_by_time and self.env_steps > last_log_steps:
       # The bundle exported next holds these weights: its run's last record should measure them.
-      now = time.perf_counter()
-      record = self._log(
-        (self.env_steps - last_log_steps) / (now - last_log_time),
-        (self.updates - last_log_updates) / (now - last_log_time),
-      )
-      last_record = record or last_record
+      last_record = log() or last_record
     return last_record
 
   def _stopping(self) -> bool:
