@@ -190,6 +190,8 @@ def _main(argv: list[str] | None) -> int:
     if start is not None:  # parsed again over the run's config: a flag not given keeps the run's value
       config = parse(commands, args, **how, default=start)
       given = config.differences(start)  # what the command line changes, which the resume may refuse
+    elif (start := _preset_start(config)) is not None:  # again over the preset's settings: flags given win
+      config = parse(commands, args, **how, default=start)
   except ParseError as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2
@@ -251,6 +253,19 @@ def _resume_start(config):
   except (OSError, ValueError):
     return None
   return saved.resume_command(config.resume)
+
+
+def _preset_start(config):
+  """For `train --preset NAME` (a new run), the config its command line is read over
+  (TrainConfig.preset_start); None otherwise."""
+  from diayn_warp.train.config import TrainConfig
+
+  if not isinstance(config, TrainConfig) or config.resume:
+    return None
+  try:
+    return config.preset_start()
+  except ValueError as exc:
+    raise ParseError(str(exc)) from None
 
 
 def _last_value(args: list[str], name: str) -> str | None:

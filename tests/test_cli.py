@@ -741,3 +741,38 @@ sys.exit(main(["train", "--device", "cpu"]))
   assert proc.wait(timeout=300) == 141
   assert proc.stderr.read().decode().strip() == ""
   assert (tmp_path / "bundle").read_text() == "b" and (tmp_path / "report").read_text() == "r"
+
+
+def test_the_locomotion_preset_is_what_the_other_flags_are_read_over(capsys, monkeypatch):
+  """--preset locomotion starts half_cheetah from the study's settings; a flag given wins, a switch
+  turned off at its plain default included; where the preset was not measured, or off CUDA, the
+  command is one line naming the fix."""
+  from diayn_warp import cli
+  from diayn_warp.train.config import LOCOMOTION, TrainConfig
+
+  seen = []
+  monkeypatch.setattr(cli, "_dispatch", lambda config, given: seen.append(config))
+  assert main(["train", "--env", "half_cheetah", "--preset", "locomotion"]) == 0
+  cfg = seen[-1]
+  settings = LOCOMOTION["half_cheetah"]
+  assert (cfg.worlds, cfg.updates_per_iteration, cfg.batch_size) == (1024, 8, 8192)
+  assert (cfg.compile_update, cfg.bf16, cfg.cublaslt, cfg.sac.autotune_alpha, cfg.sac.critic_layer_norm) == (True,) * 5
+  assert (cfg.disc.input, cfg.disc.indices) == (settings["disc.input"], settings["disc.indices"]) == ("indices", (8,))
+  assert (
+    main(["train", "--env", "half_cheetah", "--preset", "locomotion", "--worlds", "4096", "--no-compile-update"]) == 0
+  )
+  assert (seen[-1].worlds, seen[-1].compile_update, seen[-1].bf16) == (4096, False, True)
+  assert main(["train", "--env", "half_cheetah"]) == 0
+  assert (seen[-1].preset, seen[-1].worlds, seen[-1].compile_update, seen[-1].disc.input) == (
+    "none",
+    None,
+    False,
+    "obs",
+  )
+  capsys.readouterr()
+  assert main(["train", "--env", "ant", "--preset", "locomotion"]) == 2
+  assert capsys.readouterr().err.strip() == (
+    "diayn-warp: error: --preset locomotion is measured on half_cheetah only (not ant): drop it"
+  )
+  with pytest.raises(ValueError, match="--preset locomotion is for a CUDA device"):
+    TrainConfig(env="half_cheetah", preset="locomotion", device="cpu").preset_start().resolved()

@@ -9,7 +9,7 @@ import time
 import types
 import typing
 from collections.abc import Callable, Collection
-from typing import Annotated
+from typing import Annotated, Literal, get_args
 
 from diayn_warp.checks import SEED_LIMIT, Limit, batch_fits_buffer, check_limits, flag, output_folder
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
@@ -21,6 +21,18 @@ _PRESETS = {
   "cuda": dict(worlds=4096, batch_size=4096, updates_per_iteration=1, learning_starts=100_000, buffer_size=1_000_000),
 }
 _POINT_NAV = dict(skills=6, steps=20_000, log_interval=4_000)
+# --preset locomotion: the locomotion study's arm whose skills moved both ways (docs/results.md,
+# "Skills that move", hc-vx-ln). Top-level fields, then "sac." / "disc." ones.
+LOCOMOTION = {
+  "half_cheetah": {
+    "worlds": 1024, "updates_per_iteration": 8, "batch_size": 8192,
+    "compile_update": True, "bf16": True, "cublaslt": True,
+    "sac.autotune_alpha": True, "sac.critic_layer_norm": True,
+    "disc.input": "indices", "disc.indices": (8,),  # qvel[0], the root's x-velocity
+  },
+}  # fmt: skip
+Preset = Literal["none", "locomotion"]
+PRESETS: tuple[str, ...] = get_args(Preset)
 
 
 @dataclasses.dataclass
@@ -93,8 +105,25 @@ class TrainConfig:
   """On CUDA, prefer cuBLASLt to cuBLAS for matrix products (torch.backends.cuda.preferred_blas_library; for the whole process)."""
   torch_threads: Annotated[int, Limit(low=1)] | None = None
   """torch's CPU threads on a CPU run (for the whole process); default: $DIAYN_WARP_TORCH_THREADS, else 1, beside Warp's single-threaded CPU kernels (docs/benchmarks.md). GPU runs keep torch's default."""
+  preset: Preset = "none"
+  """Settings the other flags are read over: locomotion (half_cheetah on CUDA: skills that move, discriminator on the x-velocity, 1024 worlds x 8 updates per collected batch, batch 8192, the compiled bf16 update, alpha tuned, LayerNorm critics; docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
+
+  def preset_start(self) -> TrainConfig | None:
+    """The config a command line with --preset is read over: the defaults with the preset's settings
+    for this env (and this config's env, device and preset); None for --preset none."""
+    if self.preset not in PRESETS:
+      raise ValueError(f"--preset must be one of {', '.join(PRESETS)} (got {self.preset!r})")
+    if self.preset == "none":
+      return None
+    if self.env not in LOCOMOTION:
+      raise ValueError(f"--preset {self.preset} is measured on {', '.join(LOCOMOTION)} only (not {self.env}): drop it")
+    cfg = TrainConfig(env=self.env, device=self.device, preset=self.preset)
+    for key, value in LOCOMOTION[self.env].items():
+      group, _, name = key.rpartition(".")
+      setattr(getattr(cfg, group) if group else cfg, name, value)
+    return cfg
 
   def resolved(self) -> TrainConfig:
     """A copy with every default filled in for this env and device, validated."""
@@ -131,6 +160,10 @@ class TrainConfig:
     if cfg.run_name is None:
       cfg.run_name = f"{cfg.env}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     # Settings that would do nothing, refused for a new run only (a saved one may continue on a CPU).
+    if cfg.preset != "none" and not device.startswith("cuda"):
+      raise ValueError(
+        f"--preset {cfg.preset} is for a CUDA device (its update is compiled bf16): use --device cuda, or drop it"
+      )
     if cfg.bf16 and not device.startswith("cuda"):
       raise ValueError(
         f"--bf16 is bfloat16 autocast on CUDA and does nothing on {device}: drop it, or use --device cuda"
