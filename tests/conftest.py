@@ -26,6 +26,21 @@ from diayn_warp.sim import quiet  # noqa: E402
 
 quiet.route_mujoco_warnings()
 
+# pytest-xdist (--dist loadgroup, pyproject.toml) spreads single tests over its workers; the tests of
+# one group stay on one worker, so a costly shared fixture is built once: the six-skill run behind
+# three files, the two-rank session, and each file's module fixture.
+_XDIST_GROUPS = {"test_diayn": "six_skills", "test_hrl": "six_skills", "test_uses": "six_skills"}
+_XDIST_GROUPS.update(
+  {name: name for name in ("test_distributed", "test_export", "test_sim", "test_skill_library", "test_viz")}
+)
+
+
+def pytest_collection_modifyitems(items):
+  for item in items:
+    group = _XDIST_GROUPS.get(item.module.__name__.rpartition(".")[2])
+    if group is not None:
+      item.add_marker(pytest.mark.xdist_group(group))
+
 
 @pytest.fixture(scope="session")
 def trained(tmp_path_factory):
