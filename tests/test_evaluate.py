@@ -142,6 +142,33 @@ def test_evaluation_scores_each_worlds_first_episode_only():
   assert result["eval/per_skill_x_velocity"][1:] == pytest.approx(torch.stack(velocity).mean(0)[1:].tolist())
 
 
+def test_an_evaluation_that_checks_for_finished_worlds_less_often_gives_the_same_figures(monkeypatch):
+  """On CUDA the rollout reads "every world finished" every 64th step, not each step (a host sync):
+  the steps it then runs past the episodes' end change no figure. Episodes of 3 steps, 8 steps long."""
+  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.train import evaluate
+
+  disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
+  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
+  spec = FeatureSpec.resolve(disc, env.obs_names)
+  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, spec, env.action_low, env.action_high, tiny_sac(), disc, "cpu")
+  results, steps = [], []
+  for interval in (1, 64):
+    monkeypatch.setattr(evaluate, "done_check_interval", lambda env, interval=interval: interval)
+    evaluator = evaluate.Evaluator("point_nav", agent, 2, 8, "cpu", 7, 3, None, use_graph=False)
+    step, count = evaluator.env.step, [0]
+
+    def counted(action, step=step, count=count):
+      count[0] += 1
+      step(action)
+
+    evaluator.env.step = counted
+    results.append(evaluator.run())
+    steps.append(count[0])
+  assert steps == [3, 8]
+  assert results[0] == results[1]
+
+
 def test_evaluation_metrics_of_a_discriminator_that_always_guesses_skill_0():
   """q(z|s) = (0.5, 0.25, 0.25) for every state, 3 skills, one world each: accuracy 1/3 (normalized 0),
   per-skill accuracy (1, 0, 0), I(S;Z) bound mean_z log q(z|s) + log 3 = log 3 - (4/3) log 2 (0.1744 nats),

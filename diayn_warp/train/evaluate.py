@@ -23,6 +23,13 @@ from diayn_warp.diayn.skills import SkillSampler
 from diayn_warp.sim import BatchedEnv
 from diayn_warp.sim.types import MovingMeasure, MovingRule
 
+
+def done_check_interval(env: BatchedEnv) -> int:
+  """Evaluation steps between reads of "has every world finished its first episode": on CUDA the
+  read is a host sync that would drain the GPU's queue each step, so every 64th."""
+  return 64 if env.is_cuda else 1
+
+
 FAR_DISTANCE = 5.0  # m: issue 41's ant target counts the skills that end this far from the start
 OCTANTS = ("E", "NE", "N", "NW", "W", "SW", "S", "SE")  # 45-degree sectors centred on the compass points
 
@@ -116,6 +123,7 @@ class Evaluator:
     end = start.clone()  # a world that diverges at once ends where it started
     on_state = agent.disc_cfg.on == "state"
     in_first_episode = torch.ones(env.num_worlds, dtype=torch.bool, device=env.torch_device)
+    check_every = done_check_interval(env)
     for t in range(self.steps):
       if on_state:
         feats = agent.features.extract(env.obs, env.com_xy).clone()  # s, before the step overwrites it
@@ -135,7 +143,8 @@ class Evaluator:
       trace[t], kept[t] = env.final_com_xy, valid
       end = torch.where(valid[:, None], env.final_com_xy, end)
       in_first_episode &= ~env.done
-      if not bool(in_first_episode.any()):
+      # Steps after every world's first episode count for nothing: a later check gives the same figures.
+      if t % check_every == check_every - 1 and not bool(in_first_episode.any()):
         break
       self.skills.rewrite_policy_input()
     per_world_acc = correct / count.clamp_min(1)
