@@ -65,7 +65,7 @@ def main() -> int:
   print(
     f"{args.env} x{args.worlds}, {args.steps} steps from shared states, {resets} resets: "
     + ", ".join(f"max |diff| {k} {v:.2e}" for k, v in worst.items())
-    + f"; conditional refresh {graph._conditional_forward}"
+    + f"; conditional refresh {graph.conditional_forward}"
   )
   return 0 if worst["graph vs eager"] <= max(1e-5, 10 * worst["graph vs graph"]) else 1
 

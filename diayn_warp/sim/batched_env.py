@@ -385,6 +385,12 @@ class BatchedEnv:
     )
 
   # --------------------------------------------------------------------------- public API
+  @property
+  def conditional_forward(self) -> bool:
+    """Whether the step skips the forward refresh when no world finished (a conditional graph node
+    on CUDA 12.4+, a recorded branch on the CPU)."""
+    return self._conditional_forward
+
   def step(self, action: torch.Tensor | np.ndarray | None = None) -> None:
     """Advance every world one env step; finished worlds are reset in the same step.
 
