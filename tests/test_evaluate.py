@@ -7,25 +7,23 @@ from diayn_warp.sim import BatchedEnv
 from tests.run_configs import tiny_sac
 
 
+def _point_nav_agent(disc):
+  """A one-world point_nav env and an untrained 3-skill agent with discriminator config `disc`."""
+  from diayn_warp.diayn import DIAYNAgent, FeatureSpec
+
+  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
+  spec = FeatureSpec.resolve(disc, env.obs_names)
+  return env, DIAYNAgent(env.obs_dim, env.act_dim, 3, spec, env.action_low, env.action_high, tiny_sac(), disc, "cpu")
+
+
 @pytest.mark.parametrize("on", ["state", "next_state"])
 def test_evaluation_scores_the_states_training_scores(on):
   """A discriminator on s was evaluated on s' (one step late: s_1..s_T, not s_0..s_T-1)."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.diayn import DiscriminatorConfig
   from diayn_warp.train.evaluate import Evaluator
 
   disc = DiscriminatorConfig(hidden=(16, 16), on=on)
-  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(
-    env.obs_dim,
-    env.act_dim,
-    3,
-    FeatureSpec.resolve(disc, env.obs_names),
-    env.action_low,
-    env.action_high,
-    tiny_sac(),
-    disc,
-    "cpu",
-  )
+  env, agent = _point_nav_agent(disc)
   evaluator = Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None, use_graph=False)
   before, after, scored = [], [], []
   step = evaluator.env.step
@@ -47,22 +45,11 @@ def test_evaluation_scores_the_states_training_scores(on):
 def test_evaluation_leaves_out_a_diverged_worlds_step():
   """A diverged world's step has zero features and the placeholder x-y (0, 0): its end position,
   velocity, coverage and scores come from its other steps (its end was averaged with (0, 0))."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.diayn import DiscriminatorConfig
   from diayn_warp.train.evaluate import Evaluator
 
   disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
-  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(
-    env.obs_dim,
-    env.act_dim,
-    3,
-    FeatureSpec.resolve(disc, env.obs_names),
-    env.action_low,
-    env.action_high,
-    tiny_sac(),
-    disc,
-    "cpu",
-  )
+  env, agent = _point_nav_agent(disc)
   evaluator = Evaluator("point_nav", agent, 1, 6, "cpu", 7, env.max_episode_steps, None, use_graph=False)
   step, xy, velocity, diverge = evaluator.env.step, [], [], [False]
 
@@ -91,22 +78,11 @@ def test_evaluation_leaves_out_a_diverged_worlds_step():
 def test_evaluation_scores_each_worlds_first_episode_only():
   """Rollouts longer than an episode went on after a world's reset: its new start's states were
   scored with its skill and its end position was the second episode's."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.diayn import DiscriminatorConfig
   from diayn_warp.train.evaluate import Evaluator
 
   disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
-  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(
-    env.obs_dim,
-    env.act_dim,
-    3,
-    FeatureSpec.resolve(disc, env.obs_names),
-    env.action_low,
-    env.action_high,
-    tiny_sac(),
-    disc,
-    "cpu",
-  )
+  env, agent = _point_nav_agent(disc)
   evaluator = Evaluator("point_nav", agent, 1, 8, "cpu", 7, 3, None, use_graph=False)  # episodes of 3 steps
   step, xy, velocity, start = evaluator.env.step, [], [], []
 
@@ -145,13 +121,11 @@ def test_evaluation_scores_each_worlds_first_episode_only():
 def test_an_evaluation_that_checks_for_finished_worlds_less_often_gives_the_same_figures(monkeypatch):
   """On CUDA the rollout reads "every world finished" every 64th step, not each step (a host sync):
   the steps it then runs past the episodes' end change no figure. Episodes of 3 steps, 8 steps long."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.diayn import DiscriminatorConfig
   from diayn_warp.train import evaluate
 
   disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
-  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  spec = FeatureSpec.resolve(disc, env.obs_names)
-  agent = DIAYNAgent(env.obs_dim, env.act_dim, 3, spec, env.action_low, env.action_high, tiny_sac(), disc, "cpu")
+  env, agent = _point_nav_agent(disc)
   results, steps = [], []
   for interval in (1, 64):
     monkeypatch.setattr(evaluate, "done_check_interval", lambda env, interval=interval: interval)
@@ -175,7 +149,7 @@ def test_evaluation_metrics_of_a_discriminator_that_always_guesses_skill_0():
   and one effective skill (every guess is skill 0)."""
   import math
 
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.diayn import DiscriminatorConfig
   from diayn_warp.train.evaluate import Evaluator
 
   class Fixed(torch.nn.Module):
@@ -183,18 +157,7 @@ def test_evaluation_metrics_of_a_discriminator_that_always_guesses_skill_0():
       return torch.log(torch.tensor([0.5, 0.25, 0.25])).expand(x.shape[0], 3)
 
   disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
-  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(
-    env.obs_dim,
-    env.act_dim,
-    3,
-    FeatureSpec.resolve(disc, env.obs_names),
-    env.action_low,
-    env.action_high,
-    tiny_sac(),
-    disc,
-    "cpu",
-  )
+  env, agent = _point_nav_agent(disc)
   agent.discriminator = Fixed()
   result = Evaluator("point_nav", agent, 1, 4, "cpu", 7, env.max_episode_steps, None, use_graph=False).run()
   assert result["eval/accuracy"] == pytest.approx(1 / 3)
@@ -210,22 +173,11 @@ def test_evaluation_launches_its_kernels_on_its_envs_device(unscoped_warp_launch
   """The policy input of each evaluation step was written by a Warp launch outside the env's
   device scope and stream: on a machine with a GPU it ran on cuda:0 (an error for a `--device cpu`
   or cuda:1 run at its first evaluation), and not on the stream order the env keeps with torch's."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.diayn import DiscriminatorConfig
   from diayn_warp.train.evaluate import Evaluator
 
   disc = DiscriminatorConfig(hidden=(16, 16))
-  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(
-    env.obs_dim,
-    env.act_dim,
-    3,
-    FeatureSpec.resolve(disc, env.obs_names),
-    env.action_low,
-    env.action_high,
-    tiny_sac(),
-    disc,
-    "cpu",
-  )
+  env, agent = _point_nav_agent(disc)
   evaluator = Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None)
   assert evaluator.run()["eval/coverage_cells"] >= 1
   assert unscoped_warp_launches == []
@@ -292,7 +244,7 @@ def test_movement_metrics_of_synthetic_ends():
 def test_each_env_declares_when_its_skills_move():
   """issue 41's counts: runners on a track by |mean x-velocity| >= 1 m/s, robots on a plane by end
   distance >= 2 m; the Evaluator reads its env's rule."""
-  from diayn_warp.diayn import DIAYNAgent, DiscriminatorConfig, FeatureSpec
+  from diayn_warp.diayn import DiscriminatorConfig
   from diayn_warp.sim import get_spec
   from diayn_warp.sim.types import MovingMeasure, MovingRule
   from diayn_warp.train.evaluate import Evaluator
@@ -303,16 +255,5 @@ def test_each_env_declares_when_its_skills_move():
   assert get_spec("ant").moving == get_spec("humanoid").moving == get_spec("point_nav").moving == roams
   assert runs.describe() == "|mean x-velocity| >= 1 m/s" and roams.describe() == "end distance >= 2 m"
   disc = DiscriminatorConfig(hidden=(16, 16))
-  env = BatchedEnv(name="point_nav", num_worlds=1, device="cpu")
-  agent = DIAYNAgent(
-    env.obs_dim,
-    env.act_dim,
-    3,
-    FeatureSpec.resolve(disc, env.obs_names),
-    env.action_low,
-    env.action_high,
-    tiny_sac(),
-    disc,
-    "cpu",
-  )
+  env, agent = _point_nav_agent(disc)
   assert Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None, use_graph=False).moving == roams
