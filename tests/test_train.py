@@ -14,6 +14,11 @@ from diayn_warp.train.runner import _check_unchanged_while_building
 from tests.run_configs import small_run_config, tiny_disc, tiny_sac
 
 
+def _four_worlds(tmp_path):
+  """Run "r": 4 point_nav worlds, 40 env steps, updates from the 8th transition, batch 8, no export."""
+  return small_run_config(tmp_path, worlds=4, steps=40, run_name="r", learning_starts=8, batch_size=8, export=False)
+
+
 def test_the_resume_help_names_every_flag_a_resume_takes():
   import inspect
 
@@ -377,20 +382,7 @@ def test_cuda_graph_steps_refuse_the_cpu_and_the_cpu_runs_eagerly(tmp_path):
 
   with pytest.raises(ValueError, match="CUDA graphs need a CUDA device"):
     CapturedStep(lambda: None, torch.device("cpu"), "collection")
-  runner = Runner(
-    TrainConfig(
-      env="point_nav",
-      worlds=4,
-      steps=40,
-      device="cpu",
-      out=str(tmp_path),
-      run_name="r",
-      learning_starts=8,
-      batch_size=8,
-      progress=False,
-      export=False,
-    )
-  )
+  runner = Runner(_four_worlds(tmp_path))
   for _ in range(4):
     runner.collect()
     runner.update()
@@ -405,18 +397,7 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
 
   from diayn_warp.train.run_lock import RunInUse
 
-  cfg = TrainConfig(
-    env="point_nav",
-    worlds=4,
-    steps=40,
-    device="cpu",
-    out=str(tmp_path),
-    run_name="r",
-    learning_starts=8,
-    batch_size=8,
-    progress=False,
-    export=False,
-  )
+  cfg = _four_worlds(tmp_path)
   first = Runner(cfg)
   with pytest.raises(
     RunInUse,
