@@ -87,8 +87,9 @@ class DIAYNAgent(nn.Module):
       return self.actor.deterministic(policy_obs)
     return self.actor.sample_action(policy_obs)
 
-  def disc_input(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-    return batch["next_feat"] if self.disc_cfg.on == "next_state" else batch["feat"]
+  def disc_input(self, batch: dict[str, torch.Tensor], prefix: str = "") -> torch.Tensor:
+    """The discriminator's input column of a batch (prefix "later_": of the rows' successors)."""
+    return batch[prefix + ("next_feat" if self.disc_cfg.on == "next_state" else "feat")]
 
   @torch.no_grad()
   def reward(self, features: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
@@ -107,7 +108,9 @@ class DIAYNAgent(nn.Module):
     With a "reward" column in the batch (stored at collection: fine-tuning on a task reward, or
     disc.reward_at_collection) that reward is used instead of the discriminator's. Optional
     "noise_next" / "noise_pi" columns (standard normal, [batch, act_dim]) replace the policy's
-    fresh noise. No host syncs: the whole step can be captured as one CUDA graph.
+    fresh noise. With sac.n_step > 1 the batch holds the rows' successors too ("later_*" columns
+    of a ReplayBuffer with that n_step) and the critic learns the n-step target (losses.py).
+    No host syncs: the whole step can be captured as one CUDA graph.
     """
     return self.schedule.run(self, batch, update_discriminator, sums)
 

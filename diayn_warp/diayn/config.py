@@ -25,6 +25,8 @@ class SACConfig:
   """Adam learning rate of actor, critics and alpha."""
   gamma: Annotated[float, Limit(low=0, high=1, high_open=True)] = 0.99
   """Discount factor."""
+  n_step: Annotated[int, Limit(low=1)] = 1
+  """Transitions in the critic's target (n-step returns, as in FastTD3): the discounted rewards of a world's next n steps, cut short at its episode's end, then the target critic's soft value; 1: one-step SAC (the paper's). Updates begin once the buffer holds --batch-size rows whose n - 1 next steps are in."""
   tau: Annotated[float, Limit(low=0, high=1, low_open=True)] = 0.01
   """Polyak rate of the target critics."""
   alpha: Annotated[float, FINITE_POSITIVE] = 0.1
@@ -46,6 +48,8 @@ class SACConfig:
 
   def validate(self) -> None:
     _widths("sac.hidden", self.hidden)
+    if isinstance(self.n_step, bool) or not isinstance(self.n_step, int):  # a config built in Python
+      raise ValueError(f"{flag('sac.n_step')} must be an integer (got {type(self.n_step).__name__} {self.n_step!r})")
     check_limits(self, "sac.")
     for name in ("log_std_min", "log_std_max", "target_entropy"):
       value = getattr(self, name)

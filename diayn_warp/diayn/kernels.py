@@ -147,6 +147,41 @@ def gather_replay_rows(
 
 
 @wp.kernel
+def gather_replay_chains(
+  # Params:
+  capacity: wp.int64,
+  stride: wp.int64,
+  min_age: wp.int64,
+  # In:
+  draw_in: wp.array(dtype=wp.int64),
+  size_in: wp.array(dtype=wp.int64),
+  ptr_in: wp.array(dtype=wp.int64),
+  rows_in: wp.array2d(dtype=float),
+  skills_in: wp.array(dtype=wp.int64),
+  # Out:
+  rows_out: wp.array3d(dtype=float),
+  skills_out: wp.array(dtype=wp.int64),
+):
+  """rows_out[k, r] is the replay row written k steps after batch row r's, `stride` rows later in
+  the ring (the runner writes one row per world per step), and skills_out[r] row r's skill.
+
+  Batch row r is the row of age min_age + draw_r mod (size - min_age), age counting the rows
+  written after it: a uniform draw from the rows whose min_age = (n - 1) stride successors are
+  written. Ring row 0 while too few rows are."""
+  k, r, col = wp.tid()
+  span = size_in[0] - min_age
+  src = wp.int64(0)
+  if span > wp.int64(0):
+    age = min_age + draw_in[r] % span - wp.int64(k) * stride  # >= 0: a written row
+    src = ptr_in[0] - wp.int64(1) - age
+    if src < wp.int64(0):  # age < size <= capacity: one wrap at most
+      src += capacity
+  rows_out[k, r, col] = rows_in[src, col]
+  if k == 0 and col == 0:
+    skills_out[r] = skills_in[src]
+
+
+@wp.kernel
 def scatter_transitions(
   # In:
   capacity: wp.int64,

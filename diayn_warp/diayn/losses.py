@@ -8,6 +8,14 @@
     L_alpha  = -log alpha * mean (log pi(a~ | x) + target entropy)
     L_disc   = mean cross_entropy(q(. | f(s')), z)
 
+With n-step returns (sac.n_step = n > 1) the target follows the row's world for up to n steps:
+
+    y  = sum_{k<m} gamma^k r_k + gamma^m (1 - terminated_{m-1}) V(x'_{m-1})
+
+with r_k the reward of its k-th later row (the same discriminator, the same skill) and m <= n the
+rows up to its episode's end (the first terminated or truncated row) and before an invalid row.
+Only the critic's target changes: every loss stays on the sampled rows.
+
 Terminations cut the bootstrap; truncations (time limits) do not. Every mean is over the batch's
 valid rows (a diverged world's transition has weight 0). Autocast, streams, optimizer steps and
 graph capture are the scheduler's business (diayn/update.py), not these functions'.
@@ -81,20 +89,64 @@ def soft_bootstrap(
   x_next: torch.Tensor,
   terminated: torch.Tensor,
   alpha: torch.Tensor,
-  gamma: float,
+  gamma: float | torch.Tensor,
   noise: torch.Tensor,
 ) -> torch.Tensor:
-  """gamma * (1 - terminated) * V(s', z), V the soft value of the target critic under the policy."""
+  """gamma * (1 - terminated) * V(s', z), V the soft value of the target critic under the policy
+  (gamma: one per row for n-step targets, gamma^m)."""
   next_action, next_logp = actor.sample(x_next, noise)
   q1, q2 = critic_target(x_next, next_action)
   return gamma * (1.0 - terminated) * (torch.min(q1, q2) - alpha * next_logp)
 
 
+def nstep_chain(
+  next_obs: torch.Tensor,
+  terminated: torch.Tensor,
+  truncated: torch.Tensor,
+  later_next_obs: torch.Tensor,
+  later_terminated: torch.Tensor,
+  later_truncated: torch.Tensor,
+  later_valid: torch.Tensor,
+  gamma: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+  """Where each row's n-step target bootstraps, from its columns and its n - 1 successors' ([n - 1,
+  batch, ...]): (in_chain [n - 1, batch] bool, the next obs and terminated flag of the chain's last
+  row, gamma^m for a chain of m rows). A later row is in the chain when every row before it is
+  neither terminated nor truncated (the next row is another episode's, of another skill maybe)
+  and it is valid (not a diverged world's)."""
+  in_chain, open_ = [], (terminated == 0) & (truncated == 0)
+  last_next_obs, last_terminated = next_obs, terminated
+  discount = torch.full_like(terminated, gamma)
+  for k in range(later_valid.shape[0]):  # later row k is the chain's row k + 1
+    joins = open_ & (later_valid[k] != 0)
+    in_chain.append(joins)
+    last_next_obs = torch.where(joins[:, None], later_next_obs[k], last_next_obs)
+    last_terminated = torch.where(joins, later_terminated[k], last_terminated)
+    discount = torch.where(joins, gamma ** (k + 2), discount)
+    open_ = joins & (later_terminated[k] == 0) & (later_truncated[k] == 0)
+  return torch.stack(in_chain), last_next_obs, last_terminated, discount
+
+
+def later_return(later_reward: torch.Tensor, in_chain: torch.Tensor, gamma: float) -> torch.Tensor:
+  """sum_{1 <= k < m} gamma^k r_k: the discounted rewards of the chain's later rows (rows past its
+  end add nothing, whatever their reward)."""
+  total = torch.zeros_like(later_reward[0])
+  for k in range(later_reward.shape[0]):
+    total = total + gamma ** (k + 1) * torch.where(in_chain[k], later_reward[k], 0.0)
+  return total
+
+
 def critic_loss(
-  q1: torch.Tensor, q2: torch.Tensor, bootstrap: torch.Tensor, reward: torch.Tensor, weights: torch.Tensor
+  q1: torch.Tensor,
+  q2: torch.Tensor,
+  bootstrap: torch.Tensor,
+  reward: torch.Tensor,
+  weights: torch.Tensor,
+  later: torch.Tensor | None = None,
 ):
-  """(the twin critics' squared TD error against reward + bootstrap, mean Q1, mean reward)."""
-  target = reward + bootstrap
+  """(the twin critics' squared TD error against reward (+ the n-step `later` return) + bootstrap,
+  mean Q1, mean reward)."""
+  target = reward + bootstrap if later is None else reward + later + bootstrap
   loss = weighted_mean((q1 - target) ** 2 + (q2 - target) ** 2, weights)
   return loss, weighted_mean(q1.detach(), weights), weighted_mean(reward.detach(), weights)
 

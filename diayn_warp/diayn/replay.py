@@ -24,12 +24,37 @@ class ReplayBuffer:
   one, so a write is one scatter kernel (and one for the counters) and a sample a uniform draw and
   one gather kernel, however many columns there are (on the GPU the kernel count, not the bytes, sets the
   pace: the sample starts every update). `storage[key]` are views.
+
+  With n_step > 1 a sample also holds each drawn row's n - 1 successors, the rows of the same
+  world at the next steps: `stride` rows apart (the rows one step writes, one per world).
   """
 
-  def __init__(self, capacity: int, obs_dim: int, feat_dim: int, act_dim: int, device, store_reward: bool = False):
+  def __init__(
+    self,
+    capacity: int,
+    obs_dim: int,
+    feat_dim: int,
+    act_dim: int,
+    device,
+    store_reward: bool = False,
+    n_step: int = 1,
+    stride: int = 0,
+  ):
     if capacity < 1:
       raise ValueError(f"replay capacity must be >= 1 (got {capacity})")
-    self.capacity = capacity
+    if n_step < 1:
+      raise ValueError(f"replay n_step must be >= 1 (got {n_step})")
+    if n_step > 1 and stride < 1:
+      raise ValueError(
+        f"an n-step replay (n_step {n_step}) needs the rows one step writes as its stride (got {stride})"
+      )
+    self.capacity, self.n_step, self.stride = capacity, n_step, stride
+    # The newest min_age rows lack some of their n - 1 successors: never drawn.
+    self.min_age = (n_step - 1) * stride
+    if capacity <= self.min_age:
+      raise ValueError(
+        f"a replay of {capacity} rows cannot hold a row and its {n_step - 1} successors {stride} rows apart"
+      )
     self.device = torch.device(device)
     self._columns, width = self._layout(obs_dim, feat_dim, act_dim, store_reward)
     self.rows = torch.zeros(capacity, width, dtype=torch.float32, device=self.device)
@@ -65,9 +90,9 @@ class ReplayBuffer:
     return 4 * cls._layout(obs_dim, feat_dim, act_dim, store_reward)[1] + 8
 
   def _split(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Column views of a [n, width] block: [n, dim] for vectors, [n] for scalars."""
+    """Column views of a [..., width] block: [..., dim] for vectors, [...] for scalars."""
     return {
-      key: rows[:, start] if width is None else rows[:, start : start + width]
+      key: rows[..., start] if width is None else rows[..., start : start + width]
       for key, (start, width) in self._columns.items()
     }
 
@@ -126,9 +151,17 @@ class ReplayBuffer:
     self.ptr = (self.ptr + n) % self.capacity
     self.size = min(self.size + n, self.capacity)
 
+  def can_sample(self, batch_size: int) -> bool:
+    """Whether the buffer holds batch_size rows that have their n - 1 successors (host mirrors)."""
+    return self.size >= batch_size + self.min_age
+
   def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
-    """batch_size rows drawn uniformly (with replacement) from the filled part."""
+    """batch_size rows drawn uniformly (with replacement) from the filled part. With n_step > 1,
+    from the rows whose n - 1 successors are written, and each column of the successors too, as
+    "later_KEY" [n - 1, batch_size, ...] (no skill: it changes only where a chain ends)."""
     draws = torch.randint(0, DRAW_LIMIT, (batch_size,), dtype=torch.int64, device=self.device)
+    if self.n_step > 1:
+      return self._sample_chains(draws)
     rows = torch.empty(batch_size, self.rows.shape[1], dtype=torch.float32, device=self.device)
     skills = torch.empty(batch_size, dtype=torch.int64, device=self.device)
     wp.launch(
@@ -140,6 +173,29 @@ class ReplayBuffer:
       stream=launch_stream(self.device),
     )
     return {**self._split(rows), "skill": skills}
+
+  def _sample_chains(self, draws: torch.Tensor) -> dict[str, torch.Tensor]:
+    rows = torch.empty(self.n_step, len(draws), self.rows.shape[1], dtype=torch.float32, device=self.device)
+    skills = torch.empty(len(draws), dtype=torch.int64, device=self.device)
+    wp.launch(
+      kernels.gather_replay_chains,
+      rows.shape,
+      inputs=[
+        self.capacity,
+        self.stride,
+        self.min_age,
+        wp.from_torch(draws, dtype=wp.int64),
+        self._wp_size,
+        self._wp_ptr,
+        self._wp_rows,
+        self._wp_skills,
+      ],
+      outputs=[wp.from_torch(rows), wp.from_torch(skills, dtype=wp.int64)],
+      device=self._wp_device,
+      stream=launch_stream(self.device),
+    )
+    later = {f"later_{key}": column for key, column in self._split(rows[1:]).items()}
+    return {**self._split(rows[0]), "skill": skills, **later}
 
   def state_dict(self, own: bool = False) -> dict:
     """The filled rows, for saving now, as column views of one host block: a GPU buffer's rows are

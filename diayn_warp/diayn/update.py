@@ -3,10 +3,12 @@ passes and FlatAdam steps, on CUDA streams ordered by events, capturable as one 
 
 In program order (the order of a single stream: the CPU, or `UpdateSchedule(streams="single")`):
 
+  0. nstep_chain     (n-step batches) the rows each target follows, where it bootstraps, gamma^m
   1. inputs          x, x' (policy inputs), the masked-mean weights, alpha
   2. disc            (its input statistics, with disc.normalize) the discriminator's loss and logits ->
-                     the DIAYN reward (Warp kernel); its step
-  3. critic_targets  the bootstrap from the actor at s' and the target critic
+                     the DIAYN reward (Warp kernel); (n-step) the later rows' rewards from the same
+                     weights (later_logits) and their discounted sum (later_return); its step
+  3. critic_targets  the bootstrap from the actor at s' (n-step: the chain's last) and the target critic
   4. critic_q        Q1, Q2 at (s, z, a); critic_loss against reward + bootstrap; the critic's step
                      (its kernel also moves the target critic)
   5. actor           the actor's and alpha's losses; their steps. update_order=simultaneous reads
@@ -54,9 +56,20 @@ def eager_stages(agent) -> dict:
     k = agent.num_skills
     return policy_input(obs, skill, k), policy_input(next_obs, skill, k), losses.mean_weights(valid), log_alpha.exp()
 
-  def critic_targets(x_next, terminated, alpha, noise_next):
+  def critic_targets(x_next, terminated, alpha, noise_next, discount=None):
+    gamma = sac.gamma if discount is None else discount  # discount: n-step targets' gamma^m
     with autocast():
-      return losses.soft_bootstrap(agent.actor, agent.critic_target, x_next, terminated, alpha, sac.gamma, noise_next)
+      return losses.soft_bootstrap(agent.actor, agent.critic_target, x_next, terminated, alpha, gamma, noise_next)
+
+  def nstep_chain(*columns):
+    return losses.nstep_chain(*columns, sac.gamma)
+
+  def later_logits(later_disc_x):
+    with autocast(), torch.no_grad():
+      return agent.discriminator(later_disc_x.flatten(0, 1)).float()
+
+  def later_return(later_reward, in_chain):
+    return losses.later_return(later_reward, in_chain, sac.gamma)
 
   def critic_q(x, action):
     with autocast():
@@ -72,11 +85,14 @@ def eager_stages(agent) -> dict:
 
   return {
     "inputs": inputs,
+    "nstep_chain": nstep_chain,
     "critic_targets": critic_targets,
     "critic_q": critic_q,
     "critic_loss": losses.critic_loss,
     "actor": actor,
     "disc": disc,
+    "later_logits": later_logits,
+    "later_return": later_return,
   }
 
 
@@ -111,6 +127,24 @@ def _has_triton() -> bool:
   except ImportError:
     return False
   return has_triton()
+
+
+def _chain(agent, batch: dict[str, torch.Tensor]) -> tuple | None:
+  """The nstep_chain stage's outputs for an n-step batch (one with "later_*" columns), None for a
+  one-step one; an agent whose sac.n_step the batch does not match is refused (host shapes only)."""
+  n_step = agent.sac_cfg.n_step
+  rows = 1 + batch["later_valid"].shape[0] if "later_valid" in batch else 1
+  if rows != n_step:
+    raise ValueError(
+      f"sac.n_step {n_step} needs batches of rows with their {n_step - 1} successors (a ReplayBuffer with "
+      f"n_step={n_step} samples them); this one has {rows - 1}"
+    )
+  if n_step == 1:
+    return None
+  keys = ("next_obs", "terminated", "truncated")
+  return agent.stages["nstep_chain"](
+    *(batch[key] for key in keys), *(batch[f"later_{key}"] for key in (*keys, "valid"))
+  )
 
 
 def _noise(batch: dict[str, torch.Tensor], key: str) -> torch.Tensor:
@@ -164,8 +198,13 @@ class UpdateSchedule:
     """One update (DIAYNAgent.update says what it takes and returns)."""
     stages, skill = agent.stages, batch["skill"]
     log_alpha = agent.log_alpha.detach()  # a view: its readers run before alpha's step on their stream
-    x, x_next, weights, alpha = stages["inputs"](batch["obs"], batch["next_obs"], skill, batch["valid"], log_alpha)
     stored_reward = "reward" in batch
+    chain = _chain(agent, batch)
+    # n-step: the bootstrap from the chain's last next state, discounted by gamma^m (None: gamma),
+    # and `later`, its later rows' discounted rewards (stored ones are at hand, others the disc's)
+    in_chain, next_obs, terminated, discount = chain or (None, batch["next_obs"], batch["terminated"], None)
+    x, x_next, weights, alpha = stages["inputs"](batch["obs"], next_obs, skill, batch["valid"], log_alpha)
+    later = stages["later_return"](batch["later_reward"], in_chain) if chain and stored_reward else None
     # The discriminator's branch writes the reward into this main-stream block, which the critic reads.
     reward = batch["reward"] if stored_reward else torch.empty_like(weights)
     main = torch.cuda.current_stream(x.device) if x.device.type == "cuda" else None
@@ -194,6 +233,8 @@ class UpdateSchedule:
         reward_ready = None
         if not stored_reward:
           losses.diayn_reward(logits, skill, agent.log_p_z, out=reward)
+          if chain:
+            later = stages["later_return"](self._later_rewards(agent, batch), in_chain)
           reward_ready = _record(disc_stream)
         if update_discriminator:
           agent.disc_opt.zero_grad(set_to_none=True)
@@ -202,14 +243,14 @@ class UpdateSchedule:
       with _on(target_stream):
         # Noise is drawn on the stream that reads it (not before the fork, where every branch would
         # wait for it); noise_next before noise_pi in both orders: the draws of an up-front order.
-        bootstrap = stages["critic_targets"](x_next, batch["terminated"], alpha, _noise(batch, "noise_next"))
+        bootstrap = stages["critic_targets"](x_next, terminated, alpha, _noise(batch, "noise_next"), discount)
         targets_ready = _record(target_stream)
 
       def critic_loss():
         q1, q2 = stages["critic_q"](x, batch["action"])
         _wait(main, reward_ready)
         _wait(main, targets_ready)
-        return stages["critic_loss"](q1, q2, bootstrap, reward, weights)
+        return stages["critic_loss"](q1, q2, bootstrap, reward, weights, later)
 
       def critic_step(loss, actor_read=None):
         agent.critic_opt.zero_grad(set_to_none=True)
@@ -251,6 +292,14 @@ class UpdateSchedule:
     if sums is not None:  # after the join: every branch's metrics are written
       sums.add_(torch.stack([value.float() for value in metrics.values()]))
     return metrics
+
+  @staticmethod
+  def _later_rewards(agent, batch) -> torch.Tensor:
+    """The DIAYN rewards of the chains' later rows [n - 1, batch], from the discriminator's current
+    weights (before its step) and each chain's skill."""
+    later_x = agent.disc_input(batch, "later_")
+    skill = batch["skill"].repeat(later_x.shape[0])  # later_x flattened: row k * batch + r
+    return losses.diayn_reward(agent.stages["later_logits"](later_x), skill, agent.log_p_z).view(later_x.shape[:2])
 
   @staticmethod
   def _actor_backward(agent, x, weights, log_alpha, batch):

@@ -204,6 +204,12 @@ class TrainConfig:
     if self.buffer_size < self.worlds:
       raise ValueError(f"--buffer-size ({self.buffer_size}) must hold one step of every world ({self.worlds})")
     self.sac.validate()
+    waiting = (self.sac.n_step - 1) * self.worlds  # the newest rows, whose n - 1 next steps are not in yet
+    if waiting and self.buffer_size < self.batch_size + waiting:
+      raise ValueError(
+        f"--buffer-size ({self.buffer_size}) must hold --batch-size ({self.batch_size}) rows beside the newest "
+        f"{waiting}, which wait for their next steps under --sac.n-step {self.sac.n_step}: no update could run"
+      )
     self.disc.validate()
 
   # What a --resume command may set: how and where the run continues. The rest is the saved run's.

@@ -149,8 +149,9 @@ class Runner:
       self.agent.stages = self.agent.compiled_stages(autotune=cfg.compile_autotune)
     self.skills = SkillSampler(env, cfg.skills, cfg.seed)
     self.acting = ActionSampler(self.agent.actor, env.num_worlds, env.torch_device, cfg.seed, first_world)
-    self.replay = ReplayBuffer(
-      cfg.buffer_size, env.obs_dim, self.features.dim, env.act_dim, env.torch_device, cfg.disc.reward_at_collection
+    feat, store_reward = self.features.dim, cfg.disc.reward_at_collection
+    self.replay = ReplayBuffer(  # n-step stride: a world's next row is num_worlds rows on (collect_launches)
+      cfg.buffer_size, env.obs_dim, feat, env.act_dim, env.torch_device, store_reward, cfg.sac.n_step, env.num_worlds
     )
     self.evaluator = None  # rank 0 evaluates for the run
     if ranks.main:
@@ -286,7 +287,7 @@ class Runner:
 
   def update(self) -> None:
     cfg = self.cfg
-    if self.env_steps < self.updates_from or self.replay.size < cfg.batch_size:
+    if self.env_steps < self.updates_from or not self.replay.can_sample(cfg.batch_size):
       return
     if self._update_graph is None and self.use_graphs:
       self._update_graph = CapturedStep(self.update_launches, self.env.torch_device, "update", warmup=3)

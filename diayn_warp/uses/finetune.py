@@ -94,7 +94,8 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
   if not cfg.from_scratch:
     loaded = ("actor",) if cfg.fresh_critics else ("actor", "critic", "critic_target")
     load_agent_weights(agent, frozen.library, loaded, env.torch_device)
-  rows = max(min(steps, cfg.buffer_size), worlds)
+  n_step = trained.sac.n_step  # the skills' SAC settings, n-step targets included
+  rows = max(min(steps, cfg.buffer_size), n_step * worlds)  # one step of every world, and a chain's
   row_bytes = ReplayBuffer.bytes_per_row(obs_dim, features.dim, env.act_dim, store_reward=True)
   check_fits({"replay buffer": (rows * row_bytes, "--buffer-size or --steps")}, device, free_bytes(device))
   z = cfg.skill
@@ -106,7 +107,8 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
     )["best_skill"]
   else:
     print(f"finetune: {name} on {cfg.task}, writing to {run}", flush=True)
-  replay = ReplayBuffer(rows, obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True)
+  chains = dict(n_step=n_step, stride=worlds)  # a world's next row is `worlds` rows on
+  replay = ReplayBuffer(rows, obs_dim, features.dim, env.act_dim, env.torch_device, store_reward=True, **chains)
   skill = torch.full((worlds,), z, dtype=torch.long, device=env.torch_device)
   low = torch.as_tensor(env.action_low, device=env.torch_device)
   high = torch.as_tensor(env.action_high, device=env.torch_device)
@@ -179,7 +181,7 @@ def finetune(cfg: FinetuneConfig) -> list[dict]:
       )
       env_steps += worlds
       bar.update(min(worlds, steps - bar.n))
-      if env_steps >= cfg.learning_starts and replay.size >= cfg.batch_size:
+      if env_steps >= cfg.learning_starts and replay.can_sample(cfg.batch_size):
         for _ in range(cfg.updates_per_iteration):
           agent.update(replay.sample(cfg.batch_size), update_discriminator=False)
       if env_steps >= next_eval or env_steps >= steps:
