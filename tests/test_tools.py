@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 from types import SimpleNamespace
 
+import pytest
 from torch.autograd import DeviceType
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
@@ -272,10 +273,11 @@ def test_collection_profile_runs_each_stage_on_the_cpu():
   assert own["kernels"] > 10 and "us_per_step" not in r
 
 
-def test_check_update_passes_the_update_and_catches_metric_sums_that_read_too_early(monkeypatch):
+@pytest.mark.parametrize("n_step", [1, 3])
+def test_check_update_passes_the_update_and_catches_metric_sums_that_read_too_early(monkeypatch, n_step):
   """check_update's comparison on the CPU (eager, one stream): the update as trained matches the
-  single-stream recomputation; sums that add the previous update's critic loss (what a read racing
-  ahead of its writer returns) fail it."""
+  single-stream recomputation, with n-step targets too; sums that add the previous update's critic
+  loss (what a read racing ahead of its writer returns) fail it."""
   from types import SimpleNamespace as Args
 
   import check_update
@@ -294,8 +296,10 @@ def test_check_update_passes_the_update_and_catches_metric_sums_that_read_too_ea
     seed=0,
     normalize_obs=False,
     critic_layer_norm=False,
+    n_step=n_step,
   )
   batches = check_update.make_batches(args, args.updates)
+  assert ("later_valid" in batches[0]) == (n_step > 1)
   mode = check_update.Mode.parse("fp32-eager-cublas-simultaneous")
   assert check_update.check_mode(args, mode, batches)
   run = UpdateSchedule.run

@@ -3,6 +3,7 @@
 
     python tools/check_update.py --device cuda                 # all 16 modes at half_cheetah's sizes
     python tools/check_update.py --device cuda --modes bf16-compiled-cublaslt-simultaneous
+    python tools/check_update.py --device cuda --n-step 3     # n-step targets (batches with successors)
     compute-sanitizer --tool racecheck python tools/check_update.py --device cuda --batch 1024 --updates 2 --modes ...
 
 A mode is a precision (fp32, bf16), the stages (eager, compiled), the matrix library (cublas,
@@ -89,6 +90,7 @@ def make_agent(args, mode: Mode, bf16: bool, compiled: bool):
     update_order=mode.order,
     normalize_obs=args.normalize_obs,
     critic_layer_norm=args.critic_layer_norm,
+    n_step=args.n_step,
   )
   torch.manual_seed(args.seed)
   features = FeatureSpec.resolve(disc, [f"o{i}" for i in range(args.obs_dim)])
@@ -114,27 +116,32 @@ def make_agent(args, mode: Mode, bf16: bool, compiled: bool):
 
 def make_batches(args, n: int) -> list[dict[str, torch.Tensor]]:
   """n batches like the replay's: unit-normal observations and features, actions in the bounds,
-  terminated and invalid rows (a diverged world's), fixed policy noise."""
+  terminated and invalid rows (a diverged world's), fixed policy noise; with --n-step, each row's
+  successors as "later_*" columns, the same way (chains cut by each kind of row)."""
   g = torch.Generator().manual_seed(args.seed + 1)
   rows, obs, act = args.batch, args.obs_dim, args.act_dim
 
   def randn(*shape):
     return torch.randn(*shape, generator=g)
 
+  def transitions(*lead):
+    t = dict(
+      obs=randn(*lead, rows, obs),
+      next_obs=randn(*lead, rows, obs),
+      action=torch.rand(*lead, rows, act, generator=g) * 2 - 1,
+      skill=torch.randint(args.skills, (*lead, rows), generator=g),
+      terminated=(torch.rand(*lead, rows, generator=g) < 0.05).float(),
+      truncated=(torch.rand(*lead, rows, generator=g) < 0.05).float(),
+      valid=(torch.rand(*lead, rows, generator=g) > 0.02).float(),
+    )
+    t["feat"], t["next_feat"] = t["obs"], t["next_obs"]
+    return t
+
   batches = []
   for _ in range(n):
-    b = dict(
-      obs=randn(rows, obs),
-      next_obs=randn(rows, obs),
-      action=torch.rand(rows, act, generator=g) * 2 - 1,
-      skill=torch.randint(args.skills, (rows,), generator=g),
-      terminated=(torch.rand(rows, generator=g) < 0.05).float(),
-      truncated=(torch.rand(rows, generator=g) < 0.05).float(),
-      valid=(torch.rand(rows, generator=g) > 0.02).float(),
-      noise_next=randn(rows, act),
-      noise_pi=randn(rows, act),
-    )
-    b["feat"], b["next_feat"] = b["obs"], b["next_obs"]
+    b = dict(**transitions(), noise_next=randn(rows, act), noise_pi=randn(rows, act))
+    if args.n_step > 1:  # a chain keeps its first row's skill
+      b.update({f"later_{k}": v for k, v in transitions(args.n_step - 1).items() if k != "skill"})
     batches.append({k: v.to(args.device) for k, v in b.items()})
   return batches
 
@@ -248,8 +255,9 @@ def main() -> int:
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--normalize-obs", action="store_true", help="the agents' sac.normalize_obs")
   parser.add_argument("--critic-layer-norm", action="store_true", help="the agents' sac.critic_layer_norm")
+  parser.add_argument("--n-step", type=int, default=1, help="the agents' sac.n_step (batches with successors)")
   args = parser.parse_args()
-  for flag in ("updates", "batch", "skills", "obs_dim", "act_dim"):
+  for flag in ("updates", "batch", "skills", "obs_dim", "act_dim", "n_step"):
     if getattr(args, flag) < 1:
       parser.error(f"--{flag.replace('_', '-')} must be >= 1 (got {getattr(args, flag)})")
   if min(args.hidden) < 1:
