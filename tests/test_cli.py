@@ -744,7 +744,7 @@ sys.exit(main(["train", "--device", "cpu"]))
 
 
 def test_the_locomotion_preset_is_what_the_other_flags_are_read_over(capsys, monkeypatch):
-  """--preset locomotion starts half_cheetah from the study's settings; a flag given wins, a switch
+  """--preset locomotion starts half_cheetah and ant from the study's settings; a flag given wins, a switch
   turned off at its plain default included; where the preset was not measured, or off CUDA, the
   command is one line naming the fix."""
   from diayn_warp import cli
@@ -770,9 +770,17 @@ def test_the_locomotion_preset_is_what_the_other_flags_are_read_over(capsys, mon
     "obs",
   )
   capsys.readouterr()
-  assert main(["train", "--env", "ant", "--preset", "locomotion"]) == 2
+  assert main(["train", "--env", "ant", "--preset", "locomotion"]) == 0
+  assert (seen[-1].skills, seen[-1].worlds, seen[-1].disc.indices, seen[-1].sac.critic_layer_norm) == (
+    10,
+    1024,
+    (13, 14),
+    True,
+  )
+  capsys.readouterr()
+  assert main(["train", "--env", "hopper", "--preset", "locomotion"]) == 2
   assert capsys.readouterr().err.strip() == (
-    "diayn-warp: error: --preset locomotion is measured on half_cheetah only (not ant): drop it"
+    "diayn-warp: error: --preset locomotion is measured on half_cheetah, ant only (not hopper): drop it"
   )
   with pytest.raises(ValueError, match="--preset locomotion is for a CUDA device"):
     TrainConfig(env="half_cheetah", preset="locomotion", device="cpu").preset_start().resolved()

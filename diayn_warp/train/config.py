@@ -21,15 +21,21 @@ _PRESETS = {
   "cuda": dict(worlds=4096, batch_size=4096, updates_per_iteration=1, learning_starts=100_000, buffer_size=1_000_000),
 }
 _POINT_NAV = dict(skills=6, steps=20_000, log_interval=4_000)
-# --preset locomotion: the locomotion study's arm whose skills moved both ways (docs/results.md,
-# "Skills that move", hc-vx-ln). Top-level fields, then "sac." / "disc." ones.
+# --preset locomotion: the locomotion study's arms whose skills moved most (docs/results.md, "Skills
+# that move": hc-vx-ln, ant-vxy-ln). Top-level fields, then "sac." / "disc." ones.
+_FAST_LN = {
+  "worlds": 1024,
+  "updates_per_iteration": 8,
+  "batch_size": 8192,
+  "compile_update": True,
+  "bf16": True,
+  "cublaslt": True,
+  "sac.autotune_alpha": True,
+  "sac.critic_layer_norm": True,
+}
 LOCOMOTION = {
-  "half_cheetah": {
-    "worlds": 1024, "updates_per_iteration": 8, "batch_size": 8192,
-    "compile_update": True, "bf16": True, "cublaslt": True,
-    "sac.autotune_alpha": True, "sac.critic_layer_norm": True,
-    "disc.input": "indices", "disc.indices": (8,),  # qvel[0], the root's x-velocity
-  },
+  "half_cheetah": {**_FAST_LN, "disc.input": "indices", "disc.indices": (8,)},  # qvel[0], the root's x-velocity
+  "ant": {**_FAST_LN, "skills": 10, "disc.input": "indices", "disc.indices": (13, 14)},  # qvel[0:2], x-y velocity
 }  # fmt: skip
 Preset = Literal["none", "locomotion"]
 PRESETS: tuple[str, ...] = get_args(Preset)
@@ -106,7 +112,7 @@ class TrainConfig:
   torch_threads: Annotated[int, Limit(low=1)] | None = None
   """torch's CPU threads on a CPU run (for the whole process); default: $DIAYN_WARP_TORCH_THREADS, else 1, beside Warp's single-threaded CPU kernels (docs/benchmarks.md). GPU runs keep torch's default."""
   preset: Preset = "none"
-  """Settings the other flags are read over: locomotion (half_cheetah on CUDA: skills that move, discriminator on the x-velocity, 1024 worlds x 8 updates per collected batch, batch 8192, the compiled bf16 update, alpha tuned, LayerNorm critics; docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
+  """Settings the other flags are read over: locomotion (half_cheetah or ant on CUDA: skills that move; 1024 worlds x 8 updates per collected batch, batch 8192, the compiled bf16 update, alpha tuned, LayerNorm critics, the discriminator on the root's x-velocity (half_cheetah) or x-y velocity (ant, 10 skills); docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 
