@@ -10,7 +10,7 @@ import torch
 
 from diayn_warp.diayn import SACConfig
 from diayn_warp.train import Runner, TrainConfig, checkpoint, train
-from diayn_warp.train.runner import _check_unchanged_while_building
+from diayn_warp.train.run_start import check_unchanged_while_building
 from tests.run_configs import small_run_config, tiny_disc, tiny_sac
 
 
@@ -426,9 +426,9 @@ def test_a_run_another_runner_is_writing_is_refused(tmp_path):
   resumed.collect()
   resumed.save()
   with pytest.raises(RunInUse, match=r"moved on to step_\d+\.pt while this resume was starting; resume it again$"):
-    _check_unchanged_while_building(tmp_path / "r", checkpoint.checkpoints(tmp_path / "r")[0])
+    check_unchanged_while_building(tmp_path / "r", checkpoint.checkpoints(tmp_path / "r")[0])
   with pytest.raises(RunInUse, match=r"got a checkpoint from another process while this run was starting"):
-    _check_unchanged_while_building(tmp_path / "r", None)
+    check_unchanged_while_building(tmp_path / "r", None)
 
 
 def test_the_run_lock_is_checked_before_anything_is_built(trained, tmp_path, monkeypatch):

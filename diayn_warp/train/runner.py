@@ -26,14 +26,14 @@ from diayn_warp.diayn.skills import SkillSampler
 from diayn_warp.interrupt import StopOnSignal
 from diayn_warp.sim import BatchedEnv
 from diayn_warp.sim.inputs import offset_seed
-from diayn_warp.train import checkpoint
+from diayn_warp.train import checkpoint, run_start
 from diayn_warp.train.config import TrainConfig
-from diayn_warp.train.distributed import PeerFailed, Ranks, join
+from diayn_warp.train.distributed import PeerFailed, join
 from diayn_warp.train.evaluate import Evaluator
 from diayn_warp.train.graphs import CapturedStep
 from diayn_warp.train.logger import RunLogger, summary
 from diayn_warp.train.memory import check_fits, free_bytes, planned_bytes
-from diayn_warp.train.run_lock import RunInUse, RunLock
+from diayn_warp.train.run_lock import RunLock
 from skill_library.bundle import BUNDLE_FILES
 
 log = logging.getLogger(__name__)
@@ -90,9 +90,9 @@ class Runner:
     that checkpoint's state read and checked into `states` (one per rank) and the run locked, all
     before anything is built: a second train into the run is refused at once, not after its
     kernels compiled, and a refused resume changes nothing on disk."""
-    cfg, run_dir, resume_from, state = _configured(config, given, self.ranks)
+    cfg, run_dir, resume_from, state = run_start.configured(config, given, self.ranks)
     if state is not None:
-      states.extend(_rank_states(state))
+      states.extend(run_start.rank_states(state))
     self._made = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]
     self._lock = RunLock(run_dir, resume=cfg.resume is not None)
     return cfg, run_dir, resume_from
@@ -206,7 +206,7 @@ class Runner:
     """Rank 0's, once everything was built and restored: the run directory's checks and clean-up,
     its config and the logger."""
     cfg, run_dir, step = self.cfg, self.run_dir, self._step_size
-    _check_unchanged_while_building(run_dir, resume_from)
+    run_start.check_unchanged_while_building(run_dir, resume_from)
     for path in checkpoint.remove_unfinished(run_dir):
       log.info("removed %s, the temp file of a save that did not finish", path)
     staging.remove_stale(run_dir, BUNDLE_FILES)  # of a final export a kill cut short
@@ -583,7 +583,7 @@ class Runner:
     return path
 
   def _restore(self, state: dict) -> None:
-    """Put this rank's state of a checkpoint (checkpoint.load's, on the host: _rank_states) into
+    """Put this rank's state of a checkpoint (checkpoint.load's, on the host: run_start.rank_states) into
     what this run has allocated."""
     self.env_steps, self.updates = int(state["env_steps"]), int(state["updates"])
     self.agent.load_state_dict(state["agent"])
@@ -615,87 +615,6 @@ class Runner:
 def _duration(seconds: float) -> str:
   hours = seconds / 3600
   return f"{hours:,.0f} h" if hours >= 10 else f"{hours:.1f} h" if hours >= 1 else f"{seconds / 60:.0f} min"
-
-
-def _configured(
-  config: TrainConfig, given: Collection[str], ranks: Ranks
-) -> tuple[TrainConfig, pathlib.Path, pathlib.Path | None, dict | None]:
-  """The run's config, its directory, and the checkpoint a resume continues from with its state
-  (rank 0's work)."""
-  ranks.check_device(config.device)
-  if config.resume is not None:
-    return _resumed(config, given, ranks.size)
-  cfg = config.resolved()
-  run_dir = pathlib.Path(cfg.out) / cfg.run_name
-  if checkpoint.checkpoints(run_dir):
-    raise ValueError(f"{run_dir} already holds a run; pass --resume {run_dir} to continue it, or another --run-name")
-  return cfg, run_dir, None, None
-
-
-def _same_world_size(path: pathlib.Path, saved: int, size: int) -> None:
-  """A run resumes with as many processes as it was trained with: each has its worlds, replay and streams."""
-  if saved != size:
-    how = "diayn-warp train --resume (one process)" if saved == 1 else f"torchrun and {saved} processes in all"
-    raise ValueError(
-      f"{path} was written by a run of {saved} process{'es' if saved > 1 else ''}, and this one has {size}: "
-      f"resume it with {how}"
-    )
-
-
-def _rank_states(state: dict) -> list[dict]:
-  """A checkpoint's state of each rank, in rank order: the shared part and that rank's own."""
-  others = state.pop("ranks", [])
-  shared = {key: value for key, value in state.items() if key not in checkpoint.RANK_KEYS}
-  return [state, *({**shared, **own} for own in others)]
-
-
-def _resumed(
-  command: TrainConfig, given: Collection[str], size: int = 1
-) -> tuple[TrainConfig, pathlib.Path, pathlib.Path, dict]:
-  """The config a --resume command continues its run with, the run directory, the checkpoint to
-  restore and its state, all read and checked before anything is built or rewritten."""
-  if not command.resume.strip():  # an unset shell variable: never start a new run instead
-    raise ValueError("--resume '': pass the directory of the run to continue (OUT/RUN_NAME)")
-  run_dir = pathlib.Path(command.resume)
-  saved, filled = TrainConfig.load(run_dir)
-  resume_from = checkpoint.latest(run_dir)
-  done = checkpoint.env_steps_of(resume_from)
-  # Checked against --steps as given: a run's own total may be a few steps short of its last checkpoint.
-  if command.steps is not None and command.steps < done:
-    raise ValueError(
-      f"--steps {command.steps} is fewer than the {done:,} env steps {run_dir} has run: pass more to continue "
-      f"it, or export it as it is (diayn-warp export {run_dir} --out NAME.skills)"
-    )
-  resumed = saved.resumed_by(command, given)  # a refused command gets its error alone
-  older = checkpoint.checkpoints(run_dir)[:-1]
-  fix = (
-    f"move it out of {resume_from.parent} to resume from {older[-1].name}, the one before it"
-    if older
-    else "no older checkpoint is left to resume from: start a new run"
-  )
-  # Read now, before the build: a truncated or empty checkpoint is refused before config.json is
-  # rewritten or a TensorBoard events file started. On the host: every entry is copied into what the
-  # run allocates (a saved replay loaded onto the GPU would sit beside the buffer it fills).
-  state = checkpoint.load(resume_from, "cpu", checkpoint.RESUME_KEYS, fix)
-  _same_world_size(resume_from, int(state.get("world_size", 1)), size)  # its per-rank parts: _rank_states
-  if filled:  # the run may have used other values for them
-    log.warning(
-      "%s lacks %s (saved by an older diayn-warp): the run continues with this version's defaults",
-      run_dir / "config.json",
-      ", ".join(filled),
-    )
-  return resumed, run_dir, resume_from, state
-
-
-def _check_unchanged_while_building(run_dir: pathlib.Path, resume_from: pathlib.Path | None) -> None:
-  """Building takes a while (kernels compile): another process may have written the run meanwhile."""
-  latest = checkpoint.checkpoints(run_dir)
-  if resume_from is None and latest:
-    raise RunInUse(
-      f"{run_dir} got a checkpoint from another process while this run was starting; pass another --run-name"
-    )
-  if resume_from is not None and latest and latest[-1] != resume_from:
-    raise RunInUse(f"{run_dir} moved on to {latest[-1].name} while this resume was starting; resume it again")
 
 
 def train(
