@@ -63,6 +63,20 @@ def check_limits(config, prefix: str = "") -> None:
           mark.check(prefix + field.name, getattr(config, field.name))
 
 
+def check_integers(config, prefix: str = "", error: type[Exception] = TypeError) -> None:
+  """The command line parses integer fields as integers; a config built in Python may hold 1.5 or
+  "4": raise `error` naming the first integer field of a dataclass config that holds another type."""
+  hints = typing.get_type_hints(type(config))  # Annotated's limits stripped
+  for field in dataclasses.fields(config):
+    value = getattr(config, field.name)
+    if (
+      hints[field.name] in (int, int | None)
+      and value is not None
+      and (isinstance(value, bool) or not isinstance(value, int))
+    ):
+      raise error(f"{flag(prefix + field.name)} must be an integer (got {type(value).__name__} {value!r})")
+
+
 def at_least(**fields: tuple[float | None, float]) -> None:
   """Raise a ValueError naming the first field below its lowest value; None (not given: a default
   applies) passes. Usage: at_least(steps=(cfg.steps, 1), noise=(cfg.noise, 0))."""

@@ -6,7 +6,7 @@ import dataclasses
 import math
 from typing import Annotated, Literal, get_args
 
-from diayn_warp.checks import Limit, check_limits, flag
+from diayn_warp.checks import Limit, check_integers, check_limits, flag
 
 FINITE_POSITIVE = Limit(low=0, low_open=True, finite=True)
 UpdateOrder = Literal["simultaneous", "sequential"]
@@ -48,8 +48,7 @@ class SACConfig:
 
   def validate(self) -> None:
     _widths("sac.hidden", self.hidden)
-    if isinstance(self.n_step, bool) or not isinstance(self.n_step, int):  # a config built in Python
-      raise ValueError(f"{flag('sac.n_step')} must be an integer (got {type(self.n_step).__name__} {self.n_step!r})")
+    check_integers(self, "sac.", ValueError)  # with the other sac. checks' errors
     check_limits(self, "sac.")
     for name in ("log_std_min", "log_std_max", "target_entropy"):
       value = getattr(self, name)

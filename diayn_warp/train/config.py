@@ -11,7 +11,7 @@ import typing
 from collections.abc import Callable, Collection
 from typing import Annotated, Literal, get_args
 
-from diayn_warp.checks import SEED_LIMIT, Limit, batch_fits_buffer, check_limits, flag, output_folder
+from diayn_warp.checks import SEED_LIMIT, Limit, batch_fits_buffer, check_integers, check_limits, flag, output_folder
 from diayn_warp.diayn.config import DiscriminatorConfig, SACConfig
 
 # Small CPU defaults that learn point_nav in a couple of minutes on 2 cores; GPU defaults for
@@ -136,7 +136,7 @@ class TrainConfig:
     from diayn_warp.sim import get_spec, resolve_device  # here: the CLI parses with this module before importing warp
 
     spec = get_spec(self.env)  # raises UnknownEnvError naming the choices
-    self._check_integers()  # before the defaults' arithmetic
+    check_integers(self)  # before the defaults' arithmetic
     device = resolve_device(self.device)
     output_folder("out", self.out)
     # Explicit values are checked before defaults fill the rest: a 0 must not read as "the default".
@@ -183,20 +183,8 @@ class TrainConfig:
     cfg.validate()
     return cfg
 
-  def _check_integers(self) -> None:
-    # The command line parses these as integers; a config built in Python may hold 1.5 or "4".
-    hints = typing.get_type_hints(type(self))  # Annotated's limits stripped
-    for field in dataclasses.fields(self):
-      value = getattr(self, field.name)
-      if (
-        hints[field.name] in (int, int | None)
-        and value is not None
-        and (isinstance(value, bool) or not isinstance(value, int))
-      ):
-        raise TypeError(f"{flag(field.name)} must be an integer (got {type(value).__name__} {value!r})")
-
   def validate(self) -> None:
-    self._check_integers()
+    check_integers(self)
     check_limits(self)  # the ranges declared beside the fields
     if self.compile_autotune and not self.compile_update:
       raise ValueError("--compile-autotune tunes the compiled update: pass --compile-update too")
