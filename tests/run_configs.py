@@ -35,14 +35,15 @@ def bundle_env_info(obs_dim, act_dim):
   }
 
 
-def small_agent(warp_kernel: bool | None = None, **sac):
+def small_agent(warp_kernel: bool | None = None, disc: dict | None = None, **sac):
   """A DIAYN agent on the CPU for 4-dim observations, 2-dim actions and 3 skills, 16-wide networks,
-  seeded; warp_kernel=True steps its optimizers with the GPU's Warp kernels."""
+  seeded; warp_kernel=True steps its optimizers with the GPU's Warp kernels; `disc`: more
+  DiscriminatorConfig fields."""
   import torch
 
   from diayn_warp.diayn import DIAYNAgent, FeatureSpec
 
-  disc = DiscriminatorConfig(hidden=(16,))
+  disc = DiscriminatorConfig(**{"hidden": (16,), **(disc or {})})
   torch.manual_seed(0)
   agent = DIAYNAgent(
     4,

@@ -182,3 +182,63 @@ def test_an_eager_update_cut_short_after_its_steps_began_counts_them_once_on_ret
     opt = getattr(cut, f"{name}_opt")
     assert float(opt._step) == 1.0, name
     assert (opt.flat.buffer - getattr(once, f"{name}_opt").flat.buffer).abs().max().item() < 1e-6, name
+
+
+@pytest.mark.parametrize("spacing, noise, told_apart", [(0.1, 0.0, True), (0.1, 1.0, False), (10.0, 1.0, True)])
+def test_disc_noise_blurs_skills_closer_than_its_std(spacing, noise, told_apart):
+  """--disc.noise: the discriminator trains on, and rewards, features plus Gaussian noise of that
+  std. Three skills whose features lie `spacing` apart are told apart (reward near log 3) unless
+  the noise is wider than the spacing (reward near 0, accuracy near chance); evaluation's clean
+  features are then still classified, by the blurred classifier, to the nearest skill."""
+  agent = small_agent(lr=1e-3, disc={"noise": noise, "lr": 3e-2})
+  batch, _ = small_agent_batch(4)
+  feat = torch.zeros(32, 4)
+  feat[:, 0] = spacing * batch["skill"].float()
+  batch["feat"] = batch["next_feat"] = feat
+  accuracy, reward = [], []
+  for _ in range(400):
+    metrics = agent.update(batch)
+    accuracy.append(metrics["train/disc_accuracy"].item())
+    reward.append(metrics["train/reward"].item())
+  accuracy, reward = sum(accuracy[-50:]) / 50, sum(reward[-50:]) / 50
+  if told_apart:
+    assert accuracy >= 0.9 and reward >= math.log(3) - 0.25
+  else:
+    assert accuracy <= 0.6 and abs(reward) <= 0.2
+  clean = (agent.discriminator(feat).argmax(-1) == batch["skill"]).float().mean().item()
+  assert clean >= 0.9 if told_apart else clean < 1.0
+
+
+def test_disc_noise_must_be_a_finite_non_negative_std():
+  from diayn_warp.diayn.config import DiscriminatorConfig
+
+  for bad in (-0.5, float("inf")):
+    with pytest.raises(ValueError, match="--disc.noise"):
+      DiscriminatorConfig(noise=bad).validate()
+
+
+def test_disc_noise_decay_holds_then_falls_linearly_to_zero_on_the_device():
+  """--disc.noise-decay START END: the std is --disc.noise up to START, falls linearly, is 0 from
+  END on; the agent's device copy (what a captured update reads) follows it."""
+  agent = small_agent(disc={"noise": 0.4, "noise_decay": (1000, 3000)})
+  seen = []
+  for steps in (0, 1000, 1500, 2000, 3000, 9000):
+    agent.set_disc_noise(steps)
+    seen.append(round(agent.disc_noise.item(), 6))
+  assert seen == [0.4, 0.4, 0.3, 0.2, 0.0, 0.0]
+  batch, _ = small_agent_batch(5)
+  assert torch.equal(agent.perturb(batch["next_feat"]), batch["next_feat"])  # std 0: clean features
+
+
+@pytest.mark.parametrize(
+  "fields, message",
+  [
+    ({"noise": 0.3, "noise_decay": (5, 2)}, "START END with 0 <= START <= END"),
+    ({"noise": 0.0, "noise_decay": (0, 10)}, "pass --disc.noise STD > 0"),
+  ],
+)
+def test_disc_noise_decay_refuses_a_schedule_it_cannot_follow(fields, message):
+  from diayn_warp.diayn.config import DiscriminatorConfig
+
+  with pytest.raises(ValueError, match=message):
+    DiscriminatorConfig(**fields).validate()

@@ -74,6 +74,10 @@ class DIAYNAgent(nn.Module):
     # parameter whose loss is such a root would take the buffer as its .grad and accumulate into it.
     self.register_buffer("unit_grad", torch.ones((), device=device), persistent=False)
     self.register_buffer("fixed_alpha_loss", torch.zeros((), device=device), persistent=False)
+    # disc.noise's current std on the device, where a captured update reads it (a Python float
+    # would freeze into the graph); set_disc_noise moves it along disc.noise_decay's schedule.
+    self.register_buffer("disc_noise", torch.tensor(float(disc.noise), device=device), persistent=False)
+    self._disc_noise_now = float(disc.noise)
     self.stages = schedule.eager_stages(self)  # or compiled_stages()
     self.schedule = schedule.UpdateSchedule()
 
@@ -91,9 +95,23 @@ class DIAYNAgent(nn.Module):
     """The discriminator's input column of a batch (prefix "later_": of the rows' successors)."""
     return batch[prefix + ("next_feat" if self.disc_cfg.on == "next_state" else "feat")]
 
+  def perturb(self, features: torch.Tensor) -> torch.Tensor:
+    """The features as the discriminator trains on them: with disc.noise, plus Gaussian noise of that std."""
+    if self.disc_cfg.noise == 0:
+      return features
+    return features + self.disc_noise * torch.randn_like(features)
+
+  def set_disc_noise(self, env_steps: int) -> None:
+    """disc.noise's std as its schedule has it after `env_steps` env steps (written only on a change)."""
+    std = self.disc_cfg.noise_at(env_steps)
+    if std != self._disc_noise_now:
+      self.disc_noise.fill_(std)
+      self._disc_noise_now = std
+
   @torch.no_grad()
   def reward(self, features: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
-    return diayn_reward(self.discriminator(features), skill, self.log_p_z)
+    """The DIAYN reward of collected features (disc.reward_at_collection), as training sees them."""
+    return diayn_reward(self.discriminator(self.perturb(features)), skill, self.log_p_z)
 
   METRICS = schedule.METRICS
   SIDE_STREAMS = schedule.SIDE_STREAMS

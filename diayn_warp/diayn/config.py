@@ -78,6 +78,10 @@ class DiscriminatorConfig:
   """Hidden layer widths."""
   lr: Annotated[float, FINITE_POSITIVE] = 3e-4
   """Adam learning rate."""
+  noise: Annotated[float, Limit(low=0)] = 0.0
+  """Std of Gaussian noise added to the features in training, in their own units (m/s for a velocity): the discriminator and its reward see f(s') + noise, so skills closer than about this far apart are told apart poorly and the reward pushes them to spread (a noisy channel); evaluation sees clean features. 0: none."""
+  noise_decay: tuple[int, int] | None = None
+  """Env steps START END over which --disc.noise falls linearly to 0 (held before START, off after END): the skills spread under the noise, then sharpen into ones the clean features tell apart; none: the noise stays."""
   normalize: bool = False
   """Standardize the features with running statistics of the batches it trains on: a feature of small spread (a centre of mass that has barely left the start) comes in at unit scale."""
   reward_at_collection: bool = False
@@ -98,7 +102,23 @@ class DiscriminatorConfig:
       if obs_dim is not None and (min(self.indices) < 0 or max(self.indices) >= obs_dim):
         raise ValueError(f"--disc.indices must lie in [0, {obs_dim}) for this env (got {self.indices})")
     _widths("disc.hidden", self.hidden)
+    if not math.isfinite(self.noise):
+      raise ValueError(f"{flag('disc.noise')} must be a finite number (got {self.noise})")
+    if self.noise_decay is not None:
+      if len(self.noise_decay) != 2 or not 0 <= self.noise_decay[0] <= self.noise_decay[1]:
+        raise ValueError(
+          f"{flag('disc.noise_decay')} takes two env-step counts START END with 0 <= START <= END (got {self.noise_decay})"
+        )
+      if self.noise == 0:
+        raise ValueError(f"{flag('disc.noise_decay')} decays --disc.noise: pass --disc.noise STD > 0 too, or drop it")
     check_limits(self, "disc.")
+
+  def noise_at(self, env_steps: int) -> float:
+    """The noise's std after `env_steps` env steps of the run (noise_decay's schedule)."""
+    if self.noise_decay is None or env_steps <= self.noise_decay[0]:
+      return self.noise
+    start, end = self.noise_decay
+    return self.noise * max(0.0, 1.0 - (env_steps - start) / max(end - start, 1))
 
 
 def _widths(name: str, hidden: tuple[int, ...]) -> None:

@@ -5,7 +5,7 @@ In program order (the order of a single stream: the CPU, or `UpdateSchedule(stre
 
   0. nstep_chain     (n-step batches) the rows each target follows, where it bootstraps, gamma^m
   1. inputs          x, x' (policy inputs), the masked-mean weights, alpha
-  2. disc            (its input statistics, with disc.normalize) the discriminator's loss and logits ->
+  2. disc            (its input statistics, with disc.normalize; noise, with disc.noise) the discriminator's loss and logits ->
                      the DIAYN reward (Warp kernel); (n-step) the later rows' rewards from the same
                      weights (later_logits) and their discounted sum (later_return); its step
   3. critic_targets  the bootstrap from the actor at s' (n-step: the chain's last) and the target critic
@@ -229,6 +229,7 @@ class UpdateSchedule:
         # The reward from the logits of the discriminator's loss: its weights before the step.
         disc_x = agent.disc_input(batch)
         agent.discriminator.observe(disc_x, weights)  # its input statistics, with --disc.normalize
+        disc_x = agent.perturb(disc_x)  # with disc.noise: the loss and the reward see noisy features
         disc_loss, disc_acc, logits = stages["disc"](disc_x, skill, weights)
         reward_ready = None
         if not stored_reward:
@@ -297,7 +298,7 @@ class UpdateSchedule:
   def _later_rewards(agent, batch) -> torch.Tensor:
     """The DIAYN rewards of the chains' later rows [n - 1, batch], from the discriminator's current
     weights (before its step) and each chain's skill."""
-    later_x = agent.disc_input(batch, "later_")
+    later_x = agent.perturb(agent.disc_input(batch, "later_"))
     skill = batch["skill"].repeat(later_x.shape[0])  # later_x flattened: row k * batch + r
     return losses.diayn_reward(agent.stages["later_logits"](later_x), skill, agent.log_p_z).view(later_x.shape[:2])
 

@@ -289,6 +289,7 @@ class Runner:
     cfg = self.cfg
     if self.env_steps < self.updates_from or not self.replay.can_sample(cfg.batch_size):
       return
+    self.agent.set_disc_noise(self.env_steps)  # before any capture: its first replay reads the std
     if self._update_graph is None and self.use_graphs:
       self._update_graph = CapturedStep(self.update_launches, self.env.torch_device, "update", warmup=3)
     for _ in range(cfg.updates_per_iteration):
