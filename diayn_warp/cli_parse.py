@@ -127,6 +127,8 @@ def cli_view(config: type, groups: dict[str, tuple[str, tuple[str, ...]]] | None
         plain = [_plain(t) for t in typing.get_args(hint) if t is not type(None)]  # Annotated[int, Limit]
         if len(plain) == 1 and plain[0] in _METAVARS:
           arg["metavar"] = _METAVARS[plain[0]]
+        elif len(plain) == 1 and typing.get_origin(plain[0]) is tuple and Ellipsis not in typing.get_args(plain[0]):
+          arg["metavar"] = " ".join(_METAVARS.get(t, "VALUE") for t in typing.get_args(plain[0]))  # "INT INT"
       default = {"default": field.default} if field.default is not dataclasses.MISSING else {}
       if field.default_factory is not dataclasses.MISSING:
         default = {"default_factory": field.default_factory}

@@ -758,6 +758,7 @@ def test_the_locomotion_preset_is_what_the_other_flags_are_read_over(capsys, mon
   assert (cfg.worlds, cfg.updates_per_iteration, cfg.batch_size) == (1024, 8, 8192)
   assert (cfg.compile_update, cfg.bf16, cfg.cublaslt, cfg.sac.autotune_alpha, cfg.sac.critic_layer_norm) == (True,) * 5
   assert (cfg.disc.input, cfg.disc.indices) == (settings["disc.input"], settings["disc.indices"]) == ("indices", (8,))
+  assert (cfg.disc.noise, cfg.disc.noise_decay) == (0.6, (6_000_000, 12_000_000))  # the noisy channel, closing
   assert (
     main(["train", "--env", "half_cheetah", "--preset", "locomotion", "--worlds", "4096", "--no-compile-update"]) == 0
   )

@@ -81,7 +81,7 @@ class DiscriminatorConfig:
   noise: Annotated[float, Limit(low=0)] = 0.0
   """Std of Gaussian noise added to the features in training, in their own units (m/s for a velocity): the discriminator and its reward see f(s') + noise, so skills closer than about this far apart are told apart poorly and the reward pushes them to spread (a noisy channel); evaluation sees clean features. 0: none."""
   noise_decay: tuple[int, int] | None = None
-  """Env steps START END over which --disc.noise falls linearly to 0 (held before START, off after END): the skills spread under the noise, then sharpen into ones the clean features tell apart; none: the noise stays."""
+  """Env steps START END over which --disc.noise falls linearly to 0 (held before START, off after END): the skills spread under the noise, then sharpen into ones the clean features tell apart; None: the noise stays."""
   normalize: bool = False
   """Standardize the features with running statistics of the batches it trains on: a feature of small spread (a centre of mass that has barely left the start) comes in at unit scale."""
   reward_at_collection: bool = False
@@ -110,7 +110,9 @@ class DiscriminatorConfig:
           f"{flag('disc.noise_decay')} takes two env-step counts START END with 0 <= START <= END (got {self.noise_decay})"
         )
       if self.noise == 0:
-        raise ValueError(f"{flag('disc.noise_decay')} decays --disc.noise: pass --disc.noise STD > 0 too, or drop it")
+        raise ValueError(
+          f"{flag('disc.noise_decay')} decays --disc.noise: pass --disc.noise STD > 0 too, or --disc.noise-decay None"
+        )
     check_limits(self, "disc.")
 
   def noise_at(self, env_steps: int) -> float:

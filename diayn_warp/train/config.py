@@ -22,7 +22,7 @@ _PRESETS = {
 }
 _POINT_NAV = dict(skills=6, steps=20_000, log_interval=4_000)
 # --preset locomotion: the locomotion study's arms whose skills moved most (docs/results.md, "Skills
-# that move": hc-vx-ln, ant-vxy-ln). Top-level fields, then "sac." / "disc." ones.
+# that move": hc-vx-ln-z0.6-d, ant-vxy-ln). Top-level fields, then "sac." / "disc." ones.
 _FAST_LN = {
   "worlds": 1024,
   "updates_per_iteration": 8,
@@ -34,7 +34,9 @@ _FAST_LN = {
   "sac.critic_layer_norm": True,
 }
 LOCOMOTION = {
-  "half_cheetah": {**_FAST_LN, "disc.input": "indices", "disc.indices": (8,)},  # qvel[0], the root's x-velocity
+  # qvel[0], the root's x-velocity, through a 0.6 m/s noisy channel that closes between 6 M and 12 M env steps
+  "half_cheetah": {**_FAST_LN, "disc.input": "indices", "disc.indices": (8,),
+                   "disc.noise": 0.6, "disc.noise_decay": (6_000_000, 12_000_000)},
   "ant": {**_FAST_LN, "skills": 10, "disc.input": "indices", "disc.indices": (13, 14)},  # qvel[0:2], x-y velocity
 }  # fmt: skip
 Preset = Literal["none", "locomotion"]
@@ -112,7 +114,7 @@ class TrainConfig:
   torch_threads: Annotated[int, Limit(low=1)] | None = None
   """torch's CPU threads on a CPU run (for the whole process); default: $DIAYN_WARP_TORCH_THREADS, else 1, beside Warp's single-threaded CPU kernels (docs/benchmarks.md). GPU runs keep torch's default."""
   preset: Preset = "none"
-  """Settings the other flags are read over: locomotion (half_cheetah or ant on CUDA: skills that move; 1024 worlds x 8 updates per collected batch, batch 8192, the compiled bf16 update, alpha tuned, LayerNorm critics, the discriminator on the root's x-velocity (half_cheetah) or x-y velocity (ant, 10 skills); docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
+  """Settings the other flags are read over: locomotion (half_cheetah or ant on CUDA: skills that move; 1024 worlds x 8 updates per collected batch, batch 8192, the compiled bf16 update, alpha tuned, LayerNorm critics, the discriminator on the root's x-velocity through a noisy channel that closes between 6 M and 12 M env steps (half_cheetah: --disc.noise 0.6 --disc.noise-decay 6000000 12000000) or on the x-y velocity (ant, 10 skills); docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 
