@@ -79,7 +79,7 @@ class DiscriminatorConfig:
   lr: Annotated[float, FINITE_POSITIVE] = 3e-4
   """Adam learning rate."""
   noise: Annotated[float, Limit(low=0)] = 0.0
-  """Std of Gaussian noise added to the features in training, in their own units (m/s for a velocity): the discriminator and its reward see f(s') + noise, so skills closer than about this far apart are told apart poorly and the reward pushes them to spread (a noisy channel); evaluation sees clean features. 0: none."""
+  """Std of Gaussian noise added to the features in training, in their own units (m/s for a velocity): the discriminator and its reward see f(s') + noise, so skills closer than about this far apart are told apart poorly and the reward pushes them to spread (a noisy channel); train/ metrics are of the noisy features, eval/ ones and bundles of clean ones. 0: none."""
   noise_decay: tuple[int, int] | None = None
   """Env steps START END over which --disc.noise falls linearly to 0 (held before START, off after END): the skills spread under the noise, then sharpen into ones the clean features tell apart; None: the noise stays."""
   normalize: bool = False
