@@ -194,6 +194,34 @@ def test_point_nav_skills_spread_where_untrained_ones_stay_put(six_skills):
   assert torch.unique(octant(ends[distance >= get_spec("point_nav").moving.threshold])).numel() >= 3
 
 
+def test_disc_noise_spreads_point_nav_skills_farther(six_skills, tmp_path):
+  """--disc.noise 0.3 (m, on the x-y the discriminator sees) against the same run without it:
+  skills too close to tell apart through the noise are pushed apart. Measured at 9,600 env steps,
+  seeds 0-2: mean end distance 4.56-5.06 m against 3.58-4.19, 37-45 cells visited against 27-34,
+  6 of 6 moving against 5, normalized accuracy 0.94-0.98 against 0.97-1.00."""
+  from diayn_warp.diayn import DiscriminatorConfig
+
+  _, clean, _ = six_skills
+  noisy = train(
+    TrainConfig(
+      env="point_nav",
+      device="cpu",
+      out=str(tmp_path),
+      run_name="pn-noise",
+      skills=6,
+      steps=9_600,
+      log_interval=3_200,
+      progress=False,
+      disc=DiscriminatorConfig(noise=0.3),
+    )
+  )
+  a, b = clean.last_record, noisy.last_record
+  mean_end = lambda r: float(np.mean(r["eval/per_skill_end_distance"]))  # noqa: E731
+  assert mean_end(b) >= mean_end(a) + 0.4, (mean_end(a), mean_end(b))
+  assert b["eval/coverage_cells"] >= a["eval/coverage_cells"] + 4, (a["eval/coverage_cells"], b["eval/coverage_cells"])
+  assert b["eval/moving_skills"] >= a["eval/moving_skills"] and b["eval/accuracy_normalized"] >= 0.85
+
+
 def test_half_cheetah_fifty_skills_smoke(tmp_path):
   result = train(
     small_run_config(
