@@ -41,6 +41,8 @@ class Limit:
     if low is not None and self.low_open and not (low < value and (not self.finite or math.isfinite(value))):
       raise ValueError(f"{flag(name)} must be {'a finite number ' if self.finite else ''}> {low:g} (got {value})")
     if low is not None and not self.low_open:
+      if self.finite and not math.isfinite(value):
+        raise ValueError(f"{flag(name)} must be a finite number >= {low:g} (got {value})")
       at_least(**{name: (value, low)})
     if high is not None:
       at_most(**{name: (value, high)})

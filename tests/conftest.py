@@ -77,21 +77,11 @@ def six_skills(tmp_path_factory):
   evaluation before its first step, and the run's bundle: (untrained record, RunResult, bundle path).
   One run for the learning tests (test_diayn) and the uses' tests, which read the bundle."""
   from diayn_warp.bundle import export
-  from diayn_warp.train import Runner, TrainConfig
+  from diayn_warp.train import Runner
+  from tests.run_configs import six_skills_config
 
   out = tmp_path_factory.mktemp("uses")
-  runner = Runner(
-    TrainConfig(
-      env="point_nav",
-      device="cpu",
-      out=str(out),
-      run_name="pn",
-      skills=6,
-      steps=9_600,
-      log_interval=3_200,
-      progress=False,
-    )
-  )
+  runner = Runner(six_skills_config(out, "pn"))
   untrained = runner.evaluator.run()  # its own env and deterministic actions: the run is unchanged by it
   result = runner.train()
   return untrained, result, export(result.run_dir, out / "pn.skills")

@@ -81,3 +81,21 @@ def small_agent_batch(seed: int, noise: bool = True):
     batch.update(noise_next=torch.randn(32, 2, generator=g), noise_pi=torch.randn(32, 2, generator=g))
   batch["feat"], batch["next_feat"] = batch["obs"], batch["next_obs"]
   return batch, g
+
+
+def six_skills_config(out, run_name: str, **fields):
+  """The learning tests' point_nav run: 6 skills, 9,600 env steps evaluated every 3,200, the CPU
+  defaults otherwise; `fields` override (disc=DiscriminatorConfig(noise=0.3))."""
+  return TrainConfig(
+    **{
+      "env": "point_nav",
+      "device": "cpu",
+      "out": str(out),
+      "run_name": run_name,
+      "skills": 6,
+      "steps": 9_600,
+      "log_interval": 3_200,
+      "progress": False,
+      **fields,
+    }
+  )

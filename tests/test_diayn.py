@@ -11,7 +11,7 @@ import torch
 from diayn_warp.diayn import SkillSampler, diayn_reward
 from diayn_warp.sim import BatchedEnv
 from diayn_warp.train import Runner, TrainConfig, checkpoint, train
-from tests.run_configs import small_run_config
+from tests.run_configs import six_skills_config, small_run_config
 
 
 def test_reward_kernel_equals_torch_log_softmax():
@@ -202,19 +202,7 @@ def test_disc_noise_spreads_point_nav_skills_farther(six_skills, tmp_path):
   from diayn_warp.diayn import DiscriminatorConfig
 
   _, clean, _ = six_skills
-  noisy = train(
-    TrainConfig(
-      env="point_nav",
-      device="cpu",
-      out=str(tmp_path),
-      run_name="pn-noise",
-      skills=6,
-      steps=9_600,
-      log_interval=3_200,
-      progress=False,
-      disc=DiscriminatorConfig(noise=0.3),
-    )
-  )
+  noisy = train(six_skills_config(tmp_path, "pn-noise", disc=DiscriminatorConfig(noise=0.3)))
   a, b = clean.last_record, noisy.last_record
   mean_end = lambda r: float(np.mean(r["eval/per_skill_end_distance"]))  # noqa: E731
   assert mean_end(b) >= mean_end(a) + 0.4, (mean_end(a), mean_end(b))

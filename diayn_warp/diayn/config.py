@@ -78,7 +78,7 @@ class DiscriminatorConfig:
   """Hidden layer widths."""
   lr: Annotated[float, FINITE_POSITIVE] = 3e-4
   """Adam learning rate."""
-  noise: Annotated[float, Limit(low=0)] = 0.0
+  noise: Annotated[float, Limit(low=0, finite=True)] = 0.0
   """Std of Gaussian noise added to the features in training, in their own units (m/s for a velocity): the discriminator and its reward see f(s') + noise, so skills closer than about this far apart are told apart poorly and the reward pushes them to spread (a noisy channel); train/ metrics are of the noisy features, eval/ ones and bundles of clean ones. 0: none."""
   noise_decay: tuple[int, int] | None = None
   """Env steps START END over which --disc.noise falls linearly to 0 (held before START, off after END): the skills spread under the noise, then sharpen into ones the clean features tell apart; None: the noise stays."""
@@ -102,8 +102,6 @@ class DiscriminatorConfig:
       if obs_dim is not None and (min(self.indices) < 0 or max(self.indices) >= obs_dim):
         raise ValueError(f"--disc.indices must lie in [0, {obs_dim}) for this env (got {self.indices})")
     _widths("disc.hidden", self.hidden)
-    if not math.isfinite(self.noise):
-      raise ValueError(f"{flag('disc.noise')} must be a finite number (got {self.noise})")
     if self.noise_decay is not None:
       if len(self.noise_decay) != 2 or not 0 <= self.noise_decay[0] <= self.noise_decay[1]:
         raise ValueError(
