@@ -51,6 +51,10 @@ declare -A ARMS=(
   [hc-vx-ln-z0.3-d]="${HC[*]} --disc.input indices --disc.indices 8 --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 0.3 --disc.noise-decay 8000000 14000000"
   [hc-vx-ln-z0.6-d]="${HC[*]} --disc.input indices --disc.indices 8 --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 0.6 --disc.noise-decay 6000000 12000000"
   [ant-xy-alpha0.1]="${ANT[*]} --disc.input xy"
+  # the x-y centre of mass (DIAYN+prior) through a noisy channel, in metres
+  [ant-xy-ln-z1]="${ANT[*]} --disc.input xy --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 1.0"
+  [ant-xy-ln-z2-d]="${ANT[*]} --disc.input xy --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 2.0 --disc.noise-decay 10000000 25000000"
+  [hc-xy-ln-z4-d]="${HC[*]} --disc.input xy --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 4.0 --disc.noise-decay 6000000 12000000"
   [ant-xy-seen]="${ANT[*]} --disc.input xy --include-xy True --sac.autotune-alpha"
   [ant-xy-seen-norm]="${ANT[*]} --disc.input xy --include-xy True --sac.autotune-alpha --sac.normalize-obs --sac.critic-layer-norm"
 )
