@@ -336,7 +336,8 @@ def test_best_skill_reports_each_skills_mean_std_and_success_over_its_episodes(b
   def fake_rollout(env, skills, world_skill, task, steps, seed, progress=None):
     episode = torch.arange(len(world_skill)) // 6
     success = (world_skill == 2) | ((world_skill == 5) & (episode == 0))
-    return Rollout(world_skill, 10.0 * world_skill + episode, success, None, None, None, {})
+    cleared = (world_skill == 3) * (1.0 + 2.0 * episode)  # skill 3 clears 1 hurdle, then 3
+    return Rollout(world_skill, 10.0 * world_skill + episode, success, None, None, None, {"hurdles_cleared": cleared})
 
   monkeypatch.setattr(module, "rollout", fake_rollout)
   cfg = BestSkillConfig(str(bundle), "point_nav_goal", episodes=2, device="cpu", out=str(tmp_path), run_name="r")
@@ -346,13 +347,24 @@ def test_best_skill_reports_each_skills_mean_std_and_success_over_its_episodes(b
     assert row["mean_return"] == pytest.approx(10 * row["skill"] + 0.5) and row["std_return"] == pytest.approx(2**-0.5)
   success = {row["skill"]: row["success_rate"] for row in report["ranking"]}
   assert success == {5: 0.5, 4: 0.0, 3: 0.0, 2: 1.0, 1: 0.0, 0: 0.0}
+  # The task's measures are each skill's mean over its episodes, beside the return.
+  cleared = {row["skill"]: row["measures"]["hurdles_cleared"] for row in report["ranking"]}
+  assert cleared == {5: 0.0, 4: 0.0, 3: 2.0, 2: 0.0, 1: 0.0, 0: 0.0}
+  assert json.loads((tmp_path / "r" / "best_skill.json").read_text())["ranking"][2]["measures"] == {
+    "hurdles_cleared": 2.0
+  }
   # A task without a goal (+x velocity, a v5 reward) has no success column: it read 0.00 throughout.
   plain = best_skill(
     BestSkillConfig(str(bundle), "point_nav_x", episodes=2, device="cpu", out=str(tmp_path), run_name="x")
   )
   assert all(row["success_rate"] is None for row in plain["ranking"])
-  headers = [line for line in capsys.readouterr().out.splitlines() if line.startswith("rank")]
-  assert headers == ["rank  skill  mean return    std  success", "rank  skill  mean return    std"]
+  printed = capsys.readouterr().out.splitlines()
+  headers = [line for line in printed if line.startswith("rank")]
+  assert headers == [
+    "rank  skill  mean return    std  success  hurdles_cleared",
+    "rank  skill  mean return    std  hurdles_cleared",
+  ]
+  assert "   3      3       30.500   0.71     0.00             2.00" in printed
 
 
 def test_an_imitation_reports_the_distances_to_its_experts_path_and_end(bundle, tmp_path):

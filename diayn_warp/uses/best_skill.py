@@ -1,4 +1,5 @@
-"""Best skill for a task: roll out every skill in parallel worlds and rank them by task return."""
+"""Best skill for a task: roll out every skill in parallel worlds and rank them by task return
+(with the task's own measures beside it: hurdles cleared, waypoints reached)."""
 
 from __future__ import annotations
 
@@ -50,8 +51,20 @@ def best_skill(cfg: BestSkillConfig, path: pathlib.Path | None = None) -> dict:
   order = torch.argsort(mean, descending=True).tolist()
   # A success rate only where the task has a goal to meet (a v5 reward or +x velocity has none).
   success = (lambda z: float(result.success[world_skill == z].float().mean())) if task.has_success else (lambda z: None)
+  # The task's own measures at each episode's end (hurdles cleared, waypoints reached), per skill.
+  measures = {
+    name: torch.zeros(k, device=env.torch_device).index_add_(0, world_skill, value.float()) / cfg.episodes
+    for name, value in result.metrics.items()
+  }
   rows = [
-    {"rank": i + 1, "skill": z, "mean_return": float(mean[z]), "std_return": float(std[z]), "success_rate": success(z)}
+    {
+      "rank": i + 1,
+      "skill": z,
+      "mean_return": float(mean[z]),
+      "std_return": float(std[z]),
+      "success_rate": success(z),
+      "measures": {name: float(per[z]) for name, per in measures.items()},
+    }
     for i, z in enumerate(order)
   ]
   report = {
@@ -65,9 +78,12 @@ def best_skill(cfg: BestSkillConfig, path: pathlib.Path | None = None) -> dict:
   }
   write_text(path, json.dumps(report, indent=2))
   print(f"task {cfg.task} on {env_name}: {k} skills x {cfg.episodes} episodes of {steps} steps")
-  print("rank  skill  mean return    std" + ("  success" if task.has_success else ""))
+  print(
+    "rank  skill  mean return    std" + ("  success" if task.has_success else "") + "".join(f"  {n}" for n in measures)
+  )
   for row in rows[: min(k, 10)]:
     line = f"{row['rank']:>4}  {row['skill']:>5}  {row['mean_return']:>11.3f}  {row['std_return']:>5.2f}"
-    print(line + (f"  {row['success_rate']:>7.2f}" if task.has_success else ""))
+    line += f"  {row['success_rate']:>7.2f}" if task.has_success else ""
+    print(line + "".join(f"  {value:>{len(name)}.2f}" for name, value in row["measures"].items()))
   print(f"best skill: {order[0]}; ranking written to {path}")
   return report
