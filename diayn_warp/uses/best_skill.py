@@ -45,25 +45,27 @@ def best_skill(cfg: BestSkillConfig, path: pathlib.Path | None = None) -> dict:
   result = rollout(
     env, skills, world_skill, task, steps, cfg.seed, progress="rolling out every skill" if cfg.progress else None
   )
-  per_skill = torch.zeros(k, cfg.episodes, device=env.torch_device)
-  per_skill[world_skill, torch.arange(k * cfg.episodes, device=env.torch_device) // k] = result.returns
+
+  def by_skill(values: torch.Tensor) -> torch.Tensor:
+    """[k, episodes] of per-world values: world w runs skill w % k in its episode w // k."""
+    return values.float().view(cfg.episodes, k).T
+
+  per_skill = by_skill(result.returns)
   mean, std = per_skill.mean(1), per_skill.std(1) if cfg.episodes > 1 else torch.zeros(k, device=env.torch_device)
   order = torch.argsort(mean, descending=True).tolist()
+  mean, std = mean.tolist(), std.tolist()  # to the host once, not a read per skill
   # A success rate only where the task has a goal to meet (a v5 reward or +x velocity has none).
-  success = (lambda z: float(result.success[world_skill == z].float().mean())) if task.has_success else (lambda z: None)
+  success = by_skill(result.success).mean(1).tolist() if task.has_success else [None] * k
   # The task's own measures at each episode's end (hurdles cleared, waypoints reached), per skill.
-  measures = {
-    name: torch.zeros(k, device=env.torch_device).index_add_(0, world_skill, value.float()) / cfg.episodes
-    for name, value in result.metrics.items()
-  }
+  measures = {name: by_skill(value).mean(1).tolist() for name, value in result.metrics.items()}
   rows = [
     {
       "rank": i + 1,
       "skill": z,
-      "mean_return": float(mean[z]),
-      "std_return": float(std[z]),
-      "success_rate": success(z),
-      "measures": {name: float(per[z]) for name, per in measures.items()},
+      "mean_return": mean[z],
+      "std_return": std[z],
+      "success_rate": success[z],
+      "measures": {name: per[z] for name, per in measures.items()},
     }
     for i, z in enumerate(order)
   ]
