@@ -96,6 +96,7 @@ def test_evaluation_scores_each_worlds_first_episode_only():
   evaluator.env.step = recorded_step
   result = evaluator.run()
   assert len(xy) == 3  # every world's episode ended at step 3: the rollout stops there
+  assert result["eval/per_skill_episode_steps"] == [3.0, 3.0, 3.0]
   assert torch.allclose(torch.tensor(result["eval/per_skill_end_xy"]), xy[2], atol=1e-6)
   assert result["eval/per_skill_x_velocity"] == pytest.approx(torch.stack(velocity).mean(0).tolist())
   assert result["eval/per_skill_end_distance"] == pytest.approx((xy[2] - start[0]).norm(dim=1).tolist(), abs=1e-6)
@@ -116,6 +117,7 @@ def test_evaluation_scores_each_worlds_first_episode_only():
   assert result["eval/per_skill_end_distance"][0] == pytest.approx(float((xy[0][0] - start[-1][0]).norm()), abs=1e-6)
   assert result["eval/per_skill_x_velocity"][0] == pytest.approx(float(velocity[0][0]))
   assert result["eval/per_skill_x_velocity"][1:] == pytest.approx(torch.stack(velocity).mean(0)[1:].tolist())
+  assert result["eval/per_skill_episode_steps"] == [1.0, 3.0, 3.0]
 
 
 def test_an_evaluation_that_checks_for_finished_worlds_less_often_gives_the_same_figures(monkeypatch):

@@ -7,9 +7,9 @@ for a discriminator on next_state, s (the state before it) for one on state:
 accuracy (raw and normalized), the I(S;Z) lower bound E[log q(z|s) - log p(z)], per-skill
 accuracy, the effective number of skills exp(H(argmax_z q)) (how evenly the discriminator's
 guesses spread over the skills: K when even, right or wrong; accuracy tells which), x-y coverage
-(1 m cells), and per skill mean x-velocity, end position and end distance from the start, with
-what shows movement (movement_metrics). A diverged world's step (its features zeros, its x-y a
-placeholder) counts in none of them.
+(1 m cells), and per skill mean x-velocity, end position, end distance from the start and first
+episode length, with what shows movement (movement_metrics). A diverged world's step (its features
+zeros, its x-y a placeholder) counts in none of them.
 """
 
 from __future__ import annotations
@@ -162,5 +162,8 @@ class Evaluator:
       "eval/coverage_cells": int(cells),
       "eval/per_skill_accuracy": skill_means(per_world_acc, z, k).tolist(),
       "eval/per_skill_end_xy": skill_means(end, z, k).tolist(),
+      # Steps of each skill's first episode: a skill that ends its episode early (an ant that jumps
+      # out of its healthy range) is told apart by few states and goes nowhere.
+      "eval/per_skill_episode_steps": skill_means(count, z, k).tolist(),
       **movement_metrics(start, end, x_velocity / count.clamp_min(1), z, k, self.moving),
     }
