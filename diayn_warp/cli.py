@@ -191,7 +191,7 @@ def _main(argv: list[str] | None) -> int:
       config = parse(commands, args, **how, default=start)
       given = config.differences(start)  # what the command line changes, which the resume may refuse
     elif (start := _preset_start(config)) is not None:  # again over the preset's settings: flags given win
-      config = parse(commands, args, **how, default=start)
+      config = parse(commands, args, **how, default=start).over_preset(start)
   except ParseError as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2

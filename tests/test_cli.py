@@ -755,14 +755,38 @@ def test_the_locomotion_preset_is_what_the_other_flags_are_read_over(capsys, mon
   assert main(["train", "--env", "half_cheetah", "--preset", "locomotion"]) == 0
   cfg = seen[-1]
   settings = LOCOMOTION["half_cheetah"]
-  assert (cfg.worlds, cfg.updates_per_iteration, cfg.batch_size) == (1024, 8, 8192)
+  assert (cfg.worlds, cfg.updates_per_iteration, cfg.batch_size, cfg.buffer_size) == (4096, 32, 8192, 4_000_000)
   assert (cfg.compile_update, cfg.bf16, cfg.cublaslt, cfg.sac.autotune_alpha, cfg.sac.critic_layer_norm) == (True,) * 5
   assert (cfg.disc.input, cfg.disc.indices) == (settings["disc.input"], settings["disc.indices"]) == ("indices", (8,))
-  assert (cfg.disc.noise, cfg.disc.noise_decay) == (0.6, (6_000_000, 12_000_000))  # the noisy channel, closing
+  assert (cfg.disc.noise, cfg.disc.noise_decay) == (0.6, (10_000_000, 16_000_000))  # the noisy channel, closing
   assert (
-    main(["train", "--env", "half_cheetah", "--preset", "locomotion", "--worlds", "4096", "--no-compile-update"]) == 0
+    main(["train", "--env", "half_cheetah", "--preset", "locomotion", "--worlds", "1024", "--no-compile-update"]) == 0
   )
-  assert (seen[-1].worlds, seen[-1].compile_update, seen[-1].bf16) == (4096, False, True)
+  assert (seen[-1].worlds, seen[-1].compile_update, seen[-1].bf16) == (1024, False, True)
+  # Another discriminator input drops the preset's indices and its channel (they are in the x-velocity's
+  # units); a noise given beside it stays.
+  assert main(["train", "--env", "half_cheetah", "--preset", "locomotion", "--disc.input", "obs"]) == 0
+  assert (seen[-1].disc.input, seen[-1].disc.indices, seen[-1].disc.noise, seen[-1].disc.noise_decay) == (
+    "obs",
+    (),
+    0.0,
+    None,
+  )
+  assert seen[-1].sac.critic_layer_norm and seen[-1].worlds == 4096  # the rest of the preset stays
+  argv = ["train", "--env", "half_cheetah", "--preset", "locomotion", "--disc.input", "xy", "--disc.noise", "2.5"]
+  assert main(argv) == 0
+  assert (seen[-1].disc.input, seen[-1].disc.indices, seen[-1].disc.noise, seen[-1].disc.noise_decay) == (
+    "xy",
+    (),
+    2.5,
+    None,
+  )
+  assert main(["train", "--env", "ant", "--preset", "locomotion", "--disc.indices", "13"]) == 0
+  assert (seen[-1].disc.indices, seen[-1].disc.noise, seen[-1].disc.noise_decay) == (
+    (13,),
+    0.2,
+    (25_000_000, 40_000_000),
+  )
   assert main(["train", "--env", "half_cheetah"]) == 0
   assert (seen[-1].preset, seen[-1].worlds, seen[-1].compile_update, seen[-1].disc.input) == (
     "none",
@@ -774,10 +798,11 @@ def test_the_locomotion_preset_is_what_the_other_flags_are_read_over(capsys, mon
   assert main(["train", "--env", "ant", "--preset", "locomotion"]) == 0
   assert (seen[-1].skills, seen[-1].worlds, seen[-1].disc.indices, seen[-1].sac.critic_layer_norm) == (
     10,
-    1024,
+    4096,
     (13, 14),
     True,
   )
+  assert (seen[-1].disc.noise, seen[-1].checkpoint_interval) == (0.2, 20_000_000)
   capsys.readouterr()
   assert main(["train", "--env", "hopper", "--preset", "locomotion"]) == 2
   assert capsys.readouterr().err.strip() == (

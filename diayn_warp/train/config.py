@@ -21,12 +21,15 @@ _PRESETS = {
   "cuda": dict(worlds=4096, batch_size=4096, updates_per_iteration=1, learning_starts=100_000, buffer_size=1_000_000),
 }
 _POINT_NAV = dict(skills=6, steps=20_000, log_interval=4_000)
-# --preset locomotion: the locomotion study's arms whose skills moved most (docs/results.md, "Skills
-# that move": hc-vx-ln-z0.6-d, ant-vxy-ln). Top-level fields, then "sac." / "disc." ones.
+# --preset locomotion: the locomotion study's settings whose skills moved most (docs/results.md, "Skills
+# that move": hc-vx-ln-z0.6-d and ant-vxy-ln through the noisy channel, at 4096 worlds x 32 updates,
+# the same update-to-data ratio as 1024 x 8 and about 1.5x the updates/s). Top-level fields, then
+# "sac." / "disc." ones.
 _FAST_LN = {
-  "worlds": 1024,
-  "updates_per_iteration": 8,
+  "worlds": 4096,
+  "updates_per_iteration": 32,
   "batch_size": 8192,
+  "buffer_size": 4_000_000,  # ~1000 steps of each world, as 1M rows held at 1024 worlds (episodes run in step)
   "compile_update": True,
   "bf16": True,
   "cublaslt": True,
@@ -34,11 +37,16 @@ _FAST_LN = {
   "sac.critic_layer_norm": True,
 }
 LOCOMOTION = {
-  # qvel[0], the root's x-velocity, through a 0.6 m/s noisy channel that closes between 6 M and 12 M env steps
+  # qvel[0], the root's x-velocity, through a 0.6 m/s noisy channel that closes between 10 M and 16 M env steps
   "half_cheetah": {**_FAST_LN, "disc.input": "indices", "disc.indices": (8,),
-                   "disc.noise": 0.6, "disc.noise_decay": (6_000_000, 12_000_000)},
-  "ant": {**_FAST_LN, "skills": 10, "disc.input": "indices", "disc.indices": (13, 14)},  # qvel[0:2], x-y velocity
+                   "disc.noise": 0.6, "disc.noise_decay": (10_000_000, 16_000_000)},
+  # qvel[0:2], the x-y velocity, through 0.2 m/s closing between 25 M and 40 M; checkpoints of its
+  # 3.6 GB buffer every 20 M env steps
+  "ant": {**_FAST_LN, "skills": 10, "disc.input": "indices", "disc.indices": (13, 14),
+          "disc.noise": 0.2, "disc.noise_decay": (25_000_000, 40_000_000), "checkpoint_interval": 20_000_000},
 }  # fmt: skip
+# A preset's discriminator settings that are in its input's units: another --disc.input drops them.
+_PRESET_INPUT_SETTINGS = ("indices", "noise", "noise_decay")
 Preset = Literal["none", "locomotion"]
 PRESETS: tuple[str, ...] = get_args(Preset)
 
@@ -114,7 +122,7 @@ class TrainConfig:
   torch_threads: Annotated[int, Limit(low=1)] | None = None
   """torch's CPU threads on a CPU run (for the whole process); default: $DIAYN_WARP_TORCH_THREADS, else 1, beside Warp's single-threaded CPU kernels (docs/benchmarks.md). GPU runs keep torch's default."""
   preset: Preset = "none"
-  """Settings the other flags are read over: locomotion (half_cheetah or ant on CUDA: skills that move; 1024 worlds x 8 updates per collected batch, batch 8192, the compiled bf16 update, alpha tuned, LayerNorm critics, the discriminator on the root's x-velocity through a noisy channel that closes between 6 M and 12 M env steps (half_cheetah: --disc.noise 0.6 --disc.noise-decay 6000000 12000000) or on the x-y velocity (ant, 10 skills); docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
+  """Settings the other flags are read over: locomotion (half_cheetah or ant on CUDA: skills that move; 4096 worlds x 32 updates per collected batch, batch 8192, a 4M-row buffer, the compiled bf16 update, alpha tuned, LayerNorm critics, and the discriminator on the root's velocity through a noisy channel that closes: half_cheetah the x-velocity, --disc.noise 0.6 --disc.noise-decay 10000000 16000000; ant (10 skills) the x-y velocity, --disc.noise 0.2 --disc.noise-decay 25000000 40000000; another --disc.input drops these three; docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 
@@ -132,6 +140,18 @@ class TrainConfig:
       group, _, name = key.rpartition(".")
       setattr(getattr(cfg, group) if group else cfg, name, value)
     return cfg
+
+  def over_preset(self, start: TrainConfig) -> TrainConfig:
+    """This command line's config, read over `start` (preset_start's): where it picks another
+    --disc.input than the preset's, the preset's settings for its own input (indices, noise and its
+    decay, all in that input's units) give way to the defaults unless the command line sets them too."""
+    given = self.differences(start)
+    if "disc.input" not in given:
+      return self
+    plain = DiscriminatorConfig()
+    kept = {name: getattr(self.disc, name) for name in _PRESET_INPUT_SETTINGS if f"disc.{name}" in given}
+    defaults = {name: getattr(plain, name) for name in _PRESET_INPUT_SETTINGS}
+    return dataclasses.replace(self, disc=dataclasses.replace(self.disc, **{**defaults, **kept}))
 
   def resolved(self) -> TrainConfig:
     """A copy with every default filled in for this env and device, validated."""
