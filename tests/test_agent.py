@@ -230,11 +230,28 @@ def test_disc_noise_decay_holds_then_falls_linearly_to_zero_on_the_device():
   assert torch.equal(agent.perturb(batch["next_feat"]), batch["next_feat"])  # std 0: clean features
 
 
+def test_disc_noise_final_is_where_the_decay_ends_and_stays():
+  """--disc.noise-final F: the decay falls linearly from --disc.noise to F and holds F, so the
+  features stay noisy (the channel never closes) where with F = 0 they would be clean."""
+  agent = small_agent(disc={"noise": 0.4, "noise_decay": (1000, 3000), "noise_final": 0.1})
+  seen = []
+  for steps in (0, 1000, 2000, 3000, 9000):
+    agent.set_disc_noise(steps)
+    seen.append(round(agent.disc_noise.item(), 6))
+  assert seen == [0.4, 0.4, 0.25, 0.1, 0.1]
+  batch, _ = small_agent_batch(5)
+  torch.manual_seed(0)
+  spread = (agent.perturb(batch["next_feat"]) - batch["next_feat"]).std().item()
+  assert 0.08 < spread < 0.12  # std 0.1 estimated from the batch's 32 x 4 entries
+
+
 @pytest.mark.parametrize(
   "fields, message",
   [
     ({"noise": 0.3, "noise_decay": (5, 2)}, "START END with 0 <= START <= END"),
     ({"noise": 0.0, "noise_decay": (0, 10)}, "pass --disc.noise STD > 0"),
+    ({"noise": 0.3, "noise_final": 0.1}, "--disc.noise-final is where --disc.noise-decay ends"),
+    ({"noise": 0.3, "noise_decay": (0, 10), "noise_final": 0.5}, r"must not exceed --disc.noise \(0.3\)"),
   ],
 )
 def test_disc_noise_decay_refuses_a_schedule_it_cannot_follow(fields, message):

@@ -81,7 +81,9 @@ class DiscriminatorConfig:
   noise: Annotated[float, Limit(low=0, finite=True)] = 0.0
   """Std of Gaussian noise added to the features in training, in their own units (m/s for a velocity): the discriminator and its reward see f(s') + noise, so skills closer than about this far apart are told apart poorly and the reward pushes them to spread (a noisy channel); train/ metrics are of the noisy features, eval/ ones and bundles of clean ones. 0: none."""
   noise_decay: tuple[int, int] | None = None
-  """Env steps START END over which --disc.noise falls linearly to 0 (held before START, off after END): the skills spread under the noise, then sharpen into ones the clean features tell apart; None: the noise stays."""
+  """Env steps START END over which --disc.noise falls linearly to --disc.noise-final (held before START, at that value after END): the skills spread under the noise, then sharpen into ones the clean features tell apart; None: the noise stays."""
+  noise_final: Annotated[float, Limit(low=0, finite=True)] = 0.0
+  """The std --disc.noise-decay ends at and holds, at most --disc.noise: above 0 the channel never closes, so skills that differ by less (ones that stay at the start) are not told apart and the reward keeps pushing them to move. 0: it closes."""
   normalize: bool = False
   """Standardize the features with running statistics of the batches it trains on: a feature of small spread (a centre of mass that has barely left the start) comes in at unit scale."""
   reward_at_collection: bool = False
@@ -111,6 +113,15 @@ class DiscriminatorConfig:
         raise ValueError(
           f"{flag('disc.noise_decay')} decays --disc.noise: pass --disc.noise STD > 0 too, or --disc.noise-decay None"
         )
+    if self.noise_final > 0 and self.noise_decay is None:
+      raise ValueError(
+        f"{flag('disc.noise_final')} is where {flag('disc.noise_decay')} ends: pass both, or drop {flag('disc.noise_final')}"
+      )
+    if self.noise_final > self.noise:
+      raise ValueError(
+        f"{flag('disc.noise_final')} ({self.noise_final:g}) must not exceed --disc.noise ({self.noise:g}): the decay "
+        "only lowers the std"
+      )
     check_limits(self, "disc.")
 
   def noise_at(self, env_steps: int) -> float:
@@ -118,7 +129,8 @@ class DiscriminatorConfig:
     if self.noise_decay is None or env_steps <= self.noise_decay[0]:
       return self.noise
     start, end = self.noise_decay
-    return self.noise * max(0.0, 1.0 - (env_steps - start) / max(end - start, 1))
+    left = max(0.0, 1.0 - (env_steps - start) / max(end - start, 1))
+    return self.noise_final + (self.noise - self.noise_final) * left
 
 
 def _widths(name: str, hidden: tuple[int, ...]) -> None:

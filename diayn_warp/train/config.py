@@ -46,7 +46,7 @@ LOCOMOTION = {
           "disc.noise": 0.2, "disc.noise_decay": (25_000_000, 40_000_000), "checkpoint_interval": 20_000_000},
 }  # fmt: skip
 # A preset's discriminator settings that are in its input's units: another --disc.input drops them.
-_PRESET_INPUT_SETTINGS = ("indices", "noise", "noise_decay")
+_PRESET_INPUT_SETTINGS = ("indices", "noise", "noise_decay", "noise_final")
 Preset = Literal["none", "locomotion"]
 PRESETS: tuple[str, ...] = get_args(Preset)
 
@@ -122,7 +122,7 @@ class TrainConfig:
   torch_threads: Annotated[int, Limit(low=1)] | None = None
   """torch's CPU threads on a CPU run (for the whole process); default: $DIAYN_WARP_TORCH_THREADS, else 1, beside Warp's single-threaded CPU kernels (docs/benchmarks.md). GPU runs keep torch's default."""
   preset: Preset = "none"
-  """Settings the other flags are read over: locomotion (half_cheetah or ant on CUDA: skills that move; 4096 worlds x 32 updates per collected batch, batch 8192, a 4M-row buffer, the compiled bf16 update, alpha tuned, LayerNorm critics, and the discriminator on the root's velocity through a noisy channel that closes: half_cheetah the x-velocity, --disc.noise 0.6 --disc.noise-decay 10000000 16000000; ant (10 skills) the x-y velocity, --disc.noise 0.2 --disc.noise-decay 25000000 40000000; another --disc.input drops these three; docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
+  """Settings the other flags are read over: locomotion (half_cheetah or ant on CUDA: skills that move; 4096 worlds x 32 updates per collected batch, batch 8192, a 4M-row buffer, the compiled bf16 update, alpha tuned, LayerNorm critics, and the discriminator on the root's velocity through a noisy channel that closes: half_cheetah the x-velocity, --disc.noise 0.6 --disc.noise-decay 10000000 16000000; ant (10 skills) the x-y velocity, --disc.noise 0.2 --disc.noise-decay 25000000 40000000; another --disc.input drops these; docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 
