@@ -29,7 +29,7 @@ _FAST_LN = {
   "worlds": 4096,
   "updates_per_iteration": 32,
   "batch_size": 8192,
-  "buffer_size": 4_000_000,  # ~1000 steps of each world, as 1M rows held at 1024 worlds (episodes run in step)
+  "buffer_size": 4_000_000,  # ~1000 steps of each world, as 1M rows at 1024 (the worlds' episodes run in step)
   "compile_update": True,
   "bf16": True,
   "cublaslt": True,
