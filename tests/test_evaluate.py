@@ -24,7 +24,9 @@ def test_evaluation_scores_the_states_training_scores(on):
 
   disc = DiscriminatorConfig(hidden=(16, 16), on=on)
   env, agent = _point_nav_agent(disc)
-  evaluator = Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None, use_graph=False)
+  evaluator = Evaluator(
+    "point_nav", agent, 1, 5, "cpu", 7, dict(max_episode_steps=env.max_episode_steps), use_graph=False
+  )
   before, after, scored = [], [], []
   step = evaluator.env.step
 
@@ -50,7 +52,9 @@ def test_evaluation_leaves_out_a_diverged_worlds_step():
 
   disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
   env, agent = _point_nav_agent(disc)
-  evaluator = Evaluator("point_nav", agent, 1, 6, "cpu", 7, env.max_episode_steps, None, use_graph=False)
+  evaluator = Evaluator(
+    "point_nav", agent, 1, 6, "cpu", 7, dict(max_episode_steps=env.max_episode_steps), use_graph=False
+  )
   step, xy, velocity, diverge = evaluator.env.step, [], [], [False]
 
   def recorded_step(action):
@@ -83,7 +87,9 @@ def test_evaluation_scores_each_worlds_first_episode_only():
 
   disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
   env, agent = _point_nav_agent(disc)
-  evaluator = Evaluator("point_nav", agent, 1, 8, "cpu", 7, 3, None, use_graph=False)  # episodes of 3 steps
+  evaluator = Evaluator(
+    "point_nav", agent, 1, 8, "cpu", 7, dict(max_episode_steps=3), use_graph=False
+  )  # episodes of 3 steps
   step, xy, velocity, start = evaluator.env.step, [], [], []
 
   def recorded_step(action):
@@ -131,7 +137,7 @@ def test_an_evaluation_that_checks_for_finished_worlds_less_often_gives_the_same
   results, steps = [], []
   for interval in (1, 64):
     monkeypatch.setattr(evaluate, "done_check_interval", lambda env, interval=interval: interval)
-    evaluator = evaluate.Evaluator("point_nav", agent, 2, 8, "cpu", 7, 3, None, use_graph=False)
+    evaluator = evaluate.Evaluator("point_nav", agent, 2, 8, "cpu", 7, dict(max_episode_steps=3), use_graph=False)
     step, count = evaluator.env.step, [0]
 
     def counted(action, step=step, count=count):
@@ -161,7 +167,9 @@ def test_evaluation_metrics_of_a_discriminator_that_always_guesses_skill_0():
   disc = DiscriminatorConfig(hidden=(16, 16), input="xy")
   env, agent = _point_nav_agent(disc)
   agent.discriminator = Fixed()
-  result = Evaluator("point_nav", agent, 1, 4, "cpu", 7, env.max_episode_steps, None, use_graph=False).run()
+  result = Evaluator(
+    "point_nav", agent, 1, 4, "cpu", 7, dict(max_episode_steps=env.max_episode_steps), use_graph=False
+  ).run()
   assert result["eval/accuracy"] == pytest.approx(1 / 3)
   assert result["eval/accuracy_normalized"] == pytest.approx(0.0, abs=1e-6)
   assert result["eval/per_skill_accuracy"] == pytest.approx([1.0, 0.0, 0.0])
@@ -180,7 +188,7 @@ def test_evaluation_launches_its_kernels_on_its_envs_device(unscoped_warp_launch
 
   disc = DiscriminatorConfig(hidden=(16, 16))
   env, agent = _point_nav_agent(disc)
-  evaluator = Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None)
+  evaluator = Evaluator("point_nav", agent, 1, 5, "cpu", 7, dict(max_episode_steps=env.max_episode_steps))
   assert evaluator.run()["eval/coverage_cells"] >= 1
   assert unscoped_warp_launches == []
 
@@ -258,4 +266,26 @@ def test_each_env_declares_when_its_skills_move():
   assert runs.describe() == "|mean x-velocity| >= 1 m/s" and roams.describe() == "end distance >= 2 m"
   disc = DiscriminatorConfig(hidden=(16, 16))
   env, agent = _point_nav_agent(disc)
-  assert Evaluator("point_nav", agent, 1, 5, "cpu", 7, env.max_episode_steps, None, use_graph=False).moving == roams
+  assert (
+    Evaluator("point_nav", agent, 1, 5, "cpu", 7, dict(max_episode_steps=env.max_episode_steps), use_graph=False).moving
+    == roams
+  )
+
+
+def test_terminate_when_unhealthy_reaches_the_training_and_the_evaluation_env(tmp_path):
+  """With --terminate-when-unhealthy False, hoppers falling under random actions run on: 120 steps of
+  4 worlds store no terminal transition though most steps are unhealthy (no healthy reward), and the
+  evaluation env follows the training env's setting."""
+  from diayn_warp.train import Runner
+  from tests.run_configs import small_run_config, tiny_disc
+
+  kw = dict(env="hopper", worlds=4, skills=2, steps=480, learning_starts=480, sac=tiny_sac(), disc=tiny_disc())
+  assert Runner(small_run_config(tmp_path, run_name="on", **kw)).evaluator.env.terminate_when_unhealthy
+  runner = Runner(small_run_config(tmp_path, run_name="off", terminate_when_unhealthy=False, **kw))
+  assert not runner.env.terminate_when_unhealthy and not runner.evaluator.env.terminate_when_unhealthy
+  unhealthy = 0
+  for _ in range(120):
+    runner.collect()
+    unhealthy += int((runner.env.reward_terms["healthy"] == 0).sum())
+  assert runner.replay.size == 480 and float(runner.replay.storage["terminated"][:480].sum()) == 0.0
+  assert unhealthy > 240

@@ -461,6 +461,21 @@ def test_an_unstable_world_is_cut_off_without_reward_even_where_it_would_termina
   assert not point.unstable.any()
 
 
+def test_terminate_when_unhealthy_off_runs_a_fallen_world_on_without_its_healthy_reward():
+  """A hopper dropped below its 0.7 m healthy height ends its episode by default (Gymnasium v5); with
+  terminate_when_unhealthy=False it runs on, unhealthy, earning no healthy reward, while the standing
+  world earns its 1.0 either way."""
+  for terminate, ended in ((None, True), (False, False)):
+    env = BatchedEnv(name="hopper", num_worlds=2, device="cpu", seed=1, terminate_when_unhealthy=terminate)
+    assert env.terminate_when_unhealthy is ended and env.describe()["terminate_when_unhealthy"] is ended
+    env.step(torch.zeros(2, 3))
+    env.qpos[1, 1] = 0.3
+    env.step(torch.zeros(2, 3))
+    assert env.terminated.tolist() == [False, ended] and not env.truncated.any()
+    assert env.episode_step.tolist() == [2, 0 if ended else 2]
+    assert env.reward_terms["healthy"].tolist() == [1.0, 0.0]
+
+
 def test_unfinished_worlds_observe_their_terminal_state_and_reset_clears_the_step_flags():
   """A world that did not finish starts its next step where this one ended: obs is final_obs and com_xy
   is final_com_xy (half_cheetah's com is its mass centre, not qpos), even on steps where another world

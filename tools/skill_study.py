@@ -25,6 +25,7 @@ SETTINGS = (
   "batch_size",
   "max_episode_steps",
   "include_xy",
+  "terminate_when_unhealthy",
   "seed",
   "bf16",
   "compile_update",

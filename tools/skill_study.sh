@@ -55,6 +55,8 @@ declare -A ARMS=(
   # (run at the preset's arrangement: WORLDS=4096 UTD=32 EXTRA="--batch-size 8192 --buffer-size 4000000")
   [hc-vx-ln-z0.6-d-f0.15]="${HC[*]} --disc.input indices --disc.indices 8 --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 0.6 --disc.noise-decay 10000000 16000000 --disc.noise-final 0.15"
   [ant-vxy-ln-z0.2-d-f0.05]="${ANT[*]} --disc.input indices --disc.indices 13 14 --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 0.2 --disc.noise-decay 25000000 40000000 --disc.noise-final 0.05"
+  # ... held at 0.1 m/s (5 m in a 50 s episode), and episodes that never end early: a skill can't fall to escape
+  [ant-vxy-ln-z0.2-d-f0.1-nt]="${ANT[*]} --disc.input indices --disc.indices 13 14 --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 0.2 --disc.noise-decay 25000000 40000000 --disc.noise-final 0.1 --terminate-when-unhealthy False"
   # the x-y centre of mass (DIAYN+prior) through a noisy channel, in metres
   [ant-xy-ln-z1]="${ANT[*]} --disc.input xy --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 1.0"
   [ant-xy-ln-z2-d]="${ANT[*]} --disc.input xy --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 2.0 --disc.noise-decay 10000000 25000000"

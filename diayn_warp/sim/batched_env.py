@@ -53,6 +53,10 @@ class BatchedEnv:
     self.max_episode_steps = config.max_episode_steps or self.spec.max_episode_steps
     include_xy = self.spec.include_xy_default if config.include_xy is None else config.include_xy
     self.include_xy = include_xy
+    health = self.spec.health
+    if config.terminate_when_unhealthy is not None:
+      health = dataclasses.replace(health, terminate_when_unhealthy=config.terminate_when_unhealthy)
+    self.terminate_when_unhealthy = health.terminate_when_unhealthy
     self.nconmax = config.nconmax or self.spec.nconmax
     self.njmax = config.njmax or self.spec.njmax
 
@@ -73,7 +77,7 @@ class BatchedEnv:
     self.act_dim = self.nu
 
     # The env's constant parameters, one struct that the evaluate, reset and after-reset kernels take.
-    self._params = kernels.env_params(self.spec, self.dt, self.max_episode_steps)
+    self._params = kernels.env_params(self.spec, self.dt, self.max_episode_steps, health)
 
     self._wp_device = wp.get_device(self.device)
     self.torch_device = torch.device(self.device)
@@ -505,6 +509,7 @@ class BatchedEnv:
       "control_dt": self.dt,
       "max_episode_steps": self.max_episode_steps,
       "include_xy": self.include_xy,
+      "terminate_when_unhealthy": self.terminate_when_unhealthy,
       "obs_names": list(self.obs_names),
       "obs_clip": [c if math.isfinite(c) else None for c in self.obs_clip],  # JSON has no inf
       "action_names": [

@@ -26,6 +26,8 @@ class EnvConfig:
   """Time limit in env steps; default: the env's (1000 for the Gymnasium envs, as in v5)."""
   include_xy: bool | None = None
   """Keep the x (and y) position in the observation; default: the env's (off, as in v5)."""
+  terminate_when_unhealthy: bool | None = None
+  """End a world's episode when it leaves the env's healthy range (Gymnasium v5's rule); default: the env's (on for hopper, walker2d, ant and humanoid). Off, an unhealthy world runs on to the time limit, without the healthy reward."""
   nconmax: int | None = None
   """Contacts allocated per world; default: the env's."""
   njmax: int | None = None

@@ -13,7 +13,7 @@ import math
 import warp as wp
 
 # ObsSource and PositionSource are IntEnums: the kernels compare against their members directly.
-from diayn_warp.sim.types import EnvSpec, NoiseKind, ObsSource, PositionSource
+from diayn_warp.sim.types import EnvSpec, HealthSpec, NoiseKind, ObsSource, PositionSource
 
 # No kernel here is differentiated: skip generating adjoint code (as mujoco_warp does), a shorter build.
 wp.set_module_options({"enable_backward": False})
@@ -71,9 +71,10 @@ def _finite_range(bounds: tuple[float, float]) -> tuple[float, float]:
   return lo, hi
 
 
-def env_params(spec: EnvSpec, dt: float, max_episode_steps: int) -> EnvParams:
-  """The EnvParams of one env: `spec`'s numbers, its control `dt` and its time limit."""
-  h, r = spec.health, spec.reward
+def env_params(spec: EnvSpec, dt: float, max_episode_steps: int, health: HealthSpec | None = None) -> EnvParams:
+  """The EnvParams of one env: `spec`'s numbers (with `health` for its health rules, where given),
+  its control `dt` and its time limit."""
+  h, r = health or spec.health, spec.reward
   p = EnvParams()
   p.dt = dt
   p.max_episode_steps = max_episode_steps

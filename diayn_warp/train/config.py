@@ -79,6 +79,8 @@ class TrainConfig:
   """Episode time limit in env steps; default: the env's (v5: 1000; point_nav: 100)."""
   include_xy: bool | None = None
   """Keep x-y positions in the observation; default: the env's (v5 excludes them)."""
+  terminate_when_unhealthy: bool | None = None
+  """End an episode when the body leaves the env's healthy range (Gymnasium v5's rule), in training and evaluation; default: the env's (on for hopper, walker2d, ant, humanoid). Off (--terminate-when-unhealthy False), an episode always runs to its time limit: a skill can't end its episode to escape a low reward."""
   batch_size: Annotated[int, Limit(low=1)] | None = None
   """Replayed rows per gradient update; default: 4096 on CUDA, 256 on CPU."""
   updates_per_iteration: Annotated[int, Limit(low=0)] | None = None
@@ -152,6 +154,14 @@ class TrainConfig:
     kept = {name: getattr(self.disc, name) for name in _PRESET_INPUT_SETTINGS if f"disc.{name}" in given}
     defaults = {name: getattr(plain, name) for name in _PRESET_INPUT_SETTINGS}
     return dataclasses.replace(self, disc=dataclasses.replace(self.disc, **{**defaults, **kept}))
+
+  def episode_options(self) -> dict:
+    """The BatchedEnv settings that shape an episode, shared by the training and evaluation envs."""
+    return dict(
+      max_episode_steps=self.max_episode_steps,
+      include_xy=self.include_xy,
+      terminate_when_unhealthy=self.terminate_when_unhealthy,
+    )
 
   def resolved(self) -> TrainConfig:
     """A copy with every default filled in for this env and device, validated."""

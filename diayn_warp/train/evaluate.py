@@ -76,6 +76,9 @@ def movement_metrics(
 
 
 class Evaluator:
+  """Fresh deterministic rollouts of every skill on an env of its own; `episode` holds the settings
+  that shape its episodes (TrainConfig.episode_options(): the training env's)."""
+
   def __init__(
     self,
     env_name: str,
@@ -84,8 +87,7 @@ class Evaluator:
     steps: int,
     device: str,
     seed: int,
-    max_episode_steps: int,
-    include_xy: bool | None,
+    episode: dict,
     use_graph: bool = True,
   ):
     self.agent = agent
@@ -98,9 +100,8 @@ class Evaluator:
       num_worlds=n,
       device=device,
       seed=seed,
-      max_episode_steps=max_episode_steps,
-      include_xy=include_xy,
       use_graph=use_graph,
+      **episode,
     )
     self.moving = self.env.spec.moving
     self.skills = SkillSampler(self.env, self.num_skills, seed)

@@ -122,9 +122,7 @@ class Runner(RunCheckpoints):
     np.random.seed(ranks.seed(cfg.seed))
     if ranks.spread and cfg.sac.normalize_obs:  # each process would follow the statistics of its own worlds
       raise ValueError("--sac.normalize-obs keeps its statistics in one process: drop it under torchrun")
-    env_kwargs = dict(
-      name=cfg.env, device=cfg.device, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps, include_xy=cfg.include_xy
-    )
+    env_kwargs = dict(name=cfg.env, device=cfg.device, seed=cfg.seed, **cfg.episode_options())
     first_world = ranks.first_world(cfg.worlds)  # this rank's worlds' streams among the run's
     # A one-world env sizes a world and the features: the run's parts are checked against the free
     # memory before thousands of worlds are allocated (or the out-of-memory killer ends the run).
@@ -163,8 +161,7 @@ class Runner(RunCheckpoints):
         cfg.eval_steps,
         cfg.device,
         offset_seed(cfg.seed, 7919),
-        cfg.max_episode_steps,
-        cfg.include_xy,
+        cfg.episode_options(),
         cfg.env_graph,
       )
     self.action_low = torch.as_tensor(env.action_low, device=env.torch_device)
