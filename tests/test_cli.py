@@ -758,7 +758,7 @@ def test_the_locomotion_preset_is_what_the_other_flags_are_read_over(capsys, mon
   assert (cfg.worlds, cfg.updates_per_iteration, cfg.batch_size, cfg.buffer_size) == (4096, 32, 8192, 4_000_000)
   assert (cfg.compile_update, cfg.bf16, cfg.cublaslt, cfg.sac.autotune_alpha, cfg.sac.critic_layer_norm) == (True,) * 5
   assert (cfg.disc.input, cfg.disc.indices) == (settings["disc.input"], settings["disc.indices"]) == ("indices", (8,))
-  assert (cfg.disc.noise, cfg.disc.noise_decay) == (0.6, (10_000_000, 16_000_000))  # the noisy channel, closing
+  assert (cfg.disc.noise, cfg.disc.noise_decay, cfg.disc.noise_final) == (0.6, (10_000_000, 16_000_000), 0.15)
   assert (
     main(["train", "--env", "half_cheetah", "--preset", "locomotion", "--worlds", "1024", "--no-compile-update"]) == 0
   )
@@ -766,12 +766,8 @@ def test_the_locomotion_preset_is_what_the_other_flags_are_read_over(capsys, mon
   # Another discriminator input drops the preset's indices and its channel (they are in the x-velocity's
   # units); a noise given beside it stays.
   assert main(["train", "--env", "half_cheetah", "--preset", "locomotion", "--disc.input", "obs"]) == 0
-  assert (seen[-1].disc.input, seen[-1].disc.indices, seen[-1].disc.noise, seen[-1].disc.noise_decay) == (
-    "obs",
-    (),
-    0.0,
-    None,
-  )
+  dropped = (seen[-1].disc.input, seen[-1].disc.indices, seen[-1].disc.noise, seen[-1].disc.noise_decay)
+  assert dropped == ("obs", (), 0.0, None) and seen[-1].disc.noise_final == 0.0
   assert seen[-1].sac.critic_layer_norm and seen[-1].worlds == 4096  # the rest of the preset stays
   argv = ["train", "--env", "half_cheetah", "--preset", "locomotion", "--disc.input", "xy", "--disc.noise", "2.5"]
   assert main(argv) == 0
@@ -781,6 +777,11 @@ def test_the_locomotion_preset_is_what_the_other_flags_are_read_over(capsys, mon
     2.5,
     None,
   )
+  # Dropping the decay drops the floor it ended at: the channel is then the fixed --disc.noise.
+  argv = ["train", "--env", "half_cheetah", "--preset", "locomotion", "--disc.noise-decay", "None"]
+  assert main([*argv, "--disc.noise", "0"]) == 0
+  assert (seen[-1].disc.noise, seen[-1].disc.noise_decay, seen[-1].disc.noise_final) == (0.0, None, 0.0)
+  assert main(argv) == 0 and (seen[-1].disc.noise, seen[-1].disc.noise_final) == (0.6, 0.0)
   assert main(["train", "--env", "ant", "--preset", "locomotion", "--disc.indices", "13"]) == 0
   assert (seen[-1].disc.indices, seen[-1].disc.noise, seen[-1].disc.noise_decay) == (
     (13,),

@@ -22,7 +22,7 @@ _PRESETS = {
 }
 _POINT_NAV = dict(skills=6, steps=20_000, log_interval=4_000)
 # --preset locomotion: the locomotion study's settings whose skills moved most (docs/results.md, "Skills
-# that move": hc-vx-ln-z0.6-d and ant-vxy-ln through the noisy channel, at 4096 worlds x 32 updates,
+# that move": hc-vx-ln-z0.6-d-f0.15 and ant-vxy-ln-z0.2-d through the noisy channel, at 4096 worlds x 32 updates,
 # the same update-to-data ratio as 1024 x 8 and about 1.5x the updates/s). Top-level fields, then
 # "sac." / "disc." ones.
 _FAST_LN = {
@@ -37,9 +37,10 @@ _FAST_LN = {
   "sac.critic_layer_norm": True,
 }
 LOCOMOTION = {
-  # qvel[0], the root's x-velocity, through a 0.6 m/s noisy channel that closes between 10 M and 16 M env steps
+  # qvel[0], the root's x-velocity, through a 0.6 m/s noisy channel that narrows to 0.15 m/s between
+  # 10 M and 16 M env steps (held open, it spreads the skills' speeds to a ladder past +6 m/s)
   "half_cheetah": {**_FAST_LN, "disc.input": "indices", "disc.indices": (8,),
-                   "disc.noise": 0.6, "disc.noise_decay": (10_000_000, 16_000_000)},
+                   "disc.noise": 0.6, "disc.noise_decay": (10_000_000, 16_000_000), "disc.noise_final": 0.15},
   # qvel[0:2], the x-y velocity, through 0.2 m/s closing between 25 M and 40 M; checkpoints of its
   # 3.6 GB buffer every 20 M env steps
   "ant": {**_FAST_LN, "skills": 10, "disc.input": "indices", "disc.indices": (13, 14),
@@ -124,7 +125,7 @@ class TrainConfig:
   torch_threads: Annotated[int, Limit(low=1)] | None = None
   """torch's CPU threads on a CPU run (for the whole process); default: $DIAYN_WARP_TORCH_THREADS, else 1, beside Warp's single-threaded CPU kernels (docs/benchmarks.md). GPU runs keep torch's default."""
   preset: Preset = "none"
-  """Settings the other flags are read over: locomotion (half_cheetah or ant on CUDA: skills that move; 4096 worlds x 32 updates per collected batch, batch 8192, a 4M-row buffer, the compiled bf16 update, alpha tuned, LayerNorm critics, and the discriminator on the root's velocity through a noisy channel that closes: half_cheetah the x-velocity, --disc.noise 0.6 --disc.noise-decay 10000000 16000000; ant (10 skills) the x-y velocity, --disc.noise 0.2 --disc.noise-decay 25000000 40000000; another --disc.input drops these; docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
+  """Settings the other flags are read over: locomotion (half_cheetah or ant on CUDA: skills that move; 4096 worlds x 32 updates per collected batch, batch 8192, a 4M-row buffer, the compiled bf16 update, alpha tuned, LayerNorm critics, and the discriminator on the root's velocity through a noisy channel: half_cheetah the x-velocity, --disc.noise 0.6 --disc.noise-decay 10000000 16000000 --disc.noise-final 0.15 (it narrows); ant (10 skills) the x-y velocity, --disc.noise 0.2 --disc.noise-decay 25000000 40000000 (it closes); another --disc.input drops these; docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 
@@ -146,9 +147,12 @@ class TrainConfig:
   def over_preset(self, start: TrainConfig) -> TrainConfig:
     """This command line's config, read over `start` (preset_start's): where it picks another
     --disc.input than the preset's, the preset's settings for its own input (indices, noise and its
-    decay, all in that input's units) give way to the defaults unless the command line sets them too."""
+    decay, all in that input's units) give way to the defaults unless the command line sets them too;
+    one that drops the decay (--disc.noise-decay None) drops the preset's floor, where the decay ended."""
     given = self.differences(start)
     if "disc.input" not in given:
+      if "disc.noise_decay" in given and self.disc.noise_decay is None and "disc.noise_final" not in given:
+        return dataclasses.replace(self, disc=dataclasses.replace(self.disc, noise_final=0.0))
       return self
     plain = DiscriminatorConfig()
     kept = {name: getattr(self.disc, name) for name in _PRESET_INPUT_SETTINGS if f"disc.{name}" in given}
