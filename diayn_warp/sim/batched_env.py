@@ -2,11 +2,12 @@
 
 One env step is: actions -> ctrl, frame_skip physics steps, (rne_postconstraint), our evaluation
 kernel, the terminal observation, a masked reset of finished worlds, the forward-pass stages the
-observation reads (only when a world was reset) and the observation the next step starts from.
-This whole body is captured once and replayed: as a CUDA graph on the GPU, and with Warp's CPU
-graph replay on the CPU, where launching ~100 kernels from Python per step used to cost 20-40x
-the replay (8 worlds: point_nav 7.9 -> 0.18 ms per step, ant 335 -> 15 ms; bitwise identical
-results). `use_graph=False` runs the same launches eagerly.
+observation reads (only when a world was reset) and the observation the next step starts from
+(those launches are step_launches.py's). This whole body is captured once and replayed: as a
+CUDA graph on the GPU, and with Warp's CPU graph replay on the CPU, where launching ~100 kernels
+from Python per step used to cost 20-40x the replay (8 worlds: point_nav 7.9 -> 0.18 ms per
+step, ant 335 -> 15 ms; bitwise identical results). `use_graph=False` runs the same launches
+eagerly.
 
 Tensors returned by the properties are views into device memory that the next step overwrites:
 clone what you keep.
@@ -30,6 +31,7 @@ from diayn_warp.sim.env_config import EnvConfig
 from diayn_warp.sim.inputs import as_actions, check_seed
 from diayn_warp.sim.obs_layout import observation_layout
 from diayn_warp.sim.registry import get_spec
+from diayn_warp.sim.step_launches import StepLaunches
 from diayn_warp.sim.streams import current_warp_stream
 from diayn_warp.sim.types import EnvSpec, ObsSource, SimulationOverflowError
 
@@ -39,7 +41,7 @@ _OVERFLOW_CONSTRAINTS = int(mjw.OverflowType.NEFC | mjw.OverflowType.NJMAX_NNZ)
 _OVERFLOW_CONTACTS = int(mjw.OverflowType.BROADPHASE | mjw.OverflowType.NARROWPHASE)
 
 
-class BatchedEnv:
+class BatchedEnv(StepLaunches):
   """N worlds of one registered env on one Warp device, with torch views of every output."""
 
   def __init__(self, config: EnvConfig | None = None, **overrides):
@@ -236,158 +238,6 @@ class BatchedEnv:
     """`body`'s launches captured on this env's stream and device, as a Warp graph."""
     return self._record_graph(body)
 
-  # ----------------------------------------------------------------------------- the step
-  def _physics(self) -> None:
-    for _ in range(self.spec.frame_skip):
-      mjw.step(self.model, self.data)
-    if self.spec.needs_cfrc_ext:
-      mjw.rne_postconstraint(self.model, self.data)
-
-  def _forward(self) -> None:
-    mjw.forward(self.model, self.data)
-
-  def _refresh(self) -> None:
-    """The forward-pass stages that observations and reference positions of reset worlds read.
-
-    Positions, body frames and centres of mass (kinematics, com_pos) and, when the observation
-    holds them, body velocities (com_vel). Collision, constraints and dynamics are not needed:
-    the next mjw.step recomputes them from qpos/qvel, and a reset world's cfrc_ext and
-    qfrc_actuator are zero (as after Gymnasium's reset, whose envs have motor actuators only).
-    """
-    mjw.kinematics(self.model, self.data)
-    mjw.com_pos(self.model, self.data)
-    if self._needs_cvel:
-      mjw.com_vel(self.model, self.data)
-
-  def _step_body(self) -> None:
-    m, d = self.model, self.data
-    wp.copy(d.ctrl, self._action)
-    self._physics()
-    self._any_done.zero_()
-    wp.launch(
-      kernels.evaluate_step,
-      self.num_worlds,
-      inputs=[
-        m.body_mass,
-        self.nbody,
-        self.nq,
-        self.nv,
-        self.nu,
-        self._params,
-        d.qpos,
-        d.qvel,
-        d.qacc,
-        d.xpos,
-        d.xipos,
-        d.cfrc_ext,
-        d.nacon,
-        d.ncollision,
-        d.nefc,
-        d.overflow,
-        self._action,
-        self._episode_step,
-      ],
-      outputs=[
-        self._rewards["total"],
-        self._rewards["forward"],
-        self._rewards["ctrl"],
-        self._rewards["contact"],
-        self._rewards["healthy"],
-        self._xy_velocity,
-        self._prev_xy,
-        self._com_xy,
-        self._final_com_xy,
-        self._terminated,
-        self._truncated,
-        self._unstable,
-        self._done,
-        self._episode_step,
-        self._any_done,
-        self._overflow_seen,
-        self._peak_counts,
-      ],
-    )
-    self._observe(self._final_obs, mask=None, zero_unstable=True)
-    self._reset_body(conditional=True)
-
-  def _reset_body(self, conditional: bool = False) -> None:
-    """Reset worlds flagged in self._done, refresh their forward quantities, observe them."""
-    m, d = self.model, self.data
-    wp.launch(
-      kernels.reset_worlds,
-      self.num_worlds,
-      inputs=[
-        m.qpos0,
-        self.nq,
-        self.nv,
-        self.nu,
-        self.na,
-        self.nbody,
-        self._params,
-        self._done,
-      ],
-      outputs=[
-        self._rng,
-        d.qpos,
-        d.qvel,
-        d.qacc,
-        d.qacc_warmstart,
-        d.qfrc_applied,
-        d.ctrl,
-        d.act,
-        d.act_dot,
-        d.xfrc_applied,
-        d.cfrc_ext,
-        d.qfrc_actuator,
-        d.time,
-        self._episode_step,
-      ],
-    )
-    if conditional and self._conditional_forward:
-      # Skip the refresh on steps where no world finished (a graph-side branch on CUDA).
-      wp.capture_if(self._any_done, on_true=self._refresh)
-    else:
-      self._refresh()
-    self._after_reset()
-    self._observe(self._obs, mask=self._done, fallback=self._final_obs if conditional else self._obs)
-
-  def _after_reset(self) -> None:
-    """Reference x-y positions of the worlds in self._done, from their fresh forward pass."""
-    m, d = self.model, self.data
-    wp.launch(
-      kernels.after_reset,
-      self.num_worlds,
-      inputs=[m.body_mass, self.nbody, self._params, d.qpos, d.xpos, d.xipos, self._done],
-      outputs=[self._prev_xy, self._com_xy],
-    )
-
-  def _observe(
-    self, out: wp.array, mask: wp.array | None, fallback: wp.array | None = None, zero_unstable: bool = False
-  ) -> None:
-    d = self.data
-    wp.launch(
-      kernels.observe,
-      (self.num_worlds, self.obs_dim),
-      inputs=[
-        self._obs_source,
-        self._obs_a,
-        self._obs_b,
-        self._obs_clip,
-        d.qpos,
-        d.qvel,
-        d.cfrc_ext,
-        d.cinert,
-        d.cvel,
-        d.qfrc_actuator,
-        mask is not None,
-        mask if mask is not None else self._done,
-        fallback if fallback is not None else out,
-        zero_unstable,
-        self._unstable,
-      ],
-      outputs=[out],
-    )
-
   # --------------------------------------------------------------------------- public API
   @property
   def conditional_forward(self) -> bool:
@@ -465,16 +315,6 @@ class BatchedEnv:
     for arr in (self._terminated, self._truncated, self._unstable, self._done):
       arr.zero_()
     self.synchronize()
-
-  def _seed_worlds(self, seed: int) -> None:
-    """Seed the noise streams of the worlds whose `done` flag is set (those about to reset)."""
-    wp.launch(
-      kernels.init_rng,
-      self.num_worlds,
-      inputs=[seed, self.config.first_world, self._done],
-      outputs=[self._rng],
-      device=self._wp_device,
-    )
 
   def set_state(self, qpos, qvel, qacc_warmstart=None) -> None:
     """Put every world in the given state (as Gymnasium's set_state) and observe it."""
