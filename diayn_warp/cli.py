@@ -185,13 +185,14 @@ def _main(argv: list[str] | None) -> int:
       description="Unsupervised skill discovery on MuJoCo-Warp.",
       groups={commands["train"]: {"performance": _PERFORMANCE}},
     )
-    config, given = parse(commands, args, **how), set()
+    config, given, preset_notes = parse(commands, args, **how), set(), []
     start = _resume_start(config)
     if start is not None:  # parsed again over the run's config: a flag not given keeps the run's value
       config = parse(commands, args, **how, default=start)
       given = config.differences(start)  # what the command line changes, which the resume may refuse
     elif (start := _preset_start(config)) is not None:  # again over the preset's settings: flags given win
       config = parse(commands, args, **how, default=start).over_preset(start)
+      preset_notes = config.preset_warnings(start)
   except ParseError as exc:
     print(f"diayn-warp: error: {exc}", file=sys.stderr)
     return 2
@@ -201,6 +202,8 @@ def _main(argv: list[str] | None) -> int:
 
   logging.basicConfig(level=logging.INFO, format="%(message)s")
   logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL's "No OpenGL_accelerate module" at import
+  for line in preset_notes:
+    logging.getLogger(__name__).warning(line)
   from diayn_warp.sim import quiet  # Warp's banner, module-load lines and no-driver notice stay off
   from diayn_warp.train.distributed import PeerFailed, Refused
   from skill_library import BundleError

@@ -743,6 +743,33 @@ sys.exit(main(["train", "--device", "cpu"]))
   assert (tmp_path / "bundle").read_text() == "b" and (tmp_path / "report").read_text() == "r"
 
 
+def test_moving_the_presets_worlds_alone_warns_of_the_update_to_data_ratio(caplog, monkeypatch):
+  """--preset locomotion --worlds 1024 keeps 32 updates per collected batch: one per 32 env steps
+  against the measured one per 128, said in one warning naming --updates-per-iteration 8; giving
+  the updates too, or leaving the worlds, warns of nothing."""
+  import logging
+
+  from diayn_warp import cli
+
+  monkeypatch.setattr(cli, "_dispatch", lambda config, given: None)
+  base = ["train", "--env", "half_cheetah", "--preset", "locomotion"]
+  for extra, expected in (
+    (
+      ["--worlds", "1024"],
+      [
+        "--worlds 1024 under --preset locomotion keeps its 32 updates per collected batch: one update per 32 env "
+        "steps, where the preset was measured at one per 128; --updates-per-iteration 8 keeps that ratio"
+      ],
+    ),
+    (["--worlds", "1024", "--updates-per-iteration", "8"], []),
+    ([], []),
+  ):
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="diayn_warp.cli"):
+      assert main([*base, *extra]) == 0
+    assert [r.getMessage() for r in caplog.records if r.name == "diayn_warp.cli"] == expected
+
+
 def test_the_locomotion_preset_is_what_the_other_flags_are_read_over(capsys, monkeypatch):
   """--preset locomotion starts half_cheetah and ant from the study's settings; a flag given wins, a switch
   turned off at its plain default included; where the preset was not measured, or off CUDA, the

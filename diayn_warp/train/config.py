@@ -159,6 +159,21 @@ class TrainConfig:
     defaults = {name: getattr(plain, name) for name in _PRESET_INPUT_SETTINGS}
     return dataclasses.replace(self, disc=dataclasses.replace(self.disc, **{**defaults, **kept}))
 
+  def preset_warnings(self, start: TrainConfig) -> list[str]:
+    """Lines to warn with for this command line read over `start` (preset_start's): --worlds moved
+    without --updates-per-iteration changes the update-to-data ratio the preset was measured at."""
+    given = self.differences(start)
+    if "worlds" not in given or "updates_per_iteration" in given or not self.updates_per_iteration:
+      return []
+    measured = start.worlds / start.updates_per_iteration  # env steps per update
+    now = self.worlds / self.updates_per_iteration
+    keep = max(1, round(self.worlds / measured))
+    return [
+      f"--worlds {self.worlds} under --preset {self.preset} keeps its {self.updates_per_iteration} updates per "
+      f"collected batch: one update per {now:g} env steps, where the preset was measured at one per {measured:g}; "
+      f"--updates-per-iteration {keep} keeps that ratio"
+    ]
+
   def episode_options(self) -> dict:
     """The BatchedEnv settings that shape an episode, shared by the training and evaluation envs."""
     return dict(
