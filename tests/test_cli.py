@@ -673,6 +673,26 @@ def test_a_resume_from_python_keeps_the_runs_switches_and_drops_cuda_only_ones_o
   assert (resumed.cublaslt, resumed.compile_autotune, resumed.compile_update) == (False, False, True)
 
 
+def test_a_resume_with_no_compile_update_drops_the_runs_compile_autotune(tmp_path, monkeypatch):
+  """A CUDA run saved with --compile-update --compile-autotune, resumed with --no-compile-update alone:
+  the autotuning of a compiled update goes with it, where the resume was refused for
+  --compile-autotune without --compile-update; naming both keeps the refusal."""
+  import dataclasses
+
+  import diayn_warp.sim
+  from diayn_warp.train import TrainConfig
+
+  monkeypatch.setattr(diayn_warp.sim, "resolve_device", lambda device: device)  # no CUDA on this machine
+  saved = TrainConfig(env="point_nav", device="cpu", worlds=4, steps=40, run_name="r", out=str(tmp_path)).resolved()
+  saved = dataclasses.replace(saved, device="cuda", compile_update=True, compile_autotune=True)
+  command = TrainConfig(resume=str(tmp_path / "r"), compile_update=False)
+  resumed = saved.resumed_by(command, given={"compile_update"})
+  assert (resumed.device, resumed.compile_update, resumed.compile_autotune) == ("cuda", False, False)
+  assert saved.resumed_by(TrainConfig(resume=command.resume)).compile_autotune  # kept while compiled
+  with pytest.raises(ValueError, match="--compile-autotune tunes the compiled update"):
+    saved.resumed_by(dataclasses.replace(command, compile_autotune=True), given={"compile_update", "compile_autotune"})
+
+
 def test_a_run_directory_where_a_bundle_goes_and_a_folder_inside_a_run_name_the_path_to_pass(
   trained, capsys, tmp_path, monkeypatch
 ):

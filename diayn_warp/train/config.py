@@ -336,6 +336,8 @@ class TrainConfig:
     kept = {name: getattr(command if sets(name) else self, name) for name in self._RESUME_KEPT}
     if not device.startswith("cuda"):  # a CUDA run continued elsewhere: its CUDA-only switches do nothing there
       kept.update({name: False for name in self._CUDA_ONLY if not sets(name)})
+    if not kept["compile_update"] and not sets("compile_autotune"):
+      kept["compile_autotune"] = False  # it tunes the compiled update, which --no-compile-update turned off
     own = {
       name: getattr(command, name)
       for name in self.RESUME_SETTINGS
