@@ -57,6 +57,8 @@ declare -A ARMS=(
   [ant-vxy-ln-z0.2-d-f0.05]="${ANT[*]} --disc.input indices --disc.indices 13 14 --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 0.2 --disc.noise-decay 25000000 40000000 --disc.noise-final 0.05"
   # ... held at 0.1 m/s (5 m in a 50 s episode), and episodes that never end early: a skill can't fall to escape
   [ant-vxy-ln-z0.2-d-f0.1-nt]="${ANT[*]} --disc.input indices --disc.indices 13 14 --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 0.2 --disc.noise-decay 25000000 40000000 --disc.noise-final 0.1 --terminate-when-unhealthy False"
+  # ... closing as the ant preset's, with alpha tuned to more entropy (-4 against -8, the action count)
+  [ant-vxy-ln-z0.2-d-te-4]="${ANT[*]} --disc.input indices --disc.indices 13 14 --sac.autotune-alpha --sac.critic-layer-norm --sac.target-entropy -4 --disc.noise 0.2 --disc.noise-decay 25000000 40000000"
   # the x-y centre of mass (DIAYN+prior) through a noisy channel, in metres
   [ant-xy-ln-z1]="${ANT[*]} --disc.input xy --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 1.0"
   [ant-xy-ln-z2-d]="${ANT[*]} --disc.input xy --sac.autotune-alpha --sac.critic-layer-norm --disc.noise 2.0 --disc.noise-decay 10000000 25000000"
