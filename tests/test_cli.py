@@ -845,12 +845,13 @@ def test_the_locomotion_preset_is_what_the_other_flags_are_read_over(capsys, mon
   capsys.readouterr()
   assert main(["train", "--env", "ant", "--preset", "locomotion"]) == 0
   assert (seen[-1].skills, seen[-1].worlds, seen[-1].disc.indices, seen[-1].sac.critic_layer_norm) == (
-    10,
+    20,
     4096,
     (13, 14),
     True,
   )
   assert (seen[-1].disc.noise, seen[-1].checkpoint_interval) == (0.2, 20_000_000)
+  assert main(["train", "--env", "ant", "--preset", "locomotion", "--skills", "10"]) == 0 and seen[-1].skills == 10
   capsys.readouterr()
   assert main(["train", "--env", "hopper", "--preset", "locomotion"]) == 2
   assert capsys.readouterr().err.strip() == (

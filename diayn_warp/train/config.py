@@ -41,9 +41,9 @@ LOCOMOTION = {
   # 10 M and 16 M env steps (held open, it spreads the skills' speeds to a ladder past +6 m/s)
   "half_cheetah": {**_FAST_LN, "disc.input": "indices", "disc.indices": (8,),
                    "disc.noise": 0.6, "disc.noise_decay": (10_000_000, 16_000_000), "disc.noise_final": 0.15},
-  # qvel[0:2], the x-y velocity, through 0.2 m/s closing between 25 M and 40 M; checkpoints of its
-  # 3.6 GB buffer every 20 M env steps
-  "ant": {**_FAST_LN, "skills": 10, "disc.input": "indices", "disc.indices": (13, 14),
+  # qvel[0:2], the x-y velocity, through 0.2 m/s closing between 25 M and 40 M; 20 skills, where 10
+  # left half of them at the start (legs 16 and 19); checkpoints of its 3.6 GB buffer every 20 M env steps
+  "ant": {**_FAST_LN, "skills": 20, "disc.input": "indices", "disc.indices": (13, 14),
           "disc.noise": 0.2, "disc.noise_decay": (25_000_000, 40_000_000), "checkpoint_interval": 20_000_000},
 }  # fmt: skip
 # A preset's discriminator settings that are in its input's units: another --disc.input drops them.
@@ -125,7 +125,7 @@ class TrainConfig:
   torch_threads: Annotated[int, Limit(low=1)] | None = None
   """torch's CPU threads on a CPU run (for the whole process); default: $DIAYN_WARP_TORCH_THREADS, else 1, beside Warp's single-threaded CPU kernels (docs/benchmarks.md). GPU runs keep torch's default."""
   preset: Preset = "none"
-  """Settings the other flags are read over: locomotion (half_cheetah or ant on CUDA: skills that move; 4096 worlds x 32 updates per collected batch, batch 8192, a 4M-row buffer, the compiled bf16 update, alpha tuned, LayerNorm critics, and the discriminator on the root's velocity through a noisy channel: half_cheetah the x-velocity, --disc.noise 0.6 --disc.noise-decay 10000000 16000000 --disc.noise-final 0.15 (it narrows); ant (10 skills) the x-y velocity, --disc.noise 0.2 --disc.noise-decay 25000000 40000000 (it closes); another --disc.input drops these; docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
+  """Settings the other flags are read over: locomotion (half_cheetah or ant on CUDA: skills that move; 4096 worlds x 32 updates per collected batch, batch 8192, a 4M-row buffer, the compiled bf16 update, alpha tuned, LayerNorm critics, and the discriminator on the root's velocity through a noisy channel: half_cheetah the x-velocity, --disc.noise 0.6 --disc.noise-decay 10000000 16000000 --disc.noise-final 0.15 (it narrows); ant (20 skills) the x-y velocity, --disc.noise 0.2 --disc.noise-decay 25000000 40000000 (it closes); another --disc.input drops these; docs/results.md) or none. From Python: TrainConfig(env=..., preset=...).preset_start()."""
   sac: SACConfig = dataclasses.field(default_factory=SACConfig)
   disc: DiscriminatorConfig = dataclasses.field(default_factory=DiscriminatorConfig)
 
