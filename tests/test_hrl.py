@@ -106,6 +106,7 @@ def test_ctrl_c_during_hrl_keeps_the_meta_controller_trained_so_far(bundle, tmp_
     HRLConfig(str(bundle), "point_nav_goal", k=10, iterations=50, device="cpu", out=str(tmp_path), run_name="hrl")
   )
   update, calls = trainer.update, []
+  before = signal.getsignal(signal.SIGINT)  # SIG_IGN where a shell started the suite in the background
 
   def update_then_ctrl_c_at_the_third(batch):
     calls.append(1)
@@ -120,7 +121,7 @@ def test_ctrl_c_during_hrl_keeps_the_meta_controller_trained_so_far(bundle, tmp_
   saved = json.loads((tmp_path / "hrl" / "hrl.json").read_text())["result"]
   assert saved["interrupted"] and saved["iterations"] == 3
   assert (tmp_path / "hrl" / "meta_controller.onnx").stat().st_size > 0
-  assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+  assert signal.getsignal(signal.SIGINT) is before  # the handler is put back
 
   def abort(batch):  # a second Ctrl-C: no save; the last run's results must not pass for this one's
     raise KeyboardInterrupt

@@ -97,10 +97,12 @@ def test_a_signal_or_the_time_limit_stops_at_a_checkpoint(tmp_path):
   def twice(sig):
     return lambda runner: (signal.raise_signal(sig), signal.raise_signal(sig))
 
+  # The handlers in place before (SIG_IGN for SIGINT where a shell started the suite in the background).
+  before = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
   for sig in (signal.SIGTERM, signal.SIGINT):
     cut = Runner(small_run_config(tmp_path, run_name=f"sig{sig}", **kw), callback=at_1200(twice(sig))).train()
     assert cut.interrupted and cut.checkpoint.name == "step_000000001200.pt", sig
-    assert signal.getsignal(sig) in (signal.SIG_DFL, signal.default_int_handler)  # handlers put back
+    assert signal.getsignal(sig) is before[sig]  # handlers put back
   # The time limit: the run's clock is moved past it at 1,200 env steps; it stops there, not interrupted.
   timed = Runner(
     small_run_config(tmp_path, run_name="timed", time_limit=600.0, **kw),
@@ -316,6 +318,7 @@ def test_a_repeated_signal_is_one_request_and_a_later_one_aborts():
   from diayn_warp.interrupt import StopOnSignal, Terminated
 
   clock = [100.0]
+  before = signal.getsignal(signal.SIGINT)  # SIG_IGN where a shell started the suite in the background
   with StopOnSignal(clock=lambda: clock[0]) as stop:
     signal.raise_signal(signal.SIGINT)
     clock[0] += 0.001
@@ -326,7 +329,7 @@ def test_a_repeated_signal_is_one_request_and_a_later_one_aborts():
       signal.raise_signal(signal.SIGINT)  # the user's second Ctrl-C
     with pytest.raises(RuntimeError, match="already active"):
       stop.__enter__()
-  assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+  assert signal.getsignal(signal.SIGINT) is before
   with StopOnSignal(clock=lambda: clock[0]):
     signal.raise_signal(signal.SIGTERM)
     clock[0] += 1.5
