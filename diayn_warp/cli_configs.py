@@ -113,7 +113,7 @@ class HRLConfig:
   worlds: Annotated[int, Limit(low=1)] | None = None
   """Parallel worlds; default: 2048 on CUDA, 16 on CPU."""
   iterations: Annotated[int, Limit(low=1)] = 150
-  """PPO iterations (each collects one meta-episode per world); on cheetah_hurdle at k = 10 over leg 12's skills (the preset with its channel closing, PRESET in docs/results.md), 30 cleared 0.2 hurdles per episode and 150 cleared 5.6-6.8; over today's preset's (FLOOR) 150 cleared 0-0.25."""
+  """PPO iterations (each collects one meta-episode per world); on cheetah_hurdle at k = 10 over leg 12's skills (the preset with its channel closing, PRESET in docs/results.md), 30 cleared 0.2 hurdles per episode and 150 cleared 5.6-6.8; over the current preset's (FLOOR) 150 cleared 0-0.25."""
   hidden: tuple[int, ...] = (64, 64)
   """Meta-controller hidden widths."""
   lr: Annotated[float, Limit(low=0, low_open=True)] = 3e-3
